@@ -1,0 +1,440 @@
+//! Native CPU backend: matrixmultiply's threaded f32 GEMM for every linear, attention product and
+//! convolution (convolutions as banded im2col + GEMM), plain loops split over threads for the rest.
+//! It is the fast path where the only GPU adapter is a software one, and the reference the GPU
+//! backend's op tests compare with.
+
+mod gemm;
+mod par;
+
+use std::sync::Arc;
+
+use crate::backend::{Act, Backend, DeviceTensor};
+use crate::error::{Error, Result};
+use crate::tensor::{HostTensor, HostView};
+use gemm::{Mat, gemm};
+use par::par_chunks_mut;
+
+#[derive(Clone, Debug)]
+pub struct CpuTensor {
+    shape: Vec<usize>,
+    data: Arc<Vec<f32>>,
+}
+
+impl DeviceTensor for CpuTensor {
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+}
+
+impl CpuTensor {
+    fn new(shape: Vec<usize>, data: Vec<f32>) -> Self {
+        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+        Self { shape, data: Arc::new(data) }
+    }
+    fn dims<const N: usize>(&self, what: &str) -> Result<[usize; N]> {
+        self.shape
+            .as_slice()
+            .try_into()
+            .map_err(|_| Error::invalid(format!("{what}: expected a {N}-d tensor, got shape {:?}", self.shape)))
+    }
+}
+
+pub struct CpuBackend {
+    threads: usize,
+}
+
+impl Default for CpuBackend {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl CpuBackend {
+    pub fn new() -> Self {
+        Self { threads: std::thread::available_parallelism().map_or(1, |n| n.get()) }
+    }
+}
+
+fn check(cond: bool, msg: impl FnOnce() -> String) -> Result<()> {
+    if cond { Ok(()) } else { Err(Error::invalid(msg())) }
+}
+
+/// Exact GELU: `x · Φ(x)` with erf in f64, rounded once.
+fn gelu(x: f32) -> f32 {
+    let x = x as f64;
+    (0.5 * x * (1.0 + libm::erf(x * std::f64::consts::FRAC_1_SQRT_2))) as f32
+}
+
+fn apply_act(v: f32, act: Act) -> f32 {
+    match act {
+        Act::None => v,
+        Act::Gelu => gelu(v),
+        Act::Relu => v.max(0.0),
+    }
+}
+
+impl CpuBackend {
+    /// `out[m][n] = act(out[m][n] + bias[m]) + residual[m][n]` for a channel-major output.
+    fn epilogue_channels(&self, out: &mut [f32], n: usize, bias: Option<&[f32]>, act: Act, residual: Option<&[f32]>) {
+        par_chunks_mut(out, n, self.threads, |row0, chunk| {
+            for (r, row) in chunk.chunks_mut(n).enumerate() {
+                let m = row0 + r;
+                let b = bias.map_or(0.0, |b| b[m]);
+                let res = residual.map(|res| &res[m * n..(m + 1) * n]);
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v = apply_act(*v + b, act) + res.map_or(0.0, |r| r[j]);
+                }
+            }
+        });
+    }
+}
+
+impl Backend for CpuBackend {
+    type Tensor = CpuTensor;
+
+    fn description(&self) -> String {
+        format!("cpu ({} threads)", self.threads)
+    }
+
+    fn upload(&self, t: HostView<'_>) -> Result<CpuTensor> {
+        check(t.shape.iter().product::<usize>() == t.data.len(), || format!("upload: shape {:?} vs {} values", t.shape, t.data.len()))?;
+        Ok(CpuTensor::new(t.shape.to_vec(), t.data.to_vec()))
+    }
+
+    fn download(&self, t: &CpuTensor) -> Result<HostTensor> {
+        Ok(HostTensor { shape: t.shape.clone(), data: t.data.as_ref().clone() })
+    }
+
+    fn sync(&self) -> Result<()> {
+        Ok(())
+    }
+
+    fn linear(&self, x: &CpuTensor, w: &CpuTensor, b: Option<&CpuTensor>, act: Act, residual: Option<&CpuTensor>) -> Result<CpuTensor> {
+        let [n, k] = x.dims("linear input")?;
+        let [m, k2] = w.dims("linear weight")?;
+        check(k == k2, || format!("linear: input width {k} vs weight {:?}", w.shape))?;
+        if let Some(b) = b {
+            check(b.shape == [m], || format!("linear: bias {:?} for {m} outputs", b.shape))?;
+        }
+        if let Some(r) = residual {
+            check(r.shape == [n, m], || format!("linear: residual {:?} for output [{n}, {m}]", r.shape))?;
+        }
+        let mut out = vec![0f32; n * m];
+        gemm(
+            n,
+            k,
+            m,
+            Mat { data: &x.data, row_stride: k, col_stride: 1 },
+            Mat { data: &w.data, row_stride: 1, col_stride: k },
+            &mut out,
+            m,
+        );
+        let bias = b.map(|b| b.data.as_slice());
+        let res = residual.map(|r| r.data.as_slice());
+        par_chunks_mut(&mut out, m, self.threads, |row0, chunk| {
+            for (r, row) in chunk.chunks_mut(m).enumerate() {
+                let base = (row0 + r) * m;
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v = apply_act(*v + bias.map_or(0.0, |b| b[j]), act) + res.map_or(0.0, |res| res[base + j]);
+                }
+            }
+        });
+        Ok(CpuTensor::new(vec![n, m], out))
+    }
+
+    fn layer_norm(&self, x: &CpuTensor, w: &CpuTensor, b: &CpuTensor, eps: f32) -> Result<CpuTensor> {
+        let [_, c] = x.dims("layer_norm input")?;
+        check(w.shape == [c] && b.shape == [c], || format!("layer_norm: affine {:?}/{:?} for width {c}", w.shape, b.shape))?;
+        let mut out = x.data.as_ref().clone();
+        par_chunks_mut(&mut out, c, self.threads, |_, chunk| {
+            for row in chunk.chunks_mut(c) {
+                // Two-pass mean/variance in f64: as stable as torch's Welford and no slower here.
+                let mean = row.iter().map(|&v| v as f64).sum::<f64>() / c as f64;
+                let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / c as f64;
+                let inv = 1.0 / (var + eps as f64).sqrt();
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v = (((*v as f64 - mean) * inv) as f32) * w.data[j] + b.data[j];
+                }
+            }
+        });
+        Ok(CpuTensor::new(x.shape.clone(), out))
+    }
+
+    fn rope2d(&self, x: &CpuTensor, heads: usize, grid_w: usize, table: &CpuTensor) -> Result<CpuTensor> {
+        let [n, c] = x.dims("rope2d input")?;
+        let [p, half] = table.dims("rope2d table")?;
+        check(heads > 0 && c % heads == 0 && (c / heads) == 2 * half && half % 2 == 0, || {
+            format!("rope2d: width {c}, {heads} heads and table {:?} disagree", table.shape)
+        })?;
+        check(grid_w > 0 && n.div_ceil(grid_w).max(grid_w) <= p, || format!("rope2d: grid of width {grid_w} for {n} tokens exceeds the table ({p} positions)"))?;
+        let d = c / heads;
+        let nf = half / 2;
+        let mut out = x.data.as_ref().clone();
+        par_chunks_mut(&mut out, c, self.threads, |tok0, chunk| {
+            for (t, row) in chunk.chunks_mut(c).enumerate() {
+                let tok = tok0 + t;
+                let pos = [tok / grid_w, tok % grid_w]; // (y, x): first half of a head rotates with y
+                for h in 0..heads {
+                    for (s, &ps) in pos.iter().enumerate() {
+                        let trow = &table.data[ps * half..(ps + 1) * half];
+                        let base = h * d + s * half;
+                        for i in 0..nf {
+                            let (cos, sin) = (trow[i], trow[nf + i]);
+                            let u = row[base + i];
+                            let v = row[base + nf + i];
+                            row[base + i] = u * cos - v * sin;
+                            row[base + nf + i] = v * cos + u * sin;
+                        }
+                    }
+                }
+            }
+        });
+        Ok(CpuTensor::new(x.shape.clone(), out))
+    }
+
+    fn attention(&self, q: &CpuTensor, k: &CpuTensor, v: &CpuTensor, heads: usize) -> Result<CpuTensor> {
+        let [nq, c] = q.dims("attention q")?;
+        let [nk, ck] = k.dims("attention k")?;
+        check(ck == c && v.shape == [nk, c] && heads > 0 && c % heads == 0, || {
+            format!("attention: q {:?}, k {:?}, v {:?}, {heads} heads", q.shape, k.shape, v.shape)
+        })?;
+        let d = c / heads;
+        let scale = (d as f32).powf(-0.5);
+        let mut out = vec![0f32; nq * c];
+        let mut scores = vec![0f32; nq * nk];
+        for h in 0..heads {
+            gemm(
+                nq,
+                d,
+                nk,
+                Mat { data: &q.data[h * d..], row_stride: c, col_stride: 1 },
+                Mat { data: &k.data[h * d..], row_stride: 1, col_stride: c },
+                &mut scores,
+                nk,
+            );
+            par_chunks_mut(&mut scores, nk, self.threads, |_, chunk| {
+                for row in chunk.chunks_mut(nk) {
+                    row.iter_mut().for_each(|s| *s *= scale);
+                    crate::prediction::softmax_in_place(row);
+                }
+            });
+            gemm(
+                nq,
+                nk,
+                d,
+                Mat { data: &scores, row_stride: nk, col_stride: 1 },
+                Mat { data: &v.data[h * d..], row_stride: c, col_stride: 1 },
+                &mut out[h * d..],
+                c,
+            );
+        }
+        Ok(CpuTensor::new(vec![nq, c], out))
+    }
+
+    fn add(&self, a: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor> {
+        check(a.shape == b.shape, || format!("add: shapes {:?} and {:?}", a.shape, b.shape))?;
+        let out = a.data.iter().zip(b.data.iter()).map(|(x, y)| x + y).collect();
+        Ok(CpuTensor::new(a.shape.clone(), out))
+    }
+
+    fn relu(&self, x: &CpuTensor) -> Result<CpuTensor> {
+        Ok(CpuTensor::new(x.shape.clone(), x.data.iter().map(|v| v.max(0.0)).collect()))
+    }
+
+    fn patchify(&self, img: &CpuTensor, p: usize) -> Result<CpuTensor> {
+        let [c, h, w] = img.dims("patchify input")?;
+        check(p > 0 && h % p == 0 && w % p == 0, || format!("patchify: {w}×{h} is not a multiple of {p}"))?;
+        let (hp, wp) = (h / p, w / p);
+        let row = c * p * p;
+        let mut out = vec![0f32; hp * wp * row];
+        for (t, dst) in out.chunks_mut(row).enumerate() {
+            let (r, q) = (t / wp, t % wp);
+            for ch in 0..c {
+                for i in 0..p {
+                    let src = ch * h * w + (r * p + i) * w + q * p;
+                    dst[(ch * p + i) * p..(ch * p + i + 1) * p].copy_from_slice(&img.data[src..src + p]);
+                }
+            }
+        }
+        Ok(CpuTensor::new(vec![hp * wp, row], out))
+    }
+
+    fn unpatchify(&self, x: &CpuTensor, grid: (usize, usize), p: usize) -> Result<CpuTensor> {
+        let [n, row] = x.dims("unpatchify input")?;
+        let (hp, wp) = grid;
+        check(n == hp * wp && p > 0 && row % (p * p) == 0, || format!("unpatchify: {:?} on a {hp}×{wp} grid, patch {p}", x.shape))?;
+        let co = row / (p * p);
+        let (h, w) = (hp * p, wp * p);
+        let mut out = vec![0f32; co * h * w];
+        for t in 0..n {
+            let (r, q) = (t / wp, t % wp);
+            for c in 0..co {
+                for i in 0..p {
+                    let src = t * row + (c * p + i) * p;
+                    let dst = c * h * w + (r * p + i) * w + q * p;
+                    out[dst..dst + p].copy_from_slice(&x.data[src..src + p]);
+                }
+            }
+        }
+        Ok(CpuTensor::new(vec![co, h, w], out))
+    }
+
+    fn tokens_to_map(&self, x: &CpuTensor, grid: (usize, usize)) -> Result<CpuTensor> {
+        let [n, c] = x.dims("tokens_to_map input")?;
+        check(n == grid.0 * grid.1, || format!("tokens_to_map: {n} tokens on a {}×{} grid", grid.0, grid.1))?;
+        let mut out = vec![0f32; c * n];
+        for t in 0..n {
+            for ch in 0..c {
+                out[ch * n + t] = x.data[t * c + ch];
+            }
+        }
+        Ok(CpuTensor::new(vec![c, grid.0, grid.1], out))
+    }
+
+    fn conv2d(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: Option<&CpuTensor>,
+        stride: usize,
+        pad: usize,
+        relu_input: bool,
+        residual: Option<&CpuTensor>,
+    ) -> Result<CpuTensor> {
+        let [ci, h, wd] = x.dims("conv2d input")?;
+        let [co, ci2, kh, kw] = w.dims("conv2d weight")?;
+        check(ci == ci2 && stride > 0, || format!("conv2d: input {:?} vs weight {:?}", x.shape, w.shape))?;
+        check(h + 2 * pad >= kh && wd + 2 * pad >= kw, || format!("conv2d: {wd}×{h} input is smaller than the {kw}×{kh} kernel"))?;
+        let ho = (h + 2 * pad - kh) / stride + 1;
+        let wo = (wd + 2 * pad - kw) / stride + 1;
+        if let Some(b) = b {
+            check(b.shape == [co], || format!("conv2d: bias {:?} for {co} outputs", b.shape))?;
+        }
+        if let Some(r) = residual {
+            check(r.shape == [co, ho, wo], || format!("conv2d: residual {:?} for output [{co}, {ho}, {wo}]", r.shape))?;
+        }
+        let mut out = vec![0f32; co * ho * wo];
+        let kk = ci * kh * kw;
+        let relu = |v: f32| if relu_input { v.max(0.0) } else { v };
+        if kh == 1 && kw == 1 && stride == 1 && pad == 0 {
+            let input: std::borrow::Cow<'_, [f32]> =
+                if relu_input { x.data.iter().map(|&v| relu(v)).collect::<Vec<_>>().into() } else { x.data.as_slice().into() };
+            gemm(co, ci, h * wd, Mat { data: &w.data, row_stride: ci, col_stride: 1 }, Mat { data: &input, row_stride: h * wd, col_stride: 1 }, &mut out, h * wd);
+        } else {
+            // im2col over bands of output rows, so the column buffer stays within ~32 MB.
+            let band = ((8 << 20) / (kk * wo).max(1)).clamp(1, ho);
+            let mut cols = vec![0f32; kk * band * wo];
+            let mut tmp = vec![0f32; co * band * wo];
+            for y0 in (0..ho).step_by(band) {
+                let rows = band.min(ho - y0);
+                let ncol = rows * wo;
+                let cols = &mut cols[..kk * ncol];
+                par_chunks_mut(cols, ncol, self.threads, |r0, chunk| {
+                    for (rr, dst) in chunk.chunks_mut(ncol).enumerate() {
+                        let r = r0 + rr;
+                        let (c, ky, kx) = (r / (kh * kw), (r / kw) % kh, r % kw);
+                        for oy in 0..rows {
+                            let iy = ((y0 + oy) * stride + ky) as isize - pad as isize;
+                            let drow = &mut dst[oy * wo..(oy + 1) * wo];
+                            if iy < 0 || iy >= h as isize {
+                                drow.fill(0.0);
+                                continue;
+                            }
+                            let src = &x.data[c * h * wd + iy as usize * wd..c * h * wd + (iy as usize + 1) * wd];
+                            for (ox, d) in drow.iter_mut().enumerate() {
+                                let ix = (ox * stride + kx) as isize - pad as isize;
+                                *d = if ix < 0 || ix >= wd as isize { 0.0 } else { relu(src[ix as usize]) };
+                            }
+                        }
+                    }
+                });
+                let tmp = &mut tmp[..co * ncol];
+                gemm(co, kk, ncol, Mat { data: &w.data, row_stride: kk, col_stride: 1 }, Mat { data: cols, row_stride: ncol, col_stride: 1 }, tmp, ncol);
+                for o in 0..co {
+                    out[o * ho * wo + y0 * wo..o * ho * wo + y0 * wo + ncol].copy_from_slice(&tmp[o * ncol..(o + 1) * ncol]);
+                }
+            }
+        }
+        self.epilogue_channels(&mut out, ho * wo, b.map(|b| b.data.as_slice()), Act::None, residual.map(|r| r.data.as_slice()));
+        Ok(CpuTensor::new(vec![co, ho, wo], out))
+    }
+
+    fn conv_transpose2d(&self, x: &CpuTensor, w: &CpuTensor, b: Option<&CpuTensor>, k: usize) -> Result<CpuTensor> {
+        let [ci, h, wd] = x.dims("conv_transpose2d input")?;
+        let [ci2, co, k1, k2] = w.dims("conv_transpose2d weight")?;
+        check(ci == ci2 && k1 == k && k2 == k, || format!("conv_transpose2d: input {:?} vs weight {:?} (kernel {k})", x.shape, w.shape))?;
+        if let Some(b) = b {
+            check(b.shape == [co], || format!("conv_transpose2d: bias {:?} for {co} outputs", b.shape))?;
+        }
+        let rows = co * k * k;
+        let hw = h * wd;
+        // y[(o, a, b), (i, j)] = Σ_c w[c, (o, a, b)] · x[c, (i, j)], then scattered to (k·i + a, k·j + b).
+        let mut y = vec![0f32; rows * hw];
+        gemm(rows, ci, hw, Mat { data: &w.data, row_stride: 1, col_stride: rows }, Mat { data: &x.data, row_stride: hw, col_stride: 1 }, &mut y, hw);
+        let (ho, wo) = (h * k, wd * k);
+        let mut out = vec![0f32; co * ho * wo];
+        par_chunks_mut(&mut out, ho * wo, self.threads, |o0, chunk| {
+            for (oo, plane) in chunk.chunks_mut(ho * wo).enumerate() {
+                let o = o0 + oo;
+                let bias = b.map_or(0.0, |b| b.data[o]);
+                for a in 0..k {
+                    for bb in 0..k {
+                        let src = &y[((o * k + a) * k + bb) * hw..((o * k + a) * k + bb + 1) * hw];
+                        for i in 0..h {
+                            for j in 0..wd {
+                                plane[(k * i + a) * wo + k * j + bb] = src[i * wd + j] + bias;
+                            }
+                        }
+                    }
+                }
+            }
+        });
+        Ok(CpuTensor::new(vec![co, ho, wo], out))
+    }
+
+    fn upsample2x(&self, x: &CpuTensor) -> Result<CpuTensor> {
+        let [c, h, w] = x.dims("upsample2x input")?;
+        let (ho, wo) = (2 * h, 2 * w);
+        let taps = |n_in: usize, n_out: usize| -> Vec<(usize, usize, f32, f32)> {
+            // align_corners=True: src = dst · (in-1)/(out-1), in f32 as torch computes it.
+            let scale = if n_out > 1 { (n_in as f32 - 1.0) / (n_out as f32 - 1.0) } else { 0.0 };
+            (0..n_out)
+                .map(|d| {
+                    let src = scale * d as f32;
+                    let i0 = (src as usize).min(n_in - 1);
+                    let i1 = if i0 < n_in - 1 { i0 + 1 } else { i0 };
+                    let l1 = src - i0 as f32;
+                    (i0, i1, 1.0 - l1, l1)
+                })
+                .collect()
+        };
+        let ty = taps(h, ho);
+        let tx = taps(w, wo);
+        let mut out = vec![0f32; c * ho * wo];
+        par_chunks_mut(&mut out, ho * wo, self.threads, |c0, chunk| {
+            for (cc, plane) in chunk.chunks_mut(ho * wo).enumerate() {
+                let src = &x.data[(c0 + cc) * h * w..(c0 + cc + 1) * h * w];
+                for (oy, &(y0, y1, ly0, ly1)) in ty.iter().enumerate() {
+                    for (ox, &(x0, x1, lx0, lx1)) in tx.iter().enumerate() {
+                        plane[oy * wo + ox] = ly0 * (lx0 * src[y0 * w + x0] + lx1 * src[y0 * w + x1])
+                            + ly1 * (lx0 * src[y1 * w + x0] + lx1 * src[y1 * w + x1]);
+                    }
+                }
+            }
+        });
+        Ok(CpuTensor::new(vec![c, ho, wo], out))
+    }
+
+    fn crop(&self, x: &CpuTensor, hc: usize, wc: usize) -> Result<CpuTensor> {
+        let [c, h, w] = x.dims("crop input")?;
+        check(hc <= h && wc <= w, || format!("crop: {wc}×{hc} from {w}×{h}"))?;
+        let mut out = Vec::with_capacity(c * hc * wc);
+        for ch in 0..c {
+            for y in 0..hc {
+                let s = ch * h * w + y * w;
+                out.extend_from_slice(&x.data[s..s + wc]);
+            }
+        }
+        Ok(CpuTensor::new(vec![c, hc, wc], out))
+    }
+}

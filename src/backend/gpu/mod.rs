@@ -1,0 +1,1 @@
+//! wgpu compute backend: our WGSL kernels from `shaders/`.

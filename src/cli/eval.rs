@@ -1,0 +1,8 @@
+//! `d2viz eval` (not implemented yet).
+
+#[derive(clap::Args, Debug)]
+pub struct Args {}
+
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("`d2viz eval` is not implemented yet")
+}

@@ -1,0 +1,375 @@
+//! The outputs of one run of the network on a pair, and their safetensors file (the
+//! `d2viz infer --out` contract, whose names mirror the parity fixtures).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use safetensors::tensor::{Dtype, TensorView};
+
+use crate::error::{Error, Result};
+use crate::tensor::HostTensor;
+
+/// One input view as the network saw it.
+#[derive(Clone, Debug)]
+pub struct ViewInput {
+    /// `[1, 3, H, W]` f32, normalised as upstream (`(v/255 - 0.5) / 0.5`).
+    pub img: HostTensor,
+}
+
+impl ViewInput {
+    pub fn height(&self) -> usize {
+        self.img.shape[2]
+    }
+    pub fn width(&self) -> usize {
+        self.img.shape[3]
+    }
+    /// Token grid `(Hp, Wp)` for a patch size.
+    pub fn grid(&self, patch: usize) -> (usize, usize) {
+        (self.height() / patch, self.width() / patch)
+    }
+    /// The image back as RGB8 (exact: the normalisation is invertible on u8 values).
+    pub fn rgb8(&self) -> Vec<u8> {
+        let (h, w) = (self.height(), self.width());
+        let mut out = vec![0u8; h * w * 3];
+        for c in 0..3 {
+            let plane = &self.img.data[c * h * w..(c + 1) * h * w];
+            for (i, &v) in plane.iter().enumerate() {
+                out[i * 3 + c] = ((v * 0.5 + 0.5) * 255.0).round().clamp(0.0, 255.0) as u8;
+            }
+        }
+        out
+    }
+}
+
+/// Which cross-attention: `OneToTwo` = view-1 queries over view-2 keys (`dec_blocks`),
+/// `TwoToOne` = view-2 queries over view-1 keys (`dec_blocks2`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Direction {
+    OneToTwo,
+    TwoToOne,
+}
+
+impl Direction {
+    pub fn tag(self) -> &'static str {
+        match self {
+            Direction::OneToTwo => "1to2",
+            Direction::TwoToOne => "2to1",
+        }
+    }
+}
+
+/// Per decoder layer: the RoPE'd queries and keys of both cross-attentions, kept so that
+/// any query's row is one `N × d` product away (no N×N map is ever stored).
+#[derive(Clone, Debug)]
+pub struct CrossAttnLayer {
+    /// `[N1, C]` RoPE'd `projq(norm2(x))` of branch 1 (view-1 queries).
+    pub q1: HostTensor,
+    /// `[N2, C]` RoPE'd `projk(norm_y(f2))` of branch 1 (view-2 keys).
+    pub k2: HostTensor,
+    /// `[N2, C]` RoPE'd queries of branch 2 (view-2 queries).
+    pub q2: HostTensor,
+    /// `[N1, C]` RoPE'd keys of branch 2 (view-1 keys).
+    pub k1: HostTensor,
+}
+
+/// Cross-attention probabilities on demand: `softmax((q·kᵀ) · d^-½)` over the keys.
+#[derive(Clone, Debug)]
+pub struct CrossAttention {
+    pub heads: usize,
+    pub layers: Vec<CrossAttnLayer>,
+}
+
+impl CrossAttention {
+    pub fn num_layers(&self) -> usize {
+        self.layers.len()
+    }
+
+    fn qk(&self, dir: Direction, layer: usize) -> Result<(&HostTensor, &HostTensor)> {
+        let l = self
+            .layers
+            .get(layer)
+            .ok_or_else(|| Error::invalid(format!("layer {layer} out of range (0..{})", self.layers.len())))?;
+        Ok(match dir {
+            Direction::OneToTwo => (&l.q1, &l.k2),
+            Direction::TwoToOne => (&l.q2, &l.k1),
+        })
+    }
+
+    /// Number of keys of a direction (tokens of the other view).
+    pub fn num_keys(&self, dir: Direction) -> usize {
+        self.layers.first().map_or(0, |l| match dir {
+            Direction::OneToTwo => l.k2.shape[0],
+            Direction::TwoToOne => l.k1.shape[0],
+        })
+    }
+
+    /// Number of queries of a direction (tokens of the query view).
+    pub fn num_queries(&self, dir: Direction) -> usize {
+        self.layers.first().map_or(0, |l| match dir {
+            Direction::OneToTwo => l.q1.shape[0],
+            Direction::TwoToOne => l.q2.shape[0],
+        })
+    }
+
+    /// The probabilities of one query token over all keys, for one layer and head.
+    pub fn row(&self, dir: Direction, layer: usize, head: usize, query: usize) -> Result<Vec<f32>> {
+        let (q, k) = self.qk(dir, layer)?;
+        let (nq, c) = (q.shape[0], q.shape[1]);
+        let nk = k.shape[0];
+        if head >= self.heads {
+            return Err(Error::invalid(format!("head {head} out of range (0..{})", self.heads)));
+        }
+        if query >= nq {
+            return Err(Error::invalid(format!("query token {query} out of range (0..{nq})")));
+        }
+        let d = c / self.heads;
+        let qrow = &q.data[query * c + head * d..query * c + (head + 1) * d];
+        let scale = (d as f32).powf(-0.5);
+        let mut logits: Vec<f32> = (0..nk)
+            .map(|j| {
+                let krow = &k.data[j * c + head * d..j * c + (head + 1) * d];
+                qrow.iter().zip(krow).map(|(a, b)| a * b).sum::<f32>() * scale
+            })
+            .collect();
+        softmax_in_place(&mut logits);
+        Ok(logits)
+    }
+
+    /// The head mean of a query's rows for one layer.
+    pub fn row_head_mean(&self, dir: Direction, layer: usize, query: usize) -> Result<Vec<f32>> {
+        let mut acc = vec![0f32; self.num_keys(dir)];
+        for h in 0..self.heads {
+            for (a, v) in acc.iter_mut().zip(self.row(dir, layer, h, query)?) {
+                *a += v;
+            }
+        }
+        let inv = 1.0 / self.heads as f32;
+        acc.iter_mut().for_each(|a| *a *= inv);
+        Ok(acc)
+    }
+
+    /// `[L, heads, Q, Nk]` rows for the listed query tokens (the `attn.*.rows` contract).
+    pub fn rows(&self, dir: Direction, queries: &[usize]) -> Result<HostTensor> {
+        let (l, nk) = (self.layers.len(), self.num_keys(dir));
+        let mut data = Vec::with_capacity(l * self.heads * queries.len() * nk);
+        for layer in 0..l {
+            for h in 0..self.heads {
+                for &qi in queries {
+                    data.extend(self.row(dir, layer, h, qi)?);
+                }
+            }
+        }
+        HostTensor::new(vec![l, self.heads, queries.len(), nk], data)
+    }
+}
+
+/// Max-subtracted softmax, as torch computes it.
+pub fn softmax_in_place(x: &mut [f32]) {
+    let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut s = 0f32;
+    for v in x.iter_mut() {
+        *v = (*v - m).exp();
+        s += *v;
+    }
+    let inv = 1.0 / s;
+    x.iter_mut().for_each(|v| *v *= inv);
+}
+
+/// Attention rows as read back from a file (no q/k there): `[L, heads, Q, Nk]` + query indices.
+#[derive(Clone, Debug)]
+pub struct AttnRows {
+    pub rows: HostTensor,
+    pub query_idx: Vec<usize>,
+}
+
+/// Everything one run produced.
+#[derive(Clone, Debug)]
+pub struct Prediction {
+    pub view1: ViewInput,
+    pub view2: ViewInput,
+    /// `[1, H1, W1, 3]` view-1 points in view-1's camera frame.
+    pub pts3d1: HostTensor,
+    /// `[1, H1, W1]`, `1 + exp(raw)`.
+    pub conf1: HostTensor,
+    /// `[1, H2, W2, 3]` view-2 points in view-1's camera frame (`pts3d_in_other_view`).
+    pub pts3d2: HostTensor,
+    pub conf2: HostTensor,
+    /// `[1, H, W]` raw logits of a dynamic-mask head, when the checkpoint has one.
+    pub dyn_logit1: Option<HostTensor>,
+    pub dyn_logit2: Option<HostTensor>,
+    /// Kept q/k of every decoder layer (in-process runs).
+    pub attention: Option<CrossAttention>,
+    /// Rows read from a file, per direction.
+    pub attn_rows: HashMap<Direction, AttnRows>,
+}
+
+/// Keys of the `infer --out` file.
+pub mod keys {
+    pub const VIEW1_IMG: &str = "view1.img";
+    pub const VIEW2_IMG: &str = "view2.img";
+    pub const VIEW1_TRUE_SHAPE: &str = "view1.true_shape";
+    pub const VIEW2_TRUE_SHAPE: &str = "view2.true_shape";
+    pub const PTS3D1: &str = "pred1.pts3d";
+    pub const CONF1: &str = "pred1.conf";
+    pub const PTS3D2: &str = "pred2.pts3d_in_other_view";
+    pub const CONF2: &str = "pred2.conf";
+    pub const DYN1: &str = "pred1.dyn_logit";
+    pub const DYN2: &str = "pred2.dyn_logit";
+}
+
+impl Prediction {
+    /// Write the `infer --out` contract. Attention rows are written for the listed query tokens
+    /// of each direction (when q/k were kept).
+    pub fn save(&self, path: &Path, queries1: Option<&[usize]>, queries2: Option<&[usize]>) -> Result<()> {
+        let mut f32s: Vec<(String, HostTensor)> = vec![
+            (keys::VIEW1_IMG.into(), self.view1.img.clone()),
+            (keys::VIEW2_IMG.into(), self.view2.img.clone()),
+            (keys::PTS3D1.into(), self.pts3d1.clone()),
+            (keys::CONF1.into(), self.conf1.clone()),
+            (keys::PTS3D2.into(), self.pts3d2.clone()),
+            (keys::CONF2.into(), self.conf2.clone()),
+        ];
+        if let Some(t) = &self.dyn_logit1 {
+            f32s.push((keys::DYN1.into(), t.clone()));
+        }
+        if let Some(t) = &self.dyn_logit2 {
+            f32s.push((keys::DYN2.into(), t.clone()));
+        }
+        let mut i32s: Vec<(String, Vec<usize>, Vec<i32>)> = vec![
+            (keys::VIEW1_TRUE_SHAPE.into(), vec![1, 2], vec![self.view1.height() as i32, self.view1.width() as i32]),
+            (keys::VIEW2_TRUE_SHAPE.into(), vec![1, 2], vec![self.view2.height() as i32, self.view2.width() as i32]),
+        ];
+        for (dir, q) in [(Direction::OneToTwo, queries1), (Direction::TwoToOne, queries2)] {
+            let Some(q) = q else { continue };
+            let rows = if let Some(att) = &self.attention {
+                att.rows(dir, q)?
+            } else if let Some(r) = self.attn_rows.get(&dir) {
+                if r.query_idx != q {
+                    return Err(Error::invalid("attention rows for other queries than those read from the file"));
+                }
+                r.rows.clone()
+            } else {
+                return Err(Error::invalid("no attention was captured for this prediction"));
+            };
+            f32s.push((format!("attn.{}.rows", dir.tag()), rows));
+            i32s.push((format!("attn.{}.query_idx", dir.tag()), vec![q.len()], q.iter().map(|&v| v as i32).collect()));
+        }
+        let f32_bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
+            f32s.into_iter().map(|(k, t)| (k, t.shape, bytemuck::cast_slice(&t.data).to_vec())).collect();
+        let i32_bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
+            i32s.into_iter().map(|(k, s, v)| (k, s, bytemuck::cast_slice(&v).to_vec())).collect();
+        let mut views = Vec::new();
+        for (k, s, b) in &f32_bytes {
+            views.push((k.clone(), TensorView::new(Dtype::F32, s.clone(), b).map_err(|e| Error::invalid(e.to_string()))?));
+        }
+        for (k, s, b) in &i32_bytes {
+            views.push((k.clone(), TensorView::new(Dtype::I32, s.clone(), b).map_err(|e| Error::invalid(e.to_string()))?));
+        }
+        safetensors::serialize_to_file(views, None, path).map_err(|e| Error::file(path, e.to_string()))
+    }
+
+    /// Read an `infer --out` file (or a parity fixture, which uses the same names).
+    pub fn load(path: &Path) -> Result<Self> {
+        let file = SafetensorsFile::open(path)?;
+        let img1 = file.f32(keys::VIEW1_IMG)?;
+        let img2 = file.f32(keys::VIEW2_IMG)?;
+        for (k, t) in [(keys::VIEW1_IMG, &img1), (keys::VIEW2_IMG, &img2)] {
+            if t.shape.len() != 4 || t.shape[0] != 1 || t.shape[1] != 3 {
+                return Err(Error::file(path, format!("`{k}` has shape {:?}, expected [1, 3, H, W]", t.shape)));
+            }
+        }
+        let view1 = ViewInput { img: img1 };
+        let view2 = ViewInput { img: img2 };
+        let expect = |k: &str, t: &HostTensor, want: &[usize]| -> Result<()> {
+            if t.shape != want {
+                return Err(Error::file(path, format!("`{k}` has shape {:?}, expected {want:?}", t.shape)));
+            }
+            Ok(())
+        };
+        let (h1, w1, h2, w2) = (view1.height(), view1.width(), view2.height(), view2.width());
+        let pts3d1 = file.f32(keys::PTS3D1)?;
+        expect(keys::PTS3D1, &pts3d1, &[1, h1, w1, 3])?;
+        let conf1 = file.f32(keys::CONF1)?;
+        expect(keys::CONF1, &conf1, &[1, h1, w1])?;
+        let pts3d2 = file.f32(keys::PTS3D2)?;
+        expect(keys::PTS3D2, &pts3d2, &[1, h2, w2, 3])?;
+        let conf2 = file.f32(keys::CONF2)?;
+        expect(keys::CONF2, &conf2, &[1, h2, w2])?;
+        let dyn_logit1 = file.f32_opt(keys::DYN1)?;
+        let dyn_logit2 = file.f32_opt(keys::DYN2)?;
+        let mut attn_rows = HashMap::new();
+        for dir in [Direction::OneToTwo, Direction::TwoToOne] {
+            let rk = format!("attn.{}.rows", dir.tag());
+            let qk = format!("attn.{}.query_idx", dir.tag());
+            if let (Some(rows), Some(q)) = (file.f32_opt(&rk)?, file.i32_opt(&qk)?) {
+                let query_idx = q.into_iter().map(|v| v.max(0) as usize).collect();
+                attn_rows.insert(dir, AttnRows { rows, query_idx });
+            }
+        }
+        Ok(Self { view1, view2, pts3d1, conf1, pts3d2, conf2, dyn_logit1, dyn_logit2, attention: None, attn_rows })
+    }
+}
+
+/// A safetensors file read whole, with typed accessors that name the file and key in errors.
+pub struct SafetensorsFile {
+    path: std::path::PathBuf,
+    bytes: Vec<u8>,
+}
+
+impl SafetensorsFile {
+    pub fn open(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        safetensors::SafeTensors::deserialize(&bytes)
+            .map_err(|e| Error::file(path, format!("not a safetensors file: {e}")))?;
+        Ok(Self { path: path.to_path_buf(), bytes })
+    }
+
+    fn st(&self) -> safetensors::SafeTensors<'_> {
+        // Validated in `open`.
+        safetensors::SafeTensors::deserialize(&self.bytes).expect("validated on open")
+    }
+
+    pub fn names(&self) -> Vec<String> {
+        self.st().names().into_iter().map(str::to_string).collect()
+    }
+
+    pub fn f32_opt(&self, key: &str) -> Result<Option<HostTensor>> {
+        let st = self.st();
+        let Ok(v) = st.tensor(key) else { return Ok(None) };
+        let data: Vec<f32> = match v.dtype() {
+            Dtype::F32 => v.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+            Dtype::F16 => v.data().chunks_exact(2).map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
+            Dtype::BF16 => v.data().chunks_exact(2).map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
+            Dtype::U8 => v.data().iter().map(|&b| b as f32).collect(),
+            other => return Err(Error::file(&self.path, format!("`{key}` has dtype {other:?}, expected a float type"))),
+        };
+        Ok(Some(HostTensor::new(v.shape().to_vec(), data)?))
+    }
+
+    pub fn f32(&self, key: &str) -> Result<HostTensor> {
+        self.f32_opt(key)?.ok_or_else(|| Error::file(&self.path, format!("missing tensor `{key}`")))
+    }
+
+    pub fn i32_opt(&self, key: &str) -> Result<Option<Vec<i32>>> {
+        let st = self.st();
+        let Ok(v) = st.tensor(key) else { return Ok(None) };
+        let data = match v.dtype() {
+            Dtype::I32 => v.data().chunks_exact(4).map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+            Dtype::I64 => v
+                .data()
+                .chunks_exact(8)
+                .map(|b| i64::from_le_bytes(b.try_into().expect("8 bytes")) as i32)
+                .collect(),
+            other => return Err(Error::file(&self.path, format!("`{key}` has dtype {other:?}, expected an integer type"))),
+        };
+        Ok(Some(data))
+    }
+
+    pub fn i32(&self, key: &str) -> Result<Vec<i32>> {
+        self.i32_opt(key)?.ok_or_else(|| Error::file(&self.path, format!("missing tensor `{key}`")))
+    }
+
+    pub fn shape(&self, key: &str) -> Option<Vec<usize>> {
+        self.st().tensor(key).ok().map(|v| v.shape().to_vec())
+    }
+}

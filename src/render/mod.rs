@@ -1,0 +1,1 @@
+//! Our wgpu renderers (points, lines, images, heatmaps), drawn as egui_wgpu paint callbacks.
