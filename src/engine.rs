@@ -5,15 +5,21 @@ use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
+use crate::backend::cpu::CpuBackend;
+use crate::checkpoint::{self, Checkpoint};
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
+use crate::model::{Dust3r, ForwardOptions, ForwardOutput, Source, postprocess::postprocess};
 use crate::prediction::{Prediction, ViewInput};
+use crate::preprocess;
+use crate::tensor::HostTensor;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum BackendChoice {
     /// A hardware GPU adapter if there is one, else `cpu`.
     #[default]
     Auto,
+    /// wgpu on any adapter, software ones (lavapipe) included.
     Gpu,
     Cpu,
 }
@@ -39,28 +45,126 @@ pub struct RunOptions {
     pub cancel: Option<Arc<AtomicBool>>,
 }
 
+enum Net {
+    Cpu(CpuBackend, Dust3r<CpuBackend>),
+}
+
 /// A loaded network on a chosen backend.
 pub struct Engine {
-    config: ModelConfig,
+    net: Net,
+    /// Where the weights came from (`random weights` for benchmarks).
+    pub source: String,
+    /// Loader and model warnings, one line each.
+    pub warnings: Vec<String>,
 }
 
 impl Engine {
+    /// Open a checkpoint (`.pth`, hub folder, `model.safetensors`, hub model id) on a backend.
     pub fn load(model_spec: &str, backend: BackendChoice) -> Result<Self> {
-        let _ = backend;
-        Err(Error::file(Path::new(model_spec), "the engine is not implemented yet"))
+        let ckpt = checkpoint::open(model_spec)?;
+        Self::from_checkpoint(&ckpt, backend)
+    }
+
+    pub fn from_checkpoint(ckpt: &Checkpoint, backend: BackendChoice) -> Result<Self> {
+        let mut engine = Self::build(ckpt.config.clone(), Source::Store(&ckpt.tensors), backend)?;
+        engine.source = ckpt.source.display().to_string();
+        let mut warnings = ckpt.warnings.clone();
+        warnings.append(&mut engine.warnings);
+        engine.warnings = warnings;
+        Ok(engine)
+    }
+
+    /// The architecture of `config` with seeded random weights (benchmarks; DPT widths are upstream's).
+    pub fn random(config: ModelConfig, backend: BackendChoice, seed: u64) -> Result<Self> {
+        let mut engine = Self::build(config, Source::Random { seed }, backend)?;
+        engine.source = "random weights".into();
+        Ok(engine)
+    }
+
+    fn build(config: ModelConfig, source: Source<'_>, choice: BackendChoice) -> Result<Self> {
+        let net = match choice {
+            BackendChoice::Cpu | BackendChoice::Auto => {
+                let b = CpuBackend::new();
+                let m = Dust3r::new(&b, config, source)?;
+                Net::Cpu(b, m)
+            }
+            BackendChoice::Gpu => return Err(Error::Gpu("the gpu backend is not available in this build yet".into())),
+        };
+        let warnings = match &net {
+            Net::Cpu(_, m) => m.warnings.clone(),
+        };
+        Ok(Self { net, source: String::new(), warnings })
     }
 
     pub fn config(&self) -> &ModelConfig {
-        &self.config
+        match &self.net {
+            Net::Cpu(_, m) => &m.config,
+        }
     }
 
+    /// The backend and adapter, e.g. `cpu (2 threads)`.
+    pub fn description(&self) -> String {
+        use crate::backend::Backend;
+        match &self.net {
+            Net::Cpu(b, _) => b.description(),
+        }
+    }
+
+    pub fn has_dyn_head(&self) -> bool {
+        match &self.net {
+            Net::Cpu(_, m) => m.has_dyn_head(),
+        }
+    }
+
+    /// Preprocess two image files as upstream `load_images` and run the network.
     pub fn run_pair(&self, img1: &Path, img2: &Path, opts: &RunOptions) -> Result<Prediction> {
-        let _ = (img1, img2, opts);
-        Err(Error::invalid("the engine is not implemented yet"))
+        let size = opts.size.unwrap_or_else(|| self.config().training_size());
+        let v1 = preprocess::load_image(img1, size)?;
+        let v2 = preprocess::load_image(img2, size)?;
+        self.run_inputs(ViewInput { img: v1.tensor() }, ViewInput { img: v2.tensor() }, opts)
     }
 
+    /// Run the network on two preprocessed views.
     pub fn run_inputs(&self, view1: ViewInput, view2: ViewInput, opts: &RunOptions) -> Result<Prediction> {
-        let _ = (view1, view2, opts);
-        Err(Error::invalid("the engine is not implemented yet"))
+        let progress = opts.progress.clone();
+        let report = move |stage: &str, fraction: f32| {
+            if let Some(p) = &progress {
+                p(Progress { stage: stage.to_string(), fraction });
+            }
+        };
+        let fopts = ForwardOptions {
+            keep_attention: opts.keep_attention,
+            progress: Some(&report),
+            cancel: opts.cancel.as_deref(),
+            ..Default::default()
+        };
+        let out = self.forward(&view1.img, &view2.img, &fopts)?;
+        self.prediction(view1, view2, out)
+    }
+
+    /// The raw forward pass (tests and benchmarks use its trace and stage times).
+    pub fn forward(&self, img1: &HostTensor, img2: &HostTensor, opts: &ForwardOptions<'_>) -> Result<ForwardOutput> {
+        match &self.net {
+            Net::Cpu(b, m) => m.forward(b, img1, img2, opts),
+        }
+    }
+
+    /// Post-process raw head outputs into a [`Prediction`].
+    pub fn prediction(&self, view1: ViewInput, view2: ViewInput, out: ForwardOutput) -> Result<Prediction> {
+        let c = self.config();
+        let (pts3d1, conf1) = postprocess(&out.raw1, &c.depth_mode, &c.conf_mode)?;
+        let (pts3d2, conf2) = postprocess(&out.raw2, &c.depth_mode, &c.conf_mode)?;
+        Ok(Prediction {
+            view1,
+            view2,
+            pts3d1,
+            conf1,
+            pts3d2,
+            conf2,
+            dyn_logit1: out.dyn1,
+            dyn_logit2: out.dyn2,
+            attention: out.attention,
+            attn_rows: Default::default(),
+        })
     }
 }
