@@ -43,6 +43,16 @@ pub enum Command {
     Eval(eval::Args),
 }
 
+/// A stage-naming progress bar on stderr (0..1000), hidden when stderr is not a terminal.
+pub fn progress_bar() -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(1000);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {percent:>3}% {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    bar
+}
+
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Some(Command::Infer(a)) => infer::run(a),

@@ -72,8 +72,10 @@ impl<B: Backend> FusionBlock<B> {
             (Some(rcu1), Some(s)) => b.add(a, &rcu1.forward(b, s)?)?,
             _ => a.clone(),
         };
-        let x = b.upsample2x(&self.rcu2.forward(b, &x)?)?;
-        self.out_conv.forward(b, &x, 1, 0, false, None)
+        // out_conv(up2(x)) computed as up2(out_conv(x)): a 1×1 conv and bilinear interpolation
+        // (weights summing to 1) commute, and this runs the conv on a quarter of the pixels.
+        let x = self.out_conv.forward(b, &self.rcu2.forward(b, &x)?, 1, 0, false, None)?;
+        b.upsample2x(&x)
     }
 }
 

@@ -4,20 +4,25 @@
 //! backend's op tests compare with.
 
 mod gemm;
+mod math;
 mod par;
 
 use std::sync::Arc;
 
+use rayon::prelude::*;
+
 use crate::backend::{Act, Backend, DeviceTensor};
 use crate::error::{Error, Result};
 use crate::tensor::{HostTensor, HostView};
-use gemm::{Mat, gemm};
+use gemm::{B, ConvCols, Mat, PackCache, gemm};
 use par::par_chunks_mut;
 
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct CpuTensor {
     shape: Vec<usize>,
     data: Arc<Vec<f32>>,
+    /// The GEMM-packed transpose, made the first time this tensor is a `linear` weight.
+    packed: Arc<PackCache>,
 }
 
 impl DeviceTensor for CpuTensor {
@@ -29,7 +34,7 @@ impl DeviceTensor for CpuTensor {
 impl CpuTensor {
     fn new(shape: Vec<usize>, data: Vec<f32>) -> Self {
         debug_assert_eq!(shape.iter().product::<usize>(), data.len());
-        Self { shape, data: Arc::new(data) }
+        Self { shape, data: Arc::new(data), packed: Arc::default() }
     }
     fn dims<const N: usize>(&self, what: &str) -> Result<[usize; N]> {
         self.shape
@@ -59,17 +64,11 @@ fn check(cond: bool, msg: impl FnOnce() -> String) -> Result<()> {
     if cond { Ok(()) } else { Err(Error::invalid(msg())) }
 }
 
-/// Exact GELU: `x · Φ(x)` with erf in f64, rounded once.
-fn gelu(x: f32) -> f32 {
-    let x = x as f64;
-    (0.5 * x * (1.0 + libm::erf(x * std::f64::consts::FRAC_1_SQRT_2))) as f32
-}
-
-fn apply_act(v: f32, act: Act) -> f32 {
+fn act_code(act: Act) -> u8 {
     match act {
-        Act::None => v,
-        Act::Gelu => gelu(v),
-        Act::Relu => v.max(0.0),
+        Act::None => 0,
+        Act::Gelu => 1,
+        Act::Relu => 2,
     }
 }
 
@@ -79,11 +78,10 @@ impl CpuBackend {
         par_chunks_mut(out, n, self.threads, |row0, chunk| {
             for (r, row) in chunk.chunks_mut(n).enumerate() {
                 let m = row0 + r;
-                let b = bias.map_or(0.0, |b| b[m]);
-                let res = residual.map(|res| &res[m * n..(m + 1) * n]);
-                for (j, v) in row.iter_mut().enumerate() {
-                    *v = apply_act(*v + b, act) + res.map_or(0.0, |r| r[j]);
+                if let Some(b) = bias {
+                    row.iter_mut().for_each(|v| *v += b[m]);
                 }
+                math::bias_act_residual(row, None, act_code(act), residual.map(|res| &res[m * n..(m + 1) * n]));
             }
         });
     }
@@ -120,23 +118,18 @@ impl Backend for CpuBackend {
             check(r.shape == [n, m], || format!("linear: residual {:?} for output [{n}, {m}]", r.shape))?;
         }
         let mut out = vec![0f32; n * m];
-        gemm(
-            n,
-            k,
-            m,
-            Mat { data: &x.data, row_stride: k, col_stride: 1 },
-            Mat { data: &w.data, row_stride: 1, col_stride: k },
-            &mut out,
-            m,
-        );
+        let wt = Mat { data: &w.data, row_stride: 1, col_stride: k };
+        let b_op = match w.packed.get(k, m, wt) {
+            Some(p) => B::Packed(p),
+            None => B::Mat(wt),
+        };
+        gemm(n, k, m, Mat { data: &x.data, row_stride: k, col_stride: 1 }, b_op, &mut out, m, false, self.threads);
         let bias = b.map(|b| b.data.as_slice());
         let res = residual.map(|r| r.data.as_slice());
         par_chunks_mut(&mut out, m, self.threads, |row0, chunk| {
             for (r, row) in chunk.chunks_mut(m).enumerate() {
                 let base = (row0 + r) * m;
-                for (j, v) in row.iter_mut().enumerate() {
-                    *v = apply_act(*v + bias.map_or(0.0, |b| b[j]), act) + res.map_or(0.0, |res| res[base + j]);
-                }
+                math::bias_act_residual(row, bias, act_code(act), res.map(|res| &res[base..base + m]));
             }
         });
         Ok(CpuTensor::new(vec![n, m], out))
@@ -200,33 +193,45 @@ impl Backend for CpuBackend {
         })?;
         let d = c / heads;
         let scale = (d as f32).powf(-0.5);
-        let mut out = vec![0f32; nq * c];
-        let mut scores = vec![0f32; nq * nk];
-        for h in 0..heads {
-            gemm(
-                nq,
-                d,
-                nk,
-                Mat { data: &q.data[h * d..], row_stride: c, col_stride: 1 },
-                Mat { data: &k.data[h * d..], row_stride: 1, col_stride: c },
-                &mut scores,
-                nk,
-            );
-            par_chunks_mut(&mut scores, nk, self.threads, |_, chunk| {
-                for row in chunk.chunks_mut(nk) {
-                    row.iter_mut().for_each(|s| *s *= scale);
-                    crate::prediction::softmax_in_place(row);
+        // Heads in parallel, each GEMM on one thread: the products are too small to split.
+        let per_head: Vec<Vec<f32>> = (0..heads)
+            .into_par_iter()
+            .map(|h| {
+                let mut scores = vec![0f32; nq * nk];
+                gemm(
+                    nq,
+                    d,
+                    nk,
+                    Mat { data: &q.data[h * d..], row_stride: c, col_stride: 1 },
+                    B::Mat(Mat { data: &k.data[h * d..], row_stride: 1, col_stride: c }),
+                    &mut scores,
+                    nk,
+                    false,
+                    1,
+                );
+                for row in scores.chunks_mut(nk) {
+                    math::softmax_scaled(row, scale);
                 }
-            });
-            gemm(
-                nq,
-                nk,
-                d,
-                Mat { data: &scores, row_stride: nk, col_stride: 1 },
-                Mat { data: &v.data[h * d..], row_stride: c, col_stride: 1 },
-                &mut out[h * d..],
-                c,
-            );
+                let mut o = vec![0f32; nq * d];
+                gemm(
+                    nq,
+                    nk,
+                    d,
+                    Mat { data: &scores, row_stride: nk, col_stride: 1 },
+                    B::Mat(Mat { data: &v.data[h * d..], row_stride: c, col_stride: 1 }),
+                    &mut o,
+                    d,
+                    false,
+                    1,
+                );
+                o
+            })
+            .collect();
+        let mut out = vec![0f32; nq * c];
+        for (h, o) in per_head.iter().enumerate() {
+            for (dst, src) in out.chunks_mut(c).zip(o.chunks(d)) {
+                dst[h * d..(h + 1) * d].copy_from_slice(src);
+            }
         }
         Ok(CpuTensor::new(vec![nq, c], out))
     }
@@ -315,46 +320,12 @@ impl Backend for CpuBackend {
         }
         let mut out = vec![0f32; co * ho * wo];
         let kk = ci * kh * kw;
-        let relu = |v: f32| if relu_input { v.max(0.0) } else { v };
-        if kh == 1 && kw == 1 && stride == 1 && pad == 0 {
-            let input: std::borrow::Cow<'_, [f32]> =
-                if relu_input { x.data.iter().map(|&v| relu(v)).collect::<Vec<_>>().into() } else { x.data.as_slice().into() };
-            gemm(co, ci, h * wd, Mat { data: &w.data, row_stride: ci, col_stride: 1 }, Mat { data: &input, row_stride: h * wd, col_stride: 1 }, &mut out, h * wd);
+        let b_op = if kh == 1 && kw == 1 && stride == 1 && pad == 0 && !relu_input {
+            B::Mat(Mat { data: &x.data, row_stride: h * wd, col_stride: 1 })
         } else {
-            // im2col over bands of output rows, so the column buffer stays within ~32 MB.
-            let band = ((8 << 20) / (kk * wo).max(1)).clamp(1, ho);
-            let mut cols = vec![0f32; kk * band * wo];
-            let mut tmp = vec![0f32; co * band * wo];
-            for y0 in (0..ho).step_by(band) {
-                let rows = band.min(ho - y0);
-                let ncol = rows * wo;
-                let cols = &mut cols[..kk * ncol];
-                par_chunks_mut(cols, ncol, self.threads, |r0, chunk| {
-                    for (rr, dst) in chunk.chunks_mut(ncol).enumerate() {
-                        let r = r0 + rr;
-                        let (c, ky, kx) = (r / (kh * kw), (r / kw) % kh, r % kw);
-                        for oy in 0..rows {
-                            let iy = ((y0 + oy) * stride + ky) as isize - pad as isize;
-                            let drow = &mut dst[oy * wo..(oy + 1) * wo];
-                            if iy < 0 || iy >= h as isize {
-                                drow.fill(0.0);
-                                continue;
-                            }
-                            let src = &x.data[c * h * wd + iy as usize * wd..c * h * wd + (iy as usize + 1) * wd];
-                            for (ox, d) in drow.iter_mut().enumerate() {
-                                let ix = (ox * stride + kx) as isize - pad as isize;
-                                *d = if ix < 0 || ix >= wd as isize { 0.0 } else { relu(src[ix as usize]) };
-                            }
-                        }
-                    }
-                });
-                let tmp = &mut tmp[..co * ncol];
-                gemm(co, kk, ncol, Mat { data: &w.data, row_stride: kk, col_stride: 1 }, Mat { data: cols, row_stride: ncol, col_stride: 1 }, tmp, ncol);
-                for o in 0..co {
-                    out[o * ho * wo + y0 * wo..o * ho * wo + y0 * wo + ncol].copy_from_slice(&tmp[o * ncol..(o + 1) * ncol]);
-                }
-            }
-        }
+            B::Conv(ConvCols { x: &x.data, h, w: wd, kh, kw, stride, pad, wo, relu: relu_input })
+        };
+        gemm(co, kk, ho * wo, Mat { data: &w.data, row_stride: kk, col_stride: 1 }, b_op, &mut out, ho * wo, false, self.threads);
         self.epilogue_channels(&mut out, ho * wo, b.map(|b| b.data.as_slice()), Act::None, residual.map(|r| r.data.as_slice()));
         Ok(CpuTensor::new(vec![co, ho, wo], out))
     }
@@ -370,7 +341,17 @@ impl Backend for CpuBackend {
         let hw = h * wd;
         // y[(o, a, b), (i, j)] = Σ_c w[c, (o, a, b)] · x[c, (i, j)], then scattered to (k·i + a, k·j + b).
         let mut y = vec![0f32; rows * hw];
-        gemm(rows, ci, hw, Mat { data: &w.data, row_stride: 1, col_stride: rows }, Mat { data: &x.data, row_stride: hw, col_stride: 1 }, &mut y, hw);
+        gemm(
+            rows,
+            ci,
+            hw,
+            Mat { data: &w.data, row_stride: 1, col_stride: rows },
+            B::Mat(Mat { data: &x.data, row_stride: hw, col_stride: 1 }),
+            &mut y,
+            hw,
+            false,
+            self.threads,
+        );
         let (ho, wo) = (h * k, wd * k);
         let mut out = vec![0f32; co * ho * wo];
         par_chunks_mut(&mut out, ho * wo, self.threads, |o0, chunk| {

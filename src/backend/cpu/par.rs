@@ -1,4 +1,6 @@
-//! Splitting row-major work over threads without a pool crate.
+//! Splitting row-major work over rayon's pool.
+
+use rayon::prelude::*;
 
 /// Calls `f(first_row, rows)` on up to `threads` disjoint runs of whole rows of `data`.
 pub fn par_chunks_mut<F>(data: &mut [f32], row_len: usize, threads: usize, f: F)
@@ -6,16 +8,11 @@ where
     F: Fn(usize, &mut [f32]) + Sync,
 {
     let rows = if row_len == 0 { 0 } else { data.len() / row_len };
-    // Small jobs are not worth a thread start.
+    // Small jobs are not worth the hand-off.
     if threads <= 1 || rows < 2 || data.len() < 1 << 14 {
         f(0, data);
         return;
     }
     let per = rows.div_ceil(threads);
-    std::thread::scope(|s| {
-        for (i, chunk) in data.chunks_mut(per * row_len).enumerate() {
-            let f = &f;
-            s.spawn(move || f(i * per, chunk));
-        }
-    });
+    data.par_chunks_mut(per * row_len).enumerate().for_each(|(i, chunk)| f(i * per, chunk));
 }
