@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{assert_close, fixture, stage_summary};
+use common::{assert_close, attention_summary, fixture, stage_summary};
 use d2viz::checkpoint::{Checkpoint, Format, TensorStore};
 use d2viz::config::{ConfMode, DepthMode, HeadType, ModelConfig};
 use d2viz::engine::{BackendChoice, Engine};
@@ -143,38 +143,6 @@ fn check_fixture(engine: &Engine, fixture_name: &str, min_checked: usize) {
     }
     eprintln!("{fixture_name}: {checked} tensors within tolerance");
     assert!(checked >= min_checked, "{fixture_name}: only {checked} tensors checked");
-}
-
-/// `colsum` [L,H,Nk], `rowmax` [L,H,Nq], `headmean_colsum` [L,Nk] over all queries.
-fn attention_summary(att: &d2viz::prediction::CrossAttention, dir: Direction, what: &str) -> Vec<f32> {
-    let (nq, nk, heads) = (att.num_queries(dir), att.num_keys(dir), att.heads);
-    let mut out = Vec::new();
-    for l in 0..att.num_layers() {
-        let mut mean_col = vec![0f64; nk];
-        for h in 0..heads {
-            let mut col = vec![0f64; nk];
-            let mut rowmax = Vec::with_capacity(nq);
-            for q in 0..nq {
-                let row = att.row(dir, l, h, q).expect("row");
-                rowmax.push(row.iter().copied().fold(f32::MIN, f32::max));
-                for (c, &v) in col.iter_mut().zip(&row) {
-                    *c += v as f64;
-                }
-            }
-            for (m, &c) in mean_col.iter_mut().zip(&col) {
-                *m += c / heads as f64;
-            }
-            match what {
-                "colsum" => out.extend(col.iter().map(|&v| v as f32)),
-                "rowmax" => out.extend(rowmax),
-                _ => {}
-            }
-        }
-        if what == "headmean_colsum" {
-            out.extend(mean_col.iter().map(|&v| v as f32));
-        }
-    }
-    out
 }
 
 #[test]

@@ -23,8 +23,9 @@ pub trait DeviceTensor: Clone + Send + Sync {
 }
 
 /// Elementwise activation fused after a linear or conv output (before any residual).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Act {
+    #[default]
     None,
     /// Exact (erf) GELU, `nn.GELU(approximate='none')`.
     Gelu,

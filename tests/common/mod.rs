@@ -3,6 +3,7 @@
 
 use std::path::PathBuf;
 
+use d2viz::prediction::{CrossAttention, Direction};
 use d2viz::tensor::HostTensor;
 
 pub fn fixture(rel: &str) -> PathBuf {
@@ -49,4 +50,36 @@ pub fn stage_summary(t: &HostTensor) -> (Vec<i32>, Vec<f32>, Vec<f32>, Vec<f32>)
         }
     }
     (t.shape.iter().map(|&d| d as i32).collect(), mean, tl, br)
+}
+
+/// `colsum` [L,H,Nk], `rowmax` [L,H,Nq], `headmean_colsum` [L,Nk] over all queries.
+pub fn attention_summary(att: &CrossAttention, dir: Direction, what: &str) -> Vec<f32> {
+    let (nq, nk, heads) = (att.num_queries(dir), att.num_keys(dir), att.heads);
+    let mut out = Vec::new();
+    for l in 0..att.num_layers() {
+        let mut mean_col = vec![0f64; nk];
+        for h in 0..heads {
+            let mut col = vec![0f64; nk];
+            let mut rowmax = Vec::with_capacity(nq);
+            for q in 0..nq {
+                let row = att.row(dir, l, h, q).expect("row");
+                rowmax.push(row.iter().copied().fold(f32::MIN, f32::max));
+                for (c, &v) in col.iter_mut().zip(&row) {
+                    *c += v as f64;
+                }
+            }
+            for (m, &c) in mean_col.iter_mut().zip(&col) {
+                *m += c / heads as f64;
+            }
+            match what {
+                "colsum" => out.extend(col.iter().map(|&v| v as f32)),
+                "rowmax" => out.extend(rowmax),
+                _ => {}
+            }
+        }
+        if what == "headmean_colsum" {
+            out.extend(mean_col.iter().map(|&v| v as f32));
+        }
+    }
+    out
 }

@@ -8,6 +8,8 @@
 
 use std::sync::OnceLock;
 
+use super::pool::Buf;
+
 /// A strided read-only matrix view.
 #[derive(Clone, Copy)]
 pub struct Mat<'a> {
@@ -20,10 +22,6 @@ impl Mat<'_> {
     /// Whether element (rows-1, cols-1) is inside the slice.
     fn fits(&self, rows: usize, cols: usize) -> bool {
         rows == 0 || cols == 0 || (rows - 1) * self.row_stride + (cols - 1) * self.col_stride < self.data.len()
-    }
-    #[inline(always)]
-    fn at(&self, r: usize, c: usize) -> f32 {
-        self.data[r * self.row_stride + c * self.col_stride]
     }
 }
 
@@ -43,26 +41,44 @@ pub struct ConvCols<'a> {
 }
 
 impl ConvCols<'_> {
-    /// Writes row `r` of the operand for output pixels `n0..n0+len` into `dst`.
+    /// Writes row `r` of the operand for output pixels `n0..n0+len` into `dst`, one output-row
+    /// segment at a time (a shifted copy of an input row when the stride is 1).
     #[inline(always)]
     fn row_into(&self, r: usize, n0: usize, dst: &mut [f32]) {
         let (c, ky, kx) = (r / (self.kh * self.kw), (r / self.kw) % self.kh, r % self.kw);
         let plane = &self.x[c * self.h * self.w..(c + 1) * self.h * self.w];
-        let (mut oy, mut ox) = (n0 / self.wo, n0 % self.wo);
-        for d in dst.iter_mut() {
+        let (mut n, mut d) = (n0, 0);
+        while d < dst.len() {
+            let (oy, ox0) = (n / self.wo, n % self.wo);
+            let run = (self.wo - ox0).min(dst.len() - d);
+            let seg = &mut dst[d..d + run];
             let iy = (oy * self.stride + ky) as isize - self.pad as isize;
-            let ix = (ox * self.stride + kx) as isize - self.pad as isize;
-            let v = if iy >= 0 && (iy as usize) < self.h && ix >= 0 && (ix as usize) < self.w {
-                plane[iy as usize * self.w + ix as usize]
+            if iy < 0 || iy >= self.h as isize {
+                seg.fill(0.0);
             } else {
-                0.0
-            };
-            *d = if self.relu { v.max(0.0) } else { v };
-            ox += 1;
-            if ox == self.wo {
-                ox = 0;
-                oy += 1;
+                let src = &plane[iy as usize * self.w..(iy as usize + 1) * self.w];
+                if self.stride == 1 {
+                    // ix = ox + off; valid where 0 ≤ ix < w.
+                    let off = kx as isize - self.pad as isize;
+                    let lo = (ox0 as isize).max(-off).min((ox0 + run) as isize) as usize;
+                    let hi = ((ox0 + run) as isize).min(self.w as isize - off).max(lo as isize) as usize;
+                    seg[..lo - ox0].fill(0.0);
+                    let mid = &mut seg[lo - ox0..hi - ox0];
+                    mid.copy_from_slice(&src[(lo as isize + off) as usize..(hi as isize + off) as usize]);
+                    if self.relu {
+                        mid.iter_mut().for_each(|v| *v = v.max(0.0));
+                    }
+                    seg[hi - ox0..].fill(0.0);
+                } else {
+                    for (i, v) in seg.iter_mut().enumerate() {
+                        let ix = ((ox0 + i) * self.stride + kx) as isize - self.pad as isize;
+                        let x = if ix >= 0 && (ix as usize) < self.w { src[ix as usize] } else { 0.0 };
+                        *v = if self.relu { x.max(0.0) } else { x };
+                    }
+                }
             }
+            d += run;
+            n += run;
         }
     }
 }
@@ -84,25 +100,21 @@ const NC: usize = 1024;
 pub struct PackedB {
     k: usize,
     n: usize,
-    data: Vec<f32>,
+    data: Buf,
 }
 
 impl PackedB {
     pub fn new(k: usize, n: usize, b: Mat<'_>) -> Self {
         assert!(b.fits(k, n), "packed operand out of bounds");
         let panels = n.div_ceil(NR);
-        let mut data = vec![0f32; k * panels * NR];
+        // Every element is written below (panels are zero-padded by the packer).
+        let mut data = Buf::dirty(k * panels * NR);
         for pc in (0..k).step_by(KC) {
             let kc = KC.min(k - pc);
             let block = &mut data[pc * panels * NR..(pc + kc) * panels * NR];
             for p in 0..panels {
-                let cols = NR.min(n - p * NR);
                 let panel = &mut block[p * kc * NR..(p + 1) * kc * NR];
-                for kk in 0..kc {
-                    for c in 0..cols {
-                        panel[kk * NR + c] = b.at(pc + kk, p * NR + c);
-                    }
-                }
+                pack_b_panel(&b, pc, kc, p * NR, NR.min(n - p * NR), panel);
             }
         }
         Self { k, n, data }
@@ -115,14 +127,140 @@ impl PackedB {
     }
 }
 
-/// A lazily packed copy of a weight, made the first time it is used as a B operand.
+/// `b` packed for the AVX-512 kernel, or None where the fallback GEMM is in use.
+pub fn pack_b(k: usize, n: usize, b: Mat<'_>) -> Option<PackedB> {
+    has_avx512().then(|| PackedB::new(k, n, b))
+}
+
+/// Lazily packed copies of a weight, made the first time it is used as a GEMM operand
+/// (B for a linear weight, A for a conv weight).
 #[derive(Default)]
-pub struct PackCache(OnceLock<Option<PackedB>>);
+pub struct PackCache {
+    b: OnceLock<Option<PackedB>>,
+    a: OnceLock<Option<PackedA>>,
+}
 
 impl PackCache {
-    /// The packed `[k, n]` operand, or None where the fallback GEMM is in use.
-    pub fn get(&self, k: usize, n: usize, b: Mat<'_>) -> Option<&PackedB> {
-        self.0.get_or_init(|| has_avx512().then(|| PackedB::new(k, n, b))).as_ref()
+    /// The packed `[k, n]` B operand, or None where the fallback GEMM is in use.
+    pub fn b(&self, k: usize, n: usize, b: Mat<'_>) -> Option<&PackedB> {
+        self.b.get_or_init(|| pack_b(k, n, b)).as_ref()
+    }
+
+    /// The packed `[m, k]` A operand, or None where the fallback GEMM is in use.
+    pub fn a(&self, m: usize, k: usize, a: Mat<'_>) -> Option<&PackedA> {
+        self.a.get_or_init(|| has_avx512().then(|| PackedA::new(m, k, a))).as_ref()
+    }
+}
+
+/// Rows `pc..pc+kc`, columns `j..j+cols` of `b` into a zero-padded `kc × NR` panel.
+fn pack_b_panel(b: &Mat<'_>, pc: usize, kc: usize, j: usize, cols: usize, panel: &mut [f32]) {
+    if b.col_stride == 1 {
+        for kk in 0..kc {
+            let s = (pc + kk) * b.row_stride + j;
+            panel[kk * NR..kk * NR + cols].copy_from_slice(&b.data[s..s + cols]);
+            panel[kk * NR + cols..(kk + 1) * NR].fill(0.0);
+        }
+    } else {
+        // A transposed source (a weight `[N, K]` read as Kᵀ): each column is a contiguous run.
+        if cols < NR {
+            panel.fill(0.0);
+        }
+        for c in 0..cols {
+            let base = (j + c) * b.col_stride + pc * b.row_stride;
+            for kk in 0..kc {
+                panel[kk * NR + c] = b.data[base + kk * b.row_stride];
+            }
+        }
+    }
+}
+
+/// Rows `i..i+rows`, columns `pc..pc+kc` of `a` into a zero-padded `kc × MR` panel.
+fn pack_a_panel(a: &Mat<'_>, pc: usize, kc: usize, i: usize, rows: usize, panel: &mut [f32]) {
+    if rows < MR {
+        panel.fill(0.0);
+    }
+    for r in 0..rows {
+        let base = (i + r) * a.row_stride + pc * a.col_stride;
+        for kk in 0..kc {
+            panel[kk * MR + r] = a.data[base + kk * a.col_stride];
+        }
+    }
+}
+
+/// The A operand `[M, K]`: a strided matrix, packed per block as needed, or packed once.
+#[derive(Clone, Copy)]
+pub enum A<'a> {
+    Mat(Mat<'a>),
+    Packed(&'a PackedA),
+}
+
+/// A packed for the micro-kernel (conv weights, once): for each KC block, each MR-row panel,
+/// `kc × MR` values (zero-padded past M).
+pub struct PackedA {
+    m: usize,
+    k: usize,
+    mpanels: usize,
+    data: Aligned,
+}
+
+impl PackedA {
+    pub fn new(m: usize, k: usize, a: Mat<'_>) -> Self {
+        assert!(a.fits(m, k), "packed operand out of bounds");
+        let mpanels = m.div_ceil(MR);
+        let mut data = Aligned::new(mpanels * MR * k);
+        let buf = data.slice(mpanels * MR * k);
+        for pc in (0..k).step_by(KC) {
+            let kc = KC.min(k - pc);
+            for q in 0..mpanels {
+                let panel = &mut buf[pc * mpanels * MR + q * kc * MR..pc * mpanels * MR + (q + 1) * kc * MR];
+                pack_a_panel(&a, pc, kc, q * MR, MR.min(m - q * MR), panel);
+            }
+        }
+        Self { m, k, mpanels, data }
+    }
+
+    fn panel(&self, pc: usize, kc: usize, q: usize) -> *const f32 {
+        let base = pc * self.mpanels * MR + q * kc * MR;
+        self.data.buf[self.data.off + base..self.data.off + base + kc * MR].as_ptr()
+    }
+}
+
+/// Work fused into the last store of each output tile, while it is still in L1:
+/// `c[i][j] = act(c[i][j] + row_bias[i] + col_bias[j]) + residual[i·ldc + j]`.
+#[derive(Clone, Copy, Default)]
+pub struct Epilogue<'a> {
+    pub row_bias: Option<&'a [f32]>,
+    pub col_bias: Option<&'a [f32]>,
+    pub act: crate::backend::Act,
+    /// Same layout as the output (row stride `ldc`).
+    pub residual: Option<&'a [f32]>,
+}
+
+impl Epilogue<'_> {
+    fn is_noop(&self) -> bool {
+        self.row_bias.is_none() && self.col_bias.is_none() && self.residual.is_none() && self.act == crate::backend::Act::None
+    }
+
+    /// Applies to `row` = output row `i`, columns `j..j+row.len()`.
+    #[inline(always)]
+    fn apply(&self, row: &mut [f32], i: usize, j: usize, ldc: usize) {
+        use crate::backend::Act;
+        let n = row.len();
+        if let Some(b) = self.row_bias {
+            let b = b[i];
+            row.iter_mut().for_each(|v| *v += b);
+        }
+        if let Some(b) = self.col_bias {
+            row.iter_mut().zip(&b[j..j + n]).for_each(|(v, b)| *v += b);
+        }
+        match self.act {
+            Act::None => {}
+            Act::Gelu => row.iter_mut().for_each(|v| *v = super::math::gelu(*v)),
+            Act::Relu => row.iter_mut().for_each(|v| *v = v.max(0.0)),
+        }
+        if let Some(r) = self.residual {
+            row.iter_mut().zip(&r[i * ldc + j..i * ldc + j + n]).for_each(|(v, r)| *v += r);
+        }
     }
 }
 
@@ -141,17 +279,26 @@ pub fn has_avx512() -> bool {
 /// `c[m×n] (row stride ldc) (+)= a[m×k] · b[k×n]`; `accumulate` adds to c instead of overwriting.
 /// `threads > 1` splits the columns over rayon's pool.
 #[allow(clippy::too_many_arguments)]
-pub fn gemm(m: usize, k: usize, n: usize, a: Mat<'_>, b: B<'_>, c: &mut [f32], ldc: usize, accumulate: bool, threads: usize) {
-    assert!(a.fits(m, k), "gemm A out of bounds");
+pub fn gemm(m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut [f32], ldc: usize, accumulate: bool, ep: Epilogue<'_>, threads: usize) {
+    match a {
+        A::Mat(am) => assert!(am.fits(m, k), "gemm A out of bounds"),
+        A::Packed(p) => assert!(p.m == m && p.k == k, "packed A is {}×{}, expected {m}×{k}", p.m, p.k),
+    }
     assert!(m == 0 || n == 0 || (m - 1) * ldc + n <= c.len(), "gemm output out of bounds");
     if m == 0 || n == 0 {
         return;
     }
+    if let Some(r) = ep.residual {
+        assert!((m - 1) * ldc + n <= r.len(), "gemm residual out of bounds");
+    }
+    assert!(ep.row_bias.is_none_or(|b| b.len() >= m) && ep.col_bias.is_none_or(|b| b.len() >= n), "gemm bias too short");
     if k == 0 {
-        if !accumulate {
-            for r in 0..m {
-                c[r * ldc..r * ldc + n].fill(0.0);
+        for r in 0..m {
+            let row = &mut c[r * ldc..r * ldc + n];
+            if !accumulate {
+                row.fill(0.0);
             }
+            ep.apply(row, r, 0, ldc);
         }
         return;
     }
@@ -162,6 +309,11 @@ pub fn gemm(m: usize, k: usize, n: usize, a: Mat<'_>, b: B<'_>, c: &mut [f32], l
     }
     if !has_avx512() {
         fallback(m, k, n, a, b, c, ldc, accumulate);
+        if !ep.is_noop() {
+            for r in 0..m {
+                ep.apply(&mut c[r * ldc..r * ldc + n], r, 0, ldc);
+            }
+        }
         return;
     }
     // Split the NR panels of the output columns between threads when the work is worth it.
@@ -169,7 +321,7 @@ pub fn gemm(m: usize, k: usize, n: usize, a: Mat<'_>, b: B<'_>, c: &mut [f32], l
     let parts = if threads > 1 && (m * n * k) >= (1 << 21) && panels >= 2 { threads.min(panels) } else { 1 };
     if parts == 1 {
         // SAFETY: AVX-512F was detected; bounds were checked above.
-        unsafe { serial(m, k, 0, n, a, &b, c.as_mut_ptr(), ldc, accumulate) };
+        unsafe { serial(m, k, 0, n, a, &b, c.as_mut_ptr(), ldc, accumulate, ep) };
         return;
     }
     let per = panels.div_ceil(parts) * NR;
@@ -181,7 +333,7 @@ pub fn gemm(m: usize, k: usize, n: usize, a: Mat<'_>, b: B<'_>, c: &mut [f32], l
             s.spawn(move |_| {
                 let cptr = cptr;
                 // SAFETY: each task writes a disjoint column range of c; bounds checked above.
-                unsafe { serial(m, k, j0, j1, a, b, cptr.0, ldc, accumulate) };
+                unsafe { serial(m, k, j0, j1, a, b, cptr.0, ldc, accumulate, ep) };
             });
         }
     });
@@ -193,15 +345,15 @@ struct SendPtr(*mut f32);
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}
 
-/// 64-byte-aligned scratch for packed panels.
+/// 64-byte-aligned scratch for packed panels (from the pool: packers write every element).
 struct Aligned {
-    buf: Vec<f32>,
+    buf: Buf,
     off: usize,
 }
 
 impl Aligned {
     fn new(len: usize) -> Self {
-        let buf = vec![0f32; len + 16];
+        let buf = Buf::dirty(len + 16);
         let off = buf.as_ptr().align_offset(64).min(16);
         Self { buf, off }
     }
@@ -211,82 +363,102 @@ impl Aligned {
 }
 
 /// One thread's share: output columns `j0..j1`.
+///
+/// With B prepacked (linear weights) the A block is packed once per (K block, M block) and run
+/// against every B panel of the share; otherwise B is packed per (N block, K block) and A per
+/// M block inside it, unless A is prepacked too (conv weights).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn serial(m: usize, k: usize, j0: usize, j1: usize, a: Mat<'_>, b: &B<'_>, c: *mut f32, ldc: usize, accumulate: bool) {
+unsafe fn serial(m: usize, k: usize, j0: usize, j1: usize, a: A<'_>, b: &B<'_>, c: *mut f32, ldc: usize, accumulate: bool, ep: Epilogue<'_>) {
     // SAFETY: callers pass in-bounds operands (checked in `gemm`) and a column range of c owned by this call.
     unsafe {
         let mut apack = Aligned::new(MC.div_ceil(MR) * MR * KC);
-        let mut bpack = Aligned::new(NC.div_ceil(NR) * NR * KC);
         let mut edge = [0f32; MR * NR];
+        // The A panels of block (pc, ic): prepacked, or packed now into `apack`.
+        let a_panels = |pc: usize, kc: usize, ic: usize, mc: usize, apack: &mut Aligned| -> Vec<*const f32> {
+            let mpanels = mc.div_ceil(MR);
+            match a {
+                A::Packed(pa) => (0..mpanels).map(|q| pa.panel(pc, kc, ic / MR + q)).collect(),
+                A::Mat(am) => {
+                    let ap = apack.slice(mpanels * kc * MR);
+                    for q in 0..mpanels {
+                        pack_a_panel(&am, pc, kc, ic + q * MR, MR.min(mc - q * MR), &mut ap[q * kc * MR..(q + 1) * kc * MR]);
+                    }
+                    let base = ap.as_ptr();
+                    (0..mpanels).map(|q| base.add(q * kc * MR)).collect()
+                }
+            }
+        };
+        let noop = ep.is_noop();
+        let mut tile = |apanel: *const f32, bpanel: *const f32, kc: usize, i: usize, j: usize, rows: usize, cols: usize, first: bool, last: bool| {
+            let ctile = c.add(i * ldc + j);
+            if rows == MR && cols == NR {
+                kernel(kc, apanel, bpanel, ctile, ldc, !first);
+            } else {
+                kernel(kc, apanel, bpanel, edge.as_mut_ptr(), NR, false);
+                for r in 0..rows {
+                    let dst = ctile.add(r * ldc);
+                    for cc in 0..cols {
+                        let v = edge[r * NR + cc];
+                        *dst.add(cc) = if first { v } else { *dst.add(cc) + v };
+                    }
+                }
+            }
+            if last && !noop {
+                for r in 0..rows {
+                    ep.apply(std::slice::from_raw_parts_mut(ctile.add(r * ldc), cols), i + r, j, ldc);
+                }
+            }
+        };
+        if let B::Packed(pb) = b {
+            for pc in (0..k).step_by(KC) {
+                let kc = KC.min(k - pc);
+                let first = pc == 0 && !accumulate;
+                for ic in (0..m).step_by(MC) {
+                    let mc = MC.min(m - ic);
+                    let panels = a_panels(pc, kc, ic, mc, &mut apack);
+                    for j in (j0..j1).step_by(NR) {
+                        let bpanel = pb.panel(pc, kc, j / NR).as_ptr();
+                        for (q, &ap) in panels.iter().enumerate() {
+                            tile(ap, bpanel, kc, ic + q * MR, j, MR.min(mc - q * MR), NR.min(j1 - j), first, pc + kc == k);
+                        }
+                    }
+                }
+            }
+            return;
+        }
+        let mut bpack = Aligned::new(NC.div_ceil(NR) * NR * KC);
         for jc in (j0..j1).step_by(NC) {
             let nc = NC.min(j1 - jc);
             let npanels = nc.div_ceil(NR);
             for pc in (0..k).step_by(KC) {
                 let kc = KC.min(k - pc);
                 let first = pc == 0 && !accumulate;
-                // Pack this block of B (unless the whole operand is prepacked).
-                if !matches!(b, B::Packed(_)) {
-                    let bp = bpack.slice(npanels * kc * NR);
-                    for p in 0..npanels {
-                        let cols = NR.min(nc - p * NR);
-                        let panel = &mut bp[p * kc * NR..(p + 1) * kc * NR];
-                        let mut row = [0f32; NR];
-                        for kk in 0..kc {
-                            match b {
-                                B::Mat(bm) if bm.col_stride == 1 => {
-                                    let s = (pc + kk) * bm.row_stride + jc + p * NR;
-                                    row[..cols].copy_from_slice(&bm.data[s..s + cols]);
-                                }
-                                B::Mat(bm) => {
-                                    for (cc, v) in row[..cols].iter_mut().enumerate() {
-                                        *v = bm.at(pc + kk, jc + p * NR + cc);
-                                    }
-                                }
-                                B::Conv(cv) => cv.row_into(pc + kk, jc + p * NR, &mut row[..cols]),
-                                B::Packed(_) => unreachable!(),
+                let bp = bpack.slice(npanels * kc * NR);
+                for p in 0..npanels {
+                    let cols = NR.min(nc - p * NR);
+                    let panel = &mut bp[p * kc * NR..(p + 1) * kc * NR];
+                    match b {
+                        B::Mat(bm) => pack_b_panel(bm, pc, kc, jc + p * NR, cols, panel),
+                        B::Conv(cv) => {
+                            let mut row = [0f32; NR];
+                            for kk in 0..kc {
+                                cv.row_into(pc + kk, jc + p * NR, &mut row[..cols]);
+                                panel[kk * NR..(kk + 1) * NR].copy_from_slice(&row);
                             }
-                            row[cols..].fill(0.0);
-                            panel[kk * NR..(kk + 1) * NR].copy_from_slice(&row);
                         }
+                        B::Packed(_) => unreachable!("handled above"),
                     }
                 }
+                let bbase = bp.as_ptr();
                 for ic in (0..m).step_by(MC) {
                     let mc = MC.min(m - ic);
-                    let mpanels = mc.div_ceil(MR);
-                    let ap = apack.slice(mpanels * kc * MR);
-                    for q in 0..mpanels {
-                        let rows = MR.min(mc - q * MR);
-                        let panel = &mut ap[q * kc * MR..(q + 1) * kc * MR];
-                        for kk in 0..kc {
-                            for r in 0..MR {
-                                panel[kk * MR + r] = if r < rows { a.at(ic + q * MR + r, pc + kk) } else { 0.0 };
-                            }
-                        }
-                    }
+                    let panels = a_panels(pc, kc, ic, mc, &mut apack);
                     for p in 0..npanels {
-                        let bpanel: &[f32] = match b {
-                            B::Packed(pb) => pb.panel(pc, kc, jc / NR + p),
-                            _ => &bpack.buf[bpack.off + p * kc * NR..bpack.off + (p + 1) * kc * NR],
-                        };
-                        let cols = NR.min(nc - p * NR);
-                        for q in 0..mpanels {
-                            let rows = MR.min(mc - q * MR);
-                            let apanel = &ap[q * kc * MR..(q + 1) * kc * MR];
-                            let ctile = c.add((ic + q * MR) * ldc + jc + p * NR);
-                            if rows == MR && cols == NR {
-                                kernel(kc, apanel.as_ptr(), bpanel.as_ptr(), ctile, ldc, !first);
-                            } else {
-                                kernel(kc, apanel.as_ptr(), bpanel.as_ptr(), edge.as_mut_ptr(), NR, false);
-                                for r in 0..rows {
-                                    let dst = ctile.add(r * ldc);
-                                    for cc in 0..cols {
-                                        let v = edge[r * NR + cc];
-                                        *dst.add(cc) = if first { v } else { *dst.add(cc) + v };
-                                    }
-                                }
-                            }
+                        let bpanel = bbase.add(p * kc * NR);
+                        for (q, &ap) in panels.iter().enumerate() {
+                            tile(ap, bpanel, kc, ic + q * MR, jc + p * NR, MR.min(mc - q * MR), NR.min(nc - p * NR), first, pc + kc == k);
                         }
                     }
                 }
@@ -297,7 +469,7 @@ unsafe fn serial(m: usize, k: usize, j0: usize, j1: usize, a: Mat<'_>, b: &B<'_>
 
 #[cfg(not(target_arch = "x86_64"))]
 #[allow(clippy::too_many_arguments)]
-unsafe fn serial(_: usize, _: usize, _: usize, _: usize, _: Mat<'_>, _: &B<'_>, _: *mut f32, _: usize, _: bool) {
+unsafe fn serial(_: usize, _: usize, _: usize, _: usize, _: A<'_>, _: &B<'_>, _: *mut f32, _: usize, _: bool, _: Epilogue<'_>) {
     unreachable!("AVX-512 path on a non-x86 target")
 }
 
@@ -336,9 +508,92 @@ unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usiz
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn kernel(_: usize, _: *const f32, _: *const f32, _: *mut f32, _: usize, _: bool) {}
 
+/// Fused attention of one head on the AVX-512 path: for each block of `MR` queries, the scores
+/// over all keys (`MR × Nk`, in L1) come from the micro-kernel, are softmaxed in place, packed as
+/// an A block and multiplied with the packed values — no N×N matrix ever leaves the cache.
+/// `q` `[Nq, d]`, `k`/`v` `[Nk, d]` are strided views (row stride = the full width); `out` rows
+/// have stride `ldo`. Returns false (doing nothing) where AVX-512 is missing.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_head(nq: usize, nk: usize, d: usize, q: Mat<'_>, k: Mat<'_>, v: Mat<'_>, scale: f32, out: &mut [f32], ldo: usize) -> bool {
+    if !has_avx512() || nq == 0 || nk == 0 || d == 0 {
+        return false;
+    }
+    assert!(q.fits(nq, d) && k.fits(nk, d) && v.fits(nk, d), "attention operand out of bounds");
+    assert!((nq - 1) * ldo + d <= out.len(), "attention output out of bounds");
+    // SAFETY: AVX-512F was detected; bounds were checked above.
+    unsafe { attention_head_avx512(nq, nk, d, q, k, v, scale, out, ldo) };
+    true
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn attention_head_avx512(nq: usize, nk: usize, d: usize, q: Mat<'_>, k: Mat<'_>, v: Mat<'_>, scale: f32, out: &mut [f32], ldo: usize) {
+    // SAFETY: panels are sized for the kernel's MR × NR tiles; output writes stay in checked rows.
+    unsafe {
+        let kt = PackedB::new(d, nk, Mat { data: k.data, row_stride: k.col_stride, col_stride: k.row_stride });
+        let vp = PackedB::new(nk, d, v);
+        let kpanels = nk.div_ceil(NR);
+        let ldsc = kpanels * NR;
+        let mut scores = Aligned::new(MR * ldsc);
+        let mut qpack = Aligned::new(MR * d.next_multiple_of(KC).max(KC));
+        let mut ppack = Aligned::new(MR * nk.next_multiple_of(KC));
+        let mut edge = [0f32; MR * NR];
+        for i0 in (0..nq).step_by(MR) {
+            let rows = MR.min(nq - i0);
+            // Q block as A panels, one per KC block of the head dim.
+            let qp = qpack.slice(MR * d.next_multiple_of(KC).max(KC));
+            for pc in (0..d).step_by(KC) {
+                let kc = KC.min(d - pc);
+                pack_a_panel(&q, pc, kc, i0, rows, &mut qp[pc * MR..(pc + kc) * MR]);
+            }
+            let sc = scores.slice(MR * ldsc);
+            for p in 0..kpanels {
+                for pc in (0..d).step_by(KC) {
+                    let kc = KC.min(d - pc);
+                    kernel(kc, qp[pc * MR..].as_ptr(), kt.panel(pc, kc, p).as_ptr(), sc.as_mut_ptr().add(p * NR), ldsc, pc > 0);
+                }
+            }
+            for r in 0..MR {
+                super::math::softmax_scaled_fast(&mut sc[r * ldsc..r * ldsc + nk], scale);
+            }
+            // P block as A panels over the keys.
+            let pp = ppack.slice(MR * nk.next_multiple_of(KC));
+            for pc in (0..nk).step_by(KC) {
+                let kc = KC.min(nk - pc);
+                let panel = &mut pp[pc * MR..(pc + kc) * MR];
+                for r in 0..MR {
+                    let src = &sc[r * ldsc + pc..r * ldsc + pc + kc];
+                    for (kk, &x) in src.iter().enumerate() {
+                        panel[kk * MR + r] = x;
+                    }
+                }
+            }
+            for p in 0..d.div_ceil(NR) {
+                let cols = NR.min(d - p * NR);
+                for pc in (0..nk).step_by(KC) {
+                    let kc = KC.min(nk - pc);
+                    kernel(kc, pp[pc * MR..].as_ptr(), vp.panel(pc, kc, p).as_ptr(), edge.as_mut_ptr(), NR, pc > 0);
+                }
+                for r in 0..rows {
+                    let dst = &mut out[(i0 + r) * ldo + p * NR..(i0 + r) * ldo + p * NR + cols];
+                    dst.copy_from_slice(&edge[r * NR..r * NR + cols]);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn attention_head_avx512(_: usize, _: usize, _: usize, _: Mat<'_>, _: Mat<'_>, _: Mat<'_>, _: f32, _: &mut [f32], _: usize) {
+    unreachable!("AVX-512 path on a non-x86 target")
+}
+
 /// matrixmultiply for CPUs without AVX-512 (conv operands materialised in bands).
 #[allow(clippy::too_many_arguments)]
-fn fallback(m: usize, k: usize, n: usize, a: Mat<'_>, b: B<'_>, c: &mut [f32], ldc: usize, accumulate: bool) {
+fn fallback(m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut [f32], ldc: usize, accumulate: bool) {
+    let A::Mat(a) = a else { unreachable!("operands are only packed on the AVX-512 path") };
     let beta = if accumulate { 1.0 } else { 0.0 };
     let run = |b: Mat<'_>, c: &mut [f32], n: usize| {
         // SAFETY: operands were bounds-checked by the caller.
@@ -403,7 +658,7 @@ mod tests {
             let a = values(m * k, 1);
             let b = values(k * n, 2);
             let want = naive(m, k, n, &a, &b);
-            let am = Mat { data: &a, row_stride: k, col_stride: 1 };
+            let am = A::Mat(Mat { data: &a, row_stride: k, col_stride: 1 });
             let bm = Mat { data: &b, row_stride: n, col_stride: 1 };
             let packed = PackedB::new(k, n, bm);
             for (name, bop) in [("mat", B::Mat(bm)), ("packed", B::Packed(&packed))] {
@@ -411,7 +666,7 @@ mod tests {
                     continue; // packed operands only exist on the AVX-512 path
                 }
                 let mut c = vec![0f32; m * n];
-                gemm(m, k, n, am, bop, &mut c, n, false, 2);
+                gemm(m, k, n, am, bop, &mut c, n, false, Epilogue::default(), 2);
                 for (i, (x, y)) in c.iter().zip(&want).enumerate() {
                     // f32 accumulation of k ≤ 513 products of magnitude ≤ 1.
                     assert!((x - y).abs() <= 1e-5 * k as f32, "{name} {m}×{k}×{n} [{i}]: {x} vs {y}");

@@ -22,7 +22,10 @@ pub fn exp(x: f32) -> f32 {
     p = p * r + 1.666_666_5e-1;
     p = p * r + 5.000_000_1e-1;
     let y = p * r * r + r + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // 2^n from the integer n held in the low mantissa bits of n + 1.5·2^23: a bit cast, where
+    // `n as i32` would be a saturating conversion LLVM cannot vectorise.
+    let biased = (n + 12_582_912.0).to_bits().wrapping_sub(0x4B40_0000).wrapping_add(127);
+    let scale = f32::from_bits(biased << 23);
     let v = y * scale;
     if x < -87.0 { 0.0 } else if x > 88.0 { f32::INFINITY } else { v }
 }
@@ -77,39 +80,72 @@ macro_rules! multiversion {
     };
 }
 
-multiversion! {
-    /// `x ← softmax(x · scale)` over one row, max-subtracted like torch.
-    pub fn softmax_scaled(x: &mut [f32], scale: f32) {
-        let m = x.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) * scale;
-        let mut s = 0f32;
-        for v in x.iter_mut() {
-            *v = exp(*v * scale - m);
-            s += *v;
+/// Lanes of the chunked reductions: one zmm, and independent accumulators LLVM can vectorise
+/// (a plain `fold` over f32 is a serial dependency chain it must keep in order).
+const LANES: usize = 16;
+
+/// `x ← softmax(x · scale)` over one row (`scale > 0`), max-subtracted like torch. Inlined
+/// into callers compiled for AVX-512 (the fused attention); [`softmax_scaled`] dispatches.
+#[inline(always)]
+pub fn softmax_scaled_fast(x: &mut [f32], scale: f32) {
+    let mut mx = [f32::NEG_INFINITY; LANES];
+    let (chunks, rest) = x.as_chunks::<LANES>();
+    for c in chunks {
+        for i in 0..LANES {
+            mx[i] = mx[i].max(c[i]);
         }
-        let inv = 1.0 / s;
-        for v in x.iter_mut() {
-            *v *= inv;
+    }
+    let m = rest.iter().chain(mx.iter()).fold(f32::NEG_INFINITY, |a, &b| a.max(b)) * scale;
+    let mut acc = [0f32; LANES];
+    let (chunks, rest) = x.as_chunks_mut::<LANES>();
+    for c in chunks {
+        for i in 0..LANES {
+            let e = exp(c[i] * scale - m);
+            c[i] = e;
+            acc[i] += e;
         }
+    }
+    let mut s = 0f32;
+    for v in rest.iter_mut() {
+        *v = exp(*v * scale - m);
+        s += *v;
+    }
+    let inv = 1.0 / (s + acc.iter().sum::<f32>());
+    for v in x.iter_mut() {
+        *v *= inv;
     }
 }
 
 multiversion! {
-    /// `row ← act(row + bias) + residual` over one output row; `act` 0 = none, 1 = GELU, 2 = ReLU.
-    pub fn bias_act_residual(row: &mut [f32], bias: Option<&[f32]>, act: u8, residual: Option<&[f32]>) {
-        if let Some(b) = bias {
-            for (v, &b) in row.iter_mut().zip(b) {
-                *v += b;
+    /// [`softmax_scaled_fast`] compiled for the best instruction set at hand.
+    pub fn softmax_scaled(x: &mut [f32], scale: f32) {
+        softmax_scaled_fast(x, scale)
+    }
+}
+
+multiversion! {
+    /// LayerNorm of one row into `out` in f32 (two passes, chunked sums as torch's vectorised kernel).
+    pub fn layer_norm_row(row: &[f32], out: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
+        let n = row.len() as f32;
+        let mut acc = [0f32; LANES];
+        let (chunks, rest) = row.as_chunks::<LANES>();
+        for c in chunks {
+            for i in 0..LANES {
+                acc[i] += c[i];
             }
         }
-        match act {
-            1 => row.iter_mut().for_each(|v| *v = gelu(*v)),
-            2 => row.iter_mut().for_each(|v| *v = v.max(0.0)),
-            _ => {}
-        }
-        if let Some(r) = residual {
-            for (v, &r) in row.iter_mut().zip(r) {
-                *v += r;
+        let mean = (rest.iter().sum::<f32>() + acc.iter().sum::<f32>()) / n;
+        let mut acc = [0f32; LANES];
+        for c in chunks {
+            for i in 0..LANES {
+                let d = c[i] - mean;
+                acc[i] += d * d;
             }
+        }
+        let var = (rest.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() + acc.iter().sum::<f32>()) / n;
+        let inv = 1.0 / (var + eps).sqrt();
+        for (((o, &v), &w), &b) in out.iter_mut().zip(row).zip(w).zip(b) {
+            *o = (v - mean) * inv * w + b;
         }
     }
 }

@@ -6,6 +6,7 @@
 mod gemm;
 mod math;
 mod par;
+mod pool;
 
 use std::sync::Arc;
 
@@ -14,13 +15,14 @@ use rayon::prelude::*;
 use crate::backend::{Act, Backend, DeviceTensor};
 use crate::error::{Error, Result};
 use crate::tensor::{HostTensor, HostView};
-use gemm::{B, ConvCols, Mat, PackCache, gemm};
+use gemm::{A, B, ConvCols, Epilogue, Mat, PackCache, gemm};
 use par::par_chunks_mut;
+use pool::Buf;
 
 #[derive(Clone)]
 pub struct CpuTensor {
     shape: Vec<usize>,
-    data: Arc<Vec<f32>>,
+    data: Arc<Buf>,
     /// The GEMM-packed transpose, made the first time this tensor is a `linear` weight.
     packed: Arc<PackCache>,
 }
@@ -32,7 +34,7 @@ impl DeviceTensor for CpuTensor {
 }
 
 impl CpuTensor {
-    fn new(shape: Vec<usize>, data: Vec<f32>) -> Self {
+    fn new(shape: Vec<usize>, data: Buf) -> Self {
         debug_assert_eq!(shape.iter().product::<usize>(), data.len());
         Self { shape, data: Arc::new(data), packed: Arc::default() }
     }
@@ -64,29 +66,6 @@ fn check(cond: bool, msg: impl FnOnce() -> String) -> Result<()> {
     if cond { Ok(()) } else { Err(Error::invalid(msg())) }
 }
 
-fn act_code(act: Act) -> u8 {
-    match act {
-        Act::None => 0,
-        Act::Gelu => 1,
-        Act::Relu => 2,
-    }
-}
-
-impl CpuBackend {
-    /// `out[m][n] = act(out[m][n] + bias[m]) + residual[m][n]` for a channel-major output.
-    fn epilogue_channels(&self, out: &mut [f32], n: usize, bias: Option<&[f32]>, act: Act, residual: Option<&[f32]>) {
-        par_chunks_mut(out, n, self.threads, |row0, chunk| {
-            for (r, row) in chunk.chunks_mut(n).enumerate() {
-                let m = row0 + r;
-                if let Some(b) = bias {
-                    row.iter_mut().for_each(|v| *v += b[m]);
-                }
-                math::bias_act_residual(row, None, act_code(act), residual.map(|res| &res[m * n..(m + 1) * n]));
-            }
-        });
-    }
-}
-
 impl Backend for CpuBackend {
     type Tensor = CpuTensor;
 
@@ -96,11 +75,11 @@ impl Backend for CpuBackend {
 
     fn upload(&self, t: HostView<'_>) -> Result<CpuTensor> {
         check(t.shape.iter().product::<usize>() == t.data.len(), || format!("upload: shape {:?} vs {} values", t.shape, t.data.len()))?;
-        Ok(CpuTensor::new(t.shape.to_vec(), t.data.to_vec()))
+        Ok(CpuTensor::new(t.shape.to_vec(), Buf::from_vec(t.data.to_vec())))
     }
 
     fn download(&self, t: &CpuTensor) -> Result<HostTensor> {
-        Ok(HostTensor { shape: t.shape.clone(), data: t.data.as_ref().clone() })
+        Ok(HostTensor { shape: t.shape.clone(), data: t.data.to_vec() })
     }
 
     fn sync(&self) -> Result<()> {
@@ -117,37 +96,25 @@ impl Backend for CpuBackend {
         if let Some(r) = residual {
             check(r.shape == [n, m], || format!("linear: residual {:?} for output [{n}, {m}]", r.shape))?;
         }
-        let mut out = vec![0f32; n * m];
+        let mut out = Buf::dirty(n * m);
         let wt = Mat { data: &w.data, row_stride: 1, col_stride: k };
-        let b_op = match w.packed.get(k, m, wt) {
+        let b_op = match w.packed.b(k, m, wt) {
             Some(p) => B::Packed(p),
             None => B::Mat(wt),
         };
-        gemm(n, k, m, Mat { data: &x.data, row_stride: k, col_stride: 1 }, b_op, &mut out, m, false, self.threads);
-        let bias = b.map(|b| b.data.as_slice());
-        let res = residual.map(|r| r.data.as_slice());
-        par_chunks_mut(&mut out, m, self.threads, |row0, chunk| {
-            for (r, row) in chunk.chunks_mut(m).enumerate() {
-                let base = (row0 + r) * m;
-                math::bias_act_residual(row, bias, act_code(act), res.map(|res| &res[base..base + m]));
-            }
-        });
+        let ep = Epilogue { col_bias: b.map(|b| &b.data[..]), act, residual: residual.map(|r| &r.data[..]), ..Default::default() };
+        gemm(n, k, m, A::Mat(Mat { data: &x.data, row_stride: k, col_stride: 1 }), b_op, &mut out, m, false, ep, self.threads);
         Ok(CpuTensor::new(vec![n, m], out))
     }
 
     fn layer_norm(&self, x: &CpuTensor, w: &CpuTensor, b: &CpuTensor, eps: f32) -> Result<CpuTensor> {
         let [_, c] = x.dims("layer_norm input")?;
         check(w.shape == [c] && b.shape == [c], || format!("layer_norm: affine {:?}/{:?} for width {c}", w.shape, b.shape))?;
-        let mut out = x.data.as_ref().clone();
-        par_chunks_mut(&mut out, c, self.threads, |_, chunk| {
-            for row in chunk.chunks_mut(c) {
-                // Two-pass mean/variance in f64: as stable as torch's Welford and no slower here.
-                let mean = row.iter().map(|&v| v as f64).sum::<f64>() / c as f64;
-                let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / c as f64;
-                let inv = 1.0 / (var + eps as f64).sqrt();
-                for (j, v) in row.iter_mut().enumerate() {
-                    *v = (((*v as f64 - mean) * inv) as f32) * w.data[j] + b.data[j];
-                }
+        let mut out = Buf::dirty(x.data.len());
+        par_chunks_mut(&mut out, c, self.threads, |row0, chunk| {
+            let src = &x.data[row0 * c..row0 * c + chunk.len()];
+            for (dst, row) in chunk.chunks_mut(c).zip(src.chunks(c)) {
+                math::layer_norm_row(row, dst, &w.data, &b.data, eps);
             }
         });
         Ok(CpuTensor::new(x.shape.clone(), out))
@@ -162,8 +129,9 @@ impl Backend for CpuBackend {
         check(grid_w > 0 && n.div_ceil(grid_w).max(grid_w) <= p, || format!("rope2d: grid of width {grid_w} for {n} tokens exceeds the table ({p} positions)"))?;
         let d = c / heads;
         let nf = half / 2;
-        let mut out = x.data.as_ref().clone();
+        let mut out = Buf::dirty(x.data.len());
         par_chunks_mut(&mut out, c, self.threads, |tok0, chunk| {
+            chunk.copy_from_slice(&x.data[tok0 * c..tok0 * c + chunk.len()]);
             for (t, row) in chunk.chunks_mut(c).enumerate() {
                 let tok = tok0 + t;
                 let pos = [tok / grid_w, tok % grid_w]; // (y, x): first half of a head rotates with y
@@ -193,41 +161,36 @@ impl Backend for CpuBackend {
         })?;
         let d = c / heads;
         let scale = (d as f32).powf(-0.5);
-        // Heads in parallel, each GEMM on one thread: the products are too small to split.
-        let per_head: Vec<Vec<f32>> = (0..heads)
+        // Heads in parallel on one thread each (the products are too small to split): the fused
+        // AVX-512 kernel, else two GEMMs per block of queries so a block's scores stay in L2.
+        const QUERY_BLOCK: usize = 144;
+        let per_head: Vec<Buf> = (0..heads)
             .into_par_iter()
             .map(|h| {
-                let mut scores = vec![0f32; nq * nk];
-                gemm(
-                    nq,
-                    d,
-                    nk,
-                    Mat { data: &q.data[h * d..], row_stride: c, col_stride: 1 },
-                    B::Mat(Mat { data: &k.data[h * d..], row_stride: 1, col_stride: c }),
-                    &mut scores,
-                    nk,
-                    false,
-                    1,
-                );
-                for row in scores.chunks_mut(nk) {
-                    math::softmax_scaled(row, scale);
+                let qh = Mat { data: &q.data[h * d..], row_stride: c, col_stride: 1 };
+                let kh = Mat { data: &k.data[h * d..], row_stride: c, col_stride: 1 };
+                let vh = Mat { data: &v.data[h * d..], row_stride: c, col_stride: 1 };
+                let mut o = Buf::dirty(nq * d);
+                if gemm::attention_head(nq, nk, d, qh, kh, vh, scale, &mut o, d) {
+                    return o;
                 }
-                let mut o = vec![0f32; nq * d];
-                gemm(
-                    nq,
-                    nk,
-                    d,
-                    Mat { data: &scores, row_stride: nk, col_stride: 1 },
-                    B::Mat(Mat { data: &v.data[h * d..], row_stride: c, col_stride: 1 }),
-                    &mut o,
-                    d,
-                    false,
-                    1,
-                );
+                let kt = Mat { data: &k.data[h * d..], row_stride: 1, col_stride: c };
+                let mut scores = Buf::dirty(QUERY_BLOCK.min(nq) * nk);
+                for q0 in (0..nq).step_by(QUERY_BLOCK) {
+                    let qb = QUERY_BLOCK.min(nq - q0);
+                    let s = &mut scores[..qb * nk];
+                    let qm = Mat { data: &q.data[q0 * c + h * d..], row_stride: c, col_stride: 1 };
+                    gemm(qb, d, nk, A::Mat(qm), B::Mat(kt), s, nk, false, Epilogue::default(), 1);
+                    for row in s.chunks_mut(nk) {
+                        math::softmax_scaled(row, scale);
+                    }
+                    let sm = Mat { data: s, row_stride: nk, col_stride: 1 };
+                    gemm(qb, nk, d, A::Mat(sm), B::Mat(vh), &mut o[q0 * d..(q0 + qb) * d], d, false, Epilogue::default(), 1);
+                }
                 o
             })
             .collect();
-        let mut out = vec![0f32; nq * c];
+        let mut out = Buf::dirty(nq * c);
         for (h, o) in per_head.iter().enumerate() {
             for (dst, src) in out.chunks_mut(c).zip(o.chunks(d)) {
                 dst[h * d..(h + 1) * d].copy_from_slice(src);
@@ -238,12 +201,19 @@ impl Backend for CpuBackend {
 
     fn add(&self, a: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor> {
         check(a.shape == b.shape, || format!("add: shapes {:?} and {:?}", a.shape, b.shape))?;
-        let out = a.data.iter().zip(b.data.iter()).map(|(x, y)| x + y).collect();
+        let mut out = Buf::dirty(a.data.len());
+        for ((o, x), y) in out.iter_mut().zip(a.data.iter()).zip(b.data.iter()) {
+            *o = x + y;
+        }
         Ok(CpuTensor::new(a.shape.clone(), out))
     }
 
     fn relu(&self, x: &CpuTensor) -> Result<CpuTensor> {
-        Ok(CpuTensor::new(x.shape.clone(), x.data.iter().map(|v| v.max(0.0)).collect()))
+        let mut out = Buf::dirty(x.data.len());
+        for (o, v) in out.iter_mut().zip(x.data.iter()) {
+            *o = v.max(0.0);
+        }
+        Ok(CpuTensor::new(x.shape.clone(), out))
     }
 
     fn patchify(&self, img: &CpuTensor, p: usize) -> Result<CpuTensor> {
@@ -251,7 +221,7 @@ impl Backend for CpuBackend {
         check(p > 0 && h % p == 0 && w % p == 0, || format!("patchify: {w}×{h} is not a multiple of {p}"))?;
         let (hp, wp) = (h / p, w / p);
         let row = c * p * p;
-        let mut out = vec![0f32; hp * wp * row];
+        let mut out = Buf::dirty(hp * wp * row);
         for (t, dst) in out.chunks_mut(row).enumerate() {
             let (r, q) = (t / wp, t % wp);
             for ch in 0..c {
@@ -270,7 +240,7 @@ impl Backend for CpuBackend {
         check(n == hp * wp && p > 0 && row % (p * p) == 0, || format!("unpatchify: {:?} on a {hp}×{wp} grid, patch {p}", x.shape))?;
         let co = row / (p * p);
         let (h, w) = (hp * p, wp * p);
-        let mut out = vec![0f32; co * h * w];
+        let mut out = Buf::dirty(co * h * w);
         for t in 0..n {
             let (r, q) = (t / wp, t % wp);
             for c in 0..co {
@@ -287,7 +257,7 @@ impl Backend for CpuBackend {
     fn tokens_to_map(&self, x: &CpuTensor, grid: (usize, usize)) -> Result<CpuTensor> {
         let [n, c] = x.dims("tokens_to_map input")?;
         check(n == grid.0 * grid.1, || format!("tokens_to_map: {n} tokens on a {}×{} grid", grid.0, grid.1))?;
-        let mut out = vec![0f32; c * n];
+        let mut out = Buf::dirty(c * n);
         for t in 0..n {
             for ch in 0..c {
                 out[ch * n + t] = x.data[t * c + ch];
@@ -318,15 +288,20 @@ impl Backend for CpuBackend {
         if let Some(r) = residual {
             check(r.shape == [co, ho, wo], || format!("conv2d: residual {:?} for output [{co}, {ho}, {wo}]", r.shape))?;
         }
-        let mut out = vec![0f32; co * ho * wo];
+        let mut out = Buf::dirty(co * ho * wo);
         let kk = ci * kh * kw;
         let b_op = if kh == 1 && kw == 1 && stride == 1 && pad == 0 && !relu_input {
             B::Mat(Mat { data: &x.data, row_stride: h * wd, col_stride: 1 })
         } else {
             B::Conv(ConvCols { x: &x.data, h, w: wd, kh, kw, stride, pad, wo, relu: relu_input })
         };
-        gemm(co, kk, ho * wo, Mat { data: &w.data, row_stride: kk, col_stride: 1 }, b_op, &mut out, ho * wo, false, self.threads);
-        self.epilogue_channels(&mut out, ho * wo, b.map(|b| b.data.as_slice()), Act::None, residual.map(|r| r.data.as_slice()));
+        let wm = Mat { data: &w.data, row_stride: kk, col_stride: 1 };
+        let a_op = match w.packed.a(co, kk, wm) {
+            Some(p) => A::Packed(p),
+            None => A::Mat(wm),
+        };
+        let ep = Epilogue { row_bias: b.map(|b| &b.data[..]), residual: residual.map(|r| &r.data[..]), ..Default::default() };
+        gemm(co, kk, ho * wo, a_op, b_op, &mut out, ho * wo, false, ep, self.threads);
         Ok(CpuTensor::new(vec![co, ho, wo], out))
     }
 
@@ -340,20 +315,21 @@ impl Backend for CpuBackend {
         let rows = co * k * k;
         let hw = h * wd;
         // y[(o, a, b), (i, j)] = Σ_c w[c, (o, a, b)] · x[c, (i, j)], then scattered to (k·i + a, k·j + b).
-        let mut y = vec![0f32; rows * hw];
+        let mut y = Buf::dirty(rows * hw);
         gemm(
             rows,
             ci,
             hw,
-            Mat { data: &w.data, row_stride: 1, col_stride: rows },
+            A::Mat(Mat { data: &w.data, row_stride: 1, col_stride: rows }),
             B::Mat(Mat { data: &x.data, row_stride: hw, col_stride: 1 }),
             &mut y,
             hw,
             false,
+            Epilogue::default(),
             self.threads,
         );
         let (ho, wo) = (h * k, wd * k);
-        let mut out = vec![0f32; co * ho * wo];
+        let mut out = Buf::dirty(co * ho * wo);
         par_chunks_mut(&mut out, ho * wo, self.threads, |o0, chunk| {
             for (oo, plane) in chunk.chunks_mut(ho * wo).enumerate() {
                 let o = o0 + oo;
@@ -391,7 +367,7 @@ impl Backend for CpuBackend {
         };
         let ty = taps(h, ho);
         let tx = taps(w, wo);
-        let mut out = vec![0f32; c * ho * wo];
+        let mut out = Buf::dirty(c * ho * wo);
         par_chunks_mut(&mut out, ho * wo, self.threads, |c0, chunk| {
             for (cc, plane) in chunk.chunks_mut(ho * wo).enumerate() {
                 let src = &x.data[(c0 + cc) * h * w..(c0 + cc + 1) * h * w];
@@ -416,6 +392,6 @@ impl Backend for CpuBackend {
                 out.extend_from_slice(&x.data[s..s + wc]);
             }
         }
-        Ok(CpuTensor::new(vec![c, hc, wc], out))
+        Ok(CpuTensor::new(vec![c, hc, wc], Buf::from_vec(out)))
     }
 }
