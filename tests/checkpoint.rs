@@ -682,3 +682,40 @@ fn link(target: &Path, at: &Path) {
 fn link(target: &Path, at: &Path) {
     std::fs::copy(at.parent().unwrap().join(target), at).unwrap();
 }
+
+/// Every truncation and many single-byte corruptions of small real files: each open returns
+/// (a checkpoint or an error) without panicking.
+#[test]
+fn corrupted_real_files_never_panic() {
+    let s = Scratch::new("mutations");
+    std::fs::copy(format!("{PUBLIC}/hub_L/config.json"), s.path("config.json")).unwrap();
+    // a small safetensors file: header, f32, f16 and i64 data
+    let f32s = f32_bytes(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+    let f16s: Vec<u8> = [0.5f32, 1.5].iter().flat_map(|&x| half::f16::from_f32(x).to_le_bytes()).collect();
+    let i64s = 7i64.to_le_bytes();
+    let views = [
+        ("a", safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![2, 3], &f32s).unwrap()),
+        ("b", safetensors::tensor::TensorView::new(safetensors::Dtype::F16, vec![2], &f16s).unwrap()),
+        ("c", safetensors::tensor::TensorView::new(safetensors::Dtype::I64, vec![1], &i64s).unwrap()),
+    ];
+    let small_safetensors = safetensors::serialize(views, None).unwrap();
+    let mut opened = 0;
+    for (name, real) in [
+        ("buffer.pth", std::fs::read(format!("{GENERATED}/buffer.pth")).unwrap()),
+        ("legacy.pth", std::fs::read(format!("{GENERATED}/legacy.pth")).unwrap()),
+        ("dtypes_views.pth", std::fs::read(format!("{GENERATED}/dtypes_views.pth")).unwrap()),
+        ("small.safetensors", small_safetensors),
+    ] {
+        for at in 0..real.len() {
+            let mut flipped = real.clone();
+            flipped[at] ^= 0xa5;
+            // fresh names: rewriting a file that was just mapped is slow on some filesystems
+            for (i, bytes) in [&real[..at], &flipped[..]].into_iter().enumerate() {
+                let path = s.write(&format!("{at}.{i}.{name}"), bytes);
+                opened += checkpoint::open(&path).is_ok() as usize;
+            }
+        }
+    }
+    // flips inside storage bytes or unused metadata still load: the loop reached real loads
+    assert!(opened > 0);
+}
