@@ -228,7 +228,7 @@ fn dtypes_parameters_views_and_strides() {
 }
 
 #[test]
-fn legacy_and_buffer_saved_files_load() {
+fn legacy_buffer_and_protocol_4_files_load() {
     let legacy = open(&format!("{GENERATED}/legacy.pth"));
     assert_eq!(legacy.format, Format::Pth);
     assert_eq!(legacy.config, config_224_linear_large());
@@ -240,6 +240,10 @@ fn legacy_and_buffer_saved_files_load() {
     let buffer = open(&format!("{GENERATED}/buffer.pth"));
     assert_eq!(buffer.config, config_224_linear_large());
     assert_eq!(values(&buffer, "b"), [-1.0, -0.75, -0.5, -0.25]);
+
+    let protocol4 = open(&format!("{GENERATED}/protocol4.pth"));
+    assert_eq!(protocol4.config, config_224_linear_large());
+    assert_eq!(values(&protocol4, "a"), [0.0, 0.25, 0.5, 0.75, 1.0, 1.25]);
 }
 
 #[test]

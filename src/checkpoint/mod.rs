@@ -294,10 +294,11 @@ impl StoredTensor {
             TensorData::Mapped(m) => {
                 let bytes = &m.map[m.start..m.start + m.numel * m.dtype.size()];
                 let native = m.big_endian == cfg!(target_endian = "big");
-                if m.dtype == Dtype::F32 && native {
-                    if let Ok(values) = bytemuck::try_cast_slice(bytes) {
-                        return Cow::Borrowed(values);
-                    }
+                if m.dtype == Dtype::F32
+                    && native
+                    && let Ok(values) = bytemuck::try_cast_slice(bytes)
+                {
+                    return Cow::Borrowed(values);
                 }
                 let size = m.dtype.size();
                 Cow::Owned(bytes.chunks_exact(size).map(|b| m.dtype.decode(b, m.big_endian)).collect())

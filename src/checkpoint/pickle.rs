@@ -585,7 +585,7 @@ impl<'a> Machine<'a> {
 }
 
 fn pairs(items: Vec<Id>) -> Step<Vec<(Id, Id)>> {
-    if items.len() % 2 != 0 {
+    if !items.len().is_multiple_of(2) {
         return Err("odd number of items for a dict".into());
     }
     Ok(items.chunks_exact(2).map(|kv| (kv[0], kv[1])).collect())
