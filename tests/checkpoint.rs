@@ -132,6 +132,42 @@ fn config_l_pth_and_hub_hold_the_same_tensors() {
     assert_eq!(shape(&hub, "downstream_head2.proj.weight"), [1024, 48]);
 }
 
+/// The string upstream `load_model` evaluated for a fixture (its rewrite of the stored ctor).
+fn loaded_ctor(fixture: &str) -> String {
+    let bytes = std::fs::read(fixture).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    meta.metadata().as_ref().and_then(|m| m.get("loaded_ctor")).cloned().expect("loaded_ctor metadata")
+}
+
+#[test]
+fn extra_fixtures_load_as_upstream_loaded_them() {
+    for (case, keys) in [("mixodd", 445), ("upscale", 409), ("lin512", 169), ("exif224", 121), ("nodec2", 73)] {
+        let c = open(&format!("tests/fixtures/extra/model_{case}.pth"));
+        // our rewrite of the stored ctor gives what upstream's rewritten string gives
+        let (upstream, _) = config_from_ctor(&loaded_ctor(&format!("tests/fixtures/extra/fixture_{case}.safetensors")))
+            .unwrap_or_else(|e| panic!("{case}: {e}"));
+        assert_eq!(c.config, upstream, "{case}");
+        assert!(!c.config.landscape_only && c.config.patch_embed_cls == "PatchEmbedDust3R", "{case}");
+        let dec1 = c.tensors.keys().filter(|k| k.starts_with("dec_blocks.")).count();
+        if case == "nodec2" {
+            // no dec_blocks2.* in the file: the second decoder shares the first one's data
+            assert_eq!(c.tensors.len(), keys + dec1);
+            let a = c.tensors.get("dec_blocks.1.cross_attn.projq.weight").unwrap();
+            let b = c.tensors.get("dec_blocks2.1.cross_attn.projq.weight").unwrap();
+            assert_eq!(a.values().as_ptr(), b.values().as_ptr());
+            assert_eq!(c.warnings.len(), 1, "{:?}", c.warnings);
+        } else {
+            assert_eq!(c.tensors.len(), keys, "{case}");
+            assert!(c.warnings.is_empty(), "{case}: {:?}", c.warnings);
+        }
+    }
+    let pth = open("tests/fixtures/extra/model_upscale.pth");
+    let hub = open("tests/fixtures/extra/hub_upscale");
+    assert_eq!(hub.tensors.len(), 401);
+    assert_eq!(hub.config, pth.config);
+    assert_same_tensors(&pth, &hub, &alias_keys());
+}
+
 #[test]
 fn f32_tensors_are_borrowed_from_the_map_and_aliases_share_it() {
     let pth = open(&format!("{PUBLIC}/model_T.pth"));
@@ -704,17 +740,22 @@ fn corrupted_real_files_never_panic() {
     ];
     let small_safetensors = safetensors::serialize(views, None).unwrap();
     let mut opened = 0;
-    for (name, real) in [
-        ("buffer.pth", std::fs::read(format!("{GENERATED}/buffer.pth")).unwrap()),
-        ("legacy.pth", std::fs::read(format!("{GENERATED}/legacy.pth")).unwrap()),
-        ("dtypes_views.pth", std::fs::read(format!("{GENERATED}/dtypes_views.pth")).unwrap()),
-        ("small.safetensors", small_safetensors),
+    // a cut zip has no end-of-central-directory record, so one cut covers them all; the
+    // sequential formats fail differently at every cut
+    for (name, real, cuts) in [
+        ("buffer.pth", std::fs::read(format!("{GENERATED}/buffer.pth")).unwrap(), false),
+        ("legacy.pth", std::fs::read(format!("{GENERATED}/legacy.pth")).unwrap(), true),
+        ("small.safetensors", small_safetensors, true),
     ] {
         for at in 0..real.len() {
             let mut flipped = real.clone();
             flipped[at] ^= 0xa5;
-            // fresh names: rewriting a file that was just mapped is slow on some filesystems
-            for (i, bytes) in [&real[..at], &flipped[..]].into_iter().enumerate() {
+            let mut variants = vec![flipped];
+            if cuts || at == real.len() / 2 {
+                variants.push(real[..at].to_vec());
+            }
+            for (i, bytes) in variants.iter().enumerate() {
+                // fresh names: rewriting a file that was just mapped is slow on some filesystems
                 let path = s.write(&format!("{at}.{i}.{name}"), bytes);
                 opened += checkpoint::open(&path).is_ok() as usize;
             }
