@@ -148,18 +148,10 @@ fn extra_fixtures_load_as_upstream_loaded_them() {
             .unwrap_or_else(|e| panic!("{case}: {e}"));
         assert_eq!(c.config, upstream, "{case}");
         assert!(!c.config.landscape_only && c.config.patch_embed_cls == "PatchEmbedDust3R", "{case}");
-        let dec1 = c.tensors.keys().filter(|k| k.starts_with("dec_blocks.")).count();
-        if case == "nodec2" {
-            // no dec_blocks2.* in the file: the second decoder shares the first one's data
-            assert_eq!(c.tensors.len(), keys + dec1);
-            let a = c.tensors.get("dec_blocks.1.cross_attn.projq.weight").unwrap();
-            let b = c.tensors.get("dec_blocks2.1.cross_attn.projq.weight").unwrap();
-            assert_eq!(a.values().as_ptr(), b.values().as_ptr());
-            assert_eq!(c.warnings.len(), 1, "{:?}", c.warnings);
-        } else {
-            assert_eq!(c.tensors.len(), keys, "{case}");
-            assert!(c.warnings.is_empty(), "{case}: {:?}", c.warnings);
-        }
+        assert_eq!(c.tensors.len(), keys, "{case}");
+        assert!(c.warnings.is_empty(), "{case}: {:?}", c.warnings);
+        // the store holds the file's keys; the model fills in a missing second decoder
+        assert_eq!(c.tensors.keys().any(|k| k.starts_with("dec_blocks2.")), case != "nodec2", "{case}");
     }
     let pth = open("tests/fixtures/extra/model_upscale.pth");
     let hub = open("tests/fixtures/extra/hub_upscale");
@@ -450,26 +442,31 @@ impl Drop for Scratch {
 }
 
 #[test]
-fn crafted_archive_loads_unaligned_data_and_shares_the_second_decoder() {
+fn crafted_archive_loads_unaligned_data() {
     let s = Scratch::new("crafted");
+    // entry names of growing length shift each storage's start by one more byte, so the four
+    // copies sit at four different alignments inside the file
+    let keys = ["0", "01", "012", "0123"];
     let pickle = checkpoint_pickle(
         |_| {},
         |m| {
-            m.str("dec_blocks.0.norm1.weight").tensor("FloatStorage", "0", 3, 0, &[3], &[1]);
-            m.str("enc_norm.weight").tensor("FloatStorage", "1", 2, 1, &[1], &[1]);
+            for key in keys {
+                m.str(&format!("w{key}")).tensor("FloatStorage", key, 3, 1, &[2], &[1]);
+            }
         },
     );
-    let path = s.pth("ok.pth", &pickle, &[("0", f32_bytes(&[1.0, 2.0, 3.0])), ("1", f32_bytes(&[4.0, 5.0]))]);
-    let c = open(&path);
+    let storages: Vec<(&str, Vec<u8>)> = keys.iter().map(|&k| (k, f32_bytes(&[1.0, 2.0, 3.0]))).collect();
+    let c = open(&s.pth("ok.pth", &pickle, &storages));
     assert_eq!(c.config, config_l());
-    assert_eq!(values(&c, "dec_blocks.0.norm1.weight"), [1.0, 2.0, 3.0]);
-    assert_eq!(values(&c, "enc_norm.weight"), [5.0]);
-    // no dec_blocks2.*: upstream's load_state_dict duplicates dec_blocks
-    let copy = c.tensors.get("dec_blocks2.0.norm1.weight").expect("dec_blocks2 copy");
-    let orig = c.tensors.get("dec_blocks.0.norm1.weight").unwrap();
-    assert_eq!(copy.values(), orig.values());
-    assert_eq!(c.warnings.len(), 1);
-    assert!(c.warnings[0].contains("dec_blocks2"), "{}", c.warnings[0]);
+    let mut borrowed = 0;
+    for key in keys {
+        let t = c.tensors.get(&format!("w{key}")).unwrap();
+        assert_eq!(t.values().into_owned(), [2.0, 3.0], "w{key}");
+        borrowed += matches!(t.values(), Cow::Borrowed(_)) as usize;
+    }
+    // both paths ran: borrowed where aligned, converted where not
+    assert!((1..keys.len()).contains(&borrowed), "{borrowed} of {} borrowed", keys.len());
+    assert!(c.warnings.is_empty(), "{:?}", c.warnings);
 }
 
 #[test]

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use memmap2::Mmap;
 use safetensors::{Dtype as StDtype, SafeTensors};
 
-use super::{Checkpoint, Dtype, Format, StoredTensor, TensorStore, config_from_json, finish, map_file, pth};
+use super::{Checkpoint, Dtype, Format, StoredTensor, TensorStore, config_from_json, map_file, pth};
 use crate::error::{Error, Result};
 
 const CONFIG: &str = "config.json";
@@ -217,7 +217,7 @@ fn load_safetensors(source: &Path, file: &Path, map: Arc<Mmap>, config: &Path) -
                 .map_err(|e| Error::file(file, format!("key `{name}`: {e}")))?;
         tensors.insert(name, stored);
     }
-    Ok(finish(source, Format::Hub, config, tensors, warnings))
+    Ok(Checkpoint { source: source.to_path_buf(), format: Format::Hub, config, tensors, warnings })
 }
 
 fn load_torch_weights(dir: &Path, config: &Path) -> Result<Checkpoint> {
@@ -230,5 +230,5 @@ fn load_torch_weights(dir: &Path, config: &Path) -> Result<Checkpoint> {
     let loaded = pth::read(&file, map)?;
     let (tensors, more) = pth::bare_state_dict(&file, &loaded)?;
     warnings.extend(more);
-    Ok(finish(dir, Format::Hub, config, tensors, warnings))
+    Ok(Checkpoint { source: dir.to_path_buf(), format: Format::Hub, config, tensors, warnings })
 }

@@ -90,7 +90,7 @@ fn open_file(path: &Path) -> Result<Checkpoint> {
     if is_pth {
         let loaded = pth::read(path, map)?;
         let (config, tensors, warnings) = pth::checkpoint(path, &loaded)?;
-        return Ok(finish(path, Format::Pth, config, tensors, warnings));
+        return Ok(Checkpoint { source: path.to_path_buf(), format: Format::Pth, config, tensors, warnings });
     }
     if hub::is_safetensors(path, &map) {
         return hub::open_safetensors(path, map);
@@ -112,35 +112,8 @@ fn map_file(path: &Path) -> Result<Arc<Mmap>> {
     Ok(Arc::new(map))
 }
 
-/// Shared last step of every format: upstream's `load_state_dict` override gives the second
-/// decoder the first one's weights when a checkpoint has no `dec_blocks2.*`.
-fn finish(
-    source: &Path,
-    format: Format,
-    config: ModelConfig,
-    mut tensors: TensorStore,
-    mut warnings: Vec<String>,
-) -> Checkpoint {
-    let has = |p: &str| tensors.keys().any(|k| k.starts_with(p));
-    if has("dec_blocks.") && !has("dec_blocks2.") {
-        let copies: Vec<(String, StoredTensor)> = tensors
-            .tensors
-            .iter()
-            .filter_map(|(k, t)| k.strip_prefix("dec_blocks.").map(|rest| (format!("dec_blocks2.{rest}"), t.clone())))
-            .collect();
-        warnings.push(format!(
-            "no dec_blocks2.* keys: the second decoder shares dec_blocks.* ({} tensors), as upstream load_state_dict does",
-            copies.len()
-        ));
-        for (k, t) in copies {
-            tensors.insert(k, t);
-        }
-    }
-    Checkpoint { source: source.to_path_buf(), format, config, tensors, warnings }
-}
-
-/// Named tensors of a checkpoint. Lookups by key; aliases (`layer_rn.N` ↔ `layerN+1_rn`) are
-/// resolved by the model, which asks for either name.
+/// Named tensors of a checkpoint, exactly the file's keys. Lookups by key; aliases
+/// (`layer_rn.N` ↔ `layerN+1_rn`) and a missing `dec_blocks2.*` are resolved by the model.
 #[derive(Default)]
 pub struct TensorStore {
     tensors: BTreeMap<String, StoredTensor>,
