@@ -1,8 +1,39 @@
-//! Image preprocessing identical to upstream `dust3r.utils.image.load_images`: EXIF orientation,
-//! RGB8, Pillow's resize (LANCZOS down, BICUBIC up, fixed-point separable), centre crop to
-//! multiples of the patch size (square → 4:3 at 512), normalisation `(v/255 - 0.5) / 0.5`.
+//! Image preprocessing identical to upstream `dust3r.utils.image.load_images`
+//! (ARCHITECTURE.md §1): EXIF orientation, RGB8, Pillow's resize, centre crop to multiples of the
+//! patch size, normalisation `(v/255 - 0.5) / 0.5`, `true_shape`.
+//!
+//! * [`decode`](self::load_image): any PNG/JPEG/WebP/TIFF `image` reads, oriented as Pillow's
+//!   `ImageOps.exif_transpose` (EXIF tag, TIFF tag, else XMP `tiff:Orientation`), then RGB8 as
+//!   `convert('RGB')`: grey replicated, alpha dropped without compositing, palettes expanded.
+//! * [`plan`]: upstream's size rule (224: short side to ≈224 then the centre square; any other
+//!   size: long side to `size`, crop to multiples of 16, a square to 4:3) and filter choice
+//!   (LANCZOS when shrinking, BICUBIC otherwise), with Python's half-to-even rounding.
+//! * `resample`: Pillow's fixed-point separable resampler, bit for bit, computed only
+//!   inside the crop.
+//!
+//! Where we deliberately differ from upstream, or cannot match it:
+//! * 16-bit images become 8-bit as `round(v * 255 / 65535)`. Pillow's `convert('RGB')` clips a
+//!   16-bit grey image to 255 (whiting out almost every real image) and keeps the high byte of
+//!   16-bit RGB; neither is worth reproducing.
+//! * Float TIFFs are clamped to [0, 1] and scaled to 255.
+//! * JPEG files are decoded by `zune-jpeg`, not libjpeg-turbo: its IDCT, chroma upsampling and
+//!   colour conversion round differently, so decoded pixels may differ from Pillow's by a few grey
+//!   levels (measured: ≤1 for grey, ≤3 at 4:4:4, up to ~15 near sharp edges at 4:2:0/4:2:2). PNG,
+//!   WebP (lossy too) and TIFF decode identically.
+//! * The EXIF block of a PNG written after its image data, and ImageMagick's
+//!   "Raw profile type exif" text chunk, are not read (Pillow reads both).
+//! * Images larger than [`MAX_SIDE`] a side or [`MAX_DECODED_BYTES`] decoded are refused, and
+//!   sizes whose crop is not a non-zero multiple of 16 are an error here rather than a failure in
+//!   the patch embedding (see [`ResizePlan::validate`]).
+
+mod decode;
+mod plan;
+mod resample;
 
 use std::path::Path;
+
+pub use decode::{MAX_DECODED_BYTES, MAX_FILE_BYTES, MAX_SIDE};
+pub use plan::{CropBox, Filter, MAX_NETWORK_SIZE, PATCH, ResizePlan, crop_box, plan, validate_size};
 
 use crate::error::{Error, Result};
 use crate::tensor::HostTensor;
@@ -16,6 +47,8 @@ pub struct Preprocessed {
     pub height: usize,
     /// Size of the decoded image after EXIF orientation, before resizing.
     pub original_size: (usize, usize),
+    /// How the original became this input (to resize ground-truth maps the same way).
+    pub plan: ResizePlan,
 }
 
 impl Preprocessed {
@@ -44,6 +77,63 @@ pub fn normalize_u8(v: u8) -> f32 {
 
 /// Load and preprocess one image file for a network trained at `size` (512 or 224).
 pub fn load_image(path: &Path, size: usize) -> Result<Preprocessed> {
-    let _ = size;
-    Err(Error::file(path, "image preprocessing is not implemented yet"))
+    validate_size(size)?;
+    let len = std::fs::metadata(path).map_err(|e| Error::io(path, e))?.len();
+    if len > MAX_FILE_BYTES {
+        return Err(Error::file(path, format!("the file is {} MiB; we read images up to {} MiB", len >> 20, MAX_FILE_BYTES >> 20)));
+    }
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let img = decode::decode(&bytes, path)?;
+    preprocess_named(img, path, size)
+}
+
+/// [`load_image`] for an image already in memory (a dropped file); `name` names it in errors.
+pub fn load_image_bytes(bytes: &[u8], name: &str, size: usize) -> Result<Preprocessed> {
+    validate_size(size)?;
+    let img = decode::decode(bytes, Path::new(name))?;
+    preprocess_named(img, Path::new(name), size)
+}
+
+/// Resize, crop and keep an already decoded and oriented RGB8 image (`width * height * 3` bytes).
+pub fn preprocess_rgb8(rgb: &[u8], width: usize, height: usize, size: usize) -> Result<Preprocessed> {
+    check_len(rgb, width, height, 3)?;
+    let plan = plan(width, height, size)?;
+    Ok(finish(rgb, width, height, plan))
+}
+
+/// Resize and crop an interleaved 8-bit image of 1 to 4 channels with `plan`, exactly as the RGB
+/// input was (e.g. a mask or an 8-bit ground-truth map of the same original size).
+pub fn apply_plan_u8(data: &[u8], channels: usize, plan: &ResizePlan) -> Result<Vec<u8>> {
+    let (w, h) = plan.original;
+    check_len(data, w, h, channels)?;
+    plan.validate()?;
+    Ok(match channels {
+        1 => resample::resize_crop::<1>(data, w, h, plan),
+        2 => resample::resize_crop::<2>(data, w, h, plan),
+        3 => resample::resize_crop::<3>(data, w, h, plan),
+        4 => resample::resize_crop::<4>(data, w, h, plan),
+        _ => return Err(Error::invalid(format!("cannot resample an image with {channels} channels (1 to 4)"))),
+    })
+}
+
+fn check_len(data: &[u8], width: usize, height: usize, channels: usize) -> Result<()> {
+    let want = width.checked_mul(height).and_then(|n| n.checked_mul(channels));
+    if want != Some(data.len()) {
+        return Err(Error::invalid(format!(
+            "a {width}×{height} image with {channels} channels needs {} bytes, got {}",
+            want.map_or("too many".into(), |n| n.to_string()),
+            data.len()
+        )));
+    }
+    Ok(())
+}
+
+fn preprocess_named(img: decode::Rgb8, name: &Path, size: usize) -> Result<Preprocessed> {
+    let plan = plan(img.width, img.height, size).map_err(|e| Error::file(name, e.to_string()))?;
+    Ok(finish(&img.data, img.width, img.height, plan))
+}
+
+fn finish(rgb: &[u8], width: usize, height: usize, plan: ResizePlan) -> Preprocessed {
+    let (w, h) = plan.output_size();
+    Preprocessed { rgb: resample::resize_crop::<3>(rgb, width, height, &plan), width: w, height: h, original_size: (width, height), plan }
 }

@@ -1,0 +1,129 @@
+//! Decoding any file `image` reads into EXIF-oriented RGB8, the way upstream's
+//! `exif_transpose(Image.open(path)).convert('RGB')` does, with bounded memory.
+
+use std::io::Cursor;
+use std::path::Path;
+
+use image::metadata::Orientation;
+use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader, Limits};
+
+use crate::error::{Error, Result};
+
+/// Largest image side we decode.
+pub const MAX_SIDE: usize = 16384;
+
+/// Largest decoded buffer (before the RGB8 conversion) we allocate.
+pub const MAX_DECODED_BYTES: u64 = 1 << 30;
+
+/// Largest file we read.
+pub const MAX_FILE_BYTES: u64 = 1 << 30;
+
+/// A decoded image, RGB8 row-major.
+pub(crate) struct Rgb8 {
+    pub data: Vec<u8>,
+    pub width: usize,
+    pub height: usize,
+}
+
+/// Decode, apply the orientation, convert to RGB8. Every error names `name`.
+pub(crate) fn decode(bytes: &[u8], name: &Path) -> Result<Rgb8> {
+    let fail = |msg: String| Error::file(name, one_line(&msg));
+    if bytes.is_empty() {
+        return Err(fail("the file is empty".into()));
+    }
+    let mut limits = Limits::default();
+    limits.max_alloc = Some(MAX_DECODED_BYTES);
+    let mut image_reader = ImageReader::new(Cursor::new(bytes)).with_guessed_format().map_err(|e| Error::io(name, e))?;
+    let Some(format) = image_reader.format() else {
+        return Err(fail("not an image in a format we read (PNG, JPEG, WebP, TIFF)".into()));
+    };
+    image_reader.limits(limits);
+    let what = format!("{format:?}").to_uppercase();
+    let bad = |e: image::ImageError| fail(format!("cannot decode this {what} image: {e}"));
+    // zune-jpeg fills a truncated JPEG with grey where Pillow refuses it.
+    if format == ImageFormat::Jpeg && !jpeg_has_end(bytes) {
+        return Err(fail("the JPEG file is truncated (no end-of-image marker after its image data)".into()));
+    }
+    let mut decoder = image_reader.into_decoder().map_err(bad)?;
+
+    let (w, h) = decoder.dimensions();
+    let (w, h) = (w as usize, h as usize);
+    if w == 0 || h == 0 {
+        return Err(fail(format!("the image is {w}×{h} pixels (empty)")));
+    }
+    if w > MAX_SIDE || h > MAX_SIDE {
+        return Err(fail(format!("the image is {w}×{h} pixels; we read images up to {MAX_SIDE} pixels a side")));
+    }
+    let bytes = decoder.total_bytes();
+    if bytes > MAX_DECODED_BYTES {
+        return Err(fail(format!(
+            "the image is {w}×{h} pixels of {:?}, {} MiB decoded; we read up to {} MiB",
+            decoder.color_type(),
+            bytes >> 20,
+            MAX_DECODED_BYTES >> 20
+        )));
+    }
+
+    let orientation = orientation(&mut decoder).map_err(bad)?;
+    let mut img = DynamicImage::from_decoder(decoder).map_err(bad)?;
+    img.apply_orientation(orientation);
+    let (width, height) = (img.width() as usize, img.height() as usize);
+    // 8-bit: Pillow's `convert('RGB')` (grey replicated, alpha dropped without compositing,
+    // palettes expanded). 16-bit: rounded `v * 255 / 65535`, where Pillow clips (see the module doc).
+    Ok(Rgb8 { data: img.into_rgb8().into_raw(), width, height })
+}
+
+/// Pillow's `getexif()` orientation: the EXIF tag (for TIFF, the file's own tag); where there is
+/// none, `tiff:Orientation` in the XMP packet. Values outside 1..=8 mean no transform.
+fn orientation(decoder: &mut impl ImageDecoder) -> image::ImageResult<Orientation> {
+    if let Some(o) = decoder.exif_metadata()?.and_then(|exif| Orientation::from_exif_chunk(&exif)) {
+        return Ok(o);
+    }
+    match decoder.orientation()? {
+        Orientation::NoTransforms => {
+            let xmp = decoder.xmp_metadata()?;
+            Ok(xmp.and_then(|x| xmp_orientation(&x)).and_then(Orientation::from_exif).unwrap_or(Orientation::NoTransforms))
+        }
+        o => Ok(o),
+    }
+}
+
+/// The digit after `tiff:Orientation="` or `tiff:Orientation>` (Pillow's regular expression).
+fn xmp_orientation(xmp: &[u8]) -> Option<u8> {
+    const KEY: &[u8] = b"tiff:Orientation";
+    (0..xmp.len()).filter(|&i| xmp[i..].starts_with(KEY)).find_map(|i| match xmp[i + KEY.len()..] {
+        [b'=', b'"', d, ..] | [b'>', d, ..] if d.is_ascii_digit() => Some(d - b'0'),
+        _ => None,
+    })
+}
+
+/// Whether a JPEG has an end-of-image marker after its first scan. Segments before the scan are
+/// skipped by length (an EXIF thumbnail has an end marker of its own); inside entropy-coded
+/// data `FF` is always followed by `00` or a restart marker, so `FF D9` there is the real end.
+fn jpeg_has_end(bytes: &[u8]) -> bool {
+    let mut i = 2; // after SOI
+    while i + 4 <= bytes.len() {
+        if bytes[i] != 0xFF {
+            return false;
+        }
+        let marker = bytes[i + 1];
+        match marker {
+            0xFF => i += 1, // fill byte
+            0xD9 => return false,
+            0x01 | 0xD0..=0xD7 => i += 2,
+            _ => {
+                let len = u16::from_be_bytes([bytes[i + 2], bytes[i + 3]]) as usize;
+                i += 2 + len;
+                if marker == 0xDA {
+                    return bytes.get(i..).is_some_and(|scan| scan.windows(2).any(|w| w == [0xFF, 0xD9]));
+                }
+            }
+        }
+    }
+    false
+}
+
+/// Error texts from decoders may span lines; ours are one line.
+fn one_line(msg: &str) -> String {
+    msg.split_whitespace().collect::<Vec<_>>().join(" ")
+}
