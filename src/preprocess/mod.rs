@@ -2,29 +2,36 @@
 //! (ARCHITECTURE.md §1): EXIF orientation, RGB8, Pillow's resize, centre crop to multiples of the
 //! patch size, normalisation `(v/255 - 0.5) / 0.5`, `true_shape`.
 //!
-//! * [`decode`](self::load_image): any PNG/JPEG/WebP/TIFF `image` reads, oriented as Pillow's
+//! * Decoding: any PNG/JPEG/WebP/TIFF `image` reads, oriented as Pillow's
 //!   `ImageOps.exif_transpose` (EXIF tag, TIFF tag, else XMP `tiff:Orientation`), then RGB8 as
 //!   `convert('RGB')`: grey replicated, alpha dropped without compositing, palettes expanded.
-//! * [`plan`]: upstream's size rule (224: short side to ≈224 then the centre square; any other
+//! * [`plan`]: upstream's size rule (224: short side to ≈224, then the centre square; any other
 //!   size: long side to `size`, crop to multiples of 16, a square to 4:3) and filter choice
-//!   (LANCZOS when shrinking, BICUBIC otherwise), with Python's half-to-even rounding.
-//! * `resample`: Pillow's fixed-point separable resampler, bit for bit, computed only
-//!   inside the crop.
+//!   (LANCZOS when shrinking, BICUBIC otherwise), with Python's half-to-even rounding. The same
+//!   plan resizes aligned maps ([`apply_plan_u8`], [`ResizePlan::output_to_original`]).
+//! * Resampling: Pillow's fixed-point separable resampler (`resample.rs`), bit for bit, computed
+//!   only inside the crop. Upstream calls `resize` with the default `reducing_gap=None`, so
+//!   Pillow takes no `reduce()` shortcut and neither do we.
 //!
 //! Where we deliberately differ from upstream, or cannot match it:
 //! * 16-bit images become 8-bit as `round(v * 255 / 65535)`. Pillow's `convert('RGB')` clips a
-//!   16-bit grey image to 255 (whiting out almost every real image) and keeps the high byte of
-//!   16-bit RGB; neither is worth reproducing.
-//! * Float TIFFs are clamped to [0, 1] and scaled to 255.
+//!   16-bit grey image at 255 (whiting out almost every real image) and keeps the high byte of
+//!   16-bit RGB; neither is worth reproducing. Float TIFFs are clamped to [0, 1] and scaled.
 //! * JPEG files are decoded by `zune-jpeg`, not libjpeg-turbo: its IDCT, chroma upsampling and
-//!   colour conversion round differently, so decoded pixels may differ from Pillow's by a few grey
-//!   levels (measured: ≤1 for grey, ≤3 at 4:4:4, up to ~15 near sharp edges at 4:2:0/4:2:2). PNG,
-//!   WebP (lossy too) and TIFF decode identically.
-//! * The EXIF block of a PNG written after its image data, and ImageMagick's
-//!   "Raw profile type exif" text chunk, are not read (Pillow reads both).
-//! * Images larger than [`MAX_SIDE`] a side or [`MAX_DECODED_BYTES`] decoded are refused, and
-//!   sizes whose crop is not a non-zero multiple of 16 are an error here rather than a failure in
-//!   the patch embedding (see [`ResizePlan::validate`]).
+//!   colour conversion round differently, so decoded pixels may differ from Pillow's by a few
+//!   levels (measured: ≤1 for grey, ≤3 at 4:4:4, up to 7 at 4:2:0 and 15 at 4:2:2 next to sharp
+//!   edges; CMYK JPEGs are converted by zune-jpeg's own formula). PNG, WebP (lossy too) and TIFF
+//!   decode identically. A JPEG without an end-of-image marker after its scan is refused as
+//!   truncated (zune-jpeg would fill it with grey; Pillow refuses truncated files).
+//! * Not read: an EXIF block that a PNG stores after its image data, and ImageMagick's
+//!   "Raw profile type exif" text chunk (Pillow reads both).
+//! * Files over [`MAX_FILE_BYTES`], images over [`MAX_SIDE`] pixels a side or
+//!   [`MAX_DECODED_BYTES`] decoded are refused, and an image whose crop is not a non-zero multiple
+//!   of 16 a side is an error here rather than a failure in the patch embedding
+//!   ([`ResizePlan::validate`]). Upstream's feared "short side rounds to 223, crop 222×222" case
+//!   cannot arise from its own rule: the unrounded short side `x * L / S` lies within `0.5 / r`
+//!   of 224 for an aspect ratio `r > 1`, so it rounds to 224 (checked in f64 for every W, H up to
+//!   16384); `validate` still rejects such a crop should one be planned.
 
 mod decode;
 mod plan;
