@@ -3,7 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
-use d2viz::preprocess::{self, Preprocessed, apply_plan_u8, load_image, load_image_bytes, normalize_u8, plan, preprocess_rgb8};
+use d2viz::preprocess::{
+    self, Preprocessed, apply_plan_u8, load_image, load_image_bytes, normalize_u8, plan, preprocess_rgb8,
+};
 
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/preprocess").join(name)
@@ -20,7 +22,14 @@ fn expected(input: &str, size: usize) -> image::RgbImage {
 }
 
 /// Byte-exact comparison with a message that locates the first difference.
-fn assert_exact(case: &str, got: &[u8], got_size: (usize, usize), want: &[u8], want_size: (usize, usize), channels: usize) {
+fn assert_exact(
+    case: &str,
+    got: &[u8],
+    got_size: (usize, usize),
+    want: &[u8],
+    want_size: (usize, usize),
+    channels: usize,
+) {
     assert_eq!(got_size, want_size, "{case}: output size");
     let diffs: Vec<usize> = (0..want.len()).filter(|&i| got[i] != want[i]).collect();
     if let Some(&first) = diffs.first() {
@@ -58,7 +67,8 @@ fn public_fixture_views_are_bit_exact() {
 
             let view = st.tensor(&format!("view{}.img", i + 1)).unwrap();
             assert_eq!(view.shape(), [1, 3, p.height, p.width], "{case}");
-            let want: Vec<f32> = view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            let want: Vec<f32> =
+                view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
             // Undo the normalisation to compare u8 values first (clearer failures), then the f32 bits.
             let (w, h) = (p.width, p.height);
             let want_u8: Vec<u8> = (0..w * h * 3)
@@ -73,7 +83,8 @@ fn public_fixture_views_are_bit_exact() {
             assert!(got.data.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "{case}: tensor bits differ");
 
             let ts = st.tensor(&format!("view{}.true_shape", i + 1)).unwrap();
-            let ts: Vec<usize> = ts.data().chunks_exact(4).map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize).collect();
+            let ts: Vec<usize> =
+                ts.data().chunks_exact(4).map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize).collect();
             assert_eq!(ts, p.true_shape(), "{case}: true_shape");
         }
     }
@@ -129,7 +140,10 @@ fn sixteen_bit_images_are_scaled_not_clipped() {
 #[test]
 fn exif_orientation_is_applied_as_pillow_exif_transpose() {
     let mut inputs: Vec<String> = (2..=8).map(|o| format!("orient{o}.png")).collect();
-    inputs.extend(["orient3.jpg", "orient6.jpg", "orient8.jpg", "orient6.webp", "orient8.tif", "xmp_orient6.png"].map(String::from));
+    inputs.extend(
+        ["orient3.jpg", "orient6.jpg", "orient8.jpg", "orient6.webp", "orient8.tif", "xmp_orient6.png"]
+            .map(String::from),
+    );
     for input in &inputs {
         let p = load_image(&fixture(input), 224).unwrap();
         // The inputs are 48×32 (JPEG 64×48); orientations 5 to 8 swap the sides.

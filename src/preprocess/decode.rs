@@ -33,7 +33,8 @@ pub(crate) fn decode(bytes: &[u8], name: &Path) -> Result<Rgb8> {
     }
     let mut limits = Limits::default();
     limits.max_alloc = Some(MAX_DECODED_BYTES);
-    let mut image_reader = ImageReader::new(Cursor::new(bytes)).with_guessed_format().map_err(|e| Error::io(name, e))?;
+    let mut image_reader =
+        ImageReader::new(Cursor::new(bytes)).with_guessed_format().map_err(|e| Error::io(name, e))?;
     let Some(format) = image_reader.format() else {
         return Err(fail("not an image in a format we read (PNG, JPEG, WebP, TIFF)".into()));
     };
@@ -82,7 +83,10 @@ fn orientation(decoder: &mut impl ImageDecoder) -> image::ImageResult<Orientatio
     match decoder.orientation()? {
         Orientation::NoTransforms => {
             let xmp = decoder.xmp_metadata()?;
-            Ok(xmp.and_then(|x| xmp_orientation(&x)).and_then(Orientation::from_exif).unwrap_or(Orientation::NoTransforms))
+            Ok(xmp
+                .and_then(|x| xmp_orientation(&x))
+                .and_then(Orientation::from_exif)
+                .unwrap_or(Orientation::NoTransforms))
         }
         o => Ok(o),
     }

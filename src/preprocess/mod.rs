@@ -87,7 +87,10 @@ pub fn load_image(path: &Path, size: usize) -> Result<Preprocessed> {
     validate_size(size)?;
     let len = std::fs::metadata(path).map_err(|e| Error::io(path, e))?.len();
     if len > MAX_FILE_BYTES {
-        return Err(Error::file(path, format!("the file is {} MiB; we read images up to {} MiB", len >> 20, MAX_FILE_BYTES >> 20)));
+        return Err(Error::file(
+            path,
+            format!("the file is {} MiB; we read images up to {} MiB", len >> 20, MAX_FILE_BYTES >> 20),
+        ));
     }
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let img = decode::decode(&bytes, path)?;
@@ -142,5 +145,11 @@ fn preprocess_named(img: decode::Rgb8, name: &Path, size: usize) -> Result<Prepr
 
 fn finish(rgb: &[u8], width: usize, height: usize, plan: ResizePlan) -> Preprocessed {
     let (w, h) = plan.output_size();
-    Preprocessed { rgb: resample::resize_crop::<3>(rgb, width, height, &plan), width: w, height: h, original_size: (width, height), plan }
+    Preprocessed {
+        rgb: resample::resize_crop::<3>(rgb, width, height, &plan),
+        width: w,
+        height: h,
+        original_size: (width, height),
+        plan,
+    }
 }

@@ -68,7 +68,7 @@ impl ResizePlan {
                 self.size
             )));
         }
-        if cw == 0 || ch == 0 || cw % PATCH != 0 || ch % PATCH != 0 {
+        if cw == 0 || ch == 0 || !cw.is_multiple_of(PATCH) || !ch.is_multiple_of(PATCH) {
             return Err(Error::invalid(format!(
                 "a {w1}×{h1} image is resized to {rw}×{rh} and cropped to {cw}×{ch} pixels at size {}; \
                  the network needs both sides to be non-zero multiples of {PATCH}",
@@ -82,7 +82,7 @@ impl ResizePlan {
 /// Check `size` as `load_images` uses it: 224 means "short side to 224, centre square", any other
 /// value "long side to `size`, crop to multiples of 16" (upstream's rule for `size != 224`).
 pub fn validate_size(size: usize) -> Result<()> {
-    if size == 0 || size % PATCH != 0 || size > MAX_NETWORK_SIZE {
+    if size == 0 || !size.is_multiple_of(PATCH) || size > MAX_NETWORK_SIZE {
         return Err(Error::invalid(format!(
             "image size {size} is not supported: use 512 or 224 (or another multiple of {PATCH} \
              up to {MAX_NETWORK_SIZE} for the long-side rule)"
@@ -98,13 +98,8 @@ pub fn plan(width: usize, height: usize, size: usize) -> Result<ResizePlan> {
         return Err(Error::invalid(format!("the image is {width}×{height} pixels (empty)")));
     }
     let (resized, filter) = resized_size(width, height, size);
-    let plan = ResizePlan {
-        original: (width, height),
-        resized,
-        filter,
-        crop: crop_box(resized.0, resized.1, size),
-        size,
-    };
+    let plan =
+        ResizePlan { original: (width, height), resized, filter, crop: crop_box(resized.0, resized.1, size), size };
     plan.validate()?;
     Ok(plan)
 }

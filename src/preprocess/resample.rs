@@ -83,7 +83,8 @@ impl Taps {
         let stride = support.ceil() as usize * 2 + 1;
         let inv_filterscale = 1.0 / filterscale;
         let n = outputs.len();
-        let mut taps = Taps { first: Vec::with_capacity(n), count: Vec::with_capacity(n), weights: vec![0; n * stride], stride };
+        let mut taps =
+            Taps { first: Vec::with_capacity(n), count: Vec::with_capacity(n), weights: vec![0; n * stride], stride };
         let mut w = vec![0f64; stride];
         for (row, i) in outputs.enumerate() {
             let center = (i as f64 + 0.5) * scale;
