@@ -91,6 +91,25 @@ fn public_fixture_views_are_bit_exact() {
 }
 
 #[test]
+fn extra_fixture_crops_are_exact() {
+    // Upscaled, square, mixed-orientation and EXIF-6 JPEG inputs; the stored PNGs are the exact u8
+    // crops upstream produced (tests/fixtures/extra/README.md).
+    let extra = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/extra");
+    for case in ["mixodd", "upscale", "lin512", "exif224", "nodec2"] {
+        let bytes = std::fs::read(extra.join(format!("fixture_{case}.safetensors"))).unwrap();
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        let meta = header.metadata().as_ref().unwrap();
+        let size: usize = meta["size"].parse().unwrap();
+        for view in ["1", "2"] {
+            let input = &meta[&format!("image{view}")];
+            let p = load_image(&extra.join("images").join(input), size).unwrap();
+            let want = image::open(extra.join(&meta[&format!("view{view}_img_png")])).unwrap().to_rgb8();
+            assert_matches_pillow(&format!("{case} view{view} ({input} at {size})"), &p, &want);
+        }
+    }
+}
+
+#[test]
 fn resize_and_crop_rules_match_pillow() {
     for (input, size, resized) in [
         ("up_100x150.png", 512, (341, 512)),
