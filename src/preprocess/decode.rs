@@ -108,7 +108,8 @@ fn jpeg_has_end(bytes: &[u8]) -> bool {
     let mut i = 2; // after SOI
     while i + 4 <= bytes.len() {
         if bytes[i] != 0xFF {
-            return false;
+            i += 1; // stray bytes before a marker, which libjpeg skips too
+            continue;
         }
         let marker = bytes[i + 1];
         match marker {
@@ -130,4 +131,28 @@ fn jpeg_has_end(bytes: &[u8]) -> bool {
 /// Error texts from decoders may span lines; ours are one line.
 fn one_line(msg: &str) -> String {
     msg.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jpeg_end_is_looked_for_after_the_scan_only() {
+        // SOI, an APP1 segment whose payload holds FF D9 (like an EXIF thumbnail), then nothing.
+        let thumb_only = [0xFF, 0xD8, 0xFF, 0xE1, 0x00, 0x06, 0xFF, 0xD9, 0x00, 0x00];
+        assert!(!jpeg_has_end(&thumb_only));
+        // Stray bytes before a marker, an SOS header, entropy data with a stuffed FF 00, the end.
+        let complete = [0xFF, 0xD8, 0x00, 0x00, 0xFF, 0xDA, 0x00, 0x02, 0x12, 0xFF, 0x00, 0x34, 0xFF, 0xD9];
+        assert!(jpeg_has_end(&complete));
+        assert!(!jpeg_has_end(&complete[..12]));
+    }
+
+    #[test]
+    fn xmp_orientation_follows_pillows_pattern() {
+        assert_eq!(xmp_orientation(br#"<d tiff:Orientation="6"/>"#), Some(6));
+        assert_eq!(xmp_orientation(b"<tiff:Orientation>8</tiff:Orientation>"), Some(8));
+        assert_eq!(xmp_orientation(br#"tiff:Orientation='3' tiff:Orientation>2<"#), Some(2));
+        assert_eq!(xmp_orientation(b"exif:Orientation=\"6\""), None);
+    }
 }
