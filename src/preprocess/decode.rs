@@ -7,10 +7,8 @@ use std::path::Path;
 use image::metadata::Orientation;
 use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader, Limits};
 
+use super::plan::MAX_SIDE;
 use crate::error::{Error, Result};
-
-/// Largest image side we decode.
-pub const MAX_SIDE: usize = 16384;
 
 /// Largest decoded buffer (before the RGB8 conversion) we allocate.
 pub const MAX_DECODED_BYTES: u64 = 1 << 30;

@@ -39,8 +39,8 @@ mod resample;
 
 use std::path::Path;
 
-pub use decode::{MAX_DECODED_BYTES, MAX_FILE_BYTES, MAX_SIDE};
-pub use plan::{CropBox, Filter, MAX_NETWORK_SIZE, PATCH, ResizePlan, crop_box, plan, validate_size};
+pub use decode::{MAX_DECODED_BYTES, MAX_FILE_BYTES};
+pub use plan::{CropBox, Filter, MAX_NETWORK_SIZE, MAX_SIDE, PATCH, ResizePlan, crop_box, plan, validate_size};
 
 use crate::error::{Error, Result};
 use crate::tensor::HostTensor;

@@ -6,6 +6,9 @@ use crate::error::{Error, Result};
 /// The network's patch size: every network input side is a multiple of it.
 pub const PATCH: usize = 16;
 
+/// Largest image side we decode or plan for.
+pub const MAX_SIDE: usize = 16384;
+
 /// Largest `size` we accept for the long-side rule.
 pub const MAX_NETWORK_SIZE: usize = 4096;
 
@@ -57,15 +60,28 @@ impl ResizePlan {
     }
 
     /// Whether the network can take this input: both sides non-zero multiples of [`PATCH`].
-    /// Upstream does not check this itself; its patch embedding fails later.
+    /// Upstream does not check this itself; its patch embedding fails later. A hand-made plan is
+    /// also checked for consistency (sides up to [`MAX_SIDE`], crop inside the resized image).
     pub fn validate(&self) -> Result<()> {
         let (w1, h1) = self.original;
         let (rw, rh) = self.resized;
         let (cw, ch) = self.output_size();
+        if w1 == 0 || h1 == 0 || w1 > MAX_SIDE || h1 > MAX_SIDE || cw > MAX_SIDE || ch > MAX_SIDE {
+            return Err(Error::invalid(format!(
+                "a {w1}×{h1} image cropped to {cw}×{ch}: sides must be between 1 and {MAX_SIDE} pixels"
+            )));
+        }
         if rw == 0 || rh == 0 {
             return Err(Error::invalid(format!(
                 "a {w1}×{h1} image would be resized to {rw}×{rh} pixels at size {}: too elongated",
                 self.size
+            )));
+        }
+        let c = self.crop;
+        if c.x + cw > rw || c.y + ch > rh {
+            return Err(Error::invalid(format!(
+                "crop {cw}×{ch} at ({}, {}) does not fit the resized {rw}×{rh} image",
+                c.x, c.y
             )));
         }
         if cw == 0 || ch == 0 || !cw.is_multiple_of(PATCH) || !ch.is_multiple_of(PATCH) {
@@ -97,6 +113,11 @@ pub fn plan(width: usize, height: usize, size: usize) -> Result<ResizePlan> {
     if width == 0 || height == 0 {
         return Err(Error::invalid(format!("the image is {width}×{height} pixels (empty)")));
     }
+    if width > MAX_SIDE || height > MAX_SIDE {
+        return Err(Error::invalid(format!(
+            "the image is {width}×{height} pixels; we take images up to {MAX_SIDE} pixels a side"
+        )));
+    }
     let (resized, filter) = resized_size(width, height, size);
     let plan =
         ResizePlan { original: (width, height), resized, filter, crop: crop_box(resized.0, resized.1, size), size };
@@ -112,7 +133,7 @@ fn resized_size(width: usize, height: usize, size: usize) -> ((usize, usize), Fi
     let s = width.max(height);
     let filter = if s > long_edge { Filter::Lanczos } else { Filter::Bicubic };
     // Python: `int(round(x * L / S))`; `x * L` is an exact integer and `/` a correctly rounded
-    // division, as here while the product stays below 2^53.
+    // division, as here: with sides up to MAX_SIDE the product stays far below 2^53.
     let axis = |x: usize| ((x * long_edge) as f64 / s as f64).round_ties_even() as usize;
     ((axis(width), axis(height)), filter)
 }
@@ -170,6 +191,8 @@ mod tests {
         let p = ResizePlan { original: (400, 298), resized: (299, 223), filter: Filter::Lanczos, crop, size: 224 };
         let err = p.validate().unwrap_err().to_string();
         assert!(err.contains("400×298") && err.contains("222×222"), "{err}");
+        let outside = ResizePlan { crop: CropBox { x: 100, ..crop }, ..p };
+        assert!(outside.validate().unwrap_err().to_string().contains("does not fit"));
     }
 
     #[test]
@@ -185,6 +208,7 @@ mod tests {
             assert!(plan(640, 480, size).unwrap_err().to_string().contains(&format!("size {size}")));
         }
         assert!(plan(0, 480, 512).unwrap_err().to_string().contains("0×480"));
+        assert!(plan(1, 1 << 40, 224).unwrap_err().to_string().contains("up to 16384"));
         // 2000×30 → 512×8: no full patch row.
         assert!(plan(2000, 30, 512).unwrap_err().to_string().contains("512×0"));
         // 16000×10 → 512×0.
