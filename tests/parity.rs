@@ -5,8 +5,6 @@
 mod common;
 
 use common::{assert_close, attention_summary, fixture, stage_summary};
-use d2viz::checkpoint::{Checkpoint, Format, TensorStore};
-use d2viz::config::{ConfMode, DepthMode, HeadType, ModelConfig};
 use d2viz::engine::{BackendChoice, Engine};
 use d2viz::model::ForwardOptions;
 use d2viz::prediction::{Direction, SafetensorsFile, ViewInput};
@@ -41,43 +39,6 @@ fn tolerance(name: &str) -> (f32, f32) {
         "dec_norm" => (9e-5, 1e-4),
         "enc_out" | "patch_embed" => (2e-4, 1e-4),
         other => panic!("no tolerance for {name} ({other})"),
-    }
-}
-
-fn hub_checkpoint(dir: &str, config: ModelConfig) -> Checkpoint {
-    let file = SafetensorsFile::open(&fixture(&format!("public/{dir}/model.safetensors"))).expect("hub fixture");
-    let mut tensors = TensorStore::default();
-    for name in file.names() {
-        tensors.insert_owned(name.clone(), file.f32(&name).expect("f32 tensor"));
-    }
-    Checkpoint { source: fixture(dir), format: Format::Hub, config, tensors, warnings: vec![] }
-}
-
-fn config_t() -> ModelConfig {
-    ModelConfig {
-        enc_embed_dim: 96,
-        enc_depth: 3,
-        enc_num_heads: 4,
-        dec_embed_dim: 64,
-        dec_depth: 4,
-        dec_num_heads: 4,
-        ..ModelConfig::dust3r_512_dpt()
-    }
-}
-
-fn config_l() -> ModelConfig {
-    ModelConfig {
-        img_size: (224, 224),
-        head_type: HeadType::Linear,
-        enc_embed_dim: 64,
-        enc_depth: 2,
-        enc_num_heads: 4,
-        dec_embed_dim: 48,
-        dec_depth: 3,
-        dec_num_heads: 4,
-        depth_mode: DepthMode::Exp { vmin: f64::NEG_INFINITY, vmax: f64::INFINITY },
-        conf_mode: ConfMode::Exp { vmin: 1.0, vmax: f64::INFINITY },
-        ..ModelConfig::dust3r_512_dpt()
     }
 }
 
@@ -145,15 +106,30 @@ fn check_fixture(engine: &Engine, fixture_name: &str, min_checked: usize) {
     assert!(checked >= min_checked, "{fixture_name}: only {checked} tensors checked");
 }
 
+fn engine(model: &str, backend: BackendChoice) -> Engine {
+    Engine::load(fixture(&format!("public/{model}")).to_str().expect("path"), backend).expect("load")
+}
+
+#[test]
+fn cpu_pth_t() {
+    let e = engine("model_T.pth", BackendChoice::Cpu);
+    check_fixture(&e, "fixture_T_A", 164);
+    check_fixture(&e, "fixture_T_P", 164);
+}
+
 #[test]
 fn cpu_hub_t() {
-    let engine = Engine::from_checkpoint(&hub_checkpoint("hub_T", config_t()), BackendChoice::Cpu).expect("engine");
-    check_fixture(&engine, "fixture_T_A", 164);
-    check_fixture(&engine, "fixture_T_P", 164);
+    let e = engine("hub_T", BackendChoice::Cpu);
+    check_fixture(&e, "fixture_T_A", 164);
+    check_fixture(&e, "fixture_T_P", 164);
+}
+
+#[test]
+fn cpu_pth_l() {
+    check_fixture(&engine("model_L.pth", BackendChoice::Cpu), "fixture_L_A", 26);
 }
 
 #[test]
 fn cpu_hub_l() {
-    let engine = Engine::from_checkpoint(&hub_checkpoint("hub_L", config_l()), BackendChoice::Cpu).expect("engine");
-    check_fixture(&engine, "fixture_L_A", 26);
+    check_fixture(&engine("hub_L", BackendChoice::Cpu), "fixture_L_A", 26);
 }
