@@ -100,4 +100,46 @@ pub trait Backend: Send + Sync {
 
     /// Top-left crop of `[C, H, W]` to `[C, h, w]`.
     fn crop(&self, x: &Self::Tensor, h: usize, w: usize) -> Result<Self::Tensor>;
+
+    /// Token tensors `[n_i, C]` stacked into `[Σ n_i, C]` (both views through one GEMM, so each
+    /// weight is streamed once). The default goes through the host.
+    fn concat_rows(&self, parts: &[&Self::Tensor]) -> Result<Self::Tensor> {
+        let mut data = Vec::new();
+        let mut rows = 0;
+        let mut width = None;
+        for p in parts {
+            let h = self.download(p)?;
+            let [n, c] = h.shape[..] else {
+                return Err(crate::Error::invalid(format!("concat_rows: expected [N, C], got {:?}", h.shape)));
+            };
+            if width.is_some_and(|w| w != c) {
+                return Err(crate::Error::invalid(format!("concat_rows: widths {} and {c} differ", width.unwrap_or(0))));
+            }
+            width = Some(c);
+            rows += n;
+            data.extend_from_slice(&h.data);
+        }
+        let shape = [rows, width.unwrap_or(0)];
+        self.upload(HostView { shape: &shape, data: &data })
+    }
+
+    /// `[Σ n_i, C]` back into `[n_i, C]` parts. The default goes through the host.
+    fn split_rows(&self, x: &Self::Tensor, sizes: &[usize]) -> Result<Vec<Self::Tensor>> {
+        let h = self.download(x)?;
+        let [n, c] = h.shape[..] else {
+            return Err(crate::Error::invalid(format!("split_rows: expected [N, C], got {:?}", h.shape)));
+        };
+        if sizes.iter().sum::<usize>() != n {
+            return Err(crate::Error::invalid(format!("split_rows: {sizes:?} rows of a {n}-row tensor")));
+        }
+        let mut start = 0;
+        sizes
+            .iter()
+            .map(|&r| {
+                let part = &h.data[start * c..(start + r) * c];
+                start += r;
+                self.upload(HostView { shape: &[r, c], data: part })
+            })
+            .collect()
+    }
 }

@@ -2,7 +2,7 @@
 
 use crate::backend::Backend;
 use crate::error::Result;
-use crate::model::attention::Attention;
+use crate::model::attention::{Attention, Segment};
 use crate::model::mlp::Mlp;
 use crate::model::norm::LayerNorm;
 use crate::model::weights::Weights;
@@ -24,8 +24,9 @@ impl<B: Backend> EncoderBlock<B> {
         })
     }
 
-    pub fn forward(&self, b: &B, x: &B::Tensor, grid_w: usize, rope: &B::Tensor) -> Result<B::Tensor> {
-        let x = self.attn.forward(b, &self.norm1.forward(b, x)?, x, grid_w, rope)?;
+    /// One block on the views' tokens stacked row-wise (`segments` in order).
+    pub fn forward(&self, b: &B, x: &B::Tensor, segments: &[Segment], rope: &B::Tensor) -> Result<B::Tensor> {
+        let x = self.attn.forward_stacked(b, &self.norm1.forward(b, x)?, x, segments, rope)?;
         self.mlp.forward(b, &self.norm2.forward(b, &x)?, &x)
     }
 }

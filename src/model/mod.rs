@@ -28,6 +28,7 @@ use crate::config::{HeadType, ModelConfig};
 use crate::error::{Error, Result};
 use crate::prediction::{CrossAttnLayer, CrossAttention};
 use crate::tensor::HostTensor;
+use attention::Segment;
 use decoder::{DecoderBlock, Side};
 use dpt_head::DptHead;
 use encoder::EncoderBlock;
@@ -189,7 +190,7 @@ impl<B: Backend> Dust3r<B> {
         let p = c.patch_size;
         let grid1 = grid_of(img1, p, "view 1")?;
         let grid2 = grid_of(img2, p, "view 2")?;
-        let total_steps = (2 * c.enc_depth + c.dec_depth + 2 + 2 * self.dyn_head.is_some() as usize) as f32;
+        let total_steps = (c.enc_depth + c.dec_depth + 2 + 2 * self.dyn_head.is_some() as usize) as f32;
         let mut step = 0f32;
         let mut advance = |stage: &str| -> Result<()> {
             if opts.cancel.is_some_and(|f| f.load(Ordering::Relaxed)) {
@@ -217,21 +218,30 @@ impl<B: Backend> Dust3r<B> {
         let enc_rope = b.upload(rope::table(c.enc_embed_dim / c.enc_num_heads, c.rope_base, max_pos).view())?;
         let dec_rope = b.upload(rope::table(c.dec_embed_dim / c.dec_num_heads, c.rope_base, max_pos).view())?;
 
-        // Encoder (siamese: same weights for both views).
-        let mut enc = Vec::with_capacity(2);
-        for (tag, img, grid) in [("view1", img1, grid1), ("view2", img2, grid2)] {
+        // Encoder (siamese: same weights for both views), both views stacked row-wise so every
+        // weight is read once per pair.
+        let mut patches = Vec::with_capacity(2);
+        for (tag, img) in [("view1", img1), ("view2", img2)] {
             let shape = &img.shape[1..];
             let x = b.upload(crate::tensor::HostView { shape, data: &img.data })?;
-            let mut x = self.patch_embed.forward(b, &x)?;
+            let x = self.patch_embed.forward(b, &x)?;
             trace.push(|| format!("{tag}.patch_embed"), &x);
-            for blk in &self.enc_blocks {
-                x = blk.forward(b, &x, grid.1, &enc_rope)?;
-                advance(&format!("encoder ({tag})"))?;
-            }
-            let x = self.enc_norm.forward(b, &x)?;
-            trace.push(|| format!("{tag}.enc_out"), &x);
-            enc.push(x);
+            patches.push(x);
         }
+        let segments = [
+            Segment { rows: grid1.0 * grid1.1, grid_w: grid1.1 },
+            Segment { rows: grid2.0 * grid2.1, grid_w: grid2.1 },
+        ];
+        let mut x = b.concat_rows(&[&patches[0], &patches[1]])?;
+        drop(patches);
+        for blk in &self.enc_blocks {
+            x = blk.forward(b, &x, &segments, &enc_rope)?;
+            advance("encoder")?;
+        }
+        let x = self.enc_norm.forward(b, &x)?;
+        let enc = b.split_rows(&x, &[segments[0].rows, segments[1].rows])?;
+        trace.push(|| "view1.enc_out".into(), &enc[0]);
+        trace.push(|| "view2.enc_out".into(), &enc[1]);
         lap("encoder", b)?;
 
         // Decoder: both branches read the other view's previous-layer tokens.

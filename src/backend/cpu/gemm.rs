@@ -138,12 +138,18 @@ pub fn pack_b(k: usize, n: usize, b: Mat<'_>) -> Option<PackedB> {
 pub struct PackCache {
     b: OnceLock<Option<PackedB>>,
     a: OnceLock<Option<PackedA>>,
+    winograd: OnceLock<Option<super::winograd::WinogradWeights>>,
 }
 
 impl PackCache {
     /// The packed `[k, n]` B operand, or None where the fallback GEMM is in use.
     pub fn b(&self, k: usize, n: usize, b: Mat<'_>) -> Option<&PackedB> {
         self.b.get_or_init(|| pack_b(k, n, b)).as_ref()
+    }
+
+    /// The Winograd-transformed `[co, ci, 3, 3]` weight, or None where the fallback GEMM is in use.
+    pub fn winograd(&self, co: usize, ci: usize, w: &[f32]) -> Option<&super::winograd::WinogradWeights> {
+        self.winograd.get_or_init(|| has_avx512().then(|| super::winograd::WinogradWeights::new(w, co, ci))).as_ref()
     }
 
     /// The packed `[m, k]` A operand, or None where the fallback GEMM is in use.

@@ -79,6 +79,7 @@ macro_rules! multiversion {
         }
     };
 }
+pub(crate) use multiversion;
 
 /// Lanes of the chunked reductions: one zmm, and independent accumulators LLVM can vectorise
 /// (a plain `fold` over f32 is a serial dependency chain it must keep in order).

@@ -7,6 +7,7 @@ mod gemm;
 mod math;
 mod par;
 mod pool;
+mod winograd;
 
 use std::sync::Arc;
 
@@ -289,6 +290,12 @@ impl Backend for CpuBackend {
             check(r.shape == [co, ho, wo], || format!("conv2d: residual {:?} for output [{co}, {ho}, {wo}]", r.shape))?;
         }
         let mut out = Buf::dirty(co * ho * wo);
+        if kh == 3 && kw == 3 && stride == 1 && pad == 1 {
+            if let Some(wts) = w.packed.winograd(co, ci, &w.data) {
+                winograd::conv3x3(&x.data, h, wd, wts, relu_input, b.map(|b| &b.data[..]), residual.map(|r| &r.data[..]), &mut out);
+                return Ok(CpuTensor::new(vec![co, ho, wo], out));
+            }
+        }
         let kk = ci * kh * kw;
         let b_op = if kh == 1 && kw == 1 && stride == 1 && pad == 0 && !relu_input {
             B::Mat(Mat { data: &x.data, row_stride: h * wd, col_stride: 1 })
@@ -394,4 +401,32 @@ impl Backend for CpuBackend {
         }
         Ok(CpuTensor::new(vec![c, hc, wc], Buf::from_vec(out)))
     }
+    fn concat_rows(&self, parts: &[&CpuTensor]) -> Result<CpuTensor> {
+        let c = parts.first().map_or(0, |p| p.shape.get(1).copied().unwrap_or(0));
+        check(parts.iter().all(|p| p.shape.len() == 2 && p.shape[1] == c), || "concat_rows: parts must be [n, C] of one width".into())?;
+        let rows: usize = parts.iter().map(|p| p.shape[0]).sum();
+        let mut out = Buf::dirty(rows * c);
+        let mut at = 0;
+        for p in parts {
+            out[at..at + p.data.len()].copy_from_slice(&p.data);
+            at += p.data.len();
+        }
+        Ok(CpuTensor::new(vec![rows, c], out))
+    }
+
+    fn split_rows(&self, x: &CpuTensor, sizes: &[usize]) -> Result<Vec<CpuTensor>> {
+        let [n, c] = x.dims("split_rows input")?;
+        check(sizes.iter().sum::<usize>() == n, || format!("split_rows: {sizes:?} rows of a {n}-row tensor"))?;
+        let mut start = 0;
+        Ok(sizes
+            .iter()
+            .map(|&r| {
+                let mut out = Buf::dirty(r * c);
+                out.copy_from_slice(&x.data[start * c..(start + r) * c]);
+                start += r;
+                CpuTensor::new(vec![r, c], out)
+            })
+            .collect())
+    }
+
 }
