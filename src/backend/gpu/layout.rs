@@ -1,0 +1,56 @@
+//! Data movement between token and map layouts (`shaders/nn/layout.wgsl`).
+
+use super::context::{Access, Context, KernelDesc, Storage, groups_1d};
+use super::u32_of;
+use crate::error::Result;
+
+const SOURCE: &str = include_str!("../../../shaders/nn/layout.wgsl");
+const ACCESS: &[Access] = &[Access::Read, Access::Write];
+
+/// Keep in sync with `Params` in shaders/nn/layout.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct LayoutParams {
+    count: u32,
+    c: u32,
+    h: u32,
+    w: u32,
+    p: u32,
+    oh: u32,
+    ow: u32,
+    pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<LayoutParams>() == 32);
+
+#[allow(clippy::too_many_arguments)]
+fn run(ctx: &Context, entry: &'static str, x: &Storage, out: &Storage, c: usize, h: usize, w: usize, p: usize, oh: usize, ow: usize) -> Result<()> {
+    let kernel = ctx.kernel(&KernelDesc { file: "layout.wgsl", source: SOURCE, entry, access: ACCESS, constants: &[] })?;
+    let params = LayoutParams {
+        count: u32_of(out.len)?,
+        c: u32_of(c)?,
+        h: u32_of(h)?,
+        w: u32_of(w)?,
+        p: u32_of(p)?,
+        oh: u32_of(oh)?,
+        ow: u32_of(ow)?,
+        pad: 0,
+    };
+    ctx.dispatch(&kernel, &params, &[Some(x), Some(out)], groups_1d(out.len, ctx.gpu.limits.max_compute_workgroups_per_dimension))
+}
+
+pub fn patchify(ctx: &Context, img: &Storage, out: &Storage, c: usize, h: usize, w: usize, p: usize) -> Result<()> {
+    run(ctx, "patchify", img, out, c, h, w, p, 0, 0)
+}
+
+/// `x` `[hp*wp, co*p*p]` → `out` `[co, hp*p, wp*p]`.
+pub fn unpatchify(ctx: &Context, x: &Storage, out: &Storage, co: usize, grid: (usize, usize), p: usize) -> Result<()> {
+    run(ctx, "unpatchify", x, out, co, grid.0 * p, grid.1 * p, p, 0, 0)
+}
+
+pub fn tokens_to_map(ctx: &Context, x: &Storage, out: &Storage, n: usize, c: usize) -> Result<()> {
+    run(ctx, "tokens_to_map", x, out, c, n, 0, 0, 0, 0)
+}
+
+pub fn crop(ctx: &Context, x: &Storage, out: &Storage, c: usize, size: (usize, usize), to: (usize, usize)) -> Result<()> {
+    run(ctx, "crop", x, out, c, size.0, size.1, 0, to.0, to.1)
+}

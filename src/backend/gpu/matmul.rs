@@ -1,0 +1,148 @@
+//! Batched strided matmul with fused alpha/bias/activation/residual (`shaders/nn/matmul.wgsl`):
+//! linear layers, both attention products, 1×1 convolutions and the transposed convolution.
+
+use super::context::{Access, Context, KernelDesc, Storage};
+use super::device::KernelStyle;
+use super::u32_of;
+use crate::backend::Act;
+use crate::error::Result;
+
+const SOURCE: &str = include_str!("../../../shaders/nn/matmul.wgsl");
+const ACCESS: &[Access] = &[Access::Read, Access::Read, Access::Read, Access::Read, Access::Write];
+
+/// Outputs per workgroup of `matmul_reg` (8×8 invocations of 4×4) and `matmul_tiled` (64×64);
+/// keep in sync with TM/TN and BM/BN in shaders/nn/matmul.wgsl.
+const REG_TILE: (usize, usize) = (32, 32);
+const TILED_TILE: (usize, usize) = (64, 64);
+
+/// Keep in sync with `Params` in shaders/nn/matmul.wgsl.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct MatmulParams {
+    m: u32,
+    n: u32,
+    k: u32,
+    flags: u32,
+    a_off: u32,
+    a_ms: u32,
+    a_ks: u32,
+    a_bs: u32,
+    b_off: u32,
+    b_ks: u32,
+    b_ns: u32,
+    b_bs: u32,
+    c_off: u32,
+    c_ms: u32,
+    c_bs: u32,
+    bias_div: u32,
+    alpha: f32,
+    act: u32,
+    pad0: u32,
+    pad1: u32,
+}
+const _: () = assert!(std::mem::size_of::<MatmulParams>() == 80);
+
+const HAS_BIAS: u32 = 1;
+const BIAS_PER_ROW: u32 = 2;
+const HAS_RESIDUAL: u32 = 4;
+
+/// One operand: element `(row, col)` of batch `b` at `off + b*batch_stride + row*rs + col*cs`,
+/// where one of `rs`, `cs` is 1.
+#[derive(Clone, Copy)]
+pub struct Operand<'a> {
+    pub data: &'a Storage,
+    pub off: usize,
+    pub rs: usize,
+    pub cs: usize,
+    pub batch_stride: usize,
+}
+
+impl<'a> Operand<'a> {
+    /// A row-major `[rows, cols]` matrix with row stride `ld`.
+    pub fn rows(data: &'a Storage, off: usize, ld: usize) -> Self {
+        Self { data, off, rs: ld, cs: 1, batch_stride: 0 }
+    }
+    /// The transpose of a row-major matrix with row stride `ld`.
+    pub fn cols(data: &'a Storage, off: usize, ld: usize) -> Self {
+        Self { data, off, rs: 1, cs: ld, batch_stride: 0 }
+    }
+    pub fn batched(self, batch_stride: usize) -> Self {
+        Self { batch_stride, ..self }
+    }
+}
+
+pub enum Bias<'a> {
+    None,
+    /// `bias[col / div]`
+    PerCol(&'a Storage, usize),
+    /// `bias[row]`
+    PerRow(&'a Storage),
+}
+
+/// `out[b](m, n) = act(alpha · A·B + bias) + residual`, out row-major with row stride `c_ms`.
+pub struct Matmul<'a> {
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    pub batch: usize,
+    pub a: Operand<'a>,
+    pub b: Operand<'a>,
+    pub alpha: f32,
+    pub bias: Bias<'a>,
+    pub act: Act,
+    pub residual: Option<&'a Storage>,
+    pub out: &'a Storage,
+    pub c_off: usize,
+    pub c_ms: usize,
+    pub c_bs: usize,
+}
+
+pub fn run(ctx: &Context, mm: &Matmul<'_>) -> Result<()> {
+    if mm.m == 0 || mm.n == 0 || mm.batch == 0 {
+        return Ok(());
+    }
+    let a_k = mm.a.cs == 1;
+    let b_k = mm.b.rs == 1;
+    debug_assert!(a_k || mm.a.rs == 1, "A needs a unit stride");
+    debug_assert!(b_k || mm.b.cs == 1, "B needs a unit stride");
+    let (flags, bias, div) = match mm.bias {
+        Bias::None => (0, None, 1),
+        Bias::PerCol(s, div) => (HAS_BIAS, Some(s), div.max(1)),
+        Bias::PerRow(s) => (HAS_BIAS | BIAS_PER_ROW, Some(s), 1),
+    };
+    let flags = flags | if mm.residual.is_some() { HAS_RESIDUAL } else { 0 };
+    let params = MatmulParams {
+        m: u32_of(mm.m)?,
+        n: u32_of(mm.n)?,
+        k: u32_of(mm.k)?,
+        flags,
+        a_off: u32_of(mm.a.off)?,
+        a_ms: u32_of(mm.a.rs)?,
+        a_ks: u32_of(mm.a.cs)?,
+        a_bs: u32_of(mm.a.batch_stride)?,
+        b_off: u32_of(mm.b.off)?,
+        b_ks: u32_of(mm.b.rs)?,
+        b_ns: u32_of(mm.b.cs)?,
+        b_bs: u32_of(mm.b.batch_stride)?,
+        c_off: u32_of(mm.c_off)?,
+        c_ms: u32_of(mm.c_ms)?,
+        c_bs: u32_of(mm.c_bs)?,
+        bias_div: u32_of(div)?,
+        alpha: mm.alpha,
+        act: match mm.act {
+            Act::None => 0,
+            Act::Gelu => 1,
+            Act::Relu => 2,
+        },
+        pad0: 0,
+        pad1: 0,
+    };
+    let (entry, tile) = match ctx.style() {
+        KernelStyle::Register => ("matmul_reg", REG_TILE),
+        KernelStyle::Tiled => ("matmul_tiled", TILED_TILE),
+    };
+    let constants = [("A_K_CONTIG", a_k as u8 as f64), ("B_K_CONTIG", b_k as u8 as f64)];
+    let kernel = ctx.kernel(&KernelDesc { file: "matmul.wgsl", source: SOURCE, entry, access: ACCESS, constants: &constants })?;
+    let groups = [u32_of(mm.n.div_ceil(tile.1))?, u32_of(mm.m.div_ceil(tile.0))?, u32_of(mm.batch)?];
+    ctx.dispatch(&kernel, &params, &[Some(mm.a.data), Some(mm.b.data), bias, mm.residual, Some(mm.out)], groups)
+}
