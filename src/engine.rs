@@ -6,9 +6,10 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
 use crate::backend::cpu::CpuBackend;
+use crate::backend::gpu::GpuBackend;
 use crate::checkpoint::{self, Checkpoint};
 use crate::config::ModelConfig;
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::model::{Dust3r, ForwardOptions, ForwardOutput, Source, postprocess::postprocess};
 use crate::prediction::{Prediction, ViewInput};
 use crate::preprocess;
@@ -47,6 +48,7 @@ pub struct RunOptions {
 
 enum Net {
     Cpu(CpuBackend, Dust3r<CpuBackend>),
+    Gpu(GpuBackend, Dust3r<GpuBackend>),
 }
 
 /// A loaded network on a chosen backend.
@@ -82,16 +84,27 @@ impl Engine {
     }
 
     fn build(config: ModelConfig, source: Source<'_>, choice: BackendChoice) -> Result<Self> {
-        let net = match choice {
-            BackendChoice::Cpu | BackendChoice::Auto => {
+        // Auto takes a hardware adapter only: where the only adapter is a software one (lavapipe),
+        // the CPU backend is much faster.
+        let gpu = match choice {
+            BackendChoice::Cpu => None,
+            BackendChoice::Auto => GpuBackend::new(false).ok(),
+            BackendChoice::Gpu => Some(GpuBackend::new(true)?),
+        };
+        let net = match gpu {
+            Some(b) => {
+                let m = Dust3r::new(&b, config, source)?;
+                Net::Gpu(b, m)
+            }
+            None => {
                 let b = CpuBackend::new();
                 let m = Dust3r::new(&b, config, source)?;
                 Net::Cpu(b, m)
             }
-            BackendChoice::Gpu => return Err(Error::Gpu("the gpu backend is not available in this build yet".into())),
         };
         let warnings = match &net {
             Net::Cpu(_, m) => m.warnings.clone(),
+            Net::Gpu(_, m) => m.warnings.clone(),
         };
         Ok(Self { net, source: String::new(), warnings })
     }
@@ -99,6 +112,7 @@ impl Engine {
     pub fn config(&self) -> &ModelConfig {
         match &self.net {
             Net::Cpu(_, m) => &m.config,
+            Net::Gpu(_, m) => &m.config,
         }
     }
 
@@ -107,12 +121,14 @@ impl Engine {
         use crate::backend::Backend;
         match &self.net {
             Net::Cpu(b, _) => b.description(),
+            Net::Gpu(b, _) => b.description(),
         }
     }
 
     pub fn has_dyn_head(&self) -> bool {
         match &self.net {
             Net::Cpu(_, m) => m.has_dyn_head(),
+            Net::Gpu(_, m) => m.has_dyn_head(),
         }
     }
 
@@ -146,6 +162,7 @@ impl Engine {
     pub fn forward(&self, img1: &HostTensor, img2: &HostTensor, opts: &ForwardOptions<'_>) -> Result<ForwardOutput> {
         match &self.net {
             Net::Cpu(b, m) => m.forward(b, img1, img2, opts),
+            Net::Gpu(b, m) => m.forward(b, img1, img2, opts),
         }
     }
 

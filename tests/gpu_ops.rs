@@ -95,8 +95,9 @@ fn dot_tol(k: usize, abs_sum: &HostTensor, extra: f32) -> impl Fn(usize) -> f32 
 
 #[test]
 fn linear_with_bias_act_and_residual() {
-    // (N, K, M): K not a multiple of 4, N and M across tile edges, a single row.
-    for (n, k, m) in [(37, 53, 70), (130, 96, 67), (1, 7, 3)] {
+    // (N, K, M): K not a multiple of 4, N and M across tile edges, a single row, and K, M
+    // multiples of 4 (the register kernel's vec4 path) with M past one 256-column workgroup.
+    for (n, k, m) in [(37, 53, 70), (130, 96, 67), (1, 7, 3), (50, 64, 260)] {
         let x = random(&[n, k], 1, -1.0, 1.0);
         let w = random(&[m, k], 2, -1.0, 1.0);
         let b = random(&[m], 3, -1.0, 1.0);
@@ -119,15 +120,19 @@ fn linear_with_bias_act_and_residual() {
 
 #[test]
 fn gelu_matches_exact_erf_gelu() {
-    // x·1 + 0 through a 1-wide linear isolates the activation: the CPU reference is erf in f64
+    // x·1 + 0 through a 1-wide linear isolates the activation. The reference is erf in f64,
     // rounded once; ours is an f32 erf approximation accurate to ~1e-7, so the GELU error is at
     // most 0.5·|x|·1e-7 plus a few roundings of the result (4 ulp).
     let n = 4001;
     let x = HostTensor { shape: vec![n, 1], data: (0..n).map(|i| -10.0 + 20.0 * i as f32 / (n - 1) as f32).collect() };
+    let exact = HostTensor {
+        shape: vec![n, 1],
+        data: x.data.iter().map(|&v| (0.5 * v as f64 * (1.0 + libm::erf(v as f64 * std::f64::consts::FRAC_1_SQRT_2))) as f32).collect(),
+    };
     let one = HostTensor { shape: vec![1, 1], data: vec![1.0] };
     for style in STYLES {
-        let (c, g) = both!(style, [&x, &one], |be, t| be.linear(&t[0], &t[1], None, Act::Gelu, None));
-        assert_close(&format!("gelu {style:?}"), &c, &g, |i| 0.5 * x.data[i].abs() * 1e-7 + 4.0 * U * c.data[i].abs() + 1e-12);
+        let g = run_on!(gpu(style), [&x, &one], |be, t| be.linear(&t[0], &t[1], None, Act::Gelu, None));
+        assert_close(&format!("gelu {style:?}"), &exact, &g, |i| 0.5 * x.data[i].abs() * 1e-7 + 4.0 * U * exact.data[i].abs() + 1e-12);
     }
 }
 
@@ -163,8 +168,9 @@ fn rope2d_odd_grid() {
 
 #[test]
 fn attention_self_and_cross() {
-    // (Nq, Nk, heads, d): cross-attention with different token counts, tile-crossing sizes.
-    for (nq, nk, heads, d) in [(45, 61, 3, 8), (70, 70, 2, 16), (1, 5, 1, 4)] {
+    // (Nq, Nk, heads, d): cross-attention with different token counts, tile-crossing sizes,
+    // a single query, and Nk a multiple of 4 (vec4 path of both products).
+    for (nq, nk, heads, d) in [(45, 61, 3, 8), (70, 70, 2, 16), (1, 5, 1, 4), (33, 44, 2, 8)] {
         let c = heads * d;
         let q = random(&[nq, c], 9, -1.5, 1.5);
         let k = random(&[nk, c], 10, -1.5, 1.5);

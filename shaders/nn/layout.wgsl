@@ -2,7 +2,10 @@
 // * `patchify`:      image [c, h, w] -> patches [(h/p)*(w/p), c*p*p], rows ordered (c, ky, kx);
 // * `unpatchify`:    blocks [(h/p)*(w/p), c*p*p] -> map [c, h, w] (pixel shuffle);
 // * `tokens_to_map`: tokens [n, c] -> map [c, n] (h = n here);
-// * `crop`:          [c, h, w] -> top-left [c, oh, ow].
+// * `crop`:          [c, h, w] -> top-left [c, oh, ow];
+// * `transpose_k`:   a k-contiguous matmul operand to an n-contiguous [batch][k][n] copy, with
+//                    k = c, n = h, the source's n stride = w, batch stride = p, offset = oh:
+//                    out[(z*k + kk)*n + j] = x[oh + z*p + j*w + kk].
 // 1-d grid folded into y past the per-dimension workgroup limit (see `groups_1d`).
 
 // Keep in sync with `LayoutParams` in src/backend/gpu/layout.rs.
@@ -75,4 +78,16 @@ fn crop(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let y = (o / p.ow) % p.oh;
     let xx = o % p.ow;
     out[o] = x[(ch * p.h + y) * p.w + xx];
+}
+
+@compute @workgroup_size(256, 1, 1)
+fn transpose_k(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let o = index(wid, nwg, lid);
+    if (o >= p.count) {
+        return;
+    }
+    let z = o / (p.c * p.h);
+    let kk = (o / p.h) % p.c;
+    let j = o % p.h;
+    out[o] = x[p.oh + z * p.p + j * p.w + kk];
 }

@@ -105,39 +105,72 @@ fn b_at(base: u32, k: u32, n: u32) -> f32 {
     return b[base + k * p.b_ks + n];
 }
 
-// ---- register-blocked: each invocation owns a TM x TN block; 8 x 8 invocations per workgroup.
-const TM: u32 = 4u;
-const TN: u32 = 4u; // keep TM, TN and the workgroup size in sync with REG_TILE in matmul.rs
+// ---- register-blocked (CPU adapters): each invocation owns TM rows x 4 columns, 64 invocations
+// of a workgroup lie side by side along n, so the SIMD lanes of a CPU driver read B contiguously
+// and the same A values. B must be n-contiguous (the backend transposes k-contiguous operands
+// first). With VEC4 (k, A's offsets and strides, B's offsets and strides all multiples of 4,
+// A k-contiguous) A and B are read as vec4 through the `a4`/`b4` views of the same buffers.
+const TM: u32 = 16u; // keep TM, the 4 columns and the workgroup size in sync with REG_TILE in matmul.rs
 
-@compute @workgroup_size(8, 8, 1)
-fn matmul_reg(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let n0 = gid.x * TN;
-    let m0 = gid.y * TM;
-    let bz = gid.z;
-    if (m0 >= p.m || n0 >= p.n) {
+override VEC4: bool = false;
+
+@group(0) @binding(6) var<storage, read> a4: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read> b4: array<vec4<f32>>;
+
+fn b_row(bbase: u32, k: u32, n0: u32, nlast: u32) -> vec4<f32> {
+    let o = bbase + k * p.b_ks;
+    return vec4<f32>(b[o + n0], b[o + min(n0 + 1u, nlast)], b[o + min(n0 + 2u, nlast)], b[o + min(n0 + 3u, nlast)]);
+}
+
+@compute @workgroup_size(64, 1, 1)
+fn matmul_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
+    let n0 = gid.x * 4u;
+    let m0 = wid.y * TM;
+    let bz = wid.z;
+    if (n0 >= p.n) {
         return;
     }
     let abase = p.a_off + bz * p.a_bs;
     let bbase = p.b_off + bz * p.b_bs;
-    // Out-of-range rows and columns read the last valid one; their results are not stored.
-    let m = vec4<u32>(m0, min(m0 + 1u, p.m - 1u), min(m0 + 2u, p.m - 1u), min(m0 + 3u, p.m - 1u));
-    let n = vec4<u32>(n0, min(n0 + 1u, p.n - 1u), min(n0 + 2u, p.n - 1u), min(n0 + 3u, p.n - 1u));
-    var acc0 = vec4<f32>(0.0);
-    var acc1 = vec4<f32>(0.0);
-    var acc2 = vec4<f32>(0.0);
-    var acc3 = vec4<f32>(0.0);
-    for (var k = 0u; k < p.k; k++) {
-        let av = vec4<f32>(a_at(abase, m.x, k), a_at(abase, m.y, k), a_at(abase, m.z, k), a_at(abase, m.w, k));
-        let bv = vec4<f32>(b_at(bbase, k, n.x), b_at(bbase, k, n.y), b_at(bbase, k, n.z), b_at(bbase, k, n.w));
-        acc0 = fma(vec4<f32>(av.x), bv, acc0);
-        acc1 = fma(vec4<f32>(av.y), bv, acc1);
-        acc2 = fma(vec4<f32>(av.z), bv, acc2);
-        acc3 = fma(vec4<f32>(av.w), bv, acc3);
-    }
-    let accs = array<vec4<f32>, 4>(acc0, acc1, acc2, acc3);
+    let nlast = p.n - 1u;
+    // Out-of-range rows read the last valid one; their results are not stored.
+    var rows: array<u32, TM>;
     for (var i = 0u; i < TM; i++) {
-        for (var j = 0u; j < TN; j++) {
-            epilogue(m0 + i, n0 + j, bz, accs[i][j]);
+        rows[i] = min(m0 + i, p.m - 1u);
+    }
+    var acc: array<vec4<f32>, TM>;
+    for (var i = 0u; i < TM; i++) {
+        acc[i] = vec4<f32>(0.0);
+    }
+    if (VEC4 && n0 + 3u <= nlast) {
+        let k4 = p.k / 4u;
+        let bstride4 = p.b_ks / 4u;
+        let bcol4 = (bbase + n0) / 4u;
+        for (var kq = 0u; kq < k4; kq++) {
+            let bo = bcol4 + 4u * kq * bstride4;
+            let b0 = b4[bo];
+            let b1 = b4[bo + bstride4];
+            let b2 = b4[bo + 2u * bstride4];
+            let b3 = b4[bo + 3u * bstride4];
+            for (var i = 0u; i < TM; i++) {
+                let av = a4[(abase + rows[i] * p.a_ms) / 4u + kq];
+                acc[i] = fma(vec4<f32>(av.x), b0, acc[i]);
+                acc[i] = fma(vec4<f32>(av.y), b1, acc[i]);
+                acc[i] = fma(vec4<f32>(av.z), b2, acc[i]);
+                acc[i] = fma(vec4<f32>(av.w), b3, acc[i]);
+            }
+        }
+    } else {
+        for (var k = 0u; k < p.k; k++) {
+            let bv = b_row(bbase, k, n0, nlast);
+            for (var i = 0u; i < TM; i++) {
+                acc[i] = fma(vec4<f32>(a_at(abase, rows[i], k)), bv, acc[i]);
+            }
+        }
+    }
+    for (var i = 0u; i < TM; i++) {
+        for (var j = 0u; j < 4u; j++) {
+            epilogue(m0 + i, n0 + j, bz, acc[i][j]);
         }
     }
 }

@@ -132,7 +132,7 @@ impl Context {
     /// buffer that queued work might still read).
     pub fn upload(&self, data: &[f32]) -> Result<Storage> {
         self.check_size("upload", data.len())?;
-        let need = (data.len() as u64 * 4).max(256);
+        let need = (data.len() as u64 * 4).max(256).div_ceil(16) * 16;
         let size = size_class(need);
         let size = if size > self.gpu.limits.max_buffer_size { need } else { size };
         let buffer = self.gpu.device.create_buffer(&wgpu::BufferDescriptor { label: Some("tensor"), size, usage: USAGE, mapped_at_creation: true });
@@ -253,7 +253,7 @@ impl Context {
 
     /// Submit what is recorded (without waiting).
     pub fn flush(&self) -> Result<()> {
-        self.submit(&mut lock(&self.batch)?)
+        self.submit(&mut *lock(&self.batch)?)
     }
 
     fn wait(&self) -> Result<()> {

@@ -54,3 +54,10 @@ pub fn tokens_to_map(ctx: &Context, x: &Storage, out: &Storage, n: usize, c: usi
 pub fn crop(ctx: &Context, x: &Storage, out: &Storage, c: usize, size: (usize, usize), to: (usize, usize)) -> Result<()> {
     run(ctx, "crop", x, out, c, size.0, size.1, 0, to.0, to.1)
 }
+
+/// `B(k, n) = x[off + z·batch_stride + n·n_stride + k]` for `z < batch` → `out[z][k][n]`.
+#[allow(clippy::too_many_arguments)]
+pub fn transpose_k(ctx: &Context, x: &Storage, out: &Storage, batch: usize, k: usize, n: usize, n_stride: usize, batch_stride: usize, off: usize) -> Result<()> {
+    debug_assert_eq!(out.len, batch * k * n);
+    run(ctx, "transpose_k", x, out, k, n, n_stride, batch_stride, off, 0)
+}

@@ -3,16 +3,18 @@
 
 use super::context::{Access, Context, KernelDesc, Storage};
 use super::device::KernelStyle;
+use super::layout;
 use super::u32_of;
 use crate::backend::Act;
 use crate::error::Result;
 
 const SOURCE: &str = include_str!("../../../shaders/nn/matmul.wgsl");
-const ACCESS: &[Access] = &[Access::Read, Access::Read, Access::Read, Access::Read, Access::Write];
+/// a, b, bias, residual, out, and the vec4 views of a and b.
+const ACCESS: &[Access] = &[Access::Read, Access::Read, Access::Read, Access::Read, Access::Write, Access::Read, Access::Read];
 
-/// Outputs per workgroup of `matmul_reg` (8×8 invocations of 4×4) and `matmul_tiled` (64×64);
-/// keep in sync with TM/TN and BM/BN in shaders/nn/matmul.wgsl.
-const REG_TILE: (usize, usize) = (32, 32);
+/// Outputs (rows, columns) per workgroup of `matmul_reg` (64 invocations of TM×4) and
+/// `matmul_tiled` (64×64); keep in sync with TM and BM/BN in shaders/nn/matmul.wgsl.
+const REG_TILE: (usize, usize) = (16, 256);
 const TILED_TILE: (usize, usize) = (64, 64);
 
 /// Keep in sync with `Params` in shaders/nn/matmul.wgsl.
@@ -71,6 +73,7 @@ impl<'a> Operand<'a> {
     }
 }
 
+#[derive(Clone, Copy)]
 pub enum Bias<'a> {
     None,
     /// `bias[col / div]`
@@ -97,14 +100,30 @@ pub struct Matmul<'a> {
     pub c_bs: usize,
 }
 
+/// Whether B is k-contiguous (else n-contiguous).
+fn k_contiguous(b: &Operand<'_>) -> bool {
+    b.rs == 1 && b.cs != 1
+}
+
 pub fn run(ctx: &Context, mm: &Matmul<'_>) -> Result<()> {
     if mm.m == 0 || mm.n == 0 || mm.batch == 0 {
         return Ok(());
     }
+    debug_assert!(mm.a.cs == 1 || mm.a.rs == 1, "A needs a unit stride");
+    debug_assert!(mm.b.cs == 1 || mm.b.rs == 1, "B needs a unit stride");
+    if ctx.style() == KernelStyle::Register && k_contiguous(&mm.b) {
+        // The register kernel reads B along n: make an n-contiguous copy first.
+        let t = ctx.alloc("matmul operand transpose", mm.batch * mm.k * mm.n)?;
+        layout::transpose_k(ctx, mm.b.data, &t, mm.batch, mm.k, mm.n, mm.b.cs, mm.b.batch_stride, mm.b.off)?;
+        let b = Operand::rows(&t, 0, mm.n).batched(mm.k * mm.n);
+        return record(ctx, &Matmul { b, ..*mm });
+    }
+    record(ctx, mm)
+}
+
+fn record(ctx: &Context, mm: &Matmul<'_>) -> Result<()> {
     let a_k = mm.a.cs == 1;
-    let b_k = mm.b.rs == 1;
-    debug_assert!(a_k || mm.a.rs == 1, "A needs a unit stride");
-    debug_assert!(b_k || mm.b.cs == 1, "B needs a unit stride");
+    let b_k = k_contiguous(&mm.b);
     let (flags, bias, div) = match mm.bias {
         Bias::None => (0, None, 1),
         Bias::PerCol(s, div) => (HAS_BIAS, Some(s), div.max(1)),
@@ -137,12 +156,16 @@ pub fn run(ctx: &Context, mm: &Matmul<'_>) -> Result<()> {
         pad0: 0,
         pad1: 0,
     };
-    let (entry, tile) = match ctx.style() {
-        KernelStyle::Register => ("matmul_reg", REG_TILE),
-        KernelStyle::Tiled => ("matmul_tiled", TILED_TILE),
+    let aligned = |v: &[usize]| v.iter().all(|x| x % 4 == 0);
+    let vec4 = a_k
+        && !b_k
+        && aligned(&[mm.k, mm.a.off, mm.a.rs, mm.a.batch_stride, mm.b.off, mm.b.rs, mm.b.batch_stride]);
+    let (entry, tile, constants) = match ctx.style() {
+        KernelStyle::Register => ("matmul_reg", REG_TILE, vec![("A_K_CONTIG", a_k as u8 as f64), ("VEC4", vec4 as u8 as f64)]),
+        KernelStyle::Tiled => ("matmul_tiled", TILED_TILE, vec![("A_K_CONTIG", a_k as u8 as f64), ("B_K_CONTIG", b_k as u8 as f64)]),
     };
-    let constants = [("A_K_CONTIG", a_k as u8 as f64), ("B_K_CONTIG", b_k as u8 as f64)];
     let kernel = ctx.kernel(&KernelDesc { file: "matmul.wgsl", source: SOURCE, entry, access: ACCESS, constants: &constants })?;
     let groups = [u32_of(mm.n.div_ceil(tile.1))?, u32_of(mm.m.div_ceil(tile.0))?, u32_of(mm.batch)?];
-    ctx.dispatch(&kernel, &params, &[Some(mm.a.data), Some(mm.b.data), bias, mm.residual, Some(mm.out)], groups)
+    let (a, b) = (Some(mm.a.data), Some(mm.b.data));
+    ctx.dispatch(&kernel, &params, &[a, b, bias, mm.residual, Some(mm.out), a, b], groups)
 }

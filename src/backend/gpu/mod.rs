@@ -21,6 +21,8 @@ mod pool;
 mod rope;
 mod upsample;
 
+use std::sync::{Arc, Mutex};
+
 use crate::backend::{Act, Backend, DeviceTensor};
 use crate::error::{Error, Result};
 use crate::tensor::{HostTensor, HostView, checked_numel};
@@ -32,6 +34,9 @@ use matmul::{Bias, Matmul, Operand};
 pub struct GpuTensor {
     shape: Vec<usize>,
     data: Storage,
+    /// `[K, M]` copy of a `[M, K]` linear weight, made on first use by the register kernels
+    /// (they read B along its columns) and shared by every clone.
+    transposed: Arc<Mutex<Option<Storage>>>,
 }
 
 impl DeviceTensor for GpuTensor {
@@ -47,6 +52,10 @@ impl std::fmt::Debug for GpuTensor {
 }
 
 impl GpuTensor {
+    fn new(shape: Vec<usize>, data: Storage) -> Self {
+        Self { shape, data, transposed: Arc::default() }
+    }
+
     fn dims<const N: usize>(&self, what: &str) -> Result<[usize; N]> {
         self.shape
             .as_slice()
@@ -95,9 +104,25 @@ impl GpuBackend {
         self.ctx.max_binding_values()
     }
 
+    /// The weight operand of `linear`: `w` itself (k-contiguous) for the tiled kernels, its cached
+    /// `[K, M]` transpose for the register kernels.
+    fn weight_operand(&self, w: &GpuTensor, m: usize, k: usize) -> Result<Storage> {
+        if self.ctx.style() == KernelStyle::Tiled {
+            return Ok(w.data.clone());
+        }
+        let mut cache = w.transposed.lock().map_err(|_| Error::Gpu("weight cache poisoned by an earlier panic".into()))?;
+        if let Some(t) = cache.as_ref() {
+            return Ok(t.clone());
+        }
+        let t = self.ctx.alloc("transposed linear weight", m * k)?;
+        layout::transpose_k(&self.ctx, &w.data, &t, 1, k, m, k, 0, 0)?;
+        *cache = Some(t.clone());
+        Ok(t)
+    }
+
     fn alloc(&self, what: &str, shape: Vec<usize>) -> Result<GpuTensor> {
         let len = checked_numel(&shape)?;
-        Ok(GpuTensor { data: self.ctx.alloc(what, len)?, shape })
+        Ok(GpuTensor::new(shape, self.ctx.alloc(what, len)?))
     }
 }
 
@@ -110,7 +135,7 @@ impl Backend for GpuBackend {
 
     fn upload(&self, t: HostView<'_>) -> Result<GpuTensor> {
         check(checked_numel(t.shape)? == t.data.len(), || format!("upload: shape {:?} vs {} values", t.shape, t.data.len()))?;
-        Ok(GpuTensor { shape: t.shape.to_vec(), data: self.ctx.upload(t.data)? })
+        Ok(GpuTensor::new(t.shape.to_vec(), self.ctx.upload(t.data)?))
     }
 
     fn download(&self, t: &GpuTensor) -> Result<HostTensor> {
@@ -132,6 +157,8 @@ impl Backend for GpuBackend {
             check(r.shape == [n, m], || format!("linear: residual {:?} for output [{n}, {m}]", r.shape))?;
         }
         let out = self.alloc("linear output", vec![n, m])?;
+        let wk = self.weight_operand(w, m, k)?;
+        let b_op = if Arc::ptr_eq(&wk, &w.data) { Operand::cols(&wk, 0, k) } else { Operand::rows(&wk, 0, m) };
         matmul::run(
             &self.ctx,
             &Matmul {
@@ -140,7 +167,7 @@ impl Backend for GpuBackend {
                 k,
                 batch: 1,
                 a: Operand::rows(&x.data, 0, k),
-                b: Operand::cols(&w.data, 0, k),
+                b: b_op,
                 alpha: 1.0,
                 bias: b.map_or(Bias::None, |b| Bias::PerCol(&b.data, 1)),
                 act,

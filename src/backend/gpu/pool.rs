@@ -44,9 +44,10 @@ impl PooledBuffer {
         self.buffer.as_ref().expect("a pooled buffer is present until drop")
     }
 
-    /// The bytes holding the values (never zero: bindings must not be empty).
+    /// The bytes to bind: the values rounded up to whole vec4s (for the kernels' vec4 views;
+    /// every buffer is at least 256 bytes and a multiple of 64), never zero.
     pub fn bytes(&self) -> u64 {
-        (self.len as u64 * 4).max(4)
+        (self.len as u64 * 4).div_ceil(16).max(1) * 16
     }
 }
 
@@ -62,7 +63,7 @@ impl Pool {
     /// A buffer for `len` f32 values, reused when one of its class is idle. `max_size` is the
     /// device's buffer-size limit (the class is not rounded past it).
     pub fn take(&self, device: &wgpu::Device, len: usize, max_size: u64) -> PooledBuffer {
-        let need = (len as u64 * 4).max(MIN_BYTES);
+        let need = (len as u64 * 4).max(MIN_BYTES).div_ceil(16) * 16;
         let class = size_class(need);
         let class = if class > max_size { need } else { class };
         let reused = self.idle.lock().ok().and_then(|mut idle| {
