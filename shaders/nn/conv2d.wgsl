@@ -1,7 +1,7 @@
 // Conv2d as an implicit GEMM (no im2col buffer): out[co][pix] = sum_r w[co][r] * X[r][pix] with
 // r = (ci, ky, kx) and X[r][(oy, ox)] = x[ci][oy*stride + ky - pad][ox*stride + kx - pad]
 // (zero outside the image, ReLU'd first when RELU_INPUT), then + bias[co] + residual[co][pix].
-// * `conv2d_reg`:   4 output channels x 4 pixels per invocation straight from global memory
+// * `conv2d_reg`:   16 output channels x 4 pixels per invocation straight from global memory
 //                   (CPU adapters);
 // * `conv2d_tiled`: 64 x 64 output tiles with 16-deep slabs of w and X in workgroup memory (GPUs).
 
@@ -46,13 +46,17 @@ fn epilogue(co: u32, pix: u32, acc: f32) {
     out[o] = v;
 }
 
-// ---- register-blocked, 8 x 8 invocations per workgroup (keep in sync with REG_TILE in conv.rs)
-@compute @workgroup_size(8, 8, 1)
-fn conv2d_reg(@builtin(global_invocation_id) gid: vec3<u32>) {
+// ---- register-blocked (CPU adapters): each invocation owns TM output channels x 4 consecutive
+// pixels, the 64 invocations of a workgroup lie side by side along the pixels, so the SIMD lanes
+// of a CPU driver read neighbouring inputs and the same (workgroup-uniform) weights.
+const TM: u32 = 16u; // keep TM, the 4 pixels and the workgroup size in sync with REG_TILE in conv.rs
+
+@compute @workgroup_size(64, 1, 1)
+fn conv2d_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     let p0 = gid.x * 4u;
-    let c0 = gid.y * 4u;
+    let c0 = wid.y * TM;
     let npix = p.ho * p.wo;
-    if (p0 >= npix || c0 >= p.co) {
+    if (p0 >= npix) {
         return;
     }
     // Out-of-range pixels and channels compute on the last valid one; they are not stored.
@@ -61,13 +65,14 @@ fn conv2d_reg(@builtin(global_invocation_id) gid: vec3<u32>) {
     let ox = vec4<i32>(pix % p.wo);
     let iy0 = oy * i32(p.stride) - i32(p.pad);
     let ix0 = ox * i32(p.stride) - i32(p.pad);
-    let wrow = min(vec4<u32>(c0, c0 + 1u, c0 + 2u, c0 + 3u), vec4<u32>(p.co - 1u)) * p.kk;
+    var wrow: array<u32, TM>;
+    var acc: array<vec4<f32>, TM>;
+    for (var i = 0u; i < TM; i++) {
+        wrow[i] = min(c0 + i, p.co - 1u) * p.kk;
+        acc[i] = vec4<f32>(0.0);
+    }
     let h = i32(p.h);
     let w = i32(p.w);
-    var acc0 = vec4<f32>(0.0);
-    var acc1 = vec4<f32>(0.0);
-    var acc2 = vec4<f32>(0.0);
-    var acc3 = vec4<f32>(0.0);
     var r = 0u;
     for (var ci = 0u; ci < p.ci; ci++) {
         let plane = i32(ci * p.h * p.w);
@@ -80,18 +85,16 @@ fn conv2d_reg(@builtin(global_invocation_id) gid: vec3<u32>) {
                 let ok = row_ok & (ix >= vec4<i32>(0)) & (ix < vec4<i32>(w));
                 let idx = vec4<u32>(select(vec4<i32>(0), row + ix, ok));
                 let xv = select(vec4<f32>(0.0), vec4<f32>(input(x[idx.x]), input(x[idx.y]), input(x[idx.z]), input(x[idx.w])), ok);
-                acc0 = fma(vec4<f32>(wt[wrow.x + r]), xv, acc0);
-                acc1 = fma(vec4<f32>(wt[wrow.y + r]), xv, acc1);
-                acc2 = fma(vec4<f32>(wt[wrow.z + r]), xv, acc2);
-                acc3 = fma(vec4<f32>(wt[wrow.w + r]), xv, acc3);
+                for (var i = 0u; i < TM; i++) {
+                    acc[i] = fma(vec4<f32>(wt[wrow[i] + r]), xv, acc[i]);
+                }
                 r++;
             }
         }
     }
-    let accs = array<vec4<f32>, 4>(acc0, acc1, acc2, acc3);
-    for (var i = 0u; i < 4u; i++) {
+    for (var i = 0u; i < TM; i++) {
         for (var j = 0u; j < 4u; j++) {
-            epilogue(c0 + i, p0 + j, accs[i][j]);
+            epilogue(c0 + i, p0 + j, acc[i][j]);
         }
     }
 }

@@ -3,7 +3,7 @@
 //! matmul writing each head's columns of the output. The score matrix `[heads, Nq, Nk]` is split
 //! into head groups (and query ranges) that fit one storage binding.
 
-use super::context::{Access, Context, KernelDesc, Storage, groups_1d};
+use super::context::{Access, Context, KernelDesc, Storage, check_extent, groups_1d};
 use super::device::KernelStyle;
 use super::matmul::{self, Bias, Matmul, Operand};
 use super::u32_of;
@@ -24,6 +24,7 @@ struct SoftmaxParams {
 const _: () = assert!(std::mem::size_of::<SoftmaxParams>() == 16);
 
 fn softmax(ctx: &Context, s: &Storage, rows: usize, n: usize) -> Result<()> {
+    check_extent("softmax scores", s, rows * n - 1)?;
     let max = ctx.gpu.limits.max_compute_workgroups_per_dimension;
     let (entry, groups) = match ctx.style() {
         KernelStyle::Register => ("softmax_row", groups_1d(rows, max)),

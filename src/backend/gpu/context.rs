@@ -156,7 +156,16 @@ impl Context {
             let mut modules = lock(&self.modules)?;
             modules
                 .entry(desc.file)
-                .or_insert_with(|| device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(desc.file), source: wgpu::ShaderSource::Wgsl(desc.source.into()) }))
+                .or_insert_with(|| {
+                    let source = wgpu::ShaderModuleDescriptor { label: Some(desc.file), source: wgpu::ShaderSource::Wgsl(desc.source.into()) };
+                    // Without naga's per-access bounds checks: they made the register kernels 5×
+                    // slower on lavapipe. SAFETY: every index our kernels form is in range by
+                    // construction — loads clamp or guard their coordinates, stores are guarded,
+                    // and the host validates shapes and operand extents against the bound
+                    // buffers before recording (`check_extent`, the ops' shape checks).
+                    let checks = wgpu::ShaderRuntimeChecks { bounds_checks: false, ..wgpu::ShaderRuntimeChecks::checked() };
+                    unsafe { device.create_shader_module_trusted(source, checks) }
+                })
                 .clone()
         };
         let mut entries = vec![wgpu::BindGroupLayoutEntry {
@@ -302,6 +311,15 @@ impl Context {
         staging.unmap();
         Ok(out)
     }
+}
+
+/// Errors unless values `0..=last` of `what` lie inside `s` (kept cheap: one comparison per
+/// operand, so an indexing mistake becomes an error instead of an out-of-bounds shader access).
+pub fn check_extent(what: &str, s: &Storage, last: usize) -> Result<()> {
+    if last >= s.len {
+        return Err(Error::Gpu(format!("internal error: {what} reaches value {last} of a {}-value buffer", s.len)));
+    }
+    Ok(())
 }
 
 /// Workgroups for `count` threads of a 1-d kernel, folded into y past the x limit; the shader

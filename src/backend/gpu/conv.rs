@@ -1,7 +1,7 @@
 //! Conv2d (`shaders/nn/conv2d.wgsl`, implicit GEMM). Plain 1×1 convolutions (stride 1, no
 //! padding, no input ReLU) are a matmul of the weight with the map and go to `matmul.wgsl`.
 
-use super::context::{Access, Context, KernelDesc, Storage};
+use super::context::{Access, Context, KernelDesc, Storage, check_extent};
 use super::device::KernelStyle;
 use super::matmul::{self, Bias, Matmul, Operand};
 use super::u32_of;
@@ -11,9 +11,9 @@ use crate::error::Result;
 const SOURCE: &str = include_str!("../../../shaders/nn/conv2d.wgsl");
 const ACCESS: &[Access] = &[Access::Read, Access::Read, Access::Read, Access::Read, Access::Write];
 
-/// (channels, pixels) per workgroup of `conv2d_reg` (8×8 invocations of 4×4) and
+/// (channels, pixels) per workgroup of `conv2d_reg` (64 invocations of TM×4) and
 /// `conv2d_tiled`; keep in sync with shaders/nn/conv2d.wgsl.
-const REG_TILE: (usize, usize) = (32, 32);
+const REG_TILE: (usize, usize) = (16, 256);
 const TILED_TILE: (usize, usize) = (64, 64);
 
 /// Keep in sync with `Params` in shaders/nn/conv2d.wgsl.
@@ -80,6 +80,18 @@ pub fn conv2d(ctx: &Context, g: &Conv, x: &Storage, w: &Storage, b: Option<&Stor
             },
         );
     }
+    let kk = g.ci * g.kh * g.kw;
+    if kk > 0 {
+        check_extent("conv2d input", x, g.ci * g.h * g.w - 1)?;
+        check_extent("conv2d weight", w, g.co * kk - 1)?;
+    }
+    check_extent("conv2d output", out, g.co * npix - 1)?;
+    if let Some(r) = residual {
+        check_extent("conv2d residual", r, g.co * npix - 1)?;
+    }
+    if let Some(b) = b {
+        check_extent("conv2d bias", b, g.co - 1)?;
+    }
     let flags = b.map_or(0, |_| HAS_BIAS) | residual.map_or(0, |_| HAS_RESIDUAL) | if g.relu_input { RELU_INPUT } else { 0 };
     let params = ConvParams {
         ci: u32_of(g.ci)?,
@@ -93,7 +105,7 @@ pub fn conv2d(ctx: &Context, g: &Conv, x: &Storage, w: &Storage, b: Option<&Stor
         ho: u32_of(g.ho)?,
         wo: u32_of(g.wo)?,
         flags,
-        kk: u32_of(g.ci * g.kh * g.kw)?,
+        kk: u32_of(kk)?,
     };
     // The register kernel indexes the input with i32.
     i32::try_from(x.len).map_err(|_| crate::Error::Gpu(format!("conv2d: an input of {} values is too large for 32-bit indices", x.len)))?;

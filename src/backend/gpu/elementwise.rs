@@ -1,6 +1,6 @@
 //! `add` and `relu` (`shaders/nn/elementwise.wgsl`).
 
-use super::context::{Access, Context, KernelDesc, Storage, groups_1d};
+use super::context::{Access, Context, KernelDesc, Storage, check_extent, groups_1d};
 use super::u32_of;
 use crate::error::Result;
 
@@ -17,6 +17,13 @@ struct ElementwiseParams {
 const _: () = assert!(std::mem::size_of::<ElementwiseParams>() == 16);
 
 fn run(ctx: &Context, entry: &'static str, x: &Storage, y: Option<&Storage>, out: &Storage) -> Result<()> {
+    if out.len == 0 {
+        return Ok(());
+    }
+    check_extent(entry, x, out.len - 1)?;
+    if let Some(y) = y {
+        check_extent(entry, y, out.len - 1)?;
+    }
     let kernel = ctx.kernel(&KernelDesc { file: "elementwise.wgsl", source: SOURCE, entry, access: ACCESS, constants: &[] })?;
     let params = ElementwiseParams { count: u32_of(out.len)?, pad: [0; 3] };
     ctx.dispatch(&kernel, &params, &[Some(x), y, Some(out)], groups_1d(out.len, ctx.gpu.limits.max_compute_workgroups_per_dimension))

@@ -1,6 +1,6 @@
 //! Data movement between token and map layouts (`shaders/nn/layout.wgsl`).
 
-use super::context::{Access, Context, KernelDesc, Storage, groups_1d};
+use super::context::{Access, Context, KernelDesc, Storage, check_extent, groups_1d};
 use super::u32_of;
 use crate::error::Result;
 
@@ -38,26 +38,41 @@ fn run(ctx: &Context, entry: &'static str, x: &Storage, out: &Storage, c: usize,
     ctx.dispatch(&kernel, &params, &[Some(x), Some(out)], groups_1d(out.len, ctx.gpu.limits.max_compute_workgroups_per_dimension))
 }
 
+/// `x` must hold `need` values and `out` the `count` the kernel writes.
+fn check(what: &str, x: &Storage, need: usize, out: &Storage) -> Result<()> {
+    if out.len > 0 {
+        check_extent(what, x, need.max(1) - 1)?;
+    }
+    Ok(())
+}
+
 pub fn patchify(ctx: &Context, img: &Storage, out: &Storage, c: usize, h: usize, w: usize, p: usize) -> Result<()> {
+    check("patchify", img, c * h * w, out)?;
     run(ctx, "patchify", img, out, c, h, w, p, 0, 0)
 }
 
 /// `x` `[hp*wp, co*p*p]` → `out` `[co, hp*p, wp*p]`.
 pub fn unpatchify(ctx: &Context, x: &Storage, out: &Storage, co: usize, grid: (usize, usize), p: usize) -> Result<()> {
+    check("unpatchify", x, out.len, out)?;
     run(ctx, "unpatchify", x, out, co, grid.0 * p, grid.1 * p, p, 0, 0)
 }
 
 pub fn tokens_to_map(ctx: &Context, x: &Storage, out: &Storage, n: usize, c: usize) -> Result<()> {
+    check("tokens_to_map", x, out.len, out)?;
     run(ctx, "tokens_to_map", x, out, c, n, 0, 0, 0, 0)
 }
 
 pub fn crop(ctx: &Context, x: &Storage, out: &Storage, c: usize, size: (usize, usize), to: (usize, usize)) -> Result<()> {
+    check("crop", x, c * size.0 * size.1, out)?;
     run(ctx, "crop", x, out, c, size.0, size.1, 0, to.0, to.1)
 }
 
 /// `B(k, n) = x[off + z·batch_stride + n·n_stride + k]` for `z < batch` → `out[z][k][n]`.
 #[allow(clippy::too_many_arguments)]
 pub fn transpose_k(ctx: &Context, x: &Storage, out: &Storage, batch: usize, k: usize, n: usize, n_stride: usize, batch_stride: usize, off: usize) -> Result<()> {
-    debug_assert_eq!(out.len, batch * k * n);
+    if batch * k * n > 0 {
+        check_extent("transpose input", x, off + (batch - 1) * batch_stride + (n - 1) * n_stride + k - 1)?;
+        check_extent("transpose output", out, batch * k * n - 1)?;
+    }
     run(ctx, "transpose_k", x, out, k, n, n_stride, batch_stride, off, 0)
 }

@@ -1,12 +1,12 @@
 //! Batched strided matmul with fused alpha/bias/activation/residual (`shaders/nn/matmul.wgsl`):
 //! linear layers, both attention products, 1×1 convolutions and the transposed convolution.
 
-use super::context::{Access, Context, KernelDesc, Storage};
+use super::context::{Access, Context, KernelDesc, Storage, check_extent};
 use super::device::KernelStyle;
 use super::layout;
 use super::u32_of;
 use crate::backend::Act;
-use crate::error::Result;
+use crate::error::{Error, Result};
 
 const SOURCE: &str = include_str!("../../../shaders/nn/matmul.wgsl");
 /// a, b, bias, residual, out, and the vec4 views of a and b.
@@ -105,12 +105,40 @@ fn k_contiguous(b: &Operand<'_>) -> bool {
     b.rs == 1 && b.cs != 1
 }
 
+impl Operand<'_> {
+    /// Index of element `(rows-1, cols-1)` of the last batch entry.
+    fn last(&self, batch: usize, rows: usize, cols: usize) -> usize {
+        self.off + (batch - 1) * self.batch_stride + (rows - 1) * self.rs + (cols - 1) * self.cs
+    }
+}
+
+/// Every value the kernels can touch must lie inside its buffer (the shaders run without
+/// per-access bounds checks).
+fn check_extents(mm: &Matmul<'_>) -> Result<()> {
+    if mm.k > 0 {
+        check_extent("matmul A", mm.a.data, mm.a.last(mm.batch, mm.m, mm.k))?;
+        check_extent("matmul B", mm.b.data, mm.b.last(mm.batch, mm.k, mm.n))?;
+    }
+    let out_last = mm.c_off + (mm.batch - 1) * mm.c_bs + (mm.m - 1) * mm.c_ms + mm.n - 1;
+    check_extent("matmul output", mm.out, out_last)?;
+    if let Some(r) = mm.residual {
+        check_extent("matmul residual", r, out_last)?;
+    }
+    match mm.bias {
+        Bias::None => Ok(()),
+        Bias::PerCol(b, div) => check_extent("matmul bias", b, (mm.n - 1) / div.max(1)),
+        Bias::PerRow(b) => check_extent("matmul bias", b, mm.m - 1),
+    }
+}
+
 pub fn run(ctx: &Context, mm: &Matmul<'_>) -> Result<()> {
     if mm.m == 0 || mm.n == 0 || mm.batch == 0 {
         return Ok(());
     }
-    debug_assert!(mm.a.cs == 1 || mm.a.rs == 1, "A needs a unit stride");
-    debug_assert!(mm.b.cs == 1 || mm.b.rs == 1, "B needs a unit stride");
+    if !(mm.a.cs == 1 || mm.a.rs == 1) || !(mm.b.cs == 1 || mm.b.rs == 1) {
+        return Err(Error::Gpu("internal error: a matmul operand without a unit stride".into()));
+    }
+    check_extents(mm)?;
     if ctx.style() == KernelStyle::Register && k_contiguous(&mm.b) {
         // The register kernel reads B along n: make an n-contiguous copy first.
         let t = ctx.alloc("matmul operand transpose", mm.batch * mm.k * mm.n)?;

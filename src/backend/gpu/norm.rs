@@ -1,6 +1,6 @@
 //! LayerNorm (`shaders/nn/layer_norm.wgsl`).
 
-use super::context::{Access, Context, KernelDesc, Storage, groups_1d};
+use super::context::{Access, Context, KernelDesc, Storage, check_extent, groups_1d};
 use super::device::KernelStyle;
 use super::u32_of;
 use crate::error::Result;
@@ -24,6 +24,10 @@ pub fn layer_norm(ctx: &Context, x: &Storage, w: &Storage, b: &Storage, out: &St
     if rows == 0 || c == 0 {
         return Ok(());
     }
+    check_extent("layer_norm input", x, rows * c - 1)?;
+    check_extent("layer_norm output", out, rows * c - 1)?;
+    check_extent("layer_norm weight", w, c - 1)?;
+    check_extent("layer_norm bias", b, c - 1)?;
     let max = ctx.gpu.limits.max_compute_workgroups_per_dimension;
     let (entry, groups) = match ctx.style() {
         KernelStyle::Register => ("layer_norm_row", groups_1d(rows, max)),

@@ -1,6 +1,6 @@
 //! Bilinear ×2, align_corners=True (`shaders/nn/upsample.wgsl`).
 
-use super::context::{Access, Context, KernelDesc, Storage, groups_1d};
+use super::context::{Access, Context, KernelDesc, Storage, check_extent, groups_1d};
 use super::u32_of;
 use crate::error::Result;
 
@@ -31,6 +31,8 @@ pub fn upsample2x(ctx: &Context, x: &Storage, out: &Storage, c: usize, h: usize,
     if c == 0 || h == 0 || w == 0 {
         return Ok(());
     }
+    check_extent("upsample2x input", x, c * h * w - 1)?;
+    check_extent("upsample2x output", out, 4 * c * h * w - 1)?;
     let kernel = ctx.kernel(&KernelDesc { file: "upsample.wgsl", source: SOURCE, entry: "upsample2x", access: ACCESS, constants: &[] })?;
     let params = UpsampleParams { count: u32_of(out.len)?, h: u32_of(h)?, w: u32_of(w)?, pad0: 0, scale_y: scale(h), scale_x: scale(w), pad1: [0; 2] };
     ctx.dispatch(&kernel, &params, &[Some(x), Some(out)], groups_1d(out.len, ctx.gpu.limits.max_compute_workgroups_per_dimension))
