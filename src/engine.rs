@@ -48,7 +48,7 @@ pub struct RunOptions {
 
 enum Net {
     Cpu(CpuBackend, Dust3r<CpuBackend>),
-    Gpu(GpuBackend, Dust3r<GpuBackend>),
+    Gpu(Box<GpuBackend>, Dust3r<GpuBackend>),
 }
 
 /// A loaded network on a chosen backend.
@@ -94,7 +94,7 @@ impl Engine {
         let net = match gpu {
             Some(b) => {
                 let m = Dust3r::new(&b, config, source)?;
-                Net::Gpu(b, m)
+                Net::Gpu(Box::new(b), m)
             }
             None => {
                 let b = CpuBackend::new();

@@ -7,7 +7,17 @@
 //! limits, returning `Error::Invalid`/`Error::Gpu` instead of panicking.
 //!
 //! Kernel shapes follow the adapter ([`KernelStyle`]): register-blocked kernels that read global
-//! memory directly on CPU adapters (lavapipe), shared-memory tiles on real GPUs.
+//! memory directly on CPU adapters (lavapipe), shared-memory tiles on real GPUs. The register
+//! kernels read the second matmul operand along its columns, so a linear weight `[M, K]` gets a
+//! `[K, M]` copy on first use (cached with the tensor: weights take twice the memory there).
+//!
+//! Shaders are compiled without naga's per-access bounds checks (5× faster on lavapipe); instead
+//! every kernel clamps or guards its indices and the host checks each operand's extent against
+//! its buffer before recording (`context::check_extent`).
+//!
+//! Limits: one tensor must fit one storage binding (128 MiB on lavapipe: the 512×384 DPT head's
+//! largest map is 100 MB); a larger one is an `Error::Gpu` naming the sizes. Attention scores
+//! are split into head groups and query ranges that fit.
 
 mod attention;
 mod context;
