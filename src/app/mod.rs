@@ -1,7 +1,51 @@
 //! The desktop app (eframe): linked 3D and 2D views of a two-view prediction.
+//!
+//! [`scene`] prepares a prediction for display, [`state`] is what the views share, one file per
+//! view (`view_*`), [`query`] and [`matches`] the linked query and the correspondences.
+
+pub mod export_menu;
+pub mod headless;
+pub mod matches;
+pub mod query;
+pub mod scene;
+pub mod shell;
+pub mod side_panel;
+pub mod state;
+pub mod view_3d;
+pub mod view_attention;
+pub mod view_correspondences;
+pub mod view_maps;
+pub mod view_pair;
+pub mod widgets;
+pub mod worker;
 
 use std::path::PathBuf;
 
-pub fn run_native(_model: Option<String>, _images: Vec<PathBuf>) -> anyhow::Result<()> {
-    anyhow::bail!("the app is not implemented yet")
+use state::{AppState, ViewKind};
+
+/// Draw one view into the whole of `ui`.
+pub fn show_view(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
+    match view {
+        ViewKind::View3d => view_3d::show(ui, state),
+        ViewKind::Pair => view_pair::show(ui, state),
+        ViewKind::Attention => view_attention::show(ui, state),
+        ViewKind::Maps => view_maps::show(ui, state),
+        ViewKind::Correspondences => view_correspondences::show(ui, state),
+    }
+}
+
+/// `d2viz bench --render`: the 3D view's frame time at `points` points.
+pub fn bench_render(points: usize, frames: usize) -> anyhow::Result<String> {
+    Ok(crate::render::bench::bench_render(points, frames)?)
+}
+
+/// Open the window: `d2viz [--model CKPT] [IMG1 IMG2]`.
+pub fn run_native(model: Option<String>, images: Vec<PathBuf>) -> anyhow::Result<()> {
+    let options = eframe::NativeOptions {
+        renderer: eframe::Renderer::Wgpu,
+        viewport: egui::ViewportBuilder::default().with_inner_size([1400.0, 900.0]).with_title("d2viz").with_drag_and_drop(true),
+        ..Default::default()
+    };
+    eframe::run_native("d2viz", options, Box::new(move |cc| Ok(Box::new(shell::D2vizApp::new(cc, model, images)))))
+        .map_err(|e| anyhow::anyhow!("opening the window: {e}"))
 }

@@ -1,0 +1,58 @@
+//! Headless rendering of the app's views (`d2viz snapshot`, "export views", tests): the same
+//! view code run in an egui_kittest harness on an offscreen wgpu device, no window or display.
+//! Each view fills the whole canvas; frames are stepped until layout and textures settle, so
+//! the same inputs give the same pixels.
+
+use egui_kittest::Harness;
+use egui_kittest::wgpu::{WgpuTestRenderer, create_render_state, default_wgpu_setup};
+
+use super::state::{AppState, ViewKind};
+use crate::error::{Error, Result};
+use crate::render::scene3d::Scene3dRenderer;
+
+/// What the harness draws: the app state and the view on show.
+pub struct Canvas {
+    pub state: AppState,
+    pub view: ViewKind,
+}
+
+/// A wgpu render state with our 3D renderer installed (kittest's predictable options).
+pub fn render_state() -> egui_wgpu::RenderState {
+    let rs = create_render_state(default_wgpu_setup(), egui_wgpu::RendererOptions::PREDICTABLE);
+    Scene3dRenderer::install(&rs);
+    rs
+}
+
+/// A harness drawing `canvas.view` over a `size` canvas (points = pixels); kittest frames the
+/// view with an 8-point panel margin.
+pub fn harness(canvas: Canvas, size: [u32; 2]) -> Harness<'static, Canvas> {
+    Harness::builder()
+        .with_size(egui::vec2(size[0] as f32, size[1] as f32))
+        .with_pixels_per_point(1.0)
+        .renderer(WgpuTestRenderer::from_render_state(render_state()))
+        .build_ui_state(
+            |ui, c: &mut Canvas| {
+                if ui.input(|i| i.key_pressed(egui::Key::Escape)) {
+                    c.state.clear_query();
+                }
+                super::show_view(ui, &mut c.state, c.view);
+            },
+            canvas,
+        )
+}
+
+/// Render each view once; correspondences are computed (blocking) first so they are on the picture.
+pub fn render_views(state: AppState, views: &[ViewKind], size: [u32; 2]) -> Result<Vec<(ViewKind, image::RgbaImage)>> {
+    let mut canvas = Canvas { state, view: views.first().copied().unwrap_or(ViewKind::View3d) };
+    canvas.state.refresh_matches_blocking();
+    let mut h = harness(canvas, size);
+    let mut out = Vec::new();
+    for &v in views {
+        h.state_mut().view = v;
+        // Two steps: the first lays out and uploads textures, the second draws settled.
+        h.run_steps(2);
+        let img = h.render().map_err(|e| Error::Gpu(format!("rendering the {} view: {e}", v.name())))?;
+        out.push((v, img));
+    }
+    Ok(out)
+}

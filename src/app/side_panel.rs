@@ -1,0 +1,231 @@
+//! The side panel: model and pair info (checkpoint family, resolution, backend, timings), the
+//! run controls with progress and cancel, and the settings grouped by view. Every control here
+//! changes only what is drawn, never the network's result.
+
+use super::query::{HeadSel, LayerSel, num_heads, num_layers};
+use super::shell::Session;
+use super::state::{AppState, MatchSource, Overlay};
+use crate::engine::BackendChoice;
+use crate::render::colormap::Colormap;
+use crate::render::points::ColorMode;
+
+pub fn show(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
+    egui::ScrollArea::vertical().show(ui, |ui| {
+        model_section(ui, state, session);
+        ui.separator();
+        view3d_section(ui, state);
+        ui.separator();
+        view2d_section(ui, state);
+        ui.separator();
+        attention_section(ui, state);
+        ui.separator();
+        matches_section(ui, state);
+    });
+}
+
+fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
+    ui.heading("Model & pair");
+    egui::Grid::new("model_grid").num_columns(2).show(ui, |ui| {
+        ui.label("checkpoint");
+        ui.label(session.model.as_deref().map_or("—".to_string(), short));
+        ui.end_row();
+        ui.label("family");
+        ui.label(session.model_family.clone().unwrap_or_else(|| "—".into()));
+        ui.end_row();
+        ui.label("engine");
+        ui.label(session.model_description.clone().unwrap_or_else(|| "—".into()));
+        ui.end_row();
+        ui.label("render adapter");
+        ui.label(session.adapter.clone().unwrap_or_else(|| "—".into()));
+        ui.end_row();
+        for v in 0..2 {
+            ui.label(format!("image {}", v + 1));
+            ui.label(session.images[v].as_ref().map_or("—".to_string(), |p| short(&p.display().to_string())));
+            ui.end_row();
+        }
+        if let Some(scene) = &state.scene {
+            ui.label("resolution");
+            ui.label(format!("{}×{} / {}×{}", scene.sizes[0].0, scene.sizes[0].1, scene.sizes[1].0, scene.sizes[1].1));
+            ui.end_row();
+            ui.label("result from");
+            ui.label(short(&scene.info.source));
+            ui.end_row();
+            for (stage, ms) in &scene.info.timings {
+                ui.label(stage);
+                ui.label(format!("{ms:.0} ms"));
+                ui.end_row();
+            }
+        }
+    });
+    ui.horizontal(|ui| {
+        ui.label("backend");
+        egui::ComboBox::from_id_salt("backend")
+            .selected_text(backend_name(session.backend))
+            .show_ui(ui, |ui| {
+                for b in [BackendChoice::Auto, BackendChoice::Cpu, BackendChoice::Gpu] {
+                    ui.selectable_value(&mut session.backend, b, backend_name(b));
+                }
+            });
+        ui.label("size");
+        egui::ComboBox::from_id_salt("size")
+            .selected_text(session.size.map_or("checkpoint".to_string(), |s| s.to_string()))
+            .show_ui(ui, |ui| {
+                ui.selectable_value(&mut session.size, None, "checkpoint");
+                ui.selectable_value(&mut session.size, Some(512), "512");
+                ui.selectable_value(&mut session.size, Some(224), "224");
+            });
+    });
+    ui.horizontal(|ui| {
+        if ui.button("Open images…").clicked() {
+            session.pick_images();
+        }
+        if ui.button("Open checkpoint…").clicked() {
+            session.pick_model();
+        }
+    });
+    if let Some(p) = &session.progress {
+        ui.add(egui::ProgressBar::new(p.fraction.clamp(0.0, 1.0)).text(p.stage.clone()).animate(true));
+        if ui.button("Cancel").clicked() {
+            session.cancel();
+        }
+    } else if ui.add_enabled(session.can_run(), egui::Button::new("Run")).clicked() {
+        session.run();
+    }
+}
+
+fn view3d_section(ui: &mut egui::Ui, state: &mut AppState) {
+    ui.heading("3D");
+    let s = &mut state.settings;
+    ui.add(egui::Slider::new(&mut s.conf_threshold, 1.0..=20.0).text("conf ≥ (raw)").logarithmic(true));
+    ui.add(egui::Slider::new(&mut s.point_size, 0.5..=8.0).text("point size (px)"));
+    egui::ComboBox::from_label("colour by").selected_text(s.color_mode.name()).show_ui(ui, |ui| {
+        for m in ColorMode::ALL {
+            ui.selectable_value(&mut s.color_mode, m, m.name());
+        }
+    });
+    colormap_combo(ui, &mut s.colormap);
+    ui.horizontal(|ui| {
+        ui.checkbox(&mut s.show_view[0], "view 1");
+        ui.checkbox(&mut s.show_view[1], "view 2");
+        ui.checkbox(&mut s.show_frusta, "cameras");
+    });
+    ui.horizontal(|ui| {
+        if ui.button("Fit").clicked()
+            && let Some(scene) = &state.scene
+        {
+            state.camera.fit(scene.bounds);
+        }
+        if ui.button("Reset").clicked()
+            && let Some(scene) = &state.scene
+        {
+            state.camera = crate::render::camera::OrbitCamera::looking_at(scene.bounds, 0.0, 0.0, 1.0);
+            state.camera.fit(scene.bounds);
+        }
+    });
+}
+
+fn colormap_combo(ui: &mut egui::Ui, cmap: &mut Colormap) {
+    egui::ComboBox::from_label("colour map").selected_text(cmap.name()).show_ui(ui, |ui| {
+        for c in Colormap::ALL {
+            ui.selectable_value(cmap, c, c.name());
+        }
+    });
+}
+
+fn view2d_section(ui: &mut egui::Ui, state: &mut AppState) {
+    ui.heading("2D");
+    let masks: Vec<String> = state.scene.as_ref().map_or(Vec::new(), |s| s.extras.masks.iter().filter(|m| m.view == 0).map(|m| m.name.clone()).collect());
+    let s = &mut state.settings;
+    let name = |o: Overlay| match o {
+        Overlay::None => "none".to_string(),
+        Overlay::Confidence => "confidence".to_string(),
+        Overlay::Depth => "depth".to_string(),
+        Overlay::Mask(i) => masks.get(i).cloned().unwrap_or_else(|| format!("mask {}", i + 1)),
+    };
+    egui::ComboBox::from_label("overlay").selected_text(name(s.overlay)).show_ui(ui, |ui| {
+        for o in [Overlay::None, Overlay::Confidence, Overlay::Depth].into_iter().chain((0..masks.len()).map(Overlay::Mask)) {
+            ui.selectable_value(&mut s.overlay, o, name(o));
+        }
+    });
+    ui.add(egui::Slider::new(&mut s.overlay_opacity, 0.0..=1.0).text("overlay opacity"));
+    if ui.button("Reset zoom").clicked() {
+        state.view2d = Default::default();
+    }
+}
+
+fn attention_section(ui: &mut egui::Ui, state: &mut AppState) {
+    ui.heading("Attention");
+    let (layers, heads) = state.scene.as_ref().map_or((0, 0), |s| (num_layers(&s.pred), num_heads(&s.pred)));
+    let s = &mut state.settings;
+    let lname = |l: LayerSel| match l {
+        LayerSel::Layer(i) => format!("layer {}", i + 1),
+        LayerSel::Mean => "mean of layers".into(),
+    };
+    egui::ComboBox::from_label("layer").selected_text(lname(s.layer)).show_ui(ui, |ui| {
+        for l in (0..layers).map(LayerSel::Layer).chain([LayerSel::Mean]) {
+            ui.selectable_value(&mut s.layer, l, lname(l));
+        }
+    });
+    let hname = |h: HeadSel| match h {
+        HeadSel::Head(i) => format!("head {}", i + 1),
+        HeadSel::Mean => "mean of heads".into(),
+    };
+    let before = s.head;
+    egui::ComboBox::from_label("head").selected_text(hname(s.head)).show_ui(ui, |ui| {
+        for h in (0..heads).map(HeadSel::Head).chain([HeadSel::Mean]) {
+            ui.selectable_value(&mut s.head, h, hname(h));
+        }
+    });
+    ui.add(egui::Slider::new(&mut s.attention_opacity, 0.0..=1.0).text("heatmap opacity"));
+    if s.head != before {
+        state.update_query();
+    }
+    match state.query {
+        Some(q) => {
+            ui.label(format!("query: image {} ({}, {}){}", q.view + 1, q.x, q.y, if q.pinned { ", pinned (Esc clears)" } else { "" }));
+        }
+        None => {
+            ui.weak("hover a pixel or a 3D point; click pins, Esc clears");
+        }
+    }
+}
+
+fn matches_section(ui: &mut egui::Ui, state: &mut AppState) {
+    ui.heading("Correspondences");
+    let s = &mut state.settings;
+    egui::ComboBox::from_label("source")
+        .selected_text(source_name(s.match_source))
+        .show_ui(ui, |ui| {
+            for m in [MatchSource::NearestNeighbours, MatchSource::Attention, MatchSource::Both] {
+                ui.selectable_value(&mut s.match_source, m, source_name(m));
+            }
+        });
+    ui.add(egui::Slider::new(&mut s.match_count, 1..=500).text("count").logarithmic(true));
+    ui.checkbox(&mut s.matches_in_3d, "show in 3D");
+}
+
+fn source_name(m: MatchSource) -> &'static str {
+    match m {
+        MatchSource::NearestNeighbours => "reciprocal 3D NN",
+        MatchSource::Attention => "attention argmax",
+        MatchSource::Both => "both",
+    }
+}
+
+pub fn backend_name(b: BackendChoice) -> &'static str {
+    match b {
+        BackendChoice::Auto => "auto",
+        BackendChoice::Cpu => "cpu",
+        BackendChoice::Gpu => "gpu",
+    }
+}
+
+/// The last two components of a path.
+fn short(s: &str) -> String {
+    let p = std::path::Path::new(s);
+    let parts: Vec<_> = p.components().rev().take(2).collect();
+    if parts.len() < 2 {
+        return s.to_string();
+    }
+    format!("…/{}/{}", parts[1].as_os_str().to_string_lossy(), parts[0].as_os_str().to_string_lossy())
+}

@@ -1,0 +1,312 @@
+//! What the views share: the current scene, the settings (persisted), the query, the cameras,
+//! the correspondences and the textures made from the scene. The views read and change it;
+//! nothing here runs the network.
+
+use std::collections::HashMap;
+use std::hash::{Hash, Hasher};
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use super::matches::{MatchJobs, MatchKey};
+use super::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
+use super::scene::{DEFAULT_CONF_THRESHOLD, Scene};
+use crate::render::camera::OrbitCamera;
+use crate::render::colormap::Colormap;
+use crate::render::lines::GpuSegment;
+use crate::render::points::{ColorMode, PointStyle};
+use crate::render::scene3d::Versioned;
+
+/// The app's views (also the `--view` names and the snapshot file names).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum ViewKind {
+    View3d,
+    Pair,
+    Attention,
+    Maps,
+    Correspondences,
+}
+
+impl ViewKind {
+    pub const ALL: [ViewKind; 5] = [ViewKind::View3d, ViewKind::Pair, ViewKind::Attention, ViewKind::Maps, ViewKind::Correspondences];
+
+    /// File stem and CLI name.
+    pub fn name(self) -> &'static str {
+        match self {
+            ViewKind::View3d => "3d",
+            ViewKind::Pair => "pair",
+            ViewKind::Attention => "attention",
+            ViewKind::Maps => "maps",
+            ViewKind::Correspondences => "correspondences",
+        }
+    }
+
+    pub fn title(self) -> &'static str {
+        match self {
+            ViewKind::View3d => "3D",
+            ViewKind::Pair => "Image pair",
+            ViewKind::Attention => "Cross-attention",
+            ViewKind::Maps => "Depth & confidence",
+            ViewKind::Correspondences => "Correspondences",
+        }
+    }
+
+    pub fn from_name(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|v| v.name() == s)
+    }
+}
+
+/// Which map the 2D pair view lays over the images.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Overlay {
+    None,
+    Confidence,
+    Depth,
+    /// `Extras::masks[i]`.
+    Mask(usize),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum MatchSource {
+    NearestNeighbours,
+    Attention,
+    Both,
+}
+
+/// Settings kept between runs (eframe storage).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Settings {
+    pub point_size: f32,
+    pub color_mode: ColorMode,
+    pub colormap: Colormap,
+    pub conf_threshold: f32,
+    pub show_view: [bool; 2],
+    pub layer: LayerSel,
+    pub head: HeadSel,
+    pub overlay: Overlay,
+    pub overlay_opacity: f32,
+    pub attention_opacity: f32,
+    pub match_source: MatchSource,
+    pub match_count: usize,
+    pub matches_in_3d: bool,
+    pub show_frusta: bool,
+}
+
+impl Default for Settings {
+    fn default() -> Self {
+        Self {
+            point_size: 1.5,
+            color_mode: ColorMode::Rgb,
+            colormap: Colormap::Turbo,
+            conf_threshold: DEFAULT_CONF_THRESHOLD,
+            show_view: [true, true],
+            layer: LayerSel::Mean,
+            head: HeadSel::Mean,
+            overlay: Overlay::None,
+            overlay_opacity: 0.6,
+            attention_opacity: 0.7,
+            match_source: MatchSource::NearestNeighbours,
+            match_count: 40,
+            matches_in_3d: true,
+            show_frusta: true,
+        }
+    }
+}
+
+/// Zoom and pan of the 2D views, shared by both images of the pair so they stay in sync.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct View2d {
+    /// 1 = the image fits its half.
+    pub zoom: f32,
+    /// Image-space centre of the view, as a fraction of the image size.
+    pub center: [f32; 2],
+}
+
+impl Default for View2d {
+    fn default() -> Self {
+        Self { zoom: 1.0, center: [0.5, 0.5] }
+    }
+}
+
+/// egui textures made from the scene, remade only when what they show changes.
+#[derive(Default)]
+pub struct Textures {
+    map: HashMap<String, (u64, egui::TextureHandle)>,
+}
+
+impl Textures {
+    /// The texture `name`, remade by `make` when `key` changed.
+    pub fn get(&mut self, ctx: &egui::Context, name: &str, key: impl Hash, make: impl FnOnce() -> egui::ColorImage) -> egui::TextureId {
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        key.hash(&mut h);
+        let k = h.finish();
+        if let Some((old, tex)) = self.map.get(name)
+            && *old == k
+        {
+            return tex.id();
+        }
+        let tex = ctx.load_texture(name, make(), egui::TextureOptions::NEAREST);
+        let id = tex.id();
+        self.map.insert(name.to_string(), (k, tex));
+        id
+    }
+
+    pub fn clear(&mut self) {
+        self.map.clear();
+    }
+}
+
+pub struct AppState {
+    pub scene: Option<Arc<Scene>>,
+    pub settings: Settings,
+    pub query: Option<Query>,
+    /// Derived from `query` and the head choice; refreshed by [`AppState::update_query`].
+    pub query_result: Option<QueryResult>,
+    pub camera: OrbitCamera,
+    pub view2d: View2d,
+    pub matches: MatchJobs,
+    pub textures: Textures,
+    /// Value under the cursor in a 2D view, for the status line.
+    pub hover_text: Option<String>,
+    /// The 3D view's segments and what they were built from.
+    pub segments_3d: Option<(Segments3dKey, Arc<Versioned<Vec<GpuSegment>>>)>,
+}
+
+/// (scene, match set, source, frusta shown, frusta count).
+pub type Segments3dKey = (u64, Option<usize>, MatchSource, bool, usize);
+
+impl Default for AppState {
+    fn default() -> Self {
+        Self {
+            scene: None,
+            settings: Settings::default(),
+            query: None,
+            query_result: None,
+            camera: OrbitCamera::default(),
+            view2d: View2d::default(),
+            matches: MatchJobs::default(),
+            textures: Textures::default(),
+            hover_text: None,
+            segments_3d: None,
+        }
+    }
+}
+
+impl AppState {
+    pub fn with_scene(scene: Scene, settings: Settings) -> Self {
+        let mut s = Self { settings, ..Self::default() };
+        s.set_scene(Arc::new(scene));
+        s
+    }
+
+    /// Show a new result: the camera is fitted, the query kept if it still fits the images.
+    pub fn set_scene(&mut self, scene: Arc<Scene>) {
+        let keep_camera = self.scene.as_ref().is_some_and(|old| old.sizes == scene.sizes && old.bounds == scene.bounds);
+        if !keep_camera {
+            self.camera = OrbitCamera::looking_at(scene.bounds, 0.0, 0.0, 1.0);
+            self.camera.fit(scene.bounds);
+        }
+        if let Some(q) = self.query
+            && (q.x >= scene.sizes[q.view].0 || q.y >= scene.sizes[q.view].1)
+        {
+            self.query = None;
+        }
+        if let LayerSel::Layer(l) = self.settings.layer
+            && l >= super::query::num_layers(&scene.pred)
+        {
+            self.settings.layer = LayerSel::Mean;
+        }
+        if let HeadSel::Head(h) = self.settings.head
+            && h >= super::query::num_heads(&scene.pred)
+        {
+            self.settings.head = HeadSel::Mean;
+        }
+        self.scene = Some(scene);
+        self.query_result = None;
+        self.matches.clear();
+        self.textures.clear();
+        self.update_query();
+    }
+
+    /// Set (or move) the query; a pinned query moves only with `pin`.
+    pub fn hover(&mut self, view: usize, x: usize, y: usize) {
+        if self.query.is_some_and(|q| q.pinned) {
+            return;
+        }
+        self.query = Some(Query { view, x, y, pinned: false });
+        self.update_query();
+    }
+
+    pub fn pin(&mut self, view: usize, x: usize, y: usize) {
+        self.query = Some(Query { view, x, y, pinned: true });
+        self.update_query();
+    }
+
+    pub fn clear_query(&mut self) {
+        self.query = None;
+        self.query_result = None;
+    }
+
+    /// Recompute what the query shows if the query or the head choice changed.
+    pub fn update_query(&mut self) {
+        let (Some(scene), Some(q)) = (&self.scene, self.query) else {
+            self.query_result = None;
+            return;
+        };
+        let fresh = self.query_result.as_ref().is_some_and(|r| {
+            r.query.view == q.view && r.query.x == q.x && r.query.y == q.y && r.head == self.settings.head
+        });
+        if fresh {
+            if let Some(r) = &mut self.query_result {
+                r.query.pinned = q.pinned;
+            }
+            return;
+        }
+        self.query_result = Some(resolve(scene, q, self.settings.head));
+    }
+
+    pub fn point_style(&self) -> PointStyle {
+        let s = &self.settings;
+        let range = self.scene.as_ref().map_or((0.0, 1.0), |sc| match s.color_mode {
+            ColorMode::Confidence => sc.conf_range,
+            _ => sc.depth_range,
+        });
+        PointStyle {
+            radius_px: s.point_size,
+            conf_threshold: s.conf_threshold,
+            color_mode: s.color_mode,
+            colormap: s.colormap,
+            value_range: range,
+            show_view: s.show_view,
+        }
+    }
+
+    /// What the correspondence set should be computed for now.
+    pub fn match_key(&self) -> Option<MatchKey> {
+        let scene = self.scene.as_ref()?;
+        Some(MatchKey {
+            scene: scene.cloud.generation,
+            threshold: self.settings.conf_threshold,
+            count: self.settings.match_count,
+            layer: self.settings.layer,
+        })
+    }
+
+    /// Keep the correspondences in step with the settings (non-blocking).
+    pub fn refresh_matches(&mut self, ctx: &egui::Context) {
+        self.matches.poll();
+        if let (Some(scene), Some(key)) = (self.scene.clone(), self.match_key()) {
+            let ctx = ctx.clone();
+            self.matches.request(&scene, key, move || ctx.request_repaint());
+        }
+    }
+
+    /// Like [`Self::refresh_matches`] but waits for the result (snapshots, tests).
+    pub fn refresh_matches_blocking(&mut self) {
+        if let (Some(scene), Some(key)) = (self.scene.clone(), self.match_key()) {
+            self.matches.request(&scene, key, || {});
+            self.matches.wait();
+        }
+    }
+}

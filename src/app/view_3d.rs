@@ -1,0 +1,163 @@
+//! The 3D view: both pointmaps as one cloud (view 2 already in view 1's frame), the query's 3D
+//! point and its correspondence, correspondence segments and camera frusta. Drag orbits,
+//! right/middle-drag or shift-drag pans, scroll zooms, double-click fits; hovering a point
+//! makes its pixel the query, a click pins it.
+
+use std::sync::Arc;
+
+use egui::{Color32, Sense};
+
+use super::state::{AppState, MatchSource};
+use super::widgets::{self, CORR_COLOR, QUERY_COLOR};
+use crate::render::camera::project;
+use crate::render::lines::GpuSegment;
+use crate::render::scene3d::{Frame3d, Scene3dCallback, Versioned};
+
+pub const BACKGROUND: [f32; 3] = [0.07, 0.07, 0.09];
+
+pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+    let Some(scene) = state.scene.clone() else {
+        widgets::placeholder(ui, "No reconstruction yet: open two images and a checkpoint (or a prediction file).");
+        return;
+    };
+    let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
+    if response.double_clicked() {
+        state.camera.fit(scene.bounds);
+    } else if response.dragged() {
+        let d = response.drag_delta();
+        let pan = response.dragged_by(egui::PointerButton::Secondary)
+            || response.dragged_by(egui::PointerButton::Middle)
+            || ui.input(|i| i.modifiers.shift);
+        if pan {
+            state.camera.pan(d.x, d.y, rect.height());
+        } else {
+            state.camera.orbit(d.x, d.y);
+        }
+    }
+    if response.hovered() {
+        let scroll = ui.input(|i| i.smooth_scroll_delta.y);
+        let factor = ui.input(|i| i.zoom_delta()) * (scroll * 0.002).exp();
+        state.camera.zoom(factor);
+    }
+
+    let ppp = ui.ctx().pixels_per_point();
+    let size_px = [(rect.width() * ppp).round().max(1.0) as u32, (rect.height() * ppp).round().max(1.0) as u32];
+    let view_proj = state.camera.view_proj(rect.width() / rect.height().max(1.0));
+    let style = state.point_style();
+
+    if let Some(pos) = response.hover_pos()
+        && !response.dragged()
+    {
+        let local = [pos.x - rect.min.x, pos.y - rect.min.y];
+        let radius = (style.radius_px + 4.0).max(6.0);
+        if let Some((v, x, y)) = super::query::pick_3d(&scene, &view_proj, [rect.width(), rect.height()], local, radius, &style) {
+            if response.clicked() {
+                state.pin(v, x, y);
+            } else {
+                state.hover(v, x, y);
+            }
+        }
+    }
+
+    let segments = segments_3d(state);
+    let frame = Frame3d {
+        view_id: ui.scope_id().value(),
+        size_px,
+        pixels_per_point: ppp,
+        view_proj,
+        background: BACKGROUND,
+        points: scene.cloud.clone(),
+        style,
+        segments,
+    };
+    ui.painter().add(egui_wgpu::Callback::new_paint_callback(rect, Scene3dCallback(frame)));
+
+    let painter = ui.painter_at(rect);
+    if let Some(r) = &state.query_result {
+        let size = [rect.width(), rect.height()];
+        let to_screen = |p: [f32; 3]| project(&view_proj, glam::Vec3::from(p), size).map(|(s, _)| rect.min + egui::vec2(s[0], s[1]));
+        if let Some(p) = to_screen(r.point) {
+            widgets::marker(&painter, p, QUERY_COLOR);
+        }
+        if let Some([cx, cy]) = r.corr
+            && let Some(p) = to_screen(scene.point(1 - r.query.view, cx, cy))
+        {
+            widgets::marker(&painter, p, CORR_COLOR);
+        }
+    }
+    if style.color_mode.uses_colormap() {
+        let label = if style.color_mode == crate::render::points::ColorMode::Depth { "depth" } else { "confidence" };
+        widgets::legend_overlay(&painter, rect, style.colormap, style.value_range, label);
+    }
+    painter.text(
+        rect.right_top() + egui::vec2(-6.0, 6.0),
+        egui::Align2::RIGHT_TOP,
+        format!("{} points ≥ conf {:.1}", visible_count(state), style.conf_threshold),
+        egui::FontId::proportional(11.0),
+        Color32::from_gray(200),
+    );
+}
+
+fn visible_count(state: &AppState) -> usize {
+    let Some(scene) = &state.scene else { return 0 };
+    let s = &state.settings;
+    scene.cloud.data.iter().filter(|p| p.conf >= s.conf_threshold && s.show_view[p.view() as usize & 1]).count()
+}
+
+/// Correspondence segments and frusta, rebuilt only when what they show changes.
+fn segments_3d(state: &mut AppState) -> Arc<Versioned<Vec<GpuSegment>>> {
+    let Some(scene) = state.scene.clone() else { return Versioned::new(Vec::new()) };
+    let s = &state.settings;
+    let matches = state.matches.current.clone().filter(|_| s.matches_in_3d);
+    let key = (
+        scene.cloud.generation,
+        matches.as_ref().map(|m| Arc::as_ptr(m) as usize),
+        s.match_source,
+        s.show_frusta,
+        scene.extras.frusta.len(),
+    );
+    if let Some((k, segs)) = &state.segments_3d
+        && *k == key
+    {
+        return segs.clone();
+    }
+    let mut out = Vec::new();
+    if let Some(m) = &matches {
+        let mut add = |set: &[super::matches::Match], alpha: u8| {
+            for (i, mm) in set.iter().enumerate() {
+                let a = scene.point(0, mm.a[0] as usize, mm.a[1] as usize);
+                let b = scene.point(1, mm.b[0] as usize, mm.b[1] as usize);
+                let c = widgets::match_color(i, set.len());
+                out.push(GpuSegment::new(a, b, 1.5, [c.r(), c.g(), c.b(), alpha]));
+            }
+        };
+        match s.match_source {
+            MatchSource::NearestNeighbours => add(&m.nn, 230),
+            MatchSource::Attention => add(&m.attention, 230),
+            MatchSource::Both => {
+                add(&m.nn, 230);
+                add(&m.attention, 120);
+            }
+        }
+    }
+    if s.show_frusta {
+        let scale = scene.bounds.radius * 0.25;
+        for f in &scene.extras.frusta {
+            let color = if f.view == 0 { [245, 143, 41, 255] } else { [46, 140, 245, 255] };
+            let (w, h) = (f.width as f32, f.height as f32);
+            let world = |u: f32, v: f32, d: f32| {
+                let p = glam::Vec3::new((u - w / 2.0) / f.focal * d, (v - h / 2.0) / f.focal * d, d);
+                f.cam_to_world.transform_point3(p).to_array()
+            };
+            let c = world(w / 2.0, h / 2.0, 0.0);
+            let corners = [world(0.0, 0.0, scale), world(w, 0.0, scale), world(w, h, scale), world(0.0, h, scale)];
+            for k in 0..4 {
+                out.push(GpuSegment::new(c, corners[k], 1.5, color));
+                out.push(GpuSegment::new(corners[k], corners[(k + 1) % 4], 1.5, color));
+            }
+        }
+    }
+    let segs = Versioned::new(out);
+    state.segments_3d = Some((key, segs.clone()));
+    segs
+}

@@ -1,0 +1,129 @@
+//! The image pair side by side with shared zoom/pan. Hovering a pixel makes it the query: a
+//! marker there, its correspondence in the other image joined by a line, and the query
+//! token's cross-attention (chosen layer and head) as a heatmap over the other image.
+//! Optional overlays: confidence, depth or an extra mask, with opacity.
+
+use egui::{Color32, Sense, Stroke};
+
+use super::scene::Scene;
+use super::state::{AppState, Overlay};
+use super::widgets::{self, CORR_COLOR, QUERY_COLOR};
+
+pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+    let Some(scene) = state.scene.clone() else {
+        widgets::placeholder(ui, "No images yet.");
+        return;
+    };
+    let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
+    let (halves, imgs) = widgets::pair_layout(rect, scene.sizes, &state.view2d);
+    handle_pointer(ui, &response, &scene, state, halves, imgs);
+    let (halves, imgs) = widgets::pair_layout(rect, scene.sizes, &state.view2d);
+    let ctx = ui.ctx().clone();
+    for v in 0..2 {
+        let painter = ui.painter_at(halves[v]);
+        painter.rect_filled(halves[v], 0.0, Color32::from_gray(20));
+        draw_image(&ctx, &painter, state, &scene, v, imgs[v]);
+        draw_overlay(&ctx, &painter, state, &scene, v, imgs[v]);
+    }
+    draw_attention(&ctx, ui, state, &scene, halves, imgs);
+    draw_query(ui, state, &scene, halves, imgs);
+    if matches!(state.settings.overlay, Overlay::Confidence | Overlay::Depth) {
+        let (range, label) = overlay_range(state, &scene);
+        widgets::legend_overlay(&ui.painter_at(rect), rect, state.settings.colormap, range, label);
+    }
+}
+
+/// Hover → query, click → pin, drag/scroll → shared zoom and pan; the value under the cursor
+/// goes to `hover_text`.
+pub fn handle_pointer(ui: &egui::Ui, response: &egui::Response, scene: &Scene, state: &mut AppState, halves: [egui::Rect; 2], imgs: [egui::Rect; 2]) {
+    let Some(pos) = response.hover_pos() else { return };
+    let Some(v) = (0..2).find(|&v| halves[v].contains(pos)) else { return };
+    widgets::zoom_pan(ui, response, imgs[v], &mut state.view2d);
+    if response.dragged() {
+        return;
+    }
+    if let Some((x, y)) = widgets::pixel_at(imgs[v], scene.sizes[v], pos) {
+        if response.clicked() {
+            state.pin(v, x, y);
+        } else {
+            state.hover(v, x, y);
+        }
+        let p = scene.point(v, x, y);
+        state.hover_text = Some(format!(
+            "image {} ({x}, {y}): depth {}, conf {}, xyz ({:.3}, {:.3}, {:.3})",
+            v + 1,
+            widgets::fmt_value(p[2]),
+            widgets::fmt_value(scene.conf(v, x, y)),
+            p[0],
+            p[1],
+            p[2]
+        ));
+    }
+}
+
+pub fn draw_image(ctx: &egui::Context, painter: &egui::Painter, state: &mut AppState, scene: &Scene, v: usize, img: egui::Rect) {
+    let key = scene.cloud.generation;
+    let tex = state.textures.get(ctx, &format!("rgb{v}"), key, || widgets::rgb_image(&scene.rgb[v], scene.sizes[v]));
+    painter.image(tex, img, egui::Rect::from_min_max(egui::pos2(0.0, 0.0), egui::pos2(1.0, 1.0)), Color32::WHITE);
+}
+
+fn overlay_range(state: &AppState, scene: &Scene) -> ((f32, f32), &'static str) {
+    match state.settings.overlay {
+        Overlay::Depth => (scene.depth_range, "depth"),
+        _ => (scene.conf_range, "confidence"),
+    }
+}
+
+fn draw_overlay(ctx: &egui::Context, painter: &egui::Painter, state: &mut AppState, scene: &Scene, v: usize, img: egui::Rect) {
+    let s = &state.settings;
+    let alpha = (s.overlay_opacity.clamp(0.0, 1.0) * 255.0) as u8;
+    let (values, range) = match s.overlay {
+        Overlay::None => return,
+        Overlay::Confidence => (None, scene.conf_range),
+        Overlay::Depth => (None, scene.depth_range),
+        Overlay::Mask(i) => match scene.extras.masks.iter().filter(|m| m.view == v).nth(i) {
+            Some(m) if (m.width, m.height) == scene.sizes[v] => (Some(m.data.clone()), (0.0, 1.0)),
+            _ => return,
+        },
+    };
+    let (overlay, cmap) = (s.overlay, s.colormap);
+    let key = (scene.cloud.generation, overlay, cmap, alpha);
+    let tex = state.textures.get(ctx, &format!("overlay{v}"), key, || {
+        let data = values.unwrap_or_else(|| if overlay == Overlay::Depth { scene.depth_map(v) } else { scene.conf_map(v) });
+        widgets::map_image(&data, scene.sizes[v], cmap, range, alpha)
+    });
+    painter.image(tex, img, egui::Rect::from_min_max(egui::pos2(0.0, 0.0), egui::pos2(1.0, 1.0)), Color32::WHITE);
+}
+
+/// The query token's attention over the other image, for the chosen layer and head.
+fn draw_attention(ctx: &egui::Context, ui: &egui::Ui, state: &mut AppState, scene: &Scene, halves: [egui::Rect; 2], imgs: [egui::Rect; 2]) {
+    let Some(r) = &state.query_result else { return };
+    let Some(att) = &r.attention else { return };
+    let other = 1 - r.query.view;
+    let s = &state.settings;
+    let row = att.selected(s.layer).to_vec();
+    let key = (scene.cloud.generation, other, att.token, s.layer, s.head, s.colormap, (s.attention_opacity * 255.0) as u8);
+    let (grid, cmap, opacity) = (att.key_grid, s.colormap, s.attention_opacity);
+    let tex = state.textures.get(ctx, "pair_attention", key, || widgets::heatmap_image(&row, grid, cmap, opacity));
+    ui.painter_at(halves[other]).image(tex, imgs[other], egui::Rect::from_min_max(egui::pos2(0.0, 0.0), egui::pos2(1.0, 1.0)), Color32::WHITE);
+}
+
+fn draw_query(ui: &egui::Ui, state: &AppState, scene: &Scene, halves: [egui::Rect; 2], imgs: [egui::Rect; 2]) {
+    let Some(r) = &state.query_result else { return };
+    let v = r.query.view;
+    let q = widgets::screen_of(imgs[v], scene.sizes[v], [r.query.x as f32 + 0.5, r.query.y as f32 + 0.5]);
+    let painter = ui.painter();
+    if let Some([cx, cy]) = r.corr {
+        let c = widgets::screen_of(imgs[1 - v], scene.sizes[1 - v], [cx as f32 + 0.5, cy as f32 + 0.5]);
+        if halves[v].contains(q) && halves[1 - v].contains(c) {
+            painter.line_segment([q, c], Stroke::new(3.0, Color32::from_black_alpha(160)));
+            painter.line_segment([q, c], Stroke::new(1.5, Color32::from_rgb(255, 230, 60)));
+        }
+        if halves[1 - v].contains(c) {
+            widgets::marker(painter, c, CORR_COLOR);
+        }
+    }
+    if halves[v].contains(q) {
+        widgets::marker(painter, q, QUERY_COLOR);
+    }
+}

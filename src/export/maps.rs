@@ -1,0 +1,40 @@
+//! Depth and confidence of both views as float safetensors (`depth1 [H1, W1]`, `conf1`,
+//! `depth2 [H2, W2]`, `conf2`; depth is z in view 1's frame) and as 16-bit PNGs.
+
+use std::path::Path;
+
+use safetensors::tensor::{Dtype, TensorView};
+
+use crate::error::{Error, Result};
+
+/// A named float map.
+pub struct Map<'a> {
+    pub name: &'a str,
+    pub width: usize,
+    pub height: usize,
+    pub data: &'a [f32],
+}
+
+pub fn write_maps_safetensors(path: &Path, maps: &[Map<'_>]) -> Result<()> {
+    let mut views = Vec::new();
+    for m in maps {
+        if m.data.len() != m.width * m.height {
+            return Err(Error::invalid(format!("map `{}`: {} values for {}x{}", m.name, m.data.len(), m.width, m.height)));
+        }
+        let t = TensorView::new(Dtype::F32, vec![m.height, m.width], bytemuck::cast_slice(m.data)).map_err(|e| Error::invalid(e.to_string()))?;
+        views.push((m.name.to_string(), t));
+    }
+    safetensors::serialize_to_file(views, None, path).map_err(|e| Error::file(path, e.to_string()))
+}
+
+/// `DIR/<name>.png` for each map.
+pub fn write_maps_png16(dir: &Path, maps: &[Map<'_>]) -> Result<Vec<std::path::PathBuf>> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    maps.iter()
+        .map(|m| {
+            let p = dir.join(format!("{}.png", m.name));
+            super::png16::write_png16(&p, m.data, m.width, m.height, m.name)?;
+            Ok(p)
+        })
+        .collect()
+}

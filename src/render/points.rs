@@ -1,0 +1,249 @@
+//! Point cloud renderer.
+//!
+//! How it works: the points live in one storage buffer (`GpuPoint`, 32 bytes each) uploaded once
+//! per prediction; every point is an instance of six vertices, and the vertex shader spans a
+//! camera-facing quad of `radius_px` pixels around the projected centre (no vertex buffer). The
+//! fragment shader cuts the quad to a disc; depth test and write make the nearest point win.
+//! Colour mode, colour map, value range, confidence threshold and per-view visibility are
+//! uniforms, so changing them costs one 112-byte write and never a re-upload.
+
+use bytemuck::{Pod, Zeroable};
+use serde::{Deserialize, Serialize};
+use wgpu::util::DeviceExt;
+
+use super::colormap::Colormap;
+
+/// One point as the shader reads it. Keep in sync with `shaders/render/points.wgsl` (`Point`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable, PartialEq)]
+pub struct GpuPoint {
+    pub pos: [f32; 3],
+    /// Raw confidence (1 + exp).
+    pub conf: f32,
+    /// sRGB r, g, b bytes and the view index (0 or 1) in the top byte.
+    pub rgbv: u32,
+    /// Dynamic-mask probability in [0, 1], negative when unknown.
+    pub mask: f32,
+    pub _pad: [u32; 2],
+}
+const _: () = assert!(std::mem::size_of::<GpuPoint>() == 32);
+
+impl GpuPoint {
+    pub fn new(pos: [f32; 3], conf: f32, rgb: [u8; 3], view: u8, mask: Option<f32>) -> Self {
+        Self { pos, conf, rgbv: u32::from_le_bytes([rgb[0], rgb[1], rgb[2], view]), mask: mask.unwrap_or(-1.0), _pad: [0; 2] }
+    }
+    pub fn view(&self) -> u8 {
+        (self.rgbv >> 24) as u8
+    }
+    pub fn rgb(&self) -> [u8; 3] {
+        let b = self.rgbv.to_le_bytes();
+        [b[0], b[1], b[2]]
+    }
+}
+
+/// How points are coloured.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+pub enum ColorMode {
+    #[default]
+    Rgb,
+    View,
+    Confidence,
+    Depth,
+    /// The dynamic mask, when the prediction has one (else RGB).
+    Mask,
+}
+
+impl ColorMode {
+    pub const ALL: [ColorMode; 5] = [ColorMode::Rgb, ColorMode::View, ColorMode::Confidence, ColorMode::Depth, ColorMode::Mask];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            ColorMode::Rgb => "RGB",
+            ColorMode::View => "view",
+            ColorMode::Confidence => "confidence",
+            ColorMode::Depth => "depth",
+            ColorMode::Mask => "dynamic mask",
+        }
+    }
+
+    fn code(self) -> u32 {
+        match self {
+            ColorMode::Rgb => 0,
+            ColorMode::View => 1,
+            ColorMode::Confidence => 2,
+            ColorMode::Depth => 3,
+            ColorMode::Mask => 4,
+        }
+    }
+
+    /// Whether the mode shows a value through a colour map (and wants a legend).
+    pub fn uses_colormap(self) -> bool {
+        matches!(self, ColorMode::Confidence | ColorMode::Depth)
+    }
+}
+
+/// Per-frame look of the points.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PointStyle {
+    pub radius_px: f32,
+    pub conf_threshold: f32,
+    pub color_mode: ColorMode,
+    pub colormap: Colormap,
+    /// The value range the colour map spans (confidence or depth).
+    pub value_range: (f32, f32),
+    pub show_view: [bool; 2],
+}
+
+/// Keep in sync with `shaders/render/points.wgsl` (`Uniforms`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable)]
+pub struct PointUniforms {
+    pub view_proj: [[f32; 4]; 4],
+    pub viewport: [f32; 2],
+    pub radius_px: f32,
+    pub conf_threshold: f32,
+    pub color_mode: u32,
+    pub colormap: u32,
+    pub value_min: f32,
+    pub value_max: f32,
+    pub view_mask: u32,
+    pub _pad: [u32; 3],
+}
+const _: () = assert!(std::mem::size_of::<PointUniforms>() == 112);
+
+impl PointUniforms {
+    pub fn new(view_proj: glam::Mat4, viewport: [f32; 2], style: &PointStyle, pixels_per_point: f32) -> Self {
+        Self {
+            view_proj: view_proj.to_cols_array_2d(),
+            viewport,
+            radius_px: style.radius_px * pixels_per_point,
+            conf_threshold: style.conf_threshold,
+            color_mode: style.color_mode.code(),
+            colormap: style.colormap.index(),
+            value_min: style.value_range.0,
+            value_max: style.value_range.1,
+            view_mask: style.show_view[0] as u32 | (style.show_view[1] as u32) << 1,
+            _pad: [0; 3],
+        }
+    }
+}
+
+/// The pipeline (long-lived, one per target format).
+pub struct PointRenderer {
+    pipeline: wgpu::RenderPipeline,
+    layout: wgpu::BindGroupLayout,
+}
+
+/// A cloud on the GPU with its uniform buffer and bind group.
+pub struct PointBuffers {
+    uniforms: wgpu::Buffer,
+    bind_group: wgpu::BindGroup,
+    count: u32,
+}
+
+impl PointRenderer {
+    pub fn new(device: &wgpu::Device, color: wgpu::TextureFormat, depth: wgpu::TextureFormat) -> Self {
+        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("points.wgsl"),
+            source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/render/points.wgsl").into()),
+        });
+        let storage = |binding| wgpu::BindGroupLayoutEntry {
+            binding,
+            visibility: wgpu::ShaderStages::VERTEX,
+            ty: wgpu::BindingType::Buffer {
+                ty: wgpu::BufferBindingType::Storage { read_only: true },
+                has_dynamic_offset: false,
+                min_binding_size: None,
+            },
+            count: None,
+        };
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("points"),
+            entries: &[
+                wgpu::BindGroupLayoutEntry {
+                    binding: 0,
+                    visibility: wgpu::ShaderStages::VERTEX,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: false,
+                        min_binding_size: None,
+                    },
+                    count: None,
+                },
+                storage(1),
+                storage(2),
+            ],
+        });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("points"),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("points"),
+            layout: Some(&pipeline_layout),
+            vertex: wgpu::VertexState {
+                module: &shader,
+                entry_point: Some("vs_main"),
+                compilation_options: Default::default(),
+                buffers: &[],
+            },
+            fragment: Some(wgpu::FragmentState {
+                module: &shader,
+                entry_point: Some("fs_main"),
+                compilation_options: Default::default(),
+                targets: &[Some(wgpu::ColorTargetState { format: color, blend: None, write_mask: wgpu::ColorWrites::ALL })],
+            }),
+            primitive: wgpu::PrimitiveState::default(),
+            depth_stencil: Some(wgpu::DepthStencilState {
+                format: depth,
+                depth_write_enabled: Some(true),
+                depth_compare: Some(wgpu::CompareFunction::Less),
+                stencil: Default::default(),
+                bias: Default::default(),
+            }),
+            multisample: wgpu::MultisampleState::default(),
+            multiview_mask: None,
+            cache: None,
+        });
+        Self { pipeline, layout }
+    }
+
+    /// Upload a cloud (`lut` = [`super::colormap::lut_all`] on the GPU).
+    pub fn upload(&self, device: &wgpu::Device, points: &[GpuPoint], lut: &wgpu::Buffer) -> PointBuffers {
+        let uniforms = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("points uniforms"),
+            size: std::mem::size_of::<PointUniforms>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        // An empty storage binding is invalid: keep one hidden point.
+        let hidden = [GpuPoint::new([0.0; 3], f32::NEG_INFINITY, [0; 3], 0, None)];
+        let data: &[GpuPoint] = if points.is_empty() { &hidden } else { points };
+        let storage = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("points"),
+            contents: bytemuck::cast_slice(data),
+            usage: wgpu::BufferUsages::STORAGE,
+        });
+        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("points"),
+            layout: &self.layout,
+            entries: &[
+                wgpu::BindGroupEntry { binding: 0, resource: uniforms.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 1, resource: storage.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 2, resource: lut.as_entire_binding() },
+            ],
+        });
+        PointBuffers { uniforms, bind_group, count: points.len() as u32 }
+    }
+
+    pub fn draw(&self, queue: &wgpu::Queue, pass: &mut wgpu::RenderPass<'_>, buffers: &PointBuffers, uniforms: &PointUniforms) {
+        if buffers.count == 0 {
+            return;
+        }
+        queue.write_buffer(&buffers.uniforms, 0, bytemuck::bytes_of(uniforms));
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &buffers.bind_group, &[]);
+        pass.draw(0..6, 0..buffers.count);
+    }
+}

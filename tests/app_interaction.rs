@@ -1,0 +1,189 @@
+//! Interaction tests: hover and click pixels through the real views in a kittest harness and
+//! check the query, its attention heatmap and its correspondence change as they should.
+
+mod app_common;
+
+use app_common::{PATCH, SIZE1, SIZE2, target_cell};
+use d2viz::app::headless::{Canvas, harness};
+use d2viz::app::query::{HeadSel, LayerSel};
+use d2viz::app::state::{AppState, Settings, View2d, ViewKind};
+use d2viz::app::widgets::{pair_layout, screen_of};
+use d2viz::prediction::Direction;
+use d2viz::render::camera::project;
+use egui::{Pos2, Rect, pos2};
+
+const SIZE: [u32; 2] = [480, 300];
+
+/// The views fill the harness canvas inside kittest's 8-point panel margin.
+fn view_rect() -> Rect {
+    Rect::from_min_max(pos2(8.0, 8.0), pos2(SIZE[0] as f32 - 8.0, SIZE[1] as f32 - 8.0))
+}
+
+fn pair_imgs() -> [Rect; 2] {
+    pair_layout(view_rect(), [SIZE1, SIZE2], &View2d::default()).1
+}
+
+fn settings() -> Settings {
+    Settings { layer: LayerSel::Layer(1), head: HeadSel::Head(0), ..Settings::default() }
+}
+
+fn pixel_screen(view: usize, x: usize, y: usize) -> Pos2 {
+    let size = if view == 0 { SIZE1 } else { SIZE2 };
+    screen_of(pair_imgs()[view], size, [x as f32 + 0.5, y as f32 + 0.5])
+}
+
+fn argmax(v: &[f32]) -> usize {
+    v.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).unwrap().0
+}
+
+/// Brute-force nearest pixel of `view` to a 3D point (independent of the k-d tree).
+fn brute_nn(state: &AppState, view: usize, p: [f32; 3]) -> [usize; 2] {
+    let scene = state.scene.as_ref().unwrap();
+    let (w, h) = scene.sizes[view];
+    let mut best = (f32::INFINITY, [0, 0]);
+    for y in 0..h {
+        for x in 0..w {
+            let q = scene.point(view, x, y);
+            let d = (0..3).map(|k| (q[k] - p[k]).powi(2)).sum::<f32>();
+            if d < best.0 {
+                best = (d, [x, y]);
+            }
+        }
+    }
+    best.1
+}
+
+fn rgb_at(img: &image::RgbaImage, p: Pos2) -> [i32; 3] {
+    let px = img.get_pixel(p.x as u32, p.y as u32).0;
+    [px[0] as i32, px[1] as i32, px[2] as i32]
+}
+
+fn diff(a: [i32; 3], b: [i32; 3]) -> i32 {
+    (0..3).map(|k| (a[k] - b[k]).abs()).sum()
+}
+
+#[test]
+fn hovering_image_1_sets_query_attention_and_correspondence() {
+    let st = AppState::with_scene(app_common::small_scene(), settings());
+    let mut h = harness(Canvas { state: st, view: ViewKind::Pair }, SIZE);
+    h.run_steps(1);
+    let before = h.render().unwrap();
+
+    let (x, y) = (100, 60);
+    h.hover_at(pixel_screen(0, x, y));
+    h.run_steps(2);
+    let after = h.render().unwrap();
+    let st = &h.state().state;
+    let q = st.query.expect("hover sets the query");
+    assert_eq!((q.view, q.x, q.y, q.pinned), (0, x, y, false));
+
+    let r = st.query_result.as_ref().unwrap();
+    let att = r.attention.as_ref().expect("attention for the query");
+    assert_eq!(att.dir, Direction::OneToTwo);
+    assert_eq!(att.token, (y / PATCH) * (SIZE1.0 / PATCH) + x / PATCH);
+    let key_grid = (SIZE2.1 / PATCH, SIZE2.0 / PATCH);
+    let (tr, tc) = target_cell(0, y / PATCH, x / PATCH, key_grid);
+    assert_eq!(argmax(att.selected(LayerSel::Layer(1))), tr * key_grid.1 + tc, "head 0 attends to the mirrored cell");
+
+    let corr = r.corr.expect("a correspondence");
+    assert_eq!(corr, brute_nn(st, 1, st.scene.as_ref().unwrap().point(0, x, y)));
+
+    // The heatmap is drawn over image 2: its peak cell changes much more than a far cell.
+    let cell_center = |r: usize, c: usize| pixel_screen(1, c * PATCH + PATCH / 2, r * PATCH + PATCH / 2);
+    let peak = cell_center(tr, tc);
+    let far = cell_center((tr + key_grid.0 / 2) % key_grid.0, (tc + key_grid.1 / 2) % key_grid.1);
+    let (d_peak, d_far) = (diff(rgb_at(&before, peak), rgb_at(&after, peak)), diff(rgb_at(&before, far), rgb_at(&after, far)));
+    assert!(d_peak > d_far + 60, "heatmap peak not at the attended cell: Δpeak {d_peak}, Δfar {d_far}");
+}
+
+#[test]
+fn hovering_image_2_flips_the_direction_and_head_choice_moves_the_peak() {
+    let st = AppState::with_scene(app_common::small_scene(), settings());
+    let mut h = harness(Canvas { state: st, view: ViewKind::Attention }, SIZE);
+    h.run_steps(1);
+    // The attention view shows the query's image on the left; start from image 2 via the API,
+    // then hover in the attention view's query image.
+    h.state_mut().state.hover(1, 40, 200);
+    h.run_steps(1);
+    let st = &h.state().state;
+    let att = st.query_result.as_ref().unwrap().attention.clone().unwrap();
+    assert_eq!(att.dir, Direction::TwoToOne);
+    let key_grid = (SIZE1.1 / PATCH, SIZE1.0 / PATCH);
+    let (r, c) = (200 / PATCH, 40 / PATCH);
+    let (tr, tc) = target_cell(0, r, c, key_grid);
+    assert_eq!(argmax(att.selected(LayerSel::Layer(1))), tr * key_grid.1 + tc);
+
+    h.state_mut().state.settings.head = HeadSel::Head(1);
+    h.state_mut().state.update_query();
+    let att1 = h.state().state.query_result.as_ref().unwrap().attention.clone().unwrap();
+    let (tr1, tc1) = target_cell(1, r, c, key_grid);
+    assert_eq!(argmax(att1.selected(LayerSel::Layer(1))), tr1 * key_grid.1 + tc1, "head 1 keeps the cell");
+    assert_ne!(att.selected(LayerSel::Layer(1)), att1.selected(LayerSel::Layer(1)));
+}
+
+#[test]
+fn click_pins_the_query_and_escape_clears_it() {
+    let st = AppState::with_scene(app_common::small_scene(), settings());
+    let mut h = harness(Canvas { state: st, view: ViewKind::Pair }, SIZE);
+    h.run_steps(1);
+    let p = pixel_screen(0, 30, 40);
+    h.hover_at(p);
+    h.drag_at(p);
+    h.run_steps(1);
+    h.drop_at(p);
+    h.run_steps(1);
+    let q = h.state().state.query.unwrap();
+    assert!(q.pinned && (q.view, q.x, q.y) == (0, 30, 40), "{q:?}");
+    h.hover_at(pixel_screen(1, 150, 200));
+    h.run_steps(1);
+    let q2 = h.state().state.query.unwrap();
+    assert_eq!(q, q2, "a pinned query does not follow the cursor");
+    h.key_press(egui::Key::Escape);
+    h.run_steps(1);
+    assert!(h.state().state.query.is_none() && h.state().state.query_result.is_none());
+}
+
+#[test]
+fn hovering_a_3d_point_makes_its_pixel_the_query() {
+    let st = AppState::with_scene(app_common::small_scene(), settings());
+    let mut h = harness(Canvas { state: st, view: ViewKind::View3d }, SIZE);
+    h.run_steps(1);
+    let rect = view_rect();
+    let (target_view, tx, ty) = (0, 128, 96);
+    let (screen, vp) = {
+        let st = &h.state().state;
+        let vp = st.camera.view_proj(rect.width() / rect.height());
+        let p = st.scene.as_ref().unwrap().point(target_view, tx, ty);
+        let (s, _) = project(&vp, glam::Vec3::from(p), [rect.width(), rect.height()]).expect("point in front of the camera");
+        (rect.min + egui::vec2(s[0], s[1]), vp)
+    };
+    h.hover_at(screen);
+    h.run_steps(2);
+    let st = &h.state().state;
+    let q = st.query.expect("hovering a point sets the query");
+    // The picked point projects under the cursor (the front-most within the pick radius).
+    let p = st.scene.as_ref().unwrap().point(q.view, q.x, q.y);
+    let (s, _) = project(&vp, glam::Vec3::from(p), [rect.width(), rect.height()]).unwrap();
+    let d = ((rect.min.x + s[0] - screen.x).powi(2) + (rect.min.y + s[1] - screen.y).powi(2)).sqrt();
+    assert!(d <= 6.0, "picked point is {d} px from the cursor");
+    assert!(st.query_result.as_ref().unwrap().attention.is_some());
+}
+
+#[test]
+fn threshold_changes_the_cloud_without_a_new_result() {
+    let st = AppState::with_scene(app_common::small_scene(), settings());
+    let mut h = harness(Canvas { state: st, view: ViewKind::View3d }, SIZE);
+    h.run_steps(2);
+    let scene_before = std::sync::Arc::as_ptr(h.state().state.scene.as_ref().unwrap());
+    let count_lit = |img: &image::RgbaImage| {
+        let bg = d2viz::app::view_3d::BACKGROUND.map(|c| (c * 255.0).round() as i32);
+        img.pixels().filter(|p| diff([p.0[0] as i32, p.0[1] as i32, p.0[2] as i32], bg) > 6).count()
+    };
+    let low = count_lit(&h.render().unwrap());
+    h.state_mut().state.settings.conf_threshold = 1e9;
+    h.run_steps(2);
+    let none = count_lit(&h.render().unwrap());
+    assert!(low > 10_000, "cloud drawn: {low} lit pixels");
+    assert!(none < low / 10, "threshold hides points: {none} vs {low}");
+    assert_eq!(scene_before, std::sync::Arc::as_ptr(h.state().state.scene.as_ref().unwrap()));
+}
