@@ -99,12 +99,12 @@ fn hovering_image_1_sets_query_attention_and_correspondence() {
 #[test]
 fn hovering_image_2_flips_the_direction_and_head_choice_moves_the_peak() {
     let st = AppState::with_scene(app_common::small_scene(), settings());
-    let mut h = harness(Canvas { state: st, view: ViewKind::Attention }, SIZE);
+    let mut h = harness(Canvas { state: st, view: ViewKind::Pair }, SIZE);
     h.run_steps(1);
-    // The attention view shows the query's image on the left; start from image 2 via the API,
-    // then hover in the attention view's query image.
-    h.state_mut().state.hover(1, 40, 200);
+    h.hover_at(pixel_screen(1, 40, 200));
     h.run_steps(1);
+    let q = h.state().state.query.unwrap();
+    assert_eq!((q.view, q.x, q.y), (1, 40, 200));
     let st = &h.state().state;
     let att = st.query_result.as_ref().unwrap().attention.clone().unwrap();
     assert_eq!(att.dir, Direction::TwoToOne);
@@ -175,9 +175,13 @@ fn threshold_changes_the_cloud_without_a_new_result() {
     let mut h = harness(Canvas { state: st, view: ViewKind::View3d }, SIZE);
     h.run_steps(2);
     let scene_before = std::sync::Arc::as_ptr(h.state().state.scene.as_ref().unwrap());
+    let r = view_rect();
     let count_lit = |img: &image::RgbaImage| {
         let bg = d2viz::app::view_3d::BACKGROUND.map(|c| (c * 255.0).round() as i32);
-        img.pixels().filter(|p| diff([p.0[0] as i32, p.0[1] as i32, p.0[2] as i32], bg) > 6).count()
+        img.enumerate_pixels()
+            .filter(|(x, y, _)| r.contains(pos2(*x as f32 + 0.5, *y as f32 + 0.5)))
+            .filter(|(_, _, p)| diff([p.0[0] as i32, p.0[1] as i32, p.0[2] as i32], bg) > 6)
+            .count()
     };
     let low = count_lit(&h.render().unwrap());
     h.state_mut().state.settings.conf_threshold = 1e9;

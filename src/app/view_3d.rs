@@ -47,15 +47,12 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
 
     if let Some(pos) = response.hover_pos()
         && !response.dragged()
+        && (response.clicked() || widgets::pointer_moved(ui))
     {
         let local = [pos.x - rect.min.x, pos.y - rect.min.y];
         let radius = (style.radius_px + 4.0).max(6.0);
         if let Some((v, x, y)) = super::query::pick_3d(&scene, &view_proj, [rect.width(), rect.height()], local, radius, &style) {
-            if response.clicked() {
-                state.pin(v, x, y);
-            } else {
-                state.hover(v, x, y);
-            }
+            if response.clicked() { state.pin(v, x, y) } else { state.hover(v, x, y) }
         }
     }
 

@@ -43,7 +43,11 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     if let Some(pos) = resp.hover_pos()
         && let Some((x, y)) = widgets::pixel_at(qimg, scene.sizes[qv], pos)
     {
-        if resp.clicked() { state.pin(qv, x, y) } else { state.hover(qv, x, y) }
+        if resp.clicked() {
+            state.pin(qv, x, y)
+        } else if widgets::pointer_moved(ui) {
+            state.hover(qv, x, y)
+        }
     }
     super::view_pair::draw_image(&ctx, &ui.painter_at(left), state, &scene, qv, qimg);
     super::view_pair::draw_image(&ctx, &ui.painter_at(right), state, &scene, 1 - qv, kimg);
@@ -138,8 +142,8 @@ pub fn layout(rect: Rect, sizes: [(usize, usize); 2], query_view: usize, layers:
 
 fn dir_label(dir: Direction) -> &'static str {
     match dir {
-        Direction::OneToTwo => "1→2",
-        Direction::TwoToOne => "2→1",
+        Direction::OneToTwo => "1->2",
+        Direction::TwoToOne => "2->1",
     }
 }
 

@@ -45,7 +45,7 @@ pub fn handle_pointer(ui: &egui::Ui, response: &egui::Response, scene: &Scene, s
     if let Some((x, y)) = widgets::pixel_at(imgs[v], scene.sizes[v], pos) {
         if response.clicked() {
             state.pin(v, x, y);
-        } else {
+        } else if widgets::pointer_moved(ui) {
             state.hover(v, x, y);
         }
         let p = scene.point(v, x, y);

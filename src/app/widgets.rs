@@ -41,6 +41,12 @@ pub fn pair_layout(rect: Rect, sizes: [(usize, usize); 2], view: &View2d) -> ([R
     ([left, right], [image_rect(left, sizes[0], view), image_rect(right, sizes[1], view)])
 }
 
+/// Did the pointer move this frame? Hover moves the query only then, so a query cleared with
+/// Esc stays cleared until the mouse moves again.
+pub fn pointer_moved(ui: &egui::Ui) -> bool {
+    ui.input(|i| i.events.iter().any(|e| matches!(e, egui::Event::PointerMoved(_))))
+}
+
 /// Zoom with the scroll wheel about the cursor, pan with a drag; double-click resets.
 pub fn zoom_pan(ui: &egui::Ui, response: &egui::Response, img: Rect, view: &mut View2d) {
     if response.double_clicked() {
