@@ -14,7 +14,8 @@ struct Uniforms {
     value_max: f32,
     // Bit v set: view v is drawn.
     view_mask: u32,
-    _pad0: u32,
+    // Draw every stride-th point (a lighter cloud while the camera moves).
+    stride: u32,
     _pad1: u32,
     _pad2: u32,
 };
@@ -61,7 +62,7 @@ fn vs_main(@builtin(vertex_index) vi: u32, @builtin(instance_index) ii: u32) -> 
         vec2<f32>(-1.0, -1.0), vec2<f32>(1.0, -1.0), vec2<f32>(1.0, 1.0),
         vec2<f32>(-1.0, -1.0), vec2<f32>(1.0, 1.0), vec2<f32>(-1.0, 1.0),
     );
-    let p = points[ii];
+    let p = points[ii * u.stride];
     let view = (p.rgbv >> 24u) & 1u;
     let clip = u.view_proj * vec4<f32>(p.pos, 1.0);
     var out: VsOut;

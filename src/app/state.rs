@@ -279,6 +279,7 @@ impl AppState {
             colormap: s.colormap,
             value_range: range,
             show_view: s.show_view,
+            stride: 1,
         }
     }
 

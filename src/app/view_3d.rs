@@ -15,6 +15,9 @@ use crate::render::scene3d::{Frame3d, Scene3dCallback, Versioned};
 
 pub const BACKGROUND: [f32; 3] = [0.07, 0.07, 0.09];
 
+/// Point budget while the camera moves (the full cloud is drawn once it stops).
+pub const MOVING_POINTS: usize = 100_000;
+
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.scene.clone() else {
         widgets::placeholder(ui, "No reconstruction yet: open two images and a checkpoint (or a prediction file).");
@@ -43,7 +46,12 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let ppp = ui.ctx().pixels_per_point();
     let size_px = [(rect.width() * ppp).round().max(1.0) as u32, (rect.height() * ppp).round().max(1.0) as u32];
     let view_proj = state.camera.view_proj(rect.width() / rect.height().max(1.0));
-    let style = state.point_style();
+    let mut style = state.point_style();
+    // While the camera moves, draw at most MOVING_POINTS points so orbiting stays fluid.
+    let moving = response.dragged() || ui.input(|i| i.smooth_scroll_delta.y != 0.0 || i.zoom_delta() != 1.0);
+    if moving {
+        style.stride = (scene.cloud.data.len() / MOVING_POINTS).max(1) as u32;
+    }
 
     if let Some(pos) = response.hover_pos()
         && !response.dragged()

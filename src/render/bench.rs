@@ -2,7 +2,8 @@
 //!
 //! How it works: a device without a surface, the same [`Scene3dRenderer`] the app uses, a
 //! deterministic cloud (a wavy sheet like a depth map), and `frames` orbiting frames at
-//! 1280×800, each submitted and waited for, so the time is what a frame really costs the adapter.
+//! 1280×800, each submitted and waited for, so the time is what a frame really costs the adapter;
+//! once with every point (a still frame) and once with the view's moving-camera stride.
 
 use std::time::Instant;
 
@@ -11,6 +12,7 @@ use super::colormap::Colormap;
 use super::lines::GpuSegment;
 use super::points::{ColorMode, GpuPoint, PointStyle};
 use super::scene3d::{Frame3d, Scene3dRenderer, Versioned, COLOR_FORMAT};
+use crate::app::view_3d::MOVING_POINTS;
 use crate::error::{Error, Result};
 
 /// A device for offscreen rendering (no display needed).
@@ -50,9 +52,10 @@ pub fn bench_render(points: usize, frames: usize) -> Result<String> {
         colormap: Colormap::Turbo,
         value_range: (0.0, 1.0),
         show_view: [true, true],
+        stride: 1,
     };
     let size = [1280u32, 800u32];
-    let frame_at = |i: usize| {
+    let frame_at = |i: usize, stride: u32| {
         let cam = OrbitCamera::looking_at(bounds, i as f32 * 2.0, 15.0, 2.5);
         Frame3d {
             view_id: 0,
@@ -61,33 +64,39 @@ pub fn bench_render(points: usize, frames: usize) -> Result<String> {
             view_proj: cam.view_proj(size[0] as f32 / size[1] as f32),
             background: [0.1, 0.1, 0.1],
             points: cloud.clone(),
-            style,
+            style: PointStyle { stride, ..style },
             segments: segments.clone(),
         }
     };
-    let mut render = |i: usize| -> Result<f64> {
+    let mut render = |i: usize, stride: u32| -> Result<f64> {
         let t = Instant::now();
         let mut enc = device.create_command_encoder(&Default::default());
-        renderer.encode(&device, &queue, &mut enc, &frame_at(i));
+        renderer.encode(&device, &queue, &mut enc, &frame_at(i, stride));
         queue.submit([enc.finish()]);
         device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| Error::Gpu(e.to_string()))?;
         Ok(t.elapsed().as_secs_f64() * 1e3)
     };
     // The first frame uploads the cloud and compiles pipelines: reported apart.
-    let first = render(0)?;
-    let mut times: Vec<f64> = (1..=frames.max(1)).map(&mut render).collect::<Result<_>>()?;
-    times.sort_by(f64::total_cmp);
-    let mean = times.iter().sum::<f64>() / times.len() as f64;
-    let median = times[times.len() / 2];
+    let first = render(0, 1)?;
+    let mut stats = |stride: u32| -> Result<(f64, f64)> {
+        let mut t: Vec<f64> = (1..=frames.max(1)).map(|i| render(i, stride)).collect::<Result<_>>()?;
+        t.sort_by(f64::total_cmp);
+        Ok((t[t.len() / 2], t.iter().sum::<f64>() / t.len() as f64))
+    };
+    let (median, mean) = stats(1)?;
+    let moving_stride = (points / MOVING_POINTS).max(1) as u32;
+    let (m_median, m_mean) = stats(moving_stride)?;
     Ok(format!(
         "render: {points} points, {}x{} px, adapter {} ({:?}, {:?})\n\
-         render: first frame (upload) {first:.1} ms; {} frames: median {median:.1} ms, mean {mean:.1} ms ({:.1} fps)\n",
+         render: first frame (upload) {first:.1} ms\n\
+         render: still frame (all points): median {median:.1} ms, mean {mean:.1} ms ({:.1} fps) over {frames} frames\n\
+         render: moving frame (every {moving_stride}th point, <= {MOVING_POINTS}): median {m_median:.1} ms, mean {m_mean:.1} ms ({:.1} fps)\n",
         size[0],
         size[1],
         info.name,
         info.backend,
         info.device_type,
-        times.len(),
-        1e3 / median
+        1e3 / median,
+        1e3 / m_median
     ))
 }

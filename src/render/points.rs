@@ -4,8 +4,8 @@
 //! per prediction; every point is an instance of six vertices, and the vertex shader spans a
 //! camera-facing quad of `radius_px` pixels around the projected centre (no vertex buffer). The
 //! fragment shader cuts the quad to a disc; depth test and write make the nearest point win.
-//! Colour mode, colour map, value range, confidence threshold and per-view visibility are
-//! uniforms, so changing them costs one 112-byte write and never a re-upload.
+//! Colour mode, colour map, value range, confidence threshold, per-view visibility and a draw
+//! stride (every k-th point while the camera moves) are uniforms, so changing them costs one 112-byte write and never a re-upload.
 
 use bytemuck::{Pod, Zeroable};
 use serde::{Deserialize, Serialize};
@@ -92,6 +92,8 @@ pub struct PointStyle {
     /// The value range the colour map spans (confidence or depth).
     pub value_range: (f32, f32),
     pub show_view: [bool; 2],
+    /// Draw every `stride`-th point (1 = all); the 3D view raises it while the camera moves.
+    pub stride: u32,
 }
 
 /// Keep in sync with `shaders/render/points.wgsl` (`Uniforms`).
@@ -107,7 +109,8 @@ pub struct PointUniforms {
     pub value_min: f32,
     pub value_max: f32,
     pub view_mask: u32,
-    pub _pad: [u32; 3],
+    pub stride: u32,
+    pub _pad: [u32; 2],
 }
 const _: () = assert!(std::mem::size_of::<PointUniforms>() == 112);
 
@@ -123,7 +126,8 @@ impl PointUniforms {
             value_min: style.value_range.0,
             value_max: style.value_range.1,
             view_mask: style.show_view[0] as u32 | (style.show_view[1] as u32) << 1,
-            _pad: [0; 3],
+            stride: style.stride.max(1),
+            _pad: [0; 2],
         }
     }
 }
@@ -244,6 +248,6 @@ impl PointRenderer {
         queue.write_buffer(&buffers.uniforms, 0, bytemuck::bytes_of(uniforms));
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, &buffers.bind_group, &[]);
-        pass.draw(0..6, 0..buffers.count);
+        pass.draw(0..6, 0..buffers.count.div_ceil(uniforms.stride.max(1)));
     }
 }
