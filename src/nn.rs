@@ -20,7 +20,7 @@ impl PointIndex {
                 kept.push(*p);
             }
         }
-        // Construction fails only on an empty slice (or > u32::MAX points).
+        // Construction fails only past u32::MAX points.
         let tree = ImmutableKdTree::new_from_slice(&kept).ok();
         Self { tree, ids }
     }
@@ -36,11 +36,11 @@ impl PointIndex {
     /// Index and squared distance of the point nearest to `p`.
     pub fn nearest(&self, p: [f32; 3]) -> Option<(usize, f32)> {
         let tree = self.tree.as_ref()?;
-        if !p.iter().all(|v| v.is_finite()) {
+        if self.ids.is_empty() || !p.iter().all(|v| v.is_finite()) {
             return None;
         }
         let r = tree.query(&p).nearest_one::<SquaredEuclidean<f32>>().execute();
-        Some((self.ids[r.item as usize] as usize, r.distance))
+        Some((*self.ids.get(r.item as usize)? as usize, r.distance))
     }
 }
 

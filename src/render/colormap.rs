@@ -118,11 +118,13 @@ mod tests {
 
     #[test]
     fn ends_match_the_published_maps() {
-        // Turbo starts dark blue-violet and ends dark red; viridis runs dark purple to yellow.
-        let t0 = Colormap::Turbo.map(0.0);
-        let t1 = Colormap::Turbo.map(1.0);
-        assert!(t0[2] > t0[0] && t0[2] > t0[1], "{t0:?}");
-        assert!(t1[0] > 100 && t1[0] > t1[1] && t1[0] > t1[2], "{t1:?}");
+        // Turbo: blue at 0.15, green near the middle, dark red at 1 (the polynomial fit is
+        // near-black at 0); viridis runs dark purple to yellow.
+        let t = |v| Colormap::Turbo.map(v);
+        let (b, m, r) = (t(0.15), t(0.5), t(1.0));
+        assert!(b[2] > b[0] + 100 && b[2] > b[1], "{b:?}");
+        assert!(m[1] > 200 && m[1] > m[2], "{m:?}");
+        assert!(r[0] > 100 && r[0] > r[1] + 80 && r[0] > r[2] + 80, "{r:?}");
         let v0 = Colormap::Viridis.map(0.0);
         let v1 = Colormap::Viridis.map(1.0);
         assert!(v0[0] > 50 && v0[1] < 20 && v0[2] > 70, "{v0:?}");
