@@ -101,13 +101,13 @@ impl Scene {
         }
         let rgb = [pred.view1.rgb8(), pred.view2.rgb8()];
         let mut cloud = Vec::with_capacity(sizes[0].0 * sizes[0].1 + sizes[1].0 * sizes[1].1);
-        for v in 0..2 {
+        for (v, img) in rgb.iter().enumerate() {
             let (pts, conf) = if v == 0 { (&pred.pts3d1, &pred.conf1) } else { (&pred.pts3d2, &pred.conf2) };
             let mask = if v == 0 { &pred.dyn_logit1 } else { &pred.dyn_logit2 };
             for i in 0..conf.data.len() {
                 let p = [pts.data[3 * i], pts.data[3 * i + 1], pts.data[3 * i + 2]];
                 let m = mask.as_ref().and_then(|t| t.data.get(i)).map(|&l| 1.0 / (1.0 + (-l).exp()));
-                let c = [rgb[v][3 * i], rgb[v][3 * i + 1], rgb[v][3 * i + 2]];
+                let c = [img[3 * i], img[3 * i + 1], img[3 * i + 2]];
                 cloud.push(GpuPoint::new(p, conf.data[i], c, v as u8, m));
             }
         }

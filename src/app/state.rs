@@ -157,6 +157,7 @@ impl Textures {
     }
 }
 
+#[derive(Default)]
 pub struct AppState {
     pub scene: Option<Arc<Scene>>,
     pub settings: Settings,
@@ -175,23 +176,6 @@ pub struct AppState {
 
 /// (scene, match set, source, frusta shown, frusta count).
 pub type Segments3dKey = (u64, Option<usize>, MatchSource, bool, usize);
-
-impl Default for AppState {
-    fn default() -> Self {
-        Self {
-            scene: None,
-            settings: Settings::default(),
-            query: None,
-            query_result: None,
-            camera: OrbitCamera::default(),
-            view2d: View2d::default(),
-            matches: MatchJobs::default(),
-            textures: Textures::default(),
-            hover_text: None,
-            segments_3d: None,
-        }
-    }
-}
 
 impl AppState {
     pub fn with_scene(scene: Scene, settings: Settings) -> Self {
