@@ -25,8 +25,17 @@ pub fn render_state() -> egui_wgpu::RenderState {
 
 /// A harness drawing `canvas.view` over a `size` canvas (points = pixels); kittest frames the
 /// view with an 8-point panel margin.
+/// A missing glyph panics here (a bug the tests should catch); see [`render_views`].
 pub fn harness(canvas: Canvas, size: [u32; 2]) -> Harness<'static, Canvas> {
-    Harness::builder()
+    harness_with(canvas, size, true)
+}
+
+fn harness_with(canvas: Canvas, size: [u32; 2], strict_glyphs: bool) -> Harness<'static, Canvas> {
+    let mut builder = Harness::builder();
+    if !strict_glyphs {
+        builder = builder.allow_missing_glyphs();
+    }
+    builder
         .with_size(egui::vec2(size[0] as f32, size[1] as f32))
         .with_pixels_per_point(1.0)
         .renderer(WgpuTestRenderer::from_render_state(render_state()))
@@ -41,11 +50,12 @@ pub fn harness(canvas: Canvas, size: [u32; 2]) -> Harness<'static, Canvas> {
         )
 }
 
-/// Render each view once; correspondences are computed (blocking) first so they are on the picture.
+/// Render each view once; correspondences are computed (blocking) first so they are on the
+/// picture. Characters the fonts lack (in user file names, say) draw as boxes, never a panic.
 pub fn render_views(state: AppState, views: &[ViewKind], size: [u32; 2]) -> Result<Vec<(ViewKind, image::RgbaImage)>> {
     let mut canvas = Canvas { state, view: views.first().copied().unwrap_or(ViewKind::View3d) };
     canvas.state.refresh_matches_blocking();
-    let mut h = harness(canvas, size);
+    let mut h = harness_with(canvas, size, false);
     let mut out = Vec::new();
     for &v in views {
         h.state_mut().view = v;
