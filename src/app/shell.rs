@@ -318,7 +318,8 @@ impl eframe::App for D2vizApp {
         if ctx.input(|i| i.key_pressed(egui::Key::Escape)) {
             self.state.clear_query();
         }
-        self.state.hover_text = None;
+        // The status line is laid out before the views: it shows what they reported last frame.
+        let hover_text = self.state.hover_text.take();
         self.state.refresh_matches(&ctx);
 
         egui::Panel::top("menu").show(ui, |ui| self.menu(ui));
@@ -335,7 +336,7 @@ impl eframe::App for D2vizApp {
             if let Some(i) = dismiss {
                 self.session.errors.remove(i);
             }
-            ui.label(self.state.hover_text.clone().unwrap_or_else(|| "hover an image or a 3D point · click pins · Esc clears".into()));
+            ui.label(hover_text.unwrap_or_else(|| "hover an image or a 3D point · click pins · Esc clears".into()));
         });
         egui::Panel::left("side").resizable(true).default_size(300.0).show(ui, |ui| {
             super::side_panel::show(ui, &mut self.state, &mut self.session);
