@@ -1,0 +1,130 @@
+//! Pointmap flow and flow pictures.
+//!
+//! Pointmap flow (D²USt3R §5 "dynamic alignment"): with both pointmaps of a pair in one frame,
+//! each query pixel is matched to the target pixel whose 3D point is nearest (Euclidean), and the
+//! flow is the offset to it. With `X^{2,1}` as queries and `X^{1,1}` as targets this is `flow_21`
+//! (the backward flow `b`); from the reverse run (`X^{1,2}` against `X^{2,2}`) it is `flow_12`.
+//! Offsets are whole pixels (matches are pixel centres).
+//!
+//! The colour wheel is the Middlebury one (Baker et al. 2011, 55 hues: red–yellow 15,
+//! yellow–green 6, green–cyan 4, cyan–blue 11, blue–magenta 13, magenta–red 6): hue = direction,
+//! saturation = magnitude / max magnitude, over-range vectors darkened to 75 %, unknown = black.
+
+use super::map::{FlowMap, Map, PointMap, is_finite2};
+use super::nn::PointIndex;
+
+/// For each query pixel, the offset to the target pixel whose point is nearest; unknown
+/// (NaN) where the query point is not finite or the target has no finite point.
+pub fn pointmap_flow(queries: &PointMap, targets: &PointMap) -> FlowMap {
+    let index = PointIndex::new(&targets.data, None);
+    let tw = targets.width;
+    let hits = index.nearest_all(&queries.data);
+    let data = hits
+        .iter()
+        .enumerate()
+        .map(|(i, h)| match h {
+            Some(n) => {
+                let (qx, qy) = (i % queries.width, i / queries.width);
+                let (tx, ty) = (n.index % tw, n.index / tw);
+                [tx as f32 - qx as f32, ty as f32 - qy as f32]
+            }
+            None => [f32::NAN; 2],
+        })
+        .collect();
+    Map { width: queries.width, height: queries.height, data }
+}
+
+const RY: usize = 15;
+const YG: usize = 6;
+const GC: usize = 4;
+const CB: usize = 11;
+const BM: usize = 13;
+const MR: usize = 6;
+const NCOLS: usize = RY + YG + GC + CB + BM + MR;
+
+/// The 55 wheel colours, in [0, 255].
+fn colour_wheel() -> [[f32; 3]; NCOLS] {
+    let mut wheel = [[0f32; 3]; NCOLS];
+    let ramp = |i: usize, n: usize| (255.0 * i as f32 / n as f32).floor();
+    let mut c = 0;
+    for i in 0..RY {
+        wheel[c] = [255.0, ramp(i, RY), 0.0];
+        c += 1;
+    }
+    for i in 0..YG {
+        wheel[c] = [255.0 - ramp(i, YG), 255.0, 0.0];
+        c += 1;
+    }
+    for i in 0..GC {
+        wheel[c] = [0.0, 255.0, ramp(i, GC)];
+        c += 1;
+    }
+    for i in 0..CB {
+        wheel[c] = [0.0, 255.0 - ramp(i, CB), 255.0];
+        c += 1;
+    }
+    for i in 0..BM {
+        wheel[c] = [ramp(i, BM), 0.0, 255.0];
+        c += 1;
+    }
+    for i in 0..MR {
+        wheel[c] = [255.0, 0.0, 255.0 - ramp(i, MR)];
+        c += 1;
+    }
+    wheel
+}
+
+/// Largest finite flow magnitude (0 when none).
+pub fn max_magnitude(flow: &FlowMap) -> f32 {
+    flow.data.iter().filter(|v| is_finite2(v)).map(|v| v[0].hypot(v[1])).fold(0.0, f32::max)
+}
+
+/// RGB8 picture of a flow (`H·W·3` bytes). `max_radius` = the magnitude shown fully saturated;
+/// `None` = the flow's own maximum.
+pub fn flow_to_rgb(flow: &FlowMap, max_radius: Option<f32>) -> Vec<u8> {
+    let wheel = colour_wheel();
+    let rad_max = max_radius.unwrap_or_else(|| max_magnitude(flow)).max(1e-5);
+    let mut out = Vec::with_capacity(flow.len() * 3);
+    for v in &flow.data {
+        if !is_finite2(v) {
+            out.extend([0, 0, 0]);
+            continue;
+        }
+        let (u, w) = (v[0] / rad_max, v[1] / rad_max);
+        let rad = u.hypot(w);
+        let a = (-w).atan2(-u) / std::f32::consts::PI;
+        let fk = (a + 1.0) / 2.0 * (NCOLS - 1) as f32;
+        let k0 = (fk.floor() as usize).min(NCOLS - 1);
+        let k1 = (k0 + 1) % NCOLS;
+        let f = fk - k0 as f32;
+        for ch in 0..3 {
+            let col = ((1.0 - f) * wheel[k0][ch] + f * wheel[k1][ch]) / 255.0;
+            let col = if rad <= 1.0 { 1.0 - rad * (1.0 - col) } else { col * 0.75 };
+            out.push((255.0 * col).floor().clamp(0.0, 255.0) as u8);
+        }
+    }
+    out
+}
+
+/// One flow arrow, from a pixel centre to where its flow points (pixels).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Arrow {
+    pub from: [f32; 2],
+    pub to: [f32; 2],
+}
+
+/// Arrows on a grid every `step` pixels (first at `step / 2`), skipping unknown flow.
+pub fn flow_arrows(flow: &FlowMap, step: usize) -> Vec<Arrow> {
+    let step = step.max(1);
+    let mut out = Vec::new();
+    for y in (step / 2..flow.height).step_by(step) {
+        for x in (step / 2..flow.width).step_by(step) {
+            let v = flow.get(x, y);
+            if is_finite2(v) {
+                let from = [x as f32, y as f32];
+                out.push(Arrow { from, to: [from[0] + v[0], from[1] + v[1]] });
+            }
+        }
+    }
+    out
+}
