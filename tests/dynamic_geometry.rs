@@ -213,15 +213,23 @@ fn pnp_ransac_rejects_outliers() {
 
 #[test]
 fn pointmap_flow_points_to_the_nearest_target_pixel() {
-    // Targets: a fronto-parallel grid; queries: the same points shifted by 2 pixels right and
-    // 1 down (in target pixel units) plus a sub-pixel offset that rounds away.
+    // Targets: a slanted plane sampled on the pixel grid; queries: its points at (x + 2.3, y + 0.8).
     let (w, h) = (20usize, 10usize);
-    let target = Map::from_fn(w, h, |x, y| [x as f32 * 0.1, y as f32 * 0.1, 1.0]);
-    let query = Map::from_fn(w, h, |x, y| [(x as f32 + 2.3) * 0.1, (y as f32 + 0.8) * 0.1, 1.0]);
-    let flow = pointmap_flow(&query, &target);
-    assert_eq!(*flow.get(3, 4), [2.0, 1.0]);
-    // At the right border the nearest target is the last column.
-    assert_eq!(flow.get(19, 2)[0], 0.0);
+    let plane = |x: f32, y: f32| [x * 0.1, y * 0.1, 1.0 + 0.05 * x];
+    let target = Map::from_fn(w, h, |x, y| plane(x as f32, y as f32));
+    let query = Map::from_fn(w, h, |x, y| plane(x as f32 + 2.3, y as f32 + 0.8));
+    let whole = pointmap_flow(&query, &target, false);
+    assert_eq!(*whole.get(3, 4), [2.0, 1.0]);
+    // Beyond the right border the nearest target is the last column.
+    assert_eq!(whole.get(19, 2)[0], 0.0);
+    // Sub-pixel: the bilinear interpolant of a plane is the plane, so the match is exact.
+    let sub = pointmap_flow(&query, &target, true);
+    let v = sub.get(3, 4);
+    assert!((v[0] - 2.3).abs() < 1e-4 && (v[1] - 0.8).abs() < 1e-4, "{v:?}");
+    // Unknown where the query has no point.
+    let mut q2 = query.clone();
+    q2.data[0] = [f32::NAN; 3];
+    assert!(pointmap_flow(&q2, &target, true).data[0][0].is_nan());
 }
 
 #[test]

@@ -4,18 +4,22 @@
 //! each query pixel is matched to the target pixel whose 3D point is nearest (Euclidean), and the
 //! flow is the offset to it. With `X^{2,1}` as queries and `X^{1,1}` as targets this is `flow_21`
 //! (the backward flow `b`); from the reverse run (`X^{1,2}` against `X^{2,2}`) it is `flow_12`.
-//! Offsets are whole pixels (matches are pixel centres).
+//! The nearest neighbour gives whole-pixel offsets (the paper's matches). With `subpixel`, each
+//! match is then refined within ±1 pixel by inverting the bilinear interpolation of the target
+//! pointmap (Gauss–Newton on `‖B(q + δ) − X‖²`, kept only when it brings the point closer), which
+//! makes forward–backward checks meaningful at 1-pixel thresholds.
 //!
 //! The colour wheel is the Middlebury one (Baker et al. 2011, 55 hues: red–yellow 15,
 //! yellow–green 6, green–cyan 4, cyan–blue 11, blue–magenta 13, magenta–red 6): hue = direction,
 //! saturation = magnitude / max magnitude, over-range vectors darkened to 75 %, unknown = black.
 
-use super::map::{FlowMap, Map, PointMap, is_finite2};
+use super::map::{FlowMap, Map, PointMap, is_finite2, is_finite3};
 use super::nn::PointIndex;
 
-/// For each query pixel, the offset to the target pixel whose point is nearest; unknown
-/// (NaN) where the query point is not finite or the target has no finite point.
-pub fn pointmap_flow(queries: &PointMap, targets: &PointMap) -> FlowMap {
+/// For each query pixel, the offset to the target pixel whose point is nearest (refined to
+/// sub-pixel positions when `subpixel`); unknown (NaN) where the query point is not finite or
+/// the target has no finite point.
+pub fn pointmap_flow(queries: &PointMap, targets: &PointMap, subpixel: bool) -> FlowMap {
     let index = PointIndex::new(&targets.data, None);
     let tw = targets.width;
     let hits = index.nearest_all(&queries.data);
@@ -26,12 +30,62 @@ pub fn pointmap_flow(queries: &PointMap, targets: &PointMap) -> FlowMap {
             Some(n) => {
                 let (qx, qy) = (i % queries.width, i / queries.width);
                 let (tx, ty) = (n.index % tw, n.index / tw);
-                [tx as f32 - qx as f32, ty as f32 - qy as f32]
+                let d = if subpixel { refine(targets, tx, ty, &queries.data[i], n.dist_sq) } else { [0.0; 2] };
+                [tx as f32 + d[0] - qx as f32, ty as f32 + d[1] - qy as f32]
             }
             None => [f32::NAN; 2],
         })
         .collect();
     Map { width: queries.width, height: queries.height, data }
+}
+
+/// Bilinear value and its derivatives in x and y at `(x, y)` (inside `[0, W−1] × [0, H−1]`).
+fn bilinear_jet(m: &PointMap, x: f32, y: f32) -> Option<([f32; 3], [f32; 3], [f32; 3])> {
+    let x0 = (x.floor() as usize).min(m.width.saturating_sub(2));
+    let y0 = (y.floor() as usize).min(m.height.saturating_sub(2));
+    let (x1, y1) = ((x0 + 1).min(m.width - 1), (y0 + 1).min(m.height - 1));
+    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+    let (a, b, c, d) = (m.get(x0, y0), m.get(x1, y0), m.get(x0, y1), m.get(x1, y1));
+    let mut v = [0f32; 3];
+    let mut dx = [0f32; 3];
+    let mut dy = [0f32; 3];
+    for k in 0..3 {
+        v[k] = a[k] * (1.0 - fx) * (1.0 - fy) + b[k] * fx * (1.0 - fy) + c[k] * (1.0 - fx) * fy + d[k] * fx * fy;
+        dx[k] = (b[k] - a[k]) * (1.0 - fy) + (d[k] - c[k]) * fy;
+        dy[k] = (c[k] - a[k]) * (1.0 - fx) + (d[k] - b[k]) * fx;
+    }
+    (is_finite3(&v) && is_finite3(&dx) && is_finite3(&dy)).then_some((v, dx, dy))
+}
+
+/// Sub-pixel offset in `[-1, 1]²` around target pixel `(tx, ty)` whose bilinear point is nearest
+/// to `q` (`dist_sq` = squared distance of the pixel's own point); `[0, 0]` when nothing is nearer.
+fn refine(targets: &PointMap, tx: usize, ty: usize, q: &[f32; 3], dist_sq: f32) -> [f32; 2] {
+    if targets.width < 2 || targets.height < 2 {
+        return [0.0; 2];
+    }
+    let (txf, tyf) = (tx as f32, ty as f32);
+    let (lo_x, hi_x) = ((txf - 1.0).max(0.0), (txf + 1.0).min((targets.width - 1) as f32));
+    let (lo_y, hi_y) = ((tyf - 1.0).max(0.0), (tyf + 1.0).min((targets.height - 1) as f32));
+    let dot = |a: &[f32; 3], b: &[f32; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let (mut x, mut y) = (txf, tyf);
+    let mut best = ([0f32; 2], dist_sq);
+    for _ in 0..5 {
+        let Some((p, jx, jy)) = bilinear_jet(targets, x, y) else { break };
+        let r = [q[0] - p[0], q[1] - p[1], q[2] - p[2]];
+        let err = dot(&r, &r);
+        if err < best.1 {
+            best = ([x - txf, y - tyf], err);
+        }
+        let (a11, a12, a22) = (dot(&jx, &jx), dot(&jx, &jy), dot(&jy, &jy));
+        let (b1, b2) = (dot(&jx, &r), dot(&jy, &r));
+        let det = a11 * a22 - a12 * a12;
+        if !(det > 1e-9 * a11 * a22) {
+            break;
+        }
+        x = (x + (a22 * b1 - a12 * b2) / det).clamp(lo_x, hi_x);
+        y = (y + (a11 * b2 - a12 * b1) / det).clamp(lo_y, hi_y);
+    }
+    best.0
 }
 
 const RY: usize = 15;

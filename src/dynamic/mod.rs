@@ -36,10 +36,17 @@
 //! * [`resample`]: ground truth resized and cropped the way `infer` prepares images.
 //! * [`synthetic`]: our synthetic dynamic scene generator (the test bench).
 
+pub mod analysis;
 pub mod camera;
 pub mod flow;
+pub mod formats;
 pub mod map;
 pub mod masks;
+pub mod metrics;
 pub mod nn;
+pub mod resample;
+pub mod sdap;
+pub mod synthetic;
 
+pub use analysis::{Analysis, AnalyzeParams, Geometry, Masks, analyze};
 pub use map::{FlowMap, Map, Mask, PointMap, ScalarMap};
