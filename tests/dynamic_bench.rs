@@ -56,7 +56,7 @@ fn ground_truth_masks_match_the_true_ones() {
 #[test]
 fn sdap_targets_fed_as_predictions_give_back_the_truth() {
     let (pair, sdap) = bench_pair();
-    let (fwd, rev) = as_predictions(&sdap);
+    let (fwd, rev) = as_predictions(sdap);
     let g = Geometry::new(&fwd, Some(&rev), &AnalyzeParams::default()).unwrap();
     let m = g.masks(3.0, 1.0);
 
@@ -95,7 +95,7 @@ fn sdap_targets_fed_as_predictions_give_back_the_truth() {
 #[test]
 fn one_order_finds_the_pose_and_the_moving_object() {
     let (pair, sdap) = bench_pair();
-    let (fwd, _) = as_predictions(&sdap);
+    let (fwd, _) = as_predictions(sdap);
     let g = Geometry::new(&fwd, None, &AnalyzeParams::default()).unwrap();
     let truth = pair.gt.t_21();
     assert!(rotation_error_deg(&g.t_21, &truth) < 0.1);

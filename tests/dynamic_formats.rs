@@ -1,6 +1,8 @@
-//! File formats round-trip, metrics, resampling and the SDAP losses.
+//! File formats round-trip, metrics, resampling, the SDAP losses, and the sample pairs under
+//! `assets/synthetic/` being what the generator makes (regenerate them with
+//! `UPDATE_ASSETS=1 cargo test --test dynamic_formats` after changing the generator).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use d2viz::dynamic::analysis::PairPoints;
 use d2viz::dynamic::camera::Intrinsics;
@@ -8,10 +10,11 @@ use d2viz::dynamic::formats::{
     GtFile, SintelCamera, read_cam, read_dpt, read_flo, read_gt, read_mask_png, write_cam, write_dpt, write_flo,
     write_gt, write_mask_png, write_sdap,
 };
-use d2viz::dynamic::map::{FlowMap, Map, PointMap, ScalarMap};
+use d2viz::dynamic::map::{FlowMap, Map, Mask, PointMap, ScalarMap};
 use d2viz::dynamic::metrics::{Align, align_depth, epe};
 use d2viz::dynamic::resample::{plan, resize_crop, to_input};
 use d2viz::dynamic::sdap::{GroundTruth, build, losses};
+use d2viz::dynamic::synthetic::{SceneParams, generate};
 use d2viz::prediction::SafetensorsFile;
 use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion};
 
@@ -255,4 +258,50 @@ fn losses_vanish_on_the_targets_and_see_a_dynamic_error() {
         / l3.dynamic_pixels[0] as f64;
     assert!((l3.l_dyn_regr - expected).abs() < 1e-9, "{} vs {expected}", l3.l_dyn_regr);
     assert!(l3.dynamic_pixels[1] == 0, "no reverse run, no second term");
+}
+
+/// The committed pairs: folder name and generator preset.
+const PAIRS: [(&str, usize); 2] = [("sphere_a", 0), ("sphere_b", 1)];
+
+fn folder(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/synthetic").join(name)
+}
+
+fn differing(a: &Mask, b: &Mask) -> usize {
+    a.data.iter().zip(&b.data).filter(|(x, y)| x != y).count()
+}
+
+#[test]
+fn sample_pairs_match_the_generator() {
+    for (name, preset) in PAIRS {
+        let pair = generate(&SceneParams::preset(preset));
+        let dir = folder(name);
+        if std::env::var_os("UPDATE_ASSETS").is_some() {
+            pair.save(&dir, true).unwrap();
+        }
+        // Tolerances: another platform's libm may round sin/cos/atan2 one ulp differently, which
+        // can move a texel by one grey level, a depth by a few ulps, a silhouette pixel across
+        // the mask edge or an f16 flow by one step.
+        let n = pair.dyn1.len();
+        for (file, rgb) in [("image1.png", &pair.image1), ("image2.png", &pair.image2)] {
+            let img = image::open(dir.join(file)).unwrap().to_rgb8().into_raw();
+            assert_eq!(img.len(), rgb.len(), "{name}/{file}");
+            let off: Vec<i32> = img.iter().zip(rgb.iter()).map(|(&a, &b)| (a as i32 - b as i32).abs()).filter(|&d| d > 0).collect();
+            assert!(off.iter().all(|&d| d <= 1) && off.len() <= n / 1000, "{name}/{file}: {} values differ", off.len());
+        }
+        let stored = read_gt(&dir.join("gt.safetensors")).unwrap();
+        for (a, b) in [(&stored.gt.depth1, &pair.gt.depth1), (&stored.gt.depth2, &pair.gt.depth2)] {
+            assert!(a.data.iter().zip(&b.data).all(|(x, y)| (x - y).abs() <= 1e-6 * y.abs()), "{name}: depth");
+        }
+        for (a, b) in [(&stored.gt.flow12, &pair.gt.flow12), (stored.gt.flow21.as_ref().unwrap(), pair.gt.flow21.as_ref().unwrap())] {
+            // f16 steps are 2⁻⁵ px at 32–64 px, the largest flows here.
+            assert!(a.data.iter().zip(&b.data).all(|(x, y)| (x[0] - y[0]).abs() <= 1.0 / 32.0 && (x[1] - y[1]).abs() <= 1.0 / 32.0), "{name}: flow");
+        }
+        assert_eq!(stored.gt.k1, pair.gt.k1);
+        let pose = (stored.gt.world_to_cam2.to_homogeneous() - pair.gt.world_to_cam2.to_homogeneous()).abs().max();
+        assert!(pose < 1e-12, "{name}: pose");
+        for (a, b) in [(&stored.dyn1, &pair.dyn1), (&stored.dyn2, &pair.dyn2), (&stored.occ1, &pair.occ1), (&stored.occ2, &pair.occ2)] {
+            assert!(differing(a.as_ref().unwrap(), b) <= n / 1000, "{name}: mask");
+        }
+    }
 }

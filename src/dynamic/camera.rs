@@ -125,7 +125,7 @@ pub struct PnpResult {
 const SAMPLE: usize = 5;
 
 /// The world → camera pose of a camera with intrinsics `k` seeing `world[i]` at `pixels[i]`.
-/// `None` with fewer than 5 correspondences or when no sample gives a model.
+/// `None` with fewer than 5 correspondences or when no sample gives a model with 5 inliers.
 pub fn pnp_ransac(world: &[Vector3<f64>], pixels: &[Vector2<f64>], k: &Intrinsics, params: &PnpParams) -> Option<PnpResult> {
     let n = world.len().min(pixels.len());
     if n < SAMPLE {
@@ -152,7 +152,8 @@ pub fn pnp_ransac(world: &[Vector3<f64>], pixels: &[Vector2<f64>], k: &Intrinsic
             max_iters = update_iterations(params.confidence, 1.0 - count as f64 / n as f64, max_iters);
         }
     }
-    let (pose, _) = best?;
+    // A model supported by fewer points than its own sample explains nothing (OpenCV fails too).
+    let (pose, _) = best.filter(|b| b.1 >= SAMPLE)?;
     let inl: Vec<usize> = (0..n).filter(|&i| reprojection_sq(&world[i], &pixels[i], k, &pose) <= thr_sq).collect();
     let inl_w: Vec<_> = inl.iter().map(|&i| world[i]).collect();
     let inl_p: Vec<_> = inl.iter().map(|&i| pixels[i]).collect();
@@ -216,7 +217,7 @@ pub fn epnp(world: &[Vector3<f64>], pixels: &[Vector2<f64>], k: &Intrinsics) -> 
     let mut axes: Vec<(f64, Vector3<f64>)> =
         (0..3).map(|j| (eig.eigenvalues[j].max(0.0), eig.eigenvectors.column(j).into_owned())).collect();
     axes.sort_by(|a, b| b.0.total_cmp(&a.0));
-    if !(axes[1].0 > 1e-18 * (1.0 + axes[0].0)) {
+    if axes[1].0.is_nan() || axes[1].0 <= 1e-18 * (1.0 + axes[0].0) {
         return None; // collinear
     }
     // Coplanar (to 1e-5 of the variance): the normal axis carries only rounding noise.

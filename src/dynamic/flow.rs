@@ -79,7 +79,7 @@ fn refine(targets: &PointMap, tx: usize, ty: usize, q: &[f32; 3], dist_sq: f32) 
         let (a11, a12, a22) = (dot(&jx, &jx), dot(&jx, &jy), dot(&jy, &jy));
         let (b1, b2) = (dot(&jx, &r), dot(&jy, &r));
         let det = a11 * a22 - a12 * a12;
-        if !(det > 1e-9 * a11 * a22) {
+        if det.is_nan() || det <= 1e-9 * a11 * a22 {
             break;
         }
         x = (x + (a22 * b1 - a12 * b2) / det).clamp(lo_x, hi_x);
@@ -151,8 +151,8 @@ pub fn flow_to_rgb(flow: &FlowMap, max_radius: Option<f32>) -> Vec<u8> {
         let k0 = (fk.floor() as usize).min(NCOLS - 1);
         let k1 = (k0 + 1) % NCOLS;
         let f = fk - k0 as f32;
-        for ch in 0..3 {
-            let col = ((1.0 - f) * wheel[k0][ch] + f * wheel[k1][ch]) / 255.0;
+        for (c0, c1) in wheel[k0].iter().zip(&wheel[k1]) {
+            let col = ((1.0 - f) * c0 + f * c1) / 255.0;
             let col = if rad <= 1.0 { 1.0 - rad * (1.0 - col) } else { col * 0.75 };
             out.push((255.0 * col).floor().clamp(0.0, 255.0) as u8);
         }

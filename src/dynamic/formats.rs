@@ -121,6 +121,11 @@ impl SintelCamera {
     }
 }
 
+/// A rotation's determinant, to rounding of the stored matrix (false for NaN).
+fn is_rotation_det(det: f64) -> bool {
+    (det - 1.0).abs() < 1e-3
+}
+
 pub fn read_cam(path: &Path) -> Result<SintelCamera> {
     let b = read_all(path)?;
     if b.len() != 4 + 21 * 8 {
@@ -138,7 +143,7 @@ pub fn read_cam(path: &Path) -> Result<SintelCamera> {
     if !intrinsics.iter().all(|v| v.is_finite()) || intrinsics[(0, 0)] <= 0.0 || intrinsics[(1, 1)] <= 0.0 {
         return Err(Error::file(path, "intrinsics are not a camera matrix (focal ≤ 0 or not finite)"));
     }
-    if !((det - 1.0).abs() < 1e-3) {
+    if !is_rotation_det(det) {
         return Err(Error::file(path, format!("the extrinsic rotation has determinant {det}, expected 1")));
     }
     let world_to_cam = isometry_from_rt(&rot, &t).ok_or_else(|| Error::file(path, "extrinsics are not finite"))?;
@@ -225,6 +230,9 @@ fn flow_out(f: &FlowMap, half: bool) -> Out {
     if half { Out::F16(s, v) } else { Out::F32(s, v) }
 }
 
+/// dtype, shape and bytes of a stored tensor.
+type RawTensor = (Dtype, Vec<usize>, Vec<u8>);
+
 /// Typed reads of one safetensors file, with errors naming the file and key.
 struct StReader {
     path: std::path::PathBuf,
@@ -239,7 +247,7 @@ impl StReader {
     }
 
     /// Shape and raw bytes of `key`, `None` when absent.
-    fn raw(&self, key: &str) -> Result<Option<(Dtype, Vec<usize>, Vec<u8>)>> {
+    fn raw(&self, key: &str) -> Result<Option<RawTensor>> {
         let st = safetensors::SafeTensors::deserialize(&self.bytes).map_err(|e| Error::file(&self.path, e.to_string()))?;
         Ok(st.tensor(key).ok().map(|t| (t.dtype(), t.shape().to_vec(), t.data().to_vec())))
     }
@@ -341,7 +349,7 @@ pub fn write_gt(path: &Path, file: &GtFile, half_flow: bool) -> Result<()> {
 fn pose_from_rows(path: &Path, key: &str, m: [[f64; 4]; 4]) -> Result<Isometry3<f64>> {
     let rot = Matrix3::from_fn(|r, c| m[r][c]);
     let t = Vector3::new(m[0][3], m[1][3], m[2][3]);
-    if m[3] != [0.0, 0.0, 0.0, 1.0] || !((rot.determinant() - 1.0).abs() < 1e-3) {
+    if m[3] != [0.0, 0.0, 0.0, 1.0] || !is_rotation_det(rot.determinant()) {
         return Err(Error::file(path, format!("`{key}` is not a rigid transform")));
     }
     isometry_from_rt(&rot, &t).ok_or_else(|| Error::file(path, format!("`{key}` is not finite")))

@@ -96,8 +96,3 @@ pub fn dynamic_mask(cam_flow: &FlowMap, flow: &FlowMap, tau: f32) -> Result<Mask
 pub fn occlusion_mask(f: &FlowMap, b: &FlowMap, t: f32) -> Mask {
     threshold(&fb_error(f, b), t)
 }
-
-/// Whether every flow vector is finite and the map has the expected size (for inputs).
-pub fn flow_is_complete(flow: &FlowMap) -> bool {
-    flow.data.iter().all(is_finite2)
-}

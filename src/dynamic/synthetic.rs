@@ -11,9 +11,13 @@
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
+use std::path::Path;
+
 use super::camera::Intrinsics;
+use super::formats::{GtFile, write_gt, write_rgb_png};
 use super::map::{FlowMap, Map, Mask, ScalarMap, inside};
 use super::sdap::GroundTruth;
+use crate::error::{Error, Result};
 
 /// What varies between generated pairs.
 #[derive(Clone, Debug)]
@@ -362,5 +366,28 @@ pub fn generate(params: &SceneParams) -> SyntheticPair {
         dyn2: v2.dynm,
         occ1: v1.occ,
         occ2: v2.occ,
+    }
+}
+
+impl SyntheticPair {
+    /// The ground truth with the true masks, in the `d2viz-gt` layout's terms.
+    pub fn gt_file(&self) -> GtFile {
+        GtFile {
+            gt: self.gt.clone(),
+            dyn1: Some(self.dyn1.clone()),
+            dyn2: Some(self.dyn2.clone()),
+            occ1: Some(self.occ1.clone()),
+            occ2: Some(self.occ2.clone()),
+        }
+    }
+
+    /// Write `image1.png`, `image2.png` and `gt.safetensors` (flows as f16 when `half_flow`) into
+    /// `dir` (created): the layout of `assets/synthetic/*`.
+    pub fn save(&self, dir: &Path, half_flow: bool) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let (w, h) = (self.params.width, self.params.height);
+        write_rgb_png(&dir.join("image1.png"), w, h, &self.image1)?;
+        write_rgb_png(&dir.join("image2.png"), w, h, &self.image2)?;
+        write_gt(&dir.join("gt.safetensors"), &self.gt_file(), half_flow)
     }
 }
