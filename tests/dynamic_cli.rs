@@ -306,3 +306,47 @@ fn analyze_runs_on_the_public_fixture_outputs() {
     assert!(!ok);
     assert!(err.trim().lines().count() == 1 && err.contains("reverse prediction"), "{err}");
 }
+
+#[test]
+fn analyze_shows_a_dynamic_head_as_probabilities() {
+    // The fixture outputs with made-up dynamic-head logits: -4 on the left half, +4 on the right.
+    let mut p = Prediction::load(Path::new(FIXTURE)).unwrap();
+    let logits = |h: usize, w: usize| {
+        HostTensor::new(vec![1, h, w], (0..h * w).map(|i| if i % w < w / 2 { -4.0 } else { 4.0 }).collect()).unwrap()
+    };
+    p.dyn_logit1 = Some(logits(384, 512));
+    p.dyn_logit2 = Some(logits(384, 512));
+    let d = dir("dyn-head");
+    let file = d.join("with_head.safetensors");
+    p.save(&file, None, None).unwrap();
+    let out = d.join("out");
+    let (ok, _, err) = d2viz(&["analyze", "--pred", s(&file), "--out", s(&out)]);
+    assert!(ok, "{err}");
+    for name in ["dyn_prob_1.png", "dyn_prob_2.png"] {
+        let img = image::open(out.join(name)).unwrap().to_luma8();
+        // σ(∓4)·255 = 4.6 and 250.4.
+        assert_eq!((img.get_pixel(0, 0).0, img.get_pixel(511, 383).0), ([5], [250]), "{name}");
+    }
+}
+
+#[test]
+fn analyze_runs_a_checkpoint_in_both_orders() {
+    let images = "tests/fixtures/public/images";
+    let out = dir("model");
+    let (ok, _, err) = d2viz(&[
+        "analyze",
+        "--model",
+        "tests/fixtures/public/model_T.pth",
+        &format!("{images}/land_640x480.png"),
+        &format!("{images}/land_517x389.png"),
+        "--out",
+        s(&out),
+    ]);
+    assert!(ok, "{err}");
+    let a = json(&out.join("analysis.json"));
+    assert!(a["focal1"].is_f64() && a["focal2"].is_f64(), "{a}");
+    assert_eq!(a["size2"], serde_json::json!([512, 384]));
+    for f in ["flow_21.flo", "flow_12.flo", "dynamic_mask_1.png", "dynamic_mask_2.png", "occlusion_mask_1.png", "occlusion_mask_2.png"] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+}

@@ -12,7 +12,7 @@ use d2viz::dynamic::formats::{
 };
 use d2viz::dynamic::map::{FlowMap, Map, Mask, PointMap, ScalarMap};
 use d2viz::dynamic::metrics::{Align, align_depth, epe};
-use d2viz::dynamic::resample::{plan, resize_crop, to_input};
+use d2viz::dynamic::resample::{flow_to_input, to_input};
 use d2viz::dynamic::sdap::{GroundTruth, build, losses};
 use d2viz::dynamic::synthetic::{SceneParams, generate};
 use d2viz::prediction::SafetensorsFile;
@@ -181,29 +181,21 @@ fn epe_is_the_mean_endpoint_distance_on_the_region() {
 }
 
 #[test]
-fn resize_and_crop_follow_infer() {
-    // Upstream examples (ARCHITECTURE §1) and Sintel's 1024×436.
-    let cases = [
-        ((640, 480, 512), (512, 384), (0, 0, 512, 384)),
-        ((517, 389, 512), (512, 385), (0, 0, 512, 384)),
-        ((480, 640, 512), (384, 512), (0, 0, 384, 512)),
-        ((300, 450, 512), (341, 512), (2, 0, 338, 512)),
-        ((600, 600, 512), (512, 512), (0, 64, 512, 448)),
-        ((700, 430, 512), (512, 315), (0, 5, 512, 309)),
-        ((800, 600, 224), (299, 224), (37, 0, 261, 224)),
-        ((1024, 436, 512), (512, 218), (0, 5, 512, 213)),
-    ];
-    for ((w, h, s), resized, crop) in cases {
-        let p = plan(w, h, s);
-        assert_eq!((p.resized, p.crop), (resized, crop), "{w}×{h} at {s}");
-    }
-    // Nearest-neighbour halving then crop: pixel (x, y) of the 512×208 output reads source
-    // pixel (2x + 1, 2(y + 5) + 1) of the 1024×436 map.
+fn ground_truth_is_resized_and_cropped_as_infer_prepares_images() {
+    // Sintel's 1024×436 becomes 512×218 at 512, cropped to rows 5..213: pixel (x, y) of the
+    // input reads the source pixel under its centre, (2x + 1, 2(y + 5) + 1).
     let src = Map::from_fn(1024, 436, |x, y| (x, y));
     let out = to_input(&src, (512, 208), "test map").unwrap();
+    assert_eq!((out.width, out.height), (512, 208));
     assert_eq!(*out.get(0, 0), (1, 11));
     assert_eq!(*out.get(511, 207), (1023, 425));
-    assert_eq!(out, resize_crop(&src, &plan(1024, 436, 512)));
+    // 256×192 is enlarged to 512×384 at 512: each source pixel covers 2×2 input pixels.
+    let small = Map::from_fn(256, 192, |x, y| (x, y));
+    let up = to_input(&small, (512, 384), "test map").unwrap();
+    assert_eq!((*up.get(0, 0), *up.get(1, 1), *up.get(2, 3), *up.get(511, 383)), ((0, 0), (0, 0), (1, 1), (255, 191)));
+    // Flow vectors scale with the image.
+    let flow: FlowMap = Map::filled(256, 192, [1.5, -2.0]);
+    assert_eq!(*flow_to_input(&flow, (512, 384), "test flow").unwrap().get(7, 7), [3.0, -4.0]);
     let e = to_input(&src, (100, 100), "test map").unwrap_err().to_string();
     assert!(e.contains("1024×436") && e.contains("100×100"), "{e}");
 }
