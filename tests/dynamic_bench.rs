@@ -44,7 +44,7 @@ fn ground_truth_masks_match_the_true_ones() {
     assert!(pair.occ1.count() > n / 50 && pair.occ2.count() > n / 50);
     // From exact flows the dynamic masks are exact. The occlusion check adds a ~1 px ring at the
     // sphere's silhouette, where bilinear sampling of b mixes the sphere's and the background's
-    // flows (~1 100 px of ~13 000 here), and misses almost nothing.
+    // flows (~600 px per view against ~13 000 truly occluded), and misses almost nothing.
     assert_eq!(sdap.dyn1.iou(&pair.dyn1).unwrap(), 1.0);
     assert_eq!(sdap.dyn2.iou(&pair.dyn2).unwrap(), 1.0);
     let (o1, o2) = (sdap.occ1.iou(&pair.occ1).unwrap(), sdap.occ2.iou(&pair.occ2).unwrap());

@@ -16,7 +16,9 @@
 //!   reverse `X^{1,2}` against `X^{2,2}`.
 //! * Dynamic masks: view 2 compares flow_21 with the camera flow of D2 through `T_21`; view 1
 //!   (reverse run only) flow_12 with the camera flow of D1 through `T_12`. Occlusion masks need
-//!   both flows; with them, occluded pixels are left out of the dynamic masks.
+//!   both flows; with them, occluded pixels are left out of the dynamic masks. With one order
+//!   there is no occlusion mask, so view-2 pixels unseen in view 1 (disoccluded background, the
+//!   strip outside view 1) match whatever is nearest in 3D and come out dynamic too.
 //! * Flows are refined to sub-pixel matches unless `subpixel_flow` is off (see [`super::flow`]).
 
 use nalgebra::{Isometry3, Point3};
