@@ -7,7 +7,7 @@ use d2viz::dynamic::camera::{
 use d2viz::dynamic::flow::{flow_arrows, flow_to_rgb, pointmap_flow};
 use d2viz::dynamic::map::{FlowMap, Map, PointMap};
 use d2viz::dynamic::masks::{camera_flow, fb_error, occlusion_mask};
-use d2viz::dynamic::nn::{PointIndex, reciprocal_matches};
+use d2viz::nn::{PointIndex, reciprocal_matches};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
 
 /// Small deterministic generator for test data.
@@ -78,6 +78,7 @@ fn reciprocal_matches_are_the_mutual_nearest_neighbours() {
         }
     }
     assert!(!want.is_empty());
+    want.sort_by_key(|&(_, j)| j);
     assert_eq!(got, want);
     // A perturbed copy matches itself everywhere.
     let c: Vec<[f32; 3]> = a.iter().map(|p| [p[0] + 1e-5, p[1], p[2]]).collect();

@@ -133,3 +133,29 @@ fn cpu_pth_l() {
 fn cpu_hub_l() {
     check_fixture(&engine("hub_L", BackendChoice::Cpu), "fixture_L_A", 26);
 }
+
+// The same fixtures through wgpu (lavapipe in CI: any adapter, software ones included).
+
+#[test]
+fn gpu_pth_t() {
+    let e = engine("model_T.pth", BackendChoice::Gpu);
+    check_fixture(&e, "fixture_T_A", 164);
+    check_fixture(&e, "fixture_T_P", 164);
+}
+
+#[test]
+fn gpu_hub_t() {
+    let e = engine("hub_T", BackendChoice::Gpu);
+    check_fixture(&e, "fixture_T_A", 164);
+    check_fixture(&e, "fixture_T_P", 164);
+}
+
+#[test]
+fn gpu_pth_l() {
+    check_fixture(&engine("model_L.pth", BackendChoice::Gpu), "fixture_L_A", 26);
+}
+
+#[test]
+fn gpu_hub_l() {
+    check_fixture(&engine("hub_L", BackendChoice::Gpu), "fixture_L_A", 26);
+}

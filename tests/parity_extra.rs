@@ -219,3 +219,17 @@ fn cpu_checkpoint_without_dec_blocks2() {
     assert!(e.warnings.iter().any(|w| w.contains("dec_blocks2")), "warnings: {:?}", e.warnings);
     check_case(&e, "nodec2");
 }
+
+#[test]
+fn gpu_every_extra_case() {
+    for (model, case) in [
+        ("model_mixodd.pth", "mixodd"),
+        ("model_upscale.pth", "upscale"),
+        ("hub_upscale", "upscale"),
+        ("model_lin512.pth", "lin512"),
+        ("model_exif224.pth", "exif224"),
+        ("model_nodec2.pth", "nodec2"),
+    ] {
+        check_case(&engine(model, BackendChoice::Gpu), case);
+    }
+}

@@ -51,7 +51,7 @@ pub fn reciprocal(scene: &Scene, threshold: f32, count: usize) -> (Vec<Match>, u
             }
         }
     }
-    let all = reciprocal_matches(&pts[0], &pts[1]);
+    let all = reciprocal_matches(&pts[0], None, &pts[1], None);
     let picked = linspace_indices(all.len(), count).into_iter().map(|k| all[k]);
     (picked.map(|(i, j)| Match { a: pix[0][i], b: pix[1][j] }).collect(), all.len())
 }

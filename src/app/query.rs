@@ -155,7 +155,8 @@ pub struct QueryResult {
 pub fn resolve(scene: &Scene, q: Query, head: HeadSel) -> QueryResult {
     let point = scene.point(q.view, q.x, q.y);
     let other = 1 - q.view;
-    let corr = scene.index[other].nearest(point).map(|(i, _)| {
+    let corr = scene.index[other].nearest(&point).map(|n| {
+        let i = n.index;
         let w = scene.sizes[other].0;
         [i % w, i / w]
     });

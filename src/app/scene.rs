@@ -115,7 +115,7 @@ impl Scene {
             let t = if v == 0 { &pred.pts3d1 } else { &pred.pts3d2 };
             t.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
         };
-        let index = [PointIndex::new(&positions(0)), PointIndex::new(&positions(1))];
+        let index = [PointIndex::new(&positions(0), None), PointIndex::new(&positions(1), None)];
         let confident: Vec<&GpuPoint> = cloud.iter().filter(|p| p.conf >= DEFAULT_CONF_THRESHOLD).collect();
         let chosen: Vec<&GpuPoint> = if confident.len() * 100 >= cloud.len() { confident } else { cloud.iter().collect() };
         let bounds = bounds_of(chosen.iter().map(|p| glam::Vec3::from(p.pos)));

@@ -14,7 +14,7 @@
 //! saturation = magnitude / max magnitude, over-range vectors darkened to 75 %, unknown = black.
 
 use super::map::{FlowMap, Map, PointMap, is_finite2, is_finite3};
-use super::nn::PointIndex;
+use crate::nn::PointIndex;
 
 /// For each query pixel, the offset to the target pixel whose point is nearest (refined to
 /// sub-pixel positions when `subpixel`); unknown (NaN) where the query point is not finite or

@@ -43,7 +43,6 @@ pub mod formats;
 pub mod map;
 pub mod masks;
 pub mod metrics;
-pub mod nn;
 pub mod resample;
 pub mod sdap;
 pub mod synthetic;
