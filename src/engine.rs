@@ -58,6 +58,8 @@ pub struct Engine {
     pub source: String,
     /// Loader and model warnings, one line each.
     pub warnings: Vec<String>,
+    /// How `--backend auto` decided, for the log and the info panel.
+    pub choice_note: Option<String>,
 }
 
 impl Engine {
@@ -86,9 +88,19 @@ impl Engine {
     fn build(config: ModelConfig, source: Source<'_>, choice: BackendChoice) -> Result<Self> {
         // Auto takes a hardware adapter only: where the only adapter is a software one (lavapipe),
         // the CPU backend is much faster.
+        let mut choice_note = None;
         let gpu = match choice {
             BackendChoice::Cpu => None,
-            BackendChoice::Auto => GpuBackend::new(false).ok(),
+            BackendChoice::Auto => match GpuBackend::new(false) {
+                Ok(b) => {
+                    choice_note = Some("auto: hardware GPU adapter found".to_string());
+                    Some(b)
+                }
+                Err(e) => {
+                    choice_note = Some(format!("auto: {e}; using the cpu backend"));
+                    None
+                }
+            },
             BackendChoice::Gpu => Some(GpuBackend::new(true)?),
         };
         let net = match gpu {
@@ -106,7 +118,7 @@ impl Engine {
             Net::Cpu(_, m) => m.warnings.clone(),
             Net::Gpu(_, m) => m.warnings.clone(),
         };
-        Ok(Self { net, source: String::new(), warnings })
+        Ok(Self { net, source: String::new(), warnings, choice_note })
     }
 
     pub fn config(&self) -> &ModelConfig {

@@ -19,13 +19,7 @@ pub enum ExportKind {
 
 /// Depth and confidence of both views, named `depth1 conf1 depth2 conf2`.
 pub fn scene_maps(scene: &Scene) -> Vec<(String, usize, usize, Vec<f32>)> {
-    let mut out = Vec::new();
-    for v in 0..2 {
-        let (w, h) = scene.sizes[v];
-        out.push((format!("depth{}", v + 1), w, h, scene.depth_map(v)));
-        out.push((format!("conf{}", v + 1), w, h, scene.conf_map(v)));
-    }
-    out
+    export::maps::prediction_maps(&scene.pred)
 }
 
 /// Write every view as `DIR/<view>.png` (offscreen, like `d2viz snapshot`).

@@ -31,9 +31,23 @@ pub struct Args {
     /// Timed pairs (after one untimed warm-up pair).
     #[arg(long, default_value_t = 3)]
     pub pairs: usize,
+    /// Time the 3D view instead: frames of a point cloud on the adapter at hand.
+    #[arg(long)]
+    pub render: bool,
+    /// Points in the `--render` cloud.
+    #[arg(long, default_value_t = 400_000)]
+    pub points: usize,
+    /// Frames timed by `--render`.
+    #[arg(long, default_value_t = 30)]
+    pub frames: usize,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.render {
+        anyhow::ensure!(args.points > 0 && args.frames > 0, "--points and --frames must be at least 1");
+        print!("{}", crate::app::bench_render(args.points, args.frames)?);
+        return Ok(());
+    }
     anyhow::ensure!(args.pairs > 0, "--pairs must be at least 1");
     let (config, (h, w)) = match args.arch {
         Arch::Dust3r512Dpt => (ModelConfig::dust3r_512_dpt(), (384, 512)),

@@ -7,6 +7,7 @@ use std::sync::Arc;
 use anyhow::{Context, bail};
 
 use crate::engine::{BackendChoice, Engine, Progress, RunOptions};
+use crate::export::{self, maps::Map};
 use crate::prediction::{SafetensorsFile, ViewInput};
 use crate::tensor::HostTensor;
 
@@ -36,6 +37,19 @@ pub struct Args {
     /// View-2 query tokens whose cross-attention rows over view 1 are written: `i,j,…` or `all`.
     #[arg(long)]
     pub attn_queries2: Option<String>,
+    /// Also write both views' points as a binary PLY (`x y z red green blue confidence view`).
+    #[arg(long)]
+    pub ply: Option<PathBuf>,
+    /// Also write both views' points as a GLB point cloud.
+    #[arg(long)]
+    pub glb: Option<PathBuf>,
+    /// Also write depth and confidence of both views to this folder: `maps.safetensors` (f32)
+    /// and 16-bit PNGs with their scale in a text chunk.
+    #[arg(long)]
+    pub maps: Option<PathBuf>,
+    /// Keep only points with raw confidence at least this in `--ply` / `--glb` (default: all).
+    #[arg(long)]
+    pub min_conf: Option<f32>,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -65,9 +79,40 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let n2 = pred.view2.grid(engine.config().patch_size);
     let q1 = args.attn_queries1.as_deref().map(|s| parse_queries(s, n1.0 * n1.1, "--attn-queries1")).transpose()?;
     let q2 = args.attn_queries2.as_deref().map(|s| parse_queries(s, n2.0 * n2.1, "--attn-queries2")).transpose()?;
+    create_parent(&args.out)?;
     pred.save(&args.out, q1.as_deref(), q2.as_deref()).with_context(|| format!("writing {}", args.out.display()))?;
     eprintln!("wrote {}", args.out.display());
+    if args.ply.is_some() || args.glb.is_some() {
+        let points = export::prediction_points(&pred, args.min_conf);
+        if let Some(path) = &args.ply {
+            create_parent(path)?;
+            export::ply::write_ply(path, &points)?;
+            eprintln!("wrote {} ({} points)", path.display(), points.len());
+        }
+        if let Some(path) = &args.glb {
+            create_parent(path)?;
+            export::glb::write_glb(path, &points)?;
+            eprintln!("wrote {} ({} points)", path.display(), points.len());
+        }
+    }
+    if let Some(dir) = &args.maps {
+        let maps = export::maps::prediction_maps(&pred);
+        let refs: Vec<Map<'_>> = maps.iter().map(|(n, w, h, d)| Map { name: n, width: *w, height: *h, data: d }).collect();
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        export::maps::write_maps_safetensors(&dir.join("maps.safetensors"), &refs)?;
+        export::maps::write_maps_png16(dir, &refs)?;
+        eprintln!("wrote {}/maps.safetensors and {{depth,conf}}{{1,2}}.png", dir.display());
+    }
     Ok(())
+}
+
+fn create_parent(path: &std::path::Path) -> anyhow::Result<()> {
+    match path.parent() {
+        Some(dir) if !dir.as_os_str().is_empty() => {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))
+        }
+        _ => Ok(()),
+    }
 }
 
 /// Open a checkpoint on a backend, printing the choice and any loader warnings.
@@ -75,6 +120,9 @@ pub fn load_engine(model: &str, backend: BackendChoice) -> anyhow::Result<Engine
     let engine = Engine::load(model, backend)?;
     for w in &engine.warnings {
         eprintln!("warning: {w}");
+    }
+    if let Some(note) = &engine.choice_note {
+        eprintln!("{note}");
     }
     eprintln!("model: {} ({}), backend: {}", engine.source, engine.config().family(), engine.description());
     Ok(engine)

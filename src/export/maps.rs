@@ -6,6 +6,7 @@ use std::path::Path;
 use safetensors::tensor::{Dtype, TensorView};
 
 use crate::error::{Error, Result};
+use crate::prediction::Prediction;
 
 /// A named float map.
 pub struct Map<'a> {
@@ -37,4 +38,17 @@ pub fn write_maps_png16(dir: &Path, maps: &[Map<'_>]) -> Result<Vec<std::path::P
             Ok(p)
         })
         .collect()
+}
+
+/// `depth1`, `conf1`, `depth2`, `conf2` of a prediction as `(name, width, height, values)`;
+/// depth is the z coordinate in view 1's camera frame (both pointmaps are in that frame).
+pub fn prediction_maps(pred: &Prediction) -> Vec<(String, usize, usize, Vec<f32>)> {
+    let views = [(&pred.view1, &pred.pts3d1, &pred.conf1), (&pred.view2, &pred.pts3d2, &pred.conf2)];
+    let mut out = Vec::new();
+    for (v, (input, pts, conf)) in views.into_iter().enumerate() {
+        let (w, h) = (input.width(), input.height());
+        out.push((format!("depth{}", v + 1), w, h, pts.data.chunks_exact(3).map(|p| p[2]).collect()));
+        out.push((format!("conf{}", v + 1), w, h, conf.data.clone()));
+    }
+    out
 }
