@@ -11,6 +11,7 @@ use d2viz::app::widgets::{pair_layout, screen_of};
 use d2viz::prediction::Direction;
 use d2viz::render::camera::project;
 use egui::{Pos2, Rect, pos2};
+use egui_kittest::kittest::Queryable;
 
 const SIZE: [u32; 2] = [480, 300];
 
@@ -190,4 +191,94 @@ fn threshold_changes_the_cloud_without_a_new_result() {
     assert!(low > 10_000, "cloud drawn: {low} lit pixels");
     assert!(none < low / 10, "threshold hides points: {none} vs {low}");
     assert_eq!(scene_before, std::sync::Arc::as_ptr(h.state().state.scene.as_ref().unwrap()));
+}
+
+/// The side panel and the dynamic view of a real session (worker thread and all), tall enough
+/// for the whole side panel.
+struct Session {
+    state: AppState,
+    session: d2viz::app::shell::Session,
+}
+
+fn session_harness(session: d2viz::app::shell::Session) -> egui_kittest::Harness<'static, Session> {
+    egui_kittest::Harness::builder().with_size(egui::vec2(1100.0, 1500.0)).with_pixels_per_point(1.0).build_ui_state(
+        |ui, s: &mut Session| {
+            s.session.poll(&mut s.state);
+            egui::Panel::left("side").default_size(440.0).show(ui, |ui| d2viz::app::side_panel::show(ui, &mut s.state, &mut s.session));
+            egui::CentralPanel::default().show(ui, |ui| d2viz::app::show_view(ui, &mut s.state, ViewKind::Dynamic));
+        },
+        Session { state: AppState::default(), session },
+    )
+}
+
+/// Step until the worker is idle and an analysis is shown.
+fn wait_for_analysis(h: &mut egui_kittest::Harness<'static, Session>) {
+    let t0 = std::time::Instant::now();
+    while h.state().state.dynamic.is_none() || h.state().session.busy() {
+        assert!(t0.elapsed().as_secs() < 120, "no analysis: {:?} {:?}", h.state().state.dynamic_note, h.state().session.errors);
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        h.step();
+    }
+    h.run_steps(2);
+}
+
+#[test]
+fn moving_the_tau_slider_rethresholds_the_masks_without_new_work() {
+    let mut session = d2viz::app::shell::Session::new(&Default::default(), None, || {});
+    session.open_ground_truth(app_common::synthetic_gt_path());
+    let mut h = session_harness(session);
+    wait_for_analysis(&mut h);
+    assert!(h.state().session.errors.is_empty(), "{:?}", h.state().session.errors);
+    // The pose and focal are in the side panel: the SDAP targets give back the true focal
+    // (230 px) for both views.
+    h.get_by_label("PnP inliers");
+    assert_eq!(h.get_all_by_label("230.0 px").count(), 2, "focal 1 and focal 2");
+
+    let (jobs, result) = {
+        let s = h.state();
+        let d = s.state.dynamic.as_ref().unwrap();
+        assert_eq!((d.masks.tau, d.masks.t), (3.0, 1.0));
+        (s.session.worker.jobs(), d.result.clone())
+    };
+    let before = h.state().state.dynamic.as_ref().unwrap().masks.dyn2.count();
+
+    // Drag along the slider's rail from 0.3 to 0.75 of its width: τ ≈ 28 px on its logarithmic
+    // 0.25–100 px scale (the rail is inset by the handle's radius).
+    let rail = h.get_by_role_and_label(egui::accesskit::Role::Slider, d2viz::app::side_panel::TAU_LABEL).rect();
+    let from = egui::pos2(rail.min.x + 0.3 * rail.width(), rail.center().y);
+    let to = egui::pos2(rail.min.x + 0.75 * rail.width(), rail.center().y);
+    h.hover_at(from);
+    h.drag_at(from);
+    h.run_steps(1);
+    h.hover_at(to);
+    h.run_steps(1);
+    h.drop_at(to);
+    h.run_steps(2);
+
+    let tau = h.state().state.settings.tau;
+    assert!((15.0..38.0).contains(&tau), "τ after the drag: {tau}");
+    let view2_mask = |s: &Session| {
+        let d = s.state.dynamic.as_ref().unwrap();
+        assert_eq!(d.masks.tau, s.state.settings.tau, "the masks follow the slider");
+        // The pixels whose error exceeds τ, outside the occlusion mask.
+        let (err, occ) = (&d.result.geometry.dyn_err2, d.masks.occ2.as_ref().unwrap());
+        let want = err.data.iter().zip(&occ.data).filter(|(e, o)| **e > s.state.settings.tau && !**o).count();
+        assert_eq!(d.masks.dyn2.count(), want);
+        want
+    };
+    view2_mask(h.state());
+
+    // The sphere's visible pixels move 28–39 px off the camera-induced flow: τ = 33 px splits them.
+    h.get_by_role_and_label(egui::accesskit::Role::Slider, d2viz::app::side_panel::TAU_LABEL).set_value_accesskit(33.0);
+    h.run_steps(2);
+    assert_eq!(h.state().state.settings.tau, 33.0);
+    let after = view2_mask(h.state());
+    assert!(0 < after && after < before, "τ 33 px keeps part of the sphere: {after} of {before}");
+
+    // Nothing was re-run: no worker job, the same analysis (geometry) object, no network.
+    let s = h.state();
+    let d = s.state.dynamic.as_ref().unwrap();
+    assert_eq!(s.session.worker.jobs(), jobs);
+    assert_eq!(s.session.worker.network_runs(), 0);
+    assert!(std::sync::Arc::ptr_eq(&d.result, &result));
 }

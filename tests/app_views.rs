@@ -67,3 +67,32 @@ fn view_correspondences() {
     s.settings.match_source = d2viz::app::state::MatchSource::Both;
     snap(s, ViewKind::Correspondences, "view_correspondences");
 }
+
+/// The dynamic and flow views are wider than the others: five and four tiles per row.
+const DYNAMIC_SIZE: [u32; 2] = [720, 400];
+
+fn snap_sized(st: AppState, view: ViewKind, name: &str, size: [u32; 2]) {
+    let mut h = harness(Canvas { state: st, view }, size);
+    h.run_steps(2);
+    h.snapshot(name);
+}
+
+#[test]
+fn view_dynamic_masks_with_ground_truth() {
+    let mut s = app_common::synthetic_state(Settings::default());
+    s.pin(1, 60, 110);
+    snap_sized(s, ViewKind::Dynamic, "view_dynamic", DYNAMIC_SIZE);
+}
+
+#[test]
+fn view_flow_wheel_and_arrows() {
+    snap_sized(app_common::synthetic_state(Settings::default()), ViewKind::Flow, "view_flow", DYNAMIC_SIZE);
+}
+
+#[test]
+fn view_3d_dynamic_mask_and_frusta() {
+    let mut s = app_common::synthetic_state(Settings { color_mode: ColorMode::Mask, ..Settings::default() });
+    let bounds = s.scene.as_ref().unwrap().bounds;
+    s.camera = d2viz::render::camera::OrbitCamera::looking_at(bounds, 35.0, 20.0, 2.4);
+    snap_sized(s, ViewKind::View3d, "view_3d_dynamic", SIZE);
+}

@@ -33,6 +33,9 @@ pub fn write_views(state: &AppState, dir: &Path, size: [u32; 2]) -> crate::Resul
     copy.view2d = state.view2d;
     copy.query = state.query;
     copy.update_query();
+    if let Some(d) = &state.dynamic {
+        copy.set_dynamic(d.result.clone());
+    }
     std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
     let imgs = super::headless::render_views(copy, &ViewKind::ALL, size)?;
     imgs.into_iter()

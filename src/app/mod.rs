@@ -1,8 +1,10 @@
 //! The desktop app (eframe): linked 3D and 2D views of a two-view prediction.
 //!
 //! [`scene`] prepares a prediction for display, [`state`] is what the views share, one file per
-//! view (`view_*`), [`query`] and [`matches`] the linked query and the correspondences.
+//! view (`view_*`), [`query`] and [`matches`] the linked query and the correspondences,
+//! [`dynamic`] the dynamic-scene analysis (pose, flow, masks) behind the dynamic and flow views.
 
+pub mod dynamic;
 pub mod export_menu;
 pub mod headless;
 pub mod matches;
@@ -14,6 +16,8 @@ pub mod state;
 pub mod view_3d;
 pub mod view_attention;
 pub mod view_correspondences;
+pub mod view_dynamic;
+pub mod view_flow;
 pub mod view_maps;
 pub mod view_pair;
 pub mod widgets;
@@ -25,12 +29,15 @@ use state::{AppState, ViewKind};
 
 /// Draw one view into the whole of `ui`.
 pub fn show_view(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
+    state.sync_dynamic();
     match view {
         ViewKind::View3d => view_3d::show(ui, state),
         ViewKind::Pair => view_pair::show(ui, state),
         ViewKind::Attention => view_attention::show(ui, state),
         ViewKind::Maps => view_maps::show(ui, state),
         ViewKind::Correspondences => view_correspondences::show(ui, state),
+        ViewKind::Dynamic => view_dynamic::show(ui, state),
+        ViewKind::Flow => view_flow::show(ui, state),
     }
 }
 

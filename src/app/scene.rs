@@ -2,8 +2,10 @@
 //! k-d trees of both pointmaps, display ranges and run info. Built once per result, off the UI
 //! thread (see [`super::worker`]); every view reads it, nothing re-runs the network.
 
+use std::path::PathBuf;
 use std::sync::Arc;
 
+use crate::dynamic::formats::GtFile;
 use crate::error::{Error, Result};
 use crate::nn::PointIndex;
 use crate::prediction::Prediction;
@@ -26,6 +28,16 @@ pub struct RunInfo {
     pub images: [String; 2],
     /// (stage, milliseconds).
     pub timings: Vec<(String, f64)>,
+    /// The network run that made the result (the reverse run repeats it with the images swapped).
+    pub inputs: Option<RunInputs>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunInputs {
+    pub img1: PathBuf,
+    pub img2: PathBuf,
+    /// The `size` the run was made with (`None` = the checkpoint's).
+    pub size: Option<usize>,
 }
 
 /// A named per-pixel map of one view (depth, confidence, or one that another module adds,
@@ -77,6 +89,11 @@ pub struct Scene {
     /// Patch size of the token grid (16 for all released checkpoints).
     pub patch: usize,
     pub extras: Extras,
+    /// The same pair with the images swapped, when it came with the result (a synthetic pair's
+    /// SDAP targets, `snapshot --pred-reverse`); network runs get theirs in the analysis.
+    pub reverse: Option<Arc<Prediction>>,
+    /// The pair's ground truth when it came with the result (a synthetic pair, `snapshot --gt`).
+    pub ground_truth: Option<(PathBuf, Arc<GtFile>)>,
 }
 
 /// The confidence threshold upstream's pose step uses; the default of the slider.
@@ -133,6 +150,8 @@ impl Scene {
             conf_range,
             patch,
             extras: Extras::default(),
+            reverse: None,
+            ground_truth: None,
         })
     }
 

@@ -1,13 +1,19 @@
 //! The window: menu, side panel, resizable tiles of views, status line and errors; files come
 //! from rfd dialogs or drag-and-drop, the work goes to the [`Worker`] thread, and the last model,
-//! folders and settings are kept in eframe's storage.
+//! folders and settings are kept in eframe's storage. Once a result is on screen the session asks
+//! the worker for its dynamic analysis (with the reverse run when "both orders" is on), and
+//! drops a stale analysis when a new run starts.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use serde::{Deserialize, Serialize};
 
+use super::dynamic::is_ground_truth_file;
 use super::state::{AppState, Settings, ViewKind};
-use super::worker::{Reply, Request, Worker, is_prediction_file};
+use super::worker::{AnalysisOutcome, AnalyzeJob, Reply, Request, Worker, is_prediction_file};
+use crate::dynamic::analysis::AnalyzeParams;
 use crate::engine::{BackendChoice, Progress};
 
 const IMAGE_EXTS: [&str; 6] = ["png", "jpg", "jpeg", "webp", "tif", "tiff"];
@@ -57,17 +63,59 @@ pub struct Session {
     pub model_dir: Option<PathBuf>,
     pub image_dir: Option<PathBuf>,
     pub export_dir: Option<PathBuf>,
-    worker: Worker,
+    pub worker: Worker,
     busy: usize,
+    /// The analysis last asked for: (scene generation, with a reverse run, its cancel flag).
+    analysis: Option<(u64, bool, Arc<AtomicBool>)>,
 }
 
 impl Session {
+    /// A session with its worker thread; `repaint` wakes the UI when the worker replies.
+    pub fn new(persisted: &Persisted, adapter: Option<String>, repaint: impl Fn() + Send + Sync + 'static) -> Self {
+        let backend = match persisted.backend.as_str() {
+            "cpu" => BackendChoice::Cpu,
+            "gpu" => BackendChoice::Gpu,
+            _ => BackendChoice::Auto,
+        };
+        Self {
+            model: None,
+            model_family: None,
+            model_description: None,
+            loaded_model: None,
+            images: [None, None],
+            backend,
+            size: persisted.size,
+            adapter,
+            progress: None,
+            errors: Vec::new(),
+            model_dir: persisted.model_dir.clone(),
+            image_dir: persisted.image_dir.clone(),
+            export_dir: persisted.export_dir.clone(),
+            worker: Worker::spawn(repaint),
+            busy: 0,
+            analysis: None,
+        }
+    }
+
+    /// Whether the worker has requests in hand.
+    pub fn busy(&self) -> bool {
+        self.busy > 0
+    }
+
+    /// Drop the analysis in flight (a new result is on its way).
+    fn drop_analysis(&mut self) {
+        if let Some((_, _, cancel)) = &self.analysis {
+            cancel.store(true, Ordering::SeqCst);
+        }
+    }
+
     pub fn can_run(&self) -> bool {
         self.model.is_some() && self.images.iter().all(Option::is_some)
     }
 
     pub fn run(&mut self) {
         let (Some(model), [Some(a), Some(b)]) = (self.model.clone(), self.images.clone()) else { return };
+        self.drop_analysis();
         if self.loaded_model.as_deref() != Some(&model) {
             self.worker.send(Request::LoadModel { spec: model.clone(), backend: self.backend });
             self.loaded_model = Some(model);
@@ -79,6 +127,15 @@ impl Session {
 
     pub fn cancel(&self) {
         self.worker.cancel();
+        if let Some((_, _, cancel)) = &self.analysis {
+            cancel.store(true, Ordering::SeqCst);
+        }
+    }
+
+    /// Forget the analysis asked for, so the current scene is analysed again.
+    pub fn reanalyse(&mut self) {
+        self.drop_analysis();
+        self.analysis = None;
     }
 
     pub fn set_model(&mut self, spec: String) {
@@ -102,8 +159,102 @@ impl Session {
     }
 
     pub fn open_prediction(&mut self, path: PathBuf) {
+        self.drop_analysis();
         self.worker.send(Request::OpenPrediction(path));
         self.busy += 1;
+    }
+
+    /// A synthetic pair's ground truth, its SDAP targets standing in for the network.
+    pub fn open_ground_truth(&mut self, path: PathBuf) {
+        self.drop_analysis();
+        self.worker.send(Request::OpenGroundTruth(path));
+        self.busy += 1;
+    }
+
+    pub fn pick_ground_truth(&mut self) {
+        let mut d = rfd::FileDialog::new().set_title("Synthetic pair ground truth (gt.safetensors)").add_filter("d2viz ground truth", &["safetensors"]);
+        if let Some(dir) = &self.image_dir {
+            d = d.set_directory(dir);
+        }
+        if let Some(f) = d.pick_file() {
+            self.image_dir = f.parent().map(Path::to_path_buf);
+            self.open_ground_truth(f);
+        }
+    }
+
+    /// Handle the worker's replies, then keep the analysis in step with the scene and settings.
+    pub fn poll(&mut self, state: &mut AppState) {
+        while let Some(reply) = self.worker.try_recv() {
+            self.busy = self.busy.saturating_sub(1);
+            match reply {
+                Reply::ModelLoaded { spec, family, description } => {
+                    self.model = Some(spec);
+                    self.model_family = Some(family);
+                    self.model_description = Some(description);
+                }
+                Reply::Scene(scene) => state.set_scene(Arc::new(*scene)),
+                Reply::Analysis { scene, outcome } => {
+                    let current = state.scene.as_ref().is_some_and(|s| s.cloud.generation == scene);
+                    match outcome {
+                        AnalysisOutcome::Done(r) if current => {
+                            self.errors.extend(r.notes.iter().cloned());
+                            state.set_dynamic(Arc::new(*r));
+                        }
+                        AnalysisOutcome::Failed(e) if current => {
+                            self.errors.push(format!("dynamic analysis: {e}"));
+                            state.dynamic_note = Some(format!("The dynamic analysis failed: {e}"));
+                        }
+                        AnalysisOutcome::Cancelled if current => state.dynamic_note = Some("The dynamic analysis was cancelled (side panel: Analyse).".into()),
+                        _ => {}
+                    }
+                }
+                Reply::Failed { what, error } => {
+                    if what.starts_with("checkpoint") {
+                        self.loaded_model = None;
+                    }
+                    self.errors.push(format!("{what}: {error}"));
+                }
+                Reply::Cancelled => self.errors.push("run cancelled".into()),
+            }
+        }
+        self.request_analysis(state);
+        self.progress = if self.busy > 0 {
+            Some(self.worker.progress().unwrap_or(Progress { stage: "waiting".into(), fraction: 0.0 }))
+        } else {
+            None
+        };
+    }
+
+    /// Ask for the current scene's analysis if it has not been asked for (or only with one order
+    /// while both are wanted now).
+    fn request_analysis(&mut self, state: &mut AppState) {
+        let Some(scene) = state.scene.clone() else { return };
+        if !state.settings.dynamic {
+            self.drop_analysis();
+            self.analysis = None;
+            state.dynamic = None;
+            state.dynamic_note = None;
+            return;
+        }
+        let reverse_run = if state.settings.both_orders && scene.reverse.is_none() { scene.info.inputs.clone() } else { None };
+        let scene_id = scene.cloud.generation;
+        if let Some((g, with_reverse, _)) = &self.analysis
+            && *g == scene_id
+            && (*with_reverse || reverse_run.is_none())
+        {
+            return;
+        }
+        self.drop_analysis();
+        let cancel = Arc::new(AtomicBool::new(false));
+        let with_reverse = reverse_run.is_some();
+        state.dynamic_note = Some(if with_reverse {
+            "Analysing: the reverse run (images swapped), then pose, flow and masks…".into()
+        } else {
+            "Analysing: pose, flow and masks…".into()
+        });
+        self.worker.send(Request::Analyze(AnalyzeJob { scene, reverse_run, params: AnalyzeParams::default(), cancel: cancel.clone() }));
+        self.busy += 1;
+        self.analysis = Some((scene_id, with_reverse, cancel));
     }
 
     pub fn pick_images(&mut self) {
@@ -146,6 +297,8 @@ impl Session {
                 images.push(f);
             } else if ext == "safetensors" && is_prediction_file(&f) {
                 self.open_prediction(f);
+            } else if ext == "safetensors" && is_ground_truth_file(&f) {
+                self.open_ground_truth(f);
             } else if ext == "pth" || ext == "safetensors" || f.is_dir() {
                 self.set_model(f.display().to_string());
             } else {
@@ -187,28 +340,7 @@ impl D2vizApp {
             format!("{} ({:?})", i.name, i.backend)
         });
         let ctx = cc.egui_ctx.clone();
-        let backend = match persisted.backend.as_str() {
-            "cpu" => BackendChoice::Cpu,
-            "gpu" => BackendChoice::Gpu,
-            _ => BackendChoice::Auto,
-        };
-        let mut session = Session {
-            model: None,
-            model_family: None,
-            model_description: None,
-            loaded_model: None,
-            images: [None, None],
-            backend,
-            size: persisted.size,
-            adapter,
-            progress: None,
-            errors: Vec::new(),
-            model_dir: persisted.model_dir.clone(),
-            image_dir: persisted.image_dir.clone(),
-            export_dir: persisted.export_dir.clone(),
-            worker: Worker::spawn(move || ctx.request_repaint()),
-            busy: 0,
-        };
+        let mut session = Session::new(&persisted, adapter, move || ctx.request_repaint());
         if cc.wgpu_render_state.is_none() {
             session.errors.push("no wgpu render state: the 3D view cannot draw".into());
         }
@@ -229,32 +361,6 @@ impl D2vizApp {
         Self { state, session, tiles: persisted.tiles }
     }
 
-    fn poll_worker(&mut self) {
-        while let Some(reply) = self.session.worker.try_recv() {
-            self.session.busy = self.session.busy.saturating_sub(1);
-            match reply {
-                Reply::ModelLoaded { spec, family, description } => {
-                    self.session.model = Some(spec);
-                    self.session.model_family = Some(family);
-                    self.session.model_description = Some(description);
-                }
-                Reply::Scene(scene) => self.state.set_scene(std::sync::Arc::new(*scene)),
-                Reply::Failed { what, error } => {
-                    if what.starts_with("checkpoint") {
-                        self.session.loaded_model = None;
-                    }
-                    self.session.errors.push(format!("{what}: {error}"));
-                }
-                Reply::Cancelled => self.session.errors.push("run cancelled".into()),
-            }
-        }
-        self.session.progress = if self.session.busy > 0 {
-            Some(self.session.worker.progress().unwrap_or(Progress { stage: "waiting".into(), fraction: 0.0 }))
-        } else {
-            None
-        };
-    }
-
     fn menu(&mut self, ui: &mut egui::Ui) {
         egui::MenuBar::new().ui(ui, |ui| {
             ui.menu_button("File", |ui| {
@@ -266,6 +372,9 @@ impl D2vizApp {
                 }
                 if ui.button("Open hub checkpoint folder…").clicked() {
                     self.session.pick_model_folder();
+                }
+                if ui.button("Open synthetic pair (ground truth as prediction)…").clicked() {
+                    self.session.pick_ground_truth();
                 }
             });
             ui.menu_button("Export", |ui| {
@@ -310,7 +419,7 @@ impl D2vizApp {
 impl eframe::App for D2vizApp {
     fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
         let ctx = ui.ctx().clone();
-        self.poll_worker();
+        self.session.poll(&mut self.state);
         let dropped: Vec<PathBuf> = ctx.input(|i| i.raw.dropped_files.iter().map(|f| f.path().to_path_buf()).filter(|p| !p.as_os_str().is_empty()).collect());
         if !dropped.is_empty() {
             self.session.open_files(dropped);

@@ -1,9 +1,12 @@
 //! The side panel: model and pair info (checkpoint family, resolution, backend, timings), the
-//! run controls with progress and cancel, and the settings grouped by view. Every control here
-//! changes only what is drawn, never the network's result.
+//! run controls with progress and cancel, the settings grouped by view, and the dynamic scene:
+//! τ and t sliders (thresholds only), the estimated focal and pose with PnP inliers, and how
+//! they compare with the ground truth when the pair has it. Every control here changes only
+//! what is drawn, never the network's result (only "both orders" asks for the reverse run).
 
 use super::query::{HeadSel, LayerSel, num_heads, num_layers};
 use super::shell::Session;
+use super::dynamic::{DynamicState, MaskKind, rotation_angle_axis};
 use super::state::{AppState, MatchSource, Overlay};
 use crate::engine::BackendChoice;
 use crate::render::colormap::Colormap;
@@ -20,6 +23,8 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
         attention_section(ui, state);
         ui.separator();
         matches_section(ui, state);
+        ui.separator();
+        dynamic_section(ui, state, session);
     });
 }
 
@@ -135,15 +140,18 @@ fn colormap_combo(ui: &mut egui::Ui, cmap: &mut Colormap) {
 fn view2d_section(ui: &mut egui::Ui, state: &mut AppState) {
     ui.heading("2D");
     let masks: Vec<String> = state.scene.as_ref().map_or(Vec::new(), |s| s.extras.masks.iter().filter(|m| m.view == 0).map(|m| m.name.clone()).collect());
+    let layers: Vec<MaskKind> = state.dynamic.as_ref().map_or(Vec::new(), |d| MaskKind::ALL.into_iter().filter(|&k| d.has(k)).collect());
     let s = &mut state.settings;
     let name = |o: Overlay| match o {
         Overlay::None => "none".to_string(),
         Overlay::Confidence => "confidence".to_string(),
         Overlay::Depth => "depth".to_string(),
         Overlay::Mask(i) => masks.get(i).cloned().unwrap_or_else(|| format!("mask {}", i + 1)),
+        Overlay::Dynamic(k) => k.name().to_string(),
     };
     egui::ComboBox::from_label("overlay").selected_text(name(s.overlay)).show_ui(ui, |ui| {
-        for o in [Overlay::None, Overlay::Confidence, Overlay::Depth].into_iter().chain((0..masks.len()).map(Overlay::Mask)) {
+        let fixed = [Overlay::None, Overlay::Confidence, Overlay::Depth];
+        for o in fixed.into_iter().chain(layers.iter().map(|&k| Overlay::Dynamic(k))).chain((0..masks.len()).map(Overlay::Mask)) {
             ui.selectable_value(&mut s.overlay, o, name(o));
         }
     });
@@ -202,6 +210,93 @@ fn matches_section(ui: &mut egui::Ui, state: &mut AppState) {
         });
     ui.add(egui::Slider::new(&mut s.match_count, 1..=500).text("count").logarithmic(true));
     ui.checkbox(&mut s.matches_in_3d, "show in 3D");
+}
+
+/// The τ slider's label (tests find the slider by it).
+pub const TAU_LABEL: &str = "τ dynamic (px)";
+pub const T_LABEL: &str = "t occlusion (px)";
+
+fn dynamic_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
+    ui.heading("Dynamic scene");
+    let s = &mut state.settings;
+    ui.checkbox(&mut s.dynamic, "analyse: pose, flow, dynamic and occlusion masks");
+    ui.add_enabled_ui(s.dynamic, |ui| {
+        ui.checkbox(&mut s.both_orders, "both orders (runs the network again, images swapped)");
+        ui.add(egui::Slider::new(&mut s.tau, 0.25..=100.0).logarithmic(true).text(TAU_LABEL));
+        ui.add(egui::Slider::new(&mut s.occlusion_t, 0.1..=30.0).logarithmic(true).text(T_LABEL));
+        ui.add(egui::Slider::new(&mut s.mask_opacity, 0.0..=1.0).text("mask opacity"));
+    });
+    if !s.dynamic {
+        return;
+    }
+    state.sync_dynamic();
+    match &state.dynamic {
+        Some(d) => pose_grid(ui, d),
+        None => {
+            ui.weak(state.dynamic_note.clone().unwrap_or_else(|| "no result yet".into()));
+        }
+    }
+    if state.scene.is_some() && !session.busy() && ui.button("Analyse again").clicked() {
+        session.reanalyse();
+    }
+}
+
+/// Focal, pose and mask counts of an analysis, and the comparison with the ground truth.
+pub fn pose_grid(ui: &mut egui::Ui, d: &DynamicState) {
+    let g = d.geometry();
+    let (angle, axis) = rotation_angle_axis(&g.t_21);
+    let t = g.t_21.translation.vector;
+    egui::Grid::new("pose_grid").num_columns(2).show(ui, |ui| {
+        ui.label("focal 1");
+        ui.label(format!("{:.1} px", g.focal1));
+        ui.end_row();
+        ui.label("focal 2");
+        ui.label(g.focal2.map_or_else(|| format!("{:.1} px (= focal 1, one order)", g.focal1), |f| format!("{f:.1} px")));
+        ui.end_row();
+        ui.label("T_21 rotation");
+        ui.label(format!("{angle:.2}° about ({:.2}, {:.2}, {:.2})", axis[0], axis[1], axis[2]));
+        ui.end_row();
+        ui.label("T_21 translation");
+        ui.label(format!("({:.3}, {:.3}, {:.3}), |t| {:.3}", t.x, t.y, t.z, t.norm()));
+        ui.end_row();
+        ui.label("PnP inliers");
+        ui.label(if g.pnp_ok { format!("{} of {}", g.pnp_inliers, g.pnp_points) } else { format!("failed ({} points): identity pose", g.pnp_points) });
+        ui.end_row();
+        for v in 0..2 {
+            ui.label(format!("view {}", v + 1));
+            let count = |m: Option<&crate::dynamic::map::Mask>| m.map_or("—".to_string(), |m| m.count().to_string());
+            ui.label(format!("{} dynamic, {} occluded px", count(d.dynamic(v)), count(d.occlusion(v))));
+            ui.end_row();
+        }
+        ui.label("analysis");
+        ui.label(format!("{:.0} ms{}", d.result.millis, if d.result.both_orders { ", both orders" } else { ", one order" }));
+        ui.end_row();
+    });
+    if let (Some(gt), Some(c)) = (d.gt(), d.compare_with_gt()) {
+        ui.label(egui::RichText::new("ground truth").strong());
+        egui::Grid::new("gt_grid").num_columns(2).show(ui, |ui| {
+            ui.label("focal 1 / 2");
+            ui.label(format!("{:.1} / {:.1} px", gt.focal[0], gt.focal[1]));
+            ui.end_row();
+            let (ga, _) = rotation_angle_axis(&gt.t_21);
+            ui.label("rotation");
+            ui.label(format!("{ga:.2}°, error {:.3}°", c.rotation_deg));
+            ui.end_row();
+            ui.label("translation direction");
+            ui.label(format!("error {:.2}°", c.translation_direction_deg));
+            ui.end_row();
+            let iou = |x: [Option<f64>; 2]| x.map(|i| i.map_or("—".to_string(), |i| format!("{i:.3}"))).join(" / ");
+            ui.label("dynamic IoU 1 / 2");
+            ui.label(iou(c.dynamic_iou));
+            ui.end_row();
+            ui.label("occlusion IoU 1 / 2");
+            ui.label(iou(c.occlusion_iou));
+            ui.end_row();
+        });
+        if !gt.true_masks {
+            ui.weak("true masks: SDAP's from the ground truth (τ 3, t 1)");
+        }
+    }
 }
 
 fn source_name(m: MatchSource) -> &'static str {

@@ -1,6 +1,6 @@
 //! What the views share: the current scene, the settings (persisted), the query, the cameras,
-//! the correspondences and the textures made from the scene. The views read and change it;
-//! nothing here runs the network.
+//! the correspondences, the dynamic analysis with its masks at the current τ and t, and the
+//! textures made from the scene. The views read and change it; nothing here runs the network.
 
 use std::collections::HashMap;
 use std::hash::{Hash, Hasher};
@@ -8,13 +8,14 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
+use super::dynamic::{DynamicResult, DynamicState, MaskKind};
 use super::matches::{MatchJobs, MatchKey};
 use super::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
-use super::scene::{DEFAULT_CONF_THRESHOLD, Scene};
+use super::scene::{DEFAULT_CONF_THRESHOLD, Frustum, Scene};
 use crate::render::camera::OrbitCamera;
 use crate::render::colormap::Colormap;
 use crate::render::lines::GpuSegment;
-use crate::render::points::{ColorMode, PointStyle};
+use crate::render::points::{ColorMode, GpuPoint, PointStyle};
 use crate::render::scene3d::Versioned;
 
 /// The app's views (also the `--view` names and the snapshot file names).
@@ -25,10 +26,27 @@ pub enum ViewKind {
     Attention,
     Maps,
     Correspondences,
+    /// Dynamic and occlusion masks of both views.
+    Dynamic,
+    /// Pointmap and camera-induced flow of both views.
+    Flow,
 }
 
 impl ViewKind {
-    pub const ALL: [ViewKind; 5] = [ViewKind::View3d, ViewKind::Pair, ViewKind::Attention, ViewKind::Maps, ViewKind::Correspondences];
+    pub const ALL: [ViewKind; 7] = [
+        ViewKind::View3d,
+        ViewKind::Pair,
+        ViewKind::Attention,
+        ViewKind::Maps,
+        ViewKind::Correspondences,
+        ViewKind::Dynamic,
+        ViewKind::Flow,
+    ];
+
+    /// Whether the view shows the dynamic analysis (the 3D view through its frusta).
+    pub fn uses_analysis(self) -> bool {
+        matches!(self, ViewKind::View3d | ViewKind::Dynamic | ViewKind::Flow)
+    }
 
     /// File stem and CLI name.
     pub fn name(self) -> &'static str {
@@ -38,6 +56,8 @@ impl ViewKind {
             ViewKind::Attention => "attention",
             ViewKind::Maps => "maps",
             ViewKind::Correspondences => "correspondences",
+            ViewKind::Dynamic => "dynamic",
+            ViewKind::Flow => "flow",
         }
     }
 
@@ -48,6 +68,8 @@ impl ViewKind {
             ViewKind::Attention => "Cross-attention",
             ViewKind::Maps => "Depth & confidence",
             ViewKind::Correspondences => "Correspondences",
+            ViewKind::Dynamic => "Dynamic & occlusion masks",
+            ViewKind::Flow => "Pointmap flow",
         }
     }
 
@@ -64,6 +86,8 @@ pub enum Overlay {
     Depth,
     /// `Extras::masks[i]`.
     Mask(usize),
+    /// A layer of the dynamic analysis.
+    Dynamic(MaskKind),
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -91,6 +115,16 @@ pub struct Settings {
     pub match_count: usize,
     pub matches_in_3d: bool,
     pub show_frusta: bool,
+    /// Run the dynamic analysis (pose, flow, masks) on each result.
+    pub dynamic: bool,
+    /// Also run the network with the images swapped (view-1 masks, occlusion, focal2).
+    pub both_orders: bool,
+    /// Dynamic threshold τ on ‖f_cam − f‖, pixels.
+    pub tau: f32,
+    /// Occlusion threshold t on the forward–backward error, pixels.
+    pub occlusion_t: f32,
+    /// Opacity of the masks over the images in the dynamic view.
+    pub mask_opacity: f32,
 }
 
 impl Default for Settings {
@@ -110,6 +144,11 @@ impl Default for Settings {
             match_count: 40,
             matches_in_3d: true,
             show_frusta: true,
+            dynamic: true,
+            both_orders: true,
+            tau: 3.0,
+            occlusion_t: 1.0,
+            mask_opacity: 0.6,
         }
     }
 }
@@ -172,10 +211,14 @@ pub struct AppState {
     pub hover_text: Option<String>,
     /// The 3D view's segments and what they were built from.
     pub segments_3d: Option<(Segments3dKey, Arc<Versioned<Vec<GpuSegment>>>)>,
+    /// The dynamic analysis of the scene, once it is ready.
+    pub dynamic: Option<DynamicState>,
+    /// Why there is no analysis to show yet (running, failed, cancelled).
+    pub dynamic_note: Option<String>,
 }
 
-/// (scene, match set, source, frusta shown, frusta count).
-pub type Segments3dKey = (u64, Option<usize>, MatchSource, bool, usize);
+/// (scene, match set, source, frusta shown, frusta count, analysis).
+pub type Segments3dKey = (u64, Option<usize>, MatchSource, bool, usize, u64);
 
 impl AppState {
     pub fn with_scene(scene: Scene, settings: Settings) -> Self {
@@ -206,11 +249,52 @@ impl AppState {
         {
             self.settings.head = HeadSel::Mean;
         }
+        if self.dynamic.as_ref().is_some_and(|d| d.result.scene != scene.cloud.generation) {
+            self.dynamic = None;
+        }
         self.scene = Some(scene);
         self.query_result = None;
         self.matches.clear();
         self.textures.clear();
         self.update_query();
+    }
+
+    /// Show an analysis; ignored (false) when it belongs to another scene than the current one.
+    pub fn set_dynamic(&mut self, result: Arc<DynamicResult>) -> bool {
+        if self.scene.as_ref().is_none_or(|s| s.cloud.generation != result.scene) {
+            return false;
+        }
+        self.dynamic = Some(DynamicState::new(result, self.settings.tau, self.settings.occlusion_t));
+        self.dynamic_note = None;
+        true
+    }
+
+    /// Keep the masks at the sliders' τ and t (cheap: thresholds only). Called before each view.
+    pub fn sync_dynamic(&mut self) {
+        let (tau, t) = (self.settings.tau, self.settings.occlusion_t);
+        if let Some(d) = &mut self.dynamic {
+            d.set_thresholds(tau, t);
+        }
+    }
+
+    /// Cameras to draw in 3D: the scene's own and the analysis's.
+    pub fn frusta(&self) -> Vec<Frustum> {
+        let mut out = self.scene.as_ref().map_or(Vec::new(), |s| s.extras.frusta.clone());
+        if let Some(d) = &self.dynamic {
+            out.extend(d.result.frusta.iter().copied());
+        }
+        out
+    }
+
+    /// The cloud the 3D view draws: in the "dynamic mask" mode without a dynamic-mask head, the
+    /// derived mask's (rebuilt when τ moves); otherwise the scene's.
+    pub fn cloud_3d(&mut self) -> Option<Arc<Versioned<Vec<GpuPoint>>>> {
+        let scene = self.scene.clone()?;
+        let has_head = scene.pred.dyn_logit1.is_some() || scene.pred.dyn_logit2.is_some();
+        match &mut self.dynamic {
+            Some(d) if self.settings.color_mode == ColorMode::Mask && !has_head => Some(d.mask_cloud(&scene)),
+            _ => Some(scene.cloud.clone()),
+        }
     }
 
     /// Set (or move) the query; a pinned query moves only with `pin`.

@@ -1,5 +1,8 @@
 //! The 3D view: both pointmaps as one cloud (view 2 already in view 1's frame), the query's 3D
-//! point and its correspondence, correspondence segments and camera frusta. Drag orbits,
+//! point and its correspondence, correspondence segments and camera frusta (from the dynamic
+//! analysis: view 1 at the identity, view 2 at `T_21`, each with its focal and image aspect).
+//! The "dynamic mask" colour mode shows a dynamic-mask head's σ(logit), or without a head the
+//! derived mask at the current τ. Drag orbits,
 //! right/middle-drag or shift-drag pans, scroll zooms, double-click fits; hovering a point
 //! makes its pixel the query, a click pins it.
 
@@ -71,7 +74,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         pixels_per_point: ppp,
         view_proj,
         background: BACKGROUND,
-        points: scene.cloud.clone(),
+        points: state.cloud_3d().unwrap_or_else(|| scene.cloud.clone()),
         style,
         segments,
     };
@@ -94,6 +97,24 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         let label = if style.color_mode == crate::render::points::ColorMode::Depth { "depth" } else { "confidence" };
         widgets::legend_overlay(&painter, rect, style.colormap, style.value_range, label);
     }
+    if style.color_mode == crate::render::points::ColorMode::Mask {
+        let has_head = scene.pred.dyn_logit1.is_some() || scene.pred.dyn_logit2.is_some();
+        let label = match (&state.dynamic, has_head) {
+            (_, true) => "red: σ(dynamic head)".to_string(),
+            (Some(d), false) => format!("red: dynamic (derived, τ {:.2} px){}", d.masks.tau, if d.masks.dyn1.is_none() { " · view 1 unknown (one order)" } else { "" }),
+            (None, false) => "no dynamic mask yet".to_string(),
+        };
+        widgets::swatch(&painter, rect.left_bottom() + egui::vec2(8.0, -20.0), super::dynamic::DYNAMIC_COLOR, &label, Color32::from_gray(220));
+    }
+    if state.settings.show_frusta {
+        let size = [rect.width(), rect.height()];
+        for f in state.frusta() {
+            let at = f.cam_to_world.transform_point3(glam::Vec3::ZERO);
+            if let Some((s, _)) = project(&view_proj, at, size) {
+                painter.text(rect.min + egui::vec2(s[0] + 4.0, s[1] - 4.0), egui::Align2::LEFT_BOTTOM, format!("{}", f.view + 1), egui::FontId::proportional(12.0), frustum_color(f.view));
+            }
+        }
+    }
     painter.text(
         rect.right_top() + egui::vec2(-6.0, 6.0),
         egui::Align2::RIGHT_TOP,
@@ -109,17 +130,24 @@ fn visible_count(state: &AppState) -> usize {
     scene.cloud.data.iter().filter(|p| p.conf >= s.conf_threshold && s.show_view[p.view() as usize & 1]).count()
 }
 
+/// View 1's camera orange, view 2's blue (the "view" colour mode's colours).
+pub fn frustum_color(view: usize) -> Color32 {
+    if view == 0 { Color32::from_rgb(245, 143, 41) } else { Color32::from_rgb(46, 140, 245) }
+}
+
 /// Correspondence segments and frusta, rebuilt only when what they show changes.
 fn segments_3d(state: &mut AppState) -> Arc<Versioned<Vec<GpuSegment>>> {
     let Some(scene) = state.scene.clone() else { return Versioned::new(Vec::new()) };
     let s = &state.settings;
     let matches = state.matches.current.clone().filter(|_| s.matches_in_3d);
+    let frusta = state.frusta();
     let key = (
         scene.cloud.generation,
         matches.as_ref().map(|m| Arc::as_ptr(m) as usize),
         s.match_source,
         s.show_frusta,
-        scene.extras.frusta.len(),
+        frusta.len(),
+        state.dynamic.as_ref().map_or(0, |d| d.result.id),
     );
     if let Some((k, segs)) = &state.segments_3d
         && *k == key
@@ -147,8 +175,9 @@ fn segments_3d(state: &mut AppState) -> Arc<Versioned<Vec<GpuSegment>>> {
     }
     if s.show_frusta {
         let scale = scene.bounds.radius * 0.25;
-        for f in &scene.extras.frusta {
-            let color = if f.view == 0 { [245, 143, 41, 255] } else { [46, 140, 245, 255] };
+        for f in &frusta {
+            let c = frustum_color(f.view);
+            let color = [c.r(), c.g(), c.b(), 255];
             let (w, h) = (f.width as f32, f.height as f32);
             let world = |u: f32, v: f32, d: f32| {
                 let p = glam::Vec3::new((u - w / 2.0) / f.focal * d, (v - h / 2.0) / f.focal * d, d);

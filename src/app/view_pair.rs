@@ -1,7 +1,8 @@
 //! The image pair side by side with shared zoom/pan. Hovering a pixel makes it the query: a
 //! marker there, its correspondence in the other image joined by a line, and the query
 //! token's cross-attention (chosen layer and head) as a heatmap over the other image.
-//! Optional overlays: confidence, depth or an extra mask, with opacity.
+//! Optional overlays: confidence, depth, a layer of the dynamic analysis (dynamic or occlusion
+//! mask, head σ, ground truth) or an extra mask, with opacity.
 
 use egui::{Color32, Sense, Stroke};
 
@@ -77,7 +78,19 @@ fn overlay_range(state: &AppState, scene: &Scene) -> ((f32, f32), &'static str) 
 fn draw_overlay(ctx: &egui::Context, painter: &egui::Painter, state: &mut AppState, scene: &Scene, v: usize, img: egui::Rect) {
     let s = &state.settings;
     let alpha = (s.overlay_opacity.clamp(0.0, 1.0) * 255.0) as u8;
+    if let Overlay::Dynamic(kind) = s.overlay {
+        let opacity = s.overlay_opacity.clamp(0.0, 1.0);
+        let Some(d) = &state.dynamic else { return };
+        let Some(values) = d.mask_values(kind, v) else { return };
+        let size = scene.sizes[v];
+        let tex = state.textures.get(ctx, &format!("overlay{v}"), (d.mask_key(kind), kind, alpha), || {
+            widgets::mask_overlay_image(&values, size, kind.color(), opacity)
+        });
+        painter.image(tex, img, egui::Rect::from_min_max(egui::pos2(0.0, 0.0), egui::pos2(1.0, 1.0)), Color32::WHITE);
+        return;
+    }
     let (values, range) = match s.overlay {
+        Overlay::Dynamic(_) => return,
         Overlay::None => return,
         Overlay::Confidence => (None, scene.conf_range),
         Overlay::Depth => (None, scene.depth_range),

@@ -91,6 +91,36 @@ pub fn map_image(values: &[f32], size: (usize, usize), cmap: Colormap, range: (f
     ColorImage { size: [size.0, size.1], source_size: Vec2::new(size.0 as f32, size.1 as f32), pixels }
 }
 
+/// A layer with values in [0, 1] over an image: `color` at alpha `opacity · value`, clear at 0.
+pub fn mask_overlay_image(values: &[f32], size: (usize, usize), color: Color32, opacity: f32) -> ColorImage {
+    let pixels = values
+        .iter()
+        .map(|&v| {
+            let a = (opacity * v.clamp(0.0, 1.0) * 255.0).round() as u8;
+            Color32::from_rgba_unmultiplied(color.r(), color.g(), color.b(), a)
+        })
+        .collect();
+    ColorImage { size: [size.0, size.1], source_size: Vec2::new(size.0 as f32, size.1 as f32), pixels }
+}
+
+/// Background of a mask shown on its own.
+pub const MASK_BACKGROUND: Color32 = Color32::from_gray(6);
+
+/// A layer with values in [0, 1] on its own: `MASK_BACKGROUND` at 0, `color` at 1.
+pub fn mask_tile_image(values: &[f32], size: (usize, usize), color: Color32) -> ColorImage {
+    let pixels = values.iter().map(|&v| MASK_BACKGROUND.lerp_to_gamma(color, v.clamp(0.0, 1.0))).collect();
+    ColorImage { size: [size.0, size.1], source_size: Vec2::new(size.0 as f32, size.1 as f32), pixels }
+}
+
+/// A small filled square of `color` followed by `label`, drawn left to right from `pos`;
+/// returns the x where the next item can start.
+pub fn swatch(painter: &egui::Painter, pos: Pos2, color: Color32, label: &str, text: Color32) -> f32 {
+    let r = Rect::from_min_size(pos + Vec2::new(0.0, 2.0), Vec2::splat(10.0));
+    painter.rect_filled(r, 2.0, color);
+    let g = painter.text(r.right_top() + Vec2::new(4.0, -2.0), egui::Align2::LEFT_TOP, label, egui::FontId::proportional(12.0), text);
+    g.max.x + 12.0
+}
+
 /// An attention row over a token grid as a heatmap: normalised by its maximum, low values
 /// fade out so the image shows through.
 pub fn heatmap_image(row: &[f32], grid: (usize, usize), cmap: Colormap, opacity: f32) -> ColorImage {

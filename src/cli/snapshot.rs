@@ -1,27 +1,37 @@
 //! `d2viz snapshot`: run the network on a pair (or a list of pairs) and write the app's views
 //! as PNGs, headless (no window, no display; the same view code as the app).
+//!
+//! The views that show the dynamic analysis (`3d` with its camera frusta, `dynamic`, `flow`)
+//! get it computed first, with the reverse run (images swapped) unless `--single-order`; the
+//! other views never wait for it. Instead of a checkpoint, `--pred` shows an `infer` output
+//! (`--pred-reverse` its swapped run), and `--gt` alone a synthetic pair's SDAP targets.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 
+use crate::app::dynamic::{DynamicResult, ground_truth_predictions};
 use crate::app::query::{HeadSel, LayerSel, num_heads, num_layers};
-use crate::app::scene::{RunInfo, Scene};
+use crate::app::scene::{RunInfo, Scene, patch_size_of};
 use crate::app::state::{AppState, Settings, ViewKind};
+use crate::dynamic::analysis::AnalyzeParams;
+use crate::dynamic::formats::{GtFile, read_gt};
 use crate::engine::{BackendChoice, Engine, RunOptions};
+use crate::prediction::Prediction;
 use crate::render::camera::OrbitCamera;
+use crate::render::points::ColorMode;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Checkpoint (.pth, hub folder, model.safetensors or a hub model id).
-    #[arg(long)]
-    pub model: String,
+    #[arg(long, required_unless_present_any = ["pred", "gt"], conflicts_with = "pred")]
+    pub model: Option<String>,
     /// The two images (not with --pairs).
     pub images: Vec<PathBuf>,
     /// Output folder: DIR/<view>.png per view.
     #[arg(long)]
     pub out: PathBuf,
-    /// all, 3d, pair, attention, maps or correspondences.
+    /// all, or a comma-separated list of 3d, pair, attention, maps, correspondences, dynamic, flow.
     #[arg(long, default_value = "all")]
     pub view: String,
     /// Query pixel X,Y at the network's input resolution.
@@ -51,6 +61,44 @@ pub struct Args {
     /// (relative paths are relative to the current folder; empty lines and `#` lines are skipped).
     #[arg(long)]
     pub pairs: Option<PathBuf>,
+    /// A `d2viz infer --out` prediction to show instead of running a checkpoint.
+    #[arg(long, conflicts_with = "pairs")]
+    pub pred: Option<PathBuf>,
+    /// The same pair's `infer` output with the images swapped (both orders for the analysis).
+    #[arg(long, requires = "pred")]
+    pub pred_reverse: Option<PathBuf>,
+    /// A `d2viz-gt` ground truth to show beside the derived masks, pose and flow (resized to the
+    /// network's pixels as `eval` does). Alone, without --model or --pred, the pair's SDAP
+    /// target pointmaps are the predictions of both orders and its folder's image1/image2 the images.
+    #[arg(long, conflicts_with = "pairs")]
+    pub gt: Option<PathBuf>,
+    /// Dynamic threshold τ on ‖f_cam − f‖, pixels.
+    #[arg(long, default_value_t = 3.0, value_parser = parse_threshold)]
+    pub tau: f32,
+    /// Occlusion threshold t on the forward–backward error, pixels.
+    #[arg(long = "t", default_value_t = 1.0, value_parser = parse_threshold)]
+    pub t: f32,
+    /// Analyse one order only: no reverse run, so no view-1 masks, occlusion or focal2.
+    #[arg(long)]
+    pub single_order: bool,
+    /// Point colours in 3D: rgb, view, confidence, depth or dynamic.
+    #[arg(long, default_value = "rgb", value_parser = parse_color)]
+    pub color: ColorMode,
+}
+
+fn parse_threshold(s: &str) -> Result<f32, String> {
+    s.trim().parse::<f32>().ok().filter(|v| v.is_finite() && *v >= 0.0).ok_or_else(|| format!("`{s}`: a threshold in pixels, ≥ 0"))
+}
+
+fn parse_color(s: &str) -> Result<ColorMode, String> {
+    Ok(match s {
+        "rgb" => ColorMode::Rgb,
+        "view" => ColorMode::View,
+        "confidence" => ColorMode::Confidence,
+        "depth" => ColorMode::Depth,
+        "dynamic" => ColorMode::Mask,
+        _ => return Err(format!("`{s}`: expected rgb, view, confidence, depth or dynamic")),
+    })
 }
 
 fn parse_pair<T: std::str::FromStr>(s: &str) -> Result<(T, T), String> {
@@ -81,7 +129,10 @@ pub fn parse_views(s: &str) -> anyhow::Result<Vec<ViewKind>> {
         return Ok(ViewKind::ALL.to_vec());
     }
     s.split(',')
-        .map(|v| ViewKind::from_name(v.trim()).with_context(|| format!("--view `{v}`: expected all, 3d, pair, attention, maps or correspondences")))
+        .map(|v| {
+            ViewKind::from_name(v.trim())
+                .with_context(|| format!("--view `{v}`: expected all, 3d, pair, attention, maps, correspondences, dynamic or flow"))
+        })
         .collect()
 }
 
@@ -104,12 +155,38 @@ pub struct SceneOptions {
     pub head: String,
     pub camera: Option<(f32, f32, f32)>,
     pub render_size: [u32; 2],
+    pub tau: f32,
+    pub t: f32,
+    pub color: ColorMode,
 }
 
-/// Render the views of one scene into `out`; returns the files written.
-pub fn snapshot_scene(scene: Scene, opts: &SceneOptions, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+impl SceneOptions {
+    /// Whether a view asked for shows the dynamic analysis.
+    pub fn needs_analysis(&self) -> bool {
+        self.views.iter().any(|v| v.uses_analysis())
+    }
+}
+
+/// The analysis of a scene, or a warning on stderr and none (the views then say it is missing).
+pub fn analysis_or_warn(scene: &Scene, reverse: Option<&Prediction>, gt: Option<(&Path, &GtFile)>) -> Option<DynamicResult> {
+    match DynamicResult::compute(scene, reverse, gt, &AnalyzeParams::default()) {
+        Ok(r) => {
+            for n in &r.notes {
+                eprintln!("warning: {n}");
+            }
+            Some(r)
+        }
+        Err(e) => {
+            eprintln!("warning: dynamic analysis of {}: {e}", scene.info.source);
+            None
+        }
+    }
+}
+
+/// Render the views of one scene (and its analysis) into `out`; returns the files written.
+pub fn snapshot_scene(scene: Scene, dynamic: Option<DynamicResult>, opts: &SceneOptions, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let (layers, heads) = (num_layers(&scene.pred), num_heads(&scene.pred));
-    let mut settings = Settings::default();
+    let mut settings = Settings { tau: opts.tau, occlusion_t: opts.t, color_mode: opts.color, ..Settings::default() };
     if layers > 0 {
         settings.layer = parse_sel(&opts.layer, "layer", layers)?.map_or(LayerSel::Mean, LayerSel::Layer);
         settings.head = parse_sel(&opts.head, "head", heads)?.map_or(HeadSel::Mean, HeadSel::Head);
@@ -122,6 +199,11 @@ pub fn snapshot_scene(scene: Scene, opts: &SceneOptions, out: &Path) -> anyhow::
     }
     let bounds = scene.bounds;
     let mut state = AppState::with_scene(scene, settings);
+    if let Some(d) = dynamic {
+        state.set_dynamic(std::sync::Arc::new(d));
+    } else if opts.needs_analysis() {
+        state.dynamic_note = Some("The dynamic analysis failed (see the warning on stderr).".into());
+    }
     if let Some((yaw, pitch, dist)) = opts.camera {
         state.camera = OrbitCamera::looking_at(bounds, yaw, pitch, dist);
     }
@@ -161,8 +243,57 @@ fn stem(p: &Path) -> String {
     p.file_stem().map_or_else(|| "image".into(), |s| s.to_string_lossy().into_owned())
 }
 
+fn load_gt(path: &Path) -> anyhow::Result<GtFile> {
+    read_gt(path).with_context(|| format!("reading the ground truth {}", path.display()))
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     let views = parse_views(&args.view)?;
+    let opts = SceneOptions {
+        views,
+        query: args.query.map(|(x, y)| (args.query_view as usize - 1, x, y)),
+        layer: args.layer.clone(),
+        head: args.head.clone(),
+        camera: args.camera,
+        render_size: [args.render_size.0, args.render_size.1],
+        tau: args.tau,
+        t: args.t,
+        color: args.color,
+    };
+    let both = opts.needs_analysis() && !args.single_order;
+    match (&args.model, &args.pred, &args.gt) {
+        (Some(model), _, _) => run_model(&args, model, &opts, both),
+        (None, Some(pred), _) => {
+            if !args.images.is_empty() {
+                bail!("--pred gives the images: no IMG1 IMG2 with it");
+            }
+            let fwd = Prediction::load(pred).with_context(|| format!("reading {}", pred.display()))?;
+            let rev = match (&args.pred_reverse, both) {
+                (Some(r), true) => Some(Prediction::load(r).with_context(|| format!("reading {}", r.display()))?),
+                _ => None,
+            };
+            let gt = args.gt.as_deref().map(load_gt).transpose()?;
+            let patch = patch_size_of(&fwd);
+            let scene = Scene::new(fwd, RunInfo { source: pred.display().to_string(), ..RunInfo::default() }, patch)?;
+            let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), args.gt.as_deref().zip(gt.as_ref()))).flatten();
+            snapshot_scene(scene, dynamic, &opts, &args.out).map(|_| ())
+        }
+        (None, None, Some(gt_path)) => {
+            if !args.images.is_empty() {
+                bail!("--gt alone shows the images beside the ground truth: no IMG1 IMG2 with it");
+            }
+            let (fwd, rev, gt) = ground_truth_predictions(gt_path)?;
+            let info = RunInfo { source: gt_path.display().to_string(), family: Some("ground truth (SDAP targets)".into()), ..RunInfo::default() };
+            let scene = Scene::new(fwd, info, crate::preprocess::PATCH)?;
+            let rev = both.then_some(&rev);
+            let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev, Some((gt_path.as_path(), &gt)))).flatten();
+            snapshot_scene(scene, dynamic, &opts, &args.out).map(|_| ())
+        }
+        (None, None, None) => bail!("give --model CKPT IMG1 IMG2, --pred FILE or --gt FILE"),
+    }
+}
+
+fn run_model(args: &Args, model: &str, opts: &SceneOptions, both: bool) -> anyhow::Result<()> {
     let pairs: Vec<(Option<usize>, PathBuf, PathBuf)> = match &args.pairs {
         Some(list) => {
             if !args.images.is_empty() {
@@ -175,15 +306,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             other => bail!("expected two images (or --pairs LIST), got {}", other.len()),
         },
     };
-    let engine = Engine::load(&args.model, args.backend)?;
-    let opts = SceneOptions {
-        views,
-        query: args.query.map(|(x, y)| (args.query_view as usize - 1, x, y)),
-        layer: args.layer.clone(),
-        head: args.head.clone(),
-        camera: args.camera,
-        render_size: [args.render_size.0, args.render_size.1],
-    };
+    let gt = args.gt.as_deref().map(load_gt).transpose()?;
+    let engine = Engine::load(model, args.backend)?;
     let bar = (pairs.len() > 1 || args.pairs.is_some()).then(|| {
         let b = indicatif::ProgressBar::new(pairs.len() as u64);
         b.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));
@@ -195,19 +319,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         let run = RunOptions { size: args.size, keep_attention: true, progress: None, cancel: None };
         let pred = engine.run_pair(a, b, &run).with_context(|| format!("running {} + {}", a.display(), b.display()))?;
+        let rev = if both {
+            let run = RunOptions { keep_attention: false, ..run };
+            Some(engine.run_pair(b, a, &run).with_context(|| format!("running {} + {} (the reverse order)", b.display(), a.display()))?)
+        } else {
+            None
+        };
         let info = RunInfo {
-            source: args.model.clone(),
+            source: model.to_string(),
             family: Some(engine.config().family()),
             backend: Some(engine.description()),
             images: [a.display().to_string(), b.display().to_string()],
             ..RunInfo::default()
         };
         let scene = Scene::new(pred, info, engine.config().patch_size)?;
+        let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), args.gt.as_deref().zip(gt.as_ref()))).flatten();
         let out = match line {
             Some(l) => args.out.join(format!("{l}_{}_{}", stem(a), stem(b))),
             None => args.out.clone(),
         };
-        snapshot_scene(scene, &opts, &out)?;
+        snapshot_scene(scene, dynamic, opts, &out)?;
         if let Some(bar) = &bar {
             bar.inc(1);
         }

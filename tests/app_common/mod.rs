@@ -113,3 +113,32 @@ pub fn small_prediction() -> Prediction {
 pub fn small_scene() -> Scene {
     Scene::new(small_prediction(), RunInfo { source: "test".into(), ..RunInfo::default() }, PATCH).unwrap()
 }
+
+/// The synthetic pair `assets/synthetic/sphere_a` (256×192) as the app opens it without a
+/// network: SDAP targets of both orders as predictions, with its ground truth.
+pub fn synthetic_gt_path() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/synthetic/sphere_a/gt.safetensors")
+}
+
+/// The synthetic pair's scene and its analysis with both orders (computed once per test binary).
+pub fn synthetic() -> &'static (std::sync::Arc<Scene>, std::sync::Arc<d2viz::app::dynamic::DynamicResult>) {
+    use d2viz::app::dynamic::{DynamicResult, ground_truth_predictions};
+    static DATA: std::sync::OnceLock<(std::sync::Arc<Scene>, std::sync::Arc<DynamicResult>)> = std::sync::OnceLock::new();
+    DATA.get_or_init(|| {
+        let gt = synthetic_gt_path();
+        let (fwd, rev, file) = ground_truth_predictions(&gt).unwrap();
+        let scene = Scene::new(fwd, RunInfo { source: "sphere_a".into(), ..RunInfo::default() }, PATCH).unwrap();
+        let params = d2viz::dynamic::AnalyzeParams::default();
+        let result = DynamicResult::compute(&scene, Some(&rev), Some((gt.as_path(), &file)), &params).unwrap();
+        (std::sync::Arc::new(scene), std::sync::Arc::new(result))
+    })
+}
+
+/// An app state showing the synthetic pair and its analysis.
+pub fn synthetic_state(settings: d2viz::app::state::Settings) -> d2viz::app::state::AppState {
+    let (scene, result) = synthetic();
+    let mut s = d2viz::app::state::AppState { settings, ..Default::default() };
+    s.set_scene(scene.clone());
+    assert!(s.set_dynamic(result.clone()));
+    s
+}

@@ -1,0 +1,187 @@
+//! Dynamic and occlusion masks of both views (D²USt3R §4.1), one row per view: the image under
+//! both masks (dynamic red, occluded blue, at the mask opacity), the derived dynamic mask at τ,
+//! the occlusion mask at t, σ(logit) of a dynamic-mask head when the checkpoint has one, and the
+//! ground-truth masks when the pair has them. The masks follow the τ and t sliders (thresholds
+//! only). With one order, view 1's dynamic mask and both occlusion masks need the reverse run and
+//! say so. Hovering a tile shows the errors the thresholds apply to and moves the query.
+
+use egui::{Color32, Rect, Sense, pos2, vec2};
+
+use super::dynamic::{DYNAMIC_COLOR, DynamicState, MaskKind, OCCLUSION_COLOR};
+use super::scene::Scene;
+use super::state::{AppState, View2d};
+use super::widgets::{self, QUERY_COLOR};
+
+/// What a column of the view shows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Column {
+    /// The image with the derived dynamic and occlusion masks over it.
+    Overlay,
+    Mask(MaskKind),
+}
+
+/// The columns for an analysis: overlay, dynamic, occlusion, then the head and the ground truth
+/// when there are.
+pub fn columns(d: &DynamicState) -> Vec<Column> {
+    let mut out = vec![Column::Overlay, Column::Mask(MaskKind::Dynamic), Column::Mask(MaskKind::Occlusion)];
+    for k in [MaskKind::HeadProb, MaskKind::GtDynamic, MaskKind::GtOcclusion] {
+        if d.has(k) {
+            out.push(Column::Mask(k));
+        }
+    }
+    out
+}
+
+/// Height of the header line (settings and legend).
+pub const HEADER_H: f32 = 18.0;
+const TITLE_H: f32 = 15.0;
+
+/// One tile: its area and the fitted image in it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Cell {
+    pub area: Rect,
+    pub img: Rect,
+}
+
+/// Tiles of `ncols` columns × the two views (`[column][view]`) in `rect`.
+pub fn layout(rect: Rect, sizes: [(usize, usize); 2], ncols: usize) -> Vec<[Cell; 2]> {
+    let body = Rect::from_min_max(rect.min + vec2(0.0, HEADER_H), rect.max);
+    let cell = vec2(body.width() / ncols.max(1) as f32, body.height() / 2.0);
+    (0..ncols)
+        .map(|c| {
+            std::array::from_fn(|v| {
+                let area = Rect::from_min_size(body.min + vec2(c as f32 * cell.x, v as f32 * cell.y), cell).shrink(2.0);
+                let img_area = Rect::from_min_max(area.min + vec2(0.0, TITLE_H), area.max);
+                Cell { area, img: widgets::image_rect(img_area, sizes[v], &View2d::default()) }
+            })
+        })
+        .collect()
+}
+
+pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+    let Some(scene) = state.scene.clone() else {
+        widgets::placeholder(ui, "No reconstruction yet.");
+        return;
+    };
+    let Some(d) = &state.dynamic else {
+        let note = state.dynamic_note.clone().unwrap_or_else(|| "The dynamic analysis is off (side panel, \"Dynamic scene\").".into());
+        widgets::placeholder(ui, &note);
+        return;
+    };
+    let cols = columns(d);
+    let header = format!(
+        "τ {:.2} px · t {:.2} px · {}",
+        d.masks.tau,
+        d.masks.t,
+        if d.result.both_orders { "both orders" } else { "one order: view-1 masks and occlusion need the reverse run" }
+    );
+    let rect = ui.available_rect_before_wrap();
+    ui.allocate_rect(rect, Sense::hover());
+    let painter = ui.painter_at(rect);
+    let text = ui.visuals().text_color();
+    let mut x = rect.min.x;
+    x = widgets::swatch(&painter, pos2(x, rect.min.y), DYNAMIC_COLOR, "dynamic", text);
+    x = widgets::swatch(&painter, pos2(x, rect.min.y), OCCLUSION_COLOR, "occluded", text);
+    painter.text(pos2(x, rect.min.y), egui::Align2::LEFT_TOP, header, egui::FontId::proportional(12.0), text);
+
+    let cells = layout(rect, scene.sizes, cols.len());
+    for (c, col) in cols.iter().enumerate() {
+        for v in 0..2 {
+            tile(ui, state, &scene, *col, v, cells[c][v], c);
+        }
+    }
+}
+
+fn title(d: &DynamicState, col: Column, v: usize) -> String {
+    let n = (v + 1).to_string();
+    let count = |m: Option<&crate::dynamic::map::Mask>| m.map_or(String::new(), |m| format!(": {} px", m.count()));
+    match col {
+        Column::Overlay => format!("image {n} + masks"),
+        Column::Mask(MaskKind::Dynamic) => format!("dynamic {n}{}", count(d.dynamic(v))),
+        Column::Mask(MaskKind::Occlusion) => format!("occluded {n}{}", count(d.occlusion(v))),
+        Column::Mask(MaskKind::HeadProb) => format!("σ(dynamic head) {n}"),
+        Column::Mask(MaskKind::GtDynamic) => {
+            let iou = d.compare_with_gt().and_then(|c| c.dynamic_iou[v]).map_or(String::new(), |i| format!(" · IoU {i:.3}"));
+            format!("true dynamic {n}{iou}")
+        }
+        Column::Mask(MaskKind::GtOcclusion) => {
+            let iou = d.compare_with_gt().and_then(|c| c.occlusion_iou[v]).map_or(String::new(), |i| format!(" · IoU {i:.3}"));
+            format!("true occluded {n}{iou}")
+        }
+    }
+}
+
+const FULL_UV: Rect = Rect { min: pos2(0.0, 0.0), max: pos2(1.0, 1.0) };
+
+fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: usize, cell: Cell, c: usize) {
+    let ctx = ui.ctx().clone();
+    let painter = ui.painter_at(cell.area);
+    if col == Column::Overlay {
+        super::view_pair::draw_image(&ctx, &painter, state, scene, v, cell.img);
+    }
+    let Some(d) = state.dynamic.as_ref() else { return };
+    let text = ui.visuals().text_color();
+    painter.text(cell.area.min, egui::Align2::LEFT_TOP, title(d, col, v), egui::FontId::proportional(11.0), text);
+    let size = scene.sizes[v];
+    let opacity = state.settings.mask_opacity.clamp(0.0, 1.0);
+    match col {
+        Column::Overlay => {
+            for kind in [MaskKind::Dynamic, MaskKind::Occlusion] {
+                let Some(values) = d.mask_values(kind, v) else { continue };
+                let key = (d.mask_key(kind), opacity.to_bits());
+                let tex = state.textures.get(&ctx, &format!("dyn_overlay_{v}_{kind:?}"), key, || {
+                    widgets::mask_overlay_image(&values, size, kind.color(), opacity)
+                });
+                painter.image(tex, cell.img, FULL_UV, Color32::WHITE);
+            }
+        }
+        Column::Mask(kind) => match d.mask_values(kind, v) {
+            Some(values) => {
+                let tex = state.textures.get(&ctx, &format!("dyn_tile_{c}_{v}"), (d.mask_key(kind), kind), || {
+                    widgets::mask_tile_image(&values, size, kind.color())
+                });
+                painter.image(tex, cell.img, FULL_UV, Color32::WHITE);
+            }
+            None => {
+                painter.rect_filled(cell.img, 0.0, widgets::MASK_BACKGROUND);
+                let why = match kind {
+                    MaskKind::HeadProb => "no head output for this view",
+                    _ => "needs the reverse run\n(both orders)",
+                };
+                painter.text(cell.img.center(), egui::Align2::CENTER_CENTER, why, egui::FontId::proportional(11.0), Color32::from_gray(170));
+            }
+        },
+    }
+    hover(ui, state, scene, v, cell, c);
+    if let Some(r) = &state.query_result
+        && r.query.view == v
+    {
+        let q = widgets::screen_of(cell.img, size, [r.query.x as f32 + 0.5, r.query.y as f32 + 0.5]);
+        widgets::marker(&ui.painter_at(cell.area), q, QUERY_COLOR);
+    }
+}
+
+/// The value under the cursor (the errors the thresholds apply to) and the query.
+fn hover(ui: &egui::Ui, state: &mut AppState, scene: &Scene, v: usize, cell: Cell, c: usize) {
+    let resp = ui.interact(cell.img, ui.scope_id().with(("dyn_tile", c, v)), Sense::click());
+    let Some(pos) = resp.hover_pos() else { return };
+    let Some((x, y)) = widgets::pixel_at(cell.img, scene.sizes[v], pos) else { return };
+    if let Some(d) = &state.dynamic {
+        let i = y * scene.sizes[v].0 + x;
+        let px = |m: Option<&crate::dynamic::map::ScalarMap>| m.and_then(|m| m.data.get(i)).map_or("—".to_string(), |e| format!("{} px", widgets::fmt_value(*e)));
+        let set = |m: Option<&crate::dynamic::map::Mask>| m.and_then(|m| m.data.get(i)).map_or("—", |&b| if b { "yes" } else { "no" });
+        state.hover_text = Some(format!(
+            "image {} ({x}, {y}): |f_cam - f| {} (dynamic: {}) · forward-backward error {} (occluded: {})",
+            v + 1,
+            px(d.dynamic_error(v)),
+            set(d.dynamic(v)),
+            px(d.fb_error(v)),
+            set(d.occlusion(v)),
+        ));
+    }
+    if resp.clicked() {
+        state.pin(v, x, y);
+    } else if widgets::pointer_moved(ui) {
+        state.hover(v, x, y);
+    }
+}
