@@ -282,3 +282,44 @@ fn moving_the_tau_slider_rethresholds_the_masks_without_new_work() {
     assert_eq!(s.session.worker.network_runs(), 0);
     assert!(std::sync::Arc::ptr_eq(&d.result, &result));
 }
+
+/// A network run from the session: the previous result stays on screen until the new one is
+/// ready; then the analysis follows by itself, with the reverse run and the ground truth found
+/// beside the images.
+#[test]
+fn a_run_keeps_the_previous_result_then_analyses_both_orders() {
+    let mut session = d2viz::app::shell::Session::new(&Default::default(), None, || {});
+    session.open_ground_truth(app_common::synthetic_gt_path());
+    let mut h = session_harness(session);
+    wait_for_analysis(&mut h);
+    let first = h.state().state.scene.clone().unwrap();
+
+    let dir = app_common::synthetic_gt_path().parent().unwrap().to_path_buf();
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/public/model_L.pth");
+    {
+        let s = h.state_mut();
+        s.session.backend = d2viz::engine::BackendChoice::Cpu;
+        s.session.set_model(model.display().to_string());
+        s.session.set_images(dir.join("image1.png"), dir.join("image2.png"));
+    }
+    h.step();
+    let s = h.state();
+    assert!(std::sync::Arc::ptr_eq(s.state.scene.as_ref().unwrap(), &first) && s.state.dynamic.is_some(), "the previous result is kept");
+
+    let t0 = std::time::Instant::now();
+    while h.state().state.scene.as_ref().is_some_and(|s| std::sync::Arc::ptr_eq(s, &first)) {
+        assert!(t0.elapsed().as_secs() < 120, "no new scene: {:?}", h.state().session.errors);
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        h.step();
+    }
+    wait_for_analysis(&mut h);
+    let s = h.state();
+    assert!(s.session.errors.is_empty(), "{:?}", s.session.errors);
+    let d = s.state.dynamic.as_ref().unwrap();
+    assert_eq!(d.result.scene, s.state.scene.as_ref().unwrap().cloud.generation);
+    assert!(d.result.both_orders && d.masks.dyn1.is_some() && d.masks.occ2.is_some());
+    assert!(d.gt().is_some(), "the ground truth beside image1/image2");
+    assert_eq!(s.session.worker.network_runs(), 2, "forward and reverse");
+    // Open + its analysis, then load, run + its analysis: one analysis per scene, none repeated.
+    assert_eq!(s.session.worker.jobs(), 5);
+}

@@ -96,3 +96,10 @@ fn view_3d_dynamic_mask_and_frusta() {
     s.camera = d2viz::render::camera::OrbitCamera::looking_at(bounds, 35.0, 20.0, 2.4);
     snap_sized(s, ViewKind::View3d, "view_3d_dynamic", SIZE);
 }
+
+#[test]
+fn view_pair_with_dynamic_mask_overlay() {
+    let mut s = app_common::synthetic_state(Settings { overlay: Overlay::Dynamic(d2viz::app::dynamic::MaskKind::Dynamic), overlay_opacity: 0.5, ..Settings::default() });
+    s.pin(0, 90, 100);
+    snap_sized(s, ViewKind::Pair, "view_pair_dynamic", SIZE);
+}

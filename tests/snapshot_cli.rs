@@ -55,7 +55,7 @@ fn snapshot_writes_every_view_with_query_and_attention_peak() {
     snapshot(&out, &["--query", &format!("{qx},{qy}"), "--layer", "2", "--head", "mean"]);
 
     let mut images = Vec::new();
-    for v in ["3d", "pair", "attention", "maps", "correspondences"] {
+    for v in ["3d", "pair", "attention", "maps", "correspondences", "dynamic", "flow"] {
         let img = load(&out.join(format!("{v}.png")));
         assert_eq!(img.dimensions(), (W, H));
         let distinct: std::collections::HashSet<[u8; 4]> = img.pixels().map(|p| p.0).collect();
@@ -130,5 +130,145 @@ fn snapshot_rejects_a_query_outside_the_image_and_a_bad_layer() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(needle), "{args:?}: {err}");
     }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+const SYNTHETIC: &str = "assets/synthetic/sphere_a/gt.safetensors";
+/// The synthetic pair's resolution (both views).
+const SYN_SIZE: (usize, usize) = (256, 192);
+const DW: u32 = 720;
+const DH: u32 = 400;
+
+fn d2viz_snapshot(args: &[&str]) {
+    let o = Command::new(env!("CARGO_BIN_EXE_d2viz"))
+        .env_remove("DISPLAY")
+        .env_remove("WAYLAND_DISPLAY")
+        .arg("snapshot")
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "snapshot failed: {}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn dyn_rect() -> Rect {
+    Rect::from_min_max(pos2(8.0, 8.0), pos2(DW as f32 - 8.0, DH as f32 - 8.0))
+}
+
+/// Screen pixels inside a tile's image (one pixel in from its edge) with the image pixel under
+/// each: `(screen x, screen y, image x, image y)`.
+fn tile_pixels(img: Rect, size: (usize, usize)) -> Vec<(u32, u32, usize, usize)> {
+    let inner = img.shrink(1.0);
+    let mut out = Vec::new();
+    for y in inner.min.y.ceil() as u32..inner.max.y.floor() as u32 {
+        for x in inner.min.x.ceil() as u32..inner.max.x.floor() as u32 {
+            if let Some((ix, iy)) = d2viz::app::widgets::pixel_at(img, size, pos2(x as f32 + 0.5, y as f32 + 0.5)) {
+                out.push((x, y, ix, iy));
+            }
+        }
+    }
+    out
+}
+
+fn rgb(c: egui::Color32) -> [u8; 3] {
+    [c.r(), c.g(), c.b()]
+}
+
+/// (precision, recall, count) of the pixels drawn in `color` against a true mask.
+fn agreement(png: &image::RgbaImage, img: Rect, truth: &d2viz::dynamic::map::Mask, color: egui::Color32) -> (f64, f64, usize) {
+    let (mut tp, mut fp, mut fneg) = (0usize, 0usize, 0usize);
+    for (x, y, ix, iy) in tile_pixels(img, SYN_SIZE) {
+        let set = near(png.get_pixel(x, y).0, rgb(color), 30);
+        match (set, *truth.get(ix, iy)) {
+            (true, true) => tp += 1,
+            (true, false) => fp += 1,
+            (false, true) => fneg += 1,
+            _ => {}
+        }
+    }
+    (tp as f64 / (tp + fp).max(1) as f64, tp as f64 / (tp + fneg).max(1) as f64, tp + fp)
+}
+
+/// A synthetic pair shown without a network (`--gt` alone: its SDAP targets as predictions of
+/// both orders): the derived masks in `dynamic.png` lie on the true moving sphere and the true
+/// disocclusions, `--tau` re-thresholds, the pointmap flow in `flow.png` has the true flow's
+/// colours on the static background and parts from the camera-induced flow on the sphere, the
+/// 3D view draws the dynamic points red and both cameras; `--pred`/`--pred-reverse` files of the
+/// same predictions give the same pictures.
+#[test]
+fn snapshot_of_a_synthetic_pair_marks_the_moving_sphere() {
+    use d2viz::app::dynamic::{DYNAMIC_COLOR, OCCLUSION_COLOR};
+    let out = std::env::temp_dir().join(format!("d2viz_snapshot_dynamic_{}", std::process::id()));
+    let gt_path = repo(SYNTHETIC);
+    let gt = d2viz::dynamic::formats::read_gt(&gt_path).unwrap();
+    let size = format!("{DW}x{DH}");
+    let common = ["--render-size", size.as_str(), "--color", "dynamic", "--camera", "35,20,2.4"];
+    let gt_s = gt_path.to_str().unwrap();
+    let out_s = out.to_str().unwrap();
+    d2viz_snapshot(&[&["--gt", gt_s, "--out", out_s, "--view", "dynamic,flow,3d"][..], &common].concat());
+
+    // Columns: overlay, dynamic, occlusion, true dynamic, true occlusion; rows: view 1, view 2.
+    let cells = d2viz::app::view_dynamic::layout(dyn_rect(), [SYN_SIZE; 2], 5);
+    let png = load(&out.join("dynamic.png"));
+    assert_eq!(png.dimensions(), (DW, DH));
+    for (v, truth) in [(0, gt.dyn1.as_ref().unwrap()), (1, gt.dyn2.as_ref().unwrap())] {
+        // Derived from the SDAP targets, the mask misses only the sphere's silhouette ring,
+        // where SDAP has no target (dynamic and occluded), ~6 % of the sphere.
+        let (precision, recall, _) = agreement(&png, cells[1][v].img, truth, DYNAMIC_COLOR);
+        assert!(precision > 0.98 && recall > 0.9, "view {} dynamic: precision {precision}, recall {recall}", v + 1);
+    }
+    for (v, truth) in [(0, gt.occ1.as_ref().unwrap()), (1, gt.occ2.as_ref().unwrap())] {
+        // The forward-backward check adds a ~1 px ring at the silhouette (occlusion IoU ≥ 0.9 in
+        // the dynamic bench, ~8 % of the drawn pixels here) and misses almost nothing.
+        let (precision, recall, _) = agreement(&png, cells[2][v].img, truth, OCCLUSION_COLOR);
+        assert!(precision > 0.9 && recall > 0.95, "view {} occlusion: precision {precision}, recall {recall}", v + 1);
+    }
+
+    // The sphere's visible pixels are 28–39 px off the camera-induced flow: τ = 33 px keeps part.
+    let tau = out.join("tau33");
+    d2viz_snapshot(&[&["--gt", gt_s, "--out", tau.to_str().unwrap(), "--view", "dynamic", "--tau", "33"][..], &common].concat());
+    let (precision, _, n33) = agreement(&load(&tau.join("dynamic.png")), cells[1][1].img, gt.dyn2.as_ref().unwrap(), DYNAMIC_COLOR);
+    let (_, _, n3) = agreement(&png, cells[1][1].img, gt.dyn2.as_ref().unwrap(), DYNAMIC_COLOR);
+    assert!(0 < n33 && n33 < n3 * 9 / 10 && precision > 0.98, "--tau 33: {n33} dynamic pixels drawn, {n3} at τ 3");
+
+    // Flow: columns arrows, pointmap, camera-induced, true.
+    let flow = load(&out.join("flow.png"));
+    let fcells = d2viz::app::view_dynamic::layout(dyn_rect(), [SYN_SIZE; 2], 4);
+    let (dyn2, occ2) = (gt.dyn2.as_ref().unwrap(), gt.occ2.as_ref().unwrap());
+    let diff = |a: [u8; 4], b: [u8; 4]| (0..3).map(|k| (a[k] as i32 - b[k] as i32).abs()).sum::<i32>() as f64;
+    let (mut still, mut moving) = (Vec::new(), Vec::new());
+    for (x, y, ix, iy) in tile_pixels(fcells[1][1].img, SYN_SIZE) {
+        let o = fcells[1][1].img.min;
+        let at = |c: usize| {
+            let p = fcells[c][1].img.min;
+            flow.get_pixel((x as f32 - o.x + p.x) as u32, (y as f32 - o.y + p.y) as u32).0
+        };
+        let (pointmap, camera, truth) = (flow.get_pixel(x, y).0, at(2), at(3));
+        if !dyn2.get(ix, iy) && !occ2.get(ix, iy) {
+            still.push(diff(pointmap, truth));
+        } else if *dyn2.get(ix, iy) && !occ2.get(ix, iy) {
+            moving.push(diff(pointmap, camera));
+        }
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    // Static pixels: pointmap flow = true flow to < 0.5 px (the bench's EPE bound), under one
+    // level of colour on average at a 31 px saturation radius.
+    assert!(still.len() > 5000 && mean(&still) < 1.0, "static background: colour difference {} over {}", mean(&still), still.len());
+    assert!(moving.len() > 500 && mean(&moving) > 60.0, "sphere: pointmap vs camera-induced {} over {}", mean(&moving), moving.len());
+
+    // 3D: red dynamic points, view 1's orange and view 2's blue camera.
+    let view3d = load(&out.join("3d.png"));
+    let count = |c: [u8; 3]| view3d.pixels().filter(|p| near(p.0, c, 30)).count();
+    let (red, orange, blue) = (count(rgb(DYNAMIC_COLOR)), count([245, 143, 41]), count([46, 140, 245]));
+    assert!(red > 2000 && orange > 200 && blue > 200, "3d.png: {red} red, {orange} orange, {blue} blue pixels");
+
+    // The same predictions as `infer` files.
+    let (fwd, rev, _) = d2viz::app::dynamic::ground_truth_predictions(&gt_path).unwrap();
+    let (fp, rp) = (out.join("fwd.safetensors"), out.join("rev.safetensors"));
+    fwd.save(&fp, None, None).unwrap();
+    rev.save(&rp, None, None).unwrap();
+    let files = out.join("files");
+    let args = ["--pred", fp.to_str().unwrap(), "--pred-reverse", rp.to_str().unwrap(), "--gt", gt_s, "--out", files.to_str().unwrap(), "--view", "dynamic"];
+    d2viz_snapshot(&[&args[..], &common].concat());
+    assert_eq!(load(&files.join("dynamic.png")), png, "--pred/--pred-reverse/--gt differ from --gt alone");
     let _ = std::fs::remove_dir_all(&out);
 }

@@ -21,7 +21,7 @@
 //! has no true masks, SDAP's masks at τ = 3 px, t = 1 px stand in.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
 use egui::Color32;
@@ -32,11 +32,12 @@ use super::scene::{Frustum, Scene, ViewIdx};
 use crate::dynamic::analysis::{AnalyzeParams, Geometry, Masks, PairPoints};
 use crate::dynamic::camera::{rotation_error_deg, translation_direction_error_deg};
 use crate::dynamic::formats::{GtFile, read_gt};
-use crate::dynamic::map::{FlowMap, Mask, PointMap, ScalarMap};
+use crate::dynamic::map::{FlowMap, Mask, PointMap, ScalarMap, is_finite2};
 use crate::dynamic::resample::{flow_to_input, plan_for, to_input};
 use crate::dynamic::sdap;
 use crate::error::{Error, Result};
 use crate::prediction::{Prediction, ViewInput};
+use crate::render::colormap::quantile_range;
 use crate::render::points::GpuPoint;
 use crate::render::scene3d::Versioned;
 use crate::tensor::HostTensor;
@@ -111,6 +112,7 @@ pub struct DynamicResult {
     pub notes: Vec<String>,
     /// Time of the geometry, milliseconds (not counting a reverse network run).
     pub millis: f64,
+    flow_radius: [OnceLock<f32>; 2],
 }
 
 impl DynamicResult {
@@ -133,7 +135,28 @@ impl DynamicResult {
             None => None,
         };
         let frusta = frusta_of(&geometry);
-        Ok(Self { id: Versioned::new(()).generation, scene: scene.cloud.generation, geometry, both_orders: reverse.is_some(), gt, frusta, notes, millis })
+        Ok(Self {
+            id: Versioned::new(()).generation,
+            scene: scene.cloud.generation,
+            geometry,
+            both_orders: reverse.is_some(),
+            gt,
+            frusta,
+            notes,
+            millis,
+            flow_radius: Default::default(),
+        })
+    }
+
+    /// The flow magnitude a view's flow pictures saturate at: the 98th percentile of its
+    /// pointmap and camera-induced flows, so colours compare across them (computed once).
+    pub fn flow_radius(&self, v: ViewIdx) -> f32 {
+        *self.flow_radius[v].get_or_init(|| {
+            let g = &self.geometry;
+            let (flow, cam) = if v == 0 { (g.flow_12.as_ref(), &g.cam_flow_12) } else { (Some(&g.flow_21), &g.cam_flow_21) };
+            let mags = cam.data.iter().chain(flow.into_iter().flat_map(|f| f.data.iter())).filter(|p| is_finite2(p)).map(|p| p[0].hypot(p[1]));
+            quantile_range(mags, 0.0, 0.98).map_or(1.0, |r| r.1.max(0.5))
+        })
     }
 }
 
@@ -197,6 +220,8 @@ pub struct DynamicState {
     pub masks: Masks,
     /// Changes at every re-threshold (texture keys).
     pub generation: u64,
+    /// The masks against the ground truth (kept with the masks: the views ask every frame).
+    pub comparison: Option<GtComparison>,
     /// The scene's cloud with the derived mask, for the 3D "dynamic mask" mode (built on demand).
     cloud: Option<(u64, Arc<Versioned<Vec<GpuPoint>>>)>,
 }
@@ -208,7 +233,9 @@ fn bools(m: &Mask) -> Vec<f32> {
 impl DynamicState {
     pub fn new(result: Arc<DynamicResult>, tau: f32, t: f32) -> Self {
         let masks = result.geometry.masks(tau, t);
-        Self { result, masks, generation: Versioned::new(()).generation, cloud: None }
+        let mut s = Self { result, masks, generation: Versioned::new(()).generation, comparison: None, cloud: None };
+        s.comparison = s.compare_with_gt();
+        s
     }
 
     /// Re-threshold when τ or t changed; true when the masks changed.
@@ -218,6 +245,7 @@ impl DynamicState {
         }
         self.masks = self.result.geometry.masks(tau, t);
         self.generation = Versioned::new(()).generation;
+        self.comparison = self.compare_with_gt();
         true
     }
 
@@ -269,7 +297,17 @@ impl DynamicState {
 
     /// Whether a layer exists for at least one view.
     pub fn has(&self, kind: MaskKind) -> bool {
-        (0..2).any(|v| self.mask_values(kind, v).is_some())
+        (0..2).any(|v| self.has_view(kind, v))
+    }
+
+    /// Whether a layer exists for a view (without building it).
+    pub fn has_view(&self, kind: MaskKind, v: ViewIdx) -> bool {
+        match kind {
+            MaskKind::Dynamic => self.dynamic(v).is_some(),
+            MaskKind::Occlusion => self.occlusion(v).is_some(),
+            MaskKind::HeadProb => self.head_prob(v).is_some(),
+            MaskKind::GtDynamic | MaskKind::GtOcclusion => self.gt().is_some(),
+        }
     }
 
     /// A layer of a view as values in [0, 1].
@@ -334,7 +372,7 @@ pub struct GtComparison {
 }
 
 impl DynamicState {
-    pub fn compare_with_gt(&self) -> Option<GtComparison> {
+    fn compare_with_gt(&self) -> Option<GtComparison> {
         let gt = self.gt()?;
         let g = self.geometry();
         let iou = |a: Option<&Mask>, b: &Mask| a.and_then(|a| a.iou(b).ok());

@@ -350,6 +350,7 @@ impl D2vizApp {
             Some(m) if std::path::Path::new(&m).extension().is_some_and(|e| e == "safetensors") && is_prediction_file(Path::new(&m)) => {
                 session.open_prediction(m.into())
             }
+            Some(m) if is_ground_truth_file(Path::new(&m)) => session.open_ground_truth(m.into()),
             Some(m) => session.model = Some(m),
             None => {}
         }

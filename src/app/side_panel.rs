@@ -272,7 +272,7 @@ pub fn pose_grid(ui: &mut egui::Ui, d: &DynamicState) {
         ui.label(format!("{:.0} ms{}", d.result.millis, if d.result.both_orders { ", both orders" } else { ", one order" }));
         ui.end_row();
     });
-    if let (Some(gt), Some(c)) = (d.gt(), d.compare_with_gt()) {
+    if let (Some(gt), Some(c)) = (d.gt(), d.comparison) {
         ui.label(egui::RichText::new("ground truth").strong());
         egui::Grid::new("gt_grid").num_columns(2).show(ui, |ui| {
             ui.label("focal 1 / 2");

@@ -85,9 +85,9 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     painter.text(pos2(x, rect.min.y), egui::Align2::LEFT_TOP, header, egui::FontId::proportional(12.0), text);
 
     let cells = layout(rect, scene.sizes, cols.len());
-    for (c, col) in cols.iter().enumerate() {
-        for v in 0..2 {
-            tile(ui, state, &scene, *col, v, cells[c][v], c);
+    for (c, (col, column)) in cols.iter().zip(&cells).enumerate() {
+        for (v, cell) in column.iter().enumerate() {
+            tile(ui, state, &scene, *col, v, *cell, c);
         }
     }
 }
@@ -101,11 +101,11 @@ fn title(d: &DynamicState, col: Column, v: usize) -> String {
         Column::Mask(MaskKind::Occlusion) => format!("occluded {n}{}", count(d.occlusion(v))),
         Column::Mask(MaskKind::HeadProb) => format!("σ(dynamic head) {n}"),
         Column::Mask(MaskKind::GtDynamic) => {
-            let iou = d.compare_with_gt().and_then(|c| c.dynamic_iou[v]).map_or(String::new(), |i| format!(" · IoU {i:.3}"));
+            let iou = d.comparison.and_then(|c| c.dynamic_iou[v]).map_or(String::new(), |i| format!(" · IoU {i:.3}"));
             format!("true dynamic {n}{iou}")
         }
         Column::Mask(MaskKind::GtOcclusion) => {
-            let iou = d.compare_with_gt().and_then(|c| c.occlusion_iou[v]).map_or(String::new(), |i| format!(" · IoU {i:.3}"));
+            let iou = d.comparison.and_then(|c| c.occlusion_iou[v]).map_or(String::new(), |i| format!(" · IoU {i:.3}"));
             format!("true occluded {n}{iou}")
         }
     }
@@ -126,23 +126,21 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: 
     let opacity = state.settings.mask_opacity.clamp(0.0, 1.0);
     match col {
         Column::Overlay => {
-            for kind in [MaskKind::Dynamic, MaskKind::Occlusion] {
-                let Some(values) = d.mask_values(kind, v) else { continue };
+            for kind in [MaskKind::Dynamic, MaskKind::Occlusion].into_iter().filter(|&k| d.has_view(k, v)) {
                 let key = (d.mask_key(kind), opacity.to_bits());
                 let tex = state.textures.get(&ctx, &format!("dyn_overlay_{v}_{kind:?}"), key, || {
-                    widgets::mask_overlay_image(&values, size, kind.color(), opacity)
+                    widgets::mask_overlay_image(&d.mask_values(kind, v).unwrap_or_default(), size, kind.color(), opacity)
                 });
                 painter.image(tex, cell.img, FULL_UV, Color32::WHITE);
             }
         }
-        Column::Mask(kind) => match d.mask_values(kind, v) {
-            Some(values) => {
+        Column::Mask(kind) => {
+            if d.has_view(kind, v) {
                 let tex = state.textures.get(&ctx, &format!("dyn_tile_{c}_{v}"), (d.mask_key(kind), kind), || {
-                    widgets::mask_tile_image(&values, size, kind.color())
+                    widgets::mask_tile_image(&d.mask_values(kind, v).unwrap_or_default(), size, kind.color())
                 });
                 painter.image(tex, cell.img, FULL_UV, Color32::WHITE);
-            }
-            None => {
+            } else {
                 painter.rect_filled(cell.img, 0.0, widgets::MASK_BACKGROUND);
                 let why = match kind {
                     MaskKind::HeadProb => "no head output for this view",

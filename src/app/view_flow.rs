@@ -15,7 +15,6 @@ use super::view_dynamic::{Cell, HEADER_H, layout};
 use super::widgets::{self, QUERY_COLOR};
 use crate::dynamic::flow::flow_to_rgb;
 use crate::dynamic::map::{FlowMap, is_finite2};
-use crate::render::colormap::quantile_range;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Column {
@@ -39,16 +38,6 @@ pub const CAMERA_FLOW_COLOR: Color32 = Color32::from_rgb(60, 230, 255);
 /// Arrows are at least this far apart on screen (points).
 const ARROW_SPACING: f32 = 22.0;
 
-/// The magnitude a view's row saturates at: 98th percentile of its pointmap and camera flows.
-pub fn row_radius(d: &DynamicState, v: usize) -> f32 {
-    let mags = |f: &FlowMap| f.data.iter().filter(|p| is_finite2(p)).map(|p| p[0].hypot(p[1])).collect::<Vec<f32>>();
-    let mut all = mags(d.camera_flow(v));
-    if let Some(f) = d.flow(v) {
-        all.extend(mags(f));
-    }
-    quantile_range(all.into_iter(), 0.0, 0.98).map_or(1.0, |r| r.1.max(0.5))
-}
-
 fn flow_of(d: &DynamicState, col: Column, v: usize) -> Option<&FlowMap> {
     match col {
         Column::Arrows | Column::Pointmap => d.flow(v),
@@ -68,7 +57,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         return;
     };
     let cols = columns(d);
-    let radius = [row_radius(d, 0), row_radius(d, 1)];
+    let radius = [d.result.flow_radius(0), d.result.flow_radius(1)];
     let rect = ui.available_rect_before_wrap();
     ui.allocate_rect(rect, Sense::hover());
     let painter = ui.painter_at(rect);
@@ -84,9 +73,9 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     painter.text(pos2(x, rect.min.y), egui::Align2::LEFT_TOP, header, egui::FontId::proportional(12.0), text);
 
     let cells = layout(rect, scene.sizes, cols.len());
-    for (c, col) in cols.iter().enumerate() {
-        for v in 0..2 {
-            tile(ui, state, &scene, *col, v, cells[c][v], radius[v]);
+    for (col, column) in cols.iter().zip(&cells) {
+        for (v, cell) in column.iter().enumerate() {
+            tile(ui, state, &scene, *col, v, *cell, radius[v]);
         }
     }
 }

@@ -80,11 +80,10 @@ fn draw_overlay(ctx: &egui::Context, painter: &egui::Painter, state: &mut AppSta
     let alpha = (s.overlay_opacity.clamp(0.0, 1.0) * 255.0) as u8;
     if let Overlay::Dynamic(kind) = s.overlay {
         let opacity = s.overlay_opacity.clamp(0.0, 1.0);
-        let Some(d) = &state.dynamic else { return };
-        let Some(values) = d.mask_values(kind, v) else { return };
+        let Some(d) = state.dynamic.as_ref().filter(|d| d.has_view(kind, v)) else { return };
         let size = scene.sizes[v];
         let tex = state.textures.get(ctx, &format!("overlay{v}"), (d.mask_key(kind), kind, alpha), || {
-            widgets::mask_overlay_image(&values, size, kind.color(), opacity)
+            widgets::mask_overlay_image(&d.mask_values(kind, v).unwrap_or_default(), size, kind.color(), opacity)
         });
         painter.image(tex, img, egui::Rect::from_min_max(egui::pos2(0.0, 0.0), egui::pos2(1.0, 1.0)), Color32::WHITE);
         return;

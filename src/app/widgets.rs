@@ -91,11 +91,21 @@ pub fn map_image(values: &[f32], size: (usize, usize), cmap: Colormap, range: (f
     ColorImage { size: [size.0, size.1], source_size: Vec2::new(size.0 as f32, size.1 as f32), pixels }
 }
 
-/// A layer with values in [0, 1] over an image: `color` at alpha `opacity · value`, clear at 0.
+/// A layer with values in [0, 1] over an image: `color` at alpha `opacity · value`, clear at 0,
+/// and its outline (where it crosses 0.5) opaque and lighter, so that it shows on any image.
 pub fn mask_overlay_image(values: &[f32], size: (usize, usize), color: Color32, opacity: f32) -> ColorImage {
+    let (w, h) = size;
+    let set = |x: usize, y: usize| values[y * w + x] > 0.5;
+    let outline = color.lerp_to_gamma(Color32::WHITE, 0.6);
     let pixels = values
         .iter()
-        .map(|&v| {
+        .enumerate()
+        .map(|(i, &v)| {
+            let (x, y) = (i % w, i / w);
+            let edge = set(x, y) && ((x > 0 && !set(x - 1, y)) || (x + 1 < w && !set(x + 1, y)) || (y > 0 && !set(x, y - 1)) || (y + 1 < h && !set(x, y + 1)));
+            if edge {
+                return outline;
+            }
             let a = (opacity * v.clamp(0.0, 1.0) * 255.0).round() as u8;
             Color32::from_rgba_unmultiplied(color.r(), color.g(), color.b(), a)
         })
