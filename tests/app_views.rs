@@ -103,3 +103,53 @@ fn view_pair_with_dynamic_mask_overlay() {
     s.pin(0, 90, 100);
     snap_sized(s, ViewKind::Pair, "view_pair_dynamic", SIZE);
 }
+
+/// A checkpoint with a dynamic-mask head: its σ(logit) gets a column beside the derived masks
+/// (orange where the head says dynamic), and the 3D "dynamic mask" mode shows the head, not the
+/// derived mask. The head's logits here are made up: +4 on the true moving sphere, −4 elsewhere.
+#[test]
+fn a_dynamic_head_is_shown_beside_the_derived_mask() {
+    use d2viz::app::dynamic::{DynamicResult, HEAD_COLOR, MaskKind, ground_truth_predictions};
+    use d2viz::app::view_dynamic::{Column, columns, layout};
+    let gt_path = app_common::synthetic_gt_path();
+    let (mut fwd, rev, file) = ground_truth_predictions(&gt_path).unwrap();
+    let logits = |m: &d2viz::dynamic::map::Mask| {
+        d2viz::tensor::HostTensor::new(vec![1, m.height, m.width], m.data.iter().map(|&b| if b { 4.0 } else { -4.0 }).collect()).unwrap()
+    };
+    let (dyn1, dyn2) = (file.dyn1.clone().unwrap(), file.dyn2.clone().unwrap());
+    fwd.dyn_logit1 = Some(logits(&dyn1));
+    fwd.dyn_logit2 = Some(logits(&dyn2));
+    let scene = d2viz::app::scene::Scene::new(fwd, Default::default(), app_common::PATCH).unwrap();
+    let result = DynamicResult::compute(&scene, Some(&rev), Some((gt_path.as_path(), &file)), &Default::default()).unwrap();
+    let mut st = AppState { settings: Settings { color_mode: ColorMode::Mask, ..Settings::default() }, ..Default::default() };
+    st.set_scene(std::sync::Arc::new(scene));
+    assert!(st.set_dynamic(std::sync::Arc::new(result)));
+
+    let cloud = st.cloud_3d().unwrap();
+    assert!(std::sync::Arc::ptr_eq(&cloud, &st.scene.as_ref().unwrap().cloud), "the 3D view colours by the head");
+    let cols = columns(st.dynamic.as_ref().unwrap());
+    let head = cols.iter().position(|&c| c == Column::Mask(MaskKind::HeadProb)).expect("a head column");
+    assert_eq!(head, 3, "right after the derived dynamic and occlusion masks");
+
+    let mut h = harness(Canvas { state: st, view: ViewKind::Dynamic }, DYNAMIC_SIZE);
+    h.run_steps(2);
+    let png = h.render().unwrap();
+    let rect = egui::Rect::from_min_max(egui::pos2(8.0, 8.0), egui::pos2(DYNAMIC_SIZE[0] as f32 - 8.0, DYNAMIC_SIZE[1] as f32 - 8.0));
+    let cells = layout(rect, [(256, 192); 2], cols.len());
+    for (v, truth) in [(0, &dyn1), (1, &dyn2)] {
+        let img = cells[head][v].img.shrink(1.0);
+        let (mut agree, mut total) = (0, 0);
+        for y in img.min.y.ceil() as u32..img.max.y as u32 {
+            for x in img.min.x.ceil() as u32..img.max.x as u32 {
+                let p = egui::pos2(x as f32 + 0.5, y as f32 + 0.5);
+                let Some((ix, iy)) = d2viz::app::widgets::pixel_at(cells[head][v].img, (256, 192), p) else { continue };
+                let c = png.get_pixel(x, y).0;
+                // σ(±4) = 0.982 / 0.018: within 10 levels of the head colour or of the background.
+                let orange = (0..3).all(|k| (c[k] as i32 - [HEAD_COLOR.r(), HEAD_COLOR.g(), HEAD_COLOR.b()][k] as i32).abs() <= 10);
+                agree += (orange == *truth.get(ix, iy)) as usize;
+                total += 1;
+            }
+        }
+        assert!(agree as f64 > 0.99 * total as f64, "view {}: head tile agrees with the logits on {agree} of {total} pixels", v + 1);
+    }
+}
