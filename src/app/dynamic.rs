@@ -80,16 +80,20 @@ impl GroundTruthView {
             let scale = plan_for(w, h, sizes[v]).map_or(1.0, |p| p.resized.0 as f64 / w as f64);
             k.fx * scale
         });
-        let true_masks = [&file.dyn1, &file.dyn2, &file.occ1, &file.occ2].iter().all(|m| m.is_some());
-        let pick = |given: &Option<Mask>, derived: &Mask| if true_masks { given.clone().unwrap_or_else(|| derived.clone()) } else { derived.clone() };
-        let (d1, d2, o1, o2) = (pick(&file.dyn1, &s.dyn1), pick(&file.dyn2, &s.dyn2), pick(&file.occ1, &s.occ1), pick(&file.occ2, &s.occ2));
+        let given = [&file.dyn1, &file.dyn2, &file.occ1, &file.occ2];
+        let true_masks = given.iter().all(|m| m.is_some());
+        // All four true masks, or all four of SDAP's: never a mix.
+        let [d1, d2, o1, o2] = match given {
+            [Some(d1), Some(d2), Some(o1), Some(o2)] => [d1, d2, o1, o2],
+            _ => [&s.dyn1, &s.dyn2, &s.occ1, &s.occ2],
+        };
         Ok(Self {
             source: source.to_path_buf(),
             focal,
             t_21: gt.t_21(),
             flows: [flow_to_input(&s.flow12, sizes[0], what[0])?, flow_to_input(&s.flow21, sizes[1], what[1])?],
-            dynamic: [to_input(&d1, sizes[0], what[0])?, to_input(&d2, sizes[1], what[1])?],
-            occlusion: [to_input(&o1, sizes[0], what[0])?, to_input(&o2, sizes[1], what[1])?],
+            dynamic: [to_input(d1, sizes[0], what[0])?, to_input(d2, sizes[1], what[1])?],
+            occlusion: [to_input(o1, sizes[0], what[0])?, to_input(o2, sizes[1], what[1])?],
             true_masks,
         })
     }

@@ -63,6 +63,7 @@ pub struct Session {
     pub model_dir: Option<PathBuf>,
     pub image_dir: Option<PathBuf>,
     pub export_dir: Option<PathBuf>,
+    /// The loading, inference and analysis thread (public for its counters).
     pub worker: Worker,
     busy: usize,
     /// The analysis last asked for: (scene generation, with a reverse run, its cancel flag).
