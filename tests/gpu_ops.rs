@@ -214,6 +214,16 @@ fn layout_ops_are_exact() {
     assert_equal("tokens_to_map", &c, &g);
     let (c, g) = both!(style, [&map], |be, t| be.crop(&t[0], 5, 6));
     assert_equal("crop", &c, &g);
+    let other = random(&[4, 7], 18, -1.0, 1.0);
+    let (c, g) = both!(style, [&tokens, &other], |be, t| be.concat_rows(&[&t[0], &t[1]]));
+    assert_equal("concat_rows", &c, &g);
+    assert_eq!(c.data[..tokens.data.len()], tokens.data[..], "concat_rows keeps the first part first");
+    for part in 0..2 {
+        let (c, g) = both!(style, [&tokens], |be, t| be.split_rows(&t[0], &[11, 4]).map(|mut v| v.swap_remove(part)));
+        assert_equal("split_rows", &c, &g);
+        let want = if part == 0 { &tokens.data[..11 * 7] } else { &tokens.data[11 * 7..] };
+        assert_eq!(c.data, want, "split_rows part {part}");
+    }
 }
 
 #[test]

@@ -91,3 +91,14 @@ fn transpose_k(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
     let j = o % p.h;
     out[o] = x[p.oh + z * p.p + j * p.w + kk];
 }
+
+// `copy_range`: out[ow + i] = x[oh + i] for i < count (row blocks of token tensors: the two
+// views stacked for the encoder, and split again).
+@compute @workgroup_size(256, 1, 1)
+fn copy_range(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = index(wid, nwg, lid);
+    if (i >= p.count) {
+        return;
+    }
+    out[p.ow + i] = x[p.oh + i];
+}

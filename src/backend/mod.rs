@@ -13,6 +13,7 @@
 
 pub mod cpu;
 pub mod gpu;
+pub mod shapes;
 
 use crate::error::Result;
 use crate::tensor::{HostTensor, HostView};

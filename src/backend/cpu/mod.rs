@@ -13,8 +13,9 @@ use std::sync::Arc;
 
 use rayon::prelude::*;
 
+use crate::backend::shapes::{self, check};
 use crate::backend::{Act, Backend, DeviceTensor};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::tensor::{HostTensor, HostView};
 use gemm::{A, B, ConvCols, Epilogue, Mat, PackCache, gemm};
 use par::par_chunks_mut;
@@ -39,12 +40,6 @@ impl CpuTensor {
         debug_assert_eq!(shape.iter().product::<usize>(), data.len());
         Self { shape, data: Arc::new(data), packed: Arc::default() }
     }
-    fn dims<const N: usize>(&self, what: &str) -> Result<[usize; N]> {
-        self.shape
-            .as_slice()
-            .try_into()
-            .map_err(|_| Error::invalid(format!("{what}: expected a {N}-d tensor, got shape {:?}", self.shape)))
-    }
 }
 
 pub struct CpuBackend {
@@ -63,9 +58,6 @@ impl CpuBackend {
     }
 }
 
-fn check(cond: bool, msg: impl FnOnce() -> String) -> Result<()> {
-    if cond { Ok(()) } else { Err(Error::invalid(msg())) }
-}
 
 impl Backend for CpuBackend {
     type Tensor = CpuTensor;
@@ -88,15 +80,7 @@ impl Backend for CpuBackend {
     }
 
     fn linear(&self, x: &CpuTensor, w: &CpuTensor, b: Option<&CpuTensor>, act: Act, residual: Option<&CpuTensor>) -> Result<CpuTensor> {
-        let [n, k] = x.dims("linear input")?;
-        let [m, k2] = w.dims("linear weight")?;
-        check(k == k2, || format!("linear: input width {k} vs weight {:?}", w.shape))?;
-        if let Some(b) = b {
-            check(b.shape == [m], || format!("linear: bias {:?} for {m} outputs", b.shape))?;
-        }
-        if let Some(r) = residual {
-            check(r.shape == [n, m], || format!("linear: residual {:?} for output [{n}, {m}]", r.shape))?;
-        }
+        let (n, k, m) = shapes::linear(&x.shape, &w.shape, b.map(|b| &b.shape[..]), residual.map(|r| &r.shape[..]))?;
         let mut out = Buf::dirty(n * m);
         let wt = Mat { data: &w.data, row_stride: 1, col_stride: k };
         let b_op = match w.packed.b(k, m, wt) {
@@ -109,8 +93,7 @@ impl Backend for CpuBackend {
     }
 
     fn layer_norm(&self, x: &CpuTensor, w: &CpuTensor, b: &CpuTensor, eps: f32) -> Result<CpuTensor> {
-        let [_, c] = x.dims("layer_norm input")?;
-        check(w.shape == [c] && b.shape == [c], || format!("layer_norm: affine {:?}/{:?} for width {c}", w.shape, b.shape))?;
+        let (_, c) = shapes::layer_norm(&x.shape, &w.shape, &b.shape)?;
         let mut out = Buf::dirty(x.data.len());
         par_chunks_mut(&mut out, c, self.threads, |row0, chunk| {
             let src = &x.data[row0 * c..row0 * c + chunk.len()];
@@ -122,12 +105,7 @@ impl Backend for CpuBackend {
     }
 
     fn rope2d(&self, x: &CpuTensor, heads: usize, grid_w: usize, table: &CpuTensor) -> Result<CpuTensor> {
-        let [n, c] = x.dims("rope2d input")?;
-        let [p, half] = table.dims("rope2d table")?;
-        check(heads > 0 && c % heads == 0 && (c / heads) == 2 * half && half % 2 == 0, || {
-            format!("rope2d: width {c}, {heads} heads and table {:?} disagree", table.shape)
-        })?;
-        check(grid_w > 0 && n.div_ceil(grid_w).max(grid_w) <= p, || format!("rope2d: grid of width {grid_w} for {n} tokens exceeds the table ({p} positions)"))?;
+        let (_, c, half) = shapes::rope2d(&x.shape, heads, grid_w, &table.shape)?;
         let d = c / heads;
         let nf = half / 2;
         let mut out = Buf::dirty(x.data.len());
@@ -155,11 +133,7 @@ impl Backend for CpuBackend {
     }
 
     fn attention(&self, q: &CpuTensor, k: &CpuTensor, v: &CpuTensor, heads: usize) -> Result<CpuTensor> {
-        let [nq, c] = q.dims("attention q")?;
-        let [nk, ck] = k.dims("attention k")?;
-        check(ck == c && v.shape == [nk, c] && heads > 0 && c % heads == 0, || {
-            format!("attention: q {:?}, k {:?}, v {:?}, {heads} heads", q.shape, k.shape, v.shape)
-        })?;
+        let (nq, nk, c) = shapes::attention(&q.shape, &k.shape, &v.shape, heads)?;
         let d = c / heads;
         let scale = (d as f32).powf(-0.5);
         // Heads in parallel on one thread each (the products are too small to split): the fused
@@ -201,7 +175,7 @@ impl Backend for CpuBackend {
     }
 
     fn add(&self, a: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor> {
-        check(a.shape == b.shape, || format!("add: shapes {:?} and {:?}", a.shape, b.shape))?;
+        shapes::same("add", &a.shape, &b.shape)?;
         let mut out = Buf::dirty(a.data.len());
         for ((o, x), y) in out.iter_mut().zip(a.data.iter()).zip(b.data.iter()) {
             *o = x + y;
@@ -218,8 +192,7 @@ impl Backend for CpuBackend {
     }
 
     fn patchify(&self, img: &CpuTensor, p: usize) -> Result<CpuTensor> {
-        let [c, h, w] = img.dims("patchify input")?;
-        check(p > 0 && h % p == 0 && w % p == 0, || format!("patchify: {w}×{h} is not a multiple of {p}"))?;
+        let (c, h, w) = shapes::patchify(&img.shape, p)?;
         let (hp, wp) = (h / p, w / p);
         let row = c * p * p;
         let mut out = Buf::dirty(hp * wp * row);
@@ -236,10 +209,9 @@ impl Backend for CpuBackend {
     }
 
     fn unpatchify(&self, x: &CpuTensor, grid: (usize, usize), p: usize) -> Result<CpuTensor> {
-        let [n, row] = x.dims("unpatchify input")?;
+        let co = shapes::unpatchify(&x.shape, grid, p)?;
         let (hp, wp) = grid;
-        check(n == hp * wp && p > 0 && row % (p * p) == 0, || format!("unpatchify: {:?} on a {hp}×{wp} grid, patch {p}", x.shape))?;
-        let co = row / (p * p);
+        let (n, row) = (hp * wp, co * p * p);
         let (h, w) = (hp * p, wp * p);
         let mut out = Buf::dirty(co * h * w);
         for t in 0..n {
@@ -256,8 +228,7 @@ impl Backend for CpuBackend {
     }
 
     fn tokens_to_map(&self, x: &CpuTensor, grid: (usize, usize)) -> Result<CpuTensor> {
-        let [n, c] = x.dims("tokens_to_map input")?;
-        check(n == grid.0 * grid.1, || format!("tokens_to_map: {n} tokens on a {}×{} grid", grid.0, grid.1))?;
+        let (n, c) = shapes::tokens_to_map(&x.shape, grid)?;
         let mut out = Buf::dirty(c * n);
         for t in 0..n {
             for ch in 0..c {
@@ -277,18 +248,8 @@ impl Backend for CpuBackend {
         relu_input: bool,
         residual: Option<&CpuTensor>,
     ) -> Result<CpuTensor> {
-        let [ci, h, wd] = x.dims("conv2d input")?;
-        let [co, ci2, kh, kw] = w.dims("conv2d weight")?;
-        check(ci == ci2 && stride > 0, || format!("conv2d: input {:?} vs weight {:?}", x.shape, w.shape))?;
-        check(h + 2 * pad >= kh && wd + 2 * pad >= kw, || format!("conv2d: {wd}×{h} input is smaller than the {kw}×{kh} kernel"))?;
-        let ho = (h + 2 * pad - kh) / stride + 1;
-        let wo = (wd + 2 * pad - kw) / stride + 1;
-        if let Some(b) = b {
-            check(b.shape == [co], || format!("conv2d: bias {:?} for {co} outputs", b.shape))?;
-        }
-        if let Some(r) = residual {
-            check(r.shape == [co, ho, wo], || format!("conv2d: residual {:?} for output [{co}, {ho}, {wo}]", r.shape))?;
-        }
+        let shapes::Conv { ci, h, w: wd, co, kh, kw, ho, wo } =
+            shapes::conv2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), stride, pad, residual.map(|r| &r.shape[..]))?;
         let mut out = Buf::dirty(co * ho * wo);
         if kh == 3 && kw == 3 && stride == 1 && pad == 1 {
             if let Some(wts) = w.packed.winograd(co, ci, &w.data) {
@@ -313,12 +274,7 @@ impl Backend for CpuBackend {
     }
 
     fn conv_transpose2d(&self, x: &CpuTensor, w: &CpuTensor, b: Option<&CpuTensor>, k: usize) -> Result<CpuTensor> {
-        let [ci, h, wd] = x.dims("conv_transpose2d input")?;
-        let [ci2, co, k1, k2] = w.dims("conv_transpose2d weight")?;
-        check(ci == ci2 && k1 == k && k2 == k, || format!("conv_transpose2d: input {:?} vs weight {:?} (kernel {k})", x.shape, w.shape))?;
-        if let Some(b) = b {
-            check(b.shape == [co], || format!("conv_transpose2d: bias {:?} for {co} outputs", b.shape))?;
-        }
+        let (ci, h, wd, co) = shapes::conv_transpose2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), k)?;
         let rows = co * k * k;
         let hw = h * wd;
         // y[(o, a, b), (i, j)] = Σ_c w[c, (o, a, b)] · x[c, (i, j)], then scattered to (k·i + a, k·j + b).
@@ -357,7 +313,7 @@ impl Backend for CpuBackend {
     }
 
     fn upsample2x(&self, x: &CpuTensor) -> Result<CpuTensor> {
-        let [c, h, w] = x.dims("upsample2x input")?;
+        let [c, h, w] = shapes::dims(&x.shape, "upsample2x input")?;
         let (ho, wo) = (2 * h, 2 * w);
         let taps = |n_in: usize, n_out: usize| -> Vec<(usize, usize, f32, f32)> {
             // align_corners=True: src = dst · (in-1)/(out-1), in f32 as torch computes it.
@@ -390,8 +346,7 @@ impl Backend for CpuBackend {
     }
 
     fn crop(&self, x: &CpuTensor, hc: usize, wc: usize) -> Result<CpuTensor> {
-        let [c, h, w] = x.dims("crop input")?;
-        check(hc <= h && wc <= w, || format!("crop: {wc}×{hc} from {w}×{h}"))?;
+        let (c, h, w) = shapes::crop(&x.shape, hc, wc)?;
         let mut out = Vec::with_capacity(c * hc * wc);
         for ch in 0..c {
             for y in 0..hc {
@@ -402,9 +357,7 @@ impl Backend for CpuBackend {
         Ok(CpuTensor::new(vec![c, hc, wc], Buf::from_vec(out)))
     }
     fn concat_rows(&self, parts: &[&CpuTensor]) -> Result<CpuTensor> {
-        let c = parts.first().map_or(0, |p| p.shape.get(1).copied().unwrap_or(0));
-        check(parts.iter().all(|p| p.shape.len() == 2 && p.shape[1] == c), || "concat_rows: parts must be [n, C] of one width".into())?;
-        let rows: usize = parts.iter().map(|p| p.shape[0]).sum();
+        let (rows, c) = shapes::concat_rows(parts.iter().map(|p| &p.shape[..]))?;
         let mut out = Buf::dirty(rows * c);
         let mut at = 0;
         for p in parts {
@@ -415,8 +368,7 @@ impl Backend for CpuBackend {
     }
 
     fn split_rows(&self, x: &CpuTensor, sizes: &[usize]) -> Result<Vec<CpuTensor>> {
-        let [n, c] = x.dims("split_rows input")?;
-        check(sizes.iter().sum::<usize>() == n, || format!("split_rows: {sizes:?} rows of a {n}-row tensor"))?;
+        let (_, c) = shapes::split_rows(&x.shape, sizes)?;
         let mut start = 0;
         Ok(sizes
             .iter()

@@ -76,3 +76,15 @@ pub fn transpose_k(ctx: &Context, x: &Storage, out: &Storage, batch: usize, k: u
     }
     run(ctx, "transpose_k", x, out, k, n, n_stride, batch_stride, off, 0)
 }
+
+/// `out[dst .. dst+len] = x[src .. src+len]`.
+pub fn copy_range(ctx: &Context, x: &Storage, src: usize, out: &Storage, dst: usize, len: usize) -> Result<()> {
+    if len == 0 {
+        return Ok(());
+    }
+    check_extent("copy_range source", x, src + len - 1)?;
+    check_extent("copy_range output", out, dst + len - 1)?;
+    let kernel = ctx.kernel(&KernelDesc { file: "layout.wgsl", source: SOURCE, entry: "copy_range", access: ACCESS, constants: &[] })?;
+    let params = LayoutParams { count: u32_of(len)?, c: 0, h: 0, w: 0, p: 0, oh: u32_of(src)?, ow: u32_of(dst)?, pad: 0 };
+    ctx.dispatch(&kernel, &params, &[Some(x), Some(out)], groups_1d(len, ctx.gpu.limits.max_compute_workgroups_per_dimension))
+}

@@ -33,6 +33,7 @@ mod upsample;
 
 use std::sync::{Arc, Mutex};
 
+use crate::backend::shapes::{self, check};
 use crate::backend::{Act, Backend, DeviceTensor};
 use crate::error::{Error, Result};
 use crate::tensor::{HostTensor, HostView, checked_numel};
@@ -66,21 +67,12 @@ impl GpuTensor {
         Self { shape, data, transposed: Arc::default() }
     }
 
-    fn dims<const N: usize>(&self, what: &str) -> Result<[usize; N]> {
-        self.shape
-            .as_slice()
-            .try_into()
-            .map_err(|_| Error::invalid(format!("{what}: expected a {N}-d tensor, got shape {:?}", self.shape)))
-    }
 }
 
 pub struct GpuBackend {
     ctx: Context,
 }
 
-fn check(cond: bool, msg: impl FnOnce() -> String) -> Result<()> {
-    if cond { Ok(()) } else { Err(Error::invalid(msg())) }
-}
 
 /// Shader indices are u32.
 fn u32_of(v: usize) -> Result<u32> {
@@ -157,15 +149,7 @@ impl Backend for GpuBackend {
     }
 
     fn linear(&self, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>, act: Act, residual: Option<&GpuTensor>) -> Result<GpuTensor> {
-        let [n, k] = x.dims("linear input")?;
-        let [m, k2] = w.dims("linear weight")?;
-        check(k == k2, || format!("linear: input width {k} vs weight {:?}", w.shape))?;
-        if let Some(b) = b {
-            check(b.shape == [m], || format!("linear: bias {:?} for {m} outputs", b.shape))?;
-        }
-        if let Some(r) = residual {
-            check(r.shape == [n, m], || format!("linear: residual {:?} for output [{n}, {m}]", r.shape))?;
-        }
+        let (n, k, m) = shapes::linear(&x.shape, &w.shape, b.map(|b| &b.shape[..]), residual.map(|r| &r.shape[..]))?;
         let out = self.alloc("linear output", vec![n, m])?;
         let wk = self.weight_operand(w, m, k)?;
         let b_op = if Arc::ptr_eq(&wk, &w.data) { Operand::cols(&wk, 0, k) } else { Operand::rows(&wk, 0, m) };
@@ -192,38 +176,28 @@ impl Backend for GpuBackend {
     }
 
     fn layer_norm(&self, x: &GpuTensor, w: &GpuTensor, b: &GpuTensor, eps: f32) -> Result<GpuTensor> {
-        let [n, c] = x.dims("layer_norm input")?;
-        check(w.shape == [c] && b.shape == [c], || format!("layer_norm: affine {:?}/{:?} for width {c}", w.shape, b.shape))?;
+        let (n, c) = shapes::layer_norm(&x.shape, &w.shape, &b.shape)?;
         let out = self.alloc("layer_norm output", vec![n, c])?;
         norm::layer_norm(&self.ctx, &x.data, &w.data, &b.data, &out.data, n, c, eps)?;
         Ok(out)
     }
 
     fn rope2d(&self, x: &GpuTensor, heads: usize, grid_w: usize, table: &GpuTensor) -> Result<GpuTensor> {
-        let [n, c] = x.dims("rope2d input")?;
-        let [p, half] = table.dims("rope2d table")?;
-        check(heads > 0 && c % heads == 0 && (c / heads) == 2 * half && half % 2 == 0, || {
-            format!("rope2d: width {c}, {heads} heads and table {:?} disagree", table.shape)
-        })?;
-        check(grid_w > 0 && n.div_ceil(grid_w).max(grid_w) <= p, || format!("rope2d: grid of width {grid_w} for {n} tokens exceeds the table ({p} positions)"))?;
+        let (n, c, _) = shapes::rope2d(&x.shape, heads, grid_w, &table.shape)?;
         let out = self.alloc("rope2d output", vec![n, c])?;
         rope::rope2d(&self.ctx, &x.data, &table.data, &out.data, n, c, heads, grid_w)?;
         Ok(out)
     }
 
     fn attention(&self, q: &GpuTensor, k: &GpuTensor, v: &GpuTensor, heads: usize) -> Result<GpuTensor> {
-        let [nq, c] = q.dims("attention q")?;
-        let [nk, ck] = k.dims("attention k")?;
-        check(ck == c && v.shape == [nk, c] && heads > 0 && c % heads == 0, || {
-            format!("attention: q {:?}, k {:?}, v {:?}, {heads} heads", q.shape, k.shape, v.shape)
-        })?;
+        let (nq, nk, c) = shapes::attention(&q.shape, &k.shape, &v.shape, heads)?;
         let out = self.alloc("attention output", vec![nq, c])?;
         attention::attention(&self.ctx, &q.data, &k.data, &v.data, &out.data, nq, nk, c, heads)?;
         Ok(out)
     }
 
     fn add(&self, a: &GpuTensor, b: &GpuTensor) -> Result<GpuTensor> {
-        check(a.shape == b.shape, || format!("add: shapes {:?} and {:?}", a.shape, b.shape))?;
+        shapes::same("add", &a.shape, &b.shape)?;
         let out = self.alloc("add output", a.shape.clone())?;
         elementwise::add(&self.ctx, &a.data, &b.data, &out.data)?;
         Ok(out)
@@ -236,26 +210,22 @@ impl Backend for GpuBackend {
     }
 
     fn patchify(&self, img: &GpuTensor, p: usize) -> Result<GpuTensor> {
-        let [c, h, w] = img.dims("patchify input")?;
-        check(p > 0 && h % p == 0 && w % p == 0, || format!("patchify: {w}×{h} is not a multiple of {p}"))?;
+        let (c, h, w) = shapes::patchify(&img.shape, p)?;
         let out = self.alloc("patchify output", vec![(h / p) * (w / p), c * p * p])?;
         layout::patchify(&self.ctx, &img.data, &out.data, c, h, w, p)?;
         Ok(out)
     }
 
     fn unpatchify(&self, x: &GpuTensor, grid: (usize, usize), p: usize) -> Result<GpuTensor> {
-        let [n, row] = x.dims("unpatchify input")?;
+        let co = shapes::unpatchify(&x.shape, grid, p)?;
         let (hp, wp) = grid;
-        check(n == hp * wp && p > 0 && row % (p * p) == 0, || format!("unpatchify: {:?} on a {hp}×{wp} grid, patch {p}", x.shape))?;
-        let co = row / (p * p);
         let out = self.alloc("unpatchify output", vec![co, hp * p, wp * p])?;
         layout::unpatchify(&self.ctx, &x.data, &out.data, co, grid, p)?;
         Ok(out)
     }
 
     fn tokens_to_map(&self, x: &GpuTensor, grid: (usize, usize)) -> Result<GpuTensor> {
-        let [n, c] = x.dims("tokens_to_map input")?;
-        check(n == grid.0 * grid.1, || format!("tokens_to_map: {n} tokens on a {}×{} grid", grid.0, grid.1))?;
+        let (n, c) = shapes::tokens_to_map(&x.shape, grid)?;
         let out = self.alloc("tokens_to_map output", vec![c, grid.0, grid.1])?;
         layout::tokens_to_map(&self.ctx, &x.data, &out.data, n, c)?;
         Ok(out)
@@ -271,18 +241,8 @@ impl Backend for GpuBackend {
         relu_input: bool,
         residual: Option<&GpuTensor>,
     ) -> Result<GpuTensor> {
-        let [ci, h, wd] = x.dims("conv2d input")?;
-        let [co, ci2, kh, kw] = w.dims("conv2d weight")?;
-        check(ci == ci2 && stride > 0, || format!("conv2d: input {:?} vs weight {:?}", x.shape, w.shape))?;
-        check(h + 2 * pad >= kh && wd + 2 * pad >= kw, || format!("conv2d: {wd}×{h} input is smaller than the {kw}×{kh} kernel"))?;
-        let ho = (h + 2 * pad - kh) / stride + 1;
-        let wo = (wd + 2 * pad - kw) / stride + 1;
-        if let Some(b) = b {
-            check(b.shape == [co], || format!("conv2d: bias {:?} for {co} outputs", b.shape))?;
-        }
-        if let Some(r) = residual {
-            check(r.shape == [co, ho, wo], || format!("conv2d: residual {:?} for output [{co}, {ho}, {wo}]", r.shape))?;
-        }
+        let shapes::Conv { ci, h, w: wd, co, kh, kw, ho, wo } =
+            shapes::conv2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), stride, pad, residual.map(|r| &r.shape[..]))?;
         let out = self.alloc("conv2d output", vec![co, ho, wo])?;
         let geom = conv::Conv { ci, h, w: wd, co, kh, kw, stride, pad, ho, wo, relu_input };
         conv::conv2d(&self.ctx, &geom, &x.data, &w.data, b.map(|b| &b.data), residual.map(|r| &r.data), &out.data)?;
@@ -290,12 +250,7 @@ impl Backend for GpuBackend {
     }
 
     fn conv_transpose2d(&self, x: &GpuTensor, w: &GpuTensor, b: Option<&GpuTensor>, k: usize) -> Result<GpuTensor> {
-        let [ci, h, wd] = x.dims("conv_transpose2d input")?;
-        let [ci2, co, k1, k2] = w.dims("conv_transpose2d weight")?;
-        check(ci == ci2 && k1 == k && k2 == k && k > 0, || format!("conv_transpose2d: input {:?} vs weight {:?} (kernel {k})", x.shape, w.shape))?;
-        if let Some(b) = b {
-            check(b.shape == [co], || format!("conv_transpose2d: bias {:?} for {co} outputs", b.shape))?;
-        }
+        let (ci, h, wd, co) = shapes::conv_transpose2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), k)?;
         // Per pixel, the k·k·co outputs ordered (o, a, b): an unpatchify input.
         let blocks = self.alloc("conv_transpose2d blocks", vec![h * wd, co * k * k])?;
         let n = co * k * k;
@@ -322,17 +277,42 @@ impl Backend for GpuBackend {
     }
 
     fn upsample2x(&self, x: &GpuTensor) -> Result<GpuTensor> {
-        let [c, h, w] = x.dims("upsample2x input")?;
+        let [c, h, w] = shapes::dims(&x.shape, "upsample2x input")?;
         let out = self.alloc("upsample2x output", vec![c, 2 * h, 2 * w])?;
         upsample::upsample2x(&self.ctx, &x.data, &out.data, c, h, w)?;
         Ok(out)
     }
 
     fn crop(&self, x: &GpuTensor, hc: usize, wc: usize) -> Result<GpuTensor> {
-        let [c, h, w] = x.dims("crop input")?;
-        check(hc <= h && wc <= w, || format!("crop: {wc}×{hc} from {w}×{h}"))?;
+        let (c, h, w) = shapes::crop(&x.shape, hc, wc)?;
         let out = self.alloc("crop output", vec![c, hc, wc])?;
         layout::crop(&self.ctx, &x.data, &out.data, c, (h, w), (hc, wc))?;
         Ok(out)
     }
+    fn concat_rows(&self, parts: &[&GpuTensor]) -> Result<GpuTensor> {
+        let (rows, c) = shapes::concat_rows(parts.iter().map(|p| &p.shape[..]))?;
+        let out = self.alloc("concat_rows output", vec![rows, c])?;
+        let mut at = 0;
+        for p in parts {
+            let len = p.shape[0] * c;
+            layout::copy_range(&self.ctx, &p.data, 0, &out.data, at, len)?;
+            at += len;
+        }
+        Ok(out)
+    }
+
+    fn split_rows(&self, x: &GpuTensor, sizes: &[usize]) -> Result<Vec<GpuTensor>> {
+        let (_, c) = shapes::split_rows(&x.shape, sizes)?;
+        let mut start = 0;
+        sizes
+            .iter()
+            .map(|&r| {
+                let out = self.alloc("split_rows output", vec![r, c])?;
+                layout::copy_range(&self.ctx, &x.data, start * c, &out.data, 0, r * c)?;
+                start += r;
+                Ok(out)
+            })
+            .collect()
+    }
+
 }
