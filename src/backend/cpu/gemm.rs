@@ -270,11 +270,15 @@ impl Epilogue<'_> {
     }
 }
 
+/// Whether our AVX-512 kernels run. `D2VIZ_CPU_KERNELS=portable` forces the portable path
+/// (matrixmultiply, direct convolution), e.g. to test it on an AVX-512 machine.
 pub fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         static HAS: OnceLock<bool> = OnceLock::new();
-        *HAS.get_or_init(|| std::arch::is_x86_feature_detected!("avx512f"))
+        *HAS.get_or_init(|| {
+            std::env::var("D2VIZ_CPU_KERNELS").map_or(true, |v| v != "portable") && std::arch::is_x86_feature_detected!("avx512f")
+        })
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
