@@ -59,8 +59,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let engine = Engine::random(config.clone(), args.backend, 0)?;
     let grid = (h / config.patch_size, w / config.patch_size);
     println!(
-        "arch {:?}: {w}×{h} inputs ({}×{} tokens), backend {}, random weights",
-        args.arch,
+        "arch {}: {w}×{h} inputs ({}×{} tokens), backend {}, random weights",
+        clap::ValueEnum::to_possible_value(&args.arch).map_or_else(|| format!("{:?}", args.arch), |v| v.get_name().to_string()),
         grid.1,
         grid.0,
         engine.description()
