@@ -15,7 +15,8 @@ fn ply_has_one_vertex_per_confident_point() {
     let expected = scene.cloud.data.iter().filter(|p| p.conf >= thr && p.pos.iter().all(|v| v.is_finite())).count();
     assert_eq!(pts.len(), expected);
     assert!(pts.iter().any(|p| p.view == 1) && pts.iter().any(|p| p.view == 2));
-    let dir = tempdir();
+    let tmp = tempdir();
+    let dir = tmp.path();
     let path = dir.join("cloud.ply");
     export::ply::write_ply(&path, &pts).unwrap();
     let bytes = std::fs::read(&path).unwrap();
@@ -30,7 +31,8 @@ fn maps_round_trip_through_safetensors_and_png16() {
     let scene = app_common::small_scene();
     let maps = scene_maps(&scene);
     let refs: Vec<Map<'_>> = maps.iter().map(|(n, w, h, d)| Map { name: n, width: *w, height: *h, data: d }).collect();
-    let dir = tempdir();
+    let tmp = tempdir();
+    let dir = tmp.path();
     let st = dir.join("maps.safetensors");
     export::maps::write_maps_safetensors(&st, &refs).unwrap();
     let f = SafetensorsFile::open(&st).unwrap();
@@ -59,8 +61,7 @@ fn glb_holds_every_point() {
     assert_eq!(glb.bin.unwrap().len(), pts.len() * 16);
 }
 
-fn tempdir() -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("d2viz_app_export_{}_{:?}", std::process::id(), std::thread::current().id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// A fresh directory, removed when the guard drops.
+fn tempdir() -> tempfile::TempDir {
+    tempfile::Builder::new().prefix("d2viz-app-export-").tempdir().unwrap()
 }

@@ -17,8 +17,8 @@ fn failed(r: Option<Reply>) -> (String, String) {
 
 #[test]
 fn garbage_files_are_errors_and_the_worker_goes_on() {
-    let dir = std::env::temp_dir().join(format!("d2viz_app_worker_{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let tmp = tempfile::Builder::new().prefix("d2viz-app-worker-").tempdir().unwrap();
+    let dir = tmp.path();
     let junk = dir.join("junk.safetensors");
     std::fs::write(&junk, b"definitely not a safetensors file").unwrap();
     assert!(!is_prediction_file(&junk));
@@ -50,7 +50,6 @@ fn garbage_files_are_errors_and_the_worker_goes_on() {
         }
         _ => panic!("expected a scene"),
     }
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 fn repo(p: &str) -> std::path::PathBuf {

@@ -31,10 +31,11 @@ fn run_err(args: &[&str]) -> String {
     errors[0].to_string()
 }
 
-fn tmp(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("d2viz-cli-infer-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    dir.join(name)
+/// A path in a fresh directory that is removed when the guard drops.
+fn tmp(name: &str) -> (tempfile::TempDir, std::path::PathBuf) {
+    let dir = tempfile::Builder::new().prefix("d2viz-cli-infer-").tempdir().expect("temp dir");
+    let path = dir.path().join(name);
+    (dir, path)
 }
 
 fn p(path: &Path) -> &str {
@@ -43,7 +44,7 @@ fn p(path: &Path) -> &str {
 
 #[test]
 fn inputs_file_reproduces_the_fixture_and_writes_the_contract() {
-    let out = tmp("t_a.safetensors");
+    let (_out_dir, out) = tmp("t_a.safetensors");
     let fx = fixture("public/fixture_T_A.safetensors");
     run_ok(&[
         "infer",
@@ -104,7 +105,7 @@ fn inputs_file_reproduces_the_fixture_and_writes_the_contract() {
 
 #[test]
 fn images_run_through_preprocessing_and_match_the_fixture() {
-    let out = tmp("t_a_images.safetensors");
+    let (_out_dir, out) = tmp("t_a_images.safetensors");
     run_ok(&[
         "infer",
         "--model",
@@ -128,10 +129,10 @@ fn images_run_through_preprocessing_and_match_the_fixture() {
 
 #[test]
 fn bad_inputs_fail_with_one_line() {
-    let out = tmp("never.safetensors");
+    let (_out_dir, out) = tmp("never.safetensors");
     let img = fixture("public/images/land_640x480.png");
     let model = fixture("public/model_T.pth");
-    let garbage = tmp("garbage.pth");
+    let (_garbage_dir, garbage) = tmp("garbage.pth");
     std::fs::write(&garbage, b"this is not a checkpoint").expect("write");
 
     let e = run_err(&["infer", "--model", "no/such/model.pth", p(&img), p(&img), "--out", p(&out)]);

@@ -26,10 +26,11 @@ fn d2viz(args: &[&str]) -> (bool, String, String) {
     (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
 
-fn dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("d2viz-dynamic-cli-{}", std::process::id())).join(name);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// A fresh directory (named after `name`) that is removed when the guard drops.
+fn dir(name: &str) -> (tempfile::TempDir, PathBuf) {
+    let d = tempfile::Builder::new().prefix(&format!("d2viz-dynamic-cli-{name}-")).tempdir().unwrap();
+    let path = d.path().to_path_buf();
+    (d, path)
 }
 
 fn s(p: &Path) -> &str {
@@ -78,7 +79,11 @@ fn data() -> &'static Data {
     DATA.get_or_init(|| {
         let pair = generate(&SceneParams { width: 160, height: 120, focal: 143.75, ..SceneParams::default() });
         let sdap = build(&pair.gt, 3.0, 1.0).unwrap();
-        let d = dir("data");
+        // Shared by every test of this binary for its whole run, so it lives under Cargo's
+        // scratch directory for integration tests (rewritten by each run), not in a guard.
+        let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("dynamic-cli-data");
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
         let gt = &pair.gt;
         write_dpt(&d.join("d1.dpt"), &gt.depth1).unwrap();
         write_dpt(&d.join("d2.dpt"), &gt.depth2).unwrap();
@@ -125,7 +130,7 @@ fn sintel_args(d: &Path) -> Vec<String> {
 fn sdap_writes_masks_and_targets_from_sintel_files() {
     let data = data();
     let d = &data.dir;
-    let out = dir("sdap");
+    let (_out_dir, out) = dir("sdap");
     let mut args = vec!["sdap".to_string()];
     args.extend(sintel_args(d));
     args.extend(["--flow21", s(&d.join("f21.flo")), "--out", s(&out), "--pred", s(&d.join("c1.safetensors"))].map(String::from));
@@ -159,7 +164,7 @@ fn sdap_writes_masks_and_targets_from_sintel_files() {
     assert!(l["dynamic_pixels"][0].as_u64().unwrap() > 500);
 
     // Without --flow21 the backward flow is splatted; the view-2 dynamic mask stays.
-    let out2 = dir("sdap-splat");
+    let (_out2_dir, out2) = dir("sdap-splat");
     let mut args = vec!["sdap".to_string()];
     args.extend(sintel_args(d));
     args.extend(["--out".to_string(), s(&out2).to_string()]);
@@ -168,7 +173,7 @@ fn sdap_writes_masks_and_targets_from_sintel_files() {
     assert!(read_mask_png(&out2.join("dynamic_mask_2.png")).unwrap().iou(&data.pair.dyn2).unwrap() > 0.95);
 
     // Our safetensors layout gives the same masks.
-    let out3 = dir("sdap-gt");
+    let (_out3_dir, out3) = dir("sdap-gt");
     let (ok, _, err) = d2viz(&["sdap", "--gt", s(&d.join("gt.safetensors")), "--out", s(&out3)]);
     assert!(ok, "{err}");
     assert_eq!(read_mask_png(&out3.join("occlusion_mask_1.png")).unwrap(), data.sdap.occ1);
@@ -180,7 +185,8 @@ fn sdap_reports_a_missing_file_in_one_line() {
     let mut args = vec!["sdap".to_string()];
     args.extend(sintel_args(d));
     args[2] = s(&d.join("nope.dpt")).to_string();
-    args.extend(["--out".to_string(), s(&dir("sdap-missing")).to_string()]);
+    let (_out_dir, out) = dir("sdap-missing");
+    args.extend(["--out".to_string(), s(&out).to_string()]);
     let (ok, _, err) = d2viz(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(!ok);
     assert!(err.trim().lines().count() == 1 && err.contains("nope.dpt"), "{err}");
@@ -190,7 +196,7 @@ fn sdap_reports_a_missing_file_in_one_line() {
 fn analyze_recovers_pose_flow_and_masks_from_the_files() {
     let data = data();
     let d = &data.dir;
-    let out = dir("analyze");
+    let (_out_dir, out) = dir("analyze");
     let (ok, _, err) = d2viz(&[
         "analyze",
         "--pred",
@@ -229,7 +235,7 @@ fn analyze_recovers_pose_flow_and_masks_from_the_files() {
     // ...and they find the moving sphere (160×120 has a thicker silhouette ring than the bench).
     assert!(masks.dyn2.iou(&data.pair.dyn2).unwrap() > 0.85);
     // τ moves the mask.
-    let out_tau = dir("analyze-tau");
+    let (_out_tau_dir, out_tau) = dir("analyze-tau");
     let (ok, _, err) = d2viz(&["analyze", "--pred", s(&d.join("fwd.safetensors")), "--out", s(&out_tau), "--tau", "1000"]);
     assert!(ok, "{err}");
     assert_eq!(read_mask_png(&out_tau.join("dynamic_mask_2.png")).unwrap().count(), 0);
@@ -279,7 +285,7 @@ fn eval_scores_ground_truth_as_perfect() {
 
 #[test]
 fn analyze_runs_on_the_public_fixture_outputs() {
-    let out = dir("fixture");
+    let (_out_dir, out) = dir("fixture");
     let (ok, _, err) = d2viz(&["analyze", "--pred", FIXTURE, "--out", s(&out)]);
     assert!(ok, "{err}");
     let a = json(&out.join("analysis.json"));
@@ -293,7 +299,7 @@ fn analyze_runs_on_the_public_fixture_outputs() {
     assert_eq!((m.width, m.height), (512, 384));
 
     // As its own reverse (same sizes) every file of the two-order contract is written.
-    let out2 = dir("fixture-both");
+    let (_out2_dir, out2) = dir("fixture-both");
     let (ok, _, err) = d2viz(&["analyze", "--pred", FIXTURE, "--pred-reverse", FIXTURE, "--out", s(&out2)]);
     assert!(ok, "{err}");
     for f in ["flow_12.flo", "dynamic_mask_1.png", "occlusion_mask_1.png", "occlusion_mask_2.png"] {
@@ -302,7 +308,8 @@ fn analyze_runs_on_the_public_fixture_outputs() {
     assert!(json(&out2.join("analysis.json"))["focal2"].is_f64());
 
     // A reverse file with other view sizes (the portrait fixture) is refused in one line.
-    let (ok, _, err) = d2viz(&["analyze", "--pred", FIXTURE, "--pred-reverse", PORTRAIT, "--out", s(&dir("fixture-bad"))]);
+    let (_bad_dir, bad) = dir("fixture-bad");
+    let (ok, _, err) = d2viz(&["analyze", "--pred", FIXTURE, "--pred-reverse", PORTRAIT, "--out", s(&bad)]);
     assert!(!ok);
     assert!(err.trim().lines().count() == 1 && err.contains("reverse prediction"), "{err}");
 }
@@ -316,7 +323,7 @@ fn analyze_shows_a_dynamic_head_as_probabilities() {
     };
     p.dyn_logit1 = Some(logits(384, 512));
     p.dyn_logit2 = Some(logits(384, 512));
-    let d = dir("dyn-head");
+    let (_d_dir, d) = dir("dyn-head");
     let file = d.join("with_head.safetensors");
     p.save(&file, None, None).unwrap();
     let out = d.join("out");
@@ -332,7 +339,7 @@ fn analyze_shows_a_dynamic_head_as_probabilities() {
 #[test]
 fn analyze_runs_a_checkpoint_in_both_orders() {
     let images = "tests/fixtures/public/images";
-    let out = dir("model");
+    let (_out_dir, out) = dir("model");
     let (ok, _, err) = d2viz(&[
         "analyze",
         "--model",

@@ -18,10 +18,11 @@ use d2viz::dynamic::synthetic::{SceneParams, generate};
 use d2viz::prediction::SafetensorsFile;
 use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion};
 
-fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("d2viz-dynamic-formats-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+/// A path in a fresh directory that is removed when the guard drops.
+fn tmp(name: &str) -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::Builder::new().prefix("d2viz-dynamic-formats-").tempdir().unwrap();
+    let path = dir.path().join(name);
+    (dir, path)
 }
 
 fn ramp(w: usize, h: usize) -> ScalarMap {
@@ -31,14 +32,14 @@ fn ramp(w: usize, h: usize) -> ScalarMap {
 #[test]
 fn sintel_depth_flow_and_camera_round_trip() {
     let depth = ramp(7, 5);
-    let p = tmp("d.dpt");
+    let (_p_dir, p) = tmp("d.dpt");
     write_dpt(&p, &depth).unwrap();
     assert_eq!(read_dpt(&p).unwrap(), depth);
     assert_eq!(std::fs::metadata(&p).unwrap().len(), 12 + 7 * 5 * 4);
 
     let mut flow: FlowMap = Map::from_fn(6, 4, |x, y| [x as f32 - 2.5, -(y as f32) * 1.5]);
     flow.data[3] = [f32::NAN, f32::NAN];
-    let p = tmp("f.flo");
+    let (_p_dir, p) = tmp("f.flo");
     write_flo(&p, &flow).unwrap();
     let back = read_flo(&p).unwrap();
     assert!(back.data[3][0].is_nan() && back.data[3][1].is_nan());
@@ -55,7 +56,7 @@ fn sintel_depth_flow_and_camera_round_trip() {
             UnitQuaternion::from_euler_angles(0.1, 0.2, -0.3),
         ),
     };
-    let p = tmp("c.cam");
+    let (_p_dir, p) = tmp("c.cam");
     write_cam(&p, &cam).unwrap();
     assert_eq!(std::fs::metadata(&p).unwrap().len(), 4 + 21 * 8);
     let back = read_cam(&p).unwrap();
@@ -66,7 +67,7 @@ fn sintel_depth_flow_and_camera_round_trip() {
 
 #[test]
 fn bad_sintel_files_give_errors_naming_the_file() {
-    let p = tmp("bad.dpt");
+    let (_p_dir, p) = tmp("bad.dpt");
     std::fs::write(&p, [0u8; 5]).unwrap();
     assert!(read_dpt(&p).unwrap_err().to_string().contains("bad.dpt"));
     // Right tag, absurd size: refused before allocating.
@@ -77,11 +78,11 @@ fn bad_sintel_files_give_errors_naming_the_file() {
     let e = read_dpt(&p).unwrap_err().to_string();
     assert!(e.contains("bad.dpt") && e.contains("size"), "{e}");
     // A .dpt read as .flo: the byte count does not fit two channels.
-    let d = tmp("one.dpt");
+    let (_d_dir, d) = tmp("one.dpt");
     write_dpt(&d, &ramp(4, 4)).unwrap();
     let e = read_flo(&d).unwrap_err().to_string();
     assert!(e.contains("needs") && e.contains("one.dpt"), "{e}");
-    let c = tmp("bad.cam");
+    let (_c_dir, c) = tmp("bad.cam");
     std::fs::write(&c, [1u8; 40]).unwrap();
     assert!(read_cam(&c).unwrap_err().to_string().contains("bad.cam"));
 }
@@ -89,7 +90,7 @@ fn bad_sintel_files_give_errors_naming_the_file() {
 #[test]
 fn mask_png_round_trip_uses_255() {
     let mask = Map::from_fn(9, 3, |x, y| (x + y) % 3 == 0);
-    let p = tmp("m.png");
+    let (_p_dir, p) = tmp("m.png");
     write_mask_png(&p, &mask).unwrap();
     let img = image::open(&p).unwrap().to_luma8();
     assert_eq!(img.get_pixel(0, 0).0, [255]);
@@ -119,7 +120,7 @@ fn ground_truth_safetensors_round_trip() {
     let gt = small_gt();
     let dynm = gt.depth1.map(|&d| d > 4.0);
     let file = GtFile { gt: gt.clone(), dyn1: Some(dynm.clone()), dyn2: None, occ1: None, occ2: Some(dynm.clone()) };
-    let p = tmp("gt.safetensors");
+    let (_p_dir, p) = tmp("gt.safetensors");
     write_gt(&p, &file, false).unwrap();
     let back = read_gt(&p).unwrap();
     assert_eq!(back.gt.depth1, gt.depth1);
@@ -143,7 +144,7 @@ fn ground_truth_safetensors_round_trip() {
 #[test]
 fn sdap_file_has_the_contract_keys() {
     let s = build(&small_gt(), 3.0, 1.0).unwrap();
-    let p = tmp("sdap.safetensors");
+    let (_p_dir, p) = tmp("sdap.safetensors");
     write_sdap(&p, &s).unwrap();
     let f = SafetensorsFile::open(&p).unwrap();
     assert_eq!(f.shape("sdap.pts3d_1"), Some(vec![16, 24, 3]));

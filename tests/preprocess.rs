@@ -174,18 +174,52 @@ fn exif_orientation_is_applied_as_pillow_exif_transpose() {
 }
 
 #[test]
-fn colour_jpeg_is_within_the_decoder_difference() {
-    // zune-jpeg and libjpeg-turbo (Pillow) round chroma upsampling and colour conversion
-    // differently; on this 4:2:0 file the decoded pixels differ by up to 4 levels, and resizing
-    // can only average such differences. A wrong orientation, channel order or crop would differ
-    // by far more (the file has saturated shapes and stripes).
+fn colour_jpeg_matches_pillow_exactly() {
+    // libjpeg's IDCT, chroma upsampling and YCbCr conversion: Pillow decodes with libjpeg-turbo.
     let p = load_image(&fixture("photo420.jpg"), 224).unwrap();
-    let want = expected("photo420.jpg", 224);
-    assert_eq!((p.width, p.height), (224, 224));
-    let diffs: Vec<i32> = p.rgb.iter().zip(want.as_raw()).map(|(&a, &b)| (a as i32 - b as i32).abs()).collect();
-    let max = *diffs.iter().max().unwrap();
-    let mean = diffs.iter().sum::<i32>() as f64 / diffs.len() as f64;
-    assert!(max <= 4 && mean < 0.5, "max {max}, mean {mean}");
+    assert_matches_pillow("photo420.jpg", &p, &expected("photo420.jpg", 224));
+}
+
+/// FNV-1a over the RGB8 bytes: the JPEG cases below are compared by a hash of Pillow's crop
+/// (computed by the fixture generator) to keep the fixtures small.
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+#[test]
+fn jpeg_variants_and_the_sample_pair_match_pillow_exactly() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let fx = |n: &str| fixture(n);
+    let leuven = |n: &str| root.join("assets/pairs/static_leuven").join(n);
+    #[rustfmt::skip]
+    let cases: [(PathBuf, usize, (usize, usize), u64); 20] = [
+        (fx("jpeg420.jpg"), 224, (224, 224), 0x6e0484308aa03aad),
+        (fx("jpeg420.jpg"), 512, (512, 336), 0x5f6093185a1470ea),
+        (fx("jpeg420_odd.jpg"), 224, (224, 224), 0x3dfac9a9c4bf0ebc),
+        (fx("jpeg420_odd.jpg"), 512, (512, 336), 0xc7e4b437e40c27d7),
+        (fx("jpeg422.jpg"), 224, (224, 224), 0x785121e821c96e89),
+        (fx("jpeg422.jpg"), 512, (512, 336), 0x27effba56a5586f0),
+        (fx("jpeg444.jpg"), 224, (224, 224), 0xdb3a3e378e4a2d87),
+        (fx("jpeg444.jpg"), 512, (512, 336), 0x2c4ab4e626cc90c3),
+        (fx("jpeg_grey.jpg"), 224, (224, 224), 0x8c473844632506b7),
+        (fx("jpeg_grey.jpg"), 512, (512, 336), 0x2a6174f2168b371a),
+        (fx("jpeg_progressive.jpg"), 224, (224, 224), 0x6e0484308aa03aad),
+        (fx("jpeg_progressive.jpg"), 512, (512, 336), 0x5f6093185a1470ea),
+        (fx("jpeg420_orient6.jpg"), 224, (224, 224), 0x195a5e87969af29b),
+        (fx("jpeg420_orient6.jpg"), 512, (336, 512), 0x6660d303cb892e9a),
+        (fx("photo420.jpg"), 224, (224, 224), 0x75ace157530591dd),
+        (fx("photo420.jpg"), 512, (512, 384), 0xca63967908e7f446),
+        (leuven("a.jpg"), 512, (512, 384), 0x1847029b09bd601c),
+        (leuven("a.jpg"), 224, (224, 224), 0x347e2df79662fe10),
+        (leuven("b.jpg"), 512, (512, 384), 0x7018b0f068dea9cc),
+        (leuven("b.jpg"), 224, (224, 224), 0xc09946507b77fdd0),
+    ];
+    for (path, size, wh, want) in cases {
+        let case = format!("{} at {size}", path.display());
+        let p = load_image(&path, size).unwrap_or_else(|e| panic!("{case}: {e}"));
+        assert_eq!((p.width, p.height), wh, "{case}: output size");
+        assert_eq!(fnv1a(&p.rgb), want, "{case}: pixels differ from Pillow's");
+    }
 }
 
 #[test]
@@ -241,4 +275,32 @@ fn bad_files_give_one_line_errors_naming_the_file() {
     let size = load_image(&fixture("grey.png"), 500).unwrap_err().to_string();
     assert!(size.contains("size 500"), "{size}");
     assert!(preprocess::validate_size(224).is_ok() && preprocess::validate_size(384).is_ok());
+}
+
+#[test]
+fn corrupt_jpegs_are_errors_or_images_never_panics() {
+    // libjpeg reports fatal errors by unwinding out of C; every one must become our error.
+    // Bytes are overwritten through the headers (quantisation and Huffman tables, frame and scan
+    // headers) and the start of the scan, where corruption reaches the most decoder paths.
+    let good = std::fs::read(fixture("jpeg420.jpg")).unwrap();
+    let (mut errors, mut decoded) = (0, 0);
+    for pos in (2..good.len().min(1200)).step_by(7) {
+        for value in [0x00u8, 0xFF, 0x7F] {
+            let mut bad = good.clone();
+            bad[pos] = value;
+            match load_image_bytes(&bad, "corrupt.jpg", 224) {
+                Ok(p) => {
+                    assert_eq!(p.rgb.len(), p.width * p.height * 3);
+                    decoded += 1;
+                }
+                Err(e) => {
+                    let msg = e.to_string();
+                    assert!(msg.contains("corrupt.jpg") && !msg.contains('\n'), "{msg}");
+                    errors += 1;
+                }
+            }
+        }
+    }
+    // Both outcomes occur: some corruptions are fatal, others only damage pixels.
+    assert!(errors > 0 && decoded > 0, "{errors} errors, {decoded} decoded");
 }

@@ -50,7 +50,8 @@ fn view_rect() -> Rect {
 
 #[test]
 fn snapshot_writes_every_view_with_query_and_attention_peak() {
-    let out = std::env::temp_dir().join(format!("d2viz_snapshot_cli_{}", std::process::id()));
+    let tmp = tempfile::Builder::new().prefix("d2viz-snapshot-cli-").tempdir().unwrap();
+    let out = tmp.path().to_path_buf();
     let (qx, qy) = (70usize, 150usize);
     snapshot(&out, &["--query", &format!("{qx},{qy}"), "--layer", "2", "--head", "mean"]);
 
@@ -109,12 +110,12 @@ fn snapshot_writes_every_view_with_query_and_attention_peak() {
     let again = out.join("again");
     snapshot(&again, &["--query", &format!("{qx},{qy}"), "--layer", "2", "--head", "mean", "--view", "pair"]);
     assert_eq!(load(&again.join("pair.png")), images[1], "snapshot is not deterministic");
-    let _ = std::fs::remove_dir_all(&out);
 }
 
 #[test]
 fn snapshot_rejects_a_query_outside_the_image_and_a_bad_layer() {
-    let out = std::env::temp_dir().join(format!("d2viz_snapshot_cli_bad_{}", std::process::id()));
+    let tmp = tempfile::Builder::new().prefix("d2viz-snapshot-cli-bad-").tempdir().unwrap();
+    let out = tmp.path().to_path_buf();
     for (args, needle) in [(&["--query", "500,10"][..], "outside image 1"), (&["--layer", "9"][..], "--layer 9")] {
         let o = Command::new(env!("CARGO_BIN_EXE_d2viz"))
             .args(["snapshot", "--model"])
@@ -130,7 +131,6 @@ fn snapshot_rejects_a_query_outside_the_image_and_a_bad_layer() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(needle), "{args:?}: {err}");
     }
-    let _ = std::fs::remove_dir_all(&out);
 }
 
 const SYNTHETIC: &str = "assets/synthetic/sphere_a/gt.safetensors";
@@ -197,7 +197,8 @@ fn agreement(png: &image::RgbaImage, img: Rect, truth: &d2viz::dynamic::map::Mas
 #[test]
 fn snapshot_of_a_synthetic_pair_marks_the_moving_sphere() {
     use d2viz::app::dynamic::{DYNAMIC_COLOR, OCCLUSION_COLOR};
-    let out = std::env::temp_dir().join(format!("d2viz_snapshot_dynamic_{}", std::process::id()));
+    let tmp = tempfile::Builder::new().prefix("d2viz-snapshot-dynamic-").tempdir().unwrap();
+    let out = tmp.path().to_path_buf();
     let gt_path = repo(SYNTHETIC);
     let gt = d2viz::dynamic::formats::read_gt(&gt_path).unwrap();
     let size = format!("{DW}x{DH}");
@@ -270,5 +271,4 @@ fn snapshot_of_a_synthetic_pair_marks_the_moving_sphere() {
     let args = ["--pred", fp.to_str().unwrap(), "--pred-reverse", rp.to_str().unwrap(), "--gt", gt_s, "--out", files.to_str().unwrap(), "--view", "dynamic"];
     d2viz_snapshot(&[&args[..], &common].concat());
     assert_eq!(load(&files.join("dynamic.png")), png, "--pred/--pred-reverse/--gt differ from --gt alone");
-    let _ = std::fs::remove_dir_all(&out);
 }

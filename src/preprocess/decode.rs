@@ -39,7 +39,7 @@ pub(crate) fn decode(bytes: &[u8], name: &Path) -> Result<Rgb8> {
     image_reader.limits(limits);
     let what = format!("{format:?}").to_uppercase();
     let bad = |e: image::ImageError| fail(format!("cannot decode this {what} image: {e}"));
-    // zune-jpeg fills a truncated JPEG with grey where Pillow refuses it.
+    // libjpeg (and zune-jpeg) fill a truncated JPEG with grey where Pillow refuses it.
     if format == ImageFormat::Jpeg && !jpeg_has_end(bytes) {
         return Err(fail("the JPEG file is truncated (no end-of-image marker after its image data)".into()));
     }
@@ -53,23 +53,59 @@ pub(crate) fn decode(bytes: &[u8], name: &Path) -> Result<Rgb8> {
     if w > MAX_SIDE || h > MAX_SIDE {
         return Err(fail(format!("the image is {w}×{h} pixels; we read images up to {MAX_SIDE} pixels a side")));
     }
-    let bytes = decoder.total_bytes();
-    if bytes > MAX_DECODED_BYTES {
+    let decoded_bytes = decoder.total_bytes();
+    if decoded_bytes > MAX_DECODED_BYTES {
         return Err(fail(format!(
             "the image is {w}×{h} pixels of {:?}, {} MiB decoded; we read up to {} MiB",
             decoder.color_type(),
-            bytes >> 20,
+            decoded_bytes >> 20,
             MAX_DECODED_BYTES >> 20
         )));
     }
 
     let orientation = orientation(&mut decoder).map_err(bad)?;
-    let mut img = DynamicImage::from_decoder(decoder).map_err(bad)?;
+    let libjpeg = if format == ImageFormat::Jpeg { decode_libjpeg(bytes) } else { None };
+    let mut img = match libjpeg {
+        Some(rgb) => DynamicImage::ImageRgb8(rgb.map_err(|e| fail(format!("cannot decode this JPEG image: {e}")))?),
+        None => DynamicImage::from_decoder(decoder).map_err(bad)?,
+    };
     img.apply_orientation(orientation);
     let (width, height) = (img.width() as usize, img.height() as usize);
     // 8-bit: Pillow's `convert('RGB')` (grey replicated, alpha dropped without compositing,
     // palettes expanded). 16-bit: rounded `v * 255 / 65535`, where Pillow clips (see the module doc).
     Ok(Rgb8 { data: img.into_rgb8().into_raw(), width, height })
+}
+
+/// A JPEG decoded by libjpeg (mozjpeg, a libjpeg-turbo fork) with Pillow's settings — the
+/// accurate integer IDCT, fancy upsampling, libjpeg's own YCbCr→RGB — so pixels equal Pillow's.
+/// Grey is replicated as `convert('RGB')` does. None for colour spaces libjpeg cannot turn into
+/// RGB (CMYK, YCCK), which `image` decodes instead. libjpeg reports fatal errors by unwinding,
+/// caught here; its warnings (recoverable corrupt data) are silent, as Pillow ignores them.
+fn decode_libjpeg(bytes: &[u8]) -> Option<std::result::Result<image::RgbImage, String>> {
+    use mozjpeg::{ColorSpace, Decompress};
+    let run = || -> Option<std::result::Result<image::RgbImage, String>> {
+        let d = match Decompress::new_mem(bytes) {
+            Ok(d) => d,
+            Err(e) => return Some(Err(e.to_string())),
+        };
+        if !matches!(d.color_space(), ColorSpace::JCS_YCbCr | ColorSpace::JCS_GRAYSCALE | ColorSpace::JCS_RGB) {
+            return None;
+        }
+        let (w, h) = (d.width() as u32, d.height() as u32);
+        let decoded = d.rgb().and_then(|mut s| {
+            let px = s.read_scanlines::<u8>()?;
+            s.finish()?;
+            Ok(px)
+        });
+        Some(match decoded {
+            Ok(px) => image::RgbImage::from_raw(w, h, px).ok_or_else(|| "libjpeg returned fewer pixels than the header declares".to_string()),
+            Err(e) => Err(e.to_string()),
+        })
+    };
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(run)).unwrap_or_else(|panic| {
+        let msg = panic.downcast_ref::<String>().cloned().or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()));
+        Some(Err(msg.unwrap_or_else(|| "libjpeg failed".into())))
+    })
 }
 
 /// Pillow's `getexif()` orientation: the EXIF tag (for TIFF, the file's own tag); where there is

@@ -17,12 +17,11 @@
 //! * 16-bit images become 8-bit as `round(v * 255 / 65535)`. Pillow's `convert('RGB')` clips a
 //!   16-bit grey image at 255 (whiting out almost every real image) and keeps the high byte of
 //!   16-bit RGB; neither is worth reproducing. Float TIFFs are clamped to [0, 1] and scaled.
-//! * JPEG files are decoded by `zune-jpeg`, not libjpeg-turbo: its IDCT, chroma upsampling and
-//!   colour conversion round differently, so decoded pixels may differ from Pillow's by a few
-//!   levels (measured: ≤1 for grey, ≤3 at 4:4:4, up to 7 at 4:2:0 and 15 at 4:2:2 next to sharp
-//!   edges; CMYK JPEGs are converted by zune-jpeg's own formula). PNG, WebP (lossy too) and TIFF
-//!   decode identically. A JPEG without an end-of-image marker after its scan is refused as
-//!   truncated (zune-jpeg would fill it with grey; Pillow refuses truncated files).
+//! * JPEG pixels come from libjpeg (mozjpeg, a libjpeg-turbo fork, with Pillow's default
+//!   settings), so they equal Pillow's; only CMYK/YCCK JPEGs, which libjpeg cannot turn into RGB,
+//!   are decoded and converted by `image` (zune-jpeg), whose formula differs from Pillow's. A JPEG
+//!   without an end-of-image marker after its scan is refused as truncated (libjpeg would fill
+//!   the rest with grey; Pillow refuses truncated files).
 //! * Not read: an EXIF block that a PNG stores after its image data, and ImageMagick's
 //!   "Raw profile type exif" text chunk (Pillow reads both).
 //! * Files over [`MAX_FILE_BYTES`], images over [`MAX_SIDE`] pixels a side or
