@@ -40,7 +40,7 @@ fn maps_round_trip_through_safetensors_and_png16() {
     assert_eq!(d2.shape, vec![app_common::SIZE2.1, app_common::SIZE2.0]);
     assert_eq!(d2.data, scene.depth_map(1));
 
-    let files = export::maps::write_maps_png16(&dir, &refs).unwrap();
+    let files = export::maps::write_maps_png16(dir, &refs).unwrap();
     assert_eq!(files.len(), 4);
     let (vals, w, h) = export::png16::read_png16(&dir.join("conf1.png")).unwrap();
     assert_eq!((w, h), app_common::SIZE1);

@@ -319,7 +319,7 @@ impl<B: Backend> Dust3r<B> {
             raw2,
             dyn1,
             dyn2,
-            attention: opts.keep_attention.then(|| CrossAttention { heads: c.dec_num_heads, layers: attn_layers }),
+            attention: opts.keep_attention.then_some(CrossAttention { heads: c.dec_num_heads, layers: attn_layers }),
             trace: items,
             stage_seconds,
         })
@@ -350,10 +350,10 @@ fn validate(c: &ModelConfig) -> Result<()> {
     }
     rope::check_head_dim("encoder", c.enc_embed_dim, c.enc_num_heads)?;
     rope::check_head_dim("decoder", c.dec_embed_dim, c.dec_num_heads)?;
-    if let crate::config::DepthMode::Exp { vmin, vmax } = c.depth_mode {
-        if vmin != f64::NEG_INFINITY || vmax != f64::INFINITY {
-            return Err(Error::Config("bounded depth_mode is not supported (upstream asserts no bounds)".into()));
-        }
+    if let crate::config::DepthMode::Exp { vmin, vmax } = c.depth_mode
+        && (vmin != f64::NEG_INFINITY || vmax != f64::INFINITY)
+    {
+        return Err(Error::Config("bounded depth_mode is not supported (upstream asserts no bounds)".into()));
     }
     Ok(())
 }

@@ -28,11 +28,11 @@ pub fn table(head_dim: usize, base: f32, max_pos: usize) -> HostTensor {
 
 /// Validates that RoPE2D can run on this head dim (upstream needs `d % 4 == 0`).
 pub fn check_head_dim(what: &str, dim: usize, heads: usize) -> crate::Result<usize> {
-    if heads == 0 || dim % heads != 0 {
+    if heads == 0 || !dim.is_multiple_of(heads) {
         return Err(crate::Error::Config(format!("{what}: width {dim} is not divisible by {heads} heads")));
     }
     let d = dim / heads;
-    if d % 4 != 0 {
+    if !d.is_multiple_of(4) {
         return Err(crate::Error::Config(format!("{what}: head dim {d} is not a multiple of 4, which RoPE2D needs")));
     }
     Ok(d)

@@ -315,7 +315,7 @@ pub fn gemm(m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut [f32], ldc
     match &b {
         B::Mat(bm) => assert!(bm.fits(k, n), "gemm B out of bounds"),
         B::Packed(p) => assert!(p.k == k && p.n == n, "packed B is {}×{}, expected {k}×{n}", p.k, p.n),
-        B::Conv(cc) => assert!(cc.kh * cc.kw > 0 && k % (cc.kh * cc.kw) == 0 && k / (cc.kh * cc.kw) * cc.h * cc.w <= cc.x.len()),
+        B::Conv(cc) => assert!(cc.kh * cc.kw > 0 && k.is_multiple_of(cc.kh * cc.kw) && k / (cc.kh * cc.kw) * cc.h * cc.w <= cc.x.len()),
     }
     if !has_avx512() {
         fallback(m, k, n, a, b, c, ldc, accumulate);
@@ -404,9 +404,9 @@ unsafe fn serial(m: usize, k: usize, j0: usize, j1: usize, a: A<'_>, b: &B<'_>, 
         let mut tile = |apanel: *const f32, bpanel: *const f32, kc: usize, i: usize, j: usize, rows: usize, cols: usize, first: bool, last: bool| {
             let ctile = c.add(i * ldc + j);
             if rows == MR && cols == NR {
-                kernel(kc, apanel, bpanel, ctile, ldc, !first);
+                kernel::<MR>(kc, apanel, bpanel, ctile, ldc, !first);
             } else {
-                kernel(kc, apanel, bpanel, edge.as_mut_ptr(), NR, false);
+                kernel::<MR>(kc, apanel, bpanel, edge.as_mut_ptr(), NR, false);
                 for r in 0..rows {
                     let dst = ctile.add(r * ldc);
                     for cc in 0..cols {
@@ -483,19 +483,21 @@ unsafe fn serial(_: usize, _: usize, _: usize, _: usize, _: A<'_>, _: &B<'_>, _:
     unreachable!("AVX-512 path on a non-x86 target")
 }
 
-/// The 12×32 register tile: `c (+)= apanel · bpanel` over `kc`.
+/// The 12×32 register tile: `c (+)= apanel · bpanel` over `kc`. The A panel holds MR values per
+/// step `kk`, `AS` floats apart: MR for packed panels; attention reads its scores in place.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool) {
-    // SAFETY: a and b hold kc packed panels; c has MR rows of NR writable floats at stride ldc.
+unsafe fn kernel<const AS: usize>(kc: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool) {
+    // SAFETY: a holds kc steps of MR values at stride AS, b kc packed rows of NR; c has MR rows of
+    // NR writable floats at stride ldc.
     unsafe {
         use std::arch::x86_64::*;
         let mut acc = [[_mm512_setzero_ps(); 2]; MR];
         for kk in 0..kc {
             let b0 = _mm512_loadu_ps(b.add(kk * NR));
             let b1 = _mm512_loadu_ps(b.add(kk * NR + 16));
-            let ak = a.add(kk * MR);
+            let ak = a.add(kk * AS);
             for (r, acc_r) in acc.iter_mut().enumerate() {
                 let av = _mm512_set1_ps(*ak.add(r));
                 acc_r[0] = _mm512_fmadd_ps(av, b0, acc_r[0]);
@@ -516,7 +518,7 @@ unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usiz
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn kernel(_: usize, _: *const f32, _: *const f32, _: *mut f32, _: usize, _: bool) {}
+unsafe fn kernel<const AS: usize>(_: usize, _: *const f32, _: *const f32, _: *mut f32, _: usize, _: bool) {}
 
 /// Fused attention of one head on the AVX-512 path: for each block of `MR` queries, the scores
 /// over all keys (`MR × Nk`, in L1) come from the micro-kernel, are softmaxed in place, packed as
@@ -535,59 +537,79 @@ pub fn attention_head(nq: usize, nk: usize, d: usize, q: Mat<'_>, k: Mat<'_>, v:
     true
 }
 
+/// Queries per block of the fused attention: three NR-wide panels of Sᵀ, eight MR-row panels of P.
+const QB: usize = 3 * NR;
+const _: () = assert!(QB.is_multiple_of(NR) && QB.is_multiple_of(MR));
+
+/// One head of `softmax(q·kᵀ·scale)·v`, computed transposed so that nothing is transposed in
+/// between: per block of QB queries, `Sᵀ = K·Qᵀ` (keys as the MR rows of A, packed once per head;
+/// the block's queries as NR-wide B panels) lands with each key's QB scores contiguous. The
+/// softmax then runs down the columns with full vectors, and those rows are already the A panels
+/// of `P·V` (MR values per key, QB apart), read in place. Each output row is scaled by its
+/// 1/Σ at the end instead of normalising P.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
 #[allow(clippy::too_many_arguments)]
 unsafe fn attention_head_avx512(nq: usize, nk: usize, d: usize, q: Mat<'_>, k: Mat<'_>, v: Mat<'_>, scale: f32, out: &mut [f32], ldo: usize) {
-    // SAFETY: panels are sized for the kernel's MR × NR tiles; output writes stay in checked rows.
+    // SAFETY: Sᵀ has a row for every key of every MR panel (padding rows included) and QB columns,
+    // so every kernel tile written or read stays inside it; output writes stay in checked rows.
     unsafe {
-        let kt = PackedB::new(d, nk, Mat { data: k.data, row_stride: k.col_stride, col_stride: k.row_stride });
+        let kp = PackedA::new(nk, d, k);
         let vp = PackedB::new(nk, d, v);
-        let kpanels = nk.div_ceil(NR);
-        let ldsc = kpanels * NR;
-        let mut scores = Aligned::new(MR * ldsc);
-        let mut qpack = Aligned::new(MR * d.next_multiple_of(KC).max(KC));
-        let mut ppack = Aligned::new(MR * nk.next_multiple_of(KC));
+        let key_rows = nk.div_ceil(MR) * MR;
+        let mut st = Aligned::new(key_rows * QB);
+        let st = st.slice(key_rows * QB);
+        // Columns past a short last block are read (into output rows that are dropped), never written.
+        st.fill(0.0);
         let mut edge = [0f32; MR * NR];
-        for i0 in (0..nq).step_by(MR) {
-            let rows = MR.min(nq - i0);
-            // Q block as A panels, one per KC block of the head dim.
-            let qp = qpack.slice(MR * d.next_multiple_of(KC).max(KC));
-            for pc in (0..d).step_by(KC) {
-                let kc = KC.min(d - pc);
-                pack_a_panel(&q, pc, kc, i0, rows, &mut qp[pc * MR..(pc + kc) * MR]);
-            }
-            let sc = scores.slice(MR * ldsc);
-            for p in 0..kpanels {
-                for pc in (0..d).step_by(KC) {
-                    let kc = KC.min(d - pc);
-                    kernel(kc, qp[pc * MR..].as_ptr(), kt.panel(pc, kc, p).as_ptr(), sc.as_mut_ptr().add(p * NR), ldsc, pc > 0);
-                }
-            }
-            for r in 0..MR {
-                super::math::softmax_scaled_fast(&mut sc[r * ldsc..r * ldsc + nk], scale);
-            }
-            // P block as A panels over the keys.
-            let pp = ppack.slice(MR * nk.next_multiple_of(KC));
-            for pc in (0..nk).step_by(KC) {
-                let kc = KC.min(nk - pc);
-                let panel = &mut pp[pc * MR..(pc + kc) * MR];
-                for r in 0..MR {
-                    let src = &sc[r * ldsc + pc..r * ldsc + pc + kc];
-                    for (kk, &x) in src.iter().enumerate() {
-                        panel[kk * MR + r] = x;
+        let (mut mx, mut sum) = ([0f32; QB], [0f32; QB]);
+        for i0 in (0..nq).step_by(QB) {
+            let rows = QB.min(nq - i0);
+            // Qᵀ of the block as B: [d, rows], zero-padded to QB columns.
+            let qt = PackedB::new(d, rows, Mat { data: &q.data[i0 * q.row_stride..], row_stride: q.col_stride, col_stride: q.row_stride });
+            let qpanels = rows.div_ceil(NR);
+            for kq in 0..key_rows / MR {
+                for p in 0..qpanels {
+                    for pc in (0..d).step_by(KC) {
+                        let kc = KC.min(d - pc);
+                        kernel::<MR>(kc, kp.panel(pc, kc, kq), qt.panel(pc, kc, p).as_ptr(), st.as_mut_ptr().add(kq * MR * QB + p * NR), QB, pc > 0);
                     }
                 }
             }
-            for p in 0..d.div_ceil(NR) {
-                let cols = NR.min(d - p * NR);
-                for pc in (0..nk).step_by(KC) {
-                    let kc = KC.min(nk - pc);
-                    kernel(kc, pp[pc * MR..].as_ptr(), vp.panel(pc, kc, p).as_ptr(), edge.as_mut_ptr(), NR, pc > 0);
+            // Softmax down each column (over the nk real keys), as `softmax_scaled_fast` computes
+            // it: exp(s·scale − max·scale).
+            let cols = qpanels * NR;
+            mx[..cols].fill(f32::NEG_INFINITY);
+            for row in st[..nk * QB].chunks_exact(QB) {
+                for (m, &x) in mx[..cols].iter_mut().zip(&row[..cols]) {
+                    *m = m.max(x);
                 }
-                for r in 0..rows {
-                    let dst = &mut out[(i0 + r) * ldo + p * NR..(i0 + r) * ldo + p * NR + cols];
-                    dst.copy_from_slice(&edge[r * NR..r * NR + cols]);
+            }
+            mx[..cols].iter_mut().for_each(|m| *m *= scale);
+            sum[..cols].fill(0.0);
+            for row in st[..nk * QB].chunks_exact_mut(QB) {
+                for ((x, &m), s) in row[..cols].iter_mut().zip(&mx[..cols]).zip(&mut sum[..cols]) {
+                    let e = super::math::exp(*x * scale - m);
+                    *x = e;
+                    *s += e;
+                }
+            }
+            // O = P·V: the P panel of queries r0..r0+MR is Sᵀ's columns r0.., one row per key.
+            for r0 in (0..rows).step_by(MR) {
+                let prow = MR.min(rows - r0);
+                for p in 0..d.div_ceil(NR) {
+                    let dcols = NR.min(d - p * NR);
+                    for pc in (0..nk).step_by(KC) {
+                        let kc = KC.min(nk - pc);
+                        kernel::<QB>(kc, st.as_ptr().add(pc * QB + r0), vp.panel(pc, kc, p).as_ptr(), edge.as_mut_ptr(), NR, pc > 0);
+                    }
+                    for r in 0..prow {
+                        let inv = 1.0 / sum[r0 + r];
+                        let dst = &mut out[(i0 + r0 + r) * ldo + p * NR..(i0 + r0 + r) * ldo + p * NR + dcols];
+                        for (o, &e) in dst.iter_mut().zip(&edge[r * NR..r * NR + dcols]) {
+                            *o = e * inv;
+                        }
+                    }
                 }
             }
         }
@@ -659,6 +681,39 @@ mod tests {
 
     fn values(n: usize, seed: u32) -> Vec<f32> {
         (0..n).map(|i| (((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) % 1000) as f32 / 500.0 - 1.0).collect()
+    }
+
+    #[test]
+    fn fused_attention_matches_a_naive_softmax() {
+        if !has_avx512() {
+            return; // the fused kernel exists on the AVX-512 path only; the fallback is two GEMMs
+        }
+        // Query counts straddle QB=96 and MR=12, key counts MR and KC, head dims NR and KC.
+        for &(nq, nk, d) in &[(1, 1, 4), (13, 7, 20), (97, 300, 64), (200, 25, 33), (96, 257, 300)] {
+            let (q, k, v) = (values(nq * d, 3), values(nk * d, 4), values(nk * d, 5));
+            let scale = (d as f32).powf(-0.5);
+            let mut want = vec![0f64; nq * d];
+            for i in 0..nq {
+                let s: Vec<f64> = (0..nk).map(|j| (0..d).map(|c| q[i * d + c] as f64 * k[j * d + c] as f64).sum::<f64>() * scale as f64).collect();
+                let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+                let z: f64 = e.iter().sum();
+                for c in 0..d {
+                    want[i * d + c] = (0..nk).map(|j| e[j] / z * v[j * d + c] as f64).sum();
+                }
+            }
+            fn view(x: &[f32], d: usize) -> Mat<'_> {
+                Mat { data: x, row_stride: d, col_stride: 1 }
+            }
+            let mut out = vec![f32::NAN; nq * d];
+            assert!(attention_head(nq, nk, d, view(&q, d), view(&k, d), view(&v, d), scale, &mut out, d));
+            for (i, (x, y)) in out.iter().zip(&want).enumerate() {
+                // Against f64: f32 rounding of the scores, a 2-ulp exp and f32 sums over ≤ 300
+                // keys measured ≤ 9e-7 on these outputs (convex combinations of values ≤ 1);
+                // 2e-6 is that with a margin, where a wrong scale, mask or normaliser is off by >1e-2.
+                assert!((*x as f64 - y).abs() <= 2e-6, "{nq}×{nk} d{d} [{i}]: {x} vs {y}");
+            }
+        }
     }
 
     #[test]

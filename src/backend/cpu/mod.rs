@@ -251,11 +251,9 @@ impl Backend for CpuBackend {
         let shapes::Conv { ci, h, w: wd, co, kh, kw, ho, wo } =
             shapes::conv2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), stride, pad, residual.map(|r| &r.shape[..]))?;
         let mut out = Buf::dirty(co * ho * wo);
-        if kh == 3 && kw == 3 && stride == 1 && pad == 1 {
-            if let Some(wts) = w.packed.winograd(co, ci, &w.data) {
-                winograd::conv3x3(&x.data, h, wd, wts, relu_input, b.map(|b| &b.data[..]), residual.map(|r| &r.data[..]), &mut out);
-                return Ok(CpuTensor::new(vec![co, ho, wo], out));
-            }
+        if kh == 3 && kw == 3 && stride == 1 && pad == 1 && let Some(wts) = w.packed.winograd(co, ci, &w.data) {
+            winograd::conv3x3(&x.data, h, wd, wts, relu_input, b.map(|b| &b.data[..]), residual.map(|r| &r.data[..]), &mut out);
+            return Ok(CpuTensor::new(vec![co, ho, wo], out));
         }
         let kk = ci * kh * kw;
         let b_op = if kh == 1 && kw == 1 && stride == 1 && pad == 0 && !relu_input {
