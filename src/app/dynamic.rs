@@ -140,7 +140,7 @@ impl DynamicResult {
         };
         let frusta = frusta_of(&geometry);
         Ok(Self {
-            id: Versioned::new(()).generation,
+            id: crate::render::scene3d::next_generation(),
             scene: scene.cloud.generation,
             geometry,
             both_orders: reverse.is_some(),
@@ -237,7 +237,7 @@ fn bools(m: &Mask) -> Vec<f32> {
 impl DynamicState {
     pub fn new(result: Arc<DynamicResult>, tau: f32, t: f32) -> Self {
         let masks = result.geometry.masks(tau, t);
-        let mut s = Self { result, masks, generation: Versioned::new(()).generation, comparison: None, cloud: None };
+        let mut s = Self { result, masks, generation: crate::render::scene3d::next_generation(), comparison: None, cloud: None };
         s.comparison = s.compare_with_gt();
         s
     }
@@ -248,7 +248,7 @@ impl DynamicState {
             return false;
         }
         self.masks = self.result.geometry.masks(tau, t);
-        self.generation = Versioned::new(()).generation;
+        self.generation = crate::render::scene3d::next_generation();
         self.comparison = self.compare_with_gt();
         true
     }

@@ -196,6 +196,9 @@ impl Textures {
     }
 }
 
+/// (cloud generation, confidence threshold bits, views shown).
+pub type VisibleKey = (u64, u32, [bool; 2]);
+
 #[derive(Default)]
 pub struct AppState {
     pub scene: Option<Arc<Scene>>,
@@ -211,6 +214,8 @@ pub struct AppState {
     pub hover_text: Option<String>,
     /// The 3D view's segments and what they were built from.
     pub segments_3d: Option<(Segments3dKey, Arc<Versioned<Vec<GpuSegment>>>)>,
+    /// The 3D view's count of points shown and what it was counted from.
+    pub visible_count: Option<(VisibleKey, usize)>,
     /// The dynamic analysis of the scene, once it is ready.
     pub dynamic: Option<DynamicState>,
     /// Why there is no analysis to show yet (running, failed, cancelled).

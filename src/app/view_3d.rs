@@ -124,10 +124,20 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     );
 }
 
-fn visible_count(state: &AppState) -> usize {
+/// Points passing the threshold and view toggles; counted again only when those or the cloud
+/// change (a pass over every point is too much for each frame of an orbit).
+fn visible_count(state: &mut AppState) -> usize {
     let Some(scene) = &state.scene else { return 0 };
     let s = &state.settings;
-    scene.cloud.data.iter().filter(|p| p.conf >= s.conf_threshold && s.show_view[p.view() as usize & 1]).count()
+    let key = (scene.cloud.generation, s.conf_threshold.to_bits(), s.show_view);
+    if let Some((k, n)) = state.visible_count
+        && k == key
+    {
+        return n;
+    }
+    let n = scene.cloud.data.iter().filter(|p| p.conf >= s.conf_threshold && s.show_view[p.view() as usize & 1]).count();
+    state.visible_count = Some((key, n));
+    n
 }
 
 /// View 1's camera orange, view 2's blue (the "view" colour mode's colours).

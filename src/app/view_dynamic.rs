@@ -141,16 +141,29 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: 
                 });
                 painter.image(tex, cell.img, FULL_UV, Color32::WHITE);
             } else {
-                painter.rect_filled(cell.img, 0.0, widgets::MASK_BACKGROUND);
                 let why = match kind {
                     MaskKind::HeadProb => "no head output for this view",
-                    _ => "needs the reverse run\n(both orders)",
+                    _ => NEEDS_REVERSE,
                 };
-                painter.text(cell.img.center(), egui::Align2::CENTER_CENTER, why, egui::FontId::proportional(11.0), Color32::from_gray(170));
+                empty_tile(&painter, cell.img, why);
             }
         },
     }
     hover(ui, state, scene, v, cell, c);
+    query_marker(ui, state, cell, size, v);
+}
+
+/// What a tile without data for its view says when that data needs the swapped run.
+pub const NEEDS_REVERSE: &str = "needs the reverse run\n(both orders)";
+
+/// A tile with nothing to show: the mask background and why.
+pub fn empty_tile(painter: &egui::Painter, img: Rect, why: &str) {
+    painter.rect_filled(img, 0.0, widgets::MASK_BACKGROUND);
+    painter.text(img.center(), egui::Align2::CENTER_CENTER, why, egui::FontId::proportional(11.0), Color32::from_gray(170));
+}
+
+/// The query's marker on a tile of view `v`, when the query is in that view.
+pub fn query_marker(ui: &egui::Ui, state: &AppState, cell: Cell, size: (usize, usize), v: usize) {
     if let Some(r) = &state.query_result
         && r.query.view == v
     {
@@ -159,11 +172,22 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: 
     }
 }
 
+/// The pixel of view `v` under the pointer on a tile (`id` tells the tiles apart), made the
+/// query as in the other 2D views: hovering moves it, a click pins it.
+pub fn pointed_pixel(ui: &egui::Ui, state: &mut AppState, cell: Cell, size: (usize, usize), v: usize, id: impl std::hash::Hash + std::fmt::Debug) -> Option<(usize, usize)> {
+    let resp = ui.interact(cell.img, ui.scope_id().with(id), Sense::click());
+    let (x, y) = widgets::pixel_at(cell.img, size, resp.hover_pos()?)?;
+    if resp.clicked() {
+        state.pin(v, x, y);
+    } else if widgets::pointer_moved(ui) {
+        state.hover(v, x, y);
+    }
+    Some((x, y))
+}
+
 /// The value under the cursor (the errors the thresholds apply to) and the query.
 fn hover(ui: &egui::Ui, state: &mut AppState, scene: &Scene, v: usize, cell: Cell, c: usize) {
-    let resp = ui.interact(cell.img, ui.scope_id().with(("dyn_tile", c, v)), Sense::click());
-    let Some(pos) = resp.hover_pos() else { return };
-    let Some((x, y)) = widgets::pixel_at(cell.img, scene.sizes[v], pos) else { return };
+    let Some((x, y)) = pointed_pixel(ui, state, cell, scene.sizes[v], v, ("dyn_tile", c, v)) else { return };
     if let Some(d) = &state.dynamic {
         let i = y * scene.sizes[v].0 + x;
         let px = |m: Option<&crate::dynamic::map::ScalarMap>| m.and_then(|m| m.data.get(i)).map_or("—".to_string(), |e| format!("{} px", widgets::fmt_value(*e)));
@@ -176,10 +200,5 @@ fn hover(ui: &egui::Ui, state: &mut AppState, scene: &Scene, v: usize, cell: Cel
             px(d.fb_error(v)),
             set(d.occlusion(v)),
         ));
-    }
-    if resp.clicked() {
-        state.pin(v, x, y);
-    } else if widgets::pointer_moved(ui) {
-        state.hover(v, x, y);
     }
 }

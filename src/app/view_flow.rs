@@ -11,8 +11,8 @@ use egui::{Color32, ColorImage, Rect, Sense, Stroke, pos2, vec2};
 use super::dynamic::DynamicState;
 use super::scene::Scene;
 use super::state::AppState;
-use super::view_dynamic::{Cell, HEADER_H, layout};
-use super::widgets::{self, QUERY_COLOR};
+use super::view_dynamic::{Cell, HEADER_H, NEEDS_REVERSE, empty_tile, pointed_pixel, layout, query_marker};
+use super::widgets;
 use crate::dynamic::flow::flow_to_rgb;
 use crate::dynamic::map::{FlowMap, is_finite2};
 
@@ -150,23 +150,15 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: 
             painter.image(tex, cell.img, Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)), Color32::WHITE);
         }
         (_, None) => {
-            painter.rect_filled(cell.img, 0.0, widgets::MASK_BACKGROUND);
-            painter.text(cell.img.center(), egui::Align2::CENTER_CENTER, "needs the reverse run\n(both orders)", egui::FontId::proportional(11.0), Color32::from_gray(170));
+            empty_tile(&painter, cell.img, NEEDS_REVERSE);
         }
     }
     hover(ui, state, scene, col, v, cell);
-    if let Some(r) = &state.query_result
-        && r.query.view == v
-    {
-        let q = widgets::screen_of(cell.img, size, [r.query.x as f32 + 0.5, r.query.y as f32 + 0.5]);
-        widgets::marker(&ui.painter_at(cell.area), q, QUERY_COLOR);
-    }
+    query_marker(ui, state, cell, size, v);
 }
 
 fn hover(ui: &egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: usize, cell: Cell) {
-    let resp = ui.interact(cell.img, ui.scope_id().with(("flow_tile", col, v)), Sense::click());
-    let Some(pos) = resp.hover_pos() else { return };
-    let Some((x, y)) = widgets::pixel_at(cell.img, scene.sizes[v], pos) else { return };
+    let Some((x, y)) = pointed_pixel(ui, state, cell, scene.sizes[v], v, ("flow_tile", col, v)) else { return };
     if let Some(d) = &state.dynamic {
         let i = y * scene.sizes[v].0 + x;
         let fmt = |f: Option<&FlowMap>| {
@@ -178,10 +170,5 @@ fn hover(ui: &egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: usi
             text += &format!(" · true {}", fmt(Some(&g.flows[v])));
         }
         state.hover_text = Some(text);
-    }
-    if resp.clicked() {
-        state.pin(v, x, y);
-    } else if widgets::pointer_moved(ui) {
-        state.hover(v, x, y);
     }
 }

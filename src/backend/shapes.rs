@@ -86,6 +86,8 @@ pub struct Conv {
     pub co: usize,
     pub kh: usize,
     pub kw: usize,
+    pub stride: usize,
+    pub pad: usize,
     pub ho: usize,
     pub wo: usize,
 }
@@ -103,7 +105,7 @@ pub fn conv2d(x: &[usize], w: &[usize], b: Option<&[usize]>, stride: usize, pad:
     if let Some(r) = residual {
         check(r == [co, ho, wo], || format!("conv2d: residual {r:?} for output [{co}, {ho}, {wo}]"))?;
     }
-    Ok(Conv { ci, h, w: wd, co, kh, kw, ho, wo })
+    Ok(Conv { ci, h, w: wd, co, kh, kw, stride, pad, ho, wo })
 }
 
 /// `(ci, h, w, co)` of a `ConvTranspose2d` with kernel = stride = k.

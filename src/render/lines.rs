@@ -8,6 +8,8 @@
 use bytemuck::{Pod, Zeroable};
 use wgpu::util::DeviceExt;
 
+use super::pipeline::{self, PipelineDesc};
+
 /// Keep in sync with `shaders/render/lines.wgsl` (`Segment`).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Pod, Zeroable, PartialEq)]
@@ -49,81 +51,25 @@ pub struct LineBuffers {
 
 impl LineRenderer {
     pub fn new(device: &wgpu::Device, color: wgpu::TextureFormat, depth: wgpu::TextureFormat) -> Self {
-        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some("lines.wgsl"),
-            source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/render/lines.wgsl").into()),
-        });
-        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("lines"),
-            entries: &[
-                wgpu::BindGroupLayoutEntry {
-                    binding: 0,
-                    visibility: wgpu::ShaderStages::VERTEX,
-                    ty: wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Uniform,
-                        has_dynamic_offset: false,
-                        min_binding_size: None,
-                    },
-                    count: None,
-                },
-                wgpu::BindGroupLayoutEntry {
-                    binding: 1,
-                    visibility: wgpu::ShaderStages::VERTEX,
-                    ty: wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Storage { read_only: true },
-                        has_dynamic_offset: false,
-                        min_binding_size: None,
-                    },
-                    count: None,
-                },
-            ],
-        });
-        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("lines"),
-            bind_group_layouts: &[Some(&layout)],
-            immediate_size: 0,
-        });
-        let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-            label: Some("lines"),
-            layout: Some(&pipeline_layout),
-            vertex: wgpu::VertexState {
-                module: &shader,
-                entry_point: Some("vs_main"),
-                compilation_options: Default::default(),
-                buffers: &[],
+        let shader = pipeline::shader(device, "lines.wgsl", include_str!("../../shaders/render/lines.wgsl"));
+        let layout = pipeline::uniform_and_storage_layout(device, "lines", 1);
+        let pipeline = pipeline::render_pipeline(
+            device,
+            &PipelineDesc {
+                label: "lines",
+                shader: &shader,
+                fs_entry: "fs_main",
+                layout: &layout,
+                color,
+                blend: Some(wgpu::BlendState::ALPHA_BLENDING),
+                depth: Some(pipeline::depth_test(depth, false, wgpu::CompareFunction::LessEqual)),
             },
-            fragment: Some(wgpu::FragmentState {
-                module: &shader,
-                entry_point: Some("fs_main"),
-                compilation_options: Default::default(),
-                targets: &[Some(wgpu::ColorTargetState {
-                    format: color,
-                    blend: Some(wgpu::BlendState::ALPHA_BLENDING),
-                    write_mask: wgpu::ColorWrites::ALL,
-                })],
-            }),
-            primitive: wgpu::PrimitiveState::default(),
-            depth_stencil: Some(wgpu::DepthStencilState {
-                format: depth,
-                depth_write_enabled: Some(false),
-                depth_compare: Some(wgpu::CompareFunction::LessEqual),
-                stencil: Default::default(),
-                bias: Default::default(),
-            }),
-            multisample: wgpu::MultisampleState::default(),
-            multiview_mask: None,
-            cache: None,
-        });
+        );
         Self { pipeline, layout }
     }
 
     pub fn upload(&self, device: &wgpu::Device, segments: &[GpuSegment]) -> LineBuffers {
-        let uniforms = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("lines uniforms"),
-            size: std::mem::size_of::<LineUniforms>() as u64,
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
+        // An empty storage binding is invalid: keep one zero-width segment.
         let placeholder = [GpuSegment::new([0.0; 3], [0.0; 3], 0.0, [0; 4])];
         let data: &[GpuSegment] = if segments.is_empty() { &placeholder } else { segments };
         let storage = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -131,14 +77,7 @@ impl LineRenderer {
             contents: bytemuck::cast_slice(data),
             usage: wgpu::BufferUsages::STORAGE,
         });
-        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("lines"),
-            layout: &self.layout,
-            entries: &[
-                wgpu::BindGroupEntry { binding: 0, resource: uniforms.as_entire_binding() },
-                wgpu::BindGroupEntry { binding: 1, resource: storage.as_entire_binding() },
-            ],
-        });
+        let (uniforms, bind_group) = pipeline::uniform_bind_group::<LineUniforms>(device, "lines", &self.layout, &[&storage]);
         LineBuffers { uniforms, bind_group, count: segments.len() as u32 }
     }
 

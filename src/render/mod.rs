@@ -7,5 +7,6 @@ pub mod bench;
 pub mod camera;
 pub mod colormap;
 pub mod lines;
+pub mod pipeline;
 pub mod points;
 pub mod scene3d;

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use wgpu::util::DeviceExt;
 
 use super::colormap::Colormap;
+use super::pipeline::{self, PipelineDesc};
 
 /// One point as the shader reads it. Keep in sync with `shaders/render/points.wgsl` (`Point`).
 #[repr(C)]
@@ -147,80 +148,26 @@ pub struct PointBuffers {
 
 impl PointRenderer {
     pub fn new(device: &wgpu::Device, color: wgpu::TextureFormat, depth: wgpu::TextureFormat) -> Self {
-        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some("points.wgsl"),
-            source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/render/points.wgsl").into()),
-        });
-        let storage = |binding| wgpu::BindGroupLayoutEntry {
-            binding,
-            visibility: wgpu::ShaderStages::VERTEX,
-            ty: wgpu::BindingType::Buffer {
-                ty: wgpu::BufferBindingType::Storage { read_only: true },
-                has_dynamic_offset: false,
-                min_binding_size: None,
+        let shader = pipeline::shader(device, "points.wgsl", include_str!("../../shaders/render/points.wgsl"));
+        // Bindings 1 and 2: the points and the colour-map LUT.
+        let layout = pipeline::uniform_and_storage_layout(device, "points", 2);
+        let pipeline = pipeline::render_pipeline(
+            device,
+            &PipelineDesc {
+                label: "points",
+                shader: &shader,
+                fs_entry: "fs_main",
+                layout: &layout,
+                color,
+                blend: None,
+                depth: Some(pipeline::depth_test(depth, true, wgpu::CompareFunction::Less)),
             },
-            count: None,
-        };
-        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-            label: Some("points"),
-            entries: &[
-                wgpu::BindGroupLayoutEntry {
-                    binding: 0,
-                    visibility: wgpu::ShaderStages::VERTEX,
-                    ty: wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Uniform,
-                        has_dynamic_offset: false,
-                        min_binding_size: None,
-                    },
-                    count: None,
-                },
-                storage(1),
-                storage(2),
-            ],
-        });
-        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("points"),
-            bind_group_layouts: &[Some(&layout)],
-            immediate_size: 0,
-        });
-        let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-            label: Some("points"),
-            layout: Some(&pipeline_layout),
-            vertex: wgpu::VertexState {
-                module: &shader,
-                entry_point: Some("vs_main"),
-                compilation_options: Default::default(),
-                buffers: &[],
-            },
-            fragment: Some(wgpu::FragmentState {
-                module: &shader,
-                entry_point: Some("fs_main"),
-                compilation_options: Default::default(),
-                targets: &[Some(wgpu::ColorTargetState { format: color, blend: None, write_mask: wgpu::ColorWrites::ALL })],
-            }),
-            primitive: wgpu::PrimitiveState::default(),
-            depth_stencil: Some(wgpu::DepthStencilState {
-                format: depth,
-                depth_write_enabled: Some(true),
-                depth_compare: Some(wgpu::CompareFunction::Less),
-                stencil: Default::default(),
-                bias: Default::default(),
-            }),
-            multisample: wgpu::MultisampleState::default(),
-            multiview_mask: None,
-            cache: None,
-        });
+        );
         Self { pipeline, layout }
     }
 
     /// Upload a cloud (`lut` = [`super::colormap::lut_all`] on the GPU).
     pub fn upload(&self, device: &wgpu::Device, points: &[GpuPoint], lut: &wgpu::Buffer) -> PointBuffers {
-        let uniforms = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("points uniforms"),
-            size: std::mem::size_of::<PointUniforms>() as u64,
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
         // An empty storage binding is invalid: keep one hidden point.
         let hidden = [GpuPoint::new([0.0; 3], f32::NEG_INFINITY, [0; 3], 0, None)];
         let data: &[GpuPoint] = if points.is_empty() { &hidden } else { points };
@@ -229,15 +176,7 @@ impl PointRenderer {
             contents: bytemuck::cast_slice(data),
             usage: wgpu::BufferUsages::STORAGE,
         });
-        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("points"),
-            layout: &self.layout,
-            entries: &[
-                wgpu::BindGroupEntry { binding: 0, resource: uniforms.as_entire_binding() },
-                wgpu::BindGroupEntry { binding: 1, resource: storage.as_entire_binding() },
-                wgpu::BindGroupEntry { binding: 2, resource: lut.as_entire_binding() },
-            ],
-        });
+        let (uniforms, bind_group) = pipeline::uniform_bind_group::<PointUniforms>(device, "points", &self.layout, &[&storage, lut]);
         PointBuffers { uniforms, bind_group, count: points.len() as u32 }
     }
 

@@ -13,6 +13,7 @@ use std::sync::Arc;
 use wgpu::util::DeviceExt;
 
 use super::colormap;
+use super::pipeline::{self, PipelineDesc};
 use super::lines::{GpuSegment, LineBuffers, LineRenderer, LineUniforms};
 use super::points::{GpuPoint, PointBuffers, PointRenderer, PointStyle, PointUniforms};
 
@@ -29,9 +30,14 @@ pub struct Versioned<T> {
 
 impl<T> Versioned<T> {
     pub fn new(data: T) -> Arc<Self> {
-        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
-        Arc::new(Self { generation: NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed), data })
+        Arc::new(Self { generation: next_generation(), data })
     }
+}
+
+/// A process-wide unique, increasing number (generations, and ids of results cached by them).
+pub fn next_generation() -> u64 {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+    NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
 }
 
 /// What one 3D viewport draws this frame.
@@ -50,6 +56,7 @@ pub struct Frame3d {
 struct Target {
     size: [u32; 2],
     color: wgpu::Texture,
+    color_view: wgpu::TextureView,
     depth_view: wgpu::TextureView,
     composite: wgpu::BindGroup,
     points: Option<(u64, PointBuffers)>,
@@ -74,10 +81,7 @@ impl Scene3dRenderer {
             contents: bytemuck::cast_slice(&colormap::lut_all()),
             usage: wgpu::BufferUsages::STORAGE,
         });
-        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some("composite.wgsl"),
-            source: wgpu::ShaderSource::Wgsl(include_str!("../../shaders/render/composite.wgsl").into()),
-        });
+        let shader = pipeline::shader(device, "composite.wgsl", include_str!("../../shaders/render/composite.wgsl"));
         let composite_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: Some("composite"),
             entries: &[wgpu::BindGroupLayoutEntry {
@@ -91,32 +95,18 @@ impl Scene3dRenderer {
                 count: None,
             }],
         });
-        let layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some("composite"),
-            bind_group_layouts: &[Some(&composite_layout)],
-            immediate_size: 0,
-        });
-        let composite = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-            label: Some("composite"),
-            layout: Some(&layout),
-            vertex: wgpu::VertexState {
-                module: &shader,
-                entry_point: Some("vs_main"),
-                compilation_options: Default::default(),
-                buffers: &[],
+        let composite = pipeline::render_pipeline(
+            device,
+            &PipelineDesc {
+                label: "composite",
+                shader: &shader,
+                fs_entry: if target_format.is_srgb() { "fs_main_srgb" } else { "fs_main" },
+                layout: &composite_layout,
+                color: target_format,
+                blend: None,
+                depth: None,
             },
-            fragment: Some(wgpu::FragmentState {
-                module: &shader,
-                entry_point: Some(if target_format.is_srgb() { "fs_main_srgb" } else { "fs_main" }),
-                compilation_options: Default::default(),
-                targets: &[Some(wgpu::ColorTargetState { format: target_format, blend: None, write_mask: wgpu::ColorWrites::ALL })],
-            }),
-            primitive: wgpu::PrimitiveState::default(),
-            depth_stencil: None,
-            multisample: wgpu::MultisampleState::default(),
-            multiview_mask: None,
-            cache: None,
-        });
+        );
         Self {
             points: PointRenderer::new(device, COLOR_FORMAT, DEPTH_FORMAT),
             lines: LineRenderer::new(device, COLOR_FORMAT, DEPTH_FORMAT),
@@ -156,18 +146,16 @@ impl Scene3dRenderer {
                 "scene3d color",
             );
             let depth = make(DEPTH_FORMAT, wgpu::TextureUsages::RENDER_ATTACHMENT, "scene3d depth");
+            let color_view = color.create_view(&Default::default());
             let composite = device.create_bind_group(&wgpu::BindGroupDescriptor {
                 label: Some("composite"),
                 layout: &self.composite_layout,
-                entries: &[wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: wgpu::BindingResource::TextureView(&color.create_view(&Default::default())),
-                }],
+                entries: &[wgpu::BindGroupEntry { binding: 0, resource: wgpu::BindingResource::TextureView(&color_view) }],
             });
             let old = self.targets.remove(&id);
             let (points, lines) = old.map_or((None, None), |t| (t.points, t.lines));
             let depth_view = depth.create_view(&Default::default());
-            self.targets.insert(id, Target { size, color, depth_view, composite, points, lines });
+            self.targets.insert(id, Target { size, color, color_view, depth_view, composite, points, lines });
         }
     }
 
@@ -185,12 +173,11 @@ impl Scene3dRenderer {
         let viewport = [t.size[0] as f32, t.size[1] as f32];
         let pu = PointUniforms::new(frame.view_proj, viewport, &frame.style, frame.pixels_per_point);
         let lu = LineUniforms { view_proj: frame.view_proj.to_cols_array_2d(), viewport, _pad: [0.0; 2] };
-        let color_view = t.color.create_view(&Default::default());
         let [r, g, b] = frame.background;
         let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
             label: Some("scene3d"),
             color_attachments: &[Some(wgpu::RenderPassColorAttachment {
-                view: &color_view,
+                view: &t.color_view,
                 depth_slice: None,
                 resolve_target: None,
                 ops: wgpu::Operations {

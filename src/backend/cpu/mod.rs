@@ -248,7 +248,7 @@ impl Backend for CpuBackend {
         relu_input: bool,
         residual: Option<&CpuTensor>,
     ) -> Result<CpuTensor> {
-        let shapes::Conv { ci, h, w: wd, co, kh, kw, ho, wo } =
+        let shapes::Conv { ci, h, w: wd, co, kh, kw, ho, wo, .. } =
             shapes::conv2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), stride, pad, residual.map(|r| &r.shape[..]))?;
         let mut out = Buf::dirty(co * ho * wo);
         if kh == 3 && kw == 3 && stride == 1 && pad == 1 && let Some(wts) = w.packed.winograd(co, ci, &w.data) {

@@ -6,6 +6,7 @@ use super::device::KernelStyle;
 use super::matmul::{self, Bias, Matmul, Operand};
 use super::u32_of;
 use crate::backend::Act;
+use crate::backend::shapes::Conv;
 use crate::error::Result;
 
 const SOURCE: &str = include_str!("../../../shaders/nn/conv2d.wgsl");
@@ -39,27 +40,13 @@ const HAS_BIAS: u32 = 1;
 const HAS_RESIDUAL: u32 = 2;
 const RELU_INPUT: u32 = 4;
 
-/// A validated convolution geometry.
-pub struct Conv {
-    pub ci: usize,
-    pub h: usize,
-    pub w: usize,
-    pub co: usize,
-    pub kh: usize,
-    pub kw: usize,
-    pub stride: usize,
-    pub pad: usize,
-    pub ho: usize,
-    pub wo: usize,
-    pub relu_input: bool,
-}
-
-pub fn conv2d(ctx: &Context, g: &Conv, x: &Storage, w: &Storage, b: Option<&Storage>, residual: Option<&Storage>, out: &Storage) -> Result<()> {
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d(ctx: &Context, g: &Conv, relu_input: bool, x: &Storage, w: &Storage, b: Option<&Storage>, residual: Option<&Storage>, out: &Storage) -> Result<()> {
     let npix = g.ho * g.wo;
     if g.co == 0 || npix == 0 {
         return Ok(());
     }
-    if g.kh == 1 && g.kw == 1 && g.stride == 1 && g.pad == 0 && !g.relu_input {
+    if g.kh == 1 && g.kw == 1 && g.stride == 1 && g.pad == 0 && !relu_input {
         return matmul::run(
             ctx,
             &Matmul {
@@ -92,7 +79,7 @@ pub fn conv2d(ctx: &Context, g: &Conv, x: &Storage, w: &Storage, b: Option<&Stor
     if let Some(b) = b {
         check_extent("conv2d bias", b, g.co - 1)?;
     }
-    let flags = b.map_or(0, |_| HAS_BIAS) | residual.map_or(0, |_| HAS_RESIDUAL) | if g.relu_input { RELU_INPUT } else { 0 };
+    let flags = b.map_or(0, |_| HAS_BIAS) | residual.map_or(0, |_| HAS_RESIDUAL) | if relu_input { RELU_INPUT } else { 0 };
     let params = ConvParams {
         ci: u32_of(g.ci)?,
         h: u32_of(g.h)?,

@@ -241,11 +241,9 @@ impl Backend for GpuBackend {
         relu_input: bool,
         residual: Option<&GpuTensor>,
     ) -> Result<GpuTensor> {
-        let shapes::Conv { ci, h, w: wd, co, kh, kw, ho, wo } =
-            shapes::conv2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), stride, pad, residual.map(|r| &r.shape[..]))?;
-        let out = self.alloc("conv2d output", vec![co, ho, wo])?;
-        let geom = conv::Conv { ci, h, w: wd, co, kh, kw, stride, pad, ho, wo, relu_input };
-        conv::conv2d(&self.ctx, &geom, &x.data, &w.data, b.map(|b| &b.data), residual.map(|r| &r.data), &out.data)?;
+        let geom = shapes::conv2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), stride, pad, residual.map(|r| &r.shape[..]))?;
+        let out = self.alloc("conv2d output", vec![geom.co, geom.ho, geom.wo])?;
+        conv::conv2d(&self.ctx, &geom, relu_input, &x.data, &w.data, b.map(|b| &b.data), residual.map(|r| &r.data), &out.data)?;
         Ok(out)
     }
 
