@@ -39,7 +39,7 @@ fn argmax(v: &[f32]) -> usize {
 
 /// Brute-force nearest pixel of `view` to a 3D point (independent of the k-d tree).
 fn brute_nn(state: &AppState, view: usize, p: [f32; 3]) -> [usize; 2] {
-    let scene = state.scene.as_ref().unwrap();
+    let scene = state.doc.scene().unwrap();
     let (w, h) = scene.sizes[view];
     let mut best = (f32::INFINITY, [0, 0]);
     for y in 0..h {
@@ -66,7 +66,7 @@ fn diff(a: [i32; 3], b: [i32; 3]) -> i32 {
 #[test]
 fn hovering_image_1_sets_query_attention_and_correspondence() {
     let st = AppState::with_scene(app_common::small_scene(), settings());
-    let mut h = harness(Canvas { state: st, view: ViewKind::Pair }, SIZE);
+    let mut h = harness(Canvas { state: st, view: d2viz::app::view_pair::VIEW }, SIZE);
     h.run_steps(1);
     let before = h.render().unwrap();
 
@@ -87,7 +87,7 @@ fn hovering_image_1_sets_query_attention_and_correspondence() {
     assert_eq!(argmax(att.selected(LayerSel::Layer(1))), tr * key_grid.1 + tc, "head 0 attends to the mirrored cell");
 
     let corr = r.corr.expect("a correspondence");
-    assert_eq!(corr, brute_nn(st, 1, st.scene.as_ref().unwrap().point(0, x, y)));
+    assert_eq!(corr, brute_nn(st, 1, st.doc.scene().unwrap().point(0, x, y)));
 
     // The heatmap is drawn over image 2: its peak cell changes much more than a far cell.
     let cell_center = |r: usize, c: usize| pixel_screen(1, c * PATCH + PATCH / 2, r * PATCH + PATCH / 2);
@@ -100,7 +100,7 @@ fn hovering_image_1_sets_query_attention_and_correspondence() {
 #[test]
 fn hovering_image_2_flips_the_direction_and_head_choice_moves_the_peak() {
     let st = AppState::with_scene(app_common::small_scene(), settings());
-    let mut h = harness(Canvas { state: st, view: ViewKind::Pair }, SIZE);
+    let mut h = harness(Canvas { state: st, view: d2viz::app::view_pair::VIEW }, SIZE);
     h.run_steps(1);
     h.hover_at(pixel_screen(1, 40, 200));
     h.run_steps(1);
@@ -125,7 +125,7 @@ fn hovering_image_2_flips_the_direction_and_head_choice_moves_the_peak() {
 #[test]
 fn click_pins_the_query_and_escape_clears_it() {
     let st = AppState::with_scene(app_common::small_scene(), settings());
-    let mut h = harness(Canvas { state: st, view: ViewKind::Pair }, SIZE);
+    let mut h = harness(Canvas { state: st, view: d2viz::app::view_pair::VIEW }, SIZE);
     h.run_steps(1);
     let p = pixel_screen(0, 30, 40);
     h.hover_at(p);
@@ -147,14 +147,14 @@ fn click_pins_the_query_and_escape_clears_it() {
 #[test]
 fn hovering_a_3d_point_makes_its_pixel_the_query() {
     let st = AppState::with_scene(app_common::small_scene(), settings());
-    let mut h = harness(Canvas { state: st, view: ViewKind::View3d }, SIZE);
+    let mut h = harness(Canvas { state: st, view: d2viz::app::view_3d::VIEW }, SIZE);
     h.run_steps(1);
     let rect = view_rect();
     let (target_view, tx, ty) = (0, 128, 96);
     let (screen, vp) = {
         let st = &h.state().state;
         let vp = st.camera.view_proj(rect.width() / rect.height());
-        let p = st.scene.as_ref().unwrap().point(target_view, tx, ty);
+        let p = st.doc.scene().unwrap().point(target_view, tx, ty);
         let (s, _) = project(&vp, glam::Vec3::from(p), [rect.width(), rect.height()]).expect("point in front of the camera");
         (rect.min + egui::vec2(s[0], s[1]), vp)
     };
@@ -163,7 +163,7 @@ fn hovering_a_3d_point_makes_its_pixel_the_query() {
     let st = &h.state().state;
     let q = st.query.expect("hovering a point sets the query");
     // The picked point projects under the cursor (the front-most within the pick radius).
-    let p = st.scene.as_ref().unwrap().point(q.view, q.x, q.y);
+    let p = st.doc.scene().unwrap().point(q.view, q.x, q.y);
     let (s, _) = project(&vp, glam::Vec3::from(p), [rect.width(), rect.height()]).unwrap();
     let d = ((rect.min.x + s[0] - screen.x).powi(2) + (rect.min.y + s[1] - screen.y).powi(2)).sqrt();
     assert!(d <= 6.0, "picked point is {d} px from the cursor");
@@ -173,9 +173,9 @@ fn hovering_a_3d_point_makes_its_pixel_the_query() {
 #[test]
 fn threshold_changes_the_cloud_without_a_new_result() {
     let st = AppState::with_scene(app_common::small_scene(), settings());
-    let mut h = harness(Canvas { state: st, view: ViewKind::View3d }, SIZE);
+    let mut h = harness(Canvas { state: st, view: d2viz::app::view_3d::VIEW }, SIZE);
     h.run_steps(2);
-    let scene_before = std::sync::Arc::as_ptr(h.state().state.scene.as_ref().unwrap());
+    let scene_before = std::sync::Arc::as_ptr(h.state().state.doc.scene().unwrap());
     let r = view_rect();
     let count_lit = |img: &image::RgbaImage| {
         let bg = d2viz::app::view_3d::BACKGROUND.map(|c| (c * 255.0).round() as i32);
@@ -190,7 +190,7 @@ fn threshold_changes_the_cloud_without_a_new_result() {
     let none = count_lit(&h.render().unwrap());
     assert!(low > 10_000, "cloud drawn: {low} lit pixels");
     assert!(none < low / 10, "threshold hides points: {none} vs {low}");
-    assert_eq!(scene_before, std::sync::Arc::as_ptr(h.state().state.scene.as_ref().unwrap()));
+    assert_eq!(scene_before, std::sync::Arc::as_ptr(h.state().state.doc.scene().unwrap()));
 }
 
 /// The side panel and the dynamic view of a real session (worker thread and all), tall enough
@@ -205,20 +205,25 @@ fn session_harness(session: d2viz::app::shell::Session) -> egui_kittest::Harness
         |ui, s: &mut Session| {
             s.session.poll(&mut s.state);
             egui::Panel::left("side").default_size(440.0).show(ui, |ui| d2viz::app::side_panel::show(ui, &mut s.state, &mut s.session));
-            egui::CentralPanel::default().show(ui, |ui| d2viz::app::show_view(ui, &mut s.state, ViewKind::Dynamic));
+            egui::CentralPanel::default().show(ui, |ui| d2viz::app::show_view(ui, &mut s.state, d2viz::app::view_dynamic::VIEW));
         },
         Session { state: AppState::default(), session },
     )
 }
 
-/// Step until the worker is idle and an analysis is shown.
+/// Let the worker, then the analysis finish, then take their results, until an analysis is
+/// shown and nothing is on its way (each round blocks on the work itself, no sleeps).
 fn wait_for_analysis(h: &mut egui_kittest::Harness<'static, Session>) {
-    let t0 = std::time::Instant::now();
-    while h.state().state.dynamic.is_none() || h.state().session.busy() {
-        assert!(t0.elapsed().as_secs() < 120, "no analysis: {:?} {:?}", h.state().state.dynamic_note, h.state().session.errors);
-        std::thread::sleep(std::time::Duration::from_millis(20));
+    for _ in 0..20 {
+        if h.state().state.doc.dynamic().is_some() && !h.state().session.busy() {
+            break;
+        }
+        h.state().session.worker.wait_idle();
+        h.state_mut().state.analysis.wait();
         h.step();
     }
+    let s = h.state();
+    assert!(s.state.doc.dynamic().is_some() && !s.session.busy(), "no analysis: {:?} {:?}", s.state.doc.dynamic_note(), s.session.messages);
     h.run_steps(2);
 }
 
@@ -228,7 +233,7 @@ fn moving_the_tau_slider_rethresholds_the_masks_without_new_work() {
     session.open_ground_truth(app_common::synthetic_gt_path());
     let mut h = session_harness(session);
     wait_for_analysis(&mut h);
-    assert!(h.state().session.errors.is_empty(), "{:?}", h.state().session.errors);
+    assert!(!h.state().session.messages.has_errors(), "{:?}", h.state().session.messages);
     // The pose and focal are in the side panel: the SDAP targets give back the true focal
     // (230 px) for both views.
     h.get_by_label("PnP inliers");
@@ -236,11 +241,12 @@ fn moving_the_tau_slider_rethresholds_the_masks_without_new_work() {
 
     let (jobs, result) = {
         let s = h.state();
-        let d = s.state.dynamic.as_ref().unwrap();
+        let d = s.state.doc.dynamic().unwrap();
         assert_eq!((d.masks.tau, d.masks.t), (3.0, 1.0));
         (s.session.worker.jobs(), d.result.clone())
     };
-    let before = h.state().state.dynamic.as_ref().unwrap().masks.dyn2.count();
+    let derived = h.state().state.runner.started();
+    let before = h.state().state.doc.dynamic().unwrap().masks.dyn2.count();
 
     // Drag along the slider's rail from 0.3 to 0.75 of its width: τ ≈ 28 px on its logarithmic
     // 0.25–100 px scale (the rail is inset by the handle's radius).
@@ -258,7 +264,7 @@ fn moving_the_tau_slider_rethresholds_the_masks_without_new_work() {
     let tau = h.state().state.settings.tau;
     assert!((15.0..38.0).contains(&tau), "τ after the drag: {tau}");
     let view2_mask = |s: &Session| {
-        let d = s.state.dynamic.as_ref().unwrap();
+        let d = s.state.doc.dynamic().unwrap();
         assert_eq!(d.masks.tau, s.state.settings.tau, "the masks follow the slider");
         // The pixels whose error exceeds τ, outside the occlusion mask.
         let (err, occ) = (&d.result.geometry.dyn_err2, d.masks.occ2.as_ref().unwrap());
@@ -277,9 +283,10 @@ fn moving_the_tau_slider_rethresholds_the_masks_without_new_work() {
 
     // Nothing was re-run: no worker job, the same analysis (geometry) object, no network.
     let s = h.state();
-    let d = s.state.dynamic.as_ref().unwrap();
+    let d = s.state.doc.dynamic().unwrap();
     assert_eq!(s.session.worker.jobs(), jobs);
     assert_eq!(s.session.worker.network_runs(), 0);
+    assert_eq!(s.state.runner.started(), derived, "no analysis or other derived work either");
     assert!(std::sync::Arc::ptr_eq(&d.result, &result));
 }
 
@@ -292,7 +299,7 @@ fn a_run_keeps_the_previous_result_then_analyses_both_orders() {
     session.open_ground_truth(app_common::synthetic_gt_path());
     let mut h = session_harness(session);
     wait_for_analysis(&mut h);
-    let first = h.state().state.scene.clone().unwrap();
+    let first = h.state().state.doc.scene().cloned().unwrap();
 
     let dir = app_common::synthetic_gt_path().parent().unwrap().to_path_buf();
     let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/public/model_L.pth");
@@ -304,22 +311,289 @@ fn a_run_keeps_the_previous_result_then_analyses_both_orders() {
     }
     h.step();
     let s = h.state();
-    assert!(std::sync::Arc::ptr_eq(s.state.scene.as_ref().unwrap(), &first) && s.state.dynamic.is_some(), "the previous result is kept");
+    assert!(std::sync::Arc::ptr_eq(s.state.doc.scene().unwrap(), &first) && s.state.doc.dynamic().is_some(), "the previous result is kept");
 
-    let t0 = std::time::Instant::now();
-    while h.state().state.scene.as_ref().is_some_and(|s| std::sync::Arc::ptr_eq(s, &first)) {
-        assert!(t0.elapsed().as_secs() < 120, "no new scene: {:?}", h.state().session.errors);
-        std::thread::sleep(std::time::Duration::from_millis(20));
-        h.step();
-    }
+    h.state().session.worker.wait_idle();
+    h.step();
+    assert!(!std::sync::Arc::ptr_eq(h.state().state.doc.scene().unwrap(), &first), "the new scene: {:?}", h.state().session.messages);
     wait_for_analysis(&mut h);
     let s = h.state();
-    assert!(s.session.errors.is_empty(), "{:?}", s.session.errors);
-    let d = s.state.dynamic.as_ref().unwrap();
-    assert_eq!(d.result.scene, s.state.scene.as_ref().unwrap().cloud.generation);
+    assert!(!s.session.messages.has_errors(), "{:?}", s.session.messages);
+    let d = s.state.doc.dynamic().unwrap();
+    assert_eq!(d.result.scene, s.state.doc.scene().unwrap().cloud.generation);
     assert!(d.result.both_orders && d.masks.dyn1.is_some() && d.masks.occ2.is_some());
     assert!(d.gt().is_some(), "the ground truth beside image1/image2");
     assert_eq!(s.session.worker.network_runs(), 2, "forward and reverse");
-    // Open + its analysis, then load, run + its analysis: one analysis per scene, none repeated.
-    assert_eq!(s.session.worker.jobs(), 5);
+    // The worker: open, run (with its load), reverse run; the runner: one analysis per scene.
+    assert_eq!(s.session.worker.jobs(), 3);
+    assert_eq!(s.state.runner.started(), 2);
+}
+
+// ---- The session protocol with a scripted network (app_common::fake) ----
+
+use app_common::fake::{CHOICE_NOTE, Event, FakeLoader, Script, WARNING};
+use d2viz::app::dialogs::{DialogFuture, DialogRequest, Dialogs, Purpose};
+use d2viz::app::shell::{D2vizApp, Session as AppSession};
+use d2viz::app::side_panel::{checkpoint_label, next_run_label};
+use d2viz::app::worker::Worker;
+use d2viz::engine::BackendChoice;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+/// Dialogs whose requests the test sees and answers.
+#[derive(Clone, Default)]
+struct FakeDialogs {
+    asked: Arc<Mutex<Vec<DialogRequest>>>,
+    answer: Arc<Mutex<Option<Option<Vec<PathBuf>>>>>,
+}
+
+struct Answer(Arc<Mutex<Option<Option<Vec<PathBuf>>>>>);
+
+impl std::future::Future for Answer {
+    type Output = Option<Vec<PathBuf>>;
+    fn poll(self: std::pin::Pin<&mut Self>, _: &mut std::task::Context<'_>) -> std::task::Poll<Self::Output> {
+        // The app polls its dialog every frame: no waker needed here.
+        match self.0.lock().unwrap().take() {
+            Some(a) => std::task::Poll::Ready(a),
+            None => std::task::Poll::Pending,
+        }
+    }
+}
+
+impl FakeDialogs {
+    fn dialogs(&self) -> Dialogs {
+        let me = self.clone();
+        let opener = Box::new(move |req: &DialogRequest| -> Result<DialogFuture, String> {
+            me.asked.lock().unwrap().push(req.clone());
+            Ok(Box::pin(Answer(me.answer.clone())))
+        });
+        Dialogs::with_opener(opener, Arc::new(|| {}), true)
+    }
+}
+
+fn scripted_session(dialogs: Dialogs) -> (AppSession, Script) {
+    let script = Script::default();
+    let worker = Worker::with_loader(FakeLoader(script.clone()), || {});
+    (AppSession::with_parts(&Default::default(), None, worker, dialogs), script)
+}
+
+/// The side panel alone, with the state's analysis off (these tests are about the session).
+fn panel_harness(session: AppSession) -> egui_kittest::Harness<'static, Session> {
+    let state = AppState { settings: Settings { dynamic: false, ..Settings::default() }, ..AppState::default() };
+    egui_kittest::Harness::builder().with_size(egui::vec2(600.0, 1400.0)).with_pixels_per_point(1.0).build_ui_state(
+        |ui, s: &mut Session| {
+            s.session.poll(&mut s.state);
+            egui::CentralPanel::default().show(ui, |ui| {
+                d2viz::app::side_panel::show(ui, &mut s.state, &mut s.session);
+                s.session.messages.show(ui);
+            });
+        },
+        Session { state, session },
+    )
+}
+
+fn settle(h: &mut egui_kittest::Harness<'static, Session>) {
+    h.state().session.worker.wait_idle();
+    h.run_steps(2);
+}
+
+/// Items 6 and 9: the panel names the checkpoint loaded — never the one chosen for the next run
+/// or one that failed to load — shows how `auto` chose the backend and the loader's warnings.
+#[test]
+fn the_panel_names_only_the_loaded_checkpoint_with_its_backend_note_and_warnings() {
+    let (session, script) = scripted_session(FakeDialogs::default().dialogs());
+    let mut h = panel_harness(session);
+    {
+        let s = &mut h.state_mut().session;
+        s.set_model("models/good.pth".into());
+        assert_eq!(next_run_label(s).as_deref(), Some("…/models/good.pth on auto (loads on Run)"));
+        s.set_images("pair/a.png".into(), "pair/b.png".into());
+    }
+    settle(&mut h);
+    let first = h.state().state.doc.scene().cloned().expect("a scene from the fake network");
+    assert_eq!(checkpoint_label(&h.state().session), "…/models/good.pth");
+    assert_eq!(next_run_label(&h.state().session), None);
+    assert_eq!(h.get_all_by_label("…/models/good.pth").count(), 2, "the checkpoint and the result's source");
+    h.get_by_label("backend choice");
+    h.get_by_label(CHOICE_NOTE);
+    h.get_by_label("1 loader warning");
+    h.get_by_label(WARNING);
+
+    // Another backend chosen: said to load on the next run, the loaded one still named.
+    h.state_mut().session.backend = BackendChoice::Gpu;
+    h.run_steps(1);
+    h.get_by_label("…/models/good.pth on gpu (loads on Run)");
+
+    // A checkpoint that fails to load: no engine, the panel says so, the old result stays.
+    h.state_mut().session.set_model("models/bad.pth".into());
+    settle(&mut h);
+    let s = h.state();
+    assert_eq!(checkpoint_label(&s.session), "— (none loaded)");
+    h.get_by_label("— (none loaded)");
+    assert_eq!(h.query_all_by_label("…/models/good.pth").count(), 1, "only as the source of the result on show");
+    assert!(h.query_by_label(CHOICE_NOTE).is_none() && h.query_by_label(WARNING).is_none(), "no engine, no engine notes");
+    let errors: Vec<&str> = s.session.messages.errors().collect();
+    assert!(errors.len() == 1 && errors[0].contains("bad.pth") && errors[0].contains("no checkpoint is loaded"), "{errors:?}");
+    assert!(Arc::ptr_eq(s.state.doc.scene().unwrap(), &first));
+    assert_eq!(script.events().iter().filter(|e| matches!(e, Event::Run(_))).count(), 1, "nothing ran on the old engine");
+}
+
+/// Item 7: cancel (the panel's button, pressed while the network runs) is a note, not an error.
+#[test]
+fn cancel_is_a_note_not_an_error() {
+    let (session, script) = scripted_session(FakeDialogs::default().dialogs());
+    script.hold_runs(true);
+    let mut h = panel_harness(session);
+    {
+        let s = &mut h.state_mut().session;
+        s.set_model("models/good.pth".into());
+        s.set_images("pair/a.png".into(), "pair/b.png".into());
+    }
+    script.wait_events(2);
+    h.run_steps(2);
+    h.get_by_label("Cancel").click();
+    h.run_steps(1);
+    script.release_run();
+    settle(&mut h);
+    let m = &h.state().session.messages;
+    assert!(!m.has_errors(), "{m:?}");
+    assert_eq!(m.notes().collect::<Vec<_>>(), ["run cancelled"]);
+    assert!(h.state().state.doc.scene().is_none());
+    h.get_by_label("run cancelled");
+}
+
+/// Item 7: the message list is bounded, a repeat counts up, each line and all can be dismissed.
+#[test]
+fn messages_are_bounded_and_dismissable() {
+    use d2viz::app::messages::{MAX_MESSAGES, Messages};
+    let mut m = Messages::default();
+    for i in 0..30 {
+        m.error(format!("error {i}"));
+    }
+    m.error("error 29");
+    assert_eq!(m.len(), MAX_MESSAGES);
+    assert_eq!(m.dropped, 30 - MAX_MESSAGES);
+    let last = m.iter().last().unwrap();
+    assert_eq!((last.text.as_str(), last.count), ("error 29", 2));
+    let mut h = egui_kittest::Harness::builder().with_size(egui::vec2(500.0, 400.0)).build_ui_state(|ui, m: &mut Messages| m.show(ui), m);
+    h.run_steps(1);
+    h.get_by_label("error 29 (×2)");
+    h.get_by_label(&format!("{} older not shown", 30 - MAX_MESSAGES));
+    h.get_all_by_label("×").next().unwrap().click();
+    h.run_steps(1);
+    assert_eq!(h.state().len(), MAX_MESSAGES - 1);
+    assert!(h.query_by_label(&format!("error {}", 30 - MAX_MESSAGES)).is_none(), "the oldest shown went");
+    h.get_by_label("dismiss all").click();
+    h.run_steps(1);
+    assert!(h.state().is_empty() && h.state().dropped == 0);
+}
+
+/// Item 7: a dialog service that is missing is reported, not silent.
+#[test]
+fn a_missing_dialog_service_is_reported() {
+    use d2viz::app::dialogs::{Finished, missing_dialog_service};
+    use std::ffi::OsStr;
+    let tmp = tempfile::Builder::new().prefix("d2viz-app-dialogs-").tempdir().unwrap();
+    let nothing = tmp.path().as_os_str();
+    let why = missing_dialog_service(None, Some(nothing), Some(nothing)).expect("no bus, no zenity");
+    assert!(why.contains("no file dialog") && why.contains("xdg-desktop-portal") && why.contains("zenity"), "{why}");
+    assert_eq!(missing_dialog_service(Some(OsStr::new("unix:path=/run/user/1000/bus")), None, Some(nothing)), None);
+    std::fs::write(tmp.path().join("zenity"), "#!/bin/sh\n").unwrap();
+    assert_eq!(missing_dialog_service(None, None, Some(nothing)), None, "zenity is rfd's fallback");
+
+    // Through the session: a dialog that cannot open, and one that closes at once with no zenity.
+    let refuse = Dialogs::with_opener(Box::new(|_: &DialogRequest| Err(why.clone())), Arc::new(|| {}), false);
+    let (mut session, _) = scripted_session(refuse);
+    session.pick_files();
+    assert_eq!(session.messages.errors().collect::<Vec<_>>(), [why.as_str()]);
+    let at_once = Box::new(|_: &DialogRequest| -> Result<DialogFuture, String> { Ok(Box::pin(std::future::ready(None))) });
+    let mut d = Dialogs::with_opener(at_once, Arc::new(|| {}), false);
+    d.request(DialogRequest::new(Purpose::Open, "t", d2viz::app::dialogs::Pick::Files)).unwrap();
+    assert!(matches!(d.poll(), Some(Finished::Unavailable(w)) if w.contains("xdg-desktop-portal")));
+}
+
+/// Items 6 and 7 in the whole window: Ctrl+O opens an async dialog (frames go on while it is
+/// open), its files are sorted and run; F fits the 3D view; Ctrl+R runs with the backend chosen
+/// since, which then takes effect.
+#[test]
+fn shortcuts_open_without_blocking_run_with_the_chosen_backend_and_fit() {
+    let fake_dialogs = FakeDialogs::default();
+    let (session, script) = scripted_session(fake_dialogs.dialogs());
+    let mut state = AppState { settings: Settings { dynamic: false, ..Settings::default() }, ..AppState::default() };
+    // Sorting the picked files runs at once: the frames below see its result.
+    state.runner = d2viz::app::runner::Runner::inline();
+    let mut h = egui_kittest::Harness::builder()
+        .with_size(egui::vec2(1200.0, 800.0))
+        .build_ui_state(|ui, app: &mut D2vizApp| app.frame(ui), D2vizApp::from_parts(state, session));
+    h.run_steps(1);
+    h.key_press_modifiers(egui::Modifiers::COMMAND, egui::Key::O);
+    h.run_steps(3);
+    {
+        let asked = fake_dialogs.asked.lock().unwrap();
+        assert_eq!(asked.len(), 1);
+        assert_eq!(asked[0].purpose, Purpose::Open);
+    }
+    assert!(h.state().session.dialogs.is_open(), "still open: the frames went on meanwhile");
+
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/synthetic/sphere_a");
+    let picked = vec![dir.join("image1.png"), dir.join("image2.png"), PathBuf::from("models/good.pth")];
+    *fake_dialogs.answer.lock().unwrap() = Some(Some(picked));
+    h.run_steps(1);
+    assert!(!h.state().session.dialogs.is_open());
+    h.state().session.worker.wait_idle();
+    h.run_steps(2);
+    let app = h.state();
+    assert_eq!(app.session.model.as_deref(), Some("models/good.pth"));
+    assert!(app.state.doc.scene().is_some(), "{:?}", app.session.messages);
+    assert_eq!(script.events()[..2], [Event::Load("models/good.pth".into(), BackendChoice::Auto), Event::Run([dir.join("image1.png"), dir.join("image2.png")])]);
+
+    // F fits the camera after it was moved away.
+    let fitted = {
+        let app = h.state_mut();
+        let mut c = app.state.camera;
+        c.fit(app.state.doc.scene().unwrap().bounds);
+        app.state.camera.distance *= 7.0;
+        c
+    };
+    h.key_press(egui::Key::F);
+    h.run_steps(1);
+    assert_eq!(h.state().state.camera.distance, fitted.distance);
+
+    h.state_mut().session.backend = BackendChoice::Gpu;
+    h.key_press_modifiers(egui::Modifiers::COMMAND, egui::Key::R);
+    h.run_steps(1);
+    h.state().session.worker.wait_idle();
+    h.run_steps(1);
+    assert_eq!(script.events()[2], Event::Load("models/good.pth".into(), BackendChoice::Gpu));
+    assert_eq!(h.state().session.engine.as_ref().unwrap().backend, BackendChoice::Gpu);
+}
+
+/// Item 8: asked for more correspondences than there are, the set and its label hold only those
+/// that exist (before, `linspace_indices` repeated indices: "40 of 18 reciprocal NN matches").
+#[test]
+fn the_correspondence_label_never_claims_more_matches_than_exist() {
+    use d2viz::app::matches::{MatchKey, compute, label};
+    use d2viz::app::state::MatchSource;
+    let scene = app_common::small_scene();
+    // A threshold that leaves 20 confident points per view at most.
+    let top = |v: usize| {
+        let mut c = scene.conf_map(v);
+        c.sort_by(|a, b| b.total_cmp(a));
+        c[19]
+    };
+    let threshold = top(0).max(top(1));
+    let set = compute(&scene, MatchKey { scene: scene.cloud.generation, threshold, count: 40, layer: LayerSel::Mean });
+    assert!(0 < set.nn_total && set.nn_total < 40, "{} reciprocal matches", set.nn_total);
+    assert_eq!(set.nn.len(), set.nn_total);
+    let mut seen: Vec<[u32; 4]> = set.nn.iter().map(|m| [m.a[0] as u32, m.a[1] as u32, m.b[0] as u32, m.b[1] as u32]).collect();
+    seen.sort();
+    seen.dedup();
+    assert_eq!(seen.len(), set.nn.len(), "no match drawn twice");
+    let confident_tokens = (0..scene.grid(0).0 * scene.grid(0).1).filter(|&t| {
+        let c = scene.token_center(0, t);
+        scene.conf(0, c[0] as usize, c[1] as usize) >= threshold
+    });
+    assert!(set.attention.len() <= confident_tokens.count());
+    let text = label(&set, MatchSource::NearestNeighbours, false);
+    assert!(text.starts_with(&format!("{0} of {0} reciprocal NN matches", set.nn_total)), "{text}");
 }

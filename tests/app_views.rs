@@ -26,7 +26,7 @@ fn snap(mut st: AppState, view: ViewKind, name: &str) {
 
 #[test]
 fn view_3d_rgb() {
-    snap(state(), ViewKind::View3d, "view_3d_rgb");
+    snap(state(), d2viz::app::view_3d::VIEW, "view_3d_rgb");
 }
 
 #[test]
@@ -35,7 +35,7 @@ fn view_3d_depth_turbo_with_legend() {
     s.settings.color_mode = ColorMode::Depth;
     s.settings.point_size = 2.5;
     s.camera.yaw = 0.5;
-    snap(s, ViewKind::View3d, "view_3d_depth");
+    snap(s, d2viz::app::view_3d::VIEW, "view_3d_depth");
 }
 
 #[test]
@@ -43,7 +43,7 @@ fn view_pair_with_query_and_confidence_overlay() {
     let mut s = state();
     s.settings.overlay = Overlay::Confidence;
     s.settings.overlay_opacity = 0.4;
-    snap(s, ViewKind::Pair, "view_pair");
+    snap(s, d2viz::app::view_pair::VIEW, "view_pair");
 }
 
 #[test]
@@ -52,12 +52,12 @@ fn view_attention_layer_and_head() {
     s.settings.layer = LayerSel::Layer(1);
     s.settings.head = HeadSel::Head(0);
     s.update_query();
-    snap(s, ViewKind::Attention, "view_attention");
+    snap(s, d2viz::app::view_attention::VIEW, "view_attention");
 }
 
 #[test]
 fn view_maps() {
-    snap(state(), ViewKind::Maps, "view_maps");
+    snap(state(), d2viz::app::view_maps::VIEW, "view_maps");
 }
 
 #[test]
@@ -65,7 +65,7 @@ fn view_correspondences() {
     let mut s = state();
     s.settings.match_count = 12;
     s.settings.match_source = d2viz::app::state::MatchSource::Both;
-    snap(s, ViewKind::Correspondences, "view_correspondences");
+    snap(s, d2viz::app::view_correspondences::VIEW, "view_correspondences");
 }
 
 /// The dynamic and flow views are wider than the others: five and four tiles per row.
@@ -81,27 +81,27 @@ fn snap_sized(st: AppState, view: ViewKind, name: &str, size: [u32; 2]) {
 fn view_dynamic_masks_with_ground_truth() {
     let mut s = app_common::synthetic_state(Settings::default());
     s.pin(1, 60, 110);
-    snap_sized(s, ViewKind::Dynamic, "view_dynamic", DYNAMIC_SIZE);
+    snap_sized(s, d2viz::app::view_dynamic::VIEW, "view_dynamic", DYNAMIC_SIZE);
 }
 
 #[test]
 fn view_flow_wheel_and_arrows() {
-    snap_sized(app_common::synthetic_state(Settings::default()), ViewKind::Flow, "view_flow", DYNAMIC_SIZE);
+    snap_sized(app_common::synthetic_state(Settings::default()), d2viz::app::view_flow::VIEW, "view_flow", DYNAMIC_SIZE);
 }
 
 #[test]
 fn view_3d_dynamic_mask_and_frusta() {
     let mut s = app_common::synthetic_state(Settings { color_mode: ColorMode::Mask, ..Settings::default() });
-    let bounds = s.scene.as_ref().unwrap().bounds;
+    let bounds = s.doc.scene().unwrap().bounds;
     s.camera = d2viz::render::camera::OrbitCamera::looking_at(bounds, 35.0, 20.0, 2.4);
-    snap_sized(s, ViewKind::View3d, "view_3d_dynamic", SIZE);
+    snap_sized(s, d2viz::app::view_3d::VIEW, "view_3d_dynamic", SIZE);
 }
 
 #[test]
 fn view_pair_with_dynamic_mask_overlay() {
     let mut s = app_common::synthetic_state(Settings { overlay: Overlay::Dynamic(d2viz::app::dynamic::MaskKind::Dynamic), overlay_opacity: 0.5, ..Settings::default() });
     s.pin(0, 90, 100);
-    snap_sized(s, ViewKind::Pair, "view_pair_dynamic", SIZE);
+    snap_sized(s, d2viz::app::view_pair::VIEW, "view_pair_dynamic", SIZE);
 }
 
 /// A checkpoint with a dynamic-mask head: its σ(logit) gets a column beside the derived masks
@@ -126,12 +126,12 @@ fn a_dynamic_head_is_shown_beside_the_derived_mask() {
     assert!(st.set_dynamic(std::sync::Arc::new(result)));
 
     let cloud = st.cloud_3d().unwrap();
-    assert!(std::sync::Arc::ptr_eq(&cloud, &st.scene.as_ref().unwrap().cloud), "the 3D view colours by the head");
-    let cols = columns(st.dynamic.as_ref().unwrap());
+    assert!(std::sync::Arc::ptr_eq(&cloud, &st.doc.scene().unwrap().cloud), "the 3D view colours by the head");
+    let cols = columns(st.doc.dynamic().unwrap());
     let head = cols.iter().position(|&c| c == Column::Mask(MaskKind::HeadProb)).expect("a head column");
     assert_eq!(head, 3, "right after the derived dynamic and occlusion masks");
 
-    let mut h = harness(Canvas { state: st, view: ViewKind::Dynamic }, DYNAMIC_SIZE);
+    let mut h = harness(Canvas { state: st, view: d2viz::app::view_dynamic::VIEW }, DYNAMIC_SIZE);
     h.run_steps(2);
     let png = h.render().unwrap();
     let rect = egui::Rect::from_min_max(egui::pos2(8.0, 8.0), egui::pos2(DYNAMIC_SIZE[0] as f32 - 8.0, DYNAMIC_SIZE[1] as f32 - 8.0));
@@ -152,4 +152,36 @@ fn a_dynamic_head_is_shown_beside_the_derived_mask() {
         }
         assert!(agree as f64 > 0.99 * total as f64, "view {}: head tile agrees with the logits on {agree} of {total} pixels", v + 1);
     }
+}
+
+/// Issue 10's design: views register in one table. Every `src/app/view_*.rs` exports its
+/// `VIEW` entry and is in `ViewKind::ALL` once; names (the `--view` and file names) are unique
+/// and persist by name, as older settings stored them too.
+#[test]
+fn every_view_file_is_one_entry_of_the_table() {
+    use d2viz::app::shell::Persisted;
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/app");
+    let mut files: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.starts_with("view_") && n.ends_with(".rs"))
+        .collect();
+    files.sort();
+    for f in &files {
+        let src = std::fs::read_to_string(dir.join(f)).unwrap();
+        assert!(src.contains("pub const VIEW: super::views::ViewKind"), "{f} has no table entry");
+    }
+    assert_eq!(ViewKind::ALL.len(), files.len(), "one entry per view file: {files:?}");
+    let mut names: Vec<&str> = ViewKind::ALL.iter().map(|v| v.name()).collect();
+    names.sort();
+    names.dedup();
+    assert_eq!(names.len(), ViewKind::ALL.len());
+    for &v in ViewKind::ALL {
+        assert_eq!(ViewKind::from_name(v.name()), Some(v));
+    }
+    let p = Persisted::default();
+    let json = serde_json::to_string(&p.tiles).unwrap();
+    assert_eq!(json, r#"["3d","pair","attention","maps"]"#);
+    let old: [ViewKind; 4] = serde_json::from_str(r#"["View3d","Pair","Correspondences","Flow"]"#).unwrap();
+    assert_eq!(old.map(|v| v.name()), ["3d", "pair", "correspondences", "flow"]);
 }

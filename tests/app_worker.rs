@@ -1,106 +1,307 @@
-//! The loading worker: bad files and missing inputs come back as errors naming the file, the
-//! worker stays usable afterwards, and a prediction file becomes a scene.
+//! The network worker's protocol and the background runner, driven step by step: a scripted
+//! network whose loads and runs the tests hold and release (`app_common::fake`), replies
+//! received in order, no sleeps. Also what a file is, from its header alone.
 
-use std::path::Path;
+mod app_common;
 
-use d2viz::app::worker::{Reply, Request, Worker, is_prediction_file};
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use app_common::fake::{Event, FakeLoader, Script};
+use d2viz::app::runner::{CancelToken, Runner, Slot};
+use d2viz::app::sniff::{FileKind, classify, safetensors_names};
+use d2viz::app::worker::{Job, ModelKey, Outcome, Reply, Worker};
 use d2viz::engine::BackendChoice;
 
-fn failed(r: Option<Reply>) -> (String, String) {
-    match r {
-        Some(Reply::Failed { what, error }) => (what, error),
-        Some(Reply::Scene(_)) => panic!("expected an error, got a scene"),
-        Some(_) => panic!("expected an error"),
-        None => panic!("worker ended"),
-    }
-}
-
-#[test]
-fn garbage_files_are_errors_and_the_worker_goes_on() {
-    let tmp = tempfile::Builder::new().prefix("d2viz-app-worker-").tempdir().unwrap();
-    let dir = tmp.path();
-    let junk = dir.join("junk.safetensors");
-    std::fs::write(&junk, b"definitely not a safetensors file").unwrap();
-    assert!(!is_prediction_file(&junk));
-
-    let w = Worker::spawn(|| {});
-    w.send(Request::OpenPrediction(junk.clone()));
-    let (what, error) = failed(w.recv());
-    assert!(what.contains("junk.safetensors") && !error.is_empty(), "{what}: {error}");
-
-    w.send(Request::LoadModel { spec: junk.display().to_string(), backend: BackendChoice::Cpu });
-    let (what, _) = failed(w.recv());
-    assert!(what.contains("junk.safetensors"), "{what}");
-
-    w.send(Request::Run { img1: dir.join("a.png"), img2: dir.join("b.png"), size: None });
-    let (_, error) = failed(w.recv());
-    assert!(error.contains("no checkpoint"), "{error}");
-
-    // Still usable: a real prediction file opens.
-    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/public/fixture_T_A.safetensors");
-    assert!(is_prediction_file(&fixture));
-    w.send(Request::OpenPrediction(fixture));
-    match w.recv() {
-        Some(Reply::Scene(s)) => {
-            assert_eq!(s.sizes, [(512, 384), (512, 384)]);
-            // The fixture has attention rows for 32 query tokens: the query snaps to one of them.
-            let rows = &s.pred.attn_rows[&d2viz::prediction::Direction::OneToTwo];
-            let t = d2viz::app::query::available_token(&s, d2viz::prediction::Direction::OneToTwo, 0).unwrap();
-            assert!(rows.query_idx.contains(&t));
-        }
-        _ => panic!("expected a scene"),
-    }
-}
-
-fn repo(p: &str) -> std::path::PathBuf {
+fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
 }
 
-/// A network run on a synthetic pair's images, then its analysis: the worker runs the network
-/// again with the images swapped, finds the pair's ground truth beside the images and brings it
-/// to the network's 224×224 input; a cancelled analysis runs nothing.
+fn key(spec: &str, backend: BackendChoice) -> ModelKey {
+    ModelKey { spec: spec.into(), backend, size: None }
+}
+
+fn run(spec: &str, backend: BackendChoice, pair: &str) -> Job {
+    Job::Run { model: key(spec, backend), images: [PathBuf::from(format!("{pair}/a.png")), PathBuf::from(format!("{pair}/b.png"))] }
+}
+
+fn recv(w: &Worker) -> Reply {
+    w.recv().expect("the worker ended")
+}
+
+fn outcome_name(o: &Outcome) -> String {
+    match o {
+        Outcome::Scene(_) => "scene".into(),
+        Outcome::Reverse { .. } => "reverse".into(),
+        Outcome::Failed { what, error } => format!("failed: {what}: {error}"),
+        Outcome::Cancelled => "cancelled".into(),
+        Outcome::Superseded => "superseded".into(),
+    }
+}
+
+fn fake() -> (Worker, Script) {
+    let script = Script::default();
+    (Worker::with_loader(FakeLoader(script.clone()), || {}), script)
+}
+
+/// Before: after a failed load the queued run used the previous engine while the panel named
+/// the failed checkpoint. Now the failed load clears the engine, says so, and the run stops.
 #[test]
-fn analysis_runs_the_reverse_order_and_finds_the_ground_truth() {
-    use d2viz::app::worker::{AnalysisOutcome, AnalyzeJob};
-    use std::sync::Arc;
-    use std::sync::atomic::AtomicBool;
+fn a_failed_load_clears_the_engine_and_no_run_uses_the_old_one() {
+    let (w, script) = fake();
+    let id = w.submit(run("good.pth", BackendChoice::Cpu, "p"));
+    let r = recv(&w);
+    assert_eq!((r.job, outcome_name(&r.outcome)), (id, "scene".to_string()));
+    let e = w.engine().expect("loaded");
+    assert_eq!((e.spec.as_str(), e.backend), ("good.pth", BackendChoice::Cpu));
+    if let Outcome::Scene(s) = &r.outcome {
+        let inputs = s.info.inputs.as_ref().unwrap();
+        assert_eq!(inputs.model, key("good.pth", BackendChoice::Cpu), "the result names the key it was made with");
+    }
+
+    let id = w.submit(run("bad.pth", BackendChoice::Cpu, "p"));
+    let r = recv(&w);
+    assert_eq!(r.job, id);
+    let Outcome::Failed { what, error } = &r.outcome else { panic!("expected a failure, got {}", outcome_name(&r.outcome)) };
+    assert!(what.contains("bad.pth") && error.contains("no checkpoint is loaded"), "{what}: {error}");
+    assert_eq!(w.engine(), None, "the old engine is gone");
+    assert_eq!(w.network_runs(), 1, "the run after the failed load did not run on the old engine");
+    assert_eq!(script.events().iter().filter(|e| matches!(e, Event::Run(_))).count(), 1);
+}
+
+/// Before: choosing another backend did nothing until another model was opened.
+#[test]
+fn a_run_loads_what_its_key_names() {
+    let (w, script) = fake();
+    w.submit(run("good.pth", BackendChoice::Cpu, "p"));
+    assert_eq!(outcome_name(&recv(&w).outcome), "scene");
+    // Another size is a run option: same engine.
+    w.submit(Job::Run { model: ModelKey { size: Some(224), ..key("good.pth", BackendChoice::Cpu) }, images: [PathBuf::from("q/a.png"), PathBuf::from("q/b.png")] });
+    assert_eq!(outcome_name(&recv(&w).outcome), "scene");
+    assert_eq!(w.loads(), 1);
+    w.submit(run("good.pth", BackendChoice::Gpu, "p"));
+    assert_eq!(outcome_name(&recv(&w).outcome), "scene");
+    assert_eq!(w.loads(), 2);
+    assert_eq!(w.engine().unwrap().backend, BackendChoice::Gpu);
+    let loads: Vec<Event> = script.events().into_iter().filter(|e| matches!(e, Event::Load(..))).collect();
+    assert_eq!(loads, [Event::Load("good.pth".into(), BackendChoice::Cpu), Event::Load("good.pth".into(), BackendChoice::Gpu)]);
+}
+
+/// Before: a cancel pressed during a load was erased when the run began.
+#[test]
+fn a_cancel_during_a_load_is_honoured() {
+    let (w, script) = fake();
+    script.hold_loads(true);
+    let id = w.submit(run("good.pth", BackendChoice::Cpu, "p"));
+    script.wait_events(1);
+    assert!(w.progress().is_some_and(|p| p.stage.contains("loading good.pth")), "{:?}", w.progress());
+    w.cancel();
+    script.release_load();
+    let r = recv(&w);
+    assert_eq!((r.job, outcome_name(&r.outcome)), (id, "cancelled".to_string()));
+    assert_eq!(w.network_runs(), 0, "the run never started");
+    assert!(w.engine().is_some(), "the load itself finished: the engine is kept for the next run");
+    assert!(!w.pending());
+}
+
+/// Before: runs queued without coalescing. Now one slot: a new job replaces the waiting one and
+/// cancels the running one; the same job again joins the one already there.
+#[test]
+fn one_slot_latest_wins_and_the_same_run_coalesces() {
+    let (w, script) = fake();
+    script.hold_runs(true);
+    let a = w.submit(run("good.pth", BackendChoice::Cpu, "a"));
+    script.wait_events(2); // load, run a
+    let b = w.submit(run("good.pth", BackendChoice::Cpu, "b"));
+    let c = w.submit(run("good.pth", BackendChoice::Cpu, "c"));
+    assert_eq!(w.submit(run("good.pth", BackendChoice::Cpu, "c")), c, "the waiting job again: coalesced");
+    // b was replaced by c before it started; a was cancelled when b came.
+    let r = recv(&w);
+    assert_eq!((r.job, outcome_name(&r.outcome)), (b, "superseded".to_string()));
+    script.release_run();
+    let r = recv(&w);
+    assert_eq!((r.job, outcome_name(&r.outcome)), (a, "cancelled".to_string()));
+    script.wait_events(3); // run c
+    assert_eq!(w.submit(run("good.pth", BackendChoice::Cpu, "c")), c, "the running job again: coalesced");
+    script.release_run();
+    let r = recv(&w);
+    assert_eq!((r.job, outcome_name(&r.outcome)), (c, "scene".to_string()));
+    assert_eq!(w.network_runs(), 2, "a and c, never b");
+    let runs: Vec<Event> = script.events().into_iter().filter(|e| matches!(e, Event::Run(_))).collect();
+    assert_eq!(runs, [Event::Run([PathBuf::from("a/a.png"), PathBuf::from("a/b.png")]), Event::Run([PathBuf::from("c/a.png"), PathBuf::from("c/b.png")])]);
+    assert!(w.try_recv().is_none(), "one reply per job");
+}
+
+/// The reverse run swaps the images and loads the key's engine when another is loaded.
+#[test]
+fn the_reverse_run_swaps_the_images_with_the_forward_key() {
+    let (w, script) = fake();
+    w.submit(run("other.pth", BackendChoice::Cpu, "x"));
+    assert_eq!(outcome_name(&recv(&w).outcome), "scene");
+    let id = w.submit(Job::Reverse { model: key("good.pth", BackendChoice::Cpu), images: [PathBuf::from("p/a.png"), PathBuf::from("p/b.png")], scene: 7 });
+    let r = recv(&w);
+    assert_eq!(r.job, id);
+    assert!(matches!(r.outcome, Outcome::Reverse { scene: 7, .. }), "{}", outcome_name(&r.outcome));
+    assert_eq!(script.events().last(), Some(&Event::Run([PathBuf::from("p/b.png"), PathBuf::from("p/a.png")])));
+    assert_eq!(w.engine().unwrap().spec, "good.pth");
+}
+
+/// The real engine: bad files are one-line errors naming the file, and the worker goes on.
+#[test]
+fn garbage_files_are_errors_and_the_worker_goes_on() {
+    let tmp = tempfile::Builder::new().prefix("d2viz-app-worker-").tempdir().unwrap();
+    let junk = tmp.path().join("junk.safetensors");
+    std::fs::write(&junk, b"definitely not a safetensors file").unwrap();
+    assert!(classify(&junk).is_err());
 
     let w = Worker::spawn(|| {});
-    w.send(Request::LoadModel { spec: repo("tests/fixtures/public/model_L.pth").display().to_string(), backend: BackendChoice::Cpu });
-    assert!(matches!(w.recv(), Some(Reply::ModelLoaded { .. })));
-    let (img1, img2) = (repo("assets/synthetic/sphere_a/image1.png"), repo("assets/synthetic/sphere_a/image2.png"));
-    w.send(Request::Run { img1, img2, size: None });
-    let scene: Arc<d2viz::app::scene::Scene> = match w.recv() {
-        Some(Reply::Scene(s)) => Arc::new(*s),
-        _ => panic!("expected a scene"),
-    };
-    assert_eq!(w.network_runs(), 1);
-    let job = |cancelled: bool| AnalyzeJob {
-        scene: scene.clone(),
-        reverse_run: scene.info.inputs.clone(),
-        params: Default::default(),
-        cancel: Arc::new(AtomicBool::new(cancelled)),
-    };
-    w.send(Request::Analyze(job(false)));
-    let r = match w.recv() {
-        Some(Reply::Analysis { scene: id, outcome: AnalysisOutcome::Done(r) }) => {
-            assert_eq!(id, scene.cloud.generation);
-            r
-        }
-        _ => panic!("expected an analysis"),
-    };
-    assert_eq!(w.network_runs(), 2, "the reverse run");
-    assert!(r.both_orders && r.geometry.focal2.is_some() && r.geometry.flow_12.is_some());
-    assert!(r.notes.is_empty(), "{:?}", r.notes);
-    let gt = r.gt.as_ref().expect("the ground truth beside image1/image2");
-    assert_eq!(gt.source, repo("assets/synthetic/sphere_a/gt.safetensors"));
-    // 256×192 with its short side resized to 224, centre-cropped to 224×224: the focal scales by 224/192.
-    assert_eq!((gt.dynamic[1].width, gt.dynamic[1].height), (224, 224));
-    assert!((gt.focal[0] - 230.0 * 224.0 / 192.0).abs() < 1.0, "{:?}", gt.focal);
-    assert_eq!(r.frusta.len(), 2);
+    w.submit(Job::OpenPrediction(junk.clone()));
+    let Outcome::Failed { what, error } = recv(&w).outcome else { panic!("expected an error") };
+    assert!(what.contains("junk.safetensors") && !error.is_empty(), "{what}: {error}");
 
-    w.send(Request::Analyze(job(true)));
-    assert!(matches!(w.recv(), Some(Reply::Analysis { outcome: AnalysisOutcome::Cancelled, .. })));
-    assert_eq!(w.network_runs(), 2, "a cancelled analysis runs nothing");
-    assert_eq!(w.jobs(), 4);
+    w.submit(Job::Run { model: key(&junk.display().to_string(), BackendChoice::Cpu), images: [tmp.path().join("a.png"), tmp.path().join("b.png")] });
+    let Outcome::Failed { what, .. } = recv(&w).outcome else { panic!("expected an error") };
+    assert!(what.contains("junk.safetensors"), "{what}");
+    assert_eq!(w.engine(), None);
+
+    // Still usable: a real prediction file opens.
+    let fixture = repo("tests/fixtures/public/fixture_T_A.safetensors");
+    w.submit(Job::OpenPrediction(fixture));
+    let Outcome::Scene(s) = recv(&w).outcome else { panic!("expected a scene") };
+    assert_eq!(s.sizes, [(512, 384), (512, 384)]);
+    // The fixture has attention rows for 32 query tokens: the query snaps to one of them.
+    let rows = &s.pred.attn_rows[&d2viz::prediction::Direction::OneToTwo];
+    let t = d2viz::app::query::available_token(&s, d2viz::prediction::Direction::OneToTwo, 0).unwrap();
+    assert!(rows.query_idx.contains(&t));
+}
+
+/// A reader that counts the bytes taken from it.
+struct Counting<R> {
+    inner: R,
+    read: Arc<AtomicUsize>,
+}
+
+impl<R: Read> Read for Counting<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        self.read.fetch_add(n, Ordering::SeqCst);
+        Ok(n)
+    }
+}
+
+fn header(tensors: &[(&str, &[usize])]) -> Vec<u8> {
+    let mut off = 0;
+    let entries: Vec<String> = tensors
+        .iter()
+        .map(|(name, shape)| {
+            let n = shape.iter().product::<usize>() * 4;
+            let e = format!("\"{name}\":{{\"dtype\":\"F32\",\"shape\":{shape:?},\"data_offsets\":[{off},{}]}}", off + n);
+            off += n;
+            e
+        })
+        .collect();
+    let json = format!("{{\"__metadata__\":{{\"format\":\"pt\"}},{}}}", entries.join(","));
+    let mut out = (json.len() as u64).to_le_bytes().to_vec();
+    out.extend(json.as_bytes());
+    out
+}
+
+/// Before: telling a prediction from a checkpoint read and parsed the whole file (a ViT-L
+/// `model.safetensors` is 2.3 GB, read twice on the UI thread). Now only the header is read:
+/// files whose data is cut off are still told apart, and a reader sees no byte past the header.
+#[test]
+fn files_are_told_apart_from_their_header_alone() {
+    let tmp = tempfile::Builder::new().prefix("d2viz-app-sniff-").tempdir().unwrap();
+    let cases = [
+        ("pred.safetensors", header(&[("pred1.pts3d", &[1, 384, 512, 3]), ("pred1.conf", &[1, 384, 512])]), FileKind::Prediction),
+        ("gt.safetensors", header(&[("gt.depth1", &[192, 256]), ("gt.depth2", &[192, 256])]), FileKind::GroundTruth),
+        ("model.safetensors", header(&[("enc_blocks.0.attn.qkv.weight", &[3072, 1024])]), FileKind::Checkpoint),
+    ];
+    for (name, bytes, want) in &cases {
+        // The header and 16 bytes of data where megabytes should follow.
+        let p = tmp.path().join(name);
+        let mut data = bytes.clone();
+        data.extend([0u8; 16]);
+        std::fs::write(&p, &data).unwrap();
+        assert_eq!(classify(&p).unwrap(), *want, "{name}");
+
+        let read = Arc::new(AtomicUsize::new(0));
+        let names = safetensors_names(Counting { inner: std::io::Cursor::new(data), read: read.clone() }, &p).unwrap();
+        assert!(!names.iter().any(|n| n == "__metadata__"));
+        assert_eq!(read.load(Ordering::SeqCst), bytes.len(), "{name}: read exactly the header");
+    }
+    assert_eq!(classify(&repo("tests/fixtures/public/fixture_T_A.safetensors")).unwrap(), FileKind::Prediction);
+    assert_eq!(classify(&repo("assets/synthetic/sphere_a/gt.safetensors")).unwrap(), FileKind::GroundTruth);
+    assert_eq!(classify(&repo("tests/fixtures/public/model_L.pth")).unwrap(), FileKind::Checkpoint);
+    assert_eq!(classify(&repo("assets/synthetic/sphere_a/image1.png")).unwrap(), FileKind::Image);
+
+    // A header that claims 1 TB is refused before anything is allocated for it.
+    let huge = tmp.path().join("huge.safetensors");
+    std::fs::write(&huge, (1u64 << 40).to_le_bytes()).unwrap();
+    let e = classify(&huge).unwrap_err().to_string();
+    assert!(e.contains("huge.safetensors") && e.contains("header claims"), "{e}");
+    let cut = tmp.path().join("cut.safetensors");
+    std::fs::write(&cut, &cases[0].1[..20]).unwrap();
+    let e = classify(&cut).unwrap_err().to_string();
+    assert!(e.contains("cut.safetensors") && e.contains("cut off"), "{e}");
+    let e = classify(&tmp.path().join("notes.txt")).unwrap_err().to_string();
+    assert!(e.contains("notes.txt") && e.contains("not an image, checkpoint or prediction"), "{e}");
+}
+
+/// One slot of the runner: a burst of jobs runs the first (already running, then cancelled
+/// through its token) and the last; the ones between never start. Another slot is untouched.
+#[test]
+fn the_runner_keeps_one_job_per_slot_and_the_latest_wins() {
+    let runner = Runner::default();
+    let (gate_tx, gate_rx) = std::sync::mpsc::channel::<()>();
+    let (started_tx, started_rx) = std::sync::mpsc::channel::<&'static str>();
+    let (done_tx, done_rx) = std::sync::mpsc::channel::<(&'static str, bool)>();
+    let slot = Slot("test", 1);
+    {
+        let (s, d) = (started_tx.clone(), done_tx.clone());
+        runner.submit(slot, CancelToken::new(), move |c| {
+            s.send("first").unwrap();
+            gate_rx.recv().unwrap();
+            d.send(("first", c.is_cancelled())).unwrap();
+        });
+    }
+    assert_eq!(started_rx.recv().unwrap(), "first");
+    for name in ["second", "third", "last"] {
+        let (s, d) = (started_tx.clone(), done_tx.clone());
+        runner.submit(slot, CancelToken::new(), move |c| {
+            s.send(name).unwrap();
+            d.send((name, c.is_cancelled())).unwrap();
+        });
+    }
+    let d = done_tx.clone();
+    runner.submit(Slot("other", 1), CancelToken::new(), move |c| d.send(("other", c.is_cancelled())).unwrap());
+    gate_tx.send(()).unwrap();
+    let done: Vec<_> = (0..3).map(|_| done_rx.recv().unwrap()).collect();
+    assert_eq!(done, [("first", true), ("last", false), ("other", false)]);
+    assert_eq!(runner.started(), 3);
+    drop(started_tx);
+    assert_eq!(started_rx.try_iter().collect::<Vec<_>>(), ["last"], "second and third never started");
+}
+
+/// Before: `MatchJobs` started an OS thread per new key on every frame, so dragging the
+/// confidence slider ran dozens of k-d tree builds at once. Now thirty frames of a drag queue
+/// one computation, for the threshold the slider ends on.
+#[test]
+fn thirty_slider_frames_make_one_correspondence_computation() {
+    let mut st = d2viz::app::state::AppState::with_scene(app_common::small_scene(), Default::default());
+    st.refresh_matches_blocking();
+    let before = st.runner.started();
+    st.runner.pause();
+    for frame in 0..30 {
+        st.settings.conf_threshold = 1.5 + frame as f32 * 0.05;
+        st.refresh_matches();
+    }
+    st.runner.resume();
+    st.matches.wait();
+    assert_eq!(st.runner.started() - before, 1);
+    let set = st.matches.value().unwrap();
+    assert_eq!(set.key.threshold, 1.5 + 29.0 * 0.05);
+    assert_eq!(Some(&set.key), st.matches.key());
 }

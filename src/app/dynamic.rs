@@ -463,8 +463,41 @@ pub fn ground_truth_predictions(gt_path: &Path) -> Result<(Prediction, Predictio
     Ok((fwd, rev, file))
 }
 
-/// Is this `.safetensors` a `d2viz-gt` ground truth?
-pub fn is_ground_truth_file(path: &Path) -> bool {
-    path.extension().is_some_and(|e| e == "safetensors")
-        && crate::prediction::SafetensorsFile::open(path).is_ok_and(|f| f.names().iter().any(|n| n == "gt.depth1"))
+/// What an analysis is computed for: the scene, and whether its second order goes in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct AnalysisKey {
+    /// `cloud.generation` of the scene.
+    pub scene: u64,
+    pub both_orders: bool,
+}
+
+#[derive(Debug)]
+pub enum AnalysisOutcome {
+    Done(Arc<DynamicResult>),
+    Failed(String),
+}
+
+/// The analysis of `scene` (both orders when `reverse` is given), with the pair's ground truth
+/// when it came with the scene or lies beside its images; `notes` go first among the result's
+/// notes. Off the UI thread: it reads the ground truth and runs PnP.
+pub fn analyse(scene: &Scene, reverse: Option<&Prediction>, mut notes: Vec<String>, params: &AnalyzeParams) -> AnalysisOutcome {
+    let beside = scene.info.inputs.as_ref().and_then(|i| ground_truth_beside(&i.images[0], &i.images[1]));
+    let gt = match (&scene.ground_truth, beside) {
+        (Some((p, g)), _) => Some((p.clone(), g.clone())),
+        (None, Some(p)) => match read_gt(&p) {
+            Ok(g) => Some((p, Arc::new(g))),
+            Err(e) => {
+                notes.push(format!("ground truth not shown: {e}"));
+                None
+            }
+        },
+        (None, None) => None,
+    };
+    match DynamicResult::compute(scene, reverse, gt.as_ref().map(|(p, g)| (p.as_path(), g.as_ref())), params) {
+        Ok(mut r) => {
+            r.notes.splice(0..0, notes);
+            AnalysisOutcome::Done(Arc::new(r))
+        }
+        Err(e) => AnalysisOutcome::Failed(e.to_string()),
+    }
 }

@@ -53,7 +53,7 @@ fn harness_with(canvas: Canvas, size: [u32; 2], strict_glyphs: bool) -> Harness<
 /// Render each view once; correspondences are computed (blocking) first so they are on the
 /// picture. Characters the fonts lack (in user file names, say) draw as boxes, never a panic.
 pub fn render_views(state: AppState, views: &[ViewKind], size: [u32; 2]) -> Result<Vec<(ViewKind, image::RgbaImage)>> {
-    let mut canvas = Canvas { state, view: views.first().copied().unwrap_or(ViewKind::View3d) };
+    let mut canvas = Canvas { state, view: views.first().copied().unwrap_or(ViewKind::ALL[0]) };
     canvas.state.refresh_matches_blocking();
     let mut h = harness_with(canvas, size, false);
     let mut out = Vec::new();

@@ -1,12 +1,11 @@
 //! Correspondences between the two views: reciprocal nearest neighbours of the confident points
 //! in view 1's frame (upstream demo: `find_reciprocal_matches` on conf-masked pointmaps, then
 //! `np.linspace` subsampling), and attention-argmax matches (each sampled view-1 token's most
-//! attended view-2 token) as a second source. Computed on a background thread, because a new
-//! threshold means new k-d trees; the previous set stays on screen meanwhile.
+//! attended view-2 token) as a second source. Computed on the background [`Runner`](super::runner::Runner), because a
+//! new threshold means new k-d trees; the previous set stays on screen meanwhile. At most as
+//! many matches as there are are drawn (`np.linspace` would repeat indices beyond that).
 
-use std::sync::Arc;
-use std::sync::mpsc;
-
+use super::runner::Memo;
 use super::query::{LayerSel, attention_row, HeadSel, num_layers};
 use super::scene::Scene;
 use crate::nn::{linspace_indices, reciprocal_matches};
@@ -52,7 +51,7 @@ pub fn reciprocal(scene: &Scene, threshold: f32, count: usize) -> (Vec<Match>, u
         }
     }
     let all = reciprocal_matches(&pts[0], None, &pts[1], None);
-    let picked = linspace_indices(all.len(), count).into_iter().map(|k| all[k]);
+    let picked = linspace_indices(all.len(), count.min(all.len())).into_iter().map(|k| all[k]);
     (picked.map(|(i, j)| Match { a: pix[0][i], b: pix[1][j] }).collect(), all.len())
 }
 
@@ -78,7 +77,7 @@ pub fn attention_argmax(scene: &Scene, threshold: f32, count: usize, layer: Laye
         LayerSel::Layer(l) => vec![l.min(n_layers - 1)],
         LayerSel::Mean => (0..n_layers).collect(),
     };
-    linspace_indices(confident.len(), count)
+    linspace_indices(confident.len(), count.min(confident.len()))
         .into_iter()
         .filter_map(|k| {
             let t = confident[k];
@@ -102,59 +101,23 @@ pub fn compute(scene: &Scene, key: MatchKey) -> MatchSet {
     MatchSet { key, nn, nn_total, attention: attention_argmax(scene, key.threshold, key.count, key.layer) }
 }
 
-/// The latest match set and at most one computation in flight.
-#[derive(Default)]
-pub struct MatchJobs {
-    pub current: Option<Arc<MatchSet>>,
-    pending: Option<(MatchKey, mpsc::Receiver<MatchSet>)>,
+/// The correspondences shown: the latest set and at most one computation on the runner.
+pub type MatchMemo = Memo<MatchKey, MatchSet>;
+
+/// A new, empty [`MatchMemo`].
+pub fn memo() -> MatchMemo {
+    Memo::new("matches")
 }
 
-impl MatchJobs {
-    /// Start computing for `key` unless it is current or already running; `repaint` is
-    /// called when the result is ready.
-    pub fn request(&mut self, scene: &Arc<Scene>, key: MatchKey, repaint: impl Fn() + Send + 'static) {
-        if self.current.as_ref().is_some_and(|c| c.key == key) || self.pending.as_ref().is_some_and(|(k, _)| *k == key) {
-            return;
-        }
-        let (tx, rx) = mpsc::channel();
-        let scene = scene.clone();
-        std::thread::spawn(move || {
-            // The receiver may be gone when a newer request replaced it: nothing to do then.
-            let _ = tx.send(compute(&scene, key));
-            repaint();
-        });
-        self.pending = Some((key, rx));
-    }
-
-    /// Take a finished result, if any.
-    pub fn poll(&mut self) {
-        if let Some((_, rx)) = &self.pending {
-            match rx.try_recv() {
-                Ok(set) => {
-                    self.current = Some(Arc::new(set));
-                    self.pending = None;
-                }
-                Err(mpsc::TryRecvError::Empty) => {}
-                Err(mpsc::TryRecvError::Disconnected) => self.pending = None,
-            }
-        }
-    }
-
-    /// Block until the computation in flight is done (snapshot mode, tests).
-    pub fn wait(&mut self) {
-        if let Some((_, rx)) = self.pending.take()
-            && let Ok(set) = rx.recv()
-        {
-            self.current = Some(Arc::new(set));
-        }
-    }
-
-    pub fn busy(&self) -> bool {
-        self.pending.is_some()
-    }
-
-    pub fn clear(&mut self) {
-        self.current = None;
-        self.pending = None;
-    }
+/// The line under the correspondence view: what is drawn of how many there are.
+pub fn label(set: &MatchSet, source: super::state::MatchSource, updating: bool) -> String {
+    use super::state::MatchSource;
+    format!(
+        "{} of {} reciprocal NN matches (conf ≥ {:.1}){}{}",
+        set.nn.len(),
+        set.nn_total,
+        set.key.threshold,
+        if matches!(source, MatchSource::Attention | MatchSource::Both) { format!(" · {} attention-argmax (dashed)", set.attention.len()) } else { String::new() },
+        if updating { " · updating…" } else { "" }
+    )
 }

@@ -1,17 +1,26 @@
 //! The desktop app (eframe): linked 3D and 2D views of a two-view prediction.
 //!
-//! [`scene`] prepares a prediction for display, [`state`] is what the views share, one file per
-//! view (`view_*`), [`query`] and [`matches`] the linked query and the correspondences,
-//! [`dynamic`] the dynamic-scene analysis (pose, flow, masks) behind the dynamic and flow views.
+//! [`scene`] prepares a prediction for display, [`document`] is what is open (a pair; later a
+//! sequence and its selected pair), [`state`] is what the views share, one file per view
+//! (`view_*`) registered in the table of [`views`], [`query`] and [`matches`] the linked query
+//! and the correspondences, [`dynamic`] the dynamic-scene analysis (pose, flow, masks) behind the
+//! dynamic and flow views. [`shell`] is the session around them: [`worker`] runs the network
+//! (one latest-wins slot, a model key per request), [`runner`] everything derived off the UI
+//! thread, [`sniff`] tells what a file is, [`dialogs`] and [`messages`] talk with the user.
 
+pub mod dialogs;
+pub mod document;
 pub mod dynamic;
 pub mod export_menu;
 pub mod headless;
 pub mod matches;
+pub mod messages;
 pub mod query;
+pub mod runner;
 pub mod scene;
 pub mod shell;
 pub mod side_panel;
+pub mod sniff;
 pub mod state;
 pub mod view_3d;
 pub mod view_attention;
@@ -20,6 +29,7 @@ pub mod view_dynamic;
 pub mod view_flow;
 pub mod view_maps;
 pub mod view_pair;
+pub mod views;
 pub mod widgets;
 pub mod worker;
 
@@ -30,15 +40,7 @@ use state::{AppState, ViewKind};
 /// Draw one view into the whole of `ui`.
 pub fn show_view(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
     state.sync_dynamic();
-    match view {
-        ViewKind::View3d => view_3d::show(ui, state),
-        ViewKind::Pair => view_pair::show(ui, state),
-        ViewKind::Attention => view_attention::show(ui, state),
-        ViewKind::Maps => view_maps::show(ui, state),
-        ViewKind::Correspondences => view_correspondences::show(ui, state),
-        ViewKind::Dynamic => view_dynamic::show(ui, state),
-        ViewKind::Flow => view_flow::show(ui, state),
-    }
+    (view.show)(ui, state);
 }
 
 /// `d2viz bench --render`: the 3D view's frame time at `points` points.

@@ -5,6 +5,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use super::worker::ModelKey;
 use crate::dynamic::formats::GtFile;
 use crate::error::{Error, Result};
 use crate::nn::PointIndex;
@@ -34,10 +35,10 @@ pub struct RunInfo {
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct RunInputs {
-    pub img1: PathBuf,
-    pub img2: PathBuf,
-    /// The `size` the run was made with (`None` = the checkpoint's).
-    pub size: Option<usize>,
+    /// Checkpoint, backend and input size of the run.
+    pub model: ModelKey,
+    /// In the order the network saw them.
+    pub images: [PathBuf; 2],
 }
 
 /// A named per-pixel map of one view (depth, confidence, or one that another module adds,

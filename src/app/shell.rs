@@ -1,22 +1,36 @@
-//! The window: menu, side panel, resizable tiles of views, status line and errors; files come
-//! from rfd dialogs or drag-and-drop, the work goes to the [`Worker`] thread, and the last model,
-//! folders and settings are kept in eframe's storage. Once a result is on screen the session asks
-//! the worker for its dynamic analysis (with the reverse run when "both orders" is on), and
-//! drops a stale analysis when a new run starts.
+//! The window: menu, side panel, resizable tiles of views, status line and messages. The
+//! [`Session`] around the views turns what the user does into requests: files (async dialogs,
+//! drag-and-drop) are sorted by their headers on the runner, network work goes to the
+//! [`Worker`] with its model key, the dynamic analysis of the pair on show is asked for once it
+//! is there (the reverse run on the worker first when "both orders" is on, then the geometry on
+//! the runner), and replies to anything no longer waited for are dropped. The last model,
+//! folders and settings are kept in eframe's storage.
+//!
+//! Shortcuts: Ctrl+O opens files, Ctrl+R runs, F fits the 3D view, Esc clears the query.
 
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{self, Receiver};
 
+use egui::{Key, KeyboardShortcut, Modifiers};
 use serde::{Deserialize, Serialize};
 
-use super::dynamic::is_ground_truth_file;
+use super::dialogs::{DialogRequest, Dialogs, Finished, Pick, Purpose};
+use super::dynamic::{AnalysisKey, AnalysisOutcome, analyse};
+use super::export_menu::ExportKind;
+use super::messages::Messages;
+use super::runner::{CancelToken, Slot};
+use super::sniff::{FileKind, IMAGE_EXTS, classify};
 use super::state::{AppState, Settings, ViewKind};
-use super::worker::{AnalysisOutcome, AnalyzeJob, Reply, Request, Worker, is_prediction_file};
+use super::worker::{EngineInfo, Job, JobId, ModelKey, Outcome, Worker};
 use crate::dynamic::analysis::AnalyzeParams;
 use crate::engine::{BackendChoice, Progress};
+use crate::prediction::Prediction;
 
-const IMAGE_EXTS: [&str; 6] = ["png", "jpg", "jpeg", "webp", "tif", "tiff"];
+pub const OPEN_SHORTCUT: KeyboardShortcut = KeyboardShortcut::new(Modifiers::COMMAND, Key::O);
+pub const RUN_SHORTCUT: KeyboardShortcut = KeyboardShortcut::new(Modifiers::COMMAND, Key::R);
+pub const FIT_SHORTCUT: KeyboardShortcut = KeyboardShortcut::new(Modifiers::NONE, Key::F);
 
 /// What is kept between runs.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -34,6 +48,7 @@ pub struct Persisted {
 
 impl Default for Persisted {
     fn default() -> Self {
+        let v = |name| ViewKind::from_name(name).expect("a view of the table");
         Self {
             settings: Settings::default(),
             model: None,
@@ -42,37 +57,65 @@ impl Default for Persisted {
             export_dir: None,
             backend: "auto".into(),
             size: None,
-            tiles: [ViewKind::View3d, ViewKind::Pair, ViewKind::Attention, ViewKind::Maps],
+            tiles: [v("3d"), v("pair"), v("attention"), v("maps")],
         }
     }
 }
 
-/// The session around the views: files, engine requests, progress, errors.
+/// The reverse order of the scene on show (for its analysis).
+enum Reverse {
+    Running(JobId),
+    Done(Arc<Prediction>),
+    Failed(String),
+    Cancelled,
+}
+
+type Sorted = Vec<(PathBuf, Result<FileKind, String>)>;
+
+/// The session around the views: files, engine requests, progress, messages.
 pub struct Session {
+    /// The checkpoint chosen for the next run; what is loaded is [`Session::engine`].
     pub model: Option<String>,
-    pub model_family: Option<String>,
-    pub model_description: Option<String>,
-    /// The checkpoint the worker has loaded (or is loading).
-    loaded_model: Option<String>,
-    pub images: [Option<PathBuf>; 2],
     pub backend: BackendChoice,
     pub size: Option<usize>,
+    /// The engine the worker has loaded now (refreshed each poll).
+    pub engine: Option<EngineInfo>,
+    pub images: [Option<PathBuf>; 2],
     pub adapter: Option<String>,
     pub progress: Option<Progress>,
-    pub errors: Vec<String>,
+    pub messages: Messages,
     pub model_dir: Option<PathBuf>,
     pub image_dir: Option<PathBuf>,
     pub export_dir: Option<PathBuf>,
-    /// The loading, inference and analysis thread (public for its counters).
+    /// The network thread (public for its counters).
     pub worker: Worker,
-    busy: usize,
-    /// The analysis last asked for: (scene generation, with a reverse run, its cancel flag).
-    analysis: Option<(u64, bool, Arc<AtomicBool>)>,
+    pub dialogs: Dialogs,
+    /// The run or file opening whose scene the session waits for.
+    scene_job: Option<JobId>,
+    /// The reverse order of a scene: (its generation, where it is).
+    reverse: Option<(u64, Reverse)>,
+    /// An analysis the user cancelled: not asked for again until "Analyse again".
+    analysis_cancelled: Option<AnalysisKey>,
+    /// Dropped or picked files waiting to be sorted, then being sorted on the runner (in order).
+    to_sort: Vec<Vec<PathBuf>>,
+    sorting: VecDeque<Receiver<Sorted>>,
+    exports: Vec<Receiver<Result<String, String>>>,
+    /// Whether the runner has the analysis in hand.
+    analysing: bool,
+    next_slot: u64,
 }
 
 impl Session {
-    /// A session with its worker thread; `repaint` wakes the UI when the worker replies.
+    /// A session with its worker thread and rfd dialogs; `repaint` wakes the UI when one replies.
     pub fn new(persisted: &Persisted, adapter: Option<String>, repaint: impl Fn() + Send + Sync + 'static) -> Self {
+        let repaint: Arc<dyn Fn() + Send + Sync> = Arc::new(repaint);
+        let r = repaint.clone();
+        let worker = Worker::spawn(move || r());
+        Self::with_parts(persisted, adapter, worker, Dialogs::new(repaint))
+    }
+
+    /// A session on a given worker and dialogs (tests give a controlled loader and dialogs).
+    pub fn with_parts(persisted: &Persisted, adapter: Option<String>, worker: Worker, dialogs: Dialogs) -> Self {
         let backend = match persisted.backend.as_str() {
             "cpu" => BackendChoice::Cpu,
             "gpu" => BackendChoice::Gpu,
@@ -80,77 +123,95 @@ impl Session {
         };
         Self {
             model: None,
-            model_family: None,
-            model_description: None,
-            loaded_model: None,
-            images: [None, None],
             backend,
             size: persisted.size,
+            engine: None,
+            images: [None, None],
             adapter,
             progress: None,
-            errors: Vec::new(),
+            messages: Messages::default(),
             model_dir: persisted.model_dir.clone(),
             image_dir: persisted.image_dir.clone(),
             export_dir: persisted.export_dir.clone(),
-            worker: Worker::spawn(repaint),
-            busy: 0,
-            analysis: None,
+            worker,
+            dialogs,
+            scene_job: None,
+            reverse: None,
+            analysis_cancelled: None,
+            to_sort: Vec::new(),
+            sorting: VecDeque::new(),
+            exports: Vec::new(),
+            analysing: false,
+            next_slot: 0,
         }
     }
 
-    /// Whether the worker has requests in hand.
+    /// Whether anything is on its way: network work, the analysis, files being sorted.
     pub fn busy(&self) -> bool {
-        self.busy > 0
-    }
-
-    /// Drop the analysis in flight (a new result is on its way).
-    fn drop_analysis(&mut self) {
-        if let Some((_, _, cancel)) = &self.analysis {
-            cancel.store(true, Ordering::SeqCst);
-        }
+        self.worker.pending() || self.analysing || !self.to_sort.is_empty() || !self.sorting.is_empty()
     }
 
     pub fn can_run(&self) -> bool {
         self.model.is_some() && self.images.iter().all(Option::is_some)
     }
 
+    /// What the next run loads and runs with.
+    pub fn model_key(&self) -> Option<ModelKey> {
+        Some(ModelKey { spec: self.model.clone()?, backend: self.backend, size: self.size })
+    }
+
+    /// Run the network on the pair with the chosen checkpoint, backend and size (latest wins:
+    /// a run in flight for other inputs is cancelled, the same one is not repeated).
     pub fn run(&mut self) {
-        let (Some(model), [Some(a), Some(b)]) = (self.model.clone(), self.images.clone()) else { return };
-        self.drop_analysis();
-        if self.loaded_model.as_deref() != Some(&model) {
-            self.worker.send(Request::LoadModel { spec: model.clone(), backend: self.backend });
-            self.loaded_model = Some(model);
-            self.busy += 1;
-        }
-        self.worker.send(Request::Run { img1: a, img2: b, size: self.size });
-        self.busy += 1;
+        let (Some(model), [Some(a), Some(b)]) = (self.model_key(), self.images.clone()) else { return };
+        self.submit_scene_job(Job::Run { model, images: [a, b] });
     }
 
-    pub fn cancel(&self) {
+    /// A job whose result replaces the scene: it takes the slot from a reverse run in flight,
+    /// which nothing waits for any more.
+    fn submit_scene_job(&mut self, job: Job) {
+        if matches!(self.reverse, Some((_, Reverse::Running(_)))) {
+            self.reverse = None;
+        }
+        self.scene_job = Some(self.worker.submit(job));
+    }
+
+    /// Cancel what is running: the network job and the analysis (a note, not an error).
+    pub fn cancel(&mut self, state: &mut AppState) {
         self.worker.cancel();
-        if let Some((_, _, cancel)) = &self.analysis {
-            cancel.store(true, Ordering::SeqCst);
+        if let Some(key) = state.analysis.pending_key().copied() {
+            state.analysis.cancel();
+            self.analysis_cancelled = Some(key);
+            self.messages.note("dynamic analysis cancelled");
+            state.doc.set_dynamic_note(Some(CANCELLED_NOTE.into()));
         }
     }
 
-    /// Forget the analysis asked for, so the current scene is analysed again.
-    pub fn reanalyse(&mut self) {
-        self.drop_analysis();
-        self.analysis = None;
+    /// Analyse the pair on show again (after a cancel or failure, or to redo it).
+    pub fn reanalyse(&mut self, state: &mut AppState) {
+        self.analysis_cancelled = None;
+        if matches!(self.reverse, Some((_, Reverse::Cancelled | Reverse::Failed(_)))) {
+            self.reverse = None;
+        }
+        state.analysis.clear();
     }
 
+    /// Choose the checkpoint; runs when the pair is there.
     pub fn set_model(&mut self, spec: String) {
-        if let Some(dir) = Path::new(&spec).parent() {
-            self.model_dir = Some(dir.to_path_buf());
-        }
-        self.model = Some(spec);
-        self.model_family = None;
-        self.model_description = None;
+        self.choose_model(spec);
         if self.can_run() {
             self.run();
         }
     }
 
+    fn choose_model(&mut self, spec: String) {
+        if let Some(dir) = Path::new(&spec).parent() {
+            self.model_dir = Some(dir.to_path_buf());
+        }
+        self.model = Some(spec);
+    }
+
+    /// Choose the pair; runs when a checkpoint is chosen.
     pub fn set_images(&mut self, a: PathBuf, b: PathBuf) {
         self.image_dir = a.parent().map(Path::to_path_buf);
         self.images = [Some(a), Some(b)];
@@ -160,176 +221,322 @@ impl Session {
     }
 
     pub fn open_prediction(&mut self, path: PathBuf) {
-        self.drop_analysis();
-        self.worker.send(Request::OpenPrediction(path));
-        self.busy += 1;
+        self.submit_scene_job(Job::OpenPrediction(path));
     }
 
     /// A synthetic pair's ground truth, its SDAP targets standing in for the network.
     pub fn open_ground_truth(&mut self, path: PathBuf) {
-        self.drop_analysis();
-        self.worker.send(Request::OpenGroundTruth(path));
-        self.busy += 1;
+        self.submit_scene_job(Job::OpenGroundTruth(path));
+    }
+
+    /// Dropped or picked files: sorted by extension and header on the runner, then images fill
+    /// the pair, a checkpoint becomes the model, a prediction or ground truth opens as a result.
+    pub fn open_files(&mut self, files: Vec<PathBuf>) {
+        if !files.is_empty() {
+            self.to_sort.push(files);
+        }
+    }
+
+    fn apply_sorted(&mut self, sorted: Sorted) {
+        let mut images = Vec::new();
+        let mut chose_model = false;
+        for (f, kind) in sorted {
+            match kind {
+                Ok(FileKind::Image) => images.push(f),
+                Ok(FileKind::Checkpoint) => {
+                    self.choose_model(f.display().to_string());
+                    chose_model = true;
+                }
+                Ok(FileKind::Prediction) => self.open_prediction(f),
+                Ok(FileKind::GroundTruth) => self.open_ground_truth(f),
+                Err(e) => self.messages.error(e),
+            }
+        }
+        let chose_images = match images.len() {
+            0 => false,
+            1 => {
+                // One image at a time fills the first slot, then replaces the second.
+                let f = images.remove(0);
+                match &self.images[0] {
+                    Some(_) => self.images[1] = Some(f),
+                    None => self.images[0] = Some(f),
+                }
+                self.images[1].is_some()
+            }
+            _ => {
+                self.images = [Some(images.remove(0)), Some(images.remove(0))];
+                true
+            }
+        };
+        if let Some(a) = &self.images[0] {
+            self.image_dir = a.parent().map(Path::to_path_buf);
+        }
+        if (chose_model || chose_images) && self.can_run() {
+            self.run();
+        }
+    }
+
+    /// Open a file dialog (async: the answer comes through [`Session::poll`]).
+    pub fn open_dialog(&mut self, req: DialogRequest) {
+        if let Err(e) = self.dialogs.request(req) {
+            self.messages.error(e);
+        }
+    }
+
+    /// Images, checkpoints, predictions or ground truth, all in one dialog (Ctrl+O).
+    pub fn pick_files(&mut self) {
+        let mut exts: Vec<&str> = IMAGE_EXTS.to_vec();
+        exts.extend(["pth", "safetensors"]);
+        let req = DialogRequest::new(Purpose::Open, "Open images, a checkpoint or a prediction", Pick::Files)
+            .filter("images, checkpoints, predictions", &exts)
+            .filter("images", &IMAGE_EXTS)
+            .filter("checkpoints and predictions", &["pth", "safetensors"])
+            .directory(self.image_dir.as_deref().or(self.model_dir.as_deref()));
+        self.open_dialog(req);
+    }
+
+    pub fn pick_model_folder(&mut self) {
+        let req = DialogRequest::new(Purpose::ModelFolder, "Hub checkpoint folder", Pick::Folder).directory(self.model_dir.as_deref());
+        self.open_dialog(req);
     }
 
     pub fn pick_ground_truth(&mut self) {
-        let mut d = rfd::FileDialog::new().set_title("Synthetic pair ground truth (gt.safetensors)").add_filter("d2viz ground truth", &["safetensors"]);
-        if let Some(dir) = &self.image_dir {
-            d = d.set_directory(dir);
+        let req = DialogRequest::new(Purpose::GroundTruth, "Synthetic pair ground truth (gt.safetensors)", Pick::File)
+            .filter("d2viz ground truth", &["safetensors"])
+            .directory(self.image_dir.as_deref());
+        self.open_dialog(req);
+    }
+
+    pub fn pick_export(&mut self, state: &AppState, kind: ExportKind) {
+        if state.doc.scene().is_none() {
+            self.messages.error("nothing to export yet");
+            return;
         }
-        if let Some(f) = d.pick_file() {
-            self.image_dir = f.parent().map(Path::to_path_buf);
-            self.open_ground_truth(f);
+        self.open_dialog(super::export_menu::dialog(kind, self.export_dir.as_deref()));
+    }
+
+    fn slot(&mut self, name: &'static str) -> Slot {
+        self.next_slot += 1;
+        Slot(name, self.next_slot)
+    }
+
+    fn start_export(&mut self, state: &AppState, kind: ExportKind, path: PathBuf) {
+        self.export_dir = if path.is_dir() { Some(path.clone()) } else { path.parent().map(Path::to_path_buf) };
+        match super::export_menu::job(state, kind, path) {
+            Ok(job) => {
+                let (tx, rx) = mpsc::channel();
+                let slot = self.slot("export");
+                state.runner.submit(slot, CancelToken::new(), move |_| {
+                    let _ = tx.send(job());
+                });
+                self.exports.push(rx);
+            }
+            Err(e) => self.messages.error(e),
         }
     }
 
-    /// Handle the worker's replies, then keep the analysis in step with the scene and settings.
+    /// Each frame: finished dialogs, sorted files, exports and worker replies; then keep the
+    /// analysis in step with the pair on show and the settings.
     pub fn poll(&mut self, state: &mut AppState) {
-        while let Some(reply) = self.worker.try_recv() {
-            self.busy = self.busy.saturating_sub(1);
-            match reply {
-                Reply::ModelLoaded { spec, family, description } => {
-                    self.model = Some(spec);
-                    self.model_family = Some(family);
-                    self.model_description = Some(description);
+        while let Some(done) = self.dialogs.poll() {
+            match done {
+                Finished::Picked(Purpose::Open, files) => self.open_files(files),
+                Finished::Picked(Purpose::ModelFolder, mut f) => self.set_model(f.remove(0).display().to_string()),
+                Finished::Picked(Purpose::GroundTruth, mut f) => {
+                    let f = f.remove(0);
+                    self.image_dir = f.parent().map(Path::to_path_buf);
+                    self.open_ground_truth(f);
                 }
-                Reply::Scene(scene) => state.set_scene(Arc::new(*scene)),
-                Reply::Analysis { scene, outcome } => {
-                    let current = state.scene.as_ref().is_some_and(|s| s.cloud.generation == scene);
-                    match outcome {
-                        AnalysisOutcome::Done(r) if current => {
-                            self.errors.extend(r.notes.iter().cloned());
-                            state.set_dynamic(Arc::new(*r));
-                        }
-                        AnalysisOutcome::Failed(e) if current => {
-                            self.errors.push(format!("dynamic analysis: {e}"));
-                            state.dynamic_note = Some(format!("The dynamic analysis failed: {e}"));
-                        }
-                        AnalysisOutcome::Cancelled if current => state.dynamic_note = Some("The dynamic analysis was cancelled (side panel: Analyse).".into()),
-                        _ => {}
-                    }
-                }
-                Reply::Failed { what, error } => {
-                    if what.starts_with("checkpoint") {
-                        self.loaded_model = None;
-                    }
-                    self.errors.push(format!("{what}: {error}"));
-                }
-                Reply::Cancelled => self.errors.push("run cancelled".into()),
+                Finished::Picked(Purpose::Export(kind), mut f) => self.start_export(state, kind, f.remove(0)),
+                Finished::Nothing => {}
+                Finished::Unavailable(why) => self.messages.error(why),
             }
         }
+        for files in std::mem::take(&mut self.to_sort) {
+            let (tx, rx) = mpsc::channel();
+            let slot = self.slot("open");
+            state.runner.submit(slot, CancelToken::new(), move |_| {
+                let _ = tx.send(files.into_iter().map(|f| {
+                    let kind = classify(&f).map_err(|e| e.to_string());
+                    (f, kind)
+                }).collect());
+            });
+            self.sorting.push_back(rx);
+        }
+        // In order: a batch waits for the one before it.
+        while let Some(rx) = self.sorting.front() {
+            match rx.try_recv() {
+                Ok(sorted) => {
+                    self.sorting.pop_front();
+                    self.apply_sorted(sorted);
+                }
+                Err(mpsc::TryRecvError::Empty) => break,
+                Err(mpsc::TryRecvError::Disconnected) => {
+                    self.sorting.pop_front();
+                    self.messages.error("sorting the opened files stopped unexpectedly");
+                }
+            }
+        }
+        let mut exports = std::mem::take(&mut self.exports);
+        exports.retain(|rx| match rx.try_recv() {
+            Ok(Ok(note)) => {
+                self.messages.note(note);
+                false
+            }
+            Ok(Err(e)) => {
+                self.messages.error(e);
+                false
+            }
+            Err(mpsc::TryRecvError::Empty) => true,
+            Err(mpsc::TryRecvError::Disconnected) => false,
+        });
+        self.exports = exports;
+
+        while let Some(reply) = self.worker.try_recv() {
+            self.handle_reply(state, reply.job, reply.outcome);
+        }
+        self.engine = self.worker.engine();
+
+        state.analysis.poll();
+        if let Some((_, outcome)) = state.analysis.take_fresh() {
+            match &*outcome {
+                AnalysisOutcome::Done(r) => {
+                    for n in &r.notes {
+                        self.messages.note(n.clone());
+                    }
+                    state.set_dynamic(r.clone());
+                }
+                AnalysisOutcome::Failed(e) => {
+                    self.messages.error(format!("dynamic analysis: {e}"));
+                    state.doc.set_dynamic_note(Some(format!("The dynamic analysis failed: {e}")));
+                }
+            }
+        }
+        if state.analysis.lost.take().is_some() {
+            self.messages.error("dynamic analysis: stopped unexpectedly (see the terminal)");
+        }
         self.request_analysis(state);
-        self.progress = if self.busy > 0 {
+        self.analysing = state.analysis.busy();
+        self.progress = if self.worker.pending() {
             Some(self.worker.progress().unwrap_or(Progress { stage: "waiting".into(), fraction: 0.0 }))
+        } else if self.analysing {
+            Some(Progress { stage: "dynamic analysis: focal, pose (PnP), pointmap flow, masks".into(), fraction: 1.0 })
         } else {
             None
         };
     }
 
-    /// Ask for the current scene's analysis if it has not been asked for (or only with one order
-    /// while both are wanted now).
+    fn handle_reply(&mut self, state: &mut AppState, job: JobId, outcome: Outcome) {
+        let is_scene_job = self.scene_job == Some(job);
+        let reverse_of = match &self.reverse {
+            Some((g, Reverse::Running(id))) if *id == job => Some(*g),
+            _ => None,
+        };
+        if is_scene_job {
+            self.scene_job = None;
+        }
+        match outcome {
+            Outcome::Scene(scene) if is_scene_job => {
+                state.set_scene(Arc::new(*scene));
+                self.reverse = None;
+            }
+            Outcome::Reverse { scene, pred } if reverse_of == Some(scene) => self.reverse = Some((scene, Reverse::Done(Arc::new(*pred)))),
+            Outcome::Failed { what, error } if is_scene_job => self.messages.error(format!("{what}: {error}")),
+            Outcome::Failed { what, error } if reverse_of.is_some() => {
+                self.reverse = reverse_of.map(|g| (g, Reverse::Failed(format!("{what}: {error}"))));
+            }
+            Outcome::Cancelled if is_scene_job => self.messages.note("run cancelled"),
+            Outcome::Cancelled if reverse_of.is_some() => {
+                self.reverse = reverse_of.map(|g| (g, Reverse::Cancelled));
+                self.messages.note("reverse run cancelled");
+                state.doc.set_dynamic_note(Some(CANCELLED_NOTE.into()));
+            }
+            // Replaced before it started: asked for again when still wanted.
+            Outcome::Superseded if reverse_of.is_some() => self.reverse = None,
+            // A reply to a job replaced since: nothing waits for it.
+            _ => {}
+        }
+    }
+
+    /// Ask for the analysis of the pair on show when it is not there or on its way: first the
+    /// reverse run (when both orders are wanted and the scene has none), then the geometry.
     fn request_analysis(&mut self, state: &mut AppState) {
-        let Some(scene) = state.scene.clone() else { return };
+        let Some(scene) = state.doc.scene().cloned() else { return };
         if !state.settings.dynamic {
-            self.drop_analysis();
-            self.analysis = None;
-            state.dynamic = None;
-            state.dynamic_note = None;
-            return;
-        }
-        let reverse_run = if state.settings.both_orders && scene.reverse.is_none() { scene.info.inputs.clone() } else { None };
-        let scene_id = scene.cloud.generation;
-        if let Some((g, with_reverse, _)) = &self.analysis
-            && *g == scene_id
-            && (*with_reverse || reverse_run.is_none())
-        {
-            return;
-        }
-        self.drop_analysis();
-        let cancel = Arc::new(AtomicBool::new(false));
-        let with_reverse = reverse_run.is_some();
-        state.dynamic_note = Some(if with_reverse {
-            "Analysing: the reverse run (images swapped), then pose, flow and masks…".into()
-        } else {
-            "Analysing: pose, flow and masks…".into()
-        });
-        self.worker.send(Request::Analyze(AnalyzeJob { scene, reverse_run, params: AnalyzeParams::default(), cancel: cancel.clone() }));
-        self.busy += 1;
-        self.analysis = Some((scene_id, with_reverse, cancel));
-    }
-
-    pub fn pick_images(&mut self) {
-        let mut d = rfd::FileDialog::new().set_title("Two images").add_filter("images", &IMAGE_EXTS);
-        if let Some(dir) = &self.image_dir {
-            d = d.set_directory(dir);
-        }
-        if let Some(files) = d.pick_files() {
-            self.open_files(files);
-        }
-    }
-
-    pub fn pick_model(&mut self) {
-        let mut d = rfd::FileDialog::new().set_title("Checkpoint or prediction").add_filter("checkpoints and predictions", &["pth", "safetensors"]);
-        if let Some(dir) = &self.model_dir {
-            d = d.set_directory(dir);
-        }
-        if let Some(f) = d.pick_file() {
-            self.open_files(vec![f]);
-        }
-    }
-
-    pub fn pick_model_folder(&mut self) {
-        let mut d = rfd::FileDialog::new().set_title("Hub checkpoint folder");
-        if let Some(dir) = &self.model_dir {
-            d = d.set_directory(dir);
-        }
-        if let Some(f) = d.pick_folder() {
-            self.set_model(f.display().to_string());
-        }
-    }
-
-    /// Dropped or picked files: images fill the pair, a `.pth`/folder/weights file is the model,
-    /// a prediction `.safetensors` is opened as a result.
-    pub fn open_files(&mut self, files: Vec<PathBuf>) {
-        let mut images = Vec::new();
-        for f in files {
-            let ext = f.extension().map(|e| e.to_string_lossy().to_lowercase()).unwrap_or_default();
-            if IMAGE_EXTS.contains(&ext.as_str()) {
-                images.push(f);
-            } else if ext == "safetensors" && is_prediction_file(&f) {
-                self.open_prediction(f);
-            } else if ext == "safetensors" && is_ground_truth_file(&f) {
-                self.open_ground_truth(f);
-            } else if ext == "pth" || ext == "safetensors" || f.is_dir() {
-                self.set_model(f.display().to_string());
-            } else {
-                self.errors.push(format!("{}: not an image, checkpoint or prediction file", f.display()));
+            state.analysis.clear();
+            if let Some(p) = state.doc.pair_mut() {
+                p.dynamic = None;
+                p.dynamic_note = None;
             }
+            return;
         }
-        match images.len() {
-            0 => {}
-            1 => {
-                // One image at a time fills the free slot (or replaces the second).
-                let f = images.remove(0);
-                let a = self.images[0].clone();
-                match (a, self.images[1].is_some()) {
-                    (Some(a), _) => self.set_images(a, f),
-                    (None, _) => self.images[0] = Some(f),
+        let generation = scene.cloud.generation;
+        let wants_reverse = state.settings.both_orders && scene.reverse.is_none() && scene.info.inputs.is_some();
+        let mut notes = Vec::new();
+        let reverse = match (&scene.reverse, &self.reverse) {
+            (Some(r), _) => Some(r.clone()),
+            (None, _) if !wants_reverse => None,
+            (None, Some((g, r))) if *g == generation => match r {
+                Reverse::Done(p) => Some(p.clone()),
+                Reverse::Failed(e) => {
+                    notes.push(format!("{e}; one order only"));
+                    None
                 }
+                Reverse::Running(_) | Reverse::Cancelled => return,
+            },
+            (None, _) => {
+                // A new result on its way gets the analysis instead.
+                if self.scene_job.is_some() {
+                    return;
+                }
+                let inputs = scene.info.inputs.clone().expect("wants_reverse");
+                let id = self.worker.submit(Job::Reverse { model: inputs.model, images: inputs.images, scene: generation });
+                self.reverse = Some((generation, Reverse::Running(id)));
+                state.doc.set_dynamic_note(Some("Analysing: the reverse run (images swapped), then pose, flow and masks…".into()));
+                return;
             }
-            _ => {
-                let b = images.remove(1);
-                let a = images.remove(0);
-                self.set_images(a, b);
-            }
+        };
+        let key = AnalysisKey { scene: generation, both_orders: reverse.is_some() };
+        if self.analysis_cancelled == Some(key) || state.analysis.key() == Some(&key) || state.analysis.pending_key() == Some(&key) {
+            return;
         }
+        if state.doc.dynamic().is_none() {
+            state.doc.set_dynamic_note(Some("Analysing: pose, flow and masks…".into()));
+        }
+        state.analysis.request(&state.runner.clone(), key, move |cancel| {
+            if cancel.is_cancelled() {
+                return None;
+            }
+            Some(analyse(&scene, reverse.as_deref(), notes, &AnalyzeParams::default()))
+        });
+    }
+}
+
+const CANCELLED_NOTE: &str = "The dynamic analysis was cancelled (side panel: Analyse again).";
+
+/// Ctrl+O, Ctrl+R, F and Esc (F only while no text field has the keyboard).
+pub fn shortcuts(ctx: &egui::Context, state: &mut AppState, session: &mut Session) {
+    if ctx.input_mut(|i| i.consume_shortcut(&OPEN_SHORTCUT)) {
+        session.pick_files();
+    }
+    if ctx.input_mut(|i| i.consume_shortcut(&RUN_SHORTCUT)) && session.can_run() {
+        session.run();
+    }
+    if !ctx.egui_wants_keyboard_input()
+        && ctx.input_mut(|i| i.consume_shortcut(&FIT_SHORTCUT))
+        && let Some(scene) = state.doc.scene()
+    {
+        state.camera.fit(scene.bounds);
+    }
+    if ctx.input(|i| i.key_pressed(Key::Escape)) {
+        state.clear_query();
     }
 }
 
 pub struct D2vizApp {
     pub state: AppState,
     pub session: Session,
-    tiles: [ViewKind; 4],
+    pub tiles: [ViewKind; 4],
 }
 
 impl D2vizApp {
@@ -343,34 +550,37 @@ impl D2vizApp {
         let ctx = cc.egui_ctx.clone();
         let mut session = Session::new(&persisted, adapter, move || ctx.request_repaint());
         if cc.wgpu_render_state.is_none() {
-            session.errors.push("no wgpu render state: the 3D view cannot draw".into());
+            session.messages.error("no wgpu render state: the 3D view cannot draw");
         }
         let mut state = AppState { settings: persisted.settings.clone(), ..AppState::default() };
+        let ctx = cc.egui_ctx.clone();
+        state.runner.set_notify(move || ctx.request_repaint());
         state.settings.conf_threshold = state.settings.conf_threshold.max(0.0);
-        match model.or(persisted.model.clone()) {
-            Some(m) if std::path::Path::new(&m).extension().is_some_and(|e| e == "safetensors") && is_prediction_file(Path::new(&m)) => {
-                session.open_prediction(m.into())
-            }
-            Some(m) if is_ground_truth_file(Path::new(&m)) => session.open_ground_truth(m.into()),
+        match model {
+            // A file named on the command line may be a prediction or ground truth: sorted by its header.
+            Some(m) if Path::new(&m).extension().is_some_and(|e| e == "safetensors") => session.open_files(vec![m.into()]),
             Some(m) => session.model = Some(m),
-            None => {}
+            None => session.model = persisted.model.clone(),
         }
         match images.len() {
             0 => {}
             2 => session.set_images(images[0].clone(), images[1].clone()),
-            n => session.errors.push(format!("expected two images, got {n}")),
+            n => session.messages.error(format!("expected two images, got {n}")),
         }
         Self { state, session, tiles: persisted.tiles }
     }
 
+    /// The app on a given state and session (tests drive it in a kittest harness).
+    pub fn from_parts(state: AppState, session: Session) -> Self {
+        Self { state, session, tiles: Persisted::default().tiles }
+    }
+
     fn menu(&mut self, ui: &mut egui::Ui) {
+        let ctx = ui.ctx().clone();
         egui::MenuBar::new().ui(ui, |ui| {
             ui.menu_button("File", |ui| {
-                if ui.button("Open images…").clicked() {
-                    self.session.pick_images();
-                }
-                if ui.button("Open checkpoint or prediction…").clicked() {
-                    self.session.pick_model();
+                if ui.add(egui::Button::new("Open…").shortcut_text(ctx.format_shortcut(&OPEN_SHORTCUT))).clicked() {
+                    self.session.pick_files();
                 }
                 if ui.button("Open hub checkpoint folder…").clicked() {
                     self.session.pick_model_folder();
@@ -378,37 +588,30 @@ impl D2vizApp {
                 if ui.button("Open synthetic pair (ground truth as prediction)…").clicked() {
                     self.session.pick_ground_truth();
                 }
+                if ui.add_enabled(self.session.can_run(), egui::Button::new("Run").shortcut_text(ctx.format_shortcut(&RUN_SHORTCUT))).clicked() {
+                    self.session.run();
+                }
             });
             ui.menu_button("Export", |ui| {
-                if ui.button("Point cloud (PLY)…").clicked() {
-                    self.export(super::export_menu::ExportKind::Ply);
-                }
-                if ui.button("Point cloud (GLB)…").clicked() {
-                    self.export(super::export_menu::ExportKind::Glb);
-                }
-                if ui.button("Depth & confidence (safetensors)…").clicked() {
-                    self.export(super::export_menu::ExportKind::MapsSafetensors);
-                }
-                if ui.button("Depth & confidence (16-bit PNG)…").clicked() {
-                    self.export(super::export_menu::ExportKind::MapsPng);
-                }
-                if ui.button("Views (PNG)…").clicked() {
-                    self.export(super::export_menu::ExportKind::ViewsPng);
+                for (kind, label) in [
+                    (ExportKind::Ply, "Point cloud (PLY)…"),
+                    (ExportKind::Glb, "Point cloud (GLB)…"),
+                    (ExportKind::MapsSafetensors, "Depth & confidence (safetensors)…"),
+                    (ExportKind::MapsPng, "Depth & confidence (16-bit PNG)…"),
+                    (ExportKind::ViewsPng, "Views (PNG)…"),
+                ] {
+                    if ui.button(label).clicked() {
+                        self.session.pick_export(&self.state, kind);
+                    }
                 }
             });
         });
     }
 
-    fn export(&mut self, kind: super::export_menu::ExportKind) {
-        if let Err(e) = super::export_menu::export(&mut self.state, &mut self.session, kind) {
-            self.session.errors.push(e);
-        }
-    }
-
     fn tile(&mut self, ui: &mut egui::Ui, i: usize) {
         ui.horizontal(|ui| {
             egui::ComboBox::from_id_salt(("tile", i)).selected_text(self.tiles[i].title()).show_ui(ui, |ui| {
-                for v in ViewKind::ALL {
+                for &v in ViewKind::ALL {
                     ui.selectable_value(&mut self.tiles[i], v, v.title());
                 }
             });
@@ -416,38 +619,24 @@ impl D2vizApp {
         let view = self.tiles[i];
         ui.push_id(("tile_view", i), |ui| super::show_view(ui, &mut self.state, view));
     }
-}
 
-impl eframe::App for D2vizApp {
-    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+    /// One frame of the whole window.
+    pub fn frame(&mut self, ui: &mut egui::Ui) {
         let ctx = ui.ctx().clone();
         self.session.poll(&mut self.state);
         let dropped: Vec<PathBuf> = ctx.input(|i| i.raw.dropped_files.iter().map(|f| f.path().to_path_buf()).filter(|p| !p.as_os_str().is_empty()).collect());
         if !dropped.is_empty() {
             self.session.open_files(dropped);
         }
-        if ctx.input(|i| i.key_pressed(egui::Key::Escape)) {
-            self.state.clear_query();
-        }
+        shortcuts(&ctx, &mut self.state, &mut self.session);
         // The status line is laid out before the views: it shows what they reported last frame.
         let hover_text = self.state.hover_text.take();
-        self.state.refresh_matches(&ctx);
+        self.state.refresh_matches();
 
         egui::Panel::top("menu").show(ui, |ui| self.menu(ui));
         egui::Panel::bottom("status").show(ui, |ui| {
-            let mut dismiss = None;
-            for (i, e) in self.session.errors.iter().enumerate() {
-                ui.horizontal(|ui| {
-                    if ui.small_button("×").clicked() {
-                        dismiss = Some(i);
-                    }
-                    ui.colored_label(egui::Color32::from_rgb(255, 110, 100), e);
-                });
-            }
-            if let Some(i) = dismiss {
-                self.session.errors.remove(i);
-            }
-            ui.label(hover_text.unwrap_or_else(|| "hover an image or a 3D point · click pins · Esc clears".into()));
+            self.session.messages.show(ui);
+            ui.label(hover_text.unwrap_or_else(|| "hover an image or a 3D point · click pins · Esc clears · Ctrl+O open · Ctrl+R run · F fit".into()));
         });
         egui::Panel::left("side").resizable(true).default_size(300.0).show(ui, |ui| {
             super::side_panel::show(ui, &mut self.state, &mut self.session);
@@ -462,6 +651,12 @@ impl eframe::App for D2vizApp {
             egui::Panel::left("tile0").resizable(true).default_size(w * 0.5).show(ui, |ui| self.tile(ui, 0));
             egui::CentralPanel::default().show(ui, |ui| self.tile(ui, 1));
         });
+    }
+}
+
+impl eframe::App for D2vizApp {
+    fn ui(&mut self, ui: &mut egui::Ui, _frame: &mut eframe::Frame) {
+        self.frame(ui);
     }
 
     fn save(&mut self, storage: &mut dyn eframe::Storage) {

@@ -1,5 +1,6 @@
-//! The side panel: model and pair info (checkpoint family, resolution, backend, timings), the
-//! run controls with progress and cancel, the settings grouped by view, and the dynamic scene:
+//! The side panel: model and pair info (the checkpoint loaded — never one that failed or is only
+//! chosen for the next run — its family, the backend and how `auto` chose it, the loader's
+//! warnings, resolution, timings), the run controls with progress and cancel, the settings grouped by view, and the dynamic scene:
 //! τ and t sliders (thresholds only), the estimated focal and pose with PnP inliers, and how
 //! they compare with the ground truth when the pair has it. Every control here changes only
 //! what is drawn, never the network's result (only "both orders" asks for the reverse run).
@@ -28,18 +29,42 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
     });
 }
 
+/// The "checkpoint" row: the one loaded, or that none is.
+pub fn checkpoint_label(session: &Session) -> String {
+    session.engine.as_ref().map_or_else(|| "— (none loaded)".to_string(), |e| short(&e.spec))
+}
+
+/// The "next run" row, when the next run loads another checkpoint or backend than the one loaded.
+pub fn next_run_label(session: &Session) -> Option<String> {
+    let key = session.model_key()?;
+    let same = session.engine.as_ref().is_some_and(|e| e.spec == key.spec && e.backend == key.backend);
+    (!same).then(|| format!("{} on {} (loads on Run)", short(&key.spec), backend_name(key.backend)))
+}
+
 fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
     ui.heading("Model & pair");
     egui::Grid::new("model_grid").num_columns(2).show(ui, |ui| {
         ui.label("checkpoint");
-        ui.label(session.model.as_deref().map_or("—".to_string(), short));
+        ui.label(checkpoint_label(session));
         ui.end_row();
-        ui.label("family");
-        ui.label(session.model_family.clone().unwrap_or_else(|| "—".into()));
-        ui.end_row();
-        ui.label("engine");
-        ui.label(session.model_description.clone().unwrap_or_else(|| "—".into()));
-        ui.end_row();
+        if let Some(next) = next_run_label(session) {
+            ui.label("next run");
+            ui.label(next);
+            ui.end_row();
+        }
+        if let Some(e) = &session.engine {
+            ui.label("family");
+            ui.label(&e.family);
+            ui.end_row();
+            ui.label("engine");
+            ui.label(&e.description);
+            ui.end_row();
+            if let Some(note) = &e.choice_note {
+                ui.label("backend choice");
+                ui.label(note);
+                ui.end_row();
+            }
+        }
         ui.label("render adapter");
         ui.label(session.adapter.clone().unwrap_or_else(|| "—".into()));
         ui.end_row();
@@ -48,7 +73,7 @@ fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session)
             ui.label(session.images[v].as_ref().map_or("—".to_string(), |p| short(&p.display().to_string())));
             ui.end_row();
         }
-        if let Some(scene) = &state.scene {
+        if let Some(scene) = state.doc.scene() {
             ui.label("resolution");
             ui.label(format!("{}×{} / {}×{}", scene.sizes[0].0, scene.sizes[0].1, scene.sizes[1].0, scene.sizes[1].1));
             ui.end_row();
@@ -62,6 +87,15 @@ fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session)
             }
         }
     });
+    if let Some(e) = session.engine.as_ref().filter(|e| !e.warnings.is_empty()) {
+        egui::CollapsingHeader::new(format!("{} loader warning{}", e.warnings.len(), if e.warnings.len() == 1 { "" } else { "s" }))
+            .default_open(true)
+            .show(ui, |ui| {
+                for w in &e.warnings {
+                    ui.weak(w);
+                }
+            });
+    }
     ui.horizontal(|ui| {
         ui.label("backend");
         egui::ComboBox::from_id_salt("backend")
@@ -80,18 +114,13 @@ fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session)
                 ui.selectable_value(&mut session.size, Some(224), "224");
             });
     });
-    ui.horizontal(|ui| {
-        if ui.button("Open images…").clicked() {
-            session.pick_images();
-        }
-        if ui.button("Open checkpoint…").clicked() {
-            session.pick_model();
-        }
-    });
-    if let Some(p) = &session.progress {
-        ui.add(egui::ProgressBar::new(p.fraction.clamp(0.0, 1.0)).text(p.stage.clone()).animate(true));
+    if ui.button("Open images, checkpoint or prediction…").clicked() {
+        session.pick_files();
+    }
+    if let Some(p) = session.progress.clone() {
+        ui.add(egui::ProgressBar::new(p.fraction.clamp(0.0, 1.0)).text(p.stage).animate(true));
         if ui.button("Cancel").clicked() {
-            session.cancel();
+            session.cancel(state);
         }
     } else if ui.add_enabled(session.can_run(), egui::Button::new("Run")).clicked() {
         session.run();
@@ -115,13 +144,13 @@ fn view3d_section(ui: &mut egui::Ui, state: &mut AppState) {
         ui.checkbox(&mut s.show_frusta, "cameras");
     });
     ui.horizontal(|ui| {
-        if ui.button("Fit").clicked()
-            && let Some(scene) = &state.scene
+        if ui.button("Fit").on_hover_text("F").clicked()
+            && let Some(scene) = state.doc.scene()
         {
             state.camera.fit(scene.bounds);
         }
         if ui.button("Reset").clicked()
-            && let Some(scene) = &state.scene
+            && let Some(scene) = state.doc.scene()
         {
             state.camera = crate::render::camera::OrbitCamera::looking_at(scene.bounds, 0.0, 0.0, 1.0);
             state.camera.fit(scene.bounds);
@@ -139,8 +168,8 @@ fn colormap_combo(ui: &mut egui::Ui, cmap: &mut Colormap) {
 
 fn view2d_section(ui: &mut egui::Ui, state: &mut AppState) {
     ui.heading("2D");
-    let masks: Vec<String> = state.scene.as_ref().map_or(Vec::new(), |s| s.extras.masks.iter().filter(|m| m.view == 0).map(|m| m.name.clone()).collect());
-    let layers: Vec<MaskKind> = state.dynamic.as_ref().map_or(Vec::new(), |d| MaskKind::ALL.into_iter().filter(|&k| d.has(k)).collect());
+    let masks: Vec<String> = state.doc.scene().map_or(Vec::new(), |s| s.extras.masks.iter().filter(|m| m.view == 0).map(|m| m.name.clone()).collect());
+    let layers: Vec<MaskKind> = state.doc.dynamic().map_or(Vec::new(), |d| MaskKind::ALL.into_iter().filter(|&k| d.has(k)).collect());
     let s = &mut state.settings;
     let name = |o: Overlay| match o {
         Overlay::None => "none".to_string(),
@@ -163,7 +192,7 @@ fn view2d_section(ui: &mut egui::Ui, state: &mut AppState) {
 
 fn attention_section(ui: &mut egui::Ui, state: &mut AppState) {
     ui.heading("Attention");
-    let (layers, heads) = state.scene.as_ref().map_or((0, 0), |s| (num_layers(&s.pred), num_heads(&s.pred)));
+    let (layers, heads) = state.doc.scene().map_or((0, 0), |s| (num_layers(&s.pred), num_heads(&s.pred)));
     let s = &mut state.settings;
     let lname = |l: LayerSel| match l {
         LayerSel::Layer(i) => format!("layer {}", i + 1),
@@ -230,14 +259,14 @@ fn dynamic_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Sessio
         return;
     }
     state.sync_dynamic();
-    match &state.dynamic {
+    match state.doc.dynamic() {
         Some(d) => pose_grid(ui, d),
         None => {
-            ui.weak(state.dynamic_note.clone().unwrap_or_else(|| "no result yet".into()));
+            ui.weak(state.doc.dynamic_note().unwrap_or("no result yet"));
         }
     }
-    if state.scene.is_some() && !session.busy() && ui.button("Analyse again").clicked() {
-        session.reanalyse();
+    if state.doc.scene().is_some() && !session.busy() && ui.button("Analyse again").clicked() {
+        session.reanalyse(state);
     }
 }
 

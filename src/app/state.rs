@@ -1,6 +1,8 @@
-//! What the views share: the current scene, the settings (persisted), the query, the cameras,
-//! the correspondences, the dynamic analysis with its masks at the current τ and t, and the
-//! textures made from the scene. The views read and change it; nothing here runs the network.
+//! What the views share: the document (the pair on show, with its dynamic analysis and its
+//! masks at the current τ and t), the settings (persisted), the query, the cameras, and what is
+//! derived from the selected pair — correspondences and analysis through the background
+//! [`Runner`], textures and 3D segments memoised by what they show. The views read and change
+//! it; nothing here runs the network.
 
 use std::collections::HashMap;
 use std::hash::{Hash, Hasher};
@@ -8,8 +10,10 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use super::dynamic::{DynamicResult, DynamicState, MaskKind};
-use super::matches::{MatchJobs, MatchKey};
+use super::document::{Document, PairDoc};
+use super::dynamic::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, MaskKind};
+use super::matches::{MatchKey, MatchMemo};
+use super::runner::{Memo, Runner};
 use super::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
 use super::scene::{DEFAULT_CONF_THRESHOLD, Frustum, Scene};
 use crate::render::camera::OrbitCamera;
@@ -18,65 +22,7 @@ use crate::render::lines::GpuSegment;
 use crate::render::points::{ColorMode, GpuPoint, PointStyle};
 use crate::render::scene3d::Versioned;
 
-/// The app's views (also the `--view` names and the snapshot file names).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub enum ViewKind {
-    View3d,
-    Pair,
-    Attention,
-    Maps,
-    Correspondences,
-    /// Dynamic and occlusion masks of both views.
-    Dynamic,
-    /// Pointmap and camera-induced flow of both views.
-    Flow,
-}
-
-impl ViewKind {
-    pub const ALL: [ViewKind; 7] = [
-        ViewKind::View3d,
-        ViewKind::Pair,
-        ViewKind::Attention,
-        ViewKind::Maps,
-        ViewKind::Correspondences,
-        ViewKind::Dynamic,
-        ViewKind::Flow,
-    ];
-
-    /// Whether the view shows the dynamic analysis (the 3D view through its frusta).
-    pub fn uses_analysis(self) -> bool {
-        matches!(self, ViewKind::View3d | ViewKind::Dynamic | ViewKind::Flow)
-    }
-
-    /// File stem and CLI name.
-    pub fn name(self) -> &'static str {
-        match self {
-            ViewKind::View3d => "3d",
-            ViewKind::Pair => "pair",
-            ViewKind::Attention => "attention",
-            ViewKind::Maps => "maps",
-            ViewKind::Correspondences => "correspondences",
-            ViewKind::Dynamic => "dynamic",
-            ViewKind::Flow => "flow",
-        }
-    }
-
-    pub fn title(self) -> &'static str {
-        match self {
-            ViewKind::View3d => "3D",
-            ViewKind::Pair => "Image pair",
-            ViewKind::Attention => "Cross-attention",
-            ViewKind::Maps => "Depth & confidence",
-            ViewKind::Correspondences => "Correspondences",
-            ViewKind::Dynamic => "Dynamic & occlusion masks",
-            ViewKind::Flow => "Pointmap flow",
-        }
-    }
-
-    pub fn from_name(s: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|v| v.name() == s)
-    }
-}
+pub use super::views::ViewKind;
 
 /// Which map the 2D pair view lays over the images.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -199,16 +145,20 @@ impl Textures {
 /// (cloud generation, confidence threshold bits, views shown).
 pub type VisibleKey = (u64, u32, [bool; 2]);
 
-#[derive(Default)]
 pub struct AppState {
-    pub scene: Option<Arc<Scene>>,
+    /// What is open: the pair the views show.
+    pub doc: Document,
     pub settings: Settings,
     pub query: Option<Query>,
     /// Derived from `query` and the head choice; refreshed by [`AppState::update_query`].
     pub query_result: Option<QueryResult>,
     pub camera: OrbitCamera,
     pub view2d: View2d,
-    pub matches: MatchJobs,
+    /// Runs the derived computations below off the UI thread.
+    pub runner: Runner,
+    pub matches: MatchMemo,
+    /// The dynamic analysis's geometry (the session asks for it, with the reverse run when wanted).
+    pub analysis: Memo<AnalysisKey, AnalysisOutcome>,
     pub textures: Textures,
     /// Value under the cursor in a 2D view, for the status line.
     pub hover_text: Option<String>,
@@ -216,10 +166,26 @@ pub struct AppState {
     pub segments_3d: Option<(Segments3dKey, Arc<Versioned<Vec<GpuSegment>>>)>,
     /// The 3D view's count of points shown and what it was counted from.
     pub visible_count: Option<(VisibleKey, usize)>,
-    /// The dynamic analysis of the scene, once it is ready.
-    pub dynamic: Option<DynamicState>,
-    /// Why there is no analysis to show yet (running, failed, cancelled).
-    pub dynamic_note: Option<String>,
+}
+
+impl Default for AppState {
+    fn default() -> Self {
+        Self {
+            doc: Document::Empty,
+            settings: Settings::default(),
+            query: None,
+            query_result: None,
+            camera: OrbitCamera::default(),
+            view2d: View2d::default(),
+            runner: Runner::default(),
+            matches: super::matches::memo(),
+            analysis: Memo::new("analysis"),
+            textures: Textures::default(),
+            hover_text: None,
+            segments_3d: None,
+            visible_count: None,
+        }
+    }
 }
 
 /// (scene, match set, source, frusta shown, frusta count, analysis).
@@ -234,7 +200,7 @@ impl AppState {
 
     /// Show a new result: the camera is fitted, the query kept if it still fits the images.
     pub fn set_scene(&mut self, scene: Arc<Scene>) {
-        let keep_camera = self.scene.as_ref().is_some_and(|old| old.sizes == scene.sizes && old.bounds == scene.bounds);
+        let keep_camera = self.doc.scene().is_some_and(|old| old.sizes == scene.sizes && old.bounds == scene.bounds);
         if !keep_camera {
             self.camera = OrbitCamera::looking_at(scene.bounds, 0.0, 0.0, 1.0);
             self.camera.fit(scene.bounds);
@@ -254,38 +220,39 @@ impl AppState {
         {
             self.settings.head = HeadSel::Mean;
         }
-        if self.dynamic.as_ref().is_some_and(|d| d.result.scene != scene.cloud.generation) {
-            self.dynamic = None;
-        }
-        self.scene = Some(scene);
+        self.doc = Document::Pair(PairDoc { scene, dynamic: None, dynamic_note: None });
         self.query_result = None;
         self.matches.clear();
+        self.analysis.clear();
         self.textures.clear();
         self.update_query();
     }
 
     /// Show an analysis; ignored (false) when it belongs to another scene than the current one.
     pub fn set_dynamic(&mut self, result: Arc<DynamicResult>) -> bool {
-        if self.scene.as_ref().is_none_or(|s| s.cloud.generation != result.scene) {
-            return false;
+        let (tau, t) = (self.settings.tau, self.settings.occlusion_t);
+        match self.doc.pair_mut() {
+            Some(p) if p.scene.cloud.generation == result.scene => {
+                p.dynamic = Some(DynamicState::new(result, tau, t));
+                p.dynamic_note = None;
+                true
+            }
+            _ => false,
         }
-        self.dynamic = Some(DynamicState::new(result, self.settings.tau, self.settings.occlusion_t));
-        self.dynamic_note = None;
-        true
     }
 
     /// Keep the masks at the sliders' τ and t (cheap: thresholds only). Called before each view.
     pub fn sync_dynamic(&mut self) {
         let (tau, t) = (self.settings.tau, self.settings.occlusion_t);
-        if let Some(d) = &mut self.dynamic {
+        if let Some(d) = self.doc.dynamic_mut() {
             d.set_thresholds(tau, t);
         }
     }
 
     /// Cameras to draw in 3D: the scene's own and the analysis's.
     pub fn frusta(&self) -> Vec<Frustum> {
-        let mut out = self.scene.as_ref().map_or(Vec::new(), |s| s.extras.frusta.clone());
-        if let Some(d) = &self.dynamic {
+        let mut out = self.doc.scene().map_or(Vec::new(), |s| s.extras.frusta.clone());
+        if let Some(d) = self.doc.dynamic() {
             out.extend(d.result.frusta.iter().copied());
         }
         out
@@ -294,9 +261,9 @@ impl AppState {
     /// The cloud the 3D view draws: in the "dynamic mask" mode without a dynamic-mask head, the
     /// derived mask's (rebuilt when τ moves); otherwise the scene's.
     pub fn cloud_3d(&mut self) -> Option<Arc<Versioned<Vec<GpuPoint>>>> {
-        let scene = self.scene.clone()?;
+        let scene = self.doc.scene()?.clone();
         let has_head = scene.pred.dyn_logit1.is_some() || scene.pred.dyn_logit2.is_some();
-        match &mut self.dynamic {
+        match self.doc.dynamic_mut() {
             Some(d) if self.settings.color_mode == ColorMode::Mask && !has_head => Some(d.mask_cloud(&scene)),
             _ => Some(scene.cloud.clone()),
         }
@@ -323,7 +290,7 @@ impl AppState {
 
     /// Recompute what the query shows if the query or the head choice changed.
     pub fn update_query(&mut self) {
-        let (Some(scene), Some(q)) = (&self.scene, self.query) else {
+        let (Some(scene), Some(q)) = (self.doc.scene(), self.query) else {
             self.query_result = None;
             return;
         };
@@ -341,7 +308,7 @@ impl AppState {
 
     pub fn point_style(&self) -> PointStyle {
         let s = &self.settings;
-        let range = self.scene.as_ref().map_or((0.0, 1.0), |sc| match s.color_mode {
+        let range = self.doc.scene().map_or((0.0, 1.0), |sc| match s.color_mode {
             ColorMode::Confidence => sc.conf_range,
             _ => sc.depth_range,
         });
@@ -358,7 +325,7 @@ impl AppState {
 
     /// What the correspondence set should be computed for now.
     pub fn match_key(&self) -> Option<MatchKey> {
-        let scene = self.scene.as_ref()?;
+        let scene = self.doc.scene()?;
         Some(MatchKey {
             scene: scene.cloud.generation,
             threshold: self.settings.conf_threshold,
@@ -367,20 +334,18 @@ impl AppState {
         })
     }
 
-    /// Keep the correspondences in step with the settings (non-blocking).
-    pub fn refresh_matches(&mut self, ctx: &egui::Context) {
+    /// Keep the correspondences in step with the settings: at most one computation on the
+    /// runner, the latest asked for; the previous set stays on show meanwhile.
+    pub fn refresh_matches(&mut self) {
         self.matches.poll();
-        if let (Some(scene), Some(key)) = (self.scene.clone(), self.match_key()) {
-            let ctx = ctx.clone();
-            self.matches.request(&scene, key, move || ctx.request_repaint());
+        if let (Some(scene), Some(key)) = (self.doc.scene().cloned(), self.match_key()) {
+            self.matches.request(&self.runner, key, move |_| Some(super::matches::compute(&scene, key)));
         }
     }
 
     /// Like [`Self::refresh_matches`] but waits for the result (snapshots, tests).
     pub fn refresh_matches_blocking(&mut self) {
-        if let (Some(scene), Some(key)) = (self.scene.clone(), self.match_key()) {
-            self.matches.request(&scene, key, || {});
-            self.matches.wait();
-        }
+        self.refresh_matches();
+        self.matches.wait();
     }
 }

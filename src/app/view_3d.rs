@@ -21,8 +21,11 @@ pub const BACKGROUND: [f32; 3] = [0.07, 0.07, 0.09];
 /// Point budget while the camera moves (the full cloud is drawn once it stops).
 pub const MOVING_POINTS: usize = 100_000;
 
+/// This view's entry in the table of views ([`super::views`]).
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "3d", title: "3D", uses_analysis: true, show };
+
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
-    let Some(scene) = state.scene.clone() else {
+    let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet: open two images and a checkpoint (or a prediction file).");
         return;
     };
@@ -99,7 +102,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     }
     if style.color_mode == crate::render::points::ColorMode::Mask {
         let has_head = scene.pred.dyn_logit1.is_some() || scene.pred.dyn_logit2.is_some();
-        let label = match (&state.dynamic, has_head) {
+        let label = match (state.doc.dynamic(), has_head) {
             (_, true) => "red: σ(dynamic head)".to_string(),
             (Some(d), false) => format!("red: dynamic (derived, τ {:.2} px){}", d.masks.tau, if d.masks.dyn1.is_none() { " · view 1 unknown (one order)" } else { "" }),
             (None, false) => "no dynamic mask yet".to_string(),
@@ -127,7 +130,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
 /// Points passing the threshold and view toggles; counted again only when those or the cloud
 /// change (a pass over every point is too much for each frame of an orbit).
 fn visible_count(state: &mut AppState) -> usize {
-    let Some(scene) = &state.scene else { return 0 };
+    let Some(scene) = state.doc.scene() else { return 0 };
     let s = &state.settings;
     let key = (scene.cloud.generation, s.conf_threshold.to_bits(), s.show_view);
     if let Some((k, n)) = state.visible_count
@@ -147,9 +150,9 @@ pub fn frustum_color(view: usize) -> Color32 {
 
 /// Correspondence segments and frusta, rebuilt only when what they show changes.
 fn segments_3d(state: &mut AppState) -> Arc<Versioned<Vec<GpuSegment>>> {
-    let Some(scene) = state.scene.clone() else { return Versioned::new(Vec::new()) };
+    let Some(scene) = state.doc.scene().cloned() else { return Versioned::new(Vec::new()) };
     let s = &state.settings;
-    let matches = state.matches.current.clone().filter(|_| s.matches_in_3d);
+    let matches = state.matches.value().cloned().filter(|_| s.matches_in_3d);
     let frusta = state.frusta();
     let key = (
         scene.cloud.generation,
@@ -157,7 +160,7 @@ fn segments_3d(state: &mut AppState) -> Arc<Versioned<Vec<GpuSegment>>> {
         s.match_source,
         s.show_frusta,
         frusta.len(),
-        state.dynamic.as_ref().map_or(0, |d| d.result.id),
+        state.doc.dynamic().map_or(0, |d| d.result.id),
     );
     if let Some((k, segs)) = &state.segments_3d
         && *k == key

@@ -9,8 +9,11 @@ use super::matches::Match;
 use super::state::{AppState, MatchSource};
 use super::widgets;
 
+/// This view's entry in the table of views ([`super::views`]).
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "correspondences", title: "Correspondences", uses_analysis: false, show };
+
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
-    let Some(scene) = state.scene.clone() else {
+    let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
         return;
     };
@@ -25,7 +28,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         super::view_pair::draw_image(&ctx, &painter, state, &scene, v, imgs[v]);
     }
     let painter = ui.painter_at(rect);
-    let Some(set) = state.matches.current.clone() else {
+    let Some(set) = state.matches.value().cloned() else {
         painter.text(rect.center_top() + egui::vec2(0.0, 6.0), egui::Align2::CENTER_TOP, "computing correspondences…", egui::FontId::proportional(13.0), Color32::WHITE);
         return;
     };
@@ -50,13 +53,6 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     if matches!(src, MatchSource::Attention | MatchSource::Both) {
         draw(&set.attention, true);
     }
-    let note = format!(
-        "{} of {} reciprocal NN matches (conf ≥ {:.1}){}{}",
-        set.nn.len(),
-        set.nn_total,
-        set.key.threshold,
-        if matches!(src, MatchSource::Attention | MatchSource::Both) { format!(" · {} attention-argmax (dashed)", set.attention.len()) } else { String::new() },
-        if state.matches.busy() { " · updating…" } else { "" }
-    );
+    let note = super::matches::label(&set, src, state.matches.busy());
     painter.text(rect.left_bottom() + egui::vec2(6.0, -6.0), egui::Align2::LEFT_BOTTOM, note, egui::FontId::proportional(12.0), Color32::WHITE);
 }

@@ -58,13 +58,16 @@ pub fn layout(rect: Rect, sizes: [(usize, usize); 2], ncols: usize) -> Vec<[Cell
         .collect()
 }
 
+/// This view's entry in the table of views ([`super::views`]).
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "dynamic", title: "Dynamic & occlusion masks", uses_analysis: true, show };
+
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
-    let Some(scene) = state.scene.clone() else {
+    let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
         return;
     };
-    let Some(d) = &state.dynamic else {
-        let note = state.dynamic_note.clone().unwrap_or_else(|| "The dynamic analysis is off (side panel, \"Dynamic scene\").".into());
+    let Some(d) = state.doc.dynamic() else {
+        let note = state.doc.dynamic_note().map(str::to_string).unwrap_or_else(|| "The dynamic analysis is off (side panel, \"Dynamic scene\").".into());
         widgets::placeholder(ui, &note);
         return;
     };
@@ -119,7 +122,7 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: 
     if col == Column::Overlay {
         super::view_pair::draw_image(&ctx, &painter, state, scene, v, cell.img);
     }
-    let Some(d) = state.dynamic.as_ref() else { return };
+    let Some(d) = state.doc.dynamic() else { return };
     let text = ui.visuals().text_color();
     painter.text(cell.area.min, egui::Align2::LEFT_TOP, title(d, col, v), egui::FontId::proportional(11.0), text);
     let size = scene.sizes[v];
@@ -188,7 +191,7 @@ pub fn pointed_pixel(ui: &egui::Ui, state: &mut AppState, cell: Cell, size: (usi
 /// The value under the cursor (the errors the thresholds apply to) and the query.
 fn hover(ui: &egui::Ui, state: &mut AppState, scene: &Scene, v: usize, cell: Cell, c: usize) {
     let Some((x, y)) = pointed_pixel(ui, state, cell, scene.sizes[v], v, ("dyn_tile", c, v)) else { return };
-    if let Some(d) = &state.dynamic {
+    if let Some(d) = state.doc.dynamic() {
         let i = y * scene.sizes[v].0 + x;
         let px = |m: Option<&crate::dynamic::map::ScalarMap>| m.and_then(|m| m.data.get(i)).map_or("—".to_string(), |e| format!("{} px", widgets::fmt_value(*e)));
         let set = |m: Option<&crate::dynamic::map::Mask>| m.and_then(|m| m.data.get(i)).map_or("—", |&b| if b { "yes" } else { "no" });

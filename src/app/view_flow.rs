@@ -46,13 +46,16 @@ fn flow_of(d: &DynamicState, col: Column, v: usize) -> Option<&FlowMap> {
     }
 }
 
+/// This view's entry in the table of views ([`super::views`]).
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "flow", title: "Pointmap flow", uses_analysis: true, show };
+
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
-    let Some(scene) = state.scene.clone() else {
+    let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
         return;
     };
-    let Some(d) = &state.dynamic else {
-        let note = state.dynamic_note.clone().unwrap_or_else(|| "The dynamic analysis is off (side panel, \"Dynamic scene\").".into());
+    let Some(d) = state.doc.dynamic() else {
+        let note = state.doc.dynamic_note().map(str::to_string).unwrap_or_else(|| "The dynamic analysis is off (side panel, \"Dynamic scene\").".into());
         widgets::placeholder(ui, &note);
         return;
     };
@@ -119,7 +122,7 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: 
     if col == Column::Arrows {
         super::view_pair::draw_image(&ctx, &painter, state, scene, v, cell.img);
     }
-    let Some(d) = state.dynamic.as_ref() else { return };
+    let Some(d) = state.doc.dynamic() else { return };
     painter.text(cell.area.min, egui::Align2::LEFT_TOP, title(col, v), egui::FontId::proportional(11.0), ui.visuals().text_color());
     let size = scene.sizes[v];
     match (col, flow_of(d, col, v)) {
@@ -159,7 +162,7 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: 
 
 fn hover(ui: &egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: usize, cell: Cell) {
     let Some((x, y)) = pointed_pixel(ui, state, cell, scene.sizes[v], v, ("flow_tile", col, v)) else { return };
-    if let Some(d) = &state.dynamic {
+    if let Some(d) = state.doc.dynamic() {
         let i = y * scene.sizes[v].0 + x;
         let fmt = |f: Option<&FlowMap>| {
             f.and_then(|f| f.data.get(i)).filter(|p| is_finite2(p)).map_or("—".to_string(), |p| format!("({:.2}, {:.2}) px", p[0], p[1]))

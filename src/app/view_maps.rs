@@ -17,8 +17,11 @@ struct Tile {
     kind: &'static str,
 }
 
+/// This view's entry in the table of views ([`super::views`]).
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "maps", title: "Depth & confidence", uses_analysis: false, show };
+
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
-    let Some(scene) = state.scene.clone() else {
+    let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
         return;
     };

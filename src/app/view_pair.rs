@@ -10,8 +10,11 @@ use super::scene::Scene;
 use super::state::{AppState, Overlay};
 use super::widgets::{self, CORR_COLOR, QUERY_COLOR};
 
+/// This view's entry in the table of views ([`super::views`]).
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "pair", title: "Image pair", uses_analysis: false, show };
+
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
-    let Some(scene) = state.scene.clone() else {
+    let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No images yet.");
         return;
     };
@@ -80,7 +83,7 @@ fn draw_overlay(ctx: &egui::Context, painter: &egui::Painter, state: &mut AppSta
     let alpha = (s.overlay_opacity.clamp(0.0, 1.0) * 255.0) as u8;
     if let Overlay::Dynamic(kind) = s.overlay {
         let opacity = s.overlay_opacity.clamp(0.0, 1.0);
-        let Some(d) = state.dynamic.as_ref().filter(|d| d.has_view(kind, v)) else { return };
+        let Some(d) = state.doc.dynamic().filter(|d| d.has_view(kind, v)) else { return };
         let size = scene.sizes[v];
         let tex = state.textures.get(ctx, &format!("overlay{v}"), (d.mask_key(kind), kind, alpha), || {
             widgets::mask_overlay_image(&d.mask_values(kind, v).unwrap_or_default(), size, kind.color(), opacity)

@@ -202,7 +202,7 @@ pub fn snapshot_scene(scene: Scene, dynamic: Option<DynamicResult>, opts: &Scene
     if let Some(d) = dynamic {
         state.set_dynamic(std::sync::Arc::new(d));
     } else if opts.needs_analysis() {
-        state.dynamic_note = Some("The dynamic analysis failed (see the warning on stderr).".into());
+        state.doc.set_dynamic_note(Some("The dynamic analysis failed (see the warning on stderr).".into()));
     }
     if let Some((yaw, pitch, dist)) = opts.camera {
         state.camera = OrbitCamera::looking_at(bounds, yaw, pitch, dist);

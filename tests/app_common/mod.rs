@@ -3,6 +3,8 @@
 
 #![allow(dead_code)]
 
+pub mod fake;
+
 use std::path::Path;
 
 use d2viz::app::scene::{RunInfo, Scene};
