@@ -6,7 +6,7 @@ mod app_common;
 use app_common::{PATCH, SIZE1, SIZE2, target_cell};
 use d2viz::app::headless::{Canvas, harness};
 use d2viz::app::query::{HeadSel, LayerSel};
-use d2viz::app::state::{AppState, Settings, View2d, ViewKind};
+use d2viz::app::state::{AppState, Settings, View2d};
 use d2viz::app::widgets::{pair_layout, screen_of};
 use d2viz::prediction::Direction;
 use d2viz::render::camera::project;
@@ -480,7 +480,8 @@ fn messages_are_bounded_and_dismissable() {
     h.get_by_label("error 29 (×2)");
     h.get_by_label(&format!("{} older not shown", 30 - MAX_MESSAGES));
     h.get_all_by_label("×").next().unwrap().click();
-    h.run_steps(1);
+    // One frame handles the click, the next draws the list without the line.
+    h.run_steps(2);
     assert_eq!(h.state().len(), MAX_MESSAGES - 1);
     assert!(h.query_by_label(&format!("error {}", 30 - MAX_MESSAGES)).is_none(), "the oldest shown went");
     h.get_by_label("dismiss all").click();
@@ -502,7 +503,8 @@ fn a_missing_dialog_service_is_reported() {
     assert_eq!(missing_dialog_service(None, None, Some(nothing)), None, "zenity is rfd's fallback");
 
     // Through the session: a dialog that cannot open, and one that closes at once with no zenity.
-    let refuse = Dialogs::with_opener(Box::new(|_: &DialogRequest| Err(why.clone())), Arc::new(|| {}), false);
+    let reason = why.clone();
+    let refuse = Dialogs::with_opener(Box::new(move |_: &DialogRequest| Err(reason.clone())), Arc::new(|| {}), false);
     let (mut session, _) = scripted_session(refuse);
     session.pick_files();
     assert_eq!(session.messages.errors().collect::<Vec<_>>(), [why.as_str()]);
@@ -575,13 +577,13 @@ fn the_correspondence_label_never_claims_more_matches_than_exist() {
     use d2viz::app::matches::{MatchKey, compute, label};
     use d2viz::app::state::MatchSource;
     let scene = app_common::small_scene();
-    // A threshold that leaves 20 confident points per view at most.
+    // A threshold that leaves 20 confident points in one view (and so at most 20 reciprocal matches).
     let top = |v: usize| {
         let mut c = scene.conf_map(v);
         c.sort_by(|a, b| b.total_cmp(a));
         c[19]
     };
-    let threshold = top(0).max(top(1));
+    let threshold = top(0).min(top(1));
     let set = compute(&scene, MatchKey { scene: scene.cloud.generation, threshold, count: 40, layer: LayerSel::Mean });
     assert!(0 < set.nn_total && set.nn_total < 40, "{} reciprocal matches", set.nn_total);
     assert_eq!(set.nn.len(), set.nn_total);

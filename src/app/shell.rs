@@ -610,11 +610,15 @@ impl D2vizApp {
 
     fn tile(&mut self, ui: &mut egui::Ui, i: usize) {
         ui.horizontal(|ui| {
-            egui::ComboBox::from_id_salt(("tile", i)).selected_text(self.tiles[i].title()).show_ui(ui, |ui| {
-                for &v in ViewKind::ALL {
-                    ui.selectable_value(&mut self.tiles[i], v, v.title());
-                }
-            });
+            egui::ComboBox::from_id_salt(("tile", i))
+                .selected_text(self.tiles[i].title())
+                .show_ui(ui, |ui| {
+                    for &v in ViewKind::ALL {
+                        ui.selectable_value(&mut self.tiles[i], v, v.title());
+                    }
+                })
+                .response
+                .on_hover_text(format!("the view in tile {}", i + 1));
         });
         let view = self.tiles[i];
         ui.push_id(("tile_view", i), |ui| super::show_view(ui, &mut self.state, view));

@@ -97,22 +97,27 @@ fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session)
             });
     }
     ui.horizontal(|ui| {
-        ui.label("backend");
+        // The labels go before the boxes; `labelled_by` names the boxes for screen readers.
+        let label = ui.label("backend");
         egui::ComboBox::from_id_salt("backend")
             .selected_text(backend_name(session.backend))
             .show_ui(ui, |ui| {
                 for b in [BackendChoice::Auto, BackendChoice::Cpu, BackendChoice::Gpu] {
                     ui.selectable_value(&mut session.backend, b, backend_name(b));
                 }
-            });
-        ui.label("size");
+            })
+            .response
+            .labelled_by(label.id);
+        let label = ui.label("size");
         egui::ComboBox::from_id_salt("size")
             .selected_text(session.size.map_or("checkpoint".to_string(), |s| s.to_string()))
             .show_ui(ui, |ui| {
                 ui.selectable_value(&mut session.size, None, "checkpoint");
                 ui.selectable_value(&mut session.size, Some(512), "512");
                 ui.selectable_value(&mut session.size, Some(224), "224");
-            });
+            })
+            .response
+            .labelled_by(label.id);
     });
     if ui.button("Open images, checkpoint or prediction…").clicked() {
         session.pick_files();
