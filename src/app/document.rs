@@ -34,7 +34,7 @@ pub struct PairDoc {
 pub enum Document {
     #[default]
     Empty,
-    Pair(PairDoc),
+    Pair(Box<PairDoc>),
     // Sequence(SequenceDoc): frames, pairs and the selected pair (issue 10, after src/scene/).
 }
 

@@ -220,7 +220,7 @@ impl AppState {
         {
             self.settings.head = HeadSel::Mean;
         }
-        self.doc = Document::Pair(PairDoc { scene, dynamic: None, dynamic_note: None });
+        self.doc = Document::Pair(Box::new(PairDoc { scene, dynamic: None, dynamic_note: None }));
         self.query_result = None;
         self.matches.clear();
         self.analysis.clear();
