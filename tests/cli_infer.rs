@@ -1,5 +1,6 @@
 //! `d2viz infer` end to end: the output contract, `--inputs`, attention queries, and one-line
-//! errors with a non-zero exit for bad input.
+//! errors with a non-zero exit for bad input, found before the network runs; and what every
+//! command that loads a checkpoint tells the user (the backend choice, the loader's warnings).
 
 mod common;
 
@@ -146,4 +147,90 @@ fn bad_inputs_fail_with_one_line() {
     let e = run_err(&["infer", "--model", p(&model), "--inputs", p(&img), "--out", p(&out), "--backend", "cpu"]);
     assert!(e.contains("land_640x480.png"), "{e}");
     assert!(!out.exists(), "no output is written on failure");
+}
+
+/// A safetensors file of `(name, shape, f32 or i32 values)`.
+fn write_safetensors(path: &Path, tensors: &[(&str, Vec<usize>, Result<Vec<f32>, Vec<i32>>)]) {
+    let bytes: Vec<(String, Vec<u8>, safetensors::Dtype, Vec<usize>)> = tensors
+        .iter()
+        .map(|(name, shape, v)| {
+            let (data, dtype) = match v {
+                Ok(f) => (f.iter().flat_map(|x| x.to_le_bytes()).collect(), safetensors::Dtype::F32),
+                Err(i) => (i.iter().flat_map(|x| x.to_le_bytes()).collect(), safetensors::Dtype::I32),
+            };
+            (name.to_string(), data, dtype, shape.clone())
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bytes
+        .iter()
+        .map(|(n, d, t, s)| (n.clone(), safetensors::tensor::TensorView::new(*t, s.clone(), d).expect("view")))
+        .collect();
+    safetensors::serialize_to_file(views, None, path).expect("write safetensors");
+}
+
+#[test]
+fn flags_are_checked_before_the_network_runs() {
+    let (_dir, out) = tmp("never.safetensors");
+    let img = fixture("public/images/land_640x480.png");
+    let model = fixture("public/model_T.pth");
+    // Syntax before the checkpoint is even opened (the model does not exist).
+    let e = run_err(&["infer", "--model", "no/such/model.pth", p(&img), p(&img), "--out", p(&out), "--attn-queries1", "5,x"]);
+    assert!(e.contains("--attn-queries1") && e.contains("`x`") && !e.contains("no/such"), "{e}");
+    let e = run_err(&["infer", "--model", "no/such/model.pth", p(&img), p(&img), "--out", p(&out), "--size", "100"]);
+    assert!(e.contains("--size") && e.contains("100"), "{e}");
+    let e = run_err(&["infer", "--model", "no/such/model.pth", p(&img), p(&img), "--out", p(&out), "--min-conf", "nan"]);
+    assert!(e.contains("--min-conf"), "{e}");
+    // Ranges once the inputs are read, before the network: this view 2 (48×70) is no multiple of
+    // the patch size, which the network would refuse with another error.
+    let (_in_dir, inputs) = tmp("odd.safetensors");
+    let zeros = |n: usize| Ok(vec![0f32; n]);
+    write_safetensors(
+        &inputs,
+        &[
+            ("view1.img", vec![1, 3, 64, 64], zeros(3 * 64 * 64)),
+            ("view2.img", vec![1, 3, 48, 70], zeros(3 * 48 * 70)),
+            ("view1.true_shape", vec![1, 2], Err(vec![64, 64])),
+            ("view2.true_shape", vec![1, 2], Err(vec![48, 70])),
+        ],
+    );
+    let e = run_err(&["infer", "--model", p(&model), "--inputs", p(&inputs), "--out", p(&out), "--backend", "cpu", "--attn-queries2", "3,5000"]);
+    assert!(e.contains("--attn-queries2") && e.contains("5000") && e.contains("12 tokens"), "{e}");
+    assert!(!out.exists());
+}
+
+/// `hub_T` with one key the network does not use, so that loading it warns.
+fn checkpoint_with_an_unused_key(dir: &Path) -> std::path::PathBuf {
+    let hub = fixture("public/hub_T");
+    let ck = dir.join("hub_extra");
+    std::fs::create_dir_all(&ck).expect("dir");
+    std::fs::copy(hub.join("config.json"), ck.join("config.json")).expect("config");
+    let bytes = std::fs::read(hub.join("model.safetensors")).expect("model");
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("safetensors");
+    let extra = vec![0u8; 16];
+    let mut views: Vec<(String, safetensors::tensor::TensorView<'_>)> = st.tensors();
+    views.push(("prediction_head.extra.weight".into(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![2, 2], &extra).expect("view")));
+    safetensors::serialize_to_file(views, None, &ck.join("model.safetensors")).expect("write");
+    ck
+}
+
+#[test]
+fn every_command_that_runs_a_checkpoint_reports_the_backend_choice_and_warnings() {
+    let (dir, _) = tmp("x");
+    let ck = checkpoint_with_an_unused_key(dir.path());
+    let (a, b) = (fixture("public/images/land_640x480.png"), fixture("public/images/land_517x389.png"));
+    let out = dir.path().join("out");
+    let o = |name: &str| out.join(name);
+    let runs: Vec<Vec<String>> = vec![
+        vec!["infer".into(), "--out".into(), p(&o("pred.safetensors")).into(), "--size".into(), "224".into()],
+        vec!["snapshot".into(), "--out".into(), p(&o("snap")).into(), "--view".into(), "pair".into(), "--render-size".into(), "64x64".into(), "--size".into(), "224".into()],
+        vec!["analyze".into(), "--out".into(), p(&o("analysis")).into()],
+    ];
+    for mut args in runs {
+        args.extend(["--model".into(), p(&ck).into(), "--backend".into(), "auto".into(), p(&a).into(), p(&b).into()]);
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let err = run_ok(&args);
+        // lavapipe is a software adapter: auto says it takes the cpu backend, and why.
+        assert!(err.lines().any(|l| l.starts_with("auto:")), "{}: no backend note in {err}", args[0]);
+        assert!(err.lines().any(|l| l.starts_with("warning:") && l.contains("prediction_head.extra.weight")), "{}: no loader warning in {err}", args[0]);
+    }
 }

@@ -107,13 +107,84 @@ fn one_order_finds_the_pose_and_the_moving_object() {
     let found = (0..truth.len()).filter(|&i| truth.data[i] && m.dyn2.data[i]).count();
     let defined = (0..truth.len()).filter(|&i| truth.data[i] && fwd.pts2.data[i][0].is_finite()).count();
     assert!(found as f64 >= 0.99 * defined as f64, "{found} of {defined}");
-    // ...but without the reverse run there is no occlusion mask, and pixels unseen in view 1
-    // (disoccluded background, the strip outside view 1) match whatever is nearest and look
-    // dynamic too: the false positives are such pixels, but for a handful at their edges.
-    let false_pos: Vec<usize> = (0..truth.len()).filter(|&i| !truth.data[i] && m.dyn2.data[i]).collect();
-    let unseen = false_pos.iter().filter(|&&i| pair.occ2.data[i]).count();
-    assert!(false_pos.len() > 1000 && unseen as f64 >= 0.999 * false_pos.len() as f64, "{unseen} of {}", false_pos.len());
-    assert!(g.flow_12.is_none() && m.occ1.is_none());
+    // ...and without the reverse run there is no occlusion mask, but the pixels unseen in view 1
+    // (disoccluded background, the strip outside view 1), which match whatever is nearest, are
+    // found unmatched and left out (issue 8 item 5): the mask is the object alone. Measured 0.971
+    // over all pixels (0.586 when they came out dynamic), the misses being the 2.9 % of the
+    // object that is occluded too and has no SDAP target; where defined, 0.9999.
+    let iou = m.dyn2.iou(truth).unwrap();
+    let defined_iou = iou_where_defined(&m.dyn2, truth, &fwd.pts2);
+    assert!(iou >= 0.95 && defined_iou >= 0.99, "one-order dynamic IoU {iou} (where defined {defined_iou})");
+    // The unmatched pixels are truly occluded ones; they miss only rings under two spacings wide
+    // where the unseen regions meet the seen ones (their matches are that close), 8 % of them.
+    let occ_defined = Mask { data: pair.occ2.data.iter().zip(&fwd.pts2.data).map(|(&o, p)| o && p[0].is_finite()).collect(), ..pair.occ2.clone() };
+    let wrong = (0..truth.len()).filter(|&i| g.unmatched2.data[i] && !pair.occ2.data[i]).count();
+    let found = (0..truth.len()).filter(|&i| g.unmatched2.data[i] && occ_defined.data[i]).count();
+    assert!(wrong == 0 && found as f64 >= 0.9 * occ_defined.count() as f64, "{found} of {} occluded pixels unmatched, {wrong} seen ones", occ_defined.count());
+    assert!(g.flow_12.is_none() && m.occ1.is_none() && g.unmatched1.is_none());
+}
+
+/// A xorshift stream in [-1, 1] (deterministic noise).
+fn noise(seed: u32) -> impl FnMut() -> f32 {
+    let mut state = seed;
+    move || {
+        state ^= state << 13;
+        state ^= state >> 17;
+        state ^= state << 5;
+        (state as f64 / u32::MAX as f64 * 2.0 - 1.0) as f32
+    }
+}
+
+#[test]
+fn one_order_unmatched_pixels_survive_depth_noise() {
+    // X^{2,1} with its depths off by up to ±2 % (each point moved along view 1's ray): nearly
+    // half the seen pixels (47 %) are now farther than 2 spacings from view 1's surface, but in front of or
+    // behind it by less than BEHIND_MARGIN, so they stay matched; the unseen ones stay unmatched.
+    let (pair, sdap) = bench_pair();
+    let mut n = noise(12345);
+    let noisy = sdap.pts3d_2_in_1.map(|p| {
+        let k = 1.0 + 0.02 * n();
+        [p[0] * k, p[1] * k, p[2] * k]
+    });
+    let fwd = PairPoints::from_points(sdap.pts3d_1.clone(), noisy, 10.0).unwrap();
+    let g = Geometry::new(&fwd, None, &AnalyzeParams::default()).unwrap();
+    let seen: Vec<usize> = (0..pair.occ2.len()).filter(|&i| !pair.occ2.data[i]).collect();
+    let far = seen.iter().filter(|&&i| g.gap2.data[i] > 2.0).count();
+    let unmatched = seen.iter().filter(|&&i| g.unmatched2.data[i]).count();
+    assert!(far * 5 > seen.len() * 2 && unmatched * 1000 < seen.len(), "of {} seen pixels {far} are far, {unmatched} unmatched", seen.len());
+    let unseen_unmatched = (0..pair.occ2.len()).filter(|&i| pair.occ2.data[i] && g.unmatched2.data[i]).count();
+    assert!(unseen_unmatched as f64 >= 0.9 * pair.occ2.count() as f64, "{unseen_unmatched} of {}", pair.occ2.count());
+    // The noise moves the flows (and PnP) a little; the mask still is the object (0.945).
+    let iou = g.masks(3.0, 1.0).dyn2.iou(&pair.dyn2).unwrap();
+    assert!(iou >= 0.9, "{iou}");
+}
+
+/// `X^{2,1}` as DUSt3R predicts a moving object: view 2's points at time 2, moved rigidly into
+/// view 1's frame (not aligned to time 1 as SDAP does).
+fn unaligned_points_2_in_1(pair: &SyntheticPair) -> PointMap {
+    let gt = &pair.gt;
+    let t_21 = gt.t_21();
+    PointMap::from_fn(gt.depth2.width, gt.depth2.height, |x, y| {
+        let d = *gt.depth2.get(x, y) as f64;
+        let p = t_21.transform_point(&nalgebra::Point3::from(gt.k2.unproject(x as f64, y as f64, d)));
+        [p.x as f32, p.y as f32, p.z as f32]
+    })
+}
+
+#[test]
+fn one_order_keeps_an_unaligned_moving_object_dynamic() {
+    // The object at time 2 is far from every view-1 point, but mostly in front of what camera 1
+    // saw there: free space it saw through, so the points moved there and stay dynamic
+    // candidates rather than unmatched. Measured: 87.6 % of the object found, IoU 0.876 (0.539
+    // when the disoccluded background came out dynamic too).
+    let (pair, sdap) = bench_pair();
+    let fwd = PairPoints::from_points(sdap.pts3d_1.clone(), unaligned_points_2_in_1(pair), 10.0).unwrap();
+    let g = Geometry::new(&fwd, None, &AnalyzeParams::default()).unwrap();
+    let m = g.masks(3.0, 1.0);
+    let truth = &pair.dyn2;
+    let found = (0..truth.len()).filter(|&i| truth.data[i] && m.dyn2.data[i]).count();
+    let iou = m.dyn2.iou(truth).unwrap();
+    assert!(found as f64 >= 0.85 * truth.count() as f64 && iou >= 0.85, "{found} of {} found, IoU {iou}", truth.count());
 }
 
 #[test]

@@ -243,6 +243,48 @@ fn analyze_recovers_pose_flow_and_masks_from_the_files() {
     assert!(!out_tau.join("flow_12.flo").exists() && !out_tau.join("occlusion_mask_2.png").exists());
 }
 
+/// Issue 8 item 5: with one order `analyze` writes the view-2 pixels that have no counterpart in
+/// view 1 as `unmatched_mask_2.png` and leaves them out of the dynamic mask.
+#[test]
+fn analyze_with_one_order_writes_the_unmatched_pixels() {
+    let data = data();
+    let d = &data.dir;
+    let (_out_dir, out) = dir("analyze-one-order");
+    let (ok, _, err) = d2viz(&["analyze", "--pred", s(&d.join("fwd.safetensors")), "--out", s(&out)]);
+    assert!(ok, "{err}");
+    let fwd = PairPoints::from_prediction(&Prediction::load(&d.join("fwd.safetensors")).unwrap()).unwrap();
+    let g = Geometry::new(&fwd, None, &AnalyzeParams::default()).unwrap();
+    let unmatched = read_mask_png(&out.join("unmatched_mask_2.png")).unwrap();
+    assert_eq!(unmatched, g.unmatched2);
+    assert_eq!(json(&out.join("analysis.json"))["unmatched_pixels_2"].as_u64(), Some(g.unmatched2.count() as u64));
+    assert!(!out.join("unmatched_mask_1.png").exists(), "view 1's needs the reverse run");
+    // The unmatched pixels are truly occluded ones, and the dynamic mask is the sphere: as good
+    // as with both orders above (0.41 when the occluded background came out dynamic).
+    let occ2 = &data.pair.occ2;
+    let wrong = unmatched.data.iter().zip(&occ2.data).filter(|(u, o)| **u && !**o).count();
+    assert!(unmatched.count() > 1000 && wrong * 100 < unmatched.count(), "{wrong} of {} unmatched pixels are seen in view 1", unmatched.count());
+    let dyn2 = read_mask_png(&out.join("dynamic_mask_2.png")).unwrap();
+    assert!(dyn2.iou(&data.pair.dyn2).unwrap() > 0.85, "{}", dyn2.iou(&data.pair.dyn2).unwrap());
+    // With both orders, view 1's too.
+    let (_both_dir, both) = dir("analyze-unmatched-both");
+    let (ok, _, err) = d2viz(&["analyze", "--pred", s(&d.join("fwd.safetensors")), "--pred-reverse", s(&d.join("rev.safetensors")), "--out", s(&both)]);
+    assert!(ok, "{err}");
+    let u1 = read_mask_png(&both.join("unmatched_mask_1.png")).unwrap();
+    let wrong = u1.data.iter().zip(&data.pair.occ1.data).filter(|(u, o)| **u && !**o).count();
+    assert!(u1.count() > 1000 && wrong * 100 < u1.count(), "view 1: {wrong} of {}", u1.count());
+}
+
+#[test]
+fn analyze_checks_its_thresholds() {
+    let d = &data().dir;
+    let (_out_dir, out) = dir("analyze-bad-tau");
+    for (flag, value) in [("--tau", "-1"), ("--t", "inf"), ("--unmatched-gap", "0"), ("--conf-threshold", "nan")] {
+        let (ok, _, err) = d2viz(&["analyze", "--pred", s(&d.join("fwd.safetensors")), "--out", s(&out), flag, value]);
+        assert!(!ok && err.contains(flag) && err.contains(value), "{flag} {value}: {err}");
+        assert!(!out.exists(), "{flag} {value}: wrote output");
+    }
+}
+
 #[test]
 fn eval_scores_ground_truth_as_perfect() {
     let d = &data().dir;
@@ -302,7 +344,7 @@ fn analyze_runs_on_the_public_fixture_outputs() {
     let (_out2_dir, out2) = dir("fixture-both");
     let (ok, _, err) = d2viz(&["analyze", "--pred", FIXTURE, "--pred-reverse", FIXTURE, "--out", s(&out2)]);
     assert!(ok, "{err}");
-    for f in ["flow_12.flo", "dynamic_mask_1.png", "occlusion_mask_1.png", "occlusion_mask_2.png"] {
+    for f in ["flow_12.flo", "dynamic_mask_1.png", "occlusion_mask_1.png", "occlusion_mask_2.png", "unmatched_mask_1.png", "unmatched_mask_2.png"] {
         assert!(out2.join(f).exists(), "{f}");
     }
     assert!(json(&out2.join("analysis.json"))["focal2"].is_f64());

@@ -207,8 +207,8 @@ fn snapshot_of_a_synthetic_pair_marks_the_moving_sphere() {
     let out_s = out.to_str().unwrap();
     d2viz_snapshot(&[&["--gt", gt_s, "--out", out_s, "--view", "dynamic,flow,3d"][..], &common].concat());
 
-    // Columns: overlay, dynamic, occlusion, true dynamic, true occlusion; rows: view 1, view 2.
-    let cells = d2viz::app::view_dynamic::layout(dyn_rect(), [SYN_SIZE; 2], 5);
+    // Columns: overlay, dynamic, occlusion, unmatched, true dynamic, true occlusion; rows: view 1, view 2.
+    let cells = d2viz::app::view_dynamic::layout(dyn_rect(), [SYN_SIZE; 2], 6);
     let png = load(&out.join("dynamic.png"));
     assert_eq!(png.dimensions(), (DW, DH));
     for (v, truth) in [(0, gt.dyn1.as_ref().unwrap()), (1, gt.dyn2.as_ref().unwrap())] {
@@ -271,4 +271,61 @@ fn snapshot_of_a_synthetic_pair_marks_the_moving_sphere() {
     let args = ["--pred", fp.to_str().unwrap(), "--pred-reverse", rp.to_str().unwrap(), "--gt", gt_s, "--out", files.to_str().unwrap(), "--view", "dynamic"];
     d2viz_snapshot(&[&args[..], &common].concat());
     assert_eq!(load(&files.join("dynamic.png")), png, "--pred/--pred-reverse/--gt differ from --gt alone");
+}
+
+/// Issue 8 item 5 in the views: with one order (no reverse run, so no occlusion mask) the pixels
+/// of view 2 unseen in view 1 are drawn as unmatched, and the dynamic tile is the moving sphere
+/// alone instead of the sphere and the disocclusions.
+#[test]
+fn one_order_shows_unmatched_pixels_and_keeps_them_out_of_the_dynamic_mask() {
+    use d2viz::app::dynamic::{DYNAMIC_COLOR, UNMATCHED_COLOR};
+    let tmp = tempfile::Builder::new().prefix("d2viz-snapshot-one-order-").tempdir().unwrap();
+    let out = tmp.path().to_path_buf();
+    let gt_path = repo(SYNTHETIC);
+    let gt = d2viz::dynamic::formats::read_gt(&gt_path).unwrap();
+    let size = format!("{DW}x{DH}");
+    d2viz_snapshot(&["--gt", gt_path.to_str().unwrap(), "--out", out.to_str().unwrap(), "--view", "dynamic", "--single-order", "--render-size", &size]);
+    let cells = d2viz::app::view_dynamic::layout(dyn_rect(), [SYN_SIZE; 2], 6);
+    let png = load(&out.join("dynamic.png"));
+    let (dyn2, occ2) = (gt.dyn2.as_ref().unwrap(), gt.occ2.as_ref().unwrap());
+    // As with both orders, less the silhouette ring SDAP has no target for (see above).
+    let (precision, recall, _) = agreement(&png, cells[1][1].img, dyn2, DYNAMIC_COLOR);
+    assert!(precision > 0.98 && recall > 0.9, "one-order dynamic: precision {precision}, recall {recall}");
+    // Unmatched = the truly occluded pixels, but for a ring about two pixels wide where the unseen
+    // region meets the seen one, and the occluded sphere pixels that have no SDAP point at all.
+    let (precision, recall, n) = agreement(&png, cells[3][1].img, occ2, UNMATCHED_COLOR);
+    assert!(n > 1000 && precision > 0.98 && recall > 0.7, "unmatched: precision {precision}, recall {recall} of {n}");
+}
+
+#[test]
+fn flags_and_every_pair_are_checked_before_the_first_pair_runs() {
+    let tmp = tempfile::Builder::new().prefix("d2viz-snapshot-cli-check-").tempdir().unwrap();
+    let run = |args: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_d2viz")).arg("snapshot").args(args).output().unwrap();
+        assert!(!o.status.success(), "{args:?} should fail");
+        String::from_utf8_lossy(&o.stderr).into_owned()
+    };
+    let img = repo("tests/fixtures/public/images/land_640x480.png");
+    let img = img.to_str().unwrap();
+    let out = tmp.path().join("out");
+    let out_s = out.to_str().unwrap();
+    // The selection's syntax before the checkpoint is opened (it does not exist).
+    let err = run(&["--model", "no/such/model.pth", img, img, "--out", out_s, "--layer", "first"]);
+    assert!(err.contains("--layer `first`") && !err.contains("no/such"), "{err}");
+    // A bad second line of --pairs is found before the first pair runs and writes its views.
+    let list = tmp.path().join("pairs.txt");
+    std::fs::write(&list, format!("{img} {img}\n{img} no/such/image.png\n")).unwrap();
+    let model = repo("tests/fixtures/public/model_L.pth");
+    let base = ["--model", model.to_str().unwrap(), "--pairs", list.to_str().unwrap(), "--out", out_s, "--backend", "cpu", "--view", "pair", "--render-size", "64x64"];
+    let err = run(&base);
+    assert!(err.contains("--pairs line 2") && err.contains("no/such/image.png"), "{err}");
+    assert!(!out.exists(), "line 1 ran before line 2 was checked");
+    // So is a query that only the second pair's image 1 (a portrait, 384×512 at size 512) is
+    // too narrow for.
+    let (land, port) = (repo("tests/fixtures/public/images/land_640x480.png"), repo("tests/fixtures/public/images/port_480x640.png"));
+    let (land, port) = (land.to_str().unwrap(), port.to_str().unwrap());
+    std::fs::write(&list, format!("{land} {port}\n{port} {land}\n")).unwrap();
+    let err = run(&[&base[..], &["--size", "512", "--query", "450,10"]].concat());
+    assert!(err.contains("--query 450,10") && err.contains("--pairs line 2") && err.contains("384x512"), "{err}");
+    assert!(!out.exists());
 }

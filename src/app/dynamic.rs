@@ -183,6 +183,8 @@ pub enum MaskKind {
     Dynamic,
     /// Derived occlusion mask at t.
     Occlusion,
+    /// Pixels with no counterpart in the other view (left out of the dynamic mask).
+    Unmatched,
     /// σ(logit) of a dynamic-mask head.
     HeadProb,
     GtDynamic,
@@ -190,12 +192,13 @@ pub enum MaskKind {
 }
 
 impl MaskKind {
-    pub const ALL: [MaskKind; 5] = [MaskKind::Dynamic, MaskKind::Occlusion, MaskKind::HeadProb, MaskKind::GtDynamic, MaskKind::GtOcclusion];
+    pub const ALL: [MaskKind; 6] = [MaskKind::Dynamic, MaskKind::Occlusion, MaskKind::Unmatched, MaskKind::HeadProb, MaskKind::GtDynamic, MaskKind::GtOcclusion];
 
     pub fn name(self) -> &'static str {
         match self {
             MaskKind::Dynamic => "dynamic mask",
             MaskKind::Occlusion => "occlusion mask",
+            MaskKind::Unmatched => "unmatched",
             MaskKind::HeadProb => "σ(dynamic head)",
             MaskKind::GtDynamic => "dynamic (ground truth)",
             MaskKind::GtOcclusion => "occlusion (ground truth)",
@@ -207,6 +210,7 @@ impl MaskKind {
         match self {
             MaskKind::Dynamic | MaskKind::GtDynamic => DYNAMIC_COLOR,
             MaskKind::Occlusion | MaskKind::GtOcclusion => OCCLUSION_COLOR,
+            MaskKind::Unmatched => UNMATCHED_COLOR,
             MaskKind::HeadProb => HEAD_COLOR,
         }
     }
@@ -216,6 +220,7 @@ impl MaskKind {
 pub const DYNAMIC_COLOR: Color32 = Color32::from_rgb(242, 31, 26);
 pub const OCCLUSION_COLOR: Color32 = Color32::from_rgb(40, 150, 255);
 pub const HEAD_COLOR: Color32 = Color32::from_rgb(255, 150, 20);
+pub const UNMATCHED_COLOR: Color32 = Color32::from_rgb(190, 90, 255);
 
 /// A result and its masks at the current τ and t.
 #[derive(Debug)]
@@ -266,6 +271,18 @@ impl DynamicState {
         if v == 0 { self.masks.occ1.as_ref() } else { self.masks.occ2.as_ref() }
     }
 
+    /// Pixels of a view with no counterpart in the other (view 1 needs both orders).
+    pub fn unmatched(&self, v: ViewIdx) -> Option<&Mask> {
+        let g = self.geometry();
+        if v == 0 { g.unmatched1.as_ref() } else { Some(&g.unmatched2) }
+    }
+
+    /// Distance of a view's matches in the other view, in local point spacings.
+    pub fn match_gap(&self, v: ViewIdx) -> Option<&ScalarMap> {
+        let g = self.geometry();
+        if v == 0 { g.gap1.as_ref() } else { Some(&g.gap2) }
+    }
+
     pub fn head_prob(&self, v: ViewIdx) -> Option<&ScalarMap> {
         let g = self.geometry();
         if v == 0 { g.dyn_prob1.as_ref() } else { g.dyn_prob2.as_ref() }
@@ -309,6 +326,7 @@ impl DynamicState {
         match kind {
             MaskKind::Dynamic => self.dynamic(v).is_some(),
             MaskKind::Occlusion => self.occlusion(v).is_some(),
+            MaskKind::Unmatched => self.unmatched(v).is_some(),
             MaskKind::HeadProb => self.head_prob(v).is_some(),
             MaskKind::GtDynamic | MaskKind::GtOcclusion => self.gt().is_some(),
         }
@@ -319,6 +337,7 @@ impl DynamicState {
         match kind {
             MaskKind::Dynamic => self.dynamic(v).map(bools),
             MaskKind::Occlusion => self.occlusion(v).map(bools),
+            MaskKind::Unmatched => self.unmatched(v).map(bools),
             MaskKind::HeadProb => self.head_prob(v).map(|m| m.data.clone()),
             MaskKind::GtDynamic => self.gt().map(|g| bools(&g.dynamic[v])),
             MaskKind::GtOcclusion => self.gt().map(|g| bools(&g.occlusion[v])),

@@ -1,13 +1,14 @@
 //! Dynamic and occlusion masks of both views (D²USt3R §4.1), one row per view: the image under
-//! both masks (dynamic red, occluded blue, at the mask opacity), the derived dynamic mask at τ,
-//! the occlusion mask at t, σ(logit) of a dynamic-mask head when the checkpoint has one, and the
+//! the masks (dynamic red, occluded blue, unmatched violet, at the mask opacity), the derived
+//! dynamic mask at τ, the occlusion mask at t, the unmatched pixels (no counterpart in the other
+//! view, left out of the dynamic mask; found with one order too), σ(logit) of a dynamic-mask head when the checkpoint has one, and the
 //! ground-truth masks when the pair has them. The masks follow the τ and t sliders (thresholds
 //! only). With one order, view 1's dynamic mask and both occlusion masks need the reverse run and
 //! say so. Hovering a tile shows the errors the thresholds apply to and moves the query.
 
 use egui::{Color32, Rect, Sense, pos2, vec2};
 
-use super::dynamic::{DYNAMIC_COLOR, DynamicState, MaskKind, OCCLUSION_COLOR};
+use super::dynamic::{DYNAMIC_COLOR, DynamicState, MaskKind, OCCLUSION_COLOR, UNMATCHED_COLOR};
 use super::scene::Scene;
 use super::state::{AppState, View2d};
 use super::widgets::{self, QUERY_COLOR};
@@ -20,10 +21,10 @@ pub enum Column {
     Mask(MaskKind),
 }
 
-/// The columns for an analysis: overlay, dynamic, occlusion, then the head and the ground truth
-/// when there are.
+/// The columns for an analysis: overlay, dynamic, occlusion, unmatched, then the head and the
+/// ground truth when there are.
 pub fn columns(d: &DynamicState) -> Vec<Column> {
-    let mut out = vec![Column::Overlay, Column::Mask(MaskKind::Dynamic), Column::Mask(MaskKind::Occlusion)];
+    let mut out = vec![Column::Overlay, Column::Mask(MaskKind::Dynamic), Column::Mask(MaskKind::Occlusion), Column::Mask(MaskKind::Unmatched)];
     for k in [MaskKind::HeadProb, MaskKind::GtDynamic, MaskKind::GtOcclusion] {
         if d.has(k) {
             out.push(Column::Mask(k));
@@ -82,6 +83,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let mut x = rect.min.x;
     x = widgets::swatch(&painter, pos2(x, rect.min.y), DYNAMIC_COLOR, "dynamic", text);
     x = widgets::swatch(&painter, pos2(x, rect.min.y), OCCLUSION_COLOR, "occluded", text);
+    x = widgets::swatch(&painter, pos2(x, rect.min.y), UNMATCHED_COLOR, "unmatched", text);
     painter.text(pos2(x, rect.min.y), egui::Align2::LEFT_TOP, header, egui::FontId::proportional(12.0), text);
 
     let cells = layout(rect, scene.sizes, cols.len());
@@ -99,6 +101,7 @@ fn title(d: &DynamicState, col: Column, v: usize) -> String {
         Column::Overlay => format!("image {n} + masks"),
         Column::Mask(MaskKind::Dynamic) => format!("dynamic {n}{}", count(d.dynamic(v))),
         Column::Mask(MaskKind::Occlusion) => format!("occluded {n}{}", count(d.occlusion(v))),
+        Column::Mask(MaskKind::Unmatched) => format!("unmatched {n}{}", count(d.unmatched(v))),
         Column::Mask(MaskKind::HeadProb) => format!("σ(dynamic head) {n}"),
         Column::Mask(MaskKind::GtDynamic) => {
             let iou = d.comparison.and_then(|c| c.dynamic_iou[v]).map_or(String::new(), |i| format!(" · IoU {i:.3}"));
@@ -126,7 +129,7 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: 
     let opacity = state.settings.mask_opacity.clamp(0.0, 1.0);
     match col {
         Column::Overlay => {
-            for kind in [MaskKind::Dynamic, MaskKind::Occlusion].into_iter().filter(|&k| d.has_view(k, v)) {
+            for kind in [MaskKind::Unmatched, MaskKind::Dynamic, MaskKind::Occlusion].into_iter().filter(|&k| d.has_view(k, v)) {
                 let key = (d.mask_key(kind), opacity.to_bits());
                 let tex = state.textures.get(&ctx, &format!("dyn_overlay_{v}_{kind:?}"), key, || {
                     widgets::mask_overlay_image(&d.mask_values(kind, v).unwrap_or_default(), size, kind.color(), opacity)
@@ -193,12 +196,14 @@ fn hover(ui: &egui::Ui, state: &mut AppState, scene: &Scene, v: usize, cell: Cel
         let px = |m: Option<&crate::dynamic::map::ScalarMap>| m.and_then(|m| m.data.get(i)).map_or("—".to_string(), |e| format!("{} px", widgets::fmt_value(*e)));
         let set = |m: Option<&crate::dynamic::map::Mask>| m.and_then(|m| m.data.get(i)).map_or("—", |&b| if b { "yes" } else { "no" });
         state.hover_text = Some(format!(
-            "image {} ({x}, {y}): |f_cam - f| {} (dynamic: {}) · forward-backward error {} (occluded: {})",
+            "image {} ({x}, {y}): |f_cam - f| {} (dynamic: {}) · forward-backward error {} (occluded: {}) · match gap {} spacings (unmatched: {})",
             v + 1,
             px(d.dynamic_error(v)),
             set(d.dynamic(v)),
             px(d.fb_error(v)),
             set(d.occlusion(v)),
+            d.match_gap(v).and_then(|m| m.data.get(i)).map_or("—".to_string(), |g| widgets::fmt_value(*g)),
+            set(d.unmatched(v)),
         ));
     }
 }

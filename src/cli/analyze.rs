@@ -3,8 +3,10 @@
 //!
 //! Writes `analysis.json` (`focal1`, `focal2` with both orders, `T_21` as 4×4 rows mapping
 //! view-2 camera coordinates to view-1 camera coordinates, `pnp_inliers`, plus the settings and
-//! mask sizes), `flow_21.flo` and `dynamic_mask_2.png`; with both orders also `flow_12.flo`,
-//! `dynamic_mask_1.png`, `occlusion_mask_1.png`, `occlusion_mask_2.png`. Flow pictures
+//! mask sizes), `flow_21.flo`, `dynamic_mask_2.png` and `unmatched_mask_2.png` (view-2 pixels
+//! with no counterpart in view 1, left out of the dynamic mask); with both orders also
+//! `flow_12.flo`, `dynamic_mask_1.png`, `unmatched_mask_1.png`, `occlusion_mask_1.png`,
+//! `occlusion_mask_2.png`. Flow pictures
 //! (`flow_21.png`, `flow_12.png`, Middlebury colour wheel) and, when the checkpoint has a
 //! dynamic-mask head, `dyn_prob_1.png`/`dyn_prob_2.png` (σ(logit)·255) come along.
 
@@ -17,7 +19,7 @@ use crate::dynamic::camera::matrix_rows;
 use crate::dynamic::flow::flow_to_rgb;
 use crate::dynamic::formats::{write_flo, write_mask_png, write_rgb_png};
 use crate::dynamic::map::ScalarMap;
-use crate::engine::{BackendChoice, Engine, RunOptions};
+use crate::engine::{BackendChoice, RunOptions};
 use crate::prediction::Prediction;
 
 #[derive(clap::Args, Debug)]
@@ -38,14 +40,18 @@ pub struct Args {
     #[arg(long)]
     pub out: PathBuf,
     /// Dynamic threshold τ on ‖f_cam − f‖, pixels.
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 3.0, value_parser = super::parse_threshold::<f32>)]
     pub tau: f32,
     /// Occlusion threshold t on the forward–backward error, pixels.
-    #[arg(long = "t", default_value_t = 1.0)]
+    #[arg(long = "t", default_value_t = 1.0, value_parser = super::parse_threshold::<f32>)]
     pub t: f32,
     /// Confidence above which pixels enter PnP (upstream's min_conf_thr).
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 3.0, value_parser = super::parse_finite::<f32>)]
     pub conf_threshold: f32,
+    /// A pixel whose nearest point in the other view is farther than this many local point
+    /// spacings, and not in front of that view's surface, is unmatched.
+    #[arg(long, default_value_t = 2.0, value_parser = super::parse_positive::<f32>)]
+    pub unmatched_gap: f32,
     /// Keep the nearest-neighbour matches at whole pixels (the paper's matches) instead of
     /// refining them to sub-pixel positions.
     #[arg(long)]
@@ -61,11 +67,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         t: args.t,
         conf_threshold: args.conf_threshold,
         subpixel_flow: !args.whole_pixel_flow,
+        unmatched_gap: args.unmatched_gap,
     };
     let (forward, reverse) = match (&args.model, &args.pred) {
         (Some(model), _) => {
             let [img1, img2] = args.images.as_slice() else { anyhow::bail!("--model needs two images") };
-            let engine = Engine::load(model, args.backend).with_context(|| format!("loading {model}"))?;
+            let engine = super::load_engine(model, args.backend)?;
             let opts = RunOptions::default();
             let fwd = engine.run_pair(img1, img2, &opts)?;
             let rev = engine.run_pair(img2, img1, &opts)?;
@@ -82,12 +89,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     write_outputs(&args.out, &analysis)?;
     let g = &analysis.geometry;
     eprintln!(
-        "focal1 {:.2} px{}, {} PnP inliers of {}, {} dynamic pixels in view 2 → {}",
+        "focal1 {:.2} px{}, {} PnP inliers of {}, {} dynamic and {} unmatched pixels in view 2 → {}",
         g.focal1,
         g.focal2.map(|f| format!(", focal2 {f:.2} px")).unwrap_or_default(),
         g.pnp_inliers,
         g.pnp_points,
         analysis.masks.dyn2.count(),
+        g.unmatched2.count(),
         args.out.display()
     );
     Ok(())
@@ -115,6 +123,7 @@ pub fn write_outputs(dir: &Path, a: &Analysis) -> anyhow::Result<()> {
         "size1": [g.size1.0, g.size1.1],
         "size2": [g.size2.0, g.size2.1],
         "dynamic_pixels_2": m.dyn2.count(),
+        "unmatched_pixels_2": g.unmatched2.count(),
     });
     if let Some(f2) = g.focal2 {
         json["focal2"] = f2.into();
@@ -122,6 +131,11 @@ pub fn write_outputs(dir: &Path, a: &Analysis) -> anyhow::Result<()> {
     write_flo(&dir.join("flow_21.flo"), &g.flow_21)?;
     write_rgb_png(&dir.join("flow_21.png"), g.size2.0, g.size2.1, &flow_to_rgb(&g.flow_21, None))?;
     write_mask_png(&dir.join("dynamic_mask_2.png"), &m.dyn2)?;
+    write_mask_png(&dir.join("unmatched_mask_2.png"), &g.unmatched2)?;
+    if let Some(u) = &g.unmatched1 {
+        write_mask_png(&dir.join("unmatched_mask_1.png"), u)?;
+        json["unmatched_pixels_1"] = u.count().into();
+    }
     if let Some(f) = &g.flow_12 {
         write_flo(&dir.join("flow_12.flo"), f)?;
         write_rgb_png(&dir.join("flow_12.png"), g.size1.0, g.size1.1, &flow_to_rgb(f, None))?;

@@ -57,6 +57,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     };
     let engine = Engine::random(config.clone(), args.backend, 0)?;
+    super::report_engine(&engine);
     let grid = (h / config.patch_size, w / config.patch_size);
     println!(
         "arch {}: {w}×{h} inputs ({}×{} tokens), backend {}, random weights",

@@ -53,14 +53,14 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t)]
     pub align: Align,
     /// Ignore ground truth at or beyond this depth.
-    #[arg(long)]
+    #[arg(long, value_parser = super::parse_positive::<f32>)]
     pub max_depth: Option<f32>,
     /// Refine the pointmap-flow matches to sub-pixel positions (default: the paper's whole-pixel
     /// nearest neighbours).
     #[arg(long)]
     pub subpixel: bool,
     /// Confidence threshold of the PnP behind view 2's depth.
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 3.0, value_parser = super::parse_finite::<f32>)]
     pub conf_threshold: f32,
 }
 

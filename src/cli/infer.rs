@@ -6,9 +6,10 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 
-use crate::engine::{BackendChoice, Engine, Progress, RunOptions};
+use crate::engine::{BackendChoice, Progress, RunOptions};
 use crate::export::{self, maps::Map};
 use crate::prediction::{SafetensorsFile, ViewInput};
+use crate::preprocess;
 use crate::tensor::HostTensor;
 
 #[derive(clap::Args, Debug)]
@@ -27,7 +28,7 @@ pub struct Args {
     #[arg(long)]
     pub out: PathBuf,
     /// Network input size (512 or 224); defaults to the checkpoint's training resolution.
-    #[arg(long)]
+    #[arg(long, value_parser = super::parse_network_size)]
     pub size: Option<usize>,
     #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
     pub backend: BackendChoice,
@@ -48,12 +49,27 @@ pub struct Args {
     #[arg(long)]
     pub maps: Option<PathBuf>,
     /// Keep only points with raw confidence at least this in `--ply` / `--glb` (default: all).
-    #[arg(long)]
+    #[arg(long, value_parser = super::parse_finite::<f32>)]
     pub min_conf: Option<f32>,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let engine = load_engine(&args.model, args.backend)?;
+    // Every flag is checked before the network runs: the queries' syntax now, their range once
+    // the inputs are read.
+    let q1 = args.attn_queries1.as_deref().map(|s| Queries::parse(s, "--attn-queries1")).transpose()?;
+    let q2 = args.attn_queries2.as_deref().map(|s| Queries::parse(s, "--attn-queries2")).transpose()?;
+    let engine = super::load_engine(&args.model, args.backend)?;
+    let (v1, v2) = match &args.inputs {
+        Some(path) => read_inputs(path)?,
+        None => {
+            let size = args.size.unwrap_or_else(|| engine.config().training_size());
+            let view = |p: &std::path::Path| preprocess::load_image(p, size).map(|v| ViewInput { img: v.tensor() });
+            (view(&args.images[0])?, view(&args.images[1])?)
+        }
+    };
+    let patch = engine.config().patch_size;
+    let q1 = q1.map(|q| q.indices(v1.grid(patch))).transpose()?;
+    let q2 = q2.map(|q| q.indices(v2.grid(patch))).transpose()?;
     let keep_attention = args.attn_queries1.is_some() || args.attn_queries2.is_some();
     let bar = super::progress_bar();
     let progress_bar = bar.clone();
@@ -66,19 +82,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         })),
         cancel: None,
     };
-    let pred = match &args.inputs {
-        Some(path) => {
-            let (v1, v2) = read_inputs(path)?;
-            engine.run_inputs(v1, v2, &opts)
-        }
-        None => engine.run_pair(&args.images[0], &args.images[1], &opts),
-    };
+    let pred = engine.run_inputs(v1, v2, &opts);
     bar.finish_and_clear();
     let pred = pred?;
-    let n1 = pred.view1.grid(engine.config().patch_size);
-    let n2 = pred.view2.grid(engine.config().patch_size);
-    let q1 = args.attn_queries1.as_deref().map(|s| parse_queries(s, n1.0 * n1.1, "--attn-queries1")).transpose()?;
-    let q2 = args.attn_queries2.as_deref().map(|s| parse_queries(s, n2.0 * n2.1, "--attn-queries2")).transpose()?;
     create_parent(&args.out)?;
     pred.save(&args.out, q1.as_deref(), q2.as_deref()).with_context(|| format!("writing {}", args.out.display()))?;
     eprintln!("wrote {}", args.out.display());
@@ -115,34 +121,37 @@ fn create_parent(path: &std::path::Path) -> anyhow::Result<()> {
     }
 }
 
-/// Open a checkpoint on a backend, printing the choice and any loader warnings.
-pub fn load_engine(model: &str, backend: BackendChoice) -> anyhow::Result<Engine> {
-    let engine = Engine::load(model, backend)?;
-    for w in &engine.warnings {
-        eprintln!("warning: {w}");
-    }
-    if let Some(note) = &engine.choice_note {
-        eprintln!("{note}");
-    }
-    eprintln!("model: {} ({}), backend: {}", engine.source, engine.config().family(), engine.description());
-    Ok(engine)
+/// `--attn-queries1/2`: `all` or token indices, parsed before anything runs.
+enum Queries {
+    All,
+    List(Vec<usize>, &'static str),
 }
 
-/// `i,j,…` or `all` → token indices, each checked against the view's token count.
-fn parse_queries(s: &str, n: usize, flag: &str) -> anyhow::Result<Vec<usize>> {
-    if s.trim() == "all" {
-        return Ok((0..n).collect());
+impl Queries {
+    fn parse(s: &str, flag: &'static str) -> anyhow::Result<Self> {
+        if s.trim() == "all" {
+            return Ok(Self::All);
+        }
+        let list = s
+            .split(',')
+            .map(|t| t.trim().parse::<usize>().with_context(|| format!("{flag}: `{}` is not a token index (expected i,j,… or all)", t.trim())))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        Ok(Self::List(list, flag))
     }
-    s.split(',')
-        .map(|t| {
-            let t = t.trim();
-            let i: usize = t.parse().with_context(|| format!("{flag}: `{t}` is not a token index"))?;
-            if i >= n {
-                bail!("{flag}: token {i} is out of range (this view has {n} tokens)");
+
+    /// The token indices for a view's `(Hp, Wp)` token grid, each checked against it.
+    fn indices(self, grid: (usize, usize)) -> anyhow::Result<Vec<usize>> {
+        let n = grid.0 * grid.1;
+        match self {
+            Self::All => Ok((0..n).collect()),
+            Self::List(list, flag) => {
+                if let Some(i) = list.iter().find(|&&i| i >= n) {
+                    bail!("{flag}: token {i} is out of range (this view has {n} tokens, {}×{})", grid.0, grid.1);
+                }
+                Ok(list)
             }
-            Ok(i)
-        })
-        .collect()
+        }
+    }
 }
 
 /// Preprocessed views from a safetensors file, with their `true_shape`s checked.

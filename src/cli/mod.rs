@@ -13,6 +13,8 @@ use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
 
+use crate::engine::{BackendChoice, Engine};
+
 #[derive(Parser, Debug)]
 #[command(name = "d2viz", version, about = "Visualize DUSt3R-family two-view reconstructions")]
 pub struct Cli {
@@ -51,6 +53,52 @@ pub fn progress_bar() -> indicatif::ProgressBar {
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     bar
+}
+
+/// Open a checkpoint on a backend for a subcommand: every command that runs the network loads it
+/// through here, so that the user always hears how `--backend auto` chose and every loader and
+/// model warning ([`report_engine`]).
+pub fn load_engine(model: &str, backend: BackendChoice) -> anyhow::Result<Engine> {
+    let engine = Engine::load(model, backend)?;
+    report_engine(&engine);
+    Ok(engine)
+}
+
+/// Tell the user on stderr about an engine: its warnings, the backend choice note, what runs.
+pub fn report_engine(engine: &Engine) {
+    for w in &engine.warnings {
+        eprintln!("warning: {w}");
+    }
+    if let Some(note) = &engine.choice_note {
+        eprintln!("{note}");
+    }
+    eprintln!("model: {} ({}), backend: {}", engine.source, engine.config().family(), engine.description());
+}
+
+fn parse_number<T: std::str::FromStr + Copy + Into<f64>>(s: &str, ok: impl Fn(f64) -> bool, what: &str) -> Result<T, String> {
+    s.trim().parse::<T>().ok().filter(|v| ok((*v).into())).ok_or_else(|| format!("`{s}`: expected {what}"))
+}
+
+/// A threshold in pixels (or another non-negative quantity): finite and ≥ 0.
+pub fn parse_threshold<T: std::str::FromStr + Copy + Into<f64>>(s: &str) -> Result<T, String> {
+    parse_number(s, |v| v.is_finite() && v >= 0.0, "a finite number ≥ 0")
+}
+
+/// A finite number > 0.
+pub fn parse_positive<T: std::str::FromStr + Copy + Into<f64>>(s: &str) -> Result<T, String> {
+    parse_number(s, |v| v.is_finite() && v > 0.0, "a finite number > 0")
+}
+
+/// Any finite number.
+pub fn parse_finite<T: std::str::FromStr + Copy + Into<f64>>(s: &str) -> Result<T, String> {
+    parse_number(s, f64::is_finite, "a finite number")
+}
+
+/// A network input size (`--size`): 512 or 224, as [`crate::preprocess::validate_size`] allows.
+pub fn parse_network_size(s: &str) -> Result<usize, String> {
+    let v: usize = s.trim().parse().map_err(|_| format!("`{s}`: expected a network input size such as 512 or 224"))?;
+    crate::preprocess::validate_size(v).map_err(|e| e.to_string())?;
+    Ok(v)
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {

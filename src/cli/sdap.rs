@@ -40,10 +40,10 @@ pub struct Args {
     #[arg(long, conflicts_with_all = ["depth2", "cam1", "cam2", "flow12", "flow21"])]
     pub gt: Option<PathBuf>,
     /// Dynamic threshold τ, pixels.
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 3.0, value_parser = super::parse_threshold::<f32>)]
     pub tau: f32,
     /// Occlusion threshold t, pixels.
-    #[arg(long = "t", default_value_t = 1.0)]
+    #[arg(long = "t", default_value_t = 1.0, value_parser = super::parse_threshold::<f32>)]
     pub t: f32,
     /// A prediction (`infer --out`) to score with L_static and L_dyn (writes losses.json).
     #[arg(long)]
@@ -52,7 +52,7 @@ pub struct Args {
     #[arg(long, requires = "pred")]
     pub pred_reverse: Option<PathBuf>,
     /// DUSt3R's confidence weight α.
-    #[arg(long, default_value_t = DEFAULT_ALPHA)]
+    #[arg(long, default_value_t = DEFAULT_ALPHA, value_parser = super::parse_positive::<f64>)]
     pub alpha: f64,
     /// Output folder (created).
     #[arg(long)]

@@ -16,7 +16,7 @@ use crate::app::scene::{RunInfo, Scene, patch_size_of};
 use crate::app::state::{AppState, Settings, ViewKind};
 use crate::dynamic::analysis::AnalyzeParams;
 use crate::dynamic::formats::{GtFile, read_gt};
-use crate::engine::{BackendChoice, Engine, RunOptions};
+use crate::engine::{BackendChoice, RunOptions};
 use crate::prediction::Prediction;
 use crate::render::camera::OrbitCamera;
 use crate::render::points::ColorMode;
@@ -53,7 +53,7 @@ pub struct Args {
     #[arg(long, default_value = "1280x800", value_parser = parse_size)]
     pub render_size: (u32, u32),
     /// Network input size (512 or 224); default: the checkpoint's training size.
-    #[arg(long)]
+    #[arg(long, value_parser = super::parse_network_size)]
     pub size: Option<usize>,
     #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
     pub backend: BackendChoice,
@@ -73,10 +73,10 @@ pub struct Args {
     #[arg(long, conflicts_with = "pairs")]
     pub gt: Option<PathBuf>,
     /// Dynamic threshold τ on ‖f_cam − f‖, pixels.
-    #[arg(long, default_value_t = 3.0, value_parser = parse_threshold)]
+    #[arg(long, default_value_t = 3.0, value_parser = super::parse_threshold::<f32>)]
     pub tau: f32,
     /// Occlusion threshold t on the forward–backward error, pixels.
-    #[arg(long = "t", default_value_t = 1.0, value_parser = parse_threshold)]
+    #[arg(long = "t", default_value_t = 1.0, value_parser = super::parse_threshold::<f32>)]
     pub t: f32,
     /// Analyse one order only: no reverse run, so no view-1 masks, occlusion or focal2.
     #[arg(long)]
@@ -84,10 +84,6 @@ pub struct Args {
     /// Point colours in 3D: rgb, view, confidence, depth or dynamic.
     #[arg(long, default_value = "rgb", value_parser = parse_color)]
     pub color: ColorMode,
-}
-
-fn parse_threshold(s: &str) -> Result<f32, String> {
-    s.trim().parse::<f32>().ok().filter(|v| v.is_finite() && *v >= 0.0).ok_or_else(|| format!("`{s}`: a threshold in pixels, ≥ 0"))
 }
 
 fn parse_color(s: &str) -> Result<ColorMode, String> {
@@ -221,6 +217,30 @@ pub fn snapshot_scene(scene: Scene, dynamic: Option<DynamicResult>, opts: &Scene
         .collect()
 }
 
+/// Every image of `pairs` preprocesses at `size`, and the query pixel `(view, x, y)` lies inside
+/// its image at the network's resolution in each pair.
+fn check_pairs(pairs: &[(Option<usize>, PathBuf, PathBuf)], size: usize, query: Option<(usize, usize, usize)>) -> anyhow::Result<()> {
+    for (line, a, b) in pairs {
+        let at = line.map_or_else(String::new, |l| format!(" (--pairs line {l})"));
+        let load = |p: &Path| -> anyhow::Result<(usize, usize)> {
+            let v = crate::preprocess::load_image(p, size).map_err(anyhow::Error::from);
+            let v = match line {
+                Some(l) => v.with_context(|| format!("--pairs line {l}"))?,
+                None => v?,
+            };
+            Ok((v.width, v.height))
+        };
+        let sizes = [load(a)?, load(b)?];
+        if let Some((v, x, y)) = query {
+            let (w, h) = sizes[v];
+            if x >= w || y >= h {
+                bail!("--query {x},{y} is outside image {}{at} ({w}x{h} at the network's resolution)", v + 1);
+            }
+        }
+    }
+    Ok(())
+}
+
 fn read_pairs(list: &Path) -> anyhow::Result<Vec<(usize, PathBuf, PathBuf)>> {
     let text = std::fs::read_to_string(list).with_context(|| format!("reading {}", list.display()))?;
     let mut out = Vec::new();
@@ -249,6 +269,9 @@ fn load_gt(path: &Path) -> anyhow::Result<GtFile> {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let views = parse_views(&args.view)?;
+    // The selections' syntax now; their range once the checkpoint or file says how many there are.
+    parse_sel(&args.layer, "layer", usize::MAX)?;
+    parse_sel(&args.head, "head", usize::MAX)?;
     let opts = SceneOptions {
         views,
         query: args.query.map(|(x, y)| (args.query_view as usize - 1, x, y)),
@@ -307,7 +330,12 @@ fn run_model(args: &Args, model: &str, opts: &SceneOptions, both: bool) -> anyho
         },
     };
     let gt = args.gt.as_deref().map(load_gt).transpose()?;
-    let engine = Engine::load(model, args.backend)?;
+    let engine = super::load_engine(model, args.backend)?;
+    // Everything is checked before the first pair runs, so that a bad line or flag loses no work.
+    let c = engine.config();
+    parse_sel(&args.layer, "layer", c.dec_depth)?;
+    parse_sel(&args.head, "head", c.dec_num_heads)?;
+    check_pairs(&pairs, args.size.unwrap_or_else(|| c.training_size()), opts.query)?;
     let bar = (pairs.len() > 1 || args.pairs.is_some()).then(|| {
         let b = indicatif::ProgressBar::new(pairs.len() as u64);
         b.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg}").unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()));

@@ -16,22 +16,25 @@
 //!   reverse `X^{1,2}` against `X^{2,2}`.
 //! * Dynamic masks: view 2 compares flow_21 with the camera flow of D2 through `T_21`; view 1
 //!   (reverse run only) flow_12 with the camera flow of D1 through `T_12`. Occlusion masks need
-//!   both flows; with them, occluded pixels are left out of the dynamic masks. With one order
-//!   there is no occlusion mask, so view-2 pixels unseen in view 1 (disoccluded background, the
-//!   strip outside view 1) match whatever is nearest in 3D and come out dynamic too.
+//!   both flows; with them, occluded pixels are left out of the dynamic masks.
+//! * Unmatched masks ([`super::masks::unmatched_mask`]): view-2 pixels whose `X^{2,1}` has no
+//!   counterpart among view 1's points (view 1's from the reverse run's `X^{1,2}` against
+//!   `X^{2,2}`). With one order this is what keeps pixels unseen in view 1 (disoccluded
+//!   background, the strip outside view 1), which match whatever is nearest in 3D, out of the
+//!   dynamic mask; they are left out with both orders too.
 //! * Flows are refined to sub-pixel matches unless `subpixel_flow` is off (see [`super::flow`]).
 
 use nalgebra::{Isometry3, Point3};
 
 use super::camera::{Intrinsics, PnpParams, correspondences, focal_weiszfeld, pnp_ransac};
-use super::flow::pointmap_flow;
 use super::map::{FlowMap, Map, Mask, PointMap, ScalarMap};
-use super::masks::{camera_flow, dynamic_error, fb_error, threshold};
+use super::flow::pointmap_matches;
+use super::masks::{camera_flow, dynamic_error, fb_error, match_gap, point_spacing, threshold, unmatched_mask};
 use crate::error::{Error, Result};
 use crate::prediction::Prediction;
 
 /// Settings of an analysis. Defaults: τ = 3 px, t = 1 px, confidence 3 (upstream's
-/// `min_conf_thr` for PairViewer's PnP mask), sub-pixel flow on.
+/// `min_conf_thr` for PairViewer's PnP mask), sub-pixel flow on, unmatched beyond 2 spacings.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct AnalyzeParams {
     /// Dynamic threshold τ on `‖f_cam − f‖`, pixels.
@@ -43,11 +46,16 @@ pub struct AnalyzeParams {
     /// Refine the nearest-neighbour matches to sub-pixel positions ([`super::flow`]); off = the
     /// paper's whole-pixel matches.
     pub subpixel_flow: bool,
+    /// A pixel whose match lies farther than this many local point spacings, and which the
+    /// other camera cannot see, is unmatched ([`super::masks::unmatched_mask`]). Two: a pixel
+    /// that close to the edge of a region unseen in the other view matches that edge, so its
+    /// flow is off by about that many pixels, under τ.
+    pub unmatched_gap: f32,
 }
 
 impl Default for AnalyzeParams {
     fn default() -> Self {
-        Self { tau: 3.0, t: 1.0, conf_threshold: 3.0, subpixel_flow: true }
+        Self { tau: 3.0, t: 1.0, conf_threshold: 3.0, subpixel_flow: true, unmatched_gap: 2.0 }
     }
 }
 
@@ -139,6 +147,14 @@ pub struct Geometry {
     /// Forward–backward errors (reverse run only).
     pub fb_err1: Option<ScalarMap>,
     pub fb_err2: Option<ScalarMap>,
+    /// Distance of each view-2 pixel's match in view 1, in local point spacings of view 1.
+    pub gap2: ScalarMap,
+    /// The same for view 1's pixels in view 2 (reverse run only).
+    pub gap1: Option<ScalarMap>,
+    /// View-2 pixels with no counterpart in view 1 (left out of the dynamic mask).
+    pub unmatched2: Mask,
+    /// View-1 pixels with no counterpart in view 2 (reverse run only).
+    pub unmatched1: Option<Mask>,
     /// σ(dynamic-head logits), when the checkpoint has the head.
     pub dyn_prob1: Option<ScalarMap>,
     pub dyn_prob2: Option<ScalarMap>,
@@ -186,7 +202,7 @@ fn transform_map(points: &PointMap, pose: &Isometry3<f64>) -> PointMap {
 }
 
 impl Geometry {
-    /// The expensive part; of `params` it uses `conf_threshold` and `subpixel_flow`.
+    /// The expensive part; of `params` it uses `conf_threshold`, `subpixel_flow` and `unmatched_gap`.
     pub fn new(fwd: &PairPoints, rev: Option<&PairPoints>, params: &AnalyzeParams) -> Result<Self> {
         let conf_threshold = params.conf_threshold;
         let size1 = (fwd.pts1.width, fwd.pts1.height);
@@ -234,8 +250,20 @@ impl Geometry {
             Some(r) => r.pts1.z(),
             None => transform_map(&fwd.pts2, &t_12).z(),
         };
-        let flow_21 = pointmap_flow(&fwd.pts2, &fwd.pts1, params.subpixel_flow);
-        let flow_12 = rev.map(|r| pointmap_flow(&r.pts2, &r.pts1, params.subpixel_flow));
+        let matches_21 = pointmap_matches(&fwd.pts2, &fwd.pts1, params.subpixel_flow);
+        let matches_12 = rev.map(|r| pointmap_matches(&r.pts2, &r.pts1, params.subpixel_flow));
+        let gap2 = match_gap(&matches_21, &point_spacing(&fwd.pts1));
+        let unmatched2 = unmatched_mask(&fwd.pts2, &gap2, &fwd.pts1, &k1, params.unmatched_gap)?;
+        let (gap1, unmatched1) = match (rev, &matches_12) {
+            (Some(r), Some(m)) => {
+                let gap = match_gap(m, &point_spacing(&r.pts1));
+                let unmatched = unmatched_mask(&r.pts2, &gap, &r.pts1, &k2, params.unmatched_gap)?;
+                (Some(gap), Some(unmatched))
+            }
+            _ => (None, None),
+        };
+        let flow_21 = matches_21.flow;
+        let flow_12 = matches_12.map(|m| m.flow);
         let cam_flow_21 = camera_flow(&depth2, &k2, &k1, &t_21);
         let cam_flow_12 = camera_flow(&depth1, &k1, &k2, &t_12);
         let dyn_err2 = dynamic_error(&cam_flow_21, &flow_21)?;
@@ -268,6 +296,10 @@ impl Geometry {
             dyn_err1,
             fb_err1,
             fb_err2,
+            gap2,
+            gap1,
+            unmatched2,
+            unmatched1,
             dyn_prob1,
             dyn_prob2,
         })
@@ -278,15 +310,16 @@ impl Geometry {
         self.t_21.inverse()
     }
 
-    /// Masks at dynamic threshold `tau` and occlusion threshold `t` (pixels). With both orders
-    /// the dynamic masks leave out occluded pixels: a point hidden in the other view has no true
-    /// match, and its pointmap flow (to the nearest visible point) says nothing about its motion.
+    /// Masks at dynamic threshold `tau` and occlusion threshold `t` (pixels). The dynamic masks
+    /// leave out unmatched pixels and, with both orders, occluded ones: a point hidden in the
+    /// other view has no true match, and its pointmap flow (to the nearest visible point) says
+    /// nothing about its motion.
     pub fn masks(&self, tau: f32, t: f32) -> Masks {
         let occ1 = self.fb_err1.as_ref().map(|e| threshold(e, t));
         let occ2 = self.fb_err2.as_ref().map(|e| threshold(e, t));
-        let visible_dynamic = |err: &ScalarMap, occ: Option<&Mask>| {
+        let visible_dynamic = |err: &ScalarMap, unmatched: Option<&Mask>, occ: Option<&Mask>| {
             let mut m = threshold(err, tau);
-            if let Some(o) = occ {
+            for o in [unmatched, occ].into_iter().flatten() {
                 m.data.iter_mut().zip(&o.data).for_each(|(d, &o)| *d &= !o);
             }
             m
@@ -294,8 +327,8 @@ impl Geometry {
         Masks {
             tau,
             t,
-            dyn1: self.dyn_err1.as_ref().map(|e| visible_dynamic(e, occ1.as_ref())),
-            dyn2: visible_dynamic(&self.dyn_err2, occ2.as_ref()),
+            dyn1: self.dyn_err1.as_ref().map(|e| visible_dynamic(e, self.unmatched1.as_ref(), occ1.as_ref())),
+            dyn2: visible_dynamic(&self.dyn_err2, Some(&self.unmatched2), occ2.as_ref()),
             occ1,
             occ2,
         }

@@ -13,30 +13,55 @@
 //! yellow–green 6, green–cyan 4, cyan–blue 11, blue–magenta 13, magenta–red 6): hue = direction,
 //! saturation = magnitude / max magnitude, over-range vectors darkened to 75 %, unknown = black.
 
-use super::map::{FlowMap, Map, PointMap, is_finite2, is_finite3};
+use super::map::{FlowMap, Map, PointMap, ScalarMap, is_finite2, is_finite3};
 use crate::nn::PointIndex;
+
+/// The matches of every query pixel in a target pointmap (see [`pointmap_matches`]).
+#[derive(Clone, Debug)]
+pub struct PointmapMatches {
+    /// Offset to the matched target position (sub-pixel when refined); NaN = no match.
+    pub flow: FlowMap,
+    /// 3D distance from the query point to its match (the refined bilinear point when refined),
+    /// pointmap units; NaN = no match.
+    pub residual: ScalarMap,
+    /// The nearest target pixel (index into the target map) before refinement.
+    pub nearest: Map<Option<usize>>,
+}
 
 /// For each query pixel, the offset to the target pixel whose point is nearest (refined to
 /// sub-pixel positions when `subpixel`); unknown (NaN) where the query point is not finite or
 /// the target has no finite point.
 pub fn pointmap_flow(queries: &PointMap, targets: &PointMap, subpixel: bool) -> FlowMap {
+    pointmap_matches(queries, targets, subpixel).flow
+}
+
+/// [`pointmap_flow`] with the distance of each match and the nearest target pixel kept.
+pub fn pointmap_matches(queries: &PointMap, targets: &PointMap, subpixel: bool) -> PointmapMatches {
     let index = PointIndex::new(&targets.data, None);
     let tw = targets.width;
     let hits = index.nearest_all(&queries.data);
-    let data = hits
-        .iter()
-        .enumerate()
-        .map(|(i, h)| match h {
+    let (mut flow, mut residual) = (Vec::with_capacity(hits.len()), Vec::with_capacity(hits.len()));
+    for (i, h) in hits.iter().enumerate() {
+        match h {
             Some(n) => {
                 let (qx, qy) = (i % queries.width, i / queries.width);
                 let (tx, ty) = (n.index % tw, n.index / tw);
-                let d = if subpixel { refine(targets, tx, ty, &queries.data[i], n.dist_sq) } else { [0.0; 2] };
-                [tx as f32 + d[0] - qx as f32, ty as f32 + d[1] - qy as f32]
+                let (d, dist_sq) = if subpixel { refine(targets, tx, ty, &queries.data[i], n.dist_sq) } else { ([0.0; 2], n.dist_sq) };
+                flow.push([tx as f32 + d[0] - qx as f32, ty as f32 + d[1] - qy as f32]);
+                residual.push(dist_sq.sqrt());
             }
-            None => [f32::NAN; 2],
-        })
-        .collect();
-    Map { width: queries.width, height: queries.height, data }
+            None => {
+                flow.push([f32::NAN; 2]);
+                residual.push(f32::NAN);
+            }
+        }
+    }
+    let (w, h) = (queries.width, queries.height);
+    PointmapMatches {
+        flow: Map { width: w, height: h, data: flow },
+        residual: Map { width: w, height: h, data: residual },
+        nearest: Map { width: w, height: h, data: hits.iter().map(|n| n.map(|n| n.index)).collect() },
+    }
 }
 
 /// Bilinear value and its derivatives in x and y at `(x, y)` (inside `[0, W−1] × [0, H−1]`).
@@ -58,10 +83,11 @@ fn bilinear_jet(m: &PointMap, x: f32, y: f32) -> Option<([f32; 3], [f32; 3], [f3
 }
 
 /// Sub-pixel offset in `[-1, 1]²` around target pixel `(tx, ty)` whose bilinear point is nearest
-/// to `q` (`dist_sq` = squared distance of the pixel's own point); `[0, 0]` when nothing is nearer.
-fn refine(targets: &PointMap, tx: usize, ty: usize, q: &[f32; 3], dist_sq: f32) -> [f32; 2] {
+/// to `q` (`dist_sq` = squared distance of the pixel's own point), with its squared distance;
+/// `[0, 0]` and `dist_sq` when nothing is nearer.
+fn refine(targets: &PointMap, tx: usize, ty: usize, q: &[f32; 3], dist_sq: f32) -> ([f32; 2], f32) {
     if targets.width < 2 || targets.height < 2 {
-        return [0.0; 2];
+        return ([0.0; 2], dist_sq);
     }
     let (txf, tyf) = (tx as f32, ty as f32);
     let (lo_x, hi_x) = ((txf - 1.0).max(0.0), (txf + 1.0).min((targets.width - 1) as f32));
@@ -85,7 +111,7 @@ fn refine(targets: &PointMap, tx: usize, ty: usize, q: &[f32; 3], dist_sq: f32) 
         x = (x + (a22 * b1 - a12 * b2) / det).clamp(lo_x, hi_x);
         y = (y + (a11 * b2 - a12 * b1) / det).clamp(lo_y, hi_y);
     }
-    best.0
+    best
 }
 
 const RY: usize = 15;

@@ -8,6 +8,18 @@
 //! * Occlusion mask (forward–backward check): `p' = p + f(p)`, `p'' = p' + b(p')` with `b`
 //!   sampled bilinearly, occluded when `‖p'' − p‖ > t`, when `p'` leaves the other image or when
 //!   either flow is unknown there.
+//! * Unmatched mask (one order is enough): a query pixel whose point `X` (in the target's frame)
+//!   has no counterpart among the target's points. With both orders the occlusion mask finds
+//!   such pixels; with one there is only `X` and its nearest target point, which for a pixel
+//!   unseen in the target view (disoccluded background, the strip outside the target image) is
+//!   some unrelated point whose flow says nothing about motion. Unmatched = `X` is farther from
+//!   its match than `gap` times the target's local point spacing there ([`point_spacing`]),
+//!   **and** the target camera cannot see it: it projects outside the target image, or behind
+//!   the target's surface there (deeper by more than [`BEHIND_MARGIN`]). The second test keeps
+//!   two kinds of pixels matched that the distance alone would not: points on the target's
+//!   surface whose depth is off by the network's noise, and points in front of the target's
+//!   surface, which the target camera saw through, so they must have moved there (a moving
+//!   object the network did not align, as DUSt3R predicts it): those are dynamic candidates.
 //!
 //! The per-pixel errors ([`dynamic_error`], [`fb_error`]) are kept apart from the thresholds so
 //! that masks can be recomputed cheaply when τ or t change.
@@ -15,7 +27,8 @@
 use nalgebra::{Isometry3, Point3};
 
 use super::camera::Intrinsics;
-use super::map::{FlowMap, Map, Mask, ScalarMap, inside, is_finite2};
+use super::flow::PointmapMatches;
+use super::map::{FlowMap, Map, Mask, PointMap, ScalarMap, inside, is_finite2, is_finite3};
 use crate::error::Result;
 
 /// Camera-induced flow of every source pixel; unknown (NaN) where the depth is invalid or the
@@ -95,4 +108,73 @@ pub fn dynamic_mask(cam_flow: &FlowMap, flow: &FlowMap, tau: f32) -> Result<Mask
 /// The occlusion mask of `f`'s view from the forward–backward check with threshold `t`.
 pub fn occlusion_mask(f: &FlowMap, b: &FlowMap, t: f32) -> Mask {
     threshold(&fb_error(f, b), t)
+}
+
+/// Relative depth by which a point must lie behind the target's surface to count as hidden
+/// there: well above the few percent by which two heads' depths of one surface differ, well
+/// below the depth ratio of a disoccluded surface to its occluder.
+pub const BEHIND_MARGIN: f32 = 0.05;
+
+/// The local point spacing of a pointmap: per image axis the distance to the nearer of the two
+/// neighbours (so that a depth edge on one side does not count), then the finer of the two axes
+/// (one pixel's footprint across a surface, even one seen at a grazing angle). NaN where the
+/// point or its neighbours are missing.
+pub fn point_spacing(points: &PointMap) -> ScalarMap {
+    let (w, h) = (points.width, points.height);
+    let dist = |a: &[f32; 3], b: &[f32; 3]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+    Map::from_fn(w, h, |x, y| {
+        let p = points.get(x, y);
+        if !is_finite3(p) {
+            return f32::NAN;
+        }
+        let nearer = |a: Option<(usize, usize)>, b: Option<(usize, usize)>| {
+            [a, b].into_iter().flatten().map(|(u, v)| dist(p, points.get(u, v))).filter(|d| d.is_finite()).fold(f32::NAN, f32::min)
+        };
+        let sx = nearer(x.checked_sub(1).map(|u| (u, y)), (x + 1 < w).then(|| (x + 1, y)));
+        let sy = nearer(y.checked_sub(1).map(|v| (x, v)), (y + 1 < h).then(|| (x, y + 1)));
+        sx.min(sy)
+    })
+}
+
+/// Each match's 3D distance in units of the target's local point spacing at the matched pixel
+/// (NaN without a match or a spacing).
+pub fn match_gap(matches: &PointmapMatches, target_spacing: &ScalarMap) -> ScalarMap {
+    Map {
+        width: matches.residual.width,
+        height: matches.residual.height,
+        data: matches
+            .residual
+            .data
+            .iter()
+            .zip(&matches.nearest.data)
+            .map(|(&r, n)| match n {
+                Some(j) => r / target_spacing.data[*j],
+                None => f32::NAN,
+            })
+            .collect(),
+    }
+}
+
+/// Query pixels with no counterpart in the target view (module doc): `gap` (from [`match_gap`])
+/// above `max_gap`, and the query point outside the target image or behind `targets`' surface
+/// at the pixel it projects to through `k_target`.
+pub fn unmatched_mask(queries: &PointMap, gap: &ScalarMap, targets: &PointMap, k_target: &Intrinsics, max_gap: f32) -> Result<Mask> {
+    queries.check_size(gap, "unmatched mask: query points vs gaps")?;
+    let (tw, th) = (targets.width, targets.height);
+    let unseen = |p: &[f32; 3]| {
+        let Some(q) = k_target.project(&nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)) else { return true };
+        let (x, y) = (q.x as f32, q.y as f32);
+        if !inside(tw, th, x, y) {
+            return true;
+        }
+        let (px, py) = ((x.round().max(0.0) as usize).min(tw - 1), (y.round().max(0.0) as usize).min(th - 1));
+        // No target point there: the target saw nothing, as if infinitely far: not behind.
+        let d = targets.get(px, py)[2];
+        d.is_finite() && d > 0.0 && p[2] > d * (1.0 + BEHIND_MARGIN)
+    };
+    Ok(Map {
+        width: queries.width,
+        height: queries.height,
+        data: queries.data.iter().zip(&gap.data).map(|(p, &g)| g > max_gap && unseen(p)).collect(),
+    })
 }
