@@ -68,7 +68,7 @@ fn view_correspondences() {
     snap(s, ViewKind::Correspondences, "view_correspondences");
 }
 
-/// The dynamic and flow views are wider than the others: five and four tiles per row.
+/// The dynamic and flow views are wider than the others: six and four tiles per row.
 const DYNAMIC_SIZE: [u32; 2] = [720, 400];
 
 fn snap_sized(st: AppState, view: ViewKind, name: &str, size: [u32; 2]) {
@@ -129,7 +129,7 @@ fn a_dynamic_head_is_shown_beside_the_derived_mask() {
     assert!(std::sync::Arc::ptr_eq(&cloud, &st.scene.as_ref().unwrap().cloud), "the 3D view colours by the head");
     let cols = columns(st.dynamic.as_ref().unwrap());
     let head = cols.iter().position(|&c| c == Column::Mask(MaskKind::HeadProb)).expect("a head column");
-    assert_eq!(head, 3, "right after the derived dynamic and occlusion masks");
+    assert_eq!(head, 4, "right after the derived dynamic, occlusion and unmatched masks");
 
     let mut h = harness(Canvas { state: st, view: ViewKind::Dynamic }, DYNAMIC_SIZE);
     h.run_steps(2);

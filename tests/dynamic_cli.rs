@@ -278,8 +278,9 @@ fn analyze_with_one_order_writes_the_unmatched_pixels() {
 fn analyze_checks_its_thresholds() {
     let d = &data().dir;
     let (_out_dir, out) = dir("analyze-bad-tau");
+    let out = out.join("never");
     for (flag, value) in [("--tau", "-1"), ("--t", "inf"), ("--unmatched-gap", "0"), ("--conf-threshold", "nan")] {
-        let (ok, _, err) = d2viz(&["analyze", "--pred", s(&d.join("fwd.safetensors")), "--out", s(&out), flag, value]);
+        let (ok, _, err) = d2viz(&["analyze", "--pred", s(&d.join("fwd.safetensors")), "--out", s(&out), &format!("{flag}={value}")]);
         assert!(!ok && err.contains(flag) && err.contains(value), "{flag} {value}: {err}");
         assert!(!out.exists(), "{flag} {value}: wrote output");
     }

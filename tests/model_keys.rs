@@ -103,33 +103,37 @@ fn a_dynamic_head_cut_from_the_main_head_gives_its_raw_channel() {
         };
         ck.tensors.insert(format!("{}.{rest}", d2viz::model::DYN_HEAD_PREFIX), cut);
     }
-    let engine = Engine::from_checkpoint(&ck, BackendChoice::Cpu).expect("loads");
-    assert!(engine.has_dyn_head());
-    assert!(engine.warnings.is_empty(), "every key is used: {:?}", engine.warnings);
-    // Two sizes, so that a head applied to the wrong view's tokens cannot pass.
-    let (img1, img2) = (image(48, 64, 1), image(64, 48, 2));
-    let out = engine.forward(&img1, &img2, &ForwardOptions::default()).expect("forward");
-    for (v, raw, logits, (h, w)) in [(1, &out.raw1, &out.dyn1, (48, 64)), (2, &out.raw2, &out.dyn2, (64, 48))] {
-        let logits = logits.as_ref().expect("dyn logits");
-        assert_eq!(logits.shape, [1, h, w], "view {v}");
-        assert_eq!(raw.shape, [4, h, w], "view {v}");
-        let want = &raw.data[CHANNEL * h * w..(CHANNEL + 1) * h * w];
-        // The same convolutions on the same tokens; only the last 1×1 conv has one output
-        // channel instead of four, which may change the GEMM's summation order: f32 rounding.
-        let spread = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-        assert!(spread > 0.1, "view {v}: the channel is not flat ({spread})");
-        let worst = logits.data.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-        assert!(worst <= 1e-5 * spread.max(1.0), "view {v}: logits differ from raw channel {CHANNEL} by {worst}");
-    }
-    let pred = engine
-        .prediction(d2viz::prediction::ViewInput { img: img1 }, d2viz::prediction::ViewInput { img: img2 }, out)
-        .expect("prediction");
-    // The prediction keeps the logits raw, while its confidence is 1 + exp of the same channel.
-    for (v, logits, conf) in [(1, &pred.dyn_logit1, &pred.conf1), (2, &pred.dyn_logit2, &pred.conf2)] {
-        let logits = logits.as_ref().expect("prediction logits");
-        assert_eq!(logits.shape[1..], conf.shape[1..], "view {v}");
-        for (l, c) in logits.data.iter().zip(&conf.data) {
-            assert!((1.0 + l.exp() - c).abs() <= 1e-5 * c, "view {v}: 1 + exp({l}) vs confidence {c}");
+    // Both backends (the GPU one on lavapipe here): each head runs as that backend's DPT code.
+    for backend in [BackendChoice::Cpu, BackendChoice::Gpu] {
+        let engine = Engine::from_checkpoint(&ck, backend).expect("loads");
+        assert!(engine.has_dyn_head());
+        assert!(engine.warnings.is_empty(), "every key is used: {:?}", engine.warnings);
+        // Two sizes, so that a head applied to the wrong view's tokens cannot pass.
+        let (img1, img2) = (image(48, 64, 1), image(64, 48, 2));
+        let out = engine.forward(&img1, &img2, &ForwardOptions::default()).expect("forward");
+        for (v, raw, logits, (h, w)) in [(1, &out.raw1, &out.dyn1, (48, 64)), (2, &out.raw2, &out.dyn2, (64, 48))] {
+            let logits = logits.as_ref().expect("dyn logits");
+            assert_eq!(logits.shape, [1, h, w], "{backend:?} view {v}");
+            assert_eq!(raw.shape, [4, h, w], "{backend:?} view {v}");
+            let want = &raw.data[CHANNEL * h * w..(CHANNEL + 1) * h * w];
+            // The same convolutions on the same tokens; only the last 1×1 conv has one output
+            // channel instead of four, which may change a kernel's summation order: f32
+            // rounding at most (equal on the CPU backend here).
+            let spread = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            assert!(spread > 0.1, "{backend:?} view {v}: the channel is flat ({spread})");
+            let worst = logits.data.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(worst <= 1e-5 * spread.max(1.0), "{backend:?} view {v}: logits differ from raw channel {CHANNEL} by {worst}");
+        }
+        let pred = engine
+            .prediction(d2viz::prediction::ViewInput { img: img1 }, d2viz::prediction::ViewInput { img: img2 }, out)
+            .expect("prediction");
+        // The prediction keeps the logits raw, while its confidence is 1 + exp of the same channel.
+        for (v, logits, conf) in [(1, &pred.dyn_logit1, &pred.conf1), (2, &pred.dyn_logit2, &pred.conf2)] {
+            let logits = logits.as_ref().expect("prediction logits");
+            assert_eq!(logits.shape[1..], conf.shape[1..], "{backend:?} view {v}");
+            for (l, c) in logits.data.iter().zip(&conf.data) {
+                assert!((1.0 + l.exp() - c).abs() <= 1e-5 * c, "{backend:?} view {v}: 1 + exp({l}) vs confidence {c}");
+            }
         }
     }
 }
