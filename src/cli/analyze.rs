@@ -69,6 +69,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         subpixel_flow: !args.whole_pixel_flow,
         unmatched_gap: args.unmatched_gap,
     };
+    // The output folder before any network run, so that none is lost to it.
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let (forward, reverse) = match (&args.model, &args.pred) {
         (Some(model), _) => {
             let [img1, img2] = args.images.as_slice() else { anyhow::bail!("--model needs two images") };

@@ -70,6 +70,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let patch = engine.config().patch_size;
     let q1 = q1.map(|q| q.indices(v1.grid(patch))).transpose()?;
     let q2 = q2.map(|q| q.indices(v2.grid(patch))).transpose()?;
+    // And the output folders, so that no run is lost to a path that cannot be written.
+    for path in [Some(&args.out), args.ply.as_ref(), args.glb.as_ref()].into_iter().flatten() {
+        create_parent(path)?;
+    }
+    if let Some(dir) = &args.maps {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
     let keep_attention = args.attn_queries1.is_some() || args.attn_queries2.is_some();
     let bar = super::progress_bar();
     let progress_bar = bar.clone();
@@ -85,18 +92,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let pred = engine.run_inputs(v1, v2, &opts);
     bar.finish_and_clear();
     let pred = pred?;
-    create_parent(&args.out)?;
     pred.save(&args.out, q1.as_deref(), q2.as_deref()).with_context(|| format!("writing {}", args.out.display()))?;
     eprintln!("wrote {}", args.out.display());
     if args.ply.is_some() || args.glb.is_some() {
         let points = export::prediction_points(&pred, args.min_conf);
         if let Some(path) = &args.ply {
-            create_parent(path)?;
             export::ply::write_ply(path, &points)?;
             eprintln!("wrote {} ({} points)", path.display(), points.len());
         }
         if let Some(path) = &args.glb {
-            create_parent(path)?;
             export::glb::write_glb(path, &points)?;
             eprintln!("wrote {} ({} points)", path.display(), points.len());
         }
@@ -104,7 +108,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(dir) = &args.maps {
         let maps = export::maps::prediction_maps(&pred);
         let refs: Vec<Map<'_>> = maps.iter().map(|(n, w, h, d)| Map { name: n, width: *w, height: *h, data: d }).collect();
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         export::maps::write_maps_safetensors(&dir.join("maps.safetensors"), &refs)?;
         export::maps::write_maps_png16(dir, &refs)?;
         eprintln!("wrote {}/maps.safetensors and {{depth,conf}}{{1,2}}.png", dir.display());
