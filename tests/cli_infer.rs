@@ -149,14 +149,19 @@ fn bad_inputs_fail_with_one_line() {
     assert!(!out.exists(), "no output is written on failure");
 }
 
-/// A safetensors file of `(name, shape, f32 or i32 values)`.
-fn write_safetensors(path: &Path, tensors: &[(&str, Vec<usize>, Result<Vec<f32>, Vec<i32>>)]) {
+enum Values {
+    F32(Vec<f32>),
+    I32(Vec<i32>),
+}
+
+/// A safetensors file of `(name, shape, values)`.
+fn write_safetensors(path: &Path, tensors: &[(&str, Vec<usize>, Values)]) {
     let bytes: Vec<(String, Vec<u8>, safetensors::Dtype, Vec<usize>)> = tensors
         .iter()
         .map(|(name, shape, v)| {
             let (data, dtype) = match v {
-                Ok(f) => (f.iter().flat_map(|x| x.to_le_bytes()).collect(), safetensors::Dtype::F32),
-                Err(i) => (i.iter().flat_map(|x| x.to_le_bytes()).collect(), safetensors::Dtype::I32),
+                Values::F32(f) => (f.iter().flat_map(|x| x.to_le_bytes()).collect(), safetensors::Dtype::F32),
+                Values::I32(i) => (i.iter().flat_map(|x| x.to_le_bytes()).collect(), safetensors::Dtype::I32),
             };
             (name.to_string(), data, dtype, shape.clone())
         })
@@ -183,14 +188,14 @@ fn flags_are_checked_before_the_network_runs() {
     // Ranges once the inputs are read, before the network: this view 2 (48×70) is no multiple of
     // the patch size, which the network would refuse with another error.
     let (_in_dir, inputs) = tmp("odd.safetensors");
-    let zeros = |n: usize| Ok(vec![0f32; n]);
+    let zeros = |n: usize| Values::F32(vec![0f32; n]);
     write_safetensors(
         &inputs,
         &[
             ("view1.img", vec![1, 3, 64, 64], zeros(3 * 64 * 64)),
             ("view2.img", vec![1, 3, 48, 70], zeros(3 * 48 * 70)),
-            ("view1.true_shape", vec![1, 2], Err(vec![64, 64])),
-            ("view2.true_shape", vec![1, 2], Err(vec![48, 70])),
+            ("view1.true_shape", vec![1, 2], Values::I32(vec![64, 64])),
+            ("view2.true_shape", vec![1, 2], Values::I32(vec![48, 70])),
         ],
     );
     let e = run_err(&["infer", "--model", p(&model), "--inputs", p(&inputs), "--out", p(&out), "--backend", "cpu", "--attn-queries2", "3,5000"]);

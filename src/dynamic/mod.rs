@@ -27,7 +27,8 @@
 //! * [`nn`]: nearest neighbours in 3D (k-d tree), reciprocal matches.
 //! * [`camera`]: intrinsics, Weiszfeld focal, PnP-RANSAC.
 //! * [`flow`]: pointmap flow (nearest neighbours), flow colour wheel and arrows.
-//! * [`masks`]: camera-induced flow, dynamic mask, forward–backward occlusion mask.
+//! * [`masks`]: camera-induced flow, dynamic mask, forward–backward occlusion mask, one-order
+//!   unmatched mask.
 //! * [`analysis`]: the entry point for a prediction ([`analyze`]), split into an expensive
 //!   [`analysis::Geometry`] (NN search, PnP) and cheap thresholding ([`analysis::Geometry::masks`]).
 //! * [`sdap`]: SDAP targets from ground truth, the paper's losses.
