@@ -178,6 +178,42 @@ impl Engine {
         }
     }
 
+    /// The encoder alone on several preprocessed images `[1, 3, H, W]` in one stacked pass: each
+    /// image's encoder tokens `[N, C]`, kept on the host, to be decoded in all its pairs by
+    /// [`Self::run_encoded`] (a sequence encodes each image once, not once per pair).
+    pub fn encode(&self, imgs: &[&HostTensor], cancel: Option<&AtomicBool>) -> Result<Vec<HostTensor>> {
+        use crate::backend::Backend;
+        match &self.net {
+            Net::Cpu(b, m) => m.encode(b, imgs, cancel)?.iter().map(|t| b.download(t)).collect(),
+            Net::Gpu(b, m) => m.encode(b, imgs, cancel)?.iter().map(|t| b.download(t)).collect(),
+        }
+    }
+
+    /// Decoder and heads on two views' encoder tokens from [`Self::encode`]: the prediction
+    /// [`Self::run_inputs`] gives for the two views.
+    pub fn run_encoded(&self, view1: ViewInput, enc1: &HostTensor, view2: ViewInput, enc2: &HostTensor, opts: &RunOptions) -> Result<Prediction> {
+        use crate::backend::Backend;
+        let progress = opts.progress.clone();
+        let report = move |stage: &str, fraction: f32| {
+            if let Some(p) = &progress {
+                p(Progress { stage: stage.to_string(), fraction });
+            }
+        };
+        let fopts = ForwardOptions {
+            keep_attention: opts.keep_attention,
+            progress: Some(&report),
+            cancel: opts.cancel.as_deref(),
+            ..Default::default()
+        };
+        let p = self.config().patch_size;
+        let (g1, g2) = (view1.grid(p), view2.grid(p));
+        let out = match &self.net {
+            Net::Cpu(b, m) => m.decode(b, &b.upload(enc1.view())?, g1, &b.upload(enc2.view())?, g2, &fopts)?,
+            Net::Gpu(b, m) => m.decode(b, &b.upload(enc1.view())?, g1, &b.upload(enc2.view())?, g2, &fopts)?,
+        };
+        self.prediction(view1, view2, out)
+    }
+
     /// Post-process raw head outputs into a [`Prediction`].
     pub fn prediction(&self, view1: ViewInput, view2: ViewInput, out: ForwardOutput) -> Result<Prediction> {
         let c = self.config();

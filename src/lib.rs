@@ -20,6 +20,7 @@ pub mod nn;
 pub mod prediction;
 pub mod preprocess;
 pub mod render;
+pub mod scene;
 pub mod tensor;
 
 pub use error::{Error, Result};

@@ -215,12 +215,20 @@ pub mod keys {
     pub const CONF2: &str = "pred2.conf";
     pub const DYN1: &str = "pred1.dyn_logit";
     pub const DYN2: &str = "pred2.dyn_logit";
+    /// Frame index of each view in a sequence (int32 `[1]`; `infer --idx I,J`).
+    pub const VIEW1_IDX: &str = "view1.idx";
+    pub const VIEW2_IDX: &str = "view2.idx";
 }
 
 impl Prediction {
     /// Write the `infer --out` contract. Attention rows are written for the listed query tokens
     /// of each direction (when q/k were kept).
     pub fn save(&self, path: &Path, queries1: Option<&[usize]>, queries2: Option<&[usize]>) -> Result<()> {
+        self.save_indexed(path, queries1, queries2, None)
+    }
+
+    /// [`Self::save`] plus the views' frame indices in a sequence (`view1.idx`, `view2.idx`).
+    pub fn save_indexed(&self, path: &Path, queries1: Option<&[usize]>, queries2: Option<&[usize]>, idx: Option<(usize, usize)>) -> Result<()> {
         let mut f32s: Vec<(String, HostTensor)> = vec![
             (keys::VIEW1_IMG.into(), self.view1.img.clone()),
             (keys::VIEW2_IMG.into(), self.view2.img.clone()),
@@ -239,6 +247,11 @@ impl Prediction {
             (keys::VIEW1_TRUE_SHAPE.into(), vec![1, 2], vec![self.view1.height() as i32, self.view1.width() as i32]),
             (keys::VIEW2_TRUE_SHAPE.into(), vec![1, 2], vec![self.view2.height() as i32, self.view2.width() as i32]),
         ];
+        if let Some((i, j)) = idx {
+            let to_i32 = |v: usize| i32::try_from(v).map_err(|_| Error::invalid(format!("frame index {v} does not fit in int32")));
+            i32s.push((keys::VIEW1_IDX.into(), vec![1], vec![to_i32(i)?]));
+            i32s.push((keys::VIEW2_IDX.into(), vec![1], vec![to_i32(j)?]));
+        }
         for (dir, q) in [(Direction::OneToTwo, queries1), (Direction::TwoToOne, queries2)] {
             let Some(q) = q else { continue };
             let rows = if let Some(att) = &self.attention {
@@ -307,6 +320,25 @@ impl Prediction {
             }
         }
         Ok(Self { view1, view2, pts3d1, conf1, pts3d2, conf2, dyn_logit1, dyn_logit2, attention: None, attn_rows })
+    }
+}
+
+/// The frame indices `(view1.idx, view2.idx)` of an `infer --out` file, `None` when it has none.
+pub fn load_view_indices(path: &Path) -> Result<Option<(usize, usize)>> {
+    let file = SafetensorsFile::open(path)?;
+    let read = |key: &str| -> Result<Option<usize>> {
+        match file.i32_opt(key)? {
+            None => Ok(None),
+            Some(v) => match v[..] {
+                [i] if i >= 0 => Ok(Some(i as usize)),
+                _ => Err(Error::file(path, format!("`{key}` is {v:?}, expected one non-negative frame index"))),
+            },
+        }
+    };
+    match (read(keys::VIEW1_IDX)?, read(keys::VIEW2_IDX)?) {
+        (Some(i), Some(j)) => Ok(Some((i, j))),
+        (None, None) => Ok(None),
+        _ => Err(Error::file(path, format!("has only one of `{}` and `{}`", keys::VIEW1_IDX, keys::VIEW2_IDX))),
     }
 }
 

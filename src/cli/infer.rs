@@ -50,6 +50,16 @@ pub struct Args {
     /// Keep only points with raw confidence at least this in `--ply` / `--glb` (default: all).
     #[arg(long)]
     pub min_conf: Option<f32>,
+    /// Frame indices of view 1 and view 2 in a sequence, written as `view1.idx` / `view2.idx`
+    /// (what `d2viz align` reads).
+    #[arg(long, value_name = "I,J", default_value = "0,1", value_parser = parse_idx)]
+    pub idx: (usize, usize),
+}
+
+fn parse_idx(s: &str) -> Result<(usize, usize), String> {
+    let (a, b) = s.split_once(',').ok_or_else(|| format!("`{s}` is not I,J (two frame indices)"))?;
+    let p = |t: &str| t.trim().parse::<usize>().map_err(|_| format!("`{}` is not a frame index", t.trim()));
+    Ok((p(a)?, p(b)?))
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -80,7 +90,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let q1 = args.attn_queries1.as_deref().map(|s| parse_queries(s, n1.0 * n1.1, "--attn-queries1")).transpose()?;
     let q2 = args.attn_queries2.as_deref().map(|s| parse_queries(s, n2.0 * n2.1, "--attn-queries2")).transpose()?;
     create_parent(&args.out)?;
-    pred.save(&args.out, q1.as_deref(), q2.as_deref()).with_context(|| format!("writing {}", args.out.display()))?;
+    pred.save_indexed(&args.out, q1.as_deref(), q2.as_deref(), Some(args.idx)).with_context(|| format!("writing {}", args.out.display()))?;
     eprintln!("wrote {}", args.out.display());
     if args.ply.is_some() || args.glb.is_some() {
         let points = export::prediction_points(&pred, args.min_conf);

@@ -2,10 +2,12 @@
 //! engine, the snapshot mode and the dynamic-scene tools without a window. This is the binary's
 //! edge: errors become `anyhow` here and one line on stderr in `main`.
 
+pub mod align;
 pub mod analyze;
 pub mod bench;
 pub mod eval;
 pub mod infer;
+pub mod reconstruct;
 pub mod sdap;
 pub mod snapshot;
 
@@ -41,6 +43,10 @@ pub enum Command {
     Sdap(sdap::Args),
     /// Depth and flow metrics of a prediction against ground truth (JSON on stdout).
     Eval(eval::Args),
+    /// Align `infer` outputs of a sequence's pairs into one scene (trajectory, COLMAP, GLB, PLY, depth).
+    Align(align::Args),
+    /// Images or a folder of frames → pairs → one aligned scene, in every output format.
+    Reconstruct(reconstruct::Args),
 }
 
 /// A stage-naming progress bar on stderr (0..1000), hidden when stderr is not a terminal.
@@ -61,6 +67,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Analyze(a)) => analyze::run(a),
         Some(Command::Sdap(a)) => sdap::run(a),
         Some(Command::Eval(a)) => eval::run(a),
+        Some(Command::Align(a)) => align::run(a),
+        Some(Command::Reconstruct(a)) => reconstruct::run(a),
         None => crate::app::run_native(cli.model, cli.images),
     }
 }

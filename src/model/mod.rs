@@ -23,7 +23,7 @@ pub mod weights;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use crate::backend::{Act, Backend};
+use crate::backend::{Act, Backend, DeviceTensor};
 use crate::config::{HeadType, ModelConfig};
 use crate::error::{Error, Result};
 use crate::prediction::{CrossAttnLayer, CrossAttention};
@@ -187,70 +187,109 @@ impl<B: Backend> Dust3r<B> {
     /// Run the network on two preprocessed images `[1, 3, H, W]` (each view its own size).
     pub fn forward(&self, b: &B, img1: &HostTensor, img2: &HostTensor, opts: &ForwardOptions<'_>) -> Result<ForwardOutput> {
         let c = &self.config;
-        let p = c.patch_size;
-        let grid1 = grid_of(img1, p, "view 1")?;
-        let grid2 = grid_of(img2, p, "view 2")?;
-        let total_steps = (c.enc_depth + c.dec_depth + 2 + 2 * self.dyn_head.is_some() as usize) as f32;
-        let mut step = 0f32;
-        let mut advance = |stage: &str| -> Result<()> {
-            if opts.cancel.is_some_and(|f| f.load(Ordering::Relaxed)) {
-                return Err(Error::Cancelled);
-            }
-            step += 1.0;
-            if let Some(cb) = opts.progress {
-                cb(stage, step / total_steps);
-            }
-            Ok(())
-        };
-        let mut trace = Trace::new(opts.trace);
-        let mut stage_seconds = Vec::new();
-        let mut clock = Instant::now();
-        let mut lap = |name: &str, b: &B| -> Result<()> {
-            if opts.time_stages {
-                b.sync()?;
-                stage_seconds.push((name.to_string(), clock.elapsed().as_secs_f64()));
-                clock = Instant::now();
-            }
-            Ok(())
-        };
+        let grid1 = grid_of(img1, c.patch_size, "view 1")?;
+        let grid2 = grid_of(img2, c.patch_size, "view 2")?;
+        let mut run = Run::new(self.total_steps(true), opts);
+        // Both views stacked through the encoder, so every weight is read once per pair.
+        let enc = self.encode_stacked(b, &[img1, img2], &[grid1, grid2], &mut run)?;
+        run.trace.push(|| "view1.enc_out".into(), &enc[0]);
+        run.trace.push(|| "view2.enc_out".into(), &enc[1]);
+        run.lap("encoder", b)?;
+        self.decode_run(b, &enc[0], grid1, &enc[1], grid2, run)
+    }
 
-        let max_pos = grid1.0.max(grid1.1).max(grid2.0).max(grid2.1);
+    /// The encoder alone on several images `[1, 3, H, W]` stacked through one pass (each image
+    /// attends only to itself, as in [`Self::forward`]): each image's tokens `[N, C]` after
+    /// `enc_norm`, to be decoded in any number of pairs by [`Self::decode`]. DUSt3R encodes each
+    /// view on its own, so a sequence needs one encoder pass per image, not two per pair.
+    pub fn encode(&self, b: &B, imgs: &[&HostTensor], cancel: Option<&AtomicBool>) -> Result<Vec<B::Tensor>> {
+        let grids = imgs
+            .iter()
+            .enumerate()
+            .map(|(i, img)| grid_of(img, self.config.patch_size, &format!("image {}", i + 1)))
+            .collect::<Result<Vec<_>>>()?;
+        let opts = ForwardOptions { cancel, ..Default::default() };
+        let mut run = Run::new(self.config.enc_depth as f32, &opts);
+        self.encode_stacked(b, imgs, &grids, &mut run)
+    }
+
+    /// Decoder and heads on two images' encoder tokens (from [`Self::encode`]): the same outputs
+    /// as [`Self::forward`] on the two images. `grid1`/`grid2` are the token grids `(Hp, Wp)`.
+    pub fn decode(
+        &self,
+        b: &B,
+        enc1: &B::Tensor,
+        grid1: (usize, usize),
+        enc2: &B::Tensor,
+        grid2: (usize, usize),
+        opts: &ForwardOptions<'_>,
+    ) -> Result<ForwardOutput> {
+        for (t, g, what) in [(enc1, grid1, "view 1"), (enc2, grid2, "view 2")] {
+            if t.shape() != [g.0 * g.1, self.config.enc_embed_dim] {
+                return Err(Error::invalid(format!(
+                    "{what}: encoder tokens have shape {:?}, expected [{}, {}] for a {}×{} token grid",
+                    t.shape(),
+                    g.0 * g.1,
+                    self.config.enc_embed_dim,
+                    g.1,
+                    g.0
+                )));
+            }
+        }
+        let run = Run::new(self.total_steps(false), opts);
+        self.decode_run(b, enc1, grid1, enc2, grid2, run)
+    }
+
+    /// Progress steps of a pair: encoder blocks (when encoded here), decoder blocks, heads.
+    fn total_steps(&self, with_encoder: bool) -> f32 {
+        let c = &self.config;
+        (c.enc_depth * with_encoder as usize + c.dec_depth + 2 + 2 * self.dyn_head.is_some() as usize) as f32
+    }
+
+    fn encode_stacked(&self, b: &B, imgs: &[&HostTensor], grids: &[(usize, usize)], run: &mut Run<'_, B>) -> Result<Vec<B::Tensor>> {
+        let c = &self.config;
+        let max_pos = grids.iter().map(|g| g.0.max(g.1)).max().unwrap_or(1);
         let enc_rope = b.upload(rope::table(c.enc_embed_dim / c.enc_num_heads, c.rope_base, max_pos).view())?;
-        let dec_rope = b.upload(rope::table(c.dec_embed_dim / c.dec_num_heads, c.rope_base, max_pos).view())?;
-
-        // Encoder (siamese: same weights for both views), both views stacked row-wise so every
-        // weight is read once per pair.
-        let mut patches = Vec::with_capacity(2);
-        for (tag, img) in [("view1", img1), ("view2", img2)] {
+        // Encoder (siamese: same weights for every view), the views stacked row-wise.
+        let mut patches = Vec::with_capacity(imgs.len());
+        for (i, img) in imgs.iter().enumerate() {
             let shape = &img.shape[1..];
             let x = b.upload(crate::tensor::HostView { shape, data: &img.data })?;
             let x = self.patch_embed.forward(b, &x)?;
-            trace.push(|| format!("{tag}.patch_embed"), &x);
+            run.trace.push(|| format!("view{}.patch_embed", i + 1), &x);
             patches.push(x);
         }
-        let segments = [
-            Segment { rows: grid1.0 * grid1.1, grid_w: grid1.1 },
-            Segment { rows: grid2.0 * grid2.1, grid_w: grid2.1 },
-        ];
-        let mut x = b.concat_rows(&[&patches[0], &patches[1]])?;
+        let segments: Vec<Segment> = grids.iter().map(|g| Segment { rows: g.0 * g.1, grid_w: g.1 }).collect();
+        let mut x = b.concat_rows(&patches.iter().collect::<Vec<_>>())?;
         drop(patches);
         for blk in &self.enc_blocks {
             x = blk.forward(b, &x, &segments, &enc_rope)?;
-            advance("encoder")?;
+            run.advance("encoder")?;
         }
         let x = self.enc_norm.forward(b, &x)?;
-        let enc = b.split_rows(&x, &[segments[0].rows, segments[1].rows])?;
-        trace.push(|| "view1.enc_out".into(), &enc[0]);
-        trace.push(|| "view2.enc_out".into(), &enc[1]);
-        lap("encoder", b)?;
+        b.split_rows(&x, &segments.iter().map(|s| s.rows).collect::<Vec<_>>())
+    }
+
+    fn decode_run(
+        &self,
+        b: &B,
+        enc1: &B::Tensor,
+        grid1: (usize, usize),
+        enc2: &B::Tensor,
+        grid2: (usize, usize),
+        mut run: Run<'_, B>,
+    ) -> Result<ForwardOutput> {
+        let c = &self.config;
+        let max_pos = grid1.0.max(grid1.1).max(grid2.0).max(grid2.1);
+        let dec_rope = b.upload(rope::table(c.dec_embed_dim / c.dec_num_heads, c.rope_base, max_pos).view())?;
 
         // Decoder: both branches read the other view's previous-layer tokens.
-        let mut f1 = self.decoder_embed.forward(b, &enc[0], Act::None, None)?;
-        let mut f2 = self.decoder_embed.forward(b, &enc[1], Act::None, None)?;
-        trace.push(|| "view1.dec_embed".into(), &f1);
-        trace.push(|| "view2.dec_embed".into(), &f2);
-        let mut hooks1 = vec![enc[0].clone()];
-        let mut hooks2 = vec![enc[1].clone()];
+        let mut f1 = self.decoder_embed.forward(b, enc1, Act::None, None)?;
+        let mut f2 = self.decoder_embed.forward(b, enc2, Act::None, None)?;
+        run.trace.push(|| "view1.dec_embed".into(), &f1);
+        run.trace.push(|| "view2.dec_embed".into(), &f2);
+        let mut hooks1 = vec![enc1.clone()];
+        let mut hooks2 = vec![enc2.clone()];
         let mut attn_layers = Vec::new();
         for (i, (blk1, blk2)) in self.dec_blocks.iter().zip(&self.dec_blocks2).enumerate() {
             let s1 = Side { tokens: &f1, grid_w: grid1.1 };
@@ -259,7 +298,7 @@ impl<B: Backend> Dust3r<B> {
             let s1 = Side { tokens: &f1, grid_w: grid1.1 };
             let s2 = Side { tokens: &f2, grid_w: grid2.1 };
             let (n2, qk2) = blk2.forward(b, s2, s1, &dec_rope)?;
-            if opts.keep_attention {
+            if run.keep_attention {
                 attn_layers.push(CrossAttnLayer {
                     q1: b.download(&qk1.q)?,
                     k2: b.download(&qk1.k)?,
@@ -269,32 +308,32 @@ impl<B: Backend> Dust3r<B> {
             }
             f1 = n1;
             f2 = n2;
-            trace.push(|| format!("view1.dec.{}", i + 1), &f1);
-            trace.push(|| format!("view2.dec.{}", i + 1), &f2);
+            run.trace.push(|| format!("view1.dec.{}", i + 1), &f1);
+            run.trace.push(|| format!("view2.dec.{}", i + 1), &f2);
             if i + 1 < c.dec_depth {
                 hooks1.push(f1.clone());
                 hooks2.push(f2.clone());
             }
-            advance("decoder")?;
+            run.advance("decoder")?;
         }
         let last1 = self.dec_norm.forward(b, &f1)?;
         let last2 = self.dec_norm.forward(b, &f2)?;
-        trace.push(|| "view1.dec_norm".into(), &last1);
-        trace.push(|| "view2.dec_norm".into(), &last2);
+        run.trace.push(|| "view1.dec_norm".into(), &last1);
+        run.trace.push(|| "view2.dec_norm".into(), &last2);
         hooks1.push(last1);
         hooks2.push(last2);
-        lap("decoder", b)?;
+        run.lap("decoder", b)?;
 
         let mut raws = Vec::with_capacity(2);
         for (i, (head, hooks, grid)) in [(&self.head1, &hooks1, grid1), (&self.head2, &hooks2, grid2)].into_iter().enumerate() {
             let refs: Vec<&B::Tensor> = hooks.iter().collect();
             let raw = match head {
-                Head::Dpt(h) => h.forward(b, &refs, grid, &format!("dpt{}", i + 1), &mut trace)?,
+                Head::Dpt(h) => h.forward(b, &refs, grid, &format!("dpt{}", i + 1), &mut run.trace)?,
                 Head::Linear(h) => h.forward(b, refs[refs.len() - 1], grid)?,
             };
             raws.push(b.download(&raw)?);
-            advance(&format!("head {}", i + 1))?;
-            lap(&format!("head{}", i + 1), b)?;
+            run.advance(&format!("head {}", i + 1))?;
+            run.lap(&format!("head{}", i + 1), b)?;
         }
         let (mut dyn1, mut dyn2) = (None, None);
         if let Some(h) = &self.dyn_head {
@@ -302,12 +341,12 @@ impl<B: Backend> Dust3r<B> {
             for (out, hooks, grid) in [(&mut dyn1, &hooks1, grid1), (&mut dyn2, &hooks2, grid2)] {
                 let refs: Vec<&B::Tensor> = hooks.iter().collect();
                 *out = Some(b.download(&h.forward(b, &refs, grid, "dyn", &mut off)?)?);
-                advance("dynamic-mask head")?;
+                run.advance("dynamic-mask head")?;
             }
-            lap("dyn_head", b)?;
+            run.lap("dyn_head", b)?;
         }
-        let mut items = Vec::with_capacity(trace.items.len());
-        for (name, t) in &trace.items {
+        let mut items = Vec::with_capacity(run.trace.items.len());
+        for (name, t) in &run.trace.items {
             let mut host = b.download(t)?;
             host.shape.insert(0, 1);
             items.push((name.clone(), host));
@@ -319,10 +358,59 @@ impl<B: Backend> Dust3r<B> {
             raw2,
             dyn1,
             dyn2,
-            attention: opts.keep_attention.then_some(CrossAttention { heads: c.dec_num_heads, layers: attn_layers }),
+            attention: run.keep_attention.then_some(CrossAttention { heads: c.dec_num_heads, layers: attn_layers }),
             trace: items,
-            stage_seconds,
+            stage_seconds: run.stage_seconds,
         })
+    }
+}
+
+/// The bookkeeping of one forward pass: progress steps, cancel, trace, stage times.
+struct Run<'a, B: Backend> {
+    total_steps: f32,
+    step: f32,
+    progress: Option<&'a (dyn Fn(&str, f32) + Sync)>,
+    cancel: Option<&'a AtomicBool>,
+    keep_attention: bool,
+    time_stages: bool,
+    trace: Trace<B::Tensor>,
+    stage_seconds: Vec<(String, f64)>,
+    clock: Instant,
+}
+
+impl<'a, B: Backend> Run<'a, B> {
+    fn new(total_steps: f32, opts: &ForwardOptions<'a>) -> Self {
+        Self {
+            total_steps,
+            step: 0.0,
+            progress: opts.progress,
+            cancel: opts.cancel,
+            keep_attention: opts.keep_attention,
+            time_stages: opts.time_stages,
+            trace: Trace::new(opts.trace),
+            stage_seconds: Vec::new(),
+            clock: Instant::now(),
+        }
+    }
+
+    fn advance(&mut self, stage: &str) -> Result<()> {
+        if self.cancel.is_some_and(|f| f.load(Ordering::Relaxed)) {
+            return Err(Error::Cancelled);
+        }
+        self.step += 1.0;
+        if let Some(cb) = self.progress {
+            cb(stage, self.step / self.total_steps);
+        }
+        Ok(())
+    }
+
+    fn lap(&mut self, name: &str, b: &B) -> Result<()> {
+        if self.time_stages {
+            b.sync()?;
+            self.stage_seconds.push((name.to_string(), self.clock.elapsed().as_secs_f64()));
+            self.clock = Instant::now();
+        }
+        Ok(())
     }
 }
 

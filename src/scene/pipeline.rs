@@ -1,0 +1,196 @@
+//! A sequence end to end, shared by `d2viz reconstruct` and the app: frames → pairs of the scene
+//! graph → the network on every pair (each image preprocessed and encoded once) → dynamic masks →
+//! global alignment. One call per sequence; progress through a callback, a cancel flag checked
+//! between images, pairs and iterations.
+//!
+//! Memory: per pair only its pointmaps and confidences are kept (8 floats per pixel; attention
+//! is never kept); per image its preprocessed input and its encoder tokens.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use super::align::{AlignOptions, AlignedScene, Aligner};
+use super::dynamic::dynamic_masks;
+use super::frames::frame_name;
+use super::graph::{SceneGraph, with_consecutive};
+use super::pairs::{FrameImage, PairPrediction, PairSet};
+use crate::dynamic::analysis::{AnalyzeParams, PairPoints};
+use crate::engine::{Engine, RunOptions};
+use crate::error::{Error, Result};
+use crate::prediction::{Prediction, ViewInput};
+use crate::preprocess;
+
+/// Where a run is.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Stage {
+    /// Reading and preprocessing images.
+    Load,
+    /// Encoder passes over the images.
+    Encode,
+    /// Decoder and heads over the pairs.
+    Pairs,
+    Dynamic,
+    Align,
+}
+
+#[derive(Clone, Debug)]
+pub struct Progress {
+    pub stage: Stage,
+    pub done: usize,
+    pub total: usize,
+    /// Seconds left in this stage, from its pace so far.
+    pub eta_s: Option<f64>,
+}
+
+pub type ProgressFn<'a> = &'a (dyn Fn(&Progress) + Sync);
+
+#[derive(Clone, Debug)]
+pub struct ReconstructOptions {
+    pub graph: SceneGraph,
+    /// Network input size (512 or 224); `None` = the checkpoint's.
+    pub size: Option<usize>,
+    /// Images stacked per encoder pass.
+    pub encode_batch: usize,
+    /// Skip the dynamic analysis (a scene known to be still).
+    pub still: bool,
+    pub analysis: AnalyzeParams,
+    pub align: AlignOptions,
+}
+
+impl Default for ReconstructOptions {
+    fn default() -> Self {
+        Self { graph: SceneGraph::Complete, size: None, encode_batch: 4, still: false, analysis: AnalyzeParams::default(), align: AlignOptions::default() }
+    }
+}
+
+/// What a run made.
+pub struct Reconstruction {
+    pub scene: AlignedScene,
+    /// Pairs of the scene graph (aligned) and extra consecutive pairs (analysis only).
+    pub graph_pairs: usize,
+    pub extra_pairs: usize,
+    pub init_loss: f64,
+    pub final_loss: f64,
+    /// One line each: initialisation and analysis notes.
+    pub notes: Vec<String>,
+}
+
+struct Clock {
+    start: Instant,
+}
+
+impl Clock {
+    fn eta(&self, done: usize, total: usize) -> Option<f64> {
+        (done > 0).then(|| self.start.elapsed().as_secs_f64() / done as f64 * (total - done) as f64)
+    }
+}
+
+fn check(cancel: Option<&AtomicBool>) -> Result<()> {
+    if cancel.is_some_and(|c| c.load(Ordering::Relaxed)) { Err(Error::Cancelled) } else { Ok(()) }
+}
+
+/// The pairs a run needs: the graph's, then (unless `still`) the consecutive pairs it lacks.
+pub fn planned_pairs(graph: &SceneGraph, frames: usize, still: bool) -> Result<(Vec<(usize, usize)>, usize)> {
+    let pairs = graph.pairs(frames)?;
+    let n = pairs.len();
+    Ok(if still { (pairs, n) } else { (with_consecutive(&pairs, frames), n) })
+}
+
+/// Preprocess every image once.
+pub fn load_frames(paths: &[PathBuf], size: usize, progress: ProgressFn<'_>, cancel: Option<&AtomicBool>) -> Result<(Vec<FrameImage>, Vec<ViewInput>)> {
+    let clock = Clock { start: Instant::now() };
+    let mut frames = Vec::with_capacity(paths.len());
+    let mut views = Vec::with_capacity(paths.len());
+    for (k, path) in paths.iter().enumerate() {
+        check(cancel)?;
+        let v = preprocess::load_image(path, size)?;
+        let view = ViewInput { img: v.tensor() };
+        frames.push(FrameImage { name: frame_name(path, k), index: k, width: view.width(), height: view.height(), rgb: view.rgb8() });
+        views.push(view);
+        progress(&Progress { stage: Stage::Load, done: k + 1, total: paths.len(), eta_s: clock.eta(k + 1, paths.len()) });
+    }
+    Ok((frames, views))
+}
+
+/// The network on every pair, each image encoded once (`encode_batch` images per encoder pass).
+/// `each` sees every prediction before it is reduced to its pointmaps (`--keep-pairs`).
+pub fn infer_pairs(
+    engine: &Engine,
+    frames: Vec<FrameImage>,
+    views: &[ViewInput],
+    pairs: &[(usize, usize)],
+    encode_batch: usize,
+    progress: ProgressFn<'_>,
+    cancel: Option<&Arc<AtomicBool>>,
+    mut each: impl FnMut(usize, usize, &Prediction) -> Result<()>,
+) -> Result<PairSet> {
+    let cancel_flag = cancel.map(|c| c.as_ref());
+    let clock = Clock { start: Instant::now() };
+    let mut tokens = Vec::with_capacity(views.len());
+    for chunk in views.chunks(encode_batch.max(1)) {
+        check(cancel_flag)?;
+        let imgs: Vec<_> = chunk.iter().map(|v| &v.img).collect();
+        tokens.extend(engine.encode(&imgs, cancel_flag)?);
+        progress(&Progress { stage: Stage::Encode, done: tokens.len(), total: views.len(), eta_s: clock.eta(tokens.len(), views.len()) });
+    }
+    let clock = Clock { start: Instant::now() };
+    let opts = RunOptions { cancel: cancel.cloned(), ..Default::default() };
+    let mut out = Vec::with_capacity(pairs.len());
+    for (k, &(i, j)) in pairs.iter().enumerate() {
+        check(cancel_flag)?;
+        let pred = engine.run_encoded(views[i].clone(), &tokens[i], views[j].clone(), &tokens[j], &opts)?;
+        each(i, j, &pred)?;
+        out.push(PairPrediction { i, j, points: PairPoints::from_prediction(&pred)? });
+        progress(&Progress { stage: Stage::Pairs, done: k + 1, total: pairs.len(), eta_s: clock.eta(k + 1, pairs.len()) });
+    }
+    PairSet::new(frames, out)
+}
+
+/// Dynamic masks (unless `still`), then the alignment of the graph's pairs (the first
+/// `graph_pairs` of `all`).
+pub fn align_sequence(all: PairSet, graph_pairs: usize, opts: &ReconstructOptions, progress: ProgressFn<'_>, cancel: Option<&AtomicBool>) -> Result<Reconstruction> {
+    let mut notes = Vec::new();
+    let dynamic = if opts.still {
+        None
+    } else {
+        progress(&Progress { stage: Stage::Dynamic, done: 0, total: 1, eta_s: None });
+        let (masks, n) = dynamic_masks(&all, &opts.analysis);
+        notes.extend(n);
+        progress(&Progress { stage: Stage::Dynamic, done: 1, total: 1, eta_s: None });
+        Some(masks)
+    };
+    let extra_pairs = all.pairs.len() - graph_pairs;
+    let PairSet { frames, mut pairs } = all;
+    pairs.truncate(graph_pairs);
+    let set = PairSet::new(frames, pairs)?;
+    check(cancel)?;
+    let mut aligner = Aligner::new(&set, dynamic, &opts.align)?;
+    notes.extend(aligner.warnings.iter().cloned());
+    let init_loss = aligner.loss();
+    let clock = Clock { start: Instant::now() };
+    let losses = aligner.run(
+        |it| progress(&Progress { stage: Stage::Align, done: it.iter + 1, total: it.niter, eta_s: clock.eta(it.iter + 1, it.niter) }),
+        cancel,
+    )?;
+    let final_loss = if losses.is_empty() { init_loss } else { aligner.loss() };
+    Ok(Reconstruction { scene: aligner.scene(), graph_pairs, extra_pairs, init_loss, final_loss, notes })
+}
+
+/// Frames → aligned scene.
+pub fn reconstruct(
+    engine: &Engine,
+    paths: &[PathBuf],
+    opts: &ReconstructOptions,
+    progress: ProgressFn<'_>,
+    cancel: Option<&Arc<AtomicBool>>,
+    each: impl FnMut(usize, usize, &Prediction) -> Result<()>,
+) -> Result<Reconstruction> {
+    let size = opts.size.unwrap_or_else(|| engine.config().training_size());
+    let (pairs, graph_pairs) = planned_pairs(&opts.graph, paths.len(), opts.still)?;
+    let (frames, views) = load_frames(paths, size, progress, cancel.map(|c| c.as_ref()))?;
+    let all = infer_pairs(engine, frames, &views, &pairs, opts.encode_batch, progress, cancel, each)?;
+    drop(views);
+    align_sequence(all, graph_pairs, opts, progress, cancel.map(|c| c.as_ref()))
+}
