@@ -10,6 +10,7 @@ pub mod app;
 pub mod backend;
 pub mod checkpoint;
 pub mod cli;
+pub mod compare;
 pub mod config;
 pub mod dynamic;
 pub mod engine;

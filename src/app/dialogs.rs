@@ -26,6 +26,8 @@ pub enum Purpose {
     ModelFolder,
     /// A synthetic pair's `gt.safetensors`.
     GroundTruth,
+    /// Compare mode's model B.
+    ModelB,
     Export(ExportKind),
 }
 

@@ -16,6 +16,8 @@ pub enum ExportKind {
     MapsSafetensors,
     MapsPng,
     ViewsPng,
+    /// The attention figure at the size the compare section sets.
+    FigurePng,
 }
 
 /// Depth and confidence of both views, named `depth1 conf1 depth2 conf2`.
@@ -42,6 +44,9 @@ pub fn views_copy(state: &AppState) -> AppState {
     if let Some(d) = state.doc.dynamic() {
         copy.set_dynamic(d.result.clone());
     }
+    if let Some(d) = state.b_dynamic() {
+        copy.set_b_dynamic(d.result.clone());
+    }
     copy
 }
 
@@ -66,6 +71,7 @@ pub fn dialog(kind: ExportKind, dir: Option<&Path>) -> DialogRequest {
         ExportKind::MapsSafetensors => save("Export depth & confidence", "safetensors", "safetensors", "maps.safetensors"),
         ExportKind::MapsPng => DialogRequest::new(Purpose::Export(kind), "Folder for depth & confidence PNGs", Pick::Folder).directory(dir),
         ExportKind::ViewsPng => DialogRequest::new(Purpose::Export(kind), "Folder for the views (PNG)", Pick::Folder).directory(dir),
+        ExportKind::FigurePng => save("Export the attention figure (PNG)", "PNG", "png", "figure.png"),
     }
 }
 
@@ -76,7 +82,8 @@ pub type ExportJob = Box<dyn FnOnce() -> Result<String, String> + Send>;
 pub fn job(state: &AppState, kind: ExportKind, path: PathBuf) -> Result<ExportJob, String> {
     let Some(scene) = state.doc.scene().cloned() else { return Err("nothing to export yet".into()) };
     let thr = Some(state.settings.conf_threshold);
-    let views = (kind == ExportKind::ViewsPng).then(|| views_copy(state));
+    let views = matches!(kind, ExportKind::ViewsPng | ExportKind::FigurePng).then(|| views_copy(state));
+    let figure_size = state.settings.compare.figure_size;
     Ok(Box::new(move || {
         let r = match kind {
             ExportKind::Ply => export::ply::write_ply(&path, &export::prediction_points(&scene.pred, thr)),
@@ -91,6 +98,8 @@ pub fn job(state: &AppState, kind: ExportKind, path: PathBuf) -> Result<ExportJo
                 }
             }
             ExportKind::ViewsPng => write_views_of(views.expect("made above"), &path, [1280, 800]).map(|_| ()),
+            ExportKind::FigurePng => super::headless::render_views(views.expect("made above"), &[super::view_figure::VIEW], figure_size)
+                .and_then(|imgs| imgs[0].1.save(&path).map_err(|e| crate::Error::file(&path, e.to_string()))),
         };
         r.map(|()| format!("exported {}", path.display())).map_err(|e| format!("export to {}: {e}", path.display()))
     }))

@@ -55,6 +55,7 @@ fn harness_with(canvas: Canvas, size: [u32; 2], strict_glyphs: bool) -> Harness<
 pub fn render_views(state: AppState, views: &[ViewKind], size: [u32; 2]) -> Result<Vec<(ViewKind, image::RgbaImage)>> {
     let mut canvas = Canvas { state, view: views.first().copied().unwrap_or(ViewKind::ALL[0]) };
     canvas.state.refresh_matches_blocking();
+    canvas.state.refresh_compare_blocking(views);
     let mut h = harness_with(canvas, size, false);
     let mut out = Vec::new();
     for &v in views {

@@ -8,6 +8,9 @@
 //! (one latest-wins slot, a model key per request), [`runner`] everything derived off the UI
 //! thread, [`sniff`] tells what a file is, [`dialogs`] and [`messages`] talk with the user.
 
+pub mod compare;
+pub mod compare_mode;
+pub mod compare_panel;
 pub mod dialogs;
 pub mod document;
 pub mod dynamic;
@@ -24,8 +27,11 @@ pub mod sniff;
 pub mod state;
 pub mod view_3d;
 pub mod view_attention;
+pub mod view_attn_stats;
+pub mod view_compare;
 pub mod view_correspondences;
 pub mod view_dynamic;
+pub mod view_figure;
 pub mod view_flow;
 pub mod view_maps;
 pub mod view_pair;
@@ -37,10 +43,14 @@ use std::path::PathBuf;
 
 use state::{AppState, ViewKind};
 
-/// Draw one view into the whole of `ui`.
+/// Draw one view into the whole of `ui` (for A and B in compare mode, see [`compare_mode`]).
 pub fn show_view(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
     state.sync_dynamic();
-    (view.show)(ui, state);
+    if compare_mode::wraps(state, view) {
+        compare_mode::show(ui, state, view);
+    } else {
+        (view.show)(ui, state);
+    }
 }
 
 /// `d2viz bench --render`: the 3D view's frame time at `points` points.
@@ -48,13 +58,13 @@ pub fn bench_render(points: usize, frames: usize) -> anyhow::Result<String> {
     Ok(crate::render::bench::bench_render(points, frames)?)
 }
 
-/// Open the window: `d2viz [--model CKPT] [IMG1 IMG2]`.
-pub fn run_native(model: Option<String>, images: Vec<PathBuf>) -> anyhow::Result<()> {
+/// Open the window: `d2viz [--model CKPT] [--model-b CKPT] [IMG1 IMG2]`.
+pub fn run_native(model: Option<String>, model_b: Option<String>, images: Vec<PathBuf>) -> anyhow::Result<()> {
     let options = eframe::NativeOptions {
         renderer: eframe::Renderer::Wgpu,
         viewport: egui::ViewportBuilder::default().with_inner_size([1400.0, 900.0]).with_title("d2viz").with_drag_and_drop(true),
         ..Default::default()
     };
-    eframe::run_native("d2viz", options, Box::new(move |cc| Ok(Box::new(shell::D2vizApp::new(cc, model, images)))))
+    eframe::run_native("d2viz", options, Box::new(move |cc| Ok(Box::new(shell::D2vizApp::new(cc, model, model_b, images)))))
         .map_err(|e| anyhow::anyhow!("opening the window: {e}"))
 }

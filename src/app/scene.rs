@@ -95,6 +95,8 @@ pub struct Scene {
     pub reverse: Option<Arc<Prediction>>,
     /// The pair's ground truth when it came with the result (a synthetic pair, `snapshot --gt`).
     pub ground_truth: Option<(PathBuf, Arc<GtFile>)>,
+    /// Model B's result on the same inputs (compare mode), or why it failed.
+    pub model_b: Option<std::result::Result<Arc<super::compare::ModelB>, String>>,
 }
 
 /// The confidence threshold upstream's pose step uses; the default of the slider.
@@ -153,6 +155,7 @@ impl Scene {
             extras: Extras::default(),
             reverse: None,
             ground_truth: None,
+            model_b: None,
         })
     }
 

@@ -38,6 +38,8 @@ pub const FIT_SHORTCUT: KeyboardShortcut = KeyboardShortcut::new(Modifiers::NONE
 pub struct Persisted {
     pub settings: Settings,
     pub model: Option<String>,
+    /// Model B of compare mode.
+    pub model_b: Option<String>,
     pub model_dir: Option<PathBuf>,
     pub image_dir: Option<PathBuf>,
     pub export_dir: Option<PathBuf>,
@@ -52,6 +54,7 @@ impl Default for Persisted {
         Self {
             settings: Settings::default(),
             model: None,
+            model_b: None,
             model_dir: None,
             image_dir: None,
             export_dir: None,
@@ -80,6 +83,12 @@ pub struct Session {
     pub size: Option<usize>,
     /// The engine the worker has loaded now (refreshed each poll).
     pub engine: Option<EngineInfo>,
+    /// Compare mode: the checkpoint run as model B on A's inputs with every run.
+    pub model_b: Option<String>,
+    /// Model B's engine when it is not A's (refreshed each poll).
+    pub engine_b: Option<EngineInfo>,
+    /// Whether runs also give B's reverse order (its analysis with both orders); follows the settings.
+    reverse_b: bool,
     pub images: [Option<PathBuf>; 2],
     pub adapter: Option<String>,
     pub progress: Option<Progress>,
@@ -126,6 +135,9 @@ impl Session {
             backend,
             size: persisted.size,
             engine: None,
+            model_b: None,
+            engine_b: None,
+            reverse_b: true,
             images: [None, None],
             adapter,
             progress: None,
@@ -160,11 +172,41 @@ impl Session {
         Some(ModelKey { spec: self.model.clone()?, backend: self.backend, size: self.size })
     }
 
+    /// Model B's key: A's backend, and A's inputs (so no size of its own).
+    pub fn model_key_b(&self) -> Option<ModelKey> {
+        Some(ModelKey { spec: self.model_b.clone()?, backend: self.backend, size: None })
+    }
+
     /// Run the network on the pair with the chosen checkpoint, backend and size (latest wins:
-    /// a run in flight for other inputs is cancelled, the same one is not repeated).
+    /// a run in flight for other inputs is cancelled, the same one is not repeated); with a
+    /// model B, B runs on A's inputs after it.
     pub fn run(&mut self) {
         let (Some(model), [Some(a), Some(b)]) = (self.model_key(), self.images.clone()) else { return };
-        self.submit_scene_job(Job::Run { model, images: [a, b] });
+        match self.model_key_b() {
+            Some(model_b) => self.submit_scene_job(Job::Compare { model, model_b, images: [a, b], reverse_b: self.reverse_b }),
+            None => self.submit_scene_job(Job::Run { model, images: [a, b] }),
+        }
+    }
+
+    /// Choose (or clear) model B; runs when the pair and A are there.
+    pub fn set_model_b(&mut self, spec: Option<String>) {
+        if self.model_b == spec {
+            return;
+        }
+        if let Some(dir) = spec.as_deref().and_then(|s| Path::new(s).parent()) {
+            self.model_dir = Some(dir.to_path_buf());
+        }
+        self.model_b = spec;
+        if self.can_run() {
+            self.run();
+        }
+    }
+
+    pub fn pick_model_b(&mut self) {
+        let req = DialogRequest::new(Purpose::ModelB, "Model B: a checkpoint to compare with A", Pick::File)
+            .filter("checkpoints", &["pth", "safetensors"])
+            .directory(self.model_dir.as_deref());
+        self.open_dialog(req);
     }
 
     /// A job whose result replaces the scene: it takes the slot from a reverse run in flight,
@@ -342,6 +384,7 @@ impl Session {
             match done {
                 Finished::Picked(Purpose::Open, files) => self.open_files(files),
                 Finished::Picked(Purpose::ModelFolder, mut f) => self.set_model(f.remove(0).display().to_string()),
+                Finished::Picked(Purpose::ModelB, mut f) => self.set_model_b(Some(f.remove(0).display().to_string())),
                 Finished::Picked(Purpose::GroundTruth, mut f) => {
                     let f = f.remove(0);
                     self.image_dir = f.parent().map(Path::to_path_buf);
@@ -396,6 +439,9 @@ impl Session {
             self.handle_reply(state, reply.job, reply.outcome);
         }
         self.engine = self.worker.engine();
+        self.engine_b = self.worker.engine_b();
+        self.reverse_b = state.settings.dynamic && state.settings.both_orders;
+        state.poll_compare(&mut self.messages);
 
         state.analysis.poll();
         if let Some((_, outcome)) = state.analysis.take_fresh() {
@@ -437,6 +483,9 @@ impl Session {
         }
         match outcome {
             Outcome::Scene(scene) if is_scene_job => {
+                if let Some(Err(e)) = &scene.model_b {
+                    self.messages.error(format!("model B: {e}"));
+                }
                 state.set_scene(Arc::new(*scene));
                 self.reverse = None;
             }
@@ -540,7 +589,7 @@ pub struct D2vizApp {
 }
 
 impl D2vizApp {
-    pub fn new(cc: &eframe::CreationContext<'_>, model: Option<String>, images: Vec<PathBuf>) -> Self {
+    pub fn new(cc: &eframe::CreationContext<'_>, model: Option<String>, model_b: Option<String>, images: Vec<PathBuf>) -> Self {
         let persisted: Persisted = cc.storage.and_then(|s| eframe::get_value(s, eframe::APP_KEY)).unwrap_or_default();
         let adapter = cc.wgpu_render_state.as_ref().map(|rs| {
             crate::render::scene3d::Scene3dRenderer::install(rs);
@@ -562,6 +611,7 @@ impl D2vizApp {
             Some(m) => session.model = Some(m),
             None => session.model = persisted.model.clone(),
         }
+        session.model_b = model_b.or_else(|| persisted.model_b.clone());
         match images.len() {
             0 => {}
             2 => session.set_images(images[0].clone(), images[1].clone()),
@@ -599,6 +649,7 @@ impl D2vizApp {
                     (ExportKind::MapsSafetensors, "Depth & confidence (safetensors)…"),
                     (ExportKind::MapsPng, "Depth & confidence (16-bit PNG)…"),
                     (ExportKind::ViewsPng, "Views (PNG)…"),
+                    (ExportKind::FigurePng, "Attention figure (PNG)…"),
                 ] {
                     if ui.button(label).clicked() {
                         self.session.pick_export(&self.state, kind);
@@ -667,6 +718,7 @@ impl eframe::App for D2vizApp {
         let p = Persisted {
             settings: self.state.settings.clone(),
             model: self.session.model.clone(),
+            model_b: self.session.model_b.clone(),
             model_dir: self.session.model_dir.clone(),
             image_dir: self.session.image_dir.clone(),
             export_dir: self.session.export_dir.clone(),

@@ -26,6 +26,8 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
         matches_section(ui, state);
         ui.separator();
         dynamic_section(ui, state, session);
+        ui.separator();
+        super::compare_panel::show(ui, state, session);
     });
 }
 
@@ -350,7 +352,7 @@ pub fn backend_name(b: BackendChoice) -> &'static str {
 }
 
 /// The last two components of a path.
-fn short(s: &str) -> String {
+pub fn short(s: &str) -> String {
     let p = std::path::Path::new(s);
     let parts: Vec<_> = p.components().rev().take(2).collect();
     if parts.len() < 2 {

@@ -71,6 +71,7 @@ pub struct Settings {
     pub occlusion_t: f32,
     /// Opacity of the masks over the images in the dynamic view.
     pub mask_opacity: f32,
+    pub compare: super::compare::CompareSettings,
 }
 
 impl Default for Settings {
@@ -95,6 +96,7 @@ impl Default for Settings {
             tau: 3.0,
             occlusion_t: 1.0,
             mask_opacity: 0.6,
+            compare: Default::default(),
         }
     }
 }
@@ -166,6 +168,8 @@ pub struct AppState {
     pub segments_3d: Option<(Segments3dKey, Arc<Versioned<Vec<GpuSegment>>>)>,
     /// The 3D view's count of points shown and what it was counted from.
     pub visible_count: Option<(VisibleKey, usize)>,
+    /// Model B beside the pair's result (compare mode).
+    pub compare: super::compare::CompareState,
 }
 
 impl Default for AppState {
@@ -184,6 +188,7 @@ impl Default for AppState {
             hover_text: None,
             segments_3d: None,
             visible_count: None,
+            compare: Default::default(),
         }
     }
 }
@@ -225,6 +230,7 @@ impl AppState {
         self.matches.clear();
         self.analysis.clear();
         self.textures.clear();
+        self.reset_compare();
         self.update_query();
     }
 

@@ -30,24 +30,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         return;
     };
     let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
-    if response.double_clicked() {
-        state.camera.fit(scene.bounds);
-    } else if response.dragged() {
-        let d = response.drag_delta();
-        let pan = response.dragged_by(egui::PointerButton::Secondary)
-            || response.dragged_by(egui::PointerButton::Middle)
-            || ui.input(|i| i.modifiers.shift);
-        if pan {
-            state.camera.pan(d.x, d.y, rect.height());
-        } else {
-            state.camera.orbit(d.x, d.y);
-        }
-    }
-    if response.hovered() {
-        let scroll = ui.input(|i| i.smooth_scroll_delta.y);
-        let factor = ui.input(|i| i.zoom_delta()) * (scroll * 0.002).exp();
-        state.camera.zoom(factor);
-    }
+    camera_input(ui, &response, rect, state, scene.bounds);
 
     let ppp = ui.ctx().pixels_per_point();
     let size_px = [(rect.width() * ppp).round().max(1.0) as u32, (rect.height() * ppp).round().max(1.0) as u32];
@@ -127,6 +110,29 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     );
 }
 
+/// Orbit, pan and zoom the shared camera with the pointer over a 3D viewport `rect` (a
+/// double-click fits `bounds`).
+pub fn camera_input(ui: &egui::Ui, response: &egui::Response, rect: egui::Rect, state: &mut AppState, bounds: crate::render::camera::Bounds) {
+    if response.double_clicked() {
+        state.camera.fit(bounds);
+    } else if response.dragged() {
+        let d = response.drag_delta();
+        let pan = response.dragged_by(egui::PointerButton::Secondary)
+            || response.dragged_by(egui::PointerButton::Middle)
+            || ui.input(|i| i.modifiers.shift);
+        if pan {
+            state.camera.pan(d.x, d.y, rect.height());
+        } else {
+            state.camera.orbit(d.x, d.y);
+        }
+    }
+    if response.hovered() {
+        let scroll = ui.input(|i| i.smooth_scroll_delta.y);
+        let factor = ui.input(|i| i.zoom_delta()) * (scroll * 0.002).exp();
+        state.camera.zoom(factor);
+    }
+}
+
 /// Points passing the threshold and view toggles; counted again only when those or the cloud
 /// change (a pass over every point is too much for each frame of an orbit).
 fn visible_count(state: &mut AppState) -> usize {
@@ -189,22 +195,27 @@ fn segments_3d(state: &mut AppState) -> Arc<Versioned<Vec<GpuSegment>>> {
     if s.show_frusta {
         let scale = scene.bounds.radius * 0.25;
         for f in &frusta {
-            let c = frustum_color(f.view);
-            let color = [c.r(), c.g(), c.b(), 255];
-            let (w, h) = (f.width as f32, f.height as f32);
-            let world = |u: f32, v: f32, d: f32| {
-                let p = glam::Vec3::new((u - w / 2.0) / f.focal * d, (v - h / 2.0) / f.focal * d, d);
-                f.cam_to_world.transform_point3(p).to_array()
-            };
-            let c = world(w / 2.0, h / 2.0, 0.0);
-            let corners = [world(0.0, 0.0, scale), world(w, 0.0, scale), world(w, h, scale), world(0.0, h, scale)];
-            for k in 0..4 {
-                out.push(GpuSegment::new(c, corners[k], 1.5, color));
-                out.push(GpuSegment::new(corners[k], corners[(k + 1) % 4], 1.5, color));
-            }
+            frustum_segments(f, scale, &mut out);
         }
     }
     let segs = Versioned::new(out);
     state.segments_3d = Some((key, segs.clone()));
     segs
+}
+
+/// A camera's frustum as segments, `depth` deep (in the units of its `cam_to_world`'s target).
+pub fn frustum_segments(f: &super::scene::Frustum, depth: f32, out: &mut Vec<GpuSegment>) {
+    let c = frustum_color(f.view);
+    let color = [c.r(), c.g(), c.b(), 255];
+    let (w, h) = (f.width as f32, f.height as f32);
+    let world = |u: f32, v: f32, d: f32| {
+        let p = glam::Vec3::new((u - w / 2.0) / f.focal * d, (v - h / 2.0) / f.focal * d, d);
+        f.cam_to_world.transform_point3(p).to_array()
+    };
+    let c = world(w / 2.0, h / 2.0, 0.0);
+    let corners = [world(0.0, 0.0, depth), world(w, 0.0, depth), world(w, h, depth), world(0.0, h, depth)];
+    for k in 0..4 {
+        out.push(GpuSegment::new(c, corners[k], 1.5, color));
+        out.push(GpuSegment::new(corners[k], corners[(k + 1) % 4], 1.5, color));
+    }
 }

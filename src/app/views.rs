@@ -29,6 +29,9 @@ impl ViewKind {
         super::view_correspondences::VIEW,
         super::view_dynamic::VIEW,
         super::view_flow::VIEW,
+        super::view_compare::VIEW,
+        super::view_figure::VIEW,
+        super::view_attn_stats::VIEW,
     ];
 
     pub fn from_name(s: &str) -> Option<Self> {

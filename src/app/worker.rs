@@ -16,6 +16,12 @@
 //! * Every job gets exactly one [`Reply`], tagged with its [`JobId`]; the session ignores
 //!   replies to jobs it no longer waits for.
 //!
+//! * Compare mode ([`Job::Compare`]): A runs as in [`Job::Run`], then model B on A's
+//!   preprocessed images (and on them swapped, for B's analysis, when asked), with B's engine
+//!   kept in a second slot (A's serves when B is the same checkpoint and backend); B's result
+//!   comes inside A's scene ([`Scene::model_b`]), a failure of B as its message there, never
+//!   costing A's result. A plain run drops B's engine.
+//!
 //! What the worker runs a job with is a [`Loader`] of [`Network`]s: the real one loads
 //! [`Engine`]s; tests give one whose loads and runs they hold and release.
 
@@ -30,7 +36,7 @@ use super::runner::CancelToken;
 use super::scene::{RunInfo, RunInputs, Scene, patch_size_of};
 use crate::engine::{BackendChoice, Engine, Progress, RunOptions};
 use crate::error::{Error, Result};
-use crate::prediction::Prediction;
+use crate::prediction::{Prediction, ViewInput};
 
 pub type JobId = u64;
 
@@ -73,6 +79,11 @@ pub trait Network: Send {
     fn info(&self) -> EngineInfo;
     fn patch_size(&self) -> usize;
     fn run_pair(&self, img1: &Path, img2: &Path, opts: &RunOptions) -> Result<Prediction>;
+    /// Run on already preprocessed views (model B on A's inputs).
+    fn run_inputs(&self, view1: ViewInput, view2: ViewInput, opts: &RunOptions) -> Result<Prediction> {
+        let _ = (view1, view2, opts);
+        Err(Error::invalid("this network cannot run on preprocessed inputs"))
+    }
 }
 
 /// Loads networks; `cancel` is the job's (a loader may give up early when it is set).
@@ -99,6 +110,10 @@ impl Network for Engine {
     fn run_pair(&self, img1: &Path, img2: &Path, opts: &RunOptions) -> Result<Prediction> {
         Engine::run_pair(self, img1, img2, opts)
     }
+
+    fn run_inputs(&self, view1: ViewInput, view2: ViewInput, opts: &RunOptions) -> Result<Prediction> {
+        Engine::run_inputs(self, view1, view2, opts)
+    }
 }
 
 /// The real loader: [`Engine::load`].
@@ -121,6 +136,9 @@ pub enum Job {
     OpenPrediction(PathBuf),
     /// A synthetic pair's `d2viz-gt` file: its SDAP targets as the prediction (both orders).
     OpenGroundTruth(PathBuf),
+    /// Run A as [`Job::Run`], then `model_b` on A's preprocessed images (and, with `reverse_b`,
+    /// on them swapped): A's scene with B's result in [`Scene::model_b`].
+    Compare { model: ModelKey, model_b: ModelKey, images: [PathBuf; 2], reverse_b: bool },
 }
 
 pub enum Outcome {
@@ -168,6 +186,8 @@ struct Shared {
     wake: Condvar,
     progress: Arc<Mutex<Option<Progress>>>,
     engine: Mutex<Option<EngineInfo>>,
+    /// Model B's engine, when one is loaded besides A's.
+    engine_b: Mutex<Option<EngineInfo>>,
     counters: Counters,
     next_id: AtomicU64,
     replies: Mutex<Sender<Reply>>,
@@ -196,6 +216,7 @@ impl Worker {
             wake: Condvar::new(),
             progress: Arc::default(),
             engine: Mutex::default(),
+            engine_b: Mutex::default(),
             counters: Counters::default(),
             next_id: AtomicU64::new(1),
             replies: Mutex::new(tx),
@@ -271,6 +292,11 @@ impl Worker {
         lock(&self.shared.engine).clone()
     }
 
+    /// Model B's engine loaded now, when it is not A's.
+    pub fn engine_b(&self) -> Option<EngineInfo> {
+        lock(&self.shared.engine_b).clone()
+    }
+
     pub fn try_recv(&self) -> Option<Reply> {
         self.rx.try_recv().ok()
     }
@@ -314,6 +340,7 @@ impl Drop for Worker {
 
 fn thread_main(shared: Arc<Shared>, mut loader: Box<dyn Loader>) {
     let mut engine: Option<(ModelKey, Box<dyn Network>)> = None;
+    let mut engine_b: Option<(ModelKey, Box<dyn Network>)> = None;
     loop {
         let entry = {
             let mut slot = lock(&shared.slot);
@@ -329,7 +356,7 @@ fn thread_main(shared: Arc<Shared>, mut loader: Box<dyn Loader>) {
             }
         };
         shared.counters.jobs.fetch_add(1, Ordering::SeqCst);
-        let mut ctx = JobCtx { shared: &shared, loader: loader.as_mut(), engine: &mut engine, cancel: &entry.cancel };
+        let mut ctx = JobCtx { shared: &shared, loader: loader.as_mut(), engine: &mut engine, engine_b: &mut engine_b, cancel: &entry.cancel };
         let outcome = match ctx.handle(entry.job) {
             Err(Error::Cancelled) => Outcome::Cancelled,
             Err(e) => Outcome::Failed { what: "run".into(), error: e.to_string() },
@@ -351,6 +378,7 @@ struct JobCtx<'a> {
     shared: &'a Shared,
     loader: &'a mut dyn Loader,
     engine: &'a mut Option<(ModelKey, Box<dyn Network>)>,
+    engine_b: &'a mut Option<(ModelKey, Box<dyn Network>)>,
     cancel: &'a CancelToken,
 }
 
@@ -400,36 +428,128 @@ impl JobCtx<'_> {
         RunOptions { size, keep_attention, progress: Some(progress), cancel: Some(self.cancel.flag()) }
     }
 
+    /// A's run on the pair (and B's on its inputs when `b` is given), then the scene.
+    fn run_scene(&mut self, model: ModelKey, [img1, img2]: [PathBuf; 2], b: Option<(ModelKey, bool)>) -> Result<Outcome> {
+        if let Err(o) = self.ensure_engine(&model)? {
+            return Ok(o);
+        }
+        let t0 = Instant::now();
+        let opts = self.run_options(model.size, true, if b.is_some() { "model A: " } else { "" });
+        let (_, net) = self.engine.as_ref().expect("loaded above");
+        self.shared.counters.network_runs.fetch_add(1, Ordering::SeqCst);
+        let pred = match net.run_pair(&img1, &img2, &opts) {
+            Ok(p) => p,
+            Err(Error::Cancelled) => return Err(Error::Cancelled),
+            Err(err) => return Ok(Outcome::Failed { what: format!("{} + {}", img1.display(), img2.display()), error: err.to_string() }),
+        };
+        let run_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let info = net.info();
+        let patch = net.patch_size();
+        self.check_cancel()?;
+        let images = [img1.display().to_string(), img2.display().to_string()];
+        let inputs = RunInputs { model, images: [img1, img2] };
+        let b = match b {
+            Some((model_b, reverse)) => Some(self.run_b(&pred, &model_b, reverse, &inputs.images)?),
+            None => None,
+        };
+        self.progress("preparing views (point cloud, k-d trees)".into(), 1.0);
+        let info = RunInfo {
+            source: inputs.model.spec.clone(),
+            family: Some(info.family),
+            backend: Some(info.description),
+            images,
+            timings: vec![("network".into(), run_ms)],
+            inputs: Some(inputs),
+        };
+        Ok(match build_scene(pred, info, patch) {
+            Outcome::Scene(mut s) => {
+                s.model_b = b.map(|b| b.and_then(|b| super::compare::ModelB::new(&s.pred, b).map(Arc::new).map_err(|e| e.to_string())));
+                Outcome::Scene(s)
+            }
+            other => other,
+        })
+    }
+
+    /// Model B's engine: A's when B is the same checkpoint and backend, else the second slot's,
+    /// loaded when it holds another; `Ok(Err(why))` when the load failed.
+    fn ensure_engine_b(&mut self, model: &ModelKey) -> Result<std::result::Result<&dyn Network, String>> {
+        self.check_cancel()?;
+        if self.engine.as_ref().is_some_and(|(k, _)| k.same_engine(model)) {
+            return Ok(Ok(self.engine.as_ref().expect("checked above").1.as_ref()));
+        }
+        if !self.engine_b.as_ref().is_some_and(|(k, _)| k.same_engine(model)) {
+            *self.engine_b = None;
+            *lock(&self.shared.engine_b) = None;
+            self.progress(format!("model B: loading {} ({} backend)", model.spec, super::side_panel::backend_name(model.backend)), 0.0);
+            self.shared.counters.loads.fetch_add(1, Ordering::SeqCst);
+            match self.loader.load(&model.spec, model.backend, self.cancel) {
+                Ok(net) => {
+                    *lock(&self.shared.engine_b) = Some(EngineInfo { spec: model.spec.clone(), backend: model.backend, ..net.info() });
+                    *self.engine_b = Some((model.clone(), net));
+                    self.check_cancel()?;
+                }
+                Err(Error::Cancelled) => return Err(Error::Cancelled),
+                Err(e) => return Ok(Err(format!("checkpoint {}: {e}", model.spec))),
+            }
+        }
+        Ok(Ok(self.engine_b.as_ref().expect("loaded above").1.as_ref()))
+    }
+
+    /// Model B on A's preprocessed views `a` (its reverse order too when asked): B's scene, or
+    /// why there is none.
+    fn run_b(&mut self, a: &Prediction, model: &ModelKey, reverse: bool, images: &[PathBuf; 2]) -> Result<std::result::Result<Scene, String>> {
+        let opts = self.run_options(None, true, "model B: ");
+        let rev_opts = RunOptions { keep_attention: false, ..self.run_options(None, false, "model B, images swapped: ") };
+        let shared = self.shared;
+        let counters = &shared.counters;
+        let net = match self.ensure_engine_b(model)? {
+            Ok(n) => n,
+            Err(e) => return Ok(Err(e)),
+        };
+        if let Err(e) = crate::compare::align::check_runs_on(a, net.patch_size()) {
+            return Ok(Err(e.to_string()));
+        }
+        let t0 = Instant::now();
+        counters.network_runs.fetch_add(1, Ordering::SeqCst);
+        let pred = match net.run_inputs(a.view1.clone(), a.view2.clone(), &opts) {
+            Ok(p) => p,
+            Err(Error::Cancelled) => return Err(Error::Cancelled),
+            Err(e) => return Ok(Err(format!("run: {e}"))),
+        };
+        let run_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let rev = if reverse {
+            counters.network_runs.fetch_add(1, Ordering::SeqCst);
+            match net.run_inputs(a.view2.clone(), a.view1.clone(), &rev_opts) {
+                Ok(p) => Some(Arc::new(p)),
+                Err(Error::Cancelled) => return Err(Error::Cancelled),
+                Err(e) => return Ok(Err(format!("reverse run (images swapped): {e}"))),
+            }
+        } else {
+            None
+        };
+        let info = net.info();
+        let run = RunInfo {
+            source: model.spec.clone(),
+            family: Some(info.family),
+            backend: Some(info.description),
+            images: images.clone().map(|p| p.display().to_string()),
+            timings: vec![("network".into(), run_ms)],
+            inputs: Some(RunInputs { model: model.clone(), images: images.clone() }),
+        };
+        Ok(Scene::new(pred, run, net.patch_size()).map(|mut s| {
+            s.reverse = rev;
+            s
+        }).map_err(|e| e.to_string()))
+    }
+
     fn handle(&mut self, job: Job) -> Result<Outcome> {
         match job {
-            Job::Run { model, images: [img1, img2] } => {
-                if let Err(o) = self.ensure_engine(&model)? {
-                    return Ok(o);
-                }
-                let t0 = Instant::now();
-                let opts = self.run_options(model.size, true, "");
-                let (_, net) = self.engine.as_ref().expect("loaded above");
-                self.shared.counters.network_runs.fetch_add(1, Ordering::SeqCst);
-                let pred = match net.run_pair(&img1, &img2, &opts) {
-                    Ok(p) => p,
-                    Err(Error::Cancelled) => return Err(Error::Cancelled),
-                    Err(err) => return Ok(Outcome::Failed { what: format!("{} + {}", img1.display(), img2.display()), error: err.to_string() }),
-                };
-                let run_ms = t0.elapsed().as_secs_f64() * 1e3;
-                let info = net.info();
-                let patch = net.patch_size();
-                self.check_cancel()?;
-                self.progress("preparing views (point cloud, k-d trees)".into(), 1.0);
-                let info = RunInfo {
-                    source: model.spec.clone(),
-                    family: Some(info.family),
-                    backend: Some(info.description),
-                    images: [img1.display().to_string(), img2.display().to_string()],
-                    timings: vec![("network".into(), run_ms)],
-                    inputs: Some(RunInputs { model, images: [img1, img2] }),
-                };
-                Ok(build_scene(pred, info, patch))
+            Job::Run { model, images } => {
+                *self.engine_b = None;
+                *lock(&self.shared.engine_b) = None;
+                self.run_scene(model, images, None)
             }
+            Job::Compare { model, model_b, images, reverse_b } => self.run_scene(model, images, Some((model_b, reverse_b))),
             Job::Reverse { model, images: [img1, img2], scene } => {
                 if let Err(o) = self.ensure_engine(&model)? {
                     return Ok(o);

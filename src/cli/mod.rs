@@ -4,6 +4,7 @@
 
 pub mod align;
 pub mod analyze;
+pub mod attn_stats;
 pub mod bench;
 pub mod eval;
 pub mod infer;
@@ -24,6 +25,10 @@ pub struct Cli {
     /// Checkpoint to open the app with (.pth, hub folder, model.safetensors or a hub model id).
     #[arg(long)]
     pub model: Option<String>,
+
+    /// A second checkpoint to compare with the first (compare mode: B runs on A's inputs).
+    #[arg(long)]
+    pub model_b: Option<String>,
 
     /// Two images to open the app with.
     pub images: Vec<PathBuf>,
@@ -47,6 +52,8 @@ pub enum Command {
     Align(align::Args),
     /// Images or a folder of frames → pairs → one aligned scene, in every output format.
     Reconstruct(reconstruct::Args),
+    /// Per decoder layer and head: how often the attention argmax hits the true correspondence, and its entropy (JSON).
+    AttnStats(attn_stats::Args),
 }
 
 /// A stage-naming progress bar on stderr (0..1000), hidden when stderr is not a terminal.
@@ -69,6 +76,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Eval(a)) => eval::run(a),
         Some(Command::Align(a)) => align::run(a),
         Some(Command::Reconstruct(a)) => reconstruct::run(a),
-        None => crate::app::run_native(cli.model, cli.images),
+        Some(Command::AttnStats(a)) => attn_stats::run(a),
+        None => crate::app::run_native(cli.model, cli.model_b, cli.images),
     }
 }

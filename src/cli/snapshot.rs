@@ -5,6 +5,13 @@
 //! get it computed first, with the reverse run (images swapped) unless `--single-order`; the
 //! other views never wait for it. Instead of a checkpoint, `--pred` shows an `infer` output
 //! (`--pred-reverse` its swapped run), and `--gt` alone a synthetic pair's SDAP targets.
+//!
+//! Compare mode: with `--model-b CKPT` (run on A's preprocessed images, see [`crate::compare`])
+//! or `--pred-b FILE` (an `infer` output at A's input pixels), every view is written for A over
+//! B as `compare_<view>.png`, the differences view as `compare.png` with `compare.json` (the
+//! similarity B → A, the depth scale, the size of every difference map, the query's matches and
+//! their distance, the metrics when `--gt` is given), and the figure as `figure.png`
+//! (`--figure-size`).
 
 use std::path::{Path, PathBuf};
 
@@ -84,6 +91,15 @@ pub struct Args {
     /// Point colours in 3D: rgb, view, confidence, depth or dynamic.
     #[arg(long, default_value = "rgb", value_parser = parse_color)]
     pub color: ColorMode,
+    /// Model B: a second checkpoint, run on A's preprocessed images (compare mode).
+    #[arg(long, conflicts_with_all = ["pred_b", "pairs"])]
+    pub model_b: Option<String>,
+    /// Model B's `infer` output for the same pair at A's input pixels (compare mode).
+    #[arg(long, conflicts_with = "pairs")]
+    pub pred_b: Option<PathBuf>,
+    /// Size of figure.png, WxH (default: --render-size).
+    #[arg(long, value_parser = parse_size)]
+    pub figure_size: Option<(u32, u32)>,
 }
 
 fn parse_threshold(s: &str) -> Result<f32, String> {
@@ -130,8 +146,10 @@ pub fn parse_views(s: &str) -> anyhow::Result<Vec<ViewKind>> {
     }
     s.split(',')
         .map(|v| {
-            ViewKind::from_name(v.trim())
-                .with_context(|| format!("--view `{v}`: expected all, 3d, pair, attention, maps, correspondences, dynamic or flow"))
+            ViewKind::from_name(v.trim()).with_context(|| {
+                let names: Vec<&str> = ViewKind::ALL.iter().map(|v| v.name()).collect();
+                format!("--view `{v}`: expected all or some of {}", names.join(", "))
+            })
         })
         .collect()
 }
@@ -158,6 +176,8 @@ pub struct SceneOptions {
     pub tau: f32,
     pub t: f32,
     pub color: ColorMode,
+    /// Size of figure.png when it differs from `render_size`.
+    pub figure_size: Option<[u32; 2]>,
 }
 
 impl SceneOptions {
@@ -183,8 +203,8 @@ pub fn analysis_or_warn(scene: &Scene, reverse: Option<&Prediction>, gt: Option<
     }
 }
 
-/// Render the views of one scene (and its analysis) into `out`; returns the files written.
-pub fn snapshot_scene(scene: Scene, dynamic: Option<DynamicResult>, opts: &SceneOptions, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+/// Render the views of one scene (and its analysis, and model B's) into `out`; returns the files written.
+pub fn snapshot_scene(scene: Scene, dynamic: Option<DynamicResult>, dynamic_b: Option<DynamicResult>, opts: &SceneOptions, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let (layers, heads) = (num_layers(&scene.pred), num_heads(&scene.pred));
     let mut settings = Settings { tau: opts.tau, occlusion_t: opts.t, color_mode: opts.color, ..Settings::default() };
     if layers > 0 {
@@ -210,15 +230,90 @@ pub fn snapshot_scene(scene: Scene, dynamic: Option<DynamicResult>, opts: &Scene
     if let Some((v, x, y)) = opts.query {
         state.pin(v, x, y);
     }
+    if let Some(d) = dynamic_b {
+        state.set_b_dynamic(std::sync::Arc::new(d));
+    }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let imgs = crate::app::headless::render_views(state, &opts.views, opts.render_size)?;
-    imgs.into_iter()
-        .map(|(v, img)| {
-            let p = out.join(format!("{}.png", v.name()));
-            img.save(&p).with_context(|| format!("writing {}", p.display()))?;
-            Ok(p)
+    let mut written = Vec::new();
+    if state.model_b().is_some() {
+        state.refresh_compare_blocking(&opts.views);
+        let p = out.join("compare.json");
+        let json = crate::app::compare::summary_json(&mut state).context("model B: no comparison")?;
+        std::fs::write(&p, serde_json::to_string_pretty(&json)?).with_context(|| format!("writing {}", p.display()))?;
+        written.push(p);
+    }
+    let figure = crate::app::view_figure::VIEW;
+    let (views, figure_alone): (Vec<ViewKind>, Option<[u32; 2]>) = match opts.figure_size.filter(|s| *s != opts.render_size) {
+        Some(size) if opts.views.contains(&figure) => (opts.views.iter().copied().filter(|&v| v != figure).collect(), Some(size)),
+        _ => (opts.views.clone(), None),
+    };
+    let figure_state = figure_alone.map(|_| crate::app::export_menu::views_copy(&state));
+    let file_name = |v: ViewKind, compared: bool| if compared { format!("compare_{}.png", v.name()) } else { format!("{}.png", v.name()) };
+    let compared: Vec<bool> = views.iter().map(|&v| crate::app::compare_mode::wraps(&state, v)).collect();
+    let mut imgs: Vec<(String, image::RgbaImage)> = crate::app::headless::render_views(state, &views, opts.render_size)?
+        .into_iter()
+        .zip(compared)
+        .map(|((v, img), c)| (file_name(v, c), img))
+        .collect();
+    if let (Some(st), Some(size)) = (figure_state, figure_alone) {
+        imgs.extend(crate::app::headless::render_views(st, &[figure], size)?.into_iter().map(|(v, img)| (file_name(v, false), img)));
+    }
+    for (name, img) in imgs {
+        let p = out.join(name);
+        img.save(&p).with_context(|| format!("writing {}", p.display()))?;
+        written.push(p);
+    }
+    Ok(written)
+}
+
+/// Model B of compare mode: a checkpoint run on A's inputs, or a saved prediction.
+enum SideB {
+    Model(Engine, String),
+    Pred(PathBuf),
+}
+
+impl SideB {
+    fn from_args(args: &Args) -> anyhow::Result<Option<Self>> {
+        Ok(match (&args.model_b, &args.pred_b) {
+            (Some(m), _) => Some(SideB::Model(crate::cli::infer::load_engine(m, args.backend)?, m.clone())),
+            (None, Some(p)) => Some(SideB::Pred(p.clone())),
+            (None, None) => None,
         })
-        .collect()
+    }
+
+    /// B's result beside `scene` (in `scene.model_b`), and B's analysis when `analysis` is asked
+    /// for (both orders with `both`, for a checkpoint).
+    fn attach(&self, scene: &mut Scene, analysis: bool, both: bool, gt: Option<(&Path, &GtFile)>) -> anyhow::Result<Option<DynamicResult>> {
+        let a = &scene.pred;
+        let (b, rev) = match self {
+            SideB::Model(engine, name) => {
+                let patch = engine.config().patch_size;
+                crate::compare::align::check_runs_on(a, patch)?;
+                let run = RunOptions { size: None, keep_attention: true, progress: None, cancel: None };
+                let pred = engine.run_inputs(a.view1.clone(), a.view2.clone(), &run).context("running model B on model A's inputs")?;
+                let rev = if both {
+                    let run = RunOptions { keep_attention: false, ..run };
+                    Some(engine.run_inputs(a.view2.clone(), a.view1.clone(), &run).context("running model B on model A's inputs swapped")?)
+                } else {
+                    None
+                };
+                let info = RunInfo { source: name.clone(), family: Some(engine.config().family()), backend: Some(engine.description()), images: scene.info.images.clone(), ..RunInfo::default() };
+                (Scene::new(pred, info, patch)?, rev)
+            }
+            SideB::Pred(path) => {
+                let pred = Prediction::load(path).with_context(|| format!("reading {}", path.display()))?;
+                let patch = patch_size_of(&pred);
+                (Scene::new(pred, RunInfo { source: path.display().to_string(), ..RunInfo::default() }, patch)?, None)
+            }
+        };
+        let dynamic = analysis.then(|| analysis_or_warn(&b, rev.as_ref(), gt)).flatten();
+        let b = crate::app::compare::ModelB::new(a, b).context("model B")?;
+        if let Err(e) = &b.fit {
+            eprintln!("warning: model B: {e}");
+        }
+        scene.model_b = Some(Ok(std::sync::Arc::new(b)));
+        Ok(dynamic)
+    }
 }
 
 fn read_pairs(list: &Path) -> anyhow::Result<Vec<(usize, PathBuf, PathBuf)>> {
@@ -248,7 +343,15 @@ fn load_gt(path: &Path) -> anyhow::Result<GtFile> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let views = parse_views(&args.view)?;
+    let mut views = parse_views(&args.view)?;
+    let side_b = SideB::from_args(&args)?;
+    let compare = crate::app::view_compare::VIEW;
+    if side_b.is_none() && views.contains(&compare) {
+        if args.view != "all" {
+            bail!("--view compare shows model A against model B: give --model-b CKPT or --pred-b FILE");
+        }
+        views.retain(|&v| v != compare);
+    }
     let opts = SceneOptions {
         views,
         query: args.query.map(|(x, y)| (args.query_view as usize - 1, x, y)),
@@ -259,10 +362,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         tau: args.tau,
         t: args.t,
         color: args.color,
+        figure_size: args.figure_size.map(|(w, h)| [w, h]),
     };
     let both = opts.needs_analysis() && !args.single_order;
     match (&args.model, &args.pred, &args.gt) {
-        (Some(model), _, _) => run_model(&args, model, &opts, both),
+        (Some(model), _, _) => run_model(&args, model, &opts, both, side_b.as_ref()),
         (None, Some(pred), _) => {
             if !args.images.is_empty() {
                 bail!("--pred gives the images: no IMG1 IMG2 with it");
@@ -274,9 +378,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             };
             let gt = args.gt.as_deref().map(load_gt).transpose()?;
             let patch = patch_size_of(&fwd);
-            let scene = Scene::new(fwd, RunInfo { source: pred.display().to_string(), ..RunInfo::default() }, patch)?;
-            let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), args.gt.as_deref().zip(gt.as_ref()))).flatten();
-            snapshot_scene(scene, dynamic, &opts, &args.out).map(|_| ())
+            let mut scene = Scene::new(fwd, RunInfo { source: pred.display().to_string(), ..RunInfo::default() }, patch)?;
+            let gt = args.gt.as_deref().zip(gt.as_ref());
+            let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), gt)).flatten();
+            let dynamic_b = match &side_b {
+                Some(b) => b.attach(&mut scene, opts.needs_analysis(), both, gt)?,
+                None => None,
+            };
+            snapshot_scene(scene, dynamic, dynamic_b, &opts, &args.out).map(|_| ())
         }
         (None, None, Some(gt_path)) => {
             if !args.images.is_empty() {
@@ -286,14 +395,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let info = RunInfo { source: gt_path.display().to_string(), family: Some("ground truth (SDAP targets)".into()), ..RunInfo::default() };
             let scene = Scene::new(fwd, info, crate::preprocess::PATCH)?;
             let rev = both.then_some(&rev);
+            if side_b.is_some() {
+                bail!("--gt alone shows a synthetic pair's ground truth: compare models with --model A --model-b B IMG1 IMG2 --gt FILE");
+            }
             let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev, Some((gt_path.as_path(), &gt)))).flatten();
-            snapshot_scene(scene, dynamic, &opts, &args.out).map(|_| ())
+            snapshot_scene(scene, dynamic, None, &opts, &args.out).map(|_| ())
         }
         (None, None, None) => bail!("give --model CKPT IMG1 IMG2, --pred FILE or --gt FILE"),
     }
 }
 
-fn run_model(args: &Args, model: &str, opts: &SceneOptions, both: bool) -> anyhow::Result<()> {
+fn run_model(args: &Args, model: &str, opts: &SceneOptions, both: bool, side_b: Option<&SideB>) -> anyhow::Result<()> {
     let pairs: Vec<(Option<usize>, PathBuf, PathBuf)> = match &args.pairs {
         Some(list) => {
             if !args.images.is_empty() {
@@ -332,13 +444,18 @@ fn run_model(args: &Args, model: &str, opts: &SceneOptions, both: bool) -> anyho
             images: [a.display().to_string(), b.display().to_string()],
             ..RunInfo::default()
         };
-        let scene = Scene::new(pred, info, engine.config().patch_size)?;
-        let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), args.gt.as_deref().zip(gt.as_ref()))).flatten();
+        let mut scene = Scene::new(pred, info, engine.config().patch_size)?;
+        let gt = args.gt.as_deref().zip(gt.as_ref());
+        let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), gt)).flatten();
+        let dynamic_b = match side_b {
+            Some(b) => b.attach(&mut scene, opts.needs_analysis(), both, gt)?,
+            None => None,
+        };
         let out = match line {
             Some(l) => args.out.join(format!("{l}_{}_{}", stem(a), stem(b))),
             None => args.out.clone(),
         };
-        snapshot_scene(scene, dynamic, opts, &out)?;
+        snapshot_scene(scene, dynamic, dynamic_b, opts, &out)?;
         if let Some(bar) = &bar {
             bar.inc(1);
         }

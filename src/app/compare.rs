@@ -1,0 +1,629 @@
+//! Compare mode's state: a second checkpoint "B" run on the pair A shows, and what the views
+//! derive from the two results.
+//!
+//! * [`ModelB`] is B's result as it arrives: built off the UI thread (the worker, the snapshot
+//!   mode) from B's run on A's preprocessed images (the rule is in [`crate::compare`]), with the
+//!   similarity taking B's points onto A's and B's cloud in A's frame. It travels inside A's
+//!   [`Scene`] (`Scene::model_b`), so whatever shows A's result — the app, "export views",
+//!   snapshots — has B with it, and a new result drops the old B.
+//! * [`CompareState`] (in [`AppState::compare`]) is what changes: B's side of the state — its
+//!   document (scene and dynamic analysis), query result, correspondences, textures — swapped
+//!   into the [`AppState`] by [`AppState::with_b`] to draw any view for B with that view's own
+//!   code, while the query, the 3D camera, the 2D zoom and the settings stay shared; B's analysis,
+//!   the metrics table and the attention diagnostics on the background runner; the difference
+//!   maps, memoised by what they show.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use super::document::{Document, PairDoc};
+use super::dynamic::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, GroundTruthView, analyse};
+use super::matches::MatchMemo;
+use super::messages::Messages;
+use super::query::{HeadSel, QueryResult, attention_row, available_token, direction_of, num_heads, num_layers};
+use super::runner::Memo;
+use super::scene::{DEFAULT_CONF_THRESHOLD, Scene, ViewIdx};
+use super::state::{AppState, Segments3dKey, Textures, VisibleKey};
+use crate::compare::align::{Alignment, check_same_inputs, fit_b_to_a};
+use crate::compare::attn_stats::{AttnStats, attention_stats, query_samples};
+use crate::compare::diff::{self, DiffStats};
+use crate::compare::metrics::{Estimate, ModelMetrics, Truth, model_metrics};
+use crate::dynamic::analysis::{AnalyzeParams, Masks};
+use crate::dynamic::map::{Mask, ScalarMap};
+use crate::dynamic::metrics::Align;
+use crate::error::Result;
+use crate::prediction::{Direction, Prediction};
+use crate::render::colormap::quantile_range;
+use crate::render::lines::GpuSegment;
+use crate::render::points::GpuPoint;
+use crate::render::scene3d::Versioned;
+
+/// A's colour wherever the two models are told apart (labels, match markers, the 3D overlay).
+pub const A_COLOR: egui::Color32 = egui::Color32::from_rgb(250, 170, 50);
+/// B's colour.
+pub const B_COLOR: egui::Color32 = egui::Color32::from_rgb(70, 200, 250);
+
+/// How the 3D view shows the two clouds in compare mode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Layout3d {
+    /// Two viewports, one camera: A's cloud left, B's (in A's frame) right.
+    Beside,
+    /// One viewport: A's points in A's colour, B's in B's.
+    Overlay,
+}
+
+/// Compare mode's settings (part of [`super::state::Settings`], kept between runs).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct CompareSettings {
+    /// With a model B, show every view for A and for B.
+    pub enabled: bool,
+    pub layout_3d: Layout3d,
+    /// Size of the figure's PNG export, pixels.
+    pub figure_size: [u32; 2],
+    /// Query tokens of the attention diagnostics (0 = every token with a known correspondence).
+    pub stats_queries: usize,
+    /// Hit radius of the attention diagnostics, pixels (0 = one patch).
+    pub stats_radius: f32,
+}
+
+impl Default for CompareSettings {
+    fn default() -> Self {
+        Self { enabled: true, layout_3d: Layout3d::Beside, figure_size: [1600, 560], stats_queries: 0, stats_radius: 0.0 }
+    }
+}
+
+/// B's result on A's inputs, made ready for the views.
+pub struct ModelB {
+    pub scene: Arc<Scene>,
+    /// B → A, or why there is none (the 3D view then shows B's cloud as it came).
+    pub fit: std::result::Result<Alignment, String>,
+    /// B's cloud mapped into A's frame by the fit, point for point like `scene.cloud`.
+    pub aligned: Arc<Versioned<Vec<GpuPoint>>>,
+}
+
+impl ModelB {
+    /// B's `scene` beside A's prediction `a` (same input pixels, else an error naming the sizes).
+    pub fn new(a: &Prediction, scene: Scene) -> Result<Self> {
+        check_same_inputs(a, &scene.pred)?;
+        let fit = fit_b_to_a(a, &scene.pred, DEFAULT_CONF_THRESHOLD).map_err(|e| e.to_string());
+        let aligned = match &fit {
+            Ok(f) => Versioned::new(scene.cloud.data.iter().map(|p| GpuPoint { pos: f.sim.apply_f32(&p.pos), ..*p }).collect()),
+            Err(_) => scene.cloud.clone(),
+        };
+        Ok(Self { scene: Arc::new(scene), fit, aligned })
+    }
+
+    /// B's point of a pixel, in A's frame.
+    pub fn aligned_point(&self, view: ViewIdx, x: usize, y: usize) -> [f32; 3] {
+        self.aligned.data[self.scene.point_id(view, x, y)].pos
+    }
+
+    /// A point of B's frame in A's.
+    pub fn to_a(&self, p: [f32; 3]) -> [f32; 3] {
+        self.fit.as_ref().map_or(p, |f| f.sim.apply_f32(&p))
+    }
+}
+
+/// The name a result goes by in labels: its checkpoint's (or file's) last path component.
+pub fn model_name(scene: &Scene) -> String {
+    let s = &scene.info.source;
+    let name = std::path::Path::new(s).file_name().map_or_else(|| s.clone(), |n| n.to_string_lossy().into_owned());
+    match &scene.info.family {
+        Some(f) => format!("{name} ({f})"),
+        None => name,
+    }
+}
+
+/// The difference maps of the pair (A − B), per view.
+pub struct DiffMaps {
+    /// `s` of `d_A ≈ s·d_B` (both views); `None` without a valid depth.
+    pub scale: Option<f64>,
+    pub depth: [Vec<f32>; 2],
+    pub conf: [Vec<f32>; 2],
+    pub depth_stats: [DiffStats; 2],
+    pub conf_stats: [DiffStats; 2],
+    /// Symmetric colour ranges: the 98th percentile of |Δ| over both views (1 when all are zero).
+    pub depth_range: f32,
+    pub conf_range: f32,
+}
+
+impl DiffMaps {
+    pub fn new(a: &Scene, b: &Scene) -> Self {
+        let da = [a.depth_map(0), a.depth_map(1)];
+        let db = [b.depth_map(0), b.depth_map(1)];
+        let scale = diff::depth_scale(&[&da[0], &da[1]], &[&db[0], &db[1]]);
+        let depth: [Vec<f32>; 2] = std::array::from_fn(|v| diff::scaled_depth_difference(&da[v], &db[v], scale.unwrap_or(1.0)));
+        let conf: [Vec<f32>; 2] = std::array::from_fn(|v| diff::difference(&a.conf_map(v), &b.conf_map(v)).unwrap_or_default());
+        let range = |m: &[Vec<f32>; 2]| {
+            let r = quantile_range(m.iter().flatten().map(|v| v.abs()), 0.0, 0.98).map_or(0.0, |r| r.1);
+            if r > 0.0 { r } else { 1.0 }
+        };
+        Self {
+            scale,
+            depth_stats: [diff::stats(&depth[0]), diff::stats(&depth[1])],
+            conf_stats: [diff::stats(&conf[0]), diff::stats(&conf[1])],
+            depth_range: range(&depth),
+            conf_range: range(&conf),
+            depth,
+            conf,
+        }
+    }
+}
+
+/// The metrics table: one row per model, against the pair's ground truth.
+#[derive(Clone, Debug)]
+pub struct MetricsTable {
+    pub gt: PathBuf,
+    /// A's row, then B's (`None` while that model's analysis is missing).
+    pub rows: Vec<Option<ModelMetrics>>,
+}
+
+/// What a metrics table was computed for: each model's analysis and masks.
+type MetricsKey = [Option<(u64, u64)>; 2];
+
+/// What attention diagnostics were computed for.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StatsKey {
+    pub scene: u64,
+    pub dir: Direction,
+    pub queries: usize,
+    pub radius: f32,
+    /// The analysis the ground-truth flow came with.
+    pub gt: u64,
+}
+
+/// Attention diagnostics of one model, or why there are none.
+pub enum StatsStatus {
+    Ready(Arc<AttnStats>),
+    Computing,
+    Unavailable(String),
+}
+
+/// B's side of [`AppState`]: what [`AppState::with_b`] swaps in.
+struct Side {
+    doc: Document,
+    query_result: Option<QueryResult>,
+    matches: MatchMemo,
+    textures: Textures,
+    segments_3d: Option<(Segments3dKey, Arc<Versioned<Vec<GpuSegment>>>)>,
+    visible_count: Option<(VisibleKey, usize)>,
+}
+
+impl Default for Side {
+    fn default() -> Self {
+        Self {
+            doc: Document::Empty,
+            query_result: None,
+            matches: super::matches::memo(),
+            textures: Textures::default(),
+            segments_3d: None,
+            visible_count: None,
+        }
+    }
+}
+
+/// Compare mode's changing state (see the module doc).
+pub struct CompareState {
+    side: Side,
+    /// True while B's side is swapped in.
+    swapped: bool,
+    /// B's dynamic analysis.
+    pub analysis: Memo<AnalysisKey, AnalysisOutcome>,
+    metrics: Memo<MetricsKey, std::result::Result<MetricsTable, String>>,
+    /// A's and B's attention diagnostics.
+    stats: [Memo<StatsKey, std::result::Result<Arc<AttnStats>, String>>; 2],
+    diffs: Option<((u64, u64), Arc<DiffMaps>)>,
+    /// Dynamic A xor B per view, for the masks of (A, B) at their generations.
+    xor: Option<((u64, u64), Arc<[Option<Mask>; 2]>)>,
+    /// B's aligned cloud with its derived dynamic mask, for the mask colour mode.
+    mask_cloud: Option<(u64, Arc<Versioned<Vec<GpuPoint>>>)>,
+    /// A and B in one cloud, each in its colour (the 3D overlay).
+    overlay: Option<((u64, u64), Arc<Versioned<Vec<GpuPoint>>>)>,
+}
+
+impl Default for CompareState {
+    fn default() -> Self {
+        Self {
+            side: Side::default(),
+            swapped: false,
+            analysis: Memo::new("analysis B"),
+            metrics: Memo::new("metrics"),
+            stats: [Memo::new("attention stats A"), Memo::new("attention stats B")],
+            diffs: None,
+            xor: None,
+            mask_cloud: None,
+            overlay: None,
+        }
+    }
+}
+
+fn swap_side(state: &mut AppState) {
+    let side = &mut state.compare.side;
+    std::mem::swap(&mut state.doc, &mut side.doc);
+    std::mem::swap(&mut state.query_result, &mut side.query_result);
+    std::mem::swap(&mut state.matches, &mut side.matches);
+    std::mem::swap(&mut state.textures, &mut side.textures);
+    std::mem::swap(&mut state.segments_3d, &mut side.segments_3d);
+    std::mem::swap(&mut state.visible_count, &mut side.visible_count);
+    state.compare.swapped = !state.compare.swapped;
+}
+
+/// The masks' key of an analysis: (result, generation).
+fn mask_key(d: Option<&DynamicState>) -> Option<(u64, u64)> {
+    d.map(|d| (d.result.id, d.generation))
+}
+
+impl AppState {
+    /// Model B's result on the pair on show, when there is one.
+    pub fn model_b(&self) -> Option<&Arc<ModelB>> {
+        if self.compare.swapped {
+            return None;
+        }
+        self.doc.scene()?.model_b.as_ref()?.as_ref().ok()
+    }
+
+    /// Whether the views show A and B (a model B is there and compare mode is on).
+    pub fn compare_active(&self) -> bool {
+        self.settings.compare.enabled && self.model_b().is_some()
+    }
+
+    /// Start B's side afresh for the scene just set (from [`AppState::set_scene`]).
+    pub fn reset_compare(&mut self) {
+        self.compare = CompareState::default();
+        if let Some(b) = self.model_b().cloned() {
+            self.compare.side.doc = Document::Pair(Box::new(PairDoc { scene: b.scene.clone(), dynamic: None, dynamic_note: None }));
+        }
+    }
+
+    /// Run `f` on the state with B's side swapped in: `doc` is B's (raw, in B's own frame), and so
+    /// are the query result, correspondences and textures; the query, cameras and settings are
+    /// the shared ones. `None` without a B. `f` must not reach for `compare`.
+    pub fn with_b<R>(&mut self, f: impl FnOnce(&mut AppState) -> R) -> Option<R> {
+        self.model_b()?;
+        swap_side(self);
+        self.sync_dynamic();
+        self.update_query();
+        let r = f(self);
+        swap_side(self);
+        Some(r)
+    }
+
+    /// B's analysis, when it is there.
+    pub fn b_dynamic(&self) -> Option<&DynamicState> {
+        if self.compare.swapped { None } else { self.compare.side.doc.dynamic() }
+    }
+
+    /// B's query result (kept in step by [`Self::update_queries`]).
+    pub fn b_query(&self) -> Option<&QueryResult> {
+        if self.compare.swapped { None } else { self.compare.side.query_result.as_ref() }
+    }
+
+    /// Refresh both models' query results and B's masks at the sliders' thresholds.
+    pub fn update_queries(&mut self) {
+        self.update_query();
+        self.with_b(|_| ());
+    }
+
+    /// Show B's analysis; ignored (false) when it belongs to another B than the current one.
+    pub fn set_b_dynamic(&mut self, result: Arc<DynamicResult>) -> bool {
+        let (tau, t) = (self.settings.tau, self.settings.occlusion_t);
+        match self.compare.side.doc.pair_mut() {
+            Some(p) if !self.compare.swapped && p.scene.cloud.generation == result.scene => {
+                p.dynamic = Some(DynamicState::new(result, tau, t));
+                p.dynamic_note = None;
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// Each frame (the session): take B's finished analysis and ask for it when it is missing,
+    /// and keep the metrics table in step.
+    pub fn poll_compare(&mut self, messages: &mut Messages) {
+        let Some(b) = self.model_b().cloned() else { return };
+        self.compare.analysis.poll();
+        if let Some((_, outcome)) = self.compare.analysis.take_fresh() {
+            match &*outcome {
+                AnalysisOutcome::Done(r) => {
+                    for n in &r.notes {
+                        messages.note(format!("model B: {n}"));
+                    }
+                    self.set_b_dynamic(r.clone());
+                }
+                AnalysisOutcome::Failed(e) => {
+                    messages.error(format!("model B: dynamic analysis: {e}"));
+                    self.compare.side.doc.set_dynamic_note(Some(format!("The dynamic analysis of model B failed: {e}")));
+                }
+            }
+        }
+        if self.compare.analysis.lost.take().is_some() {
+            messages.error("model B: dynamic analysis stopped unexpectedly (see the terminal)");
+        }
+        if !self.settings.dynamic {
+            self.compare.analysis.clear();
+            if let Some(p) = self.compare.side.doc.pair_mut() {
+                p.dynamic = None;
+            }
+        } else {
+            let scene = b.scene.clone();
+            let key = AnalysisKey { scene: scene.cloud.generation, both_orders: scene.reverse.is_some() };
+            let a = &mut self.compare.analysis;
+            if a.key() != Some(&key) && a.pending_key() != Some(&key) {
+                a.request(&self.runner, key, move |cancel| {
+                    if cancel.is_cancelled() {
+                        return None;
+                    }
+                    Some(analyse(&scene, scene.reverse.as_deref(), Vec::new(), &AnalyzeParams::default()))
+                });
+            }
+        }
+        self.refresh_metrics();
+    }
+
+    /// Whether B's analysis is on its way.
+    pub fn compare_busy(&self) -> bool {
+        self.compare.analysis.busy() || self.compare.metrics.busy() || self.compare.stats.iter().any(Memo::busy)
+    }
+
+    /// What the snapshot mode and tests wait for before drawing `views`: B's correspondences, the
+    /// metrics and, when the diagnostics view is among them, the attention diagnostics.
+    pub fn refresh_compare_blocking(&mut self, views: &[super::views::ViewKind]) {
+        self.with_b(|s| s.refresh_matches_blocking());
+        self.refresh_metrics();
+        self.compare.metrics.wait();
+        if views.iter().any(|v| v.name == super::view_attn_stats::VIEW.name) {
+            let dir = direction_of(self.query.map_or(0, |q| q.view));
+            for model in 0..2 {
+                self.attention_stats(model, dir);
+                self.compare.stats[model].wait();
+            }
+        }
+    }
+
+    /// The difference maps A − B (memoised; a few ms per new pair of results).
+    pub fn diff_maps(&mut self) -> Option<Arc<DiffMaps>> {
+        let b = self.model_b()?.clone();
+        let a = self.doc.scene()?.clone();
+        let key = (a.cloud.generation, b.scene.cloud.generation);
+        if let Some((k, d)) = &self.compare.diffs
+            && *k == key
+        {
+            return Some(d.clone());
+        }
+        let d = Arc::new(DiffMaps::new(&a, &b.scene));
+        self.compare.diffs = Some((key, d.clone()));
+        Some(d)
+    }
+
+    /// Dynamic masks A xor B per view (`None` for a view where either model has no mask).
+    pub fn dynamic_xor(&mut self) -> Option<Arc<[Option<Mask>; 2]>> {
+        self.sync_dynamic();
+        let (tau, t) = (self.settings.tau, self.settings.occlusion_t);
+        if let Some(d) = self.compare.side.doc.dynamic_mut() {
+            d.set_thresholds(tau, t);
+        }
+        let (a, b) = (self.doc.dynamic()?, self.b_dynamic()?);
+        let key = (a.generation, b.generation);
+        if let Some((k, x)) = &self.compare.xor
+            && *k == key
+        {
+            return Some(x.clone());
+        }
+        let x: [Option<Mask>; 2] = std::array::from_fn(|v| match (a.dynamic(v), b.dynamic(v)) {
+            (Some(ma), Some(mb)) => diff::xor(ma, mb).ok(),
+            _ => None,
+        });
+        let x = Arc::new(x);
+        self.compare.xor = Some((key, x.clone()));
+        Some(x)
+    }
+
+    /// B's cloud in A's frame as the 3D view draws it: with B's derived dynamic mask in the mask
+    /// colour mode when B's checkpoint has no dynamic-mask head.
+    pub fn b_cloud_3d(&mut self) -> Option<Arc<Versioned<Vec<GpuPoint>>>> {
+        let b = self.model_b()?.clone();
+        let has_head = b.scene.pred.dyn_logit1.is_some() || b.scene.pred.dyn_logit2.is_some();
+        if self.settings.color_mode != crate::render::points::ColorMode::Mask || has_head {
+            return Some(b.aligned.clone());
+        }
+        let scene = b.scene.clone();
+        let (tau, t) = (self.settings.tau, self.settings.occlusion_t);
+        let d = self.compare.side.doc.dynamic_mut()?;
+        d.set_thresholds(tau, t);
+        let masked = d.mask_cloud(&scene);
+        if let Some((g, c)) = &self.compare.mask_cloud
+            && *g == masked.generation
+        {
+            return Some(c.clone());
+        }
+        let c = Versioned::new(masked.data.iter().zip(&b.aligned.data).map(|(m, p)| GpuPoint { mask: m.mask, ..*p }).collect());
+        self.compare.mask_cloud = Some((masked.generation, c.clone()));
+        Some(c)
+    }
+
+    /// A's points in A's colour, then B's (in A's frame) in B's: the 3D overlay's cloud.
+    pub fn overlay_cloud(&mut self) -> Option<Arc<Versioned<Vec<GpuPoint>>>> {
+        let b = self.model_b()?.clone();
+        let a = self.doc.scene()?.clone();
+        let key = (a.cloud.generation, b.aligned.generation);
+        if let Some((k, c)) = &self.compare.overlay
+            && *k == key
+        {
+            return Some(c.clone());
+        }
+        let tint = |p: &GpuPoint, c: egui::Color32| GpuPoint::new(p.pos, p.conf, [c.r(), c.g(), c.b()], p.view(), None);
+        let pts = a.cloud.data.iter().map(|p| tint(p, A_COLOR)).chain(b.aligned.data.iter().map(|p| tint(p, B_COLOR))).collect();
+        let c = Versioned::new(pts);
+        self.compare.overlay = Some((key, c.clone()));
+        Some(c)
+    }
+
+    /// The ground truth at the input pixels, from whichever analysis has it.
+    pub fn compare_gt(&self) -> Option<(u64, &GroundTruthView)> {
+        let a = self.doc.dynamic().and_then(|d| d.gt().map(|g| (d.result.id, g)));
+        a.or_else(|| self.b_dynamic().and_then(|d| d.gt().map(|g| (d.result.id, g))))
+    }
+
+    /// Keep the metrics table in step with the analyses and masks (on the runner: it reads the
+    /// ground truth's depths).
+    pub fn refresh_metrics(&mut self) {
+        self.compare.metrics.poll();
+        let key: MetricsKey = [mask_key(self.doc.dynamic()), mask_key(self.b_dynamic())];
+        let m = &self.compare.metrics;
+        if m.key() == Some(&key) || m.pending_key() == Some(&key) {
+            return;
+        }
+        let Some((_, gt)) = self.compare_gt() else { return };
+        let source = gt.source.clone();
+        let rows: Vec<Option<(Arc<DynamicResult>, Masks)>> = [self.doc.dynamic(), self.b_dynamic()]
+            .into_iter()
+            .take(if self.model_b().is_some() { 2 } else { 1 })
+            .map(|d| d.map(|d| (d.result.clone(), d.masks.clone())))
+            .collect();
+        let Some(truth) = rows.iter().flatten().find_map(|(r, _)| r.gt.clone()) else { return };
+        self.compare.metrics.request(&self.runner, key, move |_| Some(metrics_table(&source, &truth, &rows)));
+    }
+
+    /// The metrics table (possibly for older masks while a newer one computes).
+    pub fn metrics_table(&self) -> Option<&std::result::Result<MetricsTable, String>> {
+        self.compare.metrics.value().map(|v| &**v)
+    }
+
+    /// Attention diagnostics of A (`model` 0) or B (1) for queries in the view `dir` starts from,
+    /// asked for when missing; the ground-truth flow comes with the pair's analysis.
+    pub fn attention_stats(&mut self, model: usize, dir: Direction) -> StatsStatus {
+        let scene = match model {
+            0 => self.doc.scene().cloned(),
+            _ => self.model_b().map(|b| b.scene.clone()),
+        };
+        let Some(scene) = scene else { return StatsStatus::Unavailable("no model B".into()) };
+        if num_layers(&scene.pred) == 0 {
+            return StatsStatus::Unavailable("this result has no cross-attention".into());
+        }
+        let Some((gt_id, gt)) = self.compare_gt() else {
+            return StatsStatus::Unavailable("needs the pair's ground-truth flow: a synthetic pair (assets/synthetic), or `d2viz attn-stats --flow21`".into());
+        };
+        let qv = if dir == Direction::OneToTwo { 0 } else { 1 };
+        let c = &self.settings.compare;
+        let radius = if c.stats_radius > 0.0 { c.stats_radius } else { scene.patch as f32 };
+        let key = StatsKey { scene: scene.cloud.generation, dir, queries: c.stats_queries, radius, gt: gt_id };
+        let memo = &self.compare.stats[model.min(1)];
+        if memo.key() != Some(&key) && memo.pending_key() != Some(&key) {
+            let (flow, occ) = (gt.flows[qv].clone(), gt.occlusion[qv].clone());
+            self.compare.stats[model.min(1)].request(&self.runner, key, move |cancel| {
+                Some(stats_of(&scene, dir, &flow, &occ, key.queries, radius, Some(&cancel.flag())).map(Arc::new).map_err(|e| e.to_string()))
+            });
+        }
+        let memo = &mut self.compare.stats[model.min(1)];
+        memo.poll();
+        match (memo.key() == Some(&key), memo.value()) {
+            (true, Some(v)) => match &**v {
+                Ok(s) => StatsStatus::Ready(s.clone()),
+                Err(e) => StatsStatus::Unavailable(e.clone()),
+            },
+            _ => StatsStatus::Computing,
+        }
+    }
+}
+
+/// A result's attention diagnostics for queries of the view `dir` starts from.
+pub fn stats_of(
+    scene: &Scene,
+    dir: Direction,
+    flow: &crate::dynamic::map::FlowMap,
+    occluded: &Mask,
+    queries: usize,
+    radius: f32,
+    cancel: Option<&std::sync::atomic::AtomicBool>,
+) -> Result<AttnStats> {
+    let qv = if dir == Direction::OneToTwo { 0 } else { 1 };
+    let pred = &scene.pred;
+    let samples = query_samples(scene.sizes[qv], scene.sizes[1 - qv], scene.patch, flow, Some(occluded), |t| available_token(scene, dir, t) == Some(t), queries)?;
+    let rows = |l: usize, h: usize, t: usize| attention_row(pred, dir, l, HeadSel::Head(h), t);
+    attention_stats(&rows, num_layers(pred), num_heads(pred), scene.grid(1 - qv), scene.patch, &samples, radius, cancel)
+}
+
+/// The metrics of each model's analysis against `truth` (+ the depths of the file at `source`).
+pub fn metrics_table(source: &std::path::Path, truth: &GroundTruthView, rows: &[Option<(Arc<DynamicResult>, Masks)>]) -> std::result::Result<MetricsTable, String> {
+    let file = crate::dynamic::formats::read_gt(source).map_err(|e| e.to_string())?;
+    let sizes = rows.iter().flatten().next().map(|(r, _)| [r.geometry.size1, r.geometry.size2]).ok_or("no analysis")?;
+    let depth = |m: &ScalarMap, v: usize| crate::dynamic::resample::to_input(m, sizes[v], &format!("view-{} ground-truth depth", v + 1)).map_err(|e| e.to_string());
+    let gt_depth = [depth(&file.gt.depth1, 0)?, depth(&file.gt.depth2, 1)?];
+    let visible2 = truth.occlusion[1].map(|&o| !o);
+    let t = Truth {
+        depth: [Some(&gt_depth[0]), Some(&gt_depth[1])],
+        flow21: Some(&truth.flows[1]),
+        visible2: Some(&visible2),
+        dynamic: [Some(&truth.dynamic[0]), Some(&truth.dynamic[1])],
+    };
+    let rows = rows
+        .iter()
+        .map(|r| {
+            let Some((r, masks)) = r else { return Ok(None) };
+            let g = &r.geometry;
+            let est = Estimate { depth: [Some(&g.depth1), Some(&g.depth2)], flow21: Some(&g.flow_21), dynamic: [masks.dyn1.as_ref(), Some(&masks.dyn2)] };
+            model_metrics(&est, &t, Align::Depth).map(Some).map_err(|e| e.to_string())
+        })
+        .collect::<std::result::Result<_, String>>()?;
+    Ok(MetricsTable { gt: source.to_path_buf(), rows })
+}
+
+/// The query's matches in the other image for A and B, and the distance between them (pixels).
+pub fn match_distance(a: &QueryResult, b: &QueryResult) -> Option<([usize; 2], [usize; 2], f32)> {
+    let (ca, cb) = (a.corr?, b.corr?);
+    Some((ca, cb, (ca[0] as f32 - cb[0] as f32).hypot(ca[1] as f32 - cb[1] as f32)))
+}
+
+/// What the comparison found, for `compare.json` beside the snapshot's PNGs.
+pub fn summary_json(state: &mut AppState) -> Option<serde_json::Value> {
+    let b = state.model_b()?.clone();
+    let a = state.doc.scene()?.clone();
+    state.update_queries();
+    let d = state.diff_maps()?;
+    let xor = state.dynamic_xor();
+    let fit = match &b.fit {
+        Ok(f) => serde_json::json!({
+            "scale": f.sim.scale,
+            "rotation_deg": f.rotation_deg(),
+            "translation": [f.sim.translation.x, f.sim.translation.y, f.sim.translation.z],
+            "points": f.points,
+            "confident": f.confident,
+            "rms": f.rms,
+        }),
+        Err(e) => serde_json::json!({ "error": e }),
+    };
+    let dyn_stats = |v: usize| xor.as_ref().and_then(|x| x[v].as_ref()).map(diff::mask_stats);
+    let (qa, qb) = (state.query_result.clone(), state.b_query().cloned());
+    let query = match (&qa, &qb) {
+        (Some(qa), Some(qb)) => {
+            let layer = state.settings.layer;
+            let att = match (&qa.attention, &qb.attention) {
+                (Some(x), Some(y)) => diff::difference(x.selected(layer), y.selected(layer)).ok().map(|v| diff::stats(&v)),
+                _ => None,
+            };
+            let m = match_distance(qa, qb);
+            serde_json::json!({
+                "view": qa.query.view + 1, "x": qa.query.x, "y": qa.query.y,
+                "match_a": m.map(|m| m.0), "match_b": m.map(|m| m.1), "match_distance_px": m.map(|m| m.2),
+                "attention_diff": att,
+            })
+        }
+        _ => serde_json::Value::Null,
+    };
+    let metrics = state.metrics_table().and_then(|t| t.as_ref().ok()).map(|t| serde_json::json!({ "gt": t.gt.display().to_string(), "a": t.rows.first(), "b": t.rows.get(1) }));
+    Some(serde_json::json!({
+        "a": model_name(&a),
+        "b": model_name(&b.scene),
+        "size": [[a.sizes[0].0, a.sizes[0].1], [a.sizes[1].0, a.sizes[1].1]],
+        "fit_b_to_a": fit,
+        "depth_scale": d.scale,
+        "depth_diff": d.depth_stats,
+        "conf_diff": d.conf_stats,
+        "dynamic_xor": [dyn_stats(0), dyn_stats(1)],
+        "query": query,
+        "metrics": metrics,
+    }))
+}
