@@ -3,7 +3,7 @@
 //! metrics of exact and perturbed estimates.
 
 use d2viz::compare::align::{check_runs_on, check_same_inputs, fit_b_to_a};
-use d2viz::compare::attn_stats::{QuerySample, attention_stats, query_samples};
+use d2viz::compare::attn_stats::{QuerySample, Rows, attention_stats, query_samples};
 use d2viz::compare::diff::{depth_scale, difference, mask_stats, scaled_depth_difference, stats, xor};
 use d2viz::compare::metrics::{Estimate, Truth, model_metrics};
 use d2viz::dynamic::map::{FlowMap, Mask, ScalarMap};
@@ -73,7 +73,7 @@ fn hit_rates_and_entropies_of_rows_with_a_known_argmax() {
             (_, _) => peaked(nk, (c / 4) * 4 + (c % 4 + 2) % 4, eps / 2.0),
         })
     };
-    let s = attention_stats(&rows, 3, 2, key_grid, P, &samples, 16.0, None).unwrap();
+    let s = attention_stats(&Rows { row: &rows, layers: 3, heads: 2, key_grid, patch: P }, &samples, 16.0, None).unwrap();
     assert_eq!((s.layers, s.heads, s.queries, s.key_tokens), (3, 2, 4, nk));
     let hit = |l: Option<usize>, h: Option<usize>| s.hit_rate[s.index(l, h)];
     let ent = |l: Option<usize>, h: Option<usize>| s.entropy[s.index(l, h)];
@@ -95,14 +95,14 @@ fn hit_rates_and_entropies_of_rows_with_a_known_argmax() {
     let mean_row: Vec<f32> = (0..nk).map(|j| (2.0 * peaked(nk, 5, eps)[j] + 1.0 / nk as f32) / 3.0).collect();
     assert!((ent(None, Some(0)) - entropy(&mean_row) as f32).abs() < 1e-4);
     // A wider radius turns head 1's misses into hits.
-    let wide = attention_stats(&rows, 3, 2, key_grid, P, &samples, 40.0, None).unwrap();
+    let wide = attention_stats(&Rows { row: &rows, layers: 3, heads: 2, key_grid, patch: P }, &samples, 40.0, None).unwrap();
     assert_eq!(wide.hit_rate[wide.index(Some(0), Some(1))], 1.0);
     // A missing row is an error naming it (layers and heads counted from 1).
     let holes = |l: usize, h: usize, t: usize| if l == 1 && h == 1 { None } else { rows(l, h, t) };
-    let e = attention_stats(&holes, 3, 2, key_grid, P, &samples, 16.0, None).unwrap_err().to_string();
+    let e = attention_stats(&Rows { row: &holes, layers: 3, heads: 2, key_grid, patch: P }, &samples, 16.0, None).unwrap_err().to_string();
     assert!(e.contains("layer 2, head 2"), "{e}");
     let cancel = std::sync::atomic::AtomicBool::new(true);
-    assert!(matches!(attention_stats(&rows, 3, 2, key_grid, P, &samples, 16.0, Some(&cancel)), Err(d2viz::Error::Cancelled)));
+    assert!(matches!(attention_stats(&Rows { row: &rows, layers: 3, heads: 2, key_grid, patch: P }, &samples, 16.0, Some(&cancel)), Err(d2viz::Error::Cancelled)));
 }
 
 fn tensor(shape: Vec<usize>, data: Vec<f32>) -> HostTensor {

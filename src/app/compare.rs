@@ -27,7 +27,7 @@ use super::runner::Memo;
 use super::scene::{DEFAULT_CONF_THRESHOLD, Scene, ViewIdx};
 use super::state::{AppState, Segments3dKey, Textures, VisibleKey};
 use crate::compare::align::{Alignment, check_same_inputs, fit_b_to_a};
-use crate::compare::attn_stats::{AttnStats, attention_stats, query_samples};
+use crate::compare::attn_stats::{AttnStats, Rows, attention_stats, query_samples};
 use crate::compare::diff::{self, DiffStats};
 use crate::compare::metrics::{Estimate, ModelMetrics, Truth, model_metrics};
 use crate::dynamic::analysis::{AnalyzeParams, Masks};
@@ -117,6 +117,9 @@ pub fn model_name(scene: &Scene) -> String {
     }
 }
 
+/// Dynamic masks A xor B per view (`None` where a model has no mask).
+pub type XorMasks = Arc<[Option<Mask>; 2]>;
+
 /// The difference maps of the pair (A − B), per view.
 pub struct DiffMaps {
     /// `s` of `d_A ≈ s·d_B` (both views); `None` without a valid depth.
@@ -160,6 +163,9 @@ pub struct MetricsTable {
     /// A's row, then B's (`None` while that model's analysis is missing).
     pub rows: Vec<Option<ModelMetrics>>,
 }
+
+/// A cloud on its way to the 3D view.
+type Cloud = Arc<Versioned<Vec<GpuPoint>>>;
 
 /// What a metrics table was computed for: each model's analysis and masks.
 type MetricsKey = [Option<(u64, u64)>; 2];
@@ -217,11 +223,11 @@ pub struct CompareState {
     stats: [Memo<StatsKey, std::result::Result<Arc<AttnStats>, String>>; 2],
     diffs: Option<((u64, u64), Arc<DiffMaps>)>,
     /// Dynamic A xor B per view, for the masks of (A, B) at their generations.
-    xor: Option<((u64, u64), Arc<[Option<Mask>; 2]>)>,
+    xor: Option<((u64, u64), XorMasks)>,
     /// B's aligned cloud with its derived dynamic mask, for the mask colour mode.
-    mask_cloud: Option<(u64, Arc<Versioned<Vec<GpuPoint>>>)>,
+    mask_cloud: Option<(u64, Cloud)>,
     /// A and B in one cloud, each in its colour (the 3D overlay).
-    overlay: Option<((u64, u64), Arc<Versioned<Vec<GpuPoint>>>)>,
+    overlay: Option<((u64, u64), Cloud)>,
 }
 
 impl Default for CompareState {
@@ -399,7 +405,7 @@ impl AppState {
     }
 
     /// Dynamic masks A xor B per view (`None` for a view where either model has no mask).
-    pub fn dynamic_xor(&mut self) -> Option<Arc<[Option<Mask>; 2]>> {
+    pub fn dynamic_xor(&mut self) -> Option<XorMasks> {
         self.sync_dynamic();
         let (tau, t) = (self.settings.tau, self.settings.occlusion_t);
         if let Some(d) = self.compare.side.doc.dynamic_mut() {
@@ -423,7 +429,7 @@ impl AppState {
 
     /// B's cloud in A's frame as the 3D view draws it: with B's derived dynamic mask in the mask
     /// colour mode when B's checkpoint has no dynamic-mask head.
-    pub fn b_cloud_3d(&mut self) -> Option<Arc<Versioned<Vec<GpuPoint>>>> {
+    pub fn b_cloud_3d(&mut self) -> Option<Cloud> {
         let b = self.model_b()?.clone();
         let has_head = b.scene.pred.dyn_logit1.is_some() || b.scene.pred.dyn_logit2.is_some();
         if self.settings.color_mode != crate::render::points::ColorMode::Mask || has_head {
@@ -445,7 +451,7 @@ impl AppState {
     }
 
     /// A's points in A's colour, then B's (in A's frame) in B's: the 3D overlay's cloud.
-    pub fn overlay_cloud(&mut self) -> Option<Arc<Versioned<Vec<GpuPoint>>>> {
+    pub fn overlay_cloud(&mut self) -> Option<Cloud> {
         let b = self.model_b()?.clone();
         let a = self.doc.scene()?.clone();
         let key = (a.cloud.generation, b.aligned.generation);
@@ -542,8 +548,9 @@ pub fn stats_of(
     let qv = if dir == Direction::OneToTwo { 0 } else { 1 };
     let pred = &scene.pred;
     let samples = query_samples(scene.sizes[qv], scene.sizes[1 - qv], scene.patch, flow, Some(occluded), |t| available_token(scene, dir, t) == Some(t), queries)?;
-    let rows = |l: usize, h: usize, t: usize| attention_row(pred, dir, l, HeadSel::Head(h), t);
-    attention_stats(&rows, num_layers(pred), num_heads(pred), scene.grid(1 - qv), scene.patch, &samples, radius, cancel)
+    let row = |l: usize, h: usize, t: usize| attention_row(pred, dir, l, HeadSel::Head(h), t);
+    let rows = Rows { row: &row, layers: num_layers(pred), heads: num_heads(pred), key_grid: scene.grid(1 - qv), patch: scene.patch };
+    attention_stats(&rows, &samples, radius, cancel)
 }
 
 /// The metrics of each model's analysis against `truth` (+ the depths of the file at `source`).

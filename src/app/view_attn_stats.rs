@@ -88,7 +88,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
                     // This grid's half of the view, below the model's name.
                     let x = |k: usize| rect.min.x + k as f32 * rect.width() / 2.0;
                     let column = Rect::from_min_max(pos2(x(k), grid.min.y - ABOVE + 16.0), pos2(x(k + 1) - 4.0, grid.max.y + 2.0));
-                    heat_grid(ui, state, s, grid, column, k, m, label, cmap);
+                    HeatGrid { stats: s, grid, column, kind: k, model: m, label }.show(ui, state, cmap);
                 }
             }
             StatsStatus::Computing => {
@@ -101,67 +101,82 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     }
 }
 
-/// One heat map: `kind` 0 = hit rate, 1 = entropy.
-#[allow(clippy::too_many_arguments)]
-fn heat_grid(ui: &mut egui::Ui, state: &mut AppState, s: &AttnStats, grid: Rect, column: Rect, kind: usize, model: usize, label: &str, cmap: crate::render::colormap::Colormap) {
-    let painter = ui.painter_at(column);
-    let text = ui.visuals().text_color();
-    let small = egui::FontId::proportional(10.0);
-    let title = if kind == 0 { format!("hits, %: argmax within {} px of the truth", px(s.radius_px)) } else { format!("entropy, nats (uniform: {:.2})", s.max_entropy()) };
-    painter.text(pos2(grid.min.x, grid.min.y - 14.0), egui::Align2::LEFT_BOTTOM, title, egui::FontId::proportional(11.0), text);
-    let selected = (
-        match state.settings.layer {
-            LayerSel::Layer(l) => Some(l),
-            LayerSel::Mean => None,
-        },
-        match state.settings.head {
-            HeadSel::Head(h) => Some(h),
-            HeadSel::Mean => None,
-        },
-    );
-    let name = |i: usize, n: usize, p: &str| if i == n { "mean".to_string() } else { format!("{p}{}", i + 1) };
-    for l in 0..=s.layers {
-        let r = cell_rect(grid, s.layers, s.heads, Some(l), Some(0));
-        painter.text(pos2(grid.min.x - 3.0, r.center().y), egui::Align2::RIGHT_CENTER, name(l, s.layers, "L"), small.clone(), text);
-    }
-    for h in 0..=s.heads {
-        let r = cell_rect(grid, s.layers, s.heads, Some(0), Some(h));
-        painter.text(pos2(r.center().x, grid.min.y - 1.0), egui::Align2::CENTER_BOTTOM, name(h, s.heads, "h"), small.clone(), text);
-    }
-    let values = if kind == 0 { &s.hit_rate } else { &s.entropy };
-    let scale = if kind == 0 { 1.0 } else { s.max_entropy().max(f32::MIN_POSITIVE) };
-    for l in 0..=s.layers {
+/// One heat map of a model's diagnostics.
+#[derive(Clone, Copy)]
+struct HeatGrid<'a> {
+    stats: &'a AttnStats,
+    /// The cells.
+    grid: Rect,
+    /// What it may draw in (labels included).
+    column: Rect,
+    /// 0 = hit rate, 1 = entropy.
+    kind: usize,
+    model: usize,
+    label: &'a str,
+}
+
+impl HeatGrid<'_> {
+    fn show(&self, ui: &mut egui::Ui, state: &mut AppState, cmap: crate::render::colormap::Colormap) {
+        let HeatGrid { stats: s, grid, column, kind, model, label } = *self;
+        let painter = ui.painter_at(column);
+        let text = ui.visuals().text_color();
+        let small = egui::FontId::proportional(10.0);
+        let title = if kind == 0 { format!("hits, %: argmax within {} px of the truth", px(s.radius_px)) } else { format!("entropy, nats (uniform: {:.2})", s.max_entropy()) };
+        painter.text(pos2(grid.min.x, grid.min.y - 14.0), egui::Align2::LEFT_BOTTOM, title, egui::FontId::proportional(11.0), text);
+        let selected = (
+            match state.settings.layer {
+                LayerSel::Layer(l) => Some(l),
+                LayerSel::Mean => None,
+            },
+            match state.settings.head {
+                HeadSel::Head(h) => Some(h),
+                HeadSel::Mean => None,
+            },
+        );
+        let name = |i: usize, n: usize, p: &str| if i == n { "mean".to_string() } else { format!("{p}{}", i + 1) };
+        for l in 0..=s.layers {
+            let r = cell_rect(grid, s.layers, s.heads, Some(l), Some(0));
+            painter.text(pos2(grid.min.x - 3.0, r.center().y), egui::Align2::RIGHT_CENTER, name(l, s.layers, "L"), small.clone(), text);
+        }
         for h in 0..=s.heads {
-            let (lo, ho) = ((l < s.layers).then_some(l), (h < s.heads).then_some(h));
-            let v = values[s.index(lo, ho)];
-            let r = cell_rect(grid, s.layers, s.heads, lo, ho);
-            let [cr, cg, cb] = cmap.map(v / scale);
-            painter.rect_filled(r.shrink(0.5), 0.0, Color32::from_rgb(cr, cg, cb));
-            if r.width() >= 22.0 && r.height() >= 12.0 {
-                let t = if kind == 0 { format!("{:.0}", v * 100.0) } else { format!("{v:.1}") };
-                let ink = if (cr as u32 + cg as u32 + cb as u32) > 380 { Color32::BLACK } else { Color32::WHITE };
-                painter.text(r.center(), egui::Align2::CENTER_CENTER, t, small.clone(), ink);
-            }
-            if (lo, ho) == selected {
-                painter.rect_stroke(r, 0.0, Stroke::new(2.0, Color32::from_rgb(255, 230, 60)), egui::StrokeKind::Inside);
-            }
-            let resp = ui.interact(r, ui.scope_id().with(("attn_stats", model, kind, l, h)), Sense::click());
-            if resp.hovered() {
-                let i = s.index(lo, ho);
-                state.hover_text = Some(format!(
-                    "{label} · {}, {}: {:.0}% of {} queries within {} px · entropy {:.2} nats · click: show it in the attention views",
-                    lo.map_or("layer mean".into(), |l| format!("layer {}", l + 1)),
-                    ho.map_or("head mean".into(), |h| format!("head {}", h + 1)),
-                    s.hit_rate[i] * 100.0,
-                    s.queries,
-                    px(s.radius_px),
-                    s.entropy[i]
-                ));
-            }
-            if resp.clicked() {
-                state.settings.layer = lo.map_or(LayerSel::Mean, LayerSel::Layer);
-                state.settings.head = ho.map_or(HeadSel::Mean, HeadSel::Head);
-                state.update_queries();
+            let r = cell_rect(grid, s.layers, s.heads, Some(0), Some(h));
+            painter.text(pos2(r.center().x, grid.min.y - 1.0), egui::Align2::CENTER_BOTTOM, name(h, s.heads, "h"), small.clone(), text);
+        }
+        let values = if kind == 0 { &s.hit_rate } else { &s.entropy };
+        let scale = if kind == 0 { 1.0 } else { s.max_entropy().max(f32::MIN_POSITIVE) };
+        for l in 0..=s.layers {
+            for h in 0..=s.heads {
+                let (lo, ho) = ((l < s.layers).then_some(l), (h < s.heads).then_some(h));
+                let v = values[s.index(lo, ho)];
+                let r = cell_rect(grid, s.layers, s.heads, lo, ho);
+                let [cr, cg, cb] = cmap.map(v / scale);
+                painter.rect_filled(r.shrink(0.5), 0.0, Color32::from_rgb(cr, cg, cb));
+                if r.width() >= 22.0 && r.height() >= 12.0 {
+                    let t = if kind == 0 { format!("{:.0}", v * 100.0) } else { format!("{v:.1}") };
+                    let ink = if (cr as u32 + cg as u32 + cb as u32) > 380 { Color32::BLACK } else { Color32::WHITE };
+                    painter.text(r.center(), egui::Align2::CENTER_CENTER, t, small.clone(), ink);
+                }
+                if (lo, ho) == selected {
+                    painter.rect_stroke(r, 0.0, Stroke::new(2.0, Color32::from_rgb(255, 230, 60)), egui::StrokeKind::Inside);
+                }
+                let resp = ui.interact(r, ui.scope_id().with(("attn_stats", model, kind, l, h)), Sense::click());
+                if resp.hovered() {
+                    let i = s.index(lo, ho);
+                    state.hover_text = Some(format!(
+                        "{label} · {}, {}: {:.0}% of {} queries within {} px · entropy {:.2} nats · click: show it in the attention views",
+                        lo.map_or("layer mean".into(), |l| format!("layer {}", l + 1)),
+                        ho.map_or("head mean".into(), |h| format!("head {}", h + 1)),
+                        s.hit_rate[i] * 100.0,
+                        s.queries,
+                        px(s.radius_px),
+                        s.entropy[i]
+                    ));
+                }
+                if resp.clicked() {
+                    state.settings.layer = lo.map_or(LayerSel::Mean, LayerSel::Layer);
+                    state.settings.head = ho.map_or(HeadSel::Mean, HeadSel::Head);
+                    state.update_queries();
+                }
             }
         }
     }

@@ -74,13 +74,12 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let ctx = ui.ctx().clone();
     let s = state.settings.clone();
     let painter = ui.painter_at(rect);
-    for c in 0..cols {
+    for (c, r0) in cells[0].iter().enumerate() {
         let title = match c {
             0 => "query".to_string(),
             c if c == cols - 1 => "mean".to_string(),
             c => format!("layer {c}"),
         };
-        let r0 = cells[0][c];
         painter.text(pos2(r0.center().x, r0.min.y - TITLE_H - 1.0), egui::Align2::CENTER_BOTTOM, title, font.clone(), text);
     }
     for (r, (label, color, q, generation)) in rows.iter().enumerate() {
@@ -91,12 +90,12 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         super::view_pair::draw_image(&ctx, &painter, state, &a, qv, qimg);
         widgets::marker(&painter, widgets::screen_of(qimg, a.sizes[qv], [q.query.x as f32 + 0.5, q.query.y as f32 + 0.5]), QUERY_COLOR);
         let Some(att) = &q.attention else { continue };
-        for c in 1..cols {
+        for (c, &cell) in row.iter().enumerate().skip(1) {
             let sel = if c == cols - 1 { LayerSel::Mean } else { LayerSel::Layer(c - 1) };
             if matches!(sel, LayerSel::Layer(l) if l >= att.layers.len()) {
                 continue;
             }
-            let img = widgets::image_rect(row[c], a.sizes[kv], &View2d::default());
+            let img = widgets::image_rect(cell, a.sizes[kv], &View2d::default());
             super::view_pair::draw_image(&ctx, &painter, state, &a, kv, img);
             let values = att.selected(sel).to_vec();
             let grid = att.key_grid;

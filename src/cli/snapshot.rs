@@ -268,14 +268,14 @@ pub fn snapshot_scene(scene: Scene, dynamic: Option<DynamicResult>, dynamic_b: O
 
 /// Model B of compare mode: a checkpoint run on A's inputs, or a saved prediction.
 enum SideB {
-    Model(Engine, String),
+    Model(Box<Engine>, String),
     Pred(PathBuf),
 }
 
 impl SideB {
     fn from_args(args: &Args) -> anyhow::Result<Option<Self>> {
         Ok(match (&args.model_b, &args.pred_b) {
-            (Some(m), _) => Some(SideB::Model(crate::cli::infer::load_engine(m, args.backend)?, m.clone())),
+            (Some(m), _) => Some(SideB::Model(Box::new(crate::cli::infer::load_engine(m, args.backend)?), m.clone())),
             (None, Some(p)) => Some(SideB::Pred(p.clone())),
             (None, None) => None,
         })

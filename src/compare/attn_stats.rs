@@ -51,7 +51,7 @@ pub fn query_samples(
     if let Some(o) = occluded {
         flow.check_size(o, "attention diagnostics: flow vs occlusion mask")?;
     }
-    if patch == 0 || query_size.0 % patch != 0 || query_size.1 % patch != 0 {
+    if patch == 0 || !query_size.0.is_multiple_of(patch) || !query_size.1.is_multiple_of(patch) {
         return Err(Error::invalid(format!("attention diagnostics: {}×{} is not a multiple of the patch size {patch}", query_size.0, query_size.1)));
     }
     let cols = query_size.0 / patch;
@@ -125,15 +125,19 @@ fn entropy(row: &[f32]) -> f64 {
     -row.iter().filter(|&&a| a > 0.0).map(|&a| a as f64 * (a as f64).ln()).sum::<f64>()
 }
 
+/// Where the attention rows come from: `row(layer, head, token)` over `key_grid` (rows, cols)
+/// key tokens of `patch` pixels.
+pub struct Rows<'a> {
+    pub row: &'a (dyn Fn(usize, usize, usize) -> Option<Vec<f32>> + Sync),
+    pub layers: usize,
+    pub heads: usize,
+    pub key_grid: (usize, usize),
+    pub patch: usize,
+}
+
 /// Per-sample sums: hits and entropies of every cell.
-fn sample_sums(
-    rows: &(dyn Fn(usize, usize, usize) -> Option<Vec<f32>> + Sync),
-    layers: usize,
-    heads: usize,
-    centres: &[[f32; 2]],
-    s: &QuerySample,
-    radius: f32,
-) -> Result<(Vec<f64>, Vec<f64>)> {
+fn sample_sums(src: &Rows<'_>, centres: &[[f32; 2]], s: &QuerySample, radius: f32) -> Result<(Vec<f64>, Vec<f64>)> {
+    let (layers, heads) = (src.layers, src.heads);
     let cells = (layers + 1) * (heads + 1);
     let (mut hits, mut ents) = (vec![0f64; cells], vec![0f64; cells]);
     let nk = centres.len();
@@ -146,8 +150,8 @@ fn sample_sums(
     };
     for l in 0..layers {
         let mut head_mean = vec![0f32; nk];
-        for h in 0..heads {
-            let row = rows(l, h, s.token).ok_or_else(|| Error::invalid(format!("attention diagnostics: no attention row for layer {}, head {}, token {}", l + 1, h + 1, s.token)))?;
+        for (h, acc) in layer_mean.iter_mut().take(heads).enumerate() {
+            let row = (src.row)(l, h, s.token).ok_or_else(|| Error::invalid(format!("attention diagnostics: no attention row for layer {}, head {}, token {}", l + 1, h + 1, s.token)))?;
             if row.len() != nk {
                 return Err(Error::invalid(format!("attention diagnostics: a row has {} keys, the key view {nk} tokens", row.len())));
             }
@@ -155,7 +159,7 @@ fn sample_sums(
             for (m, v) in head_mean.iter_mut().zip(&row) {
                 *m += v / heads as f32;
             }
-            for (m, v) in layer_mean[h].iter_mut().zip(&row) {
+            for (m, v) in acc.iter_mut().zip(&row) {
                 *m += v / layers as f32;
             }
         }
@@ -170,25 +174,17 @@ fn sample_sums(
     Ok((hits, ents))
 }
 
-/// The diagnostics of `samples`, `rows(layer, head, token)` giving one attention row over the
-/// `key_grid` (rows, cols) tokens. Stops with [`Error::Cancelled`] when `cancel` is set.
-pub fn attention_stats(
-    rows: &(dyn Fn(usize, usize, usize) -> Option<Vec<f32>> + Sync),
-    layers: usize,
-    heads: usize,
-    key_grid: (usize, usize),
-    patch: usize,
-    samples: &[QuerySample],
-    radius_px: f32,
-    cancel: Option<&AtomicBool>,
-) -> Result<AttnStats> {
+/// The diagnostics of `samples` with the attention `rows`. Stops with [`Error::Cancelled`] when
+/// `cancel` is set.
+pub fn attention_stats(rows: &Rows<'_>, samples: &[QuerySample], radius_px: f32, cancel: Option<&AtomicBool>) -> Result<AttnStats> {
+    let (layers, heads) = (rows.layers, rows.heads);
     if layers == 0 || heads == 0 {
         return Err(Error::invalid("attention diagnostics: the result has no cross-attention"));
     }
     if samples.is_empty() {
         return Err(Error::invalid("attention diagnostics: no query token has a known correspondence inside the other image"));
     }
-    let centres = key_centres(key_grid, patch);
+    let centres = key_centres(rows.key_grid, rows.patch);
     let cells = (layers + 1) * (heads + 1);
     let sums = samples
         .par_iter()
@@ -196,7 +192,7 @@ pub fn attention_stats(
             if cancel.is_some_and(|c| c.load(Ordering::Relaxed)) {
                 return Err(Error::Cancelled);
             }
-            sample_sums(rows, layers, heads, &centres, s, radius_px)
+            sample_sums(rows, &centres, s, radius_px)
         })
         .try_reduce(
             || (vec![0f64; cells], vec![0f64; cells]),
