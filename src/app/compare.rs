@@ -326,9 +326,10 @@ impl AppState {
         }
     }
 
-    /// Each frame (the session): take B's finished analysis and ask for it when it is missing,
-    /// and keep the metrics table in step.
+    /// Each frame (the session): keep the metrics table in step, take B's finished analysis and
+    /// ask for it when it is missing.
     pub fn poll_compare(&mut self, messages: &mut Messages) {
+        self.refresh_metrics();
         let Some(b) = self.model_b().cloned() else { return };
         self.compare.analysis.poll();
         if let Some((_, outcome)) = self.compare.analysis.take_fresh() {
@@ -366,7 +367,6 @@ impl AppState {
                 });
             }
         }
-        self.refresh_metrics();
     }
 
     /// Whether B's analysis is on its way.

@@ -61,7 +61,10 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
             if i == 0 {
                 (view.show)(ui, state);
             } else {
-                state.with_b(|s| (view.show)(ui, s));
+                state.with_b(|s| {
+                    s.refresh_matches();
+                    (view.show)(ui, s)
+                });
             }
         });
     }

@@ -4,7 +4,8 @@
 //! sequence and its selected pair), [`state`] is what the views share, one file per view
 //! (`view_*`) registered in the table of [`views`], [`query`] and [`matches`] the linked query
 //! and the correspondences, [`dynamic`] the dynamic-scene analysis (pose, flow, masks) behind the
-//! dynamic and flow views. [`shell`] is the session around them: [`worker`] runs the network
+//! dynamic and flow views, [`compare`] a second checkpoint "B" beside the result (drawn by
+//! [`compare_mode`], with its own views). [`shell`] is the session around them: [`worker`] runs the network
 //! (one latest-wins slot, a model key per request), [`runner`] everything derived off the UI
 //! thread, [`sniff`] tells what a file is, [`dialogs`] and [`messages`] talk with the user.
 

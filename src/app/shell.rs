@@ -467,6 +467,8 @@ impl Session {
             Some(self.worker.progress().unwrap_or(Progress { stage: "waiting".into(), fraction: 0.0 }))
         } else if self.analysing {
             Some(Progress { stage: "dynamic analysis: focal, pose (PnP), pointmap flow, masks".into(), fraction: 1.0 })
+        } else if state.compare_busy() {
+            Some(Progress { stage: "model B: analysis, metrics, attention diagnostics".into(), fraction: 1.0 })
         } else {
             None
         };

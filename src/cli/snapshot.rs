@@ -91,8 +91,8 @@ pub struct Args {
     /// Point colours in 3D: rgb, view, confidence, depth or dynamic.
     #[arg(long, default_value = "rgb", value_parser = parse_color)]
     pub color: ColorMode,
-    /// Model B: a second checkpoint, run on A's preprocessed images (compare mode).
-    #[arg(long, conflicts_with_all = ["pred_b", "pairs"])]
+    /// Model B: a second checkpoint, run on A's preprocessed images (compare mode; with --pairs, on every pair).
+    #[arg(long, conflicts_with = "pred_b")]
     pub model_b: Option<String>,
     /// Model B's `infer` output for the same pair at A's input pixels (compare mode).
     #[arg(long, conflicts_with = "pairs")]
