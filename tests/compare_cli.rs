@@ -7,6 +7,7 @@ use std::process::Command;
 
 use d2viz::app::worker::{Job, ModelKey, Outcome, Worker};
 use d2viz::engine::BackendChoice;
+use egui_kittest::kittest::Queryable;
 
 fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
@@ -197,4 +198,64 @@ fn the_worker_runs_b_on_a_s_inputs_and_a_failed_b_keeps_a() {
     w.submit(Job::Run { model: key(MODEL_T, Some(224)), images });
     let Outcome::Scene(a4) = w.recv().unwrap().outcome else { panic!("expected a scene") };
     assert!(a4.model_b.is_none());
+}
+
+/// The side panel and the compare view of a real session (worker thread and all).
+struct App {
+    state: d2viz::app::state::AppState,
+    session: d2viz::app::shell::Session,
+}
+
+#[test]
+fn a_session_with_a_model_b_runs_both_analyses_both_and_tables_their_metrics() {
+    let mut session = d2viz::app::shell::Session::new(&Default::default(), None, || {});
+    session.backend = BackendChoice::Cpu;
+    session.size = Some(224);
+    session.set_model(repo(MODEL_T).display().to_string());
+    session.set_model_b(Some(repo(MODEL_L).display().to_string()));
+    // The synthetic pair: its ground truth lies beside the images.
+    session.set_images(repo("assets/synthetic/sphere_a/image1.png"), repo("assets/synthetic/sphere_a/image2.png"));
+    let mut h = egui_kittest::Harness::builder().with_size(egui::vec2(1100.0, 1600.0)).with_pixels_per_point(1.0).build_ui_state(
+        |ui, s: &mut App| {
+            s.session.poll(&mut s.state);
+            egui::Panel::left("side").default_size(440.0).show(ui, |ui| d2viz::app::side_panel::show(ui, &mut s.state, &mut s.session));
+            egui::CentralPanel::default().show(ui, |ui| d2viz::app::show_view(ui, &mut s.state, d2viz::app::view_compare::VIEW));
+        },
+        App { state: Default::default(), session },
+    );
+    let done = |a: &App| a.state.doc.dynamic().is_some() && a.state.b_dynamic().is_some() && a.state.metrics_table().is_some_and(|t| t.as_ref().is_ok_and(|t| t.rows.iter().all(Option::is_some)));
+    for _ in 0..30 {
+        if done(h.state()) {
+            break;
+        }
+        h.state().session.worker.wait_idle();
+        let s = &mut h.state_mut().state;
+        s.analysis.wait();
+        s.compare.analysis.wait();
+        s.refresh_compare_blocking(&[]);
+        h.step();
+    }
+    let a = h.state();
+    assert!(done(a), "{:?}", a.session.messages);
+    assert!(!a.session.messages.has_errors(), "{:?}", a.session.messages);
+    let b = a.state.model_b().unwrap();
+    assert_eq!(b.scene.sizes, [(224, 224), (224, 224)]);
+    assert!(a.state.b_dynamic().unwrap().result.both_orders, "B's reverse run came with it");
+    assert_eq!(a.session.worker.network_runs(), 4, "A, B, B swapped, A swapped");
+    h.run_steps(2);
+    h.get_by_label("B onto A");
+    assert!(h.query_all_by_label_contains("224-linear").count() > 0, "the panel names B's engine");
+
+    // Clearing B runs A alone: B and its engine are gone.
+    h.state_mut().session.set_model_b(None);
+    for _ in 0..10 {
+        h.state().session.worker.wait_idle();
+        h.step();
+        if h.state().state.model_b().is_none() && !h.state().session.worker.pending() {
+            break;
+        }
+    }
+    let a = h.state();
+    assert!(a.state.model_b().is_none() && a.state.doc.scene().is_some());
+    assert!(a.session.worker.engine_b().is_none() && a.session.engine_b.is_none());
 }
