@@ -59,7 +59,7 @@ fn compare_view_differences_matches_and_metrics() {
 
 #[test]
 fn figure_rows_are_models_columns_are_layers() {
-    snap(compare_common::state(settings(), (0, 120, 100)), d2viz::app::view_figure::VIEW, "compare_figure", [760, 300]);
+    snap(compare_common::state(settings(), (0, 120, 100)), d2viz::app::view_figure::VIEW, "compare_figure", [640, 250]);
 }
 
 #[test]
@@ -91,7 +91,7 @@ fn check_stats(s: &d2viz::compare::attn_stats::AttnStats, aims: &[[Aim; 2]; 3]) 
 #[test]
 fn a_view_for_a_over_b_shares_the_query() {
     let st = compare_common::state(settings(), (0, 120, 100));
-    snap(st, d2viz::app::view_pair::VIEW, "compare_pair", [480, 420]);
+    snap(st, d2viz::app::view_pair::VIEW, "compare_pair", [400, 340]);
 }
 
 #[test]

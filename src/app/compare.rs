@@ -326,10 +326,10 @@ impl AppState {
         }
     }
 
-    /// Each frame (the session): keep the metrics table in step, take B's finished analysis and
-    /// ask for it when it is missing.
+    /// Each frame (the session), with a model B: take B's finished analysis and ask for it when
+    /// it is missing, and keep the metrics table in step. Without B nothing happens (the τ and t
+    /// sliders then start no work at all).
     pub fn poll_compare(&mut self, messages: &mut Messages) {
-        self.refresh_metrics();
         let Some(b) = self.model_b().cloned() else { return };
         self.compare.analysis.poll();
         if let Some((_, outcome)) = self.compare.analysis.take_fresh() {
@@ -367,6 +367,7 @@ impl AppState {
                 });
             }
         }
+        self.refresh_metrics();
     }
 
     /// Whether B's analysis is on its way.
@@ -474,9 +475,12 @@ impl AppState {
     }
 
     /// Keep the metrics table in step with the analyses and masks (on the runner: it reads the
-    /// ground truth's depths).
+    /// ground truth's depths); only with a model B.
     pub fn refresh_metrics(&mut self) {
         self.compare.metrics.poll();
+        if self.model_b().is_none() {
+            return;
+        }
         let key: MetricsKey = [mask_key(self.doc.dynamic()), mask_key(self.b_dynamic())];
         let m = &self.compare.metrics;
         if m.key() == Some(&key) || m.pending_key() == Some(&key) {
@@ -484,11 +488,7 @@ impl AppState {
         }
         let Some((_, gt)) = self.compare_gt() else { return };
         let source = gt.source.clone();
-        let rows: Vec<Option<(Arc<DynamicResult>, Masks)>> = [self.doc.dynamic(), self.b_dynamic()]
-            .into_iter()
-            .take(if self.model_b().is_some() { 2 } else { 1 })
-            .map(|d| d.map(|d| (d.result.clone(), d.masks.clone())))
-            .collect();
+        let rows: Vec<Option<(Arc<DynamicResult>, Masks)>> = [self.doc.dynamic(), self.b_dynamic()].into_iter().map(|d| d.map(|d| (d.result.clone(), d.masks.clone()))).collect();
         let Some(truth) = rows.iter().flatten().find_map(|(r, _)| r.gt.clone()) else { return };
         self.compare.metrics.request(&self.runner, key, move |_| Some(metrics_table(&source, &truth, &rows)));
     }
