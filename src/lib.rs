@@ -10,6 +10,7 @@ pub mod app;
 pub mod backend;
 pub mod checkpoint;
 pub mod cli;
+pub mod compare;
 pub mod config;
 pub mod dynamic;
 pub mod engine;
@@ -20,6 +21,7 @@ pub mod nn;
 pub mod prediction;
 pub mod preprocess;
 pub mod render;
+pub mod scene;
 pub mod tensor;
 
 pub use error::{Error, Result};

@@ -2,10 +2,13 @@
 //! engine, the snapshot mode and the dynamic-scene tools without a window. This is the binary's
 //! edge: errors become `anyhow` here and one line on stderr in `main`.
 
+pub mod align;
 pub mod analyze;
+pub mod attn_stats;
 pub mod bench;
 pub mod eval;
 pub mod infer;
+pub mod reconstruct;
 pub mod sdap;
 pub mod snapshot;
 
@@ -25,6 +28,10 @@ pub struct Cli {
     #[arg(long)]
     pub model: Option<String>,
 
+    /// A second checkpoint to compare with the first (compare mode: B runs on A's inputs).
+    #[arg(long)]
+    pub model_b: Option<String>,
+
     /// Two images to open the app with.
     pub images: Vec<PathBuf>,
 }
@@ -43,6 +50,12 @@ pub enum Command {
     Sdap(sdap::Args),
     /// Depth and flow metrics of a prediction against ground truth (JSON on stdout).
     Eval(eval::Args),
+    /// Align `infer` outputs of a sequence's pairs into one scene (trajectory, COLMAP, GLB, PLY, depth).
+    Align(align::Args),
+    /// Images or a folder of frames → pairs → one aligned scene, in every output format.
+    Reconstruct(reconstruct::Args),
+    /// Per decoder layer and head: how often the attention argmax hits the true correspondence, and its entropy (JSON).
+    AttnStats(attn_stats::Args),
 }
 
 /// A stage-naming progress bar on stderr (0..1000), hidden when stderr is not a terminal.
@@ -109,6 +122,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Analyze(a)) => analyze::run(a),
         Some(Command::Sdap(a)) => sdap::run(a),
         Some(Command::Eval(a)) => eval::run(a),
-        None => crate::app::run_native(cli.model, cli.images),
+        Some(Command::Align(a)) => align::run(a),
+        Some(Command::Reconstruct(a)) => reconstruct::run(a),
+        Some(Command::AttnStats(a)) => attn_stats::run(a),
+        None => crate::app::run_native(cli.model, cli.model_b, cli.images),
     }
 }
