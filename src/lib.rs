@@ -4,7 +4,8 @@
 //! * [`preprocess`] turns image files into network inputs exactly as upstream `load_images`;
 //! * [`model`] is the network, layer per file, written against [`backend::Backend`];
 //! * [`engine`] picks a backend and runs a pair, [`prediction`] holds and stores its outputs;
-//! * [`dynamic`] is the dynamic-scene analysis, [`render`] and [`app`] the views.
+//! * [`dynamic`] is the dynamic-scene analysis, [`render`] and [`app`] the views;
+//! * [`scene`] turns a sequence of images into one aligned scene (pairs, global alignment, exports).
 
 pub mod app;
 pub mod backend;

@@ -19,6 +19,7 @@ fn check_gradient(opts: &AlignOptions, optimize_pp_values: bool) {
     let truth = generate(&SceneSpec::still(3, 12, 9));
     let pairs = truth.predict(&SceneGraph::Complete.pairs(3).unwrap(), &Imperfections::default());
     let mut al = Aligner::new(&pairs, None, opts).unwrap();
+    al.set_exact(true);
     let mut seed = 5;
     for v in al.params.values.iter_mut() {
         *v += 0.05 * lcg(&mut seed);
@@ -53,6 +54,12 @@ fn check_gradient(opts: &AlignOptions, optimize_pp_values: bool) {
         assert!(err < 1e-6, "parameter {k}: analytic {} vs finite difference {fd} (loss {loss})", grad[k]);
     }
     assert!(worst > 0.0);
+    // The f32 kernel the optimiser runs gives the same loss and gradient to f32 precision.
+    al.set_exact(false);
+    let (loss32, grad32) = al.loss_and_grad();
+    assert!((loss32 - loss).abs() < 1e-6 * loss, "f32 loss {loss32} vs f64 {loss}");
+    let worst32 = grad.iter().zip(&grad32).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max) / scale;
+    assert!(worst32 < 1e-5, "f32 gradient differs by {worst32} of the largest");
 }
 
 #[test]

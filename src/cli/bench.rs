@@ -40,12 +40,24 @@ pub struct Args {
     /// Frames timed by `--render`.
     #[arg(long, default_value_t = 30)]
     pub frames: usize,
+    /// Time the global alignment instead: a synthetic scene of --views frames at 512×384,
+    /// complete graph, --niter iterations (see `scene::bench`).
+    #[arg(long)]
+    pub align: bool,
+    #[arg(long, default_value_t = 5)]
+    pub views: usize,
+    #[arg(long, default_value_t = 300)]
+    pub niter: usize,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     if args.render {
         anyhow::ensure!(args.points > 0 && args.frames > 0, "--points and --frames must be at least 1");
         print!("{}", crate::app::bench_render(args.points, args.frames)?);
+        return Ok(());
+    }
+    if args.align {
+        print!("{}", crate::scene::bench::bench_align(args.views, 512, 384, args.niter)?);
         return Ok(());
     }
     anyhow::ensure!(args.pairs > 0, "--pairs must be at least 1");

@@ -61,6 +61,9 @@ pub struct Args {
     /// (relative paths are relative to the current folder; empty lines and `#` lines are skipped).
     #[arg(long)]
     pub pairs: Option<PathBuf>,
+    /// With --pairs: only pairs K, K+N, K+2N, … of the list (K from 0), for N independent workers.
+    #[arg(long, value_name = "K/N", requires = "pairs")]
+    pub shard: Option<crate::scene::shard::Shard>,
     /// A `d2viz infer --out` prediction to show instead of running a checkpoint.
     #[arg(long, conflicts_with = "pairs")]
     pub pred: Option<PathBuf>,
@@ -299,7 +302,8 @@ fn run_model(args: &Args, model: &str, opts: &SceneOptions, both: bool) -> anyho
             if !args.images.is_empty() {
                 bail!("give either IMG1 IMG2 or --pairs, not both");
             }
-            read_pairs(list)?.into_iter().map(|(l, a, b)| (Some(l), a, b)).collect()
+            let shard = args.shard.unwrap_or(crate::scene::shard::Shard::all());
+            shard.select(read_pairs(list)?).into_iter().map(|(_, (l, a, b))| (Some(l), a, b)).collect()
         }
         None => match &args.images[..] {
             [a, b] => vec![(None, a.clone(), b.clone())],

@@ -151,6 +151,11 @@ impl<'a> Aligner<'a> {
         (l, g)
     }
 
+    /// Compute the loss in f64 instead of f32 (slower; finite-difference checks).
+    pub fn set_exact(&mut self, exact: bool) {
+        self.problem.exact = exact;
+    }
+
     /// Which parameters the optimiser moves.
     pub fn trainable(&self) -> &[bool] {
         &self.trainable

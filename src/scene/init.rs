@@ -73,6 +73,11 @@ pub fn image_confidence(pairs: &PairSet) -> Vec<ScalarMap> {
     out
 }
 
+/// Weiszfeld's focal, when it is a usable (positive, finite) one.
+fn weiszfeld(points: &PointMap) -> Option<f64> {
+    focal_weiszfeld(points).filter(|f| f.is_finite() && *f > 0.0)
+}
+
 fn mean(m: &ScalarMap) -> f64 {
     m.data.iter().map(|&v| v as f64).sum::<f64>() / m.data.len().max(1) as f64
 }
@@ -135,7 +140,7 @@ pub fn spanning_tree(pairs: &PairSet, exclude: Option<&[Mask]>, opts: &InitOptio
         done[p.j] = true;
         poses[p.i] = Some(Isometry3::identity());
         if focals[p.i].is_none() {
-            focals[p.i] = focal_weiszfeld(&p.points.pts1);
+            focals[p.i] = weiszfeld(&p.points.pts1);
         }
         order.push((p.i, p.j));
     }
@@ -154,7 +159,7 @@ pub fn spanning_tree(pairs: &PairSet, exclude: Option<&[Mask]>, opts: &InitOptio
             continue;
         }
         if focals[i].is_none() {
-            focals[i] = focal_weiszfeld(&p.points.pts1);
+            focals[i] = weiszfeld(&p.points.pts1);
         }
         let sim = if done[i] {
             let sim = register(&p.points.pts1, pts3d[i].as_ref().expect("done"), &p.points.conf1, ex(i), (i, j));
@@ -180,7 +185,7 @@ pub fn spanning_tree(pairs: &PairSet, exclude: Option<&[Mask]>, opts: &InitOptio
     for &e in &by_score {
         let p = &pairs.pairs[e];
         if focals[p.i].is_none() {
-            focals[p.i] = focal_weiszfeld(&p.points.pts1);
+            focals[p.i] = weiszfeld(&p.points.pts1);
         }
     }
     let im_conf = image_confidence(pairs);

@@ -13,23 +13,34 @@
 //! pixel's world point once and visits every edge side that observes image n there, so it reads
 //! each prediction once. It sums, per pixel, `G(p) = Σ g` (giving the log-depth gradient
 //! `(R_nᵀ G)·c`), per image `Σ G` and `Σ G cᵀ` (pose, focal and principal point gradients follow
-//! from them) and per edge side `Σ g` and `Σ g Xᵀ` (the similarity's gradients). Tasks run on all
-//! cores and their sums are reduced in task order, so the result does not depend on the thread
-//! count. The chain through the encodings (quaternion normalisation, `signed_expm1`, `exp`, the
-//! scale normalisation) is applied once per image and edge at the end.
+//! from them) and per edge side `Σ g` and `Σ g Xᵀ` (the similarity's gradients). The chain
+//! through the encodings (quaternion normalisation, `signed_expm1`, `exp`, the scale
+//! normalisation) is applied once per image and edge at the end.
+//!
+//! Inside a task the pixels are processed as structure-of-arrays in groups of [`LANES`] with one
+//! accumulator per lane, which LLVM turns into 8-wide AVX2 code (the kernel is compiled once more
+//! with `target_feature(avx2)` and chosen at run time). The per-pixel arithmetic is f32, as
+//! upstream's; sums go to f64 at the end of each task. Tasks run on all cores and are reduced in
+//! task order, and every sum has a fixed order, so the result is the same on any thread count and
+//! CPU. [`Problem::exact`] switches the same code to f64 throughout (finite-difference tests).
+
+use std::ops::{Add, AddAssign, Div, Mul, Sub};
 
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
 use super::pairs::PairSet;
-use super::params::{EDGE_DIM, FOCAL_BREAK, IMAGE_DIM, Layout, PP_STEP, Params, field};
+use super::params::{Camera, EDGE_DIM, FOCAL_BREAK, IMAGE_DIM, Layout, PP_STEP, Params, field};
 use crate::dynamic::Mask;
 
 /// Pixels per task: fixed, so that the reduction order (and the result) is the same on any machine.
 const BLOCK: usize = 4096;
+/// Accumulator lanes of the pixel loops (one AVX2 register of f32).
+pub const LANES: usize = 8;
 
 struct SideData<'a> {
-    points: &'a [[f32; 3]],
+    /// The prediction, with left-out non-finite points set to 0 (a copy only when there are any).
+    points: std::borrow::Cow<'a, [[f32; 3]]>,
     /// `ln(conf)` (≥ 0), zero where left out, divided by the side's total pixel count.
     weights: Vec<f32>,
 }
@@ -41,6 +52,8 @@ pub struct Problem<'a> {
     sides: Vec<SideData<'a>>,
     /// Per image, the sides that observe it.
     incident: Vec<Vec<usize>>,
+    /// Compute in f64 instead of f32 (slower; for finite-difference checks).
+    pub exact: bool,
 }
 
 #[derive(Clone, Default)]
@@ -55,6 +68,85 @@ struct TaskSums {
     g: Vector3<f64>,
     gc: Matrix3<f64>,
     sides: Vec<SideSums>,
+}
+
+/// The arithmetic the kernel needs, for f32 (fast) and f64 (exact).
+trait Real: Copy + Default + PartialOrd + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Div<Output = Self> + AddAssign {
+    fn of(v: f64) -> Self;
+    fn of32(v: f32) -> Self;
+    fn to64(self) -> f64;
+    fn sqrt(self) -> Self;
+    fn max(self, other: Self) -> Self;
+}
+
+impl Real for f32 {
+    #[inline(always)]
+    fn of(v: f64) -> Self {
+        v as f32
+    }
+    #[inline(always)]
+    fn of32(v: f32) -> Self {
+        v
+    }
+    #[inline(always)]
+    fn to64(self) -> f64 {
+        self as f64
+    }
+    #[inline(always)]
+    fn sqrt(self) -> Self {
+        f32::sqrt(self)
+    }
+    #[inline(always)]
+    fn max(self, other: Self) -> Self {
+        if self > other { self } else { other }
+    }
+}
+
+impl Real for f64 {
+    #[inline(always)]
+    fn of(v: f64) -> Self {
+        v
+    }
+    #[inline(always)]
+    fn of32(v: f32) -> Self {
+        v as f64
+    }
+    #[inline(always)]
+    fn to64(self) -> f64 {
+        self
+    }
+    #[inline(always)]
+    fn sqrt(self) -> Self {
+        f64::sqrt(self)
+    }
+    #[inline(always)]
+    fn max(self, other: Self) -> Self {
+        if self > other { self } else { other }
+    }
+}
+
+/// `Σ a` over a whole number of lane groups, one accumulator per lane, lanes added in order.
+#[inline(always)]
+fn sum_lanes<T: Real>(a: &[T]) -> f64 {
+    let mut acc = [T::default(); LANES];
+    for c in a.chunks_exact(LANES) {
+        for l in 0..LANES {
+            acc[l] += c[l];
+        }
+    }
+    acc.iter().fold(0.0, |s, v| s + v.to64())
+}
+
+/// `Σ a·b` the same way.
+#[inline(always)]
+fn dot_lanes<T: Real>(a: &[T], b: &[T]) -> f64 {
+    let mut acc = [T::default(); LANES];
+    for (ca, cb) in a.chunks_exact(LANES).zip(b.chunks_exact(LANES)) {
+        for l in 0..LANES {
+            acc[l] += ca[l] * cb[l];
+        }
+    }
+    acc.iter().fold(0.0, |s, v| s + v.to64())
 }
 
 impl<'a> Problem<'a> {
@@ -80,28 +172,34 @@ impl<'a> Problem<'a> {
                         if out { 0.0 } else { (w / total) as f32 }
                     })
                     .collect();
+                let points = if pts.data.iter().all(|p| p.iter().all(|v| v.is_finite())) {
+                    std::borrow::Cow::Borrowed(&pts.data[..])
+                } else {
+                    std::borrow::Cow::Owned(pts.data.iter().map(|p| if p.iter().all(|v| v.is_finite()) { *p } else { [0.0; 3] }).collect())
+                };
                 incident[image].push(sides.len());
-                sides.push(SideData { points: &pts.data, weights });
+                sides.push(SideData { points, weights });
             }
         }
-        Self { layout, sides, incident }
+        Self { layout, sides, incident, exact: false }
     }
 
     /// The loss at `params`; with `grad` (the layout's length) also its gradient, overwritten.
     pub fn evaluate(&self, params: &Params, grad: Option<&mut [f64]>) -> f64 {
         let layout = &self.layout;
-        let cams: Vec<_> = (0..layout.n_images()).map(|n| params.camera(n)).collect();
+        let cams: Vec<Camera> = (0..layout.n_images()).map(|n| params.camera(n)).collect();
         let edges = params.edges();
-        // Per side: s·R and s·t as f64 (applied to f32 predictions).
-        let side_tf: Vec<(Matrix3<f64>, Vector3<f64>)> = (0..self.sides.len())
+        // Per side: s·R (row-major) and s·t.
+        let side_tf: Vec<[f64; 12]> = (0..self.sides.len())
             .map(|s| {
                 let e = &edges[s / 2];
-                (e.rotation * e.scale, e.translation())
+                let (m, t) = (e.rotation * e.scale, e.translation());
+                [m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(1, 0)], m[(1, 1)], m[(1, 2)], m[(2, 0)], m[(2, 1)], m[(2, 2)], t.x, t.y, t.z]
             })
             .collect();
         let want_grad = grad.is_some();
-        let mut depth_grad = vec![0f64; if want_grad { layout.len - layout.depth_start.first().copied().unwrap_or(layout.len) } else { 0 }];
-        let offset0 = layout.depth_start.first().copied().unwrap_or(0);
+        let offset0 = layout.depth_start.first().copied().unwrap_or(layout.len);
+        let mut depth_grad = vec![0f64; if want_grad { layout.len - offset0 } else { 0 }];
 
         // Tasks: (image, first pixel, its slice of the depth gradient).
         let mut tasks: Vec<(usize, usize, &mut [f64])> = Vec::new();
@@ -126,7 +224,15 @@ impl<'a> Problem<'a> {
         }
         let sums: Vec<TaskSums> = tasks
             .into_par_iter()
-            .map(|(n, start, out)| self.task(params, &cams[n], &side_tf, n, start, start + BLOCK.min(layout.depth(n).len() - start), out))
+            .map(|(n, start, out)| {
+                let end = start + BLOCK.min(layout.depth(n).len() - start);
+                let ld = &params.log_depth(n)[start..end];
+                if self.exact {
+                    self.task::<f64>(&cams[n], &side_tf, n, start, ld, want_grad, out)
+                } else {
+                    self.task_f32(&cams[n], &side_tf, n, start, ld, want_grad, out)
+                }
+            })
             .collect();
 
         let mut loss = 0.0;
@@ -157,7 +263,7 @@ impl<'a> Problem<'a> {
             let quat_grad = quat_backward(&v[field::QUAT..field::QUAT + 4], &img_gc[n]);
             grad[b..b + 4].copy_from_slice(&quat_grad);
             for k in 0..3 {
-                grad[b + field::TRANS + k] = img_g[n][k] * v[field::TRANS + k].abs().exp();
+                grad[b + field::TRANS + k] = img_g[n][k] * expm1_slope(v[field::TRANS + k]);
             }
             let rtm = cam.rotation.transpose() * img_gc[n];
             grad[b + field::FOCAL] = -(rtm[(0, 0)] + rtm[(1, 1)]) / FOCAL_BREAK;
@@ -174,7 +280,7 @@ impl<'a> Problem<'a> {
             let quat_grad = quat_backward(&v[field::QUAT..field::QUAT + 4], &(-tf.scale * gx));
             grad[b..b + 4].copy_from_slice(&quat_grad);
             for k in 0..3 {
-                grad[b + field::TRANS + k] = -tf.scale * g[k] * v[field::TRANS + k].abs().exp();
+                grad[b + field::TRANS + k] = -tf.scale * g[k] * expm1_slope(v[field::TRANS + k]);
             }
             h[e] = -tf.scale * (tf.rotation.component_mul(&gx).sum() + tf.raw_translation.dot(&g));
         }
@@ -185,61 +291,129 @@ impl<'a> Problem<'a> {
         loss
     }
 
+    /// [`Self::task`] in f32, compiled for AVX2 when the CPU has it.
     #[allow(clippy::too_many_arguments)]
-    fn task(
-        &self,
-        params: &Params,
-        cam: &super::params::Camera,
-        side_tf: &[(Matrix3<f64>, Vector3<f64>)],
-        n: usize,
-        start: usize,
-        end: usize,
-        depth_grad: &mut [f64],
-    ) -> TaskSums {
-        let want_grad = !depth_grad.is_empty();
+    fn task_f32(&self, cam: &Camera, side_tf: &[[f64; 12]], n: usize, start: usize, log_depth: &[f64], want_grad: bool, out: &mut [f64]) -> TaskSums {
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx2,fma")]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn avx2(p: &Problem<'_>, cam: &Camera, side_tf: &[[f64; 12]], n: usize, start: usize, ld: &[f64], g: bool, out: &mut [f64]) -> TaskSums {
+                p.task::<f32>(cam, side_tf, n, start, ld, g, out)
+            }
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                // SAFETY: the features were detected at run time.
+                return unsafe { avx2(self, cam, side_tf, n, start, log_depth, want_grad, out) };
+            }
+        }
+        self.task::<f32>(cam, side_tf, n, start, log_depth, want_grad, out)
+    }
+
+    /// One block of image n's pixels, `start..start + log_depth.len()`.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    fn task<T: Real>(&self, cam: &Camera, side_tf: &[[f64; 12]], n: usize, start: usize, log_depth: &[f64], want_grad: bool, depth_grad: &mut [f64]) -> TaskSums {
+        let len = log_depth.len();
+        // Padded to whole lane groups; the padding has weight 0.
+        let padded = len.div_ceil(LANES) * LANES;
         let (w, _) = self.layout.sizes[n];
-        let log_depth = &params.log_depth(n)[start..end];
         let inc = &self.incident[n];
         let mut sums = TaskSums { image: n, loss: 0.0, g: Vector3::zeros(), gc: Matrix3::zeros(), sides: vec![SideSums::default(); inc.len()] };
         let r = &cam.rotation;
-        let t = &cam.translation;
+        let rt = [r[(0, 0)], r[(0, 1)], r[(0, 2)], r[(1, 0)], r[(1, 1)], r[(1, 2)], r[(2, 0)], r[(2, 1)], r[(2, 2)]].map(T::of);
+        let t = [cam.translation.x, cam.translation.y, cam.translation.z].map(T::of);
+        // Camera and world points of the block (structure of arrays).
+        let mut c = [vec![T::default(); padded], vec![T::default(); padded], vec![T::default(); padded]];
+        let mut wp = [vec![T::default(); padded], vec![T::default(); padded], vec![T::default(); padded]];
         let inv_f = 1.0 / cam.focal;
         for (k, &ld) in log_depth.iter().enumerate() {
             let p = start + k;
             let (u, v) = ((p % w) as f64, (p / w) as f64);
             let d = ld.exp();
-            let c = Vector3::new(d * (u - cam.pp[0]) * inv_f, d * (v - cam.pp[1]) * inv_f, d);
-            let world = r * c + t;
-            let mut gsum = Vector3::zeros();
-            for (slot, &s) in inc.iter().enumerate() {
-                let side = &self.sides[s];
-                let wgt = side.weights[p] as f64;
-                if wgt == 0.0 {
-                    continue;
-                }
-                let x = side.points[p];
-                let x = Vector3::new(x[0] as f64, x[1] as f64, x[2] as f64);
-                let (sr, st) = &side_tf[s];
-                let res = world - (sr * x + st);
-                let norm = res.norm();
-                sums.loss += wgt * norm;
-                if want_grad && norm > 0.0 {
-                    let g = res * (wgt / norm);
-                    gsum += g;
-                    let acc = &mut sums.sides[slot];
-                    acc.g += g;
-                    acc.gx += g * x.transpose();
+            let cc = [T::of(d * (u - cam.pp[0]) * inv_f), T::of(d * (v - cam.pp[1]) * inv_f), T::of(d)];
+            for a in 0..3 {
+                c[a][k] = cc[a];
+                wp[a][k] = rt[3 * a] * cc[0] + rt[3 * a + 1] * cc[1] + rt[3 * a + 2] * cc[2] + t[a];
+            }
+        }
+        let mut gsum = [vec![T::default(); padded], vec![T::default(); padded], vec![T::default(); padded]];
+        let mut x = [vec![T::default(); padded], vec![T::default(); padded], vec![T::default(); padded]];
+        let mut wt = vec![T::default(); padded];
+        let mut lw = vec![T::default(); padded];
+        let mut g = [vec![T::default(); padded], vec![T::default(); padded], vec![T::default(); padded]];
+        for (slot, &s) in inc.iter().enumerate() {
+            let side = &self.sides[s];
+            let pts = &side.points[start..start + len];
+            let ws = &side.weights[start..start + len];
+            // Points left out (weight 0) were made finite in `new`, so no NaN spreads from them.
+            let [x0, x1, x2] = &mut x;
+            for (k, p) in pts.iter().enumerate() {
+                x0[k] = T::of32(p[0]);
+                x1[k] = T::of32(p[1]);
+                x2[k] = T::of32(p[2]);
+            }
+            for (w, &v) in wt.iter_mut().zip(ws) {
+                *w = T::of32(v);
+            }
+            let m = side_tf[s].map(T::of);
+            // Per pixel: g = w r/‖r‖ (0 at r = 0: r is 0 there, and the divisor stays finite)
+            // and w‖r‖; plain loops over arrays, which LLVM vectorises.
+            let tiny = T::of(1e-30);
+            for k in 0..padded {
+                let (xx, xy, xz) = (x[0][k], x[1][k], x[2][k]);
+                let rx = wp[0][k] - (m[0] * xx + m[1] * xy + m[2] * xz + m[9]);
+                let ry = wp[1][k] - (m[3] * xx + m[4] * xy + m[5] * xz + m[10]);
+                let rz = wp[2][k] - (m[6] * xx + m[7] * xy + m[8] * xz + m[11]);
+                let norm = (rx * rx + ry * ry + rz * rz).sqrt();
+                let q = wt[k] / norm.max(tiny);
+                lw[k] = wt[k] * norm;
+                g[0][k] = q * rx;
+                g[1][k] = q * ry;
+                g[2][k] = q * rz;
+            }
+            for a in 0..3 {
+                for (acc, v) in gsum[a].iter_mut().zip(&g[a]) {
+                    *acc += *v;
                 }
             }
+            sums.loss += sum_lanes(&lw);
             if want_grad {
-                // ∂L/∂ln d = (Rᵀ G)·c.
-                depth_grad[k] = (r.transpose() * gsum).dot(&c);
-                sums.g += gsum;
-                sums.gc += gsum * c.transpose();
+                let acc = &mut sums.sides[slot];
+                for a in 0..3 {
+                    acc.g[a] = sum_lanes(&g[a]);
+                    for b in 0..3 {
+                        acc.gx[(a, b)] = dot_lanes(&g[a], &x[b]);
+                    }
+                }
+            }
+        }
+        if want_grad {
+            // ∂L/∂ln d = (Rᵀ G)·c; per image Σ G and Σ G cᵀ.
+            for k in 0..len {
+                let g = [gsum[0][k], gsum[1][k], gsum[2][k]];
+                let mut d = T::default();
+                for b in 0..3 {
+                    // (Rᵀ G)_b = Σ_a R_ab G_a
+                    d += (rt[b] * g[0] + rt[3 + b] * g[1] + rt[6 + b] * g[2]) * c[b][k];
+                }
+                depth_grad[k] = d.to64();
+            }
+            for a in 0..3 {
+                sums.g[a] = sum_lanes(&gsum[a]);
+                for b in 0..3 {
+                    sums.gc[(a, b)] = dot_lanes(&gsum[a], &c[b]);
+                }
             }
         }
         sums
     }
+}
+
+/// The slope of `signed_expm1` as torch differentiates `sign(x)·expm1(|x|)`: `e^|x|`, but 0 at
+/// exactly 0 (`sign(0) = 0`). So a translation coordinate that is exactly 0 never moves — the
+/// camera of the first spanning-tree edge stays at the world origin, which pins the world frame.
+fn expm1_slope(x: f64) -> f64 {
+    if x == 0.0 { 0.0 } else { x.abs().exp() }
 }
 
 /// The gradient of a loss with respect to a stored quaternion `[x, y, z, w]` (any norm), given

@@ -14,6 +14,7 @@
 //! (or the known poses' frame), in the network's arbitrary scale.
 
 pub mod align;
+pub mod bench;
 pub mod clean;
 pub mod colmap;
 pub mod dynamic;
