@@ -226,8 +226,11 @@ fn walk(dir: &Path) -> Vec<std::path::PathBuf> {
     out
 }
 
-/// `(xyz, rgb, confidence, frame, dynamic)` per vertex, through ply-rs-bw.
-fn read_ply(path: &Path) -> Vec<([f32; 3], [u8; 3], f32, i32, u8)> {
+/// `(xyz, rgb, confidence, frame, dynamic)` of a vertex.
+type Vertex = ([f32; 3], [u8; 3], f32, i32, u8);
+
+/// Every vertex, through ply-rs-bw.
+fn read_ply(path: &Path) -> Vec<Vertex> {
     use ply_rs_bw::parser::Parser;
     use ply_rs_bw::ply::{DefaultElement, Property};
     let mut f = std::io::BufReader::new(std::fs::File::open(path).unwrap());

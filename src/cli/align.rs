@@ -9,7 +9,7 @@ use crate::dynamic::analysis::AnalyzeParams;
 use crate::scene::export::{ExportOptions, write_scene};
 use crate::scene::init::InitOptions;
 use crate::scene::optimize::{OptimOptions, Schedule};
-use crate::scene::pipeline::{Progress, ReconstructOptions, Stage, align_sequence};
+use crate::scene::pipeline::{Control, Progress, ReconstructOptions, Stage, align_sequence};
 use crate::scene::{AlignOptions, PairSet};
 
 /// The alignment and output options `align` and `reconstruct` share.
@@ -113,7 +113,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     eprintln!("{n} frames, {} pairs", set.pairs.len());
     let (bar, report) = stage_bar();
     let pairs = set.pairs.len();
-    let result = align_sequence(set, pairs, &opts, &report, None);
+    let result = align_sequence(set, pairs, &opts, &Control { progress: &report, cancel: None });
     bar.finish_and_clear();
     let rec = result?;
     for note in &rec.notes {

@@ -13,7 +13,7 @@ use super::align::{AlignArgs, stage_bar};
 use crate::engine::{BackendChoice, Engine};
 use crate::scene::export::{atomic, is_complete, write_scene};
 use crate::scene::frames::list_frames;
-use crate::scene::pipeline::{planned_pairs, reconstruct};
+use crate::scene::pipeline::{Control, planned_pairs, reconstruct};
 use crate::scene::shard::{Shard, output_names, read_list};
 use crate::scene::SceneGraph;
 
@@ -123,7 +123,7 @@ fn sequence(engine: &Engine, args: &Args, frames: &[PathBuf], out: &Path) -> any
     }
     let (bar, report) = stage_bar();
     let cancel = Arc::new(AtomicBool::new(false));
-    let result = reconstruct(engine, frames, &opts, &report, Some(&cancel), |i, j, pred| {
+    let result = reconstruct(engine, frames, &opts, &Control { progress: &report, cancel: Some(&cancel) }, |i, j, pred| {
         if args.keep_pairs {
             let rel = format!("pairs/{i:04}_{j:04}.safetensors");
             atomic(&out.join(&rel), |tmp| pred.save_indexed(tmp, None, None, Some((i, j))))?;

@@ -366,10 +366,12 @@ impl<B: Backend> Dust3r<B> {
 }
 
 /// The bookkeeping of one forward pass: progress steps, cancel, trace, stage times.
+type StageProgress<'a> = &'a (dyn Fn(&str, f32) + Sync);
+
 struct Run<'a, B: Backend> {
     total_steps: f32,
     step: f32,
-    progress: Option<&'a (dyn Fn(&str, f32) + Sync)>,
+    progress: Option<StageProgress<'a>>,
     cancel: Option<&'a AtomicBool>,
     keep_attention: bool,
     time_stages: bool,

@@ -25,7 +25,7 @@ pub fn clean_confidence(scene: &AlignedScene, tol: f32, bad_conf: f32) -> Vec<Sc
             for p in 0..pts[i].data.len() {
                 let x = pts[i].data[p];
                 let c = world_to_cam[j].transform_point(&nalgebra::Point3::new(x[0] as f64, x[1] as f64, x[2] as f64));
-                if !(c.z > 0.0) {
+                if c.z.is_nan() || c.z <= 0.0 {
                     continue;
                 }
                 let u = (k.fx * c.x / c.z + k.cx).round_ties_even();

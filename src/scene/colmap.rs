@@ -127,7 +127,7 @@ impl ColmapModel {
             let &(width, height, params) = cameras.get(&cam).ok_or_else(|| Error::file(&ip, format!("line {line}: camera {cam} is not in cameras.txt")))?;
             let (pline, pl) = imgs.get(k + 1).cloned().unwrap_or((line + 1, String::new()));
             let toks: Vec<&str> = pl.split_whitespace().collect();
-            if toks.len() % 3 != 0 {
+            if !toks.len().is_multiple_of(3) {
                 return Err(Error::file(&ip, format!("line {pline}: POINTS2D is not (X, Y, POINT3D_ID) triples")));
             }
             let points2d = toks
@@ -141,7 +141,7 @@ impl ColmapModel {
         let mut points = Vec::new();
         for (line, l) in pts.iter().filter(|(_, l)| !l.trim().is_empty()) {
             let f: Vec<&str> = l.split_whitespace().collect();
-            if f.len() < 8 || (f.len() - 8) % 2 != 0 {
+            if f.len() < 8 || !(f.len() - 8).is_multiple_of(2) {
                 return Err(Error::file(&pp, format!("line {line}: expected ID X Y Z R G B ERROR and (IMAGE_ID, POINT2D_IDX) pairs")));
             }
             let v = |i: usize| num(&pp, *line, Some(f[i]));

@@ -117,7 +117,8 @@ pub fn scene_points(scene: &AlignedScene, opts: &ExportOptions) -> Vec<ScenePoin
         for (p, x) in pts.data.iter().enumerate() {
             let c = conf[n].data[p];
             let d = scene.depth[n].data[p];
-            if !(c > opts.min_conf) || !(d > 0.0 && d.is_finite()) || !x.iter().all(|v| v.is_finite()) {
+            let keep = c > opts.min_conf && d > 0.0 && d.is_finite() && x.iter().all(|v| v.is_finite());
+            if !keep {
                 continue;
             }
             let dynamic = scene.dynamic.as_ref().is_some_and(|m| m[n].data[p]);
@@ -384,26 +385,49 @@ pub fn read_scene(path: &Path) -> Result<AlignedScene> {
     if focal.len() != n || pp.len() != n || idx.len() != n {
         return Err(Error::file(path, format!("`focal`, `pp` and `frame_idx` must have {n} entries (as `cam2world`)")));
     }
-    // Per-frame tensors: stacked or `key.<i>`.
-    let frame = |k: &str, f: usize| -> Result<Option<(Vec<usize>, Dtype, Vec<u8>)>> {
-        if let Ok(t) = st.tensor(k) {
-            let per = t.data().len() / t.shape()[0].max(1);
-            return Ok(Some((t.shape()[1..].to_vec(), t.dtype(), t.data()[f * per..(f + 1) * per].to_vec())));
+    // Per-frame tensors, stacked or `key.<i>`: (shape, bytes), of the dtype the format says.
+    type Raw = (Vec<usize>, Vec<u8>);
+    let frame = |k: &str, f: usize, dtype: Dtype| -> Result<Option<Raw>> {
+        let (t, part) = match st.tensor(k) {
+            Ok(t) if t.shape().first() == Some(&n) => (t, Some(f)),
+            Ok(t) => return Err(Error::file(path, format!("`{k}` has shape {:?}, expected {n} frames first", t.shape()))),
+            Err(_) => match st.tensor(&format!("{k}.{f}")) {
+                Ok(t) => (t, None),
+                Err(_) => return Ok(None),
+            },
+        };
+        if t.dtype() != dtype {
+            return Err(Error::file(path, format!("`{k}` is {:?}, expected {dtype:?}", t.dtype())));
         }
-        Ok(st.tensor(&format!("{k}.{f}")).ok().map(|t| (t.shape().to_vec(), t.dtype(), t.data().to_vec())))
+        Ok(Some(match part {
+            Some(f) => {
+                let per = t.data().len() / n;
+                (t.shape()[1..].to_vec(), t.data()[f * per..(f + 1) * per].to_vec())
+            }
+            None => (t.shape().to_vec(), t.data().to_vec()),
+        }))
     };
-    let need = |k: &str, f: usize| -> Result<(Vec<usize>, Dtype, Vec<u8>)> { frame(k, f)?.ok_or_else(|| Error::file(path, format!("missing `{k}` of frame {f}"))) };
+    let need = |k: &str, f: usize, dtype: Dtype| -> Result<Raw> { frame(k, f, dtype)?.ok_or_else(|| Error::file(path, format!("missing `{k}` of frame {f}"))) };
     let as_f32 = |b: &[u8]| -> Vec<f32> { b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes"))).collect() };
     let mut frames = Vec::new();
     let (mut depth, mut conf, mut dynamic) = (Vec::new(), Vec::new(), Vec::new());
-    for f in 0..n {
-        let (ds, _, db) = need("depth", f)?;
-        let (h, w) = (ds[0], ds[1]);
+    for (f, &index) in idx.iter().enumerate() {
+        let (ds, db) = need("depth", f, Dtype::F32)?;
+        let [h, w] = ds[..] else {
+            return Err(Error::file(path, format!("`depth` of frame {f} has shape {ds:?}, expected [H, W]")));
+        };
+        let sized = |k: &str, (s, b): Raw, want: Vec<usize>| -> Result<Vec<u8>> {
+            if s != want {
+                return Err(Error::file(path, format!("`{k}` of frame {f} has shape {s:?}, expected {want:?}")));
+            }
+            Ok(b)
+        };
         depth.push(ScalarMap { width: w, height: h, data: as_f32(&db) });
-        conf.push(ScalarMap { width: w, height: h, data: as_f32(&need("conf", f)?.2) });
-        let rgb = need("img", f)?.2;
-        frames.push(super::pairs::FrameImage { name: names.get(f).cloned().unwrap_or_else(|| format!("frame_{f:04}")), index: idx[f], width: w, height: h, rgb });
-        if let Some((_, _, b)) = frame("dyn", f)? {
+        conf.push(ScalarMap { width: w, height: h, data: as_f32(&sized("conf", need("conf", f, Dtype::F32)?, vec![h, w])?) });
+        let rgb = sized("img", need("img", f, Dtype::U8)?, vec![h, w, 3])?;
+        frames.push(super::pairs::FrameImage { name: names.get(f).cloned().unwrap_or_else(|| format!("frame_{f:04}")), index, width: w, height: h, rgb });
+        if let Some(raw) = frame("dyn", f, Dtype::U8)? {
+            let b = sized("dyn", raw, vec![h, w])?;
             dynamic.push(Mask { width: w, height: h, data: b.iter().map(|&v| v != 0).collect() });
         }
     }

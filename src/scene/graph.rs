@@ -17,18 +17,13 @@ use std::str::FromStr;
 use crate::error::{Error, Result};
 
 /// A scene graph by name (`complete`, `swin-3`, `swin-5-noncyclic`, `logwin-3`, `oneref-0`, …).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum SceneGraph {
+    #[default]
     Complete,
     SlidingWindow { size: usize, cyclic: bool },
     LogWindow { size: usize, cyclic: bool },
     OneRef { reference: usize },
-}
-
-impl Default for SceneGraph {
-    fn default() -> Self {
-        SceneGraph::Complete
-    }
 }
 
 impl FromStr for SceneGraph {

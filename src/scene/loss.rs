@@ -371,18 +371,18 @@ impl<'a> Problem<'a> {
                 g[1][k] = q * ry;
                 g[2][k] = q * rz;
             }
-            for a in 0..3 {
-                for (acc, v) in gsum[a].iter_mut().zip(&g[a]) {
+            for (gs, ga) in gsum.iter_mut().zip(&g) {
+                for (acc, v) in gs.iter_mut().zip(ga) {
                     *acc += *v;
                 }
             }
             sums.loss += sum_lanes(&lw);
             if want_grad {
                 let acc = &mut sums.sides[slot];
-                for a in 0..3 {
-                    acc.g[a] = sum_lanes(&g[a]);
-                    for b in 0..3 {
-                        acc.gx[(a, b)] = dot_lanes(&g[a], &x[b]);
+                for (a, ga) in g.iter().enumerate() {
+                    acc.g[a] = sum_lanes(ga);
+                    for (b, xb) in x.iter().enumerate() {
+                        acc.gx[(a, b)] = dot_lanes(ga, xb);
                     }
                 }
             }
@@ -398,10 +398,10 @@ impl<'a> Problem<'a> {
                 }
                 depth_grad[k] = d.to64();
             }
-            for a in 0..3 {
-                sums.g[a] = sum_lanes(&gsum[a]);
-                for b in 0..3 {
-                    sums.gc[(a, b)] = dot_lanes(&gsum[a], &c[b]);
+            for (a, ga) in gsum.iter().enumerate() {
+                sums.g[a] = sum_lanes(ga);
+                for (b, cb) in c.iter().enumerate() {
+                    sums.gc[(a, b)] = dot_lanes(ga, cb);
                 }
             }
         }

@@ -46,6 +46,24 @@ pub struct Progress {
 
 pub type ProgressFn<'a> = &'a (dyn Fn(&Progress) + Sync);
 
+/// How a caller follows and stops a run: progress reports, and a flag checked between images,
+/// pairs and iterations (the run then returns `Error::Cancelled`).
+#[derive(Clone, Copy)]
+pub struct Control<'a> {
+    pub progress: ProgressFn<'a>,
+    pub cancel: Option<&'a Arc<AtomicBool>>,
+}
+
+impl Control<'_> {
+    fn check(&self) -> Result<()> {
+        if self.cancel.is_some_and(|c| c.load(Ordering::Relaxed)) { Err(Error::Cancelled) } else { Ok(()) }
+    }
+
+    fn flag(&self) -> Option<&AtomicBool> {
+        self.cancel.map(|c| c.as_ref())
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct ReconstructOptions {
     pub graph: SceneGraph,
@@ -87,10 +105,6 @@ impl Clock {
     }
 }
 
-fn check(cancel: Option<&AtomicBool>) -> Result<()> {
-    if cancel.is_some_and(|c| c.load(Ordering::Relaxed)) { Err(Error::Cancelled) } else { Ok(()) }
-}
-
 /// The pairs a run needs: the graph's, then (unless `still`) the consecutive pairs it lacks.
 pub fn planned_pairs(graph: &SceneGraph, frames: usize, still: bool) -> Result<(Vec<(usize, usize)>, usize)> {
     let pairs = graph.pairs(frames)?;
@@ -99,17 +113,17 @@ pub fn planned_pairs(graph: &SceneGraph, frames: usize, still: bool) -> Result<(
 }
 
 /// Preprocess every image once.
-pub fn load_frames(paths: &[PathBuf], size: usize, progress: ProgressFn<'_>, cancel: Option<&AtomicBool>) -> Result<(Vec<FrameImage>, Vec<ViewInput>)> {
+pub fn load_frames(paths: &[PathBuf], size: usize, ctl: &Control<'_>) -> Result<(Vec<FrameImage>, Vec<ViewInput>)> {
     let clock = Clock { start: Instant::now() };
     let mut frames = Vec::with_capacity(paths.len());
     let mut views = Vec::with_capacity(paths.len());
     for (k, path) in paths.iter().enumerate() {
-        check(cancel)?;
+        ctl.check()?;
         let v = preprocess::load_image(path, size)?;
         let view = ViewInput { img: v.tensor() };
         frames.push(FrameImage { name: frame_name(path, k), index: k, width: view.width(), height: view.height(), rgb: view.rgb8() });
         views.push(view);
-        progress(&Progress { stage: Stage::Load, done: k + 1, total: paths.len(), eta_s: clock.eta(k + 1, paths.len()) });
+        (ctl.progress)(&Progress { stage: Stage::Load, done: k + 1, total: paths.len(), eta_s: clock.eta(k + 1, paths.len()) });
     }
     Ok((frames, views))
 }
@@ -122,35 +136,34 @@ pub fn infer_pairs(
     views: &[ViewInput],
     pairs: &[(usize, usize)],
     encode_batch: usize,
-    progress: ProgressFn<'_>,
-    cancel: Option<&Arc<AtomicBool>>,
+    ctl: &Control<'_>,
     mut each: impl FnMut(usize, usize, &Prediction) -> Result<()>,
 ) -> Result<PairSet> {
-    let cancel_flag = cancel.map(|c| c.as_ref());
     let clock = Clock { start: Instant::now() };
     let mut tokens = Vec::with_capacity(views.len());
     for chunk in views.chunks(encode_batch.max(1)) {
-        check(cancel_flag)?;
+        ctl.check()?;
         let imgs: Vec<_> = chunk.iter().map(|v| &v.img).collect();
-        tokens.extend(engine.encode(&imgs, cancel_flag)?);
-        progress(&Progress { stage: Stage::Encode, done: tokens.len(), total: views.len(), eta_s: clock.eta(tokens.len(), views.len()) });
+        tokens.extend(engine.encode(&imgs, ctl.flag())?);
+        (ctl.progress)(&Progress { stage: Stage::Encode, done: tokens.len(), total: views.len(), eta_s: clock.eta(tokens.len(), views.len()) });
     }
     let clock = Clock { start: Instant::now() };
-    let opts = RunOptions { cancel: cancel.cloned(), ..Default::default() };
+    let opts = RunOptions { cancel: ctl.cancel.cloned(), ..Default::default() };
     let mut out = Vec::with_capacity(pairs.len());
     for (k, &(i, j)) in pairs.iter().enumerate() {
-        check(cancel_flag)?;
+        ctl.check()?;
         let pred = engine.run_encoded(views[i].clone(), &tokens[i], views[j].clone(), &tokens[j], &opts)?;
         each(i, j, &pred)?;
         out.push(PairPrediction { i, j, points: PairPoints::from_prediction(&pred)? });
-        progress(&Progress { stage: Stage::Pairs, done: k + 1, total: pairs.len(), eta_s: clock.eta(k + 1, pairs.len()) });
+        (ctl.progress)(&Progress { stage: Stage::Pairs, done: k + 1, total: pairs.len(), eta_s: clock.eta(k + 1, pairs.len()) });
     }
     PairSet::new(frames, out)
 }
 
 /// Dynamic masks (unless `still`), then the alignment of the graph's pairs (the first
 /// `graph_pairs` of `all`).
-pub fn align_sequence(all: PairSet, graph_pairs: usize, opts: &ReconstructOptions, progress: ProgressFn<'_>, cancel: Option<&AtomicBool>) -> Result<Reconstruction> {
+pub fn align_sequence(all: PairSet, graph_pairs: usize, opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<Reconstruction> {
+    let progress = ctl.progress;
     let mut notes = Vec::new();
     let dynamic = if opts.still {
         None
@@ -165,14 +178,14 @@ pub fn align_sequence(all: PairSet, graph_pairs: usize, opts: &ReconstructOption
     let PairSet { frames, mut pairs } = all;
     pairs.truncate(graph_pairs);
     let set = PairSet::new(frames, pairs)?;
-    check(cancel)?;
+    ctl.check()?;
     let mut aligner = Aligner::new(&set, dynamic, &opts.align)?;
     notes.extend(aligner.warnings.iter().cloned());
     let init_loss = aligner.loss();
     let clock = Clock { start: Instant::now() };
     let losses = aligner.run(
         |it| progress(&Progress { stage: Stage::Align, done: it.iter + 1, total: it.niter, eta_s: clock.eta(it.iter + 1, it.niter) }),
-        cancel,
+        ctl.flag(),
     )?;
     let final_loss = if losses.is_empty() { init_loss } else { aligner.loss() };
     Ok(Reconstruction { scene: aligner.scene(), graph_pairs, extra_pairs, init_loss, final_loss, notes })
@@ -183,14 +196,13 @@ pub fn reconstruct(
     engine: &Engine,
     paths: &[PathBuf],
     opts: &ReconstructOptions,
-    progress: ProgressFn<'_>,
-    cancel: Option<&Arc<AtomicBool>>,
+    ctl: &Control<'_>,
     each: impl FnMut(usize, usize, &Prediction) -> Result<()>,
 ) -> Result<Reconstruction> {
     let size = opts.size.unwrap_or_else(|| engine.config().training_size());
     let (pairs, graph_pairs) = planned_pairs(&opts.graph, paths.len(), opts.still)?;
-    let (frames, views) = load_frames(paths, size, progress, cancel.map(|c| c.as_ref()))?;
-    let all = infer_pairs(engine, frames, &views, &pairs, opts.encode_batch, progress, cancel, each)?;
+    let (frames, views) = load_frames(paths, size, ctl)?;
+    let all = infer_pairs(engine, frames, &views, &pairs, opts.encode_batch, ctl, each)?;
     drop(views);
-    align_sequence(all, graph_pairs, opts, progress, cancel.map(|c| c.as_ref()))
+    align_sequence(all, graph_pairs, opts, ctl)
 }
