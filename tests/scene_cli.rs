@@ -55,29 +55,43 @@ fn write_frames(dir: &Path, n: usize, w: usize, h: usize) -> Vec<PathBuf> {
         .collect()
 }
 
-#[test]
-fn each_image_encoded_once_gives_the_pair_outputs() {
-    let engine = Engine::load(fixture("public/model_T.pth").to_str().unwrap(), BackendChoice::Cpu).unwrap();
-    let f = SafetensorsFile::open(&fixture("public/fixture_T_A.safetensors")).unwrap();
+/// The pair forward against encoding each image once (three stacked in one pass) and decoding
+/// the pairs from those tokens, on one backend.
+fn check_encode_once(backend: BackendChoice, model: &str, fixture_name: &str) {
+    let engine = Engine::load(fixture(model).to_str().unwrap(), backend).unwrap();
+    let f = SafetensorsFile::open(&fixture(fixture_name)).unwrap();
     let (a, b) = (f.f32("view1.img").unwrap(), f.f32("view2.img").unwrap());
     let opts = RunOptions::default();
     let pair = engine.run_inputs(ViewInput { img: a.clone() }, ViewInput { img: b.clone() }, &opts).unwrap();
-    // Three images through one encoder pass (the pair stacks two), then the decoder per pair.
     let tokens = engine.encode(&[&b, &a, &b], None).unwrap();
     assert_eq!(tokens.len(), 3);
     let enc = engine.run_encoded(ViewInput { img: a.clone() }, &tokens[1], ViewInput { img: b.clone() }, &tokens[2], &opts).unwrap();
-    for (name, x, y) in [("pts3d1", &pair.pts3d1, &enc.pts3d1), ("conf1", &pair.conf1, &enc.conf1), ("pts3d2", &pair.pts3d2, &enc.pts3d2), ("conf2", &pair.conf2, &enc.conf2)] {
+    let rev = engine.run_encoded(ViewInput { img: b.clone() }, &tokens[0], ViewInput { img: a.clone() }, &tokens[1], &opts).unwrap();
+    let want_rev = engine.run_inputs(ViewInput { img: b }, ViewInput { img: a }, &opts).unwrap();
+    for (name, x, y) in [
+        ("pts3d1", &pair.pts3d1, &enc.pts3d1),
+        ("conf1", &pair.conf1, &enc.conf1),
+        ("pts3d2", &pair.pts3d2, &enc.pts3d2),
+        ("conf2", &pair.conf2, &enc.conf2),
+        ("reverse pts3d2", &want_rev.pts3d2, &rev.pts3d2),
+    ] {
         assert_eq!(x.shape, y.shape, "{name}");
         let worst = x.data.iter().zip(&y.data).map(|(p, q)| (p - q).abs() / p.abs().max(1.0)).fold(0f32, f32::max);
         // Each token row goes through the same kernels either way; stacking more rows may only
         // change the GEMM's blocking, i.e. the f32 rounding.
-        assert!(worst < 1e-5, "{name}: relative difference {worst}");
+        assert!(worst < 1e-5, "{backend:?} {name}: relative difference {worst}");
     }
-    // The reverse pair from the same tokens.
-    let rev = engine.run_encoded(ViewInput { img: b.clone() }, &tokens[0], ViewInput { img: a.clone() }, &tokens[1], &opts).unwrap();
-    let want = engine.run_inputs(ViewInput { img: b }, ViewInput { img: a }, &opts).unwrap();
-    let worst = want.pts3d2.data.iter().zip(&rev.pts3d2.data).map(|(p, q)| (p - q).abs() / p.abs().max(1.0)).fold(0f32, f32::max);
-    assert!(worst < 1e-5, "reverse pts3d2: {worst}");
+}
+
+#[test]
+fn each_image_encoded_once_gives_the_pair_outputs() {
+    check_encode_once(BackendChoice::Cpu, "public/model_T.pth", "public/fixture_T_A.safetensors");
+}
+
+#[test]
+fn each_image_encoded_once_gives_the_pair_outputs_on_the_gpu_backend() {
+    // wgpu on whatever adapter there is (lavapipe on CI); the small 224 checkpoint keeps it quick.
+    check_encode_once(BackendChoice::Gpu, "public/model_L.pth", "public/fixture_L_A.safetensors");
 }
 
 #[test]
