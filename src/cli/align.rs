@@ -19,12 +19,12 @@ pub struct AlignArgs {
     #[arg(long, default_value_t = 300)]
     pub niter: usize,
     /// Adam's learning rate at the start of the schedule.
-    #[arg(long, default_value_t = 0.01)]
+    #[arg(long, default_value_t = 0.01, value_parser = super::parse_positive::<f64>)]
     pub lr: f64,
     #[arg(long, value_enum, default_value_t = Schedule::Cosine)]
     pub schedule: Schedule,
     /// Known focal of every frame in pixels at network resolution, held fixed.
-    #[arg(long, value_name = "PX")]
+    #[arg(long, value_name = "PX", value_parser = super::parse_positive::<f64>)]
     pub focal: Option<f64>,
     /// Known camera-to-world poses, one per frame in frame order, held fixed: TUM lines
     /// (`index tx ty tz qx qy qz qw`), 4×4 matrices (16 numbers a line, or 4 lines of 4) or 3×4 lines.
@@ -37,10 +37,10 @@ pub struct AlignArgs {
     #[arg(long = "static")]
     pub still: bool,
     /// Dynamic threshold τ of the consecutive-pair analysis, pixels.
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 3.0, value_parser = super::parse_threshold::<f32>)]
     pub tau: f32,
     /// Points with confidence at or below this are left out of the clouds and the COLMAP model.
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 3.0, value_parser = super::parse_finite::<f32>)]
     pub min_conf: f32,
     /// Upstream's `clean_pointcloud`: drop points another, more confident view sees behind them.
     #[arg(long)]
@@ -52,7 +52,6 @@ pub struct AlignArgs {
 
 impl AlignArgs {
     pub fn options(&self, frames: usize) -> anyhow::Result<(ReconstructOptions, ExportOptions)> {
-        anyhow::ensure!(self.lr > 0.0 && self.lr.is_finite(), "--lr must be positive");
         let poses = match &self.poses {
             Some(p) => {
                 let poses = crate::scene::traj::read_poses(p)?;

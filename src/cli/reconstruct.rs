@@ -50,7 +50,7 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
     pub backend: BackendChoice,
     /// Network input size (512 or 224); defaults to the checkpoint's training resolution.
-    #[arg(long)]
+    #[arg(long, value_parser = super::parse_network_size)]
     pub size: Option<usize>,
     /// Also write every pair's prediction (`pairs/<i>_<j>.safetensors`, the `infer` format with
     /// `view*.idx`), which `d2viz align --pred` reads.
@@ -64,7 +64,7 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let engine = super::infer::load_engine(&args.model, args.backend)?;
+    let engine = super::load_engine(&args.model, args.backend)?;
     if let Some(list) = &args.list {
         let items = read_list(list)?;
         let names = output_names(&items);
