@@ -5,7 +5,7 @@ use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
-use crate::backend::cpu::CpuBackend;
+use crate::backend::cpu::{CpuBackend, CpuOptions, Precision};
 use crate::backend::gpu::GpuBackend;
 use crate::checkpoint::{self, Checkpoint};
 use crate::config::ModelConfig;
@@ -65,12 +65,21 @@ pub struct Engine {
 impl Engine {
     /// Open a checkpoint (`.pth`, hub folder, `model.safetensors`, hub model id) on a backend.
     pub fn load(model_spec: &str, backend: BackendChoice) -> Result<Self> {
+        Self::load_with(model_spec, backend, &CpuOptions::default())
+    }
+
+    /// [`Engine::load`] with the CPU backend's kernels, threads and precision.
+    pub fn load_with(model_spec: &str, backend: BackendChoice, cpu: &CpuOptions) -> Result<Self> {
         let ckpt = checkpoint::open(model_spec)?;
-        Self::from_checkpoint(&ckpt, backend)
+        Self::from_checkpoint_with(&ckpt, backend, cpu)
     }
 
     pub fn from_checkpoint(ckpt: &Checkpoint, backend: BackendChoice) -> Result<Self> {
-        let mut engine = Self::build(ckpt.config.clone(), Source::Store(&ckpt.tensors), backend)?;
+        Self::from_checkpoint_with(ckpt, backend, &CpuOptions::default())
+    }
+
+    pub fn from_checkpoint_with(ckpt: &Checkpoint, backend: BackendChoice, cpu: &CpuOptions) -> Result<Self> {
+        let mut engine = Self::build(ckpt.config.clone(), Source::Store(&ckpt.tensors), backend, cpu)?;
         engine.source = ckpt.source.display().to_string();
         let mut warnings = ckpt.warnings.clone();
         warnings.append(&mut engine.warnings);
@@ -80,12 +89,16 @@ impl Engine {
 
     /// The architecture of `config` with seeded random weights (benchmarks; DPT widths are upstream's).
     pub fn random(config: ModelConfig, backend: BackendChoice, seed: u64) -> Result<Self> {
-        let mut engine = Self::build(config, Source::Random { seed }, backend)?;
+        Self::random_with(config, backend, seed, &CpuOptions::default())
+    }
+
+    pub fn random_with(config: ModelConfig, backend: BackendChoice, seed: u64, cpu: &CpuOptions) -> Result<Self> {
+        let mut engine = Self::build(config, Source::Random { seed }, backend, cpu)?;
         engine.source = "random weights".into();
         Ok(engine)
     }
 
-    fn build(config: ModelConfig, source: Source<'_>, choice: BackendChoice) -> Result<Self> {
+    fn build(config: ModelConfig, source: Source<'_>, choice: BackendChoice, cpu: &CpuOptions) -> Result<Self> {
         // Auto takes a hardware adapter only: where the only adapter is a software one (lavapipe),
         // the CPU backend is much faster.
         let mut choice_note = None;
@@ -109,15 +122,18 @@ impl Engine {
                 Net::Gpu(Box::new(b), m)
             }
             None => {
-                let b = CpuBackend::new();
+                let b = CpuBackend::with_options(cpu)?;
                 let m = Dust3r::new(&b, config, source)?;
                 Net::Cpu(b, m)
             }
         };
-        let warnings = match &net {
-            Net::Cpu(_, m) => m.warnings.clone(),
+        let mut warnings = match &net {
+            Net::Cpu(b, m) => b.notes().iter().chain(&m.warnings).cloned().collect(),
             Net::Gpu(_, m) => m.warnings.clone(),
         };
+        if matches!(net, Net::Gpu(..)) && cpu.precision == Precision::Bf16 {
+            warnings.push("--precision bf16: the gpu backend runs in f32".into());
+        }
         Ok(Self { net, source: String::new(), warnings, choice_note })
     }
 
@@ -128,12 +144,20 @@ impl Engine {
         }
     }
 
-    /// The backend and adapter, e.g. `cpu (2 threads)`.
+    /// The backend and adapter, e.g. `cpu (avx2, f32, 2 threads)`.
     pub fn description(&self) -> String {
         use crate::backend::Backend;
         match &self.net {
             Net::Cpu(b, _) => b.description(),
             Net::Gpu(b, _) => b.description(),
+        }
+    }
+
+    /// The CPU backend, when it is the one running (bench profiles it).
+    pub fn cpu_backend(&self) -> Option<&CpuBackend> {
+        match &self.net {
+            Net::Cpu(b, _) => Some(b),
+            Net::Gpu(..) => None,
         }
     }
 
@@ -173,7 +197,8 @@ impl Engine {
     /// The raw forward pass (tests and benchmarks use its trace and stage times).
     pub fn forward(&self, img1: &HostTensor, img2: &HostTensor, opts: &ForwardOptions<'_>) -> Result<ForwardOutput> {
         match &self.net {
-            Net::Cpu(b, m) => m.forward(b, img1, img2, opts),
+            // On the backend's own pool, so its ops do not hop threads.
+            Net::Cpu(b, m) => b.install(|| m.forward(b, img1, img2, opts)),
             Net::Gpu(b, m) => m.forward(b, img1, img2, opts),
         }
     }

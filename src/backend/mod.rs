@@ -1,5 +1,5 @@
 //! The op interface every layer of `model` is written against, and its two implementations:
-//! `cpu` (native Rust, matrixmultiply GEMM, threads) and `gpu` (wgpu compute, WGSL in `shaders/`).
+//! `cpu` (native Rust, our packed AVX2/AVX-512 GEMM or matrixmultiply, threads) and `gpu` (wgpu compute, WGSL in `shaders/`).
 //!
 //! Layout conventions (batch 1 throughout; two views are two calls):
 //! * token tensors are `[N, C]` row-major, token `n = r * Wp + c`, channels head-major
@@ -36,7 +36,7 @@ pub enum Act {
 pub trait Backend: Send + Sync {
     type Tensor: DeviceTensor;
 
-    /// For logs and the info panel, e.g. `cpu (2 threads)` or `gpu: NVIDIA H100 (Vulkan)`.
+    /// For logs and the info panel, e.g. `cpu (avx2, f32, 2 threads)` or `gpu: NVIDIA H100 (Vulkan)`.
     fn description(&self) -> String;
 
     fn upload(&self, t: HostView<'_>) -> Result<Self::Tensor>;

@@ -1,9 +1,11 @@
 //! `d2viz bench`: time whole pairs of a real DUSt3R architecture with random weights (no
-//! checkpoint needed), per stage with achieved GFLOP/s. The last line is
+//! checkpoint needed), per stage with achieved GFLOP/s; on the CPU backend also the fraction of
+//! the measured f32 peak and a per-op profile with the thread balance. The last line is
 //! `median_s_per_pair=<seconds>` for scripts.
 
 use std::time::Instant;
 
+use crate::backend::cpu::{CpuBackend, CpuOptions, Isa, OpStats, Precision};
 use crate::config::{HeadType, ModelConfig};
 use crate::engine::{BackendChoice, Engine};
 use crate::model::{ForwardOptions, flops};
@@ -31,6 +33,16 @@ pub struct Args {
     /// Timed pairs (after one untimed warm-up pair).
     #[arg(long, default_value_t = 3)]
     pub pairs: usize,
+    /// CPU backend: worker threads (default: every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// CPU backend: force these kernels (a lower ISA than the CPU's best, e.g. to time the AVX2
+    /// path on an AVX-512 machine); default: `D2VIZ_CPU_KERNELS`, else the best.
+    #[arg(long, value_enum)]
+    pub cpu_kernels: Option<Isa>,
+    /// CPU backend: GEMM operand precision (bf16 needs AVX512_BF16; f32 elsewhere).
+    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    pub precision: Precision,
     /// Time the 3D view instead: frames of a point cloud on the adapter at hand.
     #[arg(long)]
     pub render: bool,
@@ -48,7 +60,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         print!("{}", crate::app::bench_render(args.points, args.frames)?);
         return Ok(());
     }
+    network(&args)
+}
+
+/// Whole pairs of the network: per-stage times and GFLOP/s, and the CPU profile.
+fn network(args: &Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.pairs > 0, "--pairs must be at least 1");
+    anyhow::ensure!(args.threads != Some(0), "--threads must be at least 1");
     let (config, (h, w)) = match args.arch {
         Arch::Dust3r512Dpt => (ModelConfig::dust3r_512_dpt(), (384, 512)),
         Arch::Dust3r512Linear => (ModelConfig { head_type: HeadType::Linear, ..ModelConfig::dust3r_512_dpt() }, (384, 512)),
@@ -56,7 +74,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             (ModelConfig { head_type: HeadType::Linear, img_size: (224, 224), ..ModelConfig::dust3r_512_dpt() }, (224, 224))
         }
     };
-    let engine = Engine::random(config.clone(), args.backend, 0)?;
+    let cpu = CpuOptions { isa: args.cpu_kernels, threads: args.threads, precision: args.precision, emulate_bf16: false };
+    let engine = Engine::random_with(config.clone(), args.backend, 0, &cpu)?;
+    for w in &engine.warnings {
+        eprintln!("warning: {w}");
+    }
     let grid = (h / config.patch_size, w / config.patch_size);
     println!(
         "arch {}: {w}×{h} inputs ({}×{} tokens), backend {}, random weights",
@@ -65,12 +87,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         grid.0,
         engine.description()
     );
+    let cpu = engine.cpu_backend();
+    let peak = cpu.map(|b| {
+        let (isa, g) = b.measured_peak_gflops();
+        println!("f32 peak: {g:.1} GFLOP/s measured (register-only {} FMA loop on {} threads)", isa.name(), b.threads());
+        g
+    });
     let img1 = random_image(h, w, 1);
     let img2 = random_image(h, w, 2);
     let opts = ForwardOptions { time_stages: true, ..Default::default() };
-    engine.forward(&img1, &img2, &opts)?; // warm-up: page in weights, build pipelines
+    engine.forward(&img1, &img2, &opts)?; // warm-up: page in weights, pack them, build pipelines
+    if let Some(b) = cpu {
+        b.set_profiling(true);
+    }
     let mut totals = Vec::new();
     let mut stages: Vec<(String, Vec<f64>)> = Vec::new();
+    let mut profiles: Vec<Vec<Vec<OpStats>>> = Vec::new();
     for i in 0..args.pairs {
         let t = Instant::now();
         let out = engine.forward(&img1, &img2, &opts)?;
@@ -83,6 +115,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 None => stages.push((name, vec![secs])),
             }
         }
+        if let Some(b) = cpu {
+            profiles.push(b.take_profile());
+        }
+    }
+    if let Some(b) = cpu {
+        b.set_profiling(false);
     }
     let (enc, dec, heads) = flops(&config, None, grid);
     let stage_flops = |name: &str| match name {
@@ -91,17 +129,48 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "head1" | "head2" => heads / 2.0,
         _ => 0.0,
     };
-    println!("{:<10} {:>10} {:>10} {:>10}", "stage", "median_s", "GFLOP", "GFLOP/s");
+    let of_peak = |gflops: f64| peak.map_or(String::new(), |p| format!("{:>7.0}%", 100.0 * gflops / p));
+    println!("{:<10} {:>10} {:>10} {:>10}{}", "stage", "median_s", "GFLOP", "GFLOP/s", if peak.is_some() { " of peak" } else { "" });
     for (name, v) in &mut stages {
         let m = median(v);
         let g = stage_flops(name) / 1e9;
-        println!("{name:<10} {m:>10.3} {g:>10.1} {:>10.1}", g / m);
+        println!("{name:<10} {m:>10.3} {g:>10.1} {:>10.1}{}", g / m, of_peak(g / m));
     }
     let m = median(&mut totals);
     let g = (enc + dec + heads) / 1e9;
-    println!("{:<10} {m:>10.3} {g:>10.1} {:>10.1}", "pair", g / m);
+    println!("{:<10} {m:>10.3} {g:>10.1} {:>10.1}{}", "pair", g / m, of_peak(g / m));
+    if let (Some(b), Some(last)) = (cpu, profiles.last()) {
+        print_profile(b, &stages.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>(), last);
+    }
     println!("median_s_per_pair={m:.3}");
     Ok(())
+}
+
+/// The last pair's per-op profile per stage: time, share of the stage, GFLOP/s (direct-algorithm
+/// FLOPs, so Winograd shows its effective rate) and threads busy on average.
+fn print_profile(b: &CpuBackend, names: &[&str], stages: &[Vec<OpStats>]) {
+    println!("profile of the last pair ({} threads; busy = mean threads at work during the op):", b.threads());
+    println!("{:<10} {:<18} {:>6} {:>9} {:>7} {:>9} {:>10}", "stage", "op", "calls", "s", "share", "GFLOP/s", "busy");
+    for (i, ops) in stages.iter().enumerate() {
+        let name = names.get(i).copied().filter(|_| names.len() == stages.len()).unwrap_or("?");
+        let total: f64 = ops.iter().map(|o| o.seconds).sum();
+        let mut ops = ops.clone();
+        ops.sort_by(|a, b| b.seconds.total_cmp(&a.seconds));
+        for o in &ops {
+            let rate = if o.flops > 0.0 { format!("{:.1}", o.flops / o.seconds / 1e9) } else { "-".into() };
+            println!(
+                "{name:<10} {:<18} {:>6} {:>9.3} {:>6.1}% {rate:>9} {:>5.2} of {}",
+                o.op,
+                o.calls,
+                o.seconds,
+                100.0 * o.seconds / total.max(1e-12),
+                o.busy_seconds / o.seconds.max(1e-12),
+                b.threads()
+            );
+        }
+        let busy: f64 = ops.iter().map(|o| o.busy_seconds).sum();
+        println!("{name:<10} {:<18} {:>6} {total:>9.3} {:>7} {:>9} {:>5.2} of {}", "(all ops)", "", "", "", busy / total.max(1e-12), b.threads());
+    }
 }
 
 fn median(v: &mut [f64]) -> f64 {

@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 
+use crate::backend::cpu::{CpuOptions, Precision};
 use crate::engine::{BackendChoice, Engine, Progress, RunOptions};
 use crate::export::{self, maps::Map};
 use crate::prediction::{SafetensorsFile, ViewInput};
@@ -31,6 +32,13 @@ pub struct Args {
     pub size: Option<usize>,
     #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
     pub backend: BackendChoice,
+    /// GEMM operand precision on the cpu backend: bf16 (f32 accumulation) where the CPU has
+    /// AVX512_BF16, else f32 with a note.
+    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    pub precision: Precision,
+    /// Worker threads of the cpu backend (default: every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// View-1 query tokens whose cross-attention rows over view 2 are written: `i,j,…` or `all`.
     #[arg(long)]
     pub attn_queries1: Option<String>,
@@ -53,7 +61,8 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let engine = load_engine(&args.model, args.backend)?;
+    let cpu = CpuOptions { threads: args.threads, precision: args.precision, ..Default::default() };
+    let engine = load_engine_with(&args.model, args.backend, &cpu)?;
     let keep_attention = args.attn_queries1.is_some() || args.attn_queries2.is_some();
     let bar = super::progress_bar();
     let progress_bar = bar.clone();
@@ -117,7 +126,12 @@ fn create_parent(path: &std::path::Path) -> anyhow::Result<()> {
 
 /// Open a checkpoint on a backend, printing the choice and any loader warnings.
 pub fn load_engine(model: &str, backend: BackendChoice) -> anyhow::Result<Engine> {
-    let engine = Engine::load(model, backend)?;
+    load_engine_with(model, backend, &CpuOptions::default())
+}
+
+/// [`load_engine`] with the cpu backend's options.
+pub fn load_engine_with(model: &str, backend: BackendChoice, cpu: &CpuOptions) -> anyhow::Result<Engine> {
+    let engine = Engine::load_with(model, backend, cpu)?;
     for w in &engine.warnings {
         eprintln!("warning: {w}");
     }

@@ -1,14 +1,58 @@
-//! The f32 GEMM every CPU op reduces to.
+//! The GEMM every CPU op reduces to.
 //!
-//! On CPUs with AVX-512 it is our own BLIS-style GEMM: B is packed into 32-wide column panels
-//! (weights once, on first use), A into 12-row panels per block, and a 12×32 register-tile
-//! micro-kernel (24 zmm accumulators) runs over them; the output columns are split over threads.
-//! Convolutions feed it through an implicit-im2col packer, so no column buffer is ever built.
-//! Elsewhere it falls back to matrixmultiply (AVX2/FMA).
+//! With AVX2+FMA or AVX-512 it is our own BLIS-style GEMM: B is packed into NR-wide column
+//! panels (weights once, on first use), A into MR-row panels per block, and a register-tile
+//! micro-kernel (`kernels.rs`: 6×16 on ymm, 12×32 on zmm, f32 or bf16 pairs) runs over them; the
+//! output columns are split over threads. Convolutions feed it through an implicit-im2col
+//! packer, so no column buffer is ever built. Bias, activation and residual are applied to each
+//! output tile right after its last store, while it is in L1. The portable path is
+//! matrixmultiply.
 
 use std::sync::OnceLock;
 
+use super::kernels::{Bf16Avx512, Bf16Emulated, Bf16EmulatedAvx2, F32Avx2, F32Avx512, GemmKernel, Kernel, put, steps};
 use super::pool::Buf;
+use super::profile::busy;
+
+/// Which kernels a GEMM runs and on how many threads.
+#[derive(Clone, Copy, Debug)]
+pub struct Cfg {
+    pub kernel: GemmKernel,
+    pub threads: usize,
+}
+
+impl Cfg {
+    /// The same kernels on the calling thread only (GEMMs inside parallel tasks).
+    pub fn serial(self) -> Self {
+        Self { threads: 1, ..self }
+    }
+}
+
+/// Runs `$body` with `$K` the kernel type of `$kind` (a packed layout or a driver is generic
+/// over it).
+macro_rules! with_kernel {
+    ($kind:expr, $K:ident => $body:expr) => {
+        match $kind {
+            GemmKernel::F32Avx2 => {
+                type $K = F32Avx2;
+                $body
+            }
+            GemmKernel::F32Avx512 => {
+                type $K = F32Avx512;
+                $body
+            }
+            GemmKernel::Bf16Avx512 => {
+                type $K = Bf16Avx512;
+                $body
+            }
+            GemmKernel::Bf16Emulated => {
+                type $K = Bf16Emulated;
+                $body
+            }
+            GemmKernel::Portable => unreachable!("the portable path packs nothing"),
+        }
+    };
+}
 
 /// A strided read-only matrix view.
 #[derive(Clone, Copy)]
@@ -20,7 +64,7 @@ pub struct Mat<'a> {
 
 impl Mat<'_> {
     /// Whether element (rows-1, cols-1) is inside the slice.
-    fn fits(&self, rows: usize, cols: usize) -> bool {
+    pub(super) fn fits(&self, rows: usize, cols: usize) -> bool {
         rows == 0 || cols == 0 || (rows - 1) * self.row_stride + (cols - 1) * self.col_stride < self.data.len()
     }
 }
@@ -83,57 +127,63 @@ impl ConvCols<'_> {
     }
 }
 
+
 pub enum B<'a> {
     Mat(Mat<'a>),
     Packed(&'a PackedB),
     Conv(ConvCols<'a>),
 }
 
-const MR: usize = 12;
-const NR: usize = 32;
-const KC: usize = 256;
-const MC: usize = 144;
-const NC: usize = 1024;
+/// Largest MR × NR of any kernel (edge-tile scratch).
+pub(super) const MAX_TILE: usize = 12 * 32;
 
-/// B packed for the micro-kernel: for each KC block of rows, each NR-wide panel of columns,
-/// `kc × NR` values (zero-padded past N).
+/// B packed for a kernel: for each KC block of rows, each NR-wide panel of columns,
+/// `steps(kc) × NR` values (zero-padded past N and past an odd k for bf16 pairs).
 pub struct PackedB {
+    kernel: GemmKernel,
     k: usize,
     n: usize,
-    data: Buf,
+    nr: usize,
+    kc: usize,
+    kp: usize,
+    data: Aligned,
 }
 
 impl PackedB {
-    pub fn new(k: usize, n: usize, b: Mat<'_>) -> Self {
+    pub fn new(kernel: GemmKernel, k: usize, n: usize, b: Mat<'_>) -> Self {
         assert!(b.fits(k, n), "packed operand out of bounds");
-        let panels = n.div_ceil(NR);
-        // Every element is written below (panels are zero-padded by the packer).
-        let mut data = Buf::dirty(k * panels * NR);
-        for pc in (0..k).step_by(KC) {
-            let kc = KC.min(k - pc);
-            let block = &mut data[pc * panels * NR..(pc + kc) * panels * NR];
+        with_kernel!(kernel, K => Self::new_for::<K>(k, n, b))
+    }
+
+    pub(super) fn new_for<K: Kernel>(k: usize, n: usize, b: Mat<'_>) -> Self {
+        let panels = n.div_ceil(K::NR);
+        let total: usize = (0..k).step_by(K::KC).map(|pc| steps::<K>(K::KC.min(k - pc)) * panels * K::NR).sum();
+        let mut data = Aligned::new(total);
+        let buf = data.slice(total);
+        let mut off = 0;
+        for pc in (0..k).step_by(K::KC) {
+            let kc = K::KC.min(k - pc);
+            let len = steps::<K>(kc) * K::NR;
             for p in 0..panels {
-                let panel = &mut block[p * kc * NR..(p + 1) * kc * NR];
-                pack_b_panel(&b, pc, kc, p * NR, NR.min(n - p * NR), panel);
+                pack_b_panel::<K>(&b, pc, kc, p * K::NR, K::NR.min(n - p * K::NR), &mut buf[off..off + len]);
+                off += len;
             }
         }
-        Self { k, n, data }
+        Self { kernel: K::KIND, k, n, nr: K::NR, kc: K::KC, kp: K::KP, data }
     }
 
-    fn panel(&self, pc: usize, kc: usize, p: usize) -> &[f32] {
-        let panels = self.n.div_ceil(NR);
-        let base = pc * panels * NR + p * kc * NR;
-        &self.data[base..base + kc * NR]
+    /// Panel `p` of the block starting at row `pc` (`kc` rows).
+    pub(super) fn panel(&self, pc: usize, kc: usize, p: usize) -> *const f32 {
+        let panels = self.n.div_ceil(self.nr);
+        let full = self.kc.div_ceil(self.kp) * panels * self.nr;
+        let len = kc.div_ceil(self.kp) * self.nr;
+        let base = (pc / self.kc) * full + p * len;
+        self.data.get(base, len).as_ptr()
     }
-}
-
-/// `b` packed for the AVX-512 kernel, or None where the fallback GEMM is in use.
-pub fn pack_b(k: usize, n: usize, b: Mat<'_>) -> Option<PackedB> {
-    has_avx512().then(|| PackedB::new(k, n, b))
 }
 
 /// Lazily packed copies of a weight, made the first time it is used as a GEMM operand
-/// (B for a linear weight, A for a conv weight).
+/// (B for a linear weight, A for a conv weight), in the layout of the backend's kernel.
 #[derive(Default)]
 pub struct PackCache {
     b: OnceLock<Option<PackedB>>,
@@ -142,53 +192,92 @@ pub struct PackCache {
 }
 
 impl PackCache {
-    /// The packed `[k, n]` B operand, or None where the fallback GEMM is in use.
-    pub fn b(&self, k: usize, n: usize, b: Mat<'_>) -> Option<&PackedB> {
-        self.b.get_or_init(|| pack_b(k, n, b)).as_ref()
+    /// The packed `[k, n]` B operand, or None on the portable path.
+    pub fn b(&self, kernel: GemmKernel, k: usize, n: usize, b: Mat<'_>) -> Option<&PackedB> {
+        let p = self.b.get_or_init(|| (kernel != GemmKernel::Portable).then(|| PackedB::new(kernel, k, n, b))).as_ref();
+        assert!(p.is_none_or(|p| p.kernel == kernel), "weight packed for {:?}, used with {kernel:?}", p.map(|p| p.kernel));
+        p
     }
 
-    /// The Winograd-transformed `[co, ci, 3, 3]` weight, or None where the fallback GEMM is in use.
-    pub fn winograd(&self, co: usize, ci: usize, w: &[f32]) -> Option<&super::winograd::WinogradWeights> {
-        self.winograd.get_or_init(|| has_avx512().then(|| super::winograd::WinogradWeights::new(w, co, ci))).as_ref()
+    /// The Winograd-transformed `[co, ci, 3, 3]` weight, or None on the portable path.
+    pub fn winograd(&self, kernel: GemmKernel, co: usize, ci: usize, w: &[f32]) -> Option<&super::winograd::WinogradWeights> {
+        self.winograd
+            .get_or_init(|| (kernel != GemmKernel::Portable).then(|| super::winograd::WinogradWeights::new(kernel, w, co, ci)))
+            .as_ref()
     }
 
-    /// The packed `[m, k]` A operand, or None where the fallback GEMM is in use.
-    pub fn a(&self, m: usize, k: usize, a: Mat<'_>) -> Option<&PackedA> {
-        self.a.get_or_init(|| has_avx512().then(|| PackedA::new(m, k, a))).as_ref()
+    /// The packed `[m, k]` A operand, or None on the portable path.
+    pub fn a(&self, kernel: GemmKernel, m: usize, k: usize, a: Mat<'_>) -> Option<&PackedA> {
+        let p = self.a.get_or_init(|| (kernel != GemmKernel::Portable).then(|| PackedA::new(kernel, m, k, a))).as_ref();
+        assert!(p.is_none_or(|p| p.kernel == kernel), "weight packed for {:?}, used with {kernel:?}", p.map(|p| p.kernel));
+        p
     }
 }
 
-/// Rows `pc..pc+kc`, columns `j..j+cols` of `b` into a zero-padded `kc × NR` panel.
-fn pack_b_panel(b: &Mat<'_>, pc: usize, kc: usize, j: usize, cols: usize, panel: &mut [f32]) {
+/// Rows `pc..pc+kc`, columns `j..j+cols` of `b` into a zero-padded `steps(kc) × NR` panel.
+#[inline(always)]
+fn pack_b_panel<K: Kernel>(b: &Mat<'_>, pc: usize, kc: usize, j: usize, cols: usize, panel: &mut [f32]) {
+    let nr = K::NR;
+    if K::KP == 1 && b.col_stride == 1 {
+        for kk in 0..kc {
+            let s = (pc + kk) * b.row_stride + j;
+            panel[kk * nr..kk * nr + cols].copy_from_slice(&b.data[s..s + cols]);
+            panel[kk * nr + cols..(kk + 1) * nr].fill(0.0);
+        }
+        return;
+    }
+    if K::KP > 1 || cols < nr {
+        panel.fill(0.0);
+    }
     if b.col_stride == 1 {
         for kk in 0..kc {
             let s = (pc + kk) * b.row_stride + j;
-            panel[kk * NR..kk * NR + cols].copy_from_slice(&b.data[s..s + cols]);
-            panel[kk * NR + cols..(kk + 1) * NR].fill(0.0);
+            for (c, &v) in b.data[s..s + cols].iter().enumerate() {
+                put::<K>(panel, nr, kk, c, v);
+            }
         }
     } else {
         // A transposed source (a weight `[N, K]` read as Kᵀ): each column is a contiguous run.
-        if cols < NR {
-            panel.fill(0.0);
-        }
         for c in 0..cols {
             let base = (j + c) * b.col_stride + pc * b.row_stride;
             for kk in 0..kc {
-                panel[kk * NR + c] = b.data[base + kk * b.row_stride];
+                put::<K>(panel, nr, kk, c, b.data[base + kk * b.row_stride]);
             }
         }
     }
 }
 
-/// Rows `i..i+rows`, columns `pc..pc+kc` of `a` into a zero-padded `kc × MR` panel.
-fn pack_a_panel(a: &Mat<'_>, pc: usize, kc: usize, i: usize, rows: usize, panel: &mut [f32]) {
-    if rows < MR {
+/// Rows `pc..pc+kc` of the implicit im2col operand, output pixels `j..j+cols`, into a panel.
+#[inline(always)]
+fn pack_conv_panel<K: Kernel>(cv: &ConvCols<'_>, pc: usize, kc: usize, j: usize, cols: usize, panel: &mut [f32]) {
+    let nr = K::NR;
+    if K::KP == 1 {
+        for kk in 0..kc {
+            cv.row_into(pc + kk, j, &mut panel[kk * nr..kk * nr + cols]);
+            panel[kk * nr + cols..(kk + 1) * nr].fill(0.0);
+        }
+        return;
+    }
+    panel.fill(0.0);
+    let mut row = [0f32; 32];
+    for kk in 0..kc {
+        cv.row_into(pc + kk, j, &mut row[..cols]);
+        for (c, &v) in row[..cols].iter().enumerate() {
+            put::<K>(panel, nr, kk, c, v);
+        }
+    }
+}
+
+/// Rows `i..i+rows`, columns `pc..pc+kc` of `a` into a zero-padded `steps(kc) × MR` panel.
+#[inline(always)]
+fn pack_a_panel<K: Kernel>(a: &Mat<'_>, pc: usize, kc: usize, i: usize, rows: usize, panel: &mut [f32]) {
+    if K::KP > 1 || rows < K::MR {
         panel.fill(0.0);
     }
     for r in 0..rows {
         let base = (i + r) * a.row_stride + pc * a.col_stride;
         for kk in 0..kc {
-            panel[kk * MR + r] = a.data[base + kk * a.col_stride];
+            put::<K>(panel, K::MR, kk, r, a.data[base + kk * a.col_stride]);
         }
     }
 }
@@ -200,34 +289,48 @@ pub enum A<'a> {
     Packed(&'a PackedA),
 }
 
-/// A packed for the micro-kernel (conv weights, once): for each KC block, each MR-row panel,
-/// `kc × MR` values (zero-padded past M).
+/// A packed for a kernel (conv weights, once; attention keys): for each KC block, each MR-row
+/// panel, `steps(kc) × MR` values (zero-padded past M).
 pub struct PackedA {
+    kernel: GemmKernel,
     m: usize,
     k: usize,
-    mpanels: usize,
+    mr: usize,
+    kc: usize,
+    kp: usize,
     data: Aligned,
 }
 
 impl PackedA {
-    pub fn new(m: usize, k: usize, a: Mat<'_>) -> Self {
+    pub fn new(kernel: GemmKernel, m: usize, k: usize, a: Mat<'_>) -> Self {
         assert!(a.fits(m, k), "packed operand out of bounds");
-        let mpanels = m.div_ceil(MR);
-        let mut data = Aligned::new(mpanels * MR * k);
-        let buf = data.slice(mpanels * MR * k);
-        for pc in (0..k).step_by(KC) {
-            let kc = KC.min(k - pc);
-            for q in 0..mpanels {
-                let panel = &mut buf[pc * mpanels * MR + q * kc * MR..pc * mpanels * MR + (q + 1) * kc * MR];
-                pack_a_panel(&a, pc, kc, q * MR, MR.min(m - q * MR), panel);
-            }
-        }
-        Self { m, k, mpanels, data }
+        with_kernel!(kernel, K => Self::new_for::<K>(m, k, a))
     }
 
-    fn panel(&self, pc: usize, kc: usize, q: usize) -> *const f32 {
-        let base = pc * self.mpanels * MR + q * kc * MR;
-        self.data.buf[self.data.off + base..self.data.off + base + kc * MR].as_ptr()
+    pub(super) fn new_for<K: Kernel>(m: usize, k: usize, a: Mat<'_>) -> Self {
+        let mpanels = m.div_ceil(K::MR);
+        let total: usize = (0..k).step_by(K::KC).map(|pc| steps::<K>(K::KC.min(k - pc)) * mpanels * K::MR).sum();
+        let mut data = Aligned::new(total);
+        let buf = data.slice(total);
+        let mut off = 0;
+        for pc in (0..k).step_by(K::KC) {
+            let kc = K::KC.min(k - pc);
+            let len = steps::<K>(kc) * K::MR;
+            for q in 0..mpanels {
+                pack_a_panel::<K>(&a, pc, kc, q * K::MR, K::MR.min(m - q * K::MR), &mut buf[off..off + len]);
+                off += len;
+            }
+        }
+        Self { kernel: K::KIND, m, k, mr: K::MR, kc: K::KC, kp: K::KP, data }
+    }
+
+    /// Panel `q` (rows `q·MR..`) of the block starting at column `pc` (`kc` columns).
+    pub(super) fn panel(&self, pc: usize, kc: usize, q: usize) -> *const f32 {
+        let mpanels = self.m.div_ceil(self.mr);
+        let full = self.kc.div_ceil(self.kp) * mpanels * self.mr;
+        let len = kc.div_ceil(self.kp) * self.mr;
+        let base = (pc / self.kc) * full + q * len;
+        self.data.get(base, len).as_ptr()
     }
 }
 
@@ -247,7 +350,8 @@ impl Epilogue<'_> {
         self.row_bias.is_none() && self.col_bias.is_none() && self.residual.is_none() && self.act == crate::backend::Act::None
     }
 
-    /// Applies to `row` = output row `i`, columns `j..j+row.len()`.
+    /// Applies to `row` = output row `i`, columns `j..j+row.len()`. Inlined into the drivers, so
+    /// it is vectorised for their instruction set.
     #[inline(always)]
     fn apply(&self, row: &mut [f32], i: usize, j: usize, ldc: usize) {
         use crate::backend::Act;
@@ -270,29 +374,13 @@ impl Epilogue<'_> {
     }
 }
 
-/// Whether our AVX-512 kernels run. `D2VIZ_CPU_KERNELS=portable` forces the portable path
-/// (matrixmultiply, direct convolution), e.g. to test it on an AVX-512 machine.
-pub fn has_avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        static HAS: OnceLock<bool> = OnceLock::new();
-        *HAS.get_or_init(|| {
-            std::env::var("D2VIZ_CPU_KERNELS").map_or(true, |v| v != "portable") && std::arch::is_x86_feature_detected!("avx512f")
-        })
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-/// `c[m×n] (row stride ldc) (+)= a[m×k] · b[k×n]`; `accumulate` adds to c instead of overwriting.
-/// `threads > 1` splits the columns over rayon's pool.
+/// `c[m×n] (row stride ldc) (+)= a[m×k] · b[k×n]`, then the epilogue; `accumulate` adds to c
+/// instead of overwriting. `cfg.threads > 1` splits the columns over the current rayon pool.
 #[allow(clippy::too_many_arguments)]
-pub fn gemm(m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut [f32], ldc: usize, accumulate: bool, ep: Epilogue<'_>, threads: usize) {
+pub fn gemm(cfg: Cfg, m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut [f32], ldc: usize, accumulate: bool, ep: Epilogue<'_>) {
     match a {
         A::Mat(am) => assert!(am.fits(m, k), "gemm A out of bounds"),
-        A::Packed(p) => assert!(p.m == m && p.k == k, "packed A is {}×{}, expected {m}×{k}", p.m, p.k),
+        A::Packed(p) => assert!(p.m == m && p.k == k && p.kernel == cfg.kernel, "packed A is {}×{} for {:?}, expected {m}×{k} for {:?}", p.m, p.k, p.kernel, cfg.kernel),
     }
     assert!(m == 0 || n == 0 || (m - 1) * ldc + n <= c.len(), "gemm output out of bounds");
     if m == 0 || n == 0 {
@@ -314,27 +402,31 @@ pub fn gemm(m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut [f32], ldc
     }
     match &b {
         B::Mat(bm) => assert!(bm.fits(k, n), "gemm B out of bounds"),
-        B::Packed(p) => assert!(p.k == k && p.n == n, "packed B is {}×{}, expected {k}×{n}", p.k, p.n),
+        B::Packed(p) => assert!(p.k == k && p.n == n && p.kernel == cfg.kernel, "packed B is {}×{} for {:?}, expected {k}×{n} for {:?}", p.k, p.n, p.kernel, cfg.kernel),
         B::Conv(cc) => assert!(cc.kh * cc.kw > 0 && k.is_multiple_of(cc.kh * cc.kw) && k / (cc.kh * cc.kw) * cc.h * cc.w <= cc.x.len()),
     }
-    if !has_avx512() {
-        fallback(m, k, n, a, b, c, ldc, accumulate);
-        if !ep.is_noop() {
-            for r in 0..m {
-                ep.apply(&mut c[r * ldc..r * ldc + n], r, 0, ldc);
+    if cfg.kernel == GemmKernel::Portable {
+        busy(|| {
+            fallback(m, k, n, a, b, c, ldc, accumulate);
+            if !ep.is_noop() {
+                for r in 0..m {
+                    ep.apply(&mut c[r * ldc..r * ldc + n], r, 0, ldc);
+                }
             }
-        }
+        });
         return;
     }
+    assert!(cfg.kernel.available(), "{:?} kernels on a CPU without their instructions", cfg.kernel);
     // Split the NR panels of the output columns between threads when the work is worth it.
-    let panels = n.div_ceil(NR);
-    let parts = if threads > 1 && (m * n * k) >= (1 << 21) && panels >= 2 { threads.min(panels) } else { 1 };
+    let nr = with_kernel!(cfg.kernel, K => K::NR);
+    let panels = n.div_ceil(nr);
+    let parts = if cfg.threads > 1 && (m * n * k) >= (1 << 21) && panels >= 2 { cfg.threads.min(panels) } else { 1 };
     if parts == 1 {
-        // SAFETY: AVX-512F was detected; bounds were checked above.
-        unsafe { serial(m, k, 0, n, a, &b, c.as_mut_ptr(), ldc, accumulate, ep) };
+        // SAFETY: the kernel's features are present (asserted); bounds were checked above.
+        busy(|| unsafe { serial(cfg.kernel, m, k, 0, n, a, &b, c.as_mut_ptr(), ldc, accumulate, ep) });
         return;
     }
-    let per = panels.div_ceil(parts) * NR;
+    let per = panels.div_ceil(parts) * nr;
     let cptr = SendPtr(c.as_mut_ptr());
     let b = &b;
     rayon::scope(|s| {
@@ -343,74 +435,119 @@ pub fn gemm(m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut [f32], ldc
             s.spawn(move |_| {
                 let cptr = cptr;
                 // SAFETY: each task writes a disjoint column range of c; bounds checked above.
-                unsafe { serial(m, k, j0, j1, a, b, cptr.0, ldc, accumulate, ep) };
+                busy(|| unsafe { serial(cfg.kernel, m, k, j0, j1, a, b, cptr.0, ldc, accumulate, ep) });
             });
         }
     });
 }
 
 #[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: used only to hand disjoint column ranges of one output to scoped tasks.
+pub(super) struct SendPtr(pub *mut f32);
+// SAFETY: used only to hand disjoint ranges of one output to scoped tasks.
 unsafe impl Send for SendPtr {}
 unsafe impl Sync for SendPtr {}
 
 /// 64-byte-aligned scratch for packed panels (from the pool: packers write every element).
-struct Aligned {
+pub(super) struct Aligned {
     buf: Buf,
     off: usize,
 }
 
 impl Aligned {
-    fn new(len: usize) -> Self {
+    pub(super) fn new(len: usize) -> Self {
         let buf = Buf::dirty(len + 16);
         let off = buf.as_ptr().align_offset(64).min(16);
         Self { buf, off }
     }
-    fn slice(&mut self, len: usize) -> &mut [f32] {
+    pub(super) fn slice(&mut self, len: usize) -> &mut [f32] {
         &mut self.buf[self.off..self.off + len]
+    }
+    fn get(&self, at: usize, len: usize) -> &[f32] {
+        &self.buf[self.off + at..self.off + at + len]
     }
 }
 
-/// One thread's share: output columns `j0..j1`.
+/// One thread's share (output columns `j0..j1`) on the driver compiled for `kernel`'s features.
+///
+/// # Safety
+/// The CPU has the kernel's features; operands are in bounds and the columns of c are this call's.
+#[allow(clippy::too_many_arguments)]
+unsafe fn serial(kernel: GemmKernel, m: usize, k: usize, j0: usize, j1: usize, a: A<'_>, b: &B<'_>, c: *mut f32, ldc: usize, accumulate: bool, ep: Epilogue<'_>) {
+    // SAFETY: forwarded contract; each driver is compiled for its kernel's features.
+    unsafe {
+        match kernel {
+            #[cfg(target_arch = "x86_64")]
+            GemmKernel::F32Avx2 => serial_avx2(m, k, j0, j1, a, b, c, ldc, accumulate, ep),
+            #[cfg(target_arch = "x86_64")]
+            GemmKernel::F32Avx512 => serial_avx512(m, k, j0, j1, a, b, c, ldc, accumulate, ep),
+            #[cfg(target_arch = "x86_64")]
+            GemmKernel::Bf16Avx512 => serial_bf16_avx512(m, k, j0, j1, a, b, c, ldc, accumulate, ep),
+            #[cfg(target_arch = "x86_64")]
+            GemmKernel::Bf16Emulated if super::isa::Isa::Avx2.available() => serial_emulated_avx2(m, k, j0, j1, a, b, c, ldc, accumulate, ep),
+            GemmKernel::Bf16Emulated => serial_for::<Bf16Emulated>(m, k, j0, j1, a, b, c, ldc, accumulate, ep),
+            other => unreachable!("{other:?} has no packed driver here"),
+        }
+    }
+}
+
+/// Declares `unsafe fn $name(..)` running [`serial_for`]`::<$K>` compiled with `$features`.
+macro_rules! driver {
+    ($name:ident, $K:ty, $features:literal) => {
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = $features)]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn $name(m: usize, k: usize, j0: usize, j1: usize, a: A<'_>, b: &B<'_>, c: *mut f32, ldc: usize, accumulate: bool, ep: Epilogue<'_>) {
+            // SAFETY: forwarded contract of `serial`.
+            unsafe { serial_for::<$K>(m, k, j0, j1, a, b, c, ldc, accumulate, ep) }
+        }
+    };
+}
+driver!(serial_avx2, F32Avx2, "avx2,fma");
+driver!(serial_avx512, F32Avx512, "avx512f,avx512vl,avx2,fma");
+driver!(serial_bf16_avx512, Bf16Avx512, "avx512f,avx512vl,avx2,fma,avx512bf16");
+driver!(serial_emulated_avx2, Bf16EmulatedAvx2, "avx2,fma");
+
+/// Output columns `j0..j1` with kernel `K`.
 ///
 /// With B prepacked (linear weights) the A block is packed once per (K block, M block) and run
 /// against every B panel of the share; otherwise B is packed per (N block, K block) and A per
 /// M block inside it, unless A is prepacked too (conv weights).
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
+#[inline(always)]
 #[allow(clippy::too_many_arguments)]
-unsafe fn serial(m: usize, k: usize, j0: usize, j1: usize, a: A<'_>, b: &B<'_>, c: *mut f32, ldc: usize, accumulate: bool, ep: Epilogue<'_>) {
+unsafe fn serial_for<K: Kernel>(m: usize, k: usize, j0: usize, j1: usize, a: A<'_>, b: &B<'_>, c: *mut f32, ldc: usize, accumulate: bool, ep: Epilogue<'_>) {
+    let (mr, nr) = (K::MR, K::NR);
     // SAFETY: callers pass in-bounds operands (checked in `gemm`) and a column range of c owned by this call.
     unsafe {
-        let mut apack = Aligned::new(MC.div_ceil(MR) * MR * KC);
-        let mut edge = [0f32; MR * NR];
+        let mut apack = Aligned::new(K::MC.div_ceil(mr) * mr * steps::<K>(K::KC));
+        let mut edge = [0f32; MAX_TILE];
         // The A panels of block (pc, ic): prepacked, or packed now into `apack`.
         let a_panels = |pc: usize, kc: usize, ic: usize, mc: usize, apack: &mut Aligned| -> Vec<*const f32> {
-            let mpanels = mc.div_ceil(MR);
+            let mpanels = mc.div_ceil(mr);
             match a {
-                A::Packed(pa) => (0..mpanels).map(|q| pa.panel(pc, kc, ic / MR + q)).collect(),
+                A::Packed(pa) => (0..mpanels).map(|q| pa.panel(pc, kc, ic / mr + q)).collect(),
                 A::Mat(am) => {
-                    let ap = apack.slice(mpanels * kc * MR);
+                    let len = steps::<K>(kc) * mr;
+                    let ap = apack.slice(mpanels * len);
                     for q in 0..mpanels {
-                        pack_a_panel(&am, pc, kc, ic + q * MR, MR.min(mc - q * MR), &mut ap[q * kc * MR..(q + 1) * kc * MR]);
+                        pack_a_panel::<K>(&am, pc, kc, ic + q * mr, mr.min(mc - q * mr), &mut ap[q * len..(q + 1) * len]);
                     }
                     let base = ap.as_ptr();
-                    (0..mpanels).map(|q| base.add(q * kc * MR)).collect()
+                    (0..mpanels).map(|q| base.add(q * len)).collect()
                 }
             }
         };
         let noop = ep.is_noop();
         let mut tile = |apanel: *const f32, bpanel: *const f32, kc: usize, i: usize, j: usize, rows: usize, cols: usize, first: bool, last: bool| {
             let ctile = c.add(i * ldc + j);
-            if rows == MR && cols == NR {
-                kernel::<MR>(kc, apanel, bpanel, ctile, ldc, !first);
+            let st = steps::<K>(kc);
+            if rows == mr && cols == nr {
+                K::tile(st, apanel, bpanel, ctile, ldc, !first);
             } else {
-                kernel::<MR>(kc, apanel, bpanel, edge.as_mut_ptr(), NR, false);
+                K::tile(st, apanel, bpanel, edge.as_mut_ptr(), nr, false);
                 for r in 0..rows {
                     let dst = ctile.add(r * ldc);
                     for cc in 0..cols {
-                        let v = edge[r * NR + cc];
+                        let v = edge[r * nr + cc];
                         *dst.add(cc) = if first { v } else { *dst.add(cc) + v };
                     }
                 }
@@ -422,53 +559,48 @@ unsafe fn serial(m: usize, k: usize, j0: usize, j1: usize, a: A<'_>, b: &B<'_>, 
             }
         };
         if let B::Packed(pb) = b {
-            for pc in (0..k).step_by(KC) {
-                let kc = KC.min(k - pc);
+            for pc in (0..k).step_by(K::KC) {
+                let kc = K::KC.min(k - pc);
                 let first = pc == 0 && !accumulate;
-                for ic in (0..m).step_by(MC) {
-                    let mc = MC.min(m - ic);
+                for ic in (0..m).step_by(K::MC) {
+                    let mc = K::MC.min(m - ic);
                     let panels = a_panels(pc, kc, ic, mc, &mut apack);
-                    for j in (j0..j1).step_by(NR) {
-                        let bpanel = pb.panel(pc, kc, j / NR).as_ptr();
+                    for j in (j0..j1).step_by(nr) {
+                        let bpanel = pb.panel(pc, kc, j / nr);
                         for (q, &ap) in panels.iter().enumerate() {
-                            tile(ap, bpanel, kc, ic + q * MR, j, MR.min(mc - q * MR), NR.min(j1 - j), first, pc + kc == k);
+                            tile(ap, bpanel, kc, ic + q * mr, j, mr.min(mc - q * mr), nr.min(j1 - j), first, pc + kc == k);
                         }
                     }
                 }
             }
             return;
         }
-        let mut bpack = Aligned::new(NC.div_ceil(NR) * NR * KC);
-        for jc in (j0..j1).step_by(NC) {
-            let nc = NC.min(j1 - jc);
-            let npanels = nc.div_ceil(NR);
-            for pc in (0..k).step_by(KC) {
-                let kc = KC.min(k - pc);
+        let mut bpack = Aligned::new(K::NC.div_ceil(nr) * nr * steps::<K>(K::KC));
+        for jc in (j0..j1).step_by(K::NC) {
+            let nc = K::NC.min(j1 - jc);
+            let npanels = nc.div_ceil(nr);
+            for pc in (0..k).step_by(K::KC) {
+                let kc = K::KC.min(k - pc);
                 let first = pc == 0 && !accumulate;
-                let bp = bpack.slice(npanels * kc * NR);
+                let len = steps::<K>(kc) * nr;
+                let bp = bpack.slice(npanels * len);
                 for p in 0..npanels {
-                    let cols = NR.min(nc - p * NR);
-                    let panel = &mut bp[p * kc * NR..(p + 1) * kc * NR];
+                    let cols = nr.min(nc - p * nr);
+                    let panel = &mut bp[p * len..(p + 1) * len];
                     match b {
-                        B::Mat(bm) => pack_b_panel(bm, pc, kc, jc + p * NR, cols, panel),
-                        B::Conv(cv) => {
-                            let mut row = [0f32; NR];
-                            for kk in 0..kc {
-                                cv.row_into(pc + kk, jc + p * NR, &mut row[..cols]);
-                                panel[kk * NR..(kk + 1) * NR].copy_from_slice(&row);
-                            }
-                        }
+                        B::Mat(bm) => pack_b_panel::<K>(bm, pc, kc, jc + p * nr, cols, panel),
+                        B::Conv(cv) => pack_conv_panel::<K>(cv, pc, kc, jc + p * nr, cols, panel),
                         B::Packed(_) => unreachable!("handled above"),
                     }
                 }
                 let bbase = bp.as_ptr();
-                for ic in (0..m).step_by(MC) {
-                    let mc = MC.min(m - ic);
+                for ic in (0..m).step_by(K::MC) {
+                    let mc = K::MC.min(m - ic);
                     let panels = a_panels(pc, kc, ic, mc, &mut apack);
                     for p in 0..npanels {
-                        let bpanel = bbase.add(p * kc * NR);
+                        let bpanel = bbase.add(p * len);
                         for (q, &ap) in panels.iter().enumerate() {
-                            tile(ap, bpanel, kc, ic + q * MR, jc + p * NR, MR.min(mc - q * MR), NR.min(nc - p * NR), first, pc + kc == k);
+                            tile(ap, bpanel, kc, ic + q * mr, jc + p * nr, mr.min(mc - q * mr), nr.min(nc - p * nr), first, pc + kc == k);
                         }
                     }
                 }
@@ -477,155 +609,10 @@ unsafe fn serial(m: usize, k: usize, j0: usize, j1: usize, a: A<'_>, b: &B<'_>, 
     }
 }
 
-#[cfg(not(target_arch = "x86_64"))]
-#[allow(clippy::too_many_arguments)]
-unsafe fn serial(_: usize, _: usize, _: usize, _: usize, _: A<'_>, _: &B<'_>, _: *mut f32, _: usize, _: bool, _: Epilogue<'_>) {
-    unreachable!("AVX-512 path on a non-x86 target")
-}
-
-/// The 12×32 register tile: `c (+)= apanel · bpanel` over `kc`. The A panel holds MR values per
-/// step `kk`, `AS` floats apart: MR for packed panels; attention reads its scores in place.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn kernel<const AS: usize>(kc: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool) {
-    // SAFETY: a holds kc steps of MR values at stride AS, b kc packed rows of NR; c has MR rows of
-    // NR writable floats at stride ldc.
-    unsafe {
-        use std::arch::x86_64::*;
-        let mut acc = [[_mm512_setzero_ps(); 2]; MR];
-        for kk in 0..kc {
-            let b0 = _mm512_loadu_ps(b.add(kk * NR));
-            let b1 = _mm512_loadu_ps(b.add(kk * NR + 16));
-            let ak = a.add(kk * AS);
-            for (r, acc_r) in acc.iter_mut().enumerate() {
-                let av = _mm512_set1_ps(*ak.add(r));
-                acc_r[0] = _mm512_fmadd_ps(av, b0, acc_r[0]);
-                acc_r[1] = _mm512_fmadd_ps(av, b1, acc_r[1]);
-            }
-        }
-        for (r, acc_r) in acc.iter().enumerate() {
-            let p = c.add(r * ldc);
-            if accumulate {
-                _mm512_storeu_ps(p, _mm512_add_ps(_mm512_loadu_ps(p), acc_r[0]));
-                _mm512_storeu_ps(p.add(16), _mm512_add_ps(_mm512_loadu_ps(p.add(16)), acc_r[1]));
-            } else {
-                _mm512_storeu_ps(p, acc_r[0]);
-                _mm512_storeu_ps(p.add(16), acc_r[1]);
-            }
-        }
-    }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn kernel<const AS: usize>(_: usize, _: *const f32, _: *const f32, _: *mut f32, _: usize, _: bool) {}
-
-/// Fused attention of one head on the AVX-512 path: for each block of `MR` queries, the scores
-/// over all keys (`MR × Nk`, in L1) come from the micro-kernel, are softmaxed in place, packed as
-/// an A block and multiplied with the packed values — no N×N matrix ever leaves the cache.
-/// `q` `[Nq, d]`, `k`/`v` `[Nk, d]` are strided views (row stride = the full width); `out` rows
-/// have stride `ldo`. Returns false (doing nothing) where AVX-512 is missing.
-#[allow(clippy::too_many_arguments)]
-pub fn attention_head(nq: usize, nk: usize, d: usize, q: Mat<'_>, k: Mat<'_>, v: Mat<'_>, scale: f32, out: &mut [f32], ldo: usize) -> bool {
-    if !has_avx512() || nq == 0 || nk == 0 || d == 0 {
-        return false;
-    }
-    assert!(q.fits(nq, d) && k.fits(nk, d) && v.fits(nk, d), "attention operand out of bounds");
-    assert!((nq - 1) * ldo + d <= out.len(), "attention output out of bounds");
-    // SAFETY: AVX-512F was detected; bounds were checked above.
-    unsafe { attention_head_avx512(nq, nk, d, q, k, v, scale, out, ldo) };
-    true
-}
-
-/// Queries per block of the fused attention: three NR-wide panels of Sᵀ, eight MR-row panels of P.
-const QB: usize = 3 * NR;
-const _: () = assert!(QB.is_multiple_of(NR) && QB.is_multiple_of(MR));
-
-/// One head of `softmax(q·kᵀ·scale)·v`, computed transposed so that nothing is transposed in
-/// between: per block of QB queries, `Sᵀ = K·Qᵀ` (keys as the MR rows of A, packed once per head;
-/// the block's queries as NR-wide B panels) lands with each key's QB scores contiguous. The
-/// softmax then runs down the columns with full vectors, and those rows are already the A panels
-/// of `P·V` (MR values per key, QB apart), read in place. Each output row is scaled by its
-/// 1/Σ at the end instead of normalising P.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn attention_head_avx512(nq: usize, nk: usize, d: usize, q: Mat<'_>, k: Mat<'_>, v: Mat<'_>, scale: f32, out: &mut [f32], ldo: usize) {
-    // SAFETY: Sᵀ has a row for every key of every MR panel (padding rows included) and QB columns,
-    // so every kernel tile written or read stays inside it; output writes stay in checked rows.
-    unsafe {
-        let kp = PackedA::new(nk, d, k);
-        let vp = PackedB::new(nk, d, v);
-        let key_rows = nk.div_ceil(MR) * MR;
-        let mut st = Aligned::new(key_rows * QB);
-        let st = st.slice(key_rows * QB);
-        // Columns past a short last block are read (into output rows that are dropped), never written.
-        st.fill(0.0);
-        let mut edge = [0f32; MR * NR];
-        let (mut mx, mut sum) = ([0f32; QB], [0f32; QB]);
-        for i0 in (0..nq).step_by(QB) {
-            let rows = QB.min(nq - i0);
-            // Qᵀ of the block as B: [d, rows], zero-padded to QB columns.
-            let qt = PackedB::new(d, rows, Mat { data: &q.data[i0 * q.row_stride..], row_stride: q.col_stride, col_stride: q.row_stride });
-            let qpanels = rows.div_ceil(NR);
-            for kq in 0..key_rows / MR {
-                for p in 0..qpanels {
-                    for pc in (0..d).step_by(KC) {
-                        let kc = KC.min(d - pc);
-                        kernel::<MR>(kc, kp.panel(pc, kc, kq), qt.panel(pc, kc, p).as_ptr(), st.as_mut_ptr().add(kq * MR * QB + p * NR), QB, pc > 0);
-                    }
-                }
-            }
-            // Softmax down each column (over the nk real keys), as `softmax_scaled_fast` computes
-            // it: exp(s·scale − max·scale).
-            let cols = qpanels * NR;
-            mx[..cols].fill(f32::NEG_INFINITY);
-            for row in st[..nk * QB].chunks_exact(QB) {
-                for (m, &x) in mx[..cols].iter_mut().zip(&row[..cols]) {
-                    *m = m.max(x);
-                }
-            }
-            mx[..cols].iter_mut().for_each(|m| *m *= scale);
-            sum[..cols].fill(0.0);
-            for row in st[..nk * QB].chunks_exact_mut(QB) {
-                for ((x, &m), s) in row[..cols].iter_mut().zip(&mx[..cols]).zip(&mut sum[..cols]) {
-                    let e = super::math::exp(*x * scale - m);
-                    *x = e;
-                    *s += e;
-                }
-            }
-            // O = P·V: the P panel of queries r0..r0+MR is Sᵀ's columns r0.., one row per key.
-            for r0 in (0..rows).step_by(MR) {
-                let prow = MR.min(rows - r0);
-                for p in 0..d.div_ceil(NR) {
-                    let dcols = NR.min(d - p * NR);
-                    for pc in (0..nk).step_by(KC) {
-                        let kc = KC.min(nk - pc);
-                        kernel::<QB>(kc, st.as_ptr().add(pc * QB + r0), vp.panel(pc, kc, p).as_ptr(), edge.as_mut_ptr(), NR, pc > 0);
-                    }
-                    for r in 0..prow {
-                        let inv = 1.0 / sum[r0 + r];
-                        let dst = &mut out[(i0 + r0 + r) * ldo + p * NR..(i0 + r0 + r) * ldo + p * NR + dcols];
-                        for (o, &e) in dst.iter_mut().zip(&edge[r * NR..r * NR + dcols]) {
-                            *o = e * inv;
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-#[allow(clippy::too_many_arguments)]
-unsafe fn attention_head_avx512(_: usize, _: usize, _: usize, _: Mat<'_>, _: Mat<'_>, _: Mat<'_>, _: f32, _: &mut [f32], _: usize) {
-    unreachable!("AVX-512 path on a non-x86 target")
-}
-
-/// matrixmultiply for CPUs without AVX-512 (conv operands materialised in bands).
+/// matrixmultiply for the portable path (conv operands materialised in bands).
 #[allow(clippy::too_many_arguments)]
 fn fallback(m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut [f32], ldc: usize, accumulate: bool) {
-    let A::Mat(a) = a else { unreachable!("operands are only packed on the AVX-512 path") };
+    let A::Mat(a) = a else { unreachable!("operands are never packed on the portable path") };
     let beta = if accumulate { 1.0 } else { 0.0 };
     let run = |b: Mat<'_>, c: &mut [f32], n: usize| {
         // SAFETY: operands were bounds-checked by the caller.
@@ -650,7 +637,7 @@ fn fallback(m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut [f32], ldc
     };
     match b {
         B::Mat(bm) => run(bm, c, n),
-        B::Packed(_) => unreachable!("operands are only packed on the AVX-512 path"),
+        B::Packed(_) => unreachable!("operands are never packed on the portable path"),
         B::Conv(cv) => {
             let band = ((4 << 20) / k.max(1)).clamp(1, n);
             let mut cols = vec![0f32; k * band];
@@ -667,74 +654,193 @@ fn fallback(m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut [f32], ldc
 
 #[cfg(test)]
 mod tests {
+    use super::super::kernels::to_bf16;
+    use super::super::tests::{all_kernels, packed_kernels};
     use super::*;
+    use crate::backend::Act;
 
-    fn naive(m: usize, k: usize, n: usize, a: &[f32], b: &[f32]) -> Vec<f32> {
-        let mut c = vec![0f32; m * n];
+    pub(in super::super) fn values(n: usize, seed: u32) -> Vec<f32> {
+        (0..n).map(|i| (((i as u32).wrapping_mul(2654435761).wrapping_add(seed.wrapping_mul(97)) >> 8) % 1000) as f32 / 500.0 - 1.0).collect()
+    }
+
+    fn product(m: usize, k: usize, n: usize, a: &[f32], b: &[f32]) -> Vec<f64> {
+        let mut c = vec![0f64; m * n];
         for i in 0..m {
-            for j in 0..n {
-                c[i * n + j] = (0..k).map(|p| a[i * k + p] as f64 * b[p * n + j] as f64).sum::<f64>() as f32;
+            for p in 0..k {
+                let x = a[i * k + p] as f64;
+                for (c, &y) in c[i * n..(i + 1) * n].iter_mut().zip(&b[p * n..(p + 1) * n]) {
+                    *c += x * y as f64;
+                }
             }
         }
         c
     }
 
-    fn values(n: usize, seed: u32) -> Vec<f32> {
-        (0..n).map(|i| (((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) % 1000) as f32 / 500.0 - 1.0).collect()
+    /// `c0 + prod`, then the epilogue, in f64.
+    fn finish(m: usize, n: usize, prod: &[f64], c0: Option<&[f32]>, ep: &Epilogue<'_>) -> Vec<f64> {
+        let mut c = vec![0f64; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                let mut v = prod[i * n + j] + c0.map_or(0.0, |c| c[i * n + j] as f64);
+                v += ep.row_bias.map_or(0.0, |b| b[i] as f64) + ep.col_bias.map_or(0.0, |b| b[j] as f64);
+                v = match ep.act {
+                    Act::None => v,
+                    Act::Relu => v.max(0.0),
+                    Act::Gelu => 0.5 * v * (1.0 + libm::erf(v / std::f64::consts::SQRT_2)),
+                };
+                c[i * n + j] = v + ep.residual.map_or(0.0, |r| r[i * n + j] as f64);
+            }
+        }
+        c
+    }
+
+    /// Every operand kind of every kernel of this CPU at sizes on both sides of each block edge
+    /// (MR 4/6/12, NR 16/32, KC 256/512, MC 144, NC 1024, odd k for bf16 pairs), with each
+    /// epilogue part and accumulation, against f64.
+    #[test]
+    fn every_kernel_and_operand_kind_matches_f64_at_block_edges() {
+        let sizes = [(1, 1, 1), (5, 3, 15), (7, 17, 17), (13, 257, 33), (145, 300, 1030), (30, 70, 64), (200, 513, 100), (11, 1025, 31)];
+        for kernel in all_kernels() {
+            for &(m, k, n) in &sizes {
+                let a = values(m * k, 1);
+                let b = values(k * n, 2);
+                let bt: Vec<f32> = (0..n * k).map(|i| b[(i % k) * n + i / k]).collect(); // [n, k]
+                let (rb, cb, res, c0) = (values(m, 3), values(n, 4), values(m * n, 5), values(m * n, 6));
+                let am = Mat { data: &a, row_stride: k, col_stride: 1 };
+                let bm = Mat { data: &b, row_stride: n, col_stride: 1 };
+                let btm = Mat { data: &bt, row_stride: 1, col_stride: k };
+                let packed = (kernel != GemmKernel::Portable).then(|| (PackedA::new(kernel, m, k, am), PackedB::new(kernel, k, n, bm), PackedB::new(kernel, k, n, btm)));
+                // bf16: the f64 reference gets the operands rounded to bf16 (the rounding is the
+                // format's; this test checks the blocking and packing, the bound the accumulation).
+                let bf16 = matches!(kernel, GemmKernel::Bf16Avx512 | GemmKernel::Bf16Emulated);
+                let round = |v: &[f32]| -> Vec<f32> { if bf16 { v.iter().map(|&x| f32::from_bits(to_bf16(x) << 16)).collect() } else { v.to_vec() } };
+                let (ar, br) = (round(&a), round(&b));
+                // Padded rows and columns of the implicit im2col: a 1×1 "conv" over a 1×n image.
+                let conv = ConvCols { x: &b, h: 1, w: n, kh: 1, kw: 1, stride: 1, pad: 0, wo: n, relu: false };
+                let mut cases: Vec<(&str, A<'_>, B<'_>)> = vec![("mat·mat", A::Mat(am), B::Mat(bm)), ("mat·matᵀ", A::Mat(am), B::Mat(btm)), ("mat·conv", A::Mat(am), B::Conv(conv))];
+                if let Some((pa, pb, pbt)) = &packed {
+                    cases.extend([("mat·packed", A::Mat(am), B::Packed(pb)), ("mat·packedᵀ", A::Mat(am), B::Packed(pbt)), ("packed·mat", A::Packed(pa), B::Mat(bm)), ("packed·conv", A::Packed(pa), B::Conv(conv))]);
+                }
+                let full = Epilogue { row_bias: Some(&rb), col_bias: Some(&cb), act: Act::Gelu, residual: Some(&res) };
+                let relu = Epilogue { col_bias: Some(&cb), act: Act::Relu, ..Default::default() };
+                let prod = product(m, k, n, &ar, &br);
+                for (name, aop, bop) in cases {
+                    for (e, (ep, accumulate)) in [(Epilogue::default(), false), (full, true), (relu, false)].into_iter().enumerate() {
+                        let mut c = if accumulate { c0.clone() } else { vec![f32::NAN; m * n] };
+                        let bop = match &bop {
+                            B::Mat(x) => B::Mat(*x),
+                            B::Packed(p) => B::Packed(p),
+                            B::Conv(x) => B::Conv(*x),
+                        };
+                        gemm(Cfg { kernel, threads: 2 }, m, k, n, aop, bop, &mut c, n, accumulate, ep);
+                        let want = finish(m, n, &prod, accumulate.then_some(&c0[..]), &ep);
+                        for (i, (x, y)) in c.iter().zip(&want).enumerate() {
+                            // f32 accumulation of k products of magnitude ≤ 1: k·2⁻²³ relative to
+                            // Σ|a·b| ≤ k (and a few ulp of GELU); 1e-6·(k+8) is that with margin,
+                            // where a dropped block, column or epilogue part is off by ≥ 1e-3.
+                            let tol = 1e-6 * (k as f64 + 8.0);
+                            assert!((*x as f64 - y).abs() <= tol, "{kernel:?} {name} case {e} {m}×{k}×{n} [{i}]: {x} vs {y}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// `vdpbf16ps` as the Intel SDM states it, one output at a time, with the driver's KC
+    /// blocking: the emulated kernel must give these bits exactly, whatever its tile shape.
+    fn dpbf16_reference(m: usize, k: usize, n: usize, a: &[f32], b: &[f32]) -> Vec<f32> {
+        let ftz = |x: f32| if x.abs() < f32::MIN_POSITIVE { 0f32.copysign(x) } else { x };
+        let bf = |x: f32| f32::from_bits(to_bf16(x) << 16);
+        let kc = <super::super::kernels::Bf16Emulated as Kernel>::KC;
+        let mut c = vec![0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                let mut total = 0f32;
+                for pc in (0..k).step_by(kc) {
+                    let mut acc = 0f32;
+                    for p in (pc..(pc + kc).min(k)).step_by(2) {
+                        let (a1, b1) = if p + 1 < k { (bf(a[i * k + p + 1]), bf(b[(p + 1) * n + j])) } else { (0.0, 0.0) };
+                        acc = ftz(acc + a1 * b1);
+                        acc = ftz(acc + bf(a[i * k + p]) * bf(b[p * n + j]));
+                    }
+                    total = if pc == 0 { acc } else { total + acc };
+                }
+                c[i * n + j] = total;
+            }
+        }
+        c
     }
 
     #[test]
-    fn fused_attention_matches_a_naive_softmax() {
-        if !has_avx512() {
-            return; // the fused kernel exists on the AVX-512 path only; the fallback is two GEMMs
-        }
-        // Query counts straddle QB=96 and MR=12, key counts MR and KC, head dims NR and KC.
-        for &(nq, nk, d) in &[(1, 1, 4), (13, 7, 20), (97, 300, 64), (200, 25, 33), (96, 257, 300)] {
-            let (q, k, v) = (values(nq * d, 3), values(nk * d, 4), values(nk * d, 5));
-            let scale = (d as f32).powf(-0.5);
-            let mut want = vec![0f64; nq * d];
-            for i in 0..nq {
-                let s: Vec<f64> = (0..nk).map(|j| (0..d).map(|c| q[i * d + c] as f64 * k[j * d + c] as f64).sum::<f64>() * scale as f64).collect();
-                let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
-                let z: f64 = e.iter().sum();
-                for c in 0..d {
-                    want[i * d + c] = (0..nk).map(|j| e[j] / z * v[j * d + c] as f64).sum();
+    fn emulated_bf16_gives_the_instructions_bits() {
+        for &(m, k, n) in &[(7, 1, 5), (13, 515, 33), (30, 1100, 70)] {
+            // Mixed magnitudes so that the order of additions shows in the last bits.
+            let a: Vec<f32> = values(m * k, 7).iter().enumerate().map(|(i, v)| v * (1 << (i % 9)) as f32).collect();
+            let b = values(k * n, 8);
+            let want = dpbf16_reference(m, k, n, &a, &b);
+            let mut c = vec![f32::NAN; m * n];
+            let pb = PackedB::new(GemmKernel::Bf16Emulated, k, n, Mat { data: &b, row_stride: n, col_stride: 1 });
+            gemm(Cfg { kernel: GemmKernel::Bf16Emulated, threads: 2 }, m, k, n, A::Mat(Mat { data: &a, row_stride: k, col_stride: 1 }), B::Packed(&pb), &mut c, n, false, Epilogue::default());
+            for (i, (x, y)) in c.iter().zip(&want).enumerate() {
+                assert_eq!(x.to_bits(), y.to_bits(), "{m}×{k}×{n} [{i}]: {x} vs {y}");
+            }
+            // The portable driver and kernel (what CPUs without AVX2 run; `gemm` took the AVX2
+            // one if this CPU has it).
+            let mut p = vec![f32::NAN; m * n];
+            let a_op = A::Mat(Mat { data: &a, row_stride: k, col_stride: 1 });
+            // SAFETY: plain code; operands in bounds, all n columns of p.
+            unsafe { serial_for::<Bf16Emulated>(m, k, 0, n, a_op, &B::Packed(&pb), p.as_mut_ptr(), n, false, Epilogue::default()) };
+            for (i, (x, y)) in p.iter().zip(&want).enumerate() {
+                assert_eq!(x.to_bits(), y.to_bits(), "portable {m}×{k}×{n} [{i}]: {x} vs {y}");
+            }
+            if GemmKernel::Bf16Avx512.available() {
+                // The hardware against the same sums: equal bits if it rounds each FMA as
+                // documented; the bound (one f32 rounding per pair over Σ|a·b|) allows a
+                // pairwise-fused implementation too.
+                let mut h = vec![f32::NAN; m * n];
+                let pb = PackedB::new(GemmKernel::Bf16Avx512, k, n, Mat { data: &b, row_stride: n, col_stride: 1 });
+                gemm(Cfg { kernel: GemmKernel::Bf16Avx512, threads: 2 }, m, k, n, A::Mat(Mat { data: &a, row_stride: k, col_stride: 1 }), B::Packed(&pb), &mut h, n, false, Epilogue::default());
+                for (i, (x, y)) in h.iter().zip(&want).enumerate() {
+                    let bound = (k as f32) * 256.0 * f32::EPSILON * 2.0;
+                    assert!((x - y).abs() <= bound, "hardware {m}×{k}×{n} [{i}]: {x} vs {y}");
                 }
-            }
-            fn view(x: &[f32], d: usize) -> Mat<'_> {
-                Mat { data: x, row_stride: d, col_stride: 1 }
-            }
-            let mut out = vec![f32::NAN; nq * d];
-            assert!(attention_head(nq, nk, d, view(&q, d), view(&k, d), view(&v, d), scale, &mut out, d));
-            for (i, (x, y)) in out.iter().zip(&want).enumerate() {
-                // Against f64: f32 rounding of the scores, a 2-ulp exp and f32 sums over ≤ 300
-                // keys measured ≤ 9e-7 on these outputs (convex combinations of values ≤ 1);
-                // 2e-6 is that with a margin, where a wrong scale, mask or normaliser is off by >1e-2.
-                assert!((*x as f64 - y).abs() <= 2e-6, "{nq}×{nk} d{d} [{i}]: {x} vs {y}");
             }
         }
     }
 
     #[test]
-    fn all_operand_kinds_match_a_naive_product() {
-        // Sizes straddle every block edge: MR=12, NR=32, KC=256, MC=144, NC=1024.
-        for &(m, k, n) in &[(1, 1, 1), (13, 257, 33), (145, 300, 1030), (30, 70, 64), (200, 513, 100)] {
-            let a = values(m * k, 1);
-            let b = values(k * n, 2);
-            let want = naive(m, k, n, &a, &b);
-            let am = A::Mat(Mat { data: &a, row_stride: k, col_stride: 1 });
-            let bm = Mat { data: &b, row_stride: n, col_stride: 1 };
-            let packed = PackedB::new(k, n, bm);
-            for (name, bop) in [("mat", B::Mat(bm)), ("packed", B::Packed(&packed))] {
-                if matches!(bop, B::Packed(_)) && !has_avx512() {
-                    continue; // packed operands only exist on the AVX-512 path
+    fn fused_attention_matches_f64_for_every_kernel() {
+        // Query counts straddle QB 48/96 and MR, key counts MR, odd (bf16 pairs) and KC, head
+        // dims NR and KC.
+        for kernel in packed_kernels().into_iter().map(|(k, _)| k).chain([GemmKernel::Bf16Emulated]) {
+            for &(nq, nk, d) in &[(1, 1, 4), (13, 7, 20), (97, 300, 64), (200, 25, 33), (96, 257, 300), (49, 513, 16)] {
+                let (q, k, v) = (values(nq * d, 3), values(nk * d, 4), values(nk * d, 5));
+                let scale = (d as f32).powf(-0.5);
+                let mut want = vec![0f64; nq * d];
+                for i in 0..nq {
+                    let s: Vec<f64> = (0..nk).map(|j| (0..d).map(|c| q[i * d + c] as f64 * k[j * d + c] as f64).sum::<f64>() * scale as f64).collect();
+                    let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+                    let z: f64 = e.iter().sum();
+                    for c in 0..d {
+                        want[i * d + c] = (0..nk).map(|j| e[j] / z * v[j * d + c] as f64).sum();
+                    }
                 }
-                let mut c = vec![0f32; m * n];
-                gemm(m, k, n, am, bop, &mut c, n, false, Epilogue::default(), 2);
-                for (i, (x, y)) in c.iter().zip(&want).enumerate() {
-                    // f32 accumulation of k ≤ 513 products of magnitude ≤ 1.
-                    assert!((x - y).abs() <= 1e-5 * k as f32, "{name} {m}×{k}×{n} [{i}]: {x} vs {y}");
+                fn view(x: &[f32], d: usize) -> Mat<'_> {
+                    Mat { data: x, row_stride: d, col_stride: 1 }
+                }
+                let mut out = vec![f32::NAN; nq * d];
+                assert!(super::super::attention::attention_head(kernel, nq, nk, d, view(&q, d), view(&k, d), view(&v, d), scale, &mut out, d));
+                // Against f64, f32: rounding of the scores, a 2-ulp exp and f32 sums over ≤ 513
+                // keys measured ≤ 9e-7 on these outputs (convex combinations of values ≤ 1); 2e-6
+                // is that with a margin, where a wrong scale, mask or normaliser is off by >1e-2.
+                // bf16: q, k, P and v rounded to 8 bits (relative 2⁻⁹ each): the scores (|s| ≤
+                // √d·scale·… ≤ 1 here) move by ≤ 2⁻⁸·|s|, P by that relatively, and the output by
+                // ≤ 3·2⁻⁹ of max|v| = 1: 8e-3 bounds all three.
+                let tol = if kernel == GemmKernel::Bf16Emulated || kernel == GemmKernel::Bf16Avx512 { 8e-3 } else { 2e-6 };
+                for (i, (x, y)) in out.iter().zip(&want).enumerate() {
+                    assert!((*x as f64 - y).abs() <= tol, "{kernel:?} {nq}×{nk} d{d} [{i}]: {x} vs {y}");
                 }
             }
         }

@@ -2,7 +2,8 @@
 //!
 //! libm's scalar `exp`/`erf` would cost seconds per pair (≈0.8 G softmax exponentials and
 //! ≈0.2 G GELUs for the 512 model), so these are written with arithmetic and bit operations only,
-//! which LLVM turns into AVX-512/AVX2 code inside the `target_feature` loops below.
+//! which LLVM turns into AVX-512/AVX2 code inside the `target_feature` loops below and in the
+//! GEMM epilogues and fused attention.
 
 /// `e^x` within 2 ulp for `x ∈ [-87, 88]` (Cephes' `expf` range reduction and polynomial);
 /// 0 below, +inf above.
@@ -52,29 +53,32 @@ pub fn gelu(x: f32) -> f32 {
     x * phi
 }
 
-/// Generates `pub fn $name(args)` that runs `$body` compiled for AVX-512 or AVX2+FMA when the
-/// CPU has them, and for the baseline target otherwise.
+/// Generates `pub fn $name(isa, args)` that runs `$body` compiled for `isa` (AVX-512 or AVX2+FMA,
+/// each only where the CPU has it) and for the baseline target otherwise, so a forced lower ISA
+/// runs the lower code here too.
 macro_rules! multiversion {
     ($(#[$m:meta])* pub fn $name:ident($($arg:ident : $ty:ty),*) $body:block) => {
         $(#[$m])*
-        pub fn $name($($arg: $ty),*) {
+        pub fn $name(isa: $crate::backend::cpu::Isa, $($arg: $ty),*) {
             #[inline(always)]
             fn body($($arg: $ty),*) $body
             #[cfg(target_arch = "x86_64")]
             {
+                use $crate::backend::cpu::Isa;
                 #[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
                 unsafe fn avx512($($arg: $ty),*) { body($($arg),*) }
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn avx2($($arg: $ty),*) { body($($arg),*) }
-                if std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("avx512vl") {
+                if isa == Isa::Avx512 && Isa::Avx512.available() {
                     // SAFETY: the features were detected at run time.
                     return unsafe { avx512($($arg),*) };
                 }
-                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                if isa >= Isa::Avx2 && Isa::Avx2.available() {
                     // SAFETY: as above.
                     return unsafe { avx2($($arg),*) };
                 }
             }
+            let _ = isa;
             body($($arg),*)
         }
     };

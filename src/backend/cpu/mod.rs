@@ -1,12 +1,20 @@
-//! Native CPU backend: matrixmultiply's threaded f32 GEMM for every linear, attention product and
-//! convolution (convolutions as banded im2col + GEMM), plain loops split over threads for the rest.
-//! It is the fast path where the only GPU adapter is a software one, and the reference the GPU
-//! backend's op tests compare with.
+//! Native CPU backend: our packed GEMM (AVX2+FMA or AVX-512 micro-kernels, f32 or bf16
+//! operands) for every linear, attention product and convolution (convolutions as implicit
+//! im2col + GEMM, 3×3 ones by Winograd), a fused attention kernel, and plain loops split over
+//! threads for the rest; matrixmultiply where neither ISA is present. It is the fast path where
+//! the only GPU adapter is a software one, and the reference the GPU backend's op tests compare with.
+//!
+//! Every op runs on the backend's own rayon pool (`threads`), so `--threads` is honoured and other
+//! rayon work in the process does not compete with it.
 
+mod attention;
 mod gemm;
+mod isa;
+mod kernels;
 mod math;
 mod par;
 mod pool;
+mod profile;
 mod winograd;
 
 use std::sync::Arc;
@@ -15,17 +23,22 @@ use rayon::prelude::*;
 
 use crate::backend::shapes::{self, check};
 use crate::backend::{Act, Backend, DeviceTensor};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::tensor::{HostTensor, HostView};
-use gemm::{A, B, ConvCols, Epilogue, Mat, PackCache, gemm};
+use gemm::{A, B, Cfg, ConvCols, Epilogue, Mat, PackCache, gemm};
+pub use isa::{Bf16, Features, Isa, Precision};
+pub use kernels::GemmKernel;
 use par::par_chunks_mut;
 use pool::Buf;
+pub use profile::OpStats;
+use profile::{Profiler, busy};
 
 #[derive(Clone)]
 pub struct CpuTensor {
     shape: Vec<usize>,
     data: Arc<Buf>,
-    /// The GEMM-packed transpose, made the first time this tensor is a `linear` weight.
+    /// The GEMM-packed copies (transposed for a `linear` weight), made the first time this
+    /// tensor is a weight operand.
     packed: Arc<PackCache>,
 }
 
@@ -42,8 +55,28 @@ impl CpuTensor {
     }
 }
 
+/// How the CPU backend runs (`Default`: best ISA, every core, f32).
+#[derive(Clone, Debug, Default)]
+pub struct CpuOptions {
+    /// Kernels to use; None: `D2VIZ_CPU_KERNELS` (`avx512|avx2|portable`) if set, else the best
+    /// this CPU runs. A path the CPU cannot run falls back to the best with a note.
+    pub isa: Option<Isa>,
+    /// Worker threads; None: every core.
+    pub threads: Option<usize>,
+    pub precision: Precision,
+    /// With `precision: Bf16` on a CPU without bf16 instructions, run the emulated bf16
+    /// arithmetic (slow; the tests' way to check bf16 accuracy anywhere) instead of f32.
+    pub emulate_bf16: bool,
+}
+
 pub struct CpuBackend {
+    isa: Isa,
+    bf16: Option<Bf16>,
     threads: usize,
+    pool: rayon::ThreadPool,
+    /// What was asked for but is not available here, one line each.
+    notes: Vec<String>,
+    profiler: Profiler,
 }
 
 impl Default for CpuBackend {
@@ -53,17 +86,117 @@ impl Default for CpuBackend {
 }
 
 impl CpuBackend {
+    /// The best kernels on every core, in f32 (or as `D2VIZ_CPU_KERNELS` says).
     pub fn new() -> Self {
-        Self { threads: std::thread::available_parallelism().map_or(1, |n| n.get()) }
+        Self::with_options(&CpuOptions::default()).expect("a rayon pool of the default size")
+    }
+
+    pub fn with_options(opts: &CpuOptions) -> Result<Self> {
+        let mut notes = Vec::new();
+        let isa = Isa::resolve(opts.isa, &mut notes);
+        let bf16 = match opts.precision {
+            Precision::F32 => None,
+            Precision::Bf16 => Bf16::resolve(isa, opts.emulate_bf16, &mut notes),
+        };
+        let threads = match opts.threads {
+            Some(0) => return Err(Error::invalid("cpu backend: --threads must be at least 1")),
+            Some(n) => n,
+            None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .thread_name(|i| format!("d2viz-cpu-{i}"))
+            .build()
+            .map_err(|e| Error::invalid(format!("cpu backend: cannot start {threads} threads: {e}")))?;
+        Ok(Self { isa, bf16, threads, pool, notes, profiler: Profiler::default() })
+    }
+
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// The precision the GEMMs actually run in.
+    pub fn precision(&self) -> Precision {
+        if self.bf16.is_some() { Precision::Bf16 } else { Precision::F32 }
+    }
+
+    /// The bf16 path in use, if any.
+    pub fn bf16(&self) -> Option<Bf16> {
+        self.bf16
+    }
+
+    /// Options that could not be honoured on this CPU, one line each.
+    pub fn notes(&self) -> &[String] {
+        &self.notes
+    }
+
+    /// The micro-kernels every GEMM, convolution and fused attention of this backend runs.
+    pub fn kernel(&self) -> GemmKernel {
+        match (self.isa, self.bf16) {
+            (_, None) => self.f32_kernel(),
+            (_, Some(Bf16::Hardware)) => GemmKernel::Bf16Avx512,
+            (_, Some(Bf16::Emulated)) => GemmKernel::Bf16Emulated,
+        }
+    }
+
+    /// The f32 kernels of this ISA (whatever the precision).
+    fn f32_kernel(&self) -> GemmKernel {
+        match self.isa {
+            Isa::Portable => GemmKernel::Portable,
+            Isa::Avx2 => GemmKernel::F32Avx2,
+            Isa::Avx512 => GemmKernel::F32Avx512,
+        }
+    }
+
+    fn cfg(&self) -> Cfg {
+        Cfg { kernel: self.kernel(), threads: self.threads }
+    }
+
+    /// Runs `f` on this backend's thread pool (the engine runs a whole forward pass in it, so
+    /// ops do not hop threads).
+    pub fn install<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        self.pool.install(f)
+    }
+
+    /// Per-op profiling (`bench`): on clears what was recorded; each `sync` closes a stage.
+    pub fn set_profiling(&self, on: bool) {
+        self.profiler.set_enabled(on);
+    }
+
+    /// The stages profiled since the last call (one per `sync`), each a list of op totals.
+    pub fn take_profile(&self) -> Vec<Vec<OpStats>> {
+        self.profiler.take()
+    }
+
+    /// Measured f32 FMA peak of this backend's threads with the best ISA of the CPU, GFLOP/s.
+    pub fn measured_peak_gflops(&self) -> (Isa, f64) {
+        let best = Isa::best(Features::detect());
+        (best, isa::measured_peak_gflops(best, self.threads, &self.pool))
+    }
+
+    /// Runs op `f` on the pool, timed under `name` with `flops` when profiling.
+    fn op<R: Send>(&self, name: &'static str, flops: f64, f: impl FnOnce() -> R + Send) -> R {
+        let t = self.profiler.op();
+        let r = self.pool.install(f);
+        self.profiler.done(t, name, flops);
+        r
     }
 }
-
 
 impl Backend for CpuBackend {
     type Tensor = CpuTensor;
 
     fn description(&self) -> String {
-        format!("cpu ({} threads)", self.threads)
+        let precision = match self.bf16 {
+            None => "f32",
+            Some(Bf16::Hardware) => "bf16",
+            Some(Bf16::Emulated) => "bf16 emulated",
+        };
+        format!("cpu ({}, {precision}, {} threads)", self.isa.name(), self.threads)
     }
 
     fn upload(&self, t: HostView<'_>) -> Result<CpuTensor> {
@@ -76,119 +209,144 @@ impl Backend for CpuBackend {
     }
 
     fn sync(&self) -> Result<()> {
+        self.profiler.cut();
         Ok(())
     }
 
     fn linear(&self, x: &CpuTensor, w: &CpuTensor, b: Option<&CpuTensor>, act: Act, residual: Option<&CpuTensor>) -> Result<CpuTensor> {
         let (n, k, m) = shapes::linear(&x.shape, &w.shape, b.map(|b| &b.shape[..]), residual.map(|r| &r.shape[..]))?;
-        let mut out = Buf::dirty(n * m);
-        let wt = Mat { data: &w.data, row_stride: 1, col_stride: k };
-        let b_op = match w.packed.b(k, m, wt) {
-            Some(p) => B::Packed(p),
-            None => B::Mat(wt),
-        };
-        let ep = Epilogue { col_bias: b.map(|b| &b.data[..]), act, residual: residual.map(|r| &r.data[..]), ..Default::default() };
-        gemm(n, k, m, A::Mat(Mat { data: &x.data, row_stride: k, col_stride: 1 }), b_op, &mut out, m, false, ep, self.threads);
-        Ok(CpuTensor::new(vec![n, m], out))
+        let cfg = self.cfg();
+        Ok(self.op("linear", 2.0 * (n * k * m) as f64, || {
+            let mut out = Buf::dirty(n * m);
+            let wt = Mat { data: &w.data, row_stride: 1, col_stride: k };
+            let b_op = match w.packed.b(cfg.kernel, k, m, wt) {
+                Some(p) => B::Packed(p),
+                None => B::Mat(wt),
+            };
+            let ep = Epilogue { col_bias: b.map(|b| &b.data[..]), act, residual: residual.map(|r| &r.data[..]), ..Default::default() };
+            gemm(cfg, n, k, m, A::Mat(Mat { data: &x.data, row_stride: k, col_stride: 1 }), b_op, &mut out, m, false, ep);
+            CpuTensor::new(vec![n, m], out)
+        }))
     }
 
     fn layer_norm(&self, x: &CpuTensor, w: &CpuTensor, b: &CpuTensor, eps: f32) -> Result<CpuTensor> {
         let (_, c) = shapes::layer_norm(&x.shape, &w.shape, &b.shape)?;
-        let mut out = Buf::dirty(x.data.len());
-        par_chunks_mut(&mut out, c, self.threads, |row0, chunk| {
-            let src = &x.data[row0 * c..row0 * c + chunk.len()];
-            for (dst, row) in chunk.chunks_mut(c).zip(src.chunks(c)) {
-                math::layer_norm_row(row, dst, &w.data, &b.data, eps);
-            }
-        });
-        Ok(CpuTensor::new(x.shape.clone(), out))
+        let (isa, threads) = (self.isa, self.threads);
+        Ok(self.op("layer_norm", 0.0, || {
+            let mut out = Buf::dirty(x.data.len());
+            par_chunks_mut(&mut out, c, threads, |row0, chunk| {
+                let src = &x.data[row0 * c..row0 * c + chunk.len()];
+                for (dst, row) in chunk.chunks_mut(c).zip(src.chunks(c)) {
+                    math::layer_norm_row(isa, row, dst, &w.data, &b.data, eps);
+                }
+            });
+            CpuTensor::new(x.shape.clone(), out)
+        }))
     }
 
     fn rope2d(&self, x: &CpuTensor, heads: usize, grid_w: usize, table: &CpuTensor) -> Result<CpuTensor> {
         let (_, c, half) = shapes::rope2d(&x.shape, heads, grid_w, &table.shape)?;
         let d = c / heads;
         let nf = half / 2;
-        let mut out = Buf::dirty(x.data.len());
-        par_chunks_mut(&mut out, c, self.threads, |tok0, chunk| {
-            chunk.copy_from_slice(&x.data[tok0 * c..tok0 * c + chunk.len()]);
-            for (t, row) in chunk.chunks_mut(c).enumerate() {
-                let tok = tok0 + t;
-                let pos = [tok / grid_w, tok % grid_w]; // (y, x): first half of a head rotates with y
-                for h in 0..heads {
-                    for (s, &ps) in pos.iter().enumerate() {
-                        let trow = &table.data[ps * half..(ps + 1) * half];
-                        let base = h * d + s * half;
-                        for i in 0..nf {
-                            let (cos, sin) = (trow[i], trow[nf + i]);
-                            let u = row[base + i];
-                            let v = row[base + nf + i];
-                            row[base + i] = u * cos - v * sin;
-                            row[base + nf + i] = v * cos + u * sin;
+        let threads = self.threads;
+        Ok(self.op("rope2d", 0.0, || {
+            let mut out = Buf::dirty(x.data.len());
+            par_chunks_mut(&mut out, c, threads, |tok0, chunk| {
+                chunk.copy_from_slice(&x.data[tok0 * c..tok0 * c + chunk.len()]);
+                for (t, row) in chunk.chunks_mut(c).enumerate() {
+                    let tok = tok0 + t;
+                    let pos = [tok / grid_w, tok % grid_w]; // (y, x): first half of a head rotates with y
+                    for h in 0..heads {
+                        for (s, &ps) in pos.iter().enumerate() {
+                            let trow = &table.data[ps * half..(ps + 1) * half];
+                            let base = h * d + s * half;
+                            for i in 0..nf {
+                                let (cos, sin) = (trow[i], trow[nf + i]);
+                                let u = row[base + i];
+                                let v = row[base + nf + i];
+                                row[base + i] = u * cos - v * sin;
+                                row[base + nf + i] = v * cos + u * sin;
+                            }
                         }
                     }
                 }
-            }
-        });
-        Ok(CpuTensor::new(x.shape.clone(), out))
+            });
+            CpuTensor::new(x.shape.clone(), out)
+        }))
     }
 
     fn attention(&self, q: &CpuTensor, k: &CpuTensor, v: &CpuTensor, heads: usize) -> Result<CpuTensor> {
         let (nq, nk, c) = shapes::attention(&q.shape, &k.shape, &v.shape, heads)?;
         let d = c / heads;
         let scale = (d as f32).powf(-0.5);
-        // Heads in parallel on one thread each (the products are too small to split): the fused
-        // AVX-512 kernel, else two GEMMs per block of queries so a block's scores stay in L2.
-        const QUERY_BLOCK: usize = 144;
-        let per_head: Vec<Buf> = (0..heads)
-            .into_par_iter()
-            .map(|h| {
-                let qh = Mat { data: &q.data[h * d..], row_stride: c, col_stride: 1 };
-                let kh = Mat { data: &k.data[h * d..], row_stride: c, col_stride: 1 };
-                let vh = Mat { data: &v.data[h * d..], row_stride: c, col_stride: 1 };
-                let mut o = Buf::dirty(nq * d);
-                if gemm::attention_head(nq, nk, d, qh, kh, vh, scale, &mut o, d) {
-                    return o;
+        let (cfg, isa) = (self.cfg(), self.isa);
+        Ok(self.op("attention", 4.0 * (nq * nk * c) as f64, || {
+            // Heads in parallel on one thread each (the products are too small to split): the
+            // fused kernel, else two GEMMs per block of queries so a block's scores stay in L2.
+            const QUERY_BLOCK: usize = 144;
+            let per_head: Vec<Buf> = (0..heads)
+                .into_par_iter()
+                .map(|h| {
+                    busy(|| {
+                        let qh = Mat { data: &q.data[h * d..], row_stride: c, col_stride: 1 };
+                        let kh = Mat { data: &k.data[h * d..], row_stride: c, col_stride: 1 };
+                        let vh = Mat { data: &v.data[h * d..], row_stride: c, col_stride: 1 };
+                        let mut o = Buf::dirty(nq * d);
+                        if attention::attention_head(cfg.kernel, nq, nk, d, qh, kh, vh, scale, &mut o, d) {
+                            return o;
+                        }
+                        let kt = Mat { data: &k.data[h * d..], row_stride: 1, col_stride: c };
+                        let mut scores = Buf::dirty(QUERY_BLOCK.min(nq) * nk);
+                        for q0 in (0..nq).step_by(QUERY_BLOCK) {
+                            let qb = QUERY_BLOCK.min(nq - q0);
+                            let s = &mut scores[..qb * nk];
+                            let qm = Mat { data: &q.data[q0 * c + h * d..], row_stride: c, col_stride: 1 };
+                            gemm(cfg.serial(), qb, d, nk, A::Mat(qm), B::Mat(kt), s, nk, false, Epilogue::default());
+                            for row in s.chunks_mut(nk) {
+                                math::softmax_scaled(isa, row, scale);
+                            }
+                            let sm = Mat { data: s, row_stride: nk, col_stride: 1 };
+                            gemm(cfg.serial(), qb, nk, d, A::Mat(sm), B::Mat(vh), &mut o[q0 * d..(q0 + qb) * d], d, false, Epilogue::default());
+                        }
+                        o
+                    })
+                })
+                .collect();
+            let mut out = Buf::dirty(nq * c);
+            for (h, o) in per_head.iter().enumerate() {
+                for (dst, src) in out.chunks_mut(c).zip(o.chunks(d)) {
+                    dst[h * d..(h + 1) * d].copy_from_slice(src);
                 }
-                let kt = Mat { data: &k.data[h * d..], row_stride: 1, col_stride: c };
-                let mut scores = Buf::dirty(QUERY_BLOCK.min(nq) * nk);
-                for q0 in (0..nq).step_by(QUERY_BLOCK) {
-                    let qb = QUERY_BLOCK.min(nq - q0);
-                    let s = &mut scores[..qb * nk];
-                    let qm = Mat { data: &q.data[q0 * c + h * d..], row_stride: c, col_stride: 1 };
-                    gemm(qb, d, nk, A::Mat(qm), B::Mat(kt), s, nk, false, Epilogue::default(), 1);
-                    for row in s.chunks_mut(nk) {
-                        math::softmax_scaled(row, scale);
-                    }
-                    let sm = Mat { data: s, row_stride: nk, col_stride: 1 };
-                    gemm(qb, nk, d, A::Mat(sm), B::Mat(vh), &mut o[q0 * d..(q0 + qb) * d], d, false, Epilogue::default(), 1);
-                }
-                o
-            })
-            .collect();
-        let mut out = Buf::dirty(nq * c);
-        for (h, o) in per_head.iter().enumerate() {
-            for (dst, src) in out.chunks_mut(c).zip(o.chunks(d)) {
-                dst[h * d..(h + 1) * d].copy_from_slice(src);
             }
-        }
-        Ok(CpuTensor::new(vec![nq, c], out))
+            CpuTensor::new(vec![nq, c], out)
+        }))
     }
 
     fn add(&self, a: &CpuTensor, b: &CpuTensor) -> Result<CpuTensor> {
         shapes::same("add", &a.shape, &b.shape)?;
-        let mut out = Buf::dirty(a.data.len());
-        for ((o, x), y) in out.iter_mut().zip(a.data.iter()).zip(b.data.iter()) {
-            *o = x + y;
-        }
-        Ok(CpuTensor::new(a.shape.clone(), out))
+        let threads = self.threads;
+        Ok(self.op("elementwise", 0.0, || {
+            let mut out = Buf::dirty(a.data.len());
+            par_chunks_mut(&mut out, 1, threads, |i0, chunk| {
+                for ((o, x), y) in chunk.iter_mut().zip(&a.data[i0..]).zip(&b.data[i0..]) {
+                    *o = x + y;
+                }
+            });
+            CpuTensor::new(a.shape.clone(), out)
+        }))
     }
 
     fn relu(&self, x: &CpuTensor) -> Result<CpuTensor> {
-        let mut out = Buf::dirty(x.data.len());
-        for (o, v) in out.iter_mut().zip(x.data.iter()) {
-            *o = v.max(0.0);
-        }
-        Ok(CpuTensor::new(x.shape.clone(), out))
+        let threads = self.threads;
+        Ok(self.op("elementwise", 0.0, || {
+            let mut out = Buf::dirty(x.data.len());
+            par_chunks_mut(&mut out, 1, threads, |i0, chunk| {
+                for (o, v) in chunk.iter_mut().zip(&x.data[i0..]) {
+                    *o = v.max(0.0);
+                }
+            });
+            CpuTensor::new(x.shape.clone(), out)
+        }))
     }
 
     fn patchify(&self, img: &CpuTensor, p: usize) -> Result<CpuTensor> {
@@ -250,64 +408,72 @@ impl Backend for CpuBackend {
     ) -> Result<CpuTensor> {
         let shapes::Conv { ci, h, w: wd, co, kh, kw, ho, wo, .. } =
             shapes::conv2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), stride, pad, residual.map(|r| &r.shape[..]))?;
-        let mut out = Buf::dirty(co * ho * wo);
-        if kh == 3 && kw == 3 && stride == 1 && pad == 1 && let Some(wts) = w.packed.winograd(co, ci, &w.data) {
-            winograd::conv3x3(&x.data, h, wd, wts, relu_input, b.map(|b| &b.data[..]), residual.map(|r| &r.data[..]), &mut out);
-            return Ok(CpuTensor::new(vec![co, ho, wo], out));
+        let (cfg, isa) = (self.cfg(), self.isa);
+        let flops = 2.0 * (co * ci * kh * kw * ho * wo) as f64;
+        // Winograd always in f32: its transforms amplify operand rounding (with bf16 U and V the
+        // head-1 confidence of fixture_T_A was 1.66× as far off as upstream's whole autocast run;
+        // with f32 ones 1.29×, within the 1.5× bound).
+        let wcfg = Cfg { kernel: self.f32_kernel(), ..cfg };
+        if kh == 3 && kw == 3 && stride == 1 && pad == 1 && let Some(wts) = w.packed.winograd(wcfg.kernel, co, ci, &w.data) {
+            return Ok(self.op("conv3x3 winograd", flops, || {
+                let mut out = Buf::dirty(co * ho * wo);
+                winograd::conv3x3(wcfg, isa, &x.data, h, wd, wts, relu_input, b.map(|b| &b.data[..]), residual.map(|r| &r.data[..]), &mut out);
+                CpuTensor::new(vec![co, ho, wo], out)
+            }));
         }
-        let kk = ci * kh * kw;
-        let b_op = if kh == 1 && kw == 1 && stride == 1 && pad == 0 && !relu_input {
-            B::Mat(Mat { data: &x.data, row_stride: h * wd, col_stride: 1 })
-        } else {
-            B::Conv(ConvCols { x: &x.data, h, w: wd, kh, kw, stride, pad, wo, relu: relu_input })
-        };
-        let wm = Mat { data: &w.data, row_stride: kk, col_stride: 1 };
-        let a_op = match w.packed.a(co, kk, wm) {
-            Some(p) => A::Packed(p),
-            None => A::Mat(wm),
-        };
-        let ep = Epilogue { row_bias: b.map(|b| &b.data[..]), residual: residual.map(|r| &r.data[..]), ..Default::default() };
-        gemm(co, kk, ho * wo, a_op, b_op, &mut out, ho * wo, false, ep, self.threads);
-        Ok(CpuTensor::new(vec![co, ho, wo], out))
+        Ok(self.op("conv", flops, || {
+            let mut out = Buf::dirty(co * ho * wo);
+            let kk = ci * kh * kw;
+            let b_op = if kh == 1 && kw == 1 && stride == 1 && pad == 0 && !relu_input {
+                B::Mat(Mat { data: &x.data, row_stride: h * wd, col_stride: 1 })
+            } else {
+                B::Conv(ConvCols { x: &x.data, h, w: wd, kh, kw, stride, pad, wo, relu: relu_input })
+            };
+            let wm = Mat { data: &w.data, row_stride: kk, col_stride: 1 };
+            let a_op = match w.packed.a(cfg.kernel, co, kk, wm) {
+                Some(p) => A::Packed(p),
+                None => A::Mat(wm),
+            };
+            let ep = Epilogue { row_bias: b.map(|b| &b.data[..]), residual: residual.map(|r| &r.data[..]), ..Default::default() };
+            gemm(cfg, co, kk, ho * wo, a_op, b_op, &mut out, ho * wo, false, ep);
+            CpuTensor::new(vec![co, ho, wo], out)
+        }))
     }
 
     fn conv_transpose2d(&self, x: &CpuTensor, w: &CpuTensor, b: Option<&CpuTensor>, k: usize) -> Result<CpuTensor> {
         let (ci, h, wd, co) = shapes::conv_transpose2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), k)?;
         let rows = co * k * k;
         let hw = h * wd;
-        // y[(o, a, b), (i, j)] = Σ_c w[c, (o, a, b)] · x[c, (i, j)], then scattered to (k·i + a, k·j + b).
-        let mut y = Buf::dirty(rows * hw);
-        gemm(
-            rows,
-            ci,
-            hw,
-            A::Mat(Mat { data: &w.data, row_stride: 1, col_stride: rows }),
-            B::Mat(Mat { data: &x.data, row_stride: hw, col_stride: 1 }),
-            &mut y,
-            hw,
-            false,
-            Epilogue::default(),
-            self.threads,
-        );
-        let (ho, wo) = (h * k, wd * k);
-        let mut out = Buf::dirty(co * ho * wo);
-        par_chunks_mut(&mut out, ho * wo, self.threads, |o0, chunk| {
-            for (oo, plane) in chunk.chunks_mut(ho * wo).enumerate() {
-                let o = o0 + oo;
-                let bias = b.map_or(0.0, |b| b.data[o]);
-                for a in 0..k {
-                    for bb in 0..k {
-                        let src = &y[((o * k + a) * k + bb) * hw..((o * k + a) * k + bb + 1) * hw];
-                        for i in 0..h {
-                            for j in 0..wd {
-                                plane[(k * i + a) * wo + k * j + bb] = src[i * wd + j] + bias;
+        let (cfg, threads) = (self.cfg(), self.threads);
+        Ok(self.op("conv_transpose", 2.0 * (rows * ci * hw) as f64, || {
+            // y[(o, a, b), (i, j)] = Σ_c w[c, (o, a, b)] · x[c, (i, j)], then scattered to (k·i + a, k·j + b).
+            let mut y = Buf::dirty(rows * hw);
+            let wm = Mat { data: &w.data, row_stride: 1, col_stride: rows };
+            let a_op = match w.packed.a(cfg.kernel, rows, ci, wm) {
+                Some(p) => A::Packed(p),
+                None => A::Mat(wm),
+            };
+            gemm(cfg, rows, ci, hw, a_op, B::Mat(Mat { data: &x.data, row_stride: hw, col_stride: 1 }), &mut y, hw, false, Epilogue::default());
+            let (ho, wo) = (h * k, wd * k);
+            let mut out = Buf::dirty(co * ho * wo);
+            par_chunks_mut(&mut out, ho * wo, threads, |o0, chunk| {
+                for (oo, plane) in chunk.chunks_mut(ho * wo).enumerate() {
+                    let o = o0 + oo;
+                    let bias = b.map_or(0.0, |b| b.data[o]);
+                    for a in 0..k {
+                        for bb in 0..k {
+                            let src = &y[((o * k + a) * k + bb) * hw..((o * k + a) * k + bb + 1) * hw];
+                            for i in 0..h {
+                                for j in 0..wd {
+                                    plane[(k * i + a) * wo + k * j + bb] = src[i * wd + j] + bias;
+                                }
                             }
                         }
                     }
                 }
-            }
-        });
-        Ok(CpuTensor::new(vec![co, ho, wo], out))
+            });
+            CpuTensor::new(vec![co, ho, wo], out)
+        }))
     }
 
     fn upsample2x(&self, x: &CpuTensor) -> Result<CpuTensor> {
@@ -328,8 +494,10 @@ impl Backend for CpuBackend {
         };
         let ty = taps(h, ho);
         let tx = taps(w, wo);
+        let threads = self.threads;
+        Ok(self.op("upsample", 0.0, || {
         let mut out = Buf::dirty(c * ho * wo);
-        par_chunks_mut(&mut out, ho * wo, self.threads, |c0, chunk| {
+        par_chunks_mut(&mut out, ho * wo, threads, |c0, chunk| {
             for (cc, plane) in chunk.chunks_mut(ho * wo).enumerate() {
                 let src = &x.data[(c0 + cc) * h * w..(c0 + cc + 1) * h * w];
                 for (oy, &(y0, y1, ly0, ly1)) in ty.iter().enumerate() {
@@ -340,7 +508,8 @@ impl Backend for CpuBackend {
                 }
             }
         });
-        Ok(CpuTensor::new(vec![c, ho, wo], out))
+        CpuTensor::new(vec![c, ho, wo], out)
+        }))
     }
 
     fn crop(&self, x: &CpuTensor, hc: usize, wc: usize) -> Result<CpuTensor> {
@@ -379,4 +548,25 @@ impl Backend for CpuBackend {
             .collect())
     }
 
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// The f32 packed kernels this CPU runs, with their ISA.
+    pub fn packed_kernels() -> Vec<(GemmKernel, Isa)> {
+        [(GemmKernel::F32Avx2, Isa::Avx2), (GemmKernel::F32Avx512, Isa::Avx512)].into_iter().filter(|(_, i)| i.available()).collect()
+    }
+
+    /// Every kernel this CPU runs, the portable and emulated ones included.
+    pub fn all_kernels() -> Vec<GemmKernel> {
+        let mut v = vec![GemmKernel::Portable];
+        v.extend(packed_kernels().into_iter().map(|(k, _)| k));
+        v.push(GemmKernel::Bf16Emulated);
+        if GemmKernel::Bf16Avx512.available() {
+            v.push(GemmKernel::Bf16Avx512);
+        }
+        v
+    }
 }

@@ -6,8 +6,11 @@
 //! `M = U · V` over the input channels; `Y = Aᵀ M A` gives the 2×2 outputs. Tiles are processed
 //! in chunks (one per task) so the transformed operands stay in cache.
 
-use super::gemm::{A, B, Epilogue, Mat, PackedA, gemm};
+use super::Isa;
+use super::gemm::{A, B, Cfg, Epilogue, Mat, PackedA, SendPtr, gemm};
+use super::kernels::GemmKernel;
 use super::pool::Buf;
+use super::profile::busy;
 
 /// Tiles per chunk: the GEMMs are `[Co × Ci] · [Ci × TILES]`.
 const TILES: usize = 256;
@@ -20,8 +23,8 @@ pub struct WinogradWeights {
 }
 
 impl WinogradWeights {
-    /// `w` is a `[Co, Ci, 3, 3]` conv weight.
-    pub fn new(w: &[f32], co: usize, ci: usize) -> Self {
+    /// `w` is a `[Co, Ci, 3, 3]` conv weight; `U` is packed for `kernel`.
+    pub fn new(kernel: GemmKernel, w: &[f32], co: usize, ci: usize) -> Self {
         let mut u = vec![0f32; 16 * co * ci];
         for o in 0..co {
             for i in 0..ci {
@@ -43,20 +46,15 @@ impl WinogradWeights {
                 }
             }
         }
-        let u = (0..16).map(|p| PackedA::new(co, ci, Mat { data: &u[p * co * ci..(p + 1) * co * ci], row_stride: ci, col_stride: 1 })).collect();
+        let u = (0..16).map(|p| PackedA::new(kernel, co, ci, Mat { data: &u[p * co * ci..(p + 1) * co * ci], row_stride: ci, col_stride: 1 })).collect();
         Self { co, ci, u }
     }
 }
 
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-// SAFETY: chunks write disjoint output tiles.
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-
-/// `out [Co, H, W] = conv3x3(relu?(x) [Ci, H, W]) + bias + residual`, pad 1.
+/// `out [Co, H, W] = conv3x3(relu?(x) [Ci, H, W]) + bias + residual`, pad 1; chunks of tiles in
+/// parallel on the current rayon pool, the transforms compiled for `isa`.
 #[allow(clippy::too_many_arguments)]
-pub fn conv3x3(x: &[f32], h: usize, w: usize, wts: &WinogradWeights, relu_input: bool, bias: Option<&[f32]>, residual: Option<&[f32]>, out: &mut [f32]) {
+pub fn conv3x3(cfg: Cfg, isa: Isa, x: &[f32], h: usize, w: usize, wts: &WinogradWeights, relu_input: bool, bias: Option<&[f32]>, residual: Option<&[f32]>, out: &mut [f32]) {
     let (co, ci) = (wts.co, wts.ci);
     assert!(x.len() == ci * h * w && out.len() == co * h * w && residual.is_none_or(|r| r.len() == out.len()));
     assert!(bias.is_none_or(|b| b.len() == co));
@@ -65,7 +63,8 @@ pub fn conv3x3(x: &[f32], h: usize, w: usize, wts: &WinogradWeights, relu_input:
     let optr = SendPtr(out.as_mut_ptr());
     let chunks: Vec<usize> = (0..tiles).step_by(TILES).collect();
     use rayon::prelude::*;
-    chunks.par_iter().for_each(|&t0| {
+    // SAFETY (of the writes below): chunks write disjoint output tiles.
+    chunks.par_iter().for_each(|&t0| busy(|| {
         let optr = optr;
         let tc = TILES.min(tiles - t0);
         let mut v = Buf::dirty(16 * ci * tc);
@@ -90,12 +89,12 @@ pub fn conv3x3(x: &[f32], h: usize, w: usize, wts: &WinogradWeights, relu_input:
                 }
                 let tx0 = if ty == ty0 { t0 % tw } else { 0 };
                 let tx1 = if ty == ty1 { (t0 + tc - 1) % tw + 1 } else { tw };
-                input_tile_row(&rows, pw, tx0, tx1, &mut v, c * tc + (ty * tw + tx0 - t0), ci * tc);
+                input_tile_row(isa, &rows, pw, tx0, tx1, &mut v, c * tc + (ty * tw + tx0 - t0), ci * tc);
             }
         }
         for p in 0..16 {
             let vp = Mat { data: &v[p * ci * tc..(p + 1) * ci * tc], row_stride: tc, col_stride: 1 };
-            gemm(co, ci, tc, A::Packed(&wts.u[p]), B::Mat(vp), &mut m[p * co * tc..(p + 1) * co * tc], tc, false, Epilogue::default(), 1);
+            gemm(cfg.serial(), co, ci, tc, A::Packed(&wts.u[p]), B::Mat(vp), &mut m[p * co * tc..(p + 1) * co * tc], tc, false, Epilogue::default());
         }
         // Output transform, one tile row at a time into two full-width rows, then copied out.
         let mut outrows = vec![0f32; 2 * 2 * tw];
@@ -104,7 +103,7 @@ pub fn conv3x3(x: &[f32], h: usize, w: usize, wts: &WinogradWeights, relu_input:
             for ty in ty0..=ty1 {
                 let tx0 = if ty == ty0 { t0 % tw } else { 0 };
                 let tx1 = if ty == ty1 { (t0 + tc - 1) % tw + 1 } else { tw };
-                output_tile_row(&m, o * tc + (ty * tw + tx0 - t0), co * tc, tx0, tx1, &mut outrows);
+                output_tile_row(isa, &m, o * tc + (ty * tw + tx0 - t0), co * tc, tx0, tx1, &mut outrows);
                 for r in 0..2 {
                     let y = 2 * ty + r;
                     if y >= h {
@@ -121,7 +120,7 @@ pub fn conv3x3(x: &[f32], h: usize, w: usize, wts: &WinogradWeights, relu_input:
                 }
             }
         }
-    });
+    }));
 }
 
 super::math::multiversion! {
@@ -224,9 +223,6 @@ mod tests {
 
     #[test]
     fn matches_direct_convolution_on_odd_sizes_and_chunk_edges() {
-        if !super::super::gemm::has_avx512() {
-            return; // the Winograd path is only taken with AVX-512
-        }
         // 37×29: odd both ways (partial tiles); 19×15 tiles = 285 > one 256-tile chunk, and the
         // second chunk starts mid tile-row.
         let (ci, co, h, w) = (5, 7, 37, 29);
@@ -234,16 +230,18 @@ mod tests {
         let wt: Vec<f32> = (0..co * ci * 9).map(|i| ((i * 13 % 29) as f32 - 14.0) / 14.0).collect();
         let bias: Vec<f32> = (0..co).map(|o| o as f32 * 0.1).collect();
         let residual: Vec<f32> = (0..co * h * w).map(|i| (i % 7) as f32).collect();
-        let wts = WinogradWeights::new(&wt, co, ci);
+        for (kernel, isa) in super::super::tests::packed_kernels() {
+        let wts = WinogradWeights::new(kernel, &wt, co, ci);
         for relu in [false, true] {
             let mut out = vec![f32::NAN; co * h * w];
-            conv3x3(&x, h, w, &wts, relu, Some(&bias), Some(&residual), &mut out);
+            conv3x3(Cfg { kernel, threads: 2 }, isa, &x, h, w, &wts, relu, Some(&bias), Some(&residual), &mut out);
             let want = reference(&x, ci, h, w, &wt, co, relu);
             for (i, (a, b)) in out.iter().zip(&want).enumerate() {
                 let b = b + bias[i / (h * w)] + residual[i];
                 // F(2,3) rounding over 45 products of magnitude ≤ 2: a few f32 ulps of the sums.
-                assert!((a - b).abs() <= 2e-5 * b.abs().max(1.0), "relu={relu} [{i}]: {a} vs {b}");
+                assert!((a - b).abs() <= 2e-5 * b.abs().max(1.0), "{kernel:?} relu={relu} [{i}]: {a} vs {b}");
             }
+        }
         }
     }
 }

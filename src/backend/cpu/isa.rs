@@ -1,0 +1,256 @@
+//! Which kernels the CPU backend runs: the instruction set (detected at run time, or forced lower
+//! with `D2VIZ_CPU_KERNELS` / an option), the precision of the GEMM operands, and the thread count.
+//!
+//! Every AVX-512 function is compiled for exactly `avx512f,avx512vl,avx2,fma` (the bf16 kernel adds
+//! `avx512bf16`), and [`Isa::Avx512`] is only chosen where all of those are detected, so no
+//! function runs with an instruction the CPU lacks. AVX2 functions are compiled for `avx2,fma`.
+
+use std::sync::OnceLock;
+
+/// The CPU features the kernels are gated on.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Features {
+    pub avx2: bool,
+    pub fma: bool,
+    pub avx512f: bool,
+    pub avx512vl: bool,
+    pub avx512bf16: bool,
+}
+
+impl Features {
+    /// This CPU's features (detected once).
+    pub fn detect() -> Self {
+        static F: OnceLock<Features> = OnceLock::new();
+        *F.get_or_init(|| {
+            #[cfg(target_arch = "x86_64")]
+            {
+                use std::arch::is_x86_feature_detected as has;
+                Features {
+                    avx2: has!("avx2"),
+                    fma: has!("fma"),
+                    avx512f: has!("avx512f"),
+                    avx512vl: has!("avx512vl"),
+                    avx512bf16: has!("avx512bf16"),
+                }
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            {
+                Features::default()
+            }
+        })
+    }
+}
+
+/// The instruction set of the f32 kernels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum)]
+pub enum Isa {
+    /// matrixmultiply GEMMs, direct convolutions, unfused attention (any CPU).
+    Portable,
+    /// Our kernels on ymm registers (6×16 tiles), for `avx2` + `fma`.
+    Avx2,
+    /// Our kernels on zmm registers (12×32 tiles), for `avx512f` + `avx512vl` (+ `avx2`, `fma`).
+    Avx512,
+}
+
+impl Isa {
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Portable => "portable",
+            Isa::Avx2 => "avx2",
+            Isa::Avx512 => "avx512",
+        }
+    }
+
+    /// Whether a CPU with `f` can run this path (every feature its functions are compiled for).
+    pub fn runs_on(self, f: Features) -> bool {
+        match self {
+            Isa::Portable => true,
+            Isa::Avx2 => cfg!(target_arch = "x86_64") && f.avx2 && f.fma,
+            Isa::Avx512 => Isa::Avx2.runs_on(f) && f.avx512f && f.avx512vl,
+        }
+    }
+
+    /// The best path for `f`.
+    pub fn best(f: Features) -> Isa {
+        [Isa::Avx512, Isa::Avx2].into_iter().find(|i| i.runs_on(f)).unwrap_or(Isa::Portable)
+    }
+
+    /// Whether this CPU runs the path (for dispatch: a stale or hand-made value never reaches
+    /// code the CPU cannot run).
+    pub fn available(self) -> bool {
+        self.runs_on(Features::detect())
+    }
+
+    /// The path asked for (`None`: `D2VIZ_CPU_KERNELS`, else the best), or the best one with a
+    /// note when this CPU cannot run it.
+    pub fn resolve(asked: Option<Isa>, notes: &mut Vec<String>) -> Isa {
+        let f = Features::detect();
+        let best = Isa::best(f);
+        let asked = match asked {
+            Some(i) => i,
+            None => match std::env::var("D2VIZ_CPU_KERNELS") {
+                Err(_) => return best,
+                Ok(v) => match <Isa as clap::ValueEnum>::from_str(v.trim(), true) {
+                    Ok(i) => i,
+                    Err(_) => {
+                        notes.push(format!("D2VIZ_CPU_KERNELS=`{v}` is not one of avx512, avx2, portable; using {}", best.name()));
+                        return best;
+                    }
+                },
+            },
+        };
+        if asked.runs_on(f) {
+            asked
+        } else {
+            notes.push(format!("cpu kernels `{}`: this CPU lacks the instructions; using {}", asked.name(), best.name()));
+            best
+        }
+    }
+
+    /// f32 FMA lanes × FMAs per instruction of one vector register (for the peak estimate).
+    pub fn lanes(self) -> usize {
+        match self {
+            Isa::Portable => 4,
+            Isa::Avx2 => 8,
+            Isa::Avx512 => 16,
+        }
+    }
+}
+
+/// The number format of GEMM operands (weights and activations); accumulation is always f32.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Precision {
+    #[default]
+    F32,
+    /// bfloat16 operands of the linears, attention products and direct convolutions, f32
+    /// accumulation (LayerNorm, softmax, exp, GELU and the Winograd 3×3 convolutions stay f32),
+    /// where the CPU has AVX512_BF16; f32 elsewhere.
+    Bf16,
+}
+
+/// How bf16 GEMMs are computed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Bf16 {
+    /// `vdpbf16ps` on zmm registers.
+    Hardware,
+    /// The same arithmetic in portable code (operands rounded to bf16, pairs of exact products
+    /// added in f32 in the instruction's order): for tests on any CPU.
+    Emulated,
+}
+
+impl Bf16 {
+    /// The bf16 path for `isa`, or None with a note where the CPU has no bf16 instructions
+    /// (`emulate` takes the emulated path instead).
+    pub fn resolve(isa: Isa, emulate: bool, notes: &mut Vec<String>) -> Option<Bf16> {
+        let f = Features::detect();
+        if isa == Isa::Avx512 && f.avx512bf16 {
+            return Some(Bf16::Hardware);
+        }
+        if emulate {
+            return Some(Bf16::Emulated);
+        }
+        let why = if f.avx512bf16 { format!("the {} kernels have no bf16 path", isa.name()) } else { "this CPU has no AVX512_BF16".into() };
+        notes.push(format!("--precision bf16: {why}; running in f32"));
+        None
+    }
+}
+
+/// The measured f32 FMA peak of `threads` threads on `isa`'s registers, in GFLOP/s: independent
+/// FMAs in registers only, about 0.2 s per thread (the clock under load is not known otherwise).
+pub fn measured_peak_gflops(isa: Isa, threads: usize, pool: &rayon::ThreadPool) -> f64 {
+    const ITERS: usize = 1 << 22;
+    let t = std::time::Instant::now();
+    let per_thread: Vec<usize> = pool.install(|| {
+        use rayon::prelude::*;
+        (0..threads).into_par_iter().map(|i| fma_loop(isa, ITERS, i as f32)).collect()
+    });
+    let s = t.elapsed().as_secs_f64();
+    // 12 independent accumulators × lanes × 2 flops per iteration.
+    let flops = per_thread.len() as f64 * (ITERS * 12 * isa.lanes() * 2) as f64;
+    flops / s / 1e9
+}
+
+/// Runs the FMA loop; returns something derived from the result so it is not optimised away.
+fn fma_loop(isa: Isa, iters: usize, seed: f32) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // SAFETY: each arm runs only where its features were detected.
+        unsafe {
+            match isa {
+                Isa::Avx512 if isa.available() => return fma_avx512(iters, seed),
+                Isa::Avx2 if isa.available() => return fma_avx2(iters, seed),
+                _ => {}
+            }
+        }
+    }
+    let mut acc = [seed; 48];
+    for _ in 0..iters {
+        for a in acc.iter_mut() {
+            *a = a.mul_add(0.999_999, 1e-7);
+        }
+    }
+    acc.iter().sum::<f32>().to_bits() as usize
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma_avx2(iters: usize, seed: f32) -> usize {
+    use std::arch::x86_64::*;
+    let (m, a) = (_mm256_set1_ps(0.999_999), _mm256_set1_ps(1e-7));
+    let mut acc = [_mm256_set1_ps(seed); 12];
+    for _ in 0..iters {
+        for x in acc.iter_mut() {
+            *x = _mm256_fmadd_ps(*x, m, a);
+        }
+    }
+    let mut out = [0f32; 8];
+    let s = acc.iter().fold(_mm256_setzero_ps(), |s, &x| _mm256_add_ps(s, x));
+    // SAFETY: out holds 8 floats.
+    unsafe { _mm256_storeu_ps(out.as_mut_ptr(), s) };
+    out[0].to_bits() as usize
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+unsafe fn fma_avx512(iters: usize, seed: f32) -> usize {
+    use std::arch::x86_64::*;
+    let (m, a) = (_mm512_set1_ps(0.999_999), _mm512_set1_ps(1e-7));
+    let mut acc = [_mm512_set1_ps(seed); 12];
+    for _ in 0..iters {
+        for x in acc.iter_mut() {
+            *x = _mm512_fmadd_ps(*x, m, a);
+        }
+    }
+    let s = acc.iter().fold(_mm512_setzero_ps(), |s, &x| _mm512_add_ps(s, x));
+    _mm512_reduce_add_ps(s).to_bits() as usize
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn avx512_needs_every_feature_its_functions_are_compiled_for() {
+        let all = Features { avx2: true, fma: true, avx512f: true, avx512vl: true, avx512bf16: false };
+        if cfg!(target_arch = "x86_64") {
+            assert_eq!(Isa::best(all), Isa::Avx512);
+            // AVX-512F without VL (Knights Landing) must not take the AVX-512 path, whose
+            // attention and elementwise loops are compiled with avx512vl.
+            assert_eq!(Isa::best(Features { avx512vl: false, ..all }), Isa::Avx2);
+            assert_eq!(Isa::best(Features { fma: false, ..all }), Isa::Portable);
+            assert_eq!(Isa::best(Features { avx2: false, avx512f: false, avx512vl: false, ..all }), Isa::Portable);
+        } else {
+            assert_eq!(Isa::best(all), Isa::Portable);
+        }
+        assert_eq!(Isa::best(Features::default()), Isa::Portable);
+    }
+
+    #[test]
+    fn a_forced_isa_is_taken_only_where_it_runs() {
+        let mut notes = Vec::new();
+        assert_eq!(Isa::resolve(Some(Isa::Portable), &mut notes), Isa::Portable);
+        let best = Isa::best(Features::detect());
+        assert_eq!(Isa::resolve(Some(Isa::Avx512), &mut notes), if Isa::Avx512.available() { Isa::Avx512 } else { best });
+        assert_eq!(notes.len(), usize::from(!Isa::Avx512.available()));
+    }
+}

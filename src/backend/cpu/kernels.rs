@@ -1,0 +1,416 @@
+//! The register-tile micro-kernels the GEMM driver (`gemm.rs`) and the fused attention run, one
+//! per instruction set and operand format, with the block sizes that go with each.
+//!
+//! A kernel computes one `MR × NR` tile `c (+)= a · b` over a block of `steps`: the A panel holds
+//! `MR` 32-bit values per step (`AS` apart), the B panel `NR` per step. For f32 a step is one
+//! value of k; for bf16 it is a pair (k, k+1) packed in one 32-bit word, low half first, which
+//! is what `vdpbf16ps` multiplies: per lane `acc += a.hi·b.hi`, then `acc += a.lo·b.lo`, each an
+//! f32 FMA with round-to-nearest-even, subnormal inputs and outputs flushed to zero (Intel SDM).
+//! The emulated kernel does exactly that in portable code: the product of two bf16 values is
+//! exact in f32, so `acc + a·b` rounds once, as the FMA does. Only the order of k inside a KC
+//! block and the blocking decide every output's rounding, so the emulated kernel, whose KC is
+//! the hardware kernel's, gives the same bits at any MR, NR and thread split.
+
+/// The kernels, chosen by the backend from the ISA and the precision.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GemmKernel {
+    /// matrixmultiply (no packing, no fused attention).
+    Portable,
+    F32Avx2,
+    F32Avx512,
+    Bf16Avx512,
+    /// The bf16 arithmetic in portable code (compiled for AVX2 where the CPU has it).
+    Bf16Emulated,
+}
+
+impl GemmKernel {
+    /// Whether this CPU has every instruction the kernel and its driver are compiled for.
+    pub fn available(self) -> bool {
+        use super::isa::{Features, Isa};
+        match self {
+            GemmKernel::Portable | GemmKernel::Bf16Emulated => true,
+            GemmKernel::F32Avx2 => Isa::Avx2.available(),
+            GemmKernel::F32Avx512 => Isa::Avx512.available(),
+            GemmKernel::Bf16Avx512 => Isa::Avx512.available() && Features::detect().avx512bf16,
+        }
+    }
+}
+
+pub trait Kernel {
+    const KIND: GemmKernel;
+    const MR: usize;
+    const NR: usize;
+    /// Values of k per 32-bit step: 1 (f32) or 2 (a bf16 pair).
+    const KP: usize;
+    /// k values per block (a multiple of KP), rows per A block, columns per B block.
+    const KC: usize;
+    const MC: usize;
+    const NC: usize;
+    /// Queries per block of the fused attention: a multiple of MR and NR.
+    const QB: usize;
+
+    /// `c[MR × NR] (+)= a · b` over `steps`; `c` rows are `ldc` apart; A is a packed panel (MR
+    /// values per step).
+    ///
+    /// # Safety
+    /// `a` holds `steps` groups of MR values `MR` apart, `b` `steps` rows of NR values, `c` MR rows
+    /// of NR writable floats; the CPU has the kernel's features.
+    unsafe fn tile(steps: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool);
+
+    /// The same with A's steps `QB` apart (the fused attention reads P in place).
+    ///
+    /// # Safety
+    /// As [`Kernel::tile`] with `a`'s steps QB apart.
+    unsafe fn tile_qb(steps: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool);
+}
+
+/// The two `tile` methods of a kernel whose const-generic body is `$f::<AS>` (x86_64 only).
+macro_rules! tiles {
+    ($f:ident) => {
+        #[inline(always)]
+        unsafe fn tile(steps: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool) {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: forwarded contract.
+            unsafe {
+                $f::<{ Self::MR }>(steps, a, b, c, ldc, accumulate)
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            unreachable!("x86 kernel on another target {steps:?} {a:?} {b:?} {c:?} {ldc} {accumulate}")
+        }
+        #[inline(always)]
+        unsafe fn tile_qb(steps: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool) {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: forwarded contract.
+            unsafe {
+                $f::<{ Self::QB }>(steps, a, b, c, ldc, accumulate)
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            unreachable!("x86 kernel on another target {steps:?} {a:?} {b:?} {c:?} {ldc} {accumulate}")
+        }
+    };
+}
+
+/// f32 → bf16 bits as `vcvtneps2bf16`: round to nearest even, zero and subnormals to signed zero,
+/// NaN kept quiet.
+#[inline(always)]
+pub fn to_bf16(x: f32) -> u32 {
+    let b = x.to_bits();
+    if b & 0x7F80_0000 == 0 {
+        (b >> 16) & 0x8000
+    } else if b & 0x7FFF_FFFF > 0x7F80_0000 {
+        (b >> 16) | 0x0040
+    } else {
+        (b + 0x7FFF + ((b >> 16) & 1)) >> 16
+    }
+}
+
+/// Writes value `v` of k index `kk` (within its block) at position `idx` of a panel whose steps
+/// hold `len` values: a plain store for f32, one half of a pair for bf16. bf16 panels must be
+/// zeroed first (a half is or-ed in).
+#[inline(always)]
+pub fn put<K: Kernel>(panel: &mut [f32], len: usize, kk: usize, idx: usize, v: f32) {
+    if K::KP == 1 {
+        panel[kk * len + idx] = v;
+    } else {
+        let slot = &mut bytemuck::cast_slice_mut::<f32, u32>(panel)[(kk / 2) * len + idx];
+        *slot |= to_bf16(v) << (16 * (kk % 2));
+    }
+}
+
+/// Steps of a block of `kc` values of k.
+#[inline(always)]
+pub const fn steps<K: Kernel>(kc: usize) -> usize {
+    kc.div_ceil(K::KP)
+}
+
+pub struct F32Avx2;
+pub struct F32Avx512;
+pub struct Bf16Avx512;
+pub struct Bf16Emulated;
+/// [`Bf16Emulated`] (same layout and blocking) written with AVX2 intrinsics: the same
+/// operations on 8 lanes at once, for the tests' speed.
+pub struct Bf16EmulatedAvx2;
+
+impl Kernel for F32Avx2 {
+    const KIND: GemmKernel = GemmKernel::F32Avx2;
+    // 12 ymm accumulators + 2 B vectors + 1 broadcast of the 16 registers; 12 independent FMA
+    // chains cover 2 FMA pipes × 4-5 cycles of latency.
+    const MR: usize = 6;
+    const NR: usize = 16;
+    const KP: usize = 1;
+    // B panel 16 KiB (L1), A block 144 KiB (L2).
+    const KC: usize = 256;
+    const MC: usize = 144;
+    const NC: usize = 1024;
+    const QB: usize = 48;
+
+    tiles!(tile_f32_avx2);
+}
+
+impl Kernel for F32Avx512 {
+    const KIND: GemmKernel = GemmKernel::F32Avx512;
+    // 24 zmm accumulators of the 32.
+    const MR: usize = 12;
+    const NR: usize = 32;
+    const KP: usize = 1;
+    const KC: usize = 256;
+    const MC: usize = 144;
+    const NC: usize = 1024;
+    const QB: usize = 96;
+
+    tiles!(tile_f32_avx512);
+}
+
+/// KC of both bf16 kernels (they must agree for the emulation to give the hardware's bits):
+/// 256 pairs, the same bytes per block as the f32 kernels.
+const BF16_KC: usize = 512;
+
+impl Kernel for Bf16Avx512 {
+    const KIND: GemmKernel = GemmKernel::Bf16Avx512;
+    const MR: usize = 12;
+    const NR: usize = 32;
+    const KP: usize = 2;
+    const KC: usize = BF16_KC;
+    const MC: usize = 144;
+    const NC: usize = 1024;
+    const QB: usize = 96;
+
+    tiles!(tile_bf16_avx512);
+}
+
+impl Kernel for Bf16Emulated {
+    const KIND: GemmKernel = GemmKernel::Bf16Emulated;
+    const MR: usize = 4;
+    const NR: usize = 16;
+    const KP: usize = 2;
+    const KC: usize = BF16_KC;
+    const MC: usize = 144;
+    const NC: usize = 1024;
+    const QB: usize = 48;
+
+    #[inline(always)]
+    unsafe fn tile(steps: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool) {
+        // SAFETY: forwarded contract.
+        unsafe { tile_bf16_emulated::<{ Self::MR }>(steps, a, b, c, ldc, accumulate) }
+    }
+    #[inline(always)]
+    unsafe fn tile_qb(steps: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool) {
+        // SAFETY: forwarded contract.
+        unsafe { tile_bf16_emulated::<{ Self::QB }>(steps, a, b, c, ldc, accumulate) }
+    }
+}
+
+impl Kernel for Bf16EmulatedAvx2 {
+    const KIND: GemmKernel = GemmKernel::Bf16Emulated;
+    const MR: usize = Bf16Emulated::MR;
+    const NR: usize = Bf16Emulated::NR;
+    const KP: usize = 2;
+    const KC: usize = Bf16Emulated::KC;
+    const MC: usize = Bf16Emulated::MC;
+    const NC: usize = Bf16Emulated::NC;
+    const QB: usize = Bf16Emulated::QB;
+    tiles!(tile_bf16_emulated_avx2);
+}
+
+/// The emulated `vdpbf16ps` tile (see the module doc).
+#[inline(always)]
+unsafe fn tile_bf16_emulated<const AS: usize>(steps: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool) {
+    {
+        const MR: usize = Bf16Emulated::MR;
+        const NR: usize = Bf16Emulated::NR;
+        /// FTZ of the instruction's FMA output.
+        #[inline(always)]
+        fn ftz(x: f32) -> f32 {
+            if x.abs() < f32::MIN_POSITIVE { 0f32.copysign(x) } else { x }
+        }
+        let hi = |w: u32| f32::from_bits(w & 0xFFFF_0000);
+        let lo = |w: u32| f32::from_bits(w << 16);
+        let mut acc = [[0f32; NR]; MR];
+        // SAFETY: the caller's contract: in-bounds panels, MR writable rows of NR floats.
+        unsafe {
+            let (a, b) = (a as *const u32, b as *const u32);
+            for s in 0..steps {
+                let bw = &*(b.add(s * NR) as *const [u32; NR]);
+                let (bh, bl) = (bw.map(hi), bw.map(lo));
+                for (r, acc_r) in acc.iter_mut().enumerate() {
+                    let aw = *a.add(s * AS + r);
+                    let (ah, al) = (hi(aw), lo(aw));
+                    for j in 0..NR {
+                        let t = ftz(acc_r[j] + ah * bh[j]);
+                        acc_r[j] = ftz(t + al * bl[j]);
+                    }
+                }
+            }
+            for (r, acc_r) in acc.iter().enumerate() {
+                let row = std::slice::from_raw_parts_mut(c.add(r * ldc), NR);
+                for (o, &v) in row.iter_mut().zip(acc_r) {
+                    *o = if accumulate { *o + v } else { v };
+                }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn tile_f32_avx2<const AS: usize>(kc: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool) {
+    use std::arch::x86_64::*;
+    const MR: usize = F32Avx2::MR;
+    // SAFETY: see `Kernel::tile`.
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); 2]; MR];
+        for kk in 0..kc {
+            let b0 = _mm256_loadu_ps(b.add(kk * 16));
+            let b1 = _mm256_loadu_ps(b.add(kk * 16 + 8));
+            let ak = a.add(kk * AS);
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let av = _mm256_broadcast_ss(&*ak.add(r));
+                acc_r[0] = _mm256_fmadd_ps(av, b0, acc_r[0]);
+                acc_r[1] = _mm256_fmadd_ps(av, b1, acc_r[1]);
+            }
+        }
+        for (r, acc_r) in acc.iter().enumerate() {
+            let p = c.add(r * ldc);
+            if accumulate {
+                _mm256_storeu_ps(p, _mm256_add_ps(_mm256_loadu_ps(p), acc_r[0]));
+                _mm256_storeu_ps(p.add(8), _mm256_add_ps(_mm256_loadu_ps(p.add(8)), acc_r[1]));
+            } else {
+                _mm256_storeu_ps(p, acc_r[0]);
+                _mm256_storeu_ps(p.add(8), acc_r[1]);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma")]
+#[inline]
+unsafe fn tile_f32_avx512<const AS: usize>(kc: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool) {
+    use std::arch::x86_64::*;
+    const MR: usize = F32Avx512::MR;
+    // SAFETY: see `Kernel::tile`.
+    unsafe {
+        let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+        for kk in 0..kc {
+            let b0 = _mm512_loadu_ps(b.add(kk * 32));
+            let b1 = _mm512_loadu_ps(b.add(kk * 32 + 16));
+            let ak = a.add(kk * AS);
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let av = _mm512_set1_ps(*ak.add(r));
+                acc_r[0] = _mm512_fmadd_ps(av, b0, acc_r[0]);
+                acc_r[1] = _mm512_fmadd_ps(av, b1, acc_r[1]);
+            }
+        }
+        for (r, acc_r) in acc.iter().enumerate() {
+            let p = c.add(r * ldc);
+            if accumulate {
+                _mm512_storeu_ps(p, _mm512_add_ps(_mm512_loadu_ps(p), acc_r[0]));
+                _mm512_storeu_ps(p.add(16), _mm512_add_ps(_mm512_loadu_ps(p.add(16)), acc_r[1]));
+            } else {
+                _mm512_storeu_ps(p, acc_r[0]);
+                _mm512_storeu_ps(p.add(16), acc_r[1]);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma,avx512bf16")]
+#[inline]
+unsafe fn tile_bf16_avx512<const AS: usize>(steps: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool) {
+    use std::arch::x86_64::*;
+    const MR: usize = Bf16Avx512::MR;
+    // SAFETY: see `Kernel::tile`; __m512i and __m512bh are both 64 bytes of lanes.
+    unsafe {
+        let (a, b) = (a as *const i32, b as *const i32);
+        let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+        for s in 0..steps {
+            let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(b.add(s * 32) as *const _));
+            let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(b.add(s * 32 + 16) as *const _));
+            let ak = a.add(s * AS);
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(*ak.add(r)));
+                acc_r[0] = _mm512_dpbf16_ps(acc_r[0], av, b0);
+                acc_r[1] = _mm512_dpbf16_ps(acc_r[1], av, b1);
+            }
+        }
+        let c = c;
+        for (r, acc_r) in acc.iter().enumerate() {
+            let p = c.add(r * ldc);
+            if accumulate {
+                _mm512_storeu_ps(p, _mm512_add_ps(_mm512_loadu_ps(p), acc_r[0]));
+                _mm512_storeu_ps(p.add(16), _mm512_add_ps(_mm512_loadu_ps(p.add(16)), acc_r[1]));
+            } else {
+                _mm512_storeu_ps(p, acc_r[0]);
+                _mm512_storeu_ps(p.add(16), acc_r[1]);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bf16_rounding_is_nearest_even_with_subnormals_flushed() {
+        let bits = |x: f32| to_bf16(x);
+        assert_eq!(bits(1.0), 0x3F80);
+        // 1 + 2^-8 is halfway between bf16 1.0 and 1.0078125: ties to the even one (1.0).
+        assert_eq!(bits(1.0 + 1.0 / 256.0), 0x3F80);
+        // 1 + 3·2^-8 is halfway between 1.0078125 (odd) and 1.015625: to 1.015625.
+        assert_eq!(bits(1.0 + 3.0 / 256.0), 0x3F82);
+        assert_eq!(bits(1.0 + 1.0 / 256.0 + 1e-6), 0x3F81);
+        assert_eq!(bits(-2.5), 0xC020);
+        assert_eq!(bits(1e-40), 0);
+        assert_eq!(bits(-1e-40), 0x8000);
+        assert_eq!(bits(f32::INFINITY), 0x7F80);
+        assert_eq!(bits(f32::MAX), 0x7F80); // rounds up to infinity
+        assert!(f32::from_bits(bits(f32::NAN) << 16).is_nan());
+    }
+}
+
+/// [`tile_bf16_emulated`] on ymm registers: products exact in f32 (`mul`), one rounding per
+/// `add`, FTZ by a compare and blend — bit for bit the scalar emulation.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn tile_bf16_emulated_avx2<const AS: usize>(steps: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool) {
+    use std::arch::x86_64::*;
+    const MR: usize = Bf16Emulated::MR;
+    const _: () = assert!(Bf16Emulated::NR == 16);
+    // SAFETY: see `Kernel::tile`.
+    unsafe {
+        let hi_mask = _mm256_set1_epi32(0xFFFF_0000u32 as i32);
+        let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7FFF_FFFF));
+        let sign_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x8000_0000u32 as i32));
+        let min_normal = _mm256_set1_ps(f32::MIN_POSITIVE);
+        let ftz = |x: __m256| _mm256_blendv_ps(x, _mm256_and_ps(x, sign_mask), _mm256_cmp_ps::<_CMP_LT_OQ>(_mm256_and_ps(x, abs_mask), min_normal));
+        let (a, b) = (a as *const u32, b as *const __m256i);
+        let mut acc = [[_mm256_setzero_ps(); 2]; MR];
+        for s in 0..steps {
+            let bw = [_mm256_loadu_si256(b.add(2 * s)), _mm256_loadu_si256(b.add(2 * s + 1))];
+            let bh = bw.map(|w| _mm256_castsi256_ps(_mm256_and_si256(w, hi_mask)));
+            let bl = bw.map(|w| _mm256_castsi256_ps(_mm256_slli_epi32::<16>(w)));
+            for (r, acc_r) in acc.iter_mut().enumerate() {
+                let aw = *a.add(s * AS + r);
+                let (ah, al) = (_mm256_set1_ps(f32::from_bits(aw & 0xFFFF_0000)), _mm256_set1_ps(f32::from_bits(aw << 16)));
+                for h in 0..2 {
+                    let t = ftz(_mm256_add_ps(acc_r[h], _mm256_mul_ps(ah, bh[h])));
+                    acc_r[h] = ftz(_mm256_add_ps(t, _mm256_mul_ps(al, bl[h])));
+                }
+            }
+        }
+        for (r, acc_r) in acc.iter().enumerate() {
+            let p = c.add(r * ldc);
+            if accumulate {
+                _mm256_storeu_ps(p, _mm256_add_ps(_mm256_loadu_ps(p), acc_r[0]));
+                _mm256_storeu_ps(p.add(8), _mm256_add_ps(_mm256_loadu_ps(p.add(8)), acc_r[1]));
+            } else {
+                _mm256_storeu_ps(p, acc_r[0]);
+                _mm256_storeu_ps(p.add(8), acc_r[1]);
+            }
+        }
+    }
+}

@@ -1,0 +1,65 @@
+//! The CPU backend's bf16 arithmetic (`--precision bf16`) on the upstream fixtures, against the
+//! bound users are promised: each output's error against upstream's f32 run stays within 1.5×
+//! the error of upstream's own `torch.autocast('cpu', dtype=torch.bfloat16)` run against that f32
+//! run (`tests/fixtures/bf16/autocast_errors.json`, see its README). Where the CPU lacks
+//! AVX512_BF16 the emulated path runs — the same operand rounding and f32 accumulation order in
+//! portable code — so the bound is checked on every machine.
+
+mod common;
+
+use common::fixture;
+use d2viz::backend::cpu::{CpuOptions, Precision};
+use d2viz::engine::{BackendChoice, Engine};
+use d2viz::model::ForwardOptions;
+use d2viz::prediction::{SafetensorsFile, ViewInput};
+
+/// `(relative L2, mean |Δ|)` of `ours` against `reference`.
+fn errors(ours: &[f32], reference: &[f32]) -> (f64, f64) {
+    assert_eq!(ours.len(), reference.len());
+    let (mut d2, mut r2, mut abs) = (0f64, 0f64, 0f64);
+    for (&a, &r) in ours.iter().zip(reference) {
+        let d = a as f64 - r as f64;
+        d2 += d * d;
+        r2 += r as f64 * r as f64;
+        abs += d.abs();
+    }
+    ((d2 / r2).sqrt(), abs / ours.len() as f64)
+}
+
+#[test]
+fn bf16_outputs_stay_within_1_5x_of_upstream_autocast_error() {
+    let refs: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixture("bf16/autocast_errors.json")).expect("reference")).expect("json");
+    let opts = CpuOptions { precision: Precision::Bf16, emulate_bf16: true, ..Default::default() };
+    let mut failures = Vec::new();
+    for (model, name) in [("model_T.pth", "fixture_T_A"), ("model_T.pth", "fixture_T_P"), ("model_L.pth", "fixture_L_A")] {
+        let engine = Engine::load_with(fixture(&format!("public/{model}")).to_str().expect("path"), BackendChoice::Cpu, &opts).expect("load");
+        assert!(engine.description().contains("bf16"), "{}", engine.description());
+        let f = SafetensorsFile::open(&fixture(&format!("public/{name}.safetensors"))).expect("fixture");
+        let (img1, img2) = (f.f32("view1.img").expect("img"), f.f32("view2.img").expect("img"));
+        let out = engine.forward(&img1, &img2, &ForwardOptions { trace: true, ..Default::default() }).expect("forward");
+        let trace: std::collections::HashMap<String, Vec<f32>> = out.trace.iter().map(|(n, t)| (n.clone(), t.data.clone())).collect();
+        let pred = engine.prediction(ViewInput { img: img1 }, ViewInput { img: img2 }, out).expect("postprocess");
+        let expected = refs["fixtures"][name].as_object().expect("fixture entry");
+        assert_eq!(expected.len(), 8, "{name}: reference tensors");
+        for (key, torch) in expected {
+            let ours: &[f32] = match key.as_str() {
+                "pred1.pts3d" => &pred.pts3d1.data,
+                "pred2.pts3d_in_other_view" => &pred.pts3d2.data,
+                "pred1.conf" => &pred.conf1.data,
+                "pred2.conf" => &pred.conf2.data,
+                stage => trace.get(stage).unwrap_or_else(|| panic!("{name}: {stage} not traced")),
+            };
+            let (rel, mean) = errors(ours, &f.f32(key).expect("fixture tensor").data);
+            let (t_rel, t_mean) = (torch["rel_l2"].as_f64().expect("rel_l2"), torch["mean_abs"].as_f64().expect("mean_abs"));
+            eprintln!("{name} {key}: rel_l2 {rel:.2e} (autocast {t_rel:.2e}, ratio {:.2}), mean_abs {mean:.2e} (autocast {t_mean:.2e}, ratio {:.2})", rel / t_rel, mean / t_mean);
+            if rel > 1.5 * t_rel || mean > 1.5 * t_mean {
+                failures.push(format!("{name} {key}: bf16 error rel_l2 {rel:.3e} / mean_abs {mean:.3e} exceeds 1.5× upstream autocast's {t_rel:.3e} / {t_mean:.3e}"));
+            }
+            // bf16 rounding must show: an f32 run has errors ~1e-6 (relative), ~1000× below these.
+            if rel < 0.02 * t_rel {
+                failures.push(format!("{name} {key}: error {rel:.3e} is too small for bf16 operands — did the run stay in f32?"));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
