@@ -52,6 +52,10 @@ pub struct Args {
     /// Frames timed by `--render`.
     #[arg(long, default_value_t = 30)]
     pub frames: usize,
+    /// Time one linear layer on the cpu backend instead: `N×K×M` (tokens × in × out, e.g.
+    /// `1536x1024x4096`, the encoder's fc1), with packed weights, GFLOP/s and fraction of peak.
+    #[arg(long, value_name = "NxKxM")]
+    pub gemm: Option<String>,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -60,7 +64,50 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         print!("{}", crate::app::bench_render(args.points, args.frames)?);
         return Ok(());
     }
+    if let Some(shape) = &args.gemm {
+        return gemm(&args, shape);
+    }
     network(&args)
+}
+
+/// One linear layer (`x [N, K] · wᵀ [K, M]`, weights packed on the warm-up call), `--pairs` timed calls.
+fn gemm(args: &Args, shape: &str) -> anyhow::Result<()> {
+    use crate::backend::{Act, Backend};
+    use crate::tensor::HostView;
+    let dims: Vec<usize> = shape.split(['x', '×']).map(|v| v.trim().parse()).collect::<Result<_, _>>().map_err(|_| anyhow::anyhow!("--gemm: `{shape}` is not N×K×M"))?;
+    let [n, k, m] = dims[..] else { anyhow::bail!("--gemm: `{shape}` is not N×K×M") };
+    anyhow::ensure!(n * k * m > 0 && args.pairs > 0, "--gemm sizes and --pairs must be positive");
+    let b = CpuBackend::with_options(&CpuOptions { isa: args.cpu_kernels, threads: args.threads, precision: args.precision, emulate_bf16: false })?;
+    for note in b.notes() {
+        eprintln!("warning: {note}");
+    }
+    let (isa, peak) = b.measured_peak_gflops();
+    println!("linear {n}×{k}×{m} on {}; f32 peak {peak:.1} GFLOP/s measured ({} FMA loop)", b.description(), isa.name());
+    let values = |len: usize, seed: usize| -> Vec<f32> { (0..len).map(|i| ((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0 - 1.0).collect() };
+    let x = b.upload(HostView { shape: &[n, k], data: &values(n * k, 1) })?;
+    let w = b.upload(HostView { shape: &[m, k], data: &values(m * k, 2) })?;
+    b.linear(&x, &w, None, Act::None, None)?;
+    let mut rates = Vec::new();
+    let (t0, cpu0) = (Instant::now(), process_cpu_seconds());
+    for _ in 0..args.pairs {
+        let t = Instant::now();
+        b.linear(&x, &w, None, Act::None, None)?;
+        rates.push(2.0 * (n * k * m) as f64 / t.elapsed().as_secs_f64() / 1e9);
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    let best = rates.iter().copied().fold(0.0, f64::max);
+    let all: Vec<String> = rates.iter().map(|r| format!("{r:.1}")).collect();
+    println!("GFLOP/s per call: {}; best {best:.1} = {:.0}% of peak", all.join(" "), 100.0 * best / peak);
+    if let (Some(c0), Some(c1)) = (cpu0, process_cpu_seconds()) {
+        let flops = 2.0 * (n * k * m * args.pairs) as f64;
+        let cpu = c1 - c0;
+        println!(
+            "on-CPU rate: {:.1} GFLOP/s (flops over CPU-seconds / threads; the process ran {:.0}% of threads × wall)",
+            flops / (cpu / b.threads() as f64) / 1e9,
+            100.0 * cpu / (wall * b.threads() as f64)
+        );
+    }
+    Ok(())
 }
 
 /// Whole pairs of the network: per-stage times and GFLOP/s, and the CPU profile.
@@ -103,6 +150,7 @@ fn network(args: &Args) -> anyhow::Result<()> {
     let mut totals = Vec::new();
     let mut stages: Vec<(String, Vec<f64>)> = Vec::new();
     let mut profiles: Vec<Vec<Vec<OpStats>>> = Vec::new();
+    let cpu0 = process_cpu_seconds();
     for i in 0..args.pairs {
         let t = Instant::now();
         let out = engine.forward(&img1, &img2, &opts)?;
@@ -141,6 +189,10 @@ fn network(args: &Args) -> anyhow::Result<()> {
     println!("{:<10} {m:>10.3} {g:>10.1} {:>10.1}{}", "pair", g / m, of_peak(g / m));
     if let (Some(b), Some(last)) = (cpu, profiles.last()) {
         print_profile(b, &stages.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>(), last);
+        if let (Some(c0), Some(c1)) = (cpu0, process_cpu_seconds()) {
+            let share = (c1 - c0) / (totals.iter().sum::<f64>() * b.threads() as f64);
+            println!("process CPU time {:.1} s = {:.0}% of threads × wall{}", c1 - c0, 100.0 * share, if share < 0.9 { " (the cores were shared with other work: times are inflated)" } else { "" });
+        }
     }
     println!("median_s_per_pair={m:.3}");
     Ok(())
@@ -171,6 +223,17 @@ fn print_profile(b: &CpuBackend, names: &[&str], stages: &[Vec<OpStats>]) {
         let busy: f64 = ops.iter().map(|o| o.busy_seconds).sum();
         println!("{name:<10} {:<18} {:>6} {total:>9.3} {:>7} {:>9} {:>5.2} of {}", "(all ops)", "", "", "", busy / total.max(1e-12), b.threads());
     }
+}
+
+/// CPU seconds this process has run (all threads; Linux, 10 ms ticks), to tell slow code from a
+/// machine shared with other work: wall time × threads well above it means we were waiting.
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name: state is field 3, utime 14, stime 15.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
 }
 
 fn median(v: &mut [f64]) -> f64 {

@@ -107,7 +107,7 @@ impl Isa {
         }
     }
 
-    /// f32 FMA lanes × FMAs per instruction of one vector register (for the peak estimate).
+    /// f32 lanes of one vector register (for the peak estimate).
     pub fn lanes(self) -> usize {
         match self {
             Isa::Portable => 4,
@@ -156,18 +156,22 @@ impl Bf16 {
 }
 
 /// The measured f32 FMA peak of `threads` threads on `isa`'s registers, in GFLOP/s: independent
-/// FMAs in registers only, about 0.2 s per thread (the clock under load is not known otherwise).
+/// FMAs in registers only, best of 3 runs of ~0.1 s (the clock under load is not known otherwise;
+/// on a busy machine this is what the cores give us now).
 pub fn measured_peak_gflops(isa: Isa, threads: usize, pool: &rayon::ThreadPool) -> f64 {
-    const ITERS: usize = 1 << 22;
-    let t = std::time::Instant::now();
-    let per_thread: Vec<usize> = pool.install(|| {
-        use rayon::prelude::*;
-        (0..threads).into_par_iter().map(|i| fma_loop(isa, ITERS, i as f32)).collect()
-    });
-    let s = t.elapsed().as_secs_f64();
-    // 12 independent accumulators × lanes × 2 flops per iteration.
-    let flops = per_thread.len() as f64 * (ITERS * 12 * isa.lanes() * 2) as f64;
-    flops / s / 1e9
+    const ITERS: usize = 1 << 24;
+    (0..3)
+        .map(|_| {
+            let t = std::time::Instant::now();
+            let per_thread: Vec<usize> = pool.install(|| {
+                use rayon::prelude::*;
+                (0..threads).into_par_iter().map(|i| fma_loop(isa, ITERS, i as f32)).collect()
+            });
+            let s = t.elapsed().as_secs_f64();
+            // 12 independent accumulators × lanes × 2 flops per iteration.
+            per_thread.len() as f64 * (ITERS * 12 * isa.lanes() * 2) as f64 / s / 1e9
+        })
+        .fold(0.0, f64::max)
 }
 
 /// Runs the FMA loop; returns something derived from the result so it is not optimised away.

@@ -251,6 +251,38 @@ unsafe fn tile_bf16_emulated<const AS: usize>(steps: usize, a: *const f32, b: *c
     }
 }
 
+/// `body(0..n)` unrolled by 4 (the loop's own instructions are a sixth of a 6×16 step otherwise).
+#[inline(always)]
+fn unrolled4(n: usize, mut body: impl FnMut(usize)) {
+    let mut i = 0;
+    while i + 4 <= n {
+        body(i);
+        body(i + 1);
+        body(i + 2);
+        body(i + 3);
+        i += 4;
+    }
+    while i < n {
+        body(i);
+        i += 1;
+    }
+}
+
+/// Starts fetching the `rows` × `cols` C tile the kernel updates at its end (read to accumulate
+/// or written): the update otherwise waits on L3 for every row (+10% on the big linears).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn prefetch_c(c: *mut f32, ldc: usize, rows: usize, cols: usize) {
+    use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+    for r in 0..rows {
+        // SAFETY: prefetches never fault; the addresses are the tile's first and last floats.
+        unsafe {
+            _mm_prefetch::<_MM_HINT_T0>(c.wrapping_add(r * ldc) as *const i8);
+            _mm_prefetch::<_MM_HINT_T0>(c.wrapping_add(r * ldc + cols - 1) as *const i8);
+        }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
@@ -259,8 +291,9 @@ unsafe fn tile_f32_avx2<const AS: usize>(kc: usize, a: *const f32, b: *const f32
     const MR: usize = F32Avx2::MR;
     // SAFETY: see `Kernel::tile`.
     unsafe {
+        prefetch_c(c, ldc, MR, 16);
         let mut acc = [[_mm256_setzero_ps(); 2]; MR];
-        for kk in 0..kc {
+        let step = |acc: &mut [[__m256; 2]; MR], kk: usize| {
             let b0 = _mm256_loadu_ps(b.add(kk * 16));
             let b1 = _mm256_loadu_ps(b.add(kk * 16 + 8));
             let ak = a.add(kk * AS);
@@ -269,7 +302,8 @@ unsafe fn tile_f32_avx2<const AS: usize>(kc: usize, a: *const f32, b: *const f32
                 acc_r[0] = _mm256_fmadd_ps(av, b0, acc_r[0]);
                 acc_r[1] = _mm256_fmadd_ps(av, b1, acc_r[1]);
             }
-        }
+        };
+        unrolled4(kc, |kk| step(&mut acc, kk));
         for (r, acc_r) in acc.iter().enumerate() {
             let p = c.add(r * ldc);
             if accumulate {
@@ -291,8 +325,9 @@ unsafe fn tile_f32_avx512<const AS: usize>(kc: usize, a: *const f32, b: *const f
     const MR: usize = F32Avx512::MR;
     // SAFETY: see `Kernel::tile`.
     unsafe {
+        prefetch_c(c, ldc, MR, 32);
         let mut acc = [[_mm512_setzero_ps(); 2]; MR];
-        for kk in 0..kc {
+        let step = |acc: &mut [[__m512; 2]; MR], kk: usize| {
             let b0 = _mm512_loadu_ps(b.add(kk * 32));
             let b1 = _mm512_loadu_ps(b.add(kk * 32 + 16));
             let ak = a.add(kk * AS);
@@ -301,7 +336,8 @@ unsafe fn tile_f32_avx512<const AS: usize>(kc: usize, a: *const f32, b: *const f
                 acc_r[0] = _mm512_fmadd_ps(av, b0, acc_r[0]);
                 acc_r[1] = _mm512_fmadd_ps(av, b1, acc_r[1]);
             }
-        }
+        };
+        unrolled4(kc, |kk| step(&mut acc, kk));
         for (r, acc_r) in acc.iter().enumerate() {
             let p = c.add(r * ldc);
             if accumulate {
@@ -324,8 +360,9 @@ unsafe fn tile_bf16_avx512<const AS: usize>(steps: usize, a: *const f32, b: *con
     // SAFETY: see `Kernel::tile`; __m512i and __m512bh are both 64 bytes of lanes.
     unsafe {
         let (a, b) = (a as *const i32, b as *const i32);
+        prefetch_c(c, ldc, MR, 32);
         let mut acc = [[_mm512_setzero_ps(); 2]; MR];
-        for s in 0..steps {
+        let step = |acc: &mut [[__m512; 2]; MR], s: usize| {
             let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(b.add(s * 32) as *const _));
             let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(b.add(s * 32 + 16) as *const _));
             let ak = a.add(s * AS);
@@ -334,8 +371,8 @@ unsafe fn tile_bf16_avx512<const AS: usize>(steps: usize, a: *const f32, b: *con
                 acc_r[0] = _mm512_dpbf16_ps(acc_r[0], av, b0);
                 acc_r[1] = _mm512_dpbf16_ps(acc_r[1], av, b1);
             }
-        }
-        let c = c;
+        };
+        unrolled4(steps, |s| step(&mut acc, s));
         for (r, acc_r) in acc.iter().enumerate() {
             let p = c.add(r * ldc);
             if accumulate {
