@@ -5,7 +5,7 @@
 
 use std::time::Instant;
 
-use crate::backend::cpu::{CpuBackend, CpuOptions, Isa, OpStats, Precision};
+use crate::backend::cpu::{CpuBackend, CpuOptions, Isa, OpStats, Precision, process_cpu_seconds};
 use crate::config::{HeadType, ModelConfig};
 use crate::engine::{BackendChoice, Engine};
 use crate::model::{ForwardOptions, flops};
@@ -82,7 +82,7 @@ fn gemm(args: &Args, shape: &str) -> anyhow::Result<()> {
         eprintln!("warning: {note}");
     }
     let (isa, peak) = b.measured_peak_gflops();
-    println!("linear {n}×{k}×{m} on {}; f32 peak {peak:.1} GFLOP/s measured ({} FMA loop)", b.description(), isa.name());
+    println!("linear {n}×{k}×{m} on {}; f32 peak {peak:.1} GFLOP/s measured ({} FMA loop, rate while on a core)", b.description(), isa.name());
     let values = |len: usize, seed: usize| -> Vec<f32> { (0..len).map(|i| ((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0 - 1.0).collect() };
     let x = b.upload(HostView { shape: &[n, k], data: &values(n * k, 1) })?;
     let w = b.upload(HostView { shape: &[m, k], data: &values(m * k, 2) })?;
@@ -137,7 +137,7 @@ fn network(args: &Args) -> anyhow::Result<()> {
     let cpu = engine.cpu_backend();
     let peak = cpu.map(|b| {
         let (isa, g) = b.measured_peak_gflops();
-        println!("f32 peak: {g:.1} GFLOP/s measured (register-only {} FMA loop on {} threads)", isa.name(), b.threads());
+        println!("f32 peak: {g:.1} GFLOP/s measured (register-only {} FMA loop on {} threads, rate while on a core)", isa.name(), b.threads());
         g
     });
     let img1 = random_image(h, w, 1);
@@ -223,17 +223,6 @@ fn print_profile(b: &CpuBackend, names: &[&str], stages: &[Vec<OpStats>]) {
         let busy: f64 = ops.iter().map(|o| o.busy_seconds).sum();
         println!("{name:<10} {:<18} {:>6} {total:>9.3} {:>7} {:>9} {:>5.2} of {}", "(all ops)", "", "", "", busy / total.max(1e-12), b.threads());
     }
-}
-
-/// CPU seconds this process has run (all threads; Linux, 10 ms ticks), to tell slow code from a
-/// machine shared with other work: wall time × threads well above it means we were waiting.
-fn process_cpu_seconds() -> Option<f64> {
-    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
-    // Fields after the parenthesised command name: state is field 3, utime 14, stime 15.
-    let rest = &stat[stat.rfind(')')? + 2..];
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
-    Some(ticks / 100.0)
 }
 
 fn median(v: &mut [f64]) -> f64 {

@@ -156,22 +156,49 @@ impl Bf16 {
 }
 
 /// The measured f32 FMA peak of `threads` threads on `isa`'s registers, in GFLOP/s: independent
-/// FMAs in registers only, best of 3 runs of ~0.1 s (the clock under load is not known otherwise;
-/// on a busy machine this is what the cores give us now).
+/// FMAs in registers only, ~0.1 s per thread, best of 3. Each thread's rate is taken over the
+/// time it was on a core (Linux: `/proc/thread-self/schedstat`; elsewhere wall time), so a
+/// machine shared with other work still gives the cores' peak at their current clock.
 pub fn measured_peak_gflops(isa: Isa, threads: usize, pool: &rayon::ThreadPool) -> f64 {
     const ITERS: usize = 1 << 24;
+    // 12 independent accumulators × lanes × 2 flops per iteration.
+    let flops = (ITERS * 12 * isa.lanes() * 2) as f64;
     (0..3)
         .map(|_| {
-            let t = std::time::Instant::now();
-            let per_thread: Vec<usize> = pool.install(|| {
+            let rates: Vec<f64> = pool.install(|| {
                 use rayon::prelude::*;
-                (0..threads).into_par_iter().map(|i| fma_loop(isa, ITERS, i as f32)).collect()
+                (0..threads)
+                    .into_par_iter()
+                    .map(|i| {
+                        let (t, cpu) = (std::time::Instant::now(), thread_cpu_seconds());
+                        std::hint::black_box(fma_loop(isa, ITERS, i as f32));
+                        let secs = match (cpu, thread_cpu_seconds()) {
+                            (Some(a), Some(b)) if b > a => b - a,
+                            _ => t.elapsed().as_secs_f64(),
+                        };
+                        flops / secs / 1e9
+                    })
+                    .collect()
             });
-            let s = t.elapsed().as_secs_f64();
-            // 12 independent accumulators × lanes × 2 flops per iteration.
-            per_thread.len() as f64 * (ITERS * 12 * isa.lanes() * 2) as f64 / s / 1e9
+            rates.iter().sum::<f64>()
         })
         .fold(0.0, f64::max)
+}
+
+/// Seconds the calling thread has been on a core (Linux), in ns resolution.
+pub fn thread_cpu_seconds() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    Some(s.split_whitespace().next()?.parse::<f64>().ok()? * 1e-9)
+}
+
+/// Seconds all threads of this process have been on a core (Linux).
+pub fn process_cpu_seconds() -> Option<f64> {
+    let mut total = 0.0;
+    for task in std::fs::read_dir("/proc/self/task").ok()? {
+        let s = std::fs::read_to_string(task.ok()?.path().join("schedstat")).ok()?;
+        total += s.split_whitespace().next()?.parse::<f64>().ok()? * 1e-9;
+    }
+    Some(total)
 }
 
 /// Runs the FMA loop; returns something derived from the result so it is not optimised away.

@@ -26,7 +26,7 @@ use crate::backend::{Act, Backend, DeviceTensor};
 use crate::error::{Error, Result};
 use crate::tensor::{HostTensor, HostView};
 use gemm::{A, B, Cfg, ConvCols, Epilogue, Mat, PackCache, gemm};
-pub use isa::{Bf16, Features, Isa, Precision};
+pub use isa::{Bf16, Features, Isa, Precision, process_cpu_seconds};
 pub use kernels::GemmKernel;
 use par::par_chunks_mut;
 use pool::Buf;
