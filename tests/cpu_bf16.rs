@@ -8,7 +8,7 @@
 mod common;
 
 use common::fixture;
-use d2viz::backend::cpu::{CpuOptions, Precision};
+use d2viz::backend::cpu::{CpuOptions, GemmKernel, Precision};
 use d2viz::engine::{BackendChoice, Engine};
 use d2viz::model::ForwardOptions;
 use d2viz::prediction::{SafetensorsFile, ViewInput};
@@ -62,4 +62,18 @@ fn bf16_outputs_stay_within_1_5x_of_upstream_autocast_error() {
         }
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+#[test]
+fn bf16_without_the_instructions_says_so_and_runs_f32() {
+    let opts = CpuOptions { precision: Precision::Bf16, ..Default::default() };
+    let engine = Engine::load_with(fixture("public/model_L.pth").to_str().expect("path"), BackendChoice::Cpu, &opts).expect("load");
+    let note = engine.warnings.iter().find(|w| w.contains("--precision bf16"));
+    if GemmKernel::Bf16Avx512.available() {
+        assert!(engine.description().contains("bf16") && note.is_none(), "{} {note:?}", engine.description());
+    } else {
+        assert!(engine.description().contains("f32"), "{}", engine.description());
+        let note = note.expect("a note that bf16 is not available");
+        assert!(note.contains("AVX512_BF16") && note.contains("f32"), "{note}");
+    }
 }

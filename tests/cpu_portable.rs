@@ -15,6 +15,7 @@ fn portable_kernels_reproduce_the_fixtures() {
     unsafe { std::env::set_var("D2VIZ_CPU_KERNELS", "portable") };
     for (model, name) in [("model_T.pth", "fixture_T_P"), ("model_L.pth", "fixture_L_A")] {
         let engine = Engine::load(fixture(&format!("public/{model}")).to_str().expect("path"), BackendChoice::Cpu).expect("load");
+        assert!(engine.description().contains("portable"), "{}", engine.description());
         let f = SafetensorsFile::open(&fixture(&format!("public/{name}.safetensors"))).expect("fixture");
         let (img1, img2) = (f.f32("view1.img").expect("img"), f.f32("view2.img").expect("img"));
         let pred = engine.run_inputs(ViewInput { img: img1 }, ViewInput { img: img2 }, &Default::default()).expect("run");
