@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 
+use crate::backend::cpu::{CpuOptions, Precision};
 use crate::engine::{BackendChoice, Progress, RunOptions};
 use crate::export::{self, maps::Map};
 use crate::prediction::{SafetensorsFile, ViewInput};
@@ -32,6 +33,13 @@ pub struct Args {
     pub size: Option<usize>,
     #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
     pub backend: BackendChoice,
+    /// GEMM operand precision on the cpu backend: bf16 (f32 accumulation) where the CPU has
+    /// AVX512_BF16, else f32 with a note.
+    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    pub precision: Precision,
+    /// Worker threads of the cpu backend (default: every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// View-1 query tokens whose cross-attention rows over view 2 are written: `i,j,…` or `all`.
     #[arg(long)]
     pub attn_queries1: Option<String>,
@@ -68,7 +76,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // the inputs are read.
     let q1 = args.attn_queries1.as_deref().map(|s| Queries::parse(s, "--attn-queries1")).transpose()?;
     let q2 = args.attn_queries2.as_deref().map(|s| Queries::parse(s, "--attn-queries2")).transpose()?;
-    let engine = super::load_engine(&args.model, args.backend)?;
+    let cpu = CpuOptions { threads: args.threads, precision: args.precision, ..Default::default() };
+    let engine = super::load_engine_with(&args.model, args.backend, &cpu)?;
     let (v1, v2) = match &args.inputs {
         Some(path) => read_inputs(path)?,
         None => {

@@ -72,7 +72,12 @@ pub fn progress_bar() -> indicatif::ProgressBar {
 /// through here, so that the user always hears how `--backend auto` chose and every loader and
 /// model warning ([`report_engine`]).
 pub fn load_engine(model: &str, backend: BackendChoice) -> anyhow::Result<Engine> {
-    let engine = Engine::load(model, backend)?;
+    load_engine_with(model, backend, &crate::backend::cpu::CpuOptions::default())
+}
+
+/// [`load_engine`] with the cpu backend's options (threads, kernels, precision).
+pub fn load_engine_with(model: &str, backend: BackendChoice, cpu: &crate::backend::cpu::CpuOptions) -> anyhow::Result<Engine> {
+    let engine = Engine::load_with(model, backend, cpu)?;
     report_engine(&engine);
     Ok(engine)
 }
