@@ -15,8 +15,11 @@ pub mod dynamic;
 pub mod engine;
 pub mod error;
 pub mod export;
+#[doc(hidden)]
+pub mod fuzz;
 pub mod model;
 pub mod nn;
+pub mod parity;
 pub mod prediction;
 pub mod preprocess;
 pub mod render;

@@ -221,6 +221,12 @@ impl Prediction {
     /// Write the `infer --out` contract. Attention rows are written for the listed query tokens
     /// of each direction (when q/k were kept).
     pub fn save(&self, path: &Path, queries1: Option<&[usize]>, queries2: Option<&[usize]>) -> Result<()> {
+        let bytes = self.to_bytes(queries1, queries2)?;
+        std::fs::write(path, bytes).map_err(|e| Error::io(path, e))
+    }
+
+    /// The bytes [`Self::save`] writes.
+    pub fn to_bytes(&self, queries1: Option<&[usize]>, queries2: Option<&[usize]>) -> Result<Vec<u8>> {
         let mut f32s: Vec<(String, HostTensor)> = vec![
             (keys::VIEW1_IMG.into(), self.view1.img.clone()),
             (keys::VIEW2_IMG.into(), self.view2.img.clone()),
@@ -235,9 +241,10 @@ impl Prediction {
         if let Some(t) = &self.dyn_logit2 {
             f32s.push((keys::DYN2.into(), t.clone()));
         }
+        let int = |v: usize| i32::try_from(v).map_err(|_| Error::invalid(format!("{v} does not fit the file's 32-bit integers")));
         let mut i32s: Vec<(String, Vec<usize>, Vec<i32>)> = vec![
-            (keys::VIEW1_TRUE_SHAPE.into(), vec![1, 2], vec![self.view1.height() as i32, self.view1.width() as i32]),
-            (keys::VIEW2_TRUE_SHAPE.into(), vec![1, 2], vec![self.view2.height() as i32, self.view2.width() as i32]),
+            (keys::VIEW1_TRUE_SHAPE.into(), vec![1, 2], vec![int(self.view1.height())?, int(self.view1.width())?]),
+            (keys::VIEW2_TRUE_SHAPE.into(), vec![1, 2], vec![int(self.view2.height())?, int(self.view2.width())?]),
         ];
         for (dir, q) in [(Direction::OneToTwo, queries1), (Direction::TwoToOne, queries2)] {
             let Some(q) = q else { continue };
@@ -252,7 +259,8 @@ impl Prediction {
                 return Err(Error::invalid("no attention was captured for this prediction"));
             };
             f32s.push((format!("attn.{}.rows", dir.tag()), rows));
-            i32s.push((format!("attn.{}.query_idx", dir.tag()), vec![q.len()], q.iter().map(|&v| v as i32).collect()));
+            let idx = q.iter().map(|&v| int(v)).collect::<Result<Vec<i32>>>()?;
+            i32s.push((format!("attn.{}.query_idx", dir.tag()), vec![q.len()], idx));
         }
         let f32_bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
             f32s.into_iter().map(|(k, t)| (k, t.shape, bytemuck::cast_slice(&t.data).to_vec())).collect();
@@ -265,48 +273,162 @@ impl Prediction {
         for (k, s, b) in &i32_bytes {
             views.push((k.clone(), TensorView::new(Dtype::I32, s.clone(), b).map_err(|e| Error::invalid(e.to_string()))?));
         }
-        safetensors::serialize_to_file(views, None, path).map_err(|e| Error::file(path, e.to_string()))
+        safetensors::serialize(views, None).map_err(|e| Error::invalid(e.to_string()))
     }
 
-    /// Read an `infer --out` file (or a parity fixture, which uses the same names).
+    /// Read an `infer --out` file (or a parity fixture, which uses the same names). Damaged
+    /// optional parts are dropped with a warning on stderr; [`Self::load_with_warnings`]
+    /// returns the warnings instead.
     pub fn load(path: &Path) -> Result<Self> {
-        let file = SafetensorsFile::open(path)?;
-        let img1 = file.f32(keys::VIEW1_IMG)?;
-        let img2 = file.f32(keys::VIEW2_IMG)?;
-        for (k, t) in [(keys::VIEW1_IMG, &img1), (keys::VIEW2_IMG, &img2)] {
-            if t.shape.len() != 4 || t.shape[0] != 1 || t.shape[1] != 3 {
-                return Err(Error::file(path, format!("`{k}` has shape {:?}, expected [1, 3, H, W]", t.shape)));
-            }
+        let (pred, warnings) = Self::load_with_warnings(path)?;
+        for w in warnings {
+            eprintln!("warning: {w}");
         }
-        let view1 = ViewInput { img: img1 };
-        let view2 = ViewInput { img: img2 };
-        let expect = |k: &str, t: &HostTensor, want: &[usize]| -> Result<()> {
-            if t.shape != want {
-                return Err(Error::file(path, format!("`{k}` has shape {:?}, expected {want:?}", t.shape)));
-            }
-            Ok(())
-        };
+        Ok(pred)
+    }
+
+    /// [`Self::load`], with one line per dropped optional part (naming the file and key).
+    ///
+    /// Every tensor is checked before anything uses it: the views are `[1, 3, H, W]` and agree
+    /// with their `true_shape`; the points and confidences have the shape of their view; a
+    /// damaged required part is an error naming its key. The optional parts (dynamic-mask
+    /// logits, attention rows with their query indices) are dropped with a warning when their
+    /// shape, count or indices disagree with the views.
+    pub fn load_with_warnings(path: &Path) -> Result<(Self, Vec<String>)> {
+        Self::from_file(&SafetensorsFile::open(path)?)
+    }
+
+    /// [`Self::load_with_warnings`] on a file already read.
+    pub fn from_file(file: &SafetensorsFile) -> Result<(Self, Vec<String>)> {
+        let view1 = checked_view(file, keys::VIEW1_IMG, keys::VIEW1_TRUE_SHAPE)?;
+        let view2 = checked_view(file, keys::VIEW2_IMG, keys::VIEW2_TRUE_SHAPE)?;
         let (h1, w1, h2, w2) = (view1.height(), view1.width(), view2.height(), view2.width());
-        let pts3d1 = file.f32(keys::PTS3D1)?;
-        expect(keys::PTS3D1, &pts3d1, &[1, h1, w1, 3])?;
-        let conf1 = file.f32(keys::CONF1)?;
-        expect(keys::CONF1, &conf1, &[1, h1, w1])?;
-        let pts3d2 = file.f32(keys::PTS3D2)?;
-        expect(keys::PTS3D2, &pts3d2, &[1, h2, w2, 3])?;
-        let conf2 = file.f32(keys::CONF2)?;
-        expect(keys::CONF2, &conf2, &[1, h2, w2])?;
-        let dyn_logit1 = file.f32_opt(keys::DYN1)?;
-        let dyn_logit2 = file.f32_opt(keys::DYN2)?;
+        let pts3d1 = required_shape(file, keys::PTS3D1, &[1, h1, w1, 3])?;
+        let conf1 = required_shape(file, keys::CONF1, &[1, h1, w1])?;
+        let pts3d2 = required_shape(file, keys::PTS3D2, &[1, h2, w2, 3])?;
+        let conf2 = required_shape(file, keys::CONF2, &[1, h2, w2])?;
+        let mut warnings = Vec::new();
+        let dyn_logit1 = optional_shape(file, keys::DYN1, &[1, h1, w1], &mut warnings);
+        let dyn_logit2 = optional_shape(file, keys::DYN2, &[1, h2, w2], &mut warnings);
         let mut attn_rows = HashMap::new();
         for dir in [Direction::OneToTwo, Direction::TwoToOne] {
-            let rk = format!("attn.{}.rows", dir.tag());
-            let qk = format!("attn.{}.query_idx", dir.tag());
-            if let (Some(rows), Some(q)) = (file.f32_opt(&rk)?, file.i32_opt(&qk)?) {
-                let query_idx = q.into_iter().map(|v| v.max(0) as usize).collect();
-                attn_rows.insert(dir, AttnRows { rows, query_idx });
+            let (query_view, key_view) = match dir {
+                Direction::OneToTwo => ((h1, w1), (h2, w2)),
+                Direction::TwoToOne => ((h2, w2), (h1, w1)),
+            };
+            if let Some(rows) = checked_attn_rows(file, dir, query_view, key_view, &mut warnings) {
+                attn_rows.insert(dir, rows);
             }
         }
-        Ok(Self { view1, view2, pts3d1, conf1, pts3d2, conf2, dyn_logit1, dyn_logit2, attention: None, attn_rows })
+        let pred =
+            Self { view1, view2, pts3d1, conf1, pts3d2, conf2, dyn_logit1, dyn_logit2, attention: None, attn_rows };
+        Ok((pred, warnings))
+    }
+}
+
+// Validation of a prediction file, one function per part (see `Prediction::load_with_warnings`).
+
+/// A view `[1, 3, H, W]` (H, W ≥ 1) that agrees with its `true_shape` `[1, 2]` = (H, W) when
+/// the file has one.
+fn checked_view(file: &SafetensorsFile, img_key: &str, shape_key: &str) -> Result<ViewInput> {
+    let img = file.f32(img_key)?;
+    let [1, 3, h, w] = img.shape[..] else {
+        return Err(file.error(format!("`{img_key}` has shape {:?}, expected [1, 3, H, W]", img.shape)));
+    };
+    if h == 0 || w == 0 {
+        return Err(file.error(format!("`{img_key}` has shape {:?}: an empty image", img.shape)));
+    }
+    if let Some(shape) = file.shape(shape_key) {
+        let values = file.indices(shape_key)?;
+        if shape != [1, 2] || values != [h, w] {
+            return Err(file.error(format!(
+                "`{shape_key}` is {values:?} of shape {shape:?}, but `{img_key}` is {h}×{w} (expected [[{h}, {w}]])"
+            )));
+        }
+    }
+    Ok(ViewInput { img })
+}
+
+fn required_shape(file: &SafetensorsFile, key: &str, want: &[usize]) -> Result<HostTensor> {
+    let t = file.f32(key)?;
+    if t.shape != want {
+        return Err(file.error(format!("`{key}` has shape {:?}, expected {want:?}", t.shape)));
+    }
+    Ok(t)
+}
+
+fn optional_shape(file: &SafetensorsFile, key: &str, want: &[usize], warnings: &mut Vec<String>) -> Option<HostTensor> {
+    match file.f32_opt(key) {
+        Ok(Some(t)) if t.shape == want => Some(t),
+        Ok(Some(t)) => {
+            warnings.push(file.dropped(key, format!("shape {:?}, expected {want:?}", t.shape)));
+            None
+        }
+        Ok(None) => None,
+        Err(e) => {
+            warnings.push(format!("{e}; dropped"));
+            None
+        }
+    }
+}
+
+/// Tokens of a view of `h × w` pixels, when both are whole multiples of the patch.
+fn tokens(h: usize, w: usize) -> Option<usize> {
+    let p = crate::preprocess::PATCH;
+    (h.is_multiple_of(p) && w.is_multiple_of(p)).then(|| (h / p) * (w / p))
+}
+
+/// `attn.<dir>.rows` `[L, heads, Q, Nk]` with `Nk` the key view's tokens, and its
+/// `attn.<dir>.query_idx` `[Q]`, each index a token of the query view. Anything else drops both.
+fn checked_attn_rows(
+    file: &SafetensorsFile,
+    dir: Direction,
+    (qh, qw): (usize, usize),
+    (kh, kw): (usize, usize),
+    warnings: &mut Vec<String>,
+) -> Option<AttnRows> {
+    let rk = format!("attn.{}.rows", dir.tag());
+    let qk = format!("attn.{}.query_idx", dir.tag());
+    let (rows_shape, idx_shape) = (file.shape(&rk), file.shape(&qk));
+    let mut drop = |key: &str, why: String| {
+        warnings.push(file.dropped(key, why));
+        None
+    };
+    match (&rows_shape, &idx_shape) {
+        (None, None) => return None,
+        (Some(_), None) => return drop(&rk, format!("no `{qk}` beside it")),
+        (None, Some(_)) => return drop(&qk, format!("no `{rk}` beside it")),
+        (Some(_), Some(_)) => {}
+    }
+    let (Some(nq), Some(nk)) = (tokens(qh, qw), tokens(kh, kw)) else {
+        return drop(&rk, format!("the views ({qh}×{qw}, {kh}×{kw}) are not whole token grids"));
+    };
+    let query_idx = match file.indices(&qk) {
+        Ok(v) => v,
+        Err(e) => {
+            warnings.push(format!("{e}; dropped"));
+            return None;
+        }
+    };
+    if idx_shape.as_deref() != Some(&[query_idx.len()][..]) {
+        return drop(&qk, format!("shape {:?}, expected [Q]", idx_shape.unwrap_or_default()));
+    }
+    if let Some(&bad) = query_idx.iter().find(|&&q| q >= nq) {
+        return drop(&qk, format!("query token {bad} is outside the {nq} tokens of the query view"));
+    }
+    let rows = match file.f32(&rk) {
+        Ok(t) => t,
+        Err(e) => {
+            warnings.push(format!("{e}; dropped"));
+            return None;
+        }
+    };
+    match rows.shape[..] {
+        [l, h, q, n] if l > 0 && h > 0 && q == query_idx.len() && n == nk => Some(AttnRows { rows, query_idx }),
+        _ => drop(
+            &rk,
+            format!("shape {:?}, expected [layers, heads, {}, {nk}] ({} queries in `{qk}`)", rows.shape, query_idx.len(), query_idx.len()),
+        ),
     }
 }
 
@@ -319,9 +441,36 @@ pub struct SafetensorsFile {
 impl SafetensorsFile {
     pub fn open(path: &Path) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        Self::from_bytes(path, bytes)
+    }
+
+    /// A file already in memory; `path` names it in errors.
+    pub fn from_bytes(path: &Path, bytes: Vec<u8>) -> Result<Self> {
         safetensors::SafeTensors::deserialize(&bytes)
             .map_err(|e| Error::file(path, format!("not a safetensors file: {e}")))?;
         Ok(Self { path: path.to_path_buf(), bytes })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// An error about this file.
+    pub fn error(&self, msg: impl Into<String>) -> Error {
+        Error::file(&self.path, msg.into())
+    }
+
+    /// The warning for an optional tensor left out.
+    fn dropped(&self, key: &str, why: String) -> String {
+        format!("{}: `{key}` dropped: {why}", self.path.display())
+    }
+
+    /// An integer tensor as indices: every value must be ≥ 0 (and fit in `usize`).
+    pub fn indices(&self, key: &str) -> Result<Vec<usize>> {
+        self.i32(key)?
+            .into_iter()
+            .map(|v| usize::try_from(v).map_err(|_| self.error(format!("`{key}` holds {v}, expected an index ≥ 0"))))
+            .collect()
     }
 
     fn st(&self) -> safetensors::SafeTensors<'_> {
@@ -358,8 +507,11 @@ impl SafetensorsFile {
             Dtype::I64 => v
                 .data()
                 .chunks_exact(8)
-                .map(|b| i64::from_le_bytes(b.try_into().expect("8 bytes")) as i32)
-                .collect(),
+                .map(|b| {
+                    let wide = i64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]);
+                    i32::try_from(wide).map_err(|_| self.error(format!("`{key}` holds {wide}, beyond 32-bit integers")))
+                })
+                .collect::<Result<Vec<i32>>>()?,
             other => return Err(Error::file(&self.path, format!("`{key}` has dtype {other:?}, expected an integer type"))),
         };
         Ok(Some(data))

@@ -10,6 +10,10 @@ use std::path::{Path, PathBuf};
 use d2viz::checkpoint::{self, Checkpoint, Format, HfCache, config_from_ctor, config_from_json};
 use d2viz::config::{ConfMode, DepthMode, HeadType, ModelConfig};
 
+// Counts each thread's heap (the fan-out test bounds what a hostile file makes the loader allocate).
+#[global_allocator]
+static ALLOC: d2viz::fuzz::CountingAlloc = d2viz::fuzz::CountingAlloc;
+
 const PUBLIC: &str = "tests/fixtures/public";
 const GENERATED: &str = "tests/fixtures/checkpoints";
 
@@ -637,6 +641,114 @@ fn hostile_pickles_are_bounded() {
         let e = error_of(checkpoint::open(&s.pth(&format!("{name}.pth"), &bytes, &[])));
         assert!(e.contains("data.pkl: pickle byte"), "{name}: {e}");
     }
+}
+
+/// A pickle whose memo is reused far more often than a real one: `build` appends to a list
+/// under `args.junk` (its items are walked for placeholders, not loaded); `model` holds `w`.
+fn fan_out_pickle(build: impl FnOnce(&mut Pickle), model: impl FnOnce(&mut Pickle)) -> Vec<u8> {
+    checkpoint_pickle(
+        |a| {
+            a.str("junk").op(b']').op(b'(');
+            build(a);
+            a.op(b'e');
+        },
+        model,
+    )
+}
+
+/// `memo[0] = _rebuild_tensor_v2`, `memo[1] = (storage '0' of 4 floats, 0, size, stride, False, OrderedDict())`
+/// with `size = stride = memo[2]`, a tuple of `rank` ones.
+fn memoised_rebuild(p: &mut Pickle, rank: usize) {
+    p.global("torch._utils", "_rebuild_tensor_v2").op(b'q').op(0).op(b'0');
+    p.op(b'(').op(b'(').str("storage").global("torch", "FloatStorage").str("0").str("cpu").int(4).op(b't').op(b'Q');
+    p.int(0).op(b'(');
+    for _ in 0..rank {
+        p.op(b'K').op(1);
+    }
+    p.op(b't').op(b'q').op(2).op(b'h').op(2).op(0x89);
+    p.global("collections", "OrderedDict").op(b')').op(b'R');
+    p.op(b't').op(b'q').op(1).op(b'0');
+}
+
+/// Issue 8 item 1: what the unpickler builds is bounded by the file's size however often a
+/// memoised value is reused. Each file here asks for gigabytes through the memo; the heap
+/// this thread uses while opening it must stay within 16× the file (plus 4 MiB), and an
+/// allocation past 512 MiB aborts the test binary (as it did before the fix, within a second).
+#[test]
+fn memo_fan_out_is_bounded_by_the_file_size() {
+    assert!(d2viz::fuzz::is_counting(), "the counting allocator is this binary's allocator");
+    let s = Scratch::new("fanout");
+    let w = f32_bytes(&[1.0, 2.0, 3.0, 4.0]);
+    let small_w = |m: &mut Pickle| {
+        m.str("w").tensor("FloatStorage", "0", 4, 0, &[4], &[1]);
+    };
+    let measured = |name: &str, pickle: Vec<u8>| {
+        let path = s.pth(name, &pickle, &[("0", w.clone())]);
+        let len = std::fs::metadata(&path).unwrap().len() as usize;
+        let (result, peak) = d2viz::fuzz::measure(512 << 20, || checkpoint::open(&path));
+        eprintln!("{name}: {len} bytes, heap peak {peak}");
+        assert!(peak <= 16 * len + (4 << 20), "{name}: {peak} bytes of heap for a {len}-byte file");
+        result
+    };
+
+    // The issue's file: one tensor rebuilt 10^6 times from one memoised 100 000-element size
+    // tuple (1.6 MB built per 5-byte REDUCE). The rank is refused as the tensor is rebuilt.
+    let pickle = fan_out_pickle(
+        |a| {
+            memoised_rebuild(a, 100_000);
+            for _ in 0..1_000_000 {
+                a.op(b'h').op(0).op(b'h').op(1).op(b'R');
+            }
+        },
+        small_w,
+    );
+    let e = error_of(measured("rank.pth", pickle));
+    assert!(e.contains("rank.pth") && e.contains("100000 dimensions (at most 64)"), "{e}");
+
+    // The same with a rank the loader accepts: the dimensions it copies run out of budget.
+    let pickle = fan_out_pickle(
+        |a| {
+            memoised_rebuild(a, 64);
+            for _ in 0..1_000_000 {
+                a.op(b'h').op(0).op(b'h').op(1).op(b'R');
+            }
+        },
+        small_w,
+    );
+    let e = error_of(measured("budget.pth", pickle));
+    assert!(e.contains("rebuilds more than") && e.contains("a memoised value used over and over"), "{e}");
+
+    // A 1 MB storage key shared by 10^5 persistent ids, a 1 MB global name reduced 10^5
+    // times, and 10^5 state-dict entries under one 1 MB key, all one strided tensor: shared,
+    // not copied, so the file loads.
+    let key = "k".repeat(1 << 20);
+    let pickle = checkpoint_pickle(
+        |a| {
+            a.str("junk").op(b']').op(b'(');
+            a.op(b'(').str("storage").global("torch", "FloatStorage").str(&key).str("cpu").int(4).op(b't').op(b'q').op(0).op(b'0');
+            for _ in 0..100_000 {
+                a.op(b'h').op(0).op(b'Q');
+            }
+            a.global("evil", &key).op(b'q').op(1).op(b'0').op(b')').op(b'q').op(2).op(b'0');
+            for _ in 0..100_000 {
+                a.op(b'h').op(1).op(b'h').op(2).op(b'R');
+            }
+            a.op(b'e');
+        },
+        |m| {
+            m.str(&key).op(b'q').op(4).tensor("FloatStorage", "0", 4, 0, &[2, 2], &[1, 2]).op(b'q').op(3);
+            for _ in 0..100_000 {
+                m.op(b'h').op(4).op(b'h').op(3);
+            }
+            small_w(m);
+        },
+    );
+    let c = measured("shared.pth", pickle);
+    let c = c.unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(values(&c, "w"), [1.0, 2.0, 3.0, 4.0]);
+    assert_eq!(values(&c, &key), [1.0, 3.0, 2.0, 4.0]);
+    assert!(c.warnings.iter().any(|w| w.contains("`args.junk[100000]` and 99999 more places") && w.contains("`evil.kkk")), "{:?}", c.warnings);
+    assert!(c.warnings.iter().all(|w| w.len() < 400), "{:?}", c.warnings.iter().map(String::len).collect::<Vec<_>>());
 }
 
 #[test]

@@ -184,7 +184,26 @@ fn read_config(path: &Path) -> Result<(crate::config::ModelConfig, Vec<String>)>
 }
 
 fn load_safetensors(source: &Path, file: &Path, map: Arc<Mmap>, config: &Path) -> Result<Checkpoint> {
-    let (config, mut warnings) = read_config(config)?;
+    let config = read_config(config)?;
+    weights_with_config(source, file, map, config)
+}
+
+/// The hub layout from a `config.json` text and a mapped `model.safetensors` (fuzzing: both in
+/// memory); `source` names them in errors.
+pub(super) fn from_parts(source: &Path, config_json: &str, map: Arc<Mmap>) -> Result<Checkpoint> {
+    let config = config_from_json(config_json).map_err(|e| match e {
+        Error::Config(msg) => Error::Config(format!("{}: {msg}", source.join(CONFIG).display())),
+        other => other,
+    })?;
+    weights_with_config(source, &source.join(WEIGHTS), map, config)
+}
+
+fn weights_with_config(
+    source: &Path,
+    file: &Path,
+    map: Arc<Mmap>,
+    (config, mut warnings): (crate::config::ModelConfig, Vec<String>),
+) -> Result<Checkpoint> {
     let (header_len, metadata) = SafeTensors::read_metadata(&map)
         .map_err(|e| Error::file(file, format!("not a valid safetensors file ({e})")))?;
     let data_start = 8 + header_len;

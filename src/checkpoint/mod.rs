@@ -98,6 +98,37 @@ fn open_file(path: &Path) -> Result<Checkpoint> {
     Err(Error::file(path, "not a checkpoint: expected a torch.save .pth (zip or legacy) or a .safetensors file"))
 }
 
+/// The loaders on bytes already in memory, copied into an anonymous map (the fuzz targets).
+/// `name` stands for the file in errors.
+#[doc(hidden)]
+pub mod in_memory {
+    use super::*;
+
+    fn anon_map(name: &Path, bytes: &[u8]) -> Result<Arc<Mmap>> {
+        if bytes.is_empty() {
+            return Err(Error::file(name, "empty file"));
+        }
+        let mut map = memmap2::MmapMut::map_anon(bytes.len()).map_err(|e| Error::io(name, e))?;
+        map.copy_from_slice(bytes);
+        Ok(Arc::new(map.make_read_only().map_err(|e| Error::io(name, e))?))
+    }
+
+    /// A `.pth` (zip or legacy stream) as [`open`] reads it.
+    pub fn pth(name: &str, bytes: &[u8]) -> Result<Checkpoint> {
+        let path = Path::new(name);
+        let map = anon_map(path, bytes)?;
+        let loaded = pth::read(path, map)?;
+        let (config, tensors, warnings) = pth::checkpoint(path, &loaded)?;
+        Ok(Checkpoint { source: path.to_path_buf(), format: Format::Pth, config, tensors, warnings })
+    }
+
+    /// A hub folder `name` holding `config_json` and `weights` (`model.safetensors`).
+    pub fn hub(name: &str, config_json: &str, weights: &[u8]) -> Result<Checkpoint> {
+        let dir = Path::new(name);
+        hub::from_parts(dir, config_json, anon_map(&dir.join("model.safetensors"), weights)?)
+    }
+}
+
 /// Memory-map a whole file read-only.
 fn map_file(path: &Path) -> Result<Arc<Mmap>> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
@@ -147,6 +178,15 @@ impl TensorStore {
 
     pub fn insert(&mut self, key: impl Into<String>, t: StoredTensor) {
         self.tensors.insert(key.into(), t);
+    }
+
+    /// [`Self::insert`] that copies `key` only when it is new (a hostile pickle can list one
+    /// huge memoised key many times).
+    pub fn set(&mut self, key: &str, t: StoredTensor) {
+        match self.tensors.get_mut(key) {
+            Some(slot) => *slot = t,
+            None => self.insert(key, t),
+        }
     }
 
     pub fn insert_owned(&mut self, key: impl Into<String>, t: HostTensor) {

@@ -7,14 +7,30 @@
 //! rebuilds, `OrderedDict`, `argparse.Namespace`, `_codecs.encode`) with our own code and turn
 //! every other call into a [`Node::Call`] placeholder. Nothing in the file is ever executed.
 //!
-//! Memory is bounded by the pickle's length (at most one node per opcode, every length field is
-//! checked against the bytes left) and nesting by [`MAX_DEPTH`], so hostile input can't recurse.
+//! Memory is bounded by the pickle's length, however its memo is reused: at most one node per
+//! opcode (constants are shared), every length field is checked against the bytes left, strings
+//! and storages are shared (`Arc`) instead of copied when a memoised value is used again, and
+//! what a memoised value can make us build over and over (tensor dimensions, joined global
+//! names, messages) is charged to a budget of [`BUILT_PER_BYTE`] values per pickle byte. A tensor
+//! is checked as it is rebuilt: at most [`MAX_RANK`] dimensions and an element count that fits.
+//! Nesting is bounded by [`MAX_DEPTH`], so hostile input can't
+//! recurse either.
 
 use std::collections::HashMap;
+use std::sync::Arc;
 
 /// Deepest MARK nesting accepted, and deepest walk over the result. Python's own pickler stops
 /// near 1000 levels (its recursion limit); torch checkpoints nest fewer than ten.
 pub(crate) const MAX_DEPTH: usize = 512;
+
+/// Most dimensions a rebuilt tensor may have (torch itself stops at 64 in most kernels).
+pub(crate) const MAX_RANK: usize = 64;
+/// Derived values (tensor dimensions, bytes of joined names and messages) one pickle byte may
+/// pay for, plus [`BUILT_SLACK`]: a real checkpoint needs well under one per byte.
+pub(crate) const BUILT_PER_BYTE: usize = 1;
+const BUILT_SLACK: usize = 1 << 16;
+/// Longest piece of a file-supplied string quoted in a message.
+const QUOTE: usize = 64;
 
 pub(crate) type Id = usize;
 
@@ -22,9 +38,9 @@ pub(crate) type Id = usize;
 #[derive(Clone, Debug, PartialEq)]
 pub(crate) struct StorageRef {
     /// The storage class, e.g. `torch.FloatStorage`.
-    pub class: String,
+    pub class: Arc<str>,
     /// The archive key of the storage data (`data/<key>` in a zip, the key list in legacy files).
-    pub key: String,
+    pub key: Arc<str>,
     /// Elements of the whole storage.
     pub numel: u64,
     /// Legacy view storages: (element offset, elements) inside the root storage.
@@ -34,7 +50,7 @@ pub(crate) struct StorageRef {
 /// A tensor as `_rebuild_tensor_v2` describes it, all in elements of its storage.
 #[derive(Clone, Debug, PartialEq)]
 pub(crate) struct TensorRef {
-    pub storage: StorageRef,
+    pub storage: Arc<StorageRef>,
     pub offset: u64,
     pub size: Vec<u64>,
     pub stride: Vec<u64>,
@@ -49,7 +65,7 @@ pub(crate) enum Node {
     BigInt(Vec<u8>),
     /// A float (its value is never needed).
     Float,
-    Str(String),
+    Str(Arc<str>),
     /// Bytes (their content is never needed).
     Bytes,
     List(Vec<Id>),
@@ -59,15 +75,15 @@ pub(crate) enum Node {
     /// An `argparse.Namespace`; BUILD sets its attribute dict.
     Namespace(Option<Id>),
     /// A class or function reference (`module.name`), never called.
-    Global(String),
+    Global(Arc<str>),
     /// A call we did not make: `func(*args)` kept inert (its arguments are never looked at).
     Call {
         func: Id,
     },
     /// A persistent id that is not a storage.
     PersistentId,
-    Storage(StorageRef),
-    Tensor(TensorRef),
+    Storage(Arc<StorageRef>),
+    Tensor(Box<TensorRef>),
     /// A known callable given arguments we cannot use (why).
     Invalid(String),
 }
@@ -142,11 +158,26 @@ impl Pickle {
 /// Run one pickle starting at `start`; returns it and the offset just past its STOP.
 /// Errors are messages to be prefixed with the file name.
 pub(crate) fn load(data: &[u8], start: usize) -> Result<(Pickle, usize), String> {
-    let mut m =
-        Machine { data, pos: start, nodes: Vec::new(), stack: Vec::new(), marks: Vec::new(), memo: HashMap::new() };
+    let budget = data.len().saturating_sub(start).saturating_mul(BUILT_PER_BYTE).saturating_add(BUILT_SLACK);
+    let mut m = Machine {
+        data,
+        pos: start,
+        nodes: vec![Node::None, Node::Bool(false), Node::Bool(true), Node::Tuple(Vec::new())],
+        stack: Vec::new(),
+        marks: Vec::new(),
+        memo: HashMap::new(),
+        small_ints: [None; 256],
+        budget,
+    };
     let root = m.run().map_err(|e| format!("pickle byte {}: {e}", m.pos))?;
     Ok((Pickle { nodes: m.nodes, root }, m.pos))
 }
+
+/// Shared immutable constants, the first nodes of every pickle.
+const NONE: Id = 0;
+const FALSE: Id = 1;
+const TRUE: Id = 2;
+const EMPTY_TUPLE: Id = 3;
 
 struct Machine<'a> {
     data: &'a [u8],
@@ -155,6 +186,10 @@ struct Machine<'a> {
     stack: Vec<Id>,
     marks: Vec<usize>,
     memo: HashMap<u64, Id>,
+    /// BININT1 values seen so far, shared like the constants.
+    small_ints: [Option<Id>; 256],
+    /// Derived values left to build (see [`BUILT_PER_BYTE`]).
+    budget: usize,
 }
 
 type Step<T = ()> = Result<T, String>;
@@ -190,16 +225,24 @@ impl<'a> Machine<'a> {
                     let top = *self.stack.last().ok_or("DUP on an empty stack")?;
                     self.stack.push(top);
                 }
-                b'N' => self.push(Node::None),
-                0x88 => self.push(Node::Bool(true)),
-                0x89 => self.push(Node::Bool(false)),
+                b'N' => self.stack.push(NONE),
+                0x88 => self.stack.push(TRUE),
+                0x89 => self.stack.push(FALSE),
                 b'J' => {
                     let v = i32::from_le_bytes(self.array()?);
                     self.push(Node::Int(v.into()))
                 }
                 b'K' => {
                     let v = self.u8()?;
-                    self.push(Node::Int(v.into()))
+                    let id = match self.small_ints[usize::from(v)] {
+                        Some(id) => id,
+                        None => {
+                            let id = self.add(Node::Int(v.into()));
+                            self.small_ints[usize::from(v)] = Some(id);
+                            id
+                        }
+                    };
+                    self.stack.push(id)
                 }
                 b'M' => {
                     let v = u16::from_le_bytes(self.array()?);
@@ -234,8 +277,8 @@ impl<'a> Machine<'a> {
                 // py2 str (BINSTRING, SHORT_BINSTRING): bytes, read as latin-1 text
                 b'T' | b'U' => {
                     let n = if op == b'T' { self.len32()? } else { usize::from(self.u8()?) };
-                    let text = self.take(n)?.iter().map(|&b| char::from(b)).collect();
-                    self.push(Node::Str(text))
+                    let text: String = self.take(n)?.iter().map(|&b| char::from(b)).collect();
+                    self.push(Node::Str(text.into()))
                 }
                 b'B' | b'C' | 0x8e | 0x96 => {
                     let n = match op {
@@ -248,7 +291,7 @@ impl<'a> Machine<'a> {
                 }
                 b'}' => self.push(Node::Dict(Vec::new())),
                 b']' | 0x8f => self.push(Node::List(Vec::new())),
-                b')' => self.push(Node::Tuple(Vec::new())),
+                b')' => self.stack.push(EMPTY_TUPLE),
                 b't' => {
                     let items = self.pop_mark()?;
                     self.push(Node::Tuple(items))
@@ -290,22 +333,22 @@ impl<'a> Machine<'a> {
                 b'c' => {
                     let module = self.line()?;
                     let name = self.line()?;
-                    self.push(Node::Global(format!("{module}.{name}")))
+                    self.push(Node::Global(format!("{module}.{name}").into()))
                 }
                 0x93 => {
                     let name = self.pop()?;
                     let module = self.pop()?;
-                    match (&self.nodes[module], &self.nodes[name]) {
-                        (Node::Str(m), Node::Str(n)) => {
-                            let g = format!("{m}.{n}");
-                            self.push(Node::Global(g))
-                        }
+                    let g = match (&self.nodes[module], &self.nodes[name]) {
+                        (Node::Str(m), Node::Str(n)) => format!("{m}.{n}"),
                         _ => return Err("STACK_GLOBAL needs two strings".into()),
-                    }
+                    };
+                    // memoised strings can be joined again and again: a built value
+                    self.charge(g.len())?;
+                    self.push(Node::Global(g.into()))
                 }
                 b'Q' => {
                     let pid = self.pop()?;
-                    let node = self.persistent(pid);
+                    let node = self.persistent(pid)?;
                     self.push(node)
                 }
                 b'P' => {
@@ -315,7 +358,7 @@ impl<'a> Machine<'a> {
                 b'R' => {
                     let args = self.pop()?;
                     let func = self.pop()?;
-                    let id = self.reduce(func, args, 0);
+                    let id = self.reduce(func, args, 0)?;
                     self.stack.push(id);
                 }
                 0x81 | 0x92 => {
@@ -325,8 +368,8 @@ impl<'a> Machine<'a> {
                     self.pop()?; // the constructor arguments, never used
                     let cls = self.pop()?;
                     let node = match &self.nodes[cls] {
-                        Node::Global(g) if g == "argparse.Namespace" => Node::Namespace(None),
-                        Node::Global(g) if g == "collections.OrderedDict" => Node::Dict(Vec::new()),
+                        Node::Global(g) if &**g == "argparse.Namespace" => Node::Namespace(None),
+                        Node::Global(g) if &**g == "collections.OrderedDict" => Node::Dict(Vec::new()),
                         _ => Node::Call { func: cls },
                     };
                     self.push(node)
@@ -368,6 +411,27 @@ impl<'a> Machine<'a> {
     fn add(&mut self, node: Node) -> Id {
         self.nodes.push(node);
         self.nodes.len() - 1
+    }
+
+    /// Pay for `n` derived values; an error once the pickle asks for more than its size allows.
+    fn charge(&mut self, n: usize) -> Step {
+        match self.budget.checked_sub(n) {
+            Some(left) => {
+                self.budget = left;
+                Ok(())
+            }
+            None => Err(format!(
+                "the pickle rebuilds more than {} values from its {} bytes (a memoised value used over and over?)",
+                self.data.len().saturating_mul(BUILT_PER_BYTE).saturating_add(BUILT_SLACK),
+                self.data.len()
+            )),
+        }
+    }
+
+    /// `Node::Invalid(why)`, its message paid for.
+    fn invalid(&mut self, why: String) -> Step<Node> {
+        self.charge(why.len())?;
+        Ok(Node::Invalid(why))
     }
 
     fn push(&mut self, node: Node) {
@@ -460,8 +524,8 @@ impl<'a> Machine<'a> {
 
     fn push_str(&mut self, n: usize) -> Step {
         let bytes = self.take(n)?;
-        let text = std::str::from_utf8(bytes).map_err(|_| "string is not UTF-8")?.to_string();
-        self.push(Node::Str(text));
+        let text = std::str::from_utf8(bytes).map_err(|_| "string is not UTF-8")?;
+        self.push(Node::Str(text.into()));
         Ok(())
     }
 
@@ -481,35 +545,38 @@ impl<'a> Machine<'a> {
     }
 
     /// torch's persistent ids: `('storage', storage_class, key, location, numel[, view_metadata])`.
-    fn persistent(&self, pid: Id) -> Node {
+    /// The class and key strings are shared with their nodes, never copied.
+    fn persistent(&mut self, pid: Id) -> Step<Node> {
         let Node::Tuple(items) = &self.nodes[pid] else {
-            return Node::PersistentId;
+            return Ok(Node::PersistentId);
         };
         let str_at = |i: usize| match items.get(i).map(|&id| &self.nodes[id]) {
-            Some(Node::Str(s)) => Some(s.as_str()),
+            Some(Node::Str(s)) => Some(s.clone()),
             _ => None,
         };
-        if str_at(0) != Some("storage") || !(5..=6).contains(&items.len()) {
-            return Node::PersistentId;
+        if str_at(0).as_deref() != Some("storage") || !(5..=6).contains(&items.len()) {
+            return Ok(Node::PersistentId);
         }
         let Node::Global(class) = &self.nodes[items[1]] else {
-            return Node::Invalid("a storage whose type is not a class reference".into());
+            return self.invalid("a storage whose type is not a class reference".into());
         };
+        let class = class.clone();
         let Some(key) = str_at(2) else {
-            return Node::Invalid("a storage whose key is not a string".into());
+            return self.invalid("a storage whose key is not a string".into());
         };
-        let Some(numel) = self.uint(items[4]) else {
-            return Node::Invalid(format!("storage `{key}` with a bad element count"));
+        let (numel, view) = (self.uint(items[4]), items.get(5).copied());
+        let Some(numel) = numel else {
+            return self.invalid(format!("storage `{}` with a bad element count", quote(&key)));
         };
-        let view = match items.get(5).map(|&id| &self.nodes[id]) {
+        let view = match view.map(|id| &self.nodes[id]) {
             None | Some(Node::None) => None,
             Some(Node::Tuple(v)) if v.len() == 3 => match (self.uint(v[1]), self.uint(v[2])) {
                 (Some(off), Some(len)) => Some((off, len)),
-                _ => return Node::Invalid(format!("storage `{key}` with a bad view")),
+                _ => return self.invalid(format!("storage `{}` with a bad view", quote(&key))),
             },
-            Some(_) => return Node::Invalid(format!("storage `{key}` with a bad view")),
+            Some(_) => return self.invalid(format!("storage `{}` with a bad view", quote(&key))),
         };
-        Node::Storage(StorageRef { class: class.clone(), key: key.to_string(), numel, view })
+        Ok(Node::Storage(Arc::new(StorageRef { class, key, numel, view })))
     }
 
     fn uint(&self, id: Id) -> Option<u64> {
@@ -527,60 +594,106 @@ impl<'a> Machine<'a> {
     }
 
     /// REDUCE: the known callables, interpreted by us; anything else becomes a placeholder.
-    fn reduce(&mut self, func: Id, args: Id, depth: usize) -> Id {
-        let Node::Global(name) = &self.nodes[func] else {
-            return self.add(Node::Call { func });
+    /// Only the first few arguments are looked at, so a huge memoised argument tuple costs nothing.
+    fn reduce(&mut self, func: Id, args: Id, depth: usize) -> Step<Id> {
+        #[derive(PartialEq)]
+        enum Known {
+            OrderedDict,
+            Namespace,
+            RebuildTensor,
+            RebuildParameter,
+            FromType,
+            CodecsEncode,
+            Other,
+        }
+        let known = match &self.nodes[func] {
+            Node::Global(name) => match &**name {
+                "collections.OrderedDict" => Known::OrderedDict,
+                "argparse.Namespace" => Known::Namespace,
+                "torch._utils._rebuild_tensor_v2" | "torch._utils._rebuild_tensor" => Known::RebuildTensor,
+                "torch._utils._rebuild_parameter" | "torch._utils._rebuild_parameter_with_state" => Known::RebuildParameter,
+                "torch._tensor._rebuild_from_type_v2" => Known::FromType,
+                "_codecs.encode" => Known::CodecsEncode,
+                _ => Known::Other,
+            },
+            _ => return Ok(self.add(Node::Call { func })),
         };
-        let name = name.clone();
-        let items = match &self.nodes[args] {
-            Node::Tuple(items) => items.clone(),
-            _ => Vec::new(),
+        let (count, first) = match &self.nodes[args] {
+            Node::Tuple(items) => {
+                let mut first = [None; 4];
+                first.iter_mut().zip(items).for_each(|(f, &id)| *f = Some(id));
+                (items.len(), first)
+            }
+            _ => (0, [None; 4]),
         };
-        let node = match name.as_str() {
-            "collections.OrderedDict" if items.is_empty() => Node::Dict(Vec::new()),
-            "argparse.Namespace" if items.is_empty() => Node::Namespace(None),
-            "torch._utils._rebuild_tensor_v2" | "torch._utils._rebuild_tensor" => self.rebuild_tensor(&items),
-            "torch._utils._rebuild_parameter" | "torch._utils._rebuild_parameter_with_state" => match items.first() {
-                Some(&data) if matches!(self.nodes[data], Node::Tensor(_)) => return data,
-                _ => Node::Invalid("a parameter without tensor data".into()),
+        let node = match known {
+            Known::OrderedDict if count == 0 => Node::Dict(Vec::new()),
+            Known::Namespace if count == 0 => Node::Namespace(None),
+            Known::RebuildTensor => self.rebuild_tensor(count, first)?,
+            Known::RebuildParameter => match first[0] {
+                Some(data) if matches!(self.nodes[data], Node::Tensor(_)) => return Ok(data),
+                _ => self.invalid("a parameter without tensor data".into())?,
             },
             // tensor subclasses: `_rebuild_from_type_v2(func, type, args, state)`; the type only
             // changes the Python class, the data comes from `func(*args)`
-            "torch._tensor._rebuild_from_type_v2" if items.len() >= 3 && depth < 4 => {
-                return self.reduce(items[0], items[2], depth + 1);
+            Known::FromType if count >= 3 && depth < 4 => {
+                let (Some(f), Some(a)) = (first[0], first[2]) else { unreachable!("count >= 3") };
+                return self.reduce(f, a, depth + 1);
             }
             // protocol 2 pickles `bytes` as `_codecs.encode(text, 'latin1')`: plain data
-            "_codecs.encode" => Node::Bytes,
+            Known::CodecsEncode => Node::Bytes,
             _ => Node::Call { func },
         };
-        self.add(node)
+        Ok(self.add(node))
     }
 
-    fn rebuild_tensor(&self, items: &[Id]) -> Node {
-        if items.len() < 4 {
-            return Node::Invalid("_rebuild_tensor_v2 with fewer than 4 arguments".into());
-        }
-        let storage = match &self.nodes[items[0]] {
-            Node::Storage(s) => s.clone(),
-            _ => return Node::Invalid("_rebuild_tensor_v2 without a storage".into()),
+    /// `_rebuild_tensor_v2(storage, offset, size, stride, ...)`, checked as it is rebuilt: rank
+    /// at most [`MAX_RANK`] (else the whole load fails), an element count that fits in 64 bits.
+    /// A size or stride tuple is copied, so its length is charged to the budget. Whether the
+    /// tensor fits its storage is checked where it is used (`pth::tensor`, naming its key).
+    fn rebuild_tensor(&mut self, count: usize, args: [Option<Id>; 4]) -> Step<Node> {
+        let [Some(storage), Some(offset), Some(size), Some(stride)] = args else {
+            return self.invalid("_rebuild_tensor_v2 with fewer than 4 arguments".into());
         };
-        let (Some(offset), Some(size), Some(stride)) =
-            (self.uint(items[1]), self.uints(items[2]), self.uints(items[3]))
-        else {
-            return Node::Invalid(format!(
-                "_rebuild_tensor_v2 on storage `{}` with a bad offset, size or stride",
-                storage.key
-            ));
+        debug_assert!(count >= 4);
+        let storage = match &self.nodes[storage] {
+            Node::Storage(s) => s.clone(),
+            _ => return self.invalid("_rebuild_tensor_v2 without a storage".into()),
+        };
+        let key = quote(&storage.key);
+        let rank = |id: Id| match &self.nodes[id] {
+            Node::Tuple(items) | Node::List(items) => Some(items.len()),
+            _ => None,
+        };
+        if let Some(r) = rank(size).filter(|&r| r > MAX_RANK) {
+            return Err(format!("a tensor on storage `{key}` with {r} dimensions (at most {MAX_RANK})"));
+        }
+        if let Some(r) = rank(stride).filter(|&r| r > MAX_RANK) {
+            return Err(format!("a tensor on storage `{key}` with {r} strides (at most {MAX_RANK})"));
+        }
+        self.charge(rank(size).unwrap_or(0) + rank(stride).unwrap_or(0))?;
+        let (Some(offset), Some(size), Some(stride)) = (self.uint(offset), self.uints(size), self.uints(stride)) else {
+            return self.invalid(format!("_rebuild_tensor_v2 on storage `{key}` with a bad offset, size or stride"));
         };
         if size.len() != stride.len() {
-            return Node::Invalid(format!(
-                "_rebuild_tensor_v2 on storage `{}`: {} sizes but {} strides",
-                storage.key,
+            return self.invalid(format!(
+                "_rebuild_tensor_v2 on storage `{key}`: {} sizes but {} strides",
                 size.len(),
                 stride.len()
             ));
         }
-        Node::Tensor(TensorRef { storage, offset, size, stride })
+        if size.iter().try_fold(1u64, |acc, &n| acc.checked_mul(n)).is_none() {
+            return self.invalid(format!("a tensor on storage `{key}` of shape {size:?}: its element count overflows"));
+        }
+        Ok(Node::Tensor(Box::new(TensorRef { storage, offset, size, stride })))
+    }
+}
+
+/// A file-supplied string for a message: at most [`QUOTE`] characters.
+pub(crate) fn quote(s: &str) -> std::borrow::Cow<'_, str> {
+    match s.char_indices().nth(QUOTE) {
+        None => s.into(),
+        Some((end, _)) => format!("{}…", &s[..end]).into(),
     }
 }
 

@@ -13,7 +13,7 @@ use std::sync::Arc;
 use memmap2::Mmap;
 use zip::CompressionMethod;
 
-use super::pickle::{self, Id, MAX_DEPTH, Node, Pickle, TensorRef};
+use super::pickle::{self, Id, MAX_DEPTH, Node, Pickle, TensorRef, quote};
 use super::{Dtype, StoredTensor, TensorStore, config_from_ctor};
 use crate::config::ModelConfig;
 use crate::error::{Error, Result};
@@ -24,6 +24,10 @@ const LEGACY_MAGIC: [u8; 10] = [0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 
 const LEGACY_PROTOCOL: i64 = 1001;
 /// Placeholder and nesting notes kept per checkpoint; the rest are counted.
 const MAX_NOTES: usize = 12;
+/// Strided views are copied at load; all copies together may take this many times the file.
+const MAX_COPIES_PER_BYTE: usize = 4;
+/// Longest path shown in a placeholder note.
+const MAX_PATH: usize = 160;
 
 pub(super) fn is_zip(map: &[u8]) -> bool {
     map.starts_with(b"PK\x03\x04") || map.starts_with(b"PK\x05\x06")
@@ -142,28 +146,33 @@ fn read_legacy(path: &Path, map: Arc<Mmap>) -> Result<Loaded> {
         .nodes
         .iter()
         .filter_map(|n| match n {
-            Node::Storage(s) => Some((s.key.as_str(), s.class.as_str())),
+            Node::Storage(s) => Some((&*s.key, &*s.class)),
             _ => None,
         })
         .collect();
     let mut storages = HashMap::new();
     for &id in key_ids {
         let key = keys.str(id).ok_or_else(|| legacy("a storage key is not a string".into()))?;
-        let class = classes.get(key).ok_or_else(|| legacy(format!("storage `{key}` is listed but never used")))?;
-        let (_, elem) =
-            storage_kind(class).ok_or_else(|| legacy(format!("storage `{key}` has unknown type `{class}`")))?;
+        let key_text = quote(key);
+        let class = classes.get(key).ok_or_else(|| legacy(format!("storage `{key_text}` is listed but never used")))?;
+        let (_, elem) = storage_kind(class)
+            .ok_or_else(|| legacy(format!("storage `{key_text}` has unknown type `{}`", quote(class))))?;
         let header: [u8; 8] = map
-            .get(pos..pos + 8)
+            .get(pos..pos.saturating_add(8))
             .and_then(|b| b.try_into().ok())
-            .ok_or_else(|| legacy(format!("truncated before storage `{key}`")))?;
+            .ok_or_else(|| legacy(format!("truncated before storage `{key_text}`")))?;
         let count = if big_endian { u64::from_be_bytes(header) } else { u64::from_le_bytes(header) };
         let start = pos + 8;
         let len = usize::try_from(count)
             .ok()
             .and_then(|c| c.checked_mul(elem))
             .filter(|len| start.checked_add(*len).is_some_and(|end| end <= map.len()))
-            .ok_or_else(|| legacy(format!("storage `{key}` declares {count} elements, past the end of the file")))?;
-        storages.insert(key.to_string(), Ok((start, len)));
+            .ok_or_else(|| legacy(format!("storage `{key_text}` declares {count} elements, past the end of the file")))?;
+        // a key listed again (the same memoised string) must not be copied again
+        match storages.get_mut(key) {
+            Some(range) => *range = Ok((start, len)),
+            None => drop(storages.insert(key.to_string(), Ok((start, len)))),
+        }
         pos = start + len;
     }
     Ok(Loaded { pickle, what: "legacy pickle".into(), map, storages, big_endian })
@@ -239,21 +248,64 @@ fn state_dict(
         };
         return Err(bad(format!("`{name}` is {}, expected a state dict of tensors{hint}", p.describe(dict))));
     };
+    // One tensor node listed under many keys is resolved once and shared; strided copies are
+    // bounded in all by the file's size (a view's copy is at most its storage).
+    let mut resolved: HashMap<Id, Option<StoredTensor>> = HashMap::new();
+    let mut copied = 0usize;
+    let copy_budget = l.map.len().saturating_mul(MAX_COPIES_PER_BYTE);
+    let mut skipped = 0usize;
+    // A key node listed again replaces its value (Python's dict); comparing a huge memoised
+    // key with itself at every listing would cost its length each time.
+    let mut last: HashMap<Id, Id> = HashMap::new();
+    let mut order = Vec::new();
     for &(k, v) in items {
+        if last.insert(k, v).is_none() {
+            order.push(k);
+        }
+    }
+    for k in order {
+        let v = last[&k];
         let key = p.str(k).ok_or_else(|| bad(format!("`{name}` has a key that is {}, not a string", p.describe(k))))?;
         let Node::Tensor(t) = p.node(v) else {
-            return Err(bad(format!("key `{key}`: {} where a tensor is expected", p.describe(v))));
+            return Err(bad(format!("key `{}`: {} where a tensor is expected", quote(key), p.describe(v))));
         };
-        match tensor(l, t).map_err(|e| bad(format!("key `{key}`: {e}")))? {
-            Some(stored) => tensors.insert(key, stored),
-            None => warnings.push(format!(
-                "key `{key}`: {} tensor skipped (the network reads floating-point weights only)",
-                storage_kind(&t.storage.class).map_or("non-float", |(kind, _)| match kind {
-                    Kind::Float(_) => "float",
-                    Kind::Other(name) => name,
-                })
-            )),
+        let stored = match resolved.get(&v) {
+            Some(s) => s.clone(),
+            None => {
+                let s = tensor(l, t).map_err(|e| bad(format!("key `{}`: {e}", quote(key))))?;
+                if let Some(st) = s.as_ref().filter(|st| !st.is_mapped()) {
+                    copied = copied.saturating_add(st.shape().iter().product::<usize>().saturating_mul(4));
+                    if copied > copy_budget {
+                        return Err(bad(format!(
+                            "key `{}`: strided views copy more than {MAX_COPIES_PER_BYTE}× the file's {} bytes",
+                            quote(key),
+                            l.map.len()
+                        )));
+                    }
+                }
+                resolved.insert(v, s.clone());
+                s
+            }
+        };
+        match stored {
+            Some(stored) => tensors.set(key, stored),
+            None => {
+                skipped += 1;
+                if skipped <= MAX_NOTES {
+                    warnings.push(format!(
+                        "key `{}`: {} tensor skipped (the network reads floating-point weights only)",
+                        quote(key),
+                        storage_kind(&t.storage.class).map_or("non-float", |(kind, _)| match kind {
+                            Kind::Float(_) => "float",
+                            Kind::Other(name) => name,
+                        })
+                    ))
+                }
+            }
         }
+    }
+    if skipped > MAX_NOTES {
+        warnings.push(format!("... and {} more non-float tensors skipped", skipped - MAX_NOTES));
     }
     Ok(())
 }
@@ -290,26 +342,28 @@ fn tensor(l: &Loaded, t: &TensorRef) -> std::result::Result<Option<StoredTensor>
     let (dtype, elem) = match storage_kind(&s.class) {
         Some((Kind::Float(d), size)) => (d, size),
         Some((Kind::Other(_), _)) => return Ok(None),
-        None => return Err(format!("unsupported storage type `{}`", s.class)),
+        None => return Err(format!("unsupported storage type `{}`", quote(&s.class))),
     };
-    let (start, bytes) = match l.storages.get(&s.key) {
+    let (start, bytes) = match l.storages.get(&*s.key) {
         Some(Ok(range)) => *range,
         Some(Err(e)) => return Err(e.clone()),
-        None => return Err(format!("storage `{}` is missing from the file", s.key)),
+        None => return Err(format!("storage `{}` is missing from the file", quote(&s.key))),
     };
     let available = bytes / elem;
     let numel_ok = usize::try_from(s.numel).ok().filter(|&n| n <= available);
     let Some(storage_numel) = numel_ok else {
         return Err(format!(
             "storage `{}` declares {} elements ({} bytes each) but holds only {bytes} bytes",
-            s.key, s.numel, elem
+            quote(&s.key),
+            s.numel,
+            elem
         ));
     };
     let (base, len) = match s.view {
         None => (0, storage_numel),
         Some((off, n)) => match (usize::try_from(off), usize::try_from(n)) {
             (Ok(off), Ok(n)) if off.checked_add(n).is_some_and(|end| end <= storage_numel) => (off, n),
-            _ => return Err(format!("view of storage `{}` runs past its {storage_numel} elements", s.key)),
+            _ => return Err(format!("view of storage `{}` runs past its {storage_numel} elements", quote(&s.key))),
         },
     };
     let to_usize = |v: &[u64]| v.iter().map(|&x| usize::try_from(x).ok()).collect::<Option<Vec<usize>>>();
@@ -329,7 +383,7 @@ fn tensor(l: &Loaded, t: &TensorRef) -> std::result::Result<Option<StoredTensor>
     if last.is_none_or(|last| last >= len) {
         return Err(format!(
             "shape {shape:?} with strides {stride:?} at offset {offset} runs past the {len} elements of storage `{}`",
-            s.key
+            quote(&s.key)
         ));
     }
     let first_byte = start + (base + offset) * elem;
@@ -391,7 +445,7 @@ fn gather(
 /// One line per uninterpreted global found outside `skip` (the state dict), naming where it
 /// sits, plus notes on ignored odd values. Walks at most [`MAX_DEPTH`] levels, each node once.
 fn placeholder_notes(p: &Pickle, root: Id, skip: &str) -> Vec<String> {
-    let mut walk = Walk { p, seen: HashSet::new(), globals: BTreeMap::new(), notes: Vec::new() };
+    let mut walk = Walk { p, seen: HashSet::new(), globals: BTreeMap::new(), notes: Vec::new(), more_notes: 0 };
     if let Node::Dict(items) = p.node(root) {
         for &(k, v) in items {
             let key = p.str(k).unwrap_or("?");
@@ -400,16 +454,21 @@ fn placeholder_notes(p: &Pickle, root: Id, skip: &str) -> Vec<String> {
             }
         }
     }
+    let globals = walk.globals.len();
     let mut out: Vec<String> = walk
         .globals
         .into_iter()
+        .take(MAX_NOTES)
         .map(|(global, (first, count))| {
             let more = if count > 1 { format!(" and {} more places", count - 1) } else { String::new() };
             format!("`{first}`{more}: pickle global `{global}` not interpreted, kept as an inert placeholder")
         })
         .collect();
-    let extra = walk.notes.len().saturating_sub(MAX_NOTES);
-    out.extend(walk.notes.into_iter().take(MAX_NOTES));
+    if globals > MAX_NOTES {
+        out.push(format!("... and {} more uninterpreted pickle globals", globals - MAX_NOTES));
+    }
+    let extra = walk.more_notes;
+    out.extend(walk.notes);
     if extra > 0 {
         out.push(format!("... and {extra} more ignored values"));
     }
@@ -421,13 +480,40 @@ struct Walk<'a> {
     seen: HashSet<Id>,
     /// global name → (first path, count)
     globals: BTreeMap<String, (String, usize)>,
+    /// The first [`MAX_NOTES`] notes; the rest are only counted.
     notes: Vec<String>,
+    more_notes: usize,
+}
+
+/// `path` + `tail`, cut at [`MAX_PATH`] bytes (a deep or long-keyed path stays one short line).
+fn child_path(path: &str, tail: std::fmt::Arguments<'_>) -> String {
+    if path.len() >= MAX_PATH {
+        return path.to_string();
+    }
+    let mut out = format!("{path}{tail}");
+    if out.len() > MAX_PATH {
+        let mut end = MAX_PATH;
+        while !out.is_char_boundary(end) {
+            end -= 1;
+        }
+        out.truncate(end);
+        out.push('…');
+    }
+    out
 }
 
 impl Walk<'_> {
+    fn note(&mut self, text: impl FnOnce() -> String) {
+        if self.notes.len() < MAX_NOTES {
+            self.notes.push(text());
+        } else {
+            self.more_notes += 1;
+        }
+    }
+
     fn visit(&mut self, id: Id, path: String, depth: usize) {
         if depth >= MAX_DEPTH {
-            self.notes.push(format!("`{path}`: nested deeper than {MAX_DEPTH} levels, not inspected"));
+            self.note(|| format!("`{path}`: nested deeper than {MAX_DEPTH} levels, not inspected"));
             return;
         }
         if !self.seen.insert(id) {
@@ -437,26 +523,35 @@ impl Walk<'_> {
         match p.node(id) {
             Node::Global(_) | Node::Call { .. } => {
                 let name = p.placeholder_name(id).unwrap_or("an uninterpreted call");
-                self.globals.entry(name.to_string()).or_insert((path, 0)).1 += 1;
+                let name = quote(name);
+                match self.globals.get_mut(&*name) {
+                    Some((_, count)) => *count += 1,
+                    None => drop(self.globals.insert(name.into_owned(), (path, 1))),
+                }
             }
             Node::List(items) | Node::Tuple(items) => {
                 for (i, &c) in items.iter().enumerate() {
-                    self.visit(c, format!("{path}[{i}]"), depth + 1);
+                    if !self.seen.contains(&c) {
+                        self.visit(c, child_path(&path, format_args!("[{i}]")), depth + 1);
+                    }
                 }
             }
             Node::Dict(items) => {
                 for &(k, v) in items {
+                    if self.seen.contains(&v) {
+                        continue;
+                    }
                     let child = match p.node(k) {
-                        Node::Str(s) => format!("{path}.{s}"),
-                        Node::Int(i) => format!("{path}[{i}]"),
-                        _ => format!("{path}[..]"),
+                        Node::Str(s) => child_path(&path, format_args!(".{}", quote(s))),
+                        Node::Int(i) => child_path(&path, format_args!("[{i}]")),
+                        _ => child_path(&path, format_args!("[..]")),
                     };
                     self.visit(v, child, depth + 1);
                 }
             }
             Node::Namespace(Some(attrs)) => self.visit(*attrs, path, depth + 1),
-            Node::Invalid(why) => self.notes.push(format!("`{path}`: {why}; ignored")),
-            Node::PersistentId => self.notes.push(format!("`{path}`: a non-storage persistent id; ignored")),
+            Node::Invalid(why) => self.note(|| format!("`{path}`: {why}; ignored")),
+            Node::PersistentId => self.note(|| format!("`{path}`: a non-storage persistent id; ignored")),
             _ => {}
         }
     }

@@ -81,9 +81,13 @@ fn sintel_bytes(w: usize, h: usize, values: impl Iterator<Item = f32>) -> Vec<u8
 }
 
 pub fn read_dpt(path: &Path) -> Result<ScalarMap> {
-    let b = read_all(path)?;
-    let (w, h) = sintel_header(path, &b, 1, ".dpt depth")?;
-    let data = (0..w * h).map(|i| f32_at(&b, 12 + 4 * i)).collect();
+    parse_dpt(path, &read_all(path)?)
+}
+
+/// [`read_dpt`] on bytes in memory; `path` names them in errors.
+pub fn parse_dpt(path: &Path, b: &[u8]) -> Result<ScalarMap> {
+    let (w, h) = sintel_header(path, b, 1, ".dpt depth")?;
+    let data = (0..w * h).map(|i| f32_at(b, 12 + 4 * i)).collect();
     Map::new(w, h, data)
 }
 
@@ -92,11 +96,15 @@ pub fn write_dpt(path: &Path, depth: &ScalarMap) -> Result<()> {
 }
 
 pub fn read_flo(path: &Path) -> Result<FlowMap> {
-    let b = read_all(path)?;
-    let (w, h) = sintel_header(path, &b, 2, ".flo flow")?;
+    parse_flo(path, &read_all(path)?)
+}
+
+/// [`read_flo`] on bytes in memory.
+pub fn parse_flo(path: &Path, b: &[u8]) -> Result<FlowMap> {
+    let (w, h) = sintel_header(path, b, 2, ".flo flow")?;
     let data = (0..w * h)
         .map(|i| {
-            let v = [f32_at(&b, 12 + 8 * i), f32_at(&b, 16 + 8 * i)];
+            let v = [f32_at(b, 12 + 8 * i), f32_at(b, 16 + 8 * i)];
             if v.iter().any(|c| !c.is_finite() || c.abs() > 1e9) { [f32::NAN; 2] } else { v }
         })
         .collect();
@@ -127,12 +135,16 @@ fn is_rotation_det(det: f64) -> bool {
 }
 
 pub fn read_cam(path: &Path) -> Result<SintelCamera> {
-    let b = read_all(path)?;
+    parse_cam(path, &read_all(path)?)
+}
+
+/// [`read_cam`] on bytes in memory.
+pub fn parse_cam(path: &Path, b: &[u8]) -> Result<SintelCamera> {
     if b.len() != 4 + 21 * 8 {
         return Err(Error::file(path, format!(".cam needs {} bytes, the file has {}", 4 + 21 * 8, b.len())));
     }
-    if f32_at(&b, 0) != TAG {
-        return Err(Error::file(path, format!("not a .cam file (tag {}, expected {TAG})", f32_at(&b, 0))));
+    if f32_at(b, 0) != TAG {
+        return Err(Error::file(path, format!("not a .cam file (tag {}, expected {TAG})", f32_at(b, 0))));
     }
     let f = |i: usize| f64::from_le_bytes(b[4 + 8 * i..12 + 8 * i].try_into().expect("8 bytes"));
     let intrinsics = Matrix3::from_fn(|r, c| f(3 * r + c));
@@ -240,8 +252,7 @@ struct StReader {
 }
 
 impl StReader {
-    fn open(path: &Path) -> Result<Self> {
-        let bytes = read_all(path)?;
+    fn from_bytes(path: &Path, bytes: Vec<u8>) -> Result<Self> {
         safetensors::SafeTensors::deserialize(&bytes).map_err(|e| Error::file(path, format!("not a safetensors file: {e}")))?;
         Ok(Self { path: path.to_path_buf(), bytes })
     }
@@ -356,7 +367,12 @@ fn pose_from_rows(path: &Path, key: &str, m: [[f64; 4]; 4]) -> Result<Isometry3<
 }
 
 pub fn read_gt(path: &Path) -> Result<GtFile> {
-    let r = StReader::open(path)?;
+    parse_gt(path, read_all(path)?)
+}
+
+/// [`read_gt`] on bytes in memory.
+pub fn parse_gt(path: &Path, bytes: Vec<u8>) -> Result<GtFile> {
+    let r = StReader::from_bytes(path, bytes)?;
     let depth1 = r.require(r.scalar_map("gt.depth1")?, "gt.depth1")?;
     let depth2 = r.require(r.scalar_map("gt.depth2")?, "gt.depth2")?;
     let k = |key: &str| -> Result<Intrinsics> {
