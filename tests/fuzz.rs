@@ -31,6 +31,8 @@ fn fuzz_target(name: &str) {
         // the short pass: a few seconds per target in a debug build
         time_limit: if long.is_some() { None } else { Some(Duration::from_secs(3)) },
         crash_dir: Path::new(env!("CARGO_TARGET_TMPDIR")).join("fuzz-crashes"),
+        // the slowest reader takes milliseconds on these inputs
+        hang: Duration::from_secs(20),
     };
     let report = fuzz::run(target, &opts);
     eprintln!("{report}");

@@ -6,6 +6,7 @@ pub mod analyze;
 pub mod bench;
 pub mod eval;
 pub mod infer;
+pub mod parity;
 pub mod sdap;
 pub mod snapshot;
 
@@ -41,6 +42,11 @@ pub enum Command {
     Sdap(sdap::Args),
     /// Depth and flow metrics of a prediction against ground truth (JSON on stdout).
     Eval(eval::Args),
+    /// Check the network against the upstream parity fixtures; non-zero exit on any failure.
+    Parity(parity::Args),
+    /// Pack an upstream parity fixture, or write a hub folder's rebuild recipe (maintainers).
+    #[command(hide = true)]
+    PackFixture(parity::PackArgs),
 }
 
 /// A stage-naming progress bar on stderr (0..1000), hidden when stderr is not a terminal.
@@ -61,6 +67,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Analyze(a)) => analyze::run(a),
         Some(Command::Sdap(a)) => sdap::run(a),
         Some(Command::Eval(a)) => eval::run(a),
+        Some(Command::Parity(a)) => parity::run(a),
+        Some(Command::PackFixture(a)) => parity::pack(a),
         None => crate::app::run_native(cli.model, cli.images),
     }
 }

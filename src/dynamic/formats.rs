@@ -134,6 +134,12 @@ fn is_rotation_det(det: f64) -> bool {
     (det - 1.0).abs() < 1e-3
 }
 
+/// `RᵀR = I` to rounding of the stored matrix: a determinant of 1 alone lets through
+/// matrices (e.g. diag(1e6, 1e-6, 1)) whose re-orthonormalisation never converges.
+fn is_orthonormal(rot: &Matrix3<f64>) -> bool {
+    (rot.transpose() * rot - Matrix3::identity()).iter().all(|v| v.abs() < 1e-3)
+}
+
 pub fn read_cam(path: &Path) -> Result<SintelCamera> {
     parse_cam(path, &read_all(path)?)
 }
@@ -157,6 +163,9 @@ pub fn parse_cam(path: &Path, b: &[u8]) -> Result<SintelCamera> {
     }
     if !is_rotation_det(det) {
         return Err(Error::file(path, format!("the extrinsic rotation has determinant {det}, expected 1")));
+    }
+    if !is_orthonormal(&rot) {
+        return Err(Error::file(path, "the extrinsic rotation is not orthonormal"));
     }
     let world_to_cam = isometry_from_rt(&rot, &t).ok_or_else(|| Error::file(path, "extrinsics are not finite"))?;
     Ok(SintelCamera { intrinsics, world_to_cam })
@@ -360,7 +369,7 @@ pub fn write_gt(path: &Path, file: &GtFile, half_flow: bool) -> Result<()> {
 fn pose_from_rows(path: &Path, key: &str, m: [[f64; 4]; 4]) -> Result<Isometry3<f64>> {
     let rot = Matrix3::from_fn(|r, c| m[r][c]);
     let t = Vector3::new(m[0][3], m[1][3], m[2][3]);
-    if m[3] != [0.0, 0.0, 0.0, 1.0] || !is_rotation_det(rot.determinant()) {
+    if m[3] != [0.0, 0.0, 0.0, 1.0] || !is_rotation_det(rot.determinant()) || !is_orthonormal(&rot) {
         return Err(Error::file(path, format!("`{key}` is not a rigid transform")));
     }
     isometry_from_rt(&rot, &t).ok_or_else(|| Error::file(path, format!("`{key}` is not finite")))

@@ -21,6 +21,8 @@ mod targets;
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 pub use alloc::{CountingAlloc, is_counting, measure};
@@ -57,6 +59,9 @@ pub struct Options {
     pub time_limit: Option<Duration>,
     /// Where failing inputs are written.
     pub crash_dir: PathBuf,
+    /// An execution running longer than this is a hang: its input is saved and the process
+    /// aborts (a stuck reader cannot be stopped from outside).
+    pub hang: Duration,
 }
 
 #[derive(Clone, Debug)]
@@ -198,6 +203,9 @@ pub fn run(target: &Target, opts: &Options) -> Report {
         failures: Vec::new(),
     };
     let start = Instant::now();
+    let current: Arc<Mutex<Option<(Instant, Arc<Vec<u8>>)>>> = Arc::default();
+    let done = Arc::new(AtomicBool::new(false));
+    let watchdog = watchdog(target.name, opts, current.clone(), done.clone());
     // the seeds themselves first, then mutations
     let mut seed_queue: Vec<Vec<u8>> = corpus.clone();
     while report.execs < opts.execs {
@@ -212,7 +220,15 @@ pub fn run(target: &Target, opts: &Options) -> Report {
                 mutate::mutate(&mut rng, a, b, &target.dict, target.max_len)
             }
         };
+        let input = Arc::new(input);
+        if let Ok(mut c) = current.lock() {
+            *c = Some((Instant::now(), input.clone()));
+        }
         let (answer, peak, took) = execute(target, &input);
+        if let Ok(mut c) = current.lock() {
+            *c = None;
+        }
+        let input = Arc::try_unwrap(input).unwrap_or_else(|a| a.to_vec());
         report.execs += 1;
         report.slowest = report.slowest.max(took);
         let bound = target.bound(input.len());
@@ -239,10 +255,33 @@ pub fn run(target: &Target, opts: &Options) -> Report {
             corpus.push(input);
         }
     }
+    done.store(true, Ordering::SeqCst);
+    let _ = watchdog.join();
     report.elapsed = start.elapsed();
     report.corpus = corpus.len();
     report.outcomes = seen.len();
     report
+}
+
+/// Watches the running execution; one that runs past `opts.hang` is saved and ends the process.
+fn watchdog(
+    name: &'static str,
+    opts: &Options,
+    current: Arc<Mutex<Option<(Instant, Arc<Vec<u8>>)>>>,
+    done: Arc<AtomicBool>,
+) -> std::thread::JoinHandle<()> {
+    let (hang, dir) = (opts.hang, opts.crash_dir.clone());
+    std::thread::spawn(move || {
+        while !done.load(Ordering::SeqCst) {
+            std::thread::sleep(Duration::from_millis(100).min(hang));
+            let stuck = current.lock().ok().and_then(|c| c.as_ref().filter(|(t, _)| t.elapsed() > hang).map(|(_, i)| i.clone()));
+            if let Some(input) = stuck {
+                let saved = save(&dir, name, 999, &input);
+                eprintln!("{name}: a {}-byte input ran for more than {hang:?} (saved as {saved:?}); aborting", input.len());
+                std::process::abort();
+            }
+        }
+    })
 }
 
 fn save(dir: &Path, target: &str, n: usize, input: &[u8]) -> Option<PathBuf> {

@@ -235,10 +235,9 @@ fn hub_target(root: &Path) -> Target {
 
 // --- images through preprocessing ------------------------------------------------------------
 
-/// Images decode from compressed streams, so a short file may stand for many pixels: deflate
-/// (PNG, WebP lossless) expands at most 1032:1 and the preprocessing keeps a few f32 copies of
-/// the decoded image, hence 64 KiB of heap per input byte (a 4 KiB input may decode to 256 MiB
-/// of buffers; [`crate::preprocess`] caps any image at its own limit besides).
+/// Images decode from compressed streams, so a short file may stand for many pixels: the
+/// decoder refuses a header that promises more than `MAX_EXPANSION` decoded bytes per file byte
+/// (plus `EXPANSION_SLACK`), and decoding plus preprocessing hold at most a few copies of that.
 fn image_target(root: &Path) -> Target {
     let mut seeds = read_dir_files(&root.join("tests/fixtures/preprocess"), &["png", "jpg", "webp", "tif", "bin"], 3 << 10);
     // a small TIFF and BMP-free set: the image crate's own encoders
@@ -252,8 +251,8 @@ fn image_target(root: &Path) -> Target {
         seeds,
         dict: tokens(&[b"IHDR", b"IDAT", b"IEND", b"PLTE", b"tRNS", b"eXIf", b"\xff\xd8\xff\xe1", b"Exif\0\0", b"\xff\xc0", b"\xff\xc2", b"\xff\xda", b"RIFF", b"WEBPVP8L", b"VP8X", b"II*\0", b"MM\0*"]),
         max_len: 8 << 10,
-        per_byte: 64 << 10,
-        base: 16 * MIB,
+        per_byte: 8 * crate::preprocess::MAX_EXPANSION as usize,
+        base: 8 * crate::preprocess::EXPANSION_SLACK as usize,
         run: |b| crate::preprocess::load_image_bytes(b, "fuzz.img", 224).map(drop).map_err(|e| e.to_string()),
     }
 }

@@ -25,7 +25,7 @@ use crate::tensor::HostTensor;
 use pack::{Packed, Tensor, Values};
 
 /// Which fixture set (their tensors and tolerances differ, see the READMEs).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Set {
     Public,

@@ -16,6 +16,13 @@ pub const MAX_DECODED_BYTES: u64 = 1 << 30;
 /// Largest file we read.
 pub const MAX_FILE_BYTES: u64 = 1 << 30;
 
+/// Decoded bytes a file may promise per byte of itself, beyond [`EXPANSION_SLACK`]: deflate
+/// expands at most 1032:1 and photographs (JPEG, lossy WebP) stay far below that, so a header
+/// promising more is a damaged or hostile file, refused before its buffer is allocated.
+pub const MAX_EXPANSION: u64 = 2048;
+/// Decoded bytes any file may promise (small flat images compress without bound).
+pub const EXPANSION_SLACK: u64 = 8 << 20;
+
 /// A decoded image, RGB8 row-major.
 pub(crate) struct Rgb8 {
     pub data: Vec<u8>,
@@ -43,6 +50,13 @@ pub(crate) fn decode(bytes: &[u8], name: &Path) -> Result<Rgb8> {
     if format == ImageFormat::Jpeg && !jpeg_has_end(bytes) {
         return Err(fail("the JPEG file is truncated (no end-of-image marker after its image data)".into()));
     }
+    // image-webp allocates a metadata chunk at its declared size before reading it (and the
+    // image crate sets it no memory limit): a header claiming 4 GiB must not get that far.
+    if format == ImageFormat::WebP
+        && let Some(why) = webp_chunk_past_end(bytes)
+    {
+        return Err(fail(format!("the WebP file is damaged: {why}")));
+    }
     let mut decoder = image_reader.into_decoder().map_err(bad)?;
 
     let (w, h) = decoder.dimensions();
@@ -60,6 +74,14 @@ pub(crate) fn decode(bytes: &[u8], name: &Path) -> Result<Rgb8> {
             decoder.color_type(),
             decoded_bytes >> 20,
             MAX_DECODED_BYTES >> 20
+        )));
+    }
+    if decoded_bytes > MAX_EXPANSION.saturating_mul(bytes.len() as u64).saturating_add(EXPANSION_SLACK) {
+        return Err(fail(format!(
+            "the header declares {w}×{h} pixels ({} MiB decoded) in a {}-byte file, more than a real image compresses to; \
+             the file is damaged",
+            decoded_bytes >> 20,
+            bytes.len()
         )));
     }
 
@@ -160,6 +182,25 @@ fn jpeg_has_end(bytes: &[u8]) -> bool {
         }
     }
     false
+}
+
+/// The first RIFF chunk of a WebP file that claims more bytes than the file has left.
+fn webp_chunk_past_end(bytes: &[u8]) -> Option<String> {
+    let u32_at = |i: usize| bytes.get(i..i + 4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize);
+    let riff = u32_at(4)?;
+    if riff > bytes.len() - 8 {
+        return Some(format!("its RIFF header claims {riff} bytes, the file has {} after it", bytes.len() - 8));
+    }
+    let mut i = 12;
+    while let Some(len) = u32_at(i + 4) {
+        let left = bytes.len() - (i + 8);
+        if len > left {
+            let name = String::from_utf8_lossy(&bytes[i..i + 4]).into_owned();
+            return Some(format!("chunk `{name}` claims {len} bytes, {left} are left"));
+        }
+        i += 8 + len + (len & 1);
+    }
+    None
 }
 
 /// Error texts from decoders may span lines; ours are one line.

@@ -25,7 +25,8 @@
 //! * Not read: an EXIF block that a PNG stores after its image data, and ImageMagick's
 //!   "Raw profile type exif" text chunk (Pillow reads both).
 //! * Files over [`MAX_FILE_BYTES`], images over [`MAX_SIDE`] pixels a side or
-//!   [`MAX_DECODED_BYTES`] decoded are refused, and an image whose crop is not a non-zero multiple
+//!   [`MAX_DECODED_BYTES`] decoded, and headers promising more than [`MAX_EXPANSION`] decoded
+//!   bytes per file byte (beyond [`EXPANSION_SLACK`]) are refused, and an image whose crop is not a non-zero multiple
 //!   of 16 a side is an error here rather than a failure in the patch embedding
 //!   ([`ResizePlan::validate`]). Upstream's feared "short side rounds to 223, crop 222×222" case
 //!   cannot arise from its own rule: the unrounded short side `x * L / S` lies within `0.5 / r`
@@ -38,7 +39,7 @@ mod resample;
 
 use std::path::Path;
 
-pub use decode::{MAX_DECODED_BYTES, MAX_FILE_BYTES};
+pub use decode::{EXPANSION_SLACK, MAX_DECODED_BYTES, MAX_EXPANSION, MAX_FILE_BYTES};
 pub use plan::{CropBox, Filter, MAX_NETWORK_SIZE, MAX_SIDE, PATCH, ResizePlan, crop_box, plan, validate_size};
 
 use crate::error::{Error, Result};

@@ -5,17 +5,52 @@
 //! with the adapter's own limits, so large activations can use the full storage-binding size
 //! the driver offers rather than WebGPU's conservative defaults.
 
+use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::{Arc, Mutex};
 
 use crate::error::{Error, Result};
 
 /// Which kernel shape to use: CPU-type adapters (lavapipe) run register-blocked kernels that read
 /// straight from global memory (workgroup barriers are expensive there), real GPUs run
-/// shared-memory tiled kernels.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// shared-memory tiled kernels. Either runs anywhere: [`force_kernels`] or
+/// `D2VIZ_GPU_KERNELS=register|tiled` overrides the adapter's choice (parity runs both).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum KernelStyle {
     Register,
     Tiled,
+}
+
+impl KernelStyle {
+    pub fn name(self) -> &'static str {
+        match self {
+            KernelStyle::Register => "register",
+            KernelStyle::Tiled => "tiled",
+        }
+    }
+}
+
+/// The process-wide override: 0 none, else `1 + style`.
+static FORCED: AtomicU8 = AtomicU8::new(0);
+
+/// Make every GPU backend created from now on use `style` (`None`: back to the environment
+/// variable, then the adapter type). Thread-safe, unlike setting the variable at run time.
+pub fn force_kernels(style: Option<KernelStyle>) {
+    FORCED.store(style.map_or(0, |s| 1 + s as u8), Ordering::SeqCst);
+}
+
+/// The forced style: [`force_kernels`], else `D2VIZ_GPU_KERNELS`.
+fn forced_style() -> Result<Option<KernelStyle>> {
+    match FORCED.load(Ordering::SeqCst) {
+        1 => return Ok(Some(KernelStyle::Register)),
+        2 => return Ok(Some(KernelStyle::Tiled)),
+        _ => {}
+    }
+    match std::env::var("D2VIZ_GPU_KERNELS").ok().filter(|v| !v.is_empty()) {
+        None => Ok(None),
+        Some(v) => <KernelStyle as clap::ValueEnum>::from_str(&v, true)
+            .map(Some)
+            .map_err(|_| Error::Gpu(format!("D2VIZ_GPU_KERNELS={v}: expected `register` or `tiled`"))),
+    }
 }
 
 /// How the backend should pick its adapter and kernels.
@@ -23,7 +58,7 @@ pub enum KernelStyle {
 pub struct GpuOptions {
     /// Accept software adapters (lavapipe) when no hardware adapter exists.
     pub allow_software: bool,
-    /// Force a kernel style instead of picking it from the adapter type (tests run both).
+    /// Force a kernel style instead of picking it from the adapter type (before [`force_kernels`]).
     pub kernels: Option<KernelStyle>,
 }
 
@@ -102,7 +137,8 @@ impl Gpu {
         }));
         let sink = errors.clone();
         device.set_device_lost_callback(move |reason, msg| record(&sink, format!("device lost ({reason:?}): {msg}")));
-        let style = opts.kernels.unwrap_or(if is_software(&info) { KernelStyle::Register } else { KernelStyle::Tiled });
+        let by_adapter = if is_software(&info) { KernelStyle::Register } else { KernelStyle::Tiled };
+        let style = opts.kernels.or(forced_style()?).unwrap_or(by_adapter);
         Ok(Self { device, queue, info, limits, style, errors })
     }
 

@@ -38,7 +38,7 @@ use crate::backend::{Act, Backend, DeviceTensor};
 use crate::error::{Error, Result};
 use crate::tensor::{HostTensor, HostView, checked_numel};
 use context::{Context, Storage};
-pub use device::{GpuOptions, KernelStyle};
+pub use device::{GpuOptions, KernelStyle, force_kernels};
 use matmul::{Bias, Matmul, Operand};
 
 #[derive(Clone)]
@@ -132,7 +132,7 @@ impl Backend for GpuBackend {
     type Tensor = GpuTensor;
 
     fn description(&self) -> String {
-        format!("gpu: {}", device::describe(&self.ctx.gpu.info))
+        format!("gpu: {}, {} kernels", device::describe(&self.ctx.gpu.info), self.ctx.style().name())
     }
 
     fn upload(&self, t: HostView<'_>) -> Result<GpuTensor> {
