@@ -295,7 +295,7 @@ fn a_run_keeps_the_previous_result_then_analyses_both_orders() {
     let first = h.state().state.scene.clone().unwrap();
 
     let dir = app_common::synthetic_gt_path().parent().unwrap().to_path_buf();
-    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/public/model_L.pth");
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth");
     {
         let s = h.state_mut();
         s.session.backend = d2viz::engine::BackendChoice::Cpu;

@@ -37,7 +37,8 @@ fn garbage_files_are_errors_and_the_worker_goes_on() {
     assert!(error.contains("no checkpoint"), "{error}");
 
     // Still usable: a real prediction file opens.
-    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/public/fixture_T_A.safetensors");
+    let packed = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/public/fixture_T_A.d2fx");
+    let fixture = d2viz::parity::unpacked(&packed, &Path::new(env!("CARGO_TARGET_TMPDIR")).join("fixtures")).unwrap();
     assert!(is_prediction_file(&fixture));
     w.send(Request::OpenPrediction(fixture));
     match w.recv() {
@@ -66,7 +67,7 @@ fn analysis_runs_the_reverse_order_and_finds_the_ground_truth() {
     use std::sync::atomic::AtomicBool;
 
     let w = Worker::spawn(|| {});
-    w.send(Request::LoadModel { spec: repo("tests/fixtures/public/model_L.pth").display().to_string(), backend: BackendChoice::Cpu });
+    w.send(Request::LoadModel { spec: repo("assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth").display().to_string(), backend: BackendChoice::Cpu });
     assert!(matches!(w.recv(), Some(Reply::ModelLoaded { .. })));
     let (img1, img2) = (repo("assets/synthetic/sphere_a/image1.png"), repo("assets/synthetic/sphere_a/image2.png"));
     w.send(Request::Run { img1, img2, size: None });

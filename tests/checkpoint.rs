@@ -16,6 +16,17 @@ static ALLOC: d2viz::fuzz::CountingAlloc = d2viz::fuzz::CountingAlloc;
 
 const PUBLIC: &str = "tests/fixtures/public";
 const GENERATED: &str = "tests/fixtures/checkpoints";
+/// The public fixtures' checkpoints (`.pth`), bundled once under `assets/`.
+const MODEL_T: &str = "assets/checkpoints/dust3r-tiny-512dpt-RANDOM-WEIGHTS.pth";
+const MODEL_L: &str = "assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth";
+
+/// A hub fixture folder (`public/hub_T`) as upstream wrote it, rebuilt from its recipe (the
+/// rebuild is checked byte for byte against the recipe's length and CRC-32).
+fn hub_dir(name: &str) -> String {
+    let dir = Path::new("tests/fixtures").join(name);
+    let cache = Path::new(env!("CARGO_TARGET_TMPDIR")).join("fixtures");
+    d2viz::parity::hub_from_recipe(&dir, &cache).unwrap_or_else(|e| panic!("{name}: {e}")).to_string_lossy().into_owned()
+}
 
 fn open(path: &str) -> Checkpoint {
     match checkpoint::open(path) {
@@ -109,9 +120,9 @@ fn alias_keys() -> Vec<String> {
 
 #[test]
 fn config_t_pth_and_hub_hold_the_same_tensors() {
-    let pth = open(&format!("{PUBLIC}/model_T.pth"));
-    let hub = open(&format!("{PUBLIC}/hub_T"));
-    let file = open(&format!("{PUBLIC}/hub_T/model.safetensors"));
+    let pth = open(MODEL_T);
+    let hub = open(&hub_dir("public/hub_T"));
+    let file = open(&format!("{}/model.safetensors", hub_dir("public/hub_T")));
     assert_eq!((pth.format, hub.format, file.format), (Format::Pth, Format::Hub, Format::Hub));
     assert_eq!((pth.tensors.len(), hub.tensors.len(), file.tensors.len()), (373, 365, 365));
     assert_eq!(pth.config, config_t());
@@ -122,13 +133,13 @@ fn config_t_pth_and_hub_hold_the_same_tensors() {
     assert_eq!(shape(&pth, "patch_embed.proj.weight"), [96, 3, 16, 16]);
     assert_eq!(shape(&hub, "downstream_head1.dpt.act_postprocess.0.1.weight"), [16, 16, 4, 4]);
     assert!(pth.warnings.is_empty() && hub.warnings.is_empty(), "{:?} {:?}", pth.warnings, hub.warnings);
-    assert_eq!(pth.source, Path::new(PUBLIC).join("model_T.pth"));
+    assert_eq!(pth.source, Path::new(MODEL_T));
 }
 
 #[test]
 fn config_l_pth_and_hub_hold_the_same_tensors() {
-    let pth = open(&format!("{PUBLIC}/model_L.pth"));
-    let hub = open(&format!("{PUBLIC}/hub_L"));
+    let pth = open(MODEL_L);
+    let hub = open(&hub_dir("public/hub_L"));
     assert_eq!((pth.tensors.len(), hub.tensors.len()), (181, 181));
     assert_eq!(pth.config, config_l());
     assert_eq!(hub.config, config_l());
@@ -138,9 +149,8 @@ fn config_l_pth_and_hub_hold_the_same_tensors() {
 
 /// The string upstream `load_model` evaluated for a fixture (its rewrite of the stored ctor).
 fn loaded_ctor(fixture: &str) -> String {
-    let bytes = std::fs::read(fixture).unwrap();
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    meta.metadata().as_ref().and_then(|m| m.get("loaded_ctor")).cloned().expect("loaded_ctor metadata")
+    let packed = d2viz::parity::pack::Packed::open(Path::new(fixture)).unwrap();
+    packed.meta.get("loaded_ctor").cloned().expect("loaded_ctor metadata")
 }
 
 #[test]
@@ -148,7 +158,7 @@ fn extra_fixtures_load_as_upstream_loaded_them() {
     for (case, keys) in [("mixodd", 445), ("upscale", 409), ("lin512", 169), ("exif224", 121), ("nodec2", 73)] {
         let c = open(&format!("tests/fixtures/extra/model_{case}.pth"));
         // our rewrite of the stored ctor gives what upstream's rewritten string gives
-        let (upstream, _) = config_from_ctor(&loaded_ctor(&format!("tests/fixtures/extra/fixture_{case}.safetensors")))
+        let (upstream, _) = config_from_ctor(&loaded_ctor(&format!("tests/fixtures/extra/fixture_{case}.d2fx")))
             .unwrap_or_else(|e| panic!("{case}: {e}"));
         assert_eq!(c.config, upstream, "{case}");
         assert!(!c.config.landscape_only && c.config.patch_embed_cls == "PatchEmbedDust3R", "{case}");
@@ -158,7 +168,7 @@ fn extra_fixtures_load_as_upstream_loaded_them() {
         assert_eq!(c.tensors.keys().any(|k| k.starts_with("dec_blocks2.")), case != "nodec2", "{case}");
     }
     let pth = open("tests/fixtures/extra/model_upscale.pth");
-    let hub = open("tests/fixtures/extra/hub_upscale");
+    let hub = open(&hub_dir("extra/hub_upscale"));
     assert_eq!(hub.tensors.len(), 401);
     assert_eq!(hub.config, pth.config);
     assert_same_tensors(&pth, &hub, &alias_keys());
@@ -166,8 +176,8 @@ fn extra_fixtures_load_as_upstream_loaded_them() {
 
 #[test]
 fn f32_tensors_are_borrowed_from_the_map_and_aliases_share_it() {
-    let pth = open(&format!("{PUBLIC}/model_T.pth"));
-    let hub = open(&format!("{PUBLIC}/hub_T"));
+    let pth = open(MODEL_T);
+    let hub = open(&hub_dir("public/hub_T"));
     for c in [&pth, &hub] {
         for (key, t) in c.tensors.iter() {
             assert!(t.is_mapped() && t.file_dtype() == "f32", "{key}");
@@ -524,7 +534,7 @@ fn foreign_globals_are_never_called() {
 #[test]
 fn broken_files_give_one_line_errors() {
     let s = Scratch::new("broken");
-    let real = std::fs::read(format!("{PUBLIC}/model_L.pth")).unwrap();
+    let real = std::fs::read(MODEL_L).unwrap();
     let cases: Vec<(String, &str)> = vec![
         (s.write("truncated.pth", &real[..real.len() / 2]), "not a readable zip archive"),
         (s.write("garbage.pth", &[0x13, 0x37, 0xde, 0xad, 0xbe, 0xef, 0, 1, 2, 3]), "not a checkpoint"),
@@ -546,7 +556,7 @@ fn broken_files_give_one_line_errors() {
     assert!(error_of(checkpoint::open(&path)).contains("without a <folder>/data.pkl"));
 
     // a safetensors file beside a config.json, cut short
-    let hub = std::fs::read(format!("{PUBLIC}/hub_L/model.safetensors")).unwrap();
+    let hub = std::fs::read(format!("{}/model.safetensors", hub_dir("public/hub_L"))).unwrap();
     std::fs::copy(format!("{PUBLIC}/hub_L/config.json"), s.path("config.json")).unwrap();
     let path = s.write("model.safetensors", &hub[..hub.len() - 100]);
     assert!(error_of(checkpoint::open(&path)).contains("not a valid safetensors file"));
@@ -804,7 +814,7 @@ fn model_ids_resolve_in_the_hugging_face_cache() {
     std::fs::create_dir_all(repo.join("refs")).unwrap();
     std::fs::write(repo.join("refs/main"), "0123abcd").unwrap();
     for (file, blob) in [("config.json", "c0ffee"), ("model.safetensors", "beef")] {
-        std::fs::copy(format!("{PUBLIC}/hub_L/{file}"), repo.join("blobs").join(blob)).unwrap();
+        std::fs::copy(format!("{}/{file}", hub_dir("public/hub_L")), repo.join("blobs").join(blob)).unwrap();
         link(&Path::new("../../blobs").join(blob), &snapshot.join(file));
     }
     let cache = HfCache::from_vars(fake_env(&[("HF_HOME", &hf_home)])).unwrap();

@@ -6,7 +6,7 @@ mod common;
 use std::path::Path;
 use std::process::Command;
 
-use common::{assert_close, fixture};
+use common::{MODEL_T, assert_close_packed, fixture, hub, repo, unpacked};
 use d2viz::prediction::SafetensorsFile;
 
 fn d2viz() -> Command {
@@ -45,11 +45,11 @@ fn p(path: &Path) -> &str {
 #[test]
 fn inputs_file_reproduces_the_fixture_and_writes_the_contract() {
     let (_out_dir, out) = tmp("t_a.safetensors");
-    let fx = fixture("public/fixture_T_A.safetensors");
+    let fx = unpacked("public/fixture_T_A");
     run_ok(&[
         "infer",
         "--model",
-        p(&fixture("public/model_T.pth")),
+        p(&repo(MODEL_T)),
         "--inputs",
         p(&fx),
         "--out",
@@ -84,7 +84,7 @@ fn inputs_file_reproduces_the_fixture_and_writes_the_contract() {
     for (key, atol, rtol) in [("pred1.pts3d", 9e-3, 1e-3), ("pred2.conf", 3e-3, 1e-3)] {
         let a = ours.f32(key).expect("ours");
         let b = reference.f32(key).expect("fixture");
-        assert_close(key, &a.data, &b.data, atol, rtol);
+        assert_close_packed(key, &a.data, &b.data, atol, rtol);
     }
     // Rows of all 768 view-2 queries, checked against the fixture's rows for its 32 queries.
     let rows = ours.f32("attn.2to1.rows").expect("rows");
@@ -100,7 +100,7 @@ fn inputs_file_reproduces_the_fixture_and_writes_the_contract() {
             }
         }
     }
-    assert_close("attn.2to1.rows", &picked, &want.data, 5e-6, 1e-4);
+    assert_close_packed("attn.2to1.rows", &picked, &want.data, 5e-6, 1e-4);
 }
 
 #[test]
@@ -109,7 +109,7 @@ fn images_run_through_preprocessing_and_match_the_fixture() {
     run_ok(&[
         "infer",
         "--model",
-        p(&fixture("public/hub_T")),
+        p(&hub("public/hub_T")),
         p(&fixture("public/images/land_640x480.png")),
         p(&fixture("public/images/land_517x389.png")),
         "--out",
@@ -118,12 +118,12 @@ fn images_run_through_preprocessing_and_match_the_fixture() {
         "cpu",
     ]);
     let ours = SafetensorsFile::open(&out).expect("output");
-    let reference = SafetensorsFile::open(&fixture("public/fixture_T_A.safetensors")).expect("fixture");
+    let reference = SafetensorsFile::open(&unpacked("public/fixture_T_A")).expect("fixture");
     // The preprocessed inputs are u8-exact, so the tensors are equal.
     assert_eq!(ours.f32("view2.img").expect("img").data, reference.f32("view2.img").expect("img").data);
     let a = ours.f32("pred2.pts3d_in_other_view").expect("ours");
     let b = reference.f32("pred2.pts3d_in_other_view").expect("fixture");
-    assert_close("pred2.pts3d_in_other_view", &a.data, &b.data, 9e-3, 1e-3);
+    assert_close_packed("pred2.pts3d_in_other_view", &a.data, &b.data, 9e-3, 1e-3);
     assert!(ours.shape("attn.1to2.rows").is_none(), "no attention asked for");
 }
 
@@ -131,7 +131,7 @@ fn images_run_through_preprocessing_and_match_the_fixture() {
 fn bad_inputs_fail_with_one_line() {
     let (_out_dir, out) = tmp("never.safetensors");
     let img = fixture("public/images/land_640x480.png");
-    let model = fixture("public/model_T.pth");
+    let model = repo(MODEL_T);
     let (_garbage_dir, garbage) = tmp("garbage.pth");
     std::fs::write(&garbage, b"this is not a checkpoint").expect("write");
 

@@ -18,8 +18,12 @@ use d2viz::preprocess::normalize_u8;
 use d2viz::tensor::HostTensor;
 use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion};
 
-const FIXTURE: &str = "tests/fixtures/public/fixture_T_A.safetensors";
-const PORTRAIT: &str = "tests/fixtures/public/fixture_T_P.safetensors";
+/// A public fixture's outputs as a prediction file (unpacked once per target folder).
+fn fixture_file(name: &str) -> String {
+    let packed = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("tests/fixtures/public/{name}.d2fx"));
+    let cache = Path::new(env!("CARGO_TARGET_TMPDIR")).join("fixtures");
+    d2viz::parity::unpacked(&packed, &cache).unwrap().to_string_lossy().into_owned()
+}
 
 fn d2viz(args: &[&str]) -> (bool, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_d2viz")).args(args).output().unwrap();
@@ -285,8 +289,9 @@ fn eval_scores_ground_truth_as_perfect() {
 
 #[test]
 fn analyze_runs_on_the_public_fixture_outputs() {
+    let (fixture, portrait) = (fixture_file("fixture_T_A"), fixture_file("fixture_T_P"));
     let (_out_dir, out) = dir("fixture");
-    let (ok, _, err) = d2viz(&["analyze", "--pred", FIXTURE, "--out", s(&out)]);
+    let (ok, _, err) = d2viz(&["analyze", "--pred", &fixture, "--out", s(&out)]);
     assert!(ok, "{err}");
     let a = json(&out.join("analysis.json"));
     assert!(a["focal1"].as_f64().unwrap().is_finite());
@@ -300,7 +305,7 @@ fn analyze_runs_on_the_public_fixture_outputs() {
 
     // As its own reverse (same sizes) every file of the two-order contract is written.
     let (_out2_dir, out2) = dir("fixture-both");
-    let (ok, _, err) = d2viz(&["analyze", "--pred", FIXTURE, "--pred-reverse", FIXTURE, "--out", s(&out2)]);
+    let (ok, _, err) = d2viz(&["analyze", "--pred", &fixture, "--pred-reverse", &fixture, "--out", s(&out2)]);
     assert!(ok, "{err}");
     for f in ["flow_12.flo", "dynamic_mask_1.png", "occlusion_mask_1.png", "occlusion_mask_2.png"] {
         assert!(out2.join(f).exists(), "{f}");
@@ -309,7 +314,7 @@ fn analyze_runs_on_the_public_fixture_outputs() {
 
     // A reverse file with other view sizes (the portrait fixture) is refused in one line.
     let (_bad_dir, bad) = dir("fixture-bad");
-    let (ok, _, err) = d2viz(&["analyze", "--pred", FIXTURE, "--pred-reverse", PORTRAIT, "--out", s(&bad)]);
+    let (ok, _, err) = d2viz(&["analyze", "--pred", &fixture, "--pred-reverse", &portrait, "--out", s(&bad)]);
     assert!(!ok);
     assert!(err.trim().lines().count() == 1 && err.contains("reverse prediction"), "{err}");
 }
@@ -317,7 +322,7 @@ fn analyze_runs_on_the_public_fixture_outputs() {
 #[test]
 fn analyze_shows_a_dynamic_head_as_probabilities() {
     // The fixture outputs with made-up dynamic-head logits: -4 on the left half, +4 on the right.
-    let mut p = Prediction::load(Path::new(FIXTURE)).unwrap();
+    let mut p = Prediction::load(Path::new(&fixture_file("fixture_T_A"))).unwrap();
     let logits = |h: usize, w: usize| {
         HostTensor::new(vec![1, h, w], (0..h * w).map(|i| if i % w < w / 2 { -4.0 } else { 4.0 }).collect()).unwrap()
     };
@@ -343,7 +348,7 @@ fn analyze_runs_a_checkpoint_in_both_orders() {
     let (ok, _, err) = d2viz(&[
         "analyze",
         "--model",
-        "tests/fixtures/public/model_T.pth",
+        "assets/checkpoints/dust3r-tiny-512dpt-RANDOM-WEIGHTS.pth",
         &format!("{images}/land_640x480.png"),
         &format!("{images}/land_517x389.png"),
         "--out",

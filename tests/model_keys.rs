@@ -3,14 +3,14 @@
 
 mod common;
 
-use common::fixture;
+use common::hub;
 use d2viz::checkpoint::{self, Checkpoint, StoredTensor, TensorStore};
 use d2viz::engine::{BackendChoice, Engine};
 use d2viz::model::ForwardOptions;
 use d2viz::tensor::HostTensor;
 
 fn hub_t() -> Checkpoint {
-    checkpoint::open(fixture("public/hub_T").to_str().expect("path")).expect("hub_T")
+    checkpoint::open(hub("public/hub_T").to_str().expect("path")).expect("hub_T")
 }
 
 /// The same checkpoint with its tensors passed through `edit`.

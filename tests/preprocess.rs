@@ -59,16 +59,19 @@ fn public_fixture_views_are_bit_exact() {
         ("fixture_L_A", ["land_640x480.png", "land_517x389.png"], 224),
     ];
     for (fx, images, size) in cases {
-        let bytes = std::fs::read(public(&format!("{fx}.safetensors"))).unwrap();
-        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        // the packed fixture stores the views losslessly (the packer checked every f32 bit)
+        let packed = d2viz::parity::pack::Packed::open(&public(&format!("{fx}.d2fx"))).unwrap();
+        let f32s = |k: &str| match &packed.tensors[k].values {
+            d2viz::parity::pack::Values::F32(v) => v.clone(),
+            d2viz::parity::pack::Values::I32(_) => panic!("{k} is an integer tensor"),
+        };
         for (i, img) in images.iter().enumerate() {
             let case = format!("{fx} view{} ({img} at {size})", i + 1);
             let p = load_image(&public(&format!("images/{img}")), size).unwrap();
 
-            let view = st.tensor(&format!("view{}.img", i + 1)).unwrap();
-            assert_eq!(view.shape(), [1, 3, p.height, p.width], "{case}");
-            let want: Vec<f32> =
-                view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            let key = format!("view{}.img", i + 1);
+            assert_eq!(packed.tensors[&key].shape, [1, 3, p.height, p.width], "{case}");
+            let want = f32s(&key);
             // Undo the normalisation to compare u8 values first (clearer failures), then the f32 bits.
             let (w, h) = (p.width, p.height);
             let want_u8: Vec<u8> = (0..w * h * 3)
@@ -82,9 +85,10 @@ fn public_fixture_views_are_bit_exact() {
             assert_eq!(got.shape, vec![1, 3, h, w]);
             assert!(got.data.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "{case}: tensor bits differ");
 
-            let ts = st.tensor(&format!("view{}.true_shape", i + 1)).unwrap();
-            let ts: Vec<usize> =
-                ts.data().chunks_exact(4).map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize).collect();
+            let ts: Vec<usize> = match &packed.tensors[&format!("view{}.true_shape", i + 1)].values {
+                d2viz::parity::pack::Values::I32(v) => v.iter().map(|&x| x as usize).collect(),
+                d2viz::parity::pack::Values::F32(_) => panic!("true_shape is not an integer tensor"),
+            };
             assert_eq!(ts, p.true_shape(), "{case}: true_shape");
         }
     }
@@ -96,9 +100,7 @@ fn extra_fixture_crops_are_exact() {
     // crops upstream produced (tests/fixtures/extra/README.md).
     let extra = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/extra");
     for case in ["mixodd", "upscale", "lin512", "exif224", "nodec2"] {
-        let bytes = std::fs::read(extra.join(format!("fixture_{case}.safetensors"))).unwrap();
-        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-        let meta = header.metadata().as_ref().unwrap();
+        let meta = d2viz::parity::pack::Packed::open(&extra.join(format!("fixture_{case}.d2fx"))).unwrap().meta;
         let size: usize = meta["size"].parse().unwrap();
         for view in ["1", "2"] {
             let input = &meta[&format!("image{view}")];

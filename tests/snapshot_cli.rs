@@ -24,7 +24,7 @@ fn snapshot(out: &Path, extra: &[&str]) {
         .env_remove("DISPLAY")
         .env_remove("WAYLAND_DISPLAY")
         .args(["snapshot", "--model"])
-        .arg(repo("tests/fixtures/public/model_L.pth"))
+        .arg(repo("assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth"))
         .arg(repo("tests/fixtures/public/images/land_640x480.png"))
         .arg(repo("tests/fixtures/public/images/port_480x640.png"))
         .arg("--out")
@@ -77,7 +77,7 @@ fn snapshot_writes_every_view_with_query_and_attention_peak() {
     assert!(ring >= 8, "query marker not at the query pixel ({ring} marker pixels)");
 
     // The most attended token of layer 2 (head mean), computed by the library.
-    let engine = Engine::load(repo("tests/fixtures/public/model_L.pth").to_str().unwrap(), BackendChoice::Cpu).unwrap();
+    let engine = Engine::load(repo("assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth").to_str().unwrap(), BackendChoice::Cpu).unwrap();
     let pred = engine
         .run_pair(
             &repo("tests/fixtures/public/images/land_640x480.png"),
@@ -119,7 +119,7 @@ fn snapshot_rejects_a_query_outside_the_image_and_a_bad_layer() {
     for (args, needle) in [(&["--query", "500,10"][..], "outside image 1"), (&["--layer", "9"][..], "--layer 9")] {
         let o = Command::new(env!("CARGO_BIN_EXE_d2viz"))
             .args(["snapshot", "--model"])
-            .arg(repo("tests/fixtures/public/model_L.pth"))
+            .arg(repo("assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth"))
             .arg(repo("tests/fixtures/public/images/land_640x480.png"))
             .arg(repo("tests/fixtures/public/images/port_480x640.png"))
             .arg("--out")

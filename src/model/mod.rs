@@ -3,7 +3,7 @@
 //! CPU and through wgpu. See `../shared/spec/ARCHITECTURE.md` for the facts it implements.
 //!
 //! ```text
-//! d2viz infer --model tests/fixtures/public/model_T.pth IMG1 IMG2 --out pred.safetensors
+//! d2viz infer --model assets/checkpoints/dust3r-tiny-512dpt-RANDOM-WEIGHTS.pth IMG1 IMG2 --out pred.safetensors
 //! ```
 
 pub mod attention;

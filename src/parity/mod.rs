@@ -248,31 +248,42 @@ pub struct Recipe {
     pub header: String,
 }
 
+/// One tensor of a safetensors header.
+#[derive(Deserialize)]
+struct HeaderEntry {
+    dtype: String,
+    shape: Vec<usize>,
+    data_offsets: (usize, usize),
+}
+
 /// The bytes of a safetensors file with `header` (JSON text) whose tensors come from `ckpt`.
 pub fn rebuild_safetensors(header: &str, ckpt: &crate::checkpoint::Checkpoint) -> Result<Vec<u8>> {
-    let (_, meta) = {
-        let mut probe = (header.len() as u64).to_le_bytes().to_vec();
-        probe.extend(header.as_bytes());
-        let parsed = safetensors::SafeTensors::read_metadata(&probe).map_err(|e| Error::invalid(format!("recipe header: {e}")))?;
-        (parsed.0, parsed.1)
-    };
-    let data_len = meta.tensors().values().map(|i| i.data_offsets.1).max().unwrap_or(0);
+    let bad = |why: String| Error::invalid(format!("recipe header: {why}"));
+    let entries: HashMap<String, serde_json::Value> = serde_json::from_str(header).map_err(|e| bad(e.to_string()))?;
+    let mut tensors = Vec::new();
+    for (name, v) in entries {
+        if name != "__metadata__" {
+            let e: HeaderEntry = serde_json::from_value(v).map_err(|e| bad(format!("`{name}`: {e}")))?;
+            tensors.push((name, e));
+        }
+    }
+    let data_len = tensors.iter().map(|(_, e)| e.data_offsets.1).max().unwrap_or(0);
     let start = 8 + header.len();
     let mut out = vec![0u8; start + data_len];
     out[..8].copy_from_slice(&(header.len() as u64).to_le_bytes());
     out[8..start].copy_from_slice(header.as_bytes());
-    for (name, info) in meta.tensors() {
-        if info.dtype != safetensors::Dtype::F32 {
-            return Err(Error::invalid(format!("recipe tensor `{name}` is {:?}, only F32 is rebuilt", info.dtype)));
+    for (name, e) in &tensors {
+        if e.dtype != "F32" {
+            return Err(bad(format!("`{name}` is {}, only F32 is rebuilt", e.dtype)));
         }
-        let t = ckpt.tensors.get(&name).ok_or_else(|| Error::invalid(format!("recipe tensor `{name}` is not in the .pth")))?;
-        if t.shape() != info.shape.as_slice() {
-            return Err(Error::invalid(format!("recipe tensor `{name}`: shape {:?} in the .pth, {:?} in the header", t.shape(), info.shape)));
+        let t = ckpt.tensors.get(name).ok_or_else(|| bad(format!("`{name}` is not in the .pth")))?;
+        if t.shape() != e.shape.as_slice() {
+            return Err(bad(format!("`{name}`: shape {:?} in the .pth, {:?} in the header", t.shape(), e.shape)));
         }
         let bytes: Vec<u8> = t.values().iter().flat_map(|v| v.to_le_bytes()).collect();
-        let (a, b) = info.data_offsets;
-        if b - a != bytes.len() {
-            return Err(Error::invalid(format!("recipe tensor `{name}`: {} bytes for {} values", b - a, bytes.len() / 4)));
+        let (a, b) = e.data_offsets;
+        if a > b || b - a != bytes.len() {
+            return Err(bad(format!("`{name}`: bytes {a}..{b} for {} values", bytes.len() / 4)));
         }
         out[start + a..start + b].copy_from_slice(&bytes);
     }

@@ -31,8 +31,9 @@ use crate::preprocess::normalize_u8;
 
 /// Steps per tolerance unit of `logq`: values are stored to `1/(2·STEPS)` of their tolerance.
 pub const STEPS: f64 = 16.0;
-/// The largest `rho` packing accepts (`logq` gives `1/(2·STEPS)` plus f32 rounding).
-pub const MAX_RHO: f64 = 0.0315;
+/// The largest `rho` packing accepts: `1/(2·STEPS)`, plus the f32 rounding of the decoded
+/// value, at most `2⁻²⁴·|v| / (rtol·|v|)` = 0.0006 of the tolerance for the smallest rtol, 1e-4.
+pub const MAX_RHO: f64 = 0.032;
 /// Largest decoded tensor (elements): a damaged header must not allocate gigabytes.
 const MAX_NUMEL: usize = 1 << 28;
 
@@ -316,7 +317,7 @@ mod tests {
         let t = decode("x", &codec, &packed).unwrap();
         let Values::F32(back) = &t.values else { panic!() };
         let worst = v.iter().zip(back).map(|(&a, &b)| (a as f64 - b as f64).abs() / (atol + rtol * (a as f64).abs())).fold(0.0, f64::max);
-        assert!(worst <= 1.0 / 32.0 + 1e-6 && (worst - t.rho).abs() < 1e-12, "{worst} vs rho {}", t.rho);
+        assert!(worst <= MAX_RHO && (worst - t.rho).abs() < 1e-12, "{worst} vs rho {}", t.rho);
         assert!(packed.len() < v.len() * 4 / 2, "{} bytes for {} values", packed.len(), v.len());
 
         let img: Vec<f32> = (0..300u32).map(|i| normalize_u8((i * 7 % 256) as u8)).collect();

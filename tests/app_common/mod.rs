@@ -87,13 +87,15 @@ pub fn synthetic_attention() -> CrossAttention {
     CrossAttention { heads: 2, layers }
 }
 
+/// A public fixture's outputs (unpacked once per target folder).
 fn fixture(name: &str) -> Prediction {
-    Prediction::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/public").join(name)).unwrap()
+    let packed = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/public").join(format!("{name}.d2fx"));
+    Prediction::load(&d2viz::parity::unpacked(&packed, &Path::new(env!("CARGO_TARGET_TMPDIR")).join("fixtures")).unwrap()).unwrap()
 }
 
 /// View 1 cut from `fixture_T_A` (landscape), view 2 from `fixture_T_P` (portrait).
 pub fn small_prediction() -> Prediction {
-    let (a, b) = (fixture("fixture_T_A.safetensors"), fixture("fixture_T_P.safetensors"));
+    let (a, b) = (fixture("fixture_T_A"), fixture("fixture_T_P"));
     let (w1, h1) = SIZE1;
     let (w2, h2) = SIZE2;
     Prediction {

@@ -3,11 +3,54 @@
 
 use std::path::PathBuf;
 
-use d2viz::prediction::{CrossAttention, Direction};
-use d2viz::tensor::HostTensor;
-
 pub fn fixture(rel: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(rel)
+}
+
+/// The random-weight checkpoints of the public fixtures (config T, 512 DPT; config L, 224 linear).
+pub const MODEL_T: &str = "assets/checkpoints/dust3r-tiny-512dpt-RANDOM-WEIGHTS.pth";
+pub const MODEL_L: &str = "assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth";
+
+pub fn repo(rel: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
+}
+
+/// Where derived fixtures are built (once per target folder).
+pub fn cache() -> PathBuf {
+    PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("fixtures")
+}
+
+/// Check one case of a fixture set (`public`, `extra`) with one of its models on a backend:
+/// every tensor within its tolerance. Returns the backend's description.
+pub fn check_case(set: &str, fixture: &str, model: &str, backend: d2viz::engine::BackendChoice) -> String {
+    let m = d2viz::parity::Manifest::open(&self::fixture(set)).expect("manifest");
+    let case = m.case(fixture).unwrap_or_else(|| panic!("{set}: no case {fixture}"));
+    assert!(case.models.iter().any(|x| x == model), "{fixture}: {model} is not one of its models");
+    let path = m.model_path(model, &cache()).expect("model");
+    let engine = d2viz::engine::Engine::load(path.to_str().expect("path"), backend).expect("load");
+    let check = m.check(case, &engine).expect("check");
+    eprintln!("{fixture} with {model} on {}: {} tensors, closest {:?}", engine.description(), check.checked, check.worst);
+    assert!(check.passed(), "{fixture} with {model} on {}:\n{}", engine.description(), check.failures.join("\n"));
+    engine.description()
+}
+
+/// A packed fixture (`public/fixture_T_A`) as a plain safetensors file, for the tests that
+/// open it as a prediction or input file.
+pub fn unpacked(name: &str) -> PathBuf {
+    d2viz::parity::unpacked(&fixture(&format!("{name}.d2fx")), &cache()).unwrap_or_else(|e| panic!("{name}: {e}"))
+}
+
+/// A hub fixture folder (`public/hub_T`) rebuilt from its recipe.
+pub fn hub(name: &str) -> PathBuf {
+    d2viz::parity::hub_from_recipe(&fixture(name), &cache()).unwrap_or_else(|e| panic!("{name}: {e}"))
+}
+
+/// [`assert_close`] against a packed fixture's values, which are stored to within
+/// `MAX_RHO` of their tolerance: the check allows the rest, so it never accepts more than the
+/// README's tolerance against the exact upstream value.
+pub fn assert_close_packed(name: &str, ours: &[f32], reference: &[f32], atol: f32, rtol: f32) {
+    let shrink = 1.0 - 2.0 * d2viz::parity::pack::MAX_RHO as f32;
+    assert_close(name, ours, reference, atol * shrink, rtol * shrink);
 }
 
 /// Elementwise `|ours - ref| <= atol + rtol·|ref|`, the check the fixture README recommends.
@@ -29,57 +72,4 @@ pub fn assert_close(name: &str, ours: &[f32], reference: &[f32], atol: f32, rtol
             (ours[i] - reference[i]).abs()
         );
     }
-}
-
-/// The fixtures' summary of a `[1, C, H, W]` stage: `(shape, mean_hw [C], crop_tl [C,c,c], crop_br [C,c,c])`
-/// with `c = min(8, H, W)`.
-pub fn stage_summary(t: &HostTensor) -> (Vec<i32>, Vec<f32>, Vec<f32>, Vec<f32>) {
-    let [1, c, h, w] = t.shape[..] else { panic!("stage tensor of shape {:?}", t.shape) };
-    let k = 8.min(h).min(w);
-    let mut mean = Vec::with_capacity(c);
-    let mut tl = Vec::with_capacity(c * k * k);
-    let mut br = Vec::with_capacity(c * k * k);
-    for ch in 0..c {
-        let plane = &t.data[ch * h * w..(ch + 1) * h * w];
-        mean.push((plane.iter().map(|&v| v as f64).sum::<f64>() / (h * w) as f64) as f32);
-        for y in 0..k {
-            tl.extend_from_slice(&plane[y * w..y * w + k]);
-        }
-        for y in h - k..h {
-            br.extend_from_slice(&plane[y * w + w - k..y * w + w]);
-        }
-    }
-    (t.shape.iter().map(|&d| d as i32).collect(), mean, tl, br)
-}
-
-/// `colsum` [L,H,Nk], `rowmax` [L,H,Nq], `headmean_colsum` [L,Nk] over all queries.
-pub fn attention_summary(att: &CrossAttention, dir: Direction, what: &str) -> Vec<f32> {
-    let (nq, nk, heads) = (att.num_queries(dir), att.num_keys(dir), att.heads);
-    let mut out = Vec::new();
-    for l in 0..att.num_layers() {
-        let mut mean_col = vec![0f64; nk];
-        for h in 0..heads {
-            let mut col = vec![0f64; nk];
-            let mut rowmax = Vec::with_capacity(nq);
-            for q in 0..nq {
-                let row = att.row(dir, l, h, q).expect("row");
-                rowmax.push(row.iter().copied().fold(f32::MIN, f32::max));
-                for (c, &v) in col.iter_mut().zip(&row) {
-                    *c += v as f64;
-                }
-            }
-            for (m, &c) in mean_col.iter_mut().zip(&col) {
-                *m += c / heads as f64;
-            }
-            match what {
-                "colsum" => out.extend(col.iter().map(|&v| v as f32)),
-                "rowmax" => out.extend(rowmax),
-                _ => {}
-            }
-        }
-        if what == "headmean_colsum" {
-            out.extend(mean_col.iter().map(|&v| v as f32));
-        }
-    }
-    out
 }
