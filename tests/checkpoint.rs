@@ -147,6 +147,36 @@ fn config_l_pth_and_hub_hold_the_same_tensors() {
     assert_eq!(shape(&hub, "downstream_head2.proj.weight"), [1024, 48]);
 }
 
+/// Hub fixtures are rebuilt at test time from their `.pth`, byte for byte as upstream's
+/// `save_pretrained` wrote them (the recipe keeps upstream's header, length and CRC-32); a
+/// recipe that does not match its `.pth` is an error naming it, never a silently different file.
+#[test]
+fn hub_recipes_rebuild_upstreams_files_or_say_why_not() {
+    let s = Scratch::new("recipe");
+    let rebuilt = std::fs::read(format!("{}/model.safetensors", hub_dir("public/hub_L"))).unwrap();
+    let recipe: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string("tests/fixtures/public/hub_L/model.safetensors.recipe.json").unwrap()).unwrap();
+    assert_eq!(rebuilt.len() as u64, recipe["len"].as_u64().unwrap());
+    assert_eq!(crc32fast::hash(&rebuilt) as u64, recipe["crc32"].as_u64().unwrap());
+
+    // the same recipe pointing at another checkpoint (config T's): refused, with the reason
+    let dir = s.path("hub_X");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy("tests/fixtures/public/hub_L/config.json", dir.join("config.json")).unwrap();
+    let mut wrong = recipe.clone();
+    wrong["from"] = std::fs::canonicalize(MODEL_T).unwrap().to_string_lossy().into_owned().into();
+    std::fs::write(dir.join("model.safetensors.recipe.json"), wrong.to_string()).unwrap();
+    let e = d2viz::parity::hub_from_recipe(&dir, &s.path("cache")).map(|_| ()).unwrap_err().to_string();
+    assert!(e.contains("model.safetensors.recipe.json") && (e.contains("shape") || e.contains("is not in the .pth")), "{e}");
+    // a recipe whose checksum is off: refused
+    let mut off = recipe;
+    off["crc32"] = (off["crc32"].as_u64().unwrap() ^ 1).into();
+    off["from"] = std::fs::canonicalize(MODEL_L).unwrap().to_string_lossy().into_owned().into();
+    std::fs::write(dir.join("model.safetensors.recipe.json"), off.to_string()).unwrap();
+    let e = d2viz::parity::hub_from_recipe(&dir, &s.path("cache")).map(|_| ()).unwrap_err().to_string();
+    assert!(e.contains("CRC-32"), "{e}");
+}
+
 /// The string upstream `load_model` evaluated for a fixture (its rewrite of the stored ctor).
 fn loaded_ctor(fixture: &str) -> String {
     let packed = d2viz::parity::pack::Packed::open(Path::new(fixture)).unwrap();
