@@ -596,7 +596,6 @@ impl<'a> Machine<'a> {
     /// REDUCE: the known callables, interpreted by us; anything else becomes a placeholder.
     /// Only the first few arguments are looked at, so a huge memoised argument tuple costs nothing.
     fn reduce(&mut self, func: Id, args: Id, depth: usize) -> Step<Id> {
-        #[derive(PartialEq)]
         enum Known {
             OrderedDict,
             Namespace,
@@ -629,17 +628,17 @@ impl<'a> Machine<'a> {
         let node = match known {
             Known::OrderedDict if count == 0 => Node::Dict(Vec::new()),
             Known::Namespace if count == 0 => Node::Namespace(None),
-            Known::RebuildTensor => self.rebuild_tensor(count, first)?,
+            Known::RebuildTensor => self.rebuild_tensor(first)?,
             Known::RebuildParameter => match first[0] {
                 Some(data) if matches!(self.nodes[data], Node::Tensor(_)) => return Ok(data),
                 _ => self.invalid("a parameter without tensor data".into())?,
             },
             // tensor subclasses: `_rebuild_from_type_v2(func, type, args, state)`; the type only
             // changes the Python class, the data comes from `func(*args)`
-            Known::FromType if count >= 3 && depth < 4 => {
-                let (Some(f), Some(a)) = (first[0], first[2]) else { unreachable!("count >= 3") };
-                return self.reduce(f, a, depth + 1);
-            }
+            Known::FromType if depth < 4 => match (first[0], first[2]) {
+                (Some(f), Some(a)) => return self.reduce(f, a, depth + 1),
+                _ => Node::Call { func },
+            },
             // protocol 2 pickles `bytes` as `_codecs.encode(text, 'latin1')`: plain data
             Known::CodecsEncode => Node::Bytes,
             _ => Node::Call { func },
@@ -651,11 +650,10 @@ impl<'a> Machine<'a> {
     /// at most [`MAX_RANK`] (else the whole load fails), an element count that fits in 64 bits.
     /// A size or stride tuple is copied, so its length is charged to the budget. Whether the
     /// tensor fits its storage is checked where it is used (`pth::tensor`, naming its key).
-    fn rebuild_tensor(&mut self, count: usize, args: [Option<Id>; 4]) -> Step<Node> {
+    fn rebuild_tensor(&mut self, args: [Option<Id>; 4]) -> Step<Node> {
         let [Some(storage), Some(offset), Some(size), Some(stride)] = args else {
             return self.invalid("_rebuild_tensor_v2 with fewer than 4 arguments".into());
         };
-        debug_assert!(count >= 4);
         let storage = match &self.nodes[storage] {
             Node::Storage(s) => s.clone(),
             _ => return self.invalid("_rebuild_tensor_v2 without a storage".into()),

@@ -264,7 +264,7 @@ fn state_dict(
         }
     }
     for k in order {
-        let v = last[&k];
+        let Some(&v) = last.get(&k) else { continue };
         let key = p.str(k).ok_or_else(|| bad(format!("`{name}` has a key that is {}, not a string", p.describe(k))))?;
         let Node::Tensor(t) = p.node(v) else {
             return Err(bad(format!("key `{}`: {} where a tensor is expected", quote(key), p.describe(v))));
