@@ -19,6 +19,12 @@ fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
 }
 
+/// The public fixture T_A (stored packed) as a plain prediction file.
+fn fixture_t_a() -> PathBuf {
+    let packed = repo("tests/fixtures/public/fixture_T_A.d2fx");
+    d2viz::parity::unpacked(&packed, &Path::new(env!("CARGO_TARGET_TMPDIR")).join("fixtures")).expect("fixture_T_A")
+}
+
 fn key(spec: &str, backend: BackendChoice) -> ModelKey {
     ModelKey { spec: spec.into(), backend, size: None }
 }
@@ -167,7 +173,7 @@ fn garbage_files_are_errors_and_the_worker_goes_on() {
     assert_eq!(w.engine(), None);
 
     // Still usable: a real prediction file opens.
-    let fixture = repo("tests/fixtures/public/fixture_T_A.safetensors");
+    let fixture = fixture_t_a();
     w.submit(Job::OpenPrediction(fixture));
     let Outcome::Scene(s) = recv(&w).outcome else { panic!("expected a scene") };
     assert_eq!(s.sizes, [(512, 384), (512, 384)]);
@@ -232,9 +238,9 @@ fn files_are_told_apart_from_their_header_alone() {
         assert!(!names.iter().any(|n| n == "__metadata__"));
         assert_eq!(read.load(Ordering::SeqCst), bytes.len(), "{name}: read exactly the header");
     }
-    assert_eq!(classify(&repo("tests/fixtures/public/fixture_T_A.safetensors")).unwrap(), FileKind::Prediction);
+    assert_eq!(classify(&fixture_t_a()).unwrap(), FileKind::Prediction);
     assert_eq!(classify(&repo("assets/synthetic/sphere_a/gt.safetensors")).unwrap(), FileKind::GroundTruth);
-    assert_eq!(classify(&repo("tests/fixtures/public/model_L.pth")).unwrap(), FileKind::Checkpoint);
+    assert_eq!(classify(&repo("assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth")).unwrap(), FileKind::Checkpoint);
     assert_eq!(classify(&repo("assets/synthetic/sphere_a/image1.png")).unwrap(), FileKind::Image);
 
     // A header that claims 1 TB is refused before anything is allocated for it.

@@ -2,6 +2,8 @@
 //! compare job, `snapshot --model-b` (with A = B every difference is exactly zero; with two
 //! families they are not), `--pred-b`, `attn-stats`, and their errors.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -13,10 +15,8 @@ fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
 }
 
-const MODEL_T: &str = "tests/fixtures/public/model_T.pth";
-/// The same weights as model_T in the hub layout: another file, another loader.
-const HUB_T: &str = "tests/fixtures/public/hub_T";
-const MODEL_L: &str = "tests/fixtures/public/model_L.pth";
+const MODEL_T: &str = common::MODEL_T;
+const MODEL_L: &str = common::MODEL_L;
 const IMG1: &str = "tests/fixtures/public/images/land_640x480.png";
 const IMG2: &str = "tests/fixtures/public/images/port_480x640.png";
 
@@ -52,7 +52,8 @@ fn max_abs(v: &serde_json::Value) -> f64 {
 fn the_same_checkpoint_as_a_and_b_differs_by_exactly_zero() {
     let tmp = tempfile::Builder::new().prefix("d2viz-compare-same-").tempdir().unwrap();
     let out = tmp.path().join("out");
-    let (t, hub) = (repo(MODEL_T), repo(HUB_T));
+    // The same weights as model_T in the hub layout: another file, another loader.
+    let (t, hub) = (repo(MODEL_T), common::hub("public/hub_T"));
     let (a, b) = (repo(IMG1), repo(IMG2));
     ok(&["snapshot", "--model", s(&t), "--model-b", s(&hub), s(&a), s(&b), "--size", "224", "--backend", "cpu", "--query", "100,90", "--view", "compare,pair,figure", "--render-size", "480x300", "--figure-size", "400x160", "--out", s(&out)]);
     let j = json(&out.join("compare.json"));

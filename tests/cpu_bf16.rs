@@ -31,10 +31,12 @@ fn bf16_outputs_stay_within_1_5x_of_upstream_autocast_error() {
     let refs: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixture("bf16/autocast_errors.json")).expect("reference")).expect("json");
     let opts = CpuOptions { precision: Precision::Bf16, emulate_bf16: true, ..Default::default() };
     let mut failures = Vec::new();
-    for (model, name) in [("model_T.pth", "fixture_T_A"), ("model_T.pth", "fixture_T_P"), ("model_L.pth", "fixture_L_A")] {
-        let engine = Engine::load_with(fixture(&format!("public/{model}")).to_str().expect("path"), BackendChoice::Cpu, &opts).expect("load");
+    for (model, name) in [(common::MODEL_T, "fixture_T_A"), (common::MODEL_T, "fixture_T_P"), (common::MODEL_L, "fixture_L_A")] {
+        let engine = Engine::load_with(common::repo(model).to_str().expect("path"), BackendChoice::Cpu, &opts).expect("load");
         assert!(engine.description().contains("bf16"), "{}", engine.description());
-        let f = SafetensorsFile::open(&fixture(&format!("public/{name}.safetensors"))).expect("fixture");
+        // The packed fixture's values are within 1/32 of the f32 tolerance of upstream's: ~100×
+        // below the bf16 errors measured here.
+        let f = SafetensorsFile::open(&common::unpacked(&format!("public/{name}"))).expect("fixture");
         let (img1, img2) = (f.f32("view1.img").expect("img"), f.f32("view2.img").expect("img"));
         let out = engine.forward(&img1, &img2, &ForwardOptions { trace: true, ..Default::default() }).expect("forward");
         let trace: std::collections::HashMap<String, Vec<f32>> = out.trace.iter().map(|(n, t)| (n.clone(), t.data.clone())).collect();
@@ -67,7 +69,7 @@ fn bf16_outputs_stay_within_1_5x_of_upstream_autocast_error() {
 #[test]
 fn bf16_without_the_instructions_says_so_and_runs_f32() {
     let opts = CpuOptions { precision: Precision::Bf16, ..Default::default() };
-    let engine = Engine::load_with(fixture("public/model_L.pth").to_str().expect("path"), BackendChoice::Cpu, &opts).expect("load");
+    let engine = Engine::load_with(common::repo(common::MODEL_L).to_str().expect("path"), BackendChoice::Cpu, &opts).expect("load");
     let note = engine.warnings.iter().find(|w| w.contains("--precision bf16"));
     if GemmKernel::Bf16Avx512.available() {
         assert!(engine.description().contains("bf16") && note.is_none(), "{} {note:?}", engine.description());

@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{assert_close, fixture};
+use common::assert_close_packed;
 use d2viz::backend::cpu::{CpuOptions, Isa};
 use d2viz::engine::{BackendChoice, Engine};
 use d2viz::model::ForwardOptions;
@@ -31,24 +31,24 @@ fn every_accelerated_isa_reproduces_the_fixtures() {
     // portable path exists and `cpu_portable.rs` covers it.
     assert!(!isas.is_empty() || !cfg!(target_arch = "x86_64") || !std::arch::is_x86_feature_detected!("avx2"));
     for isa in isas {
-        for (model, name) in [("model_T.pth", "fixture_T_P"), ("model_L.pth", "fixture_L_A")] {
+        for (model, name) in [(common::MODEL_T, "fixture_T_P"), (common::MODEL_L, "fixture_L_A")] {
             let opts = CpuOptions { isa: Some(isa), ..Default::default() };
-            let engine = Engine::load_with(fixture(&format!("public/{model}")).to_str().expect("path"), BackendChoice::Cpu, &opts).expect("load");
+            let engine = Engine::load_with(common::repo(model).to_str().expect("path"), BackendChoice::Cpu, &opts).expect("load");
             assert!(engine.description().contains(isa.name()), "{}", engine.description());
-            let f = SafetensorsFile::open(&fixture(&format!("public/{name}.safetensors"))).expect("fixture");
+            let f = SafetensorsFile::open(&common::unpacked(&format!("public/{name}"))).expect("fixture");
             let (img1, img2) = (f.f32("view1.img").expect("img"), f.f32("view2.img").expect("img"));
             let out = engine.forward(&img1, &img2, &ForwardOptions { trace: true, ..Default::default() }).expect("forward");
             let mut checked = 0;
             for (stage, t) in &out.trace {
                 if let (Some((atol, rtol)), Ok(want)) = (tolerance(stage), f.f32(stage)) {
-                    assert_close(&format!("{} {name} {stage}", isa.name()), &t.data, &want.data, atol, rtol);
+                    assert_close_packed(&format!("{} {name} {stage}", isa.name()), &t.data, &want.data, atol, rtol);
                     checked += 1;
                 }
             }
             let pred = engine.prediction(ViewInput { img: img1 }, ViewInput { img: img2 }, out).expect("postprocess");
             for (key, ours) in [("pred1.pts3d", &pred.pts3d1), ("pred2.pts3d_in_other_view", &pred.pts3d2), ("pred1.conf", &pred.conf1), ("pred2.conf", &pred.conf2)] {
                 let (atol, rtol) = tolerance(key).expect("tolerance");
-                assert_close(&format!("{} {name} {key}", isa.name()), &ours.data, &f.f32(key).expect("f").data, atol, rtol);
+                assert_close_packed(&format!("{} {name} {key}", isa.name()), &ours.data, &f.f32(key).expect("f").data, atol, rtol);
                 checked += 1;
             }
             // patch_embed, enc_out, dec_embed, dec.k, dec_norm of both views, and the 4 outputs.

@@ -4,7 +4,6 @@
 
 mod common;
 
-use common::fixture;
 use d2viz::backend::cpu::CpuOptions;
 use d2viz::engine::{BackendChoice, Engine};
 use d2viz::model::ForwardOptions;
@@ -12,12 +11,12 @@ use d2viz::prediction::SafetensorsFile;
 
 fn engine(threads: usize) -> Engine {
     let opts = CpuOptions { threads: Some(threads), ..Default::default() };
-    Engine::load_with(fixture("public/model_L.pth").to_str().expect("path"), BackendChoice::Cpu, &opts).expect("load")
+    Engine::load_with(common::repo(common::MODEL_L).to_str().expect("path"), BackendChoice::Cpu, &opts).expect("load")
 }
 
 #[test]
 fn one_and_three_threads_give_the_same_bits_and_a_profile_per_stage() {
-    let f = SafetensorsFile::open(&fixture("public/fixture_L_A.safetensors")).expect("fixture");
+    let f = SafetensorsFile::open(&common::unpacked("public/fixture_L_A")).expect("fixture");
     let (img1, img2) = (f.f32("view1.img").expect("img"), f.f32("view2.img").expect("img"));
     let opts = ForwardOptions { time_stages: true, ..Default::default() };
     let mut raws = Vec::new();
@@ -52,6 +51,6 @@ fn one_and_three_threads_give_the_same_bits_and_a_profile_per_stage() {
 #[test]
 fn zero_threads_is_a_clear_error() {
     let opts = CpuOptions { threads: Some(0), ..Default::default() };
-    let err = Engine::load_with(fixture("public/model_L.pth").to_str().expect("path"), BackendChoice::Cpu, &opts).err().expect("an error");
+    let err = Engine::load_with(common::repo(common::MODEL_L).to_str().expect("path"), BackendChoice::Cpu, &opts).err().expect("an error");
     assert!(err.to_string().contains("threads"), "{err}");
 }

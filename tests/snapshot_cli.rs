@@ -24,7 +24,7 @@ fn snapshot(out: &Path, extra: &[&str]) {
         .env_remove("DISPLAY")
         .env_remove("WAYLAND_DISPLAY")
         .args(["snapshot", "--model"])
-        .arg(repo("tests/fixtures/public/model_L.pth"))
+        .arg(repo("assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth"))
         .arg(repo("tests/fixtures/public/images/land_640x480.png"))
         .arg(repo("tests/fixtures/public/images/port_480x640.png"))
         .arg("--out")
@@ -77,7 +77,7 @@ fn snapshot_writes_every_view_with_query_and_attention_peak() {
     assert!(ring >= 8, "query marker not at the query pixel ({ring} marker pixels)");
 
     // The most attended token of layer 2 (head mean), computed by the library.
-    let engine = Engine::load(repo("tests/fixtures/public/model_L.pth").to_str().unwrap(), BackendChoice::Cpu).unwrap();
+    let engine = Engine::load(repo("assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth").to_str().unwrap(), BackendChoice::Cpu).unwrap();
     let pred = engine
         .run_pair(
             &repo("tests/fixtures/public/images/land_640x480.png"),
@@ -119,7 +119,7 @@ fn snapshot_rejects_a_query_outside_the_image_and_a_bad_layer() {
     for (args, needle) in [(&["--query", "500,10"][..], "outside image 1"), (&["--layer", "9"][..], "--layer 9")] {
         let o = Command::new(env!("CARGO_BIN_EXE_d2viz"))
             .args(["snapshot", "--model"])
-            .arg(repo("tests/fixtures/public/model_L.pth"))
+            .arg(repo("assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth"))
             .arg(repo("tests/fixtures/public/images/land_640x480.png"))
             .arg(repo("tests/fixtures/public/images/port_480x640.png"))
             .arg("--out")
@@ -315,7 +315,7 @@ fn flags_and_every_pair_are_checked_before_the_first_pair_runs() {
     // A bad second line of --pairs is found before the first pair runs and writes its views.
     let list = tmp.path().join("pairs.txt");
     std::fs::write(&list, format!("{img} {img}\n{img} no/such/image.png\n")).unwrap();
-    let model = repo("tests/fixtures/public/model_L.pth");
+    let model = repo("assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth");
     let base = ["--model", model.to_str().unwrap(), "--pairs", list.to_str().unwrap(), "--out", out_s, "--backend", "cpu", "--view", "pair", "--render-size", "64x64"];
     let err = run(&base);
     assert!(err.contains("--pairs line 2") && err.contains("no/such/image.png"), "{err}");
