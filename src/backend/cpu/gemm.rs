@@ -136,6 +136,8 @@ pub enum B<'a> {
 
 /// Largest MR × NR of any kernel (edge-tile scratch).
 pub(super) const MAX_TILE: usize = 12 * 32;
+/// The most rows of any kernel's tile.
+const MAX_MR: usize = 12;
 
 /// B packed for a kernel: for each KC block of rows, each NR-wide panel of columns,
 /// `steps(kc) × NR` values (zero-padded past N and past an odd k for bf16 pairs).
@@ -271,6 +273,20 @@ fn pack_conv_panel<K: Kernel>(cv: &ConvCols<'_>, pc: usize, kc: usize, j: usize,
 /// Rows `i..i+rows`, columns `pc..pc+kc` of `a` into a zero-padded `steps(kc) × MR` panel.
 #[inline(always)]
 fn pack_a_panel<K: Kernel>(a: &Mat<'_>, pc: usize, kc: usize, i: usize, rows: usize, panel: &mut [f32]) {
+    if K::KP == 1 && a.col_stride == 1 && rows == K::MR {
+        // The common case (activations, full panel): a k step's MR values are one contiguous
+        // store; the MR source rows stream in order.
+        let mut src: [&[f32]; MAX_MR] = [&[]; MAX_MR];
+        for (r, s) in src[..rows].iter_mut().enumerate() {
+            *s = &a.data[(i + r) * a.row_stride + pc..][..kc];
+        }
+        for (kk, step) in panel.chunks_exact_mut(K::MR).take(kc).enumerate() {
+            for (d, s) in step.iter_mut().zip(&src[..rows]) {
+                *d = s[kk];
+            }
+        }
+        return;
+    }
     if K::KP > 1 || rows < K::MR {
         panel.fill(0.0);
     }
@@ -512,63 +528,29 @@ driver!(serial_emulated_avx2, Bf16EmulatedAvx2, "avx2,fma");
 /// With B prepacked (linear weights) the A block is packed once per (K block, M block) and run
 /// against every B panel of the share; otherwise B is packed per (N block, K block) and A per
 /// M block inside it, unless A is prepacked too (conv weights).
+///
+/// The helpers it calls are `#[inline(always)]` functions, not closures: a closure called from
+/// several places is compiled out of line without the driver's target features (the GELU
+/// epilogue ran on 4-lane SSE), a function inlined into the driver gets them.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 unsafe fn serial_for<K: Kernel>(m: usize, k: usize, j0: usize, j1: usize, a: A<'_>, b: &B<'_>, c: *mut f32, ldc: usize, accumulate: bool, ep: Epilogue<'_>) {
-    let (mr, nr) = (K::MR, K::NR);
+    let nr = K::NR;
     // SAFETY: callers pass in-bounds operands (checked in `gemm`) and a column range of c owned by this call.
     unsafe {
-        let mut apack = Aligned::new(K::MC.div_ceil(mr) * mr * steps::<K>(K::KC));
-        let mut edge = [0f32; MAX_TILE];
-        // The A panels of block (pc, ic): prepacked, or packed now into `apack`.
-        let a_panels = |pc: usize, kc: usize, ic: usize, mc: usize, apack: &mut Aligned| -> Vec<*const f32> {
-            let mpanels = mc.div_ceil(mr);
-            match a {
-                A::Packed(pa) => (0..mpanels).map(|q| pa.panel(pc, kc, ic / mr + q)).collect(),
-                A::Mat(am) => {
-                    let len = steps::<K>(kc) * mr;
-                    let ap = apack.slice(mpanels * len);
-                    for q in 0..mpanels {
-                        pack_a_panel::<K>(&am, pc, kc, ic + q * mr, mr.min(mc - q * mr), &mut ap[q * len..(q + 1) * len]);
-                    }
-                    let base = ap.as_ptr();
-                    (0..mpanels).map(|q| base.add(q * len)).collect()
-                }
-            }
-        };
-        let noop = ep.is_noop();
-        let mut tile = |apanel: *const f32, bpanel: *const f32, kc: usize, i: usize, j: usize, rows: usize, cols: usize, first: bool, last: bool| {
-            let ctile = c.add(i * ldc + j);
-            let st = steps::<K>(kc);
-            if rows == mr && cols == nr {
-                K::tile(st, apanel, bpanel, ctile, ldc, !first);
-            } else {
-                K::tile(st, apanel, bpanel, edge.as_mut_ptr(), nr, false);
-                for r in 0..rows {
-                    let dst = ctile.add(r * ldc);
-                    for cc in 0..cols {
-                        let v = edge[r * nr + cc];
-                        *dst.add(cc) = if first { v } else { *dst.add(cc) + v };
-                    }
-                }
-            }
-            if last && !noop {
-                for r in 0..rows {
-                    ep.apply(std::slice::from_raw_parts_mut(ctile.add(r * ldc), cols), i + r, j, ldc);
-                }
-            }
-        };
+        let mut apack = Aligned::new(K::MC.div_ceil(K::MR) * K::MR * steps::<K>(K::KC));
+        let mut out = Out { c, ldc, ep, noop: ep.is_noop(), edge: [0f32; MAX_TILE] };
         if let B::Packed(pb) = b {
             for pc in (0..k).step_by(K::KC) {
                 let kc = K::KC.min(k - pc);
-                let first = pc == 0 && !accumulate;
+                let (first, last) = (pc == 0 && !accumulate, pc + kc == k);
                 for ic in (0..m).step_by(K::MC) {
                     let mc = K::MC.min(m - ic);
-                    let panels = a_panels(pc, kc, ic, mc, &mut apack);
+                    let panels = a_panels::<K>(a, pc, kc, ic, mc, &mut apack);
                     for j in (j0..j1).step_by(nr) {
                         let bpanel = pb.panel(pc, kc, j / nr);
                         for (q, &ap) in panels.iter().enumerate() {
-                            tile(ap, bpanel, kc, ic + q * mr, j, mr.min(mc - q * mr), nr.min(j1 - j), first, pc + kc == k);
+                            out.tile::<K>(ap, bpanel, kc, ic + q * K::MR, j, K::MR.min(mc - q * K::MR), nr.min(j1 - j), first, last);
                         }
                     }
                 }
@@ -581,7 +563,7 @@ unsafe fn serial_for<K: Kernel>(m: usize, k: usize, j0: usize, j1: usize, a: A<'
             let npanels = nc.div_ceil(nr);
             for pc in (0..k).step_by(K::KC) {
                 let kc = K::KC.min(k - pc);
-                let first = pc == 0 && !accumulate;
+                let (first, last) = (pc == 0 && !accumulate, pc + kc == k);
                 let len = steps::<K>(kc) * nr;
                 let bp = bpack.slice(npanels * len);
                 for p in 0..npanels {
@@ -596,13 +578,77 @@ unsafe fn serial_for<K: Kernel>(m: usize, k: usize, j0: usize, j1: usize, a: A<'
                 let bbase = bp.as_ptr();
                 for ic in (0..m).step_by(K::MC) {
                     let mc = K::MC.min(m - ic);
-                    let panels = a_panels(pc, kc, ic, mc, &mut apack);
+                    let panels = a_panels::<K>(a, pc, kc, ic, mc, &mut apack);
                     for p in 0..npanels {
                         let bpanel = bbase.add(p * len);
                         for (q, &ap) in panels.iter().enumerate() {
-                            tile(ap, bpanel, kc, ic + q * mr, jc + p * nr, mr.min(mc - q * mr), nr.min(nc - p * nr), first, pc + kc == k);
+                            out.tile::<K>(ap, bpanel, kc, ic + q * K::MR, jc + p * nr, K::MR.min(mc - q * K::MR), nr.min(nc - p * nr), first, last);
                         }
                     }
+                }
+            }
+        }
+    }
+}
+
+/// The A panels of block (pc, ic): prepacked, or packed now into `apack`.
+#[inline(always)]
+fn a_panels<K: Kernel>(a: A<'_>, pc: usize, kc: usize, ic: usize, mc: usize, apack: &mut Aligned) -> Vec<*const f32> {
+    let mr = K::MR;
+    let mpanels = mc.div_ceil(mr);
+    match a {
+        A::Packed(pa) => (0..mpanels).map(|q| pa.panel(pc, kc, ic / mr + q)).collect(),
+        A::Mat(am) => {
+            let len = steps::<K>(kc) * mr;
+            let ap = apack.slice(mpanels * len);
+            for (q, panel) in ap.chunks_exact_mut(len).enumerate() {
+                pack_a_panel::<K>(&am, pc, kc, ic + q * mr, mr.min(mc - q * mr), panel);
+            }
+            ap.chunks_exact(len).map(|p| p.as_ptr()).collect()
+        }
+    }
+}
+
+/// Where the driver's tiles go: the output, its epilogue, and a scratch tile for the edges.
+struct Out<'a> {
+    c: *mut f32,
+    ldc: usize,
+    ep: Epilogue<'a>,
+    noop: bool,
+    edge: [f32; MAX_TILE],
+}
+
+impl Out<'_> {
+    /// One `rows × cols` tile at (i, j): the kernel over one K block, first (store) or not
+    /// (add), with the epilogue after the last block.
+    ///
+    /// # Safety
+    /// The panels hold `steps(kc)` steps; the tile lies in this call's part of the output.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile<K: Kernel>(&mut self, apanel: *const f32, bpanel: *const f32, kc: usize, i: usize, j: usize, rows: usize, cols: usize, first: bool, last: bool) {
+        let (mr, nr, ldc) = (K::MR, K::NR, self.ldc);
+        // SAFETY: the caller's contract.
+        unsafe {
+            let ctile = self.c.add(i * ldc + j);
+            let st = steps::<K>(kc);
+            if rows == mr && cols == nr {
+                K::tile(st, apanel, bpanel, ctile, ldc, !first);
+            } else {
+                K::tile(st, apanel, bpanel, self.edge.as_mut_ptr(), nr, false);
+                for r in 0..rows {
+                    let dst = std::slice::from_raw_parts_mut(ctile.add(r * ldc), cols);
+                    let src = &self.edge[r * nr..r * nr + cols];
+                    if first {
+                        dst.copy_from_slice(src);
+                    } else {
+                        dst.iter_mut().zip(src).for_each(|(d, s)| *d += s);
+                    }
+                }
+            }
+            if last && !self.noop {
+                for r in 0..rows {
+                    self.ep.apply(std::slice::from_raw_parts_mut(ctile.add(r * ldc), cols), i + r, j, ldc);
                 }
             }
         }
