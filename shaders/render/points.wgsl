@@ -16,8 +16,9 @@ struct Uniforms {
     view_mask: u32,
     // Draw every stride-th point (a lighter cloud while the camera moves).
     stride: u32,
-    _pad1: u32,
-    _pad2: u32,
+    // 0 every point, 1 "4D": dynamic points of `frame` only, 2 the points of `frame` only.
+    frame_mode: u32,
+    frame: u32,
 };
 
 struct Point {
@@ -27,8 +28,9 @@ struct Point {
     rgbv: u32,
     // Dynamic-mask probability, negative when there is none.
     mask: f32,
-    _pad0: u32,
-    _pad1: u32,
+    // Its frame in a sequence, and bit 0 of `flags` set for a dynamic point.
+    frame: u32,
+    flags: u32,
 };
 
 @group(0) @binding(0) var<uniform> u: Uniforms;
@@ -67,7 +69,9 @@ fn vs_main(@builtin(vertex_index) vi: u32, @builtin(instance_index) ii: u32) -> 
     let clip = u.view_proj * vec4<f32>(p.pos, 1.0);
     var out: VsOut;
     out.corner = corners[vi];
-    let visible = ((u.view_mask >> view) & 1u) == 1u && p.conf >= u.conf_threshold && clip.w > 0.0;
+    let dynamic = (p.flags & 1u) == 1u;
+    let in_frames = u.frame_mode == 0u || (u.frame_mode == 1u && (!dynamic || p.frame == u.frame)) || (u.frame_mode == 2u && p.frame == u.frame);
+    let visible = ((u.view_mask >> view) & 1u) == 1u && p.conf >= u.conf_threshold && clip.w > 0.0 && in_frames;
     if !visible {
         // Outside the clip volume: the quad is dropped before rasterisation.
         out.pos = vec4<f32>(0.0, 0.0, -2.0, 1.0);

@@ -18,6 +18,17 @@ pub enum ExportKind {
     ViewsPng,
     /// The attention figure at the size the compare section sets.
     FigurePng,
+    /// A sequence's outputs as `reconstruct` writes them (trajectory, intrinsics, COLMAP, GLB/PLY, …).
+    SequenceOutputs,
+    /// The 4D scene view at every frame of the timeline, `frame_0000.png`, … (for ffmpeg).
+    SequencePngs,
+}
+
+impl ExportKind {
+    /// Whether it exports the open sequence (not the selected pair).
+    pub fn of_sequence(self) -> bool {
+        matches!(self, ExportKind::SequenceOutputs | ExportKind::SequencePngs)
+    }
 }
 
 /// Depth and confidence of both views, named `depth1 conf1 depth2 conf2`.
@@ -52,7 +63,7 @@ pub fn views_copy(state: &AppState) -> AppState {
 
 fn write_views_of(copy: AppState, dir: &Path, size: [u32; 2]) -> crate::Result<Vec<PathBuf>> {
     std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
-    let imgs = super::headless::render_views(copy, ViewKind::ALL, size)?;
+    let imgs = super::headless::render_views(copy, &ViewKind::pair_views(), size)?;
     imgs.into_iter()
         .map(|(v, img)| {
             let p = dir.join(format!("{}.png", v.name()));
@@ -72,6 +83,8 @@ pub fn dialog(kind: ExportKind, dir: Option<&Path>) -> DialogRequest {
         ExportKind::MapsPng => DialogRequest::new(Purpose::Export(kind), "Folder for depth & confidence PNGs", Pick::Folder).directory(dir),
         ExportKind::ViewsPng => DialogRequest::new(Purpose::Export(kind), "Folder for the views (PNG)", Pick::Folder).directory(dir),
         ExportKind::FigurePng => save("Export the attention figure (PNG)", "PNG", "png", "figure.png"),
+        ExportKind::SequenceOutputs => DialogRequest::new(Purpose::Export(kind), "Folder for the sequence outputs", Pick::Folder).directory(dir),
+        ExportKind::SequencePngs => DialogRequest::new(Purpose::Export(kind), "Folder for one PNG per frame", Pick::Folder).directory(dir),
     }
 }
 
@@ -80,6 +93,9 @@ pub fn dialog(kind: ExportKind, dir: Option<&Path>) -> DialogRequest {
 pub type ExportJob = Box<dyn FnOnce() -> Result<String, String> + Send>;
 
 pub fn job(state: &AppState, kind: ExportKind, path: PathBuf) -> Result<ExportJob, String> {
+    if kind.of_sequence() {
+        return sequence_job(state, kind, path);
+    }
     let Some(scene) = state.doc.scene().cloned() else { return Err("nothing to export yet".into()) };
     let thr = Some(state.settings.conf_threshold);
     let views = matches!(kind, ExportKind::ViewsPng | ExportKind::FigurePng).then(|| views_copy(state));
@@ -98,9 +114,53 @@ pub fn job(state: &AppState, kind: ExportKind, path: PathBuf) -> Result<ExportJo
                 }
             }
             ExportKind::ViewsPng => write_views_of(views.expect("made above"), &path, [1280, 800]).map(|_| ()),
+            ExportKind::SequenceOutputs | ExportKind::SequencePngs => unreachable!("sequence_job"),
             ExportKind::FigurePng => super::headless::render_views(views.expect("made above"), &[super::view_figure::VIEW], figure_size)
                 .and_then(|imgs| imgs[0].1.save(&path).map_err(|e| crate::Error::file(&path, e.to_string()))),
         };
         r.map(|()| format!("exported {}", path.display())).map_err(|e| format!("export to {}: {e}", path.display()))
+    }))
+}
+
+/// The 4D scene as on show now, in a state of its own (to render off the UI thread): the same
+/// frame, filter, threshold, camera and settings, no pair.
+pub fn sequence_copy(state: &AppState) -> Option<AppState> {
+    let seq = state.doc.sequence()?;
+    let mut doc = super::document::SequenceDoc::new(seq.data.clone());
+    doc.frame = seq.frame;
+    doc.show = seq.show;
+    doc.conf_percentile = seq.conf_percentile;
+    doc.camera = seq.camera;
+    doc.show_frusta = seq.show_frusta;
+    doc.show_trajectory = seq.show_trajectory;
+    Some(AppState { doc: super::document::Document::Sequence(Box::new(doc)), settings: state.settings.clone(), ..AppState::default() })
+}
+
+/// Write the 4D scene view at every frame as `DIR/frame_<k>.png` (k from 0, four digits).
+pub fn write_sequence_pngs(copy: AppState, dir: &Path, size: [u32; 2]) -> crate::Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
+    let n = copy.doc.sequence().map_or(0, |s| s.data.num_frames());
+    let frames: Vec<usize> = (0..n).collect();
+    super::headless::render_frames(copy, super::view_scene3d::VIEW, &frames, size)?
+        .into_iter()
+        .map(|(f, img)| {
+            let p = dir.join(format!("frame_{f:04}.png"));
+            img.save(&p).map_err(|e| crate::Error::file(&p, e.to_string()))?;
+            Ok(p)
+        })
+        .collect()
+}
+
+fn sequence_job(state: &AppState, kind: ExportKind, path: PathBuf) -> Result<ExportJob, String> {
+    let Some(seq) = state.doc.sequence() else { return Err("no sequence open".into()) };
+    let data = seq.data.clone();
+    let opts = crate::scene::export::ExportOptions { min_conf: seq.threshold(state.settings.conf_threshold), ..Default::default() };
+    let copy = (kind == ExportKind::SequencePngs).then(|| sequence_copy(state)).flatten();
+    Ok(Box::new(move || {
+        let r = match (kind, copy) {
+            (ExportKind::SequencePngs, Some(copy)) => write_sequence_pngs(copy, &path, [1280, 800]).map(|f| f.len()),
+            _ => crate::scene::export::write_scene(&path, &data.scene, &opts, &[]).map(|f| f.len()),
+        };
+        r.map(|n| format!("exported {n} files to {}", path.display())).map_err(|e| format!("export to {}: {e}", path.display()))
     }))
 }

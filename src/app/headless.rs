@@ -67,3 +67,22 @@ pub fn render_views(state: AppState, views: &[ViewKind], size: [u32; 2]) -> Resu
     }
     Ok(out)
 }
+
+/// Render `view` of a sequence at each of `frames` (the playback stopped), in order.
+pub fn render_frames(state: AppState, view: ViewKind, frames: &[usize], size: [u32; 2]) -> Result<Vec<(usize, image::RgbaImage)>> {
+    let mut h = harness_with(Canvas { state, view }, size, false);
+    let mut out = Vec::new();
+    for &f in frames {
+        match h.state_mut().state.doc.sequence_mut() {
+            Some(seq) => {
+                seq.playing = false;
+                seq.set_frame(f);
+            }
+            None => return Err(Error::invalid("no sequence to render frames of")),
+        }
+        h.run_steps(2);
+        let img = h.render().map_err(|e| Error::Gpu(format!("rendering the {} view at frame {f}: {e}", view.name())))?;
+        out.push((f, img));
+    }
+    Ok(out)
+}

@@ -1,7 +1,8 @@
-//! The desktop app (eframe): linked 3D and 2D views of a two-view prediction.
+//! The desktop app (eframe): linked 3D and 2D views of a two-view prediction, or of a sequence
+//! and any pair of it.
 //!
-//! [`scene`] prepares a prediction for display, [`document`] is what is open (a pair; later a
-//! sequence and its selected pair), [`state`] is what the views share, one file per view
+//! [`scene`] prepares a prediction for display, [`sequence`] an aligned sequence, [`document`]
+//! is what is open (a pair, or a sequence and its selected pair), [`state`] is what the views share, one file per view
 //! (`view_*`) registered in the table of [`views`], [`query`] and [`matches`] the linked query
 //! and the correspondences, [`dynamic`] the dynamic-scene analysis (pose, flow, masks) behind the
 //! dynamic and flow views, [`compare`] a second checkpoint "B" beside the result (drawn by
@@ -22,6 +23,7 @@ pub mod messages;
 pub mod query;
 pub mod runner;
 pub mod scene;
+pub mod sequence;
 pub mod shell;
 pub mod side_panel;
 pub mod sniff;
@@ -36,6 +38,11 @@ pub mod view_figure;
 pub mod view_flow;
 pub mod view_maps;
 pub mod view_pair;
+pub mod view_pairs;
+pub mod view_scene3d;
+pub mod view_timeline;
+pub mod view_frame;
+pub mod view_masks;
 pub mod views;
 pub mod widgets;
 pub mod worker;
@@ -46,6 +53,7 @@ use state::{AppState, ViewKind};
 
 /// Draw one view into the whole of `ui` (for A and B in compare mode, see [`compare_mode`]).
 pub fn show_view(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
+    state.sync_sequence(ui.ctx());
     state.sync_dynamic();
     if compare_mode::wraps(state, view) {
         compare_mode::show(ui, state, view);

@@ -90,6 +90,10 @@ pub struct Session {
     /// Whether runs also give B's reverse order (its analysis with both orders); follows the settings.
     reverse_b: bool,
     pub images: [Option<PathBuf>; 2],
+    /// The frames of a sequence to reconstruct (chosen instead of a pair).
+    pub frames: Option<Vec<PathBuf>>,
+    /// The scene graph a sequence is reconstructed with.
+    pub graph: crate::scene::SceneGraph,
     pub adapter: Option<String>,
     pub progress: Option<Progress>,
     pub messages: Messages,
@@ -139,6 +143,8 @@ impl Session {
             engine_b: None,
             reverse_b: true,
             images: [None, None],
+            frames: None,
+            graph: crate::scene::SceneGraph::default(),
             adapter,
             progress: None,
             messages: Messages::default(),
@@ -164,7 +170,7 @@ impl Session {
     }
 
     pub fn can_run(&self) -> bool {
-        self.model.is_some() && self.images.iter().all(Option::is_some)
+        self.model.is_some() && (self.frames.is_some() || self.images.iter().all(Option::is_some))
     }
 
     /// What the next run loads and runs with.
@@ -181,6 +187,10 @@ impl Session {
     /// a run in flight for other inputs is cancelled, the same one is not repeated); with a
     /// model B, B runs on A's inputs after it.
     pub fn run(&mut self) {
+        if let (Some(model), Some(images)) = (self.model_key(), self.frames.clone()) {
+            self.submit_scene_job(Job::Sequence { model, images, graph: self.graph });
+            return;
+        }
         let (Some(model), [Some(a), Some(b)]) = (self.model_key(), self.images.clone()) else { return };
         match self.model_key_b() {
             Some(model_b) => self.submit_scene_job(Job::Compare { model, model_b, images: [a, b], reverse_b: self.reverse_b }),
@@ -257,9 +267,36 @@ impl Session {
     pub fn set_images(&mut self, a: PathBuf, b: PathBuf) {
         self.image_dir = a.parent().map(Path::to_path_buf);
         self.images = [Some(a), Some(b)];
+        self.frames = None;
         if self.can_run() {
             self.run();
         }
+    }
+
+    /// Choose a sequence (images in order); it is reconstructed when a checkpoint is chosen.
+    pub fn set_frames(&mut self, frames: Vec<PathBuf>) {
+        if frames.len() < 2 {
+            self.messages.error(format!("a sequence needs at least 2 images, got {}", frames.len()));
+            return;
+        }
+        self.image_dir = frames[0].parent().map(Path::to_path_buf);
+        self.frames = Some(frames);
+        self.images = [None, None];
+        if self.can_run() {
+            self.run();
+        } else {
+            self.messages.note("sequence chosen: choose a checkpoint to reconstruct it");
+        }
+    }
+
+    /// A `d2viz reconstruct --out` folder (with its kept pairs).
+    pub fn open_scene(&mut self, path: PathBuf) {
+        self.submit_scene_job(Job::OpenScene(path));
+    }
+
+    pub fn pick_sequence(&mut self) {
+        let req = DialogRequest::new(Purpose::Open, "A folder of frames, or a `d2viz reconstruct` output folder", Pick::Folder).directory(self.image_dir.as_deref());
+        self.open_dialog(req);
     }
 
     pub fn open_prediction(&mut self, path: PathBuf) {
@@ -291,8 +328,18 @@ impl Session {
                 }
                 Ok(FileKind::Prediction) => self.open_prediction(f),
                 Ok(FileKind::GroundTruth) => self.open_ground_truth(f),
+                Ok(FileKind::Scene) => self.open_scene(f),
+                Ok(FileKind::Frames) => match crate::scene::frames::list_frames(&f, 1, None) {
+                    Ok(frames) => self.set_frames(frames),
+                    Err(e) => self.messages.error(e.to_string()),
+                },
                 Err(e) => self.messages.error(e),
             }
+        }
+        if images.len() > 2 {
+            // More than a pair: a sequence, in the order given.
+            self.set_frames(images);
+            return;
         }
         let chose_images = match images.len() {
             0 => false,
@@ -350,7 +397,11 @@ impl Session {
     }
 
     pub fn pick_export(&mut self, state: &AppState, kind: ExportKind) {
-        if state.doc.scene().is_none() {
+        if kind.of_sequence() && state.doc.sequence().is_none() {
+            self.messages.error("no sequence open");
+            return;
+        }
+        if !kind.of_sequence() && state.doc.scene().is_none() {
             self.messages.error("nothing to export yet");
             return;
         }
@@ -491,6 +542,13 @@ impl Session {
                 state.set_scene(Arc::new(*scene));
                 self.reverse = None;
             }
+            Outcome::Sequence(data) if is_scene_job => {
+                for n in &data.notes {
+                    self.messages.note(n.clone());
+                }
+                state.set_sequence(Arc::new(*data));
+                self.reverse = None;
+            }
             Outcome::Reverse { scene, pred } if reverse_of == Some(scene) => self.reverse = Some((scene, Reverse::Done(Arc::new(*pred)))),
             Outcome::Failed { what, error } if is_scene_job => self.messages.error(format!("{what}: {error}")),
             Outcome::Failed { what, error } if reverse_of.is_some() => {
@@ -588,6 +646,13 @@ pub struct D2vizApp {
     pub state: AppState,
     pub session: Session,
     pub tiles: [ViewKind; 4],
+    /// The sequence the tiles were last arranged for.
+    tiles_for: Option<u64>,
+}
+
+/// The tiles a newly opened sequence gets (any tile can show a pair view of its selected pair).
+pub fn sequence_tiles() -> [ViewKind; 4] {
+    ["scene3d", "frame", "timeline", "pairs"].map(|n| ViewKind::from_name(n).expect("a view of the table"))
 }
 
 impl D2vizApp {
@@ -619,12 +684,33 @@ impl D2vizApp {
             2 => session.set_images(images[0].clone(), images[1].clone()),
             n => session.messages.error(format!("expected two images, got {n}")),
         }
-        Self { state, session, tiles: persisted.tiles }
+        Self { state, session, tiles: persisted.tiles, tiles_for: None }
     }
 
     /// The app on a given state and session (tests drive it in a kittest harness).
     pub fn from_parts(state: AppState, session: Session) -> Self {
-        Self { state, session, tiles: Persisted::default().tiles }
+        Self { state, session, tiles: Persisted::default().tiles, tiles_for: None }
+    }
+
+    /// A new sequence gets the sequence views; back on a pair, tiles showing sequence views get
+    /// the pair views again.
+    fn arrange_tiles(&mut self) {
+        let now = self.state.doc.sequence().map(|s| s.data.cloud.generation);
+        if now == self.tiles_for {
+            return;
+        }
+        match now {
+            Some(_) => self.tiles = sequence_tiles(),
+            None => {
+                let defaults = Persisted::default().tiles;
+                for (t, d) in self.tiles.iter_mut().zip(defaults) {
+                    if t.sequence {
+                        *t = d;
+                    }
+                }
+            }
+        }
+        self.tiles_for = now;
     }
 
     fn menu(&mut self, ui: &mut egui::Ui) {
@@ -633,6 +719,9 @@ impl D2vizApp {
             ui.menu_button("File", |ui| {
                 if ui.add(egui::Button::new("Open…").shortcut_text(ctx.format_shortcut(&OPEN_SHORTCUT))).clicked() {
                     self.session.pick_files();
+                }
+                if ui.button("Open sequence (folder of frames or reconstruct output)…").clicked() {
+                    self.session.pick_sequence();
                 }
                 if ui.button("Open hub checkpoint folder…").clicked() {
                     self.session.pick_model_folder();
@@ -652,6 +741,8 @@ impl D2vizApp {
                     (ExportKind::MapsPng, "Depth & confidence (16-bit PNG)…"),
                     (ExportKind::ViewsPng, "Views (PNG)…"),
                     (ExportKind::FigurePng, "Attention figure (PNG)…"),
+                    (ExportKind::SequenceOutputs, "Sequence: trajectory, intrinsics, COLMAP, GLB/PLY…"),
+                    (ExportKind::SequencePngs, "Sequence: 4D view along the timeline (PNG per frame)…"),
                 ] {
                     if ui.button(label).clicked() {
                         self.session.pick_export(&self.state, kind);
@@ -686,6 +777,7 @@ impl D2vizApp {
             self.session.open_files(dropped);
         }
         shortcuts(&ctx, &mut self.state, &mut self.session);
+        self.arrange_tiles();
         // The status line is laid out before the views: it shows what they reported last frame.
         let hover_text = self.state.hover_text.take();
         self.state.refresh_matches();

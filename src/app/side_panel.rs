@@ -17,6 +17,10 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
     egui::ScrollArea::vertical().show(ui, |ui| {
         model_section(ui, state, session);
         ui.separator();
+        if state.doc.sequence().is_some() {
+            sequence_section(ui, state);
+            ui.separator();
+        }
         view3d_section(ui, state);
         ui.separator();
         view2d_section(ui, state);
@@ -124,6 +128,26 @@ fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session)
     if ui.button("Open images, checkpoint or prediction…").clicked() {
         session.pick_files();
     }
+    ui.horizontal(|ui| {
+        if ui.button("Open sequence…").on_hover_text("a folder of frames (reconstructed with the checkpoint), or a `d2viz reconstruct` output folder").clicked() {
+            session.pick_sequence();
+        }
+        let label = ui.label("graph");
+        egui::ComboBox::from_id_salt("scene_graph")
+            .selected_text(session.graph.to_string())
+            .show_ui(ui, |ui| {
+                use crate::scene::SceneGraph;
+                for g in [SceneGraph::Complete, SceneGraph::SlidingWindow { size: 3, cyclic: false }, SceneGraph::LogWindow { size: 3, cyclic: false }, SceneGraph::OneRef { reference: 0 }] {
+                    let name = g.to_string();
+                    ui.selectable_value(&mut session.graph, g, name);
+                }
+            })
+            .response
+            .labelled_by(label.id);
+    });
+    if let Some(f) = &session.frames {
+        ui.weak(format!("sequence of {} frames from {}", f.len(), f[0].parent().map_or(String::new(), |p| short(&p.display().to_string()))));
+    }
     if let Some(p) = session.progress.clone() {
         ui.add(egui::ProgressBar::new(p.fraction.clamp(0.0, 1.0)).text(p.stage).animate(true));
         if ui.button("Cancel").clicked() {
@@ -132,6 +156,39 @@ fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session)
     } else if ui.add_enabled(session.can_run(), egui::Button::new("Run")).clicked() {
         session.run();
     }
+}
+
+/// The sequence: source, frames, pairs, and the 4D scene's controls.
+fn sequence_section(ui: &mut egui::Ui, state: &mut AppState) {
+    use super::document::FrameShow;
+    let point_size = &mut state.settings.point_size;
+    let raw = state.settings.conf_threshold;
+    let Some(seq) = state.doc.sequence_mut() else { return };
+    ui.heading("Sequence");
+    ui.weak(format!("{} · {} frames · {} pairs", short(&seq.data.source), seq.data.num_frames(), seq.data.pairs.len()));
+    ui.horizontal(|ui| {
+        ui.selectable_value(&mut seq.show, FrameShow::FourD, "4D").on_hover_text("static points of every frame, dynamic points of this frame");
+        ui.selectable_value(&mut seq.show, FrameShow::All, "all frames");
+        ui.selectable_value(&mut seq.show, FrameShow::Current, "this frame");
+    });
+    let mut by_percentile = seq.conf_percentile.is_some();
+    ui.horizontal(|ui| {
+        ui.checkbox(&mut by_percentile, "confidence by percentile");
+        if by_percentile != seq.conf_percentile.is_some() {
+            seq.conf_percentile = by_percentile.then_some(30.0);
+        }
+    });
+    if let Some(p) = &mut seq.conf_percentile {
+        ui.add(egui::Slider::new(p, 0.0..=99.0).text("percentile"));
+        ui.weak(format!("conf ≥ {:.2}", seq.data.conf_percentile(*p)));
+    } else {
+        ui.weak(format!("conf ≥ {raw:.2} (the 3D slider below)"));
+    }
+    ui.add(egui::Slider::new(point_size, 0.5..=8.0).text("point size"));
+    ui.horizontal(|ui| {
+        ui.checkbox(&mut seq.show_trajectory, "trajectory");
+        ui.checkbox(&mut seq.show_frusta, "frusta");
+    });
 }
 
 fn view3d_section(ui: &mut egui::Ui, state: &mut AppState) {

@@ -1,5 +1,5 @@
 //! What a dropped or opened file is (an image, a checkpoint, an `infer` prediction, a synthetic
-//! pair's ground truth), decided from its extension and, for `.safetensors`, from the tensor
+//! pair's ground truth, a `reconstruct` output, a folder of frames), decided from its extension and, for `.safetensors`, from the tensor
 //! names in its header alone: the 8-byte header length and the JSON after it, never the data (a
 //! ViT-L `model.safetensors` is 2.3 GB). The session runs this on the background runner, since
 //! even a header read can block on a slow or network file system.
@@ -20,6 +20,9 @@ pub const MAX_HEADER_BYTES: u64 = 100_000_000;
 /// A tensor name only ground-truth files (`d2viz-gt`) have.
 const GT_KEY: &str = "gt.depth1";
 
+/// A tensor name only `scene.safetensors` files (`d2viz-scene`) have.
+const SCENE_KEY: &str = "cam2world";
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum FileKind {
     Image,
@@ -29,6 +32,10 @@ pub enum FileKind {
     Prediction,
     /// A synthetic pair's `gt.safetensors`.
     GroundTruth,
+    /// A `d2viz reconstruct --out` folder, or its `scene.safetensors`.
+    Scene,
+    /// A folder of frames (images, no checkpoint files): a sequence to reconstruct.
+    Frames,
 }
 
 /// The tensor names of a safetensors stream, reading its header only (`__metadata__` left out).
@@ -56,7 +63,18 @@ pub fn classify(path: &Path) -> Result<FileKind> {
     if IMAGE_EXTS.contains(&ext.as_str()) {
         return Ok(FileKind::Image);
     }
-    if ext == "pth" || path.is_dir() {
+    if path.is_dir() {
+        if path.join("scene.safetensors").is_file() {
+            return Ok(FileKind::Scene);
+        }
+        let is_checkpoint = ["config.json", "model.safetensors", "pytorch_model.bin"].iter().any(|f| path.join(f).is_file());
+        let has_images = std::fs::read_dir(path).map_err(|e| Error::io(path, e))?.filter_map(|e| e.ok()).any(|e| {
+            let p = e.path();
+            p.is_file() && p.extension().is_some_and(|x| IMAGE_EXTS.contains(&x.to_string_lossy().to_lowercase().as_str()))
+        });
+        return Ok(if has_images && !is_checkpoint { FileKind::Frames } else { FileKind::Checkpoint });
+    }
+    if ext == "pth" {
         return Ok(FileKind::Checkpoint);
     }
     if ext != "safetensors" {
@@ -68,6 +86,8 @@ pub fn classify(path: &Path) -> Result<FileKind> {
         FileKind::Prediction
     } else if names.iter().any(|n| n == GT_KEY) {
         FileKind::GroundTruth
+    } else if names.iter().any(|n| n == SCENE_KEY) {
+        FileKind::Scene
     } else {
         FileKind::Checkpoint
     })

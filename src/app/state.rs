@@ -10,12 +10,13 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use super::document::{Document, PairDoc};
+use super::document::{Document, PairDoc, SequenceDoc};
 use super::dynamic::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, MaskKind};
 use super::matches::{MatchKey, MatchMemo};
 use super::runner::{Memo, Runner};
 use super::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
 use super::scene::{DEFAULT_CONF_THRESHOLD, Frustum, Scene};
+use super::sequence::SequenceData;
 use crate::render::camera::OrbitCamera;
 use crate::render::colormap::Colormap;
 use crate::render::lines::GpuSegment;
@@ -170,7 +171,14 @@ pub struct AppState {
     pub visible_count: Option<(VisibleKey, usize)>,
     /// Model B beside the pair's result (compare mode).
     pub compare: super::compare::CompareState,
+    /// A sequence's selected pair made ready for the pair views: ((sequence, pair index), scene or why not).
+    pub pair_scenes: Memo<(u64, usize), PairScene>,
+    /// The 4D scene view's trajectory and frusta and what they were built for.
+    pub seq_segments: super::view_scene3d::Segments,
 }
+
+/// A sequence's pair as the pair views take it, or why it could not be built.
+pub type PairScene = std::result::Result<Arc<Scene>, String>;
 
 impl Default for AppState {
     fn default() -> Self {
@@ -189,6 +197,8 @@ impl Default for AppState {
             segments_3d: None,
             visible_count: None,
             compare: Default::default(),
+            pair_scenes: Memo::new("pair scene"),
+            seq_segments: None,
         }
     }
 }
@@ -205,6 +215,14 @@ impl AppState {
 
     /// Show a new result: the camera is fitted, the query kept if it still fits the images.
     pub fn set_scene(&mut self, scene: Arc<Scene>) {
+        self.prepare_pair(&scene);
+        self.pair_scenes.clear();
+        self.doc = Document::Pair(Box::new(PairDoc { scene, dynamic: None, dynamic_note: None }));
+        self.after_pair();
+    }
+
+    /// Camera, query and selections for a pair about to be shown.
+    fn prepare_pair(&mut self, scene: &Arc<Scene>) {
         let keep_camera = self.doc.scene().is_some_and(|old| old.sizes == scene.sizes && old.bounds == scene.bounds);
         if !keep_camera {
             self.camera = OrbitCamera::looking_at(scene.bounds, 0.0, 0.0, 1.0);
@@ -225,13 +243,114 @@ impl AppState {
         {
             self.settings.head = HeadSel::Mean;
         }
-        self.doc = Document::Pair(Box::new(PairDoc { scene, dynamic: None, dynamic_note: None }));
+    }
+
+    /// What was derived from the previous pair goes.
+    fn after_pair(&mut self) {
         self.query_result = None;
+        self.segments_3d = None;
         self.matches.clear();
         self.analysis.clear();
         self.textures.clear();
         self.reset_compare();
         self.update_query();
+    }
+
+    /// Show a sequence from its first frame; its first pair is built for the pair views.
+    pub fn set_sequence(&mut self, data: Arc<SequenceData>) {
+        let pairs = data.pairs.len();
+        self.doc = Document::Sequence(Box::new(SequenceDoc::new(data)));
+        self.pair_scenes.clear();
+        self.query = None;
+        self.after_pair();
+        if pairs > 0 {
+            self.select_pair(0);
+        }
+    }
+
+    /// Select pair `k` of the sequence: built on the runner, shown by the pair views once ready
+    /// (the previous pair stays on show meanwhile; the latest choice wins).
+    pub fn select_pair(&mut self, k: usize) {
+        let Some(seq) = self.doc.sequence_mut() else { return };
+        let Some(p) = seq.data.pairs.get(k) else { return };
+        if seq.selected == Some(k) {
+            return;
+        }
+        seq.selected = Some(k);
+        seq.pair_note = Some(format!("Preparing pair ({}, {})…", p.i, p.j));
+        let data = seq.data.clone();
+        let key = (data.cloud.generation, k);
+        self.pair_scenes.request(&self.runner, key, move |c| {
+            if c.is_cancelled() {
+                return None;
+            }
+            Some(data.pair_scene(k).map(Arc::new).map_err(|e| e.to_string()))
+        });
+        self.install_pair();
+    }
+
+    /// Like [`Self::select_pair`] but waits for the pair (snapshots, tests).
+    pub fn select_pair_blocking(&mut self, k: usize) {
+        self.select_pair(k);
+        self.pair_scenes.wait();
+        self.install_pair();
+    }
+
+    /// Put the selected pair in place once it is built (a pair built for an older choice is dropped).
+    fn install_pair(&mut self) {
+        self.pair_scenes.poll();
+        let Some((key, built)) = self.pair_scenes.take_fresh() else { return };
+        let Some(seq) = self.doc.sequence() else { return };
+        if seq.selected.map(|k| (seq.data.cloud.generation, k)) != Some(key) {
+            return;
+        }
+        match &*built {
+            Ok(scene) => {
+                self.prepare_pair(scene);
+                if let Some(seq) = self.doc.sequence_mut() {
+                    seq.pair = Some(PairDoc { scene: scene.clone(), dynamic: None, dynamic_note: None });
+                    seq.pair_note = None;
+                }
+                self.after_pair();
+            }
+            Err(e) => {
+                if let Some(seq) = self.doc.sequence_mut() {
+                    let p = &seq.data.pairs[key.1];
+                    seq.pair_note = Some(format!("pair ({}, {}): {e}", p.i, p.j));
+                }
+            }
+        }
+    }
+
+    /// Once per UI pass: the selected pair when it arrived, the playback, and the step keys
+    /// (← →, space plays/pauses) while no text field has the keyboard.
+    pub fn sync_sequence(&mut self, ctx: &egui::Context) {
+        self.install_pair();
+        let pass = ctx.cumulative_frame_nr();
+        let keys = !ctx.egui_wants_keyboard_input();
+        let Some(seq) = self.doc.sequence_mut() else { return };
+        if seq.last_pass == Some(pass) {
+            return;
+        }
+        seq.last_pass = Some(pass);
+        // Capped so a stalled frame does not skip half the sequence.
+        let dt = ctx.input(|i| i.stable_dt).min(0.5);
+        seq.tick(dt);
+        if keys {
+            let (left, right, space) = ctx.input(|i| (i.key_pressed(egui::Key::ArrowLeft), i.key_pressed(egui::Key::ArrowRight), i.key_pressed(egui::Key::Space)));
+            if left {
+                seq.step(-1);
+            }
+            if right {
+                seq.step(1);
+            }
+            if space {
+                seq.playing = !seq.playing;
+            }
+        }
+        if seq.playing {
+            ctx.request_repaint();
+        }
     }
 
     /// Show an analysis; ignored (false) when it belongs to another scene than the current one.
@@ -326,6 +445,7 @@ impl AppState {
             value_range: range,
             show_view: s.show_view,
             stride: 1,
+            frames: Default::default(),
         }
     }
 

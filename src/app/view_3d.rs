@@ -22,7 +22,7 @@ pub const BACKGROUND: [f32; 3] = [0.07, 0.07, 0.09];
 pub const MOVING_POINTS: usize = 100_000;
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "3d", title: "3D", uses_analysis: true, show };
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "3d", title: "3D", uses_analysis: true, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {
@@ -113,23 +113,28 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
 /// Orbit, pan and zoom the shared camera with the pointer over a 3D viewport `rect` (a
 /// double-click fits `bounds`).
 pub fn camera_input(ui: &egui::Ui, response: &egui::Response, rect: egui::Rect, state: &mut AppState, bounds: crate::render::camera::Bounds) {
+    orbit_input(ui, response, rect, &mut state.camera, bounds);
+}
+
+/// [`camera_input`] on any camera (the 4D scene view has its own).
+pub fn orbit_input(ui: &egui::Ui, response: &egui::Response, rect: egui::Rect, camera: &mut crate::render::camera::OrbitCamera, bounds: crate::render::camera::Bounds) {
     if response.double_clicked() {
-        state.camera.fit(bounds);
+        camera.fit(bounds);
     } else if response.dragged() {
         let d = response.drag_delta();
         let pan = response.dragged_by(egui::PointerButton::Secondary)
             || response.dragged_by(egui::PointerButton::Middle)
             || ui.input(|i| i.modifiers.shift);
         if pan {
-            state.camera.pan(d.x, d.y, rect.height());
+            camera.pan(d.x, d.y, rect.height());
         } else {
-            state.camera.orbit(d.x, d.y);
+            camera.orbit(d.x, d.y);
         }
     }
     if response.hovered() {
         let scroll = ui.input(|i| i.smooth_scroll_delta.y);
         let factor = ui.input(|i| i.zoom_delta()) * (scroll * 0.002).exp();
-        state.camera.zoom(factor);
+        camera.zoom(factor);
     }
 }
 

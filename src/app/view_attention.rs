@@ -15,7 +15,7 @@ use crate::prediction::Direction;
 const FULL_UV: Rect = Rect { min: pos2(0.0, 0.0), max: pos2(1.0, 1.0) };
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "attention", title: "Cross-attention", uses_analysis: false, show };
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "attention", title: "Cross-attention", uses_analysis: false, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {

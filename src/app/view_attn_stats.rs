@@ -15,7 +15,7 @@ use super::widgets;
 use crate::compare::attn_stats::AttnStats;
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "attn-stats", title: "Attention diagnostics", uses_analysis: true, show };
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "attn-stats", title: "Attention diagnostics", uses_analysis: true, sequence: false, show };
 
 const HEADER_H: f32 = 18.0;
 /// Room above a model's grids for its name, the grid titles and the head labels.

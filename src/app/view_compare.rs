@@ -16,7 +16,7 @@ use super::state::{AppState, View2d};
 use super::widgets::{self, QUERY_COLOR};
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "compare", title: "Compare A | B", uses_analysis: true, show };
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "compare", title: "Compare A | B", uses_analysis: true, sequence: false, show };
 
 /// Colour of pixels where the two models' dynamic masks disagree.
 pub const XOR_COLOR: Color32 = Color32::from_rgb(240, 70, 220);

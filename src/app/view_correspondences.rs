@@ -10,7 +10,7 @@ use super::state::{AppState, MatchSource};
 use super::widgets;
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "correspondences", title: "Correspondences", uses_analysis: false, show };
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "correspondences", title: "Correspondences", uses_analysis: false, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {

@@ -60,7 +60,7 @@ pub fn layout(rect: Rect, sizes: [(usize, usize); 2], ncols: usize) -> Vec<[Cell
 }
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "dynamic", title: "Dynamic & occlusion masks", uses_analysis: true, show };
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "dynamic", title: "Dynamic & occlusion masks", uses_analysis: true, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {

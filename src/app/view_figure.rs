@@ -14,7 +14,7 @@ use super::state::{AppState, View2d};
 use super::widgets::{self, QUERY_COLOR};
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "figure", title: "Attention figure", uses_analysis: false, show };
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "figure", title: "Attention figure", uses_analysis: false, sequence: false, show };
 
 /// Height of the column titles and of each row's label.
 const TITLE_H: f32 = 15.0;

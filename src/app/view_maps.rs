@@ -18,7 +18,7 @@ struct Tile {
 }
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "maps", title: "Depth & confidence", uses_analysis: false, show };
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "maps", title: "Depth & confidence", uses_analysis: false, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {

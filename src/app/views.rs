@@ -1,5 +1,6 @@
 //! The table of views. Each view is one file (`view_*.rs`) exporting its entry, `VIEW`: its CLI
-//! and file name, its title, whether it shows the dynamic analysis, and its `show` function.
+//! and file name, its title, whether it shows the dynamic analysis, whether it shows a sequence
+//! rather than a pair, and its `show` function.
 //! Adding a view is that file and one line in [`ViewKind::ALL`]; the tiles, `--view`, the
 //! snapshot file names and "export views" all read the table.
 
@@ -15,6 +16,8 @@ pub struct ViewKind {
     pub title: &'static str,
     /// Whether the view shows the dynamic analysis (the snapshot mode computes it then).
     pub uses_analysis: bool,
+    /// Whether the view shows a sequence (timeline, 4D scene, …) rather than a pair.
+    pub sequence: bool,
     /// Draw the view into the whole of `ui`.
     pub show: fn(&mut egui::Ui, &mut AppState),
 }
@@ -32,7 +35,22 @@ impl ViewKind {
         super::view_compare::VIEW,
         super::view_figure::VIEW,
         super::view_attn_stats::VIEW,
+        super::view_scene3d::VIEW,
+        super::view_timeline::VIEW,
+        super::view_frame::VIEW,
+        super::view_masks::VIEW,
+        super::view_pairs::VIEW,
     ];
+
+    /// The views of a pair (a sequence's selected pair too), in menu order.
+    pub fn pair_views() -> Vec<ViewKind> {
+        Self::ALL.iter().copied().filter(|v| !v.sequence).collect()
+    }
+
+    /// The views of a sequence, in menu order.
+    pub fn sequence_views() -> Vec<ViewKind> {
+        Self::ALL.iter().copied().filter(|v| v.sequence).collect()
+    }
 
     pub fn from_name(s: &str) -> Option<Self> {
         Self::ALL.iter().copied().find(|v| v.name == s)

@@ -22,6 +22,12 @@
 //!   comes inside A's scene ([`Scene::model_b`]), a failure of B as its message there, never
 //!   costing A's result. A plain run drops B's engine.
 //!
+//! * Sequences ([`Job::Sequence`]): the frames run through [`crate::scene::pipeline`] (each
+//!   image encoded once, every pair of the graph, dynamic masks, global alignment) with the
+//!   stage, pairs done/total and ETA as progress and the job's cancel flag checked between
+//!   images, pairs and iterations; the pairs' pointmaps are kept for the pair picker.
+//!   [`Job::OpenScene`] reads a finished `reconstruct` output instead.
+//!
 //! What the worker runs a job with is a [`Loader`] of [`Network`]s: the real one loads
 //! [`Engine`]s; tests give one whose loads and runs they hold and release.
 
@@ -34,6 +40,10 @@ use std::time::Instant;
 use super::dynamic::ground_truth_predictions;
 use super::runner::CancelToken;
 use super::scene::{RunInfo, RunInputs, Scene, patch_size_of};
+use super::sequence::SequenceData;
+use crate::scene::SceneGraph;
+use crate::scene::pairs::PairPrediction;
+use crate::scene::pipeline::{Control, ReconstructOptions, Reconstruction};
 use crate::engine::{BackendChoice, Engine, Progress, RunOptions};
 use crate::error::{Error, Result};
 use crate::prediction::{Prediction, ViewInput};
@@ -84,6 +94,12 @@ pub trait Network: Send {
         let _ = (view1, view2, opts);
         Err(Error::invalid("this network cannot run on preprocessed inputs"))
     }
+    /// A sequence end to end ([`crate::scene::pipeline`]): the aligned scene and every pair's
+    /// pointmaps (the graph's and the consecutive ones the analysis added).
+    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<(Reconstruction, Vec<PairPrediction>)> {
+        let _ = (paths, opts, ctl);
+        Err(Error::invalid("this network cannot run sequences"))
+    }
 }
 
 /// Loads networks; `cancel` is the job's (a loader may give up early when it is set).
@@ -114,6 +130,17 @@ impl Network for Engine {
     fn run_inputs(&self, view1: ViewInput, view2: ViewInput, opts: &RunOptions) -> Result<Prediction> {
         Engine::run_inputs(self, view1, view2, opts)
     }
+
+    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<(Reconstruction, Vec<PairPrediction>)> {
+        use crate::scene::pipeline::{align_sequence, infer_pairs, load_frames, planned_pairs};
+        let size = opts.size.unwrap_or_else(|| self.config().training_size());
+        let (pairs, graph_pairs) = planned_pairs(&opts.graph, paths.len(), opts.still)?;
+        let (frames, views) = load_frames(paths, size, ctl)?;
+        let all = infer_pairs(self, frames, &views, &pairs, opts.encode_batch, ctl, |_, _, _| Ok(()))?;
+        drop(views);
+        let kept = all.pairs.clone();
+        Ok((align_sequence(all, graph_pairs, opts, ctl)?, kept))
+    }
 }
 
 /// The real loader: [`Engine::load`].
@@ -139,10 +166,15 @@ pub enum Job {
     /// Run A as [`Job::Run`], then `model_b` on A's preprocessed images (and, with `reverse_b`,
     /// on them swapped): A's scene with B's result in [`Scene::model_b`].
     Compare { model: ModelKey, model_b: ModelKey, images: [PathBuf; 2], reverse_b: bool },
+    /// Reconstruct a sequence of images (in order) with the scene graph `graph`.
+    Sequence { model: ModelKey, images: Vec<PathBuf>, graph: SceneGraph },
+    /// A `d2viz reconstruct --out` folder (or its `scene.safetensors`), with its kept pairs.
+    OpenScene(PathBuf),
 }
 
 pub enum Outcome {
     Scene(Box<Scene>),
+    Sequence(Box<SequenceData>),
     /// The reverse order of the scene whose `cloud.generation` is `scene`.
     Reverse { scene: u64, pred: Box<Prediction> },
     /// `what` names the file or step, `error` the reason.
@@ -542,6 +574,51 @@ impl JobCtx<'_> {
         }).map_err(|e| e.to_string()))
     }
 
+    /// A sequence through the pipeline, its progress as "stage done/total · ETA".
+    fn run_sequence(&mut self, model: ModelKey, images: Vec<PathBuf>, graph: SceneGraph) -> Result<Outcome> {
+        if let Err(o) = self.ensure_engine(&model)? {
+            return Ok(o);
+        }
+        if images.len() < 2 {
+            return Ok(Outcome::Failed { what: "sequence".into(), error: format!("a sequence needs at least 2 images, got {}", images.len()) });
+        }
+        let opts = ReconstructOptions { graph, size: model.size, ..ReconstructOptions::default() };
+        let (slot, repaint) = (self.shared.progress.clone(), self.shared.repaint.clone());
+        let report = move |p: &crate::scene::pipeline::Progress| {
+            let stage = match p.stage {
+                crate::scene::pipeline::Stage::Load => "loading images",
+                crate::scene::pipeline::Stage::Encode => "encoding images",
+                crate::scene::pipeline::Stage::Pairs => "pairs",
+                crate::scene::pipeline::Stage::Dynamic => "dynamic masks",
+                crate::scene::pipeline::Stage::Align => "global alignment",
+            };
+            let eta = p.eta_s.map_or_else(String::new, |s| format!(" · ETA {}", fmt_eta(s)));
+            let fraction = if p.total > 0 { p.done as f32 / p.total as f32 } else { 0.0 };
+            *lock(&slot) = Some(Progress { stage: format!("sequence: {stage} {}/{}{eta}", p.done, p.total), fraction });
+            repaint();
+        };
+        let cancel = self.cancel.flag();
+        let ctl = Control { progress: &report, cancel: Some(&cancel) };
+        let (_, net) = self.engine.as_ref().expect("loaded above");
+        self.shared.counters.network_runs.fetch_add(1, Ordering::SeqCst);
+        let (rec, pairs) = match net.reconstruct(&images, &opts, &ctl) {
+            Ok(r) => r,
+            Err(Error::Cancelled) => return Err(Error::Cancelled),
+            Err(e) => return Ok(Outcome::Failed { what: format!("sequence of {} images", images.len()), error: e.to_string() }),
+        };
+        self.check_cancel()?;
+        self.progress("preparing views (point cloud of every frame)".into(), 1.0);
+        let source = format!("{} · {} frames", model.spec, images.len());
+        Ok(match SequenceData::new(rec.scene, SequenceData::pairs_of(pairs), source) {
+            Ok(mut d) => {
+                d.paths = Some(images);
+                d.notes = rec.notes;
+                Outcome::Sequence(Box::new(d))
+            }
+            Err(e) => Outcome::Failed { what: "sequence".into(), error: e.to_string() },
+        })
+    }
+
     fn handle(&mut self, job: Job) -> Result<Outcome> {
         match job {
             Job::Run { model, images } => {
@@ -561,6 +638,14 @@ impl JobCtx<'_> {
                     Ok(p) => Ok(Outcome::Reverse { scene, pred: Box::new(p) }),
                     Err(Error::Cancelled) => Err(Error::Cancelled),
                     Err(err) => Ok(Outcome::Failed { what: format!("reverse run {} + {}", img2.display(), img1.display()), error: err.to_string() }),
+                }
+            }
+            Job::Sequence { model, images, graph } => self.run_sequence(model, images, graph),
+            Job::OpenScene(path) => {
+                self.progress(format!("reading {}", path.display()), 0.0);
+                match SequenceData::open_dir(&path) {
+                    Ok(d) => Ok(Outcome::Sequence(Box::new(d))),
+                    Err(e) => Ok(Outcome::Failed { what: path.display().to_string(), error: e.to_string() }),
                 }
             }
             Job::OpenPrediction(path) => {
@@ -593,6 +678,12 @@ impl JobCtx<'_> {
             }
         }
     }
+}
+
+/// Seconds as `12 s` or `3 min 20 s`.
+pub fn fmt_eta(s: f64) -> String {
+    let s = s.max(0.0).round() as u64;
+    if s < 60 { format!("{s} s") } else { format!("{} min {} s", s / 60, s % 60) }
 }
 
 fn build_scene(pred: Prediction, mut info: RunInfo, patch: usize) -> Outcome {

@@ -6,6 +6,11 @@
 //! other views never wait for it. Instead of a checkpoint, `--pred` shows an `infer` output
 //! (`--pred-reverse` its swapped run), and `--gt` alone a synthetic pair's SDAP targets.
 //!
+//! Sequences: `--scene DIR` renders a `d2viz reconstruct --out` folder's views (`--view` 3d =
+//! the 4D scene, timeline, depth = the frame's depth/confidence/mask, dynamic = every frame's
+//! dynamic mask, pairs = the pair picker) at `--frame K` (from 0) or, with `--frames all`, at
+//! every frame as `<view>_<k>.png`.
+//!
 //! Compare mode: with `--model-b CKPT` (run on A's preprocessed images, see [`crate::compare`])
 //! or `--pred-b FILE` (an `infer` output at A's input pixels), every view is written for A over
 //! B as `compare_<view>.png`, the differences view as `compare.png` with `compare.json` (the
@@ -32,7 +37,7 @@ use crate::render::points::ColorMode;
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Checkpoint (.pth, hub folder, model.safetensors or a hub model id).
-    #[arg(long, required_unless_present_any = ["pred", "gt"], conflicts_with = "pred")]
+    #[arg(long, required_unless_present_any = ["pred", "gt", "scene"], conflicts_with_all = ["pred", "scene"])]
     pub model: Option<String>,
     /// The two images (not with --pairs).
     pub images: Vec<PathBuf>,
@@ -101,6 +106,22 @@ pub struct Args {
     /// Model B's `infer` output for the same pair at A's input pixels (compare mode).
     #[arg(long, conflicts_with = "pairs")]
     pub pred_b: Option<PathBuf>,
+    /// A `d2viz reconstruct --out` folder (or its scene.safetensors): render the sequence views
+    /// (--view all or some of 3d, timeline, depth, dynamic, pairs).
+    #[arg(long, conflicts_with_all = ["pred", "gt", "pairs", "model_b", "pred_b"])]
+    pub scene: Option<PathBuf>,
+    /// With --scene: the frame to render, counting from 0.
+    #[arg(long, requires = "scene", conflicts_with = "frames")]
+    pub frame: Option<usize>,
+    /// With --scene: `all` renders every frame, `<view>_<k>.png` for k from 0.
+    #[arg(long, requires = "scene", value_parser = ["all"])]
+    pub frames: Option<String>,
+    /// With --scene: what the 4D view shows: 4d (static points and this frame's dynamic ones), all, or current.
+    #[arg(long, requires = "scene", default_value = "4d", value_parser = ["4d", "all", "current"])]
+    pub show: String,
+    /// With --scene: the confidence threshold as a percentile of all pixels (0-100), instead of the raw 3.
+    #[arg(long, requires = "scene", value_parser = parse_percentile)]
+    pub conf_percentile: Option<f32>,
     /// Size of figure.png, WxH (default: --render-size).
     #[arg(long, value_parser = parse_size)]
     pub figure_size: Option<(u32, u32)>,
@@ -115,6 +136,10 @@ fn parse_color(s: &str) -> Result<ColorMode, String> {
         "dynamic" => ColorMode::Mask,
         _ => return Err(format!("`{s}`: expected rgb, view, confidence, depth or dynamic")),
     })
+}
+
+fn parse_percentile(s: &str) -> Result<f32, String> {
+    s.parse::<f32>().ok().filter(|p| (0.0..=100.0).contains(p)).ok_or_else(|| format!("`{s}`: a percentile from 0 to 100"))
 }
 
 fn parse_pair<T: std::str::FromStr>(s: &str) -> Result<(T, T), String> {
@@ -142,12 +167,12 @@ fn parse_size(s: &str) -> Result<(u32, u32), String> {
 /// The views `--view` names.
 pub fn parse_views(s: &str) -> anyhow::Result<Vec<ViewKind>> {
     if s == "all" {
-        return Ok(ViewKind::ALL.to_vec());
+        return Ok(ViewKind::pair_views());
     }
     s.split(',')
         .map(|v| {
-            ViewKind::from_name(v.trim()).with_context(|| {
-                let names: Vec<&str> = ViewKind::ALL.iter().map(|v| v.name()).collect();
+            ViewKind::from_name(v.trim()).filter(|v| !v.sequence).with_context(|| {
+                let names: Vec<&str> = ViewKind::pair_views().iter().map(|v| v.name()).collect();
                 format!("--view `{v}`: expected all or some of {}", names.join(", "))
             })
         })
@@ -366,7 +391,66 @@ fn load_gt(path: &Path) -> anyhow::Result<GtFile> {
     read_gt(path).with_context(|| format!("reading the ground truth {}", path.display()))
 }
 
+/// The sequence views `--view` names with `--scene` (CLI name, view).
+pub fn parse_scene_views(s: &str) -> anyhow::Result<Vec<(&'static str, ViewKind)>> {
+    const NAMES: [(&str, &str); 5] = [("3d", "scene3d"), ("timeline", "timeline"), ("depth", "frame"), ("dynamic", "masks"), ("pairs", "pairs")];
+    let view = |name: &str| ViewKind::from_name(name).expect("a view of the table");
+    if s == "all" {
+        return Ok(NAMES[..4].iter().map(|&(c, v)| (c, view(v))).collect());
+    }
+    s.split(',')
+        .map(|v| {
+            let v = v.trim();
+            NAMES.iter().find(|(c, _)| *c == v).map(|&(c, name)| (c, view(name))).with_context(|| format!("--view `{v}` with --scene: expected all or some of 3d, timeline, depth, dynamic, pairs"))
+        })
+        .collect()
+}
+
+/// `--scene DIR`: the sequence views of a `reconstruct` output, at one frame or all.
+fn run_scene(args: &Args, dir: &Path) -> anyhow::Result<()> {
+    use crate::app::document::{Document, FrameShow, SequenceDoc};
+    if !args.images.is_empty() {
+        bail!("--scene gives the frames: no IMG1 IMG2 with it");
+    }
+    let views = parse_scene_views(&args.view)?;
+    let data = std::sync::Arc::new(crate::app::sequence::SequenceData::open_dir(dir)?);
+    let n = data.num_frames();
+    let frames: Vec<usize> = match (args.frames.is_some(), args.frame) {
+        (true, _) => (0..n).collect(),
+        (false, Some(k)) if k >= n => bail!("--frame {k}: {} has {n} frames (counting from 0)", dir.display()),
+        (false, Some(k)) => vec![k],
+        (false, None) => vec![0],
+    };
+    let show = match args.show.as_str() {
+        "all" => FrameShow::All,
+        "current" => FrameShow::Current,
+        _ => FrameShow::FourD,
+    };
+    let state = || {
+        let mut doc = SequenceDoc::new(data.clone());
+        doc.show = show;
+        doc.conf_percentile = args.conf_percentile;
+        if let Some((yaw, pitch, dist)) = args.camera {
+            doc.camera = OrbitCamera::looking_at(data.bounds, yaw, pitch, dist);
+        }
+        AppState { doc: Document::Sequence(Box::new(doc)), settings: Settings { color_mode: args.color, ..Settings::default() }, ..AppState::default() }
+    };
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let size = [args.render_size.0, args.render_size.1];
+    for (name, view) in views {
+        for (f, img) in crate::app::headless::render_frames(state(), view, &frames, size)? {
+            let file = if args.frames.is_some() { format!("{name}_{f:04}.png") } else { format!("{name}.png") };
+            let p = args.out.join(file);
+            img.save(&p).with_context(|| format!("writing {}", p.display()))?;
+        }
+    }
+    Ok(())
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(dir) = &args.scene {
+        return run_scene(&args, dir);
+    }
     let mut views = parse_views(&args.view)?;
     let side_b = SideB::from_args(&args)?;
     let compare = crate::app::view_compare::VIEW;

@@ -53,6 +53,7 @@ pub fn bench_render(points: usize, frames: usize) -> Result<String> {
         value_range: (0.0, 1.0),
         show_view: [true, true],
         stride: 1,
+        frames: Default::default(),
     };
     let size = [1280u32, 800u32];
     let frame_at = |i: usize, stride: u32| {

@@ -4,8 +4,11 @@
 //! per prediction; every point is an instance of six vertices, and the vertex shader spans a
 //! camera-facing quad of `radius_px` pixels around the projected centre (no vertex buffer). The
 //! fragment shader cuts the quad to a disc; depth test and write make the nearest point win.
-//! Colour mode, colour map, value range, confidence threshold, per-view visibility and a draw
-//! stride (every k-th point while the camera moves) are uniforms, so changing them costs one 112-byte write and never a re-upload.
+//! Colour mode, colour map, value range, confidence threshold, per-view visibility, a draw
+//! stride (every k-th point while the camera moves) and the frame filter of a sequence (each
+//! point carries its frame number and a dynamic flag; "4D" shows static points of every frame
+//! and the dynamic points of the current one) are uniforms, so changing them — playing a
+//! sequence included — costs one 112-byte write and never a re-upload.
 
 use bytemuck::{Pod, Zeroable};
 use serde::{Deserialize, Serialize};
@@ -25,13 +28,27 @@ pub struct GpuPoint {
     pub rgbv: u32,
     /// Dynamic-mask probability in [0, 1], negative when unknown.
     pub mask: f32,
-    pub _pad: [u32; 2],
+    /// The point's frame in a sequence (0 for a pair).
+    pub frame: u32,
+    /// Bit 0: a dynamic point of a sequence (the frame filter's "4D" keeps it to its frame).
+    pub flags: u32,
 }
 const _: () = assert!(std::mem::size_of::<GpuPoint>() == 32);
 
 impl GpuPoint {
     pub fn new(pos: [f32; 3], conf: f32, rgb: [u8; 3], view: u8, mask: Option<f32>) -> Self {
-        Self { pos, conf, rgbv: u32::from_le_bytes([rgb[0], rgb[1], rgb[2], view]), mask: mask.unwrap_or(-1.0), _pad: [0; 2] }
+        Self { pos, conf, rgbv: u32::from_le_bytes([rgb[0], rgb[1], rgb[2], view]), mask: mask.unwrap_or(-1.0), frame: 0, flags: 0 }
+    }
+
+    /// A point of frame `frame` of a sequence, `dynamic` when it moves.
+    pub fn in_frame(mut self, frame: u32, dynamic: bool) -> Self {
+        self.frame = frame;
+        self.flags = dynamic as u32 * FLAG_DYNAMIC;
+        self
+    }
+
+    pub fn is_dynamic(&self) -> bool {
+        self.flags & FLAG_DYNAMIC != 0
     }
     pub fn view(&self) -> u8 {
         (self.rgbv >> 24) as u8
@@ -39,6 +56,40 @@ impl GpuPoint {
     pub fn rgb(&self) -> [u8; 3] {
         let b = self.rgbv.to_le_bytes();
         [b[0], b[1], b[2]]
+    }
+}
+
+/// [`GpuPoint::flags`]: a dynamic point.
+pub const FLAG_DYNAMIC: u32 = 1;
+
+/// Which frames of a sequence are drawn (a pair's points are all frame 0).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum FrameFilter {
+    /// Every point.
+    #[default]
+    All,
+    /// Static points of every frame, dynamic points of frame `0` only.
+    FourD(u32),
+    /// The points of one frame.
+    Only(u32),
+}
+
+impl FrameFilter {
+    fn code(self) -> (u32, u32) {
+        match self {
+            FrameFilter::All => (0, 0),
+            FrameFilter::FourD(f) => (1, f),
+            FrameFilter::Only(f) => (2, f),
+        }
+    }
+
+    /// Whether the filter draws point `p` (the CPU side of the shader's test, for picking).
+    pub fn keeps(self, p: &GpuPoint) -> bool {
+        match self {
+            FrameFilter::All => true,
+            FrameFilter::FourD(f) => !p.is_dynamic() || p.frame == f,
+            FrameFilter::Only(f) => p.frame == f,
+        }
     }
 }
 
@@ -95,6 +146,14 @@ pub struct PointStyle {
     pub show_view: [bool; 2],
     /// Draw every `stride`-th point (1 = all); the 3D view raises it while the camera moves.
     pub stride: u32,
+    pub frames: FrameFilter,
+}
+
+impl PointStyle {
+    /// Whether point `p` is drawn (threshold, view toggles, frame filter), as the shader decides.
+    pub fn shows(&self, p: &GpuPoint) -> bool {
+        p.conf >= self.conf_threshold && self.show_view[p.view() as usize & 1] && self.frames.keeps(p)
+    }
 }
 
 /// Keep in sync with `shaders/render/points.wgsl` (`Uniforms`).
@@ -111,7 +170,9 @@ pub struct PointUniforms {
     pub value_max: f32,
     pub view_mask: u32,
     pub stride: u32,
-    pub _pad: [u32; 2],
+    /// 0 every point, 1 "4D" (dynamic points of `frame` only), 2 the points of `frame` only.
+    pub frame_mode: u32,
+    pub frame: u32,
 }
 const _: () = assert!(std::mem::size_of::<PointUniforms>() == 112);
 
@@ -128,7 +189,8 @@ impl PointUniforms {
             value_max: style.value_range.1,
             view_mask: style.show_view[0] as u32 | (style.show_view[1] as u32) << 1,
             stride: style.stride.max(1),
-            _pad: [0; 2],
+            frame_mode: style.frames.code().0,
+            frame: style.frames.code().1,
         }
     }
 }

@@ -1,0 +1,257 @@
+//! A sequence made ready for the views: the aligned scene of [`crate::scene`] (frames, cameras,
+//! depth, confidence, dynamic masks), its point cloud on its way to the GPU (every pixel of every
+//! frame, tagged with its frame and whether it moves, so the 4D filter is a uniform), the camera
+//! geometry the 3D view draws, and the pairs of its scene graph, each one a full pair view away:
+//! a pair is kept as its pointmaps (a run in the app) or as its `--keep-pairs` file (a
+//! `reconstruct` output opened later) and becomes a [`Scene`] when the pair picker selects it.
+//!
+//! Built once per result, off the UI thread (the worker for a run or an opened folder).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use super::scene::{RunInfo, Scene, bounds_of, patch_size_of};
+use crate::dynamic::analysis::PairPoints;
+use crate::error::{Error, Result};
+use crate::prediction::{Prediction, ViewInput};
+use crate::render::camera::Bounds;
+use crate::render::colormap::quantile_range;
+use crate::render::points::GpuPoint;
+use crate::render::scene3d::Versioned;
+use crate::scene::AlignedScene;
+use crate::scene::pairs::PairPrediction;
+use crate::tensor::HostTensor;
+
+/// Where a pair's prediction is.
+#[derive(Clone, Debug)]
+pub enum PairSource {
+    /// Kept from the run: pointmaps and confidences (no attention).
+    Points(Arc<PairPoints>),
+    /// A `reconstruct --keep-pairs` file (`pairs/<i>_<j>.safetensors`).
+    File(PathBuf),
+}
+
+/// One ordered pair (i, j) of the sequence.
+#[derive(Clone, Debug)]
+pub struct PairEntry {
+    pub i: usize,
+    pub j: usize,
+    pub source: PairSource,
+}
+
+pub struct SequenceData {
+    pub scene: AlignedScene,
+    /// Where it came from (the folder, or the checkpoint of a run).
+    pub source: String,
+    /// The image files when the sequence was run in the app (a pair's attention can then be
+    /// computed again).
+    pub paths: Option<Vec<PathBuf>>,
+    pub pairs: Vec<PairEntry>,
+    /// Every pixel of every frame, frame by frame, row-major ([`SequenceData::point_id`]).
+    pub cloud: Arc<Versioned<Vec<GpuPoint>>>,
+    offsets: Vec<usize>,
+    pub bounds: Bounds,
+    pub depth_range: (f32, f32),
+    pub conf_range: (f32, f32),
+    /// A sorted sample of the confidences (the percentile threshold reads it).
+    conf_sorted: Vec<f32>,
+    /// Camera → world of each frame as the renderer takes it.
+    pub cam_to_world: Vec<glam::Mat4>,
+    /// Notes of the run (initialisation, analysis).
+    pub notes: Vec<String>,
+}
+
+impl SequenceData {
+    pub fn new(scene: AlignedScene, pairs: Vec<PairEntry>, source: String) -> Result<Self> {
+        let n = scene.num_frames();
+        if n == 0 {
+            return Err(Error::invalid(format!("{source}: a sequence without frames")));
+        }
+        if let Some(p) = pairs.iter().find(|p| p.i >= n || p.j >= n || p.i == p.j) {
+            return Err(Error::invalid(format!("{source}: pair ({}, {}) does not fit the {n} frames", p.i, p.j)));
+        }
+        let mut cloud = Vec::new();
+        let mut offsets = Vec::with_capacity(n);
+        for f in 0..n {
+            offsets.push(cloud.len());
+            let pts = scene.pts3d(f);
+            let rgb = &scene.frames[f].rgb;
+            let conf = &scene.conf[f].data;
+            let dynamic = scene.dynamic.as_ref().map(|d| &d[f].data);
+            for (p, x) in pts.data.iter().enumerate() {
+                let moving = dynamic.is_some_and(|d| d[p]);
+                let mask = dynamic.map(|_| if moving { 1.0 } else { 0.0 });
+                // A pixel without a finite point is kept (ids stay pixel ids) but never drawn.
+                let c = if x.iter().all(|v| v.is_finite()) { conf[p] } else { f32::NEG_INFINITY };
+                cloud.push(GpuPoint::new(*x, c, [rgb[3 * p], rgb[3 * p + 1], rgb[3 * p + 2]], 0, mask).in_frame(f as u32, moving));
+            }
+        }
+        let confident: Vec<glam::Vec3> = cloud.iter().filter(|p| p.conf >= super::scene::DEFAULT_CONF_THRESHOLD).map(|p| glam::Vec3::from(p.pos)).collect();
+        let bounds = if confident.len() * 100 >= cloud.len() { bounds_of(confident.into_iter()) } else { bounds_of(cloud.iter().map(|p| glam::Vec3::from(p.pos))) };
+        let depth_range = quantile_range(scene.depth.iter().flat_map(|d| d.data.iter().copied()), 0.02, 0.98).unwrap_or((0.0, 1.0));
+        let conf_range = quantile_range(cloud.iter().map(|p| p.conf), 0.02, 0.98).unwrap_or((1.0, 2.0));
+        let step = (cloud.len() / 20_000).max(1);
+        let mut conf_sorted: Vec<f32> = cloud.iter().step_by(step).map(|p| p.conf).filter(|c| c.is_finite()).collect();
+        conf_sorted.sort_by(f32::total_cmp);
+        let cam_to_world = scene.cam_to_world.iter().map(|p| glam::DMat4::from_cols_array(&p.to_homogeneous().as_slice().try_into().expect("4x4")).as_mat4()).collect();
+        Ok(Self {
+            scene,
+            source,
+            paths: None,
+            pairs,
+            cloud: Versioned::new(cloud),
+            offsets,
+            bounds,
+            depth_range,
+            conf_range,
+            conf_sorted,
+            cam_to_world,
+            notes: Vec::new(),
+        })
+    }
+
+    /// The pairs of a run, kept as their pointmaps.
+    pub fn pairs_of(pairs: Vec<PairPrediction>) -> Vec<PairEntry> {
+        pairs.into_iter().map(|p| PairEntry { i: p.i, j: p.j, source: PairSource::Points(Arc::new(p.points)) }).collect()
+    }
+
+    /// A `reconstruct` output folder (or its `scene.safetensors`): the scene, and its
+    /// `pairs/*.safetensors` when they were kept (each named by its `view*.idx`).
+    pub fn open_dir(path: &Path) -> Result<Self> {
+        let (dir, file) = if path.is_dir() { (path.to_path_buf(), path.join("scene.safetensors")) } else { (path.parent().unwrap_or(Path::new(".")).to_path_buf(), path.to_path_buf()) };
+        if !file.is_file() {
+            return Err(Error::file(&dir, "no scene.safetensors here (a `d2viz reconstruct --out` folder has one)"));
+        }
+        let scene = crate::scene::export::read_scene(&file)?;
+        let mut pairs = Vec::new();
+        let pairs_dir = dir.join("pairs");
+        if let Ok(entries) = std::fs::read_dir(&pairs_dir) {
+            let mut files: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|e| e == "safetensors")).collect();
+            files.sort();
+            for f in files {
+                let (i, j) = crate::prediction::load_view_indices(&f)?.ok_or_else(|| Error::file(&f, "a kept pair without `view1.idx` / `view2.idx`"))?;
+                pairs.push(PairEntry { i, j, source: PairSource::File(f) });
+            }
+        }
+        Self::new(scene, pairs, dir.display().to_string())
+    }
+
+    pub fn num_frames(&self) -> usize {
+        self.scene.num_frames()
+    }
+
+    pub fn size(&self, frame: usize) -> (usize, usize) {
+        (self.scene.frames[frame].width, self.scene.frames[frame].height)
+    }
+
+    /// Index of a frame's pixel in [`SequenceData::cloud`].
+    pub fn point_id(&self, frame: usize, x: usize, y: usize) -> usize {
+        self.offsets[frame] + y * self.scene.frames[frame].width + x
+    }
+
+    /// The (frame, x, y) of a point of the cloud.
+    pub fn pixel_of(&self, id: usize) -> (usize, usize, usize) {
+        let f = self.offsets.partition_point(|&o| o <= id) - 1;
+        let i = id - self.offsets[f];
+        let w = self.scene.frames[f].width;
+        (f, i % w, i / w)
+    }
+
+    /// The confidence at percentile `p` (0–100) of all pixels.
+    pub fn conf_percentile(&self, p: f32) -> f32 {
+        if self.conf_sorted.is_empty() {
+            return 0.0;
+        }
+        let k = ((p.clamp(0.0, 100.0) / 100.0) * (self.conf_sorted.len() - 1) as f32).round() as usize;
+        self.conf_sorted[k]
+    }
+
+    /// The camera centre of a frame.
+    pub fn centre(&self, frame: usize) -> glam::Vec3 {
+        self.cam_to_world[frame].transform_point3(glam::Vec3::ZERO)
+    }
+
+    /// The points of the neighbouring frames (f − 1, f + 1) nearest in 3D to pixel (x, y) of
+    /// frame `f`, as `[frame, x, y]` (brute force: two frames per hover).
+    pub fn neighbour_matches(&self, f: usize, x: usize, y: usize) -> Vec<[usize; 3]> {
+        let q = glam::Vec3::from(self.cloud.data[self.point_id(f, x, y)].pos);
+        if !q.is_finite() {
+            return Vec::new();
+        }
+        let mut out = Vec::new();
+        for g in [f.checked_sub(1), Some(f + 1)].into_iter().flatten().filter(|&g| g < self.num_frames()) {
+            let start = self.offsets[g];
+            let (w, h) = self.size(g);
+            let best = self.cloud.data[start..start + w * h]
+                .iter()
+                .enumerate()
+                .filter(|(_, p)| p.conf.is_finite())
+                .map(|(i, p)| (glam::Vec3::from(p.pos).distance_squared(q), i))
+                .min_by(|a, b| a.0.total_cmp(&b.0));
+            if let Some((_, i)) = best {
+                out.push([g, i % w, i / w]);
+            }
+        }
+        out
+    }
+
+    /// The pair (i, j)'s index, if the graph has it.
+    pub fn find_pair(&self, i: usize, j: usize) -> Option<usize> {
+        self.pairs.iter().position(|p| p.i == i && p.j == j)
+    }
+
+    /// Pair `k` as a prediction: read from its file, or made from its kept pointmaps and the
+    /// two frames' images.
+    pub fn pair_prediction(&self, k: usize) -> Result<Prediction> {
+        let p = self.pairs.get(k).ok_or_else(|| Error::invalid(format!("no pair {k} in a sequence of {} pairs", self.pairs.len())))?;
+        match &p.source {
+            PairSource::File(f) => Prediction::load(f),
+            PairSource::Points(pp) => {
+                let view = |f: usize| -> Result<ViewInput> {
+                    let fr = &self.scene.frames[f];
+                    let (w, h) = (fr.width, fr.height);
+                    let mut data = vec![0.0; 3 * w * h];
+                    for i in 0..w * h {
+                        for c in 0..3 {
+                            data[c * w * h + i] = (fr.rgb[3 * i + c] as f32 / 255.0 - 0.5) / 0.5;
+                        }
+                    }
+                    Ok(ViewInput { img: HostTensor::new(vec![1, 3, h, w], data)? })
+                };
+                let pts = |m: &crate::dynamic::PointMap| HostTensor::new(vec![1, m.height, m.width, 3], m.data.iter().flatten().copied().collect());
+                let map = |m: &crate::dynamic::ScalarMap| HostTensor::new(vec![1, m.height, m.width], m.data.clone());
+                // The analysis reads a head's logits back through σ: store logit(p).
+                let logit = |m: &crate::dynamic::ScalarMap| {
+                    HostTensor::new(vec![1, m.height, m.width], m.data.iter().map(|&q| { let q = q.clamp(1e-6, 1.0 - 1e-6); (q / (1.0 - q)).ln() }).collect())
+                };
+                Ok(Prediction {
+                    view1: view(p.i)?,
+                    view2: view(p.j)?,
+                    pts3d1: pts(&pp.pts1)?,
+                    conf1: map(&pp.conf1)?,
+                    pts3d2: pts(&pp.pts2)?,
+                    conf2: map(&pp.conf2)?,
+                    dyn_logit1: pp.dyn_prob1.as_ref().map(logit).transpose()?,
+                    dyn_logit2: pp.dyn_prob2.as_ref().map(logit).transpose()?,
+                    attention: None,
+                    attn_rows: Default::default(),
+                })
+            }
+        }
+    }
+
+    /// Pair `k` ready for the pair views, with the pair in the other order as its reverse run
+    /// when the graph has it.
+    pub fn pair_scene(&self, k: usize) -> Result<Scene> {
+        let pred = self.pair_prediction(k)?;
+        let (i, j) = (self.pairs[k].i, self.pairs[k].j);
+        let names = [&self.scene.frames[i].name, &self.scene.frames[j].name];
+        let info = RunInfo { source: format!("{} · pair ({i}, {j})", self.source), images: names.map(|n| n.clone()), ..RunInfo::default() };
+        let patch = patch_size_of(&pred);
+        let mut scene = Scene::new(pred, info, patch)?;
+        if let Some(r) = self.find_pair(j, i) {
+            scene.reverse = Some(Arc::new(self.pair_prediction(r)?));
+        }
+        Ok(scene)
+    }
+}

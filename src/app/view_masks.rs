@@ -1,0 +1,62 @@
+//! The dynamic masks of every frame of a sequence in one strip (red = dynamic), the current frame
+//! framed in white, each with its share of dynamic pixels; a click goes to that frame.
+
+use egui::{Color32, Rect, Sense, Stroke, pos2, vec2};
+
+use super::dynamic::DYNAMIC_COLOR;
+use super::state::AppState;
+use super::widgets;
+
+/// This view's entry in the table of views ([`super::views`]).
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "masks", title: "Dynamic masks (all frames)", uses_analysis: false, sequence: true, show };
+
+pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+    let Some(seq) = state.doc.sequence() else {
+        widgets::placeholder(ui, "No sequence: this view shows every frame's dynamic mask.");
+        return;
+    };
+    let data = seq.data.clone();
+    let current = seq.frame;
+    let Some(masks) = data.scene.dynamic.as_ref() else {
+        widgets::placeholder(ui, "This sequence has no dynamic masks (reconstructed as a still scene).");
+        return;
+    };
+    let n = data.num_frames();
+    let rect = ui.available_rect_before_wrap();
+    ui.allocate_rect(rect, Sense::hover());
+    let (w0, h0) = data.size(0);
+    let aspect = w0 as f32 / h0.max(1) as f32;
+    // As many columns as fit the frames in the rectangle with the largest tiles.
+    let label_h = 14.0;
+    let (mut cols, mut tile_w) = (1, 0.0f32);
+    for c in 1..=n {
+        let rows = n.div_ceil(c);
+        let w = (rect.width() / c as f32 - 4.0).min((rect.height() / rows as f32 - label_h - 4.0) * aspect);
+        if w > tile_w {
+            (cols, tile_w) = (c, w);
+        }
+    }
+    let tile = vec2(tile_w.max(4.0), tile_w.max(4.0) / aspect);
+    let ctx = ui.ctx().clone();
+    let mut clicked = None;
+    for (f, m) in masks.iter().enumerate() {
+        let cell = Rect::from_min_size(rect.min + vec2((f % cols) as f32 * (tile.x + 4.0), (f / cols) as f32 * (tile.y + label_h + 4.0)), vec2(tile.x + 4.0, tile.y + label_h + 4.0));
+        let img = Rect::from_min_size(cell.min + vec2(2.0, 2.0), tile);
+        let tex = state.textures.get(&ctx, &format!("seq_mask{f}"), (data.cloud.generation, f), || {
+            widgets::mask_tile_image(&m.data.iter().map(|&b| b as u8 as f32).collect::<Vec<_>>(), (m.width, m.height), DYNAMIC_COLOR)
+        });
+        let painter = ui.painter_at(cell);
+        painter.image(tex, img, Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)), Color32::WHITE);
+        if f == current {
+            painter.rect_stroke(img.expand(1.0), 0.0, Stroke::new(2.0, Color32::WHITE), egui::StrokeKind::Inside);
+        }
+        let share = 100.0 * m.count() as f32 / m.data.len().max(1) as f32;
+        painter.text(pos2(img.center().x, img.max.y + 1.0), egui::Align2::CENTER_TOP, format!("{} · {share:.0}%", f + 1), egui::FontId::proportional(11.0), if f == current { Color32::WHITE } else { Color32::from_gray(160) });
+        if ui.interact(cell, ui.scope_id().with(("mask", f)), Sense::click()).clicked() {
+            clicked = Some(f);
+        }
+    }
+    if let (Some(f), Some(seq)) = (clicked, state.doc.sequence_mut()) {
+        seq.set_frame(f);
+    }
+}

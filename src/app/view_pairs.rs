@@ -1,0 +1,87 @@
+//! The pair picker of a sequence: its graph's ordered pairs as a matrix (row i, column j: the
+//! pair (i, j), i's camera the reference), filled where the graph has the pair, the selected pair
+//! in white, the current frame's row and column marked. A click selects the pair: every pair
+//! view (3D, pair, attention, maps, correspondences, dynamic, flow) then shows it.
+
+use egui::{Color32, Rect, Sense, Stroke, vec2};
+
+use super::sequence::PairSource;
+use super::state::AppState;
+use super::widgets;
+
+/// This view's entry in the table of views ([`super::views`]).
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "pairs", title: "Pairs of the sequence", uses_analysis: false, sequence: true, show };
+
+/// The screen rectangle of cell (i, j) of an `n`-frame matrix drawn in `rect`.
+pub fn cell_rect(rect: Rect, n: usize, i: usize, j: usize) -> Rect {
+    let (origin, cell) = layout(rect, n);
+    Rect::from_min_size(origin + vec2(j as f32 * cell, i as f32 * cell), vec2(cell, cell))
+}
+
+/// Top-left of the matrix and the cell size, with room for the labels and the note above.
+fn layout(rect: Rect, n: usize) -> (egui::Pos2, f32) {
+    let (label, top) = (18.0, 20.0);
+    let cell = ((rect.width() - label) / n as f32).min((rect.height() - label - top) / n as f32).max(2.0);
+    (rect.min + vec2(label, label + top), cell)
+}
+
+pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+    let Some(seq) = state.doc.sequence() else {
+        widgets::placeholder(ui, "No sequence: the pair picker shows a sequence's pairs.");
+        return;
+    };
+    let data = seq.data.clone();
+    let (selected, current) = (seq.selected, seq.frame);
+    let note = seq.pair_note.clone();
+    let rect = ui.available_rect_before_wrap();
+    ui.allocate_rect(rect, Sense::hover());
+    let painter = ui.painter_at(rect);
+    let n = data.num_frames();
+    if data.pairs.is_empty() {
+        painter.text(rect.center(), egui::Align2::CENTER_CENTER, "No pairs kept: run the sequence in the app, or `reconstruct --keep-pairs`.", egui::FontId::proportional(12.0), Color32::from_gray(150));
+        return;
+    }
+    let head = match selected.map(|k| &data.pairs[k]) {
+        Some(p) => {
+            let what = match &p.source {
+                PairSource::Points(_) => "pointmaps of the run",
+                PairSource::File(_) => "kept prediction file",
+            };
+            format!("pair ({}, {}) on show in the pair views · {what}", p.i + 1, p.j + 1)
+        }
+        None => "click a pair to show it in the pair views".into(),
+    };
+    painter.text(rect.min, egui::Align2::LEFT_TOP, note.unwrap_or(head), egui::FontId::proportional(12.0), ui.visuals().text_color());
+    let (origin, cell) = layout(rect, n);
+    let font = egui::FontId::proportional((cell * 0.6).clamp(7.0, 11.0));
+    let step = (12.0 / cell).ceil().max(1.0) as usize;
+    for k in (0..n).step_by(step) {
+        let c = if k == current { Color32::WHITE } else { Color32::from_gray(150) };
+        painter.text(origin + vec2((k as f32 + 0.5) * cell, -2.0), egui::Align2::CENTER_BOTTOM, format!("{}", k + 1), font.clone(), c);
+        painter.text(origin + vec2(-3.0, (k as f32 + 0.5) * cell), egui::Align2::RIGHT_CENTER, format!("{}", k + 1), font.clone(), c);
+    }
+    let grid = Rect::from_min_size(origin, vec2(n as f32 * cell, n as f32 * cell));
+    painter.rect_filled(grid, 0.0, Color32::from_gray(24));
+    for k in [current] {
+        painter.rect_filled(cell_rect(rect, n, k, 0).union(cell_rect(rect, n, k, n - 1)), 0.0, Color32::from_gray(40));
+        painter.rect_filled(cell_rect(rect, n, 0, k).union(cell_rect(rect, n, n - 1, k)), 0.0, Color32::from_gray(40));
+    }
+    for (k, p) in data.pairs.iter().enumerate() {
+        let r = cell_rect(rect, n, p.i, p.j).shrink((cell * 0.08).min(1.5));
+        let color = super::view_scene3d::time_color(p.i.min(p.j), n);
+        painter.rect_filled(r, 1.0, color);
+        if selected == Some(k) {
+            painter.rect_stroke(r, 1.0, Stroke::new(2.0, Color32::WHITE), egui::StrokeKind::Outside);
+        }
+    }
+    let resp = ui.interact(grid, ui.scope_id().with("pair_matrix"), Sense::click());
+    if let Some(pos) = resp.hover_pos() {
+        let (i, j) = (((pos.y - origin.y) / cell) as usize, ((pos.x - origin.x) / cell) as usize);
+        if let Some(k) = data.find_pair(i, j) {
+            state.hover_text = Some(format!("pair ({}, {}): {} · {}", i + 1, j + 1, data.scene.frames[i].name, data.scene.frames[j].name));
+            if resp.clicked() {
+                state.select_pair(k);
+            }
+        }
+    }
+}

@@ -1,0 +1,84 @@
+//! The timeline of a sequence: play/pause, step back and on, the speed (frames per second), loop,
+//! a frame slider, and a strip of thumbnails with the current frame framed in white and each
+//! frame's time colour (the 4D scene's frustum colour) beneath it; a click on a thumbnail goes to
+//! that frame. ← → step and space plays or pauses anywhere in the window (see
+//! [`AppState::sync_sequence`]).
+
+use egui::{Color32, Rect, Sense, Stroke, pos2, vec2};
+
+use super::state::AppState;
+use super::widgets;
+
+/// This view's entry in the table of views ([`super::views`]).
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "timeline", title: "Timeline", uses_analysis: false, sequence: true, show };
+
+/// The smallest thumbnail width; below it the strip scrolls.
+const MIN_THUMB: f32 = 40.0;
+
+pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+    let Some(seq) = state.doc.sequence_mut() else {
+        widgets::placeholder(ui, "No sequence: the timeline shows the frames of a sequence.");
+        return;
+    };
+    let n = seq.data.num_frames();
+    ui.horizontal(|ui| {
+        if ui.button(if seq.playing { "Pause" } else { "Play" }).on_hover_text("play or pause (space)").clicked() {
+            seq.playing = !seq.playing;
+            if seq.playing && !seq.looping && seq.frame + 1 == n {
+                seq.frame = 0;
+            }
+        }
+        if ui.button("<").on_hover_text("previous frame (←)").clicked() {
+            seq.step(-1);
+        }
+        if ui.button(">").on_hover_text("next frame (→)").clicked() {
+            seq.step(1);
+        }
+        let mut frame = seq.frame + 1;
+        if ui.add(egui::Slider::new(&mut frame, 1..=n).text("frame")).changed() {
+            seq.set_frame(frame - 1);
+        }
+        ui.add(egui::Slider::new(&mut seq.fps, 0.5..=30.0).logarithmic(true).text("fps")).on_hover_text("playback speed, frames per second");
+        ui.checkbox(&mut seq.looping, "loop");
+    });
+    let data = seq.data.clone();
+    let current = seq.frame;
+    let scroll = seq.strip_frame != Some(current);
+    seq.strip_frame = Some(current);
+    let area = ui.available_rect_before_wrap();
+    let label_h = 14.0;
+    let (w0, h0) = data.size(0);
+    let aspect = w0 as f32 / h0.max(1) as f32;
+    let thumb_w = (area.width() / n as f32 - 4.0).min((area.height() - label_h - 8.0).max(8.0) * aspect).max(MIN_THUMB.min(area.width()));
+    let thumb = vec2(thumb_w, thumb_w / aspect);
+    let mut clicked = None;
+    let ctx = ui.ctx().clone();
+    egui::ScrollArea::horizontal().auto_shrink([false, false]).show(ui, |ui| {
+        ui.horizontal(|ui| {
+            for f in 0..n {
+                let (rect, resp) = ui.allocate_exact_size(vec2(thumb.x + 4.0, thumb.y + label_h + 6.0), Sense::click());
+                let img = Rect::from_min_size(rect.min + vec2(2.0, 2.0), thumb);
+                let tex = state.textures.get(&ctx, &format!("seq_frame{f}"), (data.cloud.generation, f), || widgets::rgb_image(&data.scene.frames[f].rgb, data.size(f)));
+                let painter = ui.painter_at(rect);
+                painter.image(tex, img, Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)), Color32::WHITE);
+                let band = Rect::from_min_size(pos2(img.min.x, img.max.y + 1.0), vec2(img.width(), 3.0));
+                painter.rect_filled(band, 0.0, super::view_scene3d::time_color(f, n));
+                let text_color = if f == current { Color32::WHITE } else { Color32::from_gray(160) };
+                painter.text(pos2(img.center().x, band.max.y + 1.0), egui::Align2::CENTER_TOP, format!("{}", f + 1), egui::FontId::proportional(11.0), text_color);
+                if f == current {
+                    painter.rect_stroke(img.expand(1.0), 0.0, Stroke::new(2.0, Color32::WHITE), egui::StrokeKind::Outside);
+                    if scroll {
+                        resp.scroll_to_me(None);
+                    }
+                }
+                if resp.clicked() {
+                    clicked = Some(f);
+                }
+                resp.on_hover_text(&data.scene.frames[f].name);
+            }
+        });
+    });
+    if let (Some(f), Some(seq)) = (clicked, state.doc.sequence_mut()) {
+        seq.set_frame(f);
+    }
+}
