@@ -292,6 +292,11 @@ impl AppState {
     /// Like [`Self::select_pair`] but waits for the pair (snapshots, tests).
     pub fn select_pair_blocking(&mut self, k: usize) {
         self.select_pair(k);
+        self.wait_pair();
+    }
+
+    /// Wait for the selected pair being built, and show it.
+    pub fn wait_pair(&mut self) {
         self.pair_scenes.wait();
         self.install_pair();
     }

@@ -21,7 +21,8 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         return;
     };
     let n = seq.data.num_frames();
-    ui.horizontal(|ui| {
+    ui.horizontal_wrapped(|ui| {
+        ui.spacing_mut().slider_width = 90.0;
         if ui.button(if seq.playing { "Pause" } else { "Play" }).on_hover_text("play or pause (space)").clicked() {
             seq.playing = !seq.playing;
             if seq.playing && !seq.looping && seq.frame + 1 == n {
@@ -35,17 +36,18 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             seq.step(1);
         }
         let mut frame = seq.frame + 1;
-        if ui.add(egui::Slider::new(&mut frame, 1..=n).text("frame")).changed() {
+        if ui.add(egui::Slider::new(&mut frame, 1..=n).suffix(format!(" / {n}"))).on_hover_text("frame").changed() {
             seq.set_frame(frame - 1);
         }
-        ui.add(egui::Slider::new(&mut seq.fps, 0.5..=30.0).logarithmic(true).text("fps")).on_hover_text("playback speed, frames per second");
+        ui.add(egui::Slider::new(&mut seq.fps, 0.5..=30.0).logarithmic(true).max_decimals(1).suffix(" fps")).on_hover_text("playback speed, frames per second");
         ui.checkbox(&mut seq.looping, "loop");
     });
     let data = seq.data.clone();
     let current = seq.frame;
     let scroll = seq.strip_frame != Some(current);
     seq.strip_frame = Some(current);
-    let area = ui.available_rect_before_wrap();
+    // The panel's width, not what a wide row of controls may have grown it to.
+    let area = Rect::from_min_max(ui.available_rect_before_wrap().min, pos2(ui.max_rect().max.x, ui.available_rect_before_wrap().max.y));
     let label_h = 14.0;
     let (w0, h0) = data.size(0);
     let aspect = w0 as f32 / h0.max(1) as f32;
@@ -74,7 +76,9 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
                 if resp.clicked() {
                     clicked = Some(f);
                 }
-                resp.on_hover_text(&data.scene.frames[f].name);
+                let name = &data.scene.frames[f].name;
+                resp.widget_info(|| egui::WidgetInfo::labeled(egui::Role::Button, true, name));
+                resp.on_hover_text(name);
             }
         });
     });

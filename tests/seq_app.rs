@@ -1,0 +1,200 @@
+//! The app on a sequence (issue 10): goldens of the timeline, the 4D scene, the frame maps and
+//! the mask strip, and the interactions — play advances frames (and loops or stops), ← → step,
+//! clicking a camera goes to its frame, picking a pair changes what the pair views show — on a
+//! five-frame 64×48 synthetic sequence (`tests/seq_common`).
+
+mod seq_common;
+
+use d2viz::app::document::FrameShow;
+use d2viz::app::headless::{Canvas, harness};
+use d2viz::app::state::AppState;
+use d2viz::render::camera::project;
+use d2viz::render::points::FrameFilter;
+use egui::{Pos2, Rect, pos2};
+use egui_kittest::kittest::Queryable;
+use seq_common::FRAMES;
+
+const SIZE: [u32; 2] = [480, 300];
+
+/// The views fill the harness canvas inside kittest's 8-point panel margin.
+fn view_rect() -> Rect {
+    Rect::from_min_max(pos2(8.0, 8.0), pos2(SIZE[0] as f32 - 8.0, SIZE[1] as f32 - 8.0))
+}
+
+fn click(h: &mut egui_kittest::Harness<'_, Canvas>, p: Pos2) {
+    h.hover_at(p);
+    h.drag_at(p);
+    h.run_steps(1);
+    h.drop_at(p);
+    h.run_steps(1);
+}
+
+fn frame(h: &egui_kittest::Harness<'_, Canvas>) -> usize {
+    h.state().state.doc.sequence().unwrap().frame
+}
+
+#[test]
+fn seq_timeline_golden() {
+    let mut h = harness(Canvas { state: seq_common::state(2), view: d2viz::app::view_timeline::VIEW }, [480, 160]);
+    h.run_steps(2);
+    h.snapshot("seq_timeline");
+}
+
+#[test]
+fn seq_scene3d_4d_golden() {
+    let mut st = seq_common::state(3);
+    st.settings.point_size = 2.0;
+    let seq = st.doc.sequence_mut().unwrap();
+    seq.camera.yaw = 0.35;
+    seq.camera.pitch = -0.3;
+    let mut h = harness(Canvas { state: st, view: d2viz::app::view_scene3d::VIEW }, SIZE);
+    h.run_steps(2);
+    h.snapshot("seq_scene3d_4d");
+}
+
+#[test]
+fn seq_frame_and_masks_goldens() {
+    let mut h = harness(Canvas { state: seq_common::state(4), view: d2viz::app::view_frame::VIEW }, SIZE);
+    h.run_steps(2);
+    h.snapshot("seq_frame");
+    h.state_mut().view = d2viz::app::view_masks::VIEW;
+    h.run_steps(2);
+    h.snapshot("seq_masks");
+}
+
+/// The 4D filter keeps the static points of every frame and the dynamic points of the current
+/// one; the percentile threshold is the confidence at that rank.
+#[test]
+fn four_d_filter_and_percentile_threshold() {
+    let st = seq_common::state(2);
+    let seq = st.doc.sequence().unwrap();
+    let data = &seq.data;
+    let masks = data.scene.dynamic.as_ref().unwrap();
+    let style = d2viz::app::view_scene3d::point_style(&st, seq);
+    assert_eq!(style.frames, FrameFilter::FourD(2));
+    let shown: Vec<_> = data.cloud.data.iter().filter(|p| style.frames.keeps(p)).collect();
+    let statics: usize = masks.iter().map(|m| m.data.len() - m.count()).sum();
+    assert!(masks[0].count() > 0 && masks[2].count() > 0, "the sphere is seen in frames 0 and 2");
+    assert_eq!(shown.len(), statics + masks[2].count());
+    assert!(shown.iter().all(|p| !p.is_dynamic() || p.frame == 2));
+    // Confidences are 1 + (x + 2y + f) mod 10: every value 1..=10 equally often.
+    assert_eq!(data.conf_percentile(0.0), 1.0);
+    assert_eq!(data.conf_percentile(100.0), 10.0);
+    let p50 = data.conf_percentile(50.0);
+    assert!((5.0..=6.0).contains(&p50), "median {p50}");
+}
+
+#[test]
+fn play_advances_frames_loops_and_keys_step() {
+    let mut h = harness(Canvas { state: seq_common::state(0), view: d2viz::app::view_timeline::VIEW }, [480, 160]);
+    h.run_steps(1);
+    h.get_by_label("Play").click();
+    // kittest steps 0.25 s; at 4 frames per second each step is one frame.
+    h.run_steps(1);
+    let start = frame(&h);
+    h.run_steps(3);
+    assert_eq!(frame(&h), start + 3, "three steps at 4 fps");
+    h.run_steps(FRAMES);
+    assert_eq!(frame(&h), (start + 3 + FRAMES) % FRAMES, "looping wraps round");
+    h.get_by_label("Pause").click();
+    h.run_steps(2);
+    let paused = frame(&h);
+    h.run_steps(3);
+    assert_eq!(frame(&h), paused, "paused");
+
+    // Without looping the playback stops at the last frame.
+    let seq = h.state_mut().state.doc.sequence_mut().unwrap();
+    seq.looping = false;
+    seq.set_frame(FRAMES - 2);
+    seq.playing = true;
+    h.run_steps(4);
+    let seq = h.state().state.doc.sequence().unwrap();
+    assert_eq!((seq.frame, seq.playing), (FRAMES - 1, false));
+
+    h.key_press(egui::Key::ArrowLeft);
+    h.run_steps(1);
+    assert_eq!(frame(&h), FRAMES - 2);
+    h.key_press(egui::Key::ArrowRight);
+    h.run_steps(1);
+    assert_eq!(frame(&h), FRAMES - 1);
+    h.key_press(egui::Key::ArrowRight);
+    h.run_steps(1);
+    assert_eq!(frame(&h), FRAMES - 1, "no step past the last frame without looping");
+}
+
+#[test]
+fn clicking_a_thumbnail_or_a_camera_goes_to_its_frame() {
+    let mut h = harness(Canvas { state: seq_common::state(0), view: d2viz::app::view_scene3d::VIEW }, SIZE);
+    h.run_steps(1);
+    let rect = view_rect();
+    for target in [3, 1] {
+        let seq = h.state().state.doc.sequence().unwrap();
+        let view_proj = seq.camera.view_proj(rect.width() / rect.height());
+        let (_, apex) = d2viz::app::view_scene3d::frustum_corners(seq, target, 0.0);
+        let (s, _) = project(&view_proj, apex, [rect.width(), rect.height()]).expect("the camera is in view");
+        click(&mut h, rect.min + egui::vec2(s[0], s[1]));
+        assert_eq!(frame(&h), target, "clicked camera {target}");
+    }
+    // Away from every camera nothing changes.
+    click(&mut h, rect.min + egui::vec2(2.0, rect.height() - 2.0));
+    assert_eq!(frame(&h), 1);
+    h.state_mut().view = d2viz::app::view_timeline::VIEW;
+    h.run_steps(2);
+    let thumb = h.get_by_label("frame_0004").rect();
+    click(&mut h, thumb.center());
+    assert_eq!(frame(&h), 4);
+}
+
+#[test]
+fn picking_a_pair_changes_the_pair_views() {
+    let mut h = harness(Canvas { state: seq_common::state(0), view: d2viz::app::view_pairs::VIEW }, SIZE);
+    h.run_steps(1);
+    let first = h.state().state.doc.scene().unwrap().clone();
+    let data = h.state().state.doc.sequence().unwrap().data.clone();
+    assert_eq!((data.pairs[0].i, data.pairs[0].j), (0, 1));
+    assert_eq!(first.rgb[0], data.scene.frames[0].rgb);
+    let (i, j) = (3, 2);
+    let k = data.find_pair(i, j).expect("the graph has (3, 2)");
+    click(&mut h, d2viz::app::view_pairs::cell_rect(view_rect(), FRAMES, i, j).center());
+    assert_eq!(h.state().state.doc.sequence().unwrap().selected, Some(k));
+    h.state_mut().state.wait_pair();
+    let st = &h.state().state;
+    let scene = st.doc.scene().expect("the selected pair is on show");
+    assert!(!std::sync::Arc::ptr_eq(scene, &first));
+    assert_eq!([&scene.rgb[0], &scene.rgb[1]], [&data.scene.frames[i].rgb, &data.scene.frames[j].rgb]);
+    // The pair's pointmaps as predicted (view 2 in frame 3's camera frame), and its reverse run from (2, 3).
+    let pred = seq_common::synthetic().predict_pairs(&[(i, j)], &d2viz::scene::synthetic::Imperfections::none()).remove(0);
+    assert_eq!(scene.point(1, 10, 20), pred.points.pts2.data[20 * seq_common::W + 10]);
+    assert!(scene.reverse.is_some());
+    // The pair views draw it: the pair view's left image is frame 3 now.
+    let before = {
+        let mut st = seq_common::state(0);
+        st.doc.sequence_mut().unwrap().selected = Some(0);
+        let mut hp = harness(Canvas { state: st, view: d2viz::app::view_pair::VIEW }, SIZE);
+        hp.run_steps(2);
+        hp.render().unwrap()
+    };
+    h.state_mut().view = d2viz::app::view_pair::VIEW;
+    h.run_steps(2);
+    let after = h.render().unwrap();
+    let differ = before.pixels().zip(after.pixels()).filter(|(a, b)| a != b).count();
+    assert!(differ > 1000, "the pair view changed with the pair ({differ} pixels)");
+}
+
+#[test]
+fn four_d_modes_draw_different_points() {
+    // All frames, 4D and the current frame only: the uniforms change, the cloud does not.
+    let mut st: AppState = seq_common::state(1);
+    st.settings.conf_threshold = 0.5;
+    let cloud = st.doc.sequence().unwrap().data.cloud.clone();
+    let mut counts = Vec::new();
+    for show in [FrameShow::All, FrameShow::FourD, FrameShow::Current] {
+        st.doc.sequence_mut().unwrap().show = show;
+        let seq = st.doc.sequence().unwrap();
+        let style = d2viz::app::view_scene3d::point_style(&st, seq);
+        counts.push(cloud.data.iter().filter(|p| style.shows(p)).count());
+    }
+    assert!(counts[0] > counts[1] && counts[1] > counts[2], "{counts:?}");
+    assert_eq!(counts[0], FRAMES * seq_common::W * seq_common::H);
+    assert_eq!(counts[2], seq_common::W * seq_common::H, "frame 1 alone (every confidence is ≥ 1)");
+}
