@@ -118,6 +118,9 @@ impl SequenceData {
     /// A `reconstruct` output folder (or its `scene.safetensors`): the scene, and its
     /// `pairs/*.safetensors` when they were kept (each named by its `view*.idx`).
     pub fn open_dir(path: &Path) -> Result<Self> {
+        if !path.exists() {
+            return Err(Error::file(path, "not found (expected a `d2viz reconstruct --out` folder, with its scene.safetensors)"));
+        }
         let (dir, file) = if path.is_dir() { (path.to_path_buf(), path.join("scene.safetensors")) } else { (path.parent().unwrap_or(Path::new(".")).to_path_buf(), path.to_path_buf()) };
         if !file.is_file() {
             return Err(Error::file(&dir, "no scene.safetensors here (a `d2viz reconstruct --out` folder has one)"));
