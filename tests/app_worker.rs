@@ -34,6 +34,7 @@ fn recv(w: &Worker) -> Reply {
 fn outcome_name(o: &Outcome) -> String {
     match o {
         Outcome::Scene(_) => "scene".into(),
+        Outcome::Sequence(_) => "sequence".into(),
         Outcome::Reverse { .. } => "reverse".into(),
         Outcome::Failed { what, error } => format!("failed: {what}: {error}"),
         Outcome::Cancelled => "cancelled".into(),

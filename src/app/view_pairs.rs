@@ -62,10 +62,9 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     }
     let grid = Rect::from_min_size(origin, vec2(n as f32 * cell, n as f32 * cell));
     painter.rect_filled(grid, 0.0, Color32::from_gray(24));
-    for k in [current] {
-        painter.rect_filled(cell_rect(rect, n, k, 0).union(cell_rect(rect, n, k, n - 1)), 0.0, Color32::from_gray(40));
-        painter.rect_filled(cell_rect(rect, n, 0, k).union(cell_rect(rect, n, n - 1, k)), 0.0, Color32::from_gray(40));
-    }
+    // The current frame's row and column.
+    painter.rect_filled(cell_rect(rect, n, current, 0).union(cell_rect(rect, n, current, n - 1)), 0.0, Color32::from_gray(40));
+    painter.rect_filled(cell_rect(rect, n, 0, current).union(cell_rect(rect, n, n - 1, current)), 0.0, Color32::from_gray(40));
     for (k, p) in data.pairs.iter().enumerate() {
         let r = cell_rect(rect, n, p.i, p.j).shrink((cell * 0.08).min(1.5));
         let color = super::view_scene3d::time_color(p.i.min(p.j), n);
