@@ -198,3 +198,54 @@ fn four_d_modes_draw_different_points() {
     assert_eq!(counts[0], FRAMES * seq_common::W * seq_common::H);
     assert_eq!(counts[2], seq_common::W * seq_common::H, "frame 1 alone (every confidence is ≥ 1)");
 }
+
+/// Hovering a pixel of the current frame makes it the sequence's query; its neighbours in the
+/// frames before and after are the pixels nearest its 3D point, which for a static point are
+/// where the same world point lies (exact depth and cameras here).
+#[test]
+fn hovering_the_frame_links_its_3d_point_and_the_neighbouring_frames() {
+    let mut h = harness(Canvas { state: seq_common::state(2), view: d2viz::app::view_frame::VIEW }, SIZE);
+    h.run_steps(1);
+    // The image tile: top-left quarter, under its 16-point title, the 64×48 frame fitted in.
+    let r = view_rect();
+    let quarter = Rect::from_min_size(r.min, r.size() / 2.0).shrink(3.0);
+    let img_area = Rect::from_min_max(quarter.min + egui::vec2(0.0, 16.0), quarter.max);
+    let img = d2viz::app::widgets::image_rect(img_area, (seq_common::W, seq_common::H), &Default::default());
+    let (x, y) = (6, 30);
+    h.hover_at(d2viz::app::widgets::screen_of(img, (seq_common::W, seq_common::H), [x as f32 + 0.5, y as f32 + 0.5]));
+    h.run_steps(1);
+    let seq = h.state().state.doc.sequence().unwrap();
+    assert_eq!(seq.query, Some([2, x, y]));
+    let data = &seq.data;
+    assert!(!data.scene.dynamic.as_ref().unwrap()[2].data[y * seq_common::W + x], "a static pixel");
+    let q = glam::Vec3::from(data.cloud.data[data.point_id(2, x, y)].pos);
+    let m = data.neighbour_matches(2, x, y);
+    assert_eq!(m.iter().map(|v| v[0]).collect::<Vec<_>>(), [1, 3]);
+    // Pixel pitch at this depth bounds the distance to the nearest sample of the same surface.
+    let pitch = data.scene.depth[2].data[y * seq_common::W + x] / data.scene.focal[2] as f32;
+    for [f, mx, my] in m {
+        let p = glam::Vec3::from(data.cloud.data[data.point_id(f, mx, my)].pos);
+        assert!(p.distance(q) < 2.0 * pitch, "frame {f} ({mx}, {my}) is {} from the query, pitch {pitch}", p.distance(q));
+    }
+}
+
+/// The Export menu's sequence entries: every `reconstruct` output, and the 4D view along the timeline.
+#[test]
+fn sequence_exports_from_the_app() {
+    use d2viz::app::export_menu::{ExportKind, job, sequence_copy, write_sequence_pngs};
+    let tmp = tempfile::Builder::new().prefix("d2viz-seq-export-").tempdir().unwrap();
+    let st = seq_common::state(1);
+    let out = tmp.path().join("outputs");
+    let note = job(&st, ExportKind::SequenceOutputs, out.clone()).unwrap()().unwrap();
+    assert!(note.contains("exported"), "{note}");
+    assert!(d2viz::scene::export::is_complete(&out));
+    let traj = d2viz::scene::traj::read_tum(&out.join("pred_traj.txt")).unwrap();
+    assert_eq!(traj.len(), FRAMES);
+    let pngs = tmp.path().join("pngs");
+    let files = write_sequence_pngs(sequence_copy(&st).unwrap(), &pngs, [160, 100]).unwrap();
+    let names: Vec<String> = files.iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
+    assert_eq!(names, (0..FRAMES).map(|k| format!("frame_{k:04}.png")).collect::<Vec<_>>());
+    let (a, b) = (image::open(&files[0]).unwrap().to_rgba8(), image::open(&files[4]).unwrap().to_rgba8());
+    assert!(a.pixels().zip(b.pixels()).any(|(p, q)| p != q), "the frames differ");
+    assert!(job(&AppState::default(), ExportKind::SequencePngs, pngs).is_err());
+}
