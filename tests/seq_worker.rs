@@ -169,3 +169,75 @@ fn a_reconstruct_folder_opens_with_its_kept_pairs() {
     let e = d2viz::app::sequence::SequenceData::open_dir(&empty).err().unwrap().to_string();
     assert!(e.contains("empty") && e.contains("scene.safetensors"), "{e}");
 }
+
+/// A network that also runs preprocessed pairs, with a one-layer attention over the 4×3 tokens.
+struct AttnNet;
+
+impl Network for AttnNet {
+    fn info(&self) -> EngineInfo {
+        SeqNet { gate: None }.info()
+    }
+
+    fn patch_size(&self) -> usize {
+        16
+    }
+
+    fn run_pair(&self, _: &Path, _: &Path, _: &RunOptions) -> Result<Prediction> {
+        Err(Error::invalid("pairs are not run from files in this test"))
+    }
+
+    fn run_inputs(&self, view1: d2viz::prediction::ViewInput, view2: d2viz::prediction::ViewInput, opts: &RunOptions) -> Result<Prediction> {
+        use d2viz::prediction::{CrossAttention, CrossAttnLayer};
+        use d2viz::tensor::HostTensor;
+        assert!(opts.keep_attention, "the attention is what was asked for");
+        let tokens = (seq_common::W / 16) * (seq_common::H / 16);
+        let t = || HostTensor::new(vec![tokens, 2], (0..tokens * 2).map(|v| v as f32 * 0.1).collect()).unwrap();
+        let (w, h) = (seq_common::W, seq_common::H);
+        let pts = HostTensor::new(vec![1, h, w, 3], vec![1.0; w * h * 3]).unwrap();
+        let conf = HostTensor::new(vec![1, h, w], vec![5.0; w * h]).unwrap();
+        Ok(Prediction {
+            view1,
+            view2,
+            pts3d1: pts.clone(),
+            conf1: conf.clone(),
+            pts3d2: pts,
+            conf2: conf,
+            dyn_logit1: None,
+            dyn_logit2: None,
+            attention: Some(CrossAttention { heads: 1, layers: vec![CrossAttnLayer { q1: t(), k2: t(), q2: t(), k1: t() }] }),
+            attn_rows: Default::default(),
+        })
+    }
+}
+
+struct AttnLoader;
+
+impl Loader for AttnLoader {
+    fn load(&mut self, _: &str, _: BackendChoice, _: &CancelToken) -> Result<Box<dyn Network>> {
+        Ok(Box::new(AttnNet))
+    }
+}
+
+#[test]
+fn a_pair_without_attention_is_run_again_on_demand() {
+    let worker = Worker::with_loader(AttnLoader, || {});
+    let dialogs = Dialogs::with_opener(Box::new(|_: &d2viz::app::dialogs::DialogRequest| Err("no dialogs in this test".to_string())), Arc::new(|| {}), false);
+    let mut s = Session::with_parts(&Default::default(), None, worker, dialogs);
+    let mut st = seq_common::state(0);
+    st.select_pair_blocking(2);
+    assert_eq!(d2viz::app::query::num_layers(&st.doc.scene().unwrap().pred), 0, "a run keeps no q/k");
+    s.pair_attention(&st);
+    assert!(s.messages.has_errors(), "no checkpoint chosen: an error, no job");
+    s.messages.clear();
+    s.model = Some("synthetic".into());
+    s.pair_attention(&st);
+    poll_until(&mut s, &mut st, "the pair's attention", |_, st| st.doc.scene().is_some_and(|sc| d2viz::app::query::num_layers(&sc.pred) == 1));
+    let data = st.doc.sequence().unwrap().data.clone();
+    let scene = st.doc.scene().unwrap().clone();
+    assert_eq!(scene.rgb[0], data.scene.frames[data.pairs[2].i].rgb, "the network saw the pair's frames");
+    // Away and back: the pair keeps its attention.
+    st.select_pair_blocking(0);
+    assert_eq!(d2viz::app::query::num_layers(&st.doc.scene().unwrap().pred), 0);
+    st.select_pair_blocking(2);
+    assert!(std::sync::Arc::ptr_eq(st.doc.scene().unwrap(), &scene));
+}

@@ -67,6 +67,8 @@ pub struct SequenceDoc {
     pub show_frusta: bool,
     /// The linked query: a pixel `[frame, x, y]` (hovered in the frame view).
     pub query: Option<[usize; 3]>,
+    /// Pairs run again with their attention, by pair index (kept while the sequence is open).
+    pub with_attention: std::collections::HashMap<usize, Arc<Scene>>,
 }
 
 impl SequenceDoc {
@@ -91,6 +93,7 @@ impl SequenceDoc {
             show_trajectory: true,
             show_frusta: true,
             query: None,
+            with_attention: Default::default(),
         }
     }
 

@@ -39,6 +39,22 @@ pub struct PairEntry {
     pub source: PairSource,
 }
 
+/// A sequence in a job: compared by its cloud's generation (a job for the same sequence and pair is the same job).
+#[derive(Clone)]
+pub struct SeqRef(pub Arc<SequenceData>);
+
+impl PartialEq for SeqRef {
+    fn eq(&self, other: &Self) -> bool {
+        self.0.cloud.generation == other.0.cloud.generation
+    }
+}
+
+impl std::fmt::Debug for SeqRef {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "SeqRef({}, {} frames)", self.0.source, self.0.num_frames())
+    }
+}
+
 pub struct SequenceData {
     pub scene: AlignedScene,
     /// Where it came from (the folder, or the checkpoint of a run).
@@ -247,6 +263,11 @@ impl SequenceData {
     /// when the graph has it.
     pub fn pair_scene(&self, k: usize) -> Result<Scene> {
         let pred = self.pair_prediction(k)?;
+        self.scene_of_pair(k, pred)
+    }
+
+    /// A prediction of pair `k` (its own, or a run of the network on its frames) ready for the pair views.
+    pub fn scene_of_pair(&self, k: usize, pred: Prediction) -> Result<Scene> {
         let (i, j) = (self.pairs[k].i, self.pairs[k].j);
         let names = [&self.scene.frames[i].name, &self.scene.frames[j].name];
         let info = RunInfo { source: format!("{} · pair ({i}, {j})", self.source), images: names.map(|n| n.clone()), ..RunInfo::default() };

@@ -6,7 +6,12 @@
 //! the runner), and replies to anything no longer waited for are dropped. The last model,
 //! folders and settings are kept in eframe's storage.
 //!
-//! Shortcuts: Ctrl+O opens files, Ctrl+R runs, F fits the 3D view, Esc clears the query.
+//! Sequences: more than two images, a folder of frames (run through [`crate::scene::pipeline`]
+//! on the worker) or a `reconstruct` output folder open as a sequence; the tiles then show the
+//! sequence views, and any tile can show a pair view of the selected pair.
+//!
+//! Shortcuts: Ctrl+O opens files, Ctrl+R runs, F fits the 3D view, Esc clears the query; with a
+//! sequence ← → step through the frames and space plays or pauses.
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -289,6 +294,17 @@ impl Session {
         }
     }
 
+    /// Run the sequence's selected pair again with the checkpoint, keeping its attention (a
+    /// sequence keeps only the pairs' pointmaps).
+    pub fn pair_attention(&mut self, state: &AppState) {
+        let Some(model) = self.model_key() else {
+            self.messages.error("choose a checkpoint to compute the pair's attention");
+            return;
+        };
+        let Some((seq, pair)) = state.doc.sequence().and_then(|s| Some((s.data.clone(), s.selected?))) else { return };
+        self.submit_scene_job(Job::PairAttention { model, seq: super::sequence::SeqRef(seq), pair });
+    }
+
     /// A `d2viz reconstruct --out` folder (with its kept pairs).
     pub fn open_scene(&mut self, path: PathBuf) {
         self.submit_scene_job(Job::OpenScene(path));
@@ -549,6 +565,11 @@ impl Session {
                 state.set_sequence(Arc::new(*data));
                 self.reverse = None;
             }
+            Outcome::PairScene { seq, pair, scene } if is_scene_job => {
+                if !state.set_pair_attention(seq, pair, Arc::new(*scene)) {
+                    self.messages.note("the pair's attention is ready (select the pair again to see it)");
+                }
+            }
             Outcome::Reverse { scene, pred } if reverse_of == Some(scene) => self.reverse = Some((scene, Reverse::Done(Arc::new(*pred)))),
             Outcome::Failed { what, error } if is_scene_job => self.messages.error(format!("{what}: {error}")),
             Outcome::Failed { what, error } if reverse_of.is_some() => {
@@ -682,7 +703,9 @@ impl D2vizApp {
         match images.len() {
             0 => {}
             2 => session.set_images(images[0].clone(), images[1].clone()),
-            n => session.messages.error(format!("expected two images, got {n}")),
+            // A folder (of frames, or a reconstruct output) is sorted by what it holds.
+            1 => session.open_files(images),
+            _ => session.set_frames(images),
         }
         Self { state, session, tiles: persisted.tiles, tiles_for: None }
     }

@@ -18,7 +18,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
         model_section(ui, state, session);
         ui.separator();
         if state.doc.sequence().is_some() {
-            sequence_section(ui, state);
+            sequence_section(ui, state, session);
             ui.separator();
         }
         view3d_section(ui, state);
@@ -159,8 +159,17 @@ fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session)
 }
 
 /// The sequence: source, frames, pairs, and the 4D scene's controls.
-fn sequence_section(ui: &mut egui::Ui, state: &mut AppState) {
+fn sequence_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
     use super::document::FrameShow;
+    let no_attention = state.doc.scene().is_some_and(|s| num_layers(&s.pred) == 0);
+    if no_attention
+        && let Some(p) = state.doc.sequence().and_then(|s| s.data.pairs.get(s.selected?))
+    {
+        let label = format!("Compute attention of pair ({}, {})", p.i + 1, p.j + 1);
+        if ui.add_enabled(session.model.is_some() && session.progress.is_none(), egui::Button::new(label)).on_hover_text("runs the pair again with the checkpoint, keeping q/k (progress and Cancel above)").clicked() {
+            session.pair_attention(state);
+        }
+    }
     let point_size = &mut state.settings.point_size;
     let raw = state.settings.conf_threshold;
     let Some(seq) = state.doc.sequence_mut() else { return };

@@ -277,7 +277,11 @@ impl AppState {
             return;
         }
         seq.selected = Some(k);
-        seq.pair_note = Some(format!("Preparing pair ({}, {})…", p.i, p.j));
+        if let Some(scene) = seq.with_attention.get(&k).cloned() {
+            self.show_pair(scene);
+            return;
+        }
+        seq.pair_note = Some(format!("Preparing pair ({}, {})…", p.i + 1, p.j + 1));
         let data = seq.data.clone();
         let key = (data.cloud.generation, k);
         self.pair_scenes.request(&self.runner, key, move |c| {
@@ -310,21 +314,37 @@ impl AppState {
             return;
         }
         match &*built {
-            Ok(scene) => {
-                self.prepare_pair(scene);
-                if let Some(seq) = self.doc.sequence_mut() {
-                    seq.pair = Some(PairDoc { scene: scene.clone(), dynamic: None, dynamic_note: None });
-                    seq.pair_note = None;
-                }
-                self.after_pair();
-            }
+            Ok(scene) => self.show_pair(scene.clone()),
             Err(e) => {
                 if let Some(seq) = self.doc.sequence_mut() {
                     let p = &seq.data.pairs[key.1];
-                    seq.pair_note = Some(format!("pair ({}, {}): {e}", p.i, p.j));
+                    seq.pair_note = Some(format!("pair ({}, {}): {e}", p.i + 1, p.j + 1));
                 }
             }
         }
+    }
+
+    /// Show `scene` as the sequence's selected pair.
+    fn show_pair(&mut self, scene: Arc<Scene>) {
+        self.prepare_pair(&scene);
+        if let Some(seq) = self.doc.sequence_mut() {
+            seq.pair = Some(PairDoc { scene, dynamic: None, dynamic_note: None });
+            seq.pair_note = None;
+        }
+        self.after_pair();
+    }
+
+    /// Pair `pair` of sequence `seq` run again with its attention: kept for the sequence, and
+    /// shown when it is still the selected pair (false otherwise).
+    pub fn set_pair_attention(&mut self, seq: u64, pair: usize, scene: Arc<Scene>) -> bool {
+        let Some(doc) = self.doc.sequence_mut().filter(|s| s.data.cloud.generation == seq) else { return false };
+        doc.with_attention.insert(pair, scene.clone());
+        if doc.selected != Some(pair) {
+            return false;
+        }
+        self.pair_scenes.cancel();
+        self.show_pair(scene);
+        true
     }
 
     /// Once per UI pass: the selected pair when it arrived, the playback, and the step keys

@@ -23,7 +23,12 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         return;
     };
     if num_layers(&scene.pred) == 0 {
-        widgets::placeholder(ui, "This result has no cross-attention (run the network in the app to keep it).");
+        let why = if state.doc.sequence().is_some() {
+            "This pair of the sequence has no cross-attention: use 'Compute attention of pair' in the side panel (Sequence)."
+        } else {
+            "This result has no cross-attention (run the network in the app to keep it)."
+        };
+        widgets::placeholder(ui, why);
         return;
     }
     let rect = ui.available_rect_before_wrap();

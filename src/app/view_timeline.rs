@@ -29,10 +29,10 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
                 seq.frame = 0;
             }
         }
-        if ui.button("<").on_hover_text("previous frame (←)").clicked() {
+        if ui.button("<").on_hover_text("previous frame (left arrow key)").clicked() {
             seq.step(-1);
         }
-        if ui.button(">").on_hover_text("next frame (→)").clicked() {
+        if ui.button(">").on_hover_text("next frame (right arrow key)").clicked() {
             seq.step(1);
         }
         let mut frame = seq.frame + 1;

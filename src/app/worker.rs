@@ -170,11 +170,16 @@ pub enum Job {
     Sequence { model: ModelKey, images: Vec<PathBuf>, graph: SceneGraph },
     /// A `d2viz reconstruct --out` folder (or its `scene.safetensors`), with its kept pairs.
     OpenScene(PathBuf),
+    /// Run pair `pair` of a sequence again on its frames, keeping the attention (the pair's q/k
+    /// were not kept).
+    PairAttention { model: ModelKey, seq: super::sequence::SeqRef, pair: usize },
 }
 
 pub enum Outcome {
     Scene(Box<Scene>),
     Sequence(Box<SequenceData>),
+    /// Pair `pair` of the sequence whose cloud generation is `seq`, run again with its attention.
+    PairScene { seq: u64, pair: usize, scene: Box<Scene> },
     /// The reverse order of the scene whose `cloud.generation` is `scene`.
     Reverse { scene: u64, pred: Box<Prediction> },
     /// `what` names the file or step, `error` the reason.
@@ -641,6 +646,30 @@ impl JobCtx<'_> {
                 }
             }
             Job::Sequence { model, images, graph } => self.run_sequence(model, images, graph),
+            Job::PairAttention { model, seq, pair } => {
+                if let Err(o) = self.ensure_engine(&model)? {
+                    return Ok(o);
+                }
+                let data = &seq.0;
+                let what = data.pairs.get(pair).map_or_else(|| format!("pair {pair}"), |p| format!("pair ({}, {})", p.i + 1, p.j + 1));
+                let inputs = match data.pair_prediction(pair) {
+                    Ok(p) => p,
+                    Err(e) => return Ok(Outcome::Failed { what, error: e.to_string() }),
+                };
+                let opts = self.run_options(None, true, "attention of the pair: ");
+                let (_, net) = self.engine.as_ref().expect("loaded above");
+                self.shared.counters.network_runs.fetch_add(1, Ordering::SeqCst);
+                let pred = match net.run_inputs(inputs.view1, inputs.view2, &opts) {
+                    Ok(p) => p,
+                    Err(Error::Cancelled) => return Err(Error::Cancelled),
+                    Err(e) => return Ok(Outcome::Failed { what, error: e.to_string() }),
+                };
+                self.check_cancel()?;
+                Ok(match data.scene_of_pair(pair, pred) {
+                    Ok(scene) => Outcome::PairScene { seq: data.cloud.generation, pair, scene: Box::new(scene) },
+                    Err(e) => Outcome::Failed { what, error: e.to_string() },
+                })
+            }
             Job::OpenScene(path) => {
                 self.progress(format!("reading {}", path.display()), 0.0);
                 match SequenceData::open_dir(&path) {
