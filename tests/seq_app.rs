@@ -249,3 +249,19 @@ fn sequence_exports_from_the_app() {
     assert!(a.pixels().zip(b.pixels()).any(|(p, q)| p != q), "the frames differ");
     assert!(job(&AppState::default(), ExportKind::SequencePngs, pngs).is_err());
 }
+
+/// A sequence opened without kept pairs: the pair views say why they are empty, the pair
+/// picker too, and the sequence views work.
+#[test]
+fn a_sequence_without_pairs_says_so_in_the_pair_views() {
+    let data = d2viz::app::sequence::SequenceData::new(seq_common::aligned(), Vec::new(), "no pairs".into()).unwrap();
+    let mut st = AppState::default();
+    st.set_sequence(std::sync::Arc::new(data));
+    assert!(st.doc.scene().is_none() && st.doc.sequence().is_some());
+    let mut h = harness(Canvas { state: st, view: d2viz::app::view_attention::VIEW }, SIZE);
+    h.run_steps(1);
+    assert!(h.query_by_label_contains("kept no pairs").is_some());
+    h.state_mut().view = d2viz::app::view_timeline::VIEW;
+    h.run_steps(1);
+    h.get_by_label("Play");
+}

@@ -241,3 +241,29 @@ fn a_pair_without_attention_is_run_again_on_demand() {
     st.select_pair_blocking(2);
     assert!(std::sync::Arc::ptr_eq(st.doc.scene().unwrap(), &scene));
 }
+
+/// In the whole window: a sequence gets the sequence views in its tiles, and the step keys and
+/// the playback move one frame per step however many tiles show the sequence.
+#[test]
+fn the_window_arranges_a_sequence_and_steps_once_per_frame() {
+    use d2viz::app::shell::{D2vizApp, sequence_tiles};
+    let mut st = seq_common::state(0);
+    st.settings.dynamic = false;
+    let mut h = egui_kittest::Harness::builder().with_size(egui::vec2(1200.0, 800.0)).build_ui_state(|ui, app: &mut D2vizApp| app.frame(ui), D2vizApp::from_parts(st, session(None)));
+    h.run_steps(2);
+    assert_eq!(h.state().tiles, sequence_tiles());
+    let frame = |h: &egui_kittest::Harness<'_, D2vizApp>| h.state().state.doc.sequence().unwrap().frame;
+    h.key_press(egui::Key::ArrowRight);
+    h.run_steps(1);
+    assert_eq!(frame(&h), 1, "one step for the key, not one per tile");
+    h.key_press(egui::Key::Space);
+    h.run_steps(1);
+    let start = frame(&h);
+    h.run_steps(2);
+    assert_eq!(frame(&h), start + 2, "4 fps at 0.25 s per step");
+    // Back on a pair: the tiles showing sequence views get the pair views again.
+    let pair = h.state().state.doc.scene().unwrap().clone();
+    h.state_mut().state.set_scene(pair);
+    h.run_steps(1);
+    assert!(h.state().tiles.iter().all(|t| !t.sequence), "{:?}", h.state().tiles);
+}

@@ -55,6 +55,18 @@ use state::{AppState, ViewKind};
 pub fn show_view(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
     state.sync_sequence(ui.ctx());
     state.sync_dynamic();
+    if !view.sequence
+        && state.doc.pair().is_none()
+        && let Some(seq) = state.doc.sequence()
+    {
+        let text = match (&seq.pair_note, seq.data.pairs.is_empty()) {
+            (Some(note), _) => note.clone(),
+            (None, true) => "This sequence kept no pairs (run it in the app, or `reconstruct --keep-pairs`): the pair views have nothing to show.".into(),
+            (None, false) => "Pick a pair of the sequence in the pair picker to show it here.".into(),
+        };
+        widgets::placeholder(ui, &text);
+        return;
+    }
     if compare_mode::wraps(state, view) {
         compare_mode::show(ui, state, view);
     } else {

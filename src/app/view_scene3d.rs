@@ -141,7 +141,12 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let size_px = [(rect.width() * ppp).round().max(1.0) as u32, (rect.height() * ppp).round().max(1.0) as u32];
     let size = [rect.width(), rect.height()];
     let view_proj = seq.camera.view_proj(rect.width() / rect.height().max(1.0));
-    let style = point_style(state, seq);
+    let mut style = point_style(state, seq);
+    // While the camera moves, a lighter cloud (as the pair's 3D view does).
+    let moving = response.dragged() || ui.input(|i| i.smooth_scroll_delta.y != 0.0 || i.zoom_delta() != 1.0);
+    if moving {
+        style.stride = (data.cloud.data.len() / super::view_3d::MOVING_POINTS).max(1) as u32;
+    }
 
     let key: SegmentsKey = (data.cloud.generation, seq.frame, seq.show_trajectory, seq.show_frusta);
     let segs = match &state.seq_segments {

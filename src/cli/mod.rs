@@ -32,7 +32,7 @@ pub struct Cli {
     #[arg(long)]
     pub model_b: Option<String>,
 
-    /// Two images to open the app with.
+    /// Two images to open the app with; more images, or a folder of frames or a `reconstruct` output, open a sequence.
     pub images: Vec<PathBuf>,
 }
 
