@@ -35,6 +35,7 @@ fn outcome_name(o: &Outcome) -> String {
     match o {
         Outcome::Scene(_) => "scene".into(),
         Outcome::Sequence(_) => "sequence".into(),
+        Outcome::PairScene { .. } => "pair scene".into(),
         Outcome::Reverse { .. } => "reverse".into(),
         Outcome::Failed { what, error } => format!("failed: {what}: {error}"),
         Outcome::Cancelled => "cancelled".into(),

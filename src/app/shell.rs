@@ -566,7 +566,8 @@ impl Session {
                 self.reverse = None;
             }
             Outcome::PairScene { seq, pair, scene } if is_scene_job => {
-                if !state.set_pair_attention(seq, pair, Arc::new(*scene)) {
+                let shown = state.set_pair_attention(seq, pair, Arc::new(*scene));
+                if !shown {
                     self.messages.note("the pair's attention is ready (select the pair again to see it)");
                 }
             }
