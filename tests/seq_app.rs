@@ -265,3 +265,23 @@ fn a_sequence_without_pairs_says_so_in_the_pair_views() {
     h.run_steps(1);
     h.get_by_label("Play");
 }
+
+/// Clicking a point of the 4D scene away from the cameras makes its pixel the linked query.
+#[test]
+fn clicking_a_point_makes_it_the_query() {
+    let mut h = harness(Canvas { state: seq_common::state(0), view: d2viz::app::view_scene3d::VIEW }, SIZE);
+    h.run_steps(1);
+    let rect = view_rect();
+    let (seq, size) = (h.state().state.doc.sequence().unwrap(), [rect.width(), rect.height()]);
+    let view_proj = seq.camera.view_proj(rect.width() / rect.height());
+    // A static pixel of frame 0 on the back wall (top-left of the image), far from the cameras.
+    let id = seq.data.point_id(0, 8, 6);
+    let (s, _) = project(&view_proj, glam::Vec3::from(seq.data.cloud.data[id].pos), size).unwrap();
+    click(&mut h, rect.min + egui::vec2(s[0], s[1]));
+    let seq = h.state().state.doc.sequence().unwrap();
+    assert_eq!(seq.frame, 0, "no camera there");
+    let [f, x, y] = seq.query.expect("the click picked a point");
+    let (q, _) = project(&view_proj, glam::Vec3::from(seq.data.cloud.data[seq.data.point_id(f, x, y)].pos), size).unwrap();
+    let radius = (h.state().state.settings.point_size + 4.0).max(6.0);
+    assert!((q[0] - s[0]).hypot(q[1] - s[1]) <= radius, "the picked point is under the cursor");
+}

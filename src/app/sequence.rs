@@ -214,6 +214,25 @@ impl SequenceData {
         out
     }
 
+    /// The drawn point nearest `cursor` within `radius` pixels (front-most among those), as
+    /// `[frame, x, y]`: a pass over the cloud, so on a click only.
+    pub fn pick(&self, view_proj: &glam::Mat4, size: [f32; 2], cursor: [f32; 2], radius: f32, style: &crate::render::points::PointStyle) -> Option<[usize; 3]> {
+        let mut best: Option<(f32, usize)> = None;
+        for (i, p) in self.cloud.data.iter().enumerate() {
+            if !style.shows(p) {
+                continue;
+            }
+            let Some((s, depth)) = crate::render::camera::project(view_proj, glam::Vec3::from(p.pos), size) else { continue };
+            if (s[0] - cursor[0]).powi(2) + (s[1] - cursor[1]).powi(2) <= radius * radius && best.is_none_or(|(d, _)| depth < d) {
+                best = Some((depth, i));
+            }
+        }
+        best.map(|(_, i)| {
+            let (f, x, y) = self.pixel_of(i);
+            [f, x, y]
+        })
+    }
+
     /// The pair (i, j)'s index, if the graph has it.
     pub fn find_pair(&self, i: usize, j: usize) -> Option<usize> {
         self.pairs.iter().position(|p| p.i == i && p.j == j)

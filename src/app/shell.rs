@@ -708,7 +708,8 @@ impl D2vizApp {
             1 => session.open_files(images),
             _ => session.set_frames(images),
         }
-        Self { state, session, tiles: persisted.tiles, tiles_for: None }
+        // No sequence is open at the start: tiles stored with sequence views get the pair views back.
+        Self { state, session, tiles: persisted.tiles, tiles_for: Some(u64::MAX) }
     }
 
     /// The app on a given state and session (tests drive it in a kittest harness).

@@ -4,8 +4,8 @@
 //! polyline, each camera's frustum coloured by its time (viridis, first to last) and textured with
 //! its frame, the current one drawn white and thicker. Clicking near a camera goes to its frame.
 //! The confidence threshold is the settings' raw value or a percentile of all pixels. A query
-//! pixel of the current frame (hovered in the frame view) shows as its 3D point, with its nearest
-//! points in the neighbouring frames. Drag orbits, right/shift-drag pans, scroll zooms,
+//! pixel (hovered in the frame view, or a point clicked here) shows as its 3D point, with its
+//! nearest points in the neighbouring frames. Drag orbits, right/shift-drag pans, scroll zooms,
 //! double-click fits (the view has its own camera).
 
 use std::sync::Arc;
@@ -218,11 +218,18 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
 
     if response.clicked()
         && let Some(pos) = response.interact_pointer_pos()
-        && let Some(f) = pick_frustum(seq, &view_proj, size, [pos.x - rect.min.x, pos.y - rect.min.y])
-        && let Some(seq) = state.doc.sequence_mut()
     {
-        seq.set_frame(f);
-        seq.playing = false;
+        let cursor = [pos.x - rect.min.x, pos.y - rect.min.y];
+        let frustum = pick_frustum(seq, &view_proj, size, cursor);
+        let point = if frustum.is_none() { data.pick(&view_proj, size, cursor, (style.radius_px + 4.0).max(6.0), &style) } else { None };
+        if let Some(seq) = state.doc.sequence_mut() {
+            if let Some(f) = frustum {
+                seq.set_frame(f);
+                seq.playing = false;
+            } else if point.is_some() {
+                seq.query = point;
+            }
+        }
     }
 }
 
