@@ -10,8 +10,23 @@ use std::path::{Path, PathBuf};
 use d2viz::checkpoint::{self, Checkpoint, Format, HfCache, config_from_ctor, config_from_json};
 use d2viz::config::{ConfMode, DepthMode, HeadType, ModelConfig};
 
+// Counts each thread's heap (the fan-out test bounds what a hostile file makes the loader allocate).
+#[global_allocator]
+static ALLOC: d2viz::fuzz::CountingAlloc = d2viz::fuzz::CountingAlloc;
+
 const PUBLIC: &str = "tests/fixtures/public";
 const GENERATED: &str = "tests/fixtures/checkpoints";
+/// The public fixtures' checkpoints (`.pth`), bundled once under `assets/`.
+const MODEL_T: &str = "assets/checkpoints/dust3r-tiny-512dpt-RANDOM-WEIGHTS.pth";
+const MODEL_L: &str = "assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth";
+
+/// A hub fixture folder (`public/hub_T`) as upstream wrote it, rebuilt from its recipe (the
+/// rebuild is checked byte for byte against the recipe's length and CRC-32).
+fn hub_dir(name: &str) -> String {
+    let dir = Path::new("tests/fixtures").join(name);
+    let cache = Path::new(env!("CARGO_TARGET_TMPDIR")).join("fixtures");
+    d2viz::parity::hub_from_recipe(&dir, &cache).unwrap_or_else(|e| panic!("{name}: {e}")).to_string_lossy().into_owned()
+}
 
 fn open(path: &str) -> Checkpoint {
     match checkpoint::open(path) {
@@ -105,9 +120,9 @@ fn alias_keys() -> Vec<String> {
 
 #[test]
 fn config_t_pth_and_hub_hold_the_same_tensors() {
-    let pth = open(&format!("{PUBLIC}/model_T.pth"));
-    let hub = open(&format!("{PUBLIC}/hub_T"));
-    let file = open(&format!("{PUBLIC}/hub_T/model.safetensors"));
+    let pth = open(MODEL_T);
+    let hub = open(&hub_dir("public/hub_T"));
+    let file = open(&format!("{}/model.safetensors", hub_dir("public/hub_T")));
     assert_eq!((pth.format, hub.format, file.format), (Format::Pth, Format::Hub, Format::Hub));
     assert_eq!((pth.tensors.len(), hub.tensors.len(), file.tensors.len()), (373, 365, 365));
     assert_eq!(pth.config, config_t());
@@ -118,13 +133,13 @@ fn config_t_pth_and_hub_hold_the_same_tensors() {
     assert_eq!(shape(&pth, "patch_embed.proj.weight"), [96, 3, 16, 16]);
     assert_eq!(shape(&hub, "downstream_head1.dpt.act_postprocess.0.1.weight"), [16, 16, 4, 4]);
     assert!(pth.warnings.is_empty() && hub.warnings.is_empty(), "{:?} {:?}", pth.warnings, hub.warnings);
-    assert_eq!(pth.source, Path::new(PUBLIC).join("model_T.pth"));
+    assert_eq!(pth.source, Path::new(MODEL_T));
 }
 
 #[test]
 fn config_l_pth_and_hub_hold_the_same_tensors() {
-    let pth = open(&format!("{PUBLIC}/model_L.pth"));
-    let hub = open(&format!("{PUBLIC}/hub_L"));
+    let pth = open(MODEL_L);
+    let hub = open(&hub_dir("public/hub_L"));
     assert_eq!((pth.tensors.len(), hub.tensors.len()), (181, 181));
     assert_eq!(pth.config, config_l());
     assert_eq!(hub.config, config_l());
@@ -132,11 +147,40 @@ fn config_l_pth_and_hub_hold_the_same_tensors() {
     assert_eq!(shape(&hub, "downstream_head2.proj.weight"), [1024, 48]);
 }
 
+/// Hub fixtures are rebuilt at test time from their `.pth`, byte for byte as upstream's
+/// `save_pretrained` wrote them (the recipe keeps upstream's header, length and CRC-32); a
+/// recipe that does not match its `.pth` is an error naming it, never a silently different file.
+#[test]
+fn hub_recipes_rebuild_upstreams_files_or_say_why_not() {
+    let s = Scratch::new("recipe");
+    let rebuilt = std::fs::read(format!("{}/model.safetensors", hub_dir("public/hub_L"))).unwrap();
+    let recipe: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string("tests/fixtures/public/hub_L/model.safetensors.recipe.json").unwrap()).unwrap();
+    assert_eq!(rebuilt.len() as u64, recipe["len"].as_u64().unwrap());
+    assert_eq!(crc32fast::hash(&rebuilt) as u64, recipe["crc32"].as_u64().unwrap());
+
+    // the same recipe pointing at another checkpoint (config T's): refused, with the reason
+    let dir = s.path("hub_X");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy("tests/fixtures/public/hub_L/config.json", dir.join("config.json")).unwrap();
+    let mut wrong = recipe.clone();
+    wrong["from"] = std::fs::canonicalize(MODEL_T).unwrap().to_string_lossy().into_owned().into();
+    std::fs::write(dir.join("model.safetensors.recipe.json"), wrong.to_string()).unwrap();
+    let e = d2viz::parity::hub_from_recipe(&dir, &s.path("cache")).map(|_| ()).unwrap_err().to_string();
+    assert!(e.contains("model.safetensors.recipe.json") && (e.contains("shape") || e.contains("is not in the .pth")), "{e}");
+    // a recipe whose checksum is off: refused
+    let mut off = recipe;
+    off["crc32"] = (off["crc32"].as_u64().unwrap() ^ 1).into();
+    off["from"] = std::fs::canonicalize(MODEL_L).unwrap().to_string_lossy().into_owned().into();
+    std::fs::write(dir.join("model.safetensors.recipe.json"), off.to_string()).unwrap();
+    let e = d2viz::parity::hub_from_recipe(&dir, &s.path("cache")).map(|_| ()).unwrap_err().to_string();
+    assert!(e.contains("CRC-32"), "{e}");
+}
+
 /// The string upstream `load_model` evaluated for a fixture (its rewrite of the stored ctor).
 fn loaded_ctor(fixture: &str) -> String {
-    let bytes = std::fs::read(fixture).unwrap();
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    meta.metadata().as_ref().and_then(|m| m.get("loaded_ctor")).cloned().expect("loaded_ctor metadata")
+    let packed = d2viz::parity::pack::Packed::open(Path::new(fixture)).unwrap();
+    packed.meta.get("loaded_ctor").cloned().expect("loaded_ctor metadata")
 }
 
 #[test]
@@ -144,7 +188,7 @@ fn extra_fixtures_load_as_upstream_loaded_them() {
     for (case, keys) in [("mixodd", 445), ("upscale", 409), ("lin512", 169), ("exif224", 121), ("nodec2", 73)] {
         let c = open(&format!("tests/fixtures/extra/model_{case}.pth"));
         // our rewrite of the stored ctor gives what upstream's rewritten string gives
-        let (upstream, _) = config_from_ctor(&loaded_ctor(&format!("tests/fixtures/extra/fixture_{case}.safetensors")))
+        let (upstream, _) = config_from_ctor(&loaded_ctor(&format!("tests/fixtures/extra/fixture_{case}.d2fx")))
             .unwrap_or_else(|e| panic!("{case}: {e}"));
         assert_eq!(c.config, upstream, "{case}");
         assert!(!c.config.landscape_only && c.config.patch_embed_cls == "PatchEmbedDust3R", "{case}");
@@ -154,7 +198,7 @@ fn extra_fixtures_load_as_upstream_loaded_them() {
         assert_eq!(c.tensors.keys().any(|k| k.starts_with("dec_blocks2.")), case != "nodec2", "{case}");
     }
     let pth = open("tests/fixtures/extra/model_upscale.pth");
-    let hub = open("tests/fixtures/extra/hub_upscale");
+    let hub = open(&hub_dir("extra/hub_upscale"));
     assert_eq!(hub.tensors.len(), 401);
     assert_eq!(hub.config, pth.config);
     assert_same_tensors(&pth, &hub, &alias_keys());
@@ -162,8 +206,8 @@ fn extra_fixtures_load_as_upstream_loaded_them() {
 
 #[test]
 fn f32_tensors_are_borrowed_from_the_map_and_aliases_share_it() {
-    let pth = open(&format!("{PUBLIC}/model_T.pth"));
-    let hub = open(&format!("{PUBLIC}/hub_T"));
+    let pth = open(MODEL_T);
+    let hub = open(&hub_dir("public/hub_T"));
     for c in [&pth, &hub] {
         for (key, t) in c.tensors.iter() {
             assert!(t.is_mapped() && t.file_dtype() == "f32", "{key}");
@@ -520,7 +564,7 @@ fn foreign_globals_are_never_called() {
 #[test]
 fn broken_files_give_one_line_errors() {
     let s = Scratch::new("broken");
-    let real = std::fs::read(format!("{PUBLIC}/model_L.pth")).unwrap();
+    let real = std::fs::read(MODEL_L).unwrap();
     let cases: Vec<(String, &str)> = vec![
         (s.write("truncated.pth", &real[..real.len() / 2]), "not a readable zip archive"),
         (s.write("garbage.pth", &[0x13, 0x37, 0xde, 0xad, 0xbe, 0xef, 0, 1, 2, 3]), "not a checkpoint"),
@@ -542,7 +586,7 @@ fn broken_files_give_one_line_errors() {
     assert!(error_of(checkpoint::open(&path)).contains("without a <folder>/data.pkl"));
 
     // a safetensors file beside a config.json, cut short
-    let hub = std::fs::read(format!("{PUBLIC}/hub_L/model.safetensors")).unwrap();
+    let hub = std::fs::read(format!("{}/model.safetensors", hub_dir("public/hub_L"))).unwrap();
     std::fs::copy(format!("{PUBLIC}/hub_L/config.json"), s.path("config.json")).unwrap();
     let path = s.write("model.safetensors", &hub[..hub.len() - 100]);
     assert!(error_of(checkpoint::open(&path)).contains("not a valid safetensors file"));
@@ -639,6 +683,114 @@ fn hostile_pickles_are_bounded() {
     }
 }
 
+/// A pickle whose memo is reused far more often than a real one: `build` appends to a list
+/// under `args.junk` (its items are walked for placeholders, not loaded); `model` holds `w`.
+fn fan_out_pickle(build: impl FnOnce(&mut Pickle), model: impl FnOnce(&mut Pickle)) -> Vec<u8> {
+    checkpoint_pickle(
+        |a| {
+            a.str("junk").op(b']').op(b'(');
+            build(a);
+            a.op(b'e');
+        },
+        model,
+    )
+}
+
+/// `memo[0] = _rebuild_tensor_v2`, `memo[1] = (storage '0' of 4 floats, 0, size, stride, False, OrderedDict())`
+/// with `size = stride = memo[2]`, a tuple of `rank` ones.
+fn memoised_rebuild(p: &mut Pickle, rank: usize) {
+    p.global("torch._utils", "_rebuild_tensor_v2").op(b'q').op(0).op(b'0');
+    p.op(b'(').op(b'(').str("storage").global("torch", "FloatStorage").str("0").str("cpu").int(4).op(b't').op(b'Q');
+    p.int(0).op(b'(');
+    for _ in 0..rank {
+        p.op(b'K').op(1);
+    }
+    p.op(b't').op(b'q').op(2).op(b'h').op(2).op(0x89);
+    p.global("collections", "OrderedDict").op(b')').op(b'R');
+    p.op(b't').op(b'q').op(1).op(b'0');
+}
+
+/// Issue 8 item 1: what the unpickler builds is bounded by the file's size however often a
+/// memoised value is reused. Each file here asks for gigabytes through the memo; the heap
+/// this thread uses while opening it must stay within 16× the file (plus 4 MiB), and an
+/// allocation past 512 MiB aborts the test binary (as it did before the fix, within a second).
+#[test]
+fn memo_fan_out_is_bounded_by_the_file_size() {
+    assert!(d2viz::fuzz::is_counting(), "the counting allocator is this binary's allocator");
+    let s = Scratch::new("fanout");
+    let w = f32_bytes(&[1.0, 2.0, 3.0, 4.0]);
+    let small_w = |m: &mut Pickle| {
+        m.str("w").tensor("FloatStorage", "0", 4, 0, &[4], &[1]);
+    };
+    let measured = |name: &str, pickle: Vec<u8>| {
+        let path = s.pth(name, &pickle, &[("0", w.clone())]);
+        let len = std::fs::metadata(&path).unwrap().len() as usize;
+        let (result, peak) = d2viz::fuzz::measure(512 << 20, || checkpoint::open(&path));
+        eprintln!("{name}: {len} bytes, heap peak {peak}");
+        assert!(peak <= 16 * len + (4 << 20), "{name}: {peak} bytes of heap for a {len}-byte file");
+        result
+    };
+
+    // The issue's file: one tensor rebuilt 10^6 times from one memoised 100 000-element size
+    // tuple (1.6 MB built per 5-byte REDUCE). The rank is refused as the tensor is rebuilt.
+    let pickle = fan_out_pickle(
+        |a| {
+            memoised_rebuild(a, 100_000);
+            for _ in 0..1_000_000 {
+                a.op(b'h').op(0).op(b'h').op(1).op(b'R');
+            }
+        },
+        small_w,
+    );
+    let e = error_of(measured("rank.pth", pickle));
+    assert!(e.contains("rank.pth") && e.contains("100000 dimensions (at most 64)"), "{e}");
+
+    // The same with a rank the loader accepts: the dimensions it copies run out of budget.
+    let pickle = fan_out_pickle(
+        |a| {
+            memoised_rebuild(a, 64);
+            for _ in 0..1_000_000 {
+                a.op(b'h').op(0).op(b'h').op(1).op(b'R');
+            }
+        },
+        small_w,
+    );
+    let e = error_of(measured("budget.pth", pickle));
+    assert!(e.contains("rebuilds more than") && e.contains("a memoised value used over and over"), "{e}");
+
+    // A 1 MB storage key shared by 10^5 persistent ids, a 1 MB global name reduced 10^5
+    // times, and 10^5 state-dict entries under one 1 MB key, all one strided tensor: shared,
+    // not copied, so the file loads.
+    let key = "k".repeat(1 << 20);
+    let pickle = checkpoint_pickle(
+        |a| {
+            a.str("junk").op(b']').op(b'(');
+            a.op(b'(').str("storage").global("torch", "FloatStorage").str(&key).str("cpu").int(4).op(b't').op(b'q').op(0).op(b'0');
+            for _ in 0..100_000 {
+                a.op(b'h').op(0).op(b'Q');
+            }
+            a.global("evil", &key).op(b'q').op(1).op(b'0').op(b')').op(b'q').op(2).op(b'0');
+            for _ in 0..100_000 {
+                a.op(b'h').op(1).op(b'h').op(2).op(b'R');
+            }
+            a.op(b'e');
+        },
+        |m| {
+            m.str(&key).op(b'q').op(4).tensor("FloatStorage", "0", 4, 0, &[2, 2], &[1, 2]).op(b'q').op(3);
+            for _ in 0..100_000 {
+                m.op(b'h').op(4).op(b'h').op(3);
+            }
+            small_w(m);
+        },
+    );
+    let c = measured("shared.pth", pickle);
+    let c = c.unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(values(&c, "w"), [1.0, 2.0, 3.0, 4.0]);
+    assert_eq!(values(&c, &key), [1.0, 3.0, 2.0, 4.0]);
+    assert!(c.warnings.iter().any(|w| w.contains("`args.junk[100000]` and 99999 more places") && w.contains("`evil.kkk")), "{:?}", c.warnings);
+    assert!(c.warnings.iter().all(|w| w.len() < 400), "{:?}", c.warnings.iter().map(String::len).collect::<Vec<_>>());
+}
+
 #[test]
 fn missing_entries_are_named() {
     let s = Scratch::new("missing");
@@ -692,7 +844,7 @@ fn model_ids_resolve_in_the_hugging_face_cache() {
     std::fs::create_dir_all(repo.join("refs")).unwrap();
     std::fs::write(repo.join("refs/main"), "0123abcd").unwrap();
     for (file, blob) in [("config.json", "c0ffee"), ("model.safetensors", "beef")] {
-        std::fs::copy(format!("{PUBLIC}/hub_L/{file}"), repo.join("blobs").join(blob)).unwrap();
+        std::fs::copy(format!("{}/{file}", hub_dir("public/hub_L")), repo.join("blobs").join(blob)).unwrap();
         link(&Path::new("../../blobs").join(blob), &snapshot.join(file));
     }
     let cache = HfCache::from_vars(fake_env(&[("HF_HOME", &hf_home)])).unwrap();

@@ -8,7 +8,6 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use common::fixture;
 use d2viz::engine::{BackendChoice, Engine, RunOptions};
 use d2viz::prediction::{SafetensorsFile, ViewInput, load_view_indices};
 use d2viz::scene::export::{is_complete, read_scene};
@@ -58,8 +57,8 @@ fn write_frames(dir: &Path, n: usize, w: usize, h: usize) -> Vec<PathBuf> {
 /// The pair forward against encoding each image once (three stacked in one pass) and decoding
 /// the pairs from those tokens, on one backend.
 fn check_encode_once(backend: BackendChoice, model: &str, fixture_name: &str) {
-    let engine = Engine::load(fixture(model).to_str().unwrap(), backend).unwrap();
-    let f = SafetensorsFile::open(&fixture(fixture_name)).unwrap();
+    let engine = Engine::load(common::repo(model).to_str().unwrap(), backend).unwrap();
+    let f = SafetensorsFile::open(&common::unpacked(fixture_name)).unwrap();
     let (a, b) = (f.f32("view1.img").unwrap(), f.f32("view2.img").unwrap());
     let opts = RunOptions::default();
     let pair = engine.run_inputs(ViewInput { img: a.clone() }, ViewInput { img: b.clone() }, &opts).unwrap();
@@ -85,13 +84,13 @@ fn check_encode_once(backend: BackendChoice, model: &str, fixture_name: &str) {
 
 #[test]
 fn each_image_encoded_once_gives_the_pair_outputs() {
-    check_encode_once(BackendChoice::Cpu, "public/model_T.pth", "public/fixture_T_A.safetensors");
+    check_encode_once(BackendChoice::Cpu, common::MODEL_T, "public/fixture_T_A");
 }
 
 #[test]
 fn each_image_encoded_once_gives_the_pair_outputs_on_the_gpu_backend() {
     // wgpu on whatever adapter there is (lavapipe on CI); the small 224 checkpoint keeps it quick.
-    check_encode_once(BackendChoice::Gpu, "public/model_L.pth", "public/fixture_L_A.safetensors");
+    check_encode_once(BackendChoice::Gpu, common::MODEL_L, "public/fixture_L_A");
 }
 
 #[test]
@@ -100,7 +99,7 @@ fn reconstruct_writes_every_output_and_align_reproduces_it_from_the_kept_pairs()
     let frames = tmp.path().join("frames");
     let paths = write_frames(&frames, 3, 64, 48);
     let out = tmp.path().join("out");
-    let model = fixture("public/model_L.pth");
+    let model = common::repo(common::MODEL_L);
     let common = ["--size", "224", "--backend", "cpu", "--niter", "20"];
     let log = run_ok(&[&["reconstruct", "--model", s(&model), "--frames", s(&frames), "--out", s(&out), "--keep-pairs"][..], &common].concat());
     assert!(log.contains("3 frames, scene graph complete: 6 pairs"), "{log}");
@@ -156,7 +155,7 @@ fn list_shards_skip_complete_sequences_and_survive_a_bad_one() {
     let list = tmp.path().join("list.txt");
     std::fs::write(&list, "# sequences\ndata/s0/rgb\ndata/bad/rgb\ndata/s2/rgb\ndata/s3/rgb\n").unwrap();
     let out = tmp.path().join("out");
-    let model = fixture("public/model_L.pth");
+    let model = common::repo(common::MODEL_L);
     let go = |shard: &str| run(&["reconstruct", "--model", s(&model), "--list", s(&list), "--shard", shard, "--out", s(&out), "--size", "224", "--backend", "cpu", "--niter", "5", "--static"]);
     let (ok, log) = go("0/2");
     assert!(ok, "{log}");
@@ -182,7 +181,7 @@ fn snapshot_pairs_take_their_shard() {
     let list = tmp.path().join("pairs.txt");
     std::fs::write(&list, format!("{} {}\n{} {}\n{} {}\n", s(&frames[0]), s(&frames[1]), s(&frames[1]), s(&frames[2]), s(&frames[2]), s(&frames[3]))).unwrap();
     let out = tmp.path().join("out");
-    let model = fixture("public/model_L.pth");
+    let model = common::repo(common::MODEL_L);
     run_ok(&["snapshot", "--model", s(&model), "--pairs", s(&list), "--shard", "1/3", "--out", s(&out), "--render-size", "64x64", "--backend", "cpu", "--view", "pair"]);
     let dirs: Vec<String> = std::fs::read_dir(&out).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     assert_eq!(dirs, ["2_f01_f02"]);
@@ -193,10 +192,10 @@ fn bad_sequence_input_is_one_line_naming_the_problem() {
     let tmp = tempfile::Builder::new().prefix("d2viz-scene-bad-").tempdir().unwrap();
     let frames = write_frames(&tmp.path().join("f"), 2, 32, 24);
     let out = tmp.path().join("out");
-    let model = fixture("public/model_L.pth");
-    let fx = fixture("public/fixture_L_A.safetensors");
+    let model = common::repo(common::MODEL_L);
+    let fx = common::unpacked("public/fixture_L_A");
     let e = run_err(&["align", "--pred", s(&fx), "--out", s(&out)]);
-    assert!(e.contains("fixture_L_A.safetensors") && e.contains("view1.idx"), "{e}");
+    assert!(e.contains("fixture_L_A") && e.contains("view1.idx"), "{e}");
     let e = run_err(&["reconstruct", "--model", s(&model), s(&frames[0]), "--out", s(&out)]);
     assert!(e.contains("at least two images"), "{e}");
     let e = run_err(&["reconstruct", "--model", s(&model), "--frames", s(&tmp.path().join("nope")), "--out", s(&out)]);

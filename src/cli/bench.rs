@@ -1,9 +1,11 @@
 //! `d2viz bench`: time whole pairs of a real DUSt3R architecture with random weights (no
-//! checkpoint needed), per stage with achieved GFLOP/s. The last line is
+//! checkpoint needed), per stage with achieved GFLOP/s; on the CPU backend also the fraction of
+//! the measured f32 peak and a per-op profile with the thread balance. The last line is
 //! `median_s_per_pair=<seconds>` for scripts.
 
 use std::time::Instant;
 
+use crate::backend::cpu::{CpuBackend, CpuOptions, Isa, OpStats, Precision, process_cpu_seconds};
 use crate::config::{HeadType, ModelConfig};
 use crate::engine::{BackendChoice, Engine};
 use crate::model::{ForwardOptions, flops};
@@ -31,6 +33,16 @@ pub struct Args {
     /// Timed pairs (after one untimed warm-up pair).
     #[arg(long, default_value_t = 3)]
     pub pairs: usize,
+    /// CPU backend: worker threads (default: every core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// CPU backend: force these kernels (a lower ISA than the CPU's best, e.g. to time the AVX2
+    /// path on an AVX-512 machine); default: `D2VIZ_CPU_KERNELS`, else the best.
+    #[arg(long, value_enum)]
+    pub cpu_kernels: Option<Isa>,
+    /// CPU backend: GEMM operand precision (bf16 needs AVX512_BF16; f32 elsewhere).
+    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    pub precision: Precision,
     /// Time the 3D view instead: frames of a point cloud on the adapter at hand.
     #[arg(long)]
     pub render: bool,
@@ -48,6 +60,10 @@ pub struct Args {
     pub views: usize,
     #[arg(long, default_value_t = 300)]
     pub niter: usize,
+    /// Time one linear layer on the cpu backend instead: `N×K×M` (tokens × in × out, e.g.
+    /// `1536x1024x4096`, the encoder's fc1), with packed weights, GFLOP/s and fraction of peak.
+    #[arg(long, value_name = "NxKxM")]
+    pub gemm: Option<String>,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -60,7 +76,56 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         print!("{}", crate::scene::bench::bench_align(args.views, 512, 384, args.niter)?);
         return Ok(());
     }
+    if let Some(shape) = &args.gemm {
+        return gemm(&args, shape);
+    }
+    network(&args)
+}
+
+/// One linear layer (`x [N, K] · wᵀ [K, M]`, weights packed on the warm-up call), `--pairs` timed calls.
+fn gemm(args: &Args, shape: &str) -> anyhow::Result<()> {
+    use crate::backend::{Act, Backend};
+    use crate::tensor::HostView;
+    let dims: Vec<usize> = shape.split(['x', '×']).map(|v| v.trim().parse()).collect::<Result<_, _>>().map_err(|_| anyhow::anyhow!("--gemm: `{shape}` is not N×K×M"))?;
+    let [n, k, m] = dims[..] else { anyhow::bail!("--gemm: `{shape}` is not N×K×M") };
+    anyhow::ensure!(n * k * m > 0 && args.pairs > 0, "--gemm sizes and --pairs must be positive");
+    let b = CpuBackend::with_options(&CpuOptions { isa: args.cpu_kernels, threads: args.threads, precision: args.precision, emulate_bf16: false })?;
+    for note in b.notes() {
+        eprintln!("warning: {note}");
+    }
+    let (isa, peak) = b.measured_peak_gflops();
+    println!("linear {n}×{k}×{m} on {}; f32 peak {peak:.1} GFLOP/s measured ({} FMA loop, rate while on a core)", b.description(), isa.name());
+    let values = |len: usize, seed: usize| -> Vec<f32> { (0..len).map(|i| ((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0 - 1.0).collect() };
+    let x = b.upload(HostView { shape: &[n, k], data: &values(n * k, 1) })?;
+    let w = b.upload(HostView { shape: &[m, k], data: &values(m * k, 2) })?;
+    b.linear(&x, &w, None, Act::None, None)?;
+    let mut rates = Vec::new();
+    let (t0, cpu0) = (Instant::now(), process_cpu_seconds());
+    for _ in 0..args.pairs {
+        let t = Instant::now();
+        b.linear(&x, &w, None, Act::None, None)?;
+        rates.push(2.0 * (n * k * m) as f64 / t.elapsed().as_secs_f64() / 1e9);
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    let best = rates.iter().copied().fold(0.0, f64::max);
+    let all: Vec<String> = rates.iter().map(|r| format!("{r:.1}")).collect();
+    println!("GFLOP/s per call: {}; best {best:.1} = {:.0}% of peak", all.join(" "), 100.0 * best / peak);
+    if let (Some(c0), Some(c1)) = (cpu0, process_cpu_seconds()) {
+        let flops = 2.0 * (n * k * m * args.pairs) as f64;
+        let cpu = c1 - c0;
+        println!(
+            "on-CPU rate: {:.1} GFLOP/s (flops over CPU-seconds / threads; the process ran {:.0}% of threads × wall)",
+            flops / (cpu / b.threads() as f64) / 1e9,
+            100.0 * cpu / (wall * b.threads() as f64)
+        );
+    }
+    Ok(())
+}
+
+/// Whole pairs of the network: per-stage times and GFLOP/s, and the CPU profile.
+fn network(args: &Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.pairs > 0, "--pairs must be at least 1");
+    anyhow::ensure!(args.threads != Some(0), "--threads must be at least 1");
     let (config, (h, w)) = match args.arch {
         Arch::Dust3r512Dpt => (ModelConfig::dust3r_512_dpt(), (384, 512)),
         Arch::Dust3r512Linear => (ModelConfig { head_type: HeadType::Linear, ..ModelConfig::dust3r_512_dpt() }, (384, 512)),
@@ -68,7 +133,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             (ModelConfig { head_type: HeadType::Linear, img_size: (224, 224), ..ModelConfig::dust3r_512_dpt() }, (224, 224))
         }
     };
-    let engine = Engine::random(config.clone(), args.backend, 0)?;
+    let cpu = CpuOptions { isa: args.cpu_kernels, threads: args.threads, precision: args.precision, emulate_bf16: false };
+    let engine = Engine::random_with(config.clone(), args.backend, 0, &cpu)?;
     super::report_engine(&engine);
     let grid = (h / config.patch_size, w / config.patch_size);
     println!(
@@ -78,12 +144,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         grid.0,
         engine.description()
     );
+    let cpu = engine.cpu_backend();
+    let peak = cpu.map(|b| {
+        let (isa, g) = b.measured_peak_gflops();
+        println!("f32 peak: {g:.1} GFLOP/s measured (register-only {} FMA loop on {} threads, rate while on a core)", isa.name(), b.threads());
+        g
+    });
     let img1 = random_image(h, w, 1);
     let img2 = random_image(h, w, 2);
     let opts = ForwardOptions { time_stages: true, ..Default::default() };
-    engine.forward(&img1, &img2, &opts)?; // warm-up: page in weights, build pipelines
+    engine.forward(&img1, &img2, &opts)?; // warm-up: page in weights, pack them, build pipelines
+    if let Some(b) = cpu {
+        b.set_profiling(true);
+    }
     let mut totals = Vec::new();
     let mut stages: Vec<(String, Vec<f64>)> = Vec::new();
+    let mut profiles: Vec<Vec<Vec<OpStats>>> = Vec::new();
+    let cpu0 = process_cpu_seconds();
     for i in 0..args.pairs {
         let t = Instant::now();
         let out = engine.forward(&img1, &img2, &opts)?;
@@ -96,6 +173,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 None => stages.push((name, vec![secs])),
             }
         }
+        if let Some(b) = cpu {
+            profiles.push(b.take_profile());
+        }
+    }
+    if let Some(b) = cpu {
+        b.set_profiling(false);
     }
     let (enc, dec, heads) = flops(&config, None, grid);
     let stage_flops = |name: &str| match name {
@@ -104,17 +187,52 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "head1" | "head2" => heads / 2.0,
         _ => 0.0,
     };
-    println!("{:<10} {:>10} {:>10} {:>10}", "stage", "median_s", "GFLOP", "GFLOP/s");
+    let of_peak = |gflops: f64| peak.map_or(String::new(), |p| format!("{:>7.0}%", 100.0 * gflops / p));
+    println!("{:<10} {:>10} {:>10} {:>10}{}", "stage", "median_s", "GFLOP", "GFLOP/s", if peak.is_some() { " of peak" } else { "" });
     for (name, v) in &mut stages {
         let m = median(v);
         let g = stage_flops(name) / 1e9;
-        println!("{name:<10} {m:>10.3} {g:>10.1} {:>10.1}", g / m);
+        println!("{name:<10} {m:>10.3} {g:>10.1} {:>10.1}{}", g / m, of_peak(g / m));
     }
     let m = median(&mut totals);
     let g = (enc + dec + heads) / 1e9;
-    println!("{:<10} {m:>10.3} {g:>10.1} {:>10.1}", "pair", g / m);
+    println!("{:<10} {m:>10.3} {g:>10.1} {:>10.1}{}", "pair", g / m, of_peak(g / m));
+    if let (Some(b), Some(last)) = (cpu, profiles.last()) {
+        print_profile(b, &stages.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>(), last);
+        if let (Some(c0), Some(c1)) = (cpu0, process_cpu_seconds()) {
+            let share = (c1 - c0) / (totals.iter().sum::<f64>() * b.threads() as f64);
+            println!("process CPU time {:.1} s = {:.0}% of threads × wall{}", c1 - c0, 100.0 * share, if share < 0.9 { " (the cores were shared with other work: times are inflated)" } else { "" });
+        }
+    }
     println!("median_s_per_pair={m:.3}");
     Ok(())
+}
+
+/// The last pair's per-op profile per stage: time, share of the stage, GFLOP/s (direct-algorithm
+/// FLOPs, so Winograd shows its effective rate) and threads busy on average.
+fn print_profile(b: &CpuBackend, names: &[&str], stages: &[Vec<OpStats>]) {
+    println!("profile of the last pair ({} threads; busy = mean threads at work during the op):", b.threads());
+    println!("{:<10} {:<18} {:>6} {:>9} {:>7} {:>9} {:>10}", "stage", "op", "calls", "s", "share", "GFLOP/s", "busy");
+    for (i, ops) in stages.iter().enumerate() {
+        let name = names.get(i).copied().filter(|_| names.len() == stages.len()).unwrap_or("?");
+        let total: f64 = ops.iter().map(|o| o.seconds).sum();
+        let mut ops = ops.clone();
+        ops.sort_by(|a, b| b.seconds.total_cmp(&a.seconds));
+        for o in &ops {
+            let rate = if o.flops > 0.0 { format!("{:.1}", o.flops / o.seconds / 1e9) } else { "-".into() };
+            println!(
+                "{name:<10} {:<18} {:>6} {:>9.3} {:>6.1}% {rate:>9} {:>5.2} of {}",
+                o.op,
+                o.calls,
+                o.seconds,
+                100.0 * o.seconds / total.max(1e-12),
+                o.busy_seconds / o.seconds.max(1e-12),
+                b.threads()
+            );
+        }
+        let busy: f64 = ops.iter().map(|o| o.busy_seconds).sum();
+        println!("{name:<10} {:<18} {:>6} {total:>9.3} {:>7} {:>9} {:>5.2} of {}", "(all ops)", "", "", "", busy / total.max(1e-12), b.threads());
+    }
 }
 
 fn median(v: &mut [f64]) -> f64 {

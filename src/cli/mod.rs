@@ -9,6 +9,7 @@ pub mod bench;
 pub mod eval;
 pub mod infer;
 pub mod reconstruct;
+pub mod parity;
 pub mod sdap;
 pub mod snapshot;
 
@@ -56,6 +57,11 @@ pub enum Command {
     Reconstruct(reconstruct::Args),
     /// Per decoder layer and head: how often the attention argmax hits the true correspondence, and its entropy (JSON).
     AttnStats(attn_stats::Args),
+    /// Check the network against the upstream parity fixtures; non-zero exit on any failure.
+    Parity(parity::Args),
+    /// Pack an upstream parity fixture, or write a hub folder's rebuild recipe (maintainers).
+    #[command(hide = true)]
+    PackFixture(parity::PackArgs),
 }
 
 /// A stage-naming progress bar on stderr (0..1000), hidden when stderr is not a terminal.
@@ -72,7 +78,12 @@ pub fn progress_bar() -> indicatif::ProgressBar {
 /// through here, so that the user always hears how `--backend auto` chose and every loader and
 /// model warning ([`report_engine`]).
 pub fn load_engine(model: &str, backend: BackendChoice) -> anyhow::Result<Engine> {
-    let engine = Engine::load(model, backend)?;
+    load_engine_with(model, backend, &crate::backend::cpu::CpuOptions::default())
+}
+
+/// [`load_engine`] with the cpu backend's options (threads, kernels, precision).
+pub fn load_engine_with(model: &str, backend: BackendChoice, cpu: &crate::backend::cpu::CpuOptions) -> anyhow::Result<Engine> {
+    let engine = Engine::load_with(model, backend, cpu)?;
     report_engine(&engine);
     Ok(engine)
 }
@@ -126,5 +137,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Reconstruct(a)) => reconstruct::run(a),
         Some(Command::AttnStats(a)) => attn_stats::run(a),
         None => crate::app::run_native(cli.model, cli.model_b, cli.images),
+        Some(Command::Parity(a)) => parity::run(a),
+        Some(Command::PackFixture(a)) => parity::pack(a),
     }
 }
