@@ -67,7 +67,8 @@ pub struct SequenceDoc {
     pub show_frusta: bool,
     /// The linked query: a pixel `[frame, x, y]` (hovered in the frame view).
     pub query: Option<[usize; 3]>,
-    /// Pairs run again with their attention, by pair index (kept while the sequence is open).
+    /// The pair last run again with its attention, by pair index (one only: a ViT-L pair's q/k
+    /// take about 150 MB).
     pub with_attention: std::collections::HashMap<usize, Arc<Scene>>,
 }
 

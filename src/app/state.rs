@@ -338,6 +338,7 @@ impl AppState {
     /// shown when it is still the selected pair (false otherwise).
     pub fn set_pair_attention(&mut self, seq: u64, pair: usize, scene: Arc<Scene>) -> bool {
         let Some(doc) = self.doc.sequence_mut().filter(|s| s.data.cloud.generation == seq) else { return false };
+        doc.with_attention.clear();
         doc.with_attention.insert(pair, scene.clone());
         if doc.selected != Some(pair) {
             return false;

@@ -41,7 +41,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let mut clicked = None;
     for (f, m) in masks.iter().enumerate() {
         let cell = Rect::from_min_size(rect.min + vec2((f % cols) as f32 * (tile.x + 4.0), (f / cols) as f32 * (tile.y + label_h + 4.0)), vec2(tile.x + 4.0, tile.y + label_h + 4.0));
-        let img = Rect::from_min_size(cell.min + vec2(2.0, 2.0), tile);
+        let img = widgets::image_rect(Rect::from_min_size(cell.min + vec2(2.0, 2.0), tile), (m.width, m.height), &Default::default());
         let tex = state.textures.get(&ctx, &format!("seq_mask{f}"), (data.cloud.generation, f), || {
             widgets::mask_tile_image(&m.data.iter().map(|&b| b as u8 as f32).collect::<Vec<_>>(), (m.width, m.height), DYNAMIC_COLOR)
         });

@@ -59,7 +59,9 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         ui.horizontal(|ui| {
             for f in 0..n {
                 let (rect, resp) = ui.allocate_exact_size(vec2(thumb.x + 4.0, thumb.y + label_h + 6.0), Sense::click());
-                let img = Rect::from_min_size(rect.min + vec2(2.0, 2.0), thumb);
+                // Each frame fitted into the cell (frames may differ in size).
+                let cell = Rect::from_min_size(rect.min + vec2(2.0, 2.0), thumb);
+                let img = widgets::image_rect(cell, data.size(f), &Default::default());
                 let tex = state.textures.get(&ctx, &format!("seq_frame{f}"), (data.cloud.generation, f), || widgets::rgb_image(&data.scene.frames[f].rgb, data.size(f)));
                 let painter = ui.painter_at(rect);
                 painter.image(tex, img, Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)), Color32::WHITE);
