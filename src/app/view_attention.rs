@@ -15,7 +15,7 @@ use crate::prediction::Direction;
 const FULL_UV: Rect = Rect { min: pos2(0.0, 0.0), max: pos2(1.0, 1.0) };
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "attention", title: "Cross-attention", uses_analysis: false, show };
+pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "attention", title: "Cross-attention", uses_analysis: false, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {
@@ -23,7 +23,12 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         return;
     };
     if num_layers(&scene.pred) == 0 {
-        widgets::placeholder(ui, "This result has no cross-attention (run the network in the app to keep it).");
+        let why = if state.doc.sequence().is_some() {
+            "This pair of the sequence has no cross-attention: use 'Compute attention of pair' in the side panel (Sequence)."
+        } else {
+            "This result has no cross-attention (run the network in the app to keep it)."
+        };
+        widgets::placeholder(ui, why);
         return;
     }
     let rect = ui.available_rect_before_wrap();
