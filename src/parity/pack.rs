@@ -309,7 +309,7 @@ mod tests {
 
     #[test]
     fn logq_stays_within_a_32nd_of_the_tolerance_and_lossless_kinds_are_exact() {
-        let v: Vec<f32> = (0..20_000).map(|i| ((i as f32 * 0.37).sin() * 10f32.powi(i % 7 - 3))).chain([0.0, -0.0, 79.0, -1e-9]).collect();
+        let v: Vec<f32> = (0..20_000).map(|i| (i as f32 * 0.37).sin() * 10f32.powi(i % 7 - 3)).chain([0.0, -0.0, 79.0, -1e-9]).collect();
         let (atol, rtol) = (9e-3, 1e-3);
         let input = Input { name: "pred1.pts3d", shape: vec![v.len()], values: Values::F32(v.clone()), tolerance: Some((atol, rtol)) };
         let (codec, packed) = encode(&input).unwrap();
