@@ -178,19 +178,7 @@ impl Engine {
 
     /// Run the network on two preprocessed views.
     pub fn run_inputs(&self, view1: ViewInput, view2: ViewInput, opts: &RunOptions) -> Result<Prediction> {
-        let progress = opts.progress.clone();
-        let report = move |stage: &str, fraction: f32| {
-            if let Some(p) = &progress {
-                p(Progress { stage: stage.to_string(), fraction });
-            }
-        };
-        let fopts = ForwardOptions {
-            keep_attention: opts.keep_attention,
-            progress: Some(&report),
-            cancel: opts.cancel.as_deref(),
-            ..Default::default()
-        };
-        let out = self.forward(&view1.img, &view2.img, &fopts)?;
+        let out = with_forward_options(opts, |f| self.forward(&view1.img, &view2.img, f))?;
         self.prediction(view1, view2, out)
     }
 
@@ -209,7 +197,7 @@ impl Engine {
     pub fn encode(&self, imgs: &[&HostTensor], cancel: Option<&AtomicBool>) -> Result<Vec<HostTensor>> {
         use crate::backend::Backend;
         match &self.net {
-            Net::Cpu(b, m) => m.encode(b, imgs, cancel)?.iter().map(|t| b.download(t)).collect(),
+            Net::Cpu(b, m) => b.install(|| m.encode(b, imgs, cancel)?.iter().map(|t| b.download(t)).collect()),
             Net::Gpu(b, m) => m.encode(b, imgs, cancel)?.iter().map(|t| b.download(t)).collect(),
         }
     }
@@ -218,24 +206,12 @@ impl Engine {
     /// [`Self::run_inputs`] gives for the two views.
     pub fn run_encoded(&self, view1: ViewInput, enc1: &HostTensor, view2: ViewInput, enc2: &HostTensor, opts: &RunOptions) -> Result<Prediction> {
         use crate::backend::Backend;
-        let progress = opts.progress.clone();
-        let report = move |stage: &str, fraction: f32| {
-            if let Some(p) = &progress {
-                p(Progress { stage: stage.to_string(), fraction });
-            }
-        };
-        let fopts = ForwardOptions {
-            keep_attention: opts.keep_attention,
-            progress: Some(&report),
-            cancel: opts.cancel.as_deref(),
-            ..Default::default()
-        };
         let p = self.config().patch_size;
         let (g1, g2) = (view1.grid(p), view2.grid(p));
-        let out = match &self.net {
-            Net::Cpu(b, m) => m.decode(b, &b.upload(enc1.view())?, g1, &b.upload(enc2.view())?, g2, &fopts)?,
-            Net::Gpu(b, m) => m.decode(b, &b.upload(enc1.view())?, g1, &b.upload(enc2.view())?, g2, &fopts)?,
-        };
+        let out = with_forward_options(opts, |f| match &self.net {
+            Net::Cpu(b, m) => b.install(|| m.decode(b, &b.upload(enc1.view())?, g1, &b.upload(enc2.view())?, g2, f)),
+            Net::Gpu(b, m) => m.decode(b, &b.upload(enc1.view())?, g1, &b.upload(enc2.view())?, g2, f),
+        })?;
         self.prediction(view1, view2, out)
     }
 
@@ -257,4 +233,15 @@ impl Engine {
             attn_rows: Default::default(),
         })
     }
+}
+
+/// Runs `f` with the [`ForwardOptions`] of a run: its attention choice, progress and cancel.
+fn with_forward_options<R>(opts: &RunOptions, f: impl FnOnce(&ForwardOptions<'_>) -> R) -> R {
+    let progress = opts.progress.clone();
+    let report = move |stage: &str, fraction: f32| {
+        if let Some(p) = &progress {
+            p(Progress { stage: stage.to_string(), fraction });
+        }
+    };
+    f(&ForwardOptions { keep_attention: opts.keep_attention, progress: Some(&report), cancel: opts.cancel.as_deref(), ..Default::default() })
 }

@@ -248,7 +248,7 @@ impl Scene {
         };
         let s = seed.wrapping_mul(31).wrapping_add(hit.surface as u32 * 7919);
         let checker = if ((u * 2.0).floor() + (v * 2.0).floor()) as i64 % 2 == 0 { 1.0 } else { 0.72 };
-        let noise = 0.55 * value_noise(u * 3.0, v * 3.0, s) + 0.3 * value_noise(u * 9.0, v * 9.0, s ^ 0x9e37) + 0.15;
+        let noise = 0.55 * value_noise(u * 3.0, v * 3.0, u64::from(s)) + 0.3 * value_noise(u * 9.0, v * 9.0, u64::from(s ^ 0x9e37)) + 0.15;
         let stripes = 0.85 + 0.15 * (u * 5.0 + 2.0 * v).sin();
         let light = Vector3::new(-0.4, -1.0, -0.6).normalize();
         let shade = 0.45 + 0.55 * hit.normal.dot(&light).max(0.0);
@@ -256,16 +256,16 @@ impl Scene {
     }
 }
 
-fn hash(i: i64, j: i64, seed: u32) -> f64 {
-    let mut h = (i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (j as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f) ^ seed as u64;
+fn hash(i: i64, j: i64, seed: u64) -> f64 {
+    let mut h = (i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (j as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f) ^ seed;
     h ^= h >> 31;
     h = h.wrapping_mul(0xbf58_476d_1ce4_e5b9);
     h ^= h >> 29;
     (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
-/// Smooth value noise in [0, 1).
-fn value_noise(u: f64, v: f64, seed: u32) -> f64 {
+/// Smooth value noise in [0, 1) (also the texture of `scene::synthetic`).
+pub(crate) fn value_noise(u: f64, v: f64, seed: u64) -> f64 {
     let (i, j) = (u.floor(), v.floor());
     let (fu, fv) = (u - i, v - j);
     let (su, sv) = (fu * fu * (3.0 - 2.0 * fu), fv * fv * (3.0 - 2.0 * fv));

@@ -21,7 +21,7 @@ use super::align::AlignedScene;
 use super::pairs::{FrameImage, PairPrediction, PairSet};
 use super::similarity::umeyama;
 use crate::dynamic::analysis::PairPoints;
-use crate::dynamic::camera::Intrinsics;
+use crate::dynamic::camera::{Intrinsics, SplitMix64};
 use crate::dynamic::{Mask, PointMap, ScalarMap};
 
 #[derive(Clone, Debug)]
@@ -155,30 +155,13 @@ impl World<'_> {
         };
         let seed = self.spec.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ id;
         let checker = if ((u * 2.0).floor() + (v * 2.0).floor()) as i64 % 2 == 0 { 1.0 } else { 0.75 };
-        let noise = 0.6 + 0.4 * value_noise(u * 4.0, v * 4.0, seed);
+        let noise = 0.6 + 0.4 * crate::dynamic::synthetic::value_noise(u * 4.0, v * 4.0, seed);
         let light = Vector3::new(-0.4, -1.0, -0.6).normalize();
         let shade = 0.5 + 0.5 * n.dot(&light).abs();
         base.map(|b| ((b * checker * noise * shade * 1.2).clamp(0.0, 1.0) * 255.0).round() as u8)
     }
 }
 
-fn hash(i: i64, j: i64, seed: u64) -> f64 {
-    let mut h = (i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (j as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f) ^ seed;
-    h ^= h >> 31;
-    h = h.wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    h ^= h >> 29;
-    (h >> 11) as f64 / (1u64 << 53) as f64
-}
-
-fn value_noise(u: f64, v: f64, seed: u64) -> f64 {
-    let (i, j) = (u.floor(), v.floor());
-    let (fu, fv) = (u - i, v - j);
-    let (su, sv) = (fu * fu * (3.0 - 2.0 * fu), fv * fv * (3.0 - 2.0 * fv));
-    let (i, j) = (i as i64, j as i64);
-    let a = hash(i, j, seed) * (1.0 - su) + hash(i + 1, j, seed) * su;
-    let b = hash(i, j + 1, seed) * (1.0 - su) + hash(i + 1, j + 1, seed) * su;
-    a * (1.0 - sv) + b * sv
-}
 
 /// Camera → world pose looking from `eye` at `target`, y down, rolled by `roll` radians.
 fn look_at(eye: Vector3<f64>, target: Vector3<f64>, roll: f64) -> Isometry3<f64> {
@@ -269,15 +252,11 @@ impl Imperfections {
 }
 
 /// SplitMix64 with uniform and Gaussian draws.
-struct Rng(u64);
+struct Rng(SplitMix64);
 
 impl Rng {
     fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
+        self.0.next()
     }
     fn uniform(&mut self) -> f64 {
         (self.next() >> 11) as f64 / (1u64 << 53) as f64
@@ -321,8 +300,8 @@ impl SyntheticScene {
             .iter()
             .map(|&(i, j)| {
                 let unordered = ((i.min(j) as u64) << 32 | i.max(j) as u64).wrapping_mul(0xa076_1d64_78bd_642f);
-                let shared = imp.scale_range.ln() * (2.0 * Rng(imp.seed ^ unordered).uniform() - 1.0);
-                let mut rng = Rng(imp.seed ^ ((i as u64) << 32 | j as u64).wrapping_mul(0xe703_7ed1_a0b4_28db));
+                let shared = imp.scale_range.ln() * (2.0 * Rng(SplitMix64(imp.seed ^ unordered)).uniform() - 1.0);
+                let mut rng = Rng(SplitMix64(imp.seed ^ ((i as u64) << 32 | j as u64).wrapping_mul(0xe703_7ed1_a0b4_28db)));
                 let scale = shared.exp() * (1.0 + imp.order_scale * (2.0 * rng.uniform() - 1.0));
                 let eps = imp.focal_error * (2.0 * rng.uniform() - 1.0);
                 let axis = Vector3::new(rng.gauss(), rng.gauss(), rng.gauss());
