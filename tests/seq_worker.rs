@@ -1,8 +1,10 @@
 //! Sequences through the session and the worker: several images dropped at once become a
 //! sequence run on the worker (through `scene::pipeline`'s alignment), with its progress
 //! (stage, pairs done/total, ETA) shown while it runs and a cancel that stops it; the result
-//! opens as a sequence whose first pair fills the pair views. A `reconstruct` output folder
-//! opens the same way, with its kept pairs.
+//! opens as a sequence whose first pair fills the pair views. The views fill in while it runs:
+//! the frames first, then each pair as it is inferred (pickable while others are pending, which
+//! the pair picker marks), the 4D scene with the alignment; a cancel keeps what arrived. A
+//! `reconstruct` output folder opens the same way, with its kept pairs.
 
 mod seq_common;
 
@@ -21,14 +23,17 @@ use d2viz::engine::{BackendChoice, RunOptions};
 use d2viz::error::{Error, Result};
 use d2viz::prediction::Prediction;
 use d2viz::scene::pairs::{PairPrediction, PairSet};
-use d2viz::scene::pipeline::{Control, Progress, ReconstructOptions, Reconstruction, Stage, align_sequence, planned_pairs};
+use d2viz::scene::pipeline::{Control, Partial, Progress, ReconstructOptions, Reconstruction, Stage, align_sequence, planned_pairs};
 use d2viz::scene::synthetic::Imperfections;
+use d2viz::app::sequence::PairStatus;
 use seq_common::FRAMES;
 
-/// A network whose "inference" is the synthetic scene's predictions; after the first pair it
-/// waits for the test's go (when a gate is set) so the test sees the run in flight.
+/// A network whose "inference" is the synthetic scene's predictions, published as they come
+/// (the frames, then each pair); after pair `after` it waits for the test's go (when a gate is
+/// set) so the test sees the run in flight.
 struct SeqNet {
     gate: Option<Arc<Mutex<Receiver<()>>>>,
+    after: usize,
 }
 
 impl Network for SeqNet {
@@ -48,15 +53,17 @@ impl Network for SeqNet {
         assert_eq!(paths.len(), FRAMES);
         let (pairs, graph_pairs) = planned_pairs(&opts.graph, paths.len(), opts.still)?;
         let syn = seq_common::synthetic();
+        ctl.publish(Partial::Frames(&syn.frames()));
         let mut kept = Vec::new();
         for (k, p) in pairs.iter().enumerate() {
             if ctl.cancel.is_some_and(|c| c.load(Ordering::SeqCst)) {
                 return Err(Error::Cancelled);
             }
             kept.extend(syn.predict_pairs(&[*p], &Imperfections::none()));
+            ctl.publish(Partial::Pair(kept.last().unwrap()));
             (ctl.progress)(&Progress { stage: Stage::Pairs, done: k + 1, total: pairs.len(), eta_s: Some(2.0 * (pairs.len() - k - 1) as f64) });
             if let Some(g) = &self.gate
-                && k == 0
+                && k == self.after
             {
                 g.lock().unwrap().recv_timeout(Duration::from_secs(60)).expect("the test lets the run go on");
             }
@@ -68,16 +75,21 @@ impl Network for SeqNet {
     }
 }
 
-struct SeqLoader(Option<Arc<Mutex<Receiver<()>>>>);
+struct SeqLoader(Option<Arc<Mutex<Receiver<()>>>>, usize);
 
 impl Loader for SeqLoader {
     fn load(&mut self, _: &str, _: BackendChoice, _: &CancelToken) -> Result<Box<dyn Network>> {
-        Ok(Box::new(SeqNet { gate: self.0.clone() }))
+        Ok(Box::new(SeqNet { gate: self.0.clone(), after: self.1 }))
     }
 }
 
 fn session(gate: Option<Receiver<()>>) -> Session {
-    let worker = Worker::with_loader(SeqLoader(gate.map(|g| Arc::new(Mutex::new(g)))), || {});
+    session_gated(gate, 0)
+}
+
+/// A session whose runs wait after pair `after` for the test's go.
+fn session_gated(gate: Option<Receiver<()>>, after: usize) -> Session {
+    let worker = Worker::with_loader(SeqLoader(gate.map(|g| Arc::new(Mutex::new(g))), after), || {});
     let dialogs = Dialogs::with_opener(Box::new(|_: &d2viz::app::dialogs::DialogRequest| Err("no dialogs in this test".to_string())), Arc::new(|| {}), false);
     let mut s = Session::with_parts(&Default::default(), None, worker, dialogs);
     s.model = Some("synthetic".into());
@@ -108,21 +120,31 @@ fn dropped_images_run_as_a_sequence_with_progress_and_cancel() {
     let p = s.progress.clone().unwrap();
     assert!(p.stage.starts_with("sequence: pairs 1/") && p.stage.contains("ETA"), "{}", p.stage);
     assert!(p.fraction > 0.0 && p.fraction < 1.0);
-    assert!(st.doc.sequence().is_none());
+    // What arrived is on show already: the frames and the first pair, not aligned.
+    poll_until(&mut s, &mut st, "the partial sequence", |_, st| st.doc.sequence().is_some_and(|q| q.data.pairs.len() == 1));
+    let partial_id = st.doc.sequence().unwrap().data.id;
+    assert!(!st.doc.sequence().unwrap().data.aligned());
     s.cancel(&mut st);
     go.send(()).unwrap();
     poll_until(&mut s, &mut st, "the cancel", |s, _| !s.worker.pending());
     s.poll(&mut st);
-    assert!(s.messages.notes().any(|n| n == "run cancelled"), "{:?}", s.messages.iter().collect::<Vec<_>>());
-    assert!(st.doc.sequence().is_none(), "a cancelled run shows nothing");
+    let (planned, _) = planned_pairs(&Default::default(), FRAMES, false).unwrap();
+    let note = format!("run cancelled: kept what arrived, {FRAMES} frames and 1 of {} pairs (not aligned; run again to align)", planned.len());
+    assert!(s.messages.notes().any(|n| *n == note), "{:?}", s.messages.iter().collect::<Vec<_>>());
+    let seq = st.doc.sequence().expect("a cancel keeps what arrived");
+    assert_eq!((seq.data.num_frames(), seq.data.pairs.len()), (FRAMES, 1));
+    assert!(seq.data.pending.as_ref().is_some_and(|p| p.stopped && p.pairs.len() == planned.len() - 1));
+    assert_eq!(seq.data.pair_status(planned[1].0, planned[1].1), Some(PairStatus::NotRun));
+    st.wait_pair();
+    assert!(st.doc.scene().is_some(), "the pair that arrived stays pickable");
 
-    // Again, to the end: the sequence opens, its first pair in the pair views.
+    // Again, to the end: a new run replaces the partial sequence, its first pair in the pair views.
     s.run();
     go.send(()).unwrap();
-    poll_until(&mut s, &mut st, "the sequence", |_, st| st.doc.sequence().is_some());
+    poll_until(&mut s, &mut st, "the sequence", |_, st| st.doc.sequence().is_some_and(|q| q.data.aligned()));
     assert!(!s.messages.has_errors(), "{:?}", s.messages.iter().collect::<Vec<_>>());
     let seq = st.doc.sequence().unwrap();
-    let (planned, _) = planned_pairs(&Default::default(), FRAMES, false).unwrap();
+    assert_ne!(seq.data.id, partial_id, "the new run's sequence, not the cancelled one's");
     assert_eq!((seq.data.num_frames(), seq.data.pairs.len()), (FRAMES, planned.len()));
     assert_eq!(seq.data.paths.as_deref(), Some(&frames()[..]));
     // The alignment ran on exact predictions: its depth is the truth's up to scale (0.3 % seen;
@@ -133,6 +155,96 @@ fn dropped_images_run_as_a_sequence_with_progress_and_cancel() {
     st.wait_pair();
     let scene = st.doc.scene().expect("the first pair is on show");
     assert_eq!(scene.rgb[0], seq_common::synthetic().rgb[first]);
+}
+
+/// While the run waits after its second pair: the sequence is open with its frames (timeline
+/// and frame view work, the maps say "not aligned yet", the 4D view waits for the alignment),
+/// a done pair can be picked in the pair picker while the pending ones are marked and cannot be;
+/// then the result fills in the same document, the user's pair still selected.
+#[test]
+fn the_views_fill_in_while_the_sequence_runs() {
+    use d2viz::app::headless::{Canvas, harness};
+    use egui_kittest::kittest::Queryable;
+    let (go, gate): (Sender<()>, _) = channel();
+    let mut s = session_gated(Some(gate), 1);
+    let mut st = AppState::default();
+    st.settings.dynamic = false;
+    s.open_files(frames());
+    poll_until(&mut s, &mut st, "two pairs done", |_, st| st.doc.sequence().is_some_and(|q| q.data.pairs.len() == 2));
+    assert!(s.worker.pending(), "the run is still in flight");
+    let data = st.doc.sequence().unwrap().data.clone();
+    let syn = seq_common::synthetic();
+    assert_eq!(data.num_frames(), FRAMES);
+    assert!(data.scene.frames.iter().zip(&syn.rgb).all(|(f, rgb)| f.rgb == *rgb), "the frames' images");
+    assert!(!data.aligned());
+    let (planned, _) = planned_pairs(&Default::default(), FRAMES, false).unwrap();
+    assert_eq!(data.pair_status(planned[2].0, planned[2].1), Some(PairStatus::Running));
+    assert_eq!(data.pair_status(planned[3].0, planned[3].1), Some(PairStatus::Waiting));
+    assert_eq!(data.pending.as_ref().unwrap().pairs, planned[2..]);
+    st.wait_pair();
+    assert_eq!(st.doc.sequence().unwrap().selected, Some(0), "the first pair to arrive is on show");
+
+    // The 4D view waits for the alignment; the frame view shows the image, the maps wait.
+    let mut h = harness(Canvas { state: st, view: d2viz::app::view_scene3d::VIEW }, [480, 300]);
+    h.run_steps(1);
+    h.get_by_label_contains("Not aligned yet: 2 of");
+    // The frame view (its quadrants: image, depth / confidence, mask): the image has its values,
+    // the maps none (they are drawn as "not aligned yet").
+    h.state_mut().view = d2viz::app::view_frame::VIEW;
+    h.run_steps(1);
+    h.hover_at(egui::pos2(124.0, 87.0));
+    h.run_steps(1);
+    let text = h.state_mut().state.hover_text.take().expect("the image's value under the cursor");
+    assert!(text.starts_with("frame 1 (") && text.contains(" rgb "), "{text}");
+    h.hover_at(egui::pos2(124.0 + 232.0, 87.0));
+    h.run_steps(1);
+    assert_eq!(h.state().state.hover_text, None, "no depth before the alignment");
+
+    // The pair picker: a pending pair is marked and cannot be picked; a done one can.
+    h.state_mut().view = d2viz::app::view_pairs::VIEW;
+    h.run_steps(1);
+    let view = egui::Rect::from_min_max(egui::pos2(8.0, 8.0), egui::pos2(472.0, 292.0));
+    let at = |(i, j): (usize, usize)| d2viz::app::view_pairs::cell_rect(view, FRAMES, i, j).center();
+    let click = |h: &mut egui_kittest::Harness<'_, Canvas>, p: egui::Pos2| {
+        h.hover_at(p);
+        h.drag_at(p);
+        h.run_steps(1);
+        h.drop_at(p);
+        h.run_steps(1);
+    };
+    // Drawn so: a done pair in its time colour, the running one and a waiting one in greys.
+    let img = h.render().unwrap();
+    let px = |ij| {
+        let p = at(ij);
+        let c = img.get_pixel(p.x as u32, p.y as u32).0;
+        [c[0], c[1], c[2]]
+    };
+    let grey = |c: [u8; 3]| c[0] == c[1] && c[1] == c[2];
+    assert!(!grey(px(planned[0])), "{:?}", px(planned[0]));
+    assert!(grey(px(planned[2])) && grey(px(planned[3])) && px(planned[2]) != px(planned[3]), "{:?} {:?}", px(planned[2]), px(planned[3]));
+    click(&mut h, at(planned[2]));
+    assert_eq!(h.state().state.hover_text.as_deref(), Some(format!("pair ({}, {}): running now", planned[2].0 + 1, planned[2].1 + 1).as_str()));
+    assert_eq!(h.state().state.doc.sequence().unwrap().selected, Some(0), "a pending pair is not picked");
+    click(&mut h, at(planned[3]));
+    assert!(h.state().state.hover_text.as_deref().is_some_and(|t| t.ends_with("waiting for its turn")));
+    click(&mut h, at(planned[1]));
+    assert_eq!(h.state().state.doc.sequence().unwrap().selected, Some(1));
+    h.state_mut().state.wait_pair();
+    let (i, j) = planned[1];
+    let scene = h.state().state.doc.scene().expect("the done pair is on show in the pair views").clone();
+    assert_eq!([&scene.rgb[0], &scene.rgb[1]], [&syn.rgb[i], &syn.rgb[j]]);
+    let pred = syn.predict_pairs(&[(i, j)], &Imperfections::none()).remove(0);
+    assert_eq!(scene.point(1, 10, 20), pred.points.pts2.data[20 * seq_common::W + 10]);
+
+    // The run goes on to the end: the same document, aligned, with every pair, pair (i, j) still on show.
+    go.send(()).unwrap();
+    poll_until(&mut s, &mut h.state_mut().state, "the aligned sequence", |_, st| st.doc.sequence().is_some_and(|q| q.data.aligned()));
+    let seq = h.state().state.doc.sequence().unwrap();
+    assert_eq!((seq.data.id, seq.data.pairs.len(), seq.selected), (data.id, planned.len(), Some(1)));
+    assert!(s.messages.notes().all(|n| !n.contains("cancelled")));
+    h.state_mut().view = d2viz::app::view_scene3d::VIEW;
+    h.run_steps(1);
+    assert!(h.query_by_label_contains("Not aligned").is_none(), "the 4D scene is drawn");
 }
 
 #[test]
@@ -175,7 +287,7 @@ struct AttnNet;
 
 impl Network for AttnNet {
     fn info(&self) -> EngineInfo {
-        SeqNet { gate: None }.info()
+        SeqNet { gate: None, after: 0 }.info()
     }
 
     fn patch_size(&self) -> usize {

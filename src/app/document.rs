@@ -74,8 +74,7 @@ pub struct SequenceDoc {
 
 impl SequenceDoc {
     pub fn new(data: Arc<SequenceData>) -> Self {
-        let mut camera = OrbitCamera::looking_at(data.bounds, 0.0, 0.0, 1.0);
-        camera.fit(data.bounds);
+        let camera = Self::fitted_camera(data.bounds);
         Self {
             data,
             frame: 0,
@@ -96,6 +95,13 @@ impl SequenceDoc {
             query: None,
             with_attention: Default::default(),
         }
+    }
+
+    /// The 4D view's camera at the start: the whole scene in view.
+    pub fn fitted_camera(bounds: crate::render::camera::Bounds) -> OrbitCamera {
+        let mut camera = OrbitCamera::looking_at(bounds, 0.0, 0.0, 1.0);
+        camera.fit(bounds);
+        camera
     }
 
     /// Go to frame `f` (clamped).

@@ -153,6 +153,9 @@ pub fn write_sequence_pngs(copy: AppState, dir: &Path, size: [u32; 2]) -> crate:
 
 fn sequence_job(state: &AppState, kind: ExportKind, path: PathBuf) -> Result<ExportJob, String> {
     let Some(seq) = state.doc.sequence() else { return Err("no sequence open".into()) };
+    if !seq.data.aligned() {
+        return Err("the sequence is not aligned yet: its outputs can be exported once the run has finished".into());
+    }
     let data = seq.data.clone();
     let opts = crate::scene::export::ExportOptions { min_conf: seq.threshold(state.settings.conf_threshold), ..Default::default() };
     let copy = (kind == ExportKind::SequencePngs).then(|| sequence_copy(state)).flatten();

@@ -5,7 +5,10 @@
 //! a pair is kept as its pointmaps (a run in the app) or as its `--keep-pairs` file (a
 //! `reconstruct` output opened later) and becomes a [`Scene`] when the pair picker selects it.
 //!
-//! Built once per result, off the UI thread (the worker for a run or an opened folder).
+//! Built once per result, off the UI thread (the worker for a run or an opened folder). While a
+//! run is in flight the worker also builds partial ones ([`SequenceData::partial`]): the frames
+//! and the pairs inferred so far, no alignment yet ([`SequenceData::aligned`] is false: no
+//! cameras, depth, confidence, masks or point cloud), and the plan's pairs still to come.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -55,7 +58,33 @@ impl std::fmt::Debug for SeqRef {
     }
 }
 
+/// The pairs a partial sequence has not got yet.
+#[derive(Clone, Debug, Default)]
+pub struct Pending {
+    /// The plan's pairs not inferred yet, in the order they run (the first one is running).
+    pub pairs: Vec<(usize, usize)>,
+    /// The run stopped (cancelled): nothing more comes.
+    pub stopped: bool,
+}
+
+/// Where a pair of the graph is, as the pair picker shows it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PairStatus {
+    /// Inferred: its index in [`SequenceData::pairs`].
+    Done(usize),
+    /// Being inferred now.
+    Running,
+    /// Waiting for its turn.
+    Waiting,
+    /// Not inferred: the run was cancelled first.
+    NotRun,
+}
+
 pub struct SequenceData {
+    /// What the sequence is, across a run's partial snapshots and its result (the tiles, the
+    /// selected pair and the pairs built for it carry over while it stays the same).
+    pub id: u64,
+    /// Frames only (the rest empty) while not [`SequenceData::aligned`].
     pub scene: AlignedScene,
     /// Where it came from (the folder, or the checkpoint of a run).
     pub source: String,
@@ -75,6 +104,8 @@ pub struct SequenceData {
     pub cam_to_world: Vec<glam::Mat4>,
     /// Notes of the run (initialisation, analysis).
     pub notes: Vec<String>,
+    /// A partial sequence of a run: what is still to come (`None` once aligned).
+    pub pending: Option<Pending>,
 }
 
 impl SequenceData {
@@ -111,6 +142,7 @@ impl SequenceData {
         conf_sorted.sort_by(f32::total_cmp);
         let cam_to_world = scene.cam_to_world.iter().map(|p| glam::DMat4::from_cols_array(&p.to_homogeneous().as_slice().try_into().expect("4x4")).as_mat4()).collect();
         Ok(Self {
+            id: crate::render::scene3d::next_generation(),
             scene,
             source,
             paths: None,
@@ -123,6 +155,56 @@ impl SequenceData {
             conf_sorted,
             cam_to_world,
             notes: Vec::new(),
+            pending: None,
+        })
+    }
+
+    /// A run's sequence so far: its frames, the pairs inferred (`pairs`, in the plan's order) and
+    /// those to come; `id` is the run's (its result gets it too), `cloud` the run's empty one
+    /// (one generation for all its snapshots, so the views' caches keep).
+    pub fn partial(id: u64, frames: Vec<crate::scene::pairs::FrameImage>, pairs: Vec<PairEntry>, pending: Pending, source: String, cloud: Arc<Versioned<Vec<GpuPoint>>>) -> Result<Self> {
+        let n = frames.len();
+        if n == 0 {
+            return Err(Error::invalid(format!("{source}: a sequence without frames")));
+        }
+        if let Some((i, j)) = pairs.iter().map(|p| (p.i, p.j)).chain(pending.pairs.iter().copied()).find(|&(i, j)| i >= n || j >= n || i == j) {
+            return Err(Error::invalid(format!("{source}: pair ({i}, {j}) does not fit the {n} frames")));
+        }
+        let scene = AlignedScene { frames, cam_to_world: Vec::new(), focal: Vec::new(), pp: Vec::new(), depth: Vec::new(), conf: Vec::new(), dynamic: None };
+        Ok(Self {
+            id,
+            scene,
+            source,
+            paths: None,
+            pairs,
+            cloud,
+            offsets: vec![0; n],
+            bounds: Bounds { center: glam::Vec3::ZERO, radius: 1.0 },
+            depth_range: (0.0, 1.0),
+            conf_range: (1.0, 2.0),
+            conf_sorted: Vec::new(),
+            cam_to_world: Vec::new(),
+            notes: Vec::new(),
+            pending: Some(pending),
+        })
+    }
+
+    /// Whether the alignment is there (cameras, depth, confidence, masks, the point cloud).
+    pub fn aligned(&self) -> bool {
+        self.pending.is_none()
+    }
+
+    /// Pair (i, j)'s state, `None` when the plan has no such pair.
+    pub fn pair_status(&self, i: usize, j: usize) -> Option<PairStatus> {
+        if let Some(k) = self.find_pair(i, j) {
+            return Some(PairStatus::Done(k));
+        }
+        let pending = self.pending.as_ref()?;
+        let at = pending.pairs.iter().position(|&p| p == (i, j))?;
+        Some(match (pending.stopped, at) {
+            (true, _) => PairStatus::NotRun,
+            (false, 0) => PairStatus::Running,
+            (false, _) => PairStatus::Waiting,
         })
     }
 

@@ -110,6 +110,8 @@ pub struct Session {
     pub dialogs: Dialogs,
     /// The run or file opening whose scene the session waits for.
     scene_job: Option<JobId>,
+    /// The generation of the sequence run's partial snapshot last shown.
+    partial_shown: Option<u64>,
     /// The reverse order of a scene: (its generation, where it is).
     reverse: Option<(u64, Reverse)>,
     /// An analysis the user cancelled: not asked for again until "Analyse again".
@@ -159,6 +161,7 @@ impl Session {
             worker,
             dialogs,
             scene_job: None,
+            partial_shown: None,
             reverse: None,
             analysis_cancelled: None,
             to_sort: Vec::new(),
@@ -502,6 +505,8 @@ impl Session {
         });
         self.exports = exports;
 
+        // Before the replies: a stopped run's last snapshot is published before its reply.
+        self.show_partial(state);
         while let Some(reply) = self.worker.try_recv() {
             self.handle_reply(state, reply.job, reply.outcome);
         }
@@ -541,6 +546,15 @@ impl Session {
         };
     }
 
+    /// The sequence run's results so far, when it is the run waited for and they changed.
+    fn show_partial(&mut self, state: &mut AppState) {
+        let Some(job) = self.scene_job else { return };
+        let Some(p) = self.worker.partial().filter(|p| p.job == job && self.partial_shown != Some(p.generation)) else { return };
+        self.partial_shown = Some(p.generation);
+        state.update_sequence(p.data);
+        self.reverse = None;
+    }
+
     fn handle_reply(&mut self, state: &mut AppState, job: JobId, outcome: Outcome) {
         let is_scene_job = self.scene_job == Some(job);
         let reverse_of = match &self.reverse {
@@ -562,7 +576,7 @@ impl Session {
                 for n in &data.notes {
                     self.messages.note(n.clone());
                 }
-                state.set_sequence(Arc::new(*data));
+                state.update_sequence(Arc::new(*data));
                 self.reverse = None;
             }
             Outcome::PairScene { seq, pair, scene } if is_scene_job => {
@@ -576,7 +590,15 @@ impl Session {
             Outcome::Failed { what, error } if reverse_of.is_some() => {
                 self.reverse = reverse_of.map(|g| (g, Reverse::Failed(format!("{what}: {error}"))));
             }
-            Outcome::Cancelled if is_scene_job => self.messages.note("run cancelled"),
+            // The run's last snapshot, marked stopped, is on show (`show_partial`).
+            Outcome::Cancelled if is_scene_job => match self.worker.partial().filter(|p| p.job == job && p.data.pending.as_ref().is_some_and(|p| p.stopped)) {
+                Some(p) => {
+                    let d = &p.data;
+                    let planned = d.pairs.len() + d.pending.as_ref().map_or(0, |p| p.pairs.len());
+                    self.messages.note(format!("run cancelled: kept what arrived, {} frames and {} of {planned} pairs (not aligned; run again to align)", d.num_frames(), d.pairs.len()));
+                }
+                None => self.messages.note("run cancelled"),
+            },
             Outcome::Cancelled if reverse_of.is_some() => {
                 self.reverse = reverse_of.map(|g| (g, Reverse::Cancelled));
                 self.messages.note("reverse run cancelled");
@@ -720,7 +742,7 @@ impl D2vizApp {
     /// A new sequence gets the sequence views; back on a pair, tiles showing sequence views get
     /// the pair views again.
     fn arrange_tiles(&mut self) {
-        let now = self.state.doc.sequence().map(|s| s.data.cloud.generation);
+        let now = self.state.doc.sequence().map(|s| s.data.id);
         if now == self.tiles_for {
             return;
         }

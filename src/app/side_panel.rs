@@ -175,6 +175,13 @@ fn sequence_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Sessi
     let Some(seq) = state.doc.sequence_mut() else { return };
     ui.heading("Sequence");
     ui.weak(format!("{} · {} frames · {} pairs", short(&seq.data.source), seq.data.num_frames(), seq.data.pairs.len()));
+    if let Some(p) = &seq.data.pending {
+        ui.weak(match (p.stopped, p.pairs.len()) {
+            (true, left) => format!("not aligned: cancelled with {left} pairs not run"),
+            (false, 0) => "aligning…".to_string(),
+            (false, left) => format!("running: {left} pairs to go, then the alignment"),
+        });
+    }
     ui.horizontal(|ui| {
         ui.selectable_value(&mut seq.show, FrameShow::FourD, "4D").on_hover_text("static points of every frame, dynamic points of this frame");
         ui.selectable_value(&mut seq.show, FrameShow::All, "all frames");

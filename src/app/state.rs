@@ -268,6 +268,37 @@ impl AppState {
         }
     }
 
+    /// A newer state of the sequence on show (a run's next partial snapshot, or its result):
+    /// the frame, playback, selected pair and views stay; the 4D camera is fitted when the
+    /// alignment arrives; the first pair to arrive is selected, and a selected pair built before
+    /// its reverse arrived is built again with it. Another sequence opens as new.
+    pub fn update_sequence(&mut self, data: Arc<SequenceData>) {
+        let Some(seq) = self.doc.sequence_mut().filter(|s| s.data.id == data.id) else { return self.set_sequence(data) };
+        let was_aligned = seq.data.aligned();
+        let selected = seq.selected.map(|k| (seq.data.pairs[k].i, seq.data.pairs[k].j));
+        let had_reverse = seq.pair.as_ref().is_some_and(|p| p.scene.reverse.is_some());
+        seq.data = data;
+        if !was_aligned && seq.data.aligned() {
+            seq.camera = super::document::SequenceDoc::fitted_camera(seq.data.bounds);
+        }
+        let again = match selected {
+            None => (!seq.data.pairs.is_empty()).then_some(0),
+            Some((i, j)) => match seq.data.find_pair(i, j) {
+                Some(k) if seq.selected == Some(k) && (had_reverse || seq.data.find_pair(j, i).is_none()) => None,
+                found => {
+                    seq.selected = None;
+                    if found.is_none() {
+                        seq.pair = None;
+                    }
+                    found
+                }
+            },
+        };
+        if let Some(k) = again {
+            self.select_pair(k);
+        }
+    }
+
     /// Select pair `k` of the sequence: built on the runner, shown by the pair views once ready
     /// (the previous pair stays on show meanwhile; the latest choice wins).
     pub fn select_pair(&mut self, k: usize) {
@@ -283,7 +314,7 @@ impl AppState {
         }
         seq.pair_note = Some(format!("Preparing pair ({}, {})…", p.i + 1, p.j + 1));
         let data = seq.data.clone();
-        let key = (data.cloud.generation, k);
+        let key = (data.id, k);
         self.pair_scenes.request(&self.runner, key, move |c| {
             if c.is_cancelled() {
                 return None;
@@ -310,7 +341,7 @@ impl AppState {
         self.pair_scenes.poll();
         let Some((key, built)) = self.pair_scenes.take_fresh() else { return };
         let Some(seq) = self.doc.sequence() else { return };
-        if seq.selected.map(|k| (seq.data.cloud.generation, k)) != Some(key) {
+        if seq.selected.map(|k| (seq.data.id, k)) != Some(key) {
             return;
         }
         match &*built {

@@ -48,6 +48,10 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         };
         painter.text(area.min, egui::Align2::LEFT_TOP, &title, egui::FontId::proportional(12.0), ui.visuals().text_color());
         let masks = data.scene.dynamic.as_ref();
+        if kind != Kind::Image && !data.aligned() {
+            painter.text(img.center(), egui::Align2::CENTER_CENTER, "not aligned yet", egui::FontId::proportional(12.0), Color32::from_gray(150));
+            continue;
+        }
         if kind == Kind::Dynamic && masks.is_none() {
             painter.text(img.center(), egui::Align2::CENTER_CENTER, "no dynamic masks (a still scene)", egui::FontId::proportional(12.0), Color32::from_gray(150));
             continue;

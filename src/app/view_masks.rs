@@ -17,6 +17,10 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     };
     let data = seq.data.clone();
     let current = seq.frame;
+    if !data.aligned() {
+        widgets::placeholder(ui, "Not aligned yet: the dynamic masks come with the global alignment.");
+        return;
+    }
     let Some(masks) = data.scene.dynamic.as_ref() else {
         widgets::placeholder(ui, "This sequence has no dynamic masks (reconstructed as a still scene).");
         return;

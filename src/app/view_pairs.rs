@@ -1,11 +1,13 @@
 //! The pair picker of a sequence: its graph's ordered pairs as a matrix (row i, column j: the
 //! pair (i, j), i's camera the reference), filled where the graph has the pair, the selected pair
 //! in white, the current frame's row and column marked. A click selects the pair: every pair
-//! view (3D, pair, attention, maps, correspondences, dynamic, flow) then shows it.
+//! view (3D, pair, attention, maps, correspondences, dynamic, flow) then shows it. While the
+//! sequence runs, the pairs still to come are drawn hollow (the one running outlined in yellow)
+//! and only the done ones can be picked.
 
 use egui::{Color32, Rect, Sense, Stroke, vec2};
 
-use super::sequence::PairSource;
+use super::sequence::{PairSource, PairStatus};
 use super::state::AppState;
 use super::widgets;
 
@@ -16,6 +18,24 @@ pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "pairs",
 pub fn cell_rect(rect: Rect, n: usize, i: usize, j: usize) -> Rect {
     let (origin, cell) = layout(rect, n);
     Rect::from_min_size(origin + vec2(j as f32 * cell, i as f32 * cell), vec2(cell, cell))
+}
+
+/// What a pair still to come looks like: (fill, outline).
+pub fn pending_look(status: PairStatus) -> (Color32, Color32) {
+    match status {
+        PairStatus::Running => (Color32::from_gray(60), Color32::from_rgb(255, 210, 60)),
+        PairStatus::Waiting => (Color32::from_gray(40), Color32::from_gray(110)),
+        PairStatus::NotRun | PairStatus::Done(_) => (Color32::from_gray(34), Color32::from_gray(70)),
+    }
+}
+
+/// The hover text of a pair still to come.
+fn pending_text(status: PairStatus) -> &'static str {
+    match status {
+        PairStatus::Running => "running now",
+        PairStatus::Waiting => "waiting for its turn",
+        PairStatus::NotRun | PairStatus::Done(_) => "not run (the run was cancelled)",
+    }
 }
 
 /// Top-left of the matrix and the cell size, with room for the labels and the note above.
@@ -37,7 +57,8 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     ui.allocate_rect(rect, Sense::hover());
     let painter = ui.painter_at(rect);
     let n = data.num_frames();
-    if data.pairs.is_empty() {
+    let pending: &[(usize, usize)] = data.pending.as_ref().map_or(&[], |p| &p.pairs);
+    if data.pairs.is_empty() && pending.is_empty() {
         painter.text(rect.center(), egui::Align2::CENTER_CENTER, "No pairs kept: run the sequence in the app, or `reconstruct --keep-pairs`.", egui::FontId::proportional(12.0), Color32::from_gray(150));
         return;
     }
@@ -49,7 +70,12 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             };
             format!("pair ({}, {}) on show in the pair views · {what}", p.i + 1, p.j + 1)
         }
+        None if data.pairs.is_empty() => "no pair done yet".into(),
         None => "click a pair to show it in the pair views".into(),
+    };
+    let head = match &data.pending {
+        Some(p) if !p.pairs.is_empty() => format!("{} of {} pairs done · {head}", data.pairs.len(), data.pairs.len() + p.pairs.len()),
+        _ => head,
     };
     painter.text(rect.min, egui::Align2::LEFT_TOP, note.unwrap_or(head), egui::FontId::proportional(12.0), ui.visuals().text_color());
     let (origin, cell) = layout(rect, n);
@@ -65,6 +91,12 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     // The current frame's row and column.
     painter.rect_filled(cell_rect(rect, n, current, 0).union(cell_rect(rect, n, current, n - 1)), 0.0, Color32::from_gray(40));
     painter.rect_filled(cell_rect(rect, n, 0, current).union(cell_rect(rect, n, n - 1, current)), 0.0, Color32::from_gray(40));
+    for &(i, j) in pending {
+        let r = cell_rect(rect, n, i, j).shrink((cell * 0.08).min(1.5));
+        let (fill, line) = pending_look(data.pair_status(i, j).unwrap_or(PairStatus::Waiting));
+        painter.rect_filled(r, 1.0, fill);
+        painter.rect_stroke(r.shrink(0.5), 1.0, Stroke::new(1.0, line), egui::StrokeKind::Inside);
+    }
     for (k, p) in data.pairs.iter().enumerate() {
         let r = cell_rect(rect, n, p.i, p.j).shrink((cell * 0.08).min(1.5));
         let color = super::view_scene3d::time_color(p.i.min(p.j), n);
@@ -76,11 +108,15 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let resp = ui.interact(grid, ui.scope_id().with("pair_matrix"), Sense::click());
     if let Some(pos) = resp.hover_pos() {
         let (i, j) = (((pos.y - origin.y) / cell) as usize, ((pos.x - origin.x) / cell) as usize);
-        if let Some(k) = data.find_pair(i, j) {
-            state.hover_text = Some(format!("pair ({}, {}): {} · {}", i + 1, j + 1, data.scene.frames[i].name, data.scene.frames[j].name));
-            if resp.clicked() {
-                state.select_pair(k);
+        match data.pair_status(i, j) {
+            Some(PairStatus::Done(k)) => {
+                state.hover_text = Some(format!("pair ({}, {}): {} · {}", i + 1, j + 1, data.scene.frames[i].name, data.scene.frames[j].name));
+                if resp.clicked() {
+                    state.select_pair(k);
+                }
             }
+            Some(s) => state.hover_text = Some(format!("pair ({}, {}): {}", i + 1, j + 1, pending_text(s))),
+            None => {}
         }
     }
 }

@@ -132,6 +132,18 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         return;
     };
     let data = seq.data.clone();
+    if let Some(pending) = &data.pending {
+        let planned = data.pairs.len() + pending.pairs.len();
+        let text = if pending.stopped {
+            format!("Not aligned: the run was cancelled with {} of {planned} pairs done. Run again to align the sequence.", data.pairs.len())
+        } else if pending.pairs.is_empty() {
+            "Aligning: the 4D scene and the trajectory appear when the global alignment finishes (progress above).".to_string()
+        } else {
+            format!("Not aligned yet: {} of {planned} pairs done, then the global alignment (progress above). The timeline, the frames and the done pairs can be looked at meanwhile.", data.pairs.len())
+        };
+        widgets::placeholder(ui, &text);
+        return;
+    }
     let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
     if let Some(seq) = state.doc.sequence_mut() {
         super::view_3d::orbit_input(ui, &response, rect, &mut seq.camera, data.bounds);

@@ -25,7 +25,12 @@
 //! * Sequences ([`Job::Sequence`]): the frames run through [`crate::scene::pipeline`] (each
 //!   image encoded once, every pair of the graph, dynamic masks, global alignment) with the
 //!   stage, pairs done/total and ETA as progress and the job's cancel flag checked between
-//!   images, pairs and iterations; the pairs' pointmaps are kept for the pair picker.
+//!   images, pairs and iterations; the pairs' pointmaps are kept for the pair picker. While it
+//!   runs, what has arrived (the frames, then each pair inferred) is published as a partial
+//!   [`SequenceData`] in one slot ([`Worker::partial`], the latest snapshot only, tagged with its
+//!   job and a generation) that the UI polls like the progress; the job's one reply still
+//!   carries the whole result. A cancelled or failed run leaves its last snapshot there, marked
+//!   stopped, before it replies.
 //!   [`Job::OpenScene`] reads a finished `reconstruct` output instead.
 //!
 //! What the worker runs a job with is a [`Loader`] of [`Network`]s: the real one loads
@@ -40,10 +45,10 @@ use std::time::Instant;
 use super::dynamic::ground_truth_predictions;
 use super::runner::CancelToken;
 use super::scene::{RunInfo, RunInputs, Scene, patch_size_of};
-use super::sequence::SequenceData;
+use super::sequence::{PairEntry, PairSource, Pending, SequenceData};
 use crate::scene::SceneGraph;
 use crate::scene::pairs::PairPrediction;
-use crate::scene::pipeline::{Control, ReconstructOptions, Reconstruction};
+use crate::scene::pipeline::{Control, Partial, ReconstructOptions, Reconstruction};
 use crate::engine::{BackendChoice, Engine, Progress, RunOptions};
 use crate::error::{Error, Result};
 use crate::prediction::{Prediction, ViewInput};
@@ -194,6 +199,15 @@ pub struct Reply {
     pub outcome: Outcome,
 }
 
+/// A sequence run's results so far ([`Job::Sequence`]), replaced as more arrive.
+#[derive(Clone)]
+pub struct PartialSequence {
+    pub job: JobId,
+    /// New with each snapshot (the UI rebuilds when it changes).
+    pub generation: u64,
+    pub data: Arc<SequenceData>,
+}
+
 /// What the worker has done (the tests check that sliders start no work, runs coalesce…).
 #[derive(Debug, Default)]
 pub struct Counters {
@@ -222,6 +236,8 @@ struct Shared {
     slot: Mutex<Slot>,
     wake: Condvar,
     progress: Arc<Mutex<Option<Progress>>>,
+    /// The running (or last stopped) sequence run's latest snapshot.
+    partial: Mutex<Option<PartialSequence>>,
     engine: Mutex<Option<EngineInfo>>,
     /// Model B's engine, when one is loaded besides A's.
     engine_b: Mutex<Option<EngineInfo>>,
@@ -252,6 +268,7 @@ impl Worker {
             slot: Mutex::default(),
             wake: Condvar::new(),
             progress: Arc::default(),
+            partial: Mutex::default(),
             engine: Mutex::default(),
             engine_b: Mutex::default(),
             counters: Counters::default(),
@@ -347,6 +364,11 @@ impl Worker {
         lock(&self.shared.progress).clone()
     }
 
+    /// What a sequence run has made so far (the latest snapshot; check its job).
+    pub fn partial(&self) -> Option<PartialSequence> {
+        lock(&self.shared.partial).clone()
+    }
+
     /// Jobs started so far.
     pub fn jobs(&self) -> usize {
         self.shared.counters.jobs.load(Ordering::SeqCst)
@@ -393,7 +415,7 @@ fn thread_main(shared: Arc<Shared>, mut loader: Box<dyn Loader>) {
             }
         };
         shared.counters.jobs.fetch_add(1, Ordering::SeqCst);
-        let mut ctx = JobCtx { shared: &shared, loader: loader.as_mut(), engine: &mut engine, engine_b: &mut engine_b, cancel: &entry.cancel };
+        let mut ctx = JobCtx { shared: &shared, job: entry.id, loader: loader.as_mut(), engine: &mut engine, engine_b: &mut engine_b, cancel: &entry.cancel };
         let outcome = match ctx.handle(entry.job) {
             Err(Error::Cancelled) => Outcome::Cancelled,
             Err(e) => Outcome::Failed { what: "run".into(), error: e.to_string() },
@@ -413,6 +435,7 @@ fn thread_main(shared: Arc<Shared>, mut loader: Box<dyn Loader>) {
 
 struct JobCtx<'a> {
     shared: &'a Shared,
+    job: JobId,
     loader: &'a mut dyn Loader,
     engine: &'a mut Option<(ModelKey, Box<dyn Network>)>,
     engine_b: &'a mut Option<(ModelKey, Box<dyn Network>)>,
@@ -603,19 +626,35 @@ impl JobCtx<'_> {
             repaint();
         };
         let cancel = self.cancel.flag();
-        let ctl = Control { progress: &report, cancel: Some(&cancel) };
+        let source = format!("{} · {} frames", model.spec, images.len());
+        let planned = crate::scene::pipeline::planned_pairs(&opts.graph, images.len(), opts.still).map(|(p, _)| p).unwrap_or_default();
+        let partials = PartialBuilder::new(self.shared, self.job, source.clone(), images.clone(), planned);
+        let publish = |p: Partial<'_>| partials.add(p);
+        let ctl = Control { progress: &report, cancel: Some(&cancel), partial: Some(&publish) };
         let (_, net) = self.engine.as_ref().expect("loaded above");
         self.shared.counters.network_runs.fetch_add(1, Ordering::SeqCst);
-        let (rec, pairs) = match net.reconstruct(&images, &opts, &ctl) {
+        let result = net.reconstruct(&images, &opts, &ctl);
+        let result = result.and_then(|r| self.check_cancel().map(|()| r));
+        let (rec, pairs) = match result {
             Ok(r) => r,
-            Err(Error::Cancelled) => return Err(Error::Cancelled),
-            Err(e) => return Ok(Outcome::Failed { what: format!("sequence of {} images", images.len()), error: e.to_string() }),
+            Err(e) => {
+                // What arrived stays on show, marked stopped; the reply says why.
+                partials.stop();
+                return match e {
+                    Error::Cancelled => Err(Error::Cancelled),
+                    e => Ok(Outcome::Failed { what: format!("sequence of {} images", images.len()), error: e.to_string() }),
+                };
+            }
         };
-        self.check_cancel()?;
         self.progress("preparing views (point cloud of every frame)".into(), 1.0);
-        let source = format!("{} · {} frames", model.spec, images.len());
-        Ok(match SequenceData::new(rec.scene, SequenceData::pairs_of(pairs), source) {
+        // The result keeps the snapshots' pairs (same pointmaps, held once) when they are all there.
+        let pairs = partials.pairs_for(&pairs).unwrap_or_else(|| SequenceData::pairs_of(pairs));
+        let id = partials.id;
+        drop(partials);
+        *lock(&self.shared.partial) = None;
+        Ok(match SequenceData::new(rec.scene, pairs, source) {
             Ok(mut d) => {
+                d.id = id;
                 d.paths = Some(images);
                 d.notes = rec.notes;
                 Outcome::Sequence(Box::new(d))
@@ -706,6 +745,62 @@ impl JobCtx<'_> {
                 })
             }
         }
+    }
+}
+
+/// A sequence run's partial snapshots, built on the worker thread as its results arrive and
+/// published to [`Shared::partial`] (the frames once, then one snapshot per pair).
+struct PartialBuilder<'a> {
+    shared: &'a Shared,
+    job: JobId,
+    /// The run's sequence id (its result gets it too).
+    id: u64,
+    source: String,
+    paths: Vec<PathBuf>,
+    planned: Vec<(usize, usize)>,
+    /// One empty cloud for every snapshot (one generation: the views' caches keep).
+    cloud: Arc<crate::render::scene3d::Versioned<Vec<crate::render::points::GpuPoint>>>,
+    got: Mutex<(Option<Vec<crate::scene::pairs::FrameImage>>, Vec<PairEntry>)>,
+}
+
+impl<'a> PartialBuilder<'a> {
+    fn new(shared: &'a Shared, job: JobId, source: String, paths: Vec<PathBuf>, planned: Vec<(usize, usize)>) -> Self {
+        // A new run: the previous run's snapshot goes (latest wins).
+        *lock(&shared.partial) = None;
+        let id = crate::render::scene3d::next_generation();
+        let cloud = crate::render::scene3d::Versioned::new(Vec::new());
+        Self { shared, job, id, source, paths, planned, cloud, got: Mutex::default() }
+    }
+
+    fn add(&self, p: Partial<'_>) {
+        let mut got = lock(&self.got);
+        match p {
+            Partial::Frames(f) => got.0 = Some(f.to_vec()),
+            Partial::Pair(p) => got.1.push(PairEntry { i: p.i, j: p.j, source: PairSource::Points(Arc::new(p.points.clone())) }),
+        }
+        self.publish(&got, false);
+    }
+
+    /// The last snapshot again, marked stopped (nothing more comes).
+    fn stop(&self) {
+        self.publish(&lock(&self.got), true);
+    }
+
+    fn publish(&self, got: &(Option<Vec<crate::scene::pairs::FrameImage>>, Vec<PairEntry>), stopped: bool) {
+        let (Some(frames), pairs) = got else { return };
+        let pending = Pending { pairs: self.planned.iter().copied().filter(|&(i, j)| !pairs.iter().any(|p| (p.i, p.j) == (i, j))).collect(), stopped };
+        // A snapshot that does not fit its frames is not shown; the run's reply says what went wrong.
+        let Ok(mut data) = SequenceData::partial(self.id, frames.clone(), pairs.clone(), pending, self.source.clone(), self.cloud.clone()) else { return };
+        data.paths = Some(self.paths.clone());
+        let generation = crate::render::scene3d::next_generation();
+        *lock(&self.shared.partial) = Some(PartialSequence { job: self.job, generation, data: Arc::new(data) });
+        (self.shared.repaint)();
+    }
+
+    /// The snapshots' pairs, when they are the run's `pairs` in the same order.
+    fn pairs_for(&self, pairs: &[PairPrediction]) -> Option<Vec<PairEntry>> {
+        let got = lock(&self.got);
+        (got.1.len() == pairs.len() && got.1.iter().zip(pairs).all(|(a, b)| (a.i, a.j) == (b.i, b.j))).then(|| got.1.clone())
     }
 }
 

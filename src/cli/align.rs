@@ -112,7 +112,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     eprintln!("{n} frames, {} pairs", set.pairs.len());
     let (bar, report) = stage_bar();
     let pairs = set.pairs.len();
-    let result = align_sequence(set, pairs, &opts, &Control { progress: &report, cancel: None });
+    let result = align_sequence(set, pairs, &opts, &Control { progress: &report, cancel: None, partial: None });
     bar.finish_and_clear();
     let rec = result?;
     for note in &rec.notes {

@@ -123,7 +123,7 @@ fn sequence(engine: &Engine, args: &Args, frames: &[PathBuf], out: &Path) -> any
     }
     let (bar, report) = stage_bar();
     let cancel = Arc::new(AtomicBool::new(false));
-    let result = reconstruct(engine, frames, &opts, &Control { progress: &report, cancel: Some(&cancel) }, |i, j, pred| {
+    let result = reconstruct(engine, frames, &opts, &Control { progress: &report, cancel: Some(&cancel), partial: None }, |i, j, pred| {
         if args.keep_pairs {
             let rel = format!("pairs/{i:04}_{j:04}.safetensors");
             atomic(&out.join(&rel), |tmp| pred.save_indexed(tmp, None, None, Some((i, j))))?;

@@ -1,7 +1,8 @@
 //! A sequence end to end, shared by `d2viz reconstruct` and the app: frames → pairs of the scene
 //! graph → the network on every pair (each image preprocessed and encoded once) → dynamic masks →
 //! global alignment. One call per sequence; progress through a callback, a cancel flag checked
-//! between images, pairs and iterations.
+//! between images, pairs and iterations, and (for a caller that shows results as they come) the
+//! frames once loaded and each pair once inferred.
 //!
 //! Memory: per pair only its pointmaps and confidences are kept (8 floats per pixel; attention
 //! is never kept); per image its preprocessed input and its encoder tokens.
@@ -46,15 +47,34 @@ pub struct Progress {
 
 pub type ProgressFn<'a> = &'a (dyn Fn(&Progress) + Sync);
 
-/// How a caller follows and stops a run: progress reports, and a flag checked between images,
-/// pairs and iterations (the run then returns `Error::Cancelled`).
+/// What a run has made so far, as soon as it is made.
+pub enum Partial<'a> {
+    /// Every frame, preprocessed (before the first encoder pass).
+    Frames(&'a [FrameImage]),
+    /// One more pair of the plan, inferred (in the plan's order).
+    Pair(&'a PairPrediction),
+}
+
+pub type PartialFn<'a> = &'a (dyn Fn(Partial<'_>) + Sync);
+
+/// How a caller follows and stops a run: progress reports, a flag checked between images,
+/// pairs and iterations (the run then returns `Error::Cancelled`), and optionally the partial
+/// results.
 #[derive(Clone, Copy)]
 pub struct Control<'a> {
     pub progress: ProgressFn<'a>,
     pub cancel: Option<&'a Arc<AtomicBool>>,
+    pub partial: Option<PartialFn<'a>>,
 }
 
 impl Control<'_> {
+    /// Hand a partial result to the caller, when it asked for them.
+    pub fn publish(&self, p: Partial<'_>) {
+        if let Some(f) = self.partial {
+            f(p);
+        }
+    }
+
     fn check(&self) -> Result<()> {
         if self.cancel.is_some_and(|c| c.load(Ordering::Relaxed)) { Err(Error::Cancelled) } else { Ok(()) }
     }
@@ -125,6 +145,7 @@ pub fn load_frames(paths: &[PathBuf], size: usize, ctl: &Control<'_>) -> Result<
         views.push(view);
         (ctl.progress)(&Progress { stage: Stage::Load, done: k + 1, total: paths.len(), eta_s: clock.eta(k + 1, paths.len()) });
     }
+    ctl.publish(Partial::Frames(&frames));
     Ok((frames, views))
 }
 
@@ -155,6 +176,7 @@ pub fn infer_pairs(
         let pred = engine.run_encoded(views[i].clone(), &tokens[i], views[j].clone(), &tokens[j], &opts)?;
         each(i, j, &pred)?;
         out.push(PairPrediction { i, j, points: PairPoints::from_prediction(&pred)? });
+        ctl.publish(Partial::Pair(out.last().expect("pushed above")));
         (ctl.progress)(&Progress { stage: Stage::Pairs, done: k + 1, total: pairs.len(), eta_s: clock.eta(k + 1, pairs.len()) });
     }
     PairSet::new(frames, out)
