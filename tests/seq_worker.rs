@@ -29,8 +29,8 @@ use d2viz::app::sequence::PairStatus;
 use seq_common::FRAMES;
 
 /// A network whose "inference" is the synthetic scene's predictions, published as they come
-/// (the frames, then each pair); after pair `after` it waits for the test's go (when a gate is
-/// set) so the test sees the run in flight.
+/// (the frames, then each pair); after each pair up to `after` it waits for the test's go (when
+/// a gate is set) so the test sees the run in flight.
 struct SeqNet {
     gate: Option<Arc<Mutex<Receiver<()>>>>,
     after: usize,
@@ -63,7 +63,7 @@ impl Network for SeqNet {
             ctl.publish(Partial::Pair(kept.last().unwrap()));
             (ctl.progress)(&Progress { stage: Stage::Pairs, done: k + 1, total: pairs.len(), eta_s: Some(2.0 * (pairs.len() - k - 1) as f64) });
             if let Some(g) = &self.gate
-                && k == self.after
+                && k <= self.after
             {
                 g.lock().unwrap().recv_timeout(Duration::from_secs(60)).expect("the test lets the run go on");
             }
@@ -87,7 +87,7 @@ fn session(gate: Option<Receiver<()>>) -> Session {
     session_gated(gate, 0)
 }
 
-/// A session whose runs wait after pair `after` for the test's go.
+/// A session whose runs wait after each pair up to `after` for the test's go.
 fn session_gated(gate: Option<Receiver<()>>, after: usize) -> Session {
     let worker = Worker::with_loader(SeqLoader(gate.map(|g| Arc::new(Mutex::new(g))), after), || {});
     let dialogs = Dialogs::with_opener(Box::new(|_: &d2viz::app::dialogs::DialogRequest| Err("no dialogs in this test".to_string())), Arc::new(|| {}), false);
@@ -157,7 +157,7 @@ fn dropped_images_run_as_a_sequence_with_progress_and_cancel() {
     assert_eq!(scene.rgb[0], seq_common::synthetic().rgb[first]);
 }
 
-/// While the run waits after its second pair: the sequence is open with its frames (timeline
+/// While the run waits after some pairs: the sequence is open with its frames (timeline
 /// and frame view work, the maps say "not aligned yet", the 4D view waits for the alignment),
 /// a done pair can be picked in the pair picker while the pending ones are marked and cannot be;
 /// then the result fills in the same document, the user's pair still selected.
@@ -166,28 +166,39 @@ fn the_views_fill_in_while_the_sequence_runs() {
     use d2viz::app::headless::{Canvas, harness};
     use egui_kittest::kittest::Queryable;
     let (go, gate): (Sender<()>, _) = channel();
-    let mut s = session_gated(Some(gate), 1);
+    let (planned, _) = planned_pairs(&Default::default(), FRAMES, false).unwrap();
+    // The run holds after each pair up to the first one's reverse: `done` pairs, then the rest.
+    let r = planned.iter().position(|&(i, j)| (j, i) == planned[0]).unwrap();
+    let done = r + 1;
+    assert!(done + 2 <= planned.len());
+    let mut s = session_gated(Some(gate), r);
     let mut st = AppState::default();
     st.settings.dynamic = false;
     s.open_files(frames());
-    poll_until(&mut s, &mut st, "two pairs done", |_, st| st.doc.sequence().is_some_and(|q| q.data.pairs.len() == 2));
+    poll_until(&mut s, &mut st, "the first pair", |_, st| st.doc.sequence().is_some_and(|q| q.data.pairs.len() == 1));
+    st.wait_pair();
+    assert!(st.doc.scene().is_some_and(|p| p.reverse.is_none()), "the first pair on show, its reverse still to come");
+    for _ in 0..r {
+        go.send(()).unwrap();
+    }
+    poll_until(&mut s, &mut st, "the pairs up to the reverse", |_, st| st.doc.sequence().is_some_and(|q| q.data.pairs.len() == done));
+    st.wait_pair();
+    assert!(st.doc.scene().is_some_and(|p| p.reverse.is_some()), "built again with its reverse once it arrived");
     assert!(s.worker.pending(), "the run is still in flight");
     let data = st.doc.sequence().unwrap().data.clone();
     let syn = seq_common::synthetic();
     assert_eq!(data.num_frames(), FRAMES);
     assert!(data.scene.frames.iter().zip(&syn.rgb).all(|(f, rgb)| f.rgb == *rgb), "the frames' images");
     assert!(!data.aligned());
-    let (planned, _) = planned_pairs(&Default::default(), FRAMES, false).unwrap();
-    assert_eq!(data.pair_status(planned[2].0, planned[2].1), Some(PairStatus::Running));
-    assert_eq!(data.pair_status(planned[3].0, planned[3].1), Some(PairStatus::Waiting));
-    assert_eq!(data.pending.as_ref().unwrap().pairs, planned[2..]);
-    st.wait_pair();
+    assert_eq!(data.pair_status(planned[done].0, planned[done].1), Some(PairStatus::Running));
+    assert_eq!(data.pair_status(planned[done + 1].0, planned[done + 1].1), Some(PairStatus::Waiting));
+    assert_eq!(data.pending.as_ref().unwrap().pairs, planned[done..]);
     assert_eq!(st.doc.sequence().unwrap().selected, Some(0), "the first pair to arrive is on show");
 
     // The 4D view waits for the alignment; the frame view shows the image, the maps wait.
     let mut h = harness(Canvas { state: st, view: d2viz::app::view_scene3d::VIEW }, [480, 300]);
     h.run_steps(1);
-    h.get_by_label_contains("Not aligned yet: 2 of");
+    h.get_by_label_contains(&format!("Not aligned yet: {done} of"));
     // The frame view (its quadrants: image, depth / confidence, mask): the image has its values,
     // the maps none (they are drawn as "not aligned yet").
     h.state_mut().view = d2viz::app::view_frame::VIEW;
@@ -221,11 +232,11 @@ fn the_views_fill_in_while_the_sequence_runs() {
     };
     let grey = |c: [u8; 3]| c[0] == c[1] && c[1] == c[2];
     assert!(!grey(px(planned[0])), "{:?}", px(planned[0]));
-    assert!(grey(px(planned[2])) && grey(px(planned[3])) && px(planned[2]) != px(planned[3]), "{:?} {:?}", px(planned[2]), px(planned[3]));
-    click(&mut h, at(planned[2]));
-    assert_eq!(h.state().state.hover_text.as_deref(), Some(format!("pair ({}, {}): running now", planned[2].0 + 1, planned[2].1 + 1).as_str()));
+    assert!(grey(px(planned[done])) && grey(px(planned[done + 1])) && px(planned[done]) != px(planned[done + 1]), "{:?} {:?}", px(planned[done]), px(planned[done + 1]));
+    click(&mut h, at(planned[done]));
+    assert_eq!(h.state().state.hover_text.as_deref(), Some(format!("pair ({}, {}): running now", planned[done].0 + 1, planned[done].1 + 1).as_str()));
     assert_eq!(h.state().state.doc.sequence().unwrap().selected, Some(0), "a pending pair is not picked");
-    click(&mut h, at(planned[3]));
+    click(&mut h, at(planned[done + 1]));
     assert!(h.state().state.hover_text.as_deref().is_some_and(|t| t.ends_with("waiting for its turn")));
     click(&mut h, at(planned[1]));
     assert_eq!(h.state().state.doc.sequence().unwrap().selected, Some(1));

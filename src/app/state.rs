@@ -295,6 +295,8 @@ impl AppState {
             },
         };
         if let Some(k) = again {
+            // Built again even when the same pair was built from the previous snapshot.
+            self.pair_scenes.clear();
             self.select_pair(k);
         }
     }
