@@ -1,5 +1,5 @@
 //! The sequence path end to end on the random-weight checkpoints: each image encoded once gives the
-//! pair forward's outputs, `reconstruct` writes every output and `align` on its kept pairs
+//! pair forward's outputs, the pipeline hands over the frames and each pair as they come, `reconstruct` writes every output and `align` on its kept pairs
 //! reproduces it, `--list --shard` splits, skips and survives a bad sequence, `snapshot --pairs
 //! --shard`, and one-line errors for bad input.
 
@@ -91,6 +91,38 @@ fn each_image_encoded_once_gives_the_pair_outputs() {
 fn each_image_encoded_once_gives_the_pair_outputs_on_the_gpu_backend() {
     // wgpu on whatever adapter there is (lavapipe on CI); the small 224 checkpoint keeps it quick.
     check_encode_once(BackendChoice::Gpu, common::MODEL_L, "public/fixture_L_A");
+}
+
+/// The pipeline hands over what it has made as it goes (the app's views fill in from it): the
+/// frames once, before any pair, then each pair in the plan's order, equal to what the run returns.
+#[test]
+fn the_pipeline_hands_over_the_frames_then_each_pair() {
+    use d2viz::scene::pipeline::{Control, Partial, infer_pairs, load_frames, planned_pairs};
+    use std::sync::Mutex;
+    let tmp = tempfile::Builder::new().prefix("d2viz-scene-partial-").tempdir().unwrap();
+    let paths = write_frames(&tmp.path().join("frames"), 3, 64, 48);
+    let engine = Engine::load(common::repo(common::MODEL_L).to_str().unwrap(), BackendChoice::Cpu).unwrap();
+    let (pairs, _) = planned_pairs(&d2viz::scene::SceneGraph::Complete, 3, true).unwrap();
+    // What arrived, in order: `None` for the frames (with their count), `Some` for a pair.
+    let got: Mutex<Vec<(Option<(usize, usize, Vec<[f32; 3]>)>, usize)>> = Mutex::default();
+    let publish = |p: Partial<'_>| {
+        got.lock().unwrap().push(match p {
+            Partial::Frames(f) => (None, f.len()),
+            Partial::Pair(p) => (Some((p.i, p.j, p.points.pts2.data.clone())), 0),
+        })
+    };
+    let ctl = Control { progress: &|_| {}, cancel: None, partial: Some(&publish) };
+    let (frames, views) = load_frames(&paths, 224, &ctl).unwrap();
+    assert_eq!(got.lock().unwrap().len(), 1, "the frames as soon as they are loaded");
+    let all = infer_pairs(&engine, frames, &views, &pairs, 2, &ctl, |_, _, _| Ok(())).unwrap();
+    let got = got.into_inner().unwrap();
+    assert_eq!(got[0], (None, 3));
+    assert_eq!(got.len(), 1 + pairs.len());
+    for ((p, _), want) in got[1..].iter().zip(&all.pairs) {
+        let (i, j, pts2) = p.as_ref().expect("a pair");
+        assert_eq!((*i, *j), (want.i, want.j));
+        assert_eq!(*pts2, want.points.pts2.data);
+    }
 }
 
 #[test]
