@@ -103,26 +103,26 @@ fn the_pipeline_hands_over_the_frames_then_each_pair() {
     let paths = write_frames(&tmp.path().join("frames"), 3, 64, 48);
     let engine = Engine::load(common::repo(common::MODEL_L).to_str().unwrap(), BackendChoice::Cpu).unwrap();
     let (pairs, _) = planned_pairs(&d2viz::scene::SceneGraph::Complete, 3, true).unwrap();
-    // What arrived, in order: `None` for the frames (with their count), `Some` for a pair.
-    let got: Mutex<Vec<(Option<(usize, usize, Vec<[f32; 3]>)>, usize)>> = Mutex::default();
+    #[derive(Debug, PartialEq)]
+    enum Got {
+        Frames(usize),
+        Pair(usize, usize, Vec<[f32; 3]>),
+    }
+    let got: Mutex<Vec<Got>> = Mutex::default();
     let publish = |p: Partial<'_>| {
         got.lock().unwrap().push(match p {
-            Partial::Frames(f) => (None, f.len()),
-            Partial::Pair(p) => (Some((p.i, p.j, p.points.pts2.data.clone())), 0),
+            Partial::Frames(f) => Got::Frames(f.len()),
+            Partial::Pair(p) => Got::Pair(p.i, p.j, p.points.pts2.data.clone()),
         })
     };
     let ctl = Control { progress: &|_| {}, cancel: None, partial: Some(&publish) };
     let (frames, views) = load_frames(&paths, 224, &ctl).unwrap();
-    assert_eq!(got.lock().unwrap().len(), 1, "the frames as soon as they are loaded");
+    assert_eq!(*got.lock().unwrap(), [Got::Frames(3)], "the frames as soon as they are loaded");
     let all = infer_pairs(&engine, frames, &views, &pairs, 2, &ctl, |_, _, _| Ok(())).unwrap();
     let got = got.into_inner().unwrap();
-    assert_eq!(got[0], (None, 3));
-    assert_eq!(got.len(), 1 + pairs.len());
-    for ((p, _), want) in got[1..].iter().zip(&all.pairs) {
-        let (i, j, pts2) = p.as_ref().expect("a pair");
-        assert_eq!((*i, *j), (want.i, want.j));
-        assert_eq!(*pts2, want.points.pts2.data);
-    }
+    let want: Vec<Got> = std::iter::once(Got::Frames(3)).chain(all.pairs.iter().map(|p| Got::Pair(p.i, p.j, p.points.pts2.data.clone()))).collect();
+    assert_eq!(all.pairs.iter().map(|p| (p.i, p.j)).collect::<Vec<_>>(), pairs);
+    assert!(got == want, "{} partial results, {} expected", got.len(), want.len());
 }
 
 #[test]
