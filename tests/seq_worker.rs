@@ -195,6 +195,21 @@ fn the_views_fill_in_while_the_sequence_runs() {
     assert_eq!(data.pending.as_ref().unwrap().pairs, planned[done..]);
     assert_eq!(st.doc.sequence().unwrap().selected, Some(0), "the first pair to arrive is on show");
 
+    // The whole window on the partial sequence: the sequence views in the tiles, the side panel
+    // saying where the run is, the mask strip waiting for the alignment.
+    {
+        use d2viz::app::shell::{D2vizApp, sequence_tiles};
+        let mut st = AppState::default();
+        st.set_sequence(data.clone());
+        let mut w = egui_kittest::Harness::builder().with_size(egui::vec2(1200.0, 800.0)).build_ui_state(|ui, app: &mut D2vizApp| app.frame(ui), D2vizApp::from_parts(st, session(None)));
+        w.run_steps(2);
+        assert_eq!(w.state().tiles, sequence_tiles());
+        w.get_by_label(&format!("running: {} pairs to go, then the alignment", planned.len() - done));
+        w.state_mut().tiles[1] = d2viz::app::view_masks::VIEW;
+        w.run_steps(1);
+        w.get_by_label_contains("Not aligned yet: the dynamic masks");
+    }
+
     // The 4D view waits for the alignment; the frame view shows the image, the maps wait.
     let mut h = harness(Canvas { state: st, view: d2viz::app::view_scene3d::VIEW }, [480, 300]);
     h.run_steps(1);
@@ -210,6 +225,10 @@ fn the_views_fill_in_while_the_sequence_runs() {
     h.hover_at(egui::pos2(124.0 + 232.0, 87.0));
     h.run_steps(1);
     assert_eq!(h.state().state.hover_text, None, "no depth before the alignment");
+
+    // Nothing to export of the sequence before it is aligned: one clear line.
+    let e = d2viz::app::export_menu::job(&h.state().state, d2viz::app::export_menu::ExportKind::SequenceOutputs, PathBuf::from("out")).err().expect("refused");
+    assert!(e.contains("not aligned yet"), "{e}");
 
     // The pair picker: a pending pair is marked and cannot be picked; a done one can.
     h.state_mut().view = d2viz::app::view_pairs::VIEW;

@@ -1,6 +1,7 @@
 //! The current frame of a sequence: its image, depth, confidence and dynamic mask side by side,
 //! each with the value under the cursor. Hovering a pixel makes it the sequence's linked query
 //! (the 4D scene view shows its 3D point and its nearest points in the neighbouring frames).
+//! Before the alignment only the image is there; the maps say "not aligned yet".
 
 use egui::{Color32, Rect, Sense, pos2, vec2};
 

@@ -6,7 +6,8 @@
 //! The confidence threshold is the settings' raw value or a percentile of all pixels. A query
 //! pixel (hovered in the frame view, or a point clicked here) shows as its 3D point, with its
 //! nearest points in the neighbouring frames. Drag orbits, right/shift-drag pans, scroll zooms,
-//! double-click fits (the view has its own camera).
+//! double-click fits (the view has its own camera). Before the alignment (a run in flight, or
+//! cancelled) it says how far the run got instead.
 
 use std::sync::Arc;
 
@@ -137,9 +138,9 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         let text = if pending.stopped {
             format!("Not aligned: the run was cancelled with {} of {planned} pairs done. Run again to align the sequence.", data.pairs.len())
         } else if pending.pairs.is_empty() {
-            "Aligning: the 4D scene and the trajectory appear when the global alignment finishes (progress above).".to_string()
+            "Aligning: the 4D scene and the trajectory appear when the global alignment finishes (progress in the side panel).".to_string()
         } else {
-            format!("Not aligned yet: {} of {planned} pairs done, then the global alignment (progress above). The timeline, the frames and the done pairs can be looked at meanwhile.", data.pairs.len())
+            format!("Not aligned yet: {} of {planned} pairs done, then the global alignment (progress in the side panel). The timeline, the frames and the done pairs can be looked at meanwhile.", data.pairs.len())
         };
         widgets::placeholder(ui, &text);
         return;
