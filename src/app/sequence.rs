@@ -63,7 +63,7 @@ impl std::fmt::Debug for SeqRef {
 pub struct Pending {
     /// The plan's pairs not inferred yet, in the order they run (the first one is running).
     pub pairs: Vec<(usize, usize)>,
-    /// The run stopped (cancelled): nothing more comes.
+    /// The run stopped (cancelled or failed): nothing more comes.
     pub stopped: bool,
 }
 
@@ -76,7 +76,7 @@ pub enum PairStatus {
     Running,
     /// Waiting for its turn.
     Waiting,
-    /// Not inferred: the run was cancelled first.
+    /// Not inferred: the run stopped first (cancelled or failed).
     NotRun,
 }
 

@@ -177,7 +177,7 @@ fn sequence_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Sessi
     ui.weak(format!("{} · {} frames · {} pairs", short(&seq.data.source), seq.data.num_frames(), seq.data.pairs.len()));
     if let Some(p) = &seq.data.pending {
         ui.weak(match (p.stopped, p.pairs.len()) {
-            (true, left) => format!("not aligned: cancelled with {left} pairs not run"),
+            (true, left) => format!("not aligned: the run stopped with {left} pairs not run"),
             (false, 0) => "aligning…".to_string(),
             (false, left) => format!("running: {left} pairs to go, then the alignment"),
         });

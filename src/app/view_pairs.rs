@@ -34,7 +34,7 @@ fn pending_text(status: PairStatus) -> &'static str {
     match status {
         PairStatus::Running => "running now",
         PairStatus::Waiting => "waiting for its turn",
-        PairStatus::NotRun | PairStatus::Done(_) => "not run (the run was cancelled)",
+        PairStatus::NotRun | PairStatus::Done(_) => "not run (the run stopped: cancelled or failed)",
     }
 }
 

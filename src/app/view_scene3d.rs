@@ -136,7 +136,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     if let Some(pending) = &data.pending {
         let planned = data.pairs.len() + pending.pairs.len();
         let text = if pending.stopped {
-            format!("Not aligned: the run was cancelled with {} of {planned} pairs done. Run again to align the sequence.", data.pairs.len())
+            format!("Not aligned: the run stopped (cancelled or failed) with {} of {planned} pairs done. Run again to align the sequence.", data.pairs.len())
         } else if pending.pairs.is_empty() {
             "Aligning: the 4D scene and the trajectory appear when the global alignment finishes (progress in the side panel).".to_string()
         } else {
