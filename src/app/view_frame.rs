@@ -1,6 +1,7 @@
 //! The current frame of a sequence: its image, depth, confidence and dynamic mask side by side,
 //! each with the value under the cursor. Hovering a pixel makes it the sequence's linked query
 //! (the 4D scene view shows its 3D point and its nearest points in the neighbouring frames).
+//! Before the alignment only the image is there; the maps say "not aligned yet".
 
 use egui::{Color32, Rect, Sense, pos2, vec2};
 
@@ -48,6 +49,10 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         };
         painter.text(area.min, egui::Align2::LEFT_TOP, &title, egui::FontId::proportional(12.0), ui.visuals().text_color());
         let masks = data.scene.dynamic.as_ref();
+        if kind != Kind::Image && !data.aligned() {
+            painter.text(img.center(), egui::Align2::CENTER_CENTER, "not aligned yet", egui::FontId::proportional(12.0), Color32::from_gray(150));
+            continue;
+        }
         if kind == Kind::Dynamic && masks.is_none() {
             painter.text(img.center(), egui::Align2::CENTER_CENTER, "no dynamic masks (a still scene)", egui::FontId::proportional(12.0), Color32::from_gray(150));
             continue;
