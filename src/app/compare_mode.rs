@@ -18,7 +18,7 @@ use super::state::{AppState, ViewKind};
 use super::widgets::{self, CORR_COLOR, QUERY_COLOR};
 use crate::render::camera::project;
 use crate::render::points::ColorMode;
-use crate::render::scene3d::{Frame3d, Scene3dCallback, Versioned};
+use crate::render::scene3d::Versioned;
 
 /// Height of the label above each model's half.
 const LABEL_H: f32 = 16.0;
@@ -121,7 +121,6 @@ fn b_viewport(ui: &mut egui::Ui, state: &mut AppState) {
     let (Some(a), Some(b)) = (state.doc.scene().cloned(), state.model_b().cloned()) else { return };
     let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
     super::view_3d::camera_input(ui, &response, rect, state, a.bounds);
-    let ppp = ui.ctx().pixels_per_point();
     let view_proj = state.camera.view_proj(rect.width() / rect.height().max(1.0));
     let mut style = state.point_style();
     if response.dragged() {
@@ -139,17 +138,7 @@ fn b_viewport(ui: &mut egui::Ui, state: &mut AppState) {
     }
     let points = state.b_cloud_3d().unwrap_or_else(|| b.aligned.clone());
     // The segments are rebuilt each frame: a handful of lines.
-    let frame = Frame3d {
-        view_id: ui.scope_id().with("b_viewport").value(),
-        size_px: [(rect.width() * ppp).round().max(1.0) as u32, (rect.height() * ppp).round().max(1.0) as u32],
-        pixels_per_point: ppp,
-        view_proj,
-        background: super::view_3d::BACKGROUND,
-        points,
-        style,
-        segments: Versioned::new(segments),
-    };
-    ui.painter().add(egui_wgpu::Callback::new_paint_callback(rect, Scene3dCallback(frame)));
+    super::view_3d::paint(ui, rect, ui.scope_id().with("b_viewport").value(), view_proj, points, style, Versioned::new(segments));
     if let Some(r) = state.b_query() {
         let (q, other) = (r.query, 1 - r.query.view);
         let corr = r.corr.map(|[x, y]| b.aligned_point(other, x, y));
@@ -166,34 +155,14 @@ fn overlay_viewport(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(points) = state.overlay_cloud() else { return };
     let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
     super::view_3d::camera_input(ui, &response, rect, state, a.bounds);
-    let ppp = ui.ctx().pixels_per_point();
     let view_proj = state.camera.view_proj(rect.width() / rect.height().max(1.0));
     let mut style = state.point_style();
     style.color_mode = ColorMode::Rgb;
     if response.dragged() {
         style.stride = (points.data.len() / super::view_3d::MOVING_POINTS).max(1) as u32;
     }
-    if let Some(pos) = response.hover_pos()
-        && !response.dragged()
-        && (response.clicked() || widgets::pointer_moved(ui))
-    {
-        let local = [pos.x - rect.min.x, pos.y - rect.min.y];
-        let radius = (style.radius_px + 4.0).max(6.0);
-        if let Some((v, x, y)) = super::query::pick_3d(&a, &view_proj, [rect.width(), rect.height()], local, radius, &style) {
-            if response.clicked() { state.pin(v, x, y) } else { state.hover(v, x, y) }
-        }
-    }
-    let frame = Frame3d {
-        view_id: ui.scope_id().with("overlay_viewport").value(),
-        size_px: [(rect.width() * ppp).round().max(1.0) as u32, (rect.height() * ppp).round().max(1.0) as u32],
-        pixels_per_point: ppp,
-        view_proj,
-        background: super::view_3d::BACKGROUND,
-        points,
-        style,
-        segments: Versioned::new(Vec::new()),
-    };
-    ui.painter().add(egui_wgpu::Callback::new_paint_callback(rect, Scene3dCallback(frame)));
+    super::view_3d::pick(ui, &response, rect, &a, &view_proj, &style, state);
+    super::view_3d::paint(ui, rect, ui.scope_id().with("overlay_viewport").value(), view_proj, points, style, Versioned::new(Vec::new()));
     let painter = ui.painter_at(rect);
     if let Some(r) = &state.query_result {
         let corr = r.corr.map(|[x, y]| a.point(1 - r.query.view, x, y));

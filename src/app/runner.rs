@@ -96,17 +96,7 @@ impl Runner {
             return;
         }
         let mut q = lock(&self.inner.queue);
-        q.waiting.retain(|(s, c, _)| {
-            if *s == slot {
-                c.cancel();
-            }
-            *s != slot
-        });
-        if let Some((s, c)) = &q.running
-            && *s == slot
-        {
-            c.cancel();
-        }
+        cancel_slot(&mut q, slot);
         q.waiting.push_back((slot, cancel, Box::new(task)));
         if !q.thread {
             q.thread = true;
@@ -122,18 +112,7 @@ impl Runner {
 
     /// Cancel the job of `slot`, waiting or running.
     pub fn cancel(&self, slot: Slot) {
-        let mut q = lock(&self.inner.queue);
-        q.waiting.retain(|(s, c, _)| {
-            if *s == slot {
-                c.cancel();
-            }
-            *s != slot
-        });
-        if let Some((s, c)) = &q.running
-            && *s == slot
-        {
-            c.cancel();
-        }
+        cancel_slot(&mut lock(&self.inner.queue), slot);
     }
 
     /// Hold the queue: jobs wait until [`Runner::resume`] (tests submit a burst, then let it run).
@@ -155,6 +134,21 @@ impl Runner {
     pub fn busy(&self, slot: Slot) -> bool {
         let q = lock(&self.inner.queue);
         q.running.as_ref().is_some_and(|(s, _)| *s == slot) || q.waiting.iter().any(|(s, _, _)| *s == slot)
+    }
+}
+
+/// Cancels and drops the waiting job of `slot` and cancels its running one.
+fn cancel_slot(q: &mut Queue, slot: Slot) {
+    q.waiting.retain(|(s, c, _)| {
+        if *s == slot {
+            c.cancel();
+        }
+        *s != slot
+    });
+    if let Some((s, c)) = &q.running
+        && *s == slot
+    {
+        c.cancel();
     }
 }
 

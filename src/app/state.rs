@@ -462,6 +462,16 @@ impl AppState {
         self.update_query();
     }
 
+    /// The 2D views' pointer rule for pixel (x, y) of `view` under `resp`: a click pins the
+    /// query there, a pointer move makes it the (unpinned) query.
+    pub fn point_at(&mut self, ui: &egui::Ui, resp: &egui::Response, view: usize, x: usize, y: usize) {
+        if resp.clicked() {
+            self.pin(view, x, y)
+        } else if super::widgets::pointer_moved(ui) {
+            self.hover(view, x, y)
+        }
+    }
+
     pub fn pin(&mut self, view: usize, x: usize, y: usize) {
         self.query = Some(Query { view, x, y, pinned: true });
         self.update_query();

@@ -32,8 +32,6 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
     camera_input(ui, &response, rect, state, scene.bounds);
 
-    let ppp = ui.ctx().pixels_per_point();
-    let size_px = [(rect.width() * ppp).round().max(1.0) as u32, (rect.height() * ppp).round().max(1.0) as u32];
     let view_proj = state.camera.view_proj(rect.width() / rect.height().max(1.0));
     let mut style = state.point_style();
     // While the camera moves, draw at most MOVING_POINTS points so orbiting stays fluid.
@@ -42,29 +40,10 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         style.stride = (scene.cloud.data.len() / MOVING_POINTS).max(1) as u32;
     }
 
-    if let Some(pos) = response.hover_pos()
-        && !response.dragged()
-        && (response.clicked() || widgets::pointer_moved(ui))
-    {
-        let local = [pos.x - rect.min.x, pos.y - rect.min.y];
-        let radius = (style.radius_px + 4.0).max(6.0);
-        if let Some((v, x, y)) = super::query::pick_3d(&scene, &view_proj, [rect.width(), rect.height()], local, radius, &style) {
-            if response.clicked() { state.pin(v, x, y) } else { state.hover(v, x, y) }
-        }
-    }
+    pick(ui, &response, rect, &scene, &view_proj, &style, state);
 
     let segments = segments_3d(state);
-    let frame = Frame3d {
-        view_id: ui.scope_id().value(),
-        size_px,
-        pixels_per_point: ppp,
-        view_proj,
-        background: BACKGROUND,
-        points: state.cloud_3d().unwrap_or_else(|| scene.cloud.clone()),
-        style,
-        segments,
-    };
-    ui.painter().add(egui_wgpu::Callback::new_paint_callback(rect, Scene3dCallback(frame)));
+    paint(ui, rect, ui.scope_id().value(), view_proj, state.cloud_3d().unwrap_or_else(|| scene.cloud.clone()), style, segments);
 
     let painter = ui.painter_at(rect);
     if let Some(r) = &state.query_result {
@@ -223,4 +202,34 @@ pub fn frustum_segments(f: &super::scene::Frustum, depth: f32, out: &mut Vec<Gpu
         out.push(GpuSegment::new(c, corners[k], 1.5, color));
         out.push(GpuSegment::new(corners[k], corners[(k + 1) % 4], 1.5, color));
     }
+}
+
+/// Hovering a point of `scene` in a 3D viewport makes it the query, a click pins it.
+pub(super) fn pick(ui: &egui::Ui, response: &egui::Response, rect: egui::Rect, scene: &super::scene::Scene, view_proj: &glam::Mat4, style: &crate::render::points::PointStyle, state: &mut AppState) {
+    let Some(pos) = response.hover_pos() else { return };
+    if response.dragged() || !(response.clicked() || widgets::pointer_moved(ui)) {
+        return;
+    }
+    let local = [pos.x - rect.min.x, pos.y - rect.min.y];
+    let radius = (style.radius_px + 4.0).max(6.0);
+    if let Some((v, x, y)) = super::query::pick_3d(scene, view_proj, [rect.width(), rect.height()], local, radius, style) {
+        if response.clicked() { state.pin(v, x, y) } else { state.hover(v, x, y) }
+    }
+}
+
+/// Draws `points` and `segments` into `rect` through the 3D renderer (`view_id` keeps each
+/// viewport's render target apart).
+pub(super) fn paint(ui: &egui::Ui, rect: egui::Rect, view_id: u64, view_proj: glam::Mat4, points: Arc<Versioned<Vec<crate::render::points::GpuPoint>>>, style: crate::render::points::PointStyle, segments: Arc<Versioned<Vec<GpuSegment>>>) {
+    let ppp = ui.ctx().pixels_per_point();
+    let frame = Frame3d {
+        view_id,
+        size_px: [(rect.width() * ppp).round().max(1.0) as u32, (rect.height() * ppp).round().max(1.0) as u32],
+        pixels_per_point: ppp,
+        view_proj,
+        background: BACKGROUND,
+        points,
+        style,
+        segments,
+    };
+    ui.painter().add(egui_wgpu::Callback::new_paint_callback(rect, Scene3dCallback(frame)));
 }

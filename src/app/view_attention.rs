@@ -51,11 +51,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     if let Some(pos) = resp.hover_pos()
         && let Some((x, y)) = widgets::pixel_at(qimg, scene.sizes[qv], pos)
     {
-        if resp.clicked() {
-            state.pin(qv, x, y)
-        } else if widgets::pointer_moved(ui) {
-            state.hover(qv, x, y)
-        }
+        state.point_at(ui, &resp, qv, x, y);
     }
     super::view_pair::draw_image(&ctx, &ui.painter_at(left), state, &scene, qv, qimg);
     super::view_pair::draw_image(&ctx, &ui.painter_at(right), state, &scene, 1 - qv, kimg);

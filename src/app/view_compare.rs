@@ -164,11 +164,7 @@ fn draw_tile(ui: &mut egui::Ui, state: &mut AppState, t: &Tile<'_>, area: Rect, 
         && let Some((x, y)) = widgets::pixel_at(img, size, pos)
     {
         state.hover_text = Some(format!("{} at ({x}, {y}) = {}", t.title, (t.value)(x, y)));
-        if resp.clicked() {
-            state.pin(t.view, x, y)
-        } else if widgets::pointer_moved(ui) {
-            state.hover(t.view, x, y)
-        }
+        state.point_at(ui, &resp, t.view, x, y);
     }
     if let Some(r) = &state.query_result
         && r.query.view == t.view

@@ -183,11 +183,7 @@ pub fn query_marker(ui: &egui::Ui, state: &AppState, cell: Cell, size: (usize, u
 pub fn pointed_pixel(ui: &egui::Ui, state: &mut AppState, cell: Cell, size: (usize, usize), v: usize, id: impl std::hash::Hash + std::fmt::Debug) -> Option<(usize, usize)> {
     let resp = ui.interact(cell.img, ui.scope_id().with(id), Sense::click());
     let (x, y) = widgets::pixel_at(cell.img, size, resp.hover_pos()?)?;
-    if resp.clicked() {
-        state.pin(v, x, y);
-    } else if widgets::pointer_moved(ui) {
-        state.hover(v, x, y);
-    }
+    state.point_at(ui, &resp, v, x, y);
     Some((x, y))
 }
 

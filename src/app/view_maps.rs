@@ -77,11 +77,7 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, t: &Tile, i: usi
         let text = format!("{} at ({x}, {y}) = {}", t.name, widgets::fmt_value(value));
         painter.text(area.right_top(), egui::Align2::RIGHT_TOP, &text, egui::FontId::proportional(12.0), Color32::from_rgb(255, 230, 60));
         state.hover_text = Some(text);
-        if resp.clicked() {
-            state.pin(t.view, x, y)
-        } else if widgets::pointer_moved(ui) {
-            state.hover(t.view, x, y)
-        }
+        state.point_at(ui, &resp, t.view, x, y);
     }
     if let Some(r) = &state.query_result
         && r.query.view == t.view

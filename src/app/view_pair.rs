@@ -47,11 +47,7 @@ pub fn handle_pointer(ui: &egui::Ui, response: &egui::Response, scene: &Scene, s
         return;
     }
     if let Some((x, y)) = widgets::pixel_at(imgs[v], scene.sizes[v], pos) {
-        if response.clicked() {
-            state.pin(v, x, y);
-        } else if widgets::pointer_moved(ui) {
-            state.hover(v, x, y);
-        }
+        state.point_at(ui, response, v, x, y);
         let p = scene.point(v, x, y);
         state.hover_text = Some(format!(
             "image {} ({x}, {y}): depth {}, conf {}, xyz ({:.3}, {:.3}, {:.3})",

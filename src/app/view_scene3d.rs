@@ -20,7 +20,7 @@ use crate::render::camera::project;
 use crate::render::colormap::Colormap;
 use crate::render::lines::GpuSegment;
 use crate::render::points::{FrameFilter, PointStyle};
-use crate::render::scene3d::{Frame3d, Scene3dCallback, Versioned};
+use crate::render::scene3d::Versioned;
 
 /// This view's entry in the table of views ([`super::views`]).
 pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "scene3d", title: "4D scene", uses_analysis: false, sequence: true, show };
@@ -150,8 +150,6 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         super::view_3d::orbit_input(ui, &response, rect, &mut seq.camera, data.bounds);
     }
     let Some(seq) = state.doc.sequence() else { return };
-    let ppp = ui.ctx().pixels_per_point();
-    let size_px = [(rect.width() * ppp).round().max(1.0) as u32, (rect.height() * ppp).round().max(1.0) as u32];
     let size = [rect.width(), rect.height()];
     let view_proj = seq.camera.view_proj(rect.width() / rect.height().max(1.0));
     let mut style = point_style(state, seq);
@@ -170,17 +168,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             s
         }
     };
-    let frame = Frame3d {
-        view_id: ui.scope_id().value(),
-        size_px,
-        pixels_per_point: ppp,
-        view_proj,
-        background: super::view_3d::BACKGROUND,
-        points: data.cloud.clone(),
-        style,
-        segments: segs,
-    };
-    ui.painter().add(egui_wgpu::Callback::new_paint_callback(rect, Scene3dCallback(frame)));
+    super::view_3d::paint(ui, rect, ui.scope_id().value(), view_proj, data.cloud.clone(), style, segs);
 
     let painter = ui.painter_at(rect);
     let to_screen = |p: glam::Vec3| project(&view_proj, p, size).map(|(s, _)| rect.min + egui::vec2(s[0], s[1]));
