@@ -50,7 +50,7 @@ fn pair_set(fx: &Fixture) -> PairSet {
             points: PairPoints { pts1: pts(&pi, e), pts2: pts(&pj, e), conf1: conf(&ci, e), conf2: conf(&cj, e), dyn_prob1: None, dyn_prob2: None },
         })
         .collect();
-    let frames = (0..n).map(|k| FrameImage { name: format!("f{k}"), index: k, width: w, height: h, rgb: vec![0; px * 3] }).collect();
+    let frames = (0..n).map(|k| FrameImage { name: format!("f{k}"), index: k, width: w, height: h, rgb: vec![0; px * 3].into() }).collect();
     PairSet::new(frames, pairs).unwrap()
 }
 

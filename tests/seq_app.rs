@@ -152,7 +152,7 @@ fn picking_a_pair_changes_the_pair_views() {
     let first = h.state().state.doc.scene().unwrap().clone();
     let data = h.state().state.doc.sequence().unwrap().data.clone();
     assert_eq!((data.pairs[0].i, data.pairs[0].j), (0, 1));
-    assert_eq!(first.rgb[0], data.scene.frames[0].rgb);
+    assert_eq!(first.rgb[0][..], data.scene.frames[0].rgb[..]);
     let (i, j) = (3, 2);
     let k = data.find_pair(i, j).expect("the graph has (3, 2)");
     click(&mut h, d2viz::app::view_pairs::cell_rect(view_rect(), FRAMES, i, j).center());
@@ -161,7 +161,7 @@ fn picking_a_pair_changes_the_pair_views() {
     let st = &h.state().state;
     let scene = st.doc.scene().expect("the selected pair is on show");
     assert!(!std::sync::Arc::ptr_eq(scene, &first));
-    assert_eq!([&scene.rgb[0], &scene.rgb[1]], [&data.scene.frames[i].rgb, &data.scene.frames[j].rgb]);
+    assert_eq!([&scene.rgb[0][..], &scene.rgb[1][..]], [&data.scene.frames[i].rgb[..], &data.scene.frames[j].rgb[..]]);
     // The pair's pointmaps as predicted (view 2 in frame 3's camera frame), and its reverse run from (2, 3).
     let pred = seq_common::synthetic().predict_pairs(&[(i, j)], &d2viz::scene::synthetic::Imperfections::none()).remove(0);
     assert_eq!(scene.point(1, 10, 20), pred.points.pts2.data[20 * seq_common::W + 10]);

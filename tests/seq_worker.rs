@@ -188,7 +188,7 @@ fn the_views_fill_in_while_the_sequence_runs() {
     let data = st.doc.sequence().unwrap().data.clone();
     let syn = seq_common::synthetic();
     assert_eq!(data.num_frames(), FRAMES);
-    assert!(data.scene.frames.iter().zip(&syn.rgb).all(|(f, rgb)| f.rgb == *rgb), "the frames' images");
+    assert!(data.scene.frames.iter().zip(&syn.rgb).all(|(f, rgb)| f.rgb[..] == rgb[..]), "the frames' images");
     assert!(!data.aligned());
     assert_eq!(data.pair_status(planned[done].0, planned[done].1), Some(PairStatus::Running));
     assert_eq!(data.pair_status(planned[done + 1].0, planned[done + 1].1), Some(PairStatus::Waiting));
@@ -303,7 +303,7 @@ fn a_reconstruct_folder_opens_with_its_kept_pairs() {
     let scene = st.doc.scene().unwrap();
     let want = data.pair_prediction(2).unwrap();
     assert_eq!(scene.pred.pts3d2.data, want.pts3d2.data, "the kept file's pointmaps");
-    assert_eq!(scene.rgb[1], data.scene.frames[data.pairs[2].j].rgb);
+    assert_eq!(scene.rgb[1][..], data.scene.frames[data.pairs[2].j].rgb[..]);
 
     // A folder without a scene and without images is no sequence; the error names it.
     let empty = tmp.path().join("empty");
@@ -376,7 +376,7 @@ fn a_pair_without_attention_is_run_again_on_demand() {
     poll_until(&mut s, &mut st, "the pair's attention", |_, st| st.doc.scene().is_some_and(|sc| d2viz::app::query::num_layers(&sc.pred) == 1));
     let data = st.doc.sequence().unwrap().data.clone();
     let scene = st.doc.scene().unwrap().clone();
-    assert_eq!(scene.rgb[0], data.scene.frames[data.pairs[2].i].rgb, "the network saw the pair's frames");
+    assert_eq!(scene.rgb[0][..], data.scene.frames[data.pairs[2].i].rgb[..], "the network saw the pair's frames");
     // Away and back: the pair keeps its attention.
     st.select_pair_blocking(0);
     assert_eq!(d2viz::app::query::num_layers(&st.doc.scene().unwrap().pred), 0);

@@ -151,7 +151,7 @@ pub fn scene_safetensors(scene: &AlignedScene) -> Result<Vec<u8>> {
         ("depth", Box::new(|f: usize| Tensor::F32(vec![scene.depth[f].height, scene.depth[f].width], scene.depth[f].data.clone()))),
         ("conf", Box::new(|f: usize| Tensor::F32(vec![scene.conf[f].height, scene.conf[f].width], scene.conf[f].data.clone()))),
         ("pts3d", Box::new(|f: usize| Tensor::F32(vec![pts[f].height, pts[f].width, 3], pts[f].data.iter().flatten().copied().collect()))),
-        ("img", Box::new(|f: usize| Tensor::U8(vec![scene.frames[f].height, scene.frames[f].width, 3], scene.frames[f].rgb.clone()))),
+        ("img", Box::new(|f: usize| Tensor::U8(vec![scene.frames[f].height, scene.frames[f].width, 3], scene.frames[f].rgb.to_vec()))),
     ];
     if let Some(d) = &scene.dynamic {
         per_frame.push(("dyn", Box::new(move |f: usize| Tensor::U8(vec![d[f].height, d[f].width], d[f].data.iter().map(|&b| b as u8).collect()))));
@@ -425,7 +425,7 @@ pub fn read_scene(path: &Path) -> Result<AlignedScene> {
         depth.push(ScalarMap { width: w, height: h, data: as_f32(&db) });
         conf.push(ScalarMap { width: w, height: h, data: as_f32(&sized("conf", need("conf", f, Dtype::F32)?, vec![h, w])?) });
         let rgb = sized("img", need("img", f, Dtype::U8)?, vec![h, w, 3])?;
-        frames.push(super::pairs::FrameImage { name: names.get(f).cloned().unwrap_or_else(|| format!("frame_{f:04}")), index, width: w, height: h, rgb });
+        frames.push(super::pairs::FrameImage { name: names.get(f).cloned().unwrap_or_else(|| format!("frame_{f:04}")), index, width: w, height: h, rgb: rgb.into() });
         if let Some(raw) = frame("dyn", f, Dtype::U8)? {
             let b = sized("dyn", raw, vec![h, w])?;
             dynamic.push(Mask { width: w, height: h, data: b.iter().map(|&v| v != 0).collect() });

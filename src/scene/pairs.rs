@@ -18,8 +18,9 @@ pub struct FrameImage {
     pub index: usize,
     pub width: usize,
     pub height: usize,
-    /// RGB8, `H·W·3`.
-    pub rgb: Vec<u8>,
+    /// RGB8, `H·W·3`; shared, so copies of a sequence's frames (the app's snapshots of a
+    /// running sequence) do not copy pixels.
+    pub rgb: std::sync::Arc<[u8]>,
 }
 
 /// One ordered pair's prediction: `points.pts1` is frame `i` and `points.pts2` frame `j`, both in
@@ -116,7 +117,7 @@ impl PairSet {
                 let f = &mut frames[slot(idx)];
                 match f {
                     None => {
-                        *f = Some(FrameImage { name: format!("frame_{idx:04}"), index: idx, width: view.width(), height: view.height(), rgb: view.rgb8() })
+                        *f = Some(FrameImage { name: format!("frame_{idx:04}"), index: idx, width: view.width(), height: view.height(), rgb: view.rgb8().into() })
                     }
                     Some(fr) if (fr.width, fr.height) != (view.width(), view.height()) => {
                         return Err(Error::file(

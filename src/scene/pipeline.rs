@@ -141,7 +141,7 @@ pub fn load_frames(paths: &[PathBuf], size: usize, ctl: &Control<'_>) -> Result<
         ctl.check()?;
         let v = preprocess::load_image(path, size)?;
         let view = ViewInput { img: v.tensor() };
-        frames.push(FrameImage { name: frame_name(path, k), index: k, width: view.width(), height: view.height(), rgb: view.rgb8() });
+        frames.push(FrameImage { name: frame_name(path, k), index: k, width: view.width(), height: view.height(), rgb: view.rgb8().into() });
         views.push(view);
         (ctl.progress)(&Progress { stage: Stage::Load, done: k + 1, total: paths.len(), eta_s: clock.eta(k + 1, paths.len()) });
     }

@@ -275,7 +275,7 @@ impl SyntheticScene {
     /// The frames as alignment input.
     pub fn frames(&self) -> Vec<FrameImage> {
         (0..self.num_frames())
-            .map(|t| FrameImage { name: format!("frame_{t:04}"), index: t, width: self.spec.width, height: self.spec.height, rgb: self.rgb[t].clone() })
+            .map(|t| FrameImage { name: format!("frame_{t:04}"), index: t, width: self.spec.width, height: self.spec.height, rgb: self.rgb[t].as_slice().into() })
             .collect()
     }
 
