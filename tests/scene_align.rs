@@ -124,8 +124,8 @@ fn dynamic_scene_stays_on_its_trajectory_only_with_its_masks() {
 }
 
 #[test]
-fn masks_from_consecutive_pairs_keep_the_trajectory() {
-    // The pipeline's own masks (dynamic analysis of pairs (k, k+1) and (k+1, k)); at 128×96, as
+fn the_pipelines_masks_keep_the_trajectory() {
+    // The pipeline's own masks (dynamic analysis of every pair, both orders); at 128×96, as
     // the analysis's pixel thresholds (PnP 5 px, τ 3 px) are meant for network-sized images
     // and 64×48 is too coarse for them. Takes ~5 s in the dev profile.
     let truth = generate(&SceneSpec::moving(5, 128, 96));

@@ -16,14 +16,13 @@ use std::sync::Arc;
 use super::scene::{RunInfo, Scene, bounds_of, patch_size_of};
 use crate::dynamic::analysis::PairPoints;
 use crate::error::{Error, Result};
-use crate::prediction::{Prediction, ViewInput};
+use crate::prediction::Prediction;
 use crate::render::camera::Bounds;
 use crate::render::colormap::quantile_range;
 use crate::render::points::GpuPoint;
 use crate::render::scene3d::Versioned;
 use crate::scene::AlignedScene;
 use crate::scene::pairs::PairPrediction;
-use crate::tensor::HostTensor;
 
 /// Where a pair's prediction is.
 #[derive(Clone, Debug)]
@@ -326,37 +325,7 @@ impl SequenceData {
         let p = self.pairs.get(k).ok_or_else(|| Error::invalid(format!("no pair {k} in a sequence of {} pairs", self.pairs.len())))?;
         match &p.source {
             PairSource::File(f) => Prediction::load(f),
-            PairSource::Points(pp) => {
-                let view = |f: usize| -> Result<ViewInput> {
-                    let fr = &self.scene.frames[f];
-                    let (w, h) = (fr.width, fr.height);
-                    let mut data = vec![0.0; 3 * w * h];
-                    for i in 0..w * h {
-                        for c in 0..3 {
-                            data[c * w * h + i] = (fr.rgb[3 * i + c] as f32 / 255.0 - 0.5) / 0.5;
-                        }
-                    }
-                    Ok(ViewInput { img: HostTensor::new(vec![1, 3, h, w], data)? })
-                };
-                let pts = |m: &crate::dynamic::PointMap| HostTensor::new(vec![1, m.height, m.width, 3], m.data.iter().flatten().copied().collect());
-                let map = |m: &crate::dynamic::ScalarMap| HostTensor::new(vec![1, m.height, m.width], m.data.clone());
-                // The analysis reads a head's logits back through σ: store logit(p).
-                let logit = |m: &crate::dynamic::ScalarMap| {
-                    HostTensor::new(vec![1, m.height, m.width], m.data.iter().map(|&q| { let q = q.clamp(1e-6, 1.0 - 1e-6); (q / (1.0 - q)).ln() }).collect())
-                };
-                Ok(Prediction {
-                    view1: view(p.i)?,
-                    view2: view(p.j)?,
-                    pts3d1: pts(&pp.pts1)?,
-                    conf1: map(&pp.conf1)?,
-                    pts3d2: pts(&pp.pts2)?,
-                    conf2: map(&pp.conf2)?,
-                    dyn_logit1: pp.dyn_prob1.as_ref().map(logit).transpose()?,
-                    dyn_logit2: pp.dyn_prob2.as_ref().map(logit).transpose()?,
-                    attention: None,
-                    attn_rows: Default::default(),
-                })
-            }
+            PairSource::Points(pp) => crate::scene::pairs::pair_prediction(&self.scene.frames, p.i, p.j, pp),
         }
     }
 

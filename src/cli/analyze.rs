@@ -2,8 +2,9 @@
 //! prediction (and its reverse run), written to a folder.
 //!
 //! Writes `analysis.json` (`focal1`, `focal2` with both orders, `T_21` as 4×4 rows mapping
-//! view-2 camera coordinates to view-1 camera coordinates, `pnp_inliers`, plus the settings and
-//! mask sizes), `flow_21.flo`, `dynamic_mask_2.png` and `unmatched_mask_2.png` (view-2 pixels
+//! view-2 camera coordinates to view-1 camera coordinates, `pnp_inliers`, `reverse_scale` (the
+//! factor that brought the reverse run to the forward run's scale), the thresholds asked for
+//! (`tau`, `t`) and applied after the noise floor (`tau_applied_1/2`, `t_applied`), mask sizes), `flow_21.flo`, `dynamic_mask_2.png` and `unmatched_mask_2.png` (view-2 pixels
 //! with no counterpart in view 1, left out of the dynamic mask); with both orders also
 //! `flow_12.flo`, `dynamic_mask_1.png`, `unmatched_mask_1.png`, `occlusion_mask_1.png`,
 //! `occlusion_mask_2.png`. Flow pictures
@@ -122,6 +123,8 @@ pub fn write_outputs(dir: &Path, a: &Analysis) -> anyhow::Result<()> {
         "pnp_ok": g.pnp_ok,
         "tau": m.tau,
         "t": m.t,
+        "tau_applied_2": m.tau2,
+        "t_applied": m.t_applied,
         "size1": [g.size1.0, g.size1.1],
         "size2": [g.size2.0, g.size2.1],
         "dynamic_pixels_2": m.dyn2.count(),
@@ -129,6 +132,10 @@ pub fn write_outputs(dir: &Path, a: &Analysis) -> anyhow::Result<()> {
     });
     if let Some(f2) = g.focal2 {
         json["focal2"] = f2.into();
+        json["tau_applied_1"] = m.tau1.into();
+    }
+    if let Some(s) = g.reverse_scale {
+        json["reverse_scale"] = s.into();
     }
     write_flo(&dir.join("flow_21.flo"), &g.flow_21)?;
     write_rgb_png(&dir.join("flow_21.png"), g.size2.0, g.size2.1, &flow_to_rgb(&g.flow_21, None))?;

@@ -7,13 +7,35 @@
 //! [`Geometry::masks`] then thresholds those errors with τ and t, cheaply enough for sliders.
 //!
 //! * focal1 from `X^{1,1}`. With the reverse run, focal2 from its own `X^{2,2}`; otherwise view 2
-//!   shares focal1 (at its own principal point `(W2/2, H2/2)`).
+//!   shares focal1 (at its own principal point `(W2/2, H2/2)`). Each run's quantities use that
+//!   run's own focal for both cameras (the forward PnP and view 2's camera flow focal1, the
+//!   reverse run's pose and flows focal2): a network's focal error differs from pass to pass, and
+//!   mixing two passes' focals in one projection leaves a radial flow error of (ε₁ − ε₂)·r, pixels
+//!   at the image edges. Upstream's PairViewer runs PnP with each view's own focal instead.
 //! * PnP: view-2 pixels whose confidence exceeds `conf_threshold` (with the reverse run, the larger
 //!   of `conf2` and the reverse `conf1`, as upstream's per-image max over edges). Fewer than 5
 //!   such pixels or no model → identity pose, 0 inliers (upstream's failure behaviour), `pnp_ok` false.
-//! * D1 = z of `X^{1,1}`; D2 = z of `X^{2,2}` from the reverse run, else z of `T_21⁻¹ · X^{2,1}`.
+//! * D1 = z of `X^{1,1}`; D2 = z of `X^{2,2}` from the reverse run brought to the forward run's
+//!   scale, else z of `T_21⁻¹ · X^{2,1}`.
+//!
+//! # One scale for two passes
+//! A DUSt3R-family network normalises each forward pass on its own, so the reverse run comes at an
+//! unknown scale of its own. Everything that combines the two runs goes through D2 (the camera
+//! flow of view 2 through the forward `T_21`), so D2 is rescaled by `s` = the median over view-2
+//! pixels that are PnP inliers (static, consistent with `T_21`) and confident in the reverse run of
+//! `z(T_12 · X^{2,1}) / z(X^{2,2})` — the same pixel's depth in camera 2 from each pass
+//! ([`Geometry::reverse_scale`]). The rest is scale-free by construction: nearest-neighbour flows
+//! and point spacings within one run, Weiszfeld focals and relative depth margins. So the analysis
+//! is invariant to a positive scale of either run (tested). It is not invariant to a rigid motion
+//! of the reverse run's frame, and cannot be: that frame is camera 2's by the network's
+//! definition, and focal2 and D2 are read from it.
 //! * flow_21 = pointmap flow of `X^{2,1}` against `X^{1,1}`; flow_12 (reverse run only) of the
-//!   reverse `X^{1,2}` against `X^{2,2}`.
+//!   reverse `X^{1,2}` against `X^{2,2}`, moved into the forward run's relative pose: each run
+//!   places its view 2 with a rigid error of its own (a fraction of a degree is a pixel or two of
+//!   flow), so flow_12 gets the difference of D1's camera flow through the forward `T_12` and
+//!   through the reverse run's own pose (PnP of `X^{1,2}` against view-1 pixels, translation at
+//!   the forward scale). Static pixels then agree with the forward run, moving ones keep their
+//!   motion, and the forward–backward check and view 1's dynamic error compare like with like.
 //! * Dynamic masks: view 2 compares flow_21 with the camera flow of D2 through `T_21`; view 1
 //!   (reverse run only) flow_12 with the camera flow of D1 through `T_12`. Occlusion masks need
 //!   both flows; with them, occluded pixels are left out of the dynamic masks.
@@ -27,9 +49,9 @@
 use nalgebra::{Isometry3, Point3};
 
 use super::camera::{Intrinsics, PnpParams, correspondences, focal_weiszfeld, pnp_ransac};
-use super::map::{FlowMap, Map, Mask, PointMap, ScalarMap};
+use super::map::{FlowMap, Map, Mask, PointMap, ScalarMap, is_finite2};
 use super::flow::pointmap_matches;
-use super::masks::{camera_flow, dynamic_error, fb_error, match_gap, point_spacing, threshold, unmatched_mask};
+use super::masks::{camera_flow, denoise_rays, dynamic_error, fb_error, match_gap, point_spacing, threshold, unmatched_mask, unseen_mask};
 use crate::error::{Error, Result};
 use crate::prediction::Prediction;
 
@@ -119,6 +141,9 @@ pub struct Geometry {
     pub focal1: f64,
     /// From the reverse run's own pointmap; `None` with one order (view 2 then uses focal1).
     pub focal2: Option<f64>,
+    /// The factor that brings the reverse run to the forward run's scale (module doc); `None`
+    /// with one order, or when no pixel could measure it (then 1 is used).
+    pub reverse_scale: Option<f64>,
     pub k1: Intrinsics,
     pub k2: Intrinsics,
     /// View-2 camera → view-1 camera (pointmap units).
@@ -151,6 +176,10 @@ pub struct Geometry {
     pub gap2: ScalarMap,
     /// The same for view 1's pixels in view 2 (reverse run only).
     pub gap1: Option<ScalarMap>,
+    /// View-2 pixels whose point camera 1 cannot see ([`super::masks::unseen_mask`]).
+    pub unseen2: Mask,
+    /// The same for view 1's pixels in camera 2 (reverse run only).
+    pub unseen1: Option<Mask>,
     /// View-2 pixels with no counterpart in view 1 (left out of the dynamic mask).
     pub unmatched2: Mask,
     /// View-1 pixels with no counterpart in view 2 (reverse run only).
@@ -158,13 +187,108 @@ pub struct Geometry {
     /// σ(dynamic-head logits), when the checkpoint has the head.
     pub dyn_prob1: Option<ScalarMap>,
     pub dyn_prob2: Option<ScalarMap>,
+    /// Per pixel the higher confidence of the two runs (the forward run's alone with one order).
+    pub conf_view1: ScalarMap,
+    pub conf_view2: ScalarMap,
+    /// The pointmaps' own noise ([`Noise`]), which raises τ and t where they are below it.
+    pub noise: Noise,
+}
+
+/// How far the flows of this pair are off when nothing moves, as a function of confidence: for
+/// each error map (the dynamic error of each view, the forward–backward error of each view) the
+/// median error of matched pixels in each of [`NOISE_BINS`] confidence bins of equal size. Most
+/// pixels of every bin are static and seen in both views, so the medians measure the pointmaps'
+/// noise (depth noise, pose error, nearest-neighbour jitter) where the network is that confident,
+/// not the motion or the occlusion; a network's noise grows as its confidence falls, so one
+/// median for the whole image would be too strict where it is unsure and too lax where it is sure.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Noise {
+    pub dyn1: Option<NoiseCurve>,
+    pub dyn2: Option<NoiseCurve>,
+    pub fb1: Option<NoiseCurve>,
+    pub fb2: Option<NoiseCurve>,
+}
+
+/// The number of confidence bins of a [`NoiseCurve`].
+pub const NOISE_BINS: usize = 8;
+
+/// A threshold is at least this many times the noise median: for an error whose norm is roughly
+/// Rayleigh-distributed, the median is 1.18 σ, and 3 medians leave ~0.4 % of static pixels above.
+pub const NOISE_FACTOR: f32 = 3.0;
+
+/// Median error per confidence bin (see [`Noise`]).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct NoiseCurve {
+    /// The highest confidence of each bin but the last, ascending.
+    pub upper: Vec<f32>,
+    /// The median error of each bin, pixels.
+    pub median: Vec<f32>,
+    /// The median over all measured pixels, pixels.
+    pub overall: f32,
+}
+
+impl NoiseCurve {
+    /// From the pixels `keep` selects where `error` is finite; `None` without any.
+    fn measure(error: &ScalarMap, conf: &ScalarMap, keep: impl Fn(usize) -> bool) -> Option<Self> {
+        let mut v: Vec<(f32, f32)> = (0..error.data.len())
+            .filter(|&i| error.data[i].is_finite() && conf.data[i].is_finite() && keep(i))
+            .map(|i| (conf.data[i], error.data[i]))
+            .collect();
+        if v.is_empty() {
+            return None;
+        }
+        let median = |e: &mut Vec<f32>| {
+            let mid = e.len() / 2;
+            *e.select_nth_unstable_by(mid, f32::total_cmp).1
+        };
+        let overall = median(&mut v.iter().map(|p| p.1).collect());
+        v.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let bins = NOISE_BINS.min(v.len());
+        let (mut upper, mut medians) = (Vec::with_capacity(bins), Vec::with_capacity(bins));
+        for b in 0..bins {
+            let bin = &v[b * v.len() / bins..(b + 1) * v.len() / bins];
+            medians.push(median(&mut bin.iter().map(|p| p.1).collect()));
+            if b + 1 < bins {
+                upper.push(bin[bin.len() - 1].0);
+            }
+        }
+        Some(Self { upper, median: medians, overall })
+    }
+
+    /// The noise at confidence `conf`.
+    pub fn at(&self, conf: f32) -> f32 {
+        self.median[self.upper.partition_point(|&u| u < conf)]
+    }
+}
+
+/// `error > max(value, NOISE_FACTOR · noise(conf))` per pixel (NaN is never above).
+fn threshold_with_noise(error: &ScalarMap, value: f32, noise: Option<&NoiseCurve>, conf: &ScalarMap) -> Mask {
+    match noise {
+        Some(n) => Map {
+            width: error.width,
+            height: error.height,
+            data: error.data.iter().zip(&conf.data).map(|(&e, &c)| e > value.max(NOISE_FACTOR * n.at(c))).collect(),
+        },
+        None => threshold(error, value),
+    }
+}
+
+/// The threshold a pixel of the view's median noise meets.
+fn typical(value: f32, noise: Option<&NoiseCurve>) -> f32 {
+    noise.map_or(value, |n| value.max(NOISE_FACTOR * n.overall))
 }
 
 /// Masks at one (τ, t).
 #[derive(Clone, Debug)]
 pub struct Masks {
+    /// The thresholds asked for.
     pub tau: f32,
     pub t: f32,
+    /// The thresholds a pixel of typical noise meets: τ per view and t, each raised to
+    /// [`NOISE_FACTOR`] × the view's overall noise median (per pixel, its confidence bin's).
+    pub tau1: f32,
+    pub tau2: f32,
+    pub t_applied: f32,
     /// View 1 dynamic (reverse run only).
     pub dyn1: Option<Mask>,
     pub dyn2: Mask,
@@ -201,6 +325,29 @@ fn transform_map(points: &PointMap, pose: &Isometry3<f64>) -> PointMap {
     })
 }
 
+/// Median of `forward / reverse` depth of the same view-2 pixels over PnP inliers confident in the
+/// reverse run (all confident pixels when PnP found none); `None` without such a pixel.
+fn reverse_scale(forward: &ScalarMap, reverse: &ScalarMap, inliers: &Mask, reverse_conf: &ScalarMap, conf_threshold: f32) -> Option<f64> {
+    let ratios = |use_inliers: bool| -> Vec<f64> {
+        (0..forward.data.len())
+            .filter(|&i| (!use_inliers || inliers.data[i]) && reverse_conf.data[i] > conf_threshold)
+            .filter_map(|i| {
+                let (f, r) = (forward.data[i] as f64, reverse.data[i] as f64);
+                (f.is_finite() && r.is_finite() && f > 0.0 && r > 0.0).then(|| f / r)
+            })
+            .collect()
+    };
+    let mut r = ratios(true);
+    if r.is_empty() {
+        r = ratios(false);
+    }
+    if r.is_empty() {
+        return None;
+    }
+    let mid = r.len() / 2;
+    Some(*r.select_nth_unstable_by(mid, f64::total_cmp).1)
+}
+
 impl Geometry {
     /// The expensive part; of `params` it uses `conf_threshold`, `subpixel_flow` and `unmatched_gap`.
     pub fn new(fwd: &PairPoints, rev: Option<&PairPoints>, params: &AnalyzeParams) -> Result<Self> {
@@ -226,13 +373,16 @@ impl Geometry {
         };
         let k1 = Intrinsics::upstream(focal1, size1.0, size1.1);
         let k2 = Intrinsics::upstream(focal2.unwrap_or(focal1), size2.0, size2.1);
+        // Each run's own focal for the quantities of that run (module doc).
+        let k2_fwd = Intrinsics::upstream(focal1, size2.0, size2.1);
+        let k1_rev = Intrinsics::upstream(focal2.unwrap_or(focal1), size1.0, size1.1);
 
         let keep: Vec<bool> = match rev {
             Some(r) => fwd.conf2.data.iter().zip(&r.conf1.data).map(|(&a, &b)| a.max(b) > conf_threshold).collect(),
             None => fwd.conf2.data.iter().map(|&c| c > conf_threshold).collect(),
         };
         let (world, pixels, idx) = correspondences(&fwd.pts2, Some(&keep));
-        let pnp = pnp_ransac(&world, &pixels, &k2, &PnpParams::default());
+        let pnp = pnp_ransac(&world, &pixels, &k2_fwd, &PnpParams::default());
         let mut inliers2 = Map::filled(size2.0, size2.1, false);
         let (t_21, pnp_ok, pnp_inliers) = match &pnp {
             Some(r) => {
@@ -246,31 +396,79 @@ impl Geometry {
         let t_12 = t_21.inverse();
 
         let depth1 = fwd.pts1.z();
-        let depth2 = match rev {
-            Some(r) => r.pts1.z(),
-            None => transform_map(&fwd.pts2, &t_12).z(),
-        };
-        let matches_21 = pointmap_matches(&fwd.pts2, &fwd.pts1, params.subpixel_flow);
-        let matches_12 = rev.map(|r| pointmap_matches(&r.pts2, &r.pts1, params.subpixel_flow));
-        let gap2 = match_gap(&matches_21, &point_spacing(&fwd.pts1));
-        let unmatched2 = unmatched_mask(&fwd.pts2, &gap2, &fwd.pts1, &k1, params.unmatched_gap)?;
-        let (gap1, unmatched1) = match (rev, &matches_12) {
-            (Some(r), Some(m)) => {
-                let gap = match_gap(m, &point_spacing(&r.pts1));
-                let unmatched = unmatched_mask(&r.pts2, &gap, &r.pts1, &k2, params.unmatched_gap)?;
-                (Some(gap), Some(unmatched))
+        let forward_depth2 = transform_map(&fwd.pts2, &t_12).z();
+        let (depth2, reverse_scale) = match rev {
+            Some(r) => {
+                let s = reverse_scale(&forward_depth2, &r.pts1.z(), &inliers2, &r.conf1, conf_threshold);
+                (r.pts1.map(|p| p[2] * s.unwrap_or(1.0) as f32), s)
             }
-            _ => (None, None),
+            None => (forward_depth2, None),
+        };
+        let (f1, f2) = (denoise_rays(&fwd.pts1), denoise_rays(&fwd.pts2));
+        let r12 = rev.map(|r| (denoise_rays(&r.pts1), denoise_rays(&r.pts2)));
+        let matches_21 = pointmap_matches(&f2, &f1, params.subpixel_flow);
+        let matches_12 = r12.as_ref().map(|(r1, r2)| pointmap_matches(r2, r1, params.subpixel_flow));
+        let gap2 = match_gap(&matches_21, &point_spacing(&f1));
+        let unseen2 = unseen_mask(&f2, &f1, &k1);
+        let unmatched2 = unmatched_mask(&gap2, &unseen2, params.unmatched_gap)?;
+        let (gap1, unseen1, unmatched1) = match (&r12, &matches_12) {
+            (Some((r1, r2)), Some(m)) => {
+                let gap = match_gap(m, &point_spacing(r1));
+                let unseen = unseen_mask(r2, r1, &k2);
+                let unmatched = unmatched_mask(&gap, &unseen, params.unmatched_gap)?;
+                (Some(gap), Some(unseen), Some(unmatched))
+            }
+            _ => (None, None, None),
         };
         let flow_21 = matches_21.flow;
-        let flow_12 = matches_12.map(|m| m.flow);
-        let cam_flow_21 = camera_flow(&depth2, &k2, &k1, &t_21);
-        let cam_flow_12 = camera_flow(&depth1, &k1, &k2, &t_12);
+        let cam_flow_21 = camera_flow(&depth2, &k2_fwd, &k1, &t_21);
+        let cam_flow_12 = camera_flow(&depth1, &k1, &k2_fwd, &t_12);
+        let conf1: Vec<bool> = match rev {
+            Some(r) => fwd.conf1.data.iter().zip(&r.conf2.data).map(|(&a, &b)| a.max(b) > conf_threshold).collect(),
+            None => fwd.conf1.data.iter().map(|&c| c > conf_threshold).collect(),
+        };
+        // The reverse flow moved into the forward run's relative pose (module doc).
+        let flow_12 = match (rev, matches_12) {
+            (Some(r), Some(m)) => {
+                let (world, pixels, _) = correspondences(&r.pts2, Some(&conf1));
+                Some(match pnp_ransac(&world, &pixels, &k1_rev, &PnpParams::default()) {
+                    Some(p) => {
+                        // PnP of camera-2 points against view-1 pixels: camera 2 → camera 1.
+                        let mut t_21_rev = p.world_to_cam;
+                        t_21_rev.translation.vector *= reverse_scale.unwrap_or(1.0);
+                        let t_12_rev = t_21_rev.inverse();
+                        let own = camera_flow(&depth1, &k1_rev, &k2, &t_12_rev);
+                        let data = m.flow.data.iter().zip(&cam_flow_12.data).zip(&own.data);
+                        let data = data.map(|((f, c), o)| if is_finite2(o) && is_finite2(c) { [f[0] + c[0] - o[0], f[1] + c[1] - o[1]] } else { *f });
+                        Map { width: m.flow.width, height: m.flow.height, data: data.collect() }
+                    }
+                    None => m.flow,
+                })
+            }
+            _ => None,
+        };
         let dyn_err2 = dynamic_error(&cam_flow_21, &flow_21)?;
         let dyn_err1 = flow_12.as_ref().map(|f| dynamic_error(&cam_flow_12, f)).transpose()?;
         let (fb_err1, fb_err2) = match &flow_12 {
             Some(f) => (Some(fb_error(f, &flow_21)), Some(fb_error(&flow_21, f))),
             None => (None, None),
+        };
+        let conf_view1 = match rev {
+            Some(r) => fwd.conf1.data.iter().zip(&r.conf2.data).map(|(&a, &b)| a.max(b)).collect(),
+            None => fwd.conf1.data.clone(),
+        };
+        let conf_view1 = Map { width: size1.0, height: size1.1, data: conf_view1 };
+        let conf_view2 = match rev {
+            Some(r) => fwd.conf2.data.iter().zip(&r.conf1.data).map(|(&a, &b)| a.max(b)).collect(),
+            None => fwd.conf2.data.clone(),
+        };
+        let conf_view2 = Map { width: size2.0, height: size2.1, data: conf_view2 };
+        let matched1 = |i: usize| !unmatched1.as_ref().is_some_and(|u| u.data[i]);
+        let noise = Noise {
+            dyn1: dyn_err1.as_ref().and_then(|e| NoiseCurve::measure(e, &conf_view1, matched1)),
+            dyn2: NoiseCurve::measure(&dyn_err2, &conf_view2, |i| !unmatched2.data[i]),
+            fb1: fb_err1.as_ref().and_then(|e| NoiseCurve::measure(e, &conf_view1, matched1)),
+            fb2: fb_err2.as_ref().and_then(|e| NoiseCurve::measure(e, &conf_view2, |i| !unmatched2.data[i])),
         };
         let dyn_prob1 = fwd.dyn_prob1.clone().or_else(|| rev.and_then(|r| r.dyn_prob2.clone()));
         let dyn_prob2 = fwd.dyn_prob2.clone().or_else(|| rev.and_then(|r| r.dyn_prob1.clone()));
@@ -279,6 +477,7 @@ impl Geometry {
             size2,
             focal1,
             focal2,
+            reverse_scale,
             k1,
             k2,
             t_21,
@@ -298,10 +497,15 @@ impl Geometry {
             fb_err2,
             gap2,
             gap1,
+            unseen2,
+            unseen1,
             unmatched2,
             unmatched1,
             dyn_prob1,
             dyn_prob2,
+            conf_view1,
+            conf_view2,
+            noise,
         })
     }
 
@@ -310,15 +514,27 @@ impl Geometry {
         self.t_21.inverse()
     }
 
-    /// Masks at dynamic threshold `tau` and occlusion threshold `t` (pixels). The dynamic masks
+    /// Masks at dynamic threshold `tau` and occlusion threshold `t` (pixels; both raised to the
+    /// pair's noise, [`Noise`]). Occluded: the forward–backward check fails and the other camera
+    /// cannot see the point ([`super::masks::unseen_mask`]). The dynamic masks
     /// leave out unmatched pixels and, with both orders, occluded ones: a point hidden in the
     /// other view has no true match, and its pointmap flow (to the nearest visible point) says
     /// nothing about its motion.
     pub fn masks(&self, tau: f32, t: f32) -> Masks {
-        let occ1 = self.fb_err1.as_ref().map(|e| threshold(e, t));
-        let occ2 = self.fb_err2.as_ref().map(|e| threshold(e, t));
-        let visible_dynamic = |err: &ScalarMap, unmatched: Option<&Mask>, occ: Option<&Mask>| {
-            let mut m = threshold(err, tau);
+        let n = &self.noise;
+        let (tau1, tau2) = (typical(tau, n.dyn1.as_ref()), typical(tau, n.dyn2.as_ref()));
+        let t_applied = typical(t, n.fb2.as_ref());
+        let and = |mut m: Mask, unseen: &Mask| {
+            m.data.iter_mut().zip(&unseen.data).for_each(|(o, &u)| *o &= u);
+            m
+        };
+        let occ1 = match (&self.fb_err1, &self.unseen1) {
+            (Some(e), Some(u)) => Some(and(threshold_with_noise(e, t, n.fb1.as_ref(), &self.conf_view1), u)),
+            _ => None,
+        };
+        let occ2 = self.fb_err2.as_ref().map(|e| and(threshold_with_noise(e, t, n.fb2.as_ref(), &self.conf_view2), &self.unseen2));
+        let visible_dynamic = |err: &ScalarMap, noise: Option<&NoiseCurve>, conf: &ScalarMap, unmatched: Option<&Mask>, occ: Option<&Mask>| {
+            let mut m = threshold_with_noise(err, tau, noise, conf);
             for o in [unmatched, occ].into_iter().flatten() {
                 m.data.iter_mut().zip(&o.data).for_each(|(d, &o)| *d &= !o);
             }
@@ -327,8 +543,11 @@ impl Geometry {
         Masks {
             tau,
             t,
-            dyn1: self.dyn_err1.as_ref().map(|e| visible_dynamic(e, self.unmatched1.as_ref(), occ1.as_ref())),
-            dyn2: visible_dynamic(&self.dyn_err2, Some(&self.unmatched2), occ2.as_ref()),
+            tau1,
+            tau2,
+            t_applied,
+            dyn1: self.dyn_err1.as_ref().map(|e| visible_dynamic(e, n.dyn1.as_ref(), &self.conf_view1, self.unmatched1.as_ref(), occ1.as_ref())),
+            dyn2: visible_dynamic(&self.dyn_err2, n.dyn2.as_ref(), &self.conf_view2, Some(&self.unmatched2), occ2.as_ref()),
             occ1,
             occ2,
         }

@@ -7,7 +7,9 @@
 //!   whose depth or flow is unknown are not dynamic.
 //! * Occlusion mask (forward–backward check): `p' = p + f(p)`, `p'' = p' + b(p')` with `b`
 //!   sampled bilinearly, occluded when `‖p'' − p‖ > t`, when `p'` leaves the other image or when
-//!   either flow is unknown there.
+//!   either flow is unknown there. On a network's pointmaps the analysis also asks the geometry
+//!   ([`unseen_mask`]): flows that disagree by a few pixels are what noise makes too, so a pixel
+//!   is occluded only where the other camera cannot see its point as well.
 //! * Unmatched mask (one order is enough): a query pixel whose point `X` (in the target's frame)
 //!   has no counterpart among the target's points. With both orders the occlusion mask finds
 //!   such pixels; with one there is only `X` and its nearest target point, which for a pixel
@@ -155,26 +157,61 @@ pub fn match_gap(matches: &PointmapMatches, target_spacing: &ScalarMap) -> Scala
     }
 }
 
-/// Query pixels with no counterpart in the target view (module doc): `gap` (from [`match_gap`])
-/// above `max_gap`, and the query point outside the target image or behind `targets`' surface
-/// at the pixel it projects to through `k_target`.
-pub fn unmatched_mask(queries: &PointMap, gap: &ScalarMap, targets: &PointMap, k_target: &Intrinsics, max_gap: f32) -> Result<Mask> {
-    queries.check_size(gap, "unmatched mask: query points vs gaps")?;
+/// Query points the target camera cannot see: projected through `k_target` they fall outside
+/// the target image, or behind `targets`' surface at that pixel by more than [`BEHIND_MARGIN`].
+/// A pixel with no target point there is not behind anything (the target saw nothing, as if
+/// infinitely far).
+pub fn unseen_mask(queries: &PointMap, targets: &PointMap, k_target: &Intrinsics) -> Mask {
     let (tw, th) = (targets.width, targets.height);
-    let unseen = |p: &[f32; 3]| {
+    queries.map(|p| {
+        if !is_finite3(p) {
+            return false;
+        }
         let Some(q) = k_target.project(&nalgebra::Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)) else { return true };
         let (x, y) = (q.x as f32, q.y as f32);
         if !inside(tw, th, x, y) {
             return true;
         }
         let (px, py) = ((x.round().max(0.0) as usize).min(tw - 1), (y.round().max(0.0) as usize).min(th - 1));
-        // No target point there: the target saw nothing, as if infinitely far: not behind.
         let d = targets.get(px, py)[2];
         d.is_finite() && d > 0.0 && p[2] > d * (1.0 + BEHIND_MARGIN)
-    };
-    Ok(Map {
-        width: queries.width,
-        height: queries.height,
-        data: queries.data.iter().zip(&gap.data).map(|(p, &g)| g > max_gap && unseen(p)).collect(),
     })
 }
+
+/// Query pixels with no counterpart in the target view (module doc): `gap` (from [`match_gap`])
+/// above `max_gap`, and unseen by the target camera ([`unseen_mask`]).
+pub fn unmatched_mask(gap: &ScalarMap, unseen: &Mask, max_gap: f32) -> Result<Mask> {
+    unseen.check_size(gap, "unmatched mask: unseen pixels vs gaps")?;
+    Ok(Map { width: gap.width, height: gap.height, data: gap.data.iter().zip(&unseen.data).map(|(&g, &u)| g > max_gap && u).collect() })
+}
+
+/// Half-width of the window of [`denoise_rays`]: 5×5 pixels.
+pub const DENOISE_RADIUS: usize = 2;
+
+/// Each point moved along its ray to the median distance of the finite points in its
+/// `(2r+1)²` window (r = [`DENOISE_RADIUS`]). A network's depth noise is mostly along the ray, and
+/// nearest-neighbour matching between two noisy pointmaps turns it into pixels of flow jitter;
+/// the median takes most of it out while keeping depth edges where they are (the window's
+/// majority side wins). Directions, and so the pixel each point projects to, are kept.
+pub fn denoise_rays(points: &PointMap) -> PointMap {
+    let (w, h) = (points.width, points.height);
+    let norm = |p: &[f32; 3]| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+    let lengths: Vec<f32> = points.data.iter().map(|p| if is_finite3(p) { norm(p) } else { f32::NAN }).collect();
+    let r = DENOISE_RADIUS;
+    let mut window = Vec::with_capacity((2 * r + 1) * (2 * r + 1));
+    Map::from_fn(w, h, |x, y| {
+        let p = *points.get(x, y);
+        let len = lengths[y * w + x];
+        if !(len.is_finite() && len > 0.0) {
+            return p;
+        }
+        window.clear();
+        for v in y.saturating_sub(r)..(y + r + 1).min(h) {
+            window.extend(lengths[v * w + x.saturating_sub(r)..v * w + (x + r + 1).min(w)].iter().copied().filter(|l| l.is_finite()));
+        }
+        let mid = window.len() / 2;
+        let m = *window.select_nth_unstable_by(mid, f32::total_cmp).1;
+        p.map(|c| c * (m / len))
+    })
+}
+

@@ -5,8 +5,9 @@
 //! [`Aligner::new`] runs the initialisation ([`super::init`]); [`Aligner::run`] the optimisation
 //! ([`super::optimize`] over [`super::loss`]); [`Aligner::scene`] reads the result off at any time.
 //! With dynamic masks the excluded pixels get no gradient, so their depth is set from the frame's
-//! own prediction instead: from its best pair as view 1 (by `mean(conf_i)·mean(conf_j)`), the
-//! prediction's z times that pair's aligned scale (view 1's points are at view 1's time).
+//! own predictions instead: the median over the pairs where it is view 1 of the prediction's z
+//! times that pair's aligned scale (view 1's points are at view 1's time; the median keeps one
+//! pass's outlier out).
 
 use std::sync::atomic::AtomicBool;
 
@@ -119,7 +120,8 @@ impl<'a> Aligner<'a> {
         }
         let exclude = dynamic.as_deref();
         let tree = spanning_tree(pairs, exclude, &opts.init);
-        let params = init_params(pairs, &tree, exclude, opts.poses.as_deref(), opts.base_scale);
+        let mut warnings = tree.warnings.clone();
+        let params = init_params(pairs, &tree, exclude, opts.poses.as_deref(), opts.base_scale, &mut warnings);
         let problem = Problem::new(pairs, exclude);
         let layout = &params.layout;
         let mut trainable = vec![true; layout.len];
@@ -136,7 +138,7 @@ impl<'a> Aligner<'a> {
                 block[field::PP..field::PP + 2].fill(false);
             }
         }
-        Ok(Self { pairs, problem, params, trainable, dynamic, opts: opts.clone(), warnings: tree.warnings })
+        Ok(Self { pairs, problem, params, trainable, dynamic, opts: opts.clone(), warnings })
     }
 
     /// The loss at the current parameters.
@@ -182,19 +184,18 @@ impl<'a> Aligner<'a> {
             .collect();
         if let Some(dynamic) = &self.dynamic {
             let edges = self.params.edges();
-            let score = |e: usize| {
-                let p = &self.pairs.pairs[e].points;
-                let m = |c: &ScalarMap| c.data.iter().map(|&v| v as f64).sum::<f64>() / c.data.len().max(1) as f64;
-                m(&p.conf1) * m(&p.conf2)
-            };
+            let mut zs = Vec::new();
             for f in 0..n {
-                let best = (0..self.pairs.pairs.len()).filter(|&e| self.pairs.pairs[e].i == f).max_by(|&a, &b| score(a).total_cmp(&score(b)).then(b.cmp(&a)));
-                let Some(e) = best else { continue };
-                let s = edges[e].scale as f32;
-                let own = &self.pairs.pairs[e].points.pts1;
+                let own: Vec<usize> = (0..self.pairs.pairs.len()).filter(|&e| self.pairs.pairs[e].i == f).collect();
                 for (k, d) in depth[f].data.iter_mut().enumerate() {
-                    if dynamic[f].data[k] {
-                        *d = own.data[k][2] * s;
+                    if !dynamic[f].data[k] {
+                        continue;
+                    }
+                    zs.clear();
+                    zs.extend(own.iter().map(|&e| self.pairs.pairs[e].points.pts1.data[k][2] * edges[e].scale as f32).filter(|z| z.is_finite() && *z > 0.0));
+                    if !zs.is_empty() {
+                        let mid = zs.len() / 2;
+                        *d = *zs.select_nth_unstable_by(mid, f32::total_cmp).1;
                     }
                 }
             }

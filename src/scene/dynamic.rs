@@ -1,50 +1,83 @@
-//! Per-frame dynamic masks of a sequence from the pairwise dynamic analysis of consecutive frames
-//! (`crate::dynamic::analysis`): for frames k and k+1 the pair (k, k+1) and, when predicted, its
-//! reverse (k+1, k) give both frames' masks (with one order, view 2's only). A frame's mask is the
-//! union over its neighbours of the pixels whose dynamic error (pointmap flow against camera flow)
-//! exceeds τ — occluded pixels included, unlike the pair analysis's masks — plus the pixels a dynamic-mask head (when the checkpoint has one)
-//! puts above ½ in any pair. Leaving too many pixels out of the alignment costs little; keeping a
-//! moving one bends the trajectory.
+//! Per-frame dynamic masks of a sequence from the pairwise dynamic analysis
+//! (`crate::dynamic::analysis`) of **every pair of the scene graph**, not only of consecutive
+//! frames: a pair k frames apart sees k times an object's per-frame motion, so wide pairs find slow
+//! objects that neighbours miss.
+//!
+//! The rule:
+//! * Each unordered pair {a, b} of the graph is analysed once, the order with a < b as the forward
+//!   run and the other order, when predicted, as its reverse (the analysis brings the two passes to
+//!   one scale). It gives frame b's dynamic mask, and frame a's when the reverse exists. Its
+//!   thresholds are the analysis's: τ raised to the pair's own noise ([`crate::dynamic::analysis::Noise`]).
+//! * A pixel counts in a pair only where that pair can judge it: its flow and camera flow are
+//!   known, it is matched, and (with both orders) not occluded.
+//! * A frame's pixel is dynamic when the pairs that judge it say so with at least half of their
+//!   weight, each pair weighted by its frame gap |a − b| (wider pairs see more of the motion, and
+//!   are more often right about it). With consecutive pairs only, each frame has two equal voters
+//!   and one is enough: the union over its neighbours.
+//! * Pixels that a dynamic-mask head (when the checkpoint has one) puts above ½ in any pair are
+//!   dynamic too.
+//!
+//! Leaving a few too many pixels out of the alignment costs little; keeping a moving one bends
+//! the trajectory and leaves ghosts in the static cloud.
+
+use std::collections::BTreeSet;
 
 use super::pairs::PairSet;
-use crate::dynamic::analysis::{AnalyzeParams, Geometry};
 use crate::dynamic::Mask;
-use crate::dynamic::masks::threshold;
+use crate::dynamic::analysis::{AnalyzeParams, Geometry};
 
-/// The masks and a note per consecutive pair the analysis could not use.
+/// The masks and a note per pair the analysis could not use.
 pub fn dynamic_masks(pairs: &PairSet, params: &AnalyzeParams) -> (Vec<Mask>, Vec<String>) {
-    let mut masks: Vec<Mask> = pairs.frames.iter().map(|f| Mask::filled(f.width, f.height, false)).collect();
+    let sizes: Vec<usize> = pairs.frames.iter().map(|f| f.width * f.height).collect();
+    let mut votes: Vec<Vec<f32>> = sizes.iter().map(|&n| vec![0.0; n]).collect();
+    let mut weight: Vec<Vec<f32>> = votes.clone();
     let mut notes = Vec::new();
-    let union = |m: &mut Mask, add: &Mask| m.data.iter_mut().zip(&add.data).for_each(|(a, &b)| *a |= b);
-    for k in 0..pairs.num_frames().saturating_sub(1) {
-        let (fwd, rev) = (pairs.find(k, k + 1), pairs.find(k + 1, k));
-        // (first view's frame, second view's frame, forward pair, reverse pair)
-        let (a, b, f, r) = match (fwd, rev) {
-            (Some(f), r) => (k, k + 1, f, r),
-            (None, Some(r)) => (k + 1, k, r, None),
-            (None, None) => {
-                notes.push(format!("frames {k} and {}: no pair between them, no dynamic mask from it", k + 1));
-                continue;
-            }
+    let unordered: BTreeSet<(usize, usize)> = pairs.pairs.iter().map(|p| (p.i.min(p.j), p.i.max(p.j))).collect();
+    for (a, b) in unordered {
+        let (fwd, rev) = match (pairs.find(a, b), pairs.find(b, a)) {
+            (Some(f), r) => ((a, b, f), r),
+            (None, Some(r)) => ((b, a, r), None),
+            (None, None) => unreachable!("collected from the pairs"),
         };
-        let g = match Geometry::new(&pairs.pairs[f].points, r.map(|r| &pairs.pairs[r].points), params) {
+        let (v1, v2, f) = fwd;
+        let g = match Geometry::new(&pairs.pairs[f].points, rev.map(|r| &pairs.pairs[r].points), params) {
             Ok(g) => g,
             Err(e) => {
-                notes.push(format!("frames {a} and {b}: dynamic analysis failed ({e})"));
+                notes.push(format!("pair ({v1}, {v2}): dynamic analysis failed ({e})"));
                 continue;
             }
         };
         if !g.pnp_ok {
-            notes.push(format!("frames {a} and {b}: no relative pose (PnP failed), no dynamic mask from them"));
+            notes.push(format!("pair ({v1}, {v2}): no relative pose (PnP failed), no dynamic evidence from it"));
             continue;
         }
-        // The dynamic error alone, occluded pixels kept in: their flow says nothing, so they may
-        // come out dynamic, which only leaves a few more pixels out of the loss.
-        union(&mut masks[b], &threshold(&g.dyn_err2, params.tau));
-        if let Some(e1) = &g.dyn_err1 {
-            union(&mut masks[a], &threshold(e1, params.tau));
+        let m = g.masks(params.tau, params.t);
+        let gap = v1.abs_diff(v2) as f32;
+        let mut vote = |frame: usize, err: &crate::dynamic::ScalarMap, dynamic: &Mask, unmatched: &Mask, occluded: Option<&Mask>| {
+            for k in 0..err.data.len() {
+                if err.data[k].is_finite() && !unmatched.data[k] && !occluded.is_some_and(|o| o.data[k]) {
+                    weight[frame][k] += gap;
+                    if dynamic.data[k] {
+                        votes[frame][k] += gap;
+                    }
+                }
+            }
+        };
+        vote(v2, &g.dyn_err2, &m.dyn2, &g.unmatched2, m.occ2.as_ref());
+        if let (Some(e1), Some(d1), Some(u1)) = (&g.dyn_err1, &m.dyn1, &g.unmatched1) {
+            vote(v1, e1, d1, u1, m.occ1.as_ref());
         }
     }
+    let mut masks: Vec<Mask> = pairs
+        .frames
+        .iter()
+        .enumerate()
+        .map(|(n, f)| Mask {
+            width: f.width,
+            height: f.height,
+            data: votes[n].iter().zip(&weight[n]).map(|(&v, &w)| w > 0.0 && 2.0 * v >= w).collect(),
+        })
+        .collect();
     for p in &pairs.pairs {
         for (frame, prob) in [(p.i, &p.points.dyn_prob1), (p.j, &p.points.dyn_prob2)] {
             if let Some(prob) = prob {

@@ -16,7 +16,7 @@
 //! loss (dynamic) are left out of the registrations and PnP too. PnP is our EPnP + LM RANSAC
 //! (`dynamic::camera`), upstream's is OpenCV's SQPnP.
 
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 
 use super::pairs::PairSet;
 use super::params::{FOCAL_BREAK, Layout, Params, field};
@@ -276,6 +276,51 @@ pub fn align_poses(src: &[Isometry3<f64>], dst: &[Isometry3<f64>]) -> Option<Sim
     umeyama(&points(src), &points(dst), None)
 }
 
+/// Cameras whose centres spread less than this fraction of the scene's depth barely move (a
+/// camera turning in place): their centres fix no scale or translation, and a similarity fitted
+/// on them is noise (the estimate's centres are its noise; the known ones may coincide exactly).
+pub const MIN_CENTRE_SPREAD: f64 = 5e-3;
+
+/// The largest distance of a camera centre from the mean centre.
+fn centre_spread(poses: &[Isometry3<f64>]) -> f64 {
+    let mean = poses.iter().map(|p| p.translation.vector).sum::<Vector3<f64>>() / poses.len().max(1) as f64;
+    poses.iter().map(|p| (p.translation.vector - mean).norm()).fold(0.0, f64::max)
+}
+
+/// The rotation-only fit for known poses that barely move: the average of the rotations taking
+/// each estimated camera's orientation to the known one (quaternions averaged in one hemisphere),
+/// unit scale, and the translation that maps the mean estimated centre to the mean known one.
+fn align_rotations(src: &[Isometry3<f64>], dst: &[Isometry3<f64>]) -> Similarity {
+    let mut sum = nalgebra::Vector4::zeros();
+    let mut first: Option<nalgebra::Vector4<f64>> = None;
+    for (s, d) in src.iter().zip(dst) {
+        let q = (d.rotation * s.rotation.inverse()).into_inner().coords;
+        let q = match first {
+            Some(f) if f.dot(&q) < 0.0 => -q,
+            _ => q,
+        };
+        first.get_or_insert(q);
+        sum += q;
+    }
+    let rotation = UnitQuaternion::from_quaternion(nalgebra::Quaternion::from(sum));
+    let mean = |poses: &[Isometry3<f64>]| poses.iter().map(|p| p.translation.vector).sum::<Vector3<f64>>() / poses.len().max(1) as f64;
+    Similarity { scale: 1.0, rotation, translation: mean(dst) - rotation * mean(src) }
+}
+
+/// The median camera depth of the estimated points (estimate units), 1 without any.
+fn median_depth(pts3d: &[PointMap], poses: &[Isometry3<f64>]) -> f64 {
+    let mut z: Vec<f64> = Vec::new();
+    for (pts, pose) in pts3d.iter().zip(poses) {
+        let inv = pose.inverse();
+        z.extend(pts.data.iter().step_by(7).map(|x| transform_f32(&inv, x)[2] as f64).filter(|z| z.is_finite() && *z > 0.0));
+    }
+    if z.is_empty() {
+        return 1.0;
+    }
+    let mid = z.len() / 2;
+    *z.select_nth_unstable_by(mid, f64::total_cmp).1
+}
+
 /// Upstream's `init_from_pts3d`: the parameters from a tree walk. With `known_poses` (all frames)
 /// everything is first moved onto them by [`align_poses`] and the scale normalisation is off.
 pub fn init_params(
@@ -284,6 +329,7 @@ pub fn init_params(
     exclude: Option<&[Mask]>,
     known_poses: Option<&[Isometry3<f64>]>,
     base_scale: f64,
+    warnings: &mut Vec<String>,
 ) -> Params {
     let n = pairs.num_frames();
     let layout = Layout::new(pairs.frames.iter().map(|f| (f.width, f.height)).collect(), pairs.pairs.len());
@@ -291,7 +337,19 @@ pub fn init_params(
     let mut pts3d = tree.pts3d.clone();
     let mut poses = tree.poses.clone();
     if let Some(known) = known_poses {
-        if let Some(trf) = align_poses(&poses, known) {
+        let (spread, depth) = (centre_spread(known), median_depth(&pts3d, &poses));
+        let coincide = spread <= 1e-9 * (1.0 + known.iter().map(|p| p.translation.vector.norm()).fold(0.0, f64::max));
+        let trf = if coincide || centre_spread(&poses) < MIN_CENTRE_SPREAD * depth {
+            warnings.push(format!(
+                "the camera centres barely differ (known spread {spread:.3e}; estimated {:.3e} of the scene's depth): \
+                 a rotation-only fit puts the initial scene on the known poses, its scale stays the estimate's",
+                centre_spread(&poses) / depth
+            ));
+            Some(align_rotations(&poses, known))
+        } else {
+            align_poses(&poses, known)
+        };
+        if let Some(trf) = trf {
             for (pose, pts) in poses.iter_mut().zip(pts3d.iter_mut()) {
                 *pose = Isometry3::from_parts(nalgebra::Translation3::from(trf.apply(&pose.translation.vector)), trf.rotation * pose.rotation);
                 pts.data.iter_mut().for_each(|x| *x = trf.apply_f32(x));

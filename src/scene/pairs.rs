@@ -7,7 +7,8 @@ use std::path::Path;
 
 use crate::dynamic::analysis::PairPoints;
 use crate::error::{Error, Result};
-use crate::prediction::{self, Prediction};
+use crate::prediction::{self, Prediction, ViewInput};
+use crate::tensor::HostTensor;
 
 /// One frame at the network's input resolution.
 #[derive(Clone, Debug)]
@@ -30,6 +31,44 @@ pub struct PairPrediction {
     pub i: usize,
     pub j: usize,
     pub points: PairPoints,
+}
+
+/// A kept pair as a prediction in the `infer` layout: its pointmaps and confidences, its two
+/// frames' images, the dynamic-head probabilities back as logits; no attention.
+pub fn pair_prediction(frames: &[FrameImage], i: usize, j: usize, pp: &PairPoints) -> Result<Prediction> {
+    let view = |f: usize| -> Result<ViewInput> {
+        let fr = frames.get(f).ok_or_else(|| Error::invalid(format!("pair ({i}, {j}): no frame {f} among {} frames", frames.len())))?;
+        let (w, h) = (fr.width, fr.height);
+        let mut data = vec![0.0; 3 * w * h];
+        for i in 0..w * h {
+            for c in 0..3 {
+                data[c * w * h + i] = crate::preprocess::normalize_u8(fr.rgb[3 * i + c]);
+            }
+        }
+        Ok(ViewInput { img: HostTensor::new(vec![1, 3, h, w], data)? })
+    };
+    let pts = |m: &crate::dynamic::PointMap| HostTensor::new(vec![1, m.height, m.width, 3], m.data.iter().flatten().copied().collect());
+    let map = |m: &crate::dynamic::ScalarMap| HostTensor::new(vec![1, m.height, m.width], m.data.clone());
+    // The analysis reads a head's logits back through σ: store logit(p).
+    let logit = |m: &crate::dynamic::ScalarMap| {
+        let l = m.data.iter().map(|&q| {
+            let q = q.clamp(1e-6, 1.0 - 1e-6);
+            (q / (1.0 - q)).ln()
+        });
+        HostTensor::new(vec![1, m.height, m.width], l.collect())
+    };
+    Ok(Prediction {
+        view1: view(i)?,
+        view2: view(j)?,
+        pts3d1: pts(&pp.pts1)?,
+        conf1: map(&pp.conf1)?,
+        pts3d2: pts(&pp.pts2)?,
+        conf2: map(&pp.conf2)?,
+        dyn_logit1: pp.dyn_prob1.as_ref().map(logit).transpose()?,
+        dyn_logit2: pp.dyn_prob2.as_ref().map(logit).transpose()?,
+        attention: None,
+        attn_rows: Default::default(),
+    })
 }
 
 /// Frames and the pair predictions between them (frames numbered `0..N`).

@@ -1,28 +1,44 @@
 //! A synthetic multi-view scene with exact ground truth, and imperfect pair "predictions" made
-//! from it: the test bench of the alignment (tests, `d2viz bench --align`).
+//! from it: the test bench of the alignment and of the sequence masks (tests, `d2viz bench --align`).
 //!
 //! The scene is a textured room (back wall, floor, ceiling, side walls, two boxes), optionally
-//! with a sphere that moves between frames (frame t sees it at `centre + t · motion`). N cameras
-//! on an arc look into the room, each turned towards a point near its middle, with a little roll.
-//! Depth is ray-cast through pixel centres (`(x, y)` at integer coordinates, principal point
+//! with spheres that move between frames (frame t sees mover k at `start_k + t · motion_k`). N
+//! cameras on an arc look into the room, each turned towards a point near its middle, with a little
+//! roll. Depth is ray-cast through pixel centres (`(x, y)` at integer coordinates, principal point
 //! `(W/2, H/2)`), so it is exact; images are shaded for show only.
 //!
-//! A pair (i, j) is predicted the way D²USt3R's static-dynamic aligned pointmaps are defined:
-//! view 1 holds frame i's points in camera i's frame, view 2 holds frame j's pixels' points, a
-//! moving surface moved back to where it was at frame i's time, also in camera i's frame. The
-//! imperfections ([`Imperfections`]) are those of a real network: a per-pair scale, a per-pair
+//! A pair (i, j) is predicted the way D²USt3R's static-dynamic aligned pointmaps are defined
+//! ([`Semantics::Sdap`]): view 1 holds frame i's points in camera i's frame, view 2 holds frame j's
+//! pixels' points, a moving surface moved back to where it was at frame i's time, also in camera
+//! i's frame; or as plain DUSt3R predicts ([`Semantics::Dust3r`]: view 2's moving points where they
+//! are at frame j's time). The imperfections ([`Imperfections`]) are those of a real network's
+//! outputs: a **scale of each forward pass of its own** (the two orders of a pair too), a per-pass
 //! focal error (both views shrunk in x and y by `1 + ε` in camera i's frame, so view 1 reads as a
-//! camera of focal `f(1 + ε)`), a small error in view 2's relative pose, multiplicative noise along
-//! each ray, and outliers with a low confidence.
+//! camera of focal `f(1 + ε)`), a small error in view 2's relative pose, multiplicative noise
+//! along each ray that grows as the confidence falls, and outliers with a low
+//! confidence. [`SyntheticScene::occlusion`] gives each pair's true occlusion.
+
+use std::path::Path;
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
 use super::align::AlignedScene;
-use super::pairs::{FrameImage, PairPrediction, PairSet};
+use super::pairs::{FrameImage, PairPrediction, PairSet, pair_prediction};
 use super::similarity::umeyama;
 use crate::dynamic::analysis::PairPoints;
 use crate::dynamic::camera::{Intrinsics, SplitMix64};
 use crate::dynamic::{Mask, PointMap, ScalarMap};
+use crate::error::Result;
+
+/// A sphere that moves between frames.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Mover {
+    /// Centre at frame 0, world units.
+    pub start: [f64; 3],
+    /// Displacement per frame, world units.
+    pub motion: [f64; 3],
+    pub radius: f64,
+}
 
 #[derive(Clone, Debug)]
 pub struct SceneSpec {
@@ -31,9 +47,8 @@ pub struct SceneSpec {
     /// Focal of every camera, pixels.
     pub focal: f64,
     pub views: usize,
-    /// Sphere displacement per frame (world units); `None` = a static scene.
-    pub motion: Option<[f64; 3]>,
-    pub sphere_radius: f64,
+    /// The moving spheres; none = a still scene.
+    pub movers: Vec<Mover>,
     /// Texture variation.
     pub seed: u64,
 }
@@ -41,19 +56,45 @@ pub struct SceneSpec {
 impl SceneSpec {
     /// A static scene of `views` cameras at `width × height` with a ~56° horizontal field of view.
     pub fn still(views: usize, width: usize, height: usize) -> Self {
-        Self { width, height, focal: 0.94 * width as f64, views, motion: None, sphere_radius: 0.9, seed: 1 }
+        Self { width, height, focal: 0.94 * width as f64, views, movers: Vec::new(), seed: 1 }
     }
 
     /// The same with a large sphere crossing the room.
     pub fn moving(views: usize, width: usize, height: usize) -> Self {
-        Self { motion: Some([-0.15, -0.5, 0.0]), sphere_radius: 1.1, ..Self::still(views, width, height) }
+        let sphere = Mover { start: [-0.3, 0.9, 4.2], motion: [-0.15, -0.5, 0.0], radius: 1.1 };
+        Self { movers: vec![sphere], ..Self::still(views, width, height) }
+    }
+
+    /// Three spheres at different depths and directions, each moving about `speed_px` pixels per
+    /// frame in the image (at its depth, for this focal): several moving objects that occlude the
+    /// room and, crossing, each other.
+    pub fn busy(views: usize, width: usize, height: usize, speed_px: f64) -> Self {
+        let still = Self::still(views, width, height);
+        // World speed that moves a point at depth z by `speed_px` pixels.
+        let at = |z: f64, dir: [f64; 3]| {
+            let n = (dir[0] * dir[0] + dir[1] * dir[1] + dir[2] * dir[2]).sqrt();
+            let v = speed_px * z / still.focal;
+            dir.map(|d| d / n * v)
+        };
+        let movers = vec![
+            Mover { start: [-1.6, 0.5, 4.0], motion: at(4.0, [1.0, -0.2, 0.0]), radius: 0.7 },
+            Mover { start: [1.3, -0.9, 5.6], motion: at(5.6, [-0.3, 1.0, 0.0]), radius: 0.6 },
+            Mover { start: [0.2, -1.6, 6.8], motion: at(6.8, [-1.0, 0.0, 0.3]), radius: 0.8 },
+        ];
+        // Frame 0 sees them where `start` puts them; centre the paths on the middle frame.
+        let mid = (views.max(2) - 1) as f64 / 2.0;
+        let movers = movers
+            .into_iter()
+            .map(|m| Mover { start: [0, 1, 2].map(|k| m.start[k] - m.motion[k] * mid), ..m })
+            .collect();
+        Self { movers, ..still }
     }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Surface {
     Room(u8),
-    Sphere,
+    Mover(u8),
 }
 
 /// The generated frames with their ground truth.
@@ -62,7 +103,7 @@ pub struct SyntheticScene {
     pub spec: SceneSpec,
     pub cam_to_world: Vec<Isometry3<f64>>,
     pub depth: Vec<ScalarMap>,
-    /// Pixels that see the moving sphere.
+    /// Pixels that see a moving sphere.
     pub dynamic: Vec<Mask>,
     pub rgb: Vec<Vec<u8>>,
     /// World point of every pixel at its frame's time.
@@ -82,9 +123,9 @@ struct World<'a> {
 }
 
 impl World<'_> {
-    fn sphere_centre(&self, t: usize) -> Option<Vector3<f64>> {
-        let m = self.spec.motion?;
-        Some(Vector3::new(-0.3, 0.9, 4.2) + Vector3::from(m) * t as f64)
+    fn mover_centre(&self, k: usize, t: usize) -> Vector3<f64> {
+        let m = &self.spec.movers[k];
+        Vector3::from(m.start) + Vector3::from(m.motion) * t as f64
     }
 
     /// Nearest hit along `o + s·d` (s > 0) at frame time `t`: (s, point, normal, surface).
@@ -129,13 +170,14 @@ impl World<'_> {
                 consider(t0, n, Surface::Room(5 + b as u8));
             }
         }
-        if let Some(c) = self.sphere_centre(t) {
+        for (k, m) in self.spec.movers.iter().enumerate() {
+            let c = self.mover_centre(k, t);
             let oc = o - c;
-            let (a, b, cc) = (d.dot(d), 2.0 * oc.dot(d), oc.dot(&oc) - self.spec.sphere_radius.powi(2));
+            let (a, b, cc) = (d.dot(d), 2.0 * oc.dot(d), oc.dot(&oc) - m.radius.powi(2));
             let disc = b * b - 4.0 * a * cc;
             if disc >= 0.0 {
                 let s = (-b - disc.sqrt()) / (2.0 * a);
-                consider(s, (o + d * s - c).normalize(), Surface::Sphere);
+                consider(s, (o + d * s - c).normalize(), Surface::Mover(k as u8));
             }
         }
         best.map(|(s, n, surf)| (s, o + d * s, n, surf))
@@ -143,9 +185,9 @@ impl World<'_> {
 
     fn colour(&self, p: &Vector3<f64>, n: &Vector3<f64>, surf: Surface, t: usize) -> [u8; 3] {
         let (u, v, base, id) = match surf {
-            Surface::Sphere => {
-                let l = p - self.sphere_centre(t).unwrap_or_default();
-                (3.0 * l.z.atan2(l.x), 3.0 * l.y, [0.95, 0.35, 0.5], 99u64)
+            Surface::Mover(k) => {
+                let l = p - self.mover_centre(k as usize, t);
+                (3.0 * l.z.atan2(l.x), 3.0 * l.y, [[0.95, 0.35, 0.5], [0.35, 0.9, 0.45], [0.4, 0.5, 0.95]][k as usize % 3], 99 + k as u64)
             }
             Surface::Room(id) => {
                 let (u, v) = if n.z.abs() > 0.5 { (p.x, p.y) } else if n.y.abs() > 0.5 { (p.x, p.z) } else { (p.z, p.y) };
@@ -201,7 +243,7 @@ pub fn generate(spec: &SceneSpec) -> SyntheticScene {
                 match world.cast(&eye, &dir, t) {
                     Some((s, p, nrm, sf)) => {
                         depth.push(s as f32);
-                        dynm.push(sf == Surface::Sphere);
+                        dynm.push(matches!(sf, Surface::Mover(_)));
                         rgb.extend(world.colour(&p, &nrm, sf, t));
                         pts.push(p);
                         surf.push(sf);
@@ -220,34 +262,55 @@ pub fn generate(spec: &SceneSpec) -> SyntheticScene {
     out
 }
 
+/// Where view 2's moving points are in a pair's prediction.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Semantics {
+    /// D²USt3R's static-dynamic aligned pointmaps: where the surface was at view 1's time.
+    Sdap,
+    /// Plain DUSt3R / MonST3R: where the surface is at view 2's time.
+    Dust3r,
+}
+
 /// What is wrong with the synthetic predictions.
 #[derive(Clone, Copy, Debug)]
 pub struct Imperfections {
-    /// Per-pair scales are log-uniform in `[1/scale_range, scale_range]`, shared by the two orders
-    /// of a pair up to a factor `1 ± order_scale` (a network normalises each pair's scale, so both
-    /// orders come out alike).
+    /// Each forward pass (each order of each pair) has its own scale, log-uniform in
+    /// `[1/scale_range, scale_range]`: a network normalises every pass on its own.
     pub scale_range: f64,
-    pub order_scale: f64,
-    /// Per-pair focal error ε uniform in `[−focal_error, focal_error]`.
+    /// Per-pass focal error ε uniform in `[−focal_error, focal_error]`.
     pub focal_error: f64,
     /// Angle of a random rotation of view 2 about camera i's centre, degrees.
     pub pose_error_deg: f64,
-    /// Standard deviation of the multiplicative noise along each ray.
+    /// Standard deviation of the multiplicative noise along each ray at confidence
+    /// [`NOISE_CONF`]; it scales as `NOISE_CONF / conf`, so low-confidence pixels are noisier.
     pub noise: f64,
     /// Fraction of pixels (per view of each pair) moved far along their ray, at confidence 1.1.
     pub outliers: f64,
+    pub semantics: Semantics,
     pub seed: u64,
 }
 
+/// The confidence at which the ray noise is [`Imperfections::noise`]. Confidences (outliers aside)
+/// are uniform in `[5, 15]`, so the noise spans 0.67× to 2× that value.
+pub const NOISE_CONF: f64 = 10.0;
+
 impl Default for Imperfections {
     fn default() -> Self {
-        Self { scale_range: 2.0, order_scale: 0.03, focal_error: 0.015, pose_error_deg: 0.4, noise: 0.01, outliers: 0.02, seed: 11 }
+        Self {
+            scale_range: 2.0,
+            focal_error: 0.015,
+            pose_error_deg: 0.4,
+            noise: 0.004,
+            outliers: 0.02,
+            semantics: Semantics::Sdap,
+            seed: 11,
+        }
     }
 }
 
 impl Imperfections {
     pub fn none() -> Self {
-        Self { scale_range: 1.0, order_scale: 0.0, focal_error: 0.0, pose_error_deg: 0.0, noise: 0.0, outliers: 0.0, seed: 0 }
+        Self { scale_range: 1.0, focal_error: 0.0, pose_error_deg: 0.0, noise: 0.0, outliers: 0.0, semantics: Semantics::Sdap, seed: 0 }
     }
 }
 
@@ -282,15 +345,53 @@ impl SyntheticScene {
     /// Where pixel `p` of frame `t`'s surface point is at frame `at`'s time.
     fn point_at(&self, t: usize, p: usize, at: usize) -> Vector3<f64> {
         let x = self.points[t][p];
-        match (self.surface[t][p], self.spec.motion) {
-            (Surface::Sphere, Some(m)) => x + Vector3::from(m) * (at as f64 - t as f64),
-            _ => x,
+        match self.surface[t][p] {
+            Surface::Mover(k) => x + Vector3::from(self.spec.movers[k as usize].motion) * (at as f64 - t as f64),
+            Surface::Room(_) => x,
         }
+    }
+
+    /// The true occlusion of view 2 of the pair (i, j): frame j's pixels whose surface point, at
+    /// frame i's time, projects outside frame i or lies behind frame i's surface there by more
+    /// than 1 % (hidden by a nearer surface). What the forward–backward check should find.
+    pub fn occlusion(&self, i: usize, j: usize) -> Mask {
+        let (w, h) = (self.spec.width, self.spec.height);
+        let k = Intrinsics::upstream(self.spec.focal, w, h);
+        let to_i = self.cam_to_world[i].inverse();
+        let data = (0..w * h)
+            .map(|p| {
+                let x = to_i.transform_point(&Point3::from(self.point_at(j, p, i))).coords;
+                let Some(q) = k.project(&x) else { return true };
+                let (u, v) = (q.x.round(), q.y.round());
+                if u < 0.0 || v < 0.0 || u >= w as f64 || v >= h as f64 {
+                    return true;
+                }
+                let d = self.depth[i].data[v as usize * w + u as usize] as f64;
+                x.z > d * 1.01
+            })
+            .collect();
+        Mask { width: w, height: h, data }
     }
 
     /// Imperfect predictions of the ordered pairs `pairs`, as an alignment input.
     pub fn predict(&self, pairs: &[(usize, usize)], imp: &Imperfections) -> PairSet {
         PairSet::new(self.frames(), self.predict_pairs(pairs, imp)).expect("a valid synthetic pair set")
+    }
+
+    /// Imperfect predictions of the ordered pairs `pairs` written as `d2viz infer --idx I,J` files
+    /// (`<dir>/pair_<i>_<j>.safetensors`, images included), what `analyze` and `align` read; the paths in
+    /// the order of `pairs`.
+    pub fn write_predictions(&self, dir: &Path, pairs: &[(usize, usize)], imp: &Imperfections) -> Result<Vec<std::path::PathBuf>> {
+        std::fs::create_dir_all(dir).map_err(|e| crate::error::Error::file(dir, e.to_string()))?;
+        let frames = self.frames();
+        self.predict_pairs(pairs, imp)
+            .iter()
+            .map(|p| {
+                let path = dir.join(format!("pair_{}_{}.safetensors", p.i, p.j));
+                pair_prediction(&frames, p.i, p.j, &p.points)?.save_indexed(&path, None, None, Some((p.i, p.j)))?;
+                Ok(path)
+            })
+            .collect()
     }
 
     /// Imperfect predictions of the ordered pairs `pairs`.
@@ -299,30 +400,34 @@ impl SyntheticScene {
         pairs
             .iter()
             .map(|&(i, j)| {
-                let unordered = ((i.min(j) as u64) << 32 | i.max(j) as u64).wrapping_mul(0xa076_1d64_78bd_642f);
-                let shared = imp.scale_range.ln() * (2.0 * Rng(SplitMix64(imp.seed ^ unordered)).uniform() - 1.0);
-                let mut rng = Rng(SplitMix64(imp.seed ^ ((i as u64) << 32 | j as u64).wrapping_mul(0xe703_7ed1_a0b4_28db)));
-                let scale = shared.exp() * (1.0 + imp.order_scale * (2.0 * rng.uniform() - 1.0));
+                let pass = ((i as u64) << 32 | j as u64).wrapping_mul(0xe703_7ed1_a0b4_28db);
+                let mut rng = Rng(SplitMix64(imp.seed ^ pass));
+                let scale = (imp.scale_range.ln() * (2.0 * rng.uniform() - 1.0)).exp();
                 let eps = imp.focal_error * (2.0 * rng.uniform() - 1.0);
                 let axis = Vector3::new(rng.gauss(), rng.gauss(), rng.gauss());
                 let turn = UnitQuaternion::from_scaled_axis(axis.normalize() * imp.pose_error_deg.to_radians());
                 let to_i = self.cam_to_world[i].inverse();
-                let mut view = |t: usize, turned: bool| -> (PointMap, ScalarMap) {
+                let mut view = |t: usize, second: bool| -> (PointMap, ScalarMap) {
+                    let at = if second && imp.semantics == Semantics::Dust3r { t } else { i };
                     let mut pts = Vec::with_capacity(w * h);
                     let mut conf = Vec::with_capacity(w * h);
                     for p in 0..w * h {
-                        let mut x = to_i.transform_point(&Point3::from(self.point_at(t, p, i))).coords;
+                        let mut x = to_i.transform_point(&Point3::from(self.point_at(t, p, at))).coords;
+                        // Drawn in this order (outlier, its factor or the noise, the confidence)
+                        // so that exact predictions keep their confidences from one version to the next.
                         let outlier = rng.uniform() < imp.outliers;
-                        let factor = if outlier { 0.5 + 1.5 * rng.uniform() } else { 1.0 + imp.noise * rng.gauss() };
+                        let draw = if outlier { rng.uniform() } else { rng.gauss() };
+                        let c = if outlier { 1.1 } else { 5.0 + 10.0 * rng.uniform() };
+                        let factor = if outlier { 0.5 + 1.5 * draw } else { 1.0 + imp.noise * NOISE_CONF / c * draw };
                         x *= factor;
                         x.x /= 1.0 + eps;
                         x.y /= 1.0 + eps;
-                        if turned {
+                        if second {
                             x = turn * x;
                         }
                         x *= scale;
                         pts.push([x.x as f32, x.y as f32, x.z as f32]);
-                        conf.push(if outlier { 1.1 } else { (5.0 + 10.0 * rng.uniform()) as f32 });
+                        conf.push(c as f32);
                     }
                     (PointMap { width: w, height: h, data: pts }, ScalarMap { width: w, height: h, data: conf })
                 };

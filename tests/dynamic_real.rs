@@ -1,0 +1,145 @@
+//! The dynamic analysis, the sequence masks and the alignment on predictions shaped like a real
+//! network's (`scene::synthetic` with [`Imperfections::default`]): every forward pass at a scale
+//! of its own, per-pass focal error, noise that grows as confidence falls, low-confidence outliers.
+
+use d2viz::dynamic::analysis::{AnalyzeParams, Geometry, PairPoints};
+use d2viz::dynamic::Mask;
+use d2viz::scene::synthetic::{Imperfections, SceneSpec, SyntheticScene, generate};
+
+fn scaled(p: &PairPoints, s: f32) -> PairPoints {
+    let mut q = p.clone();
+    q.pts1.data.iter_mut().chain(q.pts2.data.iter_mut()).for_each(|v| v.iter_mut().for_each(|c| *c *= s));
+    q
+}
+
+fn pair_of(scene: &SyntheticScene, i: usize, j: usize, imp: &Imperfections) -> (PairPoints, PairPoints) {
+    let mut p = scene.predict_pairs(&[(i, j), (j, i)], imp);
+    let r = p.pop().unwrap().points;
+    (p.pop().unwrap().points, r)
+}
+
+fn without(m: &Mask, out: &Mask) -> Mask {
+    Mask { data: m.data.iter().zip(&out.data).map(|(&a, &o)| a && !o).collect(), ..m.clone() }
+}
+
+
+/// IoU of the derived mask against the truth over the pixels the analysis can judge (neither
+/// truly occluded nor found unmatched): an occluded pixel's flow says nothing about its motion.
+fn iou_judged(derived: &Mask, truth: &Mask, out: &[&Mask]) -> f64 {
+    let keep = |m: &Mask| Mask { data: m.data.iter().enumerate().map(|(k, &b)| b && !out.iter().any(|o| o.data[k])).collect(), ..m.clone() };
+    keep(derived).iou(&keep(truth)).unwrap()
+}
+
+/// A pair from the middle of an 8-frame arc of the busy scene (three spheres, 12 px/frame).
+fn busy_pair() -> (SyntheticScene, PairPoints, PairPoints) {
+    let scene = generate(&SceneSpec::busy(8, 256, 192, 12.0));
+    let (f, r) = pair_of(&scene, 3, 4, &Imperfections::default());
+    (scene, f, r)
+}
+
+#[test]
+fn the_analysis_is_invariant_to_the_scale_of_either_pass() {
+    let (_, f, r) = busy_pair();
+    let base = Geometry::new(&f, Some(&r), &AnalyzeParams::default()).unwrap();
+    let m0 = base.masks(3.0, 1.0);
+    // Without the rescaling, a reverse pass at another scale than the forward one floods view
+    // 2's mask (its depth enters view 2's camera flow); the generator's passes differ in scale.
+    let s = base.reverse_scale.unwrap();
+    assert!(!(0.9..1.1).contains(&s), "the passes should come at different scales, ratio {s}");
+    for (fs, rs) in [(1.0, 0.3), (1.0, 2.3), (0.5, 1.0), (3.0, 0.7)] {
+        let g = Geometry::new(&scaled(&f, fs), Some(&scaled(&r, rs)), &AnalyzeParams::default()).unwrap();
+        let m = g.masks(3.0, 1.0);
+        // f32 rounding of the scaled points moves a nearest neighbour or a sub-pixel refinement
+        // now and then; a few pixels at a threshold may flip, no more.
+        let differ = |a: &Mask, b: &Mask| a.data.iter().zip(&b.data).filter(|(x, y)| x != y).count();
+        let limit = m0.dyn2.len() / 1000;
+        for (name, a, b) in [
+            ("dyn2", &m.dyn2, &m0.dyn2),
+            ("dyn1", m.dyn1.as_ref().unwrap(), m0.dyn1.as_ref().unwrap()),
+            ("occ1", m.occ1.as_ref().unwrap(), m0.occ1.as_ref().unwrap()),
+            ("occ2", m.occ2.as_ref().unwrap(), m0.occ2.as_ref().unwrap()),
+        ] {
+            assert!(differ(a, b) <= limit, "scales ({fs}, {rs}): {name} differs in {} pixels", differ(a, b));
+        }
+        assert!((g.t_21.rotation.angle_to(&base.t_21.rotation)).to_degrees() < 0.01);
+    }
+}
+
+#[test]
+fn both_orders_find_the_moving_objects_on_real_style_pairs() {
+    let (scene, f, r) = busy_pair();
+    let g = Geometry::new(&f, Some(&r), &AnalyzeParams::default()).unwrap();
+    let m = g.masks(3.0, 1.0);
+    let (occ2, occ1) = (scene.occlusion(3, 4), scene.occlusion(4, 3));
+    let iou2 = iou_judged(&m.dyn2, &scene.dynamic[4], &[&occ2, &g.unmatched2]);
+    let iou1 = iou_judged(m.dyn1.as_ref().unwrap(), &scene.dynamic[3], &[&occ1, g.unmatched1.as_ref().unwrap()]);
+    eprintln!("dynamic IoU view 1 {iou1:.3}, view 2 {iou2:.3}");
+    assert!(iou1 >= 0.8 && iou2 >= 0.8, "dynamic IoU view 1 {iou1}, view 2 {iou2}");
+}
+
+#[test]
+fn occlusion_from_noisy_pointmaps_matches_the_true_occlusion() {
+    let (scene, f, r) = busy_pair();
+    let g = Geometry::new(&f, Some(&r), &AnalyzeParams::default()).unwrap();
+    let m = g.masks(3.0, 1.0);
+    let (o1, o2) = (m.occ1.as_ref().unwrap().iou(&scene.occlusion(4, 3)).unwrap(), m.occ2.as_ref().unwrap().iou(&scene.occlusion(3, 4)).unwrap());
+    eprintln!("occlusion IoU view 1 {o1:.3}, view 2 {o2:.3}");
+    assert!(o1 >= 0.7 && o2 >= 0.7, "occlusion IoU view 1 {o1}, view 2 {o2}");
+}
+
+use d2viz::scene::align::{AlignOptions, Aligner};
+use d2viz::scene::graph::SceneGraph;
+use d2viz::scene::pairs::PairSet;
+
+fn align(pairs: &PairSet, masks: Option<Vec<Mask>>) -> d2viz::scene::align::AlignedScene {
+    let mut al = Aligner::new(pairs, masks, &AlignOptions::default()).unwrap();
+    al.run(|_| {}, None).unwrap();
+    al.scene()
+}
+
+#[test]
+fn sequence_masks_use_every_pair_and_find_each_moving_object() {
+    // 8 frames at 128×96 of the three spheres, at speeds each graph's widest pairs see well above
+    // the noise floor.
+    let swin = |size| SceneGraph::SlidingWindow { size, cyclic: false };
+    for (graph, speeds) in [(swin(1), &[12.0][..]), (swin(3), &[4.0, 10.0][..]), (SceneGraph::Complete, &[2.0, 10.0][..])] {
+        for &speed in speeds {
+            let scene = generate(&SceneSpec::busy(8, 128, 96, speed));
+            let pairs = scene.predict(&graph.pairs(8).unwrap(), &Imperfections::default());
+            let (masks, notes) = d2viz::scene::dynamic::dynamic_masks(&pairs, &Default::default());
+            assert!(notes.is_empty(), "{notes:?}");
+            let ious: Vec<f64> = masks.iter().zip(&scene.dynamic).map(|(m, t)| m.iou(t).unwrap()).collect();
+            eprintln!("{graph} at {speed} px/frame: {ious:.2?}");
+            assert!(ious.iter().all(|&v| v >= 0.8), "{graph} at {speed} px/frame: per-frame IoU {ious:.2?}");
+        }
+    }
+}
+
+#[test]
+fn a_still_scene_aligns_as_well_with_the_dynamic_path_as_without() {
+    let scene = generate(&SceneSpec::still(5, 128, 96));
+    let pairs = scene.predict(&SceneGraph::Complete.pairs(5).unwrap(), &Imperfections::default());
+    let (masks, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &Default::default());
+    let marked = masks.iter().map(Mask::count).sum::<usize>() as f64 / masks.iter().map(Mask::len).sum::<usize>() as f64;
+    let (dynamic, still) = (scene.errors(&align(&pairs, Some(masks))), scene.errors(&align(&pairs, None)));
+    eprintln!("marked {:.2} %\ndefault:  {dynamic}\n--static: {still}", 100.0 * marked);
+    assert!(marked < 0.02, "{:.2} % of a still scene's pixels marked dynamic", 100.0 * marked);
+    // Each error within 1.1× of --static's (plus a hair for errors that are all but zero).
+    for (what, d, s) in [("rotation", dynamic.rotation_deg, still.rotation_deg), ("centre", dynamic.centre, still.centre), ("focal", dynamic.focal, still.focal), ("depth", dynamic.depth_absrel, still.depth_absrel)] {
+        assert!(d <= 1.1 * s + 1e-4, "{what}: default {d} vs --static {s}");
+    }
+}
+
+#[test]
+fn a_moving_scene_keeps_its_trajectory_with_the_dynamic_path() {
+    // The large sphere crossing the room, which bends the trajectory when left in the loss.
+    let scene = generate(&SceneSpec::moving(6, 128, 96));
+    let pairs = scene.predict(&SceneGraph::Complete.pairs(6).unwrap(), &Imperfections::default());
+    let (masks, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &Default::default());
+    let ious: Vec<f64> = masks.iter().zip(&scene.dynamic).map(|(m, t)| m.iou(t).unwrap()).collect();
+    let (dynamic, still) = (scene.errors(&align(&pairs, Some(masks))), scene.errors(&align(&pairs, None)));
+    eprintln!("IoU {ious:.2?}\ndefault:  {dynamic}\n--static: {still}");
+    assert!(ious.iter().all(|&v| v >= 0.8), "per-frame IoU {ious:.2?}");
+    assert!(dynamic.rotation_deg < 0.5 && dynamic.centre < 0.04, "default: {dynamic}");
+    assert!(still.rotation_deg > 2.0 * dynamic.rotation_deg, "default {dynamic} vs --static {still}");
+}
