@@ -214,10 +214,16 @@ impl SequenceData {
     }
 
     /// A `reconstruct` output folder (or its `scene.safetensors`): the scene, and its
-    /// `pairs/*.safetensors` when they were kept (each named by its `view*.idx`).
+    /// `pairs/*.safetensors` when they were kept (each named by its `view*.idx`). A MonST3R demo
+    /// folder opens as its scene, its source naming the trajectory's quaternion order.
     pub fn open_dir(path: &Path) -> Result<Self> {
         if !path.exists() {
             return Err(Error::file(path, "not found (expected a `d2viz reconstruct --out` folder, with its scene.safetensors)"));
+        }
+        if crate::scene::demo::is_demo_dir(path) {
+            let order = crate::scene::traj::QuatOrder::Wxyz;
+            let source = format!("{} (MonST3R demo folder, pred_traj.txt read as `{}`)", path.display(), order.line_layout());
+            return Self::new(crate::scene::demo::read_demo(path, order)?, Vec::new(), source);
         }
         let (dir, file) = if path.is_dir() { (path.to_path_buf(), path.join("scene.safetensors")) } else { (path.parent().unwrap_or(Path::new(".")).to_path_buf(), path.to_path_buf()) };
         if !file.is_file() {

@@ -32,7 +32,7 @@ pub enum FileKind {
     Prediction,
     /// A synthetic pair's `gt.safetensors`.
     GroundTruth,
-    /// A `d2viz reconstruct --out` folder, or its `scene.safetensors`.
+    /// A `d2viz reconstruct --out` folder, or its `scene.safetensors`, or a MonST3R demo folder.
     Scene,
     /// A folder of frames (images, no checkpoint files): a sequence to reconstruct.
     Frames,
@@ -64,7 +64,7 @@ pub fn classify(path: &Path) -> Result<FileKind> {
         return Ok(FileKind::Image);
     }
     if path.is_dir() {
-        if path.join("scene.safetensors").is_file() {
+        if path.join("scene.safetensors").is_file() || crate::scene::demo::is_demo_dir(path) {
             return Ok(FileKind::Scene);
         }
         let is_checkpoint = ["config.json", "model.safetensors", "pytorch_model.bin"].iter().any(|f| path.join(f).is_file());

@@ -10,6 +10,7 @@ use crate::scene::export::{ExportOptions, write_scene};
 use crate::scene::init::InitOptions;
 use crate::scene::optimize::{OptimOptions, Schedule};
 use crate::scene::pipeline::{Control, Progress, ReconstructOptions, Stage, align_sequence};
+use crate::scene::traj::QuatOrder;
 use crate::scene::{AlignOptions, PairSet};
 
 /// The alignment and output options `align` and `reconstruct` share.
@@ -30,6 +31,9 @@ pub struct AlignArgs {
     /// (`index tx ty tz qx qy qz qw`), 4×4 matrices (16 numbers a line, or 4 lines of 4) or 3×4 lines.
     #[arg(long, value_name = "FILE")]
     pub poses: Option<PathBuf>,
+    /// Quaternion order of --poses TUM lines; default xyzw (TUM), wxyz when the file is in a MonST3R demo folder.
+    #[arg(long, value_enum, requires = "poses")]
+    pub traj_order: Option<QuatOrder>,
     /// Optimise the principal points too (else fixed at the image centres).
     #[arg(long)]
     pub optimize_pp: bool,
@@ -48,13 +52,27 @@ pub struct AlignArgs {
     /// At most this many points in `colmap/points3D.txt`.
     #[arg(long, default_value_t = 300_000)]
     pub colmap_points: usize,
+    /// `monst3r`: also write the MonST3R / D²USt3R demo's layout into `monst3r/` (its evaluation scripts read it).
+    #[arg(long, value_enum, default_value_t = Layout::D2viz)]
+    pub layout: Layout,
+}
+
+/// The output layouts besides ours.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Layout {
+    /// Ours only.
+    D2viz,
+    /// Ours and, in `monst3r/`, the demo's (`pred_traj.txt` w first, `frame_%04d.npy`, …).
+    Monst3r,
 }
 
 impl AlignArgs {
     pub fn options(&self, frames: usize) -> anyhow::Result<(ReconstructOptions, ExportOptions)> {
         let poses = match &self.poses {
             Some(p) => {
-                let poses = crate::scene::traj::read_poses(p)?;
+                let (order, note) = QuatOrder::for_file(p, self.traj_order);
+                let poses = crate::scene::traj::read_poses_ordered(p, order)?;
+                eprintln!("{note}");
                 anyhow::ensure!(poses.len() == frames, "{}: {} poses for {frames} frames (one per frame, in frame order)", p.display(), poses.len());
                 Some(poses)
             }
@@ -68,7 +86,7 @@ impl AlignArgs {
             ..Default::default()
         };
         let analysis = AnalyzeParams { tau: self.tau, ..Default::default() };
-        let export = ExportOptions { min_conf: self.min_conf, clean: self.clean, max_colmap_points: self.colmap_points };
+        let export = ExportOptions { min_conf: self.min_conf, clean: self.clean, max_colmap_points: self.colmap_points, monst3r: self.layout == Layout::Monst3r };
         Ok((ReconstructOptions { still: self.still, analysis, align, ..Default::default() }, export))
     }
 }

@@ -7,6 +7,7 @@ pub mod analyze;
 pub mod attn_stats;
 pub mod bench;
 pub mod eval;
+pub mod eval_seq;
 pub mod infer;
 pub mod reconstruct;
 pub mod parity;
@@ -51,6 +52,8 @@ pub enum Command {
     Sdap(sdap::Args),
     /// Depth and flow metrics of a prediction against ground truth (JSON on stdout).
     Eval(eval::Args),
+    /// ATE, RPE and depth metrics of sequences against a benchmark's ground truth (table; JSON with --out).
+    EvalSeq(eval_seq::Args),
     /// Align `infer` outputs of a sequence's pairs into one scene (trajectory, COLMAP, GLB, PLY, depth).
     Align(align::Args),
     /// Images or a folder of frames → pairs → one aligned scene, in every output format.
@@ -133,6 +136,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Analyze(a)) => analyze::run(a),
         Some(Command::Sdap(a)) => sdap::run(a),
         Some(Command::Eval(a)) => eval::run(a),
+        Some(Command::EvalSeq(a)) => eval_seq::run(a),
         Some(Command::Align(a)) => align::run(a),
         Some(Command::Reconstruct(a)) => reconstruct::run(a),
         Some(Command::AttnStats(a)) => attn_stats::run(a),

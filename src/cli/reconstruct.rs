@@ -80,7 +80,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
             eprintln!("[{k}] {} → {}", dir.display(), out.display());
             let frames = list_frames(&dir, args.stride, args.max_frames);
-            if let Err(e) = frames.map_err(anyhow::Error::from).and_then(|f| sequence(&engine, &args, &f, &out)) {
+            if let Err(e) = frames.map_err(anyhow::Error::from).and_then(|f| sequence(&engine, &args, &f, args.stride, &out)) {
                 eprintln!("error: [{k}] {}: {e:#}", dir.display());
                 failed += 1;
             }
@@ -90,19 +90,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         return Ok(());
     }
-    let frames = match &args.frames {
-        Some(dir) => list_frames(dir, args.stride, args.max_frames)?,
+    let (frames, stride) = match &args.frames {
+        Some(dir) => (list_frames(dir, args.stride, args.max_frames)?, args.stride),
         None => {
             if args.images.len() < 2 {
                 bail!("give at least two images, --frames DIR or --list FILE");
             }
-            args.images.clone()
+            (args.images.clone(), 1)
         }
     };
-    sequence(&engine, &args, &frames, &args.out)
+    sequence(&engine, &args, &frames, stride, &args.out)
 }
 
-fn sequence(engine: &Engine, args: &Args, frames: &[PathBuf], out: &Path) -> anyhow::Result<()> {
+/// One sequence; `stride` is the folder's `--stride` (1 for images given one by one), so that the
+/// outputs number each frame by its place in the folder.
+fn sequence(engine: &Engine, args: &Args, frames: &[PathBuf], stride: usize, out: &Path) -> anyhow::Result<()> {
     let (mut opts, export) = args.align.options(frames.len())?;
     opts.graph = args.scene_graph;
     opts.size = args.size;
@@ -132,7 +134,11 @@ fn sequence(engine: &Engine, args: &Args, frames: &[PathBuf], out: &Path) -> any
         Ok(())
     });
     bar.finish_and_clear();
-    let rec = result?;
+    let mut rec = result?;
+    // The trajectory's first column is the original frame number (README), not the place in the strided list.
+    for f in &mut rec.scene.frames {
+        f.index *= stride;
+    }
     for note in &rec.notes {
         eprintln!("note: {note}");
     }

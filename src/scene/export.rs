@@ -9,6 +9,7 @@
 //! | `scene.ply` | the same points: `x y z red green blue confidence frame dynamic` |
 //! | `depth/<name>.png` | 16-bit depth, offset and scale in text chunks (`export::png16`) |
 //! | `dyn/<name>.png` | dynamic masks (255 = dynamic), when known |
+//! | `monst3r/` | with `monst3r`: the MonST3R demo's layout ([`super::demo`]) |
 //! | `manifest.json` | written last: the files above, so a complete output can be recognised |
 //!
 //! Points in the clouds and the COLMAP model are the pixels with confidence above `min_conf`
@@ -37,11 +38,13 @@ pub struct ExportOptions {
     /// Run upstream's `clean_pointcloud` first.
     pub clean: bool,
     pub max_colmap_points: usize,
+    /// Also write the MonST3R demo's layout into `monst3r/` (`--layout monst3r`).
+    pub monst3r: bool,
 }
 
 impl Default for ExportOptions {
     fn default() -> Self {
-        Self { min_conf: 3.0, clean: false, max_colmap_points: 300_000 }
+        Self { min_conf: 3.0, clean: false, max_colmap_points: 300_000, monst3r: false }
     }
 }
 
@@ -353,6 +356,9 @@ pub fn write_scene(dir: &Path, scene: &AlignedScene, opts: &ExportOptions, extra
             atomic(&dir.join(&rel), |tmp| write_mask_png(tmp, m))?;
             files.push(rel);
         }
+    }
+    if opts.monst3r {
+        files.extend(super::demo::write_demo(&dir.join("monst3r"), scene)?.into_iter().map(|f| format!("monst3r/{f}")));
     }
     let manifest = serde_json::json!({ "format": "d2viz-scene", "frames": scene.num_frames(), "files": files });
     atomic_bytes(&dir.join(MANIFEST), serde_json::to_string_pretty(&manifest).unwrap_or_default().as_bytes())?;

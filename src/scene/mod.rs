@@ -7,6 +7,9 @@
 //! * [`similarity`]: similarities, the weighted Umeyama fit, upstream's parameter encodings;
 //! * [`params`], [`loss`], [`init`], [`optimize`], [`align`]: the global alignment (upstream
 //!   `PointCloudOptimizer`, analytic gradients);
+//! * [`eval`], [`datasets`]: ATE/RPE and per-sequence depth metrics as the field computes them,
+//!   on the benchmarks' ground-truth layouts (`d2viz eval-seq`);
+//! * [`demo`], [`npy`]: the folder the MonST3R / D²USt3R demo writes, read and written;
 //!
 //! Conventions: frames are numbered `0..N` in input order; poses are camera → world with OpenCV
 //! camera axes (x right, y down, z forward); pixel `(x, y)` has its centre at integer `(x, y)`
@@ -17,13 +20,17 @@ pub mod align;
 pub mod bench;
 pub mod clean;
 pub mod colmap;
+pub mod datasets;
+pub mod demo;
 pub mod dynamic;
+pub mod eval;
 pub mod export;
 pub mod frames;
 pub mod glb;
 pub mod graph;
 pub mod init;
 pub mod loss;
+pub mod npy;
 pub mod optimize;
 pub mod pairs;
 pub mod pipeline;

@@ -62,18 +62,27 @@ impl Similarity {
 /// The weighted similarity taking `src[k]` onto `dst[k]` (see the module doc). `None` with fewer
 /// than 3 usable points, all of them at one place, or a non-finite result.
 pub fn umeyama(src: &[[f32; 3]], dst: &[[f32; 3]], weights: Option<&[f32]>) -> Option<Similarity> {
-    let n = src.len().min(dst.len());
     let v = |p: &[f32; 3]| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+    umeyama_by(src.len().min(dst.len()), |k| (v(&src[k]), v(&dst[k]), weights.map_or(1.0, |w| w[k] as f64)))
+}
+
+/// [`umeyama`] on f64 points, unweighted (trajectories: rounding to f32 would show in an ATE).
+pub fn umeyama_f64(src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Option<Similarity> {
+    umeyama_by(src.len().min(dst.len()), |k| (src[k], dst[k], 1.0))
+}
+
+/// The fit over points `0..n`, each given as `(src, dst, weight)`.
+fn umeyama_by(n: usize, point: impl Fn(usize) -> (Vector3<f64>, Vector3<f64>, f64)) -> Option<Similarity> {
     let usable = |k: usize| {
-        let w = weights.map_or(1.0, |w| w[k]);
-        (w > 0.0 && w.is_finite() && src[k].iter().chain(&dst[k]).all(|c| c.is_finite())).then_some(w as f64)
+        let (x, y, w) = point(k);
+        (w > 0.0 && w.is_finite() && x.iter().chain(y.iter()).all(|c| c.is_finite())).then_some((x, y, w))
     };
     let (mut sw, mut mx, mut my, mut count) = (0.0, Vector3::zeros(), Vector3::zeros(), 0usize);
     for k in 0..n {
-        if let Some(w) = usable(k) {
+        if let Some((x, y, w)) = usable(k) {
             sw += w;
-            mx += w * v(&src[k]);
-            my += w * v(&dst[k]);
+            mx += w * x;
+            my += w * y;
             count += 1;
         }
     }
@@ -83,8 +92,8 @@ pub fn umeyama(src: &[[f32; 3]], dst: &[[f32; 3]], weights: Option<&[f32]>) -> O
     let (mx, my) = (mx / sw, my / sw);
     let (mut h, mut var) = (Matrix3::zeros(), 0.0);
     for k in 0..n {
-        if let Some(w) = usable(k) {
-            let (dx, dy) = (v(&src[k]) - mx, v(&dst[k]) - my);
+        if let Some((x, y, w)) = usable(k) {
+            let (dx, dy) = (x - mx, y - my);
             h += (w / sw) * dy * dx.transpose();
             var += (w / sw) * dx.norm_squared();
         }

@@ -7,6 +7,10 @@
 //! Numbers are written in Rust's shortest round-trip form, so reading them back is exact.
 //! [`read_poses`] also reads known poses for `--poses`: TUM lines (8 numbers), 4×4 matrices one per
 //! line (16 numbers) or over four lines (4 numbers each), or 3×4 `[R|t]` lines (12 numbers, KITTI).
+//!
+//! The MonST3R / D²USt3R demo writes its `pred_traj.txt` as `t x y z qw qx qy qz` (w first). A
+//! norm check cannot tell the two orders apart, so 8-number lines are read in a [`QuatOrder`] the
+//! caller names ([`QuatOrder::for_file`] picks it from the file's folder and says why).
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -16,15 +20,54 @@ use nalgebra::{Isometry3, Matrix3, Matrix4, Quaternion, Translation3, UnitQuater
 use crate::dynamic::camera::Intrinsics;
 use crate::error::{Error, Result};
 
-/// `pred_traj.txt` text for poses and their frame indices.
-pub fn tum_text(poses: &[Isometry3<f64>], indices: &[usize]) -> String {
+/// The quaternion order of 8-number trajectory lines.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum QuatOrder {
+    /// `t x y z qx qy qz qw` (TUM, d2viz).
+    Xyzw,
+    /// `t x y z qw qx qy qz` (the MonST3R / D²USt3R demo's `pred_traj.txt`).
+    Wxyz,
+}
+
+impl QuatOrder {
+    pub fn line_layout(self) -> &'static str {
+        match self {
+            QuatOrder::Xyzw => "t x y z qx qy qz qw",
+            QuatOrder::Wxyz => "t x y z qw qx qy qz",
+        }
+    }
+
+    /// The order of a trajectory file: `given` when the user named one, else by its folder (a
+    /// MonST3R demo folder is w first, anything else TUM's w last). Returns the order and a
+    /// sentence saying which and why, for the user to read.
+    pub fn for_file(path: &Path, given: Option<QuatOrder>) -> (QuatOrder, String) {
+        let dir = path.parent().unwrap_or(Path::new("."));
+        let (order, why) = match given {
+            Some(o) => (o, "as --traj-order says"),
+            None if super::demo::is_demo_dir(dir) => (QuatOrder::Wxyz, "its folder is a MonST3R demo folder; --traj-order xyzw to change"),
+            None => (QuatOrder::Xyzw, "TUM order; --traj-order wxyz to change"),
+        };
+        (order, format!("{}: 8-number lines read as `{}` ({why})", path.display(), order.line_layout()))
+    }
+}
+
+/// Trajectory text for poses and their frame indices, the quaternion in `order`.
+pub fn traj_text(poses: &[Isometry3<f64>], indices: &[usize], order: QuatOrder) -> String {
     let mut s = String::new();
     for (p, idx) in poses.iter().zip(indices) {
         let t = p.translation.vector;
         let q = p.rotation.coords; // [i, j, k, w]
-        let _ = writeln!(s, "{idx} {} {} {} {} {} {} {}", t.x, t.y, t.z, q.x, q.y, q.z, q.w);
+        let _ = match order {
+            QuatOrder::Xyzw => writeln!(s, "{idx} {} {} {} {} {} {} {}", t.x, t.y, t.z, q.x, q.y, q.z, q.w),
+            QuatOrder::Wxyz => writeln!(s, "{idx} {} {} {} {} {} {} {}", t.x, t.y, t.z, q.w, q.x, q.y, q.z),
+        };
     }
     s
+}
+
+/// `pred_traj.txt` text (TUM order) for poses and their frame indices.
+pub fn tum_text(poses: &[Isometry3<f64>], indices: &[usize]) -> String {
+    traj_text(poses, indices, QuatOrder::Xyzw)
 }
 
 /// `pred_intrinsics.txt` text.
@@ -66,13 +109,22 @@ fn rigid(path: &Path, line: usize, r: Matrix3<f64>, t: Vector3<f64>) -> Result<I
     Ok(Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_matrix(&r)))
 }
 
-/// Camera → world poses from a TUM or matrix file (see the module doc), in file order.
+/// Camera → world poses from a TUM (in TUM order) or matrix file (see the module doc), in file order.
 pub fn read_poses(path: &Path) -> Result<Vec<Isometry3<f64>>> {
+    read_poses_ordered(path, QuatOrder::Xyzw)
+}
+
+/// [`read_poses`] with 8-number lines in `order`.
+pub fn read_poses_ordered(path: &Path, order: QuatOrder) -> Result<Vec<Isometry3<f64>>> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    parse_poses(path, &text)
+    parse_poses_ordered(path, &text, order)
 }
 
 pub fn parse_poses(path: &Path, text: &str) -> Result<Vec<Isometry3<f64>>> {
+    parse_poses_ordered(path, text, QuatOrder::Xyzw)
+}
+
+pub fn parse_poses_ordered(path: &Path, text: &str, order: QuatOrder) -> Result<Vec<Isometry3<f64>>> {
     let lines = numbers(path, text)?;
     let Some(width) = lines.first().map(|l| l.1.len()) else {
         return Err(Error::file(path, "has no poses"));
@@ -91,9 +143,12 @@ pub fn parse_poses(path: &Path, text: &str) -> Result<Vec<Isometry3<f64>>> {
         8 => lines
             .iter()
             .map(|(line, v)| {
-                let q = Quaternion::new(v[7], v[4], v[5], v[6]);
+                let q = match order {
+                    QuatOrder::Xyzw => Quaternion::new(v[7], v[4], v[5], v[6]),
+                    QuatOrder::Wxyz => Quaternion::new(v[4], v[5], v[6], v[7]),
+                };
                 if (q.norm() - 1.0).abs() > 1e-3 {
-                    return Err(Error::file(path, format!("line {line}: quaternion norm {:.4}, expected 1 (TUM: index tx ty tz qx qy qz qw)", q.norm())));
+                    return Err(Error::file(path, format!("line {line}: quaternion norm {:.4}, expected 1 (read as `{}`)", q.norm(), order.line_layout())));
                 }
                 Ok(Isometry3::from_parts(Translation3::new(v[1], v[2], v[3]), UnitQuaternion::from_quaternion(q)))
             })
@@ -117,10 +172,38 @@ pub fn parse_poses(path: &Path, text: &str) -> Result<Vec<Isometry3<f64>>> {
 
 /// `pred_traj.txt` back: `(index, camera → world)` per line.
 pub fn read_tum(path: &Path) -> Result<Vec<(usize, Isometry3<f64>)>> {
+    read_traj(path, QuatOrder::Xyzw)
+}
+
+/// A trajectory file of 8-number lines in `order` back: `(index, camera → world)` per line.
+pub fn read_traj(path: &Path, order: QuatOrder) -> Result<Vec<(usize, Isometry3<f64>)>> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    let poses = parse_poses(path, &text)?;
     let lines = numbers(path, &text)?;
-    Ok(lines.iter().zip(poses).map(|((_, v), p)| (v[0] as usize, p)).collect())
+    if let Some((line, v)) = lines.iter().find(|l| l.1.len() != 8) {
+        return Err(Error::file(path, format!("line {line} has {} numbers, expected 8 (`{}`)", v.len(), order.line_layout())));
+    }
+    let poses = parse_poses_ordered(path, &text, order)?;
+    lines
+        .iter()
+        .zip(poses)
+        .map(|((line, v), p)| {
+            if v[0] < 0.0 || v[0].fract() != 0.0 {
+                return Err(Error::file(path, format!("line {line}: frame index {} is not a whole number ≥ 0", v[0])));
+            }
+            Ok((v[0] as usize, p))
+        })
+        .collect()
+}
+
+/// A TUM file's lines as `(timestamp, camera → world)` (`groundtruth.txt`: `timestamp tx ty tz qx qy qz qw`).
+pub fn read_stamped(path: &Path, order: QuatOrder) -> Result<Vec<(f64, Isometry3<f64>)>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let lines = numbers(path, &text)?;
+    if let Some((line, v)) = lines.iter().find(|l| l.1.len() != 8) {
+        return Err(Error::file(path, format!("line {line} has {} numbers, expected 8 (`{}`)", v.len(), order.line_layout())));
+    }
+    let poses = parse_poses_ordered(path, &text, order)?;
+    Ok(lines.iter().zip(poses).map(|((_, v), p)| (v[0], p)).collect())
 }
 
 /// `pred_intrinsics.txt` back.
@@ -161,6 +244,30 @@ mod tests {
         std::fs::write(&p, intrinsics_text(&ks)).unwrap();
         assert_eq!(read_intrinsics(&p).unwrap(), ks);
         assert_eq!(std::fs::read_to_string(&p).unwrap().lines().next().unwrap(), "412.25 0 256 0 412.25 192 0 0 1");
+    }
+
+    #[test]
+    fn both_quaternion_orders_and_the_default_by_folder() {
+        let poses: Vec<_> = (0..3).map(|k| pose(k as f64 + 0.5)).collect();
+        let text = traj_text(&poses, &[0, 1, 2], QuatOrder::Wxyz);
+        let got = parse_poses_ordered(Path::new("p.txt"), &text, QuatOrder::Wxyz).unwrap();
+        assert!(poses.iter().zip(&got).all(|(a, b)| (a.to_homogeneous() - b.to_homogeneous()).abs().max() < 1e-15));
+        // The same numbers read w last are other rotations (and still of norm 1: nothing to detect).
+        let wrong = parse_poses(Path::new("p.txt"), &text).unwrap();
+        assert!(poses.iter().zip(&wrong).all(|(a, b)| a.rotation.angle_to(&b.rotation) > 1e-3));
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("pred_traj.txt");
+        std::fs::write(&p, &text).unwrap();
+        let (order, note) = QuatOrder::for_file(&p, None);
+        assert_eq!(order, QuatOrder::Xyzw);
+        assert!(note.contains("`t x y z qx qy qz qw` (TUM order"), "{note}");
+        std::fs::write(dir.path().join("frame_0000.npy"), b"").unwrap();
+        let (order, note) = QuatOrder::for_file(&p, None);
+        assert_eq!(order, QuatOrder::Wxyz);
+        assert!(note.contains("MonST3R demo folder"), "{note}");
+        assert_eq!(QuatOrder::for_file(&p, Some(QuatOrder::Xyzw)).0, QuatOrder::Xyzw);
+        let e = read_traj(&p, QuatOrder::Xyzw).map(|_| ()).and_then(|_| read_traj(&dir.path().join("none.txt"), QuatOrder::Xyzw).map(|_| ()));
+        assert!(e.unwrap_err().to_string().contains("none.txt"));
     }
 
     #[test]
