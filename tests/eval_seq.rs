@@ -49,7 +49,7 @@ fn ate_and_rpe_agree_with_evo() {
     for case in fx["poses"].as_array().unwrap() {
         let e = pose_errors(&tum_poses(&case["est"]), &tum_poses(&case["gt"])).unwrap();
         let name = case["name"].as_str().unwrap();
-        // evo computes in f64 as we do; 1e-6 relative is the bar (we see ~1e-13).
+        // evo computes in f64 as we do; 1e-6 relative is the bar (we see ~1e-14).
         for (got, key) in [(e.ate, "ate"), (e.rpe_t, "rpe_t"), (e.rpe_r, "rpe_r")] {
             assert!(rel(got, f(&case[key])) < 1e-6, "{name} {key}: {got} vs evo {}", case[key]);
         }
@@ -97,8 +97,8 @@ fn depth_metrics_agree_with_numpy() {
             let got = depth_metrics(&resized, &gt, Some(&dynamic), &DepthOptions { align, max_depth, clamp_max }).unwrap();
             let what = format!("{name} {key}");
             if align == DepthAlign::ScaleShift {
-                // numpy solves the L1 fit exactly (linear programming), we by IRLS: the cost must
-                // agree to 1e-6; the minimiser of a flat L1 cost less tightly, and the metrics with it.
+                // numpy solves the L1 fit exactly (linear programming), we by IRLS: the cost, the
+                // fit (a unique vertex here; we land within 1e-8 of it) and the metrics to 1e-6.
                 let valid: Vec<(f64, f64)> = resized
                     .iter()
                     .zip(&gt)
@@ -107,7 +107,9 @@ fn depth_metrics_agree_with_numpy() {
                     .collect();
                 let cost = valid.iter().map(|(p, g)| (got.scale * p + got.shift - g).abs()).sum::<f64>();
                 assert!(rel(cost, f(&want["l1_cost"])) < 1e-6, "{what}: L1 cost {cost} vs {}", want["l1_cost"]);
-                check_metrics(&got.all, &want["all"], 1e-3, &what);
+                assert!(rel(got.scale, f(&want["scale"])) < 1e-6 && rel(got.shift, f(&want["shift"])) < 1e-6, "{what}: {} {} vs {} {}", got.scale, got.shift, want["scale"], want["shift"]);
+                check_metrics(&got.all, &want["all"], 1e-6, &what);
+                check_metrics(got.dynamic.as_ref().unwrap(), &want["dynamic"], 1e-6, &format!("{what} dynamic"));
             } else {
                 assert!(rel(got.scale, f(&want["scale"])) < 1e-6, "{what}: scale {} vs {}", got.scale, want["scale"]);
                 // numpy in f64 from the same f32 inputs: the same sums to rounding.
@@ -120,7 +122,7 @@ fn depth_metrics_agree_with_numpy() {
             }
         }
     }
-    for (align, seqs) in per_align.iter().filter(|(a, _)| *a != DepthAlign::ScaleShift) {
+    for (align, seqs) in &per_align {
         let key = serde_json::to_value(align).unwrap();
         let want = &fx["depth_weighted_mean"][key.as_str().unwrap()];
         let got = weighted_depth(seqs).unwrap();
