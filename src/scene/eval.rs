@@ -354,13 +354,19 @@ mod tests {
     }
 
     #[test]
-    fn bicubic_keeps_constants_and_linear_ramps_inside() {
-        let ramp = ScalarMap::from_fn(10, 8, |x, _| x as f32);
-        let up = resize_bicubic(&ramp, 20, 16);
-        // Output pixel x samples input (x + 0.5)/2 − 0.5; away from the clamped edges a cubic
-        // with a = −0.75 reproduces a linear ramp exactly.
-        for x in 4..16 {
-            assert!((up.get(x, 5) - ((x as f32 + 0.5) / 2.0 - 0.5)).abs() < 1e-5, "{x}: {}", up.get(x, 5));
+    fn bicubic_samples_as_opencv_does() {
+        let ramp = ScalarMap::from_fn(12, 8, |x, y| x as f32 + 10.0 * y as f32);
+        // 3× up: output pixel o samples input (o + 0.5)/3 − 0.5, on an input pixel when o ≡ 1 (mod 3),
+        // where the kernel is 1 there and 0 at the other taps.
+        let up = resize_bicubic(&ramp, 36, 24);
+        for (x, y) in [(1, 1), (4, 7), (31, 22)] {
+            assert_eq!(up.get(x, y), ramp.get(x / 3, y / 3), "({x}, {y})");
+        }
+        // 2× down: every sample falls halfway between two pixels, where the taps are symmetric: a
+        // linear ramp gives the midpoint away from the clamped edges.
+        let down = resize_bicubic(&ramp, 6, 4);
+        for x in 1..5 {
+            assert!((down.get(x, 2) - (2.0 * x as f32 + 0.5 + 10.0 * 4.5)).abs() < 1e-4, "{x}: {}", down.get(x, 2));
         }
         let flat = resize_bicubic(&ScalarMap::from_fn(7, 5, |_, _| 3.0), 3, 11);
         assert!(flat.data.iter().all(|v| (v - 3.0).abs() < 1e-6));

@@ -131,7 +131,7 @@ mod tests {
         let bytes = npy_f32_bytes(&[3, 4], &data);
         // As `np.save` writes it: the data starts at a multiple of 64 bytes.
         assert_eq!((bytes.len() - 48) % 64, 0);
-        assert!(std::str::from_utf8(&bytes[10..64]).unwrap().starts_with("{'descr': '<f4', 'fortran_order': False, 'shape': (3, 4), }"));
+        assert!(std::str::from_utf8(&bytes[10..128]).unwrap().starts_with("{'descr': '<f4', 'fortran_order': False, 'shape': (3, 4), }"));
         let back = parse_npy(Path::new("a.npy"), &bytes).unwrap();
         assert_eq!(back, Npy { shape: vec![3, 4], data: NpyData::F32(data.clone()) });
         assert_eq!(back.into_f32_map(Path::new("a.npy")).unwrap(), (4, 3, data));
