@@ -243,12 +243,14 @@ fn eval_seq_on_our_folder_and_the_demo_folder() {
     // Several sequences under one folder, each found by name below the ground truth's root.
     let many = tmp.path().join("many");
     for name in ["a", "b"] {
-        write_scene(&many.join(name), &predicted(&truth), &ExportOptions::default(), &[]).unwrap();
+        // `b/rgb` as `reconstruct --list` names an output of `b/rgb/`: its truth is `gts/b`.
+        let dir = if name == "b" { many.join(name).join("rgb") } else { many.join(name) };
+        write_scene(&dir, &predicted(&truth), &ExportOptions::default(), &[]).unwrap();
         write_generic(&tmp.path().join("gts").join(name), &truth);
     }
     let (ok, table, log) = d2viz(&["eval-seq", "--pred", s(&many), "--gt", s(&tmp.path().join("gts")), "--dataset", "generic"]);
     assert!(ok, "{log}");
-    assert!(table.lines().any(|l| l.starts_with("a ")) && table.lines().any(|l| l.starts_with("b ")) && table.contains("2 sequence(s)"), "{table}");
+    assert!(table.lines().any(|l| l.starts_with("a ")) && table.lines().any(|l| l.starts_with("b/rgb ")) && table.contains("2 sequence(s)"), "{table}");
 }
 
 #[test]
@@ -325,6 +327,11 @@ fn bad_eval_input_names_the_file_and_line() {
     std::fs::write(&gt_file, text.lines().take(4).collect::<Vec<_>>().join("\n")).unwrap();
     let e = err(&pred, &gt);
     assert!(e.contains("5 depth maps for 3 frames"), "{e}");
+    let poses_only = tmp.path().join("poses_only");
+    std::fs::create_dir_all(&poses_only).unwrap();
+    std::fs::copy(&gt_file, poses_only.join("groundtruth.txt")).unwrap();
+    let e = err(&pred, &poses_only);
+    assert!(e.contains("has 5 frames, the ground truth 3"), "{e}");
     let mut lines: Vec<String> = text.lines().map(String::from).collect();
     let mut tokens: Vec<&str> = lines[1].split(' ').collect();
     tokens[1] = "x";

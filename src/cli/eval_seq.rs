@@ -112,7 +112,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         vec![(name, args.pred.clone())]
     } else {
         if !args.pred.is_dir() {
-            bail!("{}: not found (expected a reconstruct output, a MonST3R demo folder or a folder of them)", args.pred.display());
+            let what = if args.pred.exists() { "not a folder" } else { "not found" };
+            bail!("{}: {what} (expected a reconstruct output folder, a MonST3R demo folder or a folder of them)", args.pred.display());
         }
         let s = find_sequences(&args.pred)?;
         if s.is_empty() {

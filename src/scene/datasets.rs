@@ -151,7 +151,12 @@ fn need_dir(p: PathBuf, what: &str) -> Result<PathBuf> {
 /// A sequence's ground truth. `dir` is the sequence's folder, or with `name` the dataset's root
 /// holding it (see the module doc); `dyn_dir` a folder of dynamic masks.
 pub fn read_truth(dataset: Dataset, dir: &Path, name: Option<&str>, dyn_dir: Option<&Path>, opts: &TruthOptions) -> Result<Truth> {
-    let seq = |d: &Path| name.map_or_else(|| d.to_path_buf(), |n| d.join(n));
+    // A sequence named `x/rgb_90` (as `reconstruct --list` names its outputs) is found as `x` when
+    // only that exists below the root.
+    let seq = |d: &Path| match name {
+        None => d.to_path_buf(),
+        Some(n) => Path::new(n).ancestors().filter(|a| !a.as_os_str().is_empty()).map(|a| d.join(a)).find(|p| p.is_dir()).unwrap_or_else(|| d.join(n)),
+    };
     let mut t = match dataset {
         Dataset::Sintel => {
             let (cams, depths) = match name {
