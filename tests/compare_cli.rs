@@ -164,6 +164,33 @@ fn attn_stats_on_a_synthetic_pair_from_its_ground_truth_or_a_flo() {
     assert!(d2["queries"].as_u64().unwrap() >= all_gt, "{} < {all_gt}", d2["queries"]);
 }
 
+/// Issue 20 item 4: an `infer` output with attention rows for queries in image 1 only reports
+/// that direction and notes the other; with no usable direction at all, it is an error naming why.
+#[test]
+fn attn_stats_with_rows_for_one_direction_reports_it_and_notes_the_other() {
+    let tmp = tempfile::Builder::new().prefix("d2viz-attn-stats-one-").tempdir().unwrap();
+    let gt = repo("assets/synthetic/sphere_a/gt.safetensors");
+    let (a, b) = (repo("assets/synthetic/sphere_a/image1.png"), repo("assets/synthetic/sphere_a/image2.png"));
+    let t = repo(MODEL_T);
+    let pred = tmp.path().join("rows12.safetensors");
+    ok(&["infer", "--model", s(&t), s(&a), s(&b), "--size", "224", "--backend", "cpu", "--attn-queries1", "all", "--out", s(&pred)]);
+    let out = tmp.path().join("one.json");
+    let o = d2viz(&["attn-stats", "--pred", s(&pred), "--gt", s(&gt), "--out", s(&out)]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let j = json(&out);
+    let dirs: Vec<&str> = j["directions"].as_array().unwrap().iter().map(|d| d["direction"].as_str().unwrap()).collect();
+    assert_eq!(dirs, ["1to2"], "{j}");
+    assert!(j["directions"][0]["queries"].as_u64().unwrap() > 0);
+    let notes = j["notes"].as_array().unwrap();
+    assert!(notes.len() == 1 && notes[0].as_str().unwrap().starts_with("direction 2to1: no query in image 2"), "{j}");
+    assert!(err.contains("note: direction 2to1"), "{err}");
+
+    let none = tmp.path().join("no-rows.safetensors");
+    ok(&["infer", "--model", s(&t), s(&a), s(&b), "--size", "224", "--backend", "cpu", "--out", s(&none)]);
+    fails_with(&["attn-stats", "--pred", s(&none), "--gt", s(&gt), "--out", s(&tmp.path().join("none.json"))], "no direction has a usable query");
+}
+
 fn key(spec: &str, size: Option<usize>) -> ModelKey {
     ModelKey { spec: repo(spec).display().to_string(), backend: BackendChoice::Cpu, size }
 }

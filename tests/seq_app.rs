@@ -216,6 +216,9 @@ fn hovering_the_frame_links_its_3d_point_and_the_neighbouring_frames() {
     h.run_steps(1);
     let seq = h.state().state.doc.sequence().unwrap();
     assert_eq!(seq.query, Some([2, x, y]));
+    // Frames count from 0 in the labels as in `--frame` and the file names (issue 20).
+    let hover = h.state().state.hover_text.clone().unwrap_or_default();
+    assert!(hover.starts_with(&format!("frame 2 ({x}, {y}): frame 2 · frame_0002 rgb")), "{hover}");
     let data = &seq.data;
     assert!(!data.scene.dynamic.as_ref().unwrap()[2].data[y * seq_common::W + x], "a static pixel");
     let q = glam::Vec3::from(data.cloud.data[data.point_id(2, x, y)].pos);

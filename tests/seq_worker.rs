@@ -221,7 +221,7 @@ fn the_views_fill_in_while_the_sequence_runs() {
     h.hover_at(egui::pos2(124.0, 87.0));
     h.run_steps(1);
     let text = h.state_mut().state.hover_text.take().expect("the image's value under the cursor");
-    assert!(text.starts_with("frame 1 (") && text.contains(" rgb "), "{text}");
+    assert!(text.starts_with("frame 0 (") && text.contains(" rgb "), "{text}");
     h.hover_at(egui::pos2(124.0 + 232.0, 87.0));
     h.run_steps(1);
     assert_eq!(h.state().state.hover_text, None, "no depth before the alignment");
@@ -253,7 +253,7 @@ fn the_views_fill_in_while_the_sequence_runs() {
     assert!(!grey(px(planned[0])), "{:?}", px(planned[0]));
     assert!(grey(px(planned[done])) && grey(px(planned[done + 1])) && px(planned[done]) != px(planned[done + 1]), "{:?} {:?}", px(planned[done]), px(planned[done + 1]));
     click(&mut h, at(planned[done]));
-    assert_eq!(h.state().state.hover_text.as_deref(), Some(format!("pair ({}, {}): running now", planned[done].0 + 1, planned[done].1 + 1).as_str()));
+    assert_eq!(h.state().state.hover_text.as_deref(), Some(format!("pair ({}, {}): running now", planned[done].0, planned[done].1).as_str()));
     assert_eq!(h.state().state.doc.sequence().unwrap().selected, Some(0), "a pending pair is not picked");
     click(&mut h, at(planned[done + 1]));
     assert!(h.state().state.hover_text.as_deref().is_some_and(|t| t.ends_with("waiting for its turn")));

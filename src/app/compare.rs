@@ -27,7 +27,7 @@ use super::runner::Memo;
 use super::scene::{DEFAULT_CONF_THRESHOLD, Scene, ViewIdx};
 use super::state::{AppState, Segments3dKey, Textures, VisibleKey};
 use crate::compare::align::{Alignment, check_same_inputs, fit_b_to_a};
-use crate::compare::attn_stats::{AttnStats, Rows, attention_stats, query_samples};
+use crate::compare::attn_stats::{AttnStats, QuerySample, Rows, attention_stats, query_samples};
 use crate::compare::diff::{self, DiffStats};
 use crate::compare::metrics::{Estimate, ModelMetrics, Truth, model_metrics};
 use crate::dynamic::analysis::{AnalyzeParams, Masks};
@@ -545,12 +545,25 @@ pub fn stats_of(
     radius: f32,
     cancel: Option<&std::sync::atomic::AtomicBool>,
 ) -> Result<AttnStats> {
+    let samples = samples_of(scene, dir, flow, occluded, queries)?;
+    stats_of_samples(scene, dir, &samples, radius, cancel)
+}
+
+/// The query tokens of `dir` that the diagnostics can use: with an attention row in the result
+/// and a known correspondence (none when the result kept no rows that way, or `flow` leaves
+/// them all occluded or outside the other image).
+pub fn samples_of(scene: &Scene, dir: Direction, flow: &crate::dynamic::map::FlowMap, occluded: &Mask, queries: usize) -> Result<Vec<QuerySample>> {
+    let qv = if dir == Direction::OneToTwo { 0 } else { 1 };
+    query_samples(scene.sizes[qv], scene.sizes[1 - qv], scene.patch, flow, Some(occluded), |t| available_token(scene, dir, t) == Some(t), queries)
+}
+
+/// [`stats_of`] on samples from [`samples_of`].
+pub fn stats_of_samples(scene: &Scene, dir: Direction, samples: &[QuerySample], radius: f32, cancel: Option<&std::sync::atomic::AtomicBool>) -> Result<AttnStats> {
     let qv = if dir == Direction::OneToTwo { 0 } else { 1 };
     let pred = &scene.pred;
-    let samples = query_samples(scene.sizes[qv], scene.sizes[1 - qv], scene.patch, flow, Some(occluded), |t| available_token(scene, dir, t) == Some(t), queries)?;
     let row = |l: usize, h: usize, t: usize| attention_row(pred, dir, l, HeadSel::Head(h), t);
     let rows = Rows { row: &row, layers: num_layers(pred), heads: num_heads(pred), key_grid: scene.grid(1 - qv), patch: scene.patch };
-    attention_stats(&rows, &samples, radius, cancel)
+    attention_stats(&rows, samples, radius, cancel)
 }
 
 /// The metrics of each model's analysis against `truth` (+ the depths of the file at `source`).

@@ -1,11 +1,13 @@
 //! Headless rendering of the app's views (`d2viz snapshot`, "export views", tests): the same
 //! view code run in an egui_kittest harness on an offscreen wgpu device, no window or display.
-//! Each view fills the whole canvas; frames are stepped until layout and textures settle, so
-//! the same inputs give the same pixels.
+//! Each view fills the whole canvas, or the whole window is drawn ([`app_harness`]); frames are
+//! stepped until layout and textures settle, so the same inputs give the same pixels.
 
 use egui_kittest::Harness;
 use egui_kittest::wgpu::{WgpuTestRenderer, create_render_state, default_wgpu_setup};
 
+use super::layout::Layout;
+use super::shell::D2vizApp;
 use super::state::{AppState, ViewKind};
 use crate::error::{Error, Result};
 use crate::render::scene3d::Scene3dRenderer;
@@ -85,4 +87,80 @@ pub fn render_frames(state: AppState, view: ViewKind, frames: &[usize], size: [u
         out.push((f, img));
     }
     Ok(out)
+}
+
+/// A harness drawing the whole window of `app` (menu, side panel, tiles, status area) over a
+/// `size` window (points = pixels), as eframe gives it: the whole window, no margin.
+/// A missing glyph panics unless `strict_glyphs` is false.
+pub fn app_harness(mut app: D2vizApp, size: [u32; 2], strict_glyphs: bool) -> Harness<'static, D2vizApp> {
+    let rs = render_state();
+    if app.session.adapter.is_none() {
+        app.session.adapter = Some(super::shell::adapter_name(&rs.adapter.get_info()));
+    }
+    let mut builder = Harness::builder();
+    if !strict_glyphs {
+        builder = builder.allow_missing_glyphs();
+    }
+    builder
+        .with_size(egui::vec2(size[0] as f32, size[1] as f32))
+        .with_pixels_per_point(1.0)
+        .renderer(WgpuTestRenderer::from_render_state(rs))
+        .build_ui_state(
+            |ui, app: &mut D2vizApp| {
+                // kittest frames its ui with a margin: the app gets the whole window instead.
+                let window = ui.ctx().content_rect();
+                ui.scope_builder(egui::UiBuilder::new().max_rect(window), |ui| {
+                    ui.set_clip_rect(window);
+                    app.frame(ui);
+                });
+            },
+            app,
+        )
+}
+
+/// The most frames [`settle`] steps before giving up.
+const MAX_SETTLE_FRAMES: usize = 20_000;
+
+/// Step frames until nothing is on its way — network jobs, files being sorted, the analysis,
+/// model B's work, the selected pair, the correspondences — blocking on each between frames,
+/// then a few more frames so layout (panels, wrapped text) and textures settle.
+pub fn settle(h: &mut Harness<'static, D2vizApp>) -> Result<()> {
+    for _ in 0..MAX_SETTLE_FRAMES {
+        h.run_steps(1);
+        let app = h.state_mut();
+        app.session.worker.wait_idle();
+        app.state.analysis.wait();
+        app.state.wait_pair();
+        app.state.matches.wait();
+        let busy = app.session.busy() || app.state.analysis.busy() || app.state.pair_scenes.busy() || app.state.matches.busy() || app.state.compare_busy();
+        if !busy {
+            h.run_steps(4);
+            return Ok(());
+        }
+        // Files being sorted on the runner: nothing to block on, so a short pause.
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    Err(Error::invalid(format!("the app still had work on its way after {MAX_SETTLE_FRAMES} frames")))
+}
+
+/// The whole window as [`render_app`] drew it.
+pub struct AppPicture {
+    pub image: image::RgbaImage,
+    pub layout: Layout,
+    /// The message bar's errors and notes.
+    pub messages: Vec<super::messages::Message>,
+    /// The engine loaded (the side panel's model rows).
+    pub engine: Option<super::worker::EngineInfo>,
+}
+
+/// The whole window once the app has settled; `after_open` then changes what the user would
+/// (query, camera, frame) before it settles again and is drawn.
+pub fn render_app(app: D2vizApp, size: [u32; 2], after_open: impl FnOnce(&mut D2vizApp)) -> Result<AppPicture> {
+    let mut h = app_harness(app, size, false);
+    settle(&mut h)?;
+    after_open(h.state_mut());
+    settle(&mut h)?;
+    let image = h.render().map_err(|e| Error::Gpu(format!("rendering the window: {e}")))?;
+    let app = h.state();
+    Ok(AppPicture { image, layout: app.layout.clone(), messages: app.session.messages.iter().cloned().collect(), engine: app.session.engine.clone() })
 }

@@ -90,15 +90,20 @@ impl Messages {
     pub fn show(&mut self, ui: &mut egui::Ui) {
         let mut dismiss = None;
         for (i, m) in self.items.iter().enumerate() {
-            ui.horizontal(|ui| {
+            ui.horizontal_top(|ui| {
                 if ui.small_button("×").on_hover_text("dismiss").clicked() {
                     dismiss = Some(i);
                 }
+                if ui.small_button("copy").on_hover_text("copy to the clipboard").clicked() {
+                    ui.ctx().copy_text(m.text.clone());
+                }
                 let text = if m.count > 1 { format!("{} (×{})", m.text, m.count) } else { m.text.clone() };
-                match m.level {
-                    Level::Error => ui.colored_label(egui::Color32::from_rgb(255, 110, 100), text),
-                    Level::Note => ui.weak(text),
+                let text = match m.level {
+                    Level::Error => egui::RichText::new(text).color(egui::Color32::from_rgb(255, 110, 100)),
+                    Level::Note => egui::RichText::new(text).weak(),
                 };
+                // Wrapped to the window's width: a long message never widens the status area.
+                ui.add(egui::Label::new(text).wrap());
             });
         }
         if let Some(i) = dismiss {

@@ -8,7 +8,8 @@
 //! dynamic and flow views, [`compare`] a second checkpoint "B" beside the result (drawn by
 //! [`compare_mode`], with its own views). [`shell`] is the session around them: [`worker`] runs the network
 //! (one latest-wins slot, a model key per request), [`runner`] everything derived off the UI
-//! thread, [`sniff`] tells what a file is, [`dialogs`] and [`messages`] talk with the user.
+//! thread, [`sniff`] tells what a file is, [`dialogs`] and [`messages`] talk with the user;
+//! [`layout`] holds the window's proportions, [`start`] the first screen (nothing open).
 
 pub mod compare;
 pub mod compare_mode;
@@ -18,6 +19,7 @@ pub mod document;
 pub mod dynamic;
 pub mod export_menu;
 pub mod headless;
+pub mod layout;
 pub mod matches;
 pub mod messages;
 pub mod query;
@@ -27,6 +29,7 @@ pub mod sequence;
 pub mod shell;
 pub mod side_panel;
 pub mod sniff;
+pub mod start;
 pub mod state;
 pub mod view_3d;
 pub mod view_attention;
@@ -83,7 +86,7 @@ pub fn bench_render(points: usize, frames: usize) -> anyhow::Result<String> {
 pub fn run_native(model: Option<String>, model_b: Option<String>, images: Vec<PathBuf>) -> anyhow::Result<()> {
     let options = eframe::NativeOptions {
         renderer: eframe::Renderer::Wgpu,
-        viewport: egui::ViewportBuilder::default().with_inner_size([1400.0, 900.0]).with_title("d2viz").with_drag_and_drop(true),
+        viewport: egui::ViewportBuilder::default().with_inner_size(layout::DEFAULT_WINDOW).with_min_inner_size([640.0, 480.0]).with_title("d2viz").with_drag_and_drop(true),
         ..Default::default()
     };
     eframe::run_native("d2viz", options, Box::new(move |cc| Ok(Box::new(shell::D2vizApp::new(cc, model, model_b, images)))))

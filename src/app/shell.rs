@@ -1,4 +1,6 @@
-//! The window: menu, side panel, resizable tiles of views, status line and messages. The
+//! The window: menu, side panel (resizable up to its cap, collapsible), resizable tiles of views
+//! (or the first screen while nothing is open), status line and messages; each frame records
+//! its [`Layout`]. The
 //! [`Session`] around the views turns what the user does into requests: files (async dialogs,
 //! drag-and-drop) are sorted by their headers on the runner, network work goes to the
 //! [`Worker`] with its model key, the dynamic analysis of the pair on show is asked for once it
@@ -24,6 +26,7 @@ use serde::{Deserialize, Serialize};
 use super::dialogs::{DialogRequest, Dialogs, Finished, Pick, Purpose};
 use super::dynamic::{AnalysisKey, AnalysisOutcome, analyse};
 use super::export_menu::ExportKind;
+use super::layout::{Layout, MIN_TILE, SIDE_DEFAULT, STATUS_MAX, Size, Tile, initial_window_size, side_range, split_range};
 use super::messages::Messages;
 use super::runner::{CancelToken, Slot};
 use super::sniff::{FileKind, IMAGE_EXTS, classify};
@@ -51,6 +54,10 @@ pub struct Persisted {
     pub backend: String,
     pub size: Option<usize>,
     pub tiles: [ViewKind; 4],
+    /// Whether the side panel is shown (its width is in egui's own memory).
+    pub side_panel: bool,
+    /// Whether the window was sized to the monitor once (from then on eframe keeps its size).
+    pub window_fitted: bool,
 }
 
 impl Default for Persisted {
@@ -66,6 +73,8 @@ impl Default for Persisted {
             backend: "auto".into(),
             size: None,
             tiles: [v("3d"), v("pair"), v("attention"), v("maps")],
+            side_panel: true,
+            window_fitted: false,
         }
     }
 }
@@ -692,6 +701,18 @@ pub struct D2vizApp {
     pub tiles: [ViewKind; 4],
     /// The sequence the tiles were last arranged for.
     tiles_for: Option<u64>,
+    /// Whether the side panel is shown.
+    pub side_open: bool,
+    /// What the last frame laid out.
+    pub layout: Layout,
+    window_fitted: bool,
+    /// Whether the window size was checked against the monitor this run.
+    window_checked: bool,
+}
+
+/// The render adapter as the side panel names it.
+pub fn adapter_name(info: &wgpu::AdapterInfo) -> String {
+    format!("{} ({:?})", info.name, info.backend)
 }
 
 /// The tiles a newly opened sequence gets (any tile can show a pair view of its selected pair).
@@ -704,8 +725,7 @@ impl D2vizApp {
         let persisted: Persisted = cc.storage.and_then(|s| eframe::get_value(s, eframe::APP_KEY)).unwrap_or_default();
         let adapter = cc.wgpu_render_state.as_ref().map(|rs| {
             crate::render::scene3d::Scene3dRenderer::install(rs);
-            let i = rs.adapter.get_info();
-            format!("{} ({:?})", i.name, i.backend)
+            adapter_name(&rs.adapter.get_info())
         });
         let ctx = cc.egui_ctx.clone();
         let mut session = Session::new(&persisted, adapter, move || ctx.request_repaint());
@@ -731,12 +751,37 @@ impl D2vizApp {
             _ => session.set_frames(images),
         }
         // No sequence is open at the start: tiles stored with sequence views get the pair views back.
-        Self { state, session, tiles: persisted.tiles, tiles_for: Some(u64::MAX) }
+        Self {
+            state,
+            session,
+            tiles: persisted.tiles,
+            tiles_for: Some(u64::MAX),
+            side_open: persisted.side_panel,
+            layout: Layout::default(),
+            window_fitted: persisted.window_fitted,
+            window_checked: false,
+        }
     }
 
     /// The app on a given state and session (tests drive it in a kittest harness).
     pub fn from_parts(state: AppState, session: Session) -> Self {
-        Self { state, session, tiles: Persisted::default().tiles, tiles_for: None }
+        Self { state, session, tiles: Persisted::default().tiles, tiles_for: None, side_open: true, layout: Layout::default(), window_fitted: true, window_checked: true }
+    }
+
+    /// On the first frame that knows the monitor: the first start, or a window restored larger
+    /// than the monitor, gets [`initial_window_size`]; eframe keeps the size from then on.
+    fn fit_window(&mut self, ctx: &egui::Context) {
+        if self.window_checked {
+            return;
+        }
+        let (monitor, inner) = ctx.input(|i| (i.viewport().monitor_size, i.viewport().inner_rect.map(|r| r.size())));
+        let Some(monitor) = monitor.filter(|m| m.x > 0.0 && m.y > 0.0) else { return };
+        self.window_checked = true;
+        let too_big = inner.is_some_and(|s| s.x > monitor.x || s.y > monitor.y);
+        if !self.window_fitted || too_big {
+            ctx.send_viewport_cmd(egui::ViewportCommand::InnerSize(initial_window_size(monitor)));
+        }
+        self.window_fitted = true;
     }
 
     /// A new sequence gets the sequence views; back on a pair, tiles showing sequence views get
@@ -780,6 +825,9 @@ impl D2vizApp {
                     self.session.run();
                 }
             });
+            ui.menu_button("View", |ui| {
+                ui.checkbox(&mut self.side_open, "Side panel").on_hover_text("drag its edge to resize it, or to the left to hide it");
+            });
             ui.menu_button("Export", |ui| {
                 for (kind, label) in [
                     (ExportKind::Ply, "Point cloud (PLY)…"),
@@ -815,9 +863,26 @@ impl D2vizApp {
         ui.push_id(("tile_view", i), |ui| super::show_view(ui, &mut self.state, view));
     }
 
+    /// The four tiles in a 2×2 grid of resizable splits, each part at least [`MIN_TILE`]
+    /// where the area allows; returns their rectangles (top left, top right, bottom left, bottom right).
+    fn tile_grid(&mut self, ui: &mut egui::Ui) -> [egui::Rect; 4] {
+        let mut rects = [egui::Rect::NOTHING; 4];
+        let (w, h) = (ui.available_width(), ui.available_height());
+        egui::Panel::bottom("tiles_bottom").resizable(true).default_size(h * 0.45).size_range(split_range(h, MIN_TILE.y)).show(ui, |ui| {
+            let left = egui::Panel::left("tile2").resizable(true).default_size(w * 0.5).size_range(split_range(w, MIN_TILE.x)).show(ui, |ui| self.tile(ui, 2));
+            rects[2] = left.response.rect;
+            rects[3] = egui::CentralPanel::default().show(ui, |ui| self.tile(ui, 3)).response.rect;
+        });
+        let left = egui::Panel::left("tile0").resizable(true).default_size(w * 0.5).size_range(split_range(w, MIN_TILE.x)).show(ui, |ui| self.tile(ui, 0));
+        rects[0] = left.response.rect;
+        rects[1] = egui::CentralPanel::default().show(ui, |ui| self.tile(ui, 1)).response.rect;
+        rects
+    }
+
     /// One frame of the whole window.
     pub fn frame(&mut self, ui: &mut egui::Ui) {
         let ctx = ui.ctx().clone();
+        self.fit_window(&ctx);
         self.session.poll(&mut self.state);
         let dropped: Vec<PathBuf> = ctx.input(|i| i.raw.dropped_files.iter().map(|f| f.path().to_path_buf()).filter(|p| !p.as_os_str().is_empty()).collect());
         if !dropped.is_empty() {
@@ -829,24 +894,30 @@ impl D2vizApp {
         let hover_text = self.state.hover_text.take();
         self.state.refresh_matches();
 
+        let window = ui.max_rect();
         egui::Panel::top("menu").show(ui, |ui| self.menu(ui));
-        egui::Panel::bottom("status").show(ui, |ui| {
-            self.session.messages.show(ui);
-            ui.label(hover_text.unwrap_or_else(|| "hover an image or a 3D point · click pins · Esc clears · Ctrl+O open · Ctrl+R run · F fit".into()));
+        egui::Panel::bottom("status").max_size(window.height() * STATUS_MAX).show(ui, |ui| {
+            // The messages scroll beyond a few lines; the hover line stays below them.
+            let line = ui.text_style_height(&egui::TextStyle::Body) + ui.spacing().item_spacing.y;
+            egui::ScrollArea::vertical().max_height((window.height() * STATUS_MAX - 2.0 * line).max(line)).stick_to_bottom(true).show(ui, |ui| self.session.messages.show(ui));
+            let hint = hover_text.unwrap_or_else(|| "hover an image or a 3D point · click pins · Esc clears · Ctrl+O open · Ctrl+R run · F fit".into());
+            ui.add(egui::Label::new(hint).truncate());
         });
-        egui::Panel::left("side").resizable(true).default_size(300.0).show(ui, |ui| {
-            super::side_panel::show(ui, &mut self.state, &mut self.session);
-        });
+        let side = egui::Panel::left("side")
+            .resizable(true)
+            .default_size(window.width() * SIDE_DEFAULT)
+            .size_range(side_range(window.width()))
+            .show_collapsible(ui, &mut self.side_open, |ui| super::side_panel::show(ui, &mut self.state, &mut self.session));
+        let mut tiles = Vec::new();
         egui::CentralPanel::default().show(ui, |ui| {
-            let h = ui.available_height();
-            let w = ui.available_width();
-            egui::Panel::bottom("tiles_bottom").resizable(true).default_size(h * 0.45).show(ui, |ui| {
-                egui::Panel::left("tile2").resizable(true).default_size(w * 0.5).show(ui, |ui| self.tile(ui, 2));
-                egui::CentralPanel::default().show(ui, |ui| self.tile(ui, 3));
-            });
-            egui::Panel::left("tile0").resizable(true).default_size(w * 0.5).show(ui, |ui| self.tile(ui, 0));
-            egui::CentralPanel::default().show(ui, |ui| self.tile(ui, 1));
+            if matches!(self.state.doc, super::document::Document::Empty) {
+                super::start::show(ui, &mut self.session);
+                return;
+            }
+            let rects = self.tile_grid(ui);
+            tiles = rects.iter().zip(self.tiles).map(|(&r, v)| Tile { name: v.name().to_string(), bounds: r.into() }).collect();
         });
+        self.layout = Layout { window: Size { w: window.width(), h: window.height() }, side_panel: side.map(|s| s.response.rect.into()), tiles };
     }
 }
 
@@ -866,6 +937,8 @@ impl eframe::App for D2vizApp {
             backend: super::side_panel::backend_name(self.session.backend).into(),
             size: self.session.size,
             tiles: self.tiles,
+            side_panel: self.side_open,
+            window_fitted: self.window_fitted,
         };
         eframe::set_value(storage, eframe::APP_KEY, &p);
     }

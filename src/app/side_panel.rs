@@ -47,15 +47,31 @@ pub fn next_run_label(session: &Session) -> Option<String> {
     (!same).then(|| format!("{} on {} (loads on Run)", short(&key.spec), backend_name(key.backend)))
 }
 
+/// A value of the model grid: wrapped to the panel's width (the panel never widens for it),
+/// the full text on hover and a button that copies it.
+pub fn value(ui: &mut egui::Ui, shown: &str, full: &str) {
+    ui.horizontal_top(|ui| {
+        if ui.small_button("copy").on_hover_text("copy to the clipboard").clicked() {
+            ui.ctx().copy_text(full.to_string());
+        }
+        ui.add(egui::Label::new(shown).wrap()).on_hover_text(full);
+    });
+}
+
 fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
     ui.heading("Model & pair");
     egui::Grid::new("model_grid").num_columns(2).show(ui, |ui| {
         ui.label("checkpoint");
-        ui.label(checkpoint_label(session));
+        match &session.engine {
+            Some(e) => value(ui, &checkpoint_label(session), &e.spec),
+            None => {
+                ui.label(checkpoint_label(session));
+            }
+        }
         ui.end_row();
-        if let Some(next) = next_run_label(session) {
+        if let (Some(next), Some(key)) = (next_run_label(session), session.model_key()) {
             ui.label("next run");
-            ui.label(next);
+            value(ui, &next, &key.spec);
             ui.end_row();
         }
         if let Some(e) = &session.engine {
@@ -63,20 +79,33 @@ fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session)
             ui.label(&e.family);
             ui.end_row();
             ui.label("engine");
-            ui.label(&e.description);
+            value(ui, &e.description, &e.description);
             ui.end_row();
             if let Some(note) = &e.choice_note {
                 ui.label("backend choice");
-                ui.label(note);
+                value(ui, note, note);
                 ui.end_row();
             }
         }
         ui.label("render adapter");
-        ui.label(session.adapter.clone().unwrap_or_else(|| "—".into()));
+        match &session.adapter {
+            Some(a) => value(ui, a, a),
+            None => {
+                ui.label("—");
+            }
+        }
         ui.end_row();
         for v in 0..2 {
             ui.label(format!("image {}", v + 1));
-            ui.label(session.images[v].as_ref().map_or("—".to_string(), |p| short(&p.display().to_string())));
+            match &session.images[v] {
+                Some(p) => {
+                    let full = p.display().to_string();
+                    value(ui, &short(&full), &full);
+                }
+                None => {
+                    ui.label("—");
+                }
+            }
             ui.end_row();
         }
         if let Some(scene) = state.doc.scene() {
@@ -84,7 +113,7 @@ fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session)
             ui.label(format!("{}×{} / {}×{}", scene.sizes[0].0, scene.sizes[0].1, scene.sizes[1].0, scene.sizes[1].1));
             ui.end_row();
             ui.label("result from");
-            ui.label(short(&scene.info.source));
+            value(ui, &short(&scene.info.source), &scene.info.source);
             ui.end_row();
             for (stage, ms) in &scene.info.timings {
                 ui.label(stage);
@@ -98,11 +127,11 @@ fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session)
             .default_open(true)
             .show(ui, |ui| {
                 for w in &e.warnings {
-                    ui.weak(w);
+                    ui.add(egui::Label::new(egui::RichText::new(w).weak()).wrap());
                 }
             });
     }
-    ui.horizontal(|ui| {
+    ui.horizontal_wrapped(|ui| {
         // The labels go before the boxes; `labelled_by` names the boxes for screen readers.
         let label = ui.label("backend");
         egui::ComboBox::from_id_salt("backend")
@@ -128,7 +157,7 @@ fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session)
     if ui.button("Open images, checkpoint or prediction…").clicked() {
         session.pick_files();
     }
-    ui.horizontal(|ui| {
+    ui.horizontal_wrapped(|ui| {
         if ui.button("Open sequence…").on_hover_text("a folder of frames (reconstructed with the checkpoint), or a `d2viz reconstruct` output folder").clicked() {
             session.pick_sequence();
         }
@@ -165,7 +194,7 @@ fn sequence_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Sessi
     if no_attention
         && let Some(p) = state.doc.sequence().and_then(|s| s.data.pairs.get(s.selected?))
     {
-        let label = format!("Compute attention of pair ({}, {})", p.i + 1, p.j + 1);
+        let label = format!("Compute attention of pair ({}, {})", p.i, p.j);
         if ui.add_enabled(session.model.is_some() && session.progress.is_none(), egui::Button::new(label)).on_hover_text("runs the pair again with the checkpoint, keeping q/k (progress and Cancel above)").clicked() {
             session.pair_attention(state);
         }

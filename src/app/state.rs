@@ -314,7 +314,7 @@ impl AppState {
             self.show_pair(scene);
             return;
         }
-        seq.pair_note = Some(format!("Preparing pair ({}, {})…", p.i + 1, p.j + 1));
+        seq.pair_note = Some(format!("Preparing pair ({}, {})…", p.i, p.j));
         let data = seq.data.clone();
         let key = (data.id, k);
         self.pair_scenes.request(&self.runner, key, move |c| {
@@ -351,7 +351,7 @@ impl AppState {
             Err(e) => {
                 if let Some(seq) = self.doc.sequence_mut() {
                     let p = &seq.data.pairs[key.1];
-                    seq.pair_note = Some(format!("pair ({}, {}): {e}", p.i + 1, p.j + 1));
+                    seq.pair_note = Some(format!("pair ({}, {}): {e}", p.i, p.j));
                 }
             }
         }

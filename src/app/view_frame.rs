@@ -42,7 +42,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         let img = widgets::image_rect(img_area, size, &View2d::default());
         let painter = ui.painter_at(area);
         let (title, range) = match kind {
-            Kind::Image => (format!("frame {} · {}", f + 1, data.scene.frames[f].name), None),
+            Kind::Image => (format!("frame {f} · {}", data.scene.frames[f].name), None),
             Kind::Depth => ("depth".to_string(), Some(data.depth_range)),
             Kind::Confidence => ("confidence".to_string(), Some(data.conf_range)),
             Kind::Dynamic => ("dynamic mask".to_string(), None),
@@ -85,7 +85,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
                 Kind::Confidence => widgets::fmt_value(data.scene.conf[f].data[p]),
                 Kind::Dynamic => if masks.is_some_and(|m| m[f].data[p]) { "dynamic" } else { "static" }.to_string(),
             };
-            let text = format!("frame {} ({x}, {y}): {title} {value}", f + 1);
+            let text = format!("frame {f} ({x}, {y}): {title} {value}");
             painter.text(area.right_top(), egui::Align2::RIGHT_TOP, &text, egui::FontId::proportional(12.0), Color32::from_rgb(255, 230, 60));
             state.hover_text = Some(text);
             if widgets::pointer_moved(ui) {

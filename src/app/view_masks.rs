@@ -55,7 +55,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             painter.rect_stroke(img.expand(1.0), 0.0, Stroke::new(2.0, Color32::WHITE), egui::StrokeKind::Inside);
         }
         let share = 100.0 * m.count() as f32 / m.data.len().max(1) as f32;
-        painter.text(pos2(img.center().x, img.max.y + 1.0), egui::Align2::CENTER_TOP, format!("{} · {share:.0}%", f + 1), egui::FontId::proportional(11.0), if f == current { Color32::WHITE } else { Color32::from_gray(160) });
+        painter.text(pos2(img.center().x, img.max.y + 1.0), egui::Align2::CENTER_TOP, format!("{f} · {share:.0}%"), egui::FontId::proportional(11.0), if f == current { Color32::WHITE } else { Color32::from_gray(160) });
         if ui.interact(cell, ui.scope_id().with(("mask", f)), Sense::click()).clicked() {
             clicked = Some(f);
         }

@@ -68,7 +68,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
                 PairSource::Points(_) => "pointmaps of the run",
                 PairSource::File(_) => "kept prediction file",
             };
-            format!("pair ({}, {}) on show in the pair views · {what}", p.i + 1, p.j + 1)
+            format!("pair ({}, {}) on show in the pair views · {what}", p.i, p.j)
         }
         None if data.pairs.is_empty() => "no pair done yet".into(),
         None => "click a pair to show it in the pair views".into(),
@@ -83,8 +83,8 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let step = (12.0 / cell).ceil().max(1.0) as usize;
     for k in (0..n).step_by(step) {
         let c = if k == current { Color32::WHITE } else { Color32::from_gray(150) };
-        painter.text(origin + vec2((k as f32 + 0.5) * cell, -2.0), egui::Align2::CENTER_BOTTOM, format!("{}", k + 1), font.clone(), c);
-        painter.text(origin + vec2(-3.0, (k as f32 + 0.5) * cell), egui::Align2::RIGHT_CENTER, format!("{}", k + 1), font.clone(), c);
+        painter.text(origin + vec2((k as f32 + 0.5) * cell, -2.0), egui::Align2::CENTER_BOTTOM, format!("{k}"), font.clone(), c);
+        painter.text(origin + vec2(-3.0, (k as f32 + 0.5) * cell), egui::Align2::RIGHT_CENTER, format!("{k}"), font.clone(), c);
     }
     let grid = Rect::from_min_size(origin, vec2(n as f32 * cell, n as f32 * cell));
     painter.rect_filled(grid, 0.0, Color32::from_gray(24));
@@ -110,12 +110,12 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         let (i, j) = (((pos.y - origin.y) / cell) as usize, ((pos.x - origin.x) / cell) as usize);
         match data.pair_status(i, j) {
             Some(PairStatus::Done(k)) => {
-                state.hover_text = Some(format!("pair ({}, {}): {} · {}", i + 1, j + 1, data.scene.frames[i].name, data.scene.frames[j].name));
+                state.hover_text = Some(format!("pair ({i}, {j}): {} · {}", data.scene.frames[i].name, data.scene.frames[j].name));
                 if resp.clicked() {
                     state.select_pair(k);
                 }
             }
-            Some(s) => state.hover_text = Some(format!("pair ({}, {}): {}", i + 1, j + 1, pending_text(s))),
+            Some(s) => state.hover_text = Some(format!("pair ({i}, {j}): {}", pending_text(s))),
             None => {}
         }
     }

@@ -211,7 +211,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         Some(p) => format!("conf ≥ {:.2} (p{p:.0})", seq.threshold(0.0)),
         None => format!("conf ≥ {:.2}", state.settings.conf_threshold),
     };
-    painter.text(rect.right_top() + egui::vec2(-6.0, 6.0), egui::Align2::RIGHT_TOP, format!("frame {}/{n} · {shown} · {threshold}", seq.frame + 1), egui::FontId::proportional(11.0), Color32::from_gray(210));
+    painter.text(rect.right_top() + egui::vec2(-6.0, 6.0), egui::Align2::RIGHT_TOP, format!("frame {}/{} · {shown} · {threshold}", seq.frame, n.saturating_sub(1)), egui::FontId::proportional(11.0), Color32::from_gray(210));
     if style.color_mode.uses_colormap() {
         let label = if style.color_mode == crate::render::points::ColorMode::Depth { "world z" } else { "confidence" };
         widgets::legend_overlay(&painter, rect, style.colormap, style.value_range, label);

@@ -35,9 +35,10 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         if ui.button(">").on_hover_text("next frame (right arrow key)").clicked() {
             seq.step(1);
         }
-        let mut frame = seq.frame + 1;
-        if ui.add(egui::Slider::new(&mut frame, 1..=n).suffix(format!(" / {n}"))).on_hover_text("frame").changed() {
-            seq.set_frame(frame - 1);
+        // Frames count from 0, as `--frame` and the file names do.
+        let mut frame = seq.frame;
+        if ui.add(egui::Slider::new(&mut frame, 0..=n.saturating_sub(1)).suffix(format!(" / {}", n.saturating_sub(1)))).on_hover_text("frame (from 0)").changed() {
+            seq.set_frame(frame);
         }
         ui.add(egui::Slider::new(&mut seq.fps, 0.5..=30.0).logarithmic(true).max_decimals(1).suffix(" fps")).on_hover_text("playback speed, frames per second");
         ui.checkbox(&mut seq.looping, "loop");
@@ -68,7 +69,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
                 let band = Rect::from_min_size(pos2(img.min.x, img.max.y + 1.0), vec2(img.width(), 3.0));
                 painter.rect_filled(band, 0.0, super::view_scene3d::time_color(f, n));
                 let text_color = if f == current { Color32::WHITE } else { Color32::from_gray(160) };
-                painter.text(pos2(img.center().x, band.max.y + 1.0), egui::Align2::CENTER_TOP, format!("{}", f + 1), egui::FontId::proportional(11.0), text_color);
+                painter.text(pos2(img.center().x, band.max.y + 1.0), egui::Align2::CENTER_TOP, format!("{f}"), egui::FontId::proportional(11.0), text_color);
                 if f == current {
                     painter.rect_stroke(img.expand(1.0), 0.0, Stroke::new(2.0, Color32::WHITE), egui::StrokeKind::Outside);
                     if scroll {

@@ -690,7 +690,7 @@ impl JobCtx<'_> {
                     return Ok(o);
                 }
                 let data = &seq.0;
-                let what = data.pairs.get(pair).map_or_else(|| format!("pair {pair}"), |p| format!("pair ({}, {})", p.i + 1, p.j + 1));
+                let what = data.pairs.get(pair).map_or_else(|| format!("pair {pair}"), |p| format!("pair ({}, {})", p.i, p.j));
                 let inputs = match data.pair_prediction(pair) {
                     Ok(p) => p,
                     Err(e) => return Ok(Outcome::Failed { what, error: e.to_string() }),

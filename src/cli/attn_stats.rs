@@ -15,7 +15,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 
-use crate::app::compare::stats_of;
+use crate::app::compare::{samples_of, stats_of_samples};
 use crate::app::dynamic::GroundTruthView;
 use crate::app::scene::{RunInfo, Scene, patch_size_of};
 use crate::compare::attn_stats::AttnStats;
@@ -129,10 +129,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let scene = scene(&args)?;
     let radius = args.radius.unwrap_or(scene.patch as f32);
     let mut dirs = Vec::new();
+    // A direction without a usable query (no attention rows that way, or none with a known
+    // correspondence) is noted; it is an error only when no direction is usable.
+    let mut notes = Vec::new();
     for (dir, flow, occluded) in truth(&args, scene.sizes)? {
-        let s = stats_of(&scene, dir, &flow, &occluded, args.queries, radius, None).with_context(|| format!("direction {}", dir.tag()))?;
+        let what = || format!("direction {}", dir.tag());
+        let samples = samples_of(&scene, dir, &flow, &occluded, args.queries).with_context(what)?;
+        if samples.is_empty() {
+            let qv = if dir == Direction::OneToTwo { 1 } else { 2 };
+            notes.push(format!("direction {}: no query in image {qv} has both an attention row and a known correspondence inside the other image", dir.tag()));
+            continue;
+        }
+        let s = stats_of_samples(&scene, dir, &samples, radius, None).with_context(what)?;
         eprintln!("{}: {} queries, best hit rate {:.3}", dir.tag(), s.queries, s.hit_rate.iter().copied().fold(0.0, f32::max));
         dirs.push(direction_json(dir, &s));
+    }
+    if dirs.is_empty() {
+        bail!("no direction has a usable query: {}", notes.join("; "));
+    }
+    for n in &notes {
+        eprintln!("note: {n}");
     }
     let json = serde_json::json!({
         "source": scene.info.source,
@@ -141,6 +157,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "radius_px": radius,
         "layout": "hit_rate[l][h] and entropy[l][h] (nats): last row = mean over layers, last column = mean over heads",
         "directions": dirs,
+        "notes": notes,
     });
     if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

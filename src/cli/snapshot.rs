@@ -44,7 +44,9 @@ pub struct Args {
     /// Output folder: DIR/<view>.png per view.
     #[arg(long)]
     pub out: PathBuf,
-    /// all, or a comma-separated list of 3d, pair, attention, maps, correspondences, dynamic, flow.
+    /// all, or a comma-separated list of 3d, pair, attention, maps, correspondences, dynamic, flow;
+    /// or `app`: the whole window as the app draws it (app.png and layout.json), opened on what
+    /// the app would open (IMG1 IMG2, IMG…, a folder of frames, --pred, --gt or --scene).
     #[arg(long, default_value = "all")]
     pub view: String,
     /// Query pixel X,Y at the network's input resolution.
@@ -190,9 +192,27 @@ fn parse_sel(s: &str, what: &str, n: usize) -> anyhow::Result<Option<usize>> {
     Ok(Some(v - 1))
 }
 
+/// The views that show the query's attention (without `--query` they get the centre of image 1).
+const QUERY_VIEWS: [&str; 2] = ["attention", "figure"];
+
+/// Why `--view all` leaves `view` out for what `state` holds (instead of a placeholder picture).
+fn skip_reason(state: &AppState, view: ViewKind) -> Option<String> {
+    let scene = state.doc.scene()?;
+    let attention = num_layers(&scene.pred) > 0;
+    match view.name() {
+        "attention" | "figure" if !attention => Some("this result has no cross-attention".into()),
+        "attn_stats" if !attention => Some("this result has no cross-attention".into()),
+        "attn_stats" if state.compare_gt().is_none() => Some("the attention diagnostics need the pair's ground-truth flow (--gt FILE of a synthetic pair)".into()),
+        _ if view.uses_analysis() && view.name() != "3d" && state.doc.dynamic().is_none() => Some("no dynamic analysis (see the warning above)".into()),
+        _ => None,
+    }
+}
+
 /// The snapshot options that apply to one scene.
 pub struct SceneOptions {
     pub views: Vec<ViewKind>,
+    /// `--view all`: views that cannot show anything for this scene are skipped with a note.
+    pub all_views: bool,
     pub query: Option<(usize, usize, usize)>,
     pub layer: String,
     pub head: String,
@@ -252,16 +272,33 @@ pub fn snapshot_scene(scene: Scene, dynamic: Option<DynamicResult>, dynamic_b: O
     if let Some((yaw, pitch, dist)) = opts.camera {
         state.camera = OrbitCamera::looking_at(bounds, yaw, pitch, dist);
     }
-    if let Some((v, x, y)) = opts.query {
-        state.pin(v, x, y);
-    }
     if let Some(d) = dynamic_b {
         state.set_b_dynamic(std::sync::Arc::new(d));
+    }
+    let mut views = opts.views.clone();
+    if opts.all_views {
+        views.retain(|&v| match skip_reason(&state, v) {
+            Some(why) => {
+                eprintln!("skipped {}.png: {why}", v.name());
+                false
+            }
+            None => true,
+        });
+    }
+    match opts.query {
+        Some((v, x, y)) => state.pin(v, x, y),
+        // The views of a query's attention get the centre of image 1, and say so.
+        None if views.iter().any(|v| QUERY_VIEWS.contains(&v.name())) => {
+            let (w, h) = state.doc.scene().map_or((0, 0), |s| s.sizes[0]);
+            eprintln!("note: no --query: the query is the centre of image 1 ({}, {})", w / 2, h / 2);
+            state.pin(0, w / 2, h / 2);
+        }
+        None => {}
     }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut written = Vec::new();
     if state.model_b().is_some() {
-        state.refresh_compare_blocking(&opts.views);
+        state.refresh_compare_blocking(&views);
         let p = out.join("compare.json");
         let json = crate::app::compare::summary_json(&mut state).context("model B: no comparison")?;
         std::fs::write(&p, serde_json::to_string_pretty(&json)?).with_context(|| format!("writing {}", p.display()))?;
@@ -269,8 +306,8 @@ pub fn snapshot_scene(scene: Scene, dynamic: Option<DynamicResult>, dynamic_b: O
     }
     let figure = crate::app::view_figure::VIEW;
     let (views, figure_alone): (Vec<ViewKind>, Option<[u32; 2]>) = match opts.figure_size.filter(|s| *s != opts.render_size) {
-        Some(size) if opts.views.contains(&figure) => (opts.views.iter().copied().filter(|&v| v != figure).collect(), Some(size)),
-        _ => (opts.views.clone(), None),
+        Some(size) if views.contains(&figure) => (views.iter().copied().filter(|&v| v != figure).collect(), Some(size)),
+        _ => (views, None),
     };
     let figure_state = figure_alone.map(|_| crate::app::export_menu::views_copy(&state));
     let file_name = |v: ViewKind, compared: bool| if compared { format!("compare_{}.png", v.name()) } else { format!("{}.png", v.name()) };
@@ -447,7 +484,92 @@ fn run_scene(args: &Args, dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `--view app`: open the inputs as `d2viz` would (the checkpoint through the app's worker, on
+/// `--backend`), wait until everything has arrived (the run, the analysis, the selected pair),
+/// and write the whole window as `app.png` with its `layout.json` (window, side panel and tiles
+/// in window pixels).
+fn run_app(args: &Args) -> anyhow::Result<()> {
+    use crate::app::shell::{D2vizApp, Persisted, Session};
+    if args.pairs.is_some() || args.pred_reverse.is_some() || args.pred_b.is_some() || args.frames.is_some() {
+        bail!("--view app draws one window: no --pairs, --pred-reverse, --pred-b or --frames with it");
+    }
+    let persisted = Persisted { backend: crate::app::side_panel::backend_name(args.backend).into(), size: args.size, ..Persisted::default() };
+    let mut session = Session::new(&persisted, None, || {});
+    session.model_b = args.model_b.clone();
+    let settings = Settings { tau: args.tau, occlusion_t: args.t, color_mode: args.color, both_orders: !args.single_order, ..Settings::default() };
+    let state = AppState { settings, ..AppState::default() };
+    if args.scene.is_some() && !args.images.is_empty() {
+        bail!("--scene gives the frames: no IMG1 IMG2 with it");
+    }
+    match (&args.scene, &args.model, &args.pred, &args.gt) {
+        (Some(dir), ..) => session.open_files(vec![dir.clone()]),
+        (None, Some(model), _, _) => {
+            session.model = Some(model.clone());
+            match &args.images[..] {
+                [] => bail!("--view app with --model: give IMG1 IMG2, several images or a folder of frames"),
+                [a, b] => session.set_images(a.clone(), b.clone()),
+                // A folder (of frames, or a reconstruct output) is sorted by what it holds.
+                [dir] => session.open_files(vec![dir.clone()]),
+                many => session.set_frames(many.to_vec()),
+            }
+        }
+        (None, None, Some(pred), _) => session.open_files(vec![pred.clone()]),
+        (None, None, None, Some(gt)) => session.open_ground_truth(gt.clone()),
+        (None, None, None, None) => bail!("give --model CKPT IMG1 IMG2 (or frames), --pred FILE, --gt FILE or --scene DIR"),
+    }
+    if args.gt.is_some() && (args.model.is_some() || args.pred.is_some()) {
+        eprintln!("note: --view app opens --gt alone (the app opens one result at a time); it is not shown beside the run");
+    }
+    let size = [args.render_size.0, args.render_size.1];
+    let query = args.query.map(|(x, y)| (args.query_view as usize - 1, x, y));
+    let shot = crate::app::headless::render_app(D2vizApp::from_parts(state, session), size, |app| {
+        if let Some(seq) = app.state.doc.sequence_mut() {
+            if let Some(k) = args.frame {
+                seq.set_frame(k.min(seq.data.num_frames().saturating_sub(1)));
+            }
+            if let Some((yaw, pitch, dist)) = args.camera {
+                seq.camera = OrbitCamera::looking_at(seq.data.bounds, yaw, pitch, dist);
+            }
+        } else if let Some(bounds) = app.state.doc.scene().map(|s| s.bounds) {
+            if let Some((yaw, pitch, dist)) = args.camera {
+                app.state.camera = OrbitCamera::looking_at(bounds, yaw, pitch, dist);
+            }
+            if let Some((v, x, y)) = query {
+                app.state.pin(v, x, y);
+            }
+        }
+    })?;
+    // What the panel and the message bar say goes to stderr too, as the other commands report
+    // an engine; with nothing open, the errors are the outcome.
+    if let Some(e) = &shot.engine {
+        if let Some(note) = &e.choice_note {
+            eprintln!("{note}");
+        }
+        eprintln!("model: {} ({}), backend: {}", e.spec, e.family, e.description);
+    }
+    use crate::app::messages::Level;
+    for m in &shot.messages {
+        eprintln!("{}: {}", if m.level == Level::Error { "error" } else { "note" }, m.text);
+    }
+    let errors: Vec<&str> = shot.messages.iter().filter(|m| m.level == Level::Error).map(|m| m.text.as_str()).collect();
+    if shot.layout.tiles.is_empty() && !errors.is_empty() {
+        bail!("nothing opened: {}", errors.join("; "));
+    }
+    for p in shot.layout.problems() {
+        eprintln!("warning: layout: {p}");
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let png = args.out.join("app.png");
+    shot.image.save(&png).with_context(|| format!("writing {}", png.display()))?;
+    let json = args.out.join("layout.json");
+    std::fs::write(&json, serde_json::to_string_pretty(&shot.layout)? + "\n").with_context(|| format!("writing {}", json.display()))?;
+    Ok(())
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.view == "app" {
+        return run_app(&args);
+    }
     if let Some(dir) = &args.scene {
         return run_scene(&args, dir);
     }
@@ -458,6 +580,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         if args.view != "all" {
             bail!("--view compare shows model A against model B: give --model-b CKPT or --pred-b FILE");
         }
+        eprintln!("skipped compare.png: it compares two models (give --model-b CKPT or --pred-b FILE)");
         views.retain(|&v| v != compare);
     }
     // The selections' syntax now; their range once the checkpoint or file says how many there are.
@@ -465,6 +588,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     parse_sel(&args.head, "head", usize::MAX)?;
     let opts = SceneOptions {
         views,
+        all_views: args.view == "all",
         query: args.query.map(|(x, y)| (args.query_view as usize - 1, x, y)),
         layer: args.layer.clone(),
         head: args.head.clone(),

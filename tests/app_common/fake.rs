@@ -28,6 +28,8 @@ pub enum Event {
 
 #[derive(Default)]
 struct State {
+    /// The backend note the networks report instead of [`CHOICE_NOTE`].
+    choice_note: Option<String>,
     events: Vec<Event>,
     hold_loads: bool,
     hold_runs: bool,
@@ -65,6 +67,11 @@ impl Script {
 
     pub fn release_run(&self) {
         self.with(|s| s.run_permits += 1);
+    }
+
+    /// Networks loaded from now on report `note` as how `auto` chose their backend.
+    pub fn set_choice_note(&self, note: &str) {
+        self.with(|s| s.choice_note = Some(note.into()));
     }
 
     pub fn events(&self) -> Vec<Event> {
@@ -119,7 +126,7 @@ impl Network for FakeNet {
             backend: BackendChoice::Auto,
             family: "fake-16".into(),
             description: format!("fake {:?} backend", self.backend),
-            choice_note: Some(CHOICE_NOTE.into()),
+            choice_note: Some(self.script.with(|s| s.choice_note.clone()).unwrap_or_else(|| CHOICE_NOTE.into())),
             warnings: vec![WARNING.into()],
         }
     }
