@@ -113,3 +113,50 @@ fn snapshot_app_errors_are_one_line() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("nothing opened") && err.contains("no/such/model.pth"), "{err}");
 }
+
+fn pngs(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).filter(|n| n.ends_with(".png")).collect();
+    v.sort();
+    v
+}
+
+/// Issue 20 item 5: `--view all` writes what can be shown and names what it skipped and why,
+/// instead of placeholder pictures; without `--query` the attention views get the centre of image 1.
+#[test]
+fn snapshot_view_all_skips_what_it_cannot_show_and_says_why() {
+    let tmp = tempfile::Builder::new().prefix("d2viz-snapshot-all-").tempdir().unwrap();
+    // A synthetic pair's ground truth: no network, so no cross-attention.
+    let gt = tmp.path().join("gt");
+    let o = Command::new(env!("CARGO_BIN_EXE_d2viz"))
+        .args(["snapshot", "--gt", repo("assets/synthetic/sphere_a/gt.safetensors").to_str().unwrap(), "--render-size", "240x160", "--out"])
+        .arg(&gt)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert_eq!(pngs(&gt), ["3d.png", "correspondences.png", "dynamic.png", "flow.png", "maps.png", "pair.png"], "{err}");
+    for (view, why) in [("attention", "no cross-attention"), ("figure", "no cross-attention"), ("attn-stats", "no cross-attention"), ("compare", "--model-b")] {
+        assert!(err.lines().any(|l| l.starts_with(&format!("skipped {view}.png: ")) && l.contains(why)), "{view}: {err}");
+    }
+
+    // The random-weight checkpoint: attention, so the figure is drawn at the centre query; the
+    // diagnostics need ground truth and are skipped.
+    let model = tmp.path().join("model");
+    let o = Command::new(env!("CARGO_BIN_EXE_d2viz"))
+        .args(["snapshot", "--model", repo("assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth").to_str().unwrap()])
+        .arg(repo("tests/fixtures/public/images/land_640x480.png"))
+        .arg(repo("tests/fixtures/public/images/port_480x640.png"))
+        .args(["--backend", "cpu", "--render-size", "240x160", "--out"])
+        .arg(&model)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert_eq!(pngs(&model), ["3d.png", "attention.png", "correspondences.png", "dynamic.png", "figure.png", "flow.png", "maps.png", "pair.png"], "{err}");
+    assert!(err.contains("note: no --query: the query is the centre of image 1 (112, 112)"), "224 crops to 224×224: {err}");
+    assert!(err.lines().any(|l| l.starts_with("skipped attn-stats.png: ") && l.contains("ground-truth flow")), "{err}");
+    // The figure shows the query's attention maps, not a one-line placeholder: many colours.
+    let figure = image::open(model.join("figure.png")).unwrap().to_rgba8();
+    let colours: std::collections::HashSet<[u8; 4]> = figure.pixels().map(|p| p.0).collect();
+    assert!(colours.len() > 300, "figure.png has {} colours", colours.len());
+}

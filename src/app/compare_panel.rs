@@ -5,31 +5,39 @@
 
 use super::compare::{A_COLOR, B_COLOR, Layout3d};
 use super::shell::Session;
-use super::side_panel::short;
+use super::side_panel::{short, value};
 use super::state::AppState;
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
     ui.heading("Compare (model B)");
+    // Long values wrap (the panel never widens for them), with hover text and a copy button.
     egui::Grid::new("compare_grid").num_columns(2).show(ui, |ui| {
         ui.label("model B");
-        ui.label(session.model_b.as_deref().map_or("— (none)".to_string(), short));
+        match session.model_b.as_deref() {
+            Some(m) => value(ui, &short(m), m),
+            None => {
+                ui.label("— (none)");
+            }
+        }
         ui.end_row();
         if let Some(e) = &session.engine_b {
             ui.label("B engine");
-            ui.label(format!("{} · {}", e.family, e.description));
+            let text = format!("{} · {}", e.family, e.description);
+            value(ui, &text, &text);
             ui.end_row();
         }
         if let Some(Err(e)) = state.doc.scene().and_then(|s| s.model_b.as_ref()) {
             ui.label("B failed");
-            ui.colored_label(ui.visuals().error_fg_color, e);
+            ui.add(egui::Label::new(egui::RichText::new(e).color(ui.visuals().error_fg_color)).wrap()).on_hover_text(e);
             ui.end_row();
         }
         if let Some(b) = state.model_b() {
             ui.label("B onto A");
-            ui.label(match &b.fit {
+            let text = match &b.fit {
                 Ok(f) => format!("scale {:.4}, rotation {:.2}°, rms {:.4} ({} px)", f.sim.scale, f.rotation_deg(), f.rms, f.points),
                 Err(e) => e.clone(),
-            });
+            };
+            ui.add(egui::Label::new(text).wrap());
             ui.end_row();
         }
     });
