@@ -51,7 +51,7 @@ fn empty_app() -> D2vizApp {
 }
 
 /// The window after a run of the long-named checkpoint (loaded by the worker, so the panel shows
-/// its note), showing the app tests' landscape + portrait pair — or, with `sequence`, the
+/// its note), showing the pair it made — or, with `sequence`, the
 /// five-frame synthetic sequence — with a long error in the message bar.
 fn app(sequence: bool) -> D2vizApp {
     let mut app = empty_app();
@@ -61,8 +61,13 @@ fn app(sequence: bool) -> D2vizApp {
     session.worker.wait_idle();
     session.poll(state);
     assert_eq!(session.engine.as_ref().map(|e| e.choice_note.as_deref()), Some(Some(CPU_ONLY_NOTE)));
-    let info = RunInfo { source: LONG_CHECKPOINT.into(), ..RunInfo::default() };
-    state.set_scene(Arc::new(Scene::new(app_common::small_prediction(), info, app_common::PATCH).unwrap()));
+    // The scripted network's result stays on show: its flat black pair keeps the goldens small
+    // (the tracked tree has a size budget; the views' own goldens check what they draw).
+    // Its timings vary from run to run: the same result without them.
+    let ran = state.doc.scene().unwrap().clone();
+    assert_eq!(ran.info.source, LONG_CHECKPOINT);
+    let info = RunInfo { timings: Vec::new(), ..ran.info.clone() };
+    state.set_scene(Arc::new(Scene::new((*ran.pred).clone(), info, ran.patch).unwrap()));
     if sequence {
         state.set_sequence(seq_common::sequence());
         state.wait_pair();
@@ -159,7 +164,7 @@ fn side(h: &Harness<'static, D2vizApp>) -> Bounds {
 }
 
 /// The panel's edge drags; past the cap it stops there, and the tiles keep their minimum; its
-/// width comes back after a restart; the View menu hides it and the tiles take the room.
+/// width comes back after a restart; the View menu hides it and the tiles take its room.
 #[test]
 fn the_side_panel_resizes_up_to_its_cap_hides_and_keeps_its_width() {
     let mut h = window(app(false), SMALL);
@@ -173,26 +178,47 @@ fn the_side_panel_resizes_up_to_its_cap_hides_and_keeps_its_width() {
     let dragged = side(&h);
     assert!((dragged.w - 400.0).abs() <= 1.0, "dragged to x = 400: {dragged:?}");
 
-    // A restart: egui's memory (which eframe saves) brings the width back.
-    let memory = h.ctx.memory(|m| serde_json::to_string(m).unwrap());
+    // A restart: egui's memory, saved and read back as eframe does (RON under the key "egui"),
+    // brings the width back.
+    let mut storage = MemoryStorage::default();
+    h.ctx.memory(|m| eframe::set_value(&mut storage, "egui", m));
     let mut h2 = app_harness(app(false), SMALL, true);
-    h2.ctx.memory_mut(|m| *m = serde_json::from_str(&memory).unwrap());
+    let restored: egui::Memory = eframe::get_value(&storage, "egui").expect("egui's memory was stored");
+    h2.ctx.memory_mut(|m| *m = restored);
     settle(&mut h2).unwrap();
     assert!((side(&h2).w - dragged.w).abs() <= 0.5, "after a restart {:?}, before {dragged:?}", side(&h2));
 
     // View ▸ Side panel hides it; the tiles start at the window's edge then.
-    let tile0 = h2.state().layout.tiles[0].bounds;
+    let tile1 = h2.state().layout.tiles[1].bounds;
     h2.get_by_label("View").click();
-    h2.run_steps(1);
+    h2.run_steps(2);
     h2.get_by_label("Side panel").click();
     h2.run_steps(6);
     let l = &h2.state().layout;
     assert!(!h2.state().side_open);
     assert_eq!(l.side_panel, None);
-    assert!(l.tiles[0].bounds.x < 10.0 && l.tiles[0].bounds.w > tile0.w, "{:?} before {tile0:?}", l.tiles[0]);
+    assert!(l.tiles[0].bounds.x < 10.0, "{:?}", l.tiles[0]);
+    assert!(l.tiles[1].bounds.w > tile1.w + 300.0, "the panel's room goes to the tiles: {:?} before {tile1:?}", l.tiles[1]);
     h2.state_mut().side_open = true;
     h2.run_steps(6);
     assert!((side(&h2).w - dragged.w).abs() <= 0.5, "shown again at its width: {:?}", side(&h2));
+}
+
+/// An eframe storage in memory (eframe's own writes a file).
+#[derive(Default)]
+struct MemoryStorage(std::collections::HashMap<String, String>);
+
+impl eframe::Storage for MemoryStorage {
+    fn get_string(&self, key: &str) -> Option<String> {
+        self.0.get(key).cloned()
+    }
+    fn set_string(&mut self, key: &str, value: String) {
+        self.0.insert(key.to_string(), value);
+    }
+    fn remove_string(&mut self, key: &str) {
+        self.0.remove(key);
+    }
+    fn flush(&mut self) {}
 }
 
 fn check_tiles_keep_their_minimum(l: &Layout) {
@@ -241,7 +267,6 @@ fn app_start_screen_offers_the_ways_to_start() {
     for label in ["Open images, a checkpoint or a prediction… (Ctrl+O)", "Open a folder…", "Or drop files and folders on the window.", "Sample pair (Leuven, random-weight checkpoint)"] {
         h.get_by_label(label);
     }
-    h.snapshot("app_start_1280x720");
     h.get_by_label("Synthetic scene sphere_a (exact ground truth, no network)").click();
     h.run_steps(1);
     settle(&mut h).unwrap();

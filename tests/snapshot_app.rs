@@ -87,7 +87,8 @@ fn snapshot_app_of_a_folder_of_frames_and_of_a_reconstruct_output() {
         std::fs::copy(repo(f), frames.join(format!("frame_{i:04}.png"))).unwrap();
     }
     let out = tmp.path().join("frames-app");
-    let err = snapshot_app(&["--model", repo(MODEL).to_str().unwrap(), frames.to_str().unwrap()], &out);
+    // At 224 (the pipeline and alignment on fewer pixels): the layout is what is checked.
+    let err = snapshot_app(&["--model", repo(MODEL).to_str().unwrap(), "--size", "224", frames.to_str().unwrap()], &out);
     assert_eq!(check(&out), ["scene3d", "frame", "timeline", "pairs"]);
     assert!(err.contains(&auto_note()), "{err}");
 

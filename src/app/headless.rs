@@ -123,20 +123,28 @@ const MAX_SETTLE_FRAMES: usize = 20_000;
 
 /// Step frames until nothing is on its way — network jobs, files being sorted, the analysis,
 /// model B's work, the selected pair, the correspondences — blocking on each between frames,
-/// then a few more frames so layout (panels, wrapped text) and textures settle.
+/// then a few more frames so layout (panels, wrapped text) and textures settle. Idle means so
+/// after two frames in a row: a job that ends just after a frame's poll has its reply taken,
+/// and whatever it starts seen, by the next.
 pub fn settle(h: &mut Harness<'static, D2vizApp>) -> Result<()> {
+    let mut idle_frames = 0;
     for _ in 0..MAX_SETTLE_FRAMES {
         h.run_steps(1);
         let app = h.state_mut();
+        let busy = app.session.busy() || app.state.analysis.busy() || app.state.pair_scenes.busy() || app.state.matches.busy() || app.state.compare_busy();
+        if !busy {
+            idle_frames += 1;
+            if idle_frames == 2 {
+                h.run_steps(4);
+                return Ok(());
+            }
+            continue;
+        }
+        idle_frames = 0;
         app.session.worker.wait_idle();
         app.state.analysis.wait();
         app.state.wait_pair();
         app.state.matches.wait();
-        let busy = app.session.busy() || app.state.analysis.busy() || app.state.pair_scenes.busy() || app.state.matches.busy() || app.state.compare_busy();
-        if !busy {
-            h.run_steps(4);
-            return Ok(());
-        }
         // Files being sorted on the runner: nothing to block on, so a short pause.
         std::thread::sleep(std::time::Duration::from_millis(2));
     }

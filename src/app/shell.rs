@@ -869,6 +869,8 @@ impl D2vizApp {
         let mut rects = [egui::Rect::NOTHING; 4];
         let (w, h) = (ui.available_width(), ui.available_height());
         egui::Panel::bottom("tiles_bottom").resizable(true).default_size(h * 0.45).size_range(split_range(h, MIN_TILE.y)).show(ui, |ui| {
+            // Inside the bottom panel's frame: a little narrower than the top row.
+            let w = ui.available_width();
             let left = egui::Panel::left("tile2").resizable(true).default_size(w * 0.5).size_range(split_range(w, MIN_TILE.x)).show(ui, |ui| self.tile(ui, 2));
             rects[2] = left.response.rect;
             rects[3] = egui::CentralPanel::default().show(ui, |ui| self.tile(ui, 3)).response.rect;
