@@ -175,7 +175,7 @@ pub fn parse_views(s: &str) -> anyhow::Result<Vec<ViewKind>> {
         .map(|v| {
             ViewKind::from_name(v.trim()).filter(|v| !v.sequence).with_context(|| {
                 let names: Vec<&str> = ViewKind::pair_views().iter().map(|v| v.name()).collect();
-                format!("--view `{v}`: expected all or some of {}", names.join(", "))
+                format!("--view `{v}`: expected all, some of {}, or app alone (the whole window)", names.join(", "))
             })
         })
         .collect()
@@ -525,7 +525,11 @@ fn run_app(args: &Args) -> anyhow::Result<()> {
     let shot = crate::app::headless::render_app(D2vizApp::from_parts(state, session), size, |app| {
         if let Some(seq) = app.state.doc.sequence_mut() {
             if let Some(k) = args.frame {
-                seq.set_frame(k.min(seq.data.num_frames().saturating_sub(1)));
+                let last = seq.data.num_frames().saturating_sub(1);
+                if k > last {
+                    eprintln!("warning: --frame {k}: the sequence has frames 0 to {last}; showing {last}");
+                }
+                seq.set_frame(k.min(last));
             }
             if let Some((yaw, pitch, dist)) = args.camera {
                 seq.camera = OrbitCamera::looking_at(seq.data.bounds, yaw, pitch, dist);
