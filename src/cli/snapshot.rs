@@ -17,6 +17,10 @@
 //! similarity B → A, the depth scale, the size of every difference map, the query's matches and
 //! their distance, the metrics when `--gt` is given), and the figure as `figure.png`
 //! (`--figure-size`).
+//!
+//! `--view all` leaves out the views that cannot show anything for the scene and says which and
+//! why on stderr; without `--query` the attention views get the centre of image 1. `--view app`
+//! draws the whole window instead (see [`run_app`]): `app.png` and `layout.json`.
 
 use std::path::{Path, PathBuf};
 
