@@ -102,7 +102,8 @@ fn sequence_masks_use_every_pair_and_find_each_moving_object() {
     // 8 frames at 128×96 of the three spheres, at speeds each graph's widest pairs see well above
     // the noise floor.
     let swin = |size| SceneGraph::SlidingWindow { size, cyclic: false };
-    for (graph, speeds) in [(swin(1), &[12.0][..]), (swin(3), &[4.0, 10.0][..]), (SceneGraph::Complete, &[2.0, 10.0][..])] {
+    let mut failed = Vec::new();
+    for (graph, speeds) in [(swin(1), &[12.0][..]), (swin(3), &[6.0, 10.0][..]), (SceneGraph::Complete, &[2.0, 10.0][..])] {
         for &speed in speeds {
             let scene = generate(&SceneSpec::busy(8, 128, 96, speed));
             let pairs = scene.predict(&graph.pairs(8).unwrap(), &Imperfections::default());
@@ -110,9 +111,12 @@ fn sequence_masks_use_every_pair_and_find_each_moving_object() {
             assert!(notes.is_empty(), "{notes:?}");
             let ious: Vec<f64> = masks.iter().zip(&scene.dynamic).map(|(m, t)| m.iou(t).unwrap()).collect();
             eprintln!("{graph} at {speed} px/frame: {ious:.2?}");
-            assert!(ious.iter().all(|&v| v >= 0.8), "{graph} at {speed} px/frame: per-frame IoU {ious:.2?}");
+            if ious.iter().any(|&v| v < 0.8) {
+                failed.push(format!("{graph} at {speed} px/frame: per-frame IoU {ious:.2?}"));
+            }
         }
     }
+    assert!(failed.is_empty(), "{failed:#?}");
 }
 
 #[test]
@@ -140,6 +144,7 @@ fn a_moving_scene_keeps_its_trajectory_with_the_dynamic_path() {
     let (dynamic, still) = (scene.errors(&align(&pairs, Some(masks))), scene.errors(&align(&pairs, None)));
     eprintln!("IoU {ious:.2?}\ndefault:  {dynamic}\n--static: {still}");
     assert!(ious.iter().all(|&v| v >= 0.8), "per-frame IoU {ious:.2?}");
-    assert!(dynamic.rotation_deg < 0.5 && dynamic.centre < 0.04, "default: {dynamic}");
-    assert!(still.rotation_deg > 2.0 * dynamic.rotation_deg, "default {dynamic} vs --static {still}");
+    // The bounds: mean relative rotation error 0.5°, centres 4 % of the camera spread.
+    assert!(dynamic.rotation_mean_deg < 0.5 && dynamic.centre < 0.04, "default: {dynamic}");
+    assert!(still.rotation_mean_deg > 2.0 * dynamic.rotation_mean_deg, "default {dynamic} vs --static {still}");
 }

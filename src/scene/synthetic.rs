@@ -444,6 +444,8 @@ impl SyntheticScene {
 pub struct Errors {
     /// Largest angle between an estimated and the true relative rotation of two cameras, degrees.
     pub rotation_deg: f64,
+    /// The mean of those angles over all pairs of cameras, degrees (the field's RRE).
+    pub rotation_mean_deg: f64,
     /// Largest camera-centre error after the best similarity, over the camera spread (the largest
     /// distance between two true centres).
     pub centre: f64,
@@ -457,8 +459,9 @@ impl std::fmt::Display for Errors {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "rotation {:.3}°, centre {:.2}% of spread, focal {:.2}%, depth AbsRel {:.2}%",
+            "rotation {:.3}° (mean {:.3}°), centre {:.2}% of spread, focal {:.2}%, depth AbsRel {:.2}%",
             self.rotation_deg,
+            self.rotation_mean_deg,
             100.0 * self.centre,
             100.0 * self.focal,
             100.0 * self.depth_absrel
@@ -470,14 +473,16 @@ impl SyntheticScene {
     /// Compare an aligned scene with the truth.
     pub fn errors(&self, scene: &AlignedScene) -> Errors {
         let n = self.num_frames();
-        let mut rotation_deg: f64 = 0.0;
+        let mut angles = Vec::new();
         for a in 0..n {
             for b in a + 1..n {
                 let est = scene.cam_to_world[a].rotation.inverse() * scene.cam_to_world[b].rotation;
                 let tru = self.cam_to_world[a].rotation.inverse() * self.cam_to_world[b].rotation;
-                rotation_deg = rotation_deg.max(est.angle_to(&tru).to_degrees());
+                angles.push(est.angle_to(&tru).to_degrees());
             }
         }
+        let rotation_deg = angles.iter().copied().fold(0.0, f64::max);
+        let rotation_mean_deg = angles.iter().sum::<f64>() / angles.len().max(1) as f64;
         let f = |v: &Vector3<f64>| [v.x as f32, v.y as f32, v.z as f32];
         let est_c: Vec<[f32; 3]> = scene.cam_to_world.iter().map(|p| f(&p.translation.vector)).collect();
         let tru_c: Vec<[f32; 3]> = self.cam_to_world.iter().map(|p| f(&p.translation.vector)).collect();
@@ -510,6 +515,6 @@ impl SyntheticScene {
         let total = self.depth.iter().zip(&self.dynamic).map(|(d, m)| d.data.len() - m.count()).sum::<usize>();
         // Pixels without a positive depth count as 100 % wrong.
         let sum: f64 = pairs.iter().map(|&(d, dt)| (s * d - dt).abs() / dt).sum::<f64>() + (total - pairs.len()) as f64;
-        Errors { rotation_deg, centre, focal, depth_absrel: sum / total.max(1) as f64 }
+        Errors { rotation_deg, rotation_mean_deg, centre, focal, depth_absrel: sum / total.max(1) as f64 }
     }
 }
