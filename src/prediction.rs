@@ -135,6 +135,55 @@ impl CrossAttention {
         Ok(logits)
     }
 
+    /// Pre-softmax scores `(q·kᵀ) · d^-½` of one head for a block of query tokens:
+    /// `[queries.len(), Nk]`, row-major. With `transposed`, the block holds key tokens instead:
+    /// `[keys.len(), Nq]` with the score of query `j` on key `i` at `[i, j]` (one direction's
+    /// map read from the other view's side, as reciprocity needs). One GEMM, no N×N map kept.
+    pub fn scores(&self, dir: Direction, layer: usize, head: usize, block: std::ops::Range<usize>, transposed: bool) -> Result<Vec<f32>> {
+        let g = self.score_block(dir, layer, head, block, transposed)?;
+        let mut out = vec![0f32; g.m * g.n];
+        if !out.is_empty() {
+            // SAFETY: `score_block` checked that rows `block` of `a` and all rows of `b`, this
+            // head's d channels at stride c, lie inside the slices; `out` is m × n.
+            unsafe {
+                matrixmultiply::sgemm(g.m, g.d, g.n, (g.d as f32).powf(-0.5), g.a.as_ptr(), g.c as isize, 1, g.b.as_ptr(), 1, g.c as isize, 0.0, out.as_mut_ptr(), g.n as isize, 1);
+            }
+        }
+        Ok(out)
+    }
+
+    /// [`Self::scores`] in f64 (of the same f32 q and k), for consumers that magnify score
+    /// errors, such as a soft-argmax at a small temperature.
+    pub fn scores_f64(&self, dir: Direction, layer: usize, head: usize, block: std::ops::Range<usize>, transposed: bool) -> Result<Vec<f64>> {
+        let g = self.score_block(dir, layer, head, block, transposed)?;
+        let mut out = vec![0f64; g.m * g.n];
+        if !out.is_empty() {
+            let widen = |rows: &[f32], n: usize| -> Vec<f64> { rows.chunks(g.c).take(n).flat_map(|r| r[..g.d].iter().map(|&v| v as f64)).collect() };
+            let (a, b) = (widen(g.a, g.m), widen(g.b, g.n));
+            // SAFETY: `a` is m × d and `b` n × d, both row-major; `out` is m × n.
+            unsafe {
+                matrixmultiply::dgemm(g.m, g.d, g.n, (g.d as f64).powf(-0.5), a.as_ptr(), g.d as isize, 1, b.as_ptr(), 1, g.d as isize, 0.0, out.as_mut_ptr(), g.n as isize, 1);
+            }
+        }
+        Ok(out)
+    }
+
+    /// The operands of a block of one head's scores, checked.
+    fn score_block(&self, dir: Direction, layer: usize, head: usize, block: std::ops::Range<usize>, transposed: bool) -> Result<ScoreBlock<'_>> {
+        let (q, k) = self.qk(dir, layer)?;
+        let (rows, cols) = if transposed { (k, q) } else { (q, k) };
+        let c = rows.shape[1];
+        if head >= self.heads || c % self.heads != 0 || cols.shape[1] != c {
+            return Err(Error::invalid(format!("head {head} of {} over {c} channels (q {:?}, k {:?})", self.heads, q.shape, k.shape)));
+        }
+        if block.start > block.end || block.end > rows.shape[0] {
+            return Err(Error::invalid(format!("tokens {block:?} out of range (0..{})", rows.shape[0])));
+        }
+        let d = c / self.heads;
+        let (m, n) = (block.len(), cols.shape[0]);
+        Ok(ScoreBlock { a: &rows.data[block.start * c + head * d..], b: &cols.data[head * d..], m, n, d, c })
+    }
+
     /// The head mean of a query's rows for one layer.
     pub fn row_head_mean(&self, dir: Direction, layer: usize, query: usize) -> Result<Vec<f32>> {
         let mut acc = vec![0f32; self.num_keys(dir)];
@@ -161,6 +210,17 @@ impl CrossAttention {
         }
         HostTensor::new(vec![l, self.heads, queries.len(), nk], data)
     }
+}
+
+/// One head's operands of a block of scores: `a` from the block's first row, `b` from the
+/// first key, both at this head's first channel with row stride `c`; `m × d` by `n × d`.
+struct ScoreBlock<'a> {
+    a: &'a [f32],
+    b: &'a [f32],
+    m: usize,
+    n: usize,
+    d: usize,
+    c: usize,
 }
 
 /// Max-subtracted softmax, as torch computes it.
@@ -240,6 +300,17 @@ impl Prediction {
 
     /// The bytes [`Self::save_indexed`] writes.
     pub fn to_bytes_indexed(&self, queries1: Option<&[usize]>, queries2: Option<&[usize]>, idx: Option<(usize, usize)>) -> Result<Vec<u8>> {
+        self.to_bytes_with(queries1, queries2, idx, Vec::new())
+    }
+
+    /// [`Self::save_indexed`] plus more f32 tensors (`infer --attn-received`, `--attn-flow`).
+    pub fn save_with(&self, path: &Path, queries1: Option<&[usize]>, queries2: Option<&[usize]>, idx: Option<(usize, usize)>, extra: Vec<(String, HostTensor)>) -> Result<()> {
+        let bytes = self.to_bytes_with(queries1, queries2, idx, extra)?;
+        std::fs::write(path, bytes).map_err(|e| Error::io(path, e))
+    }
+
+    /// The bytes [`Self::save_with`] writes.
+    pub fn to_bytes_with(&self, queries1: Option<&[usize]>, queries2: Option<&[usize]>, idx: Option<(usize, usize)>, extra: Vec<(String, HostTensor)>) -> Result<Vec<u8>> {
         let mut f32s: Vec<(String, HostTensor)> = vec![
             (keys::VIEW1_IMG.into(), self.view1.img.clone()),
             (keys::VIEW2_IMG.into(), self.view2.img.clone()),
@@ -254,6 +325,7 @@ impl Prediction {
         if let Some(t) = &self.dyn_logit2 {
             f32s.push((keys::DYN2.into(), t.clone()));
         }
+        f32s.extend(extra);
         let int = |v: usize| i32::try_from(v).map_err(|_| Error::invalid(format!("{v} does not fit the file's 32-bit integers")));
         let mut i32s: Vec<(String, Vec<usize>, Vec<i32>)> = vec![
             (keys::VIEW1_TRUE_SHAPE.into(), vec![1, 2], vec![int(self.view1.height())?, int(self.view1.width())?]),

@@ -10,6 +10,10 @@
 //! resolution are resized and cropped the way `infer` prepares the images. Instead of
 //! `--model`, `--pred` reads an `infer` output's attention rows (only its listed query tokens
 //! take part).
+//!
+//! `--flow` adds ZeroCo's soft-argmax attention flow ([`crate::compare::attn_flow`]) of each
+//! direction, scored per layer and for the layer mean (AEPE, PCK@1/3/5 px) at the same query
+//! tokens, with the pointmap flow's EPE there (`flow_21`, the 2to1 direction) beside it.
 
 use std::path::PathBuf;
 
@@ -58,6 +62,19 @@ pub struct Args {
     /// Output JSON file.
     #[arg(long)]
     pub out: PathBuf,
+    /// Also score ZeroCo's soft-argmax attention flow per layer and for the layer mean: AEPE and
+    /// PCK@1/3/5 px at the same query tokens, beside the pointmap flow's EPE (needs --model).
+    #[arg(long)]
+    pub flow: bool,
+    /// Soft-argmax temperature of --flow.
+    #[arg(long, default_value_t = crate::compare::attn_flow::DEFAULT_BETA, requires = "flow", value_parser = super::parse_positive::<f32>)]
+    pub beta: f32,
+    /// --flow: ZeroCo's reciprocity (the mean with the other direction's map, transposed).
+    #[arg(long, requires = "flow")]
+    pub reciprocity: bool,
+    /// --flow: suppress the attention sink (key token 0).
+    #[arg(long, requires = "flow")]
+    pub sink: bool,
 }
 
 /// A direction's flow (query view pixels → key view) and occluded query pixels, at the input pixels.
@@ -117,6 +134,52 @@ fn direction_json(dir: Direction, s: &AttnStats) -> serde_json::Value {
     })
 }
 
+/// `--flow`: the attention flow's AEPE and PCK per layer (last entry: the layer mean) and the
+/// pointmap flow's EPE at the same query tokens (`flow_21` of this pass; `null` for 1to2, whose
+/// pointmap flow needs the swapped pass).
+fn flow_json(args: &Args, scene: &Scene, dir: Direction, flow: &FlowMap, occluded: &Mask) -> anyhow::Result<serde_json::Value> {
+    use crate::compare::attn_flow::{FlowOptions, Grid, attention_flow, flow_scores};
+    use crate::compare::attn_stats::query_samples;
+    let att = scene.pred.attention.as_ref().context("the run kept no cross-attention")?;
+    let qv = if dir == Direction::OneToTwo { 0 } else { 1 };
+    let grid = |v: usize| {
+        let (cols, rows) = (scene.sizes[v].0 / scene.patch, scene.sizes[v].1 / scene.patch);
+        Grid { rows, cols, patch: scene.patch }
+    };
+    let samples = query_samples(scene.sizes[qv], scene.sizes[1 - qv], scene.patch, flow, Some(occluded), |_| true, args.queries)?;
+    let truth: Vec<(usize, [f32; 2])> = samples.iter().map(|s| (s.token, [s.target[0] - s.pixel[0] as f32, s.target[1] - s.pixel[1] as f32])).collect();
+    let opts = FlowOptions { beta: args.beta, reciprocity: args.reciprocity, sink: args.sink };
+    let attn = attention_flow(att, dir, grid(qv), grid(1 - qv), &opts, None)?;
+    let scores = flow_scores(&attn, &truth)?;
+    let pointmap_epe = (dir == Direction::TwoToOne).then(|| -> anyhow::Result<Option<f64>> {
+        let pair = crate::dynamic::analysis::PairPoints::from_prediction(&scene.pred)?;
+        let pm = crate::dynamic::flow::pointmap_flow(&pair.pts2, &pair.pts1, true);
+        let errs: Vec<f64> = truth
+            .iter()
+            .zip(&samples)
+            .filter_map(|((_, g), s)| {
+                let f = pm.get(s.pixel[0], s.pixel[1]);
+                crate::dynamic::map::is_finite2(f).then(|| ((f[0] - g[0]) as f64).hypot((f[1] - g[1]) as f64))
+            })
+            .collect();
+        Ok((!errs.is_empty()).then(|| errs.iter().sum::<f64>() / errs.len() as f64))
+    });
+    let layers = scores.len() - 1;
+    Ok(serde_json::json!({
+        "beta": args.beta,
+        "reciprocity": args.reciprocity,
+        "sink": args.sink,
+        "queries": samples.len(),
+        "layout": "aepe[l] and pck_1/3/5[l] per layer, the last entry from the layer mean",
+        "aepe": scores.iter().map(|s| s.aepe).collect::<Vec<_>>(),
+        "pck_1": scores.iter().map(|s| s.pck[0]).collect::<Vec<_>>(),
+        "pck_3": scores.iter().map(|s| s.pck[1]).collect::<Vec<_>>(),
+        "pck_5": scores.iter().map(|s| s.pck[2]).collect::<Vec<_>>(),
+        "best_layer": (0..layers).min_by(|&a, &b| scores[a].aepe.total_cmp(&scores[b].aepe)).map(|l| l + 1),
+        "pointmap_epe": pointmap_epe.transpose()?.flatten(),
+    }))
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(r) = args.radius
         && !(r.is_finite() && r > 0.0)
@@ -126,13 +189,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.gt.is_none() && args.flow21.is_none() && args.flow12.is_none() {
         bail!("give the true correspondences: --flow21 F.flo, --flow12 F.flo or --gt gt.safetensors");
     }
+    if args.flow && args.model.is_none() {
+        bail!("--flow needs the q/k of a run: give --model CKPT IMG1 IMG2 (an --pred file keeps only some rows)");
+    }
     let scene = scene(&args)?;
     let radius = args.radius.unwrap_or(scene.patch as f32);
     let mut dirs = Vec::new();
     for (dir, flow, occluded) in truth(&args, scene.sizes)? {
         let s = stats_of(&scene, dir, &flow, &occluded, args.queries, radius, None).with_context(|| format!("direction {}", dir.tag()))?;
         eprintln!("{}: {} queries, best hit rate {:.3}", dir.tag(), s.queries, s.hit_rate.iter().copied().fold(0.0, f32::max));
-        dirs.push(direction_json(dir, &s));
+        let mut json = direction_json(dir, &s);
+        if args.flow {
+            json["flow"] = flow_json(&args, &scene, dir, &flow, &occluded).with_context(|| format!("attention flow, direction {}", dir.tag()))?;
+        }
+        dirs.push(json);
     }
     let json = serde_json::json!({
         "source": scene.info.source,

@@ -1,5 +1,7 @@
 //! `d2viz infer`: run the network on a pair and write its outputs (the safetensors contract of
-//! `prediction::Prediction::save`), optionally as a PLY point cloud too.
+//! `prediction::Prediction::save`), optionally as a PLY point cloud too, and with
+//! `--attn-received` / `--attn-flow` the received-attention maps and the attention flow
+//! ([`crate::compare::received`], [`crate::compare::attn_flow`]).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -46,6 +48,24 @@ pub struct Args {
     /// View-2 query tokens whose cross-attention rows over view 1 are written: `i,j,…` or `all`.
     #[arg(long)]
     pub attn_queries2: Option<String>,
+    /// Also write the attention each key token receives, `attn.1to2.received` and
+    /// `attn.2to1.received` ([layers, heads, key tokens]: the mean over all query tokens of the
+    /// softmax rows).
+    #[arg(long)]
+    pub attn_received: bool,
+    /// Also write ZeroCo's soft-argmax flow of view 1 into view 2 from the cross-attention,
+    /// `attn.1to2.flow` ([layers + 1, rows, cols, 2] pixels; the last entry from the layer mean).
+    #[arg(long)]
+    pub attn_flow: bool,
+    /// Soft-argmax temperature of --attn-flow (divides the head-mean pre-softmax scores).
+    #[arg(long, default_value_t = crate::compare::attn_flow::DEFAULT_BETA, requires = "attn_flow", value_parser = super::parse_positive::<f32>)]
+    pub beta: f32,
+    /// --attn-flow: average the map with the transposed view-2 → view-1 map (ZeroCo's reciprocity).
+    #[arg(long, requires = "attn_flow")]
+    pub reciprocity: bool,
+    /// --attn-flow: suppress the attention sink (key token 0 set to each layer map's minimum).
+    #[arg(long, requires = "attn_flow")]
+    pub sink: bool,
     /// Also write both views' points as a binary PLY (`x y z red green blue confidence view`).
     #[arg(long)]
     pub ply: Option<PathBuf>,
@@ -96,7 +116,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(dir) = &args.maps {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let keep_attention = args.attn_queries1.is_some() || args.attn_queries2.is_some();
+    let keep_attention = args.attn_queries1.is_some() || args.attn_queries2.is_some() || args.attn_received || args.attn_flow;
     let bar = super::progress_bar();
     let progress_bar = bar.clone();
     let opts = RunOptions {
@@ -111,7 +131,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let pred = engine.run_inputs(v1, v2, &opts);
     bar.finish_and_clear();
     let pred = pred?;
-    pred.save_indexed(&args.out, q1.as_deref(), q2.as_deref(), Some(args.idx)).with_context(|| format!("writing {}", args.out.display()))?;
+    let extra = attention_maps(&args, &pred, patch)?;
+    pred.save_with(&args.out, q1.as_deref(), q2.as_deref(), Some(args.idx), extra).with_context(|| format!("writing {}", args.out.display()))?;
     eprintln!("wrote {}", args.out.display());
     if args.ply.is_some() || args.glb.is_some() {
         let points = export::prediction_points(&pred, args.min_conf);
@@ -132,6 +153,32 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         eprintln!("wrote {}/maps.safetensors and {{depth,conf}}{{1,2}}.png", dir.display());
     }
     Ok(())
+}
+
+/// The `--attn-received` and `--attn-flow` tensors of a run that kept its q/k.
+fn attention_maps(args: &Args, pred: &crate::prediction::Prediction, patch: usize) -> anyhow::Result<Vec<(String, HostTensor)>> {
+    use crate::compare::{attn_flow, received};
+    use crate::prediction::Direction;
+    let mut out = Vec::new();
+    if !(args.attn_received || args.attn_flow) {
+        return Ok(out);
+    }
+    let att = pred.attention.as_ref().context("the run kept no cross-attention")?;
+    if args.attn_received {
+        for dir in [Direction::OneToTwo, Direction::TwoToOne] {
+            out.push((format!("attn.{}.received", dir.tag()), received::received(att, dir, None)?));
+        }
+    }
+    if args.attn_flow {
+        let grid = |v: &ViewInput| {
+            let (rows, cols) = v.grid(patch);
+            attn_flow::Grid { rows, cols, patch }
+        };
+        let opts = attn_flow::FlowOptions { beta: args.beta, reciprocity: args.reciprocity, sink: args.sink };
+        let flow = attn_flow::attention_flow(att, Direction::OneToTwo, grid(&pred.view1), grid(&pred.view2), &opts, None)?;
+        out.push((format!("attn.{}.flow", Direction::OneToTwo.tag()), flow));
+    }
+    Ok(out)
 }
 
 fn create_parent(path: &std::path::Path) -> anyhow::Result<()> {

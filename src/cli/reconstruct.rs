@@ -1,17 +1,22 @@
 //! `d2viz reconstruct`: images or a folder of frames → pair inference (each image encoded once)
 //! → dynamic masks → global alignment → every output format of `scene::export`. With `--list`,
 //! one sequence folder per line, `--shard K/N` taking every N-th from the K-th and skipping
-//! sequences whose outputs are complete.
+//! sequences whose outputs are complete. With `--attn-dynamic`, Easi3R's attention-derived
+//! masks too ([`crate::scene::easi3r`]).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
 use anyhow::{Context, bail};
+use safetensors::tensor::{Dtype, TensorView};
 
 use super::align::{AlignArgs, stage_bar};
+use crate::dynamic::formats::write_mask_png;
 use crate::engine::{BackendChoice, Engine};
-use crate::scene::export::{atomic, is_complete, write_scene};
+use crate::scene::align::AlignedScene;
+use crate::scene::easi3r::{PairMaps, dynamic_masks, dynamic_scores};
+use crate::scene::export::{atomic, is_complete, unique_names, write_scene};
 use crate::scene::frames::list_frames;
 use crate::scene::pipeline::{Control, planned_pairs, reconstruct};
 use crate::scene::shard::{Shard, output_names, read_list};
@@ -59,6 +64,13 @@ pub struct Args {
     /// Images stacked per encoder pass.
     #[arg(long, default_value_t = 4)]
     pub encode_batch: usize,
+    /// Also Easi3R's attention-derived dynamic masks, `dyn_attn/<frame>.png`, with their scores
+    /// in scene.safetensors (`dyn_attn.score`, `dyn_attn`, `dyn_attn.threshold`). Each pair's
+    /// cross-attention q/k are kept until reduced to their received scores (one pair at a time:
+    /// 4 × layers × tokens × width floats, ~110 MB for ViT-L at 512); each frame must be in two
+    /// pairs per side (a symmetric scene graph).
+    #[arg(long)]
+    pub attn_dynamic: bool,
     #[command(flatten)]
     pub align: AlignArgs,
 }
@@ -107,6 +119,7 @@ fn sequence(engine: &Engine, args: &Args, frames: &[PathBuf], out: &Path) -> any
     opts.graph = args.scene_graph;
     opts.size = args.size;
     opts.encode_batch = args.encode_batch;
+    opts.keep_attention = args.attn_dynamic;
     let (pairs, graph_pairs) = planned_pairs(&opts.graph, frames.len(), opts.still)?;
     let extra = pairs.len() - graph_pairs;
     eprintln!(
@@ -123,7 +136,12 @@ fn sequence(engine: &Engine, args: &Args, frames: &[PathBuf], out: &Path) -> any
     }
     let (bar, report) = stage_bar();
     let cancel = Arc::new(AtomicBool::new(false));
+    let mut attn_maps = Vec::new();
     let result = reconstruct(engine, frames, &opts, &Control { progress: &report, cancel: Some(&cancel), partial: None }, |i, j, pred| {
+        if args.attn_dynamic {
+            let att = pred.attention.as_ref().ok_or_else(|| crate::error::Error::invalid(format!("pair ({i}, {j}): no cross-attention kept")))?;
+            attn_maps.push(PairMaps::from_attention(i, j, att)?);
+        }
         if args.keep_pairs {
             let rel = format!("pairs/{i:04}_{j:04}.safetensors");
             atomic(&out.join(&rel), |tmp| pred.save_indexed(tmp, None, None, Some((i, j))))?;
@@ -137,7 +155,56 @@ fn sequence(engine: &Engine, args: &Args, frames: &[PathBuf], out: &Path) -> any
         eprintln!("note: {note}");
     }
     eprintln!("loss {:.6} → {:.6} after {} iterations", rec.init_loss, rec.final_loss, opts.align.optim.niter);
+    let easi3r = if args.attn_dynamic { Some(attn_dynamic(out, &rec.scene, &attn_maps, engine.config().patch_size).context("Easi3R's dynamic masks")?) } else { None };
+    if let Some((files, _)) = &easi3r {
+        kept.extend(files.iter().cloned());
+    }
     let files = write_scene(out, &rec.scene, &export, &kept).with_context(|| format!("writing {}", out.display()))?;
+    if let Some((_, tensors)) = easi3r {
+        add_tensors(&out.join("scene.safetensors"), tensors)?;
+    }
     eprintln!("wrote {} files to {}", files.len() + 1, out.display());
+    Ok(())
+}
+
+/// Easi3R's scores and masks of the aligned frames: writes `dyn_attn/<frame>.png`, returns their
+/// names and the tensors for scene.safetensors.
+fn attn_dynamic(out: &Path, scene: &AlignedScene, maps: &[PairMaps], patch: usize) -> anyhow::Result<(Vec<String>, Vec<Added>)> {
+    let (w, h) = scene.frames.first().map(|f| (f.width, f.height)).context("no frames")?;
+    let n = scene.num_frames();
+    let scores = dynamic_scores(n, (h / patch, w / patch), maps)?;
+    let (masks, cut) = dynamic_masks(&scores, w, h)?;
+    let dir = out.join("dyn_attn");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut files = Vec::new();
+    for (name, m) in unique_names(scene).iter().zip(&masks) {
+        let rel = format!("dyn_attn/{name}.png");
+        atomic(&out.join(&rel), |tmp| write_mask_png(tmp, m))?;
+        files.push(rel);
+    }
+    let f32s = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
+    let tensors = vec![
+        ("dyn_attn.score".to_string(), Dtype::F32, vec![n, h / patch, w / patch], f32s(&scores.score.concat())),
+        ("dyn_attn".to_string(), Dtype::U8, vec![n, h, w], masks.iter().flat_map(|m| m.data.iter().map(|&b| b as u8)).collect()),
+        ("dyn_attn.threshold".to_string(), Dtype::F32, vec![1], f32s(&[cut])),
+    ];
+    eprintln!("Easi3R: threshold {cut:.3}, {} of {} pixels dynamic", masks.iter().map(|m| m.count()).sum::<usize>(), n * w * h);
+    Ok((files, tensors))
+}
+
+/// A tensor to add to a safetensors file: name, dtype, shape, little-endian bytes.
+type Added = (String, Dtype, Vec<usize>, Vec<u8>);
+
+/// Rewrites a safetensors file with more tensors, its others and its metadata kept.
+fn add_tensors(path: &Path, tensors: Vec<Added>) -> anyhow::Result<()> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).with_context(|| format!("{}: not a safetensors file", path.display()))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).with_context(|| format!("{}: its header", path.display()))?;
+    let mut views: Vec<(String, TensorView<'_>)> = st.tensors();
+    for (k, dtype, shape, b) in &tensors {
+        views.push((k.clone(), TensorView::new(*dtype, shape.clone(), b)?));
+    }
+    let out = safetensors::serialize(views, meta.metadata().clone())?;
+    atomic(path, |tmp| std::fs::write(tmp, &out).map_err(|e| crate::error::Error::io(tmp, e)))?;
     Ok(())
 }

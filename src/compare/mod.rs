@@ -12,9 +12,13 @@
 //!   attention rows;
 //! * [`metrics`]: AbsRel, δ1, EPE and mask IoU of one model against ground truth;
 //! * [`attn_stats`]: per layer and head, how often the attention argmax lands on the true
-//!   correspondence, and the attention entropy.
+//!   correspondence, and the attention entropy;
+//! * [`received`]: the attention each key token receives (mean of the softmax rows);
+//! * [`attn_flow`]: ZeroCo's soft-argmax flow from the cross-attention, and its AEPE/PCK.
 
 pub mod align;
+pub mod attn_flow;
 pub mod attn_stats;
 pub mod diff;
 pub mod metrics;
+pub mod received;

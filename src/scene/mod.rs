@@ -7,6 +7,7 @@
 //! * [`similarity`]: similarities, the weighted Umeyama fit, upstream's parameter encodings;
 //! * [`params`], [`loss`], [`init`], [`optimize`], [`align`]: the global alignment (upstream
 //!   `PointCloudOptimizer`, analytic gradients);
+//! * [`easi3r`]: Easi3R's dynamic score and masks from the cross-attention of every pair;
 //!
 //! Conventions: frames are numbered `0..N` in input order; poses are camera → world with OpenCV
 //! camera axes (x right, y down, z forward); pixel `(x, y)` has its centre at integer `(x, y)`
@@ -18,6 +19,7 @@ pub mod bench;
 pub mod clean;
 pub mod colmap;
 pub mod dynamic;
+pub mod easi3r;
 pub mod export;
 pub mod frames;
 pub mod glb;

@@ -95,11 +95,22 @@ pub struct ReconstructOptions {
     pub still: bool,
     pub analysis: AnalyzeParams,
     pub align: AlignOptions,
+    /// Keep each pair's cross-attention q/k for the `each` callback of [`reconstruct`]
+    /// (Easi3R's score, `reconstruct --attn-dynamic`); they are dropped after it.
+    pub keep_attention: bool,
 }
 
 impl Default for ReconstructOptions {
     fn default() -> Self {
-        Self { graph: SceneGraph::Complete, size: None, encode_batch: 4, still: false, analysis: AnalyzeParams::default(), align: AlignOptions::default() }
+        Self {
+            graph: SceneGraph::Complete,
+            size: None,
+            encode_batch: 4,
+            still: false,
+            analysis: AnalyzeParams::default(),
+            align: AlignOptions::default(),
+            keep_attention: false,
+        }
     }
 }
 
@@ -158,6 +169,21 @@ pub fn infer_pairs(
     pairs: &[(usize, usize)],
     encode_batch: usize,
     ctl: &Control<'_>,
+    each: impl FnMut(usize, usize, &Prediction) -> Result<()>,
+) -> Result<PairSet> {
+    infer_pairs_with(engine, frames, views, pairs, encode_batch, false, ctl, each)
+}
+
+/// [`infer_pairs`], with each prediction's cross-attention q/k kept for `each` when `keep_attention`.
+#[allow(clippy::too_many_arguments)]
+pub fn infer_pairs_with(
+    engine: &Engine,
+    frames: Vec<FrameImage>,
+    views: &[ViewInput],
+    pairs: &[(usize, usize)],
+    encode_batch: usize,
+    keep_attention: bool,
+    ctl: &Control<'_>,
     mut each: impl FnMut(usize, usize, &Prediction) -> Result<()>,
 ) -> Result<PairSet> {
     let clock = Clock { start: Instant::now() };
@@ -169,7 +195,7 @@ pub fn infer_pairs(
         (ctl.progress)(&Progress { stage: Stage::Encode, done: tokens.len(), total: views.len(), eta_s: clock.eta(tokens.len(), views.len()) });
     }
     let clock = Clock { start: Instant::now() };
-    let opts = RunOptions { cancel: ctl.cancel.cloned(), ..Default::default() };
+    let opts = RunOptions { cancel: ctl.cancel.cloned(), keep_attention, ..Default::default() };
     let mut out = Vec::with_capacity(pairs.len());
     for (k, &(i, j)) in pairs.iter().enumerate() {
         ctl.check()?;
@@ -224,7 +250,7 @@ pub fn reconstruct(
     let size = opts.size.unwrap_or_else(|| engine.config().training_size());
     let (pairs, graph_pairs) = planned_pairs(&opts.graph, paths.len(), opts.still)?;
     let (frames, views) = load_frames(paths, size, ctl)?;
-    let all = infer_pairs(engine, frames, &views, &pairs, opts.encode_batch, ctl, each)?;
+    let all = infer_pairs_with(engine, frames, &views, &pairs, opts.encode_batch, opts.keep_attention, ctl, each)?;
     drop(views);
     align_sequence(all, graph_pairs, opts, ctl)
 }
