@@ -445,7 +445,7 @@ fn easi3r_score_and_masks_of_model_t_on_three_frames_match_a_direct_computation(
     assert!(dynamic > 0 && dynamic < 3 * 224 * 224, "{dynamic} dynamic pixels");
     // Two pairs per frame and side are needed for the spread.
     let e = dynamic_scores(3, (14, 14), &pairs[..4]).unwrap_err().to_string();
-    assert!(e.contains("frame 1") && e.contains("at least 2"), "{e}");
+    assert!(e.contains("frame 1 is view 2") && e.contains("in 1 pair(s)") && e.contains("at least 2"), "{e}");
 }
 
 /// Between-class variance of a split of the histogram, summed directly over the bins.
@@ -598,4 +598,40 @@ fn upsampling_is_torch_bilinear_without_aligned_corners() {
     }
     assert!(upsample_bilinear(&[0.25; 12], (rows, cols), w, h).unwrap().iter().all(|&v| (v - 0.25).abs() < 1e-7));
     assert!(upsample_bilinear(&[0.0; 5], (rows, cols), w, h).unwrap_err().to_string().contains("5 values"));
+}
+
+#[test]
+fn reconstruct_writes_easi3r_masks_and_scores_when_asked() {
+    let tmp = tempfile::Builder::new().prefix("d2viz-attn-dynamic-").tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let t = repo(common::MODEL_T);
+    let imgs: Vec<PathBuf> = IMAGES.iter().map(|p| repo(p)).collect();
+    let base = ["reconstruct", "--model", s(&t), s(&imgs[0]), s(&imgs[1]), s(&imgs[2]), "--size", "224", "--backend", "cpu", "--niter", "5", "--out", s(&out)];
+    ok(&with(&base, &["--attn-dynamic"]));
+    let names: Vec<String> = d2viz::scene::export::read_scene(&out.join("scene.safetensors")).unwrap().frames.iter().map(|f| f.name.clone()).collect();
+    for n in &names {
+        assert!(out.join(format!("dyn_attn/{n}.png")).is_file(), "{n}");
+    }
+    let manifest = std::fs::read_to_string(out.join(d2viz::scene::export::MANIFEST)).unwrap();
+    assert!(manifest.contains("dyn_attn/"), "{manifest}");
+    let f = SafetensorsFile::open(&out.join("scene.safetensors")).unwrap();
+    assert_eq!(f.shape("dyn_attn"), Some(vec![3, 224, 224]));
+    assert_eq!(f.shape("dyn_attn.threshold"), Some(vec![1]));
+    // The scores are those of the same six pairs run one by one, exactly: the pipeline's
+    // encode-once path computes the same attention.
+    let order = [(0, 1), (1, 0), (0, 2), (2, 0), (1, 2), (2, 1)];
+    let pairs: Vec<PairMaps> = order.iter().map(|&(i, j)| PairMaps::from_attention(i, j, &run(i, j)).unwrap()).collect();
+    let want = dynamic_scores(3, (14, 14), &pairs).unwrap();
+    let got = f.f32("dyn_attn.score").unwrap();
+    assert_eq!(got.shape, [3, 14, 14]);
+    assert_eq!(got.data, want.score.concat());
+    let (masks, cut) = dynamic_masks(&want, 224, 224).unwrap();
+    assert_eq!(f.f32("dyn_attn.threshold").unwrap().data, [cut]);
+    assert_eq!(f.f32("dyn_attn").unwrap().data, masks.iter().flat_map(|m| m.data.iter().map(|&b| b as u8 as f32)).collect::<Vec<_>>());
+    // The scene file keeps everything else.
+    assert!(f.shape("cam2world").is_some() && f.shape("depth").is_some());
+    // Two frames: each is in one pair per side, refused before the network runs.
+    let two = ["reconstruct", "--model", s(&t), s(&imgs[0]), s(&imgs[1]), "--size", "224", "--backend", "cpu", "--attn-dynamic", "--out", s(&out)];
+    fails_with(&two, "--attn-dynamic");
+    fails_with(&two, "at least 2");
 }

@@ -15,7 +15,7 @@ use super::align::{AlignArgs, stage_bar};
 use crate::dynamic::formats::write_mask_png;
 use crate::engine::{BackendChoice, Engine};
 use crate::scene::align::AlignedScene;
-use crate::scene::easi3r::{PairMaps, dynamic_masks, dynamic_scores};
+use crate::scene::easi3r::{PairMaps, check_pairs, dynamic_masks, dynamic_scores};
 use crate::scene::export::{atomic, is_complete, unique_names, write_scene};
 use crate::scene::frames::list_frames;
 use crate::scene::pipeline::{Control, planned_pairs, reconstruct};
@@ -121,6 +121,9 @@ fn sequence(engine: &Engine, args: &Args, frames: &[PathBuf], out: &Path) -> any
     opts.encode_batch = args.encode_batch;
     opts.keep_attention = args.attn_dynamic;
     let (pairs, graph_pairs) = planned_pairs(&opts.graph, frames.len(), opts.still)?;
+    if args.attn_dynamic {
+        check_pairs(frames.len(), &pairs).context("--attn-dynamic")?;
+    }
     let extra = pairs.len() - graph_pairs;
     eprintln!(
         "{} frames, scene graph {}: {graph_pairs} pairs{}",

@@ -99,23 +99,18 @@ pub fn dynamic_scores(frames: usize, grid: (usize, usize), pairs: &[PairMaps]) -
         source[p.i].push(&p.source.data);
     }
     let c = channels.ok_or_else(|| Error::invalid("Easi3R: no pairs"))?;
-    let stats = |maps: &[Vec<&[f32]>], what: &str| -> Result<(Vec<Vec<f64>>, Vec<Vec<f64>>)> {
+    check_pairs(frames, &pairs.iter().map(|p| (p.i, p.j)).collect::<Vec<_>>())?;
+    let stats = |maps: &[Vec<&[f32]>]| -> Result<(Vec<Vec<f64>>, Vec<Vec<f64>>)> {
         let (mut mu, mut sigma) = (Vec::with_capacity(frames), Vec::with_capacity(frames));
-        for (f, m) in maps.iter().enumerate() {
-            if m.len() < 2 {
-                return Err(Error::invalid(format!(
-                    "Easi3R: frame {f} is in {} pair(s) on the {what} side; the spread over pairs needs at least 2 (a symmetric graph with two neighbours per frame)",
-                    m.len()
-                )));
-            }
+        for m in maps {
             let (mf, sf) = mean_std(m, c, grid);
             mu.push(mf);
             sigma.push(sf);
         }
         Ok((mu, sigma))
     };
-    let (mu_r, sigma_r) = stats(&reference, "reference (view 2)")?;
-    let (mu_s, sigma_s) = stats(&source, "source (view 1)")?;
+    let (mu_r, sigma_r) = stats(&reference)?;
+    let (mu_s, sigma_s) = stats(&source)?;
     let [mu_ref, sigma_ref, mu_src, sigma_src] = [&mu_r, &sigma_r, &mu_s, &sigma_s].map(|m| fuse(m, c, n));
     let score = (0..frames)
         .map(|f| {
@@ -125,6 +120,21 @@ pub fn dynamic_scores(frames: usize, grid: (usize, usize), pairs: &[PairMaps]) -
         .collect::<Vec<_>>();
     let to32 = |m: Vec<Vec<f64>>| m.into_iter().map(|v| v.into_iter().map(|x| x as f32).collect()).collect();
     Ok(DynamicScores { grid, mu_ref: to32(mu_ref), sigma_ref: to32(sigma_ref), mu_src: to32(mu_src), sigma_src: to32(sigma_src), score: to32(score) })
+}
+
+/// Whether `pairs` `(i, j)` of `frames` frames give each frame the two pairs per side that the
+/// spread over pairs needs (as view 2, the reference side, and as view 1, the source side).
+pub fn check_pairs(frames: usize, pairs: &[(usize, usize)]) -> Result<()> {
+    for f in 0..frames {
+        for (what, n) in [("view 2 (reference side)", pairs.iter().filter(|p| p.1 == f).count()), ("view 1 (source side)", pairs.iter().filter(|p| p.0 == f).count())] {
+            if n < 2 {
+                return Err(Error::invalid(format!(
+                    "Easi3R: frame {f} is {what} in {n} pair(s); the spread over pairs needs at least 2 (a symmetric scene graph with two neighbours per frame)"
+                )));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Mean and unbiased standard deviation over a frame's pair maps (`[c · n]` each), after the
