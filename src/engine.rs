@@ -9,7 +9,8 @@ use crate::backend::cpu::{CpuBackend, CpuOptions, Precision};
 use crate::backend::gpu::GpuBackend;
 use crate::checkpoint::{self, Checkpoint};
 use crate::config::ModelConfig;
-use crate::error::Result;
+use crate::error::{Error, Result};
+use crate::model::cross_attention::KeyMask;
 use crate::model::{Dust3r, ForwardOptions, ForwardOutput, Source, postprocess::postprocess};
 use crate::prediction::{Prediction, ViewInput};
 use crate::preprocess;
@@ -179,6 +180,17 @@ impl Engine {
     /// Run the network on two preprocessed views.
     pub fn run_inputs(&self, view1: ViewInput, view2: ViewInput, opts: &RunOptions) -> Result<Prediction> {
         let out = with_forward_options(opts, |f| self.forward(&view1.img, &view2.img, f))?;
+        self.prediction(view1, view2, out)
+    }
+
+    /// [`Self::run_inputs`] with key tokens left out of every decoder cross-attention (an
+    /// intervention run, see [`KeyMask`]). The attention is not kept: rows computed from q and
+    /// k would not show the mask.
+    pub fn run_inputs_masked(&self, view1: ViewInput, view2: ViewInput, opts: &RunOptions, mask: &KeyMask) -> Result<Prediction> {
+        if opts.keep_attention {
+            return Err(Error::invalid("a run with masked key tokens keeps no attention (its rows would not show the mask)"));
+        }
+        let out = with_forward_options(opts, |f| self.forward(&view1.img, &view2.img, &ForwardOptions { key_mask: Some(mask), ..*f }))?;
         self.prediction(view1, view2, out)
     }
 

@@ -575,7 +575,7 @@ fn easi3r_masks_find_the_moving_sphere_of_a_synthetic_sequence() {
     }
     let maps: Vec<PairMaps> = pairs.iter().zip(&atts).map(|(&(i, j), a)| PairMaps::from_attention(i, j, a).unwrap()).collect();
     let scores = dynamic_scores(frames, (rows, cols), &maps).unwrap();
-    let (masks, cut) = dynamic_masks(&scores, w, h).unwrap();
+    let (masks, _) = dynamic_masks(&scores, w, h).unwrap();
     for (f, (m, truth)) in masks.iter().zip(&scene.dynamic).enumerate() {
         let iou = m.iou(truth).unwrap();
         eprintln!("frame {f}: IoU {iou:.3}, {} vs {} pixels", m.count(), truth.count());

@@ -11,6 +11,7 @@ use anyhow::{Context, bail};
 use crate::backend::cpu::{CpuOptions, Precision};
 use crate::engine::{BackendChoice, Progress, RunOptions};
 use crate::export::{self, maps::Map};
+use crate::model::cross_attention::KeyMask;
 use crate::prediction::{SafetensorsFile, ViewInput};
 use crate::preprocess;
 use crate::tensor::HostTensor;
@@ -66,6 +67,13 @@ pub struct Args {
     /// --attn-flow: suppress the attention sink (key token 0 set to each layer map's minimum).
     #[arg(long, requires = "attn_flow")]
     pub sink: bool,
+    /// Leave these view-1 tokens out of the decoder's cross-attention as keys (an intervention
+    /// run: no view-2 query attends to them): `i,j,…`.
+    #[arg(long, conflicts_with_all = ["attn_queries1", "attn_queries2", "attn_received", "attn_flow"])]
+    pub mask_keys1: Option<String>,
+    /// Leave these view-2 tokens out of the decoder's cross-attention as keys: `i,j,…`.
+    #[arg(long, conflicts_with_all = ["attn_queries1", "attn_queries2", "attn_received", "attn_flow"])]
+    pub mask_keys2: Option<String>,
     /// Also write both views' points as a binary PLY (`x y z red green blue confidence view`).
     #[arg(long)]
     pub ply: Option<PathBuf>,
@@ -96,6 +104,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // the inputs are read.
     let q1 = args.attn_queries1.as_deref().map(|s| Queries::parse(s, "--attn-queries1")).transpose()?;
     let q2 = args.attn_queries2.as_deref().map(|s| Queries::parse(s, "--attn-queries2")).transpose()?;
+    let m1 = args.mask_keys1.as_deref().map(|s| Queries::parse(s, "--mask-keys1")).transpose()?;
+    let m2 = args.mask_keys2.as_deref().map(|s| Queries::parse(s, "--mask-keys2")).transpose()?;
     let cpu = CpuOptions { threads: args.threads, precision: args.precision, ..Default::default() };
     let engine = super::load_engine_with(&args.model, args.backend, &cpu)?;
     let (v1, v2) = match &args.inputs {
@@ -109,6 +119,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let patch = engine.config().patch_size;
     let q1 = q1.map(|q| q.indices(v1.grid(patch))).transpose()?;
     let q2 = q2.map(|q| q.indices(v2.grid(patch))).transpose()?;
+    let mask = match (m1, m2) {
+        (None, None) => None,
+        (m1, m2) => Some(KeyMask {
+            masked: [m1.map(|m| m.indices(v1.grid(patch))).transpose()?.unwrap_or_default(), m2.map(|m| m.indices(v2.grid(patch))).transpose()?.unwrap_or_default()],
+        }),
+    };
     // And the output folders, so that no run is lost to a path that cannot be written.
     for path in [Some(&args.out), args.ply.as_ref(), args.glb.as_ref()].into_iter().flatten() {
         create_parent(path)?;
@@ -128,7 +144,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         })),
         cancel: None,
     };
-    let pred = engine.run_inputs(v1, v2, &opts);
+    let pred = match &mask {
+        Some(m) => engine.run_inputs_masked(v1, v2, &opts, m),
+        None => engine.run_inputs(v1, v2, &opts),
+    };
     bar.finish_and_clear();
     let pred = pred?;
     let extra = attention_maps(&args, &pred, patch)?;

@@ -3,7 +3,7 @@
 //! previous-layer tokens (RoPE with the other view's positions).
 
 use crate::backend::{Act, Backend};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::model::linear::Linear;
 use crate::model::weights::Weights;
 
@@ -32,8 +32,9 @@ impl<B: Backend> CrossAttention<B> {
         })
     }
 
-    /// `residual + proj(attn(x over y))`; `x` and `y` already normalised. Returns the output
-    /// and the RoPE'd q and k.
+    /// `residual + proj(attn(x over y))`; `x` and `y` already normalised; `kept`: the tokens of
+    /// `y` the queries may attend to (`None` = all, see [`masked_attention`]). Returns the
+    /// output and the RoPE'd q and k (of every token).
     #[allow(clippy::too_many_arguments)]
     pub fn forward(
         &self,
@@ -44,11 +45,60 @@ impl<B: Backend> CrossAttention<B> {
         x_grid_w: usize,
         y_grid_w: usize,
         rope: &B::Tensor,
+        kept: Option<&[usize]>,
     ) -> Result<(B::Tensor, QueryKey<B::Tensor>)> {
         let q = b.rope2d(&self.projq.forward(b, x, Act::None, None)?, self.heads, x_grid_w, rope)?;
         let k = b.rope2d(&self.projk.forward(b, y, Act::None, None)?, self.heads, y_grid_w, rope)?;
         let v = self.projv.forward(b, y, Act::None, None)?;
-        let o = b.attention(&q, &k, &v, self.heads)?;
+        let o = masked_attention(b, &q, &k, &v, self.heads, kept)?;
         Ok((self.proj.forward(b, &o, Act::None, Some(residual))?, QueryKey { q, k }))
     }
+}
+
+/// Key tokens left out of the decoder's cross-attention (an intervention run): `masked[v]`
+/// lists the tokens of view `v + 1` that no query of the other view may attend to.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct KeyMask {
+    pub masked: [Vec<usize>; 2],
+}
+
+impl KeyMask {
+    /// The key tokens of view `v + 1` (of `n`) left in, `None` when none is masked.
+    pub fn kept(&self, v: usize, n: usize) -> Result<Option<Vec<usize>>> {
+        let masked = &self.masked[v];
+        if masked.is_empty() {
+            return Ok(None);
+        }
+        let mut out = vec![true; n];
+        for &t in masked {
+            *out.get_mut(t).ok_or_else(|| Error::invalid(format!("masked key token {t} of view {} is out of range (0..{n})", v + 1)))? = false;
+        }
+        let kept: Vec<usize> = (0..n).filter(|&t| out[t]).collect();
+        if kept.is_empty() {
+            return Err(Error::invalid(format!("every key token of view {} is masked: the cross-attention would attend to nothing", v + 1)));
+        }
+        Ok(Some(kept))
+    }
+}
+
+/// `softmax(q·kᵀ · d^-½)·v` over the `kept` keys only, i.e. with every other key's score at −∞
+/// (Easi3R's second pass leaves dynamic tokens out of the cross-attention likewise; it zeroes
+/// their weights for static queries without renormalising, here every query's softmax runs over
+/// the kept keys). Computed by attending over the kept rows of k and v, so both backends use
+/// their own attention; `None` is the plain attention, the very same op.
+pub fn masked_attention<B: Backend>(b: &B, q: &B::Tensor, k: &B::Tensor, v: &B::Tensor, heads: usize, kept: Option<&[usize]>) -> Result<B::Tensor> {
+    let Some(kept) = kept else { return b.attention(q, k, v, heads) };
+    let rows = |t: &B::Tensor| -> Result<B::Tensor> {
+        let h = b.download(t)?;
+        let (n, c) = match h.shape[..] {
+            [n, c] => (n, c),
+            _ => return Err(Error::invalid(format!("masked attention: keys of shape {:?}, expected [N, C]", h.shape))),
+        };
+        if let Some(&bad) = kept.iter().find(|&&r| r >= n) {
+            return Err(Error::invalid(format!("masked attention: kept key {bad} is out of range (0..{n})")));
+        }
+        let data = kept.iter().flat_map(|&r| h.data[r * c..(r + 1) * c].iter().copied()).collect();
+        b.upload(crate::tensor::HostTensor::new(vec![kept.len(), c], data)?.view())
+    };
+    b.attention(q, &rows(k)?, &rows(v)?, heads)
 }

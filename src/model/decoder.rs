@@ -19,10 +19,12 @@ pub struct DecoderBlock<B: Backend> {
     mlp: Mlp<B>,
 }
 
-/// One view's side of a decoder layer: its tokens and grid width.
+/// One view's side of a decoder layer: its tokens and grid width, and which of them the other
+/// view's cross-attention may attend to (`None` = all).
 pub struct Side<'t, T> {
     pub tokens: &'t T,
     pub grid_w: usize,
+    pub kept: Option<&'t [usize]>,
 }
 
 impl<B: Backend> DecoderBlock<B> {
@@ -52,7 +54,7 @@ impl<B: Backend> DecoderBlock<B> {
             Some(n) => n.forward(b, y.tokens)?,
             None => y.tokens.clone(),
         };
-        let (h, qk) = self.cross_attn.forward(b, &self.norm2.forward(b, &h)?, &y_norm, &h, x.grid_w, y.grid_w, rope)?;
+        let (h, qk) = self.cross_attn.forward(b, &self.norm2.forward(b, &h)?, &y_norm, &h, x.grid_w, y.grid_w, rope, y.kept)?;
         let out = self.mlp.forward(b, &self.norm3.forward(b, &h)?, &h)?;
         Ok((out, qk))
     }

@@ -29,6 +29,7 @@ use crate::error::{Error, Result};
 use crate::prediction::{CrossAttnLayer, CrossAttention};
 use crate::tensor::HostTensor;
 use attention::Segment;
+use cross_attention::KeyMask;
 use decoder::{DecoderBlock, Side};
 use dpt_head::DptHead;
 use encoder::EncoderBlock;
@@ -92,6 +93,8 @@ pub struct ForwardOptions<'a> {
     pub time_stages: bool,
     pub progress: Option<&'a (dyn Fn(&str, f32) + Sync)>,
     pub cancel: Option<&'a AtomicBool>,
+    /// Key tokens left out of the decoder's cross-attention (an intervention run).
+    pub key_mask: Option<&'a KeyMask>,
 }
 
 pub struct ForwardOutput {
@@ -291,12 +294,16 @@ impl<B: Backend> Dust3r<B> {
         let mut hooks1 = vec![enc1.clone()];
         let mut hooks2 = vec![enc2.clone()];
         let mut attn_layers = Vec::new();
+        let kept = match run.key_mask {
+            Some(m) => [m.kept(0, grid1.0 * grid1.1)?, m.kept(1, grid2.0 * grid2.1)?],
+            None => [None, None],
+        };
         for (i, (blk1, blk2)) in self.dec_blocks.iter().zip(&self.dec_blocks2).enumerate() {
-            let s1 = Side { tokens: &f1, grid_w: grid1.1 };
-            let s2 = Side { tokens: &f2, grid_w: grid2.1 };
+            let s1 = Side { tokens: &f1, grid_w: grid1.1, kept: kept[0].as_deref() };
+            let s2 = Side { tokens: &f2, grid_w: grid2.1, kept: kept[1].as_deref() };
             let (n1, qk1) = blk1.forward(b, s1, s2, &dec_rope)?;
-            let s1 = Side { tokens: &f1, grid_w: grid1.1 };
-            let s2 = Side { tokens: &f2, grid_w: grid2.1 };
+            let s1 = Side { tokens: &f1, grid_w: grid1.1, kept: kept[0].as_deref() };
+            let s2 = Side { tokens: &f2, grid_w: grid2.1, kept: kept[1].as_deref() };
             let (n2, qk2) = blk2.forward(b, s2, s1, &dec_rope)?;
             if run.keep_attention {
                 attn_layers.push(CrossAttnLayer {
@@ -374,6 +381,7 @@ struct Run<'a, B: Backend> {
     progress: Option<StageProgress<'a>>,
     cancel: Option<&'a AtomicBool>,
     keep_attention: bool,
+    key_mask: Option<&'a KeyMask>,
     time_stages: bool,
     trace: Trace<B::Tensor>,
     stage_seconds: Vec<(String, f64)>,
@@ -388,6 +396,7 @@ impl<'a, B: Backend> Run<'a, B> {
             progress: opts.progress,
             cancel: opts.cancel,
             keep_attention: opts.keep_attention,
+            key_mask: opts.key_mask,
             time_stages: opts.time_stages,
             trace: Trace::new(opts.trace),
             stage_seconds: Vec::new(),
