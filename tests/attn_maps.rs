@@ -581,6 +581,46 @@ fn easi3r_masks_find_the_moving_sphere_of_a_synthetic_sequence() {
         eprintln!("frame {f}: IoU {iou:.3}, {} vs {} pixels", m.count(), truth.count());
         assert!(iou >= 0.8, "frame {f}: IoU {iou:.3}");
     }
+    // Easi3R's k-means refinement on encoder-like features: a token's feature mixes an
+    // "object" and a "background" direction by its coverage, plus a per-token texture.
+    let features: Vec<HostTensor> = coverage
+        .iter()
+        .map(|cov| {
+            let data = cov.iter().enumerate().flat_map(|(t, &c)| [c as f32, (1.0 - c) as f32, 0.05 * ((t * 7 % 5) as f32), 0.05 * ((t * 3 % 7) as f32)]).collect();
+            HostTensor::new(vec![rows * cols, 4], data).unwrap()
+        })
+        .collect();
+    let (refined, labels) = d2viz::scene::easi3r::refine_kmeans(&scores, &features, 16, 42).unwrap();
+    assert!(labels.iter().flatten().all(|&l| l < 16));
+    // Each token's refined score: its cluster's mean score, min-max normalised per frame.
+    let k = 16;
+    let (mut sum, mut count) = (vec![0f64; k], vec![0f64; k]);
+    for (f, frame) in labels.iter().enumerate() {
+        for (t, &l) in frame.iter().enumerate() {
+            sum[l] += scores.score[f][t] as f64;
+            count[l] += 1.0;
+        }
+    }
+    for (f, frame) in labels.iter().enumerate() {
+        let means: Vec<f64> = frame.iter().map(|&l| sum[l] / count[l]).collect();
+        let (lo, hi) = (means.iter().copied().fold(f64::INFINITY, f64::min), means.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+        let want: Vec<f64> = means.iter().map(|m| (m - lo) / (hi - lo + 1e-6)).collect();
+        assert_close(&format!("refined score of frame {f}"), &refined.score[f], &want, 1e-6);
+    }
+    // Clusters follow the features: no cluster holds both a token fully on the sphere and one
+    // fully off it.
+    for l in 0..k {
+        let covs: Vec<f64> = labels.iter().zip(&coverage).flat_map(|(fr, cov)| fr.iter().zip(cov).filter(|(x, _)| **x == l).map(|(_, &c)| c)).collect();
+        assert!(!(covs.contains(&1.0) && covs.contains(&0.0)), "cluster {l} mixes object and background");
+    }
+    let (masks, _) = dynamic_masks(&refined, w, h).unwrap();
+    for (f, (m, truth)) in masks.iter().zip(&scene.dynamic).enumerate() {
+        let iou = m.iou(truth).unwrap();
+        eprintln!("refined, frame {f}: IoU {iou:.3}");
+        assert!(iou >= 0.8, "refined, frame {f}: IoU {iou:.3}");
+    }
+    let e = d2viz::scene::easi3r::refine_kmeans(&scores, &features[..2], 16, 42).unwrap_err().to_string();
+    assert!(e.contains("2 feature maps for 6 frames"), "{e}");
 }
 
 #[test]

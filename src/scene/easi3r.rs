@@ -23,9 +23,11 @@
 //!   4 classes (256-bin histogram), the class count maximising the variance of the class means
 //!   over √classes wins, its highest threshold is the cut; a pixel is dynamic above it.
 //!
-//! Easi3R refines the score by k-means (64 clusters) on encoder features before thresholding
-//! (`cluster_attention_maps`); that refinement is not implemented here — the masks are cut from
-//! the unrefined score.
+//! * `base_opt.py`, `cluster_attention_maps` (optional here, [`refine_kmeans`]): k-means with 64
+//!   clusters on every frame's encoder tokens together, each token's score replaced by its
+//!   cluster's mean score, min-max normalised per frame; Easi3R cuts its masks from this refined
+//!   score. Their k-means is scikit-learn's (`random_state=42`); ours is seeded k-means++ and
+//!   Lloyd's iterations, so the clusters are alike, not the same.
 
 use crate::compare::received::received_scores;
 use crate::dynamic::Mask;
@@ -324,4 +326,98 @@ pub fn dynamic_masks(scores: &DynamicScores, width: usize, height: usize) -> Res
     let cut = adaptive_threshold(&all).ok_or_else(|| Error::invalid("Easi3R: the dynamic score is the same everywhere; no threshold separates it"))?;
     let masks = up.into_iter().map(|u| Mask::new(width, height, u.into_iter().map(|v| v > cut).collect())).collect::<Result<Vec<_>>>()?;
     Ok((masks, cut))
+}
+
+/// Easi3R's k-means refinement of `scores` (module doc): `features[f]` holds frame f's encoder
+/// tokens `[tokens, C]`. Returns the refined scores (μ and σ kept) and each token's cluster.
+pub fn refine_kmeans(scores: &DynamicScores, features: &[HostTensor], clusters: usize, seed: u64) -> Result<(DynamicScores, Vec<Vec<usize>>)> {
+    let n = scores.grid.0 * scores.grid.1;
+    if features.len() != scores.score.len() {
+        return Err(Error::invalid(format!("Easi3R k-means: {} feature maps for {} frames", features.len(), scores.score.len())));
+    }
+    let c = features.first().map_or(0, |f| f.shape.get(1).copied().unwrap_or(0));
+    if let Some((f, t)) = features.iter().enumerate().find(|(_, t)| t.shape != [n, c]) {
+        return Err(Error::invalid(format!("Easi3R k-means: frame {f}'s features have shape {:?}, expected [{n}, {c}]", t.shape)));
+    }
+    if clusters == 0 || c == 0 {
+        return Err(Error::invalid("Easi3R k-means: no clusters or no feature channels"));
+    }
+    let points: Vec<f32> = features.iter().flat_map(|t| t.data.iter().copied()).collect();
+    let labels = kmeans(&points, c, clusters, seed);
+    let all: Vec<f64> = scores.score.iter().flatten().map(|&v| v as f64).collect();
+    let k = labels.iter().max().map_or(0, |m| m + 1);
+    let (mut sum, mut count) = (vec![0f64; k], vec![0usize; k]);
+    for (&l, &v) in labels.iter().zip(&all) {
+        sum[l] += v;
+        count[l] += 1;
+    }
+    let refined: Vec<Vec<f32>> = labels
+        .chunks(n)
+        .map(|frame| min_max(&frame.iter().map(|&l| sum[l] / count[l] as f64).collect::<Vec<_>>()).into_iter().map(|v| v as f32).collect())
+        .collect();
+    let per_frame = labels.chunks(n).map(<[usize]>::to_vec).collect();
+    Ok((DynamicScores { score: refined, ..scores.clone() }, per_frame))
+}
+
+/// Labels of `points` (`[M, c]` row-major) by k-means: k-means++ seeding from `seed`, then
+/// Lloyd's iterations until no label changes (at most 300, scikit-learn's `max_iter`); an
+/// emptied cluster keeps its centre. Distances come from one GEMM per iteration.
+fn kmeans(points: &[f32], c: usize, k: usize, seed: u64) -> Vec<usize> {
+    let m = points.len() / c;
+    let k = k.min(m);
+    let row = |i: usize| &points[i * c..(i + 1) * c];
+    let dist2 = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>();
+    let mut rng = crate::dynamic::camera::SplitMix64(seed);
+    let mut uniform = || (rng.next() >> 11) as f64 / (1u64 << 53) as f64;
+    let mut centres: Vec<f32> = row(((uniform() * m as f64) as usize).min(m - 1)).to_vec();
+    let mut nearest: Vec<f64> = (0..m).map(|i| dist2(row(i), &centres[..c])).collect();
+    while centres.len() < k * c {
+        let total: f64 = nearest.iter().sum();
+        let pick = if total > 0.0 {
+            let mut r = uniform() * total;
+            nearest.iter().position(|&d| {
+                r -= d;
+                r < 0.0
+            }).unwrap_or(m - 1)
+        } else {
+            ((uniform() * m as f64) as usize).min(m - 1)
+        };
+        let new = row(pick).to_vec();
+        nearest.iter_mut().enumerate().for_each(|(i, d)| *d = d.min(dist2(row(i), &new)));
+        centres.extend(new);
+    }
+    let norms: Vec<f32> = (0..m).map(|i| row(i).iter().map(|v| v * v).sum()).collect();
+    let mut labels = vec![usize::MAX; m];
+    let mut cross = vec![0f32; m * k];
+    for _ in 0..300 {
+        // ‖x − μ‖² = ‖x‖² − 2 x·μ + ‖μ‖²: the cross term for every point and centre at once.
+        // SAFETY: `points` is m × c and `centres` k × c, row-major; `cross` is m × k.
+        unsafe {
+            matrixmultiply::sgemm(m, c, k, 1.0, points.as_ptr(), c as isize, 1, centres.as_ptr(), 1, c as isize, 0.0, cross.as_mut_ptr(), k as isize, 1);
+        }
+        let cnorm: Vec<f32> = centres.chunks(c).map(|r| r.iter().map(|v| v * v).sum()).collect();
+        let mut changed = false;
+        for i in 0..m {
+            let d = |j: usize| norms[i] - 2.0 * cross[i * k + j] + cnorm[j];
+            let best = (0..k).fold(0, |b, j| if d(j) < d(b) { j } else { b });
+            changed |= labels[i] != best;
+            labels[i] = best;
+        }
+        if !changed {
+            break;
+        }
+        let (mut sums, mut counts) = (vec![0f64; k * c], vec![0usize; k]);
+        for (i, &l) in labels.iter().enumerate() {
+            counts[l] += 1;
+            sums[l * c..(l + 1) * c].iter_mut().zip(row(i)).for_each(|(s, &v)| *s += v as f64);
+        }
+        for j in 0..k {
+            if counts[j] > 0 {
+                for (cv, s) in centres[j * c..(j + 1) * c].iter_mut().zip(&sums[j * c..(j + 1) * c]) {
+                    *cv = (s / counts[j] as f64) as f32;
+                }
+            }
+        }
+    }
+    labels
 }
