@@ -670,6 +670,17 @@ fn reconstruct_writes_easi3r_masks_and_scores_when_asked() {
     assert_eq!(f.f32("dyn_attn").unwrap().data, masks.iter().flat_map(|m| m.data.iter().map(|&b| b as u8 as f32)).collect::<Vec<_>>());
     // The scene file keeps everything else.
     assert!(f.shape("cam2world").is_some() && f.shape("depth").is_some());
+    // With Easi3R's k-means refinement (64 clusters, seed 42 in reconstruct) on the frames'
+    // encoder tokens.
+    let out_k = tmp.path().join("kmeans");
+    let base_k = ["reconstruct", "--model", s(&t), s(&imgs[0]), s(&imgs[1]), s(&imgs[2]), "--size", "224", "--backend", "cpu", "--niter", "5", "--out", s(&out_k)];
+    ok(&with(&base_k, &["--attn-dynamic", "--attn-kmeans"]));
+    let features: Vec<HostTensor> = imgs.iter().map(|p| engine().encode(&[&d2viz::preprocess::load_image(p, 224).unwrap().tensor()], None).unwrap().remove(0)).collect();
+    let (refined, _) = d2viz::scene::easi3r::refine_kmeans(&want, &features, 64, 42).unwrap();
+    let got = SafetensorsFile::open(&out_k.join("scene.safetensors")).unwrap().f32("dyn_attn.score").unwrap();
+    assert_eq!(got.data, refined.score.concat());
+    assert_ne!(got.data, want.score.concat(), "the refinement changed nothing");
+    fails_with(&with(&base_k, &["--attn-kmeans"]), "--attn-dynamic");
     // Two frames: each is in one pair per side, refused before the network runs.
     let two = ["reconstruct", "--model", s(&t), s(&imgs[0]), s(&imgs[1]), "--size", "224", "--backend", "cpu", "--attn-dynamic", "--out", s(&out)];
     fails_with(&two, "--attn-dynamic");

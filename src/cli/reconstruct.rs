@@ -15,7 +15,8 @@ use super::align::{AlignArgs, stage_bar};
 use crate::dynamic::formats::write_mask_png;
 use crate::engine::{BackendChoice, Engine};
 use crate::scene::align::AlignedScene;
-use crate::scene::easi3r::{PairMaps, check_pairs, dynamic_masks, dynamic_scores};
+use crate::scene::easi3r::{PairMaps, check_pairs, dynamic_masks, dynamic_scores, refine_kmeans};
+use crate::tensor::HostTensor;
 use crate::scene::export::{atomic, is_complete, unique_names, write_scene};
 use crate::scene::frames::list_frames;
 use crate::scene::pipeline::{Control, planned_pairs, reconstruct};
@@ -71,6 +72,10 @@ pub struct Args {
     /// pairs per side (a symmetric scene graph).
     #[arg(long)]
     pub attn_dynamic: bool,
+    /// With --attn-dynamic: Easi3R's k-means refinement (64 clusters) on the frames' encoder
+    /// tokens before the masks are cut (costs one more encoder pass per frame).
+    #[arg(long, requires = "attn_dynamic")]
+    pub attn_kmeans: bool,
     #[command(flatten)]
     pub align: AlignArgs,
 }
@@ -158,7 +163,12 @@ fn sequence(engine: &Engine, args: &Args, frames: &[PathBuf], out: &Path) -> any
         eprintln!("note: {note}");
     }
     eprintln!("loss {:.6} → {:.6} after {} iterations", rec.init_loss, rec.final_loss, opts.align.optim.niter);
-    let easi3r = if args.attn_dynamic { Some(attn_dynamic(out, &rec.scene, &attn_maps, engine.config().patch_size).context("Easi3R's dynamic masks")?) } else { None };
+    let features = if args.attn_kmeans { Some(encoder_tokens(engine, frames, opts.size, &cancel)?) } else { None };
+    let easi3r = if args.attn_dynamic {
+        Some(attn_dynamic(out, &rec.scene, &attn_maps, features.as_deref(), engine.config().patch_size).context("Easi3R's dynamic masks")?)
+    } else {
+        None
+    };
     if let Some((files, _)) = &easi3r {
         kept.extend(files.iter().cloned());
     }
@@ -172,10 +182,13 @@ fn sequence(engine: &Engine, args: &Args, frames: &[PathBuf], out: &Path) -> any
 
 /// Easi3R's scores and masks of the aligned frames: writes `dyn_attn/<frame>.png`, returns their
 /// names and the tensors for scene.safetensors.
-fn attn_dynamic(out: &Path, scene: &AlignedScene, maps: &[PairMaps], patch: usize) -> anyhow::Result<(Vec<String>, Vec<Added>)> {
+fn attn_dynamic(out: &Path, scene: &AlignedScene, maps: &[PairMaps], features: Option<&[HostTensor]>, patch: usize) -> anyhow::Result<(Vec<String>, Vec<Added>)> {
     let (w, h) = scene.frames.first().map(|f| (f.width, f.height)).context("no frames")?;
     let n = scene.num_frames();
-    let scores = dynamic_scores(n, (h / patch, w / patch), maps)?;
+    let mut scores = dynamic_scores(n, (h / patch, w / patch), maps)?;
+    if let Some(f) = features {
+        scores = refine_kmeans(&scores, f, KMEANS_CLUSTERS, KMEANS_SEED)?.0;
+    }
     let (masks, cut) = dynamic_masks(&scores, w, h)?;
     let dir = out.join("dyn_attn");
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -193,6 +206,21 @@ fn attn_dynamic(out: &Path, scene: &AlignedScene, maps: &[PairMaps], patch: usiz
     ];
     eprintln!("Easi3R: threshold {cut:.3}, {} of {} pixels dynamic", masks.iter().map(|m| m.count()).sum::<usize>(), n * w * h);
     Ok((files, tensors))
+}
+
+/// Easi3R's cluster count, and our k-means seed (theirs is scikit-learn's `random_state=42`).
+const KMEANS_CLUSTERS: usize = 64;
+const KMEANS_SEED: u64 = 42;
+
+/// Every frame's encoder tokens, preprocessed as the run did.
+fn encoder_tokens(engine: &Engine, frames: &[PathBuf], size: Option<usize>, cancel: &AtomicBool) -> anyhow::Result<Vec<HostTensor>> {
+    let size = size.unwrap_or_else(|| engine.config().training_size());
+    let mut out = Vec::with_capacity(frames.len());
+    for path in frames {
+        let img = crate::preprocess::load_image(path, size)?.tensor();
+        out.extend(engine.encode(&[&img], Some(cancel))?);
+    }
+    Ok(out)
 }
 
 /// A tensor to add to a safetensors file: name, dtype, shape, little-endian bytes.
