@@ -1,7 +1,9 @@
 //! `d2viz infer`: run the network on a pair and write its outputs (the safetensors contract of
 //! `prediction::Prediction::save`), optionally as a PLY point cloud too, and with
 //! `--attn-received` / `--attn-flow` the received-attention maps and the attention flow
-//! ([`crate::compare::received`], [`crate::compare::attn_flow`]).
+//! ([`crate::compare::received`], [`crate::compare::attn_flow`]); `--mask-keys1/2` runs it with
+//! those key tokens left out of the decoder's cross-attention
+//! ([`crate::model::cross_attention::KeyMask`]).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -209,7 +211,7 @@ fn create_parent(path: &std::path::Path) -> anyhow::Result<()> {
     }
 }
 
-/// `--attn-queries1/2`: `all` or token indices, parsed before anything runs.
+/// `--attn-queries1/2`, `--mask-keys1/2`: `all` or token indices, parsed before anything runs.
 enum Queries {
     All,
     List(Vec<usize>, &'static str),

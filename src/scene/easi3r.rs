@@ -397,11 +397,11 @@ fn kmeans(points: &[f32], c: usize, k: usize, seed: u64) -> Vec<usize> {
         }
         let cnorm: Vec<f32> = centres.chunks(c).map(|r| r.iter().map(|v| v * v).sum()).collect();
         let mut changed = false;
-        for i in 0..m {
-            let d = |j: usize| norms[i] - 2.0 * cross[i * k + j] + cnorm[j];
+        for (i, (label, norm)) in labels.iter_mut().zip(&norms).enumerate() {
+            let d = |j: usize| norm - 2.0 * cross[i * k + j] + cnorm[j];
             let best = (0..k).fold(0, |b, j| if d(j) < d(b) { j } else { b });
-            changed |= labels[i] != best;
-            labels[i] = best;
+            changed |= *label != best;
+            *label = best;
         }
         if !changed {
             break;
@@ -411,11 +411,9 @@ fn kmeans(points: &[f32], c: usize, k: usize, seed: u64) -> Vec<usize> {
             counts[l] += 1;
             sums[l * c..(l + 1) * c].iter_mut().zip(row(i)).for_each(|(s, &v)| *s += v as f64);
         }
-        for j in 0..k {
-            if counts[j] > 0 {
-                for (cv, s) in centres[j * c..(j + 1) * c].iter_mut().zip(&sums[j * c..(j + 1) * c]) {
-                    *cv = (s / counts[j] as f64) as f32;
-                }
+        for ((centre, sum), &count) in centres.chunks_mut(c).zip(sums.chunks(c)).zip(&counts) {
+            if count > 0 {
+                centre.iter_mut().zip(sum).for_each(|(cv, s)| *cv = (s / count as f64) as f32);
             }
         }
     }
