@@ -181,8 +181,8 @@ fn reference_flow(att: &CrossAttention, dir: Direction, opts: &FlowOptions) -> V
             mean[q].iter_mut().zip(&a[q]).for_each(|(m, v)| *m += v / layers as f64);
         }
     }
-    for q in 0..nq {
-        per_layer.extend(soft_argmax(&mean[q], q));
+    for (q, row) in mean.iter().enumerate() {
+        per_layer.extend(soft_argmax(row, q));
     }
     per_layer
 }
@@ -374,10 +374,10 @@ fn reference_scores(frames: usize, pairs: &[(usize, usize, &CrossAttention)], gr
     // [branch][mu, sigma][frame][channel][token]
     let stats = |b: usize| {
         let (mut mu, mut sd) = (Vec::new(), Vec::new());
-        for f in 0..frames {
-            let k = maps[b][f].len() as f64;
-            let m: Vec<Vec<f64>> = (0..c).map(|ch| (0..n).map(|t| maps[b][f].iter().map(|p| p[ch][t]).sum::<f64>() / k).collect()).collect();
-            let s: Vec<Vec<f64>> = (0..c).map(|ch| (0..n).map(|t| (maps[b][f].iter().map(|p| (p[ch][t] - m[ch][t]).powi(2)).sum::<f64>() / (k - 1.0)).sqrt()).collect()).collect();
+        for frame in &maps[b] {
+            let k = frame.len() as f64;
+            let m: Vec<Vec<f64>> = (0..c).map(|ch| (0..n).map(|t| frame.iter().map(|p| p[ch][t]).sum::<f64>() / k).collect()).collect();
+            let s: Vec<Vec<f64>> = (0..c).map(|ch| (0..n).map(|t| (frame.iter().map(|p| (p[ch][t] - m[ch][t]).powi(2)).sum::<f64>() / (k - 1.0)).sqrt()).collect()).collect();
             mu.push(m);
             sd.push(s);
         }
@@ -413,9 +413,9 @@ fn easi3r_score_and_masks_of_model_t_on_three_frames_match_a_direct_computation(
     let got = dynamic_scores(3, (14, 14), &pairs).unwrap();
     let with: Vec<(usize, usize, &CrossAttention)> = order.iter().zip(&atts).map(|(&(i, j), a)| (i, j, a)).collect();
     let want = reference_scores(3, &with, (14, 14));
-    for f in 0..3 {
+    for (f, (g, w)) in got.score.iter().zip(&want).enumerate() {
         // Scores in [0, 1] after four min-max normalisations of f64 sums of f32 scores.
-        assert_close(&format!("score of frame {f}"), &got.score[f], &want[f], 1e-5);
+        assert_close(&format!("score of frame {f}"), g, w, 1e-5);
     }
     // The masks: the reference score upsampled here by torch's bilinear rule, cut at the
     // module's threshold (checked against a direct multi-Otsu below).
@@ -516,7 +516,7 @@ fn multiotsu_maximises_the_between_class_variance_and_the_adaptive_cut_separates
 /// `(√2·g, ±e)` with the signs in pairs, every key `(target[t], z_t)`, so single rows differ
 /// while their mean is exact.
 fn branch(target: &[f64], queries: usize, seed: usize) -> (HostTensor, HostTensor) {
-    assert!(queries % 2 == 0, "the signs pair up");
+    assert!(queries.is_multiple_of(2), "the signs pair up");
     let heads = 2;
     let gains = [1.0, 0.7];
     let mut q = Vec::new();

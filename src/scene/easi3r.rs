@@ -102,17 +102,10 @@ pub fn dynamic_scores(frames: usize, grid: (usize, usize), pairs: &[PairMaps]) -
     }
     let c = channels.ok_or_else(|| Error::invalid("Easi3R: no pairs"))?;
     check_pairs(frames, &pairs.iter().map(|p| (p.i, p.j)).collect::<Vec<_>>())?;
-    let stats = |maps: &[Vec<&[f32]>]| -> Result<(Vec<Vec<f64>>, Vec<Vec<f64>>)> {
-        let (mut mu, mut sigma) = (Vec::with_capacity(frames), Vec::with_capacity(frames));
-        for m in maps {
-            let (mf, sf) = mean_std(m, c, grid);
-            mu.push(mf);
-            sigma.push(sf);
-        }
-        Ok((mu, sigma))
-    };
-    let (mu_r, sigma_r) = stats(&reference)?;
-    let (mu_s, sigma_s) = stats(&source)?;
+    // Per frame: (μ, σ) of each branch.
+    let stats = |maps: &[Vec<&[f32]>]| maps.iter().map(|m| mean_std(m, c, grid)).unzip::<_, _, Vec<_>, Vec<_>>();
+    let (mu_r, sigma_r) = stats(&reference);
+    let (mu_s, sigma_s) = stats(&source);
     let [mu_ref, sigma_ref, mu_src, sigma_src] = [&mu_r, &sigma_r, &mu_s, &sigma_s].map(|m| fuse(m, c, n));
     let score = (0..frames)
         .map(|f| {
