@@ -1,5 +1,9 @@
 //! `d2viz infer`: run the network on a pair and write its outputs (the safetensors contract of
-//! `prediction::Prediction::save`), optionally as a PLY point cloud too.
+//! `prediction::Prediction::save`), optionally as a PLY point cloud too, and with
+//! `--attn-received` / `--attn-flow` the received-attention maps and the attention flow
+//! ([`crate::compare::received`], [`crate::compare::attn_flow`]); `--mask-keys1/2` runs it with
+//! those key tokens left out of the decoder's cross-attention
+//! ([`crate::model::cross_attention::KeyMask`]).
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -9,6 +13,7 @@ use anyhow::{Context, bail};
 use crate::backend::cpu::{CpuOptions, Precision};
 use crate::engine::{BackendChoice, Progress, RunOptions};
 use crate::export::{self, maps::Map};
+use crate::model::cross_attention::KeyMask;
 use crate::prediction::{SafetensorsFile, ViewInput};
 use crate::preprocess;
 use crate::tensor::HostTensor;
@@ -46,6 +51,31 @@ pub struct Args {
     /// View-2 query tokens whose cross-attention rows over view 1 are written: `i,j,…` or `all`.
     #[arg(long)]
     pub attn_queries2: Option<String>,
+    /// Also write the attention each key token receives, `attn.1to2.received` and
+    /// `attn.2to1.received` ([layers, heads, key tokens]: the mean over all query tokens of the
+    /// softmax rows).
+    #[arg(long)]
+    pub attn_received: bool,
+    /// Also write ZeroCo's soft-argmax flow of view 1 into view 2 from the cross-attention,
+    /// `attn.1to2.flow` ([layers + 1, rows, cols, 2] pixels; the last entry from the layer mean).
+    #[arg(long)]
+    pub attn_flow: bool,
+    /// Soft-argmax temperature of --attn-flow (divides the head-mean pre-softmax scores).
+    #[arg(long, default_value_t = crate::compare::attn_flow::DEFAULT_BETA, requires = "attn_flow", value_parser = super::parse_positive::<f32>)]
+    pub beta: f32,
+    /// --attn-flow: average the map with the transposed view-2 → view-1 map (ZeroCo's reciprocity).
+    #[arg(long, requires = "attn_flow")]
+    pub reciprocity: bool,
+    /// --attn-flow: suppress the attention sink (key token 0 set to each layer map's minimum).
+    #[arg(long, requires = "attn_flow")]
+    pub sink: bool,
+    /// Leave these view-1 tokens out of the decoder's cross-attention as keys (an intervention
+    /// run: no view-2 query attends to them): `i,j,…`.
+    #[arg(long, conflicts_with_all = ["attn_queries1", "attn_queries2", "attn_received", "attn_flow"])]
+    pub mask_keys1: Option<String>,
+    /// Leave these view-2 tokens out of the decoder's cross-attention as keys: `i,j,…`.
+    #[arg(long, conflicts_with_all = ["attn_queries1", "attn_queries2", "attn_received", "attn_flow"])]
+    pub mask_keys2: Option<String>,
     /// Also write both views' points as a binary PLY (`x y z red green blue confidence view`).
     #[arg(long)]
     pub ply: Option<PathBuf>,
@@ -76,6 +106,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     // the inputs are read.
     let q1 = args.attn_queries1.as_deref().map(|s| Queries::parse(s, "--attn-queries1")).transpose()?;
     let q2 = args.attn_queries2.as_deref().map(|s| Queries::parse(s, "--attn-queries2")).transpose()?;
+    let m1 = args.mask_keys1.as_deref().map(|s| Queries::parse(s, "--mask-keys1")).transpose()?;
+    let m2 = args.mask_keys2.as_deref().map(|s| Queries::parse(s, "--mask-keys2")).transpose()?;
     let cpu = CpuOptions { threads: args.threads, precision: args.precision, ..Default::default() };
     let engine = super::load_engine_with(&args.model, args.backend, &cpu)?;
     let (v1, v2) = match &args.inputs {
@@ -89,6 +121,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let patch = engine.config().patch_size;
     let q1 = q1.map(|q| q.indices(v1.grid(patch))).transpose()?;
     let q2 = q2.map(|q| q.indices(v2.grid(patch))).transpose()?;
+    let mask = match (m1, m2) {
+        (None, None) => None,
+        (m1, m2) => Some(KeyMask {
+            masked: [m1.map(|m| m.indices(v1.grid(patch))).transpose()?.unwrap_or_default(), m2.map(|m| m.indices(v2.grid(patch))).transpose()?.unwrap_or_default()],
+        }),
+    };
     // And the output folders, so that no run is lost to a path that cannot be written.
     for path in [Some(&args.out), args.ply.as_ref(), args.glb.as_ref()].into_iter().flatten() {
         create_parent(path)?;
@@ -96,7 +134,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(dir) = &args.maps {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let keep_attention = args.attn_queries1.is_some() || args.attn_queries2.is_some();
+    let keep_attention = args.attn_queries1.is_some() || args.attn_queries2.is_some() || args.attn_received || args.attn_flow;
     let bar = super::progress_bar();
     let progress_bar = bar.clone();
     let opts = RunOptions {
@@ -108,10 +146,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         })),
         cancel: None,
     };
-    let pred = engine.run_inputs(v1, v2, &opts);
+    let pred = match &mask {
+        Some(m) => engine.run_inputs_masked(v1, v2, &opts, m),
+        None => engine.run_inputs(v1, v2, &opts),
+    };
     bar.finish_and_clear();
     let pred = pred?;
-    pred.save_indexed(&args.out, q1.as_deref(), q2.as_deref(), Some(args.idx)).with_context(|| format!("writing {}", args.out.display()))?;
+    let extra = attention_maps(&args, &pred, patch)?;
+    pred.save_with(&args.out, q1.as_deref(), q2.as_deref(), Some(args.idx), extra).with_context(|| format!("writing {}", args.out.display()))?;
     eprintln!("wrote {}", args.out.display());
     if args.ply.is_some() || args.glb.is_some() {
         let points = export::prediction_points(&pred, args.min_conf);
@@ -134,6 +176,32 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The `--attn-received` and `--attn-flow` tensors of a run that kept its q/k.
+fn attention_maps(args: &Args, pred: &crate::prediction::Prediction, patch: usize) -> anyhow::Result<Vec<(String, HostTensor)>> {
+    use crate::compare::{attn_flow, received};
+    use crate::prediction::Direction;
+    let mut out = Vec::new();
+    if !(args.attn_received || args.attn_flow) {
+        return Ok(out);
+    }
+    let att = pred.attention.as_ref().context("the run kept no cross-attention")?;
+    if args.attn_received {
+        for dir in [Direction::OneToTwo, Direction::TwoToOne] {
+            out.push((format!("attn.{}.received", dir.tag()), received::received(att, dir, None)?));
+        }
+    }
+    if args.attn_flow {
+        let grid = |v: &ViewInput| {
+            let (rows, cols) = v.grid(patch);
+            attn_flow::Grid { rows, cols, patch }
+        };
+        let opts = attn_flow::FlowOptions { beta: args.beta, reciprocity: args.reciprocity, sink: args.sink };
+        let flow = attn_flow::attention_flow(att, Direction::OneToTwo, grid(&pred.view1), grid(&pred.view2), &opts, None)?;
+        out.push((format!("attn.{}.flow", Direction::OneToTwo.tag()), flow));
+    }
+    Ok(out)
+}
+
 fn create_parent(path: &std::path::Path) -> anyhow::Result<()> {
     match path.parent() {
         Some(dir) if !dir.as_os_str().is_empty() => {
@@ -143,7 +211,7 @@ fn create_parent(path: &std::path::Path) -> anyhow::Result<()> {
     }
 }
 
-/// `--attn-queries1/2`: `all` or token indices, parsed before anything runs.
+/// `--attn-queries1/2`, `--mask-keys1/2`: `all` or token indices, parsed before anything runs.
 enum Queries {
     All,
     List(Vec<usize>, &'static str),

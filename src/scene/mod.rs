@@ -10,6 +10,7 @@
 //! * [`eval`], [`datasets`]: ATE/RPE and per-sequence depth metrics as the field computes them,
 //!   on the benchmarks' ground-truth layouts (`d2viz eval-seq`);
 //! * [`demo`], [`npy`]: the folder the MonST3R / D²USt3R demo writes, read and written;
+//! * [`easi3r`]: Easi3R's dynamic score and masks from the cross-attention of every pair;
 //!
 //! Conventions: frames are numbered `0..N` in input order; poses are camera → world with OpenCV
 //! camera axes (x right, y down, z forward); pixel `(x, y)` has its centre at integer `(x, y)`
@@ -23,6 +24,7 @@ pub mod colmap;
 pub mod datasets;
 pub mod demo;
 pub mod dynamic;
+pub mod easi3r;
 pub mod eval;
 pub mod export;
 pub mod frames;
