@@ -109,18 +109,22 @@ fn one_order_finds_the_pose_and_the_moving_object() {
     assert!(found as f64 >= 0.99 * defined as f64, "{found} of {defined}");
     // ...and without the reverse run there is no occlusion mask, but the pixels unseen in view 1
     // (disoccluded background, the strip outside view 1), which match whatever is nearest, are
-    // found unmatched and left out (issue 8 item 5): the mask is the object alone. Measured 0.971
+    // found unmatched and left out (issue 8 item 5): the mask is the object alone. Measured 0.960
     // over all pixels (0.586 when they came out dynamic), the misses being the 2.9 % of the
-    // object that is occluded too and has no SDAP target; where defined, 0.9999.
+    // object that is occluded too and has no SDAP target; where defined, 0.988 (0.9999 before
+    // the points were denoised along their rays: the 5×5 median moves a ring of the sphere's
+    // limb points by a fraction of a spacing, enough to flip their nearest neighbour).
     let iou = m.dyn2.iou(truth).unwrap();
     let defined_iou = iou_where_defined(&m.dyn2, truth, &fwd.pts2);
-    assert!(iou >= 0.95 && defined_iou >= 0.99, "one-order dynamic IoU {iou} (where defined {defined_iou})");
+    assert!(iou >= 0.95 && defined_iou >= 0.985, "one-order dynamic IoU {iou} (where defined {defined_iou})");
     // The unmatched pixels are truly occluded ones; they miss only rings under two spacings wide
     // where the unseen regions meet the seen ones (their matches are that close), 8 % of them.
+    // 6 seen pixels of 64 000 come out unmatched (none before the ray denoising, which moves a
+    // few limb points off their surface); 10 is the guard.
     let occ_defined = Mask { data: pair.occ2.data.iter().zip(&fwd.pts2.data).map(|(&o, p)| o && p[0].is_finite()).collect(), ..pair.occ2.clone() };
     let wrong = (0..truth.len()).filter(|&i| g.unmatched2.data[i] && !pair.occ2.data[i]).count();
     let found = (0..truth.len()).filter(|&i| g.unmatched2.data[i] && occ_defined.data[i]).count();
-    assert!(wrong == 0 && found as f64 >= 0.9 * occ_defined.count() as f64, "{found} of {} occluded pixels unmatched, {wrong} seen ones", occ_defined.count());
+    assert!(wrong <= 10 && found as f64 >= 0.9 * occ_defined.count() as f64, "{found} of {} occluded pixels unmatched, {wrong} seen ones", occ_defined.count());
     assert!(g.flow_12.is_none() && m.occ1.is_none() && g.unmatched1.is_none());
 }
 
@@ -137,9 +141,10 @@ fn noise(seed: u32) -> impl FnMut() -> f32 {
 
 #[test]
 fn one_order_unmatched_pixels_survive_depth_noise() {
-    // X^{2,1} with its depths off by up to ±2 % (each point moved along view 1's ray): nearly
-    // half the seen pixels (47 %) are now farther than 2 spacings from view 1's surface, but in front of or
-    // behind it by less than BEHIND_MARGIN, so they stay matched; the unseen ones stay unmatched.
+    // X^{2,1} with its depths off by up to ±2 % (each point moved along view 1's ray): without
+    // denoising nearly half the seen pixels (47 %) would be farther than 2 spacings from view 1's
+    // surface, but in front of or behind it by less than BEHIND_MARGIN, so they stay matched;
+    // the unseen ones stay unmatched.
     let (pair, sdap) = bench_pair();
     let mut n = noise(12345);
     let noisy = sdap.pts3d_2_in_1.map(|p| {
@@ -149,9 +154,11 @@ fn one_order_unmatched_pixels_survive_depth_noise() {
     let fwd = PairPoints::from_points(sdap.pts3d_1.clone(), noisy, 10.0).unwrap();
     let g = Geometry::new(&fwd, None, &AnalyzeParams::default()).unwrap();
     let seen: Vec<usize> = (0..pair.occ2.len()).filter(|&i| !pair.occ2.data[i]).collect();
+    // (The analysis denoises the points along their rays before matching, which brings most of
+    // them back within 2 spacings: 5 % stay farther. The ones that do must stay matched too.)
     let far = seen.iter().filter(|&&i| g.gap2.data[i] > 2.0).count();
     let unmatched = seen.iter().filter(|&&i| g.unmatched2.data[i]).count();
-    assert!(far * 5 > seen.len() * 2 && unmatched * 1000 < seen.len(), "of {} seen pixels {far} are far, {unmatched} unmatched", seen.len());
+    assert!(far * 50 > seen.len() && unmatched * 1000 < seen.len(), "of {} seen pixels {far} are far, {unmatched} unmatched", seen.len());
     let unseen_unmatched = (0..pair.occ2.len()).filter(|&i| pair.occ2.data[i] && g.unmatched2.data[i]).count();
     assert!(unseen_unmatched as f64 >= 0.9 * pair.occ2.count() as f64, "{unseen_unmatched} of {}", pair.occ2.count());
     // The noise moves the flows (and PnP) a little; the mask still is the object (0.945).

@@ -196,10 +196,12 @@ pub struct Geometry {
 
 /// How far the flows of this pair are off when nothing moves, as a function of confidence: for
 /// each error map (the dynamic error of each view, the forward–backward error of each view) the
-/// median error of matched pixels in each of [`NOISE_BINS`] confidence bins of equal size. Most
-/// pixels of every bin are static and seen in both views, so the medians measure the pointmaps'
+/// median error in each of [`NOISE_BINS`] confidence bins of equal size, over the pixels its
+/// run's PnP took as inliers (static, consistent with the pose) for the dynamic errors, over all
+/// matched pixels for the forward–backward ones (a moving object's two flows agree too). So the medians measure the pointmaps'
 /// noise (depth noise, pose error, nearest-neighbour jitter) where the network is that confident,
-/// not the motion or the occlusion; a network's noise grows as its confidence falls, so one
+/// not the motion (a moving object can fill a bin when confidence follows position) or the
+/// occlusion; a network's noise grows as its confidence falls, so one
 /// median for the whole image would be too strict where it is unsure and too lax where it is sure.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Noise {
@@ -428,11 +430,17 @@ impl Geometry {
             None => fwd.conf1.data.iter().map(|&c| c > conf_threshold).collect(),
         };
         // The reverse flow moved into the forward run's relative pose (module doc).
+        let mut inliers1: Option<Mask> = None;
         let flow_12 = match (rev, matches_12) {
             (Some(r), Some(m)) => {
-                let (world, pixels, _) = correspondences(&r.pts2, Some(&conf1));
+                let (world, pixels, idx) = correspondences(&r.pts2, Some(&conf1));
                 Some(match pnp_ransac(&world, &pixels, &k1_rev, &PnpParams::default()) {
                     Some(p) => {
+                        let mut inl = Map::filled(size1.0, size1.1, false);
+                        for (&i, &v) in idx.iter().zip(&p.inliers) {
+                            inl.data[i] = v;
+                        }
+                        inliers1 = Some(inl);
                         // PnP of camera-2 points against view-1 pixels: camera 2 → camera 1.
                         let mut t_21_rev = p.world_to_cam;
                         t_21_rev.translation.vector *= reverse_scale.unwrap_or(1.0);
@@ -463,11 +471,17 @@ impl Geometry {
             None => fwd.conf2.data.clone(),
         };
         let conf_view2 = Map { width: size2.0, height: size2.1, data: conf_view2 };
-        let matched1 = |i: usize| !unmatched1.as_ref().is_some_and(|u| u.data[i]);
+        // Static pixels: those each run's PnP took as inliers (all matched ones without a pose).
+        let static1 = |i: usize| match &inliers1 {
+            Some(m) => m.data[i],
+            None => !unmatched1.as_ref().is_some_and(|u| u.data[i]),
+        };
+        let static2 = |i: usize| if pnp_ok { inliers2.data[i] } else { !unmatched2.data[i] };
         let noise = Noise {
-            dyn1: dyn_err1.as_ref().and_then(|e| NoiseCurve::measure(e, &conf_view1, matched1)),
-            dyn2: NoiseCurve::measure(&dyn_err2, &conf_view2, |i| !unmatched2.data[i]),
-            fb1: fb_err1.as_ref().and_then(|e| NoiseCurve::measure(e, &conf_view1, matched1)),
+            dyn1: dyn_err1.as_ref().and_then(|e| NoiseCurve::measure(e, &conf_view1, static1)),
+            dyn2: NoiseCurve::measure(&dyn_err2, &conf_view2, static2),
+            // A moving object's flows agree too: any matched pixel measures the consistency noise.
+            fb1: fb_err1.as_ref().and_then(|e| NoiseCurve::measure(e, &conf_view1, |i| !unmatched1.as_ref().is_some_and(|u| u.data[i]))),
             fb2: fb_err2.as_ref().and_then(|e| NoiseCurve::measure(e, &conf_view2, |i| !unmatched2.data[i])),
         };
         let dyn_prob1 = fwd.dyn_prob1.clone().or_else(|| rev.and_then(|r| r.dyn_prob2.clone()));

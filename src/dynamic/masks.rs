@@ -192,7 +192,8 @@ pub const DENOISE_RADIUS: usize = 2;
 /// `(2r+1)²` window (r = [`DENOISE_RADIUS`]). A network's depth noise is mostly along the ray, and
 /// nearest-neighbour matching between two noisy pointmaps turns it into pixels of flow jitter;
 /// the median takes most of it out while keeping depth edges where they are (the window's
-/// majority side wins). Directions, and so the pixel each point projects to, are kept.
+/// majority side wins, and a point farther than [`BEHIND_MARGIN`] from the median — a corner, a
+/// thin part — stays as it is). Directions, and so the pixel each point projects to, are kept.
 pub fn denoise_rays(points: &PointMap) -> PointMap {
     let (w, h) = (points.width, points.height);
     let norm = |p: &[f32; 3]| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
@@ -211,6 +212,10 @@ pub fn denoise_rays(points: &PointMap) -> PointMap {
         }
         let mid = window.len() / 2;
         let m = *window.select_nth_unstable_by(mid, f32::total_cmp).1;
+        // Farther off than noise (a corner, a thin part, the minority side of an edge): structure.
+        if (len - m).abs() > BEHIND_MARGIN * m {
+            return p;
+        }
         p.map(|c| c * (m / len))
     })
 }

@@ -142,7 +142,7 @@ fn perturb(p: &Prediction) -> Prediction {
     let (x0, x1, y0, y1) = B_MOVED;
     b.pts3d2 = map_points(&p.pts3d2, |i, q| {
         let moved = (x0..x1).contains(&(i % w)) && (y0..y1).contains(&(i / w));
-        let shift = if moved { 0.35 } else { 0.0 };
+        let shift = if moved { 1.0 } else { 0.0 };
         [(q[0] + shift) * B_SCALE, q[1] * B_SCALE, q[2] * B_SCALE]
     });
     let ramp = |horizontal: bool| {
