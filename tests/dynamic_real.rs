@@ -18,11 +18,6 @@ fn pair_of(scene: &SyntheticScene, i: usize, j: usize, imp: &Imperfections) -> (
     (p.pop().unwrap().points, r)
 }
 
-fn without(m: &Mask, out: &Mask) -> Mask {
-    Mask { data: m.data.iter().zip(&out.data).map(|(&a, &o)| a && !o).collect(), ..m.clone() }
-}
-
-
 /// IoU of the derived mask against the truth over the pixels the analysis can judge (neither
 /// truly occluded nor found unmatched): an occluded pixel's flow says nothing about its motion.
 fn iou_judged(derived: &Mask, truth: &Mask, out: &[&Mask]) -> f64 {
