@@ -32,15 +32,17 @@ pub fn harness(canvas: Canvas, size: [u32; 2]) -> Harness<'static, Canvas> {
     harness_with(canvas, size, true)
 }
 
-fn harness_with(canvas: Canvas, size: [u32; 2], strict_glyphs: bool) -> Harness<'static, Canvas> {
+/// A harness builder at `size` window pixels, one pixel per point, rendering through `rs`.
+fn builder<S>(size: [u32; 2], strict_glyphs: bool, rs: egui_wgpu::RenderState) -> egui_kittest::HarnessBuilder<S> {
     let mut builder = Harness::builder();
     if !strict_glyphs {
         builder = builder.allow_missing_glyphs();
     }
-    builder
-        .with_size(egui::vec2(size[0] as f32, size[1] as f32))
-        .with_pixels_per_point(1.0)
-        .renderer(WgpuTestRenderer::from_render_state(render_state()))
+    builder.with_size(egui::vec2(size[0] as f32, size[1] as f32)).with_pixels_per_point(1.0).renderer(WgpuTestRenderer::from_render_state(rs))
+}
+
+fn harness_with(canvas: Canvas, size: [u32; 2], strict_glyphs: bool) -> Harness<'static, Canvas> {
+    builder(size, strict_glyphs, render_state())
         .build_ui_state(
             |ui, c: &mut Canvas| {
                 if ui.input(|i| i.key_pressed(egui::Key::Escape)) {
@@ -97,14 +99,7 @@ pub fn app_harness(mut app: D2vizApp, size: [u32; 2], strict_glyphs: bool) -> Ha
     if app.session.adapter.is_none() {
         app.session.adapter = Some(super::shell::adapter_name(&rs.adapter.get_info()));
     }
-    let mut builder = Harness::builder();
-    if !strict_glyphs {
-        builder = builder.allow_missing_glyphs();
-    }
-    builder
-        .with_size(egui::vec2(size[0] as f32, size[1] as f32))
-        .with_pixels_per_point(1.0)
-        .renderer(WgpuTestRenderer::from_render_state(rs))
+    builder(size, strict_glyphs, rs)
         .build_ui_state(
             |ui, app: &mut D2vizApp| {
                 // kittest frames its ui with a margin: the app gets the whole window instead.
