@@ -27,6 +27,22 @@ impl ViewInput {
     pub fn grid(&self, patch: usize) -> (usize, usize) {
         (self.height() / patch, self.width() / patch)
     }
+    /// An RGB8 image (`H·W·3`) as the network sees it, normalised as upstream; the inverse of
+    /// [`ViewInput::rgb8`].
+    pub fn from_rgb8(width: usize, height: usize, rgb: &[u8]) -> Result<Self> {
+        if rgb.len() != 3 * width * height {
+            return Err(Error::invalid(format!("an RGB image of {width}×{height} needs {} bytes, got {}", 3 * width * height, rgb.len())));
+        }
+        let n = width * height;
+        let mut data = vec![0f32; 3 * n];
+        for (i, px) in rgb.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                data[c * n + i] = crate::preprocess::normalize_u8(px[c]);
+            }
+        }
+        Ok(Self { img: HostTensor::new(vec![1, 3, height, width], data)? })
+    }
+
     /// The image back as RGB8 (exact: the normalisation is invertible on u8 values).
     pub fn rgb8(&self) -> Vec<u8> {
         let (h, w) = (self.height(), self.width());

@@ -439,13 +439,7 @@ fn view_input(path: &Path, size: (usize, usize)) -> Result<ViewInput> {
     if (w, h) != size {
         return Err(Error::file(path, format!("the image is {w}×{h}, its ground truth {}×{}", size.0, size.1)));
     }
-    let mut data = vec![0f32; 3 * w * h];
-    for (i, px) in img.pixels().enumerate() {
-        for c in 0..3 {
-            data[c * w * h + i] = crate::preprocess::normalize_u8(px.0[c]);
-        }
-    }
-    HostTensor::new(vec![1, 3, h, w], data).map(|img| ViewInput { img })
+    ViewInput::from_rgb8(w, h, img.as_raw())
 }
 
 fn points_tensor(m: &PointMap) -> Result<HostTensor> {

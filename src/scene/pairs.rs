@@ -38,14 +38,7 @@ pub struct PairPrediction {
 pub fn pair_prediction(frames: &[FrameImage], i: usize, j: usize, pp: &PairPoints) -> Result<Prediction> {
     let view = |f: usize| -> Result<ViewInput> {
         let fr = frames.get(f).ok_or_else(|| Error::invalid(format!("pair ({i}, {j}): no frame {f} among {} frames", frames.len())))?;
-        let (w, h) = (fr.width, fr.height);
-        let mut data = vec![0.0; 3 * w * h];
-        for i in 0..w * h {
-            for c in 0..3 {
-                data[c * w * h + i] = crate::preprocess::normalize_u8(fr.rgb[3 * i + c]);
-            }
-        }
-        Ok(ViewInput { img: HostTensor::new(vec![1, 3, h, w], data)? })
+        ViewInput::from_rgb8(fr.width, fr.height, &fr.rgb)
     };
     let pts = |m: &crate::dynamic::PointMap| HostTensor::new(vec![1, m.height, m.width, 3], m.data.iter().flatten().copied().collect());
     let map = |m: &crate::dynamic::ScalarMap| HostTensor::new(vec![1, m.height, m.width], m.data.clone());
