@@ -379,10 +379,14 @@ impl Geometry {
         let k2_fwd = Intrinsics::upstream(focal1, size2.0, size2.1);
         let k1_rev = Intrinsics::upstream(focal2.unwrap_or(focal1), size1.0, size1.1);
 
-        let keep: Vec<bool> = match rev {
-            Some(r) => fwd.conf2.data.iter().zip(&r.conf1.data).map(|(&a, &b)| a.max(b) > conf_threshold).collect(),
-            None => fwd.conf2.data.iter().map(|&c| c > conf_threshold).collect(),
+        // Per pixel the higher confidence of the two runs (upstream's per-image max over edges).
+        let higher = |own: &ScalarMap, other: Option<&ScalarMap>| match other {
+            Some(o) => Map { width: own.width, height: own.height, data: own.data.iter().zip(&o.data).map(|(&a, &b)| a.max(b)).collect() },
+            None => own.clone(),
         };
+        let conf_view1 = higher(&fwd.conf1, rev.map(|r| &r.conf2));
+        let conf_view2 = higher(&fwd.conf2, rev.map(|r| &r.conf1));
+        let keep: Vec<bool> = conf_view2.data.iter().map(|&c| c > conf_threshold).collect();
         let (world, pixels, idx) = correspondences(&fwd.pts2, Some(&keep));
         let pnp = pnp_ransac(&world, &pixels, &k2_fwd, &PnpParams::default());
         let mut inliers2 = Map::filled(size2.0, size2.1, false);
@@ -425,10 +429,7 @@ impl Geometry {
         let flow_21 = matches_21.flow;
         let cam_flow_21 = camera_flow(&depth2, &k2_fwd, &k1, &t_21);
         let cam_flow_12 = camera_flow(&depth1, &k1, &k2_fwd, &t_12);
-        let conf1: Vec<bool> = match rev {
-            Some(r) => fwd.conf1.data.iter().zip(&r.conf2.data).map(|(&a, &b)| a.max(b) > conf_threshold).collect(),
-            None => fwd.conf1.data.iter().map(|&c| c > conf_threshold).collect(),
-        };
+        let conf1: Vec<bool> = conf_view1.data.iter().map(|&c| c > conf_threshold).collect();
         // The reverse flow moved into the forward run's relative pose (module doc).
         let mut inliers1: Option<Mask> = None;
         let flow_12 = match (rev, matches_12) {
@@ -461,16 +462,6 @@ impl Geometry {
             Some(f) => (Some(fb_error(f, &flow_21)), Some(fb_error(&flow_21, f))),
             None => (None, None),
         };
-        let conf_view1 = match rev {
-            Some(r) => fwd.conf1.data.iter().zip(&r.conf2.data).map(|(&a, &b)| a.max(b)).collect(),
-            None => fwd.conf1.data.clone(),
-        };
-        let conf_view1 = Map { width: size1.0, height: size1.1, data: conf_view1 };
-        let conf_view2 = match rev {
-            Some(r) => fwd.conf2.data.iter().zip(&r.conf1.data).map(|(&a, &b)| a.max(b)).collect(),
-            None => fwd.conf2.data.clone(),
-        };
-        let conf_view2 = Map { width: size2.0, height: size2.1, data: conf_view2 };
         // Static pixels: those each run's PnP took as inliers (all matched ones without a pose).
         let static1 = |i: usize| match &inliers1 {
             Some(m) => m.data[i],
