@@ -5,6 +5,7 @@ use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 
+use crate::backend::Backend;
 use crate::backend::cpu::{CpuBackend, CpuOptions, Precision};
 use crate::backend::gpu::GpuBackend;
 use crate::checkpoint::{self, Checkpoint};
@@ -47,14 +48,133 @@ pub struct RunOptions {
     pub cancel: Option<Arc<AtomicBool>>,
 }
 
-enum Net {
-    Cpu(CpuBackend, Dust3r<CpuBackend>),
-    Gpu(Box<GpuBackend>, Dust3r<GpuBackend>),
+/// A network on a backend, as the engine runs it: the encoder, the decoder with its heads, and
+/// the thread pool the host work around it runs on. The CPU and GPU backends implement it
+/// through [`Loaded`]; tests implement it to fake a network.
+pub trait PairNetwork: Send + Sync {
+    fn config(&self) -> &ModelConfig;
+    /// The backend and adapter, e.g. `cpu (avx2, f32, 2 threads)`.
+    fn description(&self) -> String;
+    fn has_dyn_head(&self) -> bool;
+    /// Both views through encoder, decoder and heads (raw head outputs).
+    fn forward(&self, img1: &HostTensor, img2: &HostTensor, opts: &ForwardOptions<'_>) -> Result<ForwardOutput>;
+    /// The encoder alone on several preprocessed images `[1, 3, H, W]` in one stacked pass:
+    /// each image's tokens `[N, C]` on the host.
+    fn encode(&self, imgs: &[&HostTensor], cancel: Option<&AtomicBool>) -> Result<Vec<HostTensor>>;
+    /// Decoder and heads on two views' encoder tokens from [`Self::encode`], on token grids
+    /// `(Hp, Wp)`: the raw outputs [`Self::forward`] gives for the two views.
+    fn decode_pair(&self, enc1: &HostTensor, grid1: (usize, usize), enc2: &HostTensor, grid2: (usize, usize), opts: &ForwardOptions<'_>) -> Result<ForwardOutput>;
+    /// Runs `f` on the network's thread pool (`--threads` workers), where the alignment and
+    /// statistics of a run go so that `--threads` caps the whole process.
+    fn install(&self, f: &mut (dyn FnMut() + Send));
+    /// The CPU backend, when it is the one running (bench profiles it).
+    fn cpu_backend(&self) -> Option<&CpuBackend> {
+        None
+    }
+}
+
+impl dyn PairNetwork + '_ {
+    /// [`PairNetwork::install`] for a closure with a result.
+    pub fn on_pool<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        let mut f = Some(f);
+        let mut out = None;
+        self.install(&mut || out = f.take().map(|f| f()));
+        out.expect("install runs its closure once")
+    }
+}
+
+/// How a backend runs host work: the CPU backend on its own pool (so its ops do not hop
+/// threads), the GPU backend on a pool of `--threads` workers kept beside it.
+trait HostPool: Backend + Sized + 'static {
+    fn host_pool(&self, pool: Option<&rayon::ThreadPool>, f: &mut (dyn FnMut() + Send));
+    fn as_cpu(&self) -> Option<&CpuBackend> {
+        None
+    }
+}
+
+impl HostPool for CpuBackend {
+    fn host_pool(&self, _: Option<&rayon::ThreadPool>, f: &mut (dyn FnMut() + Send)) {
+        self.install(f)
+    }
+    fn as_cpu(&self) -> Option<&CpuBackend> {
+        Some(self)
+    }
+}
+
+impl HostPool for GpuBackend {
+    fn host_pool(&self, pool: Option<&rayon::ThreadPool>, f: &mut (dyn FnMut() + Send)) {
+        match pool {
+            Some(p) => p.install(f),
+            None => f(),
+        }
+    }
+}
+
+/// A [`Dust3r`] on its backend.
+struct Loaded<B: Backend> {
+    backend: B,
+    model: Dust3r<B>,
+    /// The host pool of a backend that has none of its own.
+    pool: Option<rayon::ThreadPool>,
+}
+
+impl<B: HostPool> Loaded<B> {
+    fn on_pool<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        (self as &dyn PairNetwork).on_pool(f)
+    }
+}
+
+impl<B: HostPool> PairNetwork for Loaded<B> {
+    fn config(&self) -> &ModelConfig {
+        &self.model.config
+    }
+
+    fn description(&self) -> String {
+        self.backend.description()
+    }
+
+    fn has_dyn_head(&self) -> bool {
+        self.model.has_dyn_head()
+    }
+
+    fn forward(&self, img1: &HostTensor, img2: &HostTensor, opts: &ForwardOptions<'_>) -> Result<ForwardOutput> {
+        self.on_pool(|| self.model.forward(&self.backend, img1, img2, opts))
+    }
+
+    fn encode(&self, imgs: &[&HostTensor], cancel: Option<&AtomicBool>) -> Result<Vec<HostTensor>> {
+        let b = &self.backend;
+        self.on_pool(|| self.model.encode(b, imgs, cancel)?.iter().map(|t| b.download(t)).collect())
+    }
+
+    fn decode_pair(&self, enc1: &HostTensor, grid1: (usize, usize), enc2: &HostTensor, grid2: (usize, usize), opts: &ForwardOptions<'_>) -> Result<ForwardOutput> {
+        let b = &self.backend;
+        self.on_pool(|| self.model.decode(b, &b.upload(enc1.view())?, grid1, &b.upload(enc2.view())?, grid2, opts))
+    }
+
+    fn install(&self, f: &mut (dyn FnMut() + Send)) {
+        self.backend.host_pool(self.pool.as_ref(), f)
+    }
+
+    fn cpu_backend(&self) -> Option<&CpuBackend> {
+        self.backend.as_cpu()
+    }
+}
+
+/// A rayon pool of `threads` workers (None: every core) for the host work of a run.
+pub fn host_pool(threads: Option<usize>) -> Result<rayon::ThreadPool> {
+    if threads == Some(0) {
+        return Err(Error::invalid("--threads must be at least 1"));
+    }
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads.unwrap_or(0))
+        .thread_name(|i| format!("d2viz-host-{i}"))
+        .build()
+        .map_err(|e| Error::invalid(format!("cannot start a pool of {threads:?} threads: {e}")))
 }
 
 /// A loaded network on a chosen backend.
 pub struct Engine {
-    net: Net,
+    net: Box<dyn PairNetwork>,
     /// Where the weights came from (`random weights` for benchmarks).
     pub source: String,
     /// Loader and model warnings, one line each.
@@ -99,6 +219,11 @@ impl Engine {
         Ok(engine)
     }
 
+    /// An engine around any [`PairNetwork`] (tests fake one).
+    pub fn from_network(net: Box<dyn PairNetwork>, source: impl Into<String>) -> Self {
+        Self { net, source: source.into(), warnings: Vec::new(), choice_note: None }
+    }
+
     fn build(config: ModelConfig, source: Source<'_>, choice: BackendChoice, cpu: &CpuOptions) -> Result<Self> {
         // Auto takes a hardware adapter only: where the only adapter is a software one (lavapipe),
         // the CPU backend is much faster.
@@ -117,56 +242,51 @@ impl Engine {
             },
             BackendChoice::Gpu => Some(GpuBackend::new(true)?),
         };
-        let net = match gpu {
-            Some(b) => {
-                let m = Dust3r::new(&b, config, source)?;
-                Net::Gpu(Box::new(b), m)
+        let (net, warnings): (Box<dyn PairNetwork>, Vec<String>) = match gpu {
+            Some(backend) => {
+                let model = Dust3r::new(&backend, config, source)?;
+                let mut warnings = model.warnings.clone();
+                if cpu.precision == Precision::Bf16 {
+                    warnings.push("--precision bf16: the gpu backend runs in f32".into());
+                }
+                (Box::new(Loaded { backend, model, pool: Some(host_pool(cpu.threads)?) }), warnings)
             }
             None => {
-                let b = CpuBackend::with_options(cpu)?;
-                let m = Dust3r::new(&b, config, source)?;
-                Net::Cpu(b, m)
+                let backend = CpuBackend::with_options(cpu)?;
+                let model = Dust3r::new(&backend, config, source)?;
+                let warnings = backend.notes().iter().chain(&model.warnings).cloned().collect();
+                (Box::new(Loaded { backend, model, pool: None }), warnings)
             }
         };
-        let mut warnings = match &net {
-            Net::Cpu(b, m) => b.notes().iter().chain(&m.warnings).cloned().collect(),
-            Net::Gpu(_, m) => m.warnings.clone(),
-        };
-        if matches!(net, Net::Gpu(..)) && cpu.precision == Precision::Bf16 {
-            warnings.push("--precision bf16: the gpu backend runs in f32".into());
-        }
         Ok(Self { net, source: String::new(), warnings, choice_note })
     }
 
+    /// The network itself (the pipeline and the app's workers run through it).
+    pub fn network(&self) -> &dyn PairNetwork {
+        self.net.as_ref()
+    }
+
     pub fn config(&self) -> &ModelConfig {
-        match &self.net {
-            Net::Cpu(_, m) => &m.config,
-            Net::Gpu(_, m) => &m.config,
-        }
+        self.net.config()
     }
 
     /// The backend and adapter, e.g. `cpu (avx2, f32, 2 threads)`.
     pub fn description(&self) -> String {
-        use crate::backend::Backend;
-        match &self.net {
-            Net::Cpu(b, _) => b.description(),
-            Net::Gpu(b, _) => b.description(),
-        }
+        self.net.description()
     }
 
     /// The CPU backend, when it is the one running (bench profiles it).
     pub fn cpu_backend(&self) -> Option<&CpuBackend> {
-        match &self.net {
-            Net::Cpu(b, _) => Some(b),
-            Net::Gpu(..) => None,
-        }
+        self.net.cpu_backend()
     }
 
     pub fn has_dyn_head(&self) -> bool {
-        match &self.net {
-            Net::Cpu(_, m) => m.has_dyn_head(),
-            Net::Gpu(_, m) => m.has_dyn_head(),
-        }
+        self.net.has_dyn_head()
+    }
+
+    /// Runs `f` on the engine's thread pool (the alignment and statistics of a run).
+    pub fn on_pool<R: Send>(&self, f: impl FnOnce() -> R + Send) -> R {
+        self.network().on_pool(f)
     }
 
     /// Preprocess two image files as upstream `load_images` and run the network.
@@ -196,34 +316,22 @@ impl Engine {
 
     /// The raw forward pass (tests and benchmarks use its trace and stage times).
     pub fn forward(&self, img1: &HostTensor, img2: &HostTensor, opts: &ForwardOptions<'_>) -> Result<ForwardOutput> {
-        match &self.net {
-            // On the backend's own pool, so its ops do not hop threads.
-            Net::Cpu(b, m) => b.install(|| m.forward(b, img1, img2, opts)),
-            Net::Gpu(b, m) => m.forward(b, img1, img2, opts),
-        }
+        self.net.forward(img1, img2, opts)
     }
 
     /// The encoder alone on several preprocessed images `[1, 3, H, W]` in one stacked pass: each
     /// image's encoder tokens `[N, C]`, kept on the host, to be decoded in all its pairs by
     /// [`Self::run_encoded`] (a sequence encodes each image once, not once per pair).
     pub fn encode(&self, imgs: &[&HostTensor], cancel: Option<&AtomicBool>) -> Result<Vec<HostTensor>> {
-        use crate::backend::Backend;
-        match &self.net {
-            Net::Cpu(b, m) => b.install(|| m.encode(b, imgs, cancel)?.iter().map(|t| b.download(t)).collect()),
-            Net::Gpu(b, m) => m.encode(b, imgs, cancel)?.iter().map(|t| b.download(t)).collect(),
-        }
+        self.net.encode(imgs, cancel)
     }
 
     /// Decoder and heads on two views' encoder tokens from [`Self::encode`]: the prediction
     /// [`Self::run_inputs`] gives for the two views.
     pub fn run_encoded(&self, view1: ViewInput, enc1: &HostTensor, view2: ViewInput, enc2: &HostTensor, opts: &RunOptions) -> Result<Prediction> {
-        use crate::backend::Backend;
         let p = self.config().patch_size;
         let (g1, g2) = (view1.grid(p), view2.grid(p));
-        let out = with_forward_options(opts, |f| match &self.net {
-            Net::Cpu(b, m) => b.install(|| m.decode(b, &b.upload(enc1.view())?, g1, &b.upload(enc2.view())?, g2, f)),
-            Net::Gpu(b, m) => m.decode(b, &b.upload(enc1.view())?, g1, &b.upload(enc2.view())?, g2, f),
-        })?;
+        let out = with_forward_options(opts, |f| self.net.decode_pair(enc1, g1, enc2, g2, f))?;
         self.prediction(view1, view2, out)
     }
 

@@ -124,6 +124,9 @@ pub struct Reconstruction {
     pub final_loss: f64,
     /// One line each: initialisation and analysis notes.
     pub notes: Vec<String>,
+    /// Every pair the network ran, in the plan's order: the graph's `graph_pairs`, then the
+    /// `extra_pairs` consecutive ones.
+    pub pairs: Vec<PairPrediction>,
 }
 
 struct Clock {
@@ -209,7 +212,7 @@ pub fn infer_pairs_with(
 }
 
 /// Dynamic masks (unless `still`), then the alignment of the graph's pairs (the first
-/// `graph_pairs` of `all`).
+/// `graph_pairs` of `all`), on the current rayon pool (the caller installs the run's).
 pub fn align_sequence(all: PairSet, graph_pairs: usize, opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<Reconstruction> {
     let progress = ctl.progress;
     let mut notes = Vec::new();
@@ -224,7 +227,7 @@ pub fn align_sequence(all: PairSet, graph_pairs: usize, opts: &ReconstructOption
     };
     let extra_pairs = all.pairs.len() - graph_pairs;
     let PairSet { frames, mut pairs } = all;
-    pairs.truncate(graph_pairs);
+    let extra = pairs.split_off(graph_pairs);
     let set = PairSet::new(frames, pairs)?;
     ctl.check()?;
     let mut aligner = Aligner::new(&set, dynamic, &opts.align)?;
@@ -236,10 +239,14 @@ pub fn align_sequence(all: PairSet, graph_pairs: usize, opts: &ReconstructOption
         ctl.flag(),
     )?;
     let final_loss = if losses.is_empty() { init_loss } else { aligner.loss() };
-    Ok(Reconstruction { scene: aligner.scene(), graph_pairs, extra_pairs, init_loss, final_loss, notes })
+    let scene = aligner.scene();
+    let mut pairs = set.pairs;
+    pairs.extend(extra);
+    Ok(Reconstruction { scene, graph_pairs, extra_pairs, init_loss, final_loss, notes, pairs })
 }
 
-/// Frames → aligned scene.
+/// Frames → aligned scene, with every pair the network ran. The dynamic analysis and the
+/// alignment run on the engine's thread pool, so its `--threads` caps the whole run.
 pub fn reconstruct(
     engine: &Engine,
     paths: &[PathBuf],
@@ -252,5 +259,5 @@ pub fn reconstruct(
     let (frames, views) = load_frames(paths, size, ctl)?;
     let all = infer_pairs_with(engine, frames, &views, &pairs, opts.encode_batch, opts.keep_attention, ctl, each)?;
     drop(views);
-    align_sequence(all, graph_pairs, opts, ctl)
+    engine.on_pool(|| align_sequence(all, graph_pairs, opts, ctl))
 }

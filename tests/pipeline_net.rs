@@ -1,0 +1,165 @@
+//! The sequence pipeline over a faked [`PairNetwork`]: each image encoded once, each planned
+//! pair decoded once and handed back in the plan's order with the network's own points, and the
+//! dynamic analysis and alignment run on the network's thread pool (not rayon's global one).
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+use d2viz::config::{ConfMode, DepthMode, ModelConfig};
+use d2viz::engine::{Engine, PairNetwork};
+use d2viz::error::Result;
+use d2viz::model::{ForwardOptions, ForwardOutput};
+use d2viz::scene::graph::SceneGraph;
+use d2viz::scene::pipeline::{Control, Progress, ReconstructOptions, Stage, reconstruct};
+use d2viz::tensor::HostTensor;
+
+/// More threads than this machine's cores, so a run on rayon's global pool would see fewer.
+const POOL_THREADS: usize = 3;
+const PATCH: usize = 16;
+/// Camera `k` sits at `(BASELINE·k, 0, 0)` looking down +z.
+const BASELINE: f32 = 0.1;
+/// Raw confidence: `1 + e^1.5` after the exp post-processing.
+const RAW_CONF: f32 = 1.5;
+
+/// A network whose encoder tokens name the image (its index in encoding order) and whose
+/// heads give the pointmaps of a still bumpy surface seen by cameras on a line.
+struct FakeNet {
+    config: ModelConfig,
+    pool: rayon::ThreadPool,
+    encoded: Arc<AtomicUsize>,
+    decoded: Arc<Mutex<Vec<(usize, usize)>>>,
+}
+
+impl FakeNet {
+    fn new() -> Self {
+        let mut config = ModelConfig::dust3r_512_dpt();
+        config.patch_size = PATCH;
+        config.depth_mode = DepthMode::Linear;
+        config.conf_mode = ConfMode::Exp { vmin: 1.0, vmax: f64::INFINITY };
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(POOL_THREADS).build().expect("pool");
+        Self { config, pool, encoded: Arc::default(), decoded: Arc::default() }
+    }
+}
+
+/// The surface point of camera `k`'s pixel `(u, v)` in camera `to`'s frame.
+fn point(k: usize, to: usize, u: usize, v: usize, (h, w): (usize, usize)) -> [f32; 3] {
+    let f = w as f32;
+    let z = 2.0 + 0.3 * (u as f32 / 5.0).sin() * (v as f32 / 7.0).cos();
+    let x = (u as f32 + 0.5 - w as f32 / 2.0) / f * z;
+    let y = (v as f32 + 0.5 - h as f32 / 2.0) / f * z;
+    [x + BASELINE * (k as f32 - to as f32), y, z]
+}
+
+/// Raw head output `[4, H, W]` of camera `k` in camera `to`'s frame.
+fn raw(k: usize, to: usize, grid: (usize, usize)) -> HostTensor {
+    let (h, w) = (grid.0 * PATCH, grid.1 * PATCH);
+    let n = h * w;
+    let mut data = vec![RAW_CONF; 4 * n];
+    for v in 0..h {
+        for u in 0..w {
+            let p = point(k, to, u, v, (h, w));
+            for (c, x) in p.into_iter().enumerate() {
+                data[c * n + v * w + u] = x;
+            }
+        }
+    }
+    HostTensor { shape: vec![4, h, w], data }
+}
+
+fn output(raw1: HostTensor, raw2: HostTensor) -> ForwardOutput {
+    ForwardOutput { raw1, raw2, dyn1: None, dyn2: None, attention: None, trace: Vec::new(), stage_seconds: Vec::new() }
+}
+
+impl PairNetwork for FakeNet {
+    fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    fn description(&self) -> String {
+        "fake".into()
+    }
+
+    fn has_dyn_head(&self) -> bool {
+        false
+    }
+
+    fn forward(&self, _: &HostTensor, _: &HostTensor, _: &ForwardOptions<'_>) -> Result<ForwardOutput> {
+        Err(d2viz::Error::invalid("the pipeline encodes each image once, never a whole pair"))
+    }
+
+    fn encode(&self, imgs: &[&HostTensor], _: Option<&AtomicBool>) -> Result<Vec<HostTensor>> {
+        Ok(imgs
+            .iter()
+            .map(|_| {
+                let k = self.encoded.fetch_add(1, Ordering::SeqCst);
+                HostTensor { shape: vec![1, 1], data: vec![k as f32] }
+            })
+            .collect())
+    }
+
+    fn decode_pair(&self, enc1: &HostTensor, grid1: (usize, usize), enc2: &HostTensor, grid2: (usize, usize), _: &ForwardOptions<'_>) -> Result<ForwardOutput> {
+        let (i, j) = (enc1.data[0] as usize, enc2.data[0] as usize);
+        self.decoded.lock().expect("decoded").push((i, j));
+        Ok(output(raw(i, i, grid1), raw(j, i, grid2)))
+    }
+
+    fn install(&self, f: &mut (dyn FnMut() + Send)) {
+        self.pool.install(f)
+    }
+}
+
+fn write_frames(dir: &Path, n: usize) -> Vec<PathBuf> {
+    std::fs::create_dir_all(dir).expect("dir");
+    let (w, h) = (40, 30);
+    let t = d2viz::scene::synthetic::generate(&d2viz::scene::synthetic::SceneSpec::still(n, w, h));
+    (0..n)
+        .map(|k| {
+            let p = dir.join(format!("f{k:02}.png"));
+            d2viz::dynamic::formats::write_rgb_png(&p, w, h, &t.rgb[k]).expect("png");
+            p
+        })
+        .collect()
+}
+
+#[test]
+fn the_pipeline_keeps_every_pair_of_the_network_and_aligns_on_its_pool() {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("pipeline_net");
+    let paths = write_frames(&dir, 4);
+    let net = FakeNet::new();
+    let (encoded, decoded) = (net.encoded.clone(), net.decoded.clone());
+    let engine = Engine::from_network(Box::new(net), "fake");
+    let mut opts = ReconstructOptions { graph: SceneGraph::OneRef { reference: 0 }, size: Some(224), ..Default::default() };
+    opts.align.optim.niter = 30;
+    let threads_seen = Mutex::new(Vec::new());
+    let report = |p: &Progress| {
+        if matches!(p.stage, Stage::Dynamic | Stage::Align) {
+            threads_seen.lock().expect("seen").push((p.stage.clone(), rayon::current_num_threads()));
+        }
+    };
+    let ctl = Control { progress: &report, cancel: None, partial: None };
+    let r = reconstruct(&engine, &paths, &opts, &ctl, |_, _, _| Ok(())).expect("reconstruct");
+
+    let (planned, graph_pairs) = d2viz::scene::pipeline::planned_pairs(&opts.graph, paths.len(), false).expect("plan");
+    assert_eq!(r.graph_pairs, graph_pairs);
+    assert_eq!(r.graph_pairs + r.extra_pairs, planned.len());
+    let kept: Vec<(usize, usize)> = r.pairs.iter().map(|p| (p.i, p.j)).collect();
+    assert_eq!(kept, planned, "every planned pair, in the plan's order");
+    assert_eq!(encoded.load(Ordering::SeqCst), paths.len(), "each image encoded once");
+    assert_eq!(*decoded.lock().expect("decoded"), planned, "each planned pair decoded once");
+    assert!(r.extra_pairs > 0, "the plan has consecutive pairs beyond the graph's");
+
+    for p in &r.pairs {
+        let (w, h) = (p.points.pts1.width, p.points.pts1.height);
+        for (u, v) in [(0, 0), (w / 2, h / 3), (w - 1, h - 1)] {
+            assert_eq!(*p.points.pts1.get(u, v), point(p.i, p.i, u, v, (h, w)), "pair {:?} view 1 at ({u}, {v})", (p.i, p.j));
+            assert_eq!(*p.points.pts2.get(u, v), point(p.j, p.i, u, v, (h, w)), "pair {:?} view 2 at ({u}, {v})", (p.i, p.j));
+        }
+        let conf = 1.0 + (RAW_CONF as f64).exp() as f32;
+        assert!(p.points.conf1.data.iter().all(|&c| (c - conf).abs() < 1e-6));
+    }
+
+    let seen = threads_seen.into_inner().expect("seen");
+    assert!(seen.iter().any(|(s, _)| *s == Stage::Dynamic) && seen.iter().any(|(s, _)| *s == Stage::Align), "{seen:?}");
+    assert!(seen.iter().all(|&(_, t)| t == POOL_THREADS), "the analysis and alignment ran off the network's pool: {seen:?}");
+}
