@@ -1,68 +1,71 @@
-//! Binary little-endian PLY of a point cloud with properties
-//! `x y z` (float), `red green blue` (uchar), `confidence` (float), `view` (uchar, 1 or 2),
-//! written through ply-rs-bw.
+//! Binary little-endian PLY of a point cloud: `x y z` (float), `red green blue` (uchar),
+//! `confidence` (float), then the columns of the cloud's kind ([`PlyPoint::EXTRA`]): `view`
+//! (uchar, 1 or 2) for a pair's [`CloudPoint`], `frame` (int) and `dynamic` (uchar) for a
+//! scene's [`crate::scene::export::ScenePoint`]. The one PLY writer of both exports.
 
 use std::io::Write;
 use std::path::Path;
 
-use ply_rs_bw::ply::{Addable, ElementDef, Encoding, Ply, PropertyAccess, PropertyDef, PropertyType, ScalarType};
-use ply_rs_bw::writer::Writer;
-
 use super::CloudPoint;
 use crate::error::{Error, Result};
 
-struct Vertex(CloudPoint);
+/// A vertex of an exported cloud.
+pub trait PlyPoint {
+    /// The header's comment line: the frame the points are in and what the extra columns mean.
+    const COMMENT: &'static str;
+    /// The columns after `confidence`, `(type, name)` in file order.
+    const EXTRA: &'static [(&'static str, &'static str)];
+    fn xyz(&self) -> [f32; 3];
+    fn rgb(&self) -> [u8; 3];
+    fn confidence(&self) -> f32;
+    /// Appends the [`Self::EXTRA`] columns, little endian.
+    fn write_extra(&self, out: &mut Vec<u8>);
+}
 
-impl PropertyAccess for Vertex {
-    fn new() -> Self {
-        Vertex(CloudPoint { xyz: [0.0; 3], rgb: [0; 3], confidence: 0.0, view: 0 })
+impl PlyPoint for CloudPoint {
+    const COMMENT: &'static str = "d2viz point cloud: view 1's camera frame (x right, y down, z forward)";
+    const EXTRA: &'static [(&'static str, &'static str)] = &[("uchar", "view")];
+    fn xyz(&self) -> [f32; 3] {
+        self.xyz
     }
-    fn get_float(&self, name: &str) -> Option<f32> {
-        match name {
-            "x" => Some(self.0.xyz[0]),
-            "y" => Some(self.0.xyz[1]),
-            "z" => Some(self.0.xyz[2]),
-            "confidence" => Some(self.0.confidence),
-            _ => None,
-        }
+    fn rgb(&self) -> [u8; 3] {
+        self.rgb
     }
-    fn get_uchar(&self, name: &str) -> Option<u8> {
-        match name {
-            "red" => Some(self.0.rgb[0]),
-            "green" => Some(self.0.rgb[1]),
-            "blue" => Some(self.0.rgb[2]),
-            "view" => Some(self.0.view),
-            _ => None,
-        }
+    fn confidence(&self) -> f32 {
+        self.confidence
+    }
+    fn write_extra(&self, out: &mut Vec<u8>) {
+        out.push(self.view);
     }
 }
 
-/// The property names, in file order.
-pub const PROPERTIES: [&str; 8] = ["x", "y", "z", "red", "green", "blue", "confidence", "view"];
+/// The columns every cloud starts with, `(type, name)`.
+const BASE: [(&str, &str); 7] =
+    [("float", "x"), ("float", "y"), ("float", "z"), ("uchar", "red"), ("uchar", "green"), ("uchar", "blue"), ("float", "confidence")];
 
-pub fn write_ply_to(out: &mut impl Write, points: &[CloudPoint]) -> Result<()> {
-    let mut ply = Ply::<Vertex>::new();
-    ply.header.encoding = Encoding::BinaryLittleEndian;
-    ply.header.comments.push("d2viz point cloud: view 1's camera frame (x right, y down, z forward)".into());
-    let mut el = ElementDef::new("vertex".into());
-    for name in PROPERTIES {
-        let t = match name {
-            "red" | "green" | "blue" | "view" => ScalarType::UChar,
-            _ => ScalarType::Float,
-        };
-        el.properties.add(PropertyDef::new(name.into(), PropertyType::Scalar(t)));
+/// The PLY file's bytes.
+pub fn ply_bytes<P: PlyPoint>(points: &[P]) -> Vec<u8> {
+    let mut out = format!("ply\nformat binary_little_endian 1.0\ncomment {}\nelement vertex {}\n", P::COMMENT, points.len());
+    for (ty, name) in BASE.iter().chain(P::EXTRA) {
+        out += &format!("property {ty} {name}\n");
     }
-    ply.header.elements.add(el);
-    ply.payload.insert("vertex".into(), points.iter().map(|&p| Vertex(p)).collect());
-    Writer::new().write_ply(out, &mut ply).map_err(|e| Error::invalid(format!("PLY: {e}")))?;
-    Ok(())
+    out += "end_header\n";
+    let mut out = out.into_bytes();
+    for p in points {
+        for v in p.xyz() {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(&p.rgb());
+        out.extend_from_slice(&p.confidence().to_le_bytes());
+        p.write_extra(&mut out);
+    }
+    out
 }
 
-pub fn write_ply(path: &Path, points: &[CloudPoint]) -> Result<()> {
+pub fn write_ply<P: PlyPoint>(path: &Path, points: &[P]) -> Result<()> {
     let f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
     let mut w = std::io::BufWriter::new(f);
-    write_ply_to(&mut w, points).map_err(|e| Error::file(path, e.to_string()))?;
-    w.flush().map_err(|e| Error::io(path, e))
+    w.write_all(&ply_bytes(points)).and_then(|_| w.flush()).map_err(|e| Error::io(path, e))
 }
 
 #[cfg(test)]
@@ -75,8 +78,7 @@ mod tests {
             CloudPoint { xyz: [1.0, 2.0, 3.0], rgb: [10, 20, 30], confidence: 4.5, view: 1 },
             CloudPoint { xyz: [-1.0, 0.5, 2.0], rgb: [255, 0, 7], confidence: 1.25, view: 2 },
         ];
-        let mut buf = Vec::new();
-        write_ply_to(&mut buf, &pts).unwrap();
+        let buf = ply_bytes(&pts);
         let end = b"end_header\n";
         let at = buf.windows(end.len()).position(|w| w == end).unwrap() + end.len();
         let header = String::from_utf8(buf[..at].to_vec()).unwrap();

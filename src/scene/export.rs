@@ -25,7 +25,8 @@ use safetensors::tensor::{Dtype, TensorView};
 use super::align::AlignedScene;
 use super::clean::clean_confidence;
 use super::colmap::{ColmapImage, ColmapModel, ColmapPoint};
-use super::glb::{Node, glb_bytes};
+use crate::export::glb::{Node, nodes_glb};
+use crate::export::ply::{PlyPoint, ply_bytes};
 use super::traj::{intrinsics_text, tum_text};
 use crate::dynamic::formats::{write_mask_png, write_rgb_png};
 use crate::dynamic::{Mask, ScalarMap};
@@ -249,7 +250,7 @@ pub fn scene_glb(scene: &AlignedScene, points: &[ScenePoint]) -> Result<Vec<u8>>
     for (f, nm) in names.iter().enumerate() {
         nodes.push(Node { name: format!("camera_{nm}"), lines: frustum_lines(scene, f, size, frame_colour(f, n)), ..Default::default() });
     }
-    glb_bytes(&nodes)
+    nodes_glb(&nodes)
 }
 
 /// Frustum depth: a tenth of the median scene depth.
@@ -259,24 +260,22 @@ fn frustum_size(scene: &AlignedScene) -> f64 {
     d.get(d.len() / 2).map_or(0.1, |&v| v as f64 * 0.1)
 }
 
-/// `scene.ply` bytes (binary little endian).
-pub fn scene_ply(points: &[ScenePoint]) -> Vec<u8> {
-    let mut out = format!(
-        "ply\nformat binary_little_endian 1.0\ncomment d2viz scene: world frame (OpenCV axes); frame = frame number, dynamic = 1 for moving points\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nproperty float confidence\nproperty int frame\nproperty uchar dynamic\nend_header\n",
-        points.len()
-    )
-    .into_bytes();
-    out.reserve(points.len() * 24);
-    for p in points {
-        for v in p.xyz {
-            out.extend_from_slice(&v.to_le_bytes());
-        }
-        out.extend_from_slice(&p.rgb);
-        out.extend_from_slice(&p.confidence.to_le_bytes());
-        out.extend_from_slice(&(p.frame as i32).to_le_bytes());
-        out.push(p.dynamic as u8);
+impl PlyPoint for ScenePoint {
+    const COMMENT: &'static str = "d2viz scene: world frame (OpenCV axes); frame = frame number, dynamic = 1 for moving points";
+    const EXTRA: &'static [(&'static str, &'static str)] = &[("int", "frame"), ("uchar", "dynamic")];
+    fn xyz(&self) -> [f32; 3] {
+        self.xyz
     }
-    out
+    fn rgb(&self) -> [u8; 3] {
+        self.rgb
+    }
+    fn confidence(&self) -> f32 {
+        self.confidence
+    }
+    fn write_extra(&self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&(self.frame as i32).to_le_bytes());
+        out.push(self.dynamic as u8);
+    }
 }
 
 /// The COLMAP model of a scene (static confident points, at most `max_points`).
@@ -327,7 +326,7 @@ pub fn write_scene(dir: &Path, scene: &AlignedScene, opts: &ExportOptions, extra
     let ks: Vec<_> = (0..scene.num_frames()).map(|n| scene.intrinsics(n)).collect();
     put("pred_intrinsics.txt", intrinsics_text(&ks).as_bytes())?;
     let points = scene_points(scene, opts);
-    put("scene.ply", &scene_ply(&points))?;
+    put("scene.ply", &ply_bytes(&points))?;
     put("scene.glb", &scene_glb(scene, &points)?)?;
     let model = colmap_model(scene, &points, opts.max_colmap_points);
     mkdir(&dir.join("colmap/images"))?;

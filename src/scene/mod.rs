@@ -28,7 +28,6 @@ pub mod easi3r;
 pub mod eval;
 pub mod export;
 pub mod frames;
-pub mod glb;
 pub mod graph;
 pub mod init;
 pub mod loss;
