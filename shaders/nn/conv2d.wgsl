@@ -12,9 +12,10 @@ struct Params {
     ho: u32, wo: u32, flags: u32, kk: u32,
 }
 
-const HAS_BIAS: u32 = 1u;
-const HAS_RESIDUAL: u32 = 2u;
-const RELU_INPUT: u32 = 4u;
+// Bits of `flags`, set by the backend (src/backend/gpu/conv.rs).
+override HAS_BIAS: u32;
+override HAS_RESIDUAL: u32;
+override RELU_INPUT: u32;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
@@ -49,7 +50,7 @@ fn epilogue(co: u32, pix: u32, acc: f32) {
 // ---- register-blocked (CPU adapters): each invocation owns TM output channels x 4 consecutive
 // pixels, the 64 invocations of a workgroup lie side by side along the pixels, so the SIMD lanes
 // of a CPU driver read neighbouring inputs and the same (workgroup-uniform) weights.
-const TM: u32 = 16u; // keep TM, the 4 pixels and the workgroup size in sync with REG_TILE in conv.rs
+const TM: u32 = 16u; // REG_TILE in conv.rs: (TM, 64 invocations x 4 pixels), checked against TM by a test
 
 @compute @workgroup_size(64, 1, 1)
 fn conv2d_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
@@ -100,7 +101,7 @@ fn conv2d_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_
 }
 
 // ---- tiled: a 16 x 16 workgroup computes 64 channels x 64 pixels, 4 x 4 per invocation at
-// stride 16 (keep in sync with TILED_TILE in conv.rs).
+// stride 16 (TILED_TILE in conv.rs is checked against BM, BN by a test).
 const BM: u32 = 64u;
 const BN: u32 = 64u;
 const BK: u32 = 16u;

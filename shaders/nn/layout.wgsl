@@ -14,7 +14,8 @@ struct Params {
     p: u32, oh: u32, ow: u32, pad0: u32,
 }
 
-const WG: u32 = 256u; // keep in sync with WG_1D in src/backend/gpu/context.rs
+// Threads per workgroup: set by the backend (`WG_1D` in src/backend/gpu/context.rs).
+override WG: u32;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
@@ -24,7 +25,7 @@ fn index(wid: vec3<u32>, nwg: vec3<u32>, lid: u32) -> u32 {
     return (wid.y * nwg.x + wid.x) * WG + lid;
 }
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn patchify(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let o = index(wid, nwg, lid);
     if (o >= p.count) {
@@ -43,7 +44,7 @@ fn patchify(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
     out[o] = x[(ch * p.h + y) * p.w + xx];
 }
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn unpatchify(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let o = index(wid, nwg, lid);
     if (o >= p.count) {
@@ -57,7 +58,7 @@ fn unpatchify(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
     out[o] = x[t * (p.c * p.p * p.p) + (ch * p.p + y % p.p) * p.p + xx % p.p];
 }
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn tokens_to_map(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let o = index(wid, nwg, lid);
     if (o >= p.count) {
@@ -68,7 +69,7 @@ fn tokens_to_map(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups)
     out[o] = x[t * p.c + ch];
 }
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn crop(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let o = index(wid, nwg, lid);
     if (o >= p.count) {
@@ -80,7 +81,7 @@ fn crop(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     out[o] = x[(ch * p.h + y) * p.w + xx];
 }
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn transpose_k(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let o = index(wid, nwg, lid);
     if (o >= p.count) {
@@ -94,7 +95,7 @@ fn transpose_k(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
 
 // `copy_range`: out[ow + i] = x[oh + i] for i < count (row blocks of token tensors: the two
 // views stacked for the encoder, and split again).
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn copy_range(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = index(wid, nwg, lid);
     if (i >= p.count) {

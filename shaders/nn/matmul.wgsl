@@ -17,11 +17,12 @@ struct Params {
     alpha: f32, act: u32, pad0: u32, pad1: u32,
 }
 
-const HAS_BIAS: u32 = 1u;
-const BIAS_PER_ROW: u32 = 2u;
-const HAS_RESIDUAL: u32 = 4u;
-const ACT_GELU: u32 = 1u;
-const ACT_RELU: u32 = 2u;
+// Bits of `flags` and codes of `act`, set by the backend (src/backend/gpu/matmul.rs).
+override HAS_BIAS: u32;
+override BIAS_PER_ROW: u32;
+override HAS_RESIDUAL: u32;
+override ACT_GELU: u32;
+override ACT_RELU: u32;
 
 override A_K_CONTIG: bool = true;
 override B_K_CONTIG: bool = true;
@@ -110,7 +111,7 @@ fn b_at(base: u32, k: u32, n: u32) -> f32 {
 // and the same A values. B must be n-contiguous (the backend transposes k-contiguous operands
 // first). With VEC4 (k, A's offsets and strides, B's offsets and strides all multiples of 4,
 // A k-contiguous) A and B are read as vec4 through the `a4`/`b4` views of the same buffers.
-const TM: u32 = 16u; // keep TM, the 4 columns and the workgroup size in sync with REG_TILE in matmul.rs
+const TM: u32 = 16u; // REG_TILE in matmul.rs: (TM, 64 invocations x 4 columns), checked against TM by a test
 
 override VEC4: bool = false;
 
@@ -179,7 +180,7 @@ fn matmul_reg(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(workgroup_
 // stride 16 (rows ty + 16 i, columns tx + 16 j), with 64 x 16 slabs of A and B in workgroup memory.
 const BM: u32 = 64u;
 const BN: u32 = 64u;
-const BK: u32 = 16u; // keep BM, BN in sync with TILED_TILE in matmul.rs
+const BK: u32 = 16u; // TILED_TILE in matmul.rs is checked against BM, BN by a test
 
 var<workgroup> a_tile: array<f32, 1024>; // [BK][BM]
 var<workgroup> b_tile: array<f32, 1024>; // [BK][BN]

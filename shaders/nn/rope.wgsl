@@ -9,14 +9,15 @@ struct Params {
     pairs: u32, c: u32, d: u32, grid_w: u32,
 }
 
-const WG: u32 = 256u; // keep in sync with WG_1D in src/backend/gpu/context.rs
+// Threads per workgroup: set by the backend (`WG_1D` in src/backend/gpu/context.rs).
+override WG: u32;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read> table: array<f32>;
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
 
-@compute @workgroup_size(256, 1, 1)
+@compute @workgroup_size(WG, 1, 1)
 fn rope2d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = (wid.y * nwg.x + wid.x) * WG + lid;
     if (i >= p.pairs) {

@@ -18,8 +18,10 @@ use crate::error::{Error, Result};
 
 /// Dispatches per submitted command buffer.
 const MAX_BATCH: usize = 256;
-/// Threads per workgroup of our 1-d kernels (keep in sync with `WG` in the shaders).
+/// Threads per workgroup of our 1-d kernels.
 pub const WG_1D: u32 = 256;
+/// The override constants of a 1-d kernel: its workgroup size `WG`.
+pub const CONSTANTS_1D: &[(&str, f64)] = &[("WG", WG_1D as f64)];
 
 #[derive(Clone, Copy, PartialEq, Eq)]
 pub enum Access {
@@ -333,3 +335,4 @@ pub fn groups_1d(count: usize, max_per_dim: u32) -> [u32; 3] {
         [groups.div_ceil(y) as u32, y as u32, 1]
     }
 }
+

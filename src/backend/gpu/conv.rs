@@ -9,13 +9,14 @@ use crate::backend::Act;
 use crate::backend::shapes::Conv;
 use crate::error::Result;
 
-const SOURCE: &str = include_str!("../../../shaders/nn/conv2d.wgsl");
+pub(super) const SOURCE: &str = include_str!("../../../shaders/nn/conv2d.wgsl");
 const ACCESS: &[Access] = &[Access::Read, Access::Read, Access::Read, Access::Read, Access::Write];
 
 /// (channels, pixels) per workgroup of `conv2d_reg` (64 invocations of TM×4) and
-/// `conv2d_tiled`; keep in sync with shaders/nn/conv2d.wgsl.
-const REG_TILE: (usize, usize) = (16, 256);
-const TILED_TILE: (usize, usize) = (64, 64);
+/// `conv2d_tiled` (64×64); a test in `gpu` checks them against TM and BM/BN in
+/// shaders/nn/conv2d.wgsl.
+pub(super) const REG_TILE: (usize, usize) = (16, 256);
+pub(super) const TILED_TILE: (usize, usize) = (64, 64);
 
 /// Keep in sync with `Params` in shaders/nn/conv2d.wgsl.
 #[repr(C)]
@@ -39,6 +40,8 @@ const _: () = assert!(std::mem::size_of::<ConvParams>() == 48);
 const HAS_BIAS: u32 = 1;
 const HAS_RESIDUAL: u32 = 2;
 const RELU_INPUT: u32 = 4;
+/// The flag bits, as the shader's override constants.
+const FLAG_CONSTANTS: &[(&str, f64)] = &[("HAS_BIAS", HAS_BIAS as f64), ("HAS_RESIDUAL", HAS_RESIDUAL as f64), ("RELU_INPUT", RELU_INPUT as f64)];
 
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d(ctx: &Context, g: &Conv, relu_input: bool, x: &Storage, w: &Storage, b: Option<&Storage>, residual: Option<&Storage>, out: &Storage) -> Result<()> {
@@ -100,7 +103,8 @@ pub fn conv2d(ctx: &Context, g: &Conv, relu_input: bool, x: &Storage, w: &Storag
         KernelStyle::Register => ("conv2d_reg", REG_TILE),
         KernelStyle::Tiled => ("conv2d_tiled", TILED_TILE),
     };
-    let kernel = ctx.kernel(&KernelDesc { file: "conv2d.wgsl", source: SOURCE, entry, access: ACCESS, constants: &[] })?;
+    let kernel = ctx.kernel(&KernelDesc { file: "conv2d.wgsl", source: SOURCE, entry, access: ACCESS, constants: FLAG_CONSTANTS })?;
     let groups = [u32_of(npix.div_ceil(tile.1))?, u32_of(g.co.div_ceil(tile.0))?, 1];
     ctx.dispatch(&kernel, &params, &[Some(x), Some(w), b, residual, Some(out)], groups)
 }
+

@@ -1,6 +1,6 @@
 //! `add` and `relu` (`shaders/nn/elementwise.wgsl`).
 
-use super::context::{Access, Context, KernelDesc, Storage, check_extent, groups_1d};
+use super::context::{Access, CONSTANTS_1D, Context, KernelDesc, Storage, check_extent, groups_1d};
 use super::u32_of;
 use crate::error::Result;
 
@@ -24,7 +24,7 @@ fn run(ctx: &Context, entry: &'static str, x: &Storage, y: Option<&Storage>, out
     if let Some(y) = y {
         check_extent(entry, y, out.len - 1)?;
     }
-    let kernel = ctx.kernel(&KernelDesc { file: "elementwise.wgsl", source: SOURCE, entry, access: ACCESS, constants: &[] })?;
+    let kernel = ctx.kernel(&KernelDesc { file: "elementwise.wgsl", source: SOURCE, entry, access: ACCESS, constants: CONSTANTS_1D })?;
     let params = ElementwiseParams { count: u32_of(out.len)?, pad: [0; 3] };
     ctx.dispatch(&kernel, &params, &[Some(x), y, Some(out)], groups_1d(out.len, ctx.gpu.limits.max_compute_workgroups_per_dimension))
 }

@@ -1,6 +1,6 @@
 //! Data movement between token and map layouts (`shaders/nn/layout.wgsl`).
 
-use super::context::{Access, Context, KernelDesc, Storage, check_extent, groups_1d};
+use super::context::{Access, CONSTANTS_1D, Context, KernelDesc, Storage, check_extent, groups_1d};
 use super::u32_of;
 use crate::error::Result;
 
@@ -24,7 +24,7 @@ const _: () = assert!(std::mem::size_of::<LayoutParams>() == 32);
 
 #[allow(clippy::too_many_arguments)]
 fn run(ctx: &Context, entry: &'static str, x: &Storage, out: &Storage, c: usize, h: usize, w: usize, p: usize, oh: usize, ow: usize) -> Result<()> {
-    let kernel = ctx.kernel(&KernelDesc { file: "layout.wgsl", source: SOURCE, entry, access: ACCESS, constants: &[] })?;
+    let kernel = ctx.kernel(&KernelDesc { file: "layout.wgsl", source: SOURCE, entry, access: ACCESS, constants: CONSTANTS_1D })?;
     let params = LayoutParams {
         count: u32_of(out.len)?,
         c: u32_of(c)?,
@@ -84,7 +84,7 @@ pub fn copy_range(ctx: &Context, x: &Storage, src: usize, out: &Storage, dst: us
     }
     check_extent("copy_range source", x, src + len - 1)?;
     check_extent("copy_range output", out, dst + len - 1)?;
-    let kernel = ctx.kernel(&KernelDesc { file: "layout.wgsl", source: SOURCE, entry: "copy_range", access: ACCESS, constants: &[] })?;
+    let kernel = ctx.kernel(&KernelDesc { file: "layout.wgsl", source: SOURCE, entry: "copy_range", access: ACCESS, constants: CONSTANTS_1D })?;
     let params = LayoutParams { count: u32_of(len)?, c: 0, h: 0, w: 0, p: 0, oh: u32_of(src)?, ow: u32_of(dst)?, pad: 0 };
     ctx.dispatch(&kernel, &params, &[Some(x), Some(out)], groups_1d(len, ctx.gpu.limits.max_compute_workgroups_per_dimension))
 }

@@ -8,14 +8,14 @@ use super::u32_of;
 use crate::backend::Act;
 use crate::error::{Error, Result};
 
-const SOURCE: &str = include_str!("../../../shaders/nn/matmul.wgsl");
+pub(super) const SOURCE: &str = include_str!("../../../shaders/nn/matmul.wgsl");
 /// a, b, bias, residual, out, and the vec4 views of a and b.
 const ACCESS: &[Access] = &[Access::Read, Access::Read, Access::Read, Access::Read, Access::Write, Access::Read, Access::Read];
 
 /// Outputs (rows, columns) per workgroup of `matmul_reg` (64 invocations of TM×4) and
-/// `matmul_tiled` (64×64); keep in sync with TM and BM/BN in shaders/nn/matmul.wgsl.
-const REG_TILE: (usize, usize) = (16, 256);
-const TILED_TILE: (usize, usize) = (64, 64);
+/// `matmul_tiled` (64×64); a test in `gpu` checks them against TM and BM/BN in shaders/nn/matmul.wgsl.
+pub(super) const REG_TILE: (usize, usize) = (16, 256);
+pub(super) const TILED_TILE: (usize, usize) = (64, 64);
 
 /// Keep in sync with `Params` in shaders/nn/matmul.wgsl.
 #[repr(C)]
@@ -47,6 +47,16 @@ const _: () = assert!(std::mem::size_of::<MatmulParams>() == 80);
 const HAS_BIAS: u32 = 1;
 const BIAS_PER_ROW: u32 = 2;
 const HAS_RESIDUAL: u32 = 4;
+const ACT_GELU: u32 = 1;
+const ACT_RELU: u32 = 2;
+/// The flag bits and activation codes, as the shader's override constants.
+const CODE_CONSTANTS: [(&str, f64); 5] = [
+    ("HAS_BIAS", HAS_BIAS as f64),
+    ("BIAS_PER_ROW", BIAS_PER_ROW as f64),
+    ("HAS_RESIDUAL", HAS_RESIDUAL as f64),
+    ("ACT_GELU", ACT_GELU as f64),
+    ("ACT_RELU", ACT_RELU as f64),
+];
 
 /// One operand: element `(row, col)` of batch `b` at `off + b*batch_stride + row*rs + col*cs`,
 /// where one of `rs`, `cs` is 1.
@@ -178,8 +188,8 @@ fn record(ctx: &Context, mm: &Matmul<'_>) -> Result<()> {
         alpha: mm.alpha,
         act: match mm.act {
             Act::None => 0,
-            Act::Gelu => 1,
-            Act::Relu => 2,
+            Act::Gelu => ACT_GELU,
+            Act::Relu => ACT_RELU,
         },
         pad0: 0,
         pad1: 0,
@@ -188,12 +198,14 @@ fn record(ctx: &Context, mm: &Matmul<'_>) -> Result<()> {
     let vec4 = a_k
         && !b_k
         && aligned(&[mm.k, mm.a.off, mm.a.rs, mm.a.batch_stride, mm.b.off, mm.b.rs, mm.b.batch_stride]);
-    let (entry, tile, constants) = match ctx.style() {
+    let (entry, tile, mut constants) = match ctx.style() {
         KernelStyle::Register => ("matmul_reg", REG_TILE, vec![("A_K_CONTIG", a_k as u8 as f64), ("VEC4", vec4 as u8 as f64)]),
         KernelStyle::Tiled => ("matmul_tiled", TILED_TILE, vec![("A_K_CONTIG", a_k as u8 as f64), ("B_K_CONTIG", b_k as u8 as f64)]),
     };
+    constants.extend(CODE_CONSTANTS);
     let kernel = ctx.kernel(&KernelDesc { file: "matmul.wgsl", source: SOURCE, entry, access: ACCESS, constants: &constants })?;
     let groups = [u32_of(mm.n.div_ceil(tile.1))?, u32_of(mm.m.div_ceil(tile.0))?, u32_of(mm.batch)?];
     let (a, b) = (Some(mm.a.data), Some(mm.b.data));
     ctx.dispatch(&kernel, &params, &[a, b, bias, mm.residual, Some(mm.out), a, b], groups)
 }
+

@@ -314,3 +314,21 @@ impl Backend for GpuBackend {
     }
 
 }
+
+#[cfg(test)]
+mod tests {
+    /// The value of `const NAME: u32 = Vu;` in a WGSL source.
+    fn wgsl_const(source: &str, name: &str) -> Option<usize> {
+        source.lines().find_map(|l| l.trim().strip_prefix(&format!("const {name}: u32 = "))?.split('u').next()?.trim().parse().ok())
+    }
+
+    /// The tile shapes the dispatches assume are the shaders' (`TM` rows per invocation, `BM`×`BN` tiles).
+    #[test]
+    fn the_tiles_are_the_shaders() {
+        use super::{conv, matmul};
+        for (source, reg, tiled) in [(matmul::SOURCE, matmul::REG_TILE, matmul::TILED_TILE), (conv::SOURCE, conv::REG_TILE, conv::TILED_TILE)] {
+            assert_eq!(wgsl_const(source, "TM"), Some(reg.0));
+            assert_eq!((wgsl_const(source, "BM"), wgsl_const(source, "BN")), (Some(tiled.0), Some(tiled.1)));
+        }
+    }
+}

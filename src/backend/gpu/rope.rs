@@ -1,6 +1,6 @@
 //! RoPE2D with a host-built cos/sin table (`shaders/nn/rope.wgsl`).
 
-use super::context::{Access, Context, KernelDesc, Storage, check_extent, groups_1d};
+use super::context::{Access, CONSTANTS_1D, Context, KernelDesc, Storage, check_extent, groups_1d};
 use super::u32_of;
 use crate::error::Result;
 
@@ -28,7 +28,7 @@ pub fn rope2d(ctx: &Context, x: &Storage, table: &Storage, out: &Storage, n: usi
     check_extent("rope2d output", out, n * c - 1)?;
     // Rows up to the larger of the grid's height and width are read.
     check_extent("rope2d table", table, n.div_ceil(grid_w).max(grid_w) * (c / heads / 2) - 1)?;
-    let kernel = ctx.kernel(&KernelDesc { file: "rope.wgsl", source: SOURCE, entry: "rope2d", access: ACCESS, constants: &[] })?;
+    let kernel = ctx.kernel(&KernelDesc { file: "rope.wgsl", source: SOURCE, entry: "rope2d", access: ACCESS, constants: CONSTANTS_1D })?;
     let params = RopeParams { pairs: u32_of(pairs)?, c: u32_of(c)?, d: u32_of(c / heads)?, grid_w: u32_of(grid_w)? };
     ctx.dispatch(&kernel, &params, &[Some(x), Some(table), Some(out)], groups_1d(pairs, ctx.gpu.limits.max_compute_workgroups_per_dimension))
 }

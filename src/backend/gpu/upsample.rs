@@ -1,6 +1,6 @@
 //! Bilinear ×2, align_corners=True (`shaders/nn/upsample.wgsl`).
 
-use super::context::{Access, Context, KernelDesc, Storage, check_extent, groups_1d};
+use super::context::{Access, CONSTANTS_1D, Context, KernelDesc, Storage, check_extent, groups_1d};
 use super::u32_of;
 use crate::error::Result;
 
@@ -33,7 +33,7 @@ pub fn upsample2x(ctx: &Context, x: &Storage, out: &Storage, c: usize, h: usize,
     }
     check_extent("upsample2x input", x, c * h * w - 1)?;
     check_extent("upsample2x output", out, 4 * c * h * w - 1)?;
-    let kernel = ctx.kernel(&KernelDesc { file: "upsample.wgsl", source: SOURCE, entry: "upsample2x", access: ACCESS, constants: &[] })?;
+    let kernel = ctx.kernel(&KernelDesc { file: "upsample.wgsl", source: SOURCE, entry: "upsample2x", access: ACCESS, constants: CONSTANTS_1D })?;
     let params = UpsampleParams { count: u32_of(out.len)?, h: u32_of(h)?, w: u32_of(w)?, pad0: 0, scale_y: scale(h), scale_x: scale(w), pad1: [0; 2] };
     ctx.dispatch(&kernel, &params, &[Some(x), Some(out)], groups_1d(out.len, ctx.gpu.limits.max_compute_workgroups_per_dimension))
 }
