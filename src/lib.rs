@@ -12,6 +12,7 @@ pub mod backend;
 pub mod checkpoint;
 pub mod cli;
 pub mod compare;
+pub mod confidence;
 pub mod config;
 pub mod dynamic;
 pub mod engine;

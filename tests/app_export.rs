@@ -2,17 +2,20 @@
 //! 16-bit PNGs whose text chunks give the values back.
 
 mod app_common;
+mod seq_common;
 
 use d2viz::app::export_menu::scene_maps;
+use d2viz::confidence::ConfidenceFilter;
 use d2viz::export::{self, maps::Map};
+use d2viz::render::points::GpuPoint;
 use d2viz::prediction::SafetensorsFile;
 
 #[test]
 fn ply_has_one_vertex_per_confident_point() {
     let scene = app_common::small_scene();
-    let thr = 3.0;
-    let pts = export::prediction_points(&scene.pred, Some(thr));
-    let expected = scene.cloud.data.iter().filter(|p| p.conf >= thr && p.pos.iter().all(|v| v.is_finite())).count();
+    let thr = ConfidenceFilter::DEFAULT;
+    let pts = export::prediction_points(&scene.pred, thr);
+    let expected = scene.cloud.data.iter().filter(|p| thr.keeps(p.conf) && p.pos.iter().all(|v| v.is_finite())).count();
     assert_eq!(pts.len(), expected);
     assert!(pts.iter().any(|p| p.view == 1) && pts.iter().any(|p| p.view == 2));
     let tmp = tempdir();
@@ -55,10 +58,69 @@ fn maps_round_trip_through_safetensors_and_png16() {
 #[test]
 fn glb_holds_every_point() {
     let scene = app_common::small_scene();
-    let pts = export::prediction_points(&scene.pred, None);
+    let pts = export::prediction_points(&scene.pred, ConfidenceFilter::ALL);
     let bytes = export::glb::glb_bytes(&pts).unwrap();
     let glb = gltf::binary::Glb::from_slice(&bytes).unwrap();
     assert_eq!(glb.bin.unwrap().len(), pts.len() * 16);
+}
+
+/// `(view or frame, xyz bits)` of each point, sorted: a cloud as a set.
+fn as_set(points: impl Iterator<Item = (u32, [f32; 3])>) -> Vec<(u32, [u32; 3])> {
+    let mut v: Vec<_> = points.map(|(k, p)| (k, p.map(f32::to_bits))).collect();
+    v.sort_unstable();
+    v
+}
+
+/// A threshold equal to a confidence the cloud holds (its median), so that `>` and `≥` differ.
+fn median_conf(cloud: &[GpuPoint]) -> f32 {
+    let mut c: Vec<f32> = cloud.iter().map(|p| p.conf).filter(|c| c.is_finite()).collect();
+    c.sort_by(f32::total_cmp);
+    c[c.len() / 2]
+}
+
+#[test]
+fn the_pair_export_holds_exactly_the_points_the_3d_view_draws() {
+    let scene = app_common::small_scene();
+    let thr = median_conf(&scene.cloud.data);
+    let mut state = d2viz::app::state::AppState::default();
+    state.set_scene(std::sync::Arc::new(app_common::small_scene()));
+    for confidence in [ConfidenceFilter::above(thr), ConfidenceFilter { min: thr, inclusive: true }] {
+        let style = d2viz::render::points::PointStyle { confidence, ..state.point_style() };
+        let drawn = as_set(scene.cloud.data.iter().filter(|p| style.shows(p)).map(|p| (p.view() as u32 + 1, p.pos)));
+        let exported = as_set(export::prediction_points(&scene.pred, confidence).iter().map(|p| (p.view as u32, p.xyz)));
+        assert!(drawn.len() > 100, "{} points drawn", drawn.len());
+        assert_eq!(drawn, exported, "{confidence:?}");
+    }
+    // The view's own style at the slider's threshold: upstream's strict rule.
+    state.settings.conf_threshold = thr;
+    let style = state.point_style();
+    assert!(!style.shows(scene.cloud.data.iter().find(|p| p.conf == thr).expect("a point at the threshold")));
+    let drawn = as_set(scene.cloud.data.iter().filter(|p| style.shows(p)).map(|p| (p.view() as u32 + 1, p.pos)));
+    let exported = as_set(export::prediction_points(&scene.pred, style.confidence).iter().map(|p| (p.view as u32, p.xyz)));
+    assert_eq!(drawn, exported);
+}
+
+#[test]
+fn the_sequence_export_holds_exactly_the_points_the_4d_view_draws() {
+    use d2viz::scene::export::{ExportOptions, scene_points};
+    let data = seq_common::sequence();
+    let thr = median_conf(&data.cloud.data);
+    for confidence in [ConfidenceFilter::above(thr), ConfidenceFilter { min: thr, inclusive: true }] {
+        let style = d2viz::render::points::PointStyle {
+            radius_px: 1.0,
+            confidence,
+            color_mode: Default::default(),
+            colormap: Default::default(),
+            value_range: (0.0, 1.0),
+            show_view: [true, true],
+            stride: 1,
+            frames: Default::default(),
+        };
+        let drawn = as_set(data.cloud.data.iter().filter(|p| style.shows(p)).map(|p| (p.frame, p.pos)));
+        let exported = as_set(scene_points(&data.scene, &ExportOptions { confidence, ..Default::default() }).iter().map(|p| (p.frame, p.xyz)));
+        assert!(drawn.len() > 100, "{} points drawn", drawn.len());
+        assert_eq!(drawn, exported, "{confidence:?}");
+    }
 }
 
 /// A fresh directory, removed when the guard drops.

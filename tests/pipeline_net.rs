@@ -1,6 +1,9 @@
 //! The sequence pipeline over a faked [`PairNetwork`]: each image encoded once, each planned
 //! pair decoded once and handed back in the plan's order with the network's own points, and the
-//! dynamic analysis and alignment run on the network's thread pool (not rayon's global one).
+//! dynamic analysis and alignment run on the network's thread pool (not rayon's global one) —
+//! with a real engine too, and for `align` on the pool of its `--threads`.
+
+mod common;
 
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -14,8 +17,6 @@ use d2viz::scene::graph::SceneGraph;
 use d2viz::scene::pipeline::{Control, Progress, ReconstructOptions, Stage, reconstruct};
 use d2viz::tensor::HostTensor;
 
-/// More threads than this machine's cores, so a run on rayon's global pool would see fewer.
-const POOL_THREADS: usize = 3;
 const PATCH: usize = 16;
 /// Camera `k` sits at `(BASELINE·k, 0, 0)` looking down +z.
 const BASELINE: f32 = 0.1;
@@ -32,12 +33,13 @@ struct FakeNet {
 }
 
 impl FakeNet {
-    fn new() -> Self {
+    /// `threads` unlike rayon's global pool, so work run there would see another count.
+    fn new(threads: usize) -> Self {
         let mut config = ModelConfig::dust3r_512_dpt();
         config.patch_size = PATCH;
         config.depth_mode = DepthMode::Linear;
         config.conf_mode = ConfMode::Exp { vmin: 1.0, vmax: f64::INFINITY };
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(POOL_THREADS).build().expect("pool");
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
         Self { config, pool, encoded: Arc::default(), decoded: Arc::default() }
     }
 }
@@ -126,7 +128,8 @@ fn write_frames(dir: &Path, n: usize) -> Vec<PathBuf> {
 fn the_pipeline_keeps_every_pair_of_the_network_and_aligns_on_its_pool() {
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("pipeline_net");
     let paths = write_frames(&dir, 4);
-    let net = FakeNet::new();
+    let threads = rayon::current_num_threads() + 1;
+    let net = FakeNet::new(threads);
     let (encoded, decoded) = (net.encoded.clone(), net.decoded.clone());
     let engine = Engine::from_network(Box::new(net), "fake");
     let mut opts = ReconstructOptions { graph: SceneGraph::OneRef { reference: 0 }, size: Some(224), ..Default::default() };
@@ -161,5 +164,40 @@ fn the_pipeline_keeps_every_pair_of_the_network_and_aligns_on_its_pool() {
 
     let seen = threads_seen.into_inner().expect("seen");
     assert!(seen.iter().any(|(s, _)| *s == Stage::Dynamic) && seen.iter().any(|(s, _)| *s == Stage::Align), "{seen:?}");
-    assert!(seen.iter().all(|&(_, t)| t == POOL_THREADS), "the analysis and alignment ran off the network's pool: {seen:?}");
+    assert!(seen.iter().all(|&(_, t)| t == threads), "the analysis and alignment ran off the network's pool: {seen:?}");
+}
+
+/// `--threads N` holds beyond the network: a sequence's dynamic analysis and alignment run on
+/// the engine's pool, and `align` (no network) on a pool of its `--threads`. The pools are one
+/// thread larger than rayon's global one, so work that ran there would see another count.
+#[test]
+fn reconstruct_and_align_run_on_the_pool_of_their_threads() {
+    use d2viz::scene::pipeline::align_sequence;
+    let threads = rayon::current_num_threads() + 1;
+    let paths = write_frames(&PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("pipeline_net_cpu"), 3);
+    let mut opts = ReconstructOptions { size: Some(224), ..Default::default() };
+    opts.align.optim.niter = 10;
+    let seen = Mutex::new(Vec::new());
+    let report = |p: &Progress| {
+        if matches!(p.stage, Stage::Dynamic | Stage::Align) {
+            seen.lock().expect("seen").push((p.stage.clone(), rayon::current_num_threads()));
+        }
+    };
+    let ctl = Control { progress: &report, cancel: None, partial: None };
+    let r = reconstruct(&cpu_engine(threads), &paths, &opts, &ctl, |_, _, _| Ok(())).expect("reconstruct");
+    let from_pipeline = std::mem::take(&mut *seen.lock().expect("seen"));
+    assert!(from_pipeline.iter().any(|(s, _)| *s == Stage::Dynamic) && from_pipeline.iter().any(|(s, _)| *s == Stage::Align), "{from_pipeline:?}");
+    assert!(from_pipeline.iter().all(|&(_, t)| t == threads), "reconstruct left the engine's {threads} threads: {from_pipeline:?}");
+
+    let set = d2viz::scene::PairSet::new(r.scene.frames.clone(), r.pairs[..r.graph_pairs].to_vec()).expect("pairs");
+    let align = d2viz::cli::args::ThreadArgs { threads: Some(threads) };
+    align.install(|| align_sequence(set, r.graph_pairs, &opts, &ctl)).expect("pool").expect("align");
+    let from_align = seen.into_inner().expect("seen");
+    assert!(from_align.iter().any(|(s, _)| *s == Stage::Align), "{from_align:?}");
+    assert!(from_align.iter().all(|&(_, t)| t == threads), "align left its {threads} threads: {from_align:?}");
+}
+
+fn cpu_engine(threads: usize) -> Engine {
+    let opts = d2viz::backend::cpu::CpuOptions { threads: Some(threads), ..Default::default() };
+    Engine::load_with(common::repo(common::MODEL_L).to_str().expect("path"), d2viz::engine::BackendChoice::Cpu, &opts).expect("load")
 }

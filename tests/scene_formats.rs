@@ -108,7 +108,7 @@ fn every_output_parses_back() {
         assert_eq!(a.2, b.confidence);
         assert_eq!(a.3, b.frame as i32);
         assert_eq!(a.4, b.dynamic as u8);
-        assert!(b.confidence > opts.min_conf);
+        assert!(opts.confidence.keeps(b.confidence));
     }
 
     // scene.glb: a static node, one dynamic node per frame, one frustum per camera.

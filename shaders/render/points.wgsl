@@ -6,7 +6,7 @@ struct Uniforms {
     // Target size in pixels.
     viewport: vec2<f32>,
     radius_px: f32,
-    conf_threshold: f32,
+    conf_bound: f32,
     // 0 rgb, 1 view, 2 confidence, 3 depth, 4 mask.
     color_mode: u32,
     colormap: u32,
@@ -71,7 +71,7 @@ fn vs_main(@builtin(vertex_index) vi: u32, @builtin(instance_index) ii: u32) -> 
     out.corner = corners[vi];
     let dynamic = (p.flags & 1u) == 1u;
     let in_frames = u.frame_mode == 0u || (u.frame_mode == 1u && (!dynamic || p.frame == u.frame)) || (u.frame_mode == 2u && p.frame == u.frame);
-    let visible = ((u.view_mask >> view) & 1u) == 1u && p.conf >= u.conf_threshold && clip.w > 0.0 && in_frames;
+    let visible = ((u.view_mask >> view) & 1u) == 1u && p.conf > u.conf_bound && clip.w > 0.0 && in_frames;
     if !visible {
         // Outside the clip volume: the quad is dropped before rasterisation.
         out.pos = vec4<f32>(0.0, 0.0, -2.0, 1.0);

@@ -97,7 +97,7 @@ pub fn job(state: &AppState, kind: ExportKind, path: PathBuf) -> Result<ExportJo
         return sequence_job(state, kind, path);
     }
     let Some(scene) = state.doc.scene().cloned() else { return Err("nothing to export yet".into()) };
-    let thr = Some(state.settings.conf_threshold);
+    let thr = crate::confidence::ConfidenceFilter::above(state.settings.conf_threshold);
     let views = matches!(kind, ExportKind::ViewsPng | ExportKind::FigurePng).then(|| views_copy(state));
     let figure_size = state.settings.compare.figure_size;
     Ok(Box::new(move || {
@@ -157,7 +157,7 @@ fn sequence_job(state: &AppState, kind: ExportKind, path: PathBuf) -> Result<Exp
         return Err("the sequence is not aligned yet: its outputs can be exported once the run has finished".into());
     }
     let data = seq.data.clone();
-    let opts = crate::scene::export::ExportOptions { min_conf: seq.threshold(state.settings.conf_threshold), ..Default::default() };
+    let opts = crate::scene::export::ExportOptions { confidence: crate::confidence::ConfidenceFilter::above(seq.threshold(state.settings.conf_threshold)), ..Default::default() };
     let copy = (kind == ExportKind::SequencePngs).then(|| sequence_copy(state)).flatten();
     Ok(Box::new(move || {
         let r = match (kind, copy) {

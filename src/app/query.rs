@@ -169,7 +169,7 @@ pub fn resolve(scene: &Scene, q: Query, head: HeadSel) -> QueryResult {
 pub fn pick_3d(scene: &Scene, view_proj: &glam::Mat4, size: [f32; 2], cursor: [f32; 2], radius: f32, style: &PointStyle) -> Option<(ViewIdx, usize, usize)> {
     let mut best: Option<(f32, f32, usize)> = None;
     for (i, p) in scene.cloud.data.iter().enumerate() {
-        if p.conf < style.conf_threshold || !style.show_view[p.view() as usize & 1] {
+        if !style.confidence.keeps(p.conf) || !style.show_view[p.view() as usize & 1] {
             continue;
         }
         let Some((s, depth)) = project(view_proj, glam::Vec3::from(p.pos), size) else { continue };

@@ -100,7 +100,7 @@ pub struct Scene {
 }
 
 /// The confidence threshold upstream's pose step uses; the default of the slider.
-pub const DEFAULT_CONF_THRESHOLD: f32 = 3.0;
+pub const DEFAULT_CONF_THRESHOLD: f32 = crate::confidence::DEFAULT_MIN_CONF;
 
 impl Scene {
     pub fn new(pred: Prediction, info: RunInfo, patch: usize) -> Result<Self> {

@@ -132,7 +132,7 @@ impl SequenceData {
                 cloud.push(GpuPoint::new(*x, c, [rgb[3 * p], rgb[3 * p + 1], rgb[3 * p + 2]], 0, mask).in_frame(f as u32, moving));
             }
         }
-        let confident: Vec<glam::Vec3> = cloud.iter().filter(|p| p.conf >= super::scene::DEFAULT_CONF_THRESHOLD).map(|p| glam::Vec3::from(p.pos)).collect();
+        let confident: Vec<glam::Vec3> = cloud.iter().filter(|p| crate::confidence::ConfidenceFilter::DEFAULT.keeps(p.conf)).map(|p| glam::Vec3::from(p.pos)).collect();
         let bounds = if confident.len() * 100 >= cloud.len() { bounds_of(confident.into_iter()) } else { bounds_of(cloud.iter().map(|p| glam::Vec3::from(p.pos))) };
         let depth_range = quantile_range(scene.depth.iter().flat_map(|d| d.data.iter().copied()), 0.02, 0.98).unwrap_or((0.0, 1.0));
         let conf_range = quantile_range(cloud.iter().map(|p| p.conf), 0.02, 0.98).unwrap_or((1.0, 2.0));

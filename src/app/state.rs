@@ -508,7 +508,7 @@ impl AppState {
         });
         PointStyle {
             radius_px: s.point_size,
-            conf_threshold: s.conf_threshold,
+            confidence: crate::confidence::ConfidenceFilter::above(s.conf_threshold),
             color_mode: s.color_mode,
             colormap: s.colormap,
             value_range: range,

@@ -83,7 +83,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     painter.text(
         rect.right_top() + egui::vec2(-6.0, 6.0),
         egui::Align2::RIGHT_TOP,
-        format!("{} points ≥ conf {:.1}", visible_count(state), style.conf_threshold),
+        format!("{} points ≥ conf {:.1}", visible_count(state), style.confidence.min),
         egui::FontId::proportional(11.0),
         Color32::from_gray(200),
     );
@@ -128,7 +128,7 @@ fn visible_count(state: &mut AppState) -> usize {
     {
         return n;
     }
-    let n = scene.cloud.data.iter().filter(|p| p.conf >= s.conf_threshold && s.show_view[p.view() as usize & 1]).count();
+    let n = scene.cloud.data.iter().filter(|p| crate::confidence::ConfidenceFilter::above(s.conf_threshold).keeps(p.conf) && s.show_view[p.view() as usize & 1]).count();
     state.visible_count = Some((key, n));
     n
 }

@@ -49,7 +49,7 @@ pub fn point_style(state: &AppState, seq: &SequenceDoc) -> PointStyle {
     };
     PointStyle {
         radius_px: s.point_size,
-        conf_threshold: seq.threshold(s.conf_threshold),
+        confidence: crate::confidence::ConfidenceFilter::above(seq.threshold(s.conf_threshold)),
         color_mode: s.color_mode,
         colormap: s.colormap,
         value_range,

@@ -5,7 +5,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::dynamic::analysis::AnalyzeParams;
+use super::args::{AnalysisArgs, ThreadArgs};
+use crate::confidence::{ConfidenceFilter, DEFAULT_MIN_CONF};
 use crate::scene::export::{ExportOptions, write_scene};
 use crate::scene::init::InitOptions;
 use crate::scene::optimize::{OptimOptions, Schedule};
@@ -40,11 +41,11 @@ pub struct AlignArgs {
     /// The scene is known to be still: skip the dynamic analysis.
     #[arg(long = "static")]
     pub still: bool,
-    /// Dynamic threshold τ of the consecutive-pair analysis, pixels.
-    #[arg(long, default_value_t = 3.0, value_parser = super::parse_threshold::<f32>)]
-    pub tau: f32,
+    /// The consecutive-pair analysis behind the dynamic masks.
+    #[command(flatten)]
+    pub analysis: AnalysisArgs,
     /// Points with confidence at or below this are left out of the clouds and the COLMAP model.
-    #[arg(long, default_value_t = 3.0, value_parser = super::parse_finite::<f32>)]
+    #[arg(long, default_value_t = DEFAULT_MIN_CONF, value_parser = super::parse_finite::<f32>)]
     pub min_conf: f32,
     /// Upstream's `clean_pointcloud`: drop points another, more confident view sees behind them.
     #[arg(long)]
@@ -85,8 +86,8 @@ impl AlignArgs {
             optimize_pp: self.optimize_pp,
             ..Default::default()
         };
-        let analysis = AnalyzeParams { tau: self.tau, ..Default::default() };
-        let export = ExportOptions { min_conf: self.min_conf, clean: self.clean, max_colmap_points: self.colmap_points, monst3r: self.layout == Layout::Monst3r };
+        let analysis = self.analysis.params();
+        let export = ExportOptions { confidence: ConfidenceFilter::above(self.min_conf), clean: self.clean, max_colmap_points: self.colmap_points, monst3r: self.layout == Layout::Monst3r };
         Ok((ReconstructOptions { still: self.still, analysis, align, ..Default::default() }, export))
     }
 }
@@ -102,6 +103,8 @@ pub struct Args {
     pub out: PathBuf,
     #[command(flatten)]
     pub align: AlignArgs,
+    #[command(flatten)]
+    pub threads: ThreadArgs,
 }
 
 /// A progress bar for the sequence stages: `stage done/total, ETA`.
@@ -130,7 +133,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     eprintln!("{n} frames, {} pairs", set.pairs.len());
     let (bar, report) = stage_bar();
     let pairs = set.pairs.len();
-    let result = align_sequence(set, pairs, &opts, &Control { progress: &report, cancel: None, partial: None });
+    let result = args.threads.install(|| align_sequence(set, pairs, &opts, &Control { progress: &report, cancel: None, partial: None }))?;
     bar.finish_and_clear();
     let rec = result?;
     for note in &rec.notes {

@@ -40,15 +40,8 @@ pub struct Args {
     /// Output folder (created).
     #[arg(long)]
     pub out: PathBuf,
-    /// Dynamic threshold τ on ‖f_cam − f‖, pixels.
-    #[arg(long, default_value_t = 3.0, value_parser = super::parse_threshold::<f32>)]
-    pub tau: f32,
-    /// Occlusion threshold t on the forward–backward error, pixels.
-    #[arg(long = "t", default_value_t = 1.0, value_parser = super::parse_threshold::<f32>)]
-    pub t: f32,
-    /// Confidence above which pixels enter PnP (upstream's min_conf_thr).
-    #[arg(long, default_value_t = 3.0, value_parser = super::parse_finite::<f32>)]
-    pub conf_threshold: f32,
+    #[command(flatten)]
+    pub analysis: super::args::AnalysisArgs,
     /// A pixel whose nearest point in the other view is farther than this many local point
     /// spacings, and not in front of that view's surface, is unmatched.
     #[arg(long, default_value_t = 2.0, value_parser = super::parse_positive::<f32>)]
@@ -60,22 +53,18 @@ pub struct Args {
     /// Backend for --model.
     #[arg(long, value_enum, default_value_t)]
     pub backend: BackendChoice,
+    #[command(flatten)]
+    pub cpu: super::args::CpuArgs,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let params = AnalyzeParams {
-        tau: args.tau,
-        t: args.t,
-        conf_threshold: args.conf_threshold,
-        subpixel_flow: !args.whole_pixel_flow,
-        unmatched_gap: args.unmatched_gap,
-    };
+    let params = AnalyzeParams { subpixel_flow: !args.whole_pixel_flow, unmatched_gap: args.unmatched_gap, ..args.analysis.params() };
     // The output folder before any network run, so that none is lost to it.
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let (forward, reverse) = match (&args.model, &args.pred) {
         (Some(model), _) => {
             let [img1, img2] = args.images.as_slice() else { anyhow::bail!("--model needs two images") };
-            let engine = super::load_engine(model, args.backend)?;
+            let engine = super::load_engine_with(model, args.backend, &args.cpu.options())?;
             let opts = RunOptions::default();
             let fwd = engine.run_pair(img1, img2, &opts)?;
             let rev = engine.run_pair(img2, img1, &opts)?;

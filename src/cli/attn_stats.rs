@@ -59,6 +59,8 @@ pub struct Args {
     pub size: Option<usize>,
     #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
     pub backend: BackendChoice,
+    #[command(flatten)]
+    pub cpu: super::args::CpuArgs,
     /// Output JSON file.
     #[arg(long)]
     pub out: PathBuf,
@@ -102,7 +104,7 @@ fn scene(args: &Args) -> anyhow::Result<Scene> {
     match (&args.model, &args.pred) {
         (Some(model), _) => {
             let [a, b] = &args.images[..] else { bail!("expected two images, got {}", args.images.len()) };
-            let engine = super::load_engine(model, args.backend)?;
+            let engine = super::load_engine_with(model, args.backend, &args.cpu.options())?;
             let run = RunOptions { size: args.size, keep_attention: true, progress: None, cancel: None };
             let pred = engine.run_pair(a, b, &run).with_context(|| format!("running {} + {}", a.display(), b.display()))?;
             let info = RunInfo { source: model.clone(), family: Some(engine.config().family()), images: [a.display().to_string(), b.display().to_string()], ..RunInfo::default() };
@@ -180,7 +182,12 @@ fn flow_json(args: &Args, scene: &Scene, dir: Direction, flow: &FlowMap, occlude
     }))
 }
 
+/// The whole command on a pool of `--threads` workers (the statistics are parallel).
 pub fn run(args: Args) -> anyhow::Result<()> {
+    args.cpu.threads.install(|| stats(&args))?
+}
+
+fn stats(args: &Args) -> anyhow::Result<()> {
     if let Some(r) = args.radius
         && !(r.is_finite() && r > 0.0)
     {

@@ -5,7 +5,7 @@
 
 use std::time::Instant;
 
-use crate::backend::cpu::{CpuBackend, CpuOptions, Isa, OpStats, Precision, process_cpu_seconds};
+use crate::backend::cpu::{CpuBackend, OpStats, process_cpu_seconds};
 use crate::config::{HeadType, ModelConfig};
 use crate::engine::{BackendChoice, Engine};
 use crate::model::{ForwardOptions, flops};
@@ -33,16 +33,8 @@ pub struct Args {
     /// Timed pairs (after one untimed warm-up pair).
     #[arg(long, default_value_t = 3)]
     pub pairs: usize,
-    /// CPU backend: worker threads (default: every core).
-    #[arg(long)]
-    pub threads: Option<usize>,
-    /// CPU backend: force these kernels (a lower ISA than the CPU's best, e.g. to time the AVX2
-    /// path on an AVX-512 machine); default: `D2VIZ_CPU_KERNELS`, else the best.
-    #[arg(long, value_enum)]
-    pub cpu_kernels: Option<Isa>,
-    /// CPU backend: GEMM operand precision (bf16 needs AVX512_BF16; f32 elsewhere).
-    #[arg(long, value_enum, default_value_t = Precision::F32)]
-    pub precision: Precision,
+    #[command(flatten)]
+    pub cpu: super::args::CpuArgs,
     /// Time the 3D view instead: frames of a point cloud on the adapter at hand.
     #[arg(long)]
     pub render: bool,
@@ -73,7 +65,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return Ok(());
     }
     if args.align {
-        print!("{}", crate::scene::bench::bench_align(args.views, 512, 384, args.niter)?);
+        print!("{}", args.cpu.threads.install(|| crate::scene::bench::bench_align(args.views, 512, 384, args.niter))??);
         return Ok(());
     }
     if let Some(shape) = &args.gemm {
@@ -89,7 +81,7 @@ fn gemm(args: &Args, shape: &str) -> anyhow::Result<()> {
     let dims: Vec<usize> = shape.split(['x', '×']).map(|v| v.trim().parse()).collect::<Result<_, _>>().map_err(|_| anyhow::anyhow!("--gemm: `{shape}` is not N×K×M"))?;
     let [n, k, m] = dims[..] else { anyhow::bail!("--gemm: `{shape}` is not N×K×M") };
     anyhow::ensure!(n * k * m > 0 && args.pairs > 0, "--gemm sizes and --pairs must be positive");
-    let b = CpuBackend::with_options(&CpuOptions { isa: args.cpu_kernels, threads: args.threads, precision: args.precision, emulate_bf16: false })?;
+    let b = CpuBackend::with_options(&args.cpu.options())?;
     for note in b.notes() {
         eprintln!("warning: {note}");
     }
@@ -125,7 +117,6 @@ fn gemm(args: &Args, shape: &str) -> anyhow::Result<()> {
 /// Whole pairs of the network: per-stage times and GFLOP/s, and the CPU profile.
 fn network(args: &Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.pairs > 0, "--pairs must be at least 1");
-    anyhow::ensure!(args.threads != Some(0), "--threads must be at least 1");
     let (config, (h, w)) = match args.arch {
         Arch::Dust3r512Dpt => (ModelConfig::dust3r_512_dpt(), (384, 512)),
         Arch::Dust3r512Linear => (ModelConfig { head_type: HeadType::Linear, ..ModelConfig::dust3r_512_dpt() }, (384, 512)),
@@ -133,8 +124,7 @@ fn network(args: &Args) -> anyhow::Result<()> {
             (ModelConfig { head_type: HeadType::Linear, img_size: (224, 224), ..ModelConfig::dust3r_512_dpt() }, (224, 224))
         }
     };
-    let cpu = CpuOptions { isa: args.cpu_kernels, threads: args.threads, precision: args.precision, emulate_bf16: false };
-    let engine = Engine::random_with(config.clone(), args.backend, 0, &cpu)?;
+    let engine = Engine::random_with(config.clone(), args.backend, 0, &args.cpu.options())?;
     super::report_engine(&engine);
     let grid = (h / config.patch_size, w / config.patch_size);
     println!(

@@ -59,9 +59,9 @@ pub struct Args {
     /// nearest neighbours).
     #[arg(long)]
     pub subpixel: bool,
-    /// Confidence threshold of the PnP behind view 2's depth.
-    #[arg(long, default_value_t = 3.0, value_parser = super::parse_finite::<f32>)]
-    pub conf_threshold: f32,
+    /// The PnP behind view 2's depth.
+    #[command(flatten)]
+    pub pnp: super::args::PnpConfArgs,
 }
 
 struct Inputs {
@@ -118,7 +118,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let size1 = (fwd.pts1.width, fwd.pts1.height);
     let size2 = (fwd.pts2.width, fwd.pts2.height);
     let geometry = if inp.depth2.is_some() || inp.flow21.is_some() {
-        let params = AnalyzeParams { conf_threshold: args.conf_threshold, subpixel_flow: args.subpixel, ..Default::default() };
+        let params = AnalyzeParams { conf_threshold: args.pnp.conf_threshold, subpixel_flow: args.subpixel, ..Default::default() };
         Some(Geometry::new(&fwd, rev.as_ref(), &params)?)
     } else {
         None

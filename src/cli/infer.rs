@@ -10,7 +10,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 
-use crate::backend::cpu::{CpuOptions, Precision};
+use crate::confidence::ConfidenceFilter;
 use crate::engine::{BackendChoice, Progress, RunOptions};
 use crate::export::{self, maps::Map};
 use crate::model::cross_attention::KeyMask;
@@ -38,13 +38,8 @@ pub struct Args {
     pub size: Option<usize>,
     #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
     pub backend: BackendChoice,
-    /// GEMM operand precision on the cpu backend: bf16 (f32 accumulation) where the CPU has
-    /// AVX512_BF16, else f32 with a note.
-    #[arg(long, value_enum, default_value_t = Precision::F32)]
-    pub precision: Precision,
-    /// Worker threads of the cpu backend (default: every core).
-    #[arg(long)]
-    pub threads: Option<usize>,
+    #[command(flatten)]
+    pub cpu: super::args::CpuArgs,
     /// View-1 query tokens whose cross-attention rows over view 2 are written: `i,j,…` or `all`.
     #[arg(long)]
     pub attn_queries1: Option<String>,
@@ -86,7 +81,7 @@ pub struct Args {
     /// and 16-bit PNGs with their scale in a text chunk.
     #[arg(long)]
     pub maps: Option<PathBuf>,
-    /// Keep only points with raw confidence at least this in `--ply` / `--glb` (default: all).
+    /// Keep only points with raw confidence above this in `--ply` / `--glb`, as the 3D view draws them (default: all).
     #[arg(long, value_parser = super::parse_finite::<f32>)]
     pub min_conf: Option<f32>,
     /// Frame indices of view 1 and view 2 in a sequence, written as `view1.idx` / `view2.idx`
@@ -108,8 +103,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let q2 = args.attn_queries2.as_deref().map(|s| Queries::parse(s, "--attn-queries2")).transpose()?;
     let m1 = args.mask_keys1.as_deref().map(|s| Queries::parse(s, "--mask-keys1")).transpose()?;
     let m2 = args.mask_keys2.as_deref().map(|s| Queries::parse(s, "--mask-keys2")).transpose()?;
-    let cpu = CpuOptions { threads: args.threads, precision: args.precision, ..Default::default() };
-    let engine = super::load_engine_with(&args.model, args.backend, &cpu)?;
+    let engine = super::load_engine_with(&args.model, args.backend, &args.cpu.options())?;
     let (v1, v2) = match &args.inputs {
         Some(path) => read_inputs(path)?,
         None => {
@@ -152,11 +146,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     bar.finish_and_clear();
     let pred = pred?;
-    let extra = attention_maps(&args, &pred, patch)?;
+    let extra = engine.on_pool(|| attention_maps(&args, &pred, patch))?;
     pred.save_with(&args.out, q1.as_deref(), q2.as_deref(), Some(args.idx), extra).with_context(|| format!("writing {}", args.out.display()))?;
     eprintln!("wrote {}", args.out.display());
     if args.ply.is_some() || args.glb.is_some() {
-        let points = export::prediction_points(&pred, args.min_conf);
+        let points = export::prediction_points(&pred, args.min_conf.map_or(ConfidenceFilter::ALL, ConfidenceFilter::above));
         if let Some(path) = &args.ply {
             export::ply::write_ply(path, &points)?;
             eprintln!("wrote {} ({} points)", path.display(), points.len());

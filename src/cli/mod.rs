@@ -4,6 +4,7 @@
 
 pub mod align;
 pub mod analyze;
+pub mod args;
 pub mod attn_stats;
 pub mod bench;
 pub mod eval;

@@ -77,11 +77,13 @@ pub struct Args {
     #[arg(long, requires = "attn_dynamic")]
     pub attn_kmeans: bool,
     #[command(flatten)]
+    pub cpu: super::args::CpuArgs,
+    #[command(flatten)]
     pub align: AlignArgs,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let engine = super::load_engine(&args.model, args.backend)?;
+    let engine = super::load_engine_with(&args.model, args.backend, &args.cpu.options())?;
     if let Some(list) = &args.list {
         let items = read_list(list)?;
         let names = output_names(&items);

@@ -39,12 +39,8 @@ pub struct Args {
     /// Ground truth in our `d2viz-gt` safetensors layout instead of the Sintel files.
     #[arg(long, conflicts_with_all = ["depth2", "cam1", "cam2", "flow12", "flow21"])]
     pub gt: Option<PathBuf>,
-    /// Dynamic threshold τ, pixels.
-    #[arg(long, default_value_t = 3.0, value_parser = super::parse_threshold::<f32>)]
-    pub tau: f32,
-    /// Occlusion threshold t, pixels.
-    #[arg(long = "t", default_value_t = 1.0, value_parser = super::parse_threshold::<f32>)]
-    pub t: f32,
+    #[command(flatten)]
+    pub masks: super::args::MaskArgs,
     /// A prediction (`infer --out`) to score with L_static and L_dyn (writes losses.json).
     #[arg(long)]
     pub pred: Option<PathBuf>,
@@ -80,7 +76,7 @@ fn ground_truth(args: &Args) -> anyhow::Result<GroundTruth> {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let gt = ground_truth(&args)?;
-    let sdap = build(&gt, args.tau, args.t)?;
+    let sdap = build(&gt, args.masks.tau, args.masks.t)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     for (name, m) in [
         ("dynamic_mask_1.png", &sdap.dyn1),

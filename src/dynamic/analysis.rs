@@ -77,7 +77,7 @@ pub struct AnalyzeParams {
 
 impl Default for AnalyzeParams {
     fn default() -> Self {
-        Self { tau: 3.0, t: 1.0, conf_threshold: 3.0, subpixel_flow: true, unmatched_gap: 2.0 }
+        Self { tau: 3.0, t: 1.0, conf_threshold: crate::confidence::DEFAULT_MIN_CONF, subpixel_flow: true, unmatched_gap: 2.0 }
     }
 }
 

@@ -1,7 +1,7 @@
 //! Binary little-endian PLY of a point cloud: `x y z` (float), `red green blue` (uchar),
-//! `confidence` (float), then the columns of the cloud's kind ([`PlyPoint::EXTRA`]): `view`
-//! (uchar, 1 or 2) for a pair's [`CloudPoint`], `frame` (int) and `dynamic` (uchar) for a
-//! scene's [`crate::scene::export::ScenePoint`]. The one PLY writer of both exports.
+//! `confidence` (float), then the columns of the cloud's kind: `view` (uchar, 1 or 2) for a
+//! pair's [`CloudPoint`]s, `frame` (int) and `dynamic` (uchar) for a scene's points
+//! ([`crate::scene::export`]). The one PLY writer of both exports.
 
 use std::io::Write;
 use std::path::Path;
@@ -9,63 +9,40 @@ use std::path::Path;
 use super::CloudPoint;
 use crate::error::{Error, Result};
 
-/// A vertex of an exported cloud.
-pub trait PlyPoint {
-    /// The header's comment line: the frame the points are in and what the extra columns mean.
-    const COMMENT: &'static str;
-    /// The columns after `confidence`, `(type, name)` in file order.
-    const EXTRA: &'static [(&'static str, &'static str)];
-    fn xyz(&self) -> [f32; 3];
-    fn rgb(&self) -> [u8; 3];
-    fn confidence(&self) -> f32;
-    /// Appends the [`Self::EXTRA`] columns, little endian.
-    fn write_extra(&self, out: &mut Vec<u8>);
-}
-
-impl PlyPoint for CloudPoint {
-    const COMMENT: &'static str = "d2viz point cloud: view 1's camera frame (x right, y down, z forward)";
-    const EXTRA: &'static [(&'static str, &'static str)] = &[("uchar", "view")];
-    fn xyz(&self) -> [f32; 3] {
-        self.xyz
-    }
-    fn rgb(&self) -> [u8; 3] {
-        self.rgb
-    }
-    fn confidence(&self) -> f32 {
-        self.confidence
-    }
-    fn write_extra(&self, out: &mut Vec<u8>) {
-        out.push(self.view);
-    }
+/// A pair's points (the comment says their frame; `view` is 1 or 2).
+pub fn cloud_ply(points: &[CloudPoint]) -> Vec<u8> {
+    let rows = points.iter().map(|p| (p.xyz, p.rgb, p.confidence, [p.view]));
+    ply_bytes("d2viz point cloud: view 1's camera frame (x right, y down, z forward)", &[("uchar", "view")], rows)
 }
 
 /// The columns every cloud starts with, `(type, name)`.
 const BASE: [(&str, &str); 7] =
     [("float", "x"), ("float", "y"), ("float", "z"), ("uchar", "red"), ("uchar", "green"), ("uchar", "blue"), ("float", "confidence")];
 
-/// The PLY file's bytes.
-pub fn ply_bytes<P: PlyPoint>(points: &[P]) -> Vec<u8> {
-    let mut out = format!("ply\nformat binary_little_endian 1.0\ncomment {}\nelement vertex {}\n", P::COMMENT, points.len());
-    for (ty, name) in BASE.iter().chain(P::EXTRA) {
+/// A PLY file of `rows` (position, colour, confidence, then the `extra` columns `(type, name)`
+/// as their little-endian bytes), with `comment` in its header: the one PLY writer.
+pub fn ply_bytes<const N: usize>(comment: &str, extra: &[(&str, &str)], rows: impl ExactSizeIterator<Item = ([f32; 3], [u8; 3], f32, [u8; N])>) -> Vec<u8> {
+    let mut out = format!("ply\nformat binary_little_endian 1.0\ncomment {comment}\nelement vertex {}\n", rows.len());
+    for (ty, name) in BASE.iter().chain(extra) {
         out += &format!("property {ty} {name}\n");
     }
     out += "end_header\n";
     let mut out = out.into_bytes();
-    for p in points {
-        for v in p.xyz() {
+    for (xyz, rgb, confidence, tail) in rows {
+        for v in xyz {
             out.extend_from_slice(&v.to_le_bytes());
         }
-        out.extend_from_slice(&p.rgb());
-        out.extend_from_slice(&p.confidence().to_le_bytes());
-        p.write_extra(&mut out);
+        out.extend_from_slice(&rgb);
+        out.extend_from_slice(&confidence.to_le_bytes());
+        out.extend_from_slice(&tail);
     }
     out
 }
 
-pub fn write_ply<P: PlyPoint>(path: &Path, points: &[P]) -> Result<()> {
+pub fn write_ply(path: &Path, points: &[CloudPoint]) -> Result<()> {
     let f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
     let mut w = std::io::BufWriter::new(f);
-    w.write_all(&ply_bytes(points)).and_then(|_| w.flush()).map_err(|e| Error::io(path, e))
+    w.write_all(&cloud_ply(points)).and_then(|_| w.flush()).map_err(|e| Error::io(path, e))
 }
 
 #[cfg(test)]
@@ -78,7 +55,7 @@ mod tests {
             CloudPoint { xyz: [1.0, 2.0, 3.0], rgb: [10, 20, 30], confidence: 4.5, view: 1 },
             CloudPoint { xyz: [-1.0, 0.5, 2.0], rgb: [255, 0, 7], confidence: 1.25, view: 2 },
         ];
-        let buf = ply_bytes(&pts);
+        let buf = cloud_ply(&pts);
         let end = b"end_header\n";
         let at = buf.windows(end.len()).position(|w| w == end).unwrap() + end.len();
         let header = String::from_utf8(buf[..at].to_vec()).unwrap();

@@ -47,7 +47,7 @@ pub fn bench_render(points: usize, frames: usize) -> Result<String> {
     let bounds = Bounds { center: glam::Vec3::new(0.0, 0.0, 2.0), radius: 1.2 };
     let style = PointStyle {
         radius_px: 1.5,
-        conf_threshold: 3.0,
+        confidence: crate::confidence::ConfidenceFilter::DEFAULT,
         color_mode: ColorMode::Rgb,
         colormap: Colormap::Turbo,
         value_range: (0.0, 1.0),

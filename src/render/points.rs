@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use wgpu::util::DeviceExt;
 
 use super::colormap::Colormap;
+use crate::confidence::ConfidenceFilter;
 use super::pipeline::{self, PipelineDesc};
 
 /// One point as the shader reads it. Keep in sync with `shaders/render/points.wgsl` (`Point`).
@@ -138,7 +139,8 @@ impl ColorMode {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PointStyle {
     pub radius_px: f32,
-    pub conf_threshold: f32,
+    /// The points drawn, picked and exported.
+    pub confidence: ConfidenceFilter,
     pub color_mode: ColorMode,
     pub colormap: Colormap,
     /// The value range the colour map spans (confidence or depth).
@@ -152,7 +154,7 @@ pub struct PointStyle {
 impl PointStyle {
     /// Whether point `p` is drawn (threshold, view toggles, frame filter), as the shader decides.
     pub fn shows(&self, p: &GpuPoint) -> bool {
-        p.conf >= self.conf_threshold && self.show_view[p.view() as usize & 1] && self.frames.keeps(p)
+        self.confidence.keeps(p.conf) && self.show_view[p.view() as usize & 1] && self.frames.keeps(p)
     }
 }
 
@@ -163,7 +165,8 @@ pub struct PointUniforms {
     pub view_proj: [[f32; 4]; 4],
     pub viewport: [f32; 2],
     pub radius_px: f32,
-    pub conf_threshold: f32,
+    /// Points with `conf > conf_bound` are drawn ([`ConfidenceFilter::bound`]).
+    pub conf_bound: f32,
     pub color_mode: u32,
     pub colormap: u32,
     pub value_min: f32,
@@ -182,7 +185,7 @@ impl PointUniforms {
             view_proj: view_proj.to_cols_array_2d(),
             viewport,
             radius_px: style.radius_px * pixels_per_point,
-            conf_threshold: style.conf_threshold,
+            conf_bound: style.confidence.bound(),
             color_mode: style.color_mode.code(),
             colormap: style.colormap.index(),
             value_min: style.value_range.0,

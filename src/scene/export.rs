@@ -12,7 +12,7 @@
 //! | `monst3r/` | with `monst3r`: the MonST3R demo's layout ([`super::demo`]) |
 //! | `manifest.json` | written last: the files above, so a complete output can be recognised |
 //!
-//! Points in the clouds and the COLMAP model are the pixels with confidence above `min_conf`
+//! Points in the clouds and the COLMAP model are the pixels the confidence filter keeps
 //! (after [`super::clean::clean_confidence`] when asked) and a positive depth; the COLMAP model
 //! keeps the static ones only, at most `max_colmap_points` (evenly strided). Every file is written
 //! to a temporary name and renamed, so a reader never sees a half-written file.
@@ -26,16 +26,17 @@ use super::align::AlignedScene;
 use super::clean::clean_confidence;
 use super::colmap::{ColmapImage, ColmapModel, ColmapPoint};
 use crate::export::glb::{Node, nodes_glb};
-use crate::export::ply::{PlyPoint, ply_bytes};
+use crate::export::ply::ply_bytes;
 use super::traj::{intrinsics_text, tum_text};
 use crate::dynamic::formats::{write_mask_png, write_rgb_png};
+use crate::confidence::ConfidenceFilter;
 use crate::dynamic::{Mask, ScalarMap};
 use crate::error::{Error, Result};
 
 #[derive(Clone, Copy, Debug)]
 pub struct ExportOptions {
-    /// Points with confidence at or below this are left out of the clouds (upstream's `min_conf_thr`).
-    pub min_conf: f32,
+    /// The points of the clouds and the COLMAP model (upstream's `min_conf_thr`).
+    pub confidence: ConfidenceFilter,
     /// Run upstream's `clean_pointcloud` first.
     pub clean: bool,
     pub max_colmap_points: usize,
@@ -45,7 +46,7 @@ pub struct ExportOptions {
 
 impl Default for ExportOptions {
     fn default() -> Self {
-        Self { min_conf: 3.0, clean: false, max_colmap_points: 300_000, monst3r: false }
+        Self { confidence: ConfidenceFilter::DEFAULT, clean: false, max_colmap_points: 300_000, monst3r: false }
     }
 }
 
@@ -121,7 +122,7 @@ pub fn scene_points(scene: &AlignedScene, opts: &ExportOptions) -> Vec<ScenePoin
         for (p, x) in pts.data.iter().enumerate() {
             let c = conf[n].data[p];
             let d = scene.depth[n].data[p];
-            let keep = c > opts.min_conf && d > 0.0 && d.is_finite() && x.iter().all(|v| v.is_finite());
+            let keep = opts.confidence.keeps(c) && d > 0.0 && d.is_finite() && x.iter().all(|v| v.is_finite());
             if !keep {
                 continue;
             }
@@ -260,22 +261,14 @@ fn frustum_size(scene: &AlignedScene) -> f64 {
     d.get(d.len() / 2).map_or(0.1, |&v| v as f64 * 0.1)
 }
 
-impl PlyPoint for ScenePoint {
-    const COMMENT: &'static str = "d2viz scene: world frame (OpenCV axes); frame = frame number, dynamic = 1 for moving points";
-    const EXTRA: &'static [(&'static str, &'static str)] = &[("int", "frame"), ("uchar", "dynamic")];
-    fn xyz(&self) -> [f32; 3] {
-        self.xyz
-    }
-    fn rgb(&self) -> [u8; 3] {
-        self.rgb
-    }
-    fn confidence(&self) -> f32 {
-        self.confidence
-    }
-    fn write_extra(&self, out: &mut Vec<u8>) {
-        out.extend_from_slice(&(self.frame as i32).to_le_bytes());
-        out.push(self.dynamic as u8);
-    }
+/// `scene.ply` bytes.
+pub fn scene_ply(points: &[ScenePoint]) -> Vec<u8> {
+    let rows = points.iter().map(|p| {
+        let [f0, f1, f2, f3] = (p.frame as i32).to_le_bytes();
+        (p.xyz, p.rgb, p.confidence, [f0, f1, f2, f3, p.dynamic as u8])
+    });
+    let comment = "d2viz scene: world frame (OpenCV axes); frame = frame number, dynamic = 1 for moving points";
+    ply_bytes(comment, &[("int", "frame"), ("uchar", "dynamic")], rows)
 }
 
 /// The COLMAP model of a scene (static confident points, at most `max_points`).
@@ -326,7 +319,7 @@ pub fn write_scene(dir: &Path, scene: &AlignedScene, opts: &ExportOptions, extra
     let ks: Vec<_> = (0..scene.num_frames()).map(|n| scene.intrinsics(n)).collect();
     put("pred_intrinsics.txt", intrinsics_text(&ks).as_bytes())?;
     let points = scene_points(scene, opts);
-    put("scene.ply", &ply_bytes(&points))?;
+    put("scene.ply", &scene_ply(&points))?;
     put("scene.glb", &scene_glb(scene, &points)?)?;
     let model = colmap_model(scene, &points, opts.max_colmap_points);
     mkdir(&dir.join("colmap/images"))?;

@@ -22,21 +22,22 @@ use super::pairs::PairSet;
 use super::params::{FOCAL_BREAK, Layout, Params, field};
 use super::similarity::{Similarity, quat_xyzw, signed_log1p, transform_f32, umeyama};
 use crate::dynamic::camera::{Intrinsics, PnpParams, correspondences, focal_weiszfeld, pnp_ransac};
+use crate::confidence::ConfidenceFilter;
 use crate::dynamic::{Mask, PointMap, ScalarMap};
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct InitOptions {
     /// Known focal of every image (pixels).
     pub focal: Option<f64>,
-    /// Pixels with `im_conf` above this take part in PnP.
-    pub min_conf_thr: f32,
+    /// The pixels of `im_conf` that take part in PnP.
+    pub confidence: ConfidenceFilter,
     /// RANSAC iterations of PnP (upstream's `niter_PnP`).
     pub pnp_iterations: usize,
 }
 
 impl Default for InitOptions {
     fn default() -> Self {
-        Self { focal: None, min_conf_thr: 3.0, pnp_iterations: 10 }
+        Self { focal: None, confidence: ConfidenceFilter::DEFAULT, pnp_iterations: 10 }
     }
 }
 
@@ -195,7 +196,7 @@ pub fn spanning_tree(pairs: &PairSet, exclude: Option<&[Mask]>, opts: &InitOptio
                 return p;
             }
             let keep: Vec<bool> =
-                im_conf[f].data.iter().enumerate().map(|(k, &c)| c > opts.min_conf_thr && !ex(f).is_some_and(|m| m.data[k])).collect();
+                im_conf[f].data.iter().enumerate().map(|(k, &c)| opts.confidence.keeps(c) && !ex(f).is_some_and(|m| m.data[k])).collect();
             match pnp_pose(&pts3d[f], &keep, focals[f], opts.pnp_iterations) {
                 Some((focal, pose)) => {
                     focals[f] = Some(focal);
