@@ -21,7 +21,7 @@ pub mod export;
 #[doc(hidden)]
 pub mod fuzz;
 pub mod model;
-pub mod nn;
+pub mod knn;
 pub mod parity;
 pub mod prediction;
 pub mod preprocess;

@@ -7,7 +7,7 @@ use d2viz::dynamic::camera::{
 use d2viz::dynamic::flow::{flow_arrows, flow_to_rgb, pointmap_flow};
 use d2viz::dynamic::map::{FlowMap, Map, PointMap};
 use d2viz::dynamic::masks::{camera_flow, fb_error, occlusion_mask};
-use d2viz::nn::{PointIndex, reciprocal_matches};
+use d2viz::knn::{PointIndex, reciprocal_matches};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
 
 /// Small deterministic generator for test data.

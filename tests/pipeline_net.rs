@@ -134,12 +134,8 @@ fn the_pipeline_keeps_every_pair_of_the_network_and_aligns_on_its_pool() {
     let engine = Engine::from_network(Box::new(net), "fake");
     let mut opts = ReconstructOptions { graph: SceneGraph::OneRef { reference: 0 }, size: Some(224), ..Default::default() };
     opts.align.optim.niter = 30;
-    let threads_seen = Mutex::new(Vec::new());
-    let report = |p: &Progress| {
-        if matches!(p.stage, Stage::Dynamic | Stage::Align) {
-            threads_seen.lock().expect("seen").push((p.stage.clone(), rayon::current_num_threads()));
-        }
-    };
+    let probe = PoolProbe::default();
+    let report = |p: &Progress| probe.report(p);
     let ctl = Control { progress: &report, cancel: None, partial: None };
     let r = reconstruct(&engine, &paths, &opts, &ctl, |_, _, _| Ok(())).expect("reconstruct");
 
@@ -158,13 +154,11 @@ fn the_pipeline_keeps_every_pair_of_the_network_and_aligns_on_its_pool() {
             assert_eq!(*p.points.pts1.get(u, v), point(p.i, p.i, u, v, (h, w)), "pair {:?} view 1 at ({u}, {v})", (p.i, p.j));
             assert_eq!(*p.points.pts2.get(u, v), point(p.j, p.i, u, v, (h, w)), "pair {:?} view 2 at ({u}, {v})", (p.i, p.j));
         }
-        let conf = 1.0 + (RAW_CONF as f64).exp() as f32;
-        assert!(p.points.conf1.data.iter().all(|&c| (c - conf).abs() < 1e-6));
+        // The post-processing's own arithmetic: f64, rounded once.
+        let conf = (1.0 + (RAW_CONF as f64).exp()) as f32;
+        assert!(p.points.conf1.data.iter().chain(&p.points.conf2.data).all(|&c| c == conf));
     }
-
-    let seen = threads_seen.into_inner().expect("seen");
-    assert!(seen.iter().any(|(s, _)| *s == Stage::Dynamic) && seen.iter().any(|(s, _)| *s == Stage::Align), "{seen:?}");
-    assert!(seen.iter().all(|&(_, t)| t == threads), "the analysis and alignment ran off the network's pool: {seen:?}");
+    probe.check(&[Stage::Dynamic, Stage::Align], threads, "the fake network's run");
 }
 
 /// `--threads N` holds beyond the network: a sequence's dynamic analysis and alignment run on
@@ -177,24 +171,38 @@ fn reconstruct_and_align_run_on_the_pool_of_their_threads() {
     let paths = write_frames(&PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("pipeline_net_cpu"), 3);
     let mut opts = ReconstructOptions { size: Some(224), ..Default::default() };
     opts.align.optim.niter = 10;
-    let seen = Mutex::new(Vec::new());
-    let report = |p: &Progress| {
-        if matches!(p.stage, Stage::Dynamic | Stage::Align) {
-            seen.lock().expect("seen").push((p.stage.clone(), rayon::current_num_threads()));
-        }
-    };
+    let probe = PoolProbe::default();
+    let report = |p: &Progress| probe.report(p);
     let ctl = Control { progress: &report, cancel: None, partial: None };
     let r = reconstruct(&cpu_engine(threads), &paths, &opts, &ctl, |_, _, _| Ok(())).expect("reconstruct");
-    let from_pipeline = std::mem::take(&mut *seen.lock().expect("seen"));
-    assert!(from_pipeline.iter().any(|(s, _)| *s == Stage::Dynamic) && from_pipeline.iter().any(|(s, _)| *s == Stage::Align), "{from_pipeline:?}");
-    assert!(from_pipeline.iter().all(|&(_, t)| t == threads), "reconstruct left the engine's {threads} threads: {from_pipeline:?}");
+    probe.check(&[Stage::Dynamic, Stage::Align], threads, "reconstruct on a cpu engine");
 
     let set = d2viz::scene::PairSet::new(r.scene.frames.clone(), r.pairs[..r.graph_pairs].to_vec()).expect("pairs");
     let align = d2viz::cli::args::ThreadArgs { threads: Some(threads) };
     align.install(|| align_sequence(set, r.graph_pairs, &opts, &ctl)).expect("pool").expect("align");
-    let from_align = seen.into_inner().expect("seen");
-    assert!(from_align.iter().any(|(s, _)| *s == Stage::Align), "{from_align:?}");
-    assert!(from_align.iter().all(|&(_, t)| t == threads), "align left its {threads} threads: {from_align:?}");
+    probe.check(&[Stage::Align], threads, "align");
+}
+
+/// `rayon::current_num_threads()` at each progress report of the analysis and the alignment:
+/// inside a pool's work it is that pool's size.
+#[derive(Default)]
+struct PoolProbe(Mutex<Vec<(Stage, usize)>>);
+
+impl PoolProbe {
+    fn report(&self, p: &Progress) {
+        if matches!(p.stage, Stage::Dynamic | Stage::Align) {
+            self.0.lock().expect("probe").push((p.stage.clone(), rayon::current_num_threads()));
+        }
+    }
+
+    /// The reports since the last check: each of `stages` reported, every one on `threads` threads.
+    fn check(&self, stages: &[Stage], threads: usize, what: &str) {
+        let seen = std::mem::take(&mut *self.0.lock().expect("probe"));
+        for s in stages {
+            assert!(seen.iter().any(|(t, _)| t == s), "{what}: no {s:?} report in {seen:?}");
+        }
+        assert!(seen.iter().all(|&(_, t)| t == threads), "{what} ran off its pool of {threads} threads: {seen:?}");
+    }
 }
 
 fn cpu_engine(threads: usize) -> Engine {

@@ -8,7 +8,7 @@
 use super::runner::Memo;
 use super::query::{LayerSel, attention_row, HeadSel, num_layers};
 use super::scene::Scene;
-use crate::nn::{linspace_indices, reciprocal_matches};
+use crate::knn::{linspace_indices, reciprocal_matches};
 use crate::prediction::Direction;
 
 /// A match: a pixel of view 1 and one of view 2 (network resolution).

@@ -77,11 +77,6 @@ pub fn show_view(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
     }
 }
 
-/// `d2viz bench --render`: the 3D view's frame time at `points` points.
-pub fn bench_render(points: usize, frames: usize) -> anyhow::Result<String> {
-    Ok(crate::render::bench::bench_render(points, frames)?)
-}
-
 /// Open the window: `d2viz [--model CKPT] [--model-b CKPT] [IMG1 IMG2]`.
 pub fn run_native(model: Option<String>, model_b: Option<String>, images: Vec<PathBuf>) -> anyhow::Result<()> {
     let options = eframe::NativeOptions {

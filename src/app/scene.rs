@@ -8,7 +8,7 @@ use std::sync::Arc;
 use super::worker::ModelKey;
 use crate::dynamic::formats::GtFile;
 use crate::error::{Error, Result};
-use crate::nn::PointIndex;
+use crate::knn::PointIndex;
 use crate::prediction::Prediction;
 use crate::render::camera::Bounds;
 use crate::render::colormap::quantile_range;

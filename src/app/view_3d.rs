@@ -18,8 +18,7 @@ use crate::render::scene3d::{Frame3d, Scene3dCallback, Versioned};
 
 pub const BACKGROUND: [f32; 3] = [0.07, 0.07, 0.09];
 
-/// Point budget while the camera moves (the full cloud is drawn once it stops).
-pub const MOVING_POINTS: usize = 100_000;
+pub use crate::render::points::MOVING_POINTS;
 
 /// This view's entry in the table of views ([`super::views`]).
 pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "3d", title: "3D", uses_analysis: true, sequence: false, show };

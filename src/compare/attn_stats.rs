@@ -7,7 +7,7 @@
 //!   coordinates, [`crate::dynamic::map`]); its true correspondence is that pixel plus the
 //!   ground-truth flow there. Tokens whose flow is unknown, whose correspondence falls outside
 //!   the key image, or that the truth marks occluded are left out; of the rest, `n` are taken
-//!   evenly spread ([`crate::nn::linspace_indices`]; `n = 0` takes all).
+//!   evenly spread ([`crate::knn::linspace_indices`]; `n = 0` takes all).
 //! * A hit: the centre of the argmax key token, `(c·p + (p−1)/2, r·p + (p−1)/2)`, is within `r`
 //!   pixels of the correspondence. The default `r` is one patch, the distance within which the
 //!   nearest token centre always lies (at most `p/√2`), so perfect attention scores 1.
@@ -70,7 +70,7 @@ pub fn query_samples(
     if n == 0 || n >= all.len() {
         return Ok(all);
     }
-    Ok(crate::nn::linspace_indices(all.len(), n).into_iter().map(|k| all[k]).collect())
+    Ok(crate::knn::linspace_indices(all.len(), n).into_iter().map(|k| all[k]).collect())
 }
 
 /// Hit rates and entropies per (layer, head), with the head and layer means (module doc).

@@ -14,7 +14,7 @@
 //! saturation = magnitude / max magnitude, over-range vectors darkened to 75 %, unknown = black.
 
 use super::map::{FlowMap, Map, PointMap, ScalarMap, is_finite2, is_finite3};
-use crate::nn::PointIndex;
+use crate::knn::PointIndex;
 
 /// The matches of every query pixel in a target pointmap (see [`pointmap_matches`]).
 #[derive(Clone, Debug)]

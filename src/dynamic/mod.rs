@@ -24,7 +24,7 @@
 //!   arrive as `Prediction::dyn_logit1/2` and are shown as σ(logit) ([`analysis::Geometry::dyn_prob1`]).
 //!
 //! # Where things are
-//! * [`nn`]: nearest neighbours in 3D (k-d tree), reciprocal matches.
+//! * [`crate::knn`]: nearest neighbours in 3D (k-d tree), reciprocal matches.
 //! * [`camera`]: intrinsics, Weiszfeld focal, PnP-RANSAC.
 //! * [`flow`]: pointmap flow (nearest neighbours), flow colour wheel and arrows.
 //! * [`masks`]: camera-induced flow, dynamic mask, forward–backward occlusion mask, one-order

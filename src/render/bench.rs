@@ -10,9 +10,8 @@ use std::time::Instant;
 use super::camera::{Bounds, OrbitCamera};
 use super::colormap::Colormap;
 use super::lines::GpuSegment;
-use super::points::{ColorMode, GpuPoint, PointStyle};
+use super::points::{ColorMode, GpuPoint, MOVING_POINTS, PointStyle};
 use super::scene3d::{Frame3d, Scene3dRenderer, Versioned, COLOR_FORMAT};
-use crate::app::view_3d::MOVING_POINTS;
 use crate::error::{Error, Result};
 
 /// A device for offscreen rendering (no display needed).

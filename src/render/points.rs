@@ -60,6 +60,10 @@ impl GpuPoint {
     }
 }
 
+/// Point budget of the 3D views while the camera moves (every k-th point, [`PointStyle::stride`];
+/// the full cloud is drawn once it stops).
+pub const MOVING_POINTS: usize = 100_000;
+
 /// [`GpuPoint::flags`]: a dynamic point.
 pub const FLAG_DYNAMIC: u32 = 1;
 
