@@ -24,6 +24,8 @@ pub struct Args {
     /// Only the checkpoints whose name contains this (e.g. `.pth`).
     #[arg(long)]
     pub models: Option<String>,
+    #[command(flatten)]
+    pub cpu: super::args::CpuArgs,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -42,7 +44,7 @@ fn run_all(args: &Args, cache: &Path) -> anyhow::Result<()> {
             for model in case.models.iter().filter(|m| args.models.as_ref().is_none_or(|f| m.contains(f.as_str()))) {
                 let path = manifest.model_path(model, cache)?;
                 let start = Instant::now();
-                let engine = Engine::load(&path.to_string_lossy(), args.backend).with_context(|| format!("loading {model}"))?;
+                let engine = Engine::load_with(&path.to_string_lossy(), args.backend, &args.cpu.options()).with_context(|| format!("loading {model}"))?;
                 let check = manifest.check(case, &engine).with_context(|| format!("{} with {model}", case.fixture))?;
                 let worst = check.worst.as_ref().map_or(String::new(), |(n, w)| format!(", closest {n} at {:.0}% of its tolerance", 100.0 * w));
                 let status = if check.passed() { "ok  " } else { "FAIL" };
