@@ -199,13 +199,13 @@ fn stats(args: &Args) -> anyhow::Result<()> {
     if args.flow && args.model.is_none() {
         bail!("--flow needs the q/k of a run: give --model CKPT IMG1 IMG2 (an --pred file keeps only some rows)");
     }
-    let scene = scene(&args)?;
+    let scene = scene(args)?;
     let radius = args.radius.unwrap_or(scene.patch as f32);
     let mut dirs = Vec::new();
     // A direction without a usable query (no attention rows that way, or none with a known
     // correspondence) is noted; it is an error only when no direction is usable.
     let mut notes = Vec::new();
-    for (dir, flow, occluded) in truth(&args, scene.sizes)? {
+    for (dir, flow, occluded) in truth(args, scene.sizes)? {
         let what = || format!("direction {}", dir.tag());
         let samples = samples_of(&scene, dir, &flow, &occluded, args.queries).with_context(what)?;
         if samples.is_empty() {
@@ -217,7 +217,7 @@ fn stats(args: &Args) -> anyhow::Result<()> {
         eprintln!("{}: {} queries, best hit rate {:.3}", dir.tag(), s.queries, s.hit_rate.iter().copied().fold(0.0, f32::max));
         let mut json = direction_json(dir, &s);
         if args.flow {
-            json["flow"] = flow_json(&args, &scene, dir, &flow, &occluded).with_context(|| format!("attention flow, direction {}", dir.tag()))?;
+            json["flow"] = flow_json(args, &scene, dir, &flow, &occluded).with_context(|| format!("attention flow, direction {}", dir.tag()))?;
         }
         dirs.push(json);
     }
