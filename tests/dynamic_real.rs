@@ -79,10 +79,42 @@ fn occlusion_from_noisy_pointmaps_matches_the_true_occlusion() {
     let m = g.masks(3.0, 1.0);
     let (o1, o2) = (m.occ1.as_ref().unwrap().iou(&scene.occlusion(4, 3)).unwrap(), m.occ2.as_ref().unwrap().iou(&scene.occlusion(3, 4)).unwrap());
     eprintln!("occlusion IoU view 1 {o1:.3}, view 2 {o2:.3}");
-    // Measured 0.70 and 0.60 (0.04 and 0.08 from the forward–backward check alone at t = 1 px
-    // before this analysis was made scale- and noise-aware); the target is 0.7 in both.
-    // These bounds guard what is reached, not the target.
-    assert!(o1 >= 0.68 && o2 >= 0.58, "occlusion IoU view 1 {o1}, view 2 {o2}");
+    // The target. Measured 0.79 and 0.76; 0.70 and 0.60 before view 2 was registered
+    // onto view 1 (the generator's 0.4° placement error moved every outline by ~1.7 px), 0.04
+    // and 0.08 from the forward–backward check alone at t = 1 px.
+    assert!(o1 >= 0.7 && o2 >= 0.7, "occlusion IoU view 1 {o1}, view 2 {o2}");
+}
+
+#[test]
+fn each_run_is_registered_onto_its_view_1() {
+    // The generator turns view 2 of every pass by 0.4° about camera 1 (`pose_error_deg`); the
+    // registration undoes it (and only it: exact predictions get the identity).
+    let (_, f, r) = busy_pair();
+    let g = Geometry::new(&f, Some(&r), &AnalyzeParams::default()).unwrap();
+    for (name, reg) in [("forward", g.registration), ("reverse", g.registration_rev.unwrap())] {
+        let deg = reg.rotation.angle().to_degrees();
+        assert!((deg - 0.4).abs() < 0.05, "{name} run: registration turns by {deg}°, the error was 0.4°");
+    }
+    let scene = generate(&SceneSpec::busy(8, 256, 192, 12.0));
+    let (f, r) = pair_of(&scene, 3, 4, &Imperfections::none());
+    let g = Geometry::new(&f, Some(&r), &AnalyzeParams::default()).unwrap();
+    assert!(g.registration.rotation.angle().to_degrees() < 1e-4 && g.registration.translation.vector.norm() < 1e-5, "{:?}", g.registration);
+}
+
+#[test]
+fn a_slow_mover_covering_a_fifth_of_the_view_does_not_turn_the_pose() {
+    // Exact predictions of frames 0 and 3 at 2 px/frame: the movers cover 22 % of view 2 and sit
+    // 6–7 px from where the true pose projects them, within RANSAC's 5 px for part of them. The
+    // maximum-count model was the compromise, 1.66° off; the trimmed refinement finds the truth.
+    let scene = generate(&SceneSpec::busy(8, 128, 96, 2.0));
+    let (f, r) = pair_of(&scene, 0, 3, &Imperfections::none());
+    let g = Geometry::new(&f, Some(&r), &AnalyzeParams::default()).unwrap();
+    let truth = scene.cam_to_world[0].inverse() * scene.cam_to_world[3];
+    let err = (truth.inverse() * g.t_21).rotation.angle().to_degrees();
+    assert!(err < 0.01, "T_21 off by {err}°");
+    let m = g.masks(3.0, 1.0);
+    let iou = iou_judged(&m.dyn2, &scene.dynamic[3], &[&scene.occlusion(0, 3), &g.unmatched2]);
+    assert!(iou >= 0.9, "dynamic IoU of view 2: {iou}");
 }
 
 use d2viz::scene::align::{AlignOptions, Aligner};
@@ -97,15 +129,19 @@ fn align(pairs: &PairSet, masks: Option<Vec<Mask>>) -> d2viz::scene::align::Alig
 
 #[test]
 fn sequence_masks_use_every_pair_and_find_each_moving_object() {
-    // 8 frames at 128×96 of the three spheres, at speeds each graph's widest pairs see well above
-    // the noise floor.
+    // 8 frames at 128×96 of the three spheres, from the slowest speed each graph finds (nominal
+    // `busy` speeds; the movers' image speeds, within 5 % of them, are printed). Slower than
+    // this, no pair's displacement clears 3× its flow noise (~0.2 px median after registration):
+    // measured, consecutive pairs at 1 px/frame 0.28–0.80, complete at 0.5 px/frame 0.78–0.97.
+    // Consecutive pairs at 10 px/frame reach 0.75 in the first frame, judged by one pair only.
     let swin = |size| SceneGraph::SlidingWindow { size, cyclic: false };
     let mut failed = Vec::new();
-    for (graph, speeds) in [(swin(1), &[12.0][..]), (swin(3), &[6.0, 10.0][..]), (SceneGraph::Complete, &[6.0, 10.0][..])] {
+    for (graph, speeds) in [(swin(1), &[2.0, 4.0][..]), (swin(3), &[1.0, 10.0][..]), (SceneGraph::Complete, &[1.0, 10.0][..])] {
         for &speed in speeds {
             let scene = generate(&SceneSpec::busy(8, 128, 96, speed));
+            eprintln!("movers at {:.2?} px/frame in the images", scene.mover_speeds_px());
             let pairs = scene.predict(&graph.pairs(8).unwrap(), &Imperfections::default());
-            let (masks, notes) = d2viz::scene::dynamic::dynamic_masks(&pairs, &Default::default());
+            let (masks, notes) = d2viz::scene::dynamic::dynamic_masks(&pairs, &d2viz::scene::dynamic::sequence_params());
             assert!(notes.is_empty(), "{notes:?}");
             let ious: Vec<f64> = masks.iter().zip(&scene.dynamic).map(|(m, t)| m.iou(t).unwrap()).collect();
             eprintln!("{graph} at {speed} px/frame: {ious:.2?}");
@@ -121,7 +157,7 @@ fn sequence_masks_use_every_pair_and_find_each_moving_object() {
 fn a_still_scene_aligns_as_well_with_the_dynamic_path_as_without() {
     let scene = generate(&SceneSpec::still(5, 128, 96));
     let pairs = scene.predict(&SceneGraph::Complete.pairs(5).unwrap(), &Imperfections::default());
-    let (masks, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &Default::default());
+    let (masks, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &d2viz::scene::dynamic::sequence_params());
     let marked = masks.iter().map(Mask::count).sum::<usize>() as f64 / masks.iter().map(Mask::len).sum::<usize>() as f64;
     let (dynamic, still) = (scene.errors(&align(&pairs, Some(masks))), scene.errors(&align(&pairs, None)));
     eprintln!("marked {:.2} %\ndefault:  {dynamic}\n--static: {still}", 100.0 * marked);
@@ -137,7 +173,7 @@ fn a_moving_scene_keeps_its_trajectory_with_the_dynamic_path() {
     // The large sphere crossing the room, which bends the trajectory when left in the loss.
     let scene = generate(&SceneSpec::moving(6, 128, 96));
     let pairs = scene.predict(&SceneGraph::Complete.pairs(6).unwrap(), &Imperfections::default());
-    let (masks, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &Default::default());
+    let (masks, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &d2viz::scene::dynamic::sequence_params());
     let ious: Vec<f64> = masks.iter().zip(&scene.dynamic).map(|(m, t)| m.iou(t).unwrap()).collect();
     let (dynamic, still) = (scene.errors(&align(&pairs, Some(masks))), scene.errors(&align(&pairs, None)));
     eprintln!("IoU {ious:.2?}\ndefault:  {dynamic}\n--static: {still}");

@@ -130,7 +130,7 @@ fn the_pipelines_masks_keep_the_trajectory() {
     // and 64×48 is too coarse for them. Takes ~5 s in the dev profile.
     let truth = generate(&SceneSpec::moving(5, 128, 96));
     let pairs = truth.predict(&SceneGraph::Complete.pairs(5).unwrap(), &Imperfections::default());
-    let (masks, notes) = d2viz::scene::dynamic::dynamic_masks(&pairs, &Default::default());
+    let (masks, notes) = d2viz::scene::dynamic::dynamic_masks(&pairs, &d2viz::scene::dynamic::sequence_params());
     assert!(notes.is_empty(), "{notes:?}");
     for (t, (m, tm)) in masks.iter().zip(&truth.dynamic).enumerate() {
         let hit = m.data.iter().zip(&tm.data).filter(|(a, b)| **a && **b).count();

@@ -41,7 +41,7 @@ pub struct AlignArgs {
     /// The scene is known to be still: skip the dynamic analysis.
     #[arg(long = "static")]
     pub still: bool,
-    /// The consecutive-pair analysis behind the dynamic masks.
+    /// The pair analyses behind the dynamic masks (every pair of the graph).
     #[command(flatten)]
     pub analysis: AnalysisArgs,
     /// Points with confidence at or below this are left out of the clouds and the COLMAP model.
@@ -86,7 +86,7 @@ impl AlignArgs {
             optimize_pp: self.optimize_pp,
             ..Default::default()
         };
-        let analysis = self.analysis.params();
+        let analysis = self.analysis.sequence_params();
         let export = ExportOptions { confidence: ConfidenceFilter::above(self.min_conf), clean: self.clean, max_colmap_points: self.colmap_points, monst3r: self.layout == Layout::Monst3r };
         Ok((ReconstructOptions { still: self.still, analysis, align, ..Default::default() }, export))
     }

@@ -43,9 +43,10 @@ impl CpuArgs {
 /// The dynamic analysis' thresholds τ and t.
 #[derive(clap::Args, Debug, Clone)]
 pub struct MaskArgs {
-    /// Dynamic threshold τ on ‖f_cam − f‖, pixels.
-    #[arg(long, default_value_t = AnalyzeParams::default().tau, value_parser = super::parse_threshold::<f32>)]
-    pub tau: f32,
+    /// Dynamic threshold τ on ‖f_cam − f‖, pixels (default: 3 for a pair, 1 for the masks of a
+    /// sequence, whose vote over pairs keeps the noise out); each pair raises it to 3× its own flow noise.
+    #[arg(long, value_parser = super::parse_threshold::<f32>)]
+    pub tau: Option<f32>,
     /// Occlusion threshold t on the forward–backward error, pixels.
     #[arg(long = "t", default_value_t = AnalyzeParams::default().t, value_parser = super::parse_threshold::<f32>)]
     pub t: f32,
@@ -68,8 +69,21 @@ pub struct AnalysisArgs {
     pub pnp: PnpConfArgs,
 }
 
+impl MaskArgs {
+    /// τ of a pair's analysis.
+    pub fn tau(&self) -> f32 {
+        self.tau.unwrap_or(AnalyzeParams::default().tau)
+    }
+}
+
 impl AnalysisArgs {
+    /// A pair's analysis.
     pub fn params(&self) -> AnalyzeParams {
-        AnalyzeParams { tau: self.masks.tau, t: self.masks.t, conf_threshold: self.pnp.conf_threshold, ..Default::default() }
+        AnalyzeParams { tau: self.masks.tau(), t: self.masks.t, conf_threshold: self.pnp.conf_threshold, ..Default::default() }
+    }
+
+    /// The pair analyses behind a sequence's masks.
+    pub fn sequence_params(&self) -> AnalyzeParams {
+        AnalyzeParams { tau: self.masks.tau.unwrap_or(crate::scene::dynamic::SEQUENCE_TAU), ..self.params() }
     }
 }

@@ -76,7 +76,7 @@ fn ground_truth(args: &Args) -> anyhow::Result<GroundTruth> {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let gt = ground_truth(&args)?;
-    let sdap = build(&gt, args.masks.tau, args.masks.t)?;
+    let sdap = build(&gt, args.masks.tau(), args.masks.t)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     for (name, m) in [
         ("dynamic_mask_1.png", &sdap.dyn1),

@@ -6,13 +6,17 @@
 //! nearest neighbours, camera-induced flows and the per-pixel dynamic and forward–backward errors.
 //! [`Geometry::masks`] then thresholds those errors with τ and t, cheaply enough for sliders.
 //!
+//! * Registration first: each run's view-2 points are moved by the rigid motion that puts them on
+//!   its view-1 surfaces ([`super::register`]; [`Geometry::registration`]), so a network's error in
+//!   placing view 2 neither doubles the flows' noise nor shifts the occlusion outlines.
 //! * focal1 from `X^{1,1}`. With the reverse run, focal2 from its own `X^{2,2}`; otherwise view 2
 //!   shares focal1 (at its own principal point `(W2/2, H2/2)`). Each run's quantities use that
 //!   run's own focal for both cameras (the forward PnP and view 2's camera flow focal1, the
 //!   reverse run's pose and flows focal2): a network's focal error differs from pass to pass, and
 //!   mixing two passes' focals in one projection leaves a radial flow error of (ε₁ − ε₂)·r, pixels
 //!   at the image edges. Upstream's PairViewer runs PnP with each view's own focal instead.
-//! * PnP: view-2 pixels whose confidence exceeds `conf_threshold` (with the reverse run, the larger
+//! * PnP: RANSAC as upstream's, then refined on the tight inliers ([`super::camera::tighten_pose`]:
+//!   slow movers inside RANSAC's 5 px would turn the pose). View-2 pixels whose confidence exceeds `conf_threshold` (with the reverse run, the larger
 //!   of `conf2` and the reverse `conf1`, as upstream's per-image max over edges). Fewer than 5
 //!   such pixels or no model → identity pose, 0 inliers (upstream's failure behaviour), `pnp_ok` false.
 //! * D1 = z of `X^{1,1}`; D2 = z of `X^{2,2}` from the reverse run brought to the forward run's
@@ -46,11 +50,12 @@
 //!   dynamic mask; they are left out with both orders too.
 //! * Flows are refined to sub-pixel matches unless `subpixel_flow` is off (see [`super::flow`]).
 
-use nalgebra::{Isometry3, Point3};
+use nalgebra::Isometry3;
 
-use super::camera::{Intrinsics, PnpParams, correspondences, focal_weiszfeld, pnp_ransac};
+use super::camera::{Intrinsics, PnpParams, correspondences, focal_weiszfeld, pnp_ransac, tighten_pose};
 use super::map::{FlowMap, Map, Mask, PointMap, ScalarMap, is_finite2};
 use super::flow::pointmap_matches;
+use super::register::register_onto;
 use super::masks::{camera_flow, denoise_rays, dynamic_error, fb_error, match_gap, point_spacing, threshold, unmatched_mask, unseen_mask};
 use crate::error::{Error, Result};
 use crate::prediction::Prediction;
@@ -146,6 +151,11 @@ pub struct Geometry {
     pub reverse_scale: Option<f64>,
     pub k1: Intrinsics,
     pub k2: Intrinsics,
+    /// The rigid motion that put the forward run's view-2 points on its view-1 surfaces
+    /// ([`super::register`]); everything below uses the moved points.
+    pub registration: Isometry3<f64>,
+    /// The same for the reverse run (its view-1 points onto its view-2 surfaces).
+    pub registration_rev: Option<Isometry3<f64>>,
     /// View-2 camera → view-1 camera (pointmap units).
     pub t_21: Isometry3<f64>,
     /// Whether PnP found a pose (else `t_21` is the identity).
@@ -320,13 +330,6 @@ pub fn analyze(forward: &Prediction, reverse: Option<&Prediction>, params: &Anal
     Ok(Analysis { geometry, masks })
 }
 
-fn transform_map(points: &PointMap, pose: &Isometry3<f64>) -> PointMap {
-    points.map(|p| {
-        let q = pose.transform_point(&Point3::new(p[0] as f64, p[1] as f64, p[2] as f64));
-        [q.x as f32, q.y as f32, q.z as f32]
-    })
-}
-
 /// Median of `forward / reverse` depth of the same view-2 pixels over PnP inliers confident in the
 /// reverse run (all confident pixels when PnP found none); `None` without such a pixel.
 fn reverse_scale(forward: &ScalarMap, reverse: &ScalarMap, inliers: &Mask, reverse_conf: &ScalarMap, conf_threshold: f32) -> Option<f64> {
@@ -387,8 +390,22 @@ impl Geometry {
         let conf_view1 = higher(&fwd.conf1, rev.map(|r| &r.conf2));
         let conf_view2 = higher(&fwd.conf2, rev.map(|r| &r.conf1));
         let keep: Vec<bool> = conf_view2.data.iter().map(|&c| c > conf_threshold).collect();
-        let (world, pixels, idx) = correspondences(&fwd.pts2, Some(&keep));
-        let pnp = pnp_ransac(&world, &pixels, &k2_fwd, &PnpParams::default());
+        let conf1: Vec<bool> = conf_view1.data.iter().map(|&c| c > conf_threshold).collect();
+        // Each run's view 2 put on its view 1's surfaces ([`super::register`]).
+        let f1 = denoise_rays(&fwd.pts1);
+        let registration = register_onto(&denoise_rays(&fwd.pts2), &f1, &keep);
+        let pts2 = fwd.pts2.transformed(&registration);
+        let rev_points = rev.map(|r| {
+            let r1 = denoise_rays(&r.pts1);
+            let reg = register_onto(&denoise_rays(&r.pts2), &r1, &conf1);
+            (r1, r.pts2.transformed(&reg), reg)
+        });
+        let (world, pixels, idx) = correspondences(&pts2, Some(&keep));
+        let pnp_params = PnpParams::default();
+        let tightened = |world: &[_], pixels: &[_], k: &Intrinsics| {
+            pnp_ransac(world, pixels, k, &pnp_params).map(|r| tighten_pose(world, pixels, k, &r, pnp_params.reprojection_error))
+        };
+        let pnp = tightened(&world, &pixels, &k2_fwd);
         let mut inliers2 = Map::filled(size2.0, size2.1, false);
         let (t_21, pnp_ok, pnp_inliers) = match &pnp {
             Some(r) => {
@@ -402,7 +419,7 @@ impl Geometry {
         let t_12 = t_21.inverse();
 
         let depth1 = fwd.pts1.z();
-        let forward_depth2 = transform_map(&fwd.pts2, &t_12).z();
+        let forward_depth2 = pts2.transformed(&t_12).z();
         let (depth2, reverse_scale) = match rev {
             Some(r) => {
                 let s = reverse_scale(&forward_depth2, &r.pts1.z(), &inliers2, &r.conf1, conf_threshold);
@@ -410,8 +427,8 @@ impl Geometry {
             }
             None => (forward_depth2, None),
         };
-        let (f1, f2) = (denoise_rays(&fwd.pts1), denoise_rays(&fwd.pts2));
-        let r12 = rev.map(|r| (denoise_rays(&r.pts1), denoise_rays(&r.pts2)));
+        let f2 = denoise_rays(&pts2);
+        let r12 = rev_points.as_ref().map(|(r1, r2, _)| (r1.clone(), denoise_rays(r2)));
         let matches_21 = pointmap_matches(&f2, &f1, params.subpixel_flow);
         let matches_12 = r12.as_ref().map(|(r1, r2)| pointmap_matches(r2, r1, params.subpixel_flow));
         let gap2 = match_gap(&matches_21, &point_spacing(&f1));
@@ -429,13 +446,12 @@ impl Geometry {
         let flow_21 = matches_21.flow;
         let cam_flow_21 = camera_flow(&depth2, &k2_fwd, &k1, &t_21);
         let cam_flow_12 = camera_flow(&depth1, &k1, &k2_fwd, &t_12);
-        let conf1: Vec<bool> = conf_view1.data.iter().map(|&c| c > conf_threshold).collect();
         // The reverse flow moved into the forward run's relative pose (module doc).
         let mut inliers1: Option<Mask> = None;
-        let flow_12 = match (rev, matches_12) {
-            (Some(r), Some(m)) => {
-                let (world, pixels, idx) = correspondences(&r.pts2, Some(&conf1));
-                Some(match pnp_ransac(&world, &pixels, &k1_rev, &PnpParams::default()) {
+        let flow_12 = match (&rev_points, matches_12) {
+            (Some((_, r_pts2, _)), Some(m)) => {
+                let (world, pixels, idx) = correspondences(r_pts2, Some(&conf1));
+                Some(match tightened(&world, &pixels, &k1_rev) {
                     Some(p) => {
                         let mut inl = Map::filled(size1.0, size1.1, false);
                         for (&i, &v) in idx.iter().zip(&p.inliers) {
@@ -483,6 +499,8 @@ impl Geometry {
             focal1,
             focal2,
             reverse_scale,
+            registration,
+            registration_rev: rev_points.as_ref().map(|p| p.2),
             k1,
             k2,
             t_21,

@@ -169,6 +169,43 @@ pub fn pnp_ransac(world: &[Vector3<f64>], pixels: &[Vector2<f64>], k: &Intrinsic
     Some(PnpResult { world_to_cam: refined, inliers, num_inliers })
 }
 
+/// Most rounds of [`tighten_pose`].
+pub const TIGHTEN_ROUNDS: usize = 10;
+
+/// `result` refined by least trimmed squares: up to [`TIGHTEN_ROUNDS`] times, the pose is refined
+/// on the half of all correspondences that it reprojects best (FAST-LTS's C-steps, each of which
+/// lowers the sum over the best half), then the inliers are re-counted at `threshold` pixels.
+/// RANSAC's maximum-count criterion at upstream's 5 px prefers a compromise when a mover of a few
+/// pixels covers a fifth of the view: on exact predictions it turned the pose by 1.7° to keep the
+/// mover's points within 5 px. The best-reprojected half is the static scene wherever it is the
+/// majority, and C-steps walk from the compromise to it.
+pub fn tighten_pose(world: &[Vector3<f64>], pixels: &[Vector2<f64>], k: &Intrinsics, result: &PnpResult, threshold: f64) -> PnpResult {
+    let n = world.len().min(pixels.len());
+    let half = n / 2;
+    let mut pose = result.world_to_cam;
+    let mut kept: Vec<usize> = Vec::new();
+    if half >= SAMPLE {
+        for _ in 0..TIGHTEN_ROUNDS {
+            let errors: Vec<f64> = (0..n).map(|i| reprojection_sq(&world[i], &pixels[i], k, &pose)).collect();
+            let mut order: Vec<usize> = (0..n).collect();
+            order.select_nth_unstable_by(half, |&a, &b| errors[a].total_cmp(&errors[b]));
+            let mut best: Vec<usize> = order[..half].to_vec();
+            best.sort_unstable();
+            if best == kept {
+                break;
+            }
+            let w: Vec<_> = best.iter().map(|&i| world[i]).collect();
+            let p: Vec<_> = best.iter().map(|&i| pixels[i]).collect();
+            pose = refine_pose(&w, &p, k, &pose, 30);
+            kept = best;
+        }
+    }
+    let thr_sq = threshold * threshold;
+    let inliers: Vec<bool> = (0..n).map(|i| reprojection_sq(&world[i], &pixels[i], k, &pose) <= thr_sq).collect();
+    let num_inliers = inliers.iter().filter(|&&b| b).count();
+    PnpResult { world_to_cam: pose, inliers, num_inliers }
+}
+
 /// OpenCV's `RANSACUpdateNumIters`: iterations needed to draw one all-inlier sample with
 /// probability `confidence` given the outlier ratio, never more than `max_iters`.
 fn update_iterations(confidence: f64, outlier_ratio: f64, max_iters: usize) -> usize {

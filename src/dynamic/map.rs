@@ -116,6 +116,14 @@ impl PointMap {
     pub fn z(&self) -> ScalarMap {
         self.map(|p| p[2])
     }
+
+    /// Every point moved by `pose` (non-finite points stay non-finite).
+    pub fn transformed(&self, pose: &nalgebra::Isometry3<f64>) -> PointMap {
+        self.map(|p| {
+            let q = pose.transform_point(&nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+            [q.x as f32, q.y as f32, q.z as f32]
+        })
+    }
 }
 
 impl ScalarMap {

@@ -29,6 +29,7 @@
 //! * [`flow`]: pointmap flow (nearest neighbours), flow colour wheel and arrows.
 //! * [`masks`]: camera-induced flow, dynamic mask, forward–backward occlusion mask, one-order
 //!   unmatched mask.
+//! * [`register`]: rigid registration of a run's view-2 points onto its view-1 points.
 //! * [`analysis`]: the entry point for a prediction ([`analyze`]), split into an expensive
 //!   [`analysis::Geometry`] (NN search, PnP) and cheap thresholding ([`analysis::Geometry::masks`]).
 //! * [`sdap`]: SDAP targets from ground truth, the paper's losses.
@@ -44,6 +45,7 @@ pub mod formats;
 pub mod map;
 pub mod masks;
 pub mod metrics;
+pub mod register;
 pub mod resample;
 pub mod sdap;
 pub mod synthetic;

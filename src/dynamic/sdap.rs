@@ -103,13 +103,6 @@ fn unproject_map(depth: &ScalarMap, k: &Intrinsics) -> PointMap {
     })
 }
 
-fn transform_map(points: &PointMap, pose: &Isometry3<f64>) -> PointMap {
-    points.map(|p| {
-        let q = pose.transform_point(&Point3::new(p[0] as f64, p[1] as f64, p[2] as f64));
-        [q.x as f32, q.y as f32, q.z as f32]
-    })
-}
-
 /// The SDAP target of a view in the other view's frame: static pixels from `static_in_other`,
 /// dynamic ones from `other_own` sampled at `p + flow(p)`, dynamic ∧ occluded = NaN.
 fn aligned_target(static_in_other: &PointMap, other_own: &PointMap, flow: &FlowMap, dynm: &Mask, occ: &Mask) -> PointMap {
@@ -186,8 +179,8 @@ pub fn build(gt: &GroundTruth, tau: f32, t: f32) -> Result<Sdap> {
     let flow12 = gt.flow12.clone();
     let pts3d_1 = unproject_map(&gt.depth1, &gt.k1);
     let pts3d_2 = unproject_map(&gt.depth2, &gt.k2);
-    let static_2_in_1 = transform_map(&pts3d_2, &t_21);
-    let static_1_in_2 = transform_map(&pts3d_1, &t_12);
+    let static_2_in_1 = pts3d_2.transformed(&t_21);
+    let static_1_in_2 = pts3d_1.transformed(&t_12);
     let dyn1 = dynamic_mask(&camera_flow(&gt.depth1, &gt.k1, &gt.k2, &t_12), &flow12, tau)?;
     let dyn2 = dynamic_mask(&camera_flow(&gt.depth2, &gt.k2, &gt.k1, &t_21), &flow21, tau)?;
     let occ1 = occlusion_mask(&flow12, &flow21, t);

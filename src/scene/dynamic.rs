@@ -10,10 +10,16 @@
 //!   thresholds are the analysis's: τ raised to the pair's own noise ([`crate::dynamic::analysis::Noise`]).
 //! * A pixel counts in a pair only where that pair can judge it: its flow and camera flow are
 //!   known, it is matched, and (with both orders) not occluded.
-//! * A frame's pixel is dynamic when the pairs that judge it say so with at least half of their
+//! * Each pair's threshold is the analysis's τ raised to 3× the pair's own flow noise. In a
+//!   sequence τ is [`SEQUENCE_TAU`] = 1 px, a third of a single pair's 3 px: the vote below, not
+//!   the threshold, keeps the noise out, and a slow object is only found where a pair's
+//!   displacement clears the threshold.
+//! * A frame's pixel is dynamic when the pairs that judge it say so with more than half of their
 //!   weight, each pair weighted by its frame gap |a − b| (wider pairs see more of the motion, and
-//!   are more often right about it). With consecutive pairs only, each frame has two equal voters
-//!   and one is enough: the union over its neighbours.
+//!   are more often right about it). With consecutive pairs only, an inner frame's two neighbours
+//!   must both say so unless only one can judge the pixel: one pass's outliers and edge
+//!   mismatches stay out (with "at least half" a still 8-frame sequence had 4.6 % marked at
+//!   τ = 1 px, with "more than half" 1.1 %).
 //! * Pixels that a dynamic-mask head (when the checkpoint has one) puts above ½ in any pair are
 //!   dynamic too.
 //!
@@ -25,6 +31,14 @@ use std::collections::BTreeSet;
 use super::pairs::PairSet;
 use crate::dynamic::Mask;
 use crate::dynamic::analysis::{AnalyzeParams, Geometry};
+
+/// τ of the sequence masks, pixels (module doc).
+pub const SEQUENCE_TAU: f32 = 1.0;
+
+/// The analysis settings of the sequence masks: a pair's defaults with τ = [`SEQUENCE_TAU`].
+pub fn sequence_params() -> AnalyzeParams {
+    AnalyzeParams { tau: SEQUENCE_TAU, ..AnalyzeParams::default() }
+}
 
 /// The masks and a note per pair the analysis could not use.
 pub fn dynamic_masks(pairs: &PairSet, params: &AnalyzeParams) -> (Vec<Mask>, Vec<String>) {
@@ -75,7 +89,7 @@ pub fn dynamic_masks(pairs: &PairSet, params: &AnalyzeParams) -> (Vec<Mask>, Vec
         .map(|(n, f)| Mask {
             width: f.width,
             height: f.height,
-            data: votes[n].iter().zip(&weight[n]).map(|(&v, &w)| w > 0.0 && 2.0 * v >= w).collect(),
+            data: votes[n].iter().zip(&weight[n]).map(|(&v, &w)| w > 0.0 && 2.0 * v > w).collect(),
         })
         .collect();
     for p in &pairs.pairs {

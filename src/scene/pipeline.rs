@@ -107,7 +107,7 @@ impl Default for ReconstructOptions {
             size: None,
             encode_batch: 4,
             still: false,
-            analysis: AnalyzeParams::default(),
+            analysis: super::dynamic::sequence_params(),
             align: AlignOptions::default(),
             keep_attention: false,
         }

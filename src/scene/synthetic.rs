@@ -351,6 +351,28 @@ impl SyntheticScene {
         }
     }
 
+    /// Each mover's mean image speed, pixels per frame: its centre's displacement between
+    /// consecutive frames as the later frame's camera sees it. `busy`'s `speed_px` is nominal
+    /// (world speed from a depth along z); this is what the images show.
+    pub fn mover_speeds_px(&self) -> Vec<f64> {
+        let k = Intrinsics::upstream(self.spec.focal, self.spec.width, self.spec.height);
+        let n = self.num_frames();
+        (0..self.spec.movers.len())
+            .map(|m| {
+                let centre = |t: usize| World { spec: &self.spec }.mover_centre(m, t);
+                let steps: Vec<f64> = (1..n)
+                    .filter_map(|t| {
+                        let to_t = self.cam_to_world[t].inverse();
+                        let a = k.project(&to_t.transform_point(&Point3::from(centre(t - 1))).coords)?;
+                        let b = k.project(&to_t.transform_point(&Point3::from(centre(t))).coords)?;
+                        Some((b - a).norm())
+                    })
+                    .collect();
+                steps.iter().sum::<f64>() / steps.len().max(1) as f64
+            })
+            .collect()
+    }
+
     /// The true occlusion of view 2 of the pair (i, j): frame j's pixels whose surface point, at
     /// frame i's time, projects outside frame i or lies behind frame i's surface there by more
     /// than 1 % (hidden by a nearer surface). What the forward–backward check should find.
