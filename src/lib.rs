@@ -20,6 +20,7 @@ pub mod export;
 #[doc(hidden)]
 pub mod fuzz;
 pub mod model;
+pub mod pair;
 pub mod nn;
 pub mod parity;
 pub mod prediction;

@@ -5,7 +5,7 @@ mod app_common;
 
 use app_common::{PATCH, SIZE1, SIZE2, target_cell};
 use d2viz::app::headless::{Canvas, harness};
-use d2viz::app::query::{HeadSel, LayerSel};
+use d2viz::pair::query::{HeadSel, LayerSel};
 use d2viz::app::state::{AppState, Settings, View2d};
 use d2viz::app::widgets::{pair_layout, screen_of};
 use d2viz::prediction::Direction;

@@ -17,7 +17,7 @@ use app_common::fake::{FakeLoader, Script};
 use d2viz::app::dialogs::Dialogs;
 use d2viz::app::headless::{app_harness, settle};
 use d2viz::app::layout::{Bounds, Layout, MIN_TILE, SIDE_DEFAULT, SIDE_MAX, Size, Tile, initial_window_size};
-use d2viz::app::scene::{RunInfo, Scene};
+use d2viz::pair::{RunInfo, PairModel};
 use d2viz::app::shell::{D2vizApp, Session};
 use d2viz::app::state::{AppState, Settings};
 use d2viz::app::worker::Worker;
@@ -67,7 +67,7 @@ fn app(sequence: bool) -> D2vizApp {
     let ran = state.doc.scene().unwrap().clone();
     assert_eq!(ran.info.source, LONG_CHECKPOINT);
     let info = RunInfo { timings: Vec::new(), ..ran.info.clone() };
-    state.set_scene(Arc::new(Scene::new((*ran.pred).clone(), info, ran.patch).unwrap()));
+    state.set_scene(Arc::new(PairModel::new((*ran.pred).clone(), info, ran.patch).unwrap()));
     if sequence {
         state.set_sequence(seq_common::sequence());
         state.wait_pair();

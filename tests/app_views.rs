@@ -4,7 +4,7 @@
 mod app_common;
 
 use d2viz::app::headless::{Canvas, harness};
-use d2viz::app::query::{HeadSel, LayerSel};
+use d2viz::pair::query::{HeadSel, LayerSel};
 use d2viz::app::state::{AppState, Overlay, Settings, ViewKind};
 use d2viz::render::points::ColorMode;
 
@@ -99,7 +99,7 @@ fn view_3d_dynamic_mask_and_frusta() {
 
 #[test]
 fn view_pair_with_dynamic_mask_overlay() {
-    let mut s = app_common::synthetic_state(Settings { overlay: Overlay::Dynamic(d2viz::app::dynamic::MaskKind::Dynamic), overlay_opacity: 0.5, ..Settings::default() });
+    let mut s = app_common::synthetic_state(Settings { overlay: Overlay::Dynamic(d2viz::dynamic::pair_analysis::MaskKind::Dynamic), overlay_opacity: 0.5, ..Settings::default() });
     s.pin(0, 90, 100);
     snap_sized(s, d2viz::app::view_pair::VIEW, "view_pair_dynamic", SIZE);
 }
@@ -109,7 +109,8 @@ fn view_pair_with_dynamic_mask_overlay() {
 /// derived mask. The head's logits here are made up: +4 on the true moving sphere, −4 elsewhere.
 #[test]
 fn a_dynamic_head_is_shown_beside_the_derived_mask() {
-    use d2viz::app::dynamic::{DynamicResult, HEAD_COLOR, MaskKind, ground_truth_predictions};
+    use d2viz::app::widgets::HEAD_COLOR;
+    use d2viz::dynamic::pair_analysis::{DynamicResult, MaskKind, ground_truth_predictions};
     use d2viz::app::view_dynamic::{Column, columns, layout};
     let gt_path = app_common::synthetic_gt_path();
     let (mut fwd, rev, file) = ground_truth_predictions(&gt_path).unwrap();
@@ -119,7 +120,7 @@ fn a_dynamic_head_is_shown_beside_the_derived_mask() {
     let (dyn1, dyn2) = (file.dyn1.clone().unwrap(), file.dyn2.clone().unwrap());
     fwd.dyn_logit1 = Some(logits(&dyn1));
     fwd.dyn_logit2 = Some(logits(&dyn2));
-    let scene = d2viz::app::scene::Scene::new(fwd, Default::default(), app_common::PATCH).unwrap();
+    let scene = d2viz::pair::PairModel::new(fwd, Default::default(), app_common::PATCH).unwrap();
     let result = DynamicResult::compute(&scene, Some(&rev), Some((gt_path.as_path(), &file)), &Default::default()).unwrap();
     let mut st = AppState { settings: Settings { color_mode: ColorMode::Mask, ..Settings::default() }, ..Default::default() };
     st.set_scene(std::sync::Arc::new(scene));

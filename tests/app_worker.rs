@@ -12,7 +12,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use app_common::fake::{Event, FakeLoader, Script};
 use d2viz::app::runner::{CancelToken, Runner, Slot};
 use d2viz::app::sniff::{FileKind, classify, safetensors_names};
-use d2viz::app::worker::{Job, ModelKey, Outcome, Reply, Worker};
+use d2viz::app::worker::{Job, Outcome, Reply, Worker};
+use d2viz::pair::ModelKey;
 use d2viz::engine::BackendChoice;
 
 fn repo(p: &str) -> PathBuf {
@@ -181,7 +182,7 @@ fn garbage_files_are_errors_and_the_worker_goes_on() {
     assert_eq!(s.sizes, [(512, 384), (512, 384)]);
     // The fixture has attention rows for 32 query tokens: the query snaps to one of them.
     let rows = &s.pred.attn_rows[&d2viz::prediction::Direction::OneToTwo];
-    let t = d2viz::app::query::available_token(&s, d2viz::prediction::Direction::OneToTwo, 0).unwrap();
+    let t = d2viz::pair::query::available_token(&s, d2viz::prediction::Direction::OneToTwo, 0).unwrap();
     assert!(rows.query_idx.contains(&t));
 }
 

@@ -7,7 +7,8 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use d2viz::app::worker::{Job, ModelKey, Outcome, Worker};
+use d2viz::app::worker::{Job, Outcome, Worker};
+use d2viz::pair::ModelKey;
 use d2viz::engine::BackendChoice;
 use egui_kittest::kittest::Queryable;
 

@@ -257,7 +257,7 @@ fn sequence_exports_from_the_app() {
 /// picker too, and the sequence views work.
 #[test]
 fn a_sequence_without_pairs_says_so_in_the_pair_views() {
-    let data = d2viz::app::sequence::SequenceData::new(seq_common::aligned(), Vec::new(), "no pairs".into()).unwrap();
+    let data = d2viz::scene::sequence_data::SequenceData::new(seq_common::aligned(), Vec::new(), "no pairs".into()).unwrap();
     let mut st = AppState::default();
     st.set_sequence(std::sync::Arc::new(data));
     assert!(st.doc.scene().is_none() && st.doc.sequence().is_some());

@@ -25,7 +25,7 @@ use d2viz::prediction::Prediction;
 use d2viz::scene::pairs::{PairPrediction, PairSet};
 use d2viz::scene::pipeline::{Control, Partial, Progress, ReconstructOptions, Reconstruction, Stage, align_sequence, planned_pairs};
 use d2viz::scene::synthetic::Imperfections;
-use d2viz::app::sequence::PairStatus;
+use d2viz::scene::sequence_data::PairStatus;
 use seq_common::FRAMES;
 
 /// A network whose "inference" is the synthetic scene's predictions, published as they come
@@ -297,7 +297,7 @@ fn a_reconstruct_folder_opens_with_its_kept_pairs() {
     poll_until(&mut s, &mut st, "the opened scene", |_, st| st.doc.sequence().is_some());
     let seq = st.doc.sequence().unwrap();
     assert_eq!(seq.data.pairs.len(), 3);
-    assert!(seq.data.pairs.iter().all(|p| matches!(p.source, d2viz::app::sequence::PairSource::File(_))));
+    assert!(seq.data.pairs.iter().all(|p| matches!(p.source, d2viz::scene::sequence_data::PairSource::File(_))));
     assert_eq!(seq.data.scene.frames.iter().map(|f| f.name.as_str()).collect::<Vec<_>>(), data.scene.frames.iter().map(|f| f.name.as_str()).collect::<Vec<_>>());
     st.select_pair_blocking(2);
     let scene = st.doc.scene().unwrap();
@@ -308,7 +308,7 @@ fn a_reconstruct_folder_opens_with_its_kept_pairs() {
     // A folder without a scene and without images is no sequence; the error names it.
     let empty = tmp.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
-    let e = d2viz::app::sequence::SequenceData::open_dir(&empty).err().unwrap().to_string();
+    let e = d2viz::scene::sequence_data::SequenceData::open_dir(&empty).err().unwrap().to_string();
     assert!(e.contains("empty") && e.contains("scene.safetensors"), "{e}");
 }
 
@@ -367,19 +367,19 @@ fn a_pair_without_attention_is_run_again_on_demand() {
     let mut s = Session::with_parts(&Default::default(), None, worker, dialogs);
     let mut st = seq_common::state(0);
     st.select_pair_blocking(2);
-    assert_eq!(d2viz::app::query::num_layers(&st.doc.scene().unwrap().pred), 0, "a run keeps no q/k");
+    assert_eq!(d2viz::pair::query::num_layers(&st.doc.scene().unwrap().pred), 0, "a run keeps no q/k");
     s.pair_attention(&st);
     assert!(s.messages.has_errors(), "no checkpoint chosen: an error, no job");
     s.messages.clear();
     s.model = Some("synthetic".into());
     s.pair_attention(&st);
-    poll_until(&mut s, &mut st, "the pair's attention", |_, st| st.doc.scene().is_some_and(|sc| d2viz::app::query::num_layers(&sc.pred) == 1));
+    poll_until(&mut s, &mut st, "the pair's attention", |_, st| st.doc.scene().is_some_and(|sc| d2viz::pair::query::num_layers(&sc.pred) == 1));
     let data = st.doc.sequence().unwrap().data.clone();
     let scene = st.doc.scene().unwrap().clone();
     assert_eq!(scene.rgb[0][..], data.scene.frames[data.pairs[2].i].rgb[..], "the network saw the pair's frames");
     // Away and back: the pair keeps its attention.
     st.select_pair_blocking(0);
-    assert_eq!(d2viz::app::query::num_layers(&st.doc.scene().unwrap().pred), 0);
+    assert_eq!(d2viz::pair::query::num_layers(&st.doc.scene().unwrap().pred), 0);
     st.select_pair_blocking(2);
     assert!(std::sync::Arc::ptr_eq(st.doc.scene().unwrap(), &scene));
 }

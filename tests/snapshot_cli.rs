@@ -196,7 +196,7 @@ fn agreement(png: &image::RgbaImage, img: Rect, truth: &d2viz::dynamic::map::Mas
 /// same predictions give the same pictures.
 #[test]
 fn snapshot_of_a_synthetic_pair_marks_the_moving_sphere() {
-    use d2viz::app::dynamic::{DYNAMIC_COLOR, OCCLUSION_COLOR};
+    use d2viz::app::widgets::{DYNAMIC_COLOR, OCCLUSION_COLOR};
     let tmp = tempfile::Builder::new().prefix("d2viz-snapshot-dynamic-").tempdir().unwrap();
     let out = tmp.path().to_path_buf();
     let gt_path = repo(SYNTHETIC);
@@ -263,7 +263,7 @@ fn snapshot_of_a_synthetic_pair_marks_the_moving_sphere() {
     assert!(red > 2000 && orange > 200 && blue > 200, "3d.png: {red} red, {orange} orange, {blue} blue pixels");
 
     // The same predictions as `infer` files.
-    let (fwd, rev, _) = d2viz::app::dynamic::ground_truth_predictions(&gt_path).unwrap();
+    let (fwd, rev, _) = d2viz::dynamic::pair_analysis::ground_truth_predictions(&gt_path).unwrap();
     let (fp, rp) = (out.join("fwd.safetensors"), out.join("rev.safetensors"));
     fwd.save(&fp, None, None).unwrap();
     rev.save(&rp, None, None).unwrap();
@@ -278,7 +278,7 @@ fn snapshot_of_a_synthetic_pair_marks_the_moving_sphere() {
 /// alone instead of the sphere and the disocclusions.
 #[test]
 fn one_order_shows_unmatched_pixels_and_keeps_them_out_of_the_dynamic_mask() {
-    use d2viz::app::dynamic::{DYNAMIC_COLOR, UNMATCHED_COLOR};
+    use d2viz::app::widgets::{DYNAMIC_COLOR, UNMATCHED_COLOR};
     let tmp = tempfile::Builder::new().prefix("d2viz-snapshot-one-order-").tempdir().unwrap();
     let out = tmp.path().to_path_buf();
     let gt_path = repo(SYNTHETIC);

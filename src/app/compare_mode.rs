@@ -6,14 +6,15 @@
 //! correspondences and textures swapped in; everything the user sets stays shared), each half
 //! in its own id scope. Hovering or clicking either half moves the one query, so both halves
 //! follow it. The 3D view instead shows both clouds in A's frame — B's mapped by the similarity
-//! fitted on confident points ([`super::compare::ModelB`]) — either beside each other (two
+//! fitted on confident points ([`crate::compare::model_b::ModelB`]) — either beside each other (two
 //! viewports, one camera; the query picks in A's) or overlaid in one viewport, A in
 //! [`A_COLOR`] and B in [`B_COLOR`]. The comparison views (differences, figure, diagnostics)
 //! draw both models themselves and are not wrapped.
 
 use egui::{Color32, Rect, Sense, UiBuilder, pos2, vec2};
 
-use super::compare::{A_COLOR, B_COLOR, Layout3d, model_name};
+use super::compare::{A_COLOR, B_COLOR, Layout3d};
+use crate::compare::model_b::model_name;
 use super::state::{AppState, ViewKind};
 use super::widgets::{self, CORR_COLOR, QUERY_COLOR};
 use crate::render::camera::project;
@@ -132,7 +133,7 @@ fn b_viewport(ui: &mut egui::Ui, state: &mut AppState) {
     {
         let s = glam::DMat4::from_cols_slice(fit.sim.matrix().as_slice()).as_mat4();
         for f in &d.result.frusta {
-            let f = super::scene::Frustum { cam_to_world: s * f.cam_to_world, ..*f };
+            let f = crate::pair::Frustum { cam_to_world: s * f.cam_to_world, ..*f };
             super::view_3d::frustum_segments(&f, a.bounds.radius * 0.25 / fit.sim.scale as f32, &mut segments);
         }
     }

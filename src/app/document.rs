@@ -1,6 +1,6 @@
 //! What is open in the app: the document the views show.
 //!
-//! A document is one pair — a [`Scene`] with its dynamic analysis — or a sequence: the aligned
+//! A document is one pair — a [`PairModel`] with its dynamic analysis — or a sequence: the aligned
 //! scene with its frames and the pairs of its graph, the current frame, the playback, and the
 //! pair the pair picker selected. The pair views (3D, pair, attention, maps, correspondences,
 //! dynamic, flow) read only [`Document::pair`], "the selected pair", so they work unchanged on
@@ -10,14 +10,14 @@
 
 use std::sync::Arc;
 
-use super::dynamic::DynamicState;
-use super::scene::Scene;
-use super::sequence::SequenceData;
+use crate::dynamic::pair_analysis::DynamicState;
+use crate::pair::PairModel;
+use crate::scene::sequence_data::SequenceData;
 use crate::render::camera::OrbitCamera;
 
 /// One pair and what the app derived from it.
 pub struct PairDoc {
-    pub scene: Arc<Scene>,
+    pub scene: Arc<PairModel>,
     /// The dynamic analysis, once it is ready.
     pub dynamic: Option<DynamicState>,
     /// Why there is no analysis to show yet (running, failed, cancelled).
@@ -69,7 +69,7 @@ pub struct SequenceDoc {
     pub query: Option<[usize; 3]>,
     /// The pair last run again with its attention, by pair index (one only: a ViT-L pair's q/k
     /// take about 150 MB).
-    pub with_attention: std::collections::HashMap<usize, Arc<Scene>>,
+    pub with_attention: std::collections::HashMap<usize, Arc<PairModel>>,
 }
 
 impl SequenceDoc {
@@ -182,7 +182,7 @@ impl Document {
     }
 
     /// The selected pair's scene.
-    pub fn scene(&self) -> Option<&Arc<Scene>> {
+    pub fn scene(&self) -> Option<&Arc<PairModel>> {
         self.pair().map(|p| &p.scene)
     }
 

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use super::dialogs::{DialogRequest, Pick, Purpose};
-use super::scene::Scene;
+use crate::pair::PairModel;
 use super::state::{AppState, ViewKind};
 use crate::export::{self, maps::Map};
 
@@ -32,7 +32,7 @@ impl ExportKind {
 }
 
 /// Depth and confidence of both views, named `depth1 conf1 depth2 conf2`.
-pub fn scene_maps(scene: &Scene) -> Vec<(String, usize, usize, Vec<f32>)> {
+pub fn scene_maps(scene: &PairModel) -> Vec<(String, usize, usize, Vec<f32>)> {
     export::maps::prediction_maps(&scene.pred)
 }
 

@@ -6,8 +6,8 @@
 //! many matches as there are are drawn (`np.linspace` would repeat indices beyond that).
 
 use super::runner::Memo;
-use super::query::{LayerSel, attention_row, HeadSel, num_layers};
-use super::scene::Scene;
+use crate::pair::query::{LayerSel, attention_row, HeadSel, num_layers};
+use crate::pair::PairModel;
 use crate::nn::{linspace_indices, reciprocal_matches};
 use crate::prediction::Direction;
 
@@ -36,7 +36,7 @@ pub struct MatchSet {
     pub attention: Vec<Match>,
 }
 
-pub fn reciprocal(scene: &Scene, threshold: f32, count: usize) -> (Vec<Match>, usize) {
+pub fn reciprocal(scene: &PairModel, threshold: f32, count: usize) -> (Vec<Match>, usize) {
     let mut pix = [Vec::new(), Vec::new()];
     let mut pts = [Vec::new(), Vec::new()];
     for (v, (p, q)) in pix.iter_mut().zip(pts.iter_mut()).enumerate() {
@@ -55,7 +55,7 @@ pub fn reciprocal(scene: &Scene, threshold: f32, count: usize) -> (Vec<Match>, u
     (picked.map(|(i, j)| Match { a: pix[0][i], b: pix[1][j] }).collect(), all.len())
 }
 
-pub fn attention_argmax(scene: &Scene, threshold: f32, count: usize, layer: LayerSel) -> Vec<Match> {
+pub fn attention_argmax(scene: &PairModel, threshold: f32, count: usize, layer: LayerSel) -> Vec<Match> {
     let pred = &scene.pred;
     let n_layers = num_layers(pred);
     if n_layers == 0 {
@@ -96,7 +96,7 @@ pub fn attention_argmax(scene: &Scene, threshold: f32, count: usize, layer: Laye
         .collect()
 }
 
-pub fn compute(scene: &Scene, key: MatchKey) -> MatchSet {
+pub fn compute(scene: &PairModel, key: MatchKey) -> MatchSet {
     let (nn, nn_total) = reciprocal(scene, key.threshold, key.count);
     MatchSet { key, nn, nn_total, attention: attention_argmax(scene, key.threshold, key.count, key.layer) }
 }

@@ -24,14 +24,15 @@ use egui::{Key, KeyboardShortcut, Modifiers};
 use serde::{Deserialize, Serialize};
 
 use super::dialogs::{DialogRequest, Dialogs, Finished, Pick, Purpose};
-use super::dynamic::{AnalysisKey, AnalysisOutcome, analyse};
+use crate::dynamic::pair_analysis::{AnalysisKey, AnalysisOutcome, analyse};
 use super::export_menu::ExportKind;
 use super::layout::{Layout, MIN_TILE, SIDE_DEFAULT, STATUS_MAX, Size, Tile, initial_window_size, side_range, split_range};
 use super::messages::Messages;
 use super::runner::{CancelToken, Slot};
 use super::sniff::{FileKind, IMAGE_EXTS, classify};
 use super::state::{AppState, Settings, ViewKind};
-use super::worker::{EngineInfo, Job, JobId, ModelKey, Outcome, Worker};
+use super::worker::{EngineInfo, Job, JobId, Outcome, Worker};
+use crate::pair::ModelKey;
 use crate::dynamic::analysis::AnalyzeParams;
 use crate::engine::{BackendChoice, Progress};
 use crate::prediction::Prediction;
@@ -314,7 +315,7 @@ impl Session {
             return;
         };
         let Some((seq, pair)) = state.doc.sequence().and_then(|s| Some((s.data.clone(), s.selected?))) else { return };
-        self.submit_scene_job(Job::PairAttention { model, seq: super::sequence::SeqRef(seq), pair });
+        self.submit_scene_job(Job::PairAttention { model, seq: crate::scene::sequence_data::SeqRef(seq), pair });
     }
 
     /// A `d2viz reconstruct --out` folder (with its kept pairs).

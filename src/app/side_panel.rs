@@ -5,9 +5,9 @@
 //! they compare with the ground truth when the pair has it. Every control here changes only
 //! what is drawn, never the network's result (only "both orders" asks for the reverse run).
 
-use super::query::{HeadSel, LayerSel, num_heads, num_layers};
+use crate::pair::query::{HeadSel, LayerSel, num_heads, num_layers};
 use super::shell::Session;
-use super::dynamic::{DynamicState, MaskKind, rotation_angle_axis};
+use crate::dynamic::pair_analysis::{DynamicState, MaskKind, rotation_angle_axis};
 use super::state::{AppState, MatchSource, Overlay};
 use crate::engine::BackendChoice;
 use crate::render::colormap::Colormap;

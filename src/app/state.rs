@@ -11,12 +11,12 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use super::document::{Document, PairDoc, SequenceDoc};
-use super::dynamic::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, MaskKind};
+use crate::dynamic::pair_analysis::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, MaskKind};
 use super::matches::{MatchKey, MatchMemo};
 use super::runner::{Memo, Runner};
-use super::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
-use super::scene::{DEFAULT_CONF_THRESHOLD, Frustum, Scene};
-use super::sequence::SequenceData;
+use crate::pair::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
+use crate::pair::{DEFAULT_CONF_THRESHOLD, Frustum, PairModel};
+use crate::scene::sequence_data::SequenceData;
 use crate::render::camera::OrbitCamera;
 use crate::render::colormap::Colormap;
 use crate::render::lines::GpuSegment;
@@ -178,7 +178,7 @@ pub struct AppState {
 }
 
 /// A sequence's pair as the pair views take it, or why it could not be built.
-pub type PairScene = std::result::Result<Arc<Scene>, String>;
+pub type PairScene = std::result::Result<Arc<PairModel>, String>;
 
 impl Default for AppState {
     fn default() -> Self {
@@ -207,14 +207,14 @@ impl Default for AppState {
 pub type Segments3dKey = (u64, Option<usize>, MatchSource, bool, usize, u64);
 
 impl AppState {
-    pub fn with_scene(scene: Scene, settings: Settings) -> Self {
+    pub fn with_scene(scene: PairModel, settings: Settings) -> Self {
         let mut s = Self { settings, ..Self::default() };
         s.set_scene(Arc::new(scene));
         s
     }
 
     /// Show a new result: the camera is fitted, the query kept if it still fits the images.
-    pub fn set_scene(&mut self, scene: Arc<Scene>) {
+    pub fn set_scene(&mut self, scene: Arc<PairModel>) {
         self.prepare_pair(&scene);
         self.pair_scenes.clear();
         self.doc = Document::Pair(Box::new(PairDoc { scene, dynamic: None, dynamic_note: None }));
@@ -222,7 +222,7 @@ impl AppState {
     }
 
     /// Camera, query and selections for a pair about to be shown.
-    fn prepare_pair(&mut self, scene: &Arc<Scene>) {
+    fn prepare_pair(&mut self, scene: &Arc<PairModel>) {
         let keep_camera = self.doc.scene().is_some_and(|old| old.sizes == scene.sizes && old.bounds == scene.bounds);
         if !keep_camera {
             self.camera = OrbitCamera::looking_at(scene.bounds, 0.0, 0.0, 1.0);
@@ -234,12 +234,12 @@ impl AppState {
             self.query = None;
         }
         if let LayerSel::Layer(l) = self.settings.layer
-            && l >= super::query::num_layers(&scene.pred)
+            && l >= crate::pair::query::num_layers(&scene.pred)
         {
             self.settings.layer = LayerSel::Mean;
         }
         if let HeadSel::Head(h) = self.settings.head
-            && h >= super::query::num_heads(&scene.pred)
+            && h >= crate::pair::query::num_heads(&scene.pred)
         {
             self.settings.head = HeadSel::Mean;
         }
@@ -358,7 +358,7 @@ impl AppState {
     }
 
     /// Show `scene` as the sequence's selected pair.
-    fn show_pair(&mut self, scene: Arc<Scene>) {
+    fn show_pair(&mut self, scene: Arc<PairModel>) {
         self.prepare_pair(&scene);
         if let Some(seq) = self.doc.sequence_mut() {
             seq.pair = Some(PairDoc { scene, dynamic: None, dynamic_note: None });
@@ -369,7 +369,7 @@ impl AppState {
 
     /// Pair `pair` of sequence `seq` run again with its attention: kept for the sequence, and
     /// shown when it is still the selected pair (false otherwise).
-    pub fn set_pair_attention(&mut self, seq: u64, pair: usize, scene: Arc<Scene>) -> bool {
+    pub fn set_pair_attention(&mut self, seq: u64, pair: usize, scene: Arc<PairModel>) -> bool {
         let Some(doc) = self.doc.sequence_mut().filter(|s| s.data.cloud.generation == seq) else { return false };
         doc.with_attention.clear();
         doc.with_attention.insert(pair, scene.clone());

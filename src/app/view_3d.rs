@@ -69,7 +69,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             (Some(d), false) => format!("red: dynamic (derived, τ {:.2} px){}", d.masks.tau, if d.masks.dyn1.is_none() { " · view 1 unknown (one order)" } else { "" }),
             (None, false) => "no dynamic mask yet".to_string(),
         };
-        widgets::swatch(&painter, rect.left_bottom() + egui::vec2(8.0, -20.0), super::dynamic::DYNAMIC_COLOR, &label, Color32::from_gray(220));
+        widgets::swatch(&painter, rect.left_bottom() + egui::vec2(8.0, -20.0), crate::app::widgets::DYNAMIC_COLOR, &label, Color32::from_gray(220));
     }
     if state.settings.show_frusta {
         let size = [rect.width(), rect.height()];
@@ -188,7 +188,7 @@ fn segments_3d(state: &mut AppState) -> Arc<Versioned<Vec<GpuSegment>>> {
 }
 
 /// A camera's frustum as segments, `depth` deep (in the units of its `cam_to_world`'s target).
-pub fn frustum_segments(f: &super::scene::Frustum, depth: f32, out: &mut Vec<GpuSegment>) {
+pub fn frustum_segments(f: &crate::pair::Frustum, depth: f32, out: &mut Vec<GpuSegment>) {
     let c = frustum_color(f.view);
     let color = [c.r(), c.g(), c.b(), 255];
     let (w, h) = (f.width as f32, f.height as f32);
@@ -205,14 +205,14 @@ pub fn frustum_segments(f: &super::scene::Frustum, depth: f32, out: &mut Vec<Gpu
 }
 
 /// Hovering a point of `scene` in a 3D viewport makes it the query, a click pins it.
-pub(super) fn pick(ui: &egui::Ui, response: &egui::Response, rect: egui::Rect, scene: &super::scene::Scene, view_proj: &glam::Mat4, style: &crate::render::points::PointStyle, state: &mut AppState) {
+pub(super) fn pick(ui: &egui::Ui, response: &egui::Response, rect: egui::Rect, scene: &crate::pair::PairModel, view_proj: &glam::Mat4, style: &crate::render::points::PointStyle, state: &mut AppState) {
     let Some(pos) = response.hover_pos() else { return };
     if response.dragged() || !(response.clicked() || widgets::pointer_moved(ui)) {
         return;
     }
     let local = [pos.x - rect.min.x, pos.y - rect.min.y];
     let radius = (style.radius_px + 4.0).max(6.0);
-    if let Some((v, x, y)) = super::query::pick_3d(scene, view_proj, [rect.width(), rect.height()], local, radius, style) {
+    if let Some((v, x, y)) = crate::pair::query::pick_3d(scene, view_proj, [rect.width(), rect.height()], local, radius, style) {
         if response.clicked() { state.pin(v, x, y) } else { state.hover(v, x, y) }
     }
 }

@@ -6,7 +6,7 @@
 
 use egui::{Color32, Rect, Sense, Stroke, Vec2, pos2, vec2};
 
-use super::query::{LayerSel, num_layers};
+use crate::pair::query::{LayerSel, num_layers};
 use super::state::AppState;
 use super::state::View2d;
 use super::widgets::{self, QUERY_COLOR};
@@ -157,8 +157,8 @@ pub fn layer_head_label(state: &AppState) -> String {
         LayerSel::Mean => "layer mean".to_string(),
     };
     let h = match state.settings.head {
-        super::query::HeadSel::Head(h) => format!("head {}", h + 1),
-        super::query::HeadSel::Mean => "head mean".to_string(),
+        crate::pair::query::HeadSel::Head(h) => format!("head {}", h + 1),
+        crate::pair::query::HeadSel::Mean => "head mean".to_string(),
     };
     format!("{l}, {h}")
 }

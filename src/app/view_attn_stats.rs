@@ -8,8 +8,9 @@
 
 use egui::{Color32, Rect, Sense, Stroke, pos2, vec2};
 
-use super::compare::{A_COLOR, B_COLOR, StatsStatus, model_name};
-use super::query::{HeadSel, LayerSel, direction_of};
+use super::compare::{A_COLOR, B_COLOR, StatsStatus};
+use crate::compare::model_b::model_name;
+use crate::pair::query::{HeadSel, LayerSel, direction_of};
 use super::state::AppState;
 use super::widgets;
 use crate::compare::attn_stats::AttnStats;

@@ -9,9 +9,10 @@
 
 use egui::{Color32, ColorImage, Rect, Sense, Stroke, pos2, vec2};
 
-use super::compare::{A_COLOR, B_COLOR, DiffMaps, match_distance, model_name};
+use super::compare::{A_COLOR, B_COLOR};
+use crate::compare::model_b::{DiffMaps, match_distance, model_name};
 use super::compare_mode::model_label;
-use super::scene::Scene;
+use crate::pair::PairModel;
 use super::state::{AppState, View2d};
 use super::widgets::{self, QUERY_COLOR};
 
@@ -110,7 +111,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     query_panel(ui, state, &a, &b.scene, lower);
 }
 
-fn view_tiles<'a>(state: &mut AppState, ctx: &egui::Context, a: &'a Scene, b: &'a Scene, d: &'a DiffMaps, xor: Option<crate::dynamic::map::Mask>, v: usize) -> Vec<Tile<'a>> {
+fn view_tiles<'a>(state: &mut AppState, ctx: &egui::Context, a: &'a PairModel, b: &'a PairModel, d: &'a DiffMaps, xor: Option<crate::dynamic::map::Mask>, v: usize) -> Vec<Tile<'a>> {
     let size = a.sizes[v];
     let (gen_a, gen_b) = (a.cloud.generation, b.cloud.generation);
     let cmap = state.settings.colormap;
@@ -174,7 +175,7 @@ fn draw_tile(ui: &mut egui::Ui, state: &mut AppState, t: &Tile<'_>, area: Rect, 
 }
 
 /// The query image, both models' matches in the other image, the attention A − B, the metrics.
-fn query_panel(ui: &mut egui::Ui, state: &mut AppState, a: &Scene, b: &Scene, rect: Rect) {
+fn query_panel(ui: &mut egui::Ui, state: &mut AppState, a: &PairModel, b: &PairModel, rect: Rect) {
     let text = ui.visuals().text_color();
     let ctx = ui.ctx().clone();
     let cell = vec2(rect.width() / 4.0, rect.height());

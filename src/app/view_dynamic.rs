@@ -8,8 +8,9 @@
 
 use egui::{Color32, Rect, Sense, pos2, vec2};
 
-use super::dynamic::{DYNAMIC_COLOR, DynamicState, MaskKind, OCCLUSION_COLOR, UNMATCHED_COLOR};
-use super::scene::Scene;
+use crate::dynamic::pair_analysis::{DynamicState, MaskKind};
+use super::widgets::{DYNAMIC_COLOR, OCCLUSION_COLOR, UNMATCHED_COLOR};
+use crate::pair::PairModel;
 use super::state::{AppState, View2d};
 use super::widgets::{self, QUERY_COLOR};
 
@@ -119,7 +120,7 @@ fn title(d: &DynamicState, col: Column, v: usize) -> String {
 
 const FULL_UV: Rect = Rect { min: pos2(0.0, 0.0), max: pos2(1.0, 1.0) };
 
-fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: usize, cell: Cell, c: usize) {
+fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, col: Column, v: usize, cell: Cell, c: usize) {
     let ctx = ui.ctx().clone();
     let painter = ui.painter_at(cell.area);
     if col == Column::Overlay {
@@ -135,7 +136,7 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: 
             for kind in [MaskKind::Unmatched, MaskKind::Dynamic, MaskKind::Occlusion].into_iter().filter(|&k| d.has_view(k, v)) {
                 let key = (d.mask_key(kind), opacity.to_bits());
                 let tex = state.textures.get(&ctx, &format!("dyn_overlay_{v}_{kind:?}"), key, || {
-                    widgets::mask_overlay_image(&d.mask_values(kind, v).unwrap_or_default(), size, kind.color(), opacity)
+                    widgets::mask_overlay_image(&d.mask_values(kind, v).unwrap_or_default(), size, widgets::mask_color(kind), opacity)
                 });
                 painter.image(tex, cell.img, FULL_UV, Color32::WHITE);
             }
@@ -143,7 +144,7 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: 
         Column::Mask(kind) => {
             if d.has_view(kind, v) {
                 let tex = state.textures.get(&ctx, &format!("dyn_tile_{c}_{v}"), (d.mask_key(kind), kind), || {
-                    widgets::mask_tile_image(&d.mask_values(kind, v).unwrap_or_default(), size, kind.color())
+                    widgets::mask_tile_image(&d.mask_values(kind, v).unwrap_or_default(), size, widgets::mask_color(kind))
                 });
                 painter.image(tex, cell.img, FULL_UV, Color32::WHITE);
             } else {
@@ -188,7 +189,7 @@ pub fn pointed_pixel(ui: &egui::Ui, state: &mut AppState, cell: Cell, size: (usi
 }
 
 /// The value under the cursor (the errors the thresholds apply to) and the query.
-fn hover(ui: &egui::Ui, state: &mut AppState, scene: &Scene, v: usize, cell: Cell, c: usize) {
+fn hover(ui: &egui::Ui, state: &mut AppState, scene: &PairModel, v: usize, cell: Cell, c: usize) {
     let Some((x, y)) = pointed_pixel(ui, state, cell, scene.sizes[v], v, ("dyn_tile", c, v)) else { return };
     if let Some(d) = state.doc.dynamic() {
         let i = y * scene.sizes[v].0 + x;

@@ -8,8 +8,9 @@
 
 use egui::{Color32, Rect, Sense, Stroke, pos2, vec2};
 
-use super::compare::{A_COLOR, B_COLOR, model_name};
-use super::query::{HeadSel, LayerSel, QueryResult};
+use super::compare::{A_COLOR, B_COLOR};
+use crate::compare::model_b::model_name;
+use crate::pair::query::{HeadSel, LayerSel, QueryResult};
 use super::state::{AppState, View2d};
 use super::widgets::{self, QUERY_COLOR};
 

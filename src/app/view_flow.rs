@@ -8,8 +8,8 @@
 
 use egui::{Color32, ColorImage, Rect, Sense, Stroke, pos2, vec2};
 
-use super::dynamic::DynamicState;
-use super::scene::Scene;
+use crate::dynamic::pair_analysis::DynamicState;
+use crate::pair::PairModel;
 use super::state::AppState;
 use super::view_dynamic::{Cell, HEADER_H, NEEDS_REVERSE, empty_tile, pointed_pixel, layout, query_marker};
 use super::widgets;
@@ -116,7 +116,7 @@ fn title(col: Column, v: usize) -> String {
     }
 }
 
-fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: usize, cell: Cell, radius: f32) {
+fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, col: Column, v: usize, cell: Cell, radius: f32) {
     let ctx = ui.ctx().clone();
     let painter = ui.painter_at(cell.area);
     if col == Column::Arrows {
@@ -160,7 +160,7 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: 
     query_marker(ui, state, cell, size, v);
 }
 
-fn hover(ui: &egui::Ui, state: &mut AppState, scene: &Scene, col: Column, v: usize, cell: Cell) {
+fn hover(ui: &egui::Ui, state: &mut AppState, scene: &PairModel, col: Column, v: usize, cell: Cell) {
     let Some((x, y)) = pointed_pixel(ui, state, cell, scene.sizes[v], v, ("flow_tile", col, v)) else { return };
     if let Some(d) = state.doc.dynamic() {
         let i = y * scene.sizes[v].0 + x;

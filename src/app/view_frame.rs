@@ -5,7 +5,7 @@
 
 use egui::{Color32, Rect, Sense, pos2, vec2};
 
-use super::dynamic::DYNAMIC_COLOR;
+use crate::app::widgets::DYNAMIC_COLOR;
 use super::state::{AppState, View2d};
 use super::widgets::{self, QUERY_COLOR};
 

@@ -4,7 +4,7 @@
 
 use egui::{Color32, Rect, Sense, pos2, vec2};
 
-use super::scene::Scene;
+use crate::pair::PairModel;
 use super::state::{AppState, View2d};
 use super::widgets::{self, QUERY_COLOR};
 use crate::render::colormap::quantile_range;
@@ -46,7 +46,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     }
 }
 
-fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, t: &Tile, i: usize, area: Rect) {
+fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, t: &Tile, i: usize, area: Rect) {
     let title_h = 16.0;
     let legend_h = 26.0;
     let img_area = Rect::from_min_max(area.min + vec2(0.0, title_h), pos2(area.max.x, area.max.y - legend_h));

@@ -3,7 +3,7 @@
 
 use egui::{Color32, Rect, Sense, Stroke, pos2, vec2};
 
-use super::dynamic::DYNAMIC_COLOR;
+use crate::app::widgets::DYNAMIC_COLOR;
 use super::state::AppState;
 use super::widgets;
 

@@ -6,7 +6,7 @@
 
 use egui::{Color32, Sense, Stroke};
 
-use super::scene::Scene;
+use crate::pair::PairModel;
 use super::state::{AppState, Overlay};
 use super::widgets::{self, CORR_COLOR, QUERY_COLOR};
 
@@ -39,7 +39,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
 
 /// Hover → query, click → pin, drag/scroll → shared zoom and pan; the value under the cursor
 /// goes to `hover_text`.
-pub fn handle_pointer(ui: &egui::Ui, response: &egui::Response, scene: &Scene, state: &mut AppState, halves: [egui::Rect; 2], imgs: [egui::Rect; 2]) {
+pub fn handle_pointer(ui: &egui::Ui, response: &egui::Response, scene: &PairModel, state: &mut AppState, halves: [egui::Rect; 2], imgs: [egui::Rect; 2]) {
     let Some(pos) = response.hover_pos() else { return };
     let Some(v) = (0..2).find(|&v| halves[v].contains(pos)) else { return };
     widgets::zoom_pan(ui, response, imgs[v], &mut state.view2d);
@@ -61,20 +61,20 @@ pub fn handle_pointer(ui: &egui::Ui, response: &egui::Response, scene: &Scene, s
     }
 }
 
-pub fn draw_image(ctx: &egui::Context, painter: &egui::Painter, state: &mut AppState, scene: &Scene, v: usize, img: egui::Rect) {
+pub fn draw_image(ctx: &egui::Context, painter: &egui::Painter, state: &mut AppState, scene: &PairModel, v: usize, img: egui::Rect) {
     let key = scene.cloud.generation;
     let tex = state.textures.get(ctx, &format!("rgb{v}"), key, || widgets::rgb_image(&scene.rgb[v], scene.sizes[v]));
     painter.image(tex, img, egui::Rect::from_min_max(egui::pos2(0.0, 0.0), egui::pos2(1.0, 1.0)), Color32::WHITE);
 }
 
-fn overlay_range(state: &AppState, scene: &Scene) -> ((f32, f32), &'static str) {
+fn overlay_range(state: &AppState, scene: &PairModel) -> ((f32, f32), &'static str) {
     match state.settings.overlay {
         Overlay::Depth => (scene.depth_range, "depth"),
         _ => (scene.conf_range, "confidence"),
     }
 }
 
-fn draw_overlay(ctx: &egui::Context, painter: &egui::Painter, state: &mut AppState, scene: &Scene, v: usize, img: egui::Rect) {
+fn draw_overlay(ctx: &egui::Context, painter: &egui::Painter, state: &mut AppState, scene: &PairModel, v: usize, img: egui::Rect) {
     let s = &state.settings;
     let alpha = (s.overlay_opacity.clamp(0.0, 1.0) * 255.0) as u8;
     if let Overlay::Dynamic(kind) = s.overlay {
@@ -82,7 +82,7 @@ fn draw_overlay(ctx: &egui::Context, painter: &egui::Painter, state: &mut AppSta
         let Some(d) = state.doc.dynamic().filter(|d| d.has_view(kind, v)) else { return };
         let size = scene.sizes[v];
         let tex = state.textures.get(ctx, &format!("overlay{v}"), (d.mask_key(kind), kind, alpha), || {
-            widgets::mask_overlay_image(&d.mask_values(kind, v).unwrap_or_default(), size, kind.color(), opacity)
+            widgets::mask_overlay_image(&d.mask_values(kind, v).unwrap_or_default(), size, widgets::mask_color(kind), opacity)
         });
         painter.image(tex, img, egui::Rect::from_min_max(egui::pos2(0.0, 0.0), egui::pos2(1.0, 1.0)), Color32::WHITE);
         return;
@@ -107,7 +107,7 @@ fn draw_overlay(ctx: &egui::Context, painter: &egui::Painter, state: &mut AppSta
 }
 
 /// The query token's attention over the other image, for the chosen layer and head.
-fn draw_attention(ctx: &egui::Context, ui: &egui::Ui, state: &mut AppState, scene: &Scene, halves: [egui::Rect; 2], imgs: [egui::Rect; 2]) {
+fn draw_attention(ctx: &egui::Context, ui: &egui::Ui, state: &mut AppState, scene: &PairModel, halves: [egui::Rect; 2], imgs: [egui::Rect; 2]) {
     let Some(r) = &state.query_result else { return };
     let Some(att) = &r.attention else { return };
     let other = 1 - r.query.view;
@@ -119,7 +119,7 @@ fn draw_attention(ctx: &egui::Context, ui: &egui::Ui, state: &mut AppState, scen
     ui.painter_at(halves[other]).image(tex, imgs[other], egui::Rect::from_min_max(egui::pos2(0.0, 0.0), egui::pos2(1.0, 1.0)), Color32::WHITE);
 }
 
-fn draw_query(ui: &egui::Ui, state: &AppState, scene: &Scene, halves: [egui::Rect; 2], imgs: [egui::Rect; 2]) {
+fn draw_query(ui: &egui::Ui, state: &AppState, scene: &PairModel, halves: [egui::Rect; 2], imgs: [egui::Rect; 2]) {
     let Some(r) = &state.query_result else { return };
     let v = r.query.view;
     let q = widgets::screen_of(imgs[v], scene.sizes[v], [r.query.x as f32 + 0.5, r.query.y as f32 + 0.5]);

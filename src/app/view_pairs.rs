@@ -7,7 +7,7 @@
 
 use egui::{Color32, Rect, Sense, Stroke, vec2};
 
-use super::sequence::{PairSource, PairStatus};
+use crate::scene::sequence_data::{PairSource, PairStatus};
 use super::state::AppState;
 use super::widgets;
 

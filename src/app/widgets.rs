@@ -4,6 +4,7 @@
 use egui::{Color32, ColorImage, Pos2, Rect, Stroke, Vec2};
 
 use super::state::View2d;
+use crate::dynamic::pair_analysis::MaskKind;
 use crate::render::colormap::Colormap;
 
 /// Screen rectangle of a `w × h` image fitted into `area`, zoomed and panned by `view`.
@@ -210,4 +211,20 @@ pub fn placeholder(ui: &mut egui::Ui, text: &str) {
     ui.centered_and_justified(|ui| {
         ui.weak(text);
     });
+}
+
+/// Dynamic pixels: the red of the 3D view's "dynamic mask" mode (`shaders/render/points.wgsl`).
+pub const DYNAMIC_COLOR: Color32 = Color32::from_rgb(242, 31, 26);
+pub const OCCLUSION_COLOR: Color32 = Color32::from_rgb(40, 150, 255);
+pub const HEAD_COLOR: Color32 = Color32::from_rgb(255, 150, 20);
+pub const UNMATCHED_COLOR: Color32 = Color32::from_rgb(190, 90, 255);
+
+/// Colour of a mask layer's set pixels (overlays and mask tiles).
+pub fn mask_color(kind: MaskKind) -> Color32 {
+    match kind {
+        MaskKind::Dynamic | MaskKind::GtDynamic => DYNAMIC_COLOR,
+        MaskKind::Occlusion | MaskKind::GtOcclusion => OCCLUSION_COLOR,
+        MaskKind::Unmatched => UNMATCHED_COLOR,
+        MaskKind::HeadProb => HEAD_COLOR,
+    }
 }

@@ -1,5 +1,5 @@
 //! The network thread: it owns the engine, loads checkpoints, runs the network, opens
-//! prediction and ground-truth files, and builds the [`Scene`] (point cloud, k-d trees) before
+//! prediction and ground-truth files, and builds the [`PairModel`] (point cloud, k-d trees) before
 //! handing a result over, so the UI never waits and keeps showing the previous result until the
 //! new one is ready.
 //!
@@ -19,7 +19,7 @@
 //! * Compare mode ([`Job::Compare`]): A runs as in [`Job::Run`], then model B on A's
 //!   preprocessed images (and on them swapped, for B's analysis, when asked), with B's engine
 //!   kept in a second slot (A's serves when B is the same checkpoint and backend); B's result
-//!   comes inside A's scene ([`Scene::model_b`]), a failure of B as its message there, never
+//!   comes inside A's scene ([`PairModel::model_b`]), a failure of B as its message there, never
 //!   costing A's result. A plain run drops B's engine.
 //!
 //! * Sequences ([`Job::Sequence`]): the frames run through [`crate::scene::pipeline`] (each
@@ -42,10 +42,10 @@ use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::Instant;
 
-use super::dynamic::ground_truth_predictions;
+use crate::dynamic::pair_analysis::ground_truth_predictions;
 use super::runner::CancelToken;
-use super::scene::{RunInfo, RunInputs, Scene, patch_size_of};
-use super::sequence::{PairEntry, PairSource, Pending, SequenceData};
+use crate::pair::{ModelKey, RunInfo, RunInputs, PairModel, patch_size_of};
+use crate::scene::sequence_data::{PairEntry, PairSource, Pending, SequenceData};
 use crate::scene::SceneGraph;
 use crate::scene::pairs::PairPrediction;
 use crate::scene::pipeline::{Control, Partial, ReconstructOptions, Reconstruction};
@@ -54,23 +54,6 @@ use crate::error::{Error, Result};
 use crate::prediction::{Prediction, ViewInput};
 
 pub type JobId = u64;
-
-/// What a network run needs loaded and how it runs: checkpoint, backend and input size.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct ModelKey {
-    /// `.pth`, hub folder, `model.safetensors` or hub model id.
-    pub spec: String,
-    pub backend: BackendChoice,
-    /// Network input size (512 or 224); `None` = the checkpoint's.
-    pub size: Option<usize>,
-}
-
-impl ModelKey {
-    /// Whether an engine loaded for `other` serves this key (the size is a run option).
-    pub fn same_engine(&self, other: &ModelKey) -> bool {
-        self.spec == other.spec && self.backend == other.backend
-    }
-}
 
 /// The engine the worker has loaded, as the panel shows it.
 #[derive(Clone, Debug, PartialEq)]
@@ -169,7 +152,7 @@ pub enum Job {
     /// A synthetic pair's `d2viz-gt` file: its SDAP targets as the prediction (both orders).
     OpenGroundTruth(PathBuf),
     /// Run A as [`Job::Run`], then `model_b` on A's preprocessed images (and, with `reverse_b`,
-    /// on them swapped): A's scene with B's result in [`Scene::model_b`].
+    /// on them swapped): A's scene with B's result in [`PairModel::model_b`].
     Compare { model: ModelKey, model_b: ModelKey, images: [PathBuf; 2], reverse_b: bool },
     /// Reconstruct a sequence of images (in order) with the scene graph `graph`.
     Sequence { model: ModelKey, images: Vec<PathBuf>, graph: SceneGraph },
@@ -177,14 +160,14 @@ pub enum Job {
     OpenScene(PathBuf),
     /// Run pair `pair` of a sequence again on its frames, keeping the attention (the pair's q/k
     /// were not kept).
-    PairAttention { model: ModelKey, seq: super::sequence::SeqRef, pair: usize },
+    PairAttention { model: ModelKey, seq: crate::scene::sequence_data::SeqRef, pair: usize },
 }
 
 pub enum Outcome {
-    Scene(Box<Scene>),
+    Scene(Box<PairModel>),
     Sequence(Box<SequenceData>),
     /// Pair `pair` of the sequence whose cloud generation is `seq`, run again with its attention.
-    PairScene { seq: u64, pair: usize, scene: Box<Scene> },
+    PairScene { seq: u64, pair: usize, scene: Box<PairModel> },
     /// The reverse order of the scene whose `cloud.generation` is `scene`.
     Reverse { scene: u64, pred: Box<Prediction> },
     /// `what` names the file or step, `error` the reason.
@@ -523,7 +506,7 @@ impl JobCtx<'_> {
         };
         Ok(match build_scene(pred, info, patch) {
             Outcome::Scene(mut s) => {
-                s.model_b = b.map(|b| b.and_then(|b| super::compare::ModelB::new(&s.pred, b).map(Arc::new).map_err(|e| e.to_string())));
+                s.model_b = b.map(|b| b.and_then(|b| crate::compare::model_b::ModelB::new(&s.pred, b).map(Arc::new).map_err(|e| e.to_string())));
                 Outcome::Scene(s)
             }
             other => other,
@@ -557,7 +540,7 @@ impl JobCtx<'_> {
 
     /// Model B on A's preprocessed views `a` (its reverse order too when asked): B's scene, or
     /// why there is none.
-    fn run_b(&mut self, a: &Prediction, model: &ModelKey, reverse: bool, images: &[PathBuf; 2]) -> Result<std::result::Result<Scene, String>> {
+    fn run_b(&mut self, a: &Prediction, model: &ModelKey, reverse: bool, images: &[PathBuf; 2]) -> Result<std::result::Result<PairModel, String>> {
         let opts = self.run_options(None, true, "model B: ");
         let rev_opts = RunOptions { keep_attention: false, ..self.run_options(None, false, "model B, images swapped: ") };
         let shared = self.shared;
@@ -596,7 +579,7 @@ impl JobCtx<'_> {
             timings: vec![("network".into(), run_ms)],
             inputs: Some(RunInputs { model: model.clone(), images: images.clone() }),
         };
-        Ok(Scene::new(pred, run, net.patch_size()).map(|mut s| {
+        Ok(PairModel::new(pred, run, net.patch_size()).map(|mut s| {
             s.reverse = rev;
             s
         }).map_err(|e| e.to_string()))
@@ -814,7 +797,7 @@ fn build_scene(pred: Prediction, mut info: RunInfo, patch: usize) -> Outcome {
     let t = Instant::now();
     let what = info.source.clone();
     info.timings.push(("views".into(), 0.0));
-    match Scene::new(pred, info, patch) {
+    match PairModel::new(pred, info, patch) {
         Ok(mut s) => {
             if let Some(last) = s.info.timings.last_mut() {
                 last.1 = t.elapsed().as_secs_f64() * 1e3;

@@ -19,9 +19,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 
-use crate::app::compare::{samples_of, stats_of_samples};
-use crate::app::dynamic::GroundTruthView;
-use crate::app::scene::{RunInfo, Scene, patch_size_of};
+use crate::compare::model_b::{samples_of, stats_of_samples};
+use crate::dynamic::pair_analysis::GroundTruthView;
+use crate::pair::{RunInfo, PairModel, patch_size_of};
 use crate::compare::attn_stats::AttnStats;
 use crate::dynamic::formats::{read_flo, read_gt};
 use crate::dynamic::map::{FlowMap, Mask};
@@ -98,7 +98,7 @@ fn truth(args: &Args, sizes: [(usize, usize); 2]) -> anyhow::Result<Vec<Truth>> 
     Ok(out)
 }
 
-fn scene(args: &Args) -> anyhow::Result<Scene> {
+fn scene(args: &Args) -> anyhow::Result<PairModel> {
     match (&args.model, &args.pred) {
         (Some(model), _) => {
             let [a, b] = &args.images[..] else { bail!("expected two images, got {}", args.images.len()) };
@@ -106,7 +106,7 @@ fn scene(args: &Args) -> anyhow::Result<Scene> {
             let run = RunOptions { size: args.size, keep_attention: true, progress: None, cancel: None };
             let pred = engine.run_pair(a, b, &run).with_context(|| format!("running {} + {}", a.display(), b.display()))?;
             let info = RunInfo { source: model.clone(), family: Some(engine.config().family()), images: [a.display().to_string(), b.display().to_string()], ..RunInfo::default() };
-            Ok(Scene::new(pred, info, engine.config().patch_size)?)
+            Ok(PairModel::new(pred, info, engine.config().patch_size)?)
         }
         (None, Some(pred)) => {
             if !args.images.is_empty() {
@@ -114,7 +114,7 @@ fn scene(args: &Args) -> anyhow::Result<Scene> {
             }
             let p = Prediction::load(pred).with_context(|| format!("reading {}", pred.display()))?;
             let patch = patch_size_of(&p);
-            Ok(Scene::new(p, RunInfo { source: pred.display().to_string(), ..RunInfo::default() }, patch)?)
+            Ok(PairModel::new(p, RunInfo { source: pred.display().to_string(), ..RunInfo::default() }, patch)?)
         }
         (None, None) => bail!("give --model CKPT IMG1 IMG2 or --pred FILE"),
     }
@@ -137,7 +137,7 @@ fn direction_json(dir: Direction, s: &AttnStats) -> serde_json::Value {
 /// `--flow`: the attention flow's AEPE and PCK per layer (last entry: the layer mean) and the
 /// pointmap flow's EPE at the same query tokens (`flow_21` of this pass; `null` for 1to2, whose
 /// pointmap flow needs the swapped pass).
-fn flow_json(args: &Args, scene: &Scene, dir: Direction, flow: &FlowMap, occluded: &Mask) -> anyhow::Result<serde_json::Value> {
+fn flow_json(args: &Args, scene: &PairModel, dir: Direction, flow: &FlowMap, occluded: &Mask) -> anyhow::Result<serde_json::Value> {
     use crate::compare::attn_flow::{FlowOptions, Grid, attention_flow, flow_scores};
     use crate::compare::attn_stats::query_samples;
     let att = scene.pred.attention.as_ref().context("the run kept no cross-attention")?;

@@ -26,9 +26,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 
-use crate::app::dynamic::{DynamicResult, ground_truth_predictions};
-use crate::app::query::{HeadSel, LayerSel, num_heads, num_layers};
-use crate::app::scene::{RunInfo, Scene, patch_size_of};
+use crate::dynamic::pair_analysis::{DynamicResult, ground_truth_predictions};
+use crate::pair::query::{HeadSel, LayerSel, num_heads, num_layers};
+use crate::pair::{RunInfo, PairModel, patch_size_of};
 use crate::app::state::{AppState, Settings, ViewKind};
 use crate::dynamic::analysis::AnalyzeParams;
 use crate::dynamic::formats::{GtFile, read_gt};
@@ -237,7 +237,7 @@ impl SceneOptions {
 }
 
 /// The analysis of a scene, or a warning on stderr and none (the views then say it is missing).
-pub fn analysis_or_warn(scene: &Scene, reverse: Option<&Prediction>, gt: Option<(&Path, &GtFile)>) -> Option<DynamicResult> {
+pub fn analysis_or_warn(scene: &PairModel, reverse: Option<&Prediction>, gt: Option<(&Path, &GtFile)>) -> Option<DynamicResult> {
     match DynamicResult::compute(scene, reverse, gt, &AnalyzeParams::default()) {
         Ok(r) => {
             for n in &r.notes {
@@ -253,7 +253,7 @@ pub fn analysis_or_warn(scene: &Scene, reverse: Option<&Prediction>, gt: Option<
 }
 
 /// Render the views of one scene (and its analysis, and model B's) into `out`; returns the files written.
-pub fn snapshot_scene(scene: Scene, dynamic: Option<DynamicResult>, dynamic_b: Option<DynamicResult>, opts: &SceneOptions, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+pub fn snapshot_scene(scene: PairModel, dynamic: Option<DynamicResult>, dynamic_b: Option<DynamicResult>, opts: &SceneOptions, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let (layers, heads) = (num_layers(&scene.pred), num_heads(&scene.pred));
     let mut settings = Settings { tau: opts.tau, occlusion_t: opts.t, color_mode: opts.color, ..Settings::default() };
     if layers > 0 {
@@ -349,7 +349,7 @@ impl SideB {
 
     /// B's result beside `scene` (in `scene.model_b`), and B's analysis when `analysis` is asked
     /// for (both orders with `both`, for a checkpoint).
-    fn attach(&self, scene: &mut Scene, analysis: bool, both: bool, gt: Option<(&Path, &GtFile)>) -> anyhow::Result<Option<DynamicResult>> {
+    fn attach(&self, scene: &mut PairModel, analysis: bool, both: bool, gt: Option<(&Path, &GtFile)>) -> anyhow::Result<Option<DynamicResult>> {
         let a = &scene.pred;
         let (b, rev) = match self {
             SideB::Model(engine, name) => {
@@ -364,16 +364,16 @@ impl SideB {
                     None
                 };
                 let info = RunInfo { source: name.clone(), family: Some(engine.config().family()), backend: Some(engine.description()), images: scene.info.images.clone(), ..RunInfo::default() };
-                (Scene::new(pred, info, patch)?, rev)
+                (PairModel::new(pred, info, patch)?, rev)
             }
             SideB::Pred(path) => {
                 let pred = Prediction::load(path).with_context(|| format!("reading {}", path.display()))?;
                 let patch = patch_size_of(&pred);
-                (Scene::new(pred, RunInfo { source: path.display().to_string(), ..RunInfo::default() }, patch)?, None)
+                (PairModel::new(pred, RunInfo { source: path.display().to_string(), ..RunInfo::default() }, patch)?, None)
             }
         };
         let dynamic = analysis.then(|| analysis_or_warn(&b, rev.as_ref(), gt)).flatten();
-        let b = crate::app::compare::ModelB::new(a, b).context("model B")?;
+        let b = crate::compare::model_b::ModelB::new(a, b).context("model B")?;
         if let Err(e) = &b.fit {
             eprintln!("warning: model B: {e}");
         }
@@ -454,7 +454,7 @@ fn run_scene(args: &Args, dir: &Path) -> anyhow::Result<()> {
         bail!("--scene gives the frames: no IMG1 IMG2 with it");
     }
     let views = parse_scene_views(&args.view)?;
-    let data = std::sync::Arc::new(crate::app::sequence::SequenceData::open_dir(dir)?);
+    let data = std::sync::Arc::new(crate::scene::sequence_data::SequenceData::open_dir(dir)?);
     let n = data.num_frames();
     let frames: Vec<usize> = match (args.frames.is_some(), args.frame) {
         (true, _) => (0..n).collect(),
@@ -621,7 +621,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             };
             let gt = args.gt.as_deref().map(load_gt).transpose()?;
             let patch = patch_size_of(&fwd);
-            let mut scene = Scene::new(fwd, RunInfo { source: pred.display().to_string(), ..RunInfo::default() }, patch)?;
+            let mut scene = PairModel::new(fwd, RunInfo { source: pred.display().to_string(), ..RunInfo::default() }, patch)?;
             let gt = args.gt.as_deref().zip(gt.as_ref());
             let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), gt)).flatten();
             let dynamic_b = match &side_b {
@@ -636,7 +636,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
             let (fwd, rev, gt) = ground_truth_predictions(gt_path)?;
             let info = RunInfo { source: gt_path.display().to_string(), family: Some("ground truth (SDAP targets)".into()), ..RunInfo::default() };
-            let scene = Scene::new(fwd, info, crate::preprocess::PATCH)?;
+            let scene = PairModel::new(fwd, info, crate::preprocess::PATCH)?;
             let rev = both.then_some(&rev);
             if side_b.is_some() {
                 bail!("--gt alone shows a synthetic pair's ground truth: compare models with --model A --model-b B IMG1 IMG2 --gt FILE");
@@ -693,7 +693,7 @@ fn run_model(args: &Args, model: &str, opts: &SceneOptions, both: bool, side_b: 
             images: [a.display().to_string(), b.display().to_string()],
             ..RunInfo::default()
         };
-        let mut scene = Scene::new(pred, info, engine.config().patch_size)?;
+        let mut scene = PairModel::new(pred, info, engine.config().patch_size)?;
         let gt = args.gt.as_deref().zip(gt.as_ref());
         let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), gt)).flatten();
         let dynamic_b = match side_b {

@@ -21,4 +21,5 @@ pub mod attn_flow;
 pub mod attn_stats;
 pub mod diff;
 pub mod metrics;
+pub mod model_b;
 pub mod received;

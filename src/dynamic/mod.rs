@@ -44,6 +44,7 @@ pub mod formats;
 pub mod map;
 pub mod masks;
 pub mod metrics;
+pub mod pair_analysis;
 pub mod resample;
 pub mod sdap;
 pub mod synthetic;

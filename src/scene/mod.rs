@@ -36,6 +36,7 @@ pub mod npy;
 pub mod optimize;
 pub mod pairs;
 pub mod pipeline;
+pub mod sequence_data;
 pub mod shard;
 pub mod params;
 pub mod similarity;

@@ -7,7 +7,7 @@ pub mod fake;
 
 use std::path::Path;
 
-use d2viz::app::scene::{RunInfo, Scene};
+use d2viz::pair::{RunInfo, PairModel};
 use d2viz::prediction::{CrossAttention, CrossAttnLayer, Prediction, ViewInput};
 use d2viz::tensor::HostTensor;
 
@@ -114,8 +114,8 @@ pub fn small_prediction() -> Prediction {
     }
 }
 
-pub fn small_scene() -> Scene {
-    Scene::new(small_prediction(), RunInfo { source: "test".into(), ..RunInfo::default() }, PATCH).unwrap()
+pub fn small_scene() -> PairModel {
+    PairModel::new(small_prediction(), RunInfo { source: "test".into(), ..RunInfo::default() }, PATCH).unwrap()
 }
 
 /// The synthetic pair `assets/synthetic/sphere_a` (256×192) as the app opens it without a
@@ -125,13 +125,13 @@ pub fn synthetic_gt_path() -> std::path::PathBuf {
 }
 
 /// The synthetic pair's scene and its analysis with both orders (computed once per test binary).
-pub fn synthetic() -> &'static (std::sync::Arc<Scene>, std::sync::Arc<d2viz::app::dynamic::DynamicResult>) {
-    use d2viz::app::dynamic::{DynamicResult, ground_truth_predictions};
-    static DATA: std::sync::OnceLock<(std::sync::Arc<Scene>, std::sync::Arc<DynamicResult>)> = std::sync::OnceLock::new();
+pub fn synthetic() -> &'static (std::sync::Arc<PairModel>, std::sync::Arc<d2viz::dynamic::pair_analysis::DynamicResult>) {
+    use d2viz::dynamic::pair_analysis::{DynamicResult, ground_truth_predictions};
+    static DATA: std::sync::OnceLock<(std::sync::Arc<PairModel>, std::sync::Arc<DynamicResult>)> = std::sync::OnceLock::new();
     DATA.get_or_init(|| {
         let gt = synthetic_gt_path();
         let (fwd, rev, file) = ground_truth_predictions(&gt).unwrap();
-        let scene = Scene::new(fwd, RunInfo { source: "sphere_a".into(), ..RunInfo::default() }, PATCH).unwrap();
+        let scene = PairModel::new(fwd, RunInfo { source: "sphere_a".into(), ..RunInfo::default() }, PATCH).unwrap();
         let params = d2viz::dynamic::AnalyzeParams::default();
         let result = DynamicResult::compute(&scene, Some(&rev), Some((gt.as_path(), &file)), &params).unwrap();
         (std::sync::Arc::new(scene), std::sync::Arc::new(result))

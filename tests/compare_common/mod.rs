@@ -19,9 +19,9 @@
 use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
-use d2viz::app::compare::ModelB;
-use d2viz::app::dynamic::{DynamicResult, ground_truth_predictions};
-use d2viz::app::scene::{RunInfo, Scene};
+use d2viz::compare::model_b::ModelB;
+use d2viz::dynamic::pair_analysis::{DynamicResult, ground_truth_predictions};
+use d2viz::pair::{RunInfo, PairModel};
 use d2viz::app::state::{AppState, Settings};
 use d2viz::dynamic::formats::{GtFile, read_gt};
 use d2viz::dynamic::map::FlowMap;
@@ -155,8 +155,8 @@ fn perturb(p: &Prediction) -> Prediction {
 }
 
 /// A's scene (with B in it) and both analyses, made once per test binary.
-pub fn results() -> &'static (Arc<Scene>, Arc<DynamicResult>, Arc<DynamicResult>) {
-    static R: OnceLock<(Arc<Scene>, Arc<DynamicResult>, Arc<DynamicResult>)> = OnceLock::new();
+pub fn results() -> &'static (Arc<PairModel>, Arc<DynamicResult>, Arc<DynamicResult>) {
+    static R: OnceLock<(Arc<PairModel>, Arc<DynamicResult>, Arc<DynamicResult>)> = OnceLock::new();
     R.get_or_init(|| {
         let gt = gt_path();
         let (file, flows) = truth();
@@ -166,8 +166,8 @@ pub fn results() -> &'static (Arc<Scene>, Arc<DynamicResult>, Arc<DynamicResult>
         fwd_b.attention = Some(attention(&AIMS_B, flows));
         let params = d2viz::dynamic::AnalyzeParams::default();
         let info = |s: &str, f: &str| RunInfo { source: s.into(), family: Some(f.into()), ..RunInfo::default() };
-        let mut a = Scene::new(fwd, info("truth.pth", "SDAP targets"), PATCH).unwrap();
-        let b = Scene::new(fwd_b, info("perturbed.pth", "scaled, rippled"), PATCH).unwrap();
+        let mut a = PairModel::new(fwd, info("truth.pth", "SDAP targets"), PATCH).unwrap();
+        let b = PairModel::new(fwd_b, info("perturbed.pth", "scaled, rippled"), PATCH).unwrap();
         let ra = DynamicResult::compute(&a, Some(&rev), Some((gt.as_path(), file)), &params).unwrap();
         let rb = DynamicResult::compute(&b, None, Some((gt.as_path(), file)), &params).unwrap();
         let mb = ModelB::new(&a.pred, b).unwrap();

@@ -6,7 +6,7 @@
 
 use std::sync::{Arc, OnceLock};
 
-use d2viz::app::sequence::SequenceData;
+use d2viz::scene::sequence_data::SequenceData;
 use d2viz::dynamic::ScalarMap;
 use d2viz::scene::synthetic::{Imperfections, SceneSpec, SyntheticScene, generate};
 use d2viz::scene::{AlignedScene, SceneGraph};

@@ -3,7 +3,7 @@
 //! frame, tagged with its frame and whether it moves, so the 4D filter is a uniform), the camera
 //! geometry the 3D view draws, and the pairs of its scene graph, each one a full pair view away:
 //! a pair is kept as its pointmaps (a run in the app) or as its `--keep-pairs` file (a
-//! `reconstruct` output opened later) and becomes a [`Scene`] when the pair picker selects it.
+//! `reconstruct` output opened later) and becomes a [`PairModel`] when the pair picker selects it.
 //!
 //! Built once per result, off the UI thread (the worker for a run or an opened folder). While a
 //! run is in flight the worker also builds partial ones ([`SequenceData::partial`]): the frames
@@ -13,7 +13,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use super::scene::{RunInfo, Scene, bounds_of, patch_size_of};
+use crate::pair::{RunInfo, PairModel, bounds_of, patch_size_of};
 use crate::dynamic::analysis::PairPoints;
 use crate::error::{Error, Result};
 use crate::prediction::Prediction;
@@ -132,7 +132,7 @@ impl SequenceData {
                 cloud.push(GpuPoint::new(*x, c, [rgb[3 * p], rgb[3 * p + 1], rgb[3 * p + 2]], 0, mask).in_frame(f as u32, moving));
             }
         }
-        let confident: Vec<glam::Vec3> = cloud.iter().filter(|p| p.conf >= super::scene::DEFAULT_CONF_THRESHOLD).map(|p| glam::Vec3::from(p.pos)).collect();
+        let confident: Vec<glam::Vec3> = cloud.iter().filter(|p| p.conf >= crate::pair::DEFAULT_CONF_THRESHOLD).map(|p| glam::Vec3::from(p.pos)).collect();
         let bounds = if confident.len() * 100 >= cloud.len() { bounds_of(confident.into_iter()) } else { bounds_of(cloud.iter().map(|p| glam::Vec3::from(p.pos))) };
         let depth_range = quantile_range(scene.depth.iter().flat_map(|d| d.data.iter().copied()), 0.02, 0.98).unwrap_or((0.0, 1.0));
         let conf_range = quantile_range(cloud.iter().map(|p| p.conf), 0.02, 0.98).unwrap_or((1.0, 2.0));
@@ -337,18 +337,18 @@ impl SequenceData {
 
     /// Pair `k` ready for the pair views, with the pair in the other order as its reverse run
     /// when the graph has it.
-    pub fn pair_scene(&self, k: usize) -> Result<Scene> {
+    pub fn pair_scene(&self, k: usize) -> Result<PairModel> {
         let pred = self.pair_prediction(k)?;
         self.scene_of_pair(k, pred)
     }
 
     /// A prediction of pair `k` (its own, or a run of the network on its frames) ready for the pair views.
-    pub fn scene_of_pair(&self, k: usize, pred: Prediction) -> Result<Scene> {
+    pub fn scene_of_pair(&self, k: usize, pred: Prediction) -> Result<PairModel> {
         let (i, j) = (self.pairs[k].i, self.pairs[k].j);
         let names = [&self.scene.frames[i].name, &self.scene.frames[j].name];
         let info = RunInfo { source: format!("{} · pair ({i}, {j})", self.source), images: names.map(|n| n.clone()), ..RunInfo::default() };
         let patch = patch_size_of(&pred);
-        let mut scene = Scene::new(pred, info, patch)?;
+        let mut scene = PairModel::new(pred, info, patch)?;
         if let Some(r) = self.find_pair(j, i) {
             scene.reverse = Some(Arc::new(self.pair_prediction(r)?));
         }

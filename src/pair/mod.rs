@@ -1,11 +1,12 @@
-//! A prediction made ready for the views: RGB images, the point cloud on its way to the GPU,
-//! k-d trees of both pointmaps, display ranges and run info. Built once per result, off the UI
-//! thread (see [`super::worker`]); every view reads it, nothing re-runs the network.
+//! The pair model: a two-view prediction made ready for display — RGB images, the point cloud on
+//! its way to the GPU, k-d trees of both pointmaps, display ranges and run info — and
+//! [`query`], the linked query over it. Built once per result, off the UI thread (the app's
+//! worker, the snapshot mode, `attn-stats`); every view reads it, nothing re-runs the network.
 
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use super::worker::ModelKey;
+use crate::engine::BackendChoice;
 use crate::dynamic::formats::GtFile;
 use crate::error::{Error, Result};
 use crate::nn::PointIndex;
@@ -14,6 +15,8 @@ use crate::render::camera::Bounds;
 use crate::render::colormap::quantile_range;
 use crate::render::points::GpuPoint;
 use crate::render::scene3d::Versioned;
+
+pub mod query;
 
 /// Which input view: 0 = image 1, 1 = image 2.
 pub type ViewIdx = usize;
@@ -39,6 +42,23 @@ pub struct RunInputs {
     pub model: ModelKey,
     /// In the order the network saw them.
     pub images: [PathBuf; 2],
+}
+
+/// What a network run needs loaded and how it runs: checkpoint, backend and input size.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ModelKey {
+    /// `.pth`, hub folder, `model.safetensors` or hub model id.
+    pub spec: String,
+    pub backend: BackendChoice,
+    /// Network input size (512 or 224); `None` = the checkpoint's.
+    pub size: Option<usize>,
+}
+
+impl ModelKey {
+    /// Whether an engine loaded for `other` serves this key (the size is a run option).
+    pub fn same_engine(&self, other: &ModelKey) -> bool {
+        self.spec == other.spec && self.backend == other.backend
+    }
 }
 
 /// A named per-pixel map of one view (depth, confidence, or one that another module adds,
@@ -74,13 +94,13 @@ pub struct Extras {
     pub masks: Vec<NamedMap>,
 }
 
-pub struct Scene {
+pub struct PairModel {
     pub pred: Arc<Prediction>,
     pub info: RunInfo,
     /// `(width, height)` of each view at the network resolution.
     pub sizes: [(usize, usize); 2],
     pub rgb: [Vec<u8>; 2],
-    /// View 1's pixels then view 2's, row-major: point `i` ↔ (view, pixel) through [`Scene::point_id`].
+    /// View 1's pixels then view 2's, row-major: point `i` ↔ (view, pixel) through [`PairModel::point_id`].
     pub cloud: Arc<Versioned<Vec<GpuPoint>>>,
     pub index: [PointIndex; 2],
     /// Bounds of the confident points (all points if too few are confident).
@@ -96,13 +116,13 @@ pub struct Scene {
     /// The pair's ground truth when it came with the result (a synthetic pair, `snapshot --gt`).
     pub ground_truth: Option<(PathBuf, Arc<GtFile>)>,
     /// Model B's result on the same inputs (compare mode), or why it failed.
-    pub model_b: Option<std::result::Result<Arc<super::compare::ModelB>, String>>,
+    pub model_b: Option<std::result::Result<Arc<crate::compare::model_b::ModelB>, String>>,
 }
 
 /// The confidence threshold upstream's pose step uses; the default of the slider.
 pub const DEFAULT_CONF_THRESHOLD: f32 = 3.0;
 
-impl Scene {
+impl PairModel {
     pub fn new(pred: Prediction, info: RunInfo, patch: usize) -> Result<Self> {
         let sizes = [(pred.view1.width(), pred.view1.height()), (pred.view2.width(), pred.view2.height())];
         for (v, (w, h)) in sizes.iter().enumerate() {
@@ -159,13 +179,13 @@ impl Scene {
         })
     }
 
-    /// Index of a pixel's point in [`Scene::cloud`].
+    /// Index of a pixel's point in [`PairModel::cloud`].
     pub fn point_id(&self, view: ViewIdx, x: usize, y: usize) -> usize {
         let off = if view == 0 { 0 } else { self.sizes[0].0 * self.sizes[0].1 };
         off + y * self.sizes[view].0 + x
     }
 
-    /// The (view, x, y) of a point of [`Scene::cloud`].
+    /// The (view, x, y) of a point of [`PairModel::cloud`].
     pub fn pixel_of(&self, id: usize) -> (ViewIdx, usize, usize) {
         let n0 = self.sizes[0].0 * self.sizes[0].1;
         let (v, i) = if id < n0 { (0, id) } else { (1, id - n0) };

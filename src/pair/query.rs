@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::scene::{Scene, ViewIdx};
+use crate::pair::{PairModel, ViewIdx};
 use crate::prediction::{Direction, Prediction};
 use crate::render::camera::project;
 use crate::render::points::PointStyle;
@@ -55,7 +55,7 @@ pub fn num_heads(pred: &Prediction) -> usize {
 
 /// The token whose attention we can show for `token`: itself when q/k were kept, else the
 /// nearest (in the grid) of the tokens a file has rows for.
-pub fn available_token(scene: &Scene, dir: Direction, token: usize) -> Option<usize> {
+pub fn available_token(scene: &PairModel, dir: Direction, token: usize) -> Option<usize> {
     let pred = &scene.pred;
     if pred.attention.is_some() {
         return Some(token);
@@ -122,7 +122,7 @@ impl AttentionMaps {
     }
 }
 
-pub fn attention_maps(scene: &Scene, view: ViewIdx, token: usize, head: HeadSel) -> Option<AttentionMaps> {
+pub fn attention_maps(scene: &PairModel, view: ViewIdx, token: usize, head: HeadSel) -> Option<AttentionMaps> {
     let dir = direction_of(view);
     let token = available_token(scene, dir, token)?;
     let n = num_layers(&scene.pred);
@@ -152,7 +152,7 @@ pub struct QueryResult {
     pub attention: Option<AttentionMaps>,
 }
 
-pub fn resolve(scene: &Scene, q: Query, head: HeadSel) -> QueryResult {
+pub fn resolve(scene: &PairModel, q: Query, head: HeadSel) -> QueryResult {
     let point = scene.point(q.view, q.x, q.y);
     let other = 1 - q.view;
     let corr = scene.index[other].nearest(&point).map(|n| {
@@ -166,7 +166,7 @@ pub fn resolve(scene: &Scene, q: Query, head: HeadSel) -> QueryResult {
 
 /// The visible point nearest the cursor within `radius` pixels (front-most among ties),
 /// as `(view, x, y)`.
-pub fn pick_3d(scene: &Scene, view_proj: &glam::Mat4, size: [f32; 2], cursor: [f32; 2], radius: f32, style: &PointStyle) -> Option<(ViewIdx, usize, usize)> {
+pub fn pick_3d(scene: &PairModel, view_proj: &glam::Mat4, size: [f32; 2], cursor: [f32; 2], radius: f32, style: &PointStyle) -> Option<(ViewIdx, usize, usize)> {
     let mut best: Option<(f32, f32, usize)> = None;
     for (i, p) in scene.cloud.data.iter().enumerate() {
         if p.conf < style.conf_threshold || !style.show_view[p.view() as usize & 1] {

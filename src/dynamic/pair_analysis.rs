@@ -1,4 +1,5 @@
-//! The dynamic-scene analysis in the app: [`crate::dynamic`] wired to the views.
+//! The dynamic-scene analysis of a displayed pair ([`crate::pair::PairModel`]): [`crate::dynamic`]
+//! made ready for the app's views, the snapshot mode and `attn-stats`.
 //!
 //! Two parts, split by cost:
 //! * [`DynamicResult`] is the expensive part, made once per scene off the UI thread (the worker,
@@ -24,11 +25,10 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 use std::time::Instant;
 
-use egui::Color32;
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
-use super::scene::{Frustum, Scene, ViewIdx};
+use crate::pair::{Frustum, PairModel, ViewIdx};
 use crate::dynamic::analysis::{AnalyzeParams, Geometry, Masks, PairPoints};
 use crate::dynamic::camera::{rotation_error_deg, translation_direction_error_deg};
 use crate::dynamic::formats::{GtFile, read_gt};
@@ -121,7 +121,7 @@ pub struct DynamicResult {
 
 impl DynamicResult {
     /// Analyse `scene`'s prediction, with the reverse run when given; `gt` is shown beside.
-    pub fn compute(scene: &Scene, reverse: Option<&Prediction>, gt: Option<(&Path, &GtFile)>, params: &AnalyzeParams) -> Result<Self> {
+    pub fn compute(scene: &PairModel, reverse: Option<&Prediction>, gt: Option<(&Path, &GtFile)>, params: &AnalyzeParams) -> Result<Self> {
         let t0 = Instant::now();
         let fwd = PairPoints::from_prediction(&scene.pred)?;
         let rev = reverse.map(PairPoints::from_prediction).transpose()?;
@@ -204,23 +204,7 @@ impl MaskKind {
             MaskKind::GtOcclusion => "occlusion (ground truth)",
         }
     }
-
-    /// Colour of set pixels (overlays and mask tiles).
-    pub fn color(self) -> Color32 {
-        match self {
-            MaskKind::Dynamic | MaskKind::GtDynamic => DYNAMIC_COLOR,
-            MaskKind::Occlusion | MaskKind::GtOcclusion => OCCLUSION_COLOR,
-            MaskKind::Unmatched => UNMATCHED_COLOR,
-            MaskKind::HeadProb => HEAD_COLOR,
-        }
-    }
 }
-
-/// Dynamic pixels: the red of the 3D view's "dynamic mask" mode (`shaders/render/points.wgsl`).
-pub const DYNAMIC_COLOR: Color32 = Color32::from_rgb(242, 31, 26);
-pub const OCCLUSION_COLOR: Color32 = Color32::from_rgb(40, 150, 255);
-pub const HEAD_COLOR: Color32 = Color32::from_rgb(255, 150, 20);
-pub const UNMATCHED_COLOR: Color32 = Color32::from_rgb(190, 90, 255);
 
 /// A result and its masks at the current τ and t.
 #[derive(Debug)]
@@ -355,7 +339,7 @@ impl DynamicState {
     /// The cloud the 3D view draws in the "dynamic mask" colour mode when the checkpoint has no
     /// dynamic-mask head: `scene`'s points with the derived mask (1 dynamic, 0 static, unknown
     /// where a view has no mask). Rebuilt only when the masks change.
-    pub fn mask_cloud(&mut self, scene: &Scene) -> Arc<Versioned<Vec<GpuPoint>>> {
+    pub fn mask_cloud(&mut self, scene: &PairModel) -> Arc<Versioned<Vec<GpuPoint>>> {
         if let Some((g, c)) = &self.cloud
             && *g == self.generation
         {
@@ -493,7 +477,7 @@ pub enum AnalysisOutcome {
 /// The analysis of `scene` (both orders when `reverse` is given), with the pair's ground truth
 /// when it came with the scene or lies beside its images; `notes` go first among the result's
 /// notes. Off the UI thread: it reads the ground truth and runs PnP.
-pub fn analyse(scene: &Scene, reverse: Option<&Prediction>, mut notes: Vec<String>, params: &AnalyzeParams) -> AnalysisOutcome {
+pub fn analyse(scene: &PairModel, reverse: Option<&Prediction>, mut notes: Vec<String>, params: &AnalyzeParams) -> AnalysisOutcome {
     let beside = scene.info.inputs.as_ref().and_then(|i| ground_truth_beside(&i.images[0], &i.images[1]));
     let gt = match (&scene.ground_truth, beside) {
         (Some((p, g)), _) => Some((p.clone(), g.clone())),
