@@ -3,7 +3,8 @@ use clap::Parser;
 fn main() {
     quiet_mesa_runtime_dir();
     let cli = d2viz::cli::Cli::parse();
-    if let Err(err) = d2viz::cli::run(cli) {
+    let app = d2viz::cli::AppEntry { window: d2viz::app::run_native, snapshot: d2viz::app::snapshot::run };
+    if let Err(err) = d2viz::cli::run(cli, app) {
         // One line naming the problem; the chain of causes joined with ": ".
         eprintln!("error: {err:#}");
         std::process::exit(1);

@@ -24,6 +24,7 @@ pub mod messages;
 pub mod runner;
 pub mod shell;
 pub mod side_panel;
+pub mod snapshot;
 pub mod sniff;
 pub mod start;
 pub mod state;
@@ -71,11 +72,6 @@ pub fn show_view(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
     } else {
         (view.show)(ui, state);
     }
-}
-
-/// `d2viz bench --render`: the 3D view's frame time at `points` points.
-pub fn bench_render(points: usize, frames: usize) -> anyhow::Result<String> {
-    Ok(crate::render::bench::bench_render(points, frames)?)
 }
 
 /// Open the window: `d2viz [--model CKPT] [--model-b CKPT] [IMG1 IMG2]`.

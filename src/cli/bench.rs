@@ -69,7 +69,7 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<()> {
     if args.render {
         anyhow::ensure!(args.points > 0 && args.frames > 0, "--points and --frames must be at least 1");
-        print!("{}", crate::app::bench_render(args.points, args.frames)?);
+        print!("{}", crate::render::bench::bench_render(args.points, args.frames)?);
         return Ok(());
     }
     if args.align {

@@ -128,11 +128,20 @@ pub fn parse_network_size(s: &str) -> Result<usize, String> {
     Ok(v)
 }
 
-pub fn run(cli: Cli) -> anyhow::Result<()> {
+/// The commands that open the app's state and views (the window, the snapshot mode). The binary
+/// hands them in, so that the command line never depends on the app (the app depends on it).
+pub struct AppEntry {
+    /// `d2viz [--model CKPT] [--model-b CKPT] [IMG…]`: open the window.
+    pub window: fn(Option<String>, Option<String>, Vec<PathBuf>) -> anyhow::Result<()>,
+    /// `d2viz snapshot`.
+    pub snapshot: fn(snapshot::Args) -> anyhow::Result<()>,
+}
+
+pub fn run(cli: Cli, app: AppEntry) -> anyhow::Result<()> {
     match cli.command {
         Some(Command::Infer(a)) => infer::run(a),
         Some(Command::Bench(a)) => bench::run(a),
-        Some(Command::Snapshot(a)) => snapshot::run(a),
+        Some(Command::Snapshot(a)) => (app.snapshot)(a),
         Some(Command::Analyze(a)) => analyze::run(a),
         Some(Command::Sdap(a)) => sdap::run(a),
         Some(Command::Eval(a)) => eval::run(a),
@@ -140,7 +149,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Some(Command::Align(a)) => align::run(a),
         Some(Command::Reconstruct(a)) => reconstruct::run(a),
         Some(Command::AttnStats(a)) => attn_stats::run(a),
-        None => crate::app::run_native(cli.model, cli.model_b, cli.images),
+        None => (app.window)(cli.model, cli.model_b, cli.images),
         Some(Command::Parity(a)) => parity::run(a),
         Some(Command::PackFixture(a)) => parity::pack(a),
     }
