@@ -6,7 +6,8 @@ mod app_common;
 use app_common::{PATCH, SIZE1, SIZE2, target_cell};
 use d2viz::app::headless::{Canvas, harness};
 use d2viz::pair::query::{HeadSel, LayerSel};
-use d2viz::app::state::{AppState, Settings, View2d};
+use d2viz::app::state::{AppState, Settings};
+use d2viz::app::widgets::View2d;
 use d2viz::app::widgets::{pair_layout, screen_of};
 use d2viz::prediction::Direction;
 use d2viz::render::camera::project;
@@ -197,15 +198,15 @@ fn threshold_changes_the_cloud_without_a_new_result() {
 /// for the whole side panel.
 struct Session {
     state: AppState,
-    session: d2viz::app::shell::Session,
+    session: d2viz::app::session::Session,
 }
 
-fn session_harness(session: d2viz::app::shell::Session) -> egui_kittest::Harness<'static, Session> {
+fn session_harness(session: d2viz::app::session::Session) -> egui_kittest::Harness<'static, Session> {
     egui_kittest::Harness::builder().with_size(egui::vec2(1100.0, 1500.0)).with_pixels_per_point(1.0).build_ui_state(
         |ui, s: &mut Session| {
             s.session.poll(&mut s.state);
             egui::Panel::left("side").default_size(440.0).show(ui, |ui| d2viz::app::side_panel::show(ui, &mut s.state, &mut s.session));
-            egui::CentralPanel::default().show(ui, |ui| d2viz::app::show_view(ui, &mut s.state, d2viz::app::view_dynamic::VIEW));
+            egui::CentralPanel::default().show(ui, |ui| d2viz::app::tile::show_view(ui, &mut s.state, d2viz::app::view_dynamic::VIEW));
         },
         Session { state: AppState::default(), session },
     )
@@ -229,7 +230,7 @@ fn wait_for_analysis(h: &mut egui_kittest::Harness<'static, Session>) {
 
 #[test]
 fn moving_the_tau_slider_rethresholds_the_masks_without_new_work() {
-    let mut session = d2viz::app::shell::Session::new(&Default::default(), None, || {});
+    let mut session = d2viz::app::session::Session::new(&Default::default(), None, || {});
     session.open_ground_truth(app_common::synthetic_gt_path());
     let mut h = session_harness(session);
     wait_for_analysis(&mut h);
@@ -295,7 +296,7 @@ fn moving_the_tau_slider_rethresholds_the_masks_without_new_work() {
 /// beside the images.
 #[test]
 fn a_run_keeps_the_previous_result_then_analyses_both_orders() {
-    let mut session = d2viz::app::shell::Session::new(&Default::default(), None, || {});
+    let mut session = d2viz::app::session::Session::new(&Default::default(), None, || {});
     session.open_ground_truth(app_common::synthetic_gt_path());
     let mut h = session_harness(session);
     wait_for_analysis(&mut h);
@@ -333,7 +334,8 @@ fn a_run_keeps_the_previous_result_then_analyses_both_orders() {
 
 use app_common::fake::{CHOICE_NOTE, Event, FakeLoader, Script, WARNING};
 use d2viz::app::dialogs::{DialogFuture, DialogRequest, Dialogs, Purpose};
-use d2viz::app::shell::{D2vizApp, Session as AppSession};
+use d2viz::app::session::Session as AppSession;
+use d2viz::app::shell::D2vizApp;
 use d2viz::app::side_panel::{checkpoint_label, next_run_label};
 use d2viz::app::worker::Worker;
 use d2viz::engine::BackendChoice;
@@ -574,7 +576,8 @@ fn shortcuts_open_without_blocking_run_with_the_chosen_backend_and_fit() {
 /// that exist (before, `linspace_indices` repeated indices: "40 of 18 reciprocal NN matches").
 #[test]
 fn the_correspondence_label_never_claims_more_matches_than_exist() {
-    use d2viz::app::matches::{MatchKey, compute, label};
+    use d2viz::app::matches::{MatchKey, compute};
+    use d2viz::app::view_correspondences::label;
     use d2viz::app::state::MatchSource;
     let scene = app_common::small_scene();
     // A threshold that leaves 20 confident points in one view (and so at most 20 reciprocal matches).

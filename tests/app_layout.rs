@@ -15,10 +15,11 @@ use std::sync::Arc;
 
 use app_common::fake::{FakeLoader, Script};
 use d2viz::app::dialogs::Dialogs;
-use d2viz::app::headless::{app_harness, settle};
+use d2viz::app::shell::{app_harness, settle};
 use d2viz::app::layout::{Bounds, Layout, MIN_TILE, SIDE_DEFAULT, SIDE_MAX, Size, Tile, initial_window_size};
 use d2viz::pair::{RunInfo, PairModel};
-use d2viz::app::shell::{D2vizApp, Session};
+use d2viz::app::session::Session;
+use d2viz::app::shell::D2vizApp;
 use d2viz::app::state::{AppState, Settings};
 use d2viz::app::worker::Worker;
 use egui::{Pos2, pos2, vec2};

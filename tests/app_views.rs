@@ -5,7 +5,8 @@ mod app_common;
 
 use d2viz::app::headless::{Canvas, harness};
 use d2viz::pair::query::{HeadSel, LayerSel};
-use d2viz::app::state::{AppState, Overlay, Settings, ViewKind};
+use d2viz::app::state::{AppState, Overlay, Settings};
+use d2viz::app::view::ViewKind;
 use d2viz::render::points::ColorMode;
 
 const SIZE: [u32; 2] = [480, 300];
@@ -156,11 +157,11 @@ fn a_dynamic_head_is_shown_beside_the_derived_mask() {
 }
 
 /// Issue 10's design: views register in one table. Every `src/app/view_*.rs` exports its
-/// `VIEW` entry and is in `ViewKind::ALL` once; names (the `--view` and file names) are unique
+/// `VIEW` entry and is in `d2viz::app::views::ALL` once; names (the `--view` and file names) are unique
 /// and persist by name, as older settings stored them too.
 #[test]
 fn every_view_file_is_one_entry_of_the_table() {
-    use d2viz::app::shell::Persisted;
+    use d2viz::app::session::Persisted;
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/app");
     let mut files: Vec<String> = std::fs::read_dir(&dir)
         .unwrap()
@@ -170,15 +171,15 @@ fn every_view_file_is_one_entry_of_the_table() {
     files.sort();
     for f in &files {
         let src = std::fs::read_to_string(dir.join(f)).unwrap();
-        assert!(src.contains("pub const VIEW: super::views::ViewKind"), "{f} has no table entry");
+        assert!(src.contains("pub const VIEW: super::view::ViewKind"), "{f} has no table entry");
     }
-    assert_eq!(ViewKind::ALL.len(), files.len(), "one entry per view file: {files:?}");
-    let mut names: Vec<&str> = ViewKind::ALL.iter().map(|v| v.name()).collect();
+    assert_eq!(d2viz::app::views::ALL.len(), files.len(), "one entry per view file: {files:?}");
+    let mut names: Vec<&str> = d2viz::app::views::ALL.iter().map(|v| v.name()).collect();
     names.sort();
     names.dedup();
-    assert_eq!(names.len(), ViewKind::ALL.len());
-    for &v in ViewKind::ALL {
-        assert_eq!(ViewKind::from_name(v.name()), Some(v));
+    assert_eq!(names.len(), d2viz::app::views::ALL.len());
+    for &v in d2viz::app::views::ALL {
+        assert_eq!(d2viz::app::views::from_name(v.name()), Some(v));
     }
     let p = Persisted::default();
     let json = serde_json::to_string(&p.tiles).unwrap();

@@ -232,12 +232,12 @@ fn the_worker_runs_b_on_a_s_inputs_and_a_failed_b_keeps_a() {
 /// The side panel and the compare view of a real session (worker thread and all).
 struct App {
     state: d2viz::app::state::AppState,
-    session: d2viz::app::shell::Session,
+    session: d2viz::app::session::Session,
 }
 
 #[test]
 fn a_session_with_a_model_b_runs_both_analyses_both_and_tables_their_metrics() {
-    let mut session = d2viz::app::shell::Session::new(&Default::default(), None, || {});
+    let mut session = d2viz::app::session::Session::new(&Default::default(), None, || {});
     session.backend = BackendChoice::Cpu;
     session.size = Some(224);
     session.set_model(repo(MODEL_T).display().to_string());
@@ -248,7 +248,7 @@ fn a_session_with_a_model_b_runs_both_analyses_both_and_tables_their_metrics() {
         |ui, s: &mut App| {
             s.session.poll(&mut s.state);
             egui::Panel::left("side").default_size(440.0).show(ui, |ui| d2viz::app::side_panel::show(ui, &mut s.state, &mut s.session));
-            egui::CentralPanel::default().show(ui, |ui| d2viz::app::show_view(ui, &mut s.state, d2viz::app::view_compare::VIEW));
+            egui::CentralPanel::default().show(ui, |ui| d2viz::app::tile::show_view(ui, &mut s.state, d2viz::app::view_compare::VIEW));
         },
         App { state: Default::default(), session },
     );

@@ -7,10 +7,12 @@
 mod compare_common;
 
 use compare_common::{AIMS_A, AIMS_B, Aim, B_SCALE, GRID, PATCH, SIZE, aim_cell, truth};
-use d2viz::app::compare::{Layout3d, StatsStatus};
+use d2viz::app::state::compare::{Layout3d, StatsStatus};
 use d2viz::app::headless::{Canvas, harness};
 use d2viz::pair::query::{HeadSel, LayerSel};
-use d2viz::app::state::{AppState, Settings, View2d, ViewKind};
+use d2viz::app::state::{AppState, Settings};
+use d2viz::app::widgets::View2d;
+use d2viz::app::view::ViewKind;
 use d2viz::prediction::Direction;
 use egui::{Pos2, Rect, pos2};
 

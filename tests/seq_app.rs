@@ -235,7 +235,8 @@ fn hovering_the_frame_links_its_3d_point_and_the_neighbouring_frames() {
 /// The Export menu's sequence entries: every `reconstruct` output, and the 4D view along the timeline.
 #[test]
 fn sequence_exports_from_the_app() {
-    use d2viz::app::export_menu::{ExportKind, job, sequence_copy, write_sequence_pngs};
+    use d2viz::app::dialogs::ExportKind;
+    use d2viz::app::export_menu::{job, sequence_copy, write_sequence_pngs};
     let tmp = tempfile::Builder::new().prefix("d2viz-seq-export-").tempdir().unwrap();
     let st = seq_common::state(1);
     let out = tmp.path().join("outputs");

@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 
 use d2viz::app::dialogs::Dialogs;
 use d2viz::app::runner::CancelToken;
-use d2viz::app::shell::Session;
+use d2viz::app::session::Session;
 use d2viz::app::state::AppState;
 use d2viz::app::worker::{EngineInfo, Loader, Network, Worker};
 use d2viz::engine::{BackendChoice, RunOptions};
@@ -227,7 +227,7 @@ fn the_views_fill_in_while_the_sequence_runs() {
     assert_eq!(h.state().state.hover_text, None, "no depth before the alignment");
 
     // Nothing to export of the sequence before it is aligned: one clear line.
-    let e = d2viz::app::export_menu::job(&h.state().state, d2viz::app::export_menu::ExportKind::SequenceOutputs, PathBuf::from("out")).err().expect("refused");
+    let e = d2viz::app::export_menu::job(&h.state().state, d2viz::app::dialogs::ExportKind::SequenceOutputs, PathBuf::from("out")).err().expect("refused");
     assert!(e.contains("not aligned yet"), "{e}");
 
     // The pair picker: a pending pair is marked and cannot be picked; a done one can.

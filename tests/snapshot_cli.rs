@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use d2viz::app::widgets::{QUERY_COLOR, pair_layout, screen_of};
-use d2viz::app::state::View2d;
+use d2viz::app::widgets::View2d;
 use d2viz::engine::{BackendChoice, Engine, RunOptions};
 use d2viz::prediction::Direction;
 use d2viz::render::colormap::Colormap;

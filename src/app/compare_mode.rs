@@ -13,9 +13,11 @@
 
 use egui::{Color32, Rect, Sense, UiBuilder, pos2, vec2};
 
-use super::compare::{A_COLOR, B_COLOR, Layout3d};
+use super::state::compare::Layout3d;
+use super::widgets::{A_COLOR, B_COLOR};
 use crate::compare::model_b::model_name;
-use super::state::{AppState, ViewKind};
+use super::state::AppState;
+use super::view::ViewKind;
 use super::widgets::{self, CORR_COLOR, QUERY_COLOR};
 use crate::render::camera::project;
 use crate::render::points::ColorMode;
@@ -28,13 +30,6 @@ const LABEL_H: f32 = 16.0;
 pub fn wraps(state: &AppState, view: ViewKind) -> bool {
     let own = [super::view_compare::VIEW.name, super::view_figure::VIEW.name, super::view_attn_stats::VIEW.name];
     state.compare_active() && !own.contains(&view.name)
-}
-
-/// `label` in `color` with a swatch, at the top-left of `rect`.
-pub fn model_label(ui: &egui::Ui, rect: Rect, color: Color32, label: &str) {
-    let p = ui.painter_at(rect);
-    p.rect_filled(Rect::from_min_size(rect.min + vec2(2.0, 3.0), vec2(10.0, 10.0)), 2.0, color);
-    p.text(rect.min + vec2(16.0, 0.0), egui::Align2::LEFT_TOP, label, egui::FontId::proportional(12.0), color);
 }
 
 /// "A · name" and "B · name" of the result on show.
@@ -56,7 +51,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
     let labels = labels(state);
     for (i, color) in [A_COLOR, B_COLOR].into_iter().enumerate() {
         let area = Rect::from_min_size(pos2(rect.min.x, rect.min.y + i as f32 * (half + 4.0)), vec2(rect.width(), half));
-        model_label(ui, area, color, &labels[i]);
+        widgets::model_label(ui, area, color, &labels[i]);
         let body = Rect::from_min_max(area.min + vec2(0.0, LABEL_H + 2.0), area.max);
         ui.scope_builder(UiBuilder::new().max_rect(body).id_salt(("compare_half", i)), |ui| {
             if i == 0 {
@@ -91,15 +86,15 @@ fn show_3d(ui: &mut egui::Ui, state: &mut AppState) {
                         b_viewport(ui, state);
                     }
                 });
-                model_label(ui, area, color, &labels[i]);
+                widgets::model_label(ui, area, color, &labels[i]);
             }
         }
         Layout3d::Overlay => {
             let body = Rect::from_min_max(rect.min + vec2(0.0, LABEL_H + 2.0), rect.max);
             ui.scope_builder(UiBuilder::new().max_rect(body).id_salt("compare_3d_overlay"), |ui| overlay_viewport(ui, state));
             let x = rect.min.x + rect.width() / 2.0;
-            model_label(ui, Rect::from_min_max(rect.min, pos2(x, rect.min.y + LABEL_H)), A_COLOR, &labels[0]);
-            model_label(ui, Rect::from_min_max(pos2(x, rect.min.y), pos2(rect.max.x, rect.min.y + LABEL_H)), B_COLOR, &labels[1]);
+            widgets::model_label(ui, Rect::from_min_max(rect.min, pos2(x, rect.min.y + LABEL_H)), A_COLOR, &labels[0]);
+            widgets::model_label(ui, Rect::from_min_max(pos2(x, rect.min.y), pos2(rect.max.x, rect.min.y + LABEL_H)), B_COLOR, &labels[1]);
         }
     }
     state.update_queries();

@@ -3,9 +3,10 @@
 //! attention diagnostics' settings and the figure's export size. Like the rest of the panel,
 //! only choosing or clearing B starts network work.
 
-use super::compare::{A_COLOR, B_COLOR, Layout3d};
-use super::shell::Session;
-use super::side_panel::{short, value};
+use super::state::compare::Layout3d;
+use super::widgets::{A_COLOR, B_COLOR};
+use super::session::Session;
+use super::widgets::{short, value};
 use super::state::AppState;
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {

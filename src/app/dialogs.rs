@@ -15,7 +15,6 @@ use std::sync::Arc;
 use std::task::{Context, Poll, Wake, Waker};
 use std::time::{Duration, Instant};
 
-use super::export_menu::ExportKind;
 
 /// What the picked paths are for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -185,4 +184,26 @@ fn rfd_open(req: &DialogRequest) -> Result<DialogFuture, String> {
             Box::pin(async move { d.save_file().await.map(|h| vec![path(h)]) })
         }
     })
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ExportKind {
+    Ply,
+    Glb,
+    MapsSafetensors,
+    MapsPng,
+    ViewsPng,
+    /// The attention figure at the size the compare section sets.
+    FigurePng,
+    /// A sequence's outputs as `reconstruct` writes them (trajectory, intrinsics, COLMAP, GLB/PLY, …).
+    SequenceOutputs,
+    /// The 4D scene view at every frame of the timeline, `frame_0000.png`, … (for ffmpeg).
+    SequencePngs,
+}
+
+impl ExportKind {
+    /// Whether it exports the open sequence (not the selected pair).
+    pub fn of_sequence(self) -> bool {
+        matches!(self, ExportKind::SequenceOutputs | ExportKind::SequencePngs)
+    }
 }

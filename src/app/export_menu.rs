@@ -4,32 +4,10 @@
 
 use std::path::{Path, PathBuf};
 
-use super::dialogs::{DialogRequest, Pick, Purpose};
+use super::dialogs::{DialogRequest, ExportKind, Pick, Purpose};
 use crate::pair::PairModel;
-use super::state::{AppState, ViewKind};
+use super::state::AppState;
 use crate::export::{self, maps::Map};
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum ExportKind {
-    Ply,
-    Glb,
-    MapsSafetensors,
-    MapsPng,
-    ViewsPng,
-    /// The attention figure at the size the compare section sets.
-    FigurePng,
-    /// A sequence's outputs as `reconstruct` writes them (trajectory, intrinsics, COLMAP, GLB/PLY, …).
-    SequenceOutputs,
-    /// The 4D scene view at every frame of the timeline, `frame_0000.png`, … (for ffmpeg).
-    SequencePngs,
-}
-
-impl ExportKind {
-    /// Whether it exports the open sequence (not the selected pair).
-    pub fn of_sequence(self) -> bool {
-        matches!(self, ExportKind::SequenceOutputs | ExportKind::SequencePngs)
-    }
-}
 
 /// Depth and confidence of both views, named `depth1 conf1 depth2 conf2`.
 pub fn scene_maps(scene: &PairModel) -> Vec<(String, usize, usize, Vec<f32>)> {
@@ -63,7 +41,7 @@ pub fn views_copy(state: &AppState) -> AppState {
 
 fn write_views_of(copy: AppState, dir: &Path, size: [u32; 2]) -> crate::Result<Vec<PathBuf>> {
     std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
-    let imgs = super::headless::render_views(copy, &ViewKind::pair_views(), size)?;
+    let imgs = super::headless::render_views(copy, &super::views::pair_views(), size)?;
     imgs.into_iter()
         .map(|(v, img)| {
             let p = dir.join(format!("{}.png", v.name()));

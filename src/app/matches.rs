@@ -108,16 +108,3 @@ pub type MatchMemo = Memo<MatchKey, MatchSet>;
 pub fn memo() -> MatchMemo {
     Memo::new("matches")
 }
-
-/// The line under the correspondence view: what is drawn of how many there are.
-pub fn label(set: &MatchSet, source: super::state::MatchSource, updating: bool) -> String {
-    use super::state::MatchSource;
-    format!(
-        "{} of {} reciprocal NN matches (conf ≥ {:.1}){}{}",
-        set.nn.len(),
-        set.nn_total,
-        set.key.threshold,
-        if matches!(source, MatchSource::Attention | MatchSource::Both) { format!(" · {} attention-argmax (dashed)", set.attention.len()) } else { String::new() },
-        if updating { " · updating…" } else { "" }
-    )
-}

@@ -1,17 +1,22 @@
 //! The desktop app (eframe): linked 3D and 2D views of a two-view prediction, or of a sequence
-//! and any pair of it.
+//! and any pair of it. UI only: what it shows is the library's ([`crate::pair::PairModel`] a
+//! displayed pair, [`crate::scene::sequence_data`] an aligned sequence,
+//! [`crate::dynamic::pair_analysis`] the dynamic analysis, [`crate::compare::model_b`] a second
+//! checkpoint "B"). See ARCHITECTURE.md for the rooms and the way a request travels.
 //!
-//! [`scene`] prepares a prediction for display, [`sequence`] an aligned sequence, [`document`]
-//! is what is open (a pair, or a sequence and its selected pair), [`state`] is what the views share, one file per view
-//! (`view_*`) registered in the table of [`views`], [`query`] and [`matches`] the linked query
-//! and the correspondences, [`dynamic`] the dynamic-scene analysis (pose, flow, masks) behind the
-//! dynamic and flow views, [`compare`] a second checkpoint "B" beside the result (drawn by
-//! [`compare_mode`], with its own views). [`shell`] is the session around them: [`worker`] runs the network
-//! (one latest-wins slot, a model key per request), [`runner`] everything derived off the UI
-//! thread, [`sniff`] tells what a file is, [`dialogs`] and [`messages`] talk with the user;
-//! [`layout`] holds the window's proportions, [`start`] the first screen (nothing open).
+//! Layers, each importing only those below it (`tests/architecture.rs` checks it):
+//! * the window: [`shell`] (menu, tiles, status; headless too) over [`session`] (files, runs,
+//!   analyses, exports turned into jobs), [`side_panel`], [`compare_panel`], [`start`],
+//!   [`snapshot`] (`d2viz snapshot`'s run) and [`export_menu`];
+//! * [`headless`] draws views without a window; [`tile`] draws one view (A and B in compare
+//!   mode through [`compare_mode`]); [`views`] is the table of views, which nothing below imports;
+//! * the views, one file each (`view_*`), over [`view`] (what a view is);
+//! * [`state`] is what the views share (with [`state::compare`], B's side), over [`document`]
+//!   (what is open), [`matches`], [`widgets`];
+//! * the plumbing: [`worker`] runs the network (one latest-wins slot, a model key per request),
+//!   [`runner`] everything derived off the UI thread, [`sniff`] tells what a file is,
+//!   [`dialogs`] and [`messages`] talk with the user, [`layout`] holds the window's proportions.
 
-pub mod compare;
 pub mod compare_mode;
 pub mod compare_panel;
 pub mod dialogs;
@@ -22,11 +27,13 @@ pub mod layout;
 pub mod matches;
 pub mod messages;
 pub mod runner;
+pub mod session;
 pub mod shell;
 pub mod side_panel;
 pub mod snapshot;
 pub mod sniff;
 pub mod start;
+pub mod tile;
 pub mod state;
 pub mod view_3d;
 pub mod view_attention;
@@ -43,36 +50,13 @@ pub mod view_scene3d;
 pub mod view_timeline;
 pub mod view_frame;
 pub mod view_masks;
+pub mod view;
 pub mod views;
 pub mod widgets;
 pub mod worker;
 
 use std::path::PathBuf;
 
-use state::{AppState, ViewKind};
-
-/// Draw one view into the whole of `ui` (for A and B in compare mode, see [`compare_mode`]).
-pub fn show_view(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
-    state.sync_sequence(ui.ctx());
-    state.sync_dynamic();
-    if !view.sequence
-        && state.doc.pair().is_none()
-        && let Some(seq) = state.doc.sequence()
-    {
-        let text = match (&seq.pair_note, seq.data.pairs.is_empty()) {
-            (Some(note), _) => note.clone(),
-            (None, true) => "This sequence kept no pairs (run it in the app, or `reconstruct --keep-pairs`): the pair views have nothing to show.".into(),
-            (None, false) => "Pick a pair of the sequence in the pair picker to show it here.".into(),
-        };
-        widgets::placeholder(ui, &text);
-        return;
-    }
-    if compare_mode::wraps(state, view) {
-        compare_mode::show(ui, state, view);
-    } else {
-        (view.show)(ui, state);
-    }
-}
 
 /// Open the window: `d2viz [--model CKPT] [--model-b CKPT] [IMG1 IMG2]`.
 pub fn run_native(model: Option<String>, model_b: Option<String>, images: Vec<PathBuf>) -> anyhow::Result<()> {

@@ -6,8 +6,10 @@
 //! what is drawn, never the network's result (only "both orders" asks for the reverse run).
 
 use crate::pair::query::{HeadSel, LayerSel, num_heads, num_layers};
-use super::shell::Session;
+use super::session::Session;
 use crate::dynamic::pair_analysis::{DynamicState, MaskKind, rotation_angle_axis};
+use super::widgets::{short, value};
+use super::worker::backend_name;
 use super::state::{AppState, MatchSource, Overlay};
 use crate::engine::BackendChoice;
 use crate::render::colormap::Colormap;
@@ -45,17 +47,6 @@ pub fn next_run_label(session: &Session) -> Option<String> {
     let key = session.model_key()?;
     let same = session.engine.as_ref().is_some_and(|e| e.spec == key.spec && e.backend == key.backend);
     (!same).then(|| format!("{} on {} (loads on Run)", short(&key.spec), backend_name(key.backend)))
-}
-
-/// A value of the model grid: wrapped to the panel's width (the panel never widens for it),
-/// the full text on hover and a button that copies it.
-pub fn value(ui: &mut egui::Ui, shown: &str, full: &str) {
-    ui.horizontal_top(|ui| {
-        if ui.small_button("copy").on_hover_text("copy to the clipboard").clicked() {
-            ui.ctx().copy_text(full.to_string());
-        }
-        ui.add(egui::Label::new(shown).wrap()).on_hover_text(full);
-    });
 }
 
 fn model_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
@@ -443,22 +434,4 @@ fn source_name(m: MatchSource) -> &'static str {
         MatchSource::Attention => "attention argmax",
         MatchSource::Both => "both",
     }
-}
-
-pub fn backend_name(b: BackendChoice) -> &'static str {
-    match b {
-        BackendChoice::Auto => "auto",
-        BackendChoice::Cpu => "cpu",
-        BackendChoice::Gpu => "gpu",
-    }
-}
-
-/// The last two components of a path.
-pub fn short(s: &str) -> String {
-    let p = std::path::Path::new(s);
-    let parts: Vec<_> = p.components().rev().take(2).collect();
-    if parts.len() < 2 {
-        return s.to_string();
-    }
-    format!("…/{}/{}", parts[1].as_os_str().to_string_lossy(), parts[0].as_os_str().to_string_lossy())
 }

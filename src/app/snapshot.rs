@@ -27,7 +27,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 
-use super::state::{AppState, Settings, ViewKind};
+use super::state::{AppState, Settings};
+use super::view::ViewKind;
 use crate::cli::snapshot::Args;
 use crate::dynamic::analysis::AnalyzeParams;
 use crate::dynamic::formats::{GtFile, read_gt};
@@ -42,12 +43,12 @@ use crate::render::points::ColorMode;
 /// The views `--view` names.
 pub fn parse_views(s: &str) -> anyhow::Result<Vec<ViewKind>> {
     if s == "all" {
-        return Ok(ViewKind::pair_views());
+        return Ok(super::views::pair_views());
     }
     s.split(',')
         .map(|v| {
-            ViewKind::from_name(v.trim()).filter(|v| !v.sequence).with_context(|| {
-                let names: Vec<&str> = ViewKind::pair_views().iter().map(|v| v.name()).collect();
+            super::views::from_name(v.trim()).filter(|v| !v.sequence).with_context(|| {
+                let names: Vec<&str> = super::views::pair_views().iter().map(|v| v.name()).collect();
                 format!("--view `{v}`: expected all, some of {}, or app alone (the whole window)", names.join(", "))
             })
         })
@@ -173,7 +174,7 @@ pub fn snapshot_scene(scene: PairModel, dynamic: Option<DynamicResult>, dynamic_
     if state.model_b().is_some() {
         state.refresh_compare_blocking(&views);
         let p = out.join("compare.json");
-        let json = super::compare::summary_json(&mut state).context("model B: no comparison")?;
+        let json = super::state::compare::summary_json(&mut state).context("model B: no comparison")?;
         std::fs::write(&p, serde_json::to_string_pretty(&json)?).with_context(|| format!("writing {}", p.display()))?;
         written.push(p);
     }
@@ -304,7 +305,7 @@ fn load_gt(path: &Path) -> anyhow::Result<GtFile> {
 /// The sequence views `--view` names with `--scene` (CLI name, view).
 pub fn parse_scene_views(s: &str) -> anyhow::Result<Vec<(&'static str, ViewKind)>> {
     const NAMES: [(&str, &str); 5] = [("3d", "scene3d"), ("timeline", "timeline"), ("depth", "frame"), ("dynamic", "masks"), ("pairs", "pairs")];
-    let view = |name: &str| ViewKind::from_name(name).expect("a view of the table");
+    let view = |name: &str| super::views::from_name(name).expect("a view of the table");
     if s == "all" {
         return Ok(NAMES[..4].iter().map(|&(c, v)| (c, view(v))).collect());
     }
@@ -362,11 +363,12 @@ fn run_scene(args: &Args, dir: &Path) -> anyhow::Result<()> {
 /// and write the whole window as `app.png` with its `layout.json` (window, side panel and tiles
 /// in window pixels).
 fn run_app(args: &Args) -> anyhow::Result<()> {
-    use super::shell::{D2vizApp, Persisted, Session};
+    use super::session::{Persisted, Session};
+    use super::shell::D2vizApp;
     if args.pairs.is_some() || args.pred_reverse.is_some() || args.pred_b.is_some() || args.frames.is_some() {
         bail!("--view app draws one window: no --pairs, --pred-reverse, --pred-b or --frames with it");
     }
-    let persisted = Persisted { backend: super::side_panel::backend_name(args.backend).into(), size: args.size, ..Persisted::default() };
+    let persisted = Persisted { backend: super::worker::backend_name(args.backend).into(), size: args.size, ..Persisted::default() };
     let mut session = Session::new(&persisted, None, || {});
     session.model_b = args.model_b.clone();
     let settings = Settings { tau: args.tau, occlusion_t: args.t, color_mode: args.color, both_orders: !args.single_order, ..Settings::default() };
@@ -395,7 +397,7 @@ fn run_app(args: &Args) -> anyhow::Result<()> {
     }
     let size = [args.render_size.0, args.render_size.1];
     let query = args.query.map(|(x, y)| (args.query_view as usize - 1, x, y));
-    let shot = super::headless::render_app(D2vizApp::from_parts(state, session), size, |app| {
+    let shot = super::shell::render_app(D2vizApp::from_parts(state, session), size, |app| {
         if let Some(seq) = app.state.doc.sequence_mut() {
             if let Some(k) = args.frame {
                 let last = seq.data.num_frames().saturating_sub(1);

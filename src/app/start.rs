@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use super::shell::Session;
+use super::session::Session;
 
 /// The bundled random-weight checkpoint and sample pair the "sample pair" button opens.
 pub const SAMPLE_MODEL: &str = "assets/checkpoints/dust3r-tiny-512dpt-RANDOM-WEIGHTS.pth";

@@ -22,7 +22,7 @@ pub const BACKGROUND: [f32; 3] = [0.07, 0.07, 0.09];
 pub const MOVING_POINTS: usize = 100_000;
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "3d", title: "3D", uses_analysis: true, sequence: false, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "3d", title: "3D", uses_analysis: true, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {

@@ -8,14 +8,14 @@ use egui::{Color32, Rect, Sense, Stroke, Vec2, pos2, vec2};
 
 use crate::pair::query::{LayerSel, num_layers};
 use super::state::AppState;
-use super::state::View2d;
+use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 use crate::prediction::Direction;
 
 const FULL_UV: Rect = Rect { min: pos2(0.0, 0.0), max: pos2(1.0, 1.0) };
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "attention", title: "Cross-attention", uses_analysis: false, sequence: false, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "attention", title: "Cross-attention", uses_analysis: false, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {

@@ -8,7 +8,8 @@
 
 use egui::{Color32, Rect, Sense, Stroke, pos2, vec2};
 
-use super::compare::{A_COLOR, B_COLOR, StatsStatus};
+use super::state::compare::StatsStatus;
+use super::widgets::{A_COLOR, B_COLOR};
 use crate::compare::model_b::model_name;
 use crate::pair::query::{HeadSel, LayerSel, direction_of};
 use super::state::AppState;
@@ -16,7 +17,7 @@ use super::widgets;
 use crate::compare::attn_stats::AttnStats;
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "attn-stats", title: "Attention diagnostics", uses_analysis: true, sequence: false, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "attn-stats", title: "Attention diagnostics", uses_analysis: true, sequence: false, show };
 
 const HEADER_H: f32 = 18.0;
 /// Room above a model's grids for its name, the grid titles and the head labels.

@@ -9,15 +9,15 @@
 
 use egui::{Color32, ColorImage, Rect, Sense, Stroke, pos2, vec2};
 
-use super::compare::{A_COLOR, B_COLOR};
+use super::widgets::{A_COLOR, B_COLOR};
 use crate::compare::model_b::{DiffMaps, match_distance, model_name};
-use super::compare_mode::model_label;
 use crate::pair::PairModel;
-use super::state::{AppState, View2d};
+use super::state::AppState;
+use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "compare", title: "Compare A | B", uses_analysis: true, sequence: false, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "compare", title: "Compare A | B", uses_analysis: true, sequence: false, show };
 
 /// Colour of pixels where the two models' dynamic masks disagree.
 pub const XOR_COLOR: Color32 = Color32::from_rgb(240, 70, 220);
@@ -74,8 +74,8 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     ui.allocate_rect(rect, Sense::hover());
     let text = ui.visuals().text_color();
     let painter = ui.painter_at(rect);
-    model_label(ui, Rect::from_min_size(rect.min, vec2(rect.width() / 2.0, 16.0)), A_COLOR, &format!("A · {}", model_name(&a)));
-    model_label(ui, Rect::from_min_size(rect.min + vec2(rect.width() / 2.0, 0.0), vec2(rect.width() / 2.0, 16.0)), B_COLOR, &format!("B · {}", model_name(&b.scene)));
+    widgets::model_label(ui, Rect::from_min_size(rect.min, vec2(rect.width() / 2.0, 16.0)), A_COLOR, &format!("A · {}", model_name(&a)));
+    widgets::model_label(ui, Rect::from_min_size(rect.min + vec2(rect.width() / 2.0, 0.0), vec2(rect.width() / 2.0, 16.0)), B_COLOR, &format!("B · {}", model_name(&b.scene)));
     let Some(d) = state.diff_maps() else { return };
     let fit = match &b.fit {
         Ok(f) => format!(

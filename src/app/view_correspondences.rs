@@ -5,12 +5,12 @@
 
 use egui::{Color32, Sense, Stroke};
 
-use super::matches::Match;
+use super::matches::{Match, MatchSet};
 use super::state::{AppState, MatchSource};
 use super::widgets;
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "correspondences", title: "Correspondences", uses_analysis: false, sequence: false, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "correspondences", title: "Correspondences", uses_analysis: false, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {
@@ -53,6 +53,18 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     if matches!(src, MatchSource::Attention | MatchSource::Both) {
         draw(&set.attention, true);
     }
-    let note = super::matches::label(&set, src, state.matches.busy());
+    let note = label(&set, src, state.matches.busy());
     painter.text(rect.left_bottom() + egui::vec2(6.0, -6.0), egui::Align2::LEFT_BOTTOM, note, egui::FontId::proportional(12.0), Color32::WHITE);
+}
+
+/// The line under the correspondence view: what is drawn of how many there are.
+pub fn label(set: &MatchSet, source: MatchSource, updating: bool) -> String {
+    format!(
+        "{} of {} reciprocal NN matches (conf ≥ {:.1}){}{}",
+        set.nn.len(),
+        set.nn_total,
+        set.key.threshold,
+        if matches!(source, MatchSource::Attention | MatchSource::Both) { format!(" · {} attention-argmax (dashed)", set.attention.len()) } else { String::new() },
+        if updating { " · updating…" } else { "" }
+    )
 }

@@ -11,7 +11,8 @@ use egui::{Color32, Rect, Sense, pos2, vec2};
 use crate::dynamic::pair_analysis::{DynamicState, MaskKind};
 use super::widgets::{DYNAMIC_COLOR, OCCLUSION_COLOR, UNMATCHED_COLOR};
 use crate::pair::PairModel;
-use super::state::{AppState, View2d};
+use super::state::AppState;
+use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 
 /// What a column of the view shows.
@@ -61,7 +62,7 @@ pub fn layout(rect: Rect, sizes: [(usize, usize); 2], ncols: usize) -> Vec<[Cell
 }
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "dynamic", title: "Dynamic & occlusion masks", uses_analysis: true, sequence: false, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "dynamic", title: "Dynamic & occlusion masks", uses_analysis: true, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {

@@ -8,14 +8,15 @@
 
 use egui::{Color32, Rect, Sense, Stroke, pos2, vec2};
 
-use super::compare::{A_COLOR, B_COLOR};
+use super::widgets::{A_COLOR, B_COLOR};
 use crate::compare::model_b::model_name;
 use crate::pair::query::{HeadSel, LayerSel, QueryResult};
-use super::state::{AppState, View2d};
+use super::state::AppState;
+use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "figure", title: "Attention figure", uses_analysis: false, sequence: false, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "figure", title: "Attention figure", uses_analysis: false, sequence: false, show };
 
 /// Height of the column titles and of each row's label.
 const TITLE_H: f32 = 15.0;

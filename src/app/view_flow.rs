@@ -47,7 +47,7 @@ fn flow_of(d: &DynamicState, col: Column, v: usize) -> Option<&FlowMap> {
 }
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "flow", title: "Pointmap flow", uses_analysis: true, sequence: false, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "flow", title: "Pointmap flow", uses_analysis: true, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {

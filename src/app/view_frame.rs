@@ -6,11 +6,12 @@
 use egui::{Color32, Rect, Sense, pos2, vec2};
 
 use crate::app::widgets::DYNAMIC_COLOR;
-use super::state::{AppState, View2d};
+use super::state::AppState;
+use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "frame", title: "Frame: depth, confidence, mask", uses_analysis: false, sequence: true, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "frame", title: "Frame: depth, confidence, mask", uses_analysis: false, sequence: true, show };
 
 #[derive(Clone, Copy, PartialEq, Eq, Hash)]
 enum Kind {

@@ -5,7 +5,8 @@
 use egui::{Color32, Rect, Sense, pos2, vec2};
 
 use crate::pair::PairModel;
-use super::state::{AppState, View2d};
+use super::state::AppState;
+use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 use crate::render::colormap::quantile_range;
 
@@ -18,7 +19,7 @@ struct Tile {
 }
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "maps", title: "Depth & confidence", uses_analysis: false, sequence: false, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "maps", title: "Depth & confidence", uses_analysis: false, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {

@@ -8,7 +8,7 @@ use super::state::AppState;
 use super::widgets;
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "masks", title: "Dynamic masks (all frames)", uses_analysis: false, sequence: true, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "masks", title: "Dynamic masks (all frames)", uses_analysis: false, sequence: true, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(seq) = state.doc.sequence() else {

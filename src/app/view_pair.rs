@@ -11,7 +11,7 @@ use super::state::{AppState, Overlay};
 use super::widgets::{self, CORR_COLOR, QUERY_COLOR};
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "pair", title: "Image pair", uses_analysis: false, sequence: false, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "pair", title: "Image pair", uses_analysis: false, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {

@@ -12,7 +12,7 @@ use super::state::AppState;
 use super::widgets;
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "pairs", title: "Pairs of the sequence", uses_analysis: false, sequence: true, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "pairs", title: "Pairs of the sequence", uses_analysis: false, sequence: true, show };
 
 /// The screen rectangle of cell (i, j) of an `n`-frame matrix drawn in `rect`.
 pub fn cell_rect(rect: Rect, n: usize, i: usize, j: usize) -> Rect {

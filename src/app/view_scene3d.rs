@@ -9,12 +9,12 @@
 //! double-click fits (the view has its own camera). Before the alignment (a run in flight, or
 //! cancelled) it says how far the run got instead.
 
-use std::sync::Arc;
+
 
 use egui::{Color32, Sense};
 
 use super::document::{FrameShow, SequenceDoc};
-use super::state::AppState;
+use super::state::{AppState, SegmentsKey};
 use super::widgets::{self, CORR_COLOR, QUERY_COLOR};
 use crate::render::camera::project;
 use crate::render::colormap::Colormap;
@@ -23,7 +23,7 @@ use crate::render::points::{FrameFilter, PointStyle};
 use crate::render::scene3d::Versioned;
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "scene3d", title: "4D scene", uses_analysis: false, sequence: true, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "scene3d", title: "4D scene", uses_analysis: false, sequence: true, show };
 
 /// How near (points) a click must be to a camera to pick it.
 pub const PICK_RADIUS: f32 = 14.0;
@@ -124,8 +124,6 @@ pub fn pick_frustum(seq: &SequenceDoc, view_proj: &glam::Mat4, size: [f32; 2], c
     best.map(|(_, f)| f)
 }
 
-/// The key of the view's segments: (sequence, frame, trajectory, frusta).
-pub type SegmentsKey = (u64, usize, bool, bool);
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(seq) = state.doc.sequence() else {
@@ -233,6 +231,3 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         }
     }
 }
-
-/// Keep the memo of this view in [`AppState`] typed (the segments of the current frame).
-pub type Segments = Option<(SegmentsKey, Arc<Versioned<Vec<GpuSegment>>>)>;

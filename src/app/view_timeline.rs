@@ -10,7 +10,7 @@ use super::state::AppState;
 use super::widgets;
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "timeline", title: "Timeline", uses_analysis: false, sequence: true, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "timeline", title: "Timeline", uses_analysis: false, sequence: true, show };
 
 /// The smallest thumbnail width; below it the strip scrolls.
 const MIN_THUMB: f32 = 40.0;

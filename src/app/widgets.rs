@@ -3,7 +3,6 @@
 
 use egui::{Color32, ColorImage, Pos2, Rect, Stroke, Vec2};
 
-use super::state::View2d;
 use crate::dynamic::pair_analysis::MaskKind;
 use crate::render::colormap::Colormap;
 
@@ -227,4 +226,52 @@ pub fn mask_color(kind: MaskKind) -> Color32 {
         MaskKind::Unmatched => UNMATCHED_COLOR,
         MaskKind::HeadProb => HEAD_COLOR,
     }
+}
+
+/// Zoom and pan of the 2D views, shared by both images of the pair so they stay in sync.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct View2d {
+    /// 1 = the image fits its half.
+    pub zoom: f32,
+    /// Image-space centre of the view, as a fraction of the image size.
+    pub center: [f32; 2],
+}
+
+impl Default for View2d {
+    fn default() -> Self {
+        Self { zoom: 1.0, center: [0.5, 0.5] }
+    }
+}
+
+/// A's colour wherever the two models are told apart (labels, match markers, the 3D overlay).
+pub const A_COLOR: egui::Color32 = egui::Color32::from_rgb(250, 170, 50);
+/// B's colour.
+pub const B_COLOR: egui::Color32 = egui::Color32::from_rgb(70, 200, 250);
+
+/// `label` in `color` with a swatch, at the top-left of `rect`.
+pub fn model_label(ui: &egui::Ui, rect: Rect, color: Color32, label: &str) {
+    let p = ui.painter_at(rect);
+    p.rect_filled(Rect::from_min_size(rect.min + Vec2::new(2.0, 3.0), Vec2::new(10.0, 10.0)), 2.0, color);
+    p.text(rect.min + Vec2::new(16.0, 0.0), egui::Align2::LEFT_TOP, label, egui::FontId::proportional(12.0), color);
+}
+
+/// A value of the model grid: wrapped to the panel's width (the panel never widens for it),
+/// the full text on hover and a button that copies it.
+pub fn value(ui: &mut egui::Ui, shown: &str, full: &str) {
+    ui.horizontal_top(|ui| {
+        if ui.small_button("copy").on_hover_text("copy to the clipboard").clicked() {
+            ui.ctx().copy_text(full.to_string());
+        }
+        ui.add(egui::Label::new(shown).wrap()).on_hover_text(full);
+    });
+}
+
+/// The last two components of a path.
+pub fn short(s: &str) -> String {
+    let p = std::path::Path::new(s);
+    let parts: Vec<_> = p.components().rev().take(2).collect();
+    if parts.len() < 2 {
+        return s.to_string();
+    }
+    format!("…/{}/{}", parts[1].as_os_str().to_string_lossy(), parts[0].as_os_str().to_string_lossy())
 }

@@ -444,7 +444,7 @@ impl JobCtx<'_> {
         // Drop the old engine first: its memory is needed, and it must not serve this request.
         *self.engine = None;
         *lock(&self.shared.engine) = None;
-        self.progress(format!("loading {} ({} backend)", model.spec, super::side_panel::backend_name(model.backend)), 0.0);
+        self.progress(format!("loading {} ({} backend)", model.spec, super::worker::backend_name(model.backend)), 0.0);
         self.shared.counters.loads.fetch_add(1, Ordering::SeqCst);
         match self.loader.load(&model.spec, model.backend, self.cancel) {
             Ok(net) => {
@@ -523,7 +523,7 @@ impl JobCtx<'_> {
         if !self.engine_b.as_ref().is_some_and(|(k, _)| k.same_engine(model)) {
             *self.engine_b = None;
             *lock(&self.shared.engine_b) = None;
-            self.progress(format!("model B: loading {} ({} backend)", model.spec, super::side_panel::backend_name(model.backend)), 0.0);
+            self.progress(format!("model B: loading {} ({} backend)", model.spec, super::worker::backend_name(model.backend)), 0.0);
             self.shared.counters.loads.fetch_add(1, Ordering::SeqCst);
             match self.loader.load(&model.spec, model.backend, self.cancel) {
                 Ok(net) => {
@@ -805,5 +805,14 @@ fn build_scene(pred: Prediction, mut info: RunInfo, patch: usize) -> Outcome {
             Outcome::Scene(Box::new(s))
         }
         Err(e) => Outcome::Failed { what, error: e.to_string() },
+    }
+}
+
+/// The name `--backend` and the settings give a backend choice.
+pub fn backend_name(b: BackendChoice) -> &'static str {
+    match b {
+        BackendChoice::Auto => "auto",
+        BackendChoice::Cpu => "cpu",
+        BackendChoice::Gpu => "gpu",
     }
 }

@@ -1,4 +1,4 @@
-//! Compare mode's state: a second checkpoint "B" run on the pair A shows, and what the views
+//! Compare mode's part of the state ([`AppState::compare`]): a second checkpoint "B" run on the pair A shows, and what the views
 //! derive from the two results.
 //!
 //! * [`ModelB`] is B's result as it arrives: built off the UI thread (the worker, the snapshot
@@ -17,27 +17,23 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use super::document::{Document, PairDoc};
-use super::matches::MatchMemo;
-use super::messages::Messages;
-use super::runner::Memo;
-use super::state::{AppState, Segments3dKey, Textures, VisibleKey};
+use crate::app::document::{Document, PairDoc};
+use crate::app::matches::MatchMemo;
+use crate::app::messages::Messages;
+use crate::app::runner::Memo;
+use crate::app::widgets::{A_COLOR, B_COLOR};
+use super::{AppState, Segments3dKey, Textures, VisibleKey};
 use crate::compare::attn_stats::AttnStats;
 use crate::compare::diff;
 use crate::compare::model_b::{DiffMaps, MetricsTable, ModelB, XorMasks, match_distance, metrics_table, model_name, stats_of};
 use crate::dynamic::analysis::{AnalyzeParams, Masks};
 use crate::dynamic::map::Mask;
 use crate::dynamic::pair_analysis::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, GroundTruthView, analyse};
-use crate::pair::query::{QueryResult, direction_of, num_layers};
+use crate::pair::query::{QueryResult, num_layers};
 use crate::prediction::Direction;
 use crate::render::lines::GpuSegment;
 use crate::render::points::GpuPoint;
 use crate::render::scene3d::Versioned;
-
-/// A's colour wherever the two models are told apart (labels, match markers, the 3D overlay).
-pub const A_COLOR: egui::Color32 = egui::Color32::from_rgb(250, 170, 50);
-/// B's colour.
-pub const B_COLOR: egui::Color32 = egui::Color32::from_rgb(70, 200, 250);
 
 /// How the 3D view shows the two clouds in compare mode.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -48,7 +44,7 @@ pub enum Layout3d {
     Overlay,
 }
 
-/// Compare mode's settings (part of [`super::state::Settings`], kept between runs).
+/// Compare mode's settings (part of [`super::Settings`], kept between runs).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct CompareSettings {
@@ -108,7 +104,7 @@ impl Default for Side {
         Self {
             doc: Document::Empty,
             query_result: None,
-            matches: super::matches::memo(),
+            matches: crate::app::matches::memo(),
             textures: Textures::default(),
             segments_3d: None,
             visible_count: None,
@@ -123,9 +119,9 @@ pub struct CompareState {
     swapped: bool,
     /// B's dynamic analysis.
     pub analysis: Memo<AnalysisKey, AnalysisOutcome>,
-    metrics: Memo<MetricsKey, std::result::Result<MetricsTable, String>>,
+    pub(crate) metrics: Memo<MetricsKey, std::result::Result<MetricsTable, String>>,
     /// A's and B's attention diagnostics.
-    stats: [Memo<StatsKey, std::result::Result<Arc<AttnStats>, String>>; 2],
+    pub(crate) stats: [Memo<StatsKey, std::result::Result<Arc<AttnStats>, String>>; 2],
     diffs: Option<((u64, u64), Arc<DiffMaps>)>,
     /// Dynamic A xor B per view, for the masks of (A, B) at their generations.
     xor: Option<((u64, u64), XorMasks)>,
@@ -278,21 +274,6 @@ impl AppState {
     /// Whether B's analysis is on its way.
     pub fn compare_busy(&self) -> bool {
         self.compare.analysis.busy() || self.compare.metrics.busy() || self.compare.stats.iter().any(Memo::busy)
-    }
-
-    /// What the snapshot mode and tests wait for before drawing `views`: B's correspondences, the
-    /// metrics and, when the diagnostics view is among them, the attention diagnostics.
-    pub fn refresh_compare_blocking(&mut self, views: &[super::views::ViewKind]) {
-        self.with_b(|s| s.refresh_matches_blocking());
-        self.refresh_metrics();
-        self.compare.metrics.wait();
-        if views.iter().any(|v| v.name == super::view_attn_stats::VIEW.name) {
-            let dir = direction_of(self.query.map_or(0, |q| q.view));
-            for model in 0..2 {
-                self.attention_stats(model, dir);
-                self.compare.stats[model].wait();
-            }
-        }
     }
 
     /// The difference maps A − B (memoised; a few ms per new pair of results).

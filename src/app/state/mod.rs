@@ -4,16 +4,19 @@
 //! [`Runner`], textures and 3D segments memoised by what they show. The views read and change
 //! it; nothing here runs the network.
 
+pub mod compare;
+
 use std::collections::HashMap;
 use std::hash::{Hash, Hasher};
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use super::document::{Document, PairDoc, SequenceDoc};
+use crate::app::widgets::View2d;
+use crate::app::document::{Document, PairDoc, SequenceDoc};
 use crate::dynamic::pair_analysis::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, MaskKind};
-use super::matches::{MatchKey, MatchMemo};
-use super::runner::{Memo, Runner};
+use crate::app::matches::{MatchKey, MatchMemo};
+use crate::app::runner::{Memo, Runner};
 use crate::pair::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
 use crate::pair::{DEFAULT_CONF_THRESHOLD, Frustum, PairModel};
 use crate::scene::sequence_data::SequenceData;
@@ -23,7 +26,6 @@ use crate::render::lines::GpuSegment;
 use crate::render::points::{ColorMode, GpuPoint, PointStyle};
 use crate::render::scene3d::Versioned;
 
-pub use super::views::ViewKind;
 
 /// Which map the 2D pair view lays over the images.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -72,7 +74,7 @@ pub struct Settings {
     pub occlusion_t: f32,
     /// Opacity of the masks over the images in the dynamic view.
     pub mask_opacity: f32,
-    pub compare: super::compare::CompareSettings,
+    pub compare: compare::CompareSettings,
 }
 
 impl Default for Settings {
@@ -99,21 +101,6 @@ impl Default for Settings {
             mask_opacity: 0.6,
             compare: Default::default(),
         }
-    }
-}
-
-/// Zoom and pan of the 2D views, shared by both images of the pair so they stay in sync.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct View2d {
-    /// 1 = the image fits its half.
-    pub zoom: f32,
-    /// Image-space centre of the view, as a fraction of the image size.
-    pub center: [f32; 2],
-}
-
-impl Default for View2d {
-    fn default() -> Self {
-        Self { zoom: 1.0, center: [0.5, 0.5] }
     }
 }
 
@@ -170,11 +157,11 @@ pub struct AppState {
     /// The 3D view's count of points shown and what it was counted from.
     pub visible_count: Option<(VisibleKey, usize)>,
     /// Model B beside the pair's result (compare mode).
-    pub compare: super::compare::CompareState,
+    pub compare: compare::CompareState,
     /// A sequence's selected pair made ready for the pair views: ((sequence, pair index), scene or why not).
     pub pair_scenes: Memo<(u64, usize), PairScene>,
     /// The 4D scene view's trajectory and frusta and what they were built for.
-    pub seq_segments: super::view_scene3d::Segments,
+    pub seq_segments: Segments,
 }
 
 /// A sequence's pair as the pair views take it, or why it could not be built.
@@ -190,7 +177,7 @@ impl Default for AppState {
             camera: OrbitCamera::default(),
             view2d: View2d::default(),
             runner: Runner::default(),
-            matches: super::matches::memo(),
+            matches: crate::app::matches::memo(),
             analysis: Memo::new("analysis"),
             textures: Textures::default(),
             hover_text: None,
@@ -279,7 +266,7 @@ impl AppState {
         let had_reverse = seq.pair.as_ref().is_some_and(|p| p.scene.reverse.is_some());
         seq.data = data;
         if !was_aligned && seq.data.aligned() {
-            seq.camera = super::document::SequenceDoc::fitted_camera(seq.data.bounds);
+            seq.camera = crate::app::document::SequenceDoc::fitted_camera(seq.data.bounds);
         }
         let again = match selected {
             None => (!seq.data.pairs.is_empty()).then_some(0),
@@ -467,7 +454,7 @@ impl AppState {
     pub fn point_at(&mut self, ui: &egui::Ui, resp: &egui::Response, view: usize, x: usize, y: usize) {
         if resp.clicked() {
             self.pin(view, x, y)
-        } else if super::widgets::pointer_moved(ui) {
+        } else if crate::app::widgets::pointer_moved(ui) {
             self.hover(view, x, y)
         }
     }
@@ -534,7 +521,7 @@ impl AppState {
     pub fn refresh_matches(&mut self) {
         self.matches.poll();
         if let (Some(scene), Some(key)) = (self.doc.scene().cloned(), self.match_key()) {
-            self.matches.request(&self.runner, key, move |_| Some(super::matches::compute(&scene, key)));
+            self.matches.request(&self.runner, key, move |_| Some(crate::app::matches::compute(&scene, key)));
         }
     }
 
@@ -544,3 +531,9 @@ impl AppState {
         self.matches.wait();
     }
 }
+
+/// The key of the view's segments: (sequence, frame, trajectory, frusta).
+pub type SegmentsKey = (u64, usize, bool, bool);
+
+/// The 4D view's memo (the segments of the current frame).
+pub type Segments = Option<(SegmentsKey, Arc<Versioned<Vec<GpuSegment>>>)>;
