@@ -321,7 +321,7 @@ fn a_run_keeps_the_previous_result_then_analyses_both_orders() {
     let s = h.state();
     assert!(!s.session.messages.has_errors(), "{:?}", s.session.messages);
     let d = s.state.doc.dynamic().unwrap();
-    assert_eq!(d.result.scene, s.state.doc.scene().unwrap().cloud.generation);
+    assert_eq!(d.result.scene, s.state.doc.scene().unwrap().id);
     assert!(d.result.both_orders && d.masks.dyn1.is_some() && d.masks.occ2.is_some());
     assert!(d.gt().is_some(), "the ground truth beside image1/image2");
     assert_eq!(s.session.worker.network_runs(), 2, "forward and reverse");
@@ -587,7 +587,7 @@ fn the_correspondence_label_never_claims_more_matches_than_exist() {
         c[19]
     };
     let threshold = top(0).min(top(1));
-    let set = compute(&scene, MatchKey { scene: scene.cloud.generation, threshold, count: 40, layer: LayerSel::Mean });
+    let set = compute(&scene, MatchKey { scene: scene.id, threshold, count: 40, layer: LayerSel::Mean });
     assert!(0 < set.nn_total && set.nn_total < 40, "{} reciprocal matches", set.nn_total);
     assert_eq!(set.nn.len(), set.nn_total);
     let mut seen: Vec<[u32; 4]> = set.nn.iter().map(|m| [m.a[0] as u32, m.a[1] as u32, m.b[0] as u32, m.b[1] as u32]).collect();

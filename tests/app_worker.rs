@@ -149,10 +149,11 @@ fn the_reverse_run_swaps_the_images_with_the_forward_key() {
     let (w, script) = fake();
     w.submit(run("other.pth", BackendChoice::Cpu, "x"));
     assert_eq!(outcome_name(&recv(&w).outcome), "scene");
-    let id = w.submit(Job::Reverse { model: key("good.pth", BackendChoice::Cpu), images: [PathBuf::from("p/a.png"), PathBuf::from("p/b.png")], scene: 7 });
+    let pair = d2viz::pair::DocId::fresh();
+    let id = w.submit(Job::Reverse { model: key("good.pth", BackendChoice::Cpu), images: [PathBuf::from("p/a.png"), PathBuf::from("p/b.png")], scene: pair });
     let r = recv(&w);
     assert_eq!(r.job, id);
-    assert!(matches!(r.outcome, Outcome::Reverse { scene: 7, .. }), "{}", outcome_name(&r.outcome));
+    assert!(matches!(r.outcome, Outcome::Reverse { scene, .. } if scene == pair), "{}", outcome_name(&r.outcome));
     assert_eq!(script.events().last(), Some(&Event::Run([PathBuf::from("p/b.png"), PathBuf::from("p/a.png")])));
     assert_eq!(w.engine().unwrap().spec, "good.pth");
 }
@@ -267,7 +268,7 @@ fn the_runner_keeps_one_job_per_slot_and_the_latest_wins() {
     let (gate_tx, gate_rx) = std::sync::mpsc::channel::<()>();
     let (started_tx, started_rx) = std::sync::mpsc::channel::<&'static str>();
     let (done_tx, done_rx) = std::sync::mpsc::channel::<(&'static str, bool)>();
-    let slot = Slot("test", 1);
+    let slot = Slot::new("test");
     {
         let (s, d) = (started_tx.clone(), done_tx.clone());
         runner.submit(slot, CancelToken::new(), move |c| {
@@ -285,7 +286,7 @@ fn the_runner_keeps_one_job_per_slot_and_the_latest_wins() {
         });
     }
     let d = done_tx.clone();
-    runner.submit(Slot("other", 1), CancelToken::new(), move |c| d.send(("other", c.is_cancelled())).unwrap());
+    runner.submit(Slot::new("other"), CancelToken::new(), move |c| d.send(("other", c.is_cancelled())).unwrap());
     gate_tx.send(()).unwrap();
     let done: Vec<_> = (0..3).map(|_| done_rx.recv().unwrap()).collect();
     assert_eq!(done, [("first", true), ("last", false), ("other", false)]);

@@ -7,7 +7,7 @@
 
 use super::runner::Memo;
 use crate::pair::query::{LayerSel, attention_row, HeadSel, num_layers};
-use crate::pair::PairModel;
+use crate::pair::{DocId, PairModel};
 use crate::nn::{linspace_indices, reciprocal_matches};
 use crate::prediction::Direction;
 
@@ -21,7 +21,7 @@ pub struct Match {
 /// What a match set was computed for.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MatchKey {
-    pub scene: u64,
+    pub scene: DocId,
     pub threshold: f32,
     pub count: usize,
     pub layer: LayerSel,

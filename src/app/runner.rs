@@ -12,7 +12,7 @@
 //! complete when its frame is drawn.
 
 use std::collections::VecDeque;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, Receiver, TryRecvError};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
@@ -39,9 +39,28 @@ impl CancelToken {
     }
 }
 
-/// Which queue place a job takes: one job per slot waits, a newer one replaces it.
+/// Which queue place a job takes: one job per slot waits, a newer one replaces it. A slot is
+/// one kind of derived work for one requester: each [`Memo`] is a requester (its latest request
+/// replaces its older one), and so is each one-off job (an export, a batch of files to sort),
+/// which nothing replaces.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub struct Slot(pub &'static str, pub u64);
+pub struct Slot {
+    /// What the work is (`"matches"`, `"analysis B"`, `"export"`), for logs and tests.
+    pub work: &'static str,
+    pub requester: Requester,
+}
+
+/// Who asked for a slot's work: unique per [`Slot::new`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Requester(u64);
+
+impl Slot {
+    /// A slot of its own for `work`.
+    pub fn new(work: &'static str) -> Self {
+        static NEXT: AtomicU64 = AtomicU64::new(0);
+        Self { work, requester: Requester(NEXT.fetch_add(1, Ordering::Relaxed)) }
+    }
+}
 
 type Task = Box<dyn FnOnce(&CancelToken) + Send>;
 
@@ -209,8 +228,7 @@ pub struct Memo<K, V> {
 impl<K: Clone + PartialEq + Send + 'static, V: Send + 'static> Memo<K, V> {
     /// A memo with its own runner slot (`name` and a number unique to this memo).
     pub fn new(name: &'static str) -> Self {
-        static NEXT: AtomicUsize = AtomicUsize::new(1);
-        Self { slot: Slot(name, NEXT.fetch_add(1, Ordering::Relaxed) as u64), current: None, pending: None, fresh: false, lost: None }
+        Self { slot: Slot::new(name), current: None, pending: None, fresh: false, lost: None }
     }
 
     /// Make sure the value for `key` is there or on its way: nothing happens when it is current

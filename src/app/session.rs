@@ -21,8 +21,7 @@ use super::sniff::{FileKind, IMAGE_EXTS, classify};
 use super::state::{AppState, Settings};
 use super::view::ViewKind;
 use super::worker::{EngineInfo, Job, JobId, Outcome, Worker};
-use crate::pair::ModelKey;
-use crate::dynamic::analysis::AnalyzeParams;
+use crate::pair::{DocId, ModelKey};
 use crate::engine::{BackendChoice, Progress};
 use crate::prediction::Prediction;
 
@@ -108,7 +107,7 @@ pub struct Session {
     /// The generation of the sequence run's partial snapshot last shown.
     partial_shown: Option<u64>,
     /// The reverse order of a scene: (its generation, where it is).
-    reverse: Option<(u64, Reverse)>,
+    reverse: Option<(DocId, Reverse)>,
     /// An analysis the user cancelled: not asked for again until "Analyse again".
     analysis_cancelled: Option<AnalysisKey>,
     /// Dropped or picked files waiting to be sorted, then being sorted on the runner (in order).
@@ -117,7 +116,6 @@ pub struct Session {
     exports: Vec<Receiver<Result<String, String>>>,
     /// Whether the runner has the analysis in hand.
     analysing: bool,
-    next_slot: u64,
 }
 
 impl Session {
@@ -163,7 +161,6 @@ impl Session {
             sorting: VecDeque::new(),
             exports: Vec::new(),
             analysing: false,
-            next_slot: 0,
         }
     }
 
@@ -422,17 +419,12 @@ impl Session {
         self.open_dialog(super::export_menu::dialog(kind, self.export_dir.as_deref()));
     }
 
-    fn slot(&mut self, name: &'static str) -> Slot {
-        self.next_slot += 1;
-        Slot(name, self.next_slot)
-    }
-
     fn start_export(&mut self, state: &AppState, kind: ExportKind, path: PathBuf) {
         self.export_dir = if path.is_dir() { Some(path.clone()) } else { path.parent().map(Path::to_path_buf) };
         match super::export_menu::job(state, kind, path) {
             Ok(job) => {
                 let (tx, rx) = mpsc::channel();
-                let slot = self.slot("export");
+                let slot = Slot::new("export");
                 state.runner.submit(slot, CancelToken::new(), move |_| {
                     let _ = tx.send(job());
                 });
@@ -462,7 +454,7 @@ impl Session {
         }
         for files in std::mem::take(&mut self.to_sort) {
             let (tx, rx) = mpsc::channel();
-            let slot = self.slot("open");
+            let slot = Slot::new("open");
             state.runner.submit(slot, CancelToken::new(), move |_| {
                 let _ = tx.send(files.into_iter().map(|f| {
                     let kind = classify(&f).map_err(|e| e.to_string());
@@ -618,7 +610,7 @@ impl Session {
             }
             return;
         }
-        let generation = scene.cloud.generation;
+        let generation = scene.id;
         let wants_reverse = state.settings.both_orders && scene.reverse.is_none() && scene.info.inputs.is_some();
         let mut notes = Vec::new();
         let reverse = match (&scene.reverse, &self.reverse) {
@@ -644,7 +636,8 @@ impl Session {
                 return;
             }
         };
-        let key = AnalysisKey { scene: generation, both_orders: reverse.is_some() };
+        let params = state.settings.analyze_params();
+        let key = AnalysisKey::new(generation, reverse.is_some(), &params);
         if self.analysis_cancelled == Some(key) || state.analysis.key() == Some(&key) || state.analysis.pending_key() == Some(&key) {
             return;
         }
@@ -655,7 +648,7 @@ impl Session {
             if cancel.is_cancelled() {
                 return None;
             }
-            Some(analyse(&scene, reverse.as_deref(), notes, &AnalyzeParams::default()))
+            Some(analyse(&scene, reverse.as_deref(), notes, &params))
         });
     }
 }

@@ -22,6 +22,7 @@ use super::session::{Persisted, Session};
 use super::state::AppState;
 use super::view::ViewKind;
 use crate::error::{Error, Result};
+use crate::pair::DocId;
 
 pub const OPEN_SHORTCUT: KeyboardShortcut = KeyboardShortcut::new(Modifiers::COMMAND, Key::O);
 pub const RUN_SHORTCUT: KeyboardShortcut = KeyboardShortcut::new(Modifiers::COMMAND, Key::R);
@@ -50,8 +51,8 @@ pub struct D2vizApp {
     pub state: AppState,
     pub session: Session,
     pub tiles: [ViewKind; 4],
-    /// The sequence the tiles were last arranged for.
-    tiles_for: Option<u64>,
+    /// The sequence the tiles were last arranged for (`Some(None)`: none; `None`: not arranged yet).
+    tiles_for: Option<Option<DocId>>,
     /// Whether the side panel is shown.
     pub side_open: bool,
     /// What the last frame laid out.
@@ -106,7 +107,7 @@ impl D2vizApp {
             state,
             session,
             tiles: persisted.tiles,
-            tiles_for: Some(u64::MAX),
+            tiles_for: None,
             side_open: persisted.side_panel,
             layout: Layout::default(),
             window_fitted: persisted.window_fitted,
@@ -116,7 +117,7 @@ impl D2vizApp {
 
     /// The app on a given state and session (tests drive it in a kittest harness).
     pub fn from_parts(state: AppState, session: Session) -> Self {
-        Self { state, session, tiles: Persisted::default().tiles, tiles_for: None, side_open: true, layout: Layout::default(), window_fitted: true, window_checked: true }
+        Self { state, session, tiles: Persisted::default().tiles, tiles_for: Some(None), side_open: true, layout: Layout::default(), window_fitted: true, window_checked: true }
     }
 
     /// On the first frame that knows the monitor: the first start, or a window restored larger
@@ -139,7 +140,7 @@ impl D2vizApp {
     /// the pair views again.
     fn arrange_tiles(&mut self) {
         let now = self.state.doc.sequence().map(|s| s.data.id);
-        if now == self.tiles_for {
+        if Some(now) == self.tiles_for {
             return;
         }
         match now {
@@ -153,7 +154,7 @@ impl D2vizApp {
                 }
             }
         }
-        self.tiles_for = now;
+        self.tiles_for = Some(now);
     }
 
     fn menu(&mut self, ui: &mut egui::Ui) {

@@ -44,7 +44,7 @@ use std::time::Instant;
 
 use crate::dynamic::pair_analysis::ground_truth_predictions;
 use super::runner::CancelToken;
-use crate::pair::{ModelKey, RunInfo, RunInputs, PairModel, patch_size_of};
+use crate::pair::{DocId, ModelKey, RunInfo, RunInputs, PairModel, patch_size_of};
 use crate::scene::sequence_data::{PairEntry, PairSource, Pending, SequenceData};
 use crate::scene::SceneGraph;
 use crate::scene::pairs::PairPrediction;
@@ -146,7 +146,7 @@ pub enum Job {
     Run { model: ModelKey, images: [PathBuf; 2] },
     /// The reverse order (images swapped) of the result `scene`, made from `images` in the
     /// forward order, for its dynamic analysis.
-    Reverse { model: ModelKey, images: [PathBuf; 2], scene: u64 },
+    Reverse { model: ModelKey, images: [PathBuf; 2], scene: DocId },
     /// An `infer --out` prediction file.
     OpenPrediction(PathBuf),
     /// A synthetic pair's `d2viz-gt` file: its SDAP targets as the prediction (both orders).
@@ -167,9 +167,9 @@ pub enum Outcome {
     Scene(Box<PairModel>),
     Sequence(Box<SequenceData>),
     /// Pair `pair` of the sequence whose cloud generation is `seq`, run again with its attention.
-    PairScene { seq: u64, pair: usize, scene: Box<PairModel> },
+    PairScene { seq: DocId, pair: usize, scene: Box<PairModel> },
     /// The reverse order of the scene whose `cloud.generation` is `scene`.
-    Reverse { scene: u64, pred: Box<Prediction> },
+    Reverse { scene: DocId, pred: Box<Prediction> },
     /// `what` names the file or step, `error` the reason.
     Failed { what: String, error: String },
     Cancelled,
@@ -688,7 +688,7 @@ impl JobCtx<'_> {
                 };
                 self.check_cancel()?;
                 Ok(match data.scene_of_pair(pair, pred) {
-                    Ok(scene) => Outcome::PairScene { seq: data.cloud.generation, pair, scene: Box::new(scene) },
+                    Ok(scene) => Outcome::PairScene { seq: data.id, pair, scene: Box::new(scene) },
                     Err(e) => Outcome::Failed { what, error: e.to_string() },
                 })
             }
@@ -737,7 +737,7 @@ struct PartialBuilder<'a> {
     shared: &'a Shared,
     job: JobId,
     /// The run's sequence id (its result gets it too).
-    id: u64,
+    id: DocId,
     source: String,
     paths: Vec<PathBuf>,
     planned: Vec<(usize, usize)>,
@@ -750,7 +750,7 @@ impl<'a> PartialBuilder<'a> {
     fn new(shared: &'a Shared, job: JobId, source: String, paths: Vec<PathBuf>, planned: Vec<(usize, usize)>) -> Self {
         // A new run: the previous run's snapshot goes (latest wins).
         *lock(&shared.partial) = None;
-        let id = crate::render::scene3d::next_generation();
+        let id = DocId::fresh();
         let cloud = crate::render::scene3d::Versioned::new(Vec::new());
         Self { shared, job, id, source, paths, planned, cloud, got: Mutex::default() }
     }

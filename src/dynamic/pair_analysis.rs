@@ -28,7 +28,7 @@ use std::time::Instant;
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
-use crate::pair::{Frustum, PairModel, ViewIdx};
+use crate::pair::{DocId, Frustum, PairModel, ViewIdx};
 use crate::dynamic::analysis::{AnalyzeParams, Geometry, Masks, PairPoints};
 use crate::dynamic::camera::{rotation_error_deg, translation_direction_error_deg};
 use crate::dynamic::formats::{GtFile, read_gt};
@@ -104,8 +104,8 @@ impl GroundTruthView {
 pub struct DynamicResult {
     /// Unique per result (texture keys).
     pub id: u64,
-    /// `cloud.generation` of the scene it belongs to.
-    pub scene: u64,
+    /// The pair it belongs to.
+    pub scene: DocId,
     pub geometry: Geometry,
     /// Both orders went in (the reverse run or file was there).
     pub both_orders: bool,
@@ -141,7 +141,7 @@ impl DynamicResult {
         let frusta = frusta_of(&geometry);
         Ok(Self {
             id: crate::render::scene3d::next_generation(),
-            scene: scene.cloud.generation,
+            scene: scene.id,
             geometry,
             both_orders: reverse.is_some(),
             gt,
@@ -460,12 +460,20 @@ pub fn ground_truth_predictions(gt_path: &Path) -> Result<(Prediction, Predictio
     Ok((fwd, rev, file))
 }
 
-/// What an analysis is computed for: the scene, and whether its second order goes in.
+/// What an analysis is computed for: the pair, whether its second order goes in, and the
+/// confidence threshold its PnP keeps pixels above (the app's slider).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct AnalysisKey {
-    /// `cloud.generation` of the scene.
-    pub scene: u64,
+    pub scene: DocId,
     pub both_orders: bool,
+    /// [`AnalyzeParams::conf_threshold`] as `f32::to_bits` (a key compares exactly).
+    pub conf_threshold: u32,
+}
+
+impl AnalysisKey {
+    pub fn new(scene: DocId, both_orders: bool, params: &AnalyzeParams) -> Self {
+        Self { scene, both_orders, conf_threshold: params.conf_threshold.to_bits() }
+    }
 }
 
 #[derive(Debug)]

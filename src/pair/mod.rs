@@ -18,6 +18,21 @@ use crate::render::scene3d::Versioned;
 
 pub mod query;
 
+/// What a document is (a displayed pair, a sequence), across its versions: a result, the
+/// sequence snapshots of a run and its final result. Every request derived from a document
+/// names it by this; a render counter (`Versioned::generation`) only tells versions of what
+/// the GPU draws apart.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct DocId(u64);
+
+impl DocId {
+    /// An id no other document has.
+    pub fn fresh() -> Self {
+        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+        Self(NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed))
+    }
+}
+
 /// Which input view: 0 = image 1, 1 = image 2.
 pub type ViewIdx = usize;
 
@@ -95,6 +110,8 @@ pub struct Extras {
 }
 
 pub struct PairModel {
+    /// This pair (a new result is a new pair; the same pair shown again keeps it).
+    pub id: DocId,
     pub pred: Arc<Prediction>,
     pub info: RunInfo,
     /// `(width, height)` of each view at the network resolution.
@@ -162,6 +179,7 @@ impl PairModel {
         let depth_range = quantile_range(chosen.iter().map(|p| p.pos[2]), 0.02, 0.98).unwrap_or((0.0, 1.0));
         let conf_range = quantile_range(cloud.iter().map(|p| p.conf), 0.02, 0.98).unwrap_or((1.0, 2.0));
         Ok(Self {
+            id: DocId::fresh(),
             pred: Arc::new(pred),
             info,
             sizes,

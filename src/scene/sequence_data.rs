@@ -13,7 +13,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use crate::pair::{RunInfo, PairModel, bounds_of, patch_size_of};
+use crate::pair::{DocId, RunInfo, PairModel, bounds_of, patch_size_of};
 use crate::dynamic::analysis::PairPoints;
 use crate::error::{Error, Result};
 use crate::prediction::Prediction;
@@ -41,13 +41,14 @@ pub struct PairEntry {
     pub source: PairSource,
 }
 
-/// A sequence in a job: compared by its cloud's generation (a job for the same sequence and pair is the same job).
+/// A sequence in a job: the same version of the same sequence is the same job (a job for the
+/// same sequence and pair is the same job; a run's next snapshot is another).
 #[derive(Clone)]
 pub struct SeqRef(pub Arc<SequenceData>);
 
 impl PartialEq for SeqRef {
     fn eq(&self, other: &Self) -> bool {
-        self.0.cloud.generation == other.0.cloud.generation
+        Arc::ptr_eq(&self.0, &other.0)
     }
 }
 
@@ -82,7 +83,7 @@ pub enum PairStatus {
 pub struct SequenceData {
     /// What the sequence is, across a run's partial snapshots and its result (the tiles, the
     /// selected pair and the pairs built for it carry over while it stays the same).
-    pub id: u64,
+    pub id: DocId,
     /// Frames only (the rest empty) while not [`SequenceData::aligned`].
     pub scene: AlignedScene,
     /// Where it came from (the folder, or the checkpoint of a run).
@@ -141,7 +142,7 @@ impl SequenceData {
         conf_sorted.sort_by(f32::total_cmp);
         let cam_to_world = scene.cam_to_world.iter().map(|p| glam::DMat4::from_cols_array(&p.to_homogeneous().as_slice().try_into().expect("4x4")).as_mat4()).collect();
         Ok(Self {
-            id: crate::render::scene3d::next_generation(),
+            id: DocId::fresh(),
             scene,
             source,
             paths: None,
@@ -161,7 +162,7 @@ impl SequenceData {
     /// A run's sequence so far: its frames, the pairs inferred (`pairs`, in the plan's order) and
     /// those to come; `id` is the run's (its result gets it too), `cloud` the run's empty one
     /// (one generation for all its snapshots, so the views' caches keep).
-    pub fn partial(id: u64, frames: Vec<crate::scene::pairs::FrameImage>, pairs: Vec<PairEntry>, pending: Pending, source: String, cloud: Arc<Versioned<Vec<GpuPoint>>>) -> Result<Self> {
+    pub fn partial(id: DocId, frames: Vec<crate::scene::pairs::FrameImage>, pairs: Vec<PairEntry>, pending: Pending, source: String, cloud: Arc<Versioned<Vec<GpuPoint>>>) -> Result<Self> {
         let n = frames.len();
         if n == 0 {
             return Err(Error::invalid(format!("{source}: a sequence without frames")));

@@ -18,6 +18,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use crate::app::document::{Document, PairDoc};
+use crate::pair::DocId;
 use crate::app::matches::MatchMemo;
 use crate::app::messages::Messages;
 use crate::app::runner::Memo;
@@ -26,7 +27,7 @@ use super::{AppState, Segments3dKey, Textures, VisibleKey};
 use crate::compare::attn_stats::AttnStats;
 use crate::compare::diff;
 use crate::compare::model_b::{DiffMaps, MetricsTable, ModelB, XorMasks, match_distance, metrics_table, model_name, stats_of};
-use crate::dynamic::analysis::{AnalyzeParams, Masks};
+use crate::dynamic::analysis::Masks;
 use crate::dynamic::map::Mask;
 use crate::dynamic::pair_analysis::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, GroundTruthView, analyse};
 use crate::pair::query::{QueryResult, num_layers};
@@ -74,7 +75,7 @@ type MetricsKey = [Option<(u64, u64)>; 2];
 /// What attention diagnostics were computed for.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StatsKey {
-    pub scene: u64,
+    pub scene: DocId,
     pub dir: Direction,
     pub queries: usize,
     pub radius: f32,
@@ -122,7 +123,7 @@ pub struct CompareState {
     pub(crate) metrics: Memo<MetricsKey, std::result::Result<MetricsTable, String>>,
     /// A's and B's attention diagnostics.
     pub(crate) stats: [Memo<StatsKey, std::result::Result<Arc<AttnStats>, String>>; 2],
-    diffs: Option<((u64, u64), Arc<DiffMaps>)>,
+    diffs: Option<((DocId, DocId), Arc<DiffMaps>)>,
     /// Dynamic A xor B per view, for the masks of (A, B) at their generations.
     xor: Option<((u64, u64), XorMasks)>,
     /// B's aligned cloud with its derived dynamic mask, for the mask colour mode.
@@ -218,7 +219,7 @@ impl AppState {
     pub fn set_b_dynamic(&mut self, result: Arc<DynamicResult>) -> bool {
         let (tau, t) = (self.settings.tau, self.settings.occlusion_t);
         match self.compare.side.doc.pair_mut() {
-            Some(p) if !self.compare.swapped && p.scene.cloud.generation == result.scene => {
+            Some(p) if !self.compare.swapped && p.scene.id == result.scene => {
                 p.dynamic = Some(DynamicState::new(result, tau, t));
                 p.dynamic_note = None;
                 true
@@ -257,14 +258,15 @@ impl AppState {
             }
         } else {
             let scene = b.scene.clone();
-            let key = AnalysisKey { scene: scene.cloud.generation, both_orders: scene.reverse.is_some() };
+            let params = self.settings.analyze_params();
+            let key = AnalysisKey::new(scene.id, scene.reverse.is_some(), &params);
             let a = &mut self.compare.analysis;
             if a.key() != Some(&key) && a.pending_key() != Some(&key) {
                 a.request(&self.runner, key, move |cancel| {
                     if cancel.is_cancelled() {
                         return None;
                     }
-                    Some(analyse(&scene, scene.reverse.as_deref(), Vec::new(), &AnalyzeParams::default()))
+                    Some(analyse(&scene, scene.reverse.as_deref(), Vec::new(), &params))
                 });
             }
         }
@@ -280,7 +282,7 @@ impl AppState {
     pub fn diff_maps(&mut self) -> Option<Arc<DiffMaps>> {
         let b = self.model_b()?.clone();
         let a = self.doc.scene()?.clone();
-        let key = (a.cloud.generation, b.scene.cloud.generation);
+        let key = (a.id, b.scene.id);
         if let Some((k, d)) = &self.compare.diffs
             && *k == key
         {
@@ -401,7 +403,7 @@ impl AppState {
         let qv = if dir == Direction::OneToTwo { 0 } else { 1 };
         let c = &self.settings.compare;
         let radius = if c.stats_radius > 0.0 { c.stats_radius } else { scene.patch as f32 };
-        let key = StatsKey { scene: scene.cloud.generation, dir, queries: c.stats_queries, radius, gt: gt_id };
+        let key = StatsKey { scene: scene.id, dir, queries: c.stats_queries, radius, gt: gt_id };
         let memo = &self.compare.stats[model.min(1)];
         if memo.key() != Some(&key) && memo.pending_key() != Some(&key) {
             let (flow, occ) = (gt.flows[qv].clone(), gt.occlusion[qv].clone());

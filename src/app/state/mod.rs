@@ -14,11 +14,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::app::widgets::View2d;
 use crate::app::document::{Document, PairDoc, SequenceDoc};
+use crate::dynamic::analysis::AnalyzeParams;
 use crate::dynamic::pair_analysis::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, MaskKind};
 use crate::app::matches::{MatchKey, MatchMemo};
 use crate::app::runner::{Memo, Runner};
 use crate::pair::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
-use crate::pair::{DEFAULT_CONF_THRESHOLD, Frustum, PairModel};
+use crate::pair::{DocId, DEFAULT_CONF_THRESHOLD, Frustum, PairModel};
 use crate::scene::sequence_data::SequenceData;
 use crate::render::camera::OrbitCamera;
 use crate::render::colormap::Colormap;
@@ -75,6 +76,14 @@ pub struct Settings {
     /// Opacity of the masks over the images in the dynamic view.
     pub mask_opacity: f32,
     pub compare: compare::CompareSettings,
+}
+
+impl Settings {
+    /// The analysis's parameters: the slider's confidence threshold for its PnP (τ and t
+    /// re-threshold its masks without a new analysis, see [`DynamicState::set_thresholds`]).
+    pub fn analyze_params(&self) -> AnalyzeParams {
+        AnalyzeParams { tau: self.tau, t: self.occlusion_t, conf_threshold: self.conf_threshold, ..AnalyzeParams::default() }
+    }
 }
 
 impl Default for Settings {
@@ -159,7 +168,7 @@ pub struct AppState {
     /// Model B beside the pair's result (compare mode).
     pub compare: compare::CompareState,
     /// A sequence's selected pair made ready for the pair views: ((sequence, pair index), scene or why not).
-    pub pair_scenes: Memo<(u64, usize), PairScene>,
+    pub pair_scenes: Memo<(DocId, usize), PairScene>,
     /// The 4D scene view's trajectory and frusta and what they were built for.
     pub seq_segments: Segments,
 }
@@ -356,8 +365,8 @@ impl AppState {
 
     /// Pair `pair` of sequence `seq` run again with its attention: kept for the sequence, and
     /// shown when it is still the selected pair (false otherwise).
-    pub fn set_pair_attention(&mut self, seq: u64, pair: usize, scene: Arc<PairModel>) -> bool {
-        let Some(doc) = self.doc.sequence_mut().filter(|s| s.data.cloud.generation == seq) else { return false };
+    pub fn set_pair_attention(&mut self, seq: DocId, pair: usize, scene: Arc<PairModel>) -> bool {
+        let Some(doc) = self.doc.sequence_mut().filter(|s| s.data.id == seq) else { return false };
         doc.with_attention.clear();
         doc.with_attention.insert(pair, scene.clone());
         if doc.selected != Some(pair) {
@@ -403,7 +412,7 @@ impl AppState {
     pub fn set_dynamic(&mut self, result: Arc<DynamicResult>) -> bool {
         let (tau, t) = (self.settings.tau, self.settings.occlusion_t);
         match self.doc.pair_mut() {
-            Some(p) if p.scene.cloud.generation == result.scene => {
+            Some(p) if p.scene.id == result.scene => {
                 p.dynamic = Some(DynamicState::new(result, tau, t));
                 p.dynamic_note = None;
                 true
@@ -509,7 +518,7 @@ impl AppState {
     pub fn match_key(&self) -> Option<MatchKey> {
         let scene = self.doc.scene()?;
         Some(MatchKey {
-            scene: scene.cloud.generation,
+            scene: scene.id,
             threshold: self.settings.conf_threshold,
             count: self.settings.match_count,
             layer: self.settings.layer,
