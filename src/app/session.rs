@@ -13,7 +13,8 @@ use std::sync::mpsc::{self, Receiver};
 use serde::{Deserialize, Serialize};
 
 use super::dialogs::{DialogRequest, Dialogs, Finished, Pick, Purpose};
-use crate::dynamic::pair_analysis::{AnalysisKey, AnalysisOutcome, analyse};
+use super::state::analysis::PairAnalysis;
+use crate::dynamic::pair_analysis::AnalysisKey;
 use super::dialogs::ExportKind;
 use super::messages::Messages;
 use super::runner::{CancelToken, Slot};
@@ -106,7 +107,7 @@ pub struct Session {
     scene_job: Option<JobId>,
     /// The generation of the sequence run's partial snapshot last shown.
     partial_shown: Option<u64>,
-    /// The reverse order of a scene: (its generation, where it is).
+    /// The reverse order of a scene: (the pair, where it is).
     reverse: Option<(DocId, Reverse)>,
     /// An analysis the user cancelled: not asked for again until "Analyse again".
     analysis_cancelled: Option<AnalysisKey>,
@@ -231,8 +232,7 @@ impl Session {
     /// Cancel what is running: the network job and the analysis (a note, not an error).
     pub fn cancel(&mut self, state: &mut AppState) {
         self.worker.cancel();
-        if let Some(key) = state.analysis.pending_key().copied() {
-            state.analysis.cancel();
+        if let Some(key) = state.analysis.cancel() {
             self.analysis_cancelled = Some(key);
             self.messages.note("dynamic analysis cancelled");
             state.doc.set_dynamic_note(Some(CANCELLED_NOTE.into()));
@@ -502,24 +502,7 @@ impl Session {
         self.reverse_b = state.settings.dynamic && state.settings.both_orders;
         state.poll_compare(&mut self.messages);
 
-        state.analysis.poll();
-        if let Some((_, outcome)) = state.analysis.take_fresh() {
-            match &*outcome {
-                AnalysisOutcome::Done(r) => {
-                    for n in &r.notes {
-                        self.messages.note(n.clone());
-                    }
-                    state.set_dynamic(r.clone());
-                }
-                AnalysisOutcome::Failed(e) => {
-                    self.messages.error(format!("dynamic analysis: {e}"));
-                    state.doc.set_dynamic_note(Some(format!("The dynamic analysis failed: {e}")));
-                }
-            }
-        }
-        if state.analysis.lost.take().is_some() {
-            self.messages.error("dynamic analysis: stopped unexpectedly (see the terminal)");
-        }
+        state.analysis.take(&mut state.doc, state.settings.tau, state.settings.occlusion_t, &mut self.messages);
         self.request_analysis(state);
         self.analysing = state.analysis.busy();
         self.progress = if self.worker.pending() {
@@ -610,13 +593,13 @@ impl Session {
             }
             return;
         }
-        let generation = scene.id;
+        let pair = scene.id;
         let wants_reverse = state.settings.both_orders && scene.reverse.is_none() && scene.info.inputs.is_some();
         let mut notes = Vec::new();
         let reverse = match (&scene.reverse, &self.reverse) {
             (Some(r), _) => Some(r.clone()),
             (None, _) if !wants_reverse => None,
-            (None, Some((g, r))) if *g == generation => match r {
+            (None, Some((g, r))) if *g == pair => match r {
                 Reverse::Done(p) => Some(p.clone()),
                 Reverse::Failed(e) => {
                     notes.push(format!("{e}; one order only"));
@@ -630,26 +613,21 @@ impl Session {
                     return;
                 }
                 let inputs = scene.info.inputs.clone().expect("wants_reverse");
-                let id = self.worker.submit(Job::Reverse { model: inputs.model, images: inputs.images, scene: generation });
-                self.reverse = Some((generation, Reverse::Running(id)));
+                let id = self.worker.submit(Job::Reverse { model: inputs.model, images: inputs.images, scene: pair });
+                self.reverse = Some((pair, Reverse::Running(id)));
                 state.doc.set_dynamic_note(Some("Analysing: the reverse run (images swapped), then pose, flow and masks…".into()));
                 return;
             }
         };
         let params = state.settings.analyze_params();
-        let key = AnalysisKey::new(generation, reverse.is_some(), &params);
-        if self.analysis_cancelled == Some(key) || state.analysis.key() == Some(&key) || state.analysis.pending_key() == Some(&key) {
+        let key = PairAnalysis::key(&scene, reverse.is_some(), &params);
+        if self.analysis_cancelled == Some(key) || !state.analysis.wants(&key) {
             return;
         }
         if state.doc.dynamic().is_none() {
             state.doc.set_dynamic_note(Some("Analysing: pose, flow and masks…".into()));
         }
-        state.analysis.request(&state.runner.clone(), key, move |cancel| {
-            if cancel.is_cancelled() {
-                return None;
-            }
-            Some(analyse(&scene, reverse.as_deref(), notes, &params))
-        });
+        state.analysis.request(&state.runner.clone(), scene, reverse, notes, params);
     }
 }
 

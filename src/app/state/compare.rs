@@ -29,7 +29,8 @@ use crate::compare::diff;
 use crate::compare::model_b::{DiffMaps, MetricsTable, ModelB, XorMasks, match_distance, metrics_table, model_name, stats_of};
 use crate::dynamic::analysis::Masks;
 use crate::dynamic::map::Mask;
-use crate::dynamic::pair_analysis::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, GroundTruthView, analyse};
+use super::analysis::PairAnalysis;
+use crate::dynamic::pair_analysis::{DynamicResult, DynamicState, GroundTruthView};
 use crate::pair::query::{QueryResult, num_layers};
 use crate::prediction::Direction;
 use crate::render::lines::GpuSegment;
@@ -119,7 +120,7 @@ pub struct CompareState {
     /// True while B's side is swapped in.
     swapped: bool,
     /// B's dynamic analysis.
-    pub analysis: Memo<AnalysisKey, AnalysisOutcome>,
+    pub analysis: PairAnalysis,
     pub(crate) metrics: Memo<MetricsKey, std::result::Result<MetricsTable, String>>,
     /// A's and B's attention diagnostics.
     pub(crate) stats: [Memo<StatsKey, std::result::Result<Arc<AttnStats>, String>>; 2],
@@ -137,7 +138,7 @@ impl Default for CompareState {
         Self {
             side: Side::default(),
             swapped: false,
-            analysis: Memo::new("analysis B"),
+            analysis: PairAnalysis::new("analysis B", "model B: "),
             metrics: Memo::new("metrics"),
             stats: [Memo::new("attention stats A"), Memo::new("attention stats B")],
             diffs: None,
@@ -217,15 +218,7 @@ impl AppState {
 
     /// Show B's analysis; ignored (false) when it belongs to another B than the current one.
     pub fn set_b_dynamic(&mut self, result: Arc<DynamicResult>) -> bool {
-        let (tau, t) = (self.settings.tau, self.settings.occlusion_t);
-        match self.compare.side.doc.pair_mut() {
-            Some(p) if !self.compare.swapped && p.scene.id == result.scene => {
-                p.dynamic = Some(DynamicState::new(result, tau, t));
-                p.dynamic_note = None;
-                true
-            }
-            _ => false,
-        }
+        !self.compare.swapped && super::analysis::show(&mut self.compare.side.doc, result, self.settings.tau, self.settings.occlusion_t)
     }
 
     /// Each frame (the session), with a model B: take B's finished analysis and ask for it when
@@ -233,23 +226,8 @@ impl AppState {
     /// sliders then start no work at all).
     pub fn poll_compare(&mut self, messages: &mut Messages) {
         let Some(b) = self.model_b().cloned() else { return };
-        self.compare.analysis.poll();
-        if let Some((_, outcome)) = self.compare.analysis.take_fresh() {
-            match &*outcome {
-                AnalysisOutcome::Done(r) => {
-                    for n in &r.notes {
-                        messages.note(format!("model B: {n}"));
-                    }
-                    self.set_b_dynamic(r.clone());
-                }
-                AnalysisOutcome::Failed(e) => {
-                    messages.error(format!("model B: dynamic analysis: {e}"));
-                    self.compare.side.doc.set_dynamic_note(Some(format!("The dynamic analysis of model B failed: {e}")));
-                }
-            }
-        }
-        if self.compare.analysis.lost.take().is_some() {
-            messages.error("model B: dynamic analysis stopped unexpectedly (see the terminal)");
+        if !self.compare.swapped {
+            self.compare.analysis.take(&mut self.compare.side.doc, self.settings.tau, self.settings.occlusion_t, messages);
         }
         if !self.settings.dynamic {
             self.compare.analysis.clear();
@@ -258,17 +236,8 @@ impl AppState {
             }
         } else {
             let scene = b.scene.clone();
-            let params = self.settings.analyze_params();
-            let key = AnalysisKey::new(scene.id, scene.reverse.is_some(), &params);
-            let a = &mut self.compare.analysis;
-            if a.key() != Some(&key) && a.pending_key() != Some(&key) {
-                a.request(&self.runner, key, move |cancel| {
-                    if cancel.is_cancelled() {
-                        return None;
-                    }
-                    Some(analyse(&scene, scene.reverse.as_deref(), Vec::new(), &params))
-                });
-            }
+            let reverse = scene.reverse.clone();
+            self.compare.analysis.request(&self.runner, scene, reverse, Vec::new(), self.settings.analyze_params());
         }
         self.refresh_metrics();
     }

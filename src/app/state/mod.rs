@@ -4,6 +4,7 @@
 //! [`Runner`], textures and 3D segments memoised by what they show. The views read and change
 //! it; nothing here runs the network.
 
+pub mod analysis;
 pub mod compare;
 
 use std::collections::HashMap;
@@ -15,7 +16,8 @@ use serde::{Deserialize, Serialize};
 use crate::app::widgets::View2d;
 use crate::app::document::{Document, PairDoc, SequenceDoc};
 use crate::dynamic::analysis::AnalyzeParams;
-use crate::dynamic::pair_analysis::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, MaskKind};
+use analysis::PairAnalysis;
+use crate::dynamic::pair_analysis::{DynamicResult, MaskKind};
 use crate::app::matches::{MatchKey, MatchMemo};
 use crate::app::runner::{Memo, Runner};
 use crate::pair::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
@@ -80,7 +82,7 @@ pub struct Settings {
 
 impl Settings {
     /// The analysis's parameters: the slider's confidence threshold for its PnP (τ and t
-    /// re-threshold its masks without a new analysis, see [`DynamicState::set_thresholds`]).
+    /// re-threshold its masks without a new analysis, see [`crate::dynamic::pair_analysis::DynamicState::set_thresholds`]).
     pub fn analyze_params(&self) -> AnalyzeParams {
         AnalyzeParams { tau: self.tau, t: self.occlusion_t, conf_threshold: self.conf_threshold, ..AnalyzeParams::default() }
     }
@@ -157,7 +159,7 @@ pub struct AppState {
     pub runner: Runner,
     pub matches: MatchMemo,
     /// The dynamic analysis's geometry (the session asks for it, with the reverse run when wanted).
-    pub analysis: Memo<AnalysisKey, AnalysisOutcome>,
+    pub analysis: PairAnalysis,
     pub textures: Textures,
     /// Value under the cursor in a 2D view, for the status line.
     pub hover_text: Option<String>,
@@ -187,7 +189,7 @@ impl Default for AppState {
             view2d: View2d::default(),
             runner: Runner::default(),
             matches: crate::app::matches::memo(),
-            analysis: Memo::new("analysis"),
+            analysis: PairAnalysis::new("analysis", ""),
             textures: Textures::default(),
             hover_text: None,
             segments_3d: None,
@@ -410,15 +412,7 @@ impl AppState {
 
     /// Show an analysis; ignored (false) when it belongs to another scene than the current one.
     pub fn set_dynamic(&mut self, result: Arc<DynamicResult>) -> bool {
-        let (tau, t) = (self.settings.tau, self.settings.occlusion_t);
-        match self.doc.pair_mut() {
-            Some(p) if p.scene.id == result.scene => {
-                p.dynamic = Some(DynamicState::new(result, tau, t));
-                p.dynamic_note = None;
-                true
-            }
-            _ => false,
-        }
+        analysis::show(&mut self.doc, result, self.settings.tau, self.settings.occlusion_t)
     }
 
     /// Keep the masks at the sliders' τ and t (cheap: thresholds only). Called before each view.
