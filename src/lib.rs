@@ -27,6 +27,7 @@ pub mod prediction;
 pub mod preprocess;
 pub mod render;
 pub mod scene;
+pub mod sniff;
 pub mod tensor;
 
 pub use error::{Error, Result};

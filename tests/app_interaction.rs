@@ -576,7 +576,7 @@ fn shortcuts_open_without_blocking_run_with_the_chosen_backend_and_fit() {
 /// that exist (before, `linspace_indices` repeated indices: "40 of 18 reciprocal NN matches").
 #[test]
 fn the_correspondence_label_never_claims_more_matches_than_exist() {
-    use d2viz::app::matches::{MatchKey, compute};
+    use d2viz::pair::matches::{MatchKey, compute};
     use d2viz::app::view_correspondences::label;
     use d2viz::app::state::MatchSource;
     let scene = app_common::small_scene();

@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use app_common::fake::{Event, FakeLoader, Script};
 use d2viz::app::runner::{CancelToken, Runner, Slot};
-use d2viz::app::sniff::{FileKind, classify, safetensors_names};
+use d2viz::sniff::{FileKind, classify, safetensors_names};
 use d2viz::app::worker::{Job, Outcome, Reply, Worker};
 use d2viz::pair::ModelKey;
 use d2viz::engine::BackendChoice;

@@ -362,7 +362,7 @@ fn snapshot_opens_the_demo_folder_as_our_scene() {
     for v in ["3d.png", "depth.png"] {
         assert_eq!(std::fs::read(a.join(v)).unwrap(), std::fs::read(b.join(v)).unwrap(), "{v}: the demo folder renders differently");
     }
-    assert_eq!(d2viz::app::sniff::classify(&scene.join("monst3r")).unwrap(), d2viz::app::sniff::FileKind::Scene);
+    assert_eq!(d2viz::sniff::classify(&scene.join("monst3r")).unwrap(), d2viz::sniff::FileKind::Scene);
     assert_eq!(read_scene(&scene.join("scene.safetensors")).unwrap().num_frames(), 5);
 }
 

@@ -2,7 +2,8 @@
 //! and any pair of it. UI only: what it shows is the library's ([`crate::pair::PairModel`] a
 //! displayed pair, [`crate::scene::sequence_data`] an aligned sequence,
 //! [`crate::dynamic::pair_analysis`] the dynamic analysis, [`crate::compare::model_b`] a second
-//! checkpoint "B"). See ARCHITECTURE.md for the rooms and the way a request travels.
+//! checkpoint "B", [`crate::pair::matches`] the correspondences, [`crate::sniff`] what a file
+//! is). See ARCHITECTURE.md for the rooms and the way a request travels.
 //!
 //! Layers, each importing only those below it (`tests/architecture.rs` checks it):
 //! * the window: [`shell`] (menu, tiles, status; headless too) over [`session`] (files, runs,
@@ -12,10 +13,10 @@
 //!   mode through [`compare_mode`]); [`views`] is the table of views, which nothing below imports;
 //! * the views, one file each (`view_*`), over [`view`] (what a view is);
 //! * [`state`] is what the views share (with [`state::compare`], B's side), over [`document`]
-//!   (what is open), [`matches`], [`widgets`];
+//!   (what is open), [`widgets`];
 //! * the plumbing: [`worker`] runs the network (one latest-wins slot, a model key per request),
-//!   [`runner`] everything derived off the UI thread, [`sniff`] tells what a file is,
-//!   [`dialogs`] and [`messages`] talk with the user, [`layout`] holds the window's proportions.
+//!   [`runner`] everything derived off the UI thread, [`dialogs`] and [`messages`] talk with
+//!   the user, [`layout`] holds the window's proportions.
 
 pub mod compare_mode;
 pub mod compare_panel;
@@ -24,14 +25,12 @@ pub mod document;
 pub mod export_menu;
 pub mod headless;
 pub mod layout;
-pub mod matches;
 pub mod messages;
 pub mod runner;
 pub mod session;
 pub mod shell;
 pub mod side_panel;
 pub mod snapshot;
-pub mod sniff;
 pub mod start;
 pub mod tile;
 pub mod state;

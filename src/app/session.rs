@@ -18,7 +18,7 @@ use crate::dynamic::pair_analysis::AnalysisKey;
 use super::dialogs::ExportKind;
 use super::messages::Messages;
 use super::runner::{CancelToken, Slot};
-use super::sniff::{FileKind, IMAGE_EXTS, classify};
+use crate::sniff::{FileKind, IMAGE_EXTS, classify};
 use super::state::{AppState, Settings};
 use super::view::ViewKind;
 use super::worker::{EngineInfo, Job, JobId, Outcome, Worker};

@@ -159,7 +159,7 @@ fn segments_3d(state: &mut AppState) -> Arc<Versioned<Vec<GpuSegment>>> {
     }
     let mut out = Vec::new();
     if let Some(m) = &matches {
-        let mut add = |set: &[super::matches::Match], alpha: u8| {
+        let mut add = |set: &[crate::pair::matches::Match], alpha: u8| {
             for (i, mm) in set.iter().enumerate() {
                 let a = scene.point(0, mm.a[0] as usize, mm.a[1] as usize);
                 let b = scene.point(1, mm.b[0] as usize, mm.b[1] as usize);

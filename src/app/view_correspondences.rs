@@ -5,7 +5,7 @@
 
 use egui::{Color32, Sense, Stroke};
 
-use super::matches::{Match, MatchSet};
+use crate::pair::matches::{Match, MatchSet};
 use super::state::{AppState, MatchSource};
 use super::widgets;
 

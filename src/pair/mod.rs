@@ -16,6 +16,7 @@ use crate::render::colormap::quantile_range;
 use crate::render::points::GpuPoint;
 use crate::render::scene3d::Versioned;
 
+pub mod matches;
 pub mod query;
 
 /// What a document is (a displayed pair, a sequence), across its versions: a result, the

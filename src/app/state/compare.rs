@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::app::document::{Document, PairDoc};
 use crate::pair::DocId;
-use crate::app::matches::MatchMemo;
+use super::MatchMemo;
 use crate::app::messages::Messages;
 use crate::app::runner::Memo;
 use crate::app::widgets::{A_COLOR, B_COLOR};
@@ -106,7 +106,7 @@ impl Default for Side {
         Self {
             doc: Document::Empty,
             query_result: None,
-            matches: crate::app::matches::memo(),
+            matches: super::match_memo(),
             textures: Textures::default(),
             segments_3d: None,
             visible_count: None,

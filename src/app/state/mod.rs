@@ -18,7 +18,7 @@ use crate::app::document::{Document, PairDoc, SequenceDoc};
 use crate::dynamic::analysis::AnalyzeParams;
 use analysis::PairAnalysis;
 use crate::dynamic::pair_analysis::{DynamicResult, MaskKind};
-use crate::app::matches::{MatchKey, MatchMemo};
+use crate::pair::matches::{MatchKey, MatchSet};
 use crate::app::runner::{Memo, Runner};
 use crate::pair::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
 use crate::pair::{DocId, DEFAULT_CONF_THRESHOLD, Frustum, PairModel};
@@ -188,7 +188,7 @@ impl Default for AppState {
             camera: OrbitCamera::default(),
             view2d: View2d::default(),
             runner: Runner::default(),
-            matches: crate::app::matches::memo(),
+            matches: match_memo(),
             analysis: PairAnalysis::new("analysis", ""),
             textures: Textures::default(),
             hover_text: None,
@@ -524,7 +524,7 @@ impl AppState {
     pub fn refresh_matches(&mut self) {
         self.matches.poll();
         if let (Some(scene), Some(key)) = (self.doc.scene().cloned(), self.match_key()) {
-            self.matches.request(&self.runner, key, move |_| Some(crate::app::matches::compute(&scene, key)));
+            self.matches.request(&self.runner, key, move |_| Some(crate::pair::matches::compute(&scene, key)));
         }
     }
 
@@ -540,3 +540,11 @@ pub type SegmentsKey = (u64, usize, bool, bool);
 
 /// The 4D view's memo (the segments of the current frame).
 pub type Segments = Option<(SegmentsKey, Arc<Versioned<Vec<GpuSegment>>>)>;
+
+/// The correspondences shown: the latest set and at most one computation on the runner.
+pub type MatchMemo = Memo<MatchKey, MatchSet>;
+
+/// A new, empty [`MatchMemo`].
+pub fn match_memo() -> MatchMemo {
+    Memo::new("matches")
+}

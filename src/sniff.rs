@@ -1,7 +1,7 @@
 //! What a dropped or opened file is (an image, a checkpoint, an `infer` prediction, a synthetic
 //! pair's ground truth, a `reconstruct` output, a folder of frames), decided from its extension and, for `.safetensors`, from the tensor
 //! names in its header alone: the 8-byte header length and the JSON after it, never the data (a
-//! ViT-L `model.safetensors` is 2.3 GB). The session runs this on the background runner, since
+//! ViT-L `model.safetensors` is 2.3 GB). The app's session runs this off the UI thread, since
 //! even a header read can block on a slow or network file system.
 
 use std::collections::BTreeMap;

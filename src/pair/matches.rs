@@ -1,13 +1,12 @@
 //! Correspondences between the two views: reciprocal nearest neighbours of the confident points
 //! in view 1's frame (upstream demo: `find_reciprocal_matches` on conf-masked pointmaps, then
 //! `np.linspace` subsampling), and attention-argmax matches (each sampled view-1 token's most
-//! attended view-2 token) as a second source. Computed on the background [`Runner`](super::runner::Runner), because a
-//! new threshold means new k-d trees; the previous set stays on screen meanwhile. At most as
+//! attended view-2 token) as a second source. The app computes them off the UI thread, because a new threshold means new
+//! k-d trees; the previous set stays on screen meanwhile. At most as
 //! many matches as there are are drawn (`np.linspace` would repeat indices beyond that).
 
-use super::runner::Memo;
-use crate::pair::query::{LayerSel, attention_row, HeadSel, num_layers};
-use crate::pair::{DocId, PairModel};
+use super::query::{LayerSel, attention_row, HeadSel, num_layers};
+use super::{DocId, PairModel};
 use crate::nn::{linspace_indices, reciprocal_matches};
 use crate::prediction::Direction;
 
@@ -99,12 +98,4 @@ pub fn attention_argmax(scene: &PairModel, threshold: f32, count: usize, layer: 
 pub fn compute(scene: &PairModel, key: MatchKey) -> MatchSet {
     let (nn, nn_total) = reciprocal(scene, key.threshold, key.count);
     MatchSet { key, nn, nn_total, attention: attention_argmax(scene, key.threshold, key.count, key.layer) }
-}
-
-/// The correspondences shown: the latest set and at most one computation on the runner.
-pub type MatchMemo = Memo<MatchKey, MatchSet>;
-
-/// A new, empty [`MatchMemo`].
-pub fn memo() -> MatchMemo {
-    Memo::new("matches")
 }
