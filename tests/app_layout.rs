@@ -112,7 +112,7 @@ fn check_texts(h: &Harness<'static, D2vizApp>) {
 }
 
 const PAIR_TILES: [&str; 4] = ["3d", "pair", "attention", "maps"];
-const SEQUENCE_TILES: [&str; 4] = ["scene3d", "frame", "timeline", "pairs"];
+const SEQUENCE_TILES: [&str; 4] = ["4d", "frame", "timeline", "pairs"];
 
 #[test]
 fn app_pair_1280x720() {

@@ -186,4 +186,6 @@ fn every_view_file_is_one_entry_of_the_table() {
     assert_eq!(json, r#"["3d","pair","attention","maps"]"#);
     let old: [ViewKind; 4] = serde_json::from_str(r#"["View3d","Pair","Correspondences","Flow"]"#).unwrap();
     assert_eq!(old.map(|v| v.name()), ["3d", "pair", "correspondences", "flow"]);
+    let renamed: [ViewKind; 1] = serde_json::from_str(r#"["scene3d"]"#).unwrap();
+    assert_eq!(renamed[0].name(), "4d", "the 4D view's settings from before its rename");
 }

@@ -47,7 +47,7 @@ fn seq_scene3d_4d_golden() {
     let seq = st.doc.sequence_mut().unwrap();
     seq.camera.yaw = 0.35;
     seq.camera.pitch = -0.3;
-    let mut h = harness(Canvas { state: st, view: d2viz::app::view_scene3d::VIEW }, SIZE);
+    let mut h = harness(Canvas { state: st, view: d2viz::app::view_4d::VIEW }, SIZE);
     h.run_steps(2);
     h.snapshot("seq_scene3d_4d");
 }
@@ -70,7 +70,7 @@ fn four_d_filter_and_percentile_threshold() {
     let seq = st.doc.sequence().unwrap();
     let data = &seq.data;
     let masks = data.scene.dynamic.as_ref().unwrap();
-    let style = d2viz::app::view_scene3d::point_style(&st, seq);
+    let style = d2viz::app::view_4d::point_style(&st, seq);
     assert_eq!(style.frames, FrameFilter::FourD(2));
     let shown: Vec<_> = data.cloud.data.iter().filter(|p| style.frames.keeps(p)).collect();
     let statics: usize = masks.iter().map(|m| m.data.len() - m.count()).sum();
@@ -124,13 +124,13 @@ fn play_advances_frames_loops_and_keys_step() {
 
 #[test]
 fn clicking_a_thumbnail_or_a_camera_goes_to_its_frame() {
-    let mut h = harness(Canvas { state: seq_common::state(0), view: d2viz::app::view_scene3d::VIEW }, SIZE);
+    let mut h = harness(Canvas { state: seq_common::state(0), view: d2viz::app::view_4d::VIEW }, SIZE);
     h.run_steps(1);
     let rect = view_rect();
     for target in [3, 1] {
         let seq = h.state().state.doc.sequence().unwrap();
         let view_proj = seq.camera.view_proj(rect.width() / rect.height());
-        let (_, apex) = d2viz::app::view_scene3d::frustum_corners(seq, target, 0.0);
+        let (_, apex) = d2viz::app::view_4d::frustum_corners(seq, target, 0.0);
         let (s, _) = project(&view_proj, apex, [rect.width(), rect.height()]).expect("the camera is in view");
         click(&mut h, rect.min + egui::vec2(s[0], s[1]));
         assert_eq!(frame(&h), target, "clicked camera {target}");
@@ -191,7 +191,7 @@ fn four_d_modes_draw_different_points() {
     for show in [FrameShow::All, FrameShow::FourD, FrameShow::Current] {
         st.doc.sequence_mut().unwrap().show = show;
         let seq = st.doc.sequence().unwrap();
-        let style = d2viz::app::view_scene3d::point_style(&st, seq);
+        let style = d2viz::app::view_4d::point_style(&st, seq);
         counts.push(cloud.data.iter().filter(|p| style.shows(p)).count());
     }
     assert!(counts[0] > counts[1] && counts[1] > counts[2], "{counts:?}");
@@ -273,7 +273,7 @@ fn a_sequence_without_pairs_says_so_in_the_pair_views() {
 /// Clicking a point of the 4D scene away from the cameras makes its pixel the linked query.
 #[test]
 fn clicking_a_point_makes_it_the_query() {
-    let mut h = harness(Canvas { state: seq_common::state(0), view: d2viz::app::view_scene3d::VIEW }, SIZE);
+    let mut h = harness(Canvas { state: seq_common::state(0), view: d2viz::app::view_4d::VIEW }, SIZE);
     h.run_steps(1);
     let rect = view_rect();
     let (seq, size) = (h.state().state.doc.sequence().unwrap(), [rect.width(), rect.height()]);

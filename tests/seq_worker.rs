@@ -211,7 +211,7 @@ fn the_views_fill_in_while_the_sequence_runs() {
     }
 
     // The 4D view waits for the alignment; the frame view shows the image, the maps wait.
-    let mut h = harness(Canvas { state: st, view: d2viz::app::view_scene3d::VIEW }, [480, 300]);
+    let mut h = harness(Canvas { state: st, view: d2viz::app::view_4d::VIEW }, [480, 300]);
     h.run_steps(1);
     h.get_by_label_contains(&format!("Not aligned yet: {done} of"));
     // The frame view (its quadrants: image, depth / confidence, mask): the image has its values,
@@ -272,7 +272,7 @@ fn the_views_fill_in_while_the_sequence_runs() {
     let seq = h.state().state.doc.sequence().unwrap();
     assert_eq!((seq.data.id, seq.data.pairs.len(), seq.selected), (data.id, planned.len(), Some(1)));
     assert!(s.messages.notes().all(|n| !n.contains("cancelled")));
-    h.state_mut().view = d2viz::app::view_scene3d::VIEW;
+    h.state_mut().view = d2viz::app::view_4d::VIEW;
     h.run_steps(1);
     assert!(h.query_by_label_contains("Not aligned").is_none(), "the 4D scene is drawn");
 }

@@ -89,7 +89,7 @@ fn snapshot_app_of_a_folder_of_frames_and_of_a_reconstruct_output() {
     let out = tmp.path().join("frames-app");
     // At 224 (the pipeline and alignment on fewer pixels): the layout is what is checked.
     let err = snapshot_app(&["--model", repo(MODEL).to_str().unwrap(), "--size", "224", frames.to_str().unwrap()], &out);
-    assert_eq!(check(&out), ["scene3d", "frame", "timeline", "pairs"]);
+    assert_eq!(check(&out), ["4d", "frame", "timeline", "pairs"]);
     assert!(err.contains(&auto_note()), "{err}");
 
     // A reconstruct output opens at once (no network); --frame picks the frame on show.
@@ -97,7 +97,7 @@ fn snapshot_app_of_a_folder_of_frames_and_of_a_reconstruct_output() {
     d2viz::scene::export::write_scene(&scene, &seq_common::aligned(), &Default::default(), &[]).unwrap();
     let out2 = tmp.path().join("scene-app");
     snapshot_app(&["--scene", scene.to_str().unwrap(), "--frame", "2"], &out2);
-    assert_eq!(check(&out2), ["scene3d", "frame", "timeline", "pairs"]);
+    assert_eq!(check(&out2), ["4d", "frame", "timeline", "pairs"]);
     let out3 = tmp.path().join("scene-app-4");
     snapshot_app(&["--scene", scene.to_str().unwrap(), "--frame", "4"], &out3);
     assert_ne!(std::fs::read(out2.join("app.png")).unwrap(), std::fs::read(out3.join("app.png")).unwrap(), "the frame on show changed");

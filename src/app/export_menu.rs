@@ -119,7 +119,7 @@ pub fn write_sequence_pngs(copy: AppState, dir: &Path, size: [u32; 2]) -> crate:
     std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
     let n = copy.doc.sequence().map_or(0, |s| s.data.num_frames());
     let frames: Vec<usize> = (0..n).collect();
-    super::headless::render_frames(copy, super::view_scene3d::VIEW, &frames, size)?
+    super::headless::render_frames(copy, super::view_4d::VIEW, &frames, size)?
         .into_iter()
         .map(|(f, img)| {
             let p = dir.join(format!("frame_{f:04}.png"));

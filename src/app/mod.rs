@@ -45,7 +45,7 @@ pub mod view_flow;
 pub mod view_maps;
 pub mod view_pair;
 pub mod view_pairs;
-pub mod view_scene3d;
+pub mod view_4d;
 pub mod view_timeline;
 pub mod view_frame;
 pub mod view_masks;

@@ -69,7 +69,7 @@ pub fn adapter_name(info: &wgpu::AdapterInfo) -> String {
 
 /// The tiles a newly opened sequence gets (any tile can show a pair view of its selected pair).
 pub fn sequence_tiles() -> [ViewKind; 4] {
-    ["scene3d", "frame", "timeline", "pairs"].map(|n| super::views::from_name(n).expect("a view of the table"))
+    ["4d", "frame", "timeline", "pairs"].map(|n| super::views::from_name(n).expect("a view of the table"))
 }
 
 impl D2vizApp {

@@ -304,7 +304,7 @@ fn load_gt(path: &Path) -> anyhow::Result<GtFile> {
 
 /// The sequence views `--view` names with `--scene` (CLI name, view).
 pub fn parse_scene_views(s: &str) -> anyhow::Result<Vec<(&'static str, ViewKind)>> {
-    const NAMES: [(&str, &str); 5] = [("3d", "scene3d"), ("timeline", "timeline"), ("depth", "frame"), ("dynamic", "masks"), ("pairs", "pairs")];
+    const NAMES: [(&str, &str); 5] = [("3d", "4d"), ("timeline", "timeline"), ("depth", "frame"), ("dynamic", "masks"), ("pairs", "pairs")];
     let view = |name: &str| super::views::from_name(name).expect("a view of the table");
     if s == "all" {
         return Ok(NAMES[..4].iter().map(|&(c, v)| (c, view(v))).collect());

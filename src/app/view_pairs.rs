@@ -99,7 +99,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     }
     for (k, p) in data.pairs.iter().enumerate() {
         let r = cell_rect(rect, n, p.i, p.j).shrink((cell * 0.08).min(1.5));
-        let color = super::view_scene3d::time_color(p.i.min(p.j), n);
+        let color = super::view_4d::time_color(p.i.min(p.j), n);
         painter.rect_filled(r, 1.0, color);
         if selected == Some(k) {
             painter.rect_stroke(r, 1.0, Stroke::new(2.0, Color32::WHITE), egui::StrokeKind::Outside);

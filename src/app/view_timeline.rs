@@ -67,7 +67,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
                 let painter = ui.painter_at(rect);
                 painter.image(tex, img, Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)), Color32::WHITE);
                 let band = Rect::from_min_size(pos2(img.min.x, img.max.y + 1.0), vec2(img.width(), 3.0));
-                painter.rect_filled(band, 0.0, super::view_scene3d::time_color(f, n));
+                painter.rect_filled(band, 0.0, super::view_4d::time_color(f, n));
                 let text_color = if f == current { Color32::WHITE } else { Color32::from_gray(160) };
                 painter.text(pos2(img.center().x, band.max.y + 1.0), egui::Align2::CENTER_TOP, format!("{f}"), egui::FontId::proportional(11.0), text_color);
                 if f == current {

@@ -19,7 +19,7 @@ pub const ALL: &[ViewKind] = &[
     super::view_compare::VIEW,
     super::view_figure::VIEW,
     super::view_attn_stats::VIEW,
-    super::view_scene3d::VIEW,
+    super::view_4d::VIEW,
     super::view_timeline::VIEW,
     super::view_frame::VIEW,
     super::view_masks::VIEW,
@@ -43,8 +43,13 @@ pub fn from_name(s: &str) -> Option<ViewKind> {
 impl<'de> Deserialize<'de> for ViewKind {
     fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
         let s = String::deserialize(d)?;
-        // Before the table, tiles were stored by enum variant ("View3d", "Pair", …).
-        let legacy = if s == "View3d" { "3d".to_string() } else { s.to_lowercase() };
+        // Before the table, tiles were stored by enum variant ("View3d", "Pair", …); the 4D view
+        // was "scene3d" until it was named apart from the renderer (`render::scene3d`).
+        let legacy = match s.as_str() {
+            "View3d" => "3d".to_string(),
+            "scene3d" => "4d".to_string(),
+            _ => s.to_lowercase(),
+        };
         from_name(&s).or_else(|| from_name(&legacy)).ok_or_else(|| serde::de::Error::custom(format!("unknown view `{s}`")))
     }
 }

@@ -23,7 +23,7 @@ use crate::render::points::{FrameFilter, PointStyle};
 use crate::render::scene3d::Versioned;
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "scene3d", title: "4D scene", uses_analysis: false, sequence: true, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "4d", title: "4D scene", uses_analysis: false, sequence: true, show };
 
 /// How near (points) a click must be to a camera to pick it.
 pub const PICK_RADIUS: f32 = 14.0;
