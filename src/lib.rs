@@ -12,6 +12,7 @@ pub mod backend;
 pub mod checkpoint;
 pub mod cli;
 pub mod compare;
+pub mod confidence;
 pub mod config;
 pub mod dynamic;
 pub mod engine;
@@ -19,9 +20,9 @@ pub mod error;
 pub mod export;
 #[doc(hidden)]
 pub mod fuzz;
+pub mod knn;
 pub mod model;
 pub mod pair;
-pub mod nn;
 pub mod parity;
 pub mod prediction;
 pub mod preprocess;

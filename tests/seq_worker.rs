@@ -22,7 +22,7 @@ use d2viz::app::worker::{EngineInfo, Loader, Network, Worker};
 use d2viz::engine::{BackendChoice, RunOptions};
 use d2viz::error::{Error, Result};
 use d2viz::prediction::Prediction;
-use d2viz::scene::pairs::{PairPrediction, PairSet};
+use d2viz::scene::pairs::PairSet;
 use d2viz::scene::pipeline::{Control, Partial, Progress, ReconstructOptions, Reconstruction, Stage, align_sequence, planned_pairs};
 use d2viz::scene::synthetic::Imperfections;
 use d2viz::scene::sequence_data::PairStatus;
@@ -49,7 +49,7 @@ impl Network for SeqNet {
         Err(Error::invalid("pairs are not run in this test"))
     }
 
-    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<(Reconstruction, Vec<PairPrediction>)> {
+    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<Reconstruction> {
         assert_eq!(paths.len(), FRAMES);
         let (pairs, graph_pairs) = planned_pairs(&opts.graph, paths.len(), opts.still)?;
         let syn = seq_common::synthetic();
@@ -70,8 +70,8 @@ impl Network for SeqNet {
         }
         let mut opts = opts.clone();
         opts.align.optim.niter = 100;
-        let set = PairSet::new(syn.frames(), kept.clone())?;
-        Ok((align_sequence(set, graph_pairs, &opts, ctl)?, kept))
+        let set = PairSet::new(syn.frames(), kept)?;
+        align_sequence(set, graph_pairs, &opts, ctl)
     }
 }
 

@@ -56,7 +56,6 @@ pub mod worker;
 
 use std::path::PathBuf;
 
-
 /// Open the window: `d2viz [--model CKPT] [--model-b CKPT] [IMG1 IMG2]`.
 pub fn run_native(model: Option<String>, model_b: Option<String>, images: Vec<PathBuf>) -> anyhow::Result<()> {
     let options = eframe::NativeOptions {

@@ -18,8 +18,7 @@ use crate::render::scene3d::{Frame3d, Scene3dCallback, Versioned};
 
 pub const BACKGROUND: [f32; 3] = [0.07, 0.07, 0.09];
 
-/// Point budget while the camera moves (the full cloud is drawn once it stops).
-pub const MOVING_POINTS: usize = 100_000;
+pub use crate::render::points::MOVING_POINTS;
 
 /// This view's entry in the table of views ([`super::views`]).
 pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "3d", title: "3D", uses_analysis: true, sequence: false, show };
@@ -83,7 +82,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     painter.text(
         rect.right_top() + egui::vec2(-6.0, 6.0),
         egui::Align2::RIGHT_TOP,
-        format!("{} points ≥ conf {:.1}", visible_count(state), style.conf_threshold),
+        format!("{} points ≥ conf {:.1}", visible_count(state), style.confidence.min),
         egui::FontId::proportional(11.0),
         Color32::from_gray(200),
     );
@@ -128,7 +127,7 @@ fn visible_count(state: &mut AppState) -> usize {
     {
         return n;
     }
-    let n = scene.cloud.data.iter().filter(|p| p.conf >= s.conf_threshold && s.show_view[p.view() as usize & 1]).count();
+    let n = scene.cloud.data.iter().filter(|p| crate::confidence::ConfidenceFilter::above(s.conf_threshold).keeps(p.conf) && s.show_view[p.view() as usize & 1]).count();
     state.visible_count = Some((key, n));
     n
 }

@@ -82,9 +82,9 @@ pub trait Network: Send {
         let _ = (view1, view2, opts);
         Err(Error::invalid("this network cannot run on preprocessed inputs"))
     }
-    /// A sequence end to end ([`crate::scene::pipeline`]): the aligned scene and every pair's
+    /// A sequence end to end ([`crate::scene::pipeline`]): the aligned scene with every pair's
     /// pointmaps (the graph's and the consecutive ones the analysis added).
-    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<(Reconstruction, Vec<PairPrediction>)> {
+    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<Reconstruction> {
         let _ = (paths, opts, ctl);
         Err(Error::invalid("this network cannot run sequences"))
     }
@@ -119,15 +119,8 @@ impl Network for Engine {
         Engine::run_inputs(self, view1, view2, opts)
     }
 
-    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<(Reconstruction, Vec<PairPrediction>)> {
-        use crate::scene::pipeline::{align_sequence, infer_pairs, load_frames, planned_pairs};
-        let size = opts.size.unwrap_or_else(|| self.config().training_size());
-        let (pairs, graph_pairs) = planned_pairs(&opts.graph, paths.len(), opts.still)?;
-        let (frames, views) = load_frames(paths, size, ctl)?;
-        let all = infer_pairs(self, frames, &views, &pairs, opts.encode_batch, ctl, |_, _, _| Ok(()))?;
-        drop(views);
-        let kept = all.pairs.clone();
-        Ok((align_sequence(all, graph_pairs, opts, ctl)?, kept))
+    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<Reconstruction> {
+        crate::scene::pipeline::reconstruct(self, paths, opts, ctl, |_, _, _| Ok(()))
     }
 }
 
@@ -618,7 +611,7 @@ impl JobCtx<'_> {
         self.shared.counters.network_runs.fetch_add(1, Ordering::SeqCst);
         let result = net.reconstruct(&images, &opts, &ctl);
         let result = result.and_then(|r| self.check_cancel().map(|()| r));
-        let (rec, pairs) = match result {
+        let mut rec = match result {
             Ok(r) => r,
             Err(e) => {
                 // What arrived stays on show, marked stopped; the reply says why.
@@ -631,6 +624,7 @@ impl JobCtx<'_> {
         };
         self.progress("preparing views (point cloud of every frame)".into(), 1.0);
         // The result keeps the snapshots' pairs (same pointmaps, held once) when they are all there.
+        let pairs = std::mem::take(&mut rec.pairs);
         let pairs = partials.pairs_for(&pairs).unwrap_or_else(|| SequenceData::pairs_of(pairs));
         let id = partials.id;
         drop(partials);

@@ -59,6 +59,8 @@ pub struct Args {
     pub size: Option<usize>,
     #[arg(long, value_enum, default_value_t = BackendChoice::Auto)]
     pub backend: BackendChoice,
+    #[command(flatten)]
+    pub cpu: super::args::CpuArgs,
     /// Output JSON file.
     #[arg(long)]
     pub out: PathBuf,
@@ -102,7 +104,7 @@ fn scene(args: &Args) -> anyhow::Result<PairModel> {
     match (&args.model, &args.pred) {
         (Some(model), _) => {
             let [a, b] = &args.images[..] else { bail!("expected two images, got {}", args.images.len()) };
-            let engine = super::load_engine(model, args.backend)?;
+            let engine = super::load_engine_with(model, args.backend, &args.cpu.options())?;
             let run = RunOptions { size: args.size, keep_attention: true, progress: None, cancel: None };
             let pred = engine.run_pair(a, b, &run).with_context(|| format!("running {} + {}", a.display(), b.display()))?;
             let info = RunInfo { source: model.clone(), family: Some(engine.config().family()), images: [a.display().to_string(), b.display().to_string()], ..RunInfo::default() };
@@ -180,7 +182,12 @@ fn flow_json(args: &Args, scene: &PairModel, dir: Direction, flow: &FlowMap, occ
     }))
 }
 
+/// The whole command on a pool of `--threads` workers (the statistics are parallel).
 pub fn run(args: Args) -> anyhow::Result<()> {
+    args.cpu.threads.install(|| stats(&args))?
+}
+
+fn stats(args: &Args) -> anyhow::Result<()> {
     if let Some(r) = args.radius
         && !(r.is_finite() && r > 0.0)
     {
@@ -192,13 +199,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.flow && args.model.is_none() {
         bail!("--flow needs the q/k of a run: give --model CKPT IMG1 IMG2 (an --pred file keeps only some rows)");
     }
-    let scene = scene(&args)?;
+    let scene = scene(args)?;
     let radius = args.radius.unwrap_or(scene.patch as f32);
     let mut dirs = Vec::new();
     // A direction without a usable query (no attention rows that way, or none with a known
     // correspondence) is noted; it is an error only when no direction is usable.
     let mut notes = Vec::new();
-    for (dir, flow, occluded) in truth(&args, scene.sizes)? {
+    for (dir, flow, occluded) in truth(args, scene.sizes)? {
         let what = || format!("direction {}", dir.tag());
         let samples = samples_of(&scene, dir, &flow, &occluded, args.queries).with_context(what)?;
         if samples.is_empty() {
@@ -210,7 +217,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         eprintln!("{}: {} queries, best hit rate {:.3}", dir.tag(), s.queries, s.hit_rate.iter().copied().fold(0.0, f32::max));
         let mut json = direction_json(dir, &s);
         if args.flow {
-            json["flow"] = flow_json(&args, &scene, dir, &flow, &occluded).with_context(|| format!("attention flow, direction {}", dir.tag()))?;
+            json["flow"] = flow_json(args, &scene, dir, &flow, &occluded).with_context(|| format!("attention flow, direction {}", dir.tag()))?;
         }
         dirs.push(json);
     }

@@ -7,7 +7,7 @@
 
 use super::query::{LayerSel, attention_row, HeadSel, num_layers};
 use super::{DocId, PairModel};
-use crate::nn::{linspace_indices, reciprocal_matches};
+use crate::knn::{linspace_indices, reciprocal_matches};
 use crate::prediction::Direction;
 
 /// A match: a pixel of view 1 and one of view 2 (network resolution).

@@ -9,7 +9,7 @@ use std::sync::Arc;
 use crate::engine::BackendChoice;
 use crate::dynamic::formats::GtFile;
 use crate::error::{Error, Result};
-use crate::nn::PointIndex;
+use crate::knn::PointIndex;
 use crate::prediction::Prediction;
 use crate::render::camera::Bounds;
 use crate::render::colormap::quantile_range;
@@ -138,7 +138,7 @@ pub struct PairModel {
 }
 
 /// The confidence threshold upstream's pose step uses; the default of the slider.
-pub const DEFAULT_CONF_THRESHOLD: f32 = 3.0;
+pub const DEFAULT_CONF_THRESHOLD: f32 = crate::confidence::DEFAULT_MIN_CONF;
 
 impl PairModel {
     pub fn new(pred: Prediction, info: RunInfo, patch: usize) -> Result<Self> {

@@ -10,9 +10,8 @@ use std::time::Instant;
 use super::camera::{Bounds, OrbitCamera};
 use super::colormap::Colormap;
 use super::lines::GpuSegment;
-use super::points::{ColorMode, GpuPoint, PointStyle};
+use super::points::{ColorMode, GpuPoint, MOVING_POINTS, PointStyle};
 use super::scene3d::{Frame3d, Scene3dRenderer, Versioned, COLOR_FORMAT};
-use crate::app::view_3d::MOVING_POINTS;
 use crate::error::{Error, Result};
 
 /// A device for offscreen rendering (no display needed).
@@ -47,7 +46,7 @@ pub fn bench_render(points: usize, frames: usize) -> Result<String> {
     let bounds = Bounds { center: glam::Vec3::new(0.0, 0.0, 2.0), radius: 1.2 };
     let style = PointStyle {
         radius_px: 1.5,
-        conf_threshold: 3.0,
+        confidence: crate::confidence::ConfidenceFilter::DEFAULT,
         color_mode: ColorMode::Rgb,
         colormap: Colormap::Turbo,
         value_range: (0.0, 1.0),

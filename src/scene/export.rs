@@ -12,7 +12,7 @@
 //! | `monst3r/` | with `monst3r`: the MonST3R demo's layout ([`super::demo`]) |
 //! | `manifest.json` | written last: the files above, so a complete output can be recognised |
 //!
-//! Points in the clouds and the COLMAP model are the pixels with confidence above `min_conf`
+//! Points in the clouds and the COLMAP model are the pixels the confidence filter keeps
 //! (after [`super::clean::clean_confidence`] when asked) and a positive depth; the COLMAP model
 //! keeps the static ones only, at most `max_colmap_points` (evenly strided). Every file is written
 //! to a temporary name and renamed, so a reader never sees a half-written file.
@@ -25,16 +25,18 @@ use safetensors::tensor::{Dtype, TensorView};
 use super::align::AlignedScene;
 use super::clean::clean_confidence;
 use super::colmap::{ColmapImage, ColmapModel, ColmapPoint};
-use super::glb::{Node, glb_bytes};
+use crate::export::glb::{Node, nodes_glb};
+use crate::export::ply::ply_bytes;
 use super::traj::{intrinsics_text, tum_text};
 use crate::dynamic::formats::{write_mask_png, write_rgb_png};
+use crate::confidence::ConfidenceFilter;
 use crate::dynamic::{Mask, ScalarMap};
 use crate::error::{Error, Result};
 
 #[derive(Clone, Copy, Debug)]
 pub struct ExportOptions {
-    /// Points with confidence at or below this are left out of the clouds (upstream's `min_conf_thr`).
-    pub min_conf: f32,
+    /// The points of the clouds and the COLMAP model (upstream's `min_conf_thr`).
+    pub confidence: ConfidenceFilter,
     /// Run upstream's `clean_pointcloud` first.
     pub clean: bool,
     pub max_colmap_points: usize,
@@ -44,7 +46,7 @@ pub struct ExportOptions {
 
 impl Default for ExportOptions {
     fn default() -> Self {
-        Self { min_conf: 3.0, clean: false, max_colmap_points: 300_000, monst3r: false }
+        Self { confidence: ConfidenceFilter::DEFAULT, clean: false, max_colmap_points: 300_000, monst3r: false }
     }
 }
 
@@ -120,7 +122,7 @@ pub fn scene_points(scene: &AlignedScene, opts: &ExportOptions) -> Vec<ScenePoin
         for (p, x) in pts.data.iter().enumerate() {
             let c = conf[n].data[p];
             let d = scene.depth[n].data[p];
-            let keep = c > opts.min_conf && d > 0.0 && d.is_finite() && x.iter().all(|v| v.is_finite());
+            let keep = opts.confidence.keeps(c) && d > 0.0 && d.is_finite() && x.iter().all(|v| v.is_finite());
             if !keep {
                 continue;
             }
@@ -249,7 +251,7 @@ pub fn scene_glb(scene: &AlignedScene, points: &[ScenePoint]) -> Result<Vec<u8>>
     for (f, nm) in names.iter().enumerate() {
         nodes.push(Node { name: format!("camera_{nm}"), lines: frustum_lines(scene, f, size, frame_colour(f, n)), ..Default::default() });
     }
-    glb_bytes(&nodes)
+    nodes_glb(&nodes)
 }
 
 /// Frustum depth: a tenth of the median scene depth.
@@ -259,24 +261,14 @@ fn frustum_size(scene: &AlignedScene) -> f64 {
     d.get(d.len() / 2).map_or(0.1, |&v| v as f64 * 0.1)
 }
 
-/// `scene.ply` bytes (binary little endian).
+/// `scene.ply` bytes.
 pub fn scene_ply(points: &[ScenePoint]) -> Vec<u8> {
-    let mut out = format!(
-        "ply\nformat binary_little_endian 1.0\ncomment d2viz scene: world frame (OpenCV axes); frame = frame number, dynamic = 1 for moving points\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nproperty float confidence\nproperty int frame\nproperty uchar dynamic\nend_header\n",
-        points.len()
-    )
-    .into_bytes();
-    out.reserve(points.len() * 24);
-    for p in points {
-        for v in p.xyz {
-            out.extend_from_slice(&v.to_le_bytes());
-        }
-        out.extend_from_slice(&p.rgb);
-        out.extend_from_slice(&p.confidence.to_le_bytes());
-        out.extend_from_slice(&(p.frame as i32).to_le_bytes());
-        out.push(p.dynamic as u8);
-    }
-    out
+    let rows = points.iter().map(|p| {
+        let [f0, f1, f2, f3] = (p.frame as i32).to_le_bytes();
+        (p.xyz, p.rgb, p.confidence, [f0, f1, f2, f3, p.dynamic as u8])
+    });
+    let comment = "d2viz scene: world frame (OpenCV axes); frame = frame number, dynamic = 1 for moving points";
+    ply_bytes(comment, &[("int", "frame"), ("uchar", "dynamic")], rows)
 }
 
 /// The COLMAP model of a scene (static confident points, at most `max_points`).
