@@ -329,3 +329,20 @@ fn flags_and_every_pair_are_checked_before_the_first_pair_runs() {
     assert!(err.contains("--query 450,10") && err.contains("--pairs line 2") && err.contains("384x512"), "{err}");
     assert!(!out.exists());
 }
+
+/// The shared argument groups reach the snapshot and the window: the analysis' τ, t and PnP
+/// confidence, and the cpu options (`--threads`) that the app's and the snapshot's engines load with.
+#[test]
+fn snapshot_and_the_window_take_the_shared_analysis_and_cpu_options() {
+    use clap::{CommandFactory, Parser};
+    use d2viz::cli::{Cli, Command};
+    Cli::command().debug_assert();
+    let cli = Cli::try_parse_from(["d2viz", "--threads", "2", "a.png", "b.png"]).unwrap();
+    assert_eq!(cli.cpu.options().threads, Some(2));
+    assert_eq!(cli.images.len(), 2);
+    let cli = Cli::try_parse_from(["d2viz", "snapshot", "--pred", "p.safetensors", "--out", "o", "--conf-threshold", "5", "--tau", "2", "--threads", "3"]).unwrap();
+    let Some(Command::Snapshot(a)) = cli.command else { panic!("a snapshot command") };
+    let p = a.analysis.params();
+    assert_eq!((p.conf_threshold, p.tau, p.t), (5.0, 2.0, 1.0));
+    assert_eq!(a.cpu.options().threads, Some(3));
+}

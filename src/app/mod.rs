@@ -56,13 +56,13 @@ pub mod worker;
 
 use std::path::PathBuf;
 
-/// Open the window: `d2viz [--model CKPT] [--model-b CKPT] [IMG1 IMG2]`.
-pub fn run_native(model: Option<String>, model_b: Option<String>, images: Vec<PathBuf>) -> anyhow::Result<()> {
+/// Open the window: `d2viz [--model CKPT] [--model-b CKPT] [--threads N …] [IMG1 IMG2]`.
+pub fn run_native(model: Option<String>, model_b: Option<String>, images: Vec<PathBuf>, cpu: crate::backend::cpu::CpuOptions) -> anyhow::Result<()> {
     let options = eframe::NativeOptions {
         renderer: eframe::Renderer::Wgpu,
         viewport: egui::ViewportBuilder::default().with_inner_size(layout::DEFAULT_WINDOW).with_min_inner_size([640.0, 480.0]).with_title("d2viz").with_drag_and_drop(true),
         ..Default::default()
     };
-    eframe::run_native("d2viz", options, Box::new(move |cc| Ok(Box::new(shell::D2vizApp::new(cc, model, model_b, images)))))
+    eframe::run_native("d2viz", options, Box::new(move |cc| Ok(Box::new(shell::D2vizApp::new(cc, model, model_b, images, cpu)))))
         .map_err(|e| anyhow::anyhow!("opening the window: {e}"))
 }

@@ -21,7 +21,7 @@ use super::runner::{CancelToken, Slot};
 use crate::sniff::{FileKind, IMAGE_EXTS, classify};
 use super::state::{AppState, Settings};
 use super::view::ViewKind;
-use super::worker::{EngineInfo, Job, JobId, Outcome, Worker};
+use super::worker::{EngineInfo, EngineLoader, Job, JobId, Outcome, Worker};
 use crate::pair::{DocId, ModelKey};
 use crate::engine::{BackendChoice, Progress};
 use crate::prediction::Prediction;
@@ -122,9 +122,14 @@ pub struct Session {
 impl Session {
     /// A session with its worker thread and rfd dialogs; `repaint` wakes the UI when one replies.
     pub fn new(persisted: &Persisted, adapter: Option<String>, repaint: impl Fn() + Send + Sync + 'static) -> Self {
+        Self::with_cpu(persisted, adapter, crate::backend::cpu::CpuOptions::default(), repaint)
+    }
+
+    /// [`Self::new`], its engines loaded with `cpu` (`--threads` …).
+    pub fn with_cpu(persisted: &Persisted, adapter: Option<String>, cpu: crate::backend::cpu::CpuOptions, repaint: impl Fn() + Send + Sync + 'static) -> Self {
         let repaint: Arc<dyn Fn() + Send + Sync> = Arc::new(repaint);
         let r = repaint.clone();
-        let worker = Worker::spawn(move || r());
+        let worker = Worker::with_loader(EngineLoader { cpu }, move || r());
         Self::with_parts(persisted, adapter, worker, Dialogs::new(repaint))
     }
 

@@ -73,14 +73,15 @@ pub fn sequence_tiles() -> [ViewKind; 4] {
 }
 
 impl D2vizApp {
-    pub fn new(cc: &eframe::CreationContext<'_>, model: Option<String>, model_b: Option<String>, images: Vec<PathBuf>) -> Self {
+    /// The window as the command line opens it (`cpu`: the engines' cpu options, `--threads` …).
+    pub fn new(cc: &eframe::CreationContext<'_>, model: Option<String>, model_b: Option<String>, images: Vec<PathBuf>, cpu: crate::backend::cpu::CpuOptions) -> Self {
         let persisted: Persisted = cc.storage.and_then(|s| eframe::get_value(s, eframe::APP_KEY)).unwrap_or_default();
         let adapter = cc.wgpu_render_state.as_ref().map(|rs| {
             crate::render::scene3d::Scene3dRenderer::install(rs);
             adapter_name(&rs.adapter.get_info())
         });
         let ctx = cc.egui_ctx.clone();
-        let mut session = Session::new(&persisted, adapter, move || ctx.request_repaint());
+        let mut session = Session::with_cpu(&persisted, adapter, cpu, move || ctx.request_repaint());
         if cc.wgpu_render_state.is_none() {
             session.messages.error("no wgpu render state: the 3D view cannot draw");
         }

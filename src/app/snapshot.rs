@@ -92,8 +92,8 @@ pub struct SceneOptions {
     pub head: String,
     pub camera: Option<(f32, f32, f32)>,
     pub render_size: [u32; 2],
-    pub tau: f32,
-    pub t: f32,
+    /// τ, t and the confidence threshold (PnP's and the drawn points').
+    pub analysis: AnalyzeParams,
     pub color: ColorMode,
     /// Size of figure.png when it differs from `render_size`.
     pub figure_size: Option<[u32; 2]>,
@@ -107,8 +107,8 @@ impl SceneOptions {
 }
 
 /// The analysis of a scene, or a warning on stderr and none (the views then say it is missing).
-pub fn analysis_or_warn(scene: &PairModel, reverse: Option<&Prediction>, gt: Option<(&Path, &GtFile)>) -> Option<DynamicResult> {
-    match DynamicResult::compute(scene, reverse, gt, &AnalyzeParams::default()) {
+pub fn analysis_or_warn(scene: &PairModel, reverse: Option<&Prediction>, gt: Option<(&Path, &GtFile)>, params: &AnalyzeParams) -> Option<DynamicResult> {
+    match DynamicResult::compute(scene, reverse, gt, params) {
         Ok(r) => {
             for n in &r.notes {
                 eprintln!("warning: {n}");
@@ -125,7 +125,8 @@ pub fn analysis_or_warn(scene: &PairModel, reverse: Option<&Prediction>, gt: Opt
 /// Render the views of one scene (and its analysis, and model B's) into `out`; returns the files written.
 pub fn snapshot_scene(scene: PairModel, dynamic: Option<DynamicResult>, dynamic_b: Option<DynamicResult>, opts: &SceneOptions, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let (layers, heads) = (num_layers(&scene.pred), num_heads(&scene.pred));
-    let mut settings = Settings { tau: opts.tau, occlusion_t: opts.t, color_mode: opts.color, ..Settings::default() };
+    let a = &opts.analysis;
+    let mut settings = Settings { tau: a.tau, occlusion_t: a.t, conf_threshold: a.conf_threshold, color_mode: opts.color, ..Settings::default() };
     if layers > 0 {
         settings.layer = parse_sel(&opts.layer, "layer", layers)?.map_or(LayerSel::Mean, LayerSel::Layer);
         settings.head = parse_sel(&opts.head, "head", heads)?.map_or(HeadSel::Mean, HeadSel::Head);
@@ -211,15 +212,15 @@ enum SideB {
 impl SideB {
     fn from_args(args: &Args) -> anyhow::Result<Option<Self>> {
         Ok(match (&args.model_b, &args.pred_b) {
-            (Some(m), _) => Some(SideB::Model(Box::new(crate::cli::load_engine(m, args.backend)?), m.clone())),
+            (Some(m), _) => Some(SideB::Model(Box::new(crate::cli::load_engine_with(m, args.backend, &args.cpu.options())?), m.clone())),
             (None, Some(p)) => Some(SideB::Pred(p.clone())),
             (None, None) => None,
         })
     }
 
-    /// B's result beside `scene` (in `scene.model_b`), and B's analysis when `analysis` is asked
-    /// for (both orders with `both`, for a checkpoint).
-    fn attach(&self, scene: &mut PairModel, analysis: bool, both: bool, gt: Option<(&Path, &GtFile)>) -> anyhow::Result<Option<DynamicResult>> {
+    /// B's result beside `scene` (in `scene.model_b`), and B's analysis with `analysis`'s
+    /// parameters when asked for (both orders with `both`, for a checkpoint).
+    fn attach(&self, scene: &mut PairModel, analysis: Option<&AnalyzeParams>, both: bool, gt: Option<(&Path, &GtFile)>) -> anyhow::Result<Option<DynamicResult>> {
         let a = &scene.pred;
         let (b, rev) = match self {
             SideB::Model(engine, name) => {
@@ -242,7 +243,7 @@ impl SideB {
                 (PairModel::new(pred, RunInfo { source: path.display().to_string(), ..RunInfo::default() }, patch)?, None)
             }
         };
-        let dynamic = analysis.then(|| analysis_or_warn(&b, rev.as_ref(), gt)).flatten();
+        let dynamic = analysis.and_then(|p| analysis_or_warn(&b, rev.as_ref(), gt, p));
         let b = crate::compare::model_b::ModelB::new(a, b).context("model B")?;
         if let Err(e) = &b.fit {
             eprintln!("warning: model B: {e}");
@@ -369,9 +370,10 @@ fn run_app(args: &Args) -> anyhow::Result<()> {
         bail!("--view app draws one window: no --pairs, --pred-reverse, --pred-b or --frames with it");
     }
     let persisted = Persisted { backend: super::worker::backend_name(args.backend).into(), size: args.size, ..Persisted::default() };
-    let mut session = Session::new(&persisted, None, || {});
+    let mut session = Session::with_cpu(&persisted, None, args.cpu.options(), || {});
     session.model_b = args.model_b.clone();
-    let settings = Settings { tau: args.tau, occlusion_t: args.t, color_mode: args.color, both_orders: !args.single_order, ..Settings::default() };
+    let a = args.analysis.params();
+    let settings = Settings { tau: a.tau, occlusion_t: a.t, conf_threshold: a.conf_threshold, color_mode: args.color, both_orders: !args.single_order, ..Settings::default() };
     let state = AppState { settings, ..AppState::default() };
     if args.scene.is_some() && !args.images.is_empty() {
         bail!("--scene gives the frames: no IMG1 IMG2 with it");
@@ -473,8 +475,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         head: args.head.clone(),
         camera: args.camera,
         render_size: [args.render_size.0, args.render_size.1],
-        tau: args.tau,
-        t: args.t,
+        analysis: args.analysis.params(),
         color: args.color,
         figure_size: args.figure_size.map(|(w, h)| [w, h]),
     };
@@ -494,9 +495,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let patch = patch_size_of(&fwd);
             let mut scene = PairModel::new(fwd, RunInfo { source: pred.display().to_string(), ..RunInfo::default() }, patch)?;
             let gt = args.gt.as_deref().zip(gt.as_ref());
-            let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), gt)).flatten();
+            let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), gt, &opts.analysis)).flatten();
             let dynamic_b = match &side_b {
-                Some(b) => b.attach(&mut scene, opts.needs_analysis(), both, gt)?,
+                Some(b) => b.attach(&mut scene, opts.needs_analysis().then_some(&opts.analysis), both, gt)?,
                 None => None,
             };
             snapshot_scene(scene, dynamic, dynamic_b, &opts, &args.out).map(|_| ())
@@ -512,7 +513,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             if side_b.is_some() {
                 bail!("--gt alone shows a synthetic pair's ground truth: compare models with --model A --model-b B IMG1 IMG2 --gt FILE");
             }
-            let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev, Some((gt_path.as_path(), &gt)))).flatten();
+            let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev, Some((gt_path.as_path(), &gt)), &opts.analysis)).flatten();
             snapshot_scene(scene, dynamic, None, &opts, &args.out).map(|_| ())
         }
         (None, None, None) => bail!("give --model CKPT IMG1 IMG2, --pred FILE or --gt FILE"),
@@ -534,7 +535,7 @@ fn run_model(args: &Args, model: &str, opts: &SceneOptions, both: bool, side_b: 
         },
     };
     let gt = args.gt.as_deref().map(load_gt).transpose()?;
-    let engine = crate::cli::load_engine(model, args.backend)?;
+    let engine = crate::cli::load_engine_with(model, args.backend, &args.cpu.options())?;
     // Everything is checked before the first pair runs, so that a bad line or flag loses no work.
     let c = engine.config();
     parse_sel(&args.layer, "layer", c.dec_depth)?;
@@ -566,9 +567,9 @@ fn run_model(args: &Args, model: &str, opts: &SceneOptions, both: bool, side_b: 
         };
         let mut scene = PairModel::new(pred, info, engine.config().patch_size)?;
         let gt = args.gt.as_deref().zip(gt.as_ref());
-        let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), gt)).flatten();
+        let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), gt, &opts.analysis)).flatten();
         let dynamic_b = match side_b {
-            Some(b) => b.attach(&mut scene, opts.needs_analysis(), both, gt)?,
+            Some(b) => b.attach(&mut scene, opts.needs_analysis().then_some(&opts.analysis), both, gt)?,
             None => None,
         };
         let out = match line {

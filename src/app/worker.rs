@@ -124,12 +124,15 @@ impl Network for Engine {
     }
 }
 
-/// The real loader: [`Engine::load`].
-pub struct EngineLoader;
+/// The real loader: [`Engine::load_with`] the cpu options (`--threads` …).
+#[derive(Default)]
+pub struct EngineLoader {
+    pub cpu: crate::backend::cpu::CpuOptions,
+}
 
 impl Loader for EngineLoader {
     fn load(&mut self, spec: &str, backend: BackendChoice, _cancel: &CancelToken) -> Result<Box<dyn Network>> {
-        Ok(Box::new(Engine::load(spec, backend)?))
+        Ok(Box::new(Engine::load_with(spec, backend, &self.cpu)?))
     }
 }
 
@@ -235,7 +238,7 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 impl Worker {
     /// Start the thread with the real engine loader; `repaint` wakes the UI when something arrives.
     pub fn spawn(repaint: impl Fn() + Send + Sync + 'static) -> Self {
-        Self::with_loader(EngineLoader, repaint)
+        Self::with_loader(EngineLoader::default(), repaint)
     }
 
     pub fn with_loader(loader: impl Loader, repaint: impl Fn() + Send + Sync + 'static) -> Self {

@@ -37,6 +37,10 @@ pub struct Cli {
 
     /// Two images to open the app with; more images, or a folder of frames or a `reconstruct` output, open a sequence.
     pub images: Vec<PathBuf>,
+
+    /// The app's cpu backend (its runs, and the alignment of a sequence run).
+    #[command(flatten)]
+    pub cpu: args::CpuArgs,
 }
 
 #[derive(Subcommand, Debug)]
@@ -133,7 +137,7 @@ pub fn parse_network_size(s: &str) -> Result<usize, String> {
 /// hands them in, so that the command line never depends on the app (the app depends on it).
 pub struct AppEntry {
     /// `d2viz [--model CKPT] [--model-b CKPT] [IMG…]`: open the window.
-    pub window: fn(Option<String>, Option<String>, Vec<PathBuf>) -> anyhow::Result<()>,
+    pub window: fn(Option<String>, Option<String>, Vec<PathBuf>, crate::backend::cpu::CpuOptions) -> anyhow::Result<()>,
     /// `d2viz snapshot`.
     pub snapshot: fn(snapshot::Args) -> anyhow::Result<()>,
 }
@@ -150,7 +154,7 @@ pub fn run(cli: Cli, app: AppEntry) -> anyhow::Result<()> {
         Some(Command::Align(a)) => align::run(a),
         Some(Command::Reconstruct(a)) => reconstruct::run(a),
         Some(Command::AttnStats(a)) => attn_stats::run(a),
-        None => (app.window)(cli.model, cli.model_b, cli.images),
+        None => (app.window)(cli.model, cli.model_b, cli.images, cli.cpu.options()),
         Some(Command::Parity(a)) => parity::run(a),
         Some(Command::PackFixture(a)) => parity::pack(a),
     }

@@ -62,12 +62,12 @@ pub struct Args {
     /// target pointmaps are the predictions of both orders and its folder's image1/image2 the images.
     #[arg(long, conflicts_with = "pairs")]
     pub gt: Option<PathBuf>,
-    /// Dynamic threshold τ on ‖f_cam − f‖, pixels.
-    #[arg(long, default_value_t = 3.0, value_parser = super::parse_threshold::<f32>)]
-    pub tau: f32,
-    /// Occlusion threshold t on the forward–backward error, pixels.
-    #[arg(long = "t", default_value_t = 1.0, value_parser = super::parse_threshold::<f32>)]
-    pub t: f32,
+    /// τ, t and the PnP confidence of the dynamic analysis (the confidence also thresholds the
+    /// drawn points, as the app's one slider does).
+    #[command(flatten)]
+    pub analysis: super::args::AnalysisArgs,
+    #[command(flatten)]
+    pub cpu: super::args::CpuArgs,
     /// Analyse one order only: no reverse run, so no view-1 masks, occlusion or focal2.
     #[arg(long)]
     pub single_order: bool,
