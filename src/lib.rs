@@ -20,13 +20,15 @@ pub mod error;
 pub mod export;
 #[doc(hidden)]
 pub mod fuzz;
-pub mod model;
 pub mod knn;
+pub mod model;
+pub mod pair;
 pub mod parity;
 pub mod prediction;
 pub mod preprocess;
 pub mod render;
 pub mod scene;
+pub mod sniff;
 pub mod tensor;
 
 pub use error::{Error, Result};

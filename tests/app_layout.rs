@@ -15,10 +15,11 @@ use std::sync::Arc;
 
 use app_common::fake::{FakeLoader, Script};
 use d2viz::app::dialogs::Dialogs;
-use d2viz::app::headless::{app_harness, settle};
+use d2viz::app::shell::{app_harness, settle};
 use d2viz::app::layout::{Bounds, Layout, MIN_TILE, SIDE_DEFAULT, SIDE_MAX, Size, Tile, initial_window_size};
-use d2viz::app::scene::{RunInfo, Scene};
-use d2viz::app::shell::{D2vizApp, Session};
+use d2viz::pair::{RunInfo, PairModel};
+use d2viz::app::session::Session;
+use d2viz::app::shell::D2vizApp;
 use d2viz::app::state::{AppState, Settings};
 use d2viz::app::worker::Worker;
 use egui::{Pos2, pos2, vec2};
@@ -67,7 +68,7 @@ fn app(sequence: bool) -> D2vizApp {
     let ran = state.doc.scene().unwrap().clone();
     assert_eq!(ran.info.source, LONG_CHECKPOINT);
     let info = RunInfo { timings: Vec::new(), ..ran.info.clone() };
-    state.set_scene(Arc::new(Scene::new((*ran.pred).clone(), info, ran.patch).unwrap()));
+    state.set_scene(Arc::new(PairModel::new((*ran.pred).clone(), info, ran.patch).unwrap()));
     if sequence {
         state.set_sequence(seq_common::sequence());
         state.wait_pair();
@@ -111,7 +112,7 @@ fn check_texts(h: &Harness<'static, D2vizApp>) {
 }
 
 const PAIR_TILES: [&str; 4] = ["3d", "pair", "attention", "maps"];
-const SEQUENCE_TILES: [&str; 4] = ["scene3d", "frame", "timeline", "pairs"];
+const SEQUENCE_TILES: [&str; 4] = ["4d", "frame", "timeline", "pairs"];
 
 #[test]
 fn app_pair_1280x720() {

@@ -4,8 +4,9 @@
 mod app_common;
 
 use d2viz::app::headless::{Canvas, harness};
-use d2viz::app::query::{HeadSel, LayerSel};
-use d2viz::app::state::{AppState, Overlay, Settings, ViewKind};
+use d2viz::pair::query::{HeadSel, LayerSel};
+use d2viz::app::state::{AppState, Overlay, Settings};
+use d2viz::app::view::ViewKind;
 use d2viz::render::points::ColorMode;
 
 const SIZE: [u32; 2] = [480, 300];
@@ -99,7 +100,7 @@ fn view_3d_dynamic_mask_and_frusta() {
 
 #[test]
 fn view_pair_with_dynamic_mask_overlay() {
-    let mut s = app_common::synthetic_state(Settings { overlay: Overlay::Dynamic(d2viz::app::dynamic::MaskKind::Dynamic), overlay_opacity: 0.5, ..Settings::default() });
+    let mut s = app_common::synthetic_state(Settings { overlay: Overlay::Dynamic(d2viz::dynamic::pair_analysis::MaskKind::Dynamic), overlay_opacity: 0.5, ..Settings::default() });
     s.pin(0, 90, 100);
     snap_sized(s, d2viz::app::view_pair::VIEW, "view_pair_dynamic", SIZE);
 }
@@ -109,7 +110,8 @@ fn view_pair_with_dynamic_mask_overlay() {
 /// derived mask. The head's logits here are made up: +4 on the true moving sphere, −4 elsewhere.
 #[test]
 fn a_dynamic_head_is_shown_beside_the_derived_mask() {
-    use d2viz::app::dynamic::{DynamicResult, HEAD_COLOR, MaskKind, ground_truth_predictions};
+    use d2viz::app::widgets::HEAD_COLOR;
+    use d2viz::dynamic::pair_analysis::{DynamicResult, MaskKind, ground_truth_predictions};
     use d2viz::app::view_dynamic::{Column, columns, layout};
     let gt_path = app_common::synthetic_gt_path();
     let (mut fwd, rev, file) = ground_truth_predictions(&gt_path).unwrap();
@@ -119,7 +121,7 @@ fn a_dynamic_head_is_shown_beside_the_derived_mask() {
     let (dyn1, dyn2) = (file.dyn1.clone().unwrap(), file.dyn2.clone().unwrap());
     fwd.dyn_logit1 = Some(logits(&dyn1));
     fwd.dyn_logit2 = Some(logits(&dyn2));
-    let scene = d2viz::app::scene::Scene::new(fwd, Default::default(), app_common::PATCH).unwrap();
+    let scene = d2viz::pair::PairModel::new(fwd, Default::default(), app_common::PATCH).unwrap();
     let result = DynamicResult::compute(&scene, Some(&rev), Some((gt_path.as_path(), &file)), &Default::default()).unwrap();
     let mut st = AppState { settings: Settings { color_mode: ColorMode::Mask, ..Settings::default() }, ..Default::default() };
     st.set_scene(std::sync::Arc::new(scene));
@@ -155,11 +157,11 @@ fn a_dynamic_head_is_shown_beside_the_derived_mask() {
 }
 
 /// Issue 10's design: views register in one table. Every `src/app/view_*.rs` exports its
-/// `VIEW` entry and is in `ViewKind::ALL` once; names (the `--view` and file names) are unique
+/// `VIEW` entry and is in `d2viz::app::views::ALL` once; names (the `--view` and file names) are unique
 /// and persist by name, as older settings stored them too.
 #[test]
 fn every_view_file_is_one_entry_of_the_table() {
-    use d2viz::app::shell::Persisted;
+    use d2viz::app::session::Persisted;
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src/app");
     let mut files: Vec<String> = std::fs::read_dir(&dir)
         .unwrap()
@@ -169,19 +171,21 @@ fn every_view_file_is_one_entry_of_the_table() {
     files.sort();
     for f in &files {
         let src = std::fs::read_to_string(dir.join(f)).unwrap();
-        assert!(src.contains("pub const VIEW: super::views::ViewKind"), "{f} has no table entry");
+        assert!(src.contains("pub const VIEW: super::view::ViewKind"), "{f} has no table entry");
     }
-    assert_eq!(ViewKind::ALL.len(), files.len(), "one entry per view file: {files:?}");
-    let mut names: Vec<&str> = ViewKind::ALL.iter().map(|v| v.name()).collect();
+    assert_eq!(d2viz::app::views::ALL.len(), files.len(), "one entry per view file: {files:?}");
+    let mut names: Vec<&str> = d2viz::app::views::ALL.iter().map(|v| v.name()).collect();
     names.sort();
     names.dedup();
-    assert_eq!(names.len(), ViewKind::ALL.len());
-    for &v in ViewKind::ALL {
-        assert_eq!(ViewKind::from_name(v.name()), Some(v));
+    assert_eq!(names.len(), d2viz::app::views::ALL.len());
+    for &v in d2viz::app::views::ALL {
+        assert_eq!(d2viz::app::views::from_name(v.name()), Some(v));
     }
     let p = Persisted::default();
     let json = serde_json::to_string(&p.tiles).unwrap();
     assert_eq!(json, r#"["3d","pair","attention","maps"]"#);
     let old: [ViewKind; 4] = serde_json::from_str(r#"["View3d","Pair","Correspondences","Flow"]"#).unwrap();
     assert_eq!(old.map(|v| v.name()), ["3d", "pair", "correspondences", "flow"]);
+    let renamed: [ViewKind; 1] = serde_json::from_str(r#"["scene3d"]"#).unwrap();
+    assert_eq!(renamed[0].name(), "4d", "the 4D view's settings from before its rename");
 }

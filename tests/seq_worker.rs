@@ -16,16 +16,16 @@ use std::time::{Duration, Instant};
 
 use d2viz::app::dialogs::Dialogs;
 use d2viz::app::runner::CancelToken;
-use d2viz::app::shell::Session;
+use d2viz::app::session::Session;
 use d2viz::app::state::AppState;
 use d2viz::app::worker::{EngineInfo, Loader, Network, Worker};
 use d2viz::engine::{BackendChoice, RunOptions};
 use d2viz::error::{Error, Result};
 use d2viz::prediction::Prediction;
-use d2viz::scene::pairs::{PairPrediction, PairSet};
+use d2viz::scene::pairs::PairSet;
 use d2viz::scene::pipeline::{Control, Partial, Progress, ReconstructOptions, Reconstruction, Stage, align_sequence, planned_pairs};
 use d2viz::scene::synthetic::Imperfections;
-use d2viz::app::sequence::PairStatus;
+use d2viz::scene::sequence_data::PairStatus;
 use seq_common::FRAMES;
 
 /// A network whose "inference" is the synthetic scene's predictions, published as they come
@@ -49,7 +49,7 @@ impl Network for SeqNet {
         Err(Error::invalid("pairs are not run in this test"))
     }
 
-    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<(Reconstruction, Vec<PairPrediction>)> {
+    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<Reconstruction> {
         assert_eq!(paths.len(), FRAMES);
         let (pairs, graph_pairs) = planned_pairs(&opts.graph, paths.len(), opts.still)?;
         let syn = seq_common::synthetic();
@@ -70,8 +70,8 @@ impl Network for SeqNet {
         }
         let mut opts = opts.clone();
         opts.align.optim.niter = 100;
-        let set = PairSet::new(syn.frames(), kept.clone())?;
-        Ok((align_sequence(set, graph_pairs, &opts, ctl)?, kept))
+        let set = PairSet::new(syn.frames(), kept)?;
+        align_sequence(set, graph_pairs, &opts, ctl)
     }
 }
 
@@ -211,7 +211,7 @@ fn the_views_fill_in_while_the_sequence_runs() {
     }
 
     // The 4D view waits for the alignment; the frame view shows the image, the maps wait.
-    let mut h = harness(Canvas { state: st, view: d2viz::app::view_scene3d::VIEW }, [480, 300]);
+    let mut h = harness(Canvas { state: st, view: d2viz::app::view_4d::VIEW }, [480, 300]);
     h.run_steps(1);
     h.get_by_label_contains(&format!("Not aligned yet: {done} of"));
     // The frame view (its quadrants: image, depth / confidence, mask): the image has its values,
@@ -227,7 +227,7 @@ fn the_views_fill_in_while_the_sequence_runs() {
     assert_eq!(h.state().state.hover_text, None, "no depth before the alignment");
 
     // Nothing to export of the sequence before it is aligned: one clear line.
-    let e = d2viz::app::export_menu::job(&h.state().state, d2viz::app::export_menu::ExportKind::SequenceOutputs, PathBuf::from("out")).err().expect("refused");
+    let e = d2viz::app::export_menu::job(&h.state().state, d2viz::app::dialogs::ExportKind::SequenceOutputs, PathBuf::from("out")).err().expect("refused");
     assert!(e.contains("not aligned yet"), "{e}");
 
     // The pair picker: a pending pair is marked and cannot be picked; a done one can.
@@ -272,7 +272,7 @@ fn the_views_fill_in_while_the_sequence_runs() {
     let seq = h.state().state.doc.sequence().unwrap();
     assert_eq!((seq.data.id, seq.data.pairs.len(), seq.selected), (data.id, planned.len(), Some(1)));
     assert!(s.messages.notes().all(|n| !n.contains("cancelled")));
-    h.state_mut().view = d2viz::app::view_scene3d::VIEW;
+    h.state_mut().view = d2viz::app::view_4d::VIEW;
     h.run_steps(1);
     assert!(h.query_by_label_contains("Not aligned").is_none(), "the 4D scene is drawn");
 }
@@ -297,7 +297,7 @@ fn a_reconstruct_folder_opens_with_its_kept_pairs() {
     poll_until(&mut s, &mut st, "the opened scene", |_, st| st.doc.sequence().is_some());
     let seq = st.doc.sequence().unwrap();
     assert_eq!(seq.data.pairs.len(), 3);
-    assert!(seq.data.pairs.iter().all(|p| matches!(p.source, d2viz::app::sequence::PairSource::File(_))));
+    assert!(seq.data.pairs.iter().all(|p| matches!(p.source, d2viz::scene::sequence_data::PairSource::File(_))));
     assert_eq!(seq.data.scene.frames.iter().map(|f| f.name.as_str()).collect::<Vec<_>>(), data.scene.frames.iter().map(|f| f.name.as_str()).collect::<Vec<_>>());
     st.select_pair_blocking(2);
     let scene = st.doc.scene().unwrap();
@@ -308,7 +308,7 @@ fn a_reconstruct_folder_opens_with_its_kept_pairs() {
     // A folder without a scene and without images is no sequence; the error names it.
     let empty = tmp.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
-    let e = d2viz::app::sequence::SequenceData::open_dir(&empty).err().unwrap().to_string();
+    let e = d2viz::scene::sequence_data::SequenceData::open_dir(&empty).err().unwrap().to_string();
     assert!(e.contains("empty") && e.contains("scene.safetensors"), "{e}");
 }
 
@@ -367,19 +367,19 @@ fn a_pair_without_attention_is_run_again_on_demand() {
     let mut s = Session::with_parts(&Default::default(), None, worker, dialogs);
     let mut st = seq_common::state(0);
     st.select_pair_blocking(2);
-    assert_eq!(d2viz::app::query::num_layers(&st.doc.scene().unwrap().pred), 0, "a run keeps no q/k");
+    assert_eq!(d2viz::pair::query::num_layers(&st.doc.scene().unwrap().pred), 0, "a run keeps no q/k");
     s.pair_attention(&st);
     assert!(s.messages.has_errors(), "no checkpoint chosen: an error, no job");
     s.messages.clear();
     s.model = Some("synthetic".into());
     s.pair_attention(&st);
-    poll_until(&mut s, &mut st, "the pair's attention", |_, st| st.doc.scene().is_some_and(|sc| d2viz::app::query::num_layers(&sc.pred) == 1));
+    poll_until(&mut s, &mut st, "the pair's attention", |_, st| st.doc.scene().is_some_and(|sc| d2viz::pair::query::num_layers(&sc.pred) == 1));
     let data = st.doc.sequence().unwrap().data.clone();
     let scene = st.doc.scene().unwrap().clone();
     assert_eq!(scene.rgb[0][..], data.scene.frames[data.pairs[2].i].rgb[..], "the network saw the pair's frames");
     // Away and back: the pair keeps its attention.
     st.select_pair_blocking(0);
-    assert_eq!(d2viz::app::query::num_layers(&st.doc.scene().unwrap().pred), 0);
+    assert_eq!(d2viz::pair::query::num_layers(&st.doc.scene().unwrap().pred), 0);
     st.select_pair_blocking(2);
     assert!(std::sync::Arc::ptr_eq(st.doc.scene().unwrap(), &scene));
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use d2viz::app::widgets::{QUERY_COLOR, pair_layout, screen_of};
-use d2viz::app::state::View2d;
+use d2viz::app::widgets::View2d;
 use d2viz::engine::{BackendChoice, Engine, RunOptions};
 use d2viz::prediction::Direction;
 use d2viz::render::colormap::Colormap;
@@ -196,7 +196,7 @@ fn agreement(png: &image::RgbaImage, img: Rect, truth: &d2viz::dynamic::map::Mas
 /// same predictions give the same pictures.
 #[test]
 fn snapshot_of_a_synthetic_pair_marks_the_moving_sphere() {
-    use d2viz::app::dynamic::{DYNAMIC_COLOR, OCCLUSION_COLOR};
+    use d2viz::app::widgets::{DYNAMIC_COLOR, OCCLUSION_COLOR};
     let tmp = tempfile::Builder::new().prefix("d2viz-snapshot-dynamic-").tempdir().unwrap();
     let out = tmp.path().to_path_buf();
     let gt_path = repo(SYNTHETIC);
@@ -263,7 +263,7 @@ fn snapshot_of_a_synthetic_pair_marks_the_moving_sphere() {
     assert!(red > 2000 && orange > 200 && blue > 200, "3d.png: {red} red, {orange} orange, {blue} blue pixels");
 
     // The same predictions as `infer` files.
-    let (fwd, rev, _) = d2viz::app::dynamic::ground_truth_predictions(&gt_path).unwrap();
+    let (fwd, rev, _) = d2viz::dynamic::pair_analysis::ground_truth_predictions(&gt_path).unwrap();
     let (fp, rp) = (out.join("fwd.safetensors"), out.join("rev.safetensors"));
     fwd.save(&fp, None, None).unwrap();
     rev.save(&rp, None, None).unwrap();
@@ -278,7 +278,7 @@ fn snapshot_of_a_synthetic_pair_marks_the_moving_sphere() {
 /// alone instead of the sphere and the disocclusions.
 #[test]
 fn one_order_shows_unmatched_pixels_and_keeps_them_out_of_the_dynamic_mask() {
-    use d2viz::app::dynamic::{DYNAMIC_COLOR, UNMATCHED_COLOR};
+    use d2viz::app::widgets::{DYNAMIC_COLOR, UNMATCHED_COLOR};
     let tmp = tempfile::Builder::new().prefix("d2viz-snapshot-one-order-").tempdir().unwrap();
     let out = tmp.path().to_path_buf();
     let gt_path = repo(SYNTHETIC);
@@ -328,4 +328,21 @@ fn flags_and_every_pair_are_checked_before_the_first_pair_runs() {
     let err = run(&[&base[..], &["--size", "512", "--query", "450,10"]].concat());
     assert!(err.contains("--query 450,10") && err.contains("--pairs line 2") && err.contains("384x512"), "{err}");
     assert!(!out.exists());
+}
+
+/// The shared argument groups reach the snapshot and the window: the analysis' τ, t and PnP
+/// confidence, and the cpu options (`--threads`) that the app's and the snapshot's engines load with.
+#[test]
+fn snapshot_and_the_window_take_the_shared_analysis_and_cpu_options() {
+    use clap::{CommandFactory, Parser};
+    use d2viz::cli::{Cli, Command};
+    Cli::command().debug_assert();
+    let cli = Cli::try_parse_from(["d2viz", "--threads", "2", "a.png", "b.png"]).unwrap();
+    assert_eq!(cli.cpu.options().threads, Some(2));
+    assert_eq!(cli.images.len(), 2);
+    let cli = Cli::try_parse_from(["d2viz", "snapshot", "--pred", "p.safetensors", "--out", "o", "--conf-threshold", "5", "--tau", "2", "--threads", "3"]).unwrap();
+    let Some(Command::Snapshot(a)) = cli.command else { panic!("a snapshot command") };
+    let p = a.analysis.params();
+    assert_eq!((p.conf_threshold, p.tau, p.t), (5.0, 2.0, 1.0));
+    assert_eq!(a.cpu.options().threads, Some(3));
 }

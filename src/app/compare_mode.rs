@@ -6,15 +6,18 @@
 //! correspondences and textures swapped in; everything the user sets stays shared), each half
 //! in its own id scope. Hovering or clicking either half moves the one query, so both halves
 //! follow it. The 3D view instead shows both clouds in A's frame — B's mapped by the similarity
-//! fitted on confident points ([`super::compare::ModelB`]) — either beside each other (two
+//! fitted on confident points ([`crate::compare::model_b::ModelB`]) — either beside each other (two
 //! viewports, one camera; the query picks in A's) or overlaid in one viewport, A in
 //! [`A_COLOR`] and B in [`B_COLOR`]. The comparison views (differences, figure, diagnostics)
 //! draw both models themselves and are not wrapped.
 
 use egui::{Color32, Rect, Sense, UiBuilder, pos2, vec2};
 
-use super::compare::{A_COLOR, B_COLOR, Layout3d, model_name};
-use super::state::{AppState, ViewKind};
+use super::state::compare::Layout3d;
+use super::widgets::{A_COLOR, B_COLOR};
+use crate::compare::model_b::model_name;
+use super::state::AppState;
+use super::view::ViewKind;
 use super::widgets::{self, CORR_COLOR, QUERY_COLOR};
 use crate::render::camera::project;
 use crate::render::points::ColorMode;
@@ -27,13 +30,6 @@ const LABEL_H: f32 = 16.0;
 pub fn wraps(state: &AppState, view: ViewKind) -> bool {
     let own = [super::view_compare::VIEW.name, super::view_figure::VIEW.name, super::view_attn_stats::VIEW.name];
     state.compare_active() && !own.contains(&view.name)
-}
-
-/// `label` in `color` with a swatch, at the top-left of `rect`.
-pub fn model_label(ui: &egui::Ui, rect: Rect, color: Color32, label: &str) {
-    let p = ui.painter_at(rect);
-    p.rect_filled(Rect::from_min_size(rect.min + vec2(2.0, 3.0), vec2(10.0, 10.0)), 2.0, color);
-    p.text(rect.min + vec2(16.0, 0.0), egui::Align2::LEFT_TOP, label, egui::FontId::proportional(12.0), color);
 }
 
 /// "A · name" and "B · name" of the result on show.
@@ -55,7 +51,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
     let labels = labels(state);
     for (i, color) in [A_COLOR, B_COLOR].into_iter().enumerate() {
         let area = Rect::from_min_size(pos2(rect.min.x, rect.min.y + i as f32 * (half + 4.0)), vec2(rect.width(), half));
-        model_label(ui, area, color, &labels[i]);
+        widgets::model_label(ui, area, color, &labels[i]);
         let body = Rect::from_min_max(area.min + vec2(0.0, LABEL_H + 2.0), area.max);
         ui.scope_builder(UiBuilder::new().max_rect(body).id_salt(("compare_half", i)), |ui| {
             if i == 0 {
@@ -90,15 +86,15 @@ fn show_3d(ui: &mut egui::Ui, state: &mut AppState) {
                         b_viewport(ui, state);
                     }
                 });
-                model_label(ui, area, color, &labels[i]);
+                widgets::model_label(ui, area, color, &labels[i]);
             }
         }
         Layout3d::Overlay => {
             let body = Rect::from_min_max(rect.min + vec2(0.0, LABEL_H + 2.0), rect.max);
             ui.scope_builder(UiBuilder::new().max_rect(body).id_salt("compare_3d_overlay"), |ui| overlay_viewport(ui, state));
             let x = rect.min.x + rect.width() / 2.0;
-            model_label(ui, Rect::from_min_max(rect.min, pos2(x, rect.min.y + LABEL_H)), A_COLOR, &labels[0]);
-            model_label(ui, Rect::from_min_max(pos2(x, rect.min.y), pos2(rect.max.x, rect.min.y + LABEL_H)), B_COLOR, &labels[1]);
+            widgets::model_label(ui, Rect::from_min_max(rect.min, pos2(x, rect.min.y + LABEL_H)), A_COLOR, &labels[0]);
+            widgets::model_label(ui, Rect::from_min_max(pos2(x, rect.min.y), pos2(rect.max.x, rect.min.y + LABEL_H)), B_COLOR, &labels[1]);
         }
     }
     state.update_queries();
@@ -132,7 +128,7 @@ fn b_viewport(ui: &mut egui::Ui, state: &mut AppState) {
     {
         let s = glam::DMat4::from_cols_slice(fit.sim.matrix().as_slice()).as_mat4();
         for f in &d.result.frusta {
-            let f = super::scene::Frustum { cam_to_world: s * f.cam_to_world, ..*f };
+            let f = crate::pair::Frustum { cam_to_world: s * f.cam_to_world, ..*f };
             super::view_3d::frustum_segments(&f, a.bounds.radius * 0.25 / fit.sim.scale as f32, &mut segments);
         }
     }

@@ -21,7 +21,7 @@ pub const BACKGROUND: [f32; 3] = [0.07, 0.07, 0.09];
 pub use crate::render::points::MOVING_POINTS;
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "3d", title: "3D", uses_analysis: true, sequence: false, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "3d", title: "3D", uses_analysis: true, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {
@@ -68,7 +68,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             (Some(d), false) => format!("red: dynamic (derived, τ {:.2} px){}", d.masks.tau, if d.masks.dyn1.is_none() { " · view 1 unknown (one order)" } else { "" }),
             (None, false) => "no dynamic mask yet".to_string(),
         };
-        widgets::swatch(&painter, rect.left_bottom() + egui::vec2(8.0, -20.0), super::dynamic::DYNAMIC_COLOR, &label, Color32::from_gray(220));
+        widgets::swatch(&painter, rect.left_bottom() + egui::vec2(8.0, -20.0), crate::app::widgets::DYNAMIC_COLOR, &label, Color32::from_gray(220));
     }
     if state.settings.show_frusta {
         let size = [rect.width(), rect.height()];
@@ -158,7 +158,7 @@ fn segments_3d(state: &mut AppState) -> Arc<Versioned<Vec<GpuSegment>>> {
     }
     let mut out = Vec::new();
     if let Some(m) = &matches {
-        let mut add = |set: &[super::matches::Match], alpha: u8| {
+        let mut add = |set: &[crate::pair::matches::Match], alpha: u8| {
             for (i, mm) in set.iter().enumerate() {
                 let a = scene.point(0, mm.a[0] as usize, mm.a[1] as usize);
                 let b = scene.point(1, mm.b[0] as usize, mm.b[1] as usize);
@@ -187,7 +187,7 @@ fn segments_3d(state: &mut AppState) -> Arc<Versioned<Vec<GpuSegment>>> {
 }
 
 /// A camera's frustum as segments, `depth` deep (in the units of its `cam_to_world`'s target).
-pub fn frustum_segments(f: &super::scene::Frustum, depth: f32, out: &mut Vec<GpuSegment>) {
+pub fn frustum_segments(f: &crate::pair::Frustum, depth: f32, out: &mut Vec<GpuSegment>) {
     let c = frustum_color(f.view);
     let color = [c.r(), c.g(), c.b(), 255];
     let (w, h) = (f.width as f32, f.height as f32);
@@ -204,14 +204,14 @@ pub fn frustum_segments(f: &super::scene::Frustum, depth: f32, out: &mut Vec<Gpu
 }
 
 /// Hovering a point of `scene` in a 3D viewport makes it the query, a click pins it.
-pub(super) fn pick(ui: &egui::Ui, response: &egui::Response, rect: egui::Rect, scene: &super::scene::Scene, view_proj: &glam::Mat4, style: &crate::render::points::PointStyle, state: &mut AppState) {
+pub(super) fn pick(ui: &egui::Ui, response: &egui::Response, rect: egui::Rect, scene: &crate::pair::PairModel, view_proj: &glam::Mat4, style: &crate::render::points::PointStyle, state: &mut AppState) {
     let Some(pos) = response.hover_pos() else { return };
     if response.dragged() || !(response.clicked() || widgets::pointer_moved(ui)) {
         return;
     }
     let local = [pos.x - rect.min.x, pos.y - rect.min.y];
     let radius = (style.radius_px + 4.0).max(6.0);
-    if let Some((v, x, y)) = super::query::pick_3d(scene, view_proj, [rect.width(), rect.height()], local, radius, style) {
+    if let Some((v, x, y)) = crate::pair::query::pick_3d(scene, view_proj, [rect.width(), rect.height()], local, radius, style) {
         if response.clicked() { state.pin(v, x, y) } else { state.hover(v, x, y) }
     }
 }

@@ -6,16 +6,16 @@
 
 use egui::{Color32, Rect, Sense, Stroke, Vec2, pos2, vec2};
 
-use super::query::{LayerSel, num_layers};
+use crate::pair::query::{LayerSel, num_layers};
 use super::state::AppState;
-use super::state::View2d;
+use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 use crate::prediction::Direction;
 
 const FULL_UV: Rect = Rect { min: pos2(0.0, 0.0), max: pos2(1.0, 1.0) };
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "attention", title: "Cross-attention", uses_analysis: false, sequence: false, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "attention", title: "Cross-attention", uses_analysis: false, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {
@@ -157,8 +157,8 @@ pub fn layer_head_label(state: &AppState) -> String {
         LayerSel::Mean => "layer mean".to_string(),
     };
     let h = match state.settings.head {
-        super::query::HeadSel::Head(h) => format!("head {}", h + 1),
-        super::query::HeadSel::Mean => "head mean".to_string(),
+        crate::pair::query::HeadSel::Head(h) => format!("head {}", h + 1),
+        crate::pair::query::HeadSel::Mean => "head mean".to_string(),
     };
     format!("{l}, {h}")
 }

@@ -4,8 +4,9 @@
 
 use egui::{Color32, Rect, Sense, pos2, vec2};
 
-use super::scene::Scene;
-use super::state::{AppState, View2d};
+use crate::pair::PairModel;
+use super::state::AppState;
+use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 use crate::render::colormap::quantile_range;
 
@@ -18,7 +19,7 @@ struct Tile {
 }
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "maps", title: "Depth & confidence", uses_analysis: false, sequence: false, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "maps", title: "Depth & confidence", uses_analysis: false, sequence: false, show };
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {
@@ -46,7 +47,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     }
 }
 
-fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &Scene, t: &Tile, i: usize, area: Rect) {
+fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, t: &Tile, i: usize, area: Rect) {
     let title_h = 16.0;
     let legend_h = 26.0;
     let img_area = Rect::from_min_max(area.min + vec2(0.0, title_h), pos2(area.max.x, area.max.y - legend_h));

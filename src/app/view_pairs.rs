@@ -7,12 +7,12 @@
 
 use egui::{Color32, Rect, Sense, Stroke, vec2};
 
-use super::sequence::{PairSource, PairStatus};
+use crate::scene::sequence_data::{PairSource, PairStatus};
 use super::state::AppState;
 use super::widgets;
 
 /// This view's entry in the table of views ([`super::views`]).
-pub const VIEW: super::views::ViewKind = super::views::ViewKind { name: "pairs", title: "Pairs of the sequence", uses_analysis: false, sequence: true, show };
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "pairs", title: "Pairs of the sequence", uses_analysis: false, sequence: true, show };
 
 /// The screen rectangle of cell (i, j) of an `n`-frame matrix drawn in `rect`.
 pub fn cell_rect(rect: Rect, n: usize, i: usize, j: usize) -> Rect {
@@ -99,7 +99,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     }
     for (k, p) in data.pairs.iter().enumerate() {
         let r = cell_rect(rect, n, p.i, p.j).shrink((cell * 0.08).min(1.5));
-        let color = super::view_scene3d::time_color(p.i.min(p.j), n);
+        let color = super::view_4d::time_color(p.i.min(p.j), n);
         painter.rect_filled(r, 1.0, color);
         if selected == Some(k) {
             painter.rect_stroke(r, 1.0, Stroke::new(2.0, Color32::WHITE), egui::StrokeKind::Outside);

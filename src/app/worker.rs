@@ -1,5 +1,5 @@
 //! The network thread: it owns the engine, loads checkpoints, runs the network, opens
-//! prediction and ground-truth files, and builds the [`Scene`] (point cloud, k-d trees) before
+//! prediction and ground-truth files, and builds the [`PairModel`] (point cloud, k-d trees) before
 //! handing a result over, so the UI never waits and keeps showing the previous result until the
 //! new one is ready.
 //!
@@ -19,7 +19,7 @@
 //! * Compare mode ([`Job::Compare`]): A runs as in [`Job::Run`], then model B on A's
 //!   preprocessed images (and on them swapped, for B's analysis, when asked), with B's engine
 //!   kept in a second slot (A's serves when B is the same checkpoint and backend); B's result
-//!   comes inside A's scene ([`Scene::model_b`]), a failure of B as its message there, never
+//!   comes inside A's scene ([`PairModel::model_b`]), a failure of B as its message there, never
 //!   costing A's result. A plain run drops B's engine.
 //!
 //! * Sequences ([`Job::Sequence`]): the frames run through [`crate::scene::pipeline`] (each
@@ -42,10 +42,10 @@ use std::sync::mpsc::{self, Receiver, Sender};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::Instant;
 
-use super::dynamic::ground_truth_predictions;
+use crate::dynamic::pair_analysis::ground_truth_predictions;
 use super::runner::CancelToken;
-use super::scene::{RunInfo, RunInputs, Scene, patch_size_of};
-use super::sequence::{PairEntry, PairSource, Pending, SequenceData};
+use crate::pair::{DocId, ModelKey, RunInfo, RunInputs, PairModel, patch_size_of};
+use crate::scene::sequence_data::{PairEntry, PairSource, Pending, SequenceData};
 use crate::scene::SceneGraph;
 use crate::scene::pairs::PairPrediction;
 use crate::scene::pipeline::{Control, Partial, ReconstructOptions, Reconstruction};
@@ -54,23 +54,6 @@ use crate::error::{Error, Result};
 use crate::prediction::{Prediction, ViewInput};
 
 pub type JobId = u64;
-
-/// What a network run needs loaded and how it runs: checkpoint, backend and input size.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct ModelKey {
-    /// `.pth`, hub folder, `model.safetensors` or hub model id.
-    pub spec: String,
-    pub backend: BackendChoice,
-    /// Network input size (512 or 224); `None` = the checkpoint's.
-    pub size: Option<usize>,
-}
-
-impl ModelKey {
-    /// Whether an engine loaded for `other` serves this key (the size is a run option).
-    pub fn same_engine(&self, other: &ModelKey) -> bool {
-        self.spec == other.spec && self.backend == other.backend
-    }
-}
 
 /// The engine the worker has loaded, as the panel shows it.
 #[derive(Clone, Debug, PartialEq)]
@@ -99,9 +82,9 @@ pub trait Network: Send {
         let _ = (view1, view2, opts);
         Err(Error::invalid("this network cannot run on preprocessed inputs"))
     }
-    /// A sequence end to end ([`crate::scene::pipeline`]): the aligned scene and every pair's
+    /// A sequence end to end ([`crate::scene::pipeline`]): the aligned scene with every pair's
     /// pointmaps (the graph's and the consecutive ones the analysis added).
-    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<(Reconstruction, Vec<PairPrediction>)> {
+    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<Reconstruction> {
         let _ = (paths, opts, ctl);
         Err(Error::invalid("this network cannot run sequences"))
     }
@@ -136,24 +119,20 @@ impl Network for Engine {
         Engine::run_inputs(self, view1, view2, opts)
     }
 
-    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<(Reconstruction, Vec<PairPrediction>)> {
-        use crate::scene::pipeline::{align_sequence, infer_pairs, load_frames, planned_pairs};
-        let size = opts.size.unwrap_or_else(|| self.config().training_size());
-        let (pairs, graph_pairs) = planned_pairs(&opts.graph, paths.len(), opts.still)?;
-        let (frames, views) = load_frames(paths, size, ctl)?;
-        let all = infer_pairs(self, frames, &views, &pairs, opts.encode_batch, ctl, |_, _, _| Ok(()))?;
-        drop(views);
-        let kept = all.pairs.clone();
-        Ok((align_sequence(all, graph_pairs, opts, ctl)?, kept))
+    fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<Reconstruction> {
+        crate::scene::pipeline::reconstruct(self, paths, opts, ctl, |_, _, _| Ok(()))
     }
 }
 
-/// The real loader: [`Engine::load`].
-pub struct EngineLoader;
+/// The real loader: [`Engine::load_with`] the cpu options (`--threads` …).
+#[derive(Default)]
+pub struct EngineLoader {
+    pub cpu: crate::backend::cpu::CpuOptions,
+}
 
 impl Loader for EngineLoader {
     fn load(&mut self, spec: &str, backend: BackendChoice, _cancel: &CancelToken) -> Result<Box<dyn Network>> {
-        Ok(Box::new(Engine::load(spec, backend)?))
+        Ok(Box::new(Engine::load_with(spec, backend, &self.cpu)?))
     }
 }
 
@@ -163,13 +142,13 @@ pub enum Job {
     Run { model: ModelKey, images: [PathBuf; 2] },
     /// The reverse order (images swapped) of the result `scene`, made from `images` in the
     /// forward order, for its dynamic analysis.
-    Reverse { model: ModelKey, images: [PathBuf; 2], scene: u64 },
+    Reverse { model: ModelKey, images: [PathBuf; 2], scene: DocId },
     /// An `infer --out` prediction file.
     OpenPrediction(PathBuf),
     /// A synthetic pair's `d2viz-gt` file: its SDAP targets as the prediction (both orders).
     OpenGroundTruth(PathBuf),
     /// Run A as [`Job::Run`], then `model_b` on A's preprocessed images (and, with `reverse_b`,
-    /// on them swapped): A's scene with B's result in [`Scene::model_b`].
+    /// on them swapped): A's scene with B's result in [`PairModel::model_b`].
     Compare { model: ModelKey, model_b: ModelKey, images: [PathBuf; 2], reverse_b: bool },
     /// Reconstruct a sequence of images (in order) with the scene graph `graph`.
     Sequence { model: ModelKey, images: Vec<PathBuf>, graph: SceneGraph },
@@ -177,16 +156,16 @@ pub enum Job {
     OpenScene(PathBuf),
     /// Run pair `pair` of a sequence again on its frames, keeping the attention (the pair's q/k
     /// were not kept).
-    PairAttention { model: ModelKey, seq: super::sequence::SeqRef, pair: usize },
+    PairAttention { model: ModelKey, seq: crate::scene::sequence_data::SeqRef, pair: usize },
 }
 
 pub enum Outcome {
-    Scene(Box<Scene>),
+    Scene(Box<PairModel>),
     Sequence(Box<SequenceData>),
     /// Pair `pair` of the sequence whose cloud generation is `seq`, run again with its attention.
-    PairScene { seq: u64, pair: usize, scene: Box<Scene> },
+    PairScene { seq: DocId, pair: usize, scene: Box<PairModel> },
     /// The reverse order of the scene whose `cloud.generation` is `scene`.
-    Reverse { scene: u64, pred: Box<Prediction> },
+    Reverse { scene: DocId, pred: Box<Prediction> },
     /// `what` names the file or step, `error` the reason.
     Failed { what: String, error: String },
     Cancelled,
@@ -259,7 +238,7 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 impl Worker {
     /// Start the thread with the real engine loader; `repaint` wakes the UI when something arrives.
     pub fn spawn(repaint: impl Fn() + Send + Sync + 'static) -> Self {
-        Self::with_loader(EngineLoader, repaint)
+        Self::with_loader(EngineLoader::default(), repaint)
     }
 
     pub fn with_loader(loader: impl Loader, repaint: impl Fn() + Send + Sync + 'static) -> Self {
@@ -461,7 +440,7 @@ impl JobCtx<'_> {
         // Drop the old engine first: its memory is needed, and it must not serve this request.
         *self.engine = None;
         *lock(&self.shared.engine) = None;
-        self.progress(format!("loading {} ({} backend)", model.spec, super::side_panel::backend_name(model.backend)), 0.0);
+        self.progress(format!("loading {} ({} backend)", model.spec, super::worker::backend_name(model.backend)), 0.0);
         self.shared.counters.loads.fetch_add(1, Ordering::SeqCst);
         match self.loader.load(&model.spec, model.backend, self.cancel) {
             Ok(net) => {
@@ -523,7 +502,7 @@ impl JobCtx<'_> {
         };
         Ok(match build_scene(pred, info, patch) {
             Outcome::Scene(mut s) => {
-                s.model_b = b.map(|b| b.and_then(|b| super::compare::ModelB::new(&s.pred, b).map(Arc::new).map_err(|e| e.to_string())));
+                s.model_b = b.map(|b| b.and_then(|b| crate::compare::model_b::ModelB::new(&s.pred, b).map(Arc::new).map_err(|e| e.to_string())));
                 Outcome::Scene(s)
             }
             other => other,
@@ -540,7 +519,7 @@ impl JobCtx<'_> {
         if !self.engine_b.as_ref().is_some_and(|(k, _)| k.same_engine(model)) {
             *self.engine_b = None;
             *lock(&self.shared.engine_b) = None;
-            self.progress(format!("model B: loading {} ({} backend)", model.spec, super::side_panel::backend_name(model.backend)), 0.0);
+            self.progress(format!("model B: loading {} ({} backend)", model.spec, super::worker::backend_name(model.backend)), 0.0);
             self.shared.counters.loads.fetch_add(1, Ordering::SeqCst);
             match self.loader.load(&model.spec, model.backend, self.cancel) {
                 Ok(net) => {
@@ -557,7 +536,7 @@ impl JobCtx<'_> {
 
     /// Model B on A's preprocessed views `a` (its reverse order too when asked): B's scene, or
     /// why there is none.
-    fn run_b(&mut self, a: &Prediction, model: &ModelKey, reverse: bool, images: &[PathBuf; 2]) -> Result<std::result::Result<Scene, String>> {
+    fn run_b(&mut self, a: &Prediction, model: &ModelKey, reverse: bool, images: &[PathBuf; 2]) -> Result<std::result::Result<PairModel, String>> {
         let opts = self.run_options(None, true, "model B: ");
         let rev_opts = RunOptions { keep_attention: false, ..self.run_options(None, false, "model B, images swapped: ") };
         let shared = self.shared;
@@ -596,7 +575,7 @@ impl JobCtx<'_> {
             timings: vec![("network".into(), run_ms)],
             inputs: Some(RunInputs { model: model.clone(), images: images.clone() }),
         };
-        Ok(Scene::new(pred, run, net.patch_size()).map(|mut s| {
+        Ok(PairModel::new(pred, run, net.patch_size()).map(|mut s| {
             s.reverse = rev;
             s
         }).map_err(|e| e.to_string()))
@@ -635,7 +614,7 @@ impl JobCtx<'_> {
         self.shared.counters.network_runs.fetch_add(1, Ordering::SeqCst);
         let result = net.reconstruct(&images, &opts, &ctl);
         let result = result.and_then(|r| self.check_cancel().map(|()| r));
-        let (rec, pairs) = match result {
+        let mut rec = match result {
             Ok(r) => r,
             Err(e) => {
                 // What arrived stays on show, marked stopped; the reply says why.
@@ -648,6 +627,7 @@ impl JobCtx<'_> {
         };
         self.progress("preparing views (point cloud of every frame)".into(), 1.0);
         // The result keeps the snapshots' pairs (same pointmaps, held once) when they are all there.
+        let pairs = std::mem::take(&mut rec.pairs);
         let pairs = partials.pairs_for(&pairs).unwrap_or_else(|| SequenceData::pairs_of(pairs));
         let id = partials.id;
         drop(partials);
@@ -705,7 +685,7 @@ impl JobCtx<'_> {
                 };
                 self.check_cancel()?;
                 Ok(match data.scene_of_pair(pair, pred) {
-                    Ok(scene) => Outcome::PairScene { seq: data.cloud.generation, pair, scene: Box::new(scene) },
+                    Ok(scene) => Outcome::PairScene { seq: data.id, pair, scene: Box::new(scene) },
                     Err(e) => Outcome::Failed { what, error: e.to_string() },
                 })
             }
@@ -754,7 +734,7 @@ struct PartialBuilder<'a> {
     shared: &'a Shared,
     job: JobId,
     /// The run's sequence id (its result gets it too).
-    id: u64,
+    id: DocId,
     source: String,
     paths: Vec<PathBuf>,
     planned: Vec<(usize, usize)>,
@@ -767,7 +747,7 @@ impl<'a> PartialBuilder<'a> {
     fn new(shared: &'a Shared, job: JobId, source: String, paths: Vec<PathBuf>, planned: Vec<(usize, usize)>) -> Self {
         // A new run: the previous run's snapshot goes (latest wins).
         *lock(&shared.partial) = None;
-        let id = crate::render::scene3d::next_generation();
+        let id = DocId::fresh();
         let cloud = crate::render::scene3d::Versioned::new(Vec::new());
         Self { shared, job, id, source, paths, planned, cloud, got: Mutex::default() }
     }
@@ -814,7 +794,7 @@ fn build_scene(pred: Prediction, mut info: RunInfo, patch: usize) -> Outcome {
     let t = Instant::now();
     let what = info.source.clone();
     info.timings.push(("views".into(), 0.0));
-    match Scene::new(pred, info, patch) {
+    match PairModel::new(pred, info, patch) {
         Ok(mut s) => {
             if let Some(last) = s.info.timings.last_mut() {
                 last.1 = t.elapsed().as_secs_f64() * 1e3;
@@ -822,5 +802,14 @@ fn build_scene(pred: Prediction, mut info: RunInfo, patch: usize) -> Outcome {
             Outcome::Scene(Box::new(s))
         }
         Err(e) => Outcome::Failed { what, error: e.to_string() },
+    }
+}
+
+/// The name `--backend` and the settings give a backend choice.
+pub fn backend_name(b: BackendChoice) -> &'static str {
+    match b {
+        BackendChoice::Auto => "auto",
+        BackendChoice::Cpu => "cpu",
+        BackendChoice::Gpu => "gpu",
     }
 }

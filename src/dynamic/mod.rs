@@ -45,6 +45,7 @@ pub mod formats;
 pub mod map;
 pub mod masks;
 pub mod metrics;
+pub mod pair_analysis;
 pub mod register;
 pub mod resample;
 pub mod sdap;

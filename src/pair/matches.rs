@@ -1,13 +1,12 @@
 //! Correspondences between the two views: reciprocal nearest neighbours of the confident points
 //! in view 1's frame (upstream demo: `find_reciprocal_matches` on conf-masked pointmaps, then
 //! `np.linspace` subsampling), and attention-argmax matches (each sampled view-1 token's most
-//! attended view-2 token) as a second source. Computed on the background [`Runner`](super::runner::Runner), because a
-//! new threshold means new k-d trees; the previous set stays on screen meanwhile. At most as
+//! attended view-2 token) as a second source. The app computes them off the UI thread, because a new threshold means new
+//! k-d trees; the previous set stays on screen meanwhile. At most as
 //! many matches as there are are drawn (`np.linspace` would repeat indices beyond that).
 
-use super::runner::Memo;
 use super::query::{LayerSel, attention_row, HeadSel, num_layers};
-use super::scene::Scene;
+use super::{DocId, PairModel};
 use crate::knn::{linspace_indices, reciprocal_matches};
 use crate::prediction::Direction;
 
@@ -21,7 +20,7 @@ pub struct Match {
 /// What a match set was computed for.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MatchKey {
-    pub scene: u64,
+    pub scene: DocId,
     pub threshold: f32,
     pub count: usize,
     pub layer: LayerSel,
@@ -36,7 +35,7 @@ pub struct MatchSet {
     pub attention: Vec<Match>,
 }
 
-pub fn reciprocal(scene: &Scene, threshold: f32, count: usize) -> (Vec<Match>, usize) {
+pub fn reciprocal(scene: &PairModel, threshold: f32, count: usize) -> (Vec<Match>, usize) {
     let mut pix = [Vec::new(), Vec::new()];
     let mut pts = [Vec::new(), Vec::new()];
     for (v, (p, q)) in pix.iter_mut().zip(pts.iter_mut()).enumerate() {
@@ -55,7 +54,7 @@ pub fn reciprocal(scene: &Scene, threshold: f32, count: usize) -> (Vec<Match>, u
     (picked.map(|(i, j)| Match { a: pix[0][i], b: pix[1][j] }).collect(), all.len())
 }
 
-pub fn attention_argmax(scene: &Scene, threshold: f32, count: usize, layer: LayerSel) -> Vec<Match> {
+pub fn attention_argmax(scene: &PairModel, threshold: f32, count: usize, layer: LayerSel) -> Vec<Match> {
     let pred = &scene.pred;
     let n_layers = num_layers(pred);
     if n_layers == 0 {
@@ -96,28 +95,7 @@ pub fn attention_argmax(scene: &Scene, threshold: f32, count: usize, layer: Laye
         .collect()
 }
 
-pub fn compute(scene: &Scene, key: MatchKey) -> MatchSet {
+pub fn compute(scene: &PairModel, key: MatchKey) -> MatchSet {
     let (nn, nn_total) = reciprocal(scene, key.threshold, key.count);
     MatchSet { key, nn, nn_total, attention: attention_argmax(scene, key.threshold, key.count, key.layer) }
-}
-
-/// The correspondences shown: the latest set and at most one computation on the runner.
-pub type MatchMemo = Memo<MatchKey, MatchSet>;
-
-/// A new, empty [`MatchMemo`].
-pub fn memo() -> MatchMemo {
-    Memo::new("matches")
-}
-
-/// The line under the correspondence view: what is drawn of how many there are.
-pub fn label(set: &MatchSet, source: super::state::MatchSource, updating: bool) -> String {
-    use super::state::MatchSource;
-    format!(
-        "{} of {} reciprocal NN matches (conf ≥ {:.1}){}{}",
-        set.nn.len(),
-        set.nn_total,
-        set.key.threshold,
-        if matches!(source, MatchSource::Attention | MatchSource::Both) { format!(" · {} attention-argmax (dashed)", set.attention.len()) } else { String::new() },
-        if updating { " · updating…" } else { "" }
-    )
 }

@@ -4,26 +4,31 @@
 //! [`Runner`], textures and 3D segments memoised by what they show. The views read and change
 //! it; nothing here runs the network.
 
+pub mod analysis;
+pub mod compare;
+
 use std::collections::HashMap;
 use std::hash::{Hash, Hasher};
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use super::document::{Document, PairDoc, SequenceDoc};
-use super::dynamic::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, MaskKind};
-use super::matches::{MatchKey, MatchMemo};
-use super::runner::{Memo, Runner};
-use super::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
-use super::scene::{DEFAULT_CONF_THRESHOLD, Frustum, Scene};
-use super::sequence::SequenceData;
+use crate::app::widgets::View2d;
+use crate::app::document::{Document, PairDoc, SequenceDoc};
+use crate::dynamic::analysis::AnalyzeParams;
+use analysis::PairAnalysis;
+use crate::dynamic::pair_analysis::{DynamicResult, MaskKind};
+use crate::pair::matches::{MatchKey, MatchSet};
+use crate::app::runner::{Memo, Runner};
+use crate::pair::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
+use crate::pair::{DocId, DEFAULT_CONF_THRESHOLD, Frustum, PairModel};
+use crate::scene::sequence_data::SequenceData;
 use crate::render::camera::OrbitCamera;
 use crate::render::colormap::Colormap;
 use crate::render::lines::GpuSegment;
 use crate::render::points::{ColorMode, GpuPoint, PointStyle};
 use crate::render::scene3d::Versioned;
 
-pub use super::views::ViewKind;
 
 /// Which map the 2D pair view lays over the images.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -72,7 +77,15 @@ pub struct Settings {
     pub occlusion_t: f32,
     /// Opacity of the masks over the images in the dynamic view.
     pub mask_opacity: f32,
-    pub compare: super::compare::CompareSettings,
+    pub compare: compare::CompareSettings,
+}
+
+impl Settings {
+    /// The analysis's parameters: the slider's confidence threshold for its PnP (τ and t
+    /// re-threshold its masks without a new analysis, see [`crate::dynamic::pair_analysis::DynamicState::set_thresholds`]).
+    pub fn analyze_params(&self) -> AnalyzeParams {
+        AnalyzeParams { tau: self.tau, t: self.occlusion_t, conf_threshold: self.conf_threshold, ..AnalyzeParams::default() }
+    }
 }
 
 impl Default for Settings {
@@ -99,21 +112,6 @@ impl Default for Settings {
             mask_opacity: 0.6,
             compare: Default::default(),
         }
-    }
-}
-
-/// Zoom and pan of the 2D views, shared by both images of the pair so they stay in sync.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct View2d {
-    /// 1 = the image fits its half.
-    pub zoom: f32,
-    /// Image-space centre of the view, as a fraction of the image size.
-    pub center: [f32; 2],
-}
-
-impl Default for View2d {
-    fn default() -> Self {
-        Self { zoom: 1.0, center: [0.5, 0.5] }
     }
 }
 
@@ -161,7 +159,7 @@ pub struct AppState {
     pub runner: Runner,
     pub matches: MatchMemo,
     /// The dynamic analysis's geometry (the session asks for it, with the reverse run when wanted).
-    pub analysis: Memo<AnalysisKey, AnalysisOutcome>,
+    pub analysis: PairAnalysis,
     pub textures: Textures,
     /// Value under the cursor in a 2D view, for the status line.
     pub hover_text: Option<String>,
@@ -170,15 +168,15 @@ pub struct AppState {
     /// The 3D view's count of points shown and what it was counted from.
     pub visible_count: Option<(VisibleKey, usize)>,
     /// Model B beside the pair's result (compare mode).
-    pub compare: super::compare::CompareState,
+    pub compare: compare::CompareState,
     /// A sequence's selected pair made ready for the pair views: ((sequence, pair index), scene or why not).
-    pub pair_scenes: Memo<(u64, usize), PairScene>,
+    pub pair_scenes: Memo<(DocId, usize), PairScene>,
     /// The 4D scene view's trajectory and frusta and what they were built for.
-    pub seq_segments: super::view_scene3d::Segments,
+    pub seq_segments: Segments,
 }
 
 /// A sequence's pair as the pair views take it, or why it could not be built.
-pub type PairScene = std::result::Result<Arc<Scene>, String>;
+pub type PairScene = std::result::Result<Arc<PairModel>, String>;
 
 impl Default for AppState {
     fn default() -> Self {
@@ -190,8 +188,8 @@ impl Default for AppState {
             camera: OrbitCamera::default(),
             view2d: View2d::default(),
             runner: Runner::default(),
-            matches: super::matches::memo(),
-            analysis: Memo::new("analysis"),
+            matches: match_memo(),
+            analysis: PairAnalysis::new("analysis", ""),
             textures: Textures::default(),
             hover_text: None,
             segments_3d: None,
@@ -207,14 +205,14 @@ impl Default for AppState {
 pub type Segments3dKey = (u64, Option<usize>, MatchSource, bool, usize, u64);
 
 impl AppState {
-    pub fn with_scene(scene: Scene, settings: Settings) -> Self {
+    pub fn with_scene(scene: PairModel, settings: Settings) -> Self {
         let mut s = Self { settings, ..Self::default() };
         s.set_scene(Arc::new(scene));
         s
     }
 
     /// Show a new result: the camera is fitted, the query kept if it still fits the images.
-    pub fn set_scene(&mut self, scene: Arc<Scene>) {
+    pub fn set_scene(&mut self, scene: Arc<PairModel>) {
         self.prepare_pair(&scene);
         self.pair_scenes.clear();
         self.doc = Document::Pair(Box::new(PairDoc { scene, dynamic: None, dynamic_note: None }));
@@ -222,7 +220,7 @@ impl AppState {
     }
 
     /// Camera, query and selections for a pair about to be shown.
-    fn prepare_pair(&mut self, scene: &Arc<Scene>) {
+    fn prepare_pair(&mut self, scene: &Arc<PairModel>) {
         let keep_camera = self.doc.scene().is_some_and(|old| old.sizes == scene.sizes && old.bounds == scene.bounds);
         if !keep_camera {
             self.camera = OrbitCamera::looking_at(scene.bounds, 0.0, 0.0, 1.0);
@@ -234,12 +232,12 @@ impl AppState {
             self.query = None;
         }
         if let LayerSel::Layer(l) = self.settings.layer
-            && l >= super::query::num_layers(&scene.pred)
+            && l >= crate::pair::query::num_layers(&scene.pred)
         {
             self.settings.layer = LayerSel::Mean;
         }
         if let HeadSel::Head(h) = self.settings.head
-            && h >= super::query::num_heads(&scene.pred)
+            && h >= crate::pair::query::num_heads(&scene.pred)
         {
             self.settings.head = HeadSel::Mean;
         }
@@ -279,7 +277,7 @@ impl AppState {
         let had_reverse = seq.pair.as_ref().is_some_and(|p| p.scene.reverse.is_some());
         seq.data = data;
         if !was_aligned && seq.data.aligned() {
-            seq.camera = super::document::SequenceDoc::fitted_camera(seq.data.bounds);
+            seq.camera = crate::app::document::SequenceDoc::fitted_camera(seq.data.bounds);
         }
         let again = match selected {
             None => (!seq.data.pairs.is_empty()).then_some(0),
@@ -358,7 +356,7 @@ impl AppState {
     }
 
     /// Show `scene` as the sequence's selected pair.
-    fn show_pair(&mut self, scene: Arc<Scene>) {
+    fn show_pair(&mut self, scene: Arc<PairModel>) {
         self.prepare_pair(&scene);
         if let Some(seq) = self.doc.sequence_mut() {
             seq.pair = Some(PairDoc { scene, dynamic: None, dynamic_note: None });
@@ -369,8 +367,8 @@ impl AppState {
 
     /// Pair `pair` of sequence `seq` run again with its attention: kept for the sequence, and
     /// shown when it is still the selected pair (false otherwise).
-    pub fn set_pair_attention(&mut self, seq: u64, pair: usize, scene: Arc<Scene>) -> bool {
-        let Some(doc) = self.doc.sequence_mut().filter(|s| s.data.cloud.generation == seq) else { return false };
+    pub fn set_pair_attention(&mut self, seq: DocId, pair: usize, scene: Arc<PairModel>) -> bool {
+        let Some(doc) = self.doc.sequence_mut().filter(|s| s.data.id == seq) else { return false };
         doc.with_attention.clear();
         doc.with_attention.insert(pair, scene.clone());
         if doc.selected != Some(pair) {
@@ -414,15 +412,7 @@ impl AppState {
 
     /// Show an analysis; ignored (false) when it belongs to another scene than the current one.
     pub fn set_dynamic(&mut self, result: Arc<DynamicResult>) -> bool {
-        let (tau, t) = (self.settings.tau, self.settings.occlusion_t);
-        match self.doc.pair_mut() {
-            Some(p) if p.scene.cloud.generation == result.scene => {
-                p.dynamic = Some(DynamicState::new(result, tau, t));
-                p.dynamic_note = None;
-                true
-            }
-            _ => false,
-        }
+        analysis::show(&mut self.doc, result, self.settings.tau, self.settings.occlusion_t)
     }
 
     /// Keep the masks at the sliders' τ and t (cheap: thresholds only). Called before each view.
@@ -467,7 +457,7 @@ impl AppState {
     pub fn point_at(&mut self, ui: &egui::Ui, resp: &egui::Response, view: usize, x: usize, y: usize) {
         if resp.clicked() {
             self.pin(view, x, y)
-        } else if super::widgets::pointer_moved(ui) {
+        } else if crate::app::widgets::pointer_moved(ui) {
             self.hover(view, x, y)
         }
     }
@@ -522,7 +512,7 @@ impl AppState {
     pub fn match_key(&self) -> Option<MatchKey> {
         let scene = self.doc.scene()?;
         Some(MatchKey {
-            scene: scene.cloud.generation,
+            scene: scene.id,
             threshold: self.settings.conf_threshold,
             count: self.settings.match_count,
             layer: self.settings.layer,
@@ -534,7 +524,7 @@ impl AppState {
     pub fn refresh_matches(&mut self) {
         self.matches.poll();
         if let (Some(scene), Some(key)) = (self.doc.scene().cloned(), self.match_key()) {
-            self.matches.request(&self.runner, key, move |_| Some(super::matches::compute(&scene, key)));
+            self.matches.request(&self.runner, key, move |_| Some(crate::pair::matches::compute(&scene, key)));
         }
     }
 
@@ -543,4 +533,18 @@ impl AppState {
         self.refresh_matches();
         self.matches.wait();
     }
+}
+
+/// The key of the view's segments: (sequence, frame, trajectory, frusta).
+pub type SegmentsKey = (u64, usize, bool, bool);
+
+/// The 4D view's memo (the segments of the current frame).
+pub type Segments = Option<(SegmentsKey, Arc<Versioned<Vec<GpuSegment>>>)>;
+
+/// The correspondences shown: the latest set and at most one computation on the runner.
+pub type MatchMemo = Memo<MatchKey, MatchSet>;
+
+/// A new, empty [`MatchMemo`].
+pub fn match_memo() -> MatchMemo {
+    Memo::new("matches")
 }
