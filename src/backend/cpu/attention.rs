@@ -10,7 +10,7 @@
 //! 1/Σ at the end instead of normalising P.
 
 use super::gemm::{Aligned, MAX_TILE, Mat, PackedA, PackedB};
-use super::kernels::{Bf16Avx512, Bf16Emulated, Bf16EmulatedAvx2, F32Avx2, F32Avx512, GemmKernel, Kernel, steps, to_bf16};
+use super::kernels::{Bf16Avx512, Bf16Emulated, Bf16EmulatedAvx2, F32Avx2, F32Avx512, GemmKernel, Kernel, steps};
 
 /// Largest QB of any kernel.
 const MAX_QB: usize = 96;
@@ -80,6 +80,8 @@ unsafe fn attention_for<K: Kernel>(nq: usize, nk: usize, d: usize, q: Mat<'_>, k
         st.fill(0.0);
         let mut pairs = Aligned::new(if K::KP > 1 { nk.div_ceil(2) * qb } else { 0 });
         let pairs = pairs.slice(if K::KP > 1 { nk.div_ceil(2) * qb } else { 0 });
+        // Only a block's `cols` columns are packed; the rest is read like Sᵀ's (finite).
+        pairs.fill(0.0);
         let mut edge = [0f32; MAX_TILE];
         let (mut mx, mut sum) = ([0f32; MAX_QB], [0f32; MAX_QB]);
         for i0 in (0..nq).step_by(qb) {
@@ -119,17 +121,8 @@ unsafe fn attention_for<K: Kernel>(nq: usize, nk: usize, d: usize, q: Mat<'_>, k
             } else {
                 let words = bytemuck::cast_slice_mut::<f32, u32>(pairs);
                 for (s, dst) in words.chunks_exact_mut(qb).enumerate() {
-                    let even = &st[2 * s * qb..(2 * s + 1) * qb];
-                    if 2 * s + 1 < nk {
-                        let odd = &st[(2 * s + 1) * qb..(2 * s + 2) * qb];
-                        for ((w, &e), &o) in dst.iter_mut().zip(even).zip(odd) {
-                            *w = to_bf16(e) | (to_bf16(o) << 16);
-                        }
-                    } else {
-                        for (w, &e) in dst.iter_mut().zip(even) {
-                            *w = to_bf16(e);
-                        }
-                    }
+                    let row = |key: usize| &st[key * qb..][..cols];
+                    K::pair_words(row(2 * s), (2 * s + 1 < nk).then(|| row(2 * s + 1)), &mut dst[..cols]);
                 }
                 pairs.as_ptr()
             };

@@ -138,6 +138,9 @@ pub enum B<'a> {
 pub(super) const MAX_TILE: usize = 12 * 32;
 /// The most rows of any kernel's tile.
 const MAX_MR: usize = 12;
+/// The most steps of any kernel's K block (KC / KP).
+const MAX_STEPS: usize = 256;
+const _: () = assert!(steps::<F32Avx512>(F32Avx512::KC) <= MAX_STEPS && steps::<Bf16Avx512>(Bf16Avx512::KC) <= MAX_STEPS && steps::<F32Avx2>(F32Avx2::KC) <= MAX_STEPS);
 
 /// B packed for a kernel: for each KC block of rows, each NR-wide panel of columns,
 /// `steps(kc) × NR` values (zero-padded past N and past an odd k for bf16 pairs).
@@ -228,6 +231,30 @@ fn pack_b_panel<K: Kernel>(b: &Mat<'_>, pc: usize, kc: usize, j: usize, cols: us
         }
         return;
     }
+    if K::KP > 1 && b.col_stride == 1 {
+        // Rows pc+2s and pc+2s+1 are the two halves of step s's words.
+        let words = bytemuck::cast_slice_mut::<f32, u32>(panel);
+        for (s, step) in words.chunks_exact_mut(nr).take(steps::<K>(kc)).enumerate() {
+            let row = |kk: usize| &b.data[(pc + kk) * b.row_stride + j..][..cols];
+            K::pair_words(row(2 * s), (2 * s + 1 < kc).then(|| row(2 * s + 1)), &mut step[..cols]);
+            step[cols..].fill(0);
+        }
+        return;
+    }
+    if K::KP > 1 && b.row_stride == 1 {
+        // A transposed source: each column's k values are contiguous, one row of words.
+        let words = bytemuck::cast_slice_mut::<f32, u32>(panel);
+        words.fill(0);
+        let mut col = [0u32; MAX_STEPS];
+        let st = steps::<K>(kc);
+        for c in 0..cols {
+            K::row_words(&b.data[(j + c) * b.col_stride + pc..][..kc], &mut col[..st]);
+            for (s, &w) in col[..st].iter().enumerate() {
+                words[s * nr + c] = w;
+            }
+        }
+        return;
+    }
     if K::KP > 1 || cols < nr {
         panel.fill(0.0);
     }
@@ -260,13 +287,16 @@ fn pack_conv_panel<K: Kernel>(cv: &ConvCols<'_>, pc: usize, kc: usize, j: usize,
         }
         return;
     }
-    panel.fill(0.0);
-    let mut row = [0f32; 32];
-    for kk in 0..kc {
-        cv.row_into(pc + kk, j, &mut row[..cols]);
-        for (c, &v) in row[..cols].iter().enumerate() {
-            put::<K>(panel, nr, kk, c, v);
+    let words = bytemuck::cast_slice_mut::<f32, u32>(panel);
+    let (mut lo, mut hi) = ([0f32; 32], [0f32; 32]);
+    for (s, step) in words.chunks_exact_mut(nr).take(steps::<K>(kc)).enumerate() {
+        cv.row_into(pc + 2 * s, j, &mut lo[..cols]);
+        let odd = 2 * s + 1 < kc;
+        if odd {
+            cv.row_into(pc + 2 * s + 1, j, &mut hi[..cols]);
         }
+        K::pair_words(&lo[..cols], odd.then_some(&hi[..cols]), &mut step[..cols]);
+        step[cols..].fill(0);
     }
 }
 
@@ -283,6 +313,22 @@ fn pack_a_panel<K: Kernel>(a: &Mat<'_>, pc: usize, kc: usize, i: usize, rows: us
         for (kk, step) in panel.chunks_exact_mut(K::MR).take(kc).enumerate() {
             for (d, s) in step.iter_mut().zip(&src[..rows]) {
                 *d = s[kk];
+            }
+        }
+        return;
+    }
+    if K::KP > 1 && a.col_stride == 1 {
+        // Each row's consecutive k values are its words; step s holds word s of every row.
+        let words = bytemuck::cast_slice_mut::<f32, u32>(panel);
+        if rows < K::MR {
+            words.fill(0);
+        }
+        let mut row = [0u32; MAX_STEPS];
+        let st = steps::<K>(kc);
+        for r in 0..rows {
+            K::row_words(&a.data[(i + r) * a.row_stride + pc..][..kc], &mut row[..st]);
+            for (s, &w) in row[..st].iter().enumerate() {
+                words[s * K::MR + r] = w;
             }
         }
         return;

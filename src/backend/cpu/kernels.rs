@@ -62,6 +62,38 @@ pub trait Kernel {
     /// # Safety
     /// As [`Kernel::tile`] with `a`'s steps QB apart.
     unsafe fn tile_qb(steps: usize, a: *const f32, b: *const f32, c: *mut f32, ldc: usize, accumulate: bool);
+
+    /// `dst[i] = bf16(lo[i]) | bf16(hi[i]) << 16` (`hi` None: high halves 0): two k rows of a
+    /// bf16 panel as pair words. Kernels with conversion instructions override it; every
+    /// version gives [`to_bf16`]'s bits (tested).
+    #[inline(always)]
+    fn pair_words(lo: &[f32], hi: Option<&[f32]>, dst: &mut [u32]) {
+        pair_words_scalar(lo, hi, dst)
+    }
+
+    /// `dst[s] = bf16(src[2s]) | bf16(src[2s+1]) << 16` (an odd last value pairs with 0): one
+    /// row's consecutive k values as pair words; `dst.len() == src.len().div_ceil(2)`.
+    #[inline(always)]
+    fn row_words(src: &[f32], dst: &mut [u32]) {
+        row_words_scalar(src, dst)
+    }
+}
+
+/// [`Kernel::pair_words`] in portable code.
+#[inline(always)]
+pub fn pair_words_scalar(lo: &[f32], hi: Option<&[f32]>, dst: &mut [u32]) {
+    match hi {
+        Some(hi) => dst.iter_mut().zip(lo).zip(hi).for_each(|((w, &l), &h)| *w = to_bf16(l) | (to_bf16(h) << 16)),
+        None => dst.iter_mut().zip(lo).for_each(|(w, &l)| *w = to_bf16(l)),
+    }
+}
+
+/// [`Kernel::row_words`] in portable code.
+#[inline(always)]
+pub fn row_words_scalar(src: &[f32], dst: &mut [u32]) {
+    for (w, p) in dst.iter_mut().zip(src.chunks(2)) {
+        *w = to_bf16(p[0]) | p.get(1).map_or(0, |&h| to_bf16(h) << 16);
+    }
 }
 
 /// The two `tile` methods of a kernel whose const-generic body is `$f::<AS>` (x86_64 only).
@@ -176,6 +208,71 @@ impl Kernel for Bf16Avx512 {
     const QB: usize = 96;
 
     tiles!(tile_bf16_avx512);
+
+    #[inline(always)]
+    fn pair_words(lo: &[f32], hi: Option<&[f32]>, dst: &mut [u32]) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: this kernel runs only where avx512bf16 was detected.
+        unsafe {
+            pair_words_avx512bf16(lo, hi, dst)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        pair_words_scalar(lo, hi, dst)
+    }
+
+    #[inline(always)]
+    fn row_words(src: &[f32], dst: &mut [u32]) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: as above.
+        unsafe {
+            row_words_avx512bf16(src, dst)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        row_words_scalar(src, dst)
+    }
+}
+
+/// [`Kernel::pair_words`] with `vcvtneps2bf16` (the same rounding as [`to_bf16`], per the SDM's
+/// `convert_fp32_to_bfloat16`), 16 words per step.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma,avx512bf16")]
+#[inline]
+unsafe fn pair_words_avx512bf16(lo: &[f32], hi: Option<&[f32]>, dst: &mut [u32]) {
+    use std::arch::x86_64::*;
+    let n = dst.len().min(lo.len()).min(hi.map_or(usize::MAX, <[f32]>::len));
+    let full = n / 16 * 16;
+    // SAFETY: every access is below `full ≤` each slice's length; __m256bh is 16 u16 lanes.
+    unsafe {
+        let half = |p: *const f32| -> __m512i { _mm512_cvtepu16_epi32(std::mem::transmute::<__m256bh, __m256i>(_mm512_cvtneps_pbh(_mm512_loadu_ps(p)))) };
+        for i in (0..full).step_by(16) {
+            let mut w = half(lo.as_ptr().add(i));
+            if let Some(hi) = hi {
+                w = _mm512_or_si512(w, _mm512_slli_epi32::<16>(half(hi.as_ptr().add(i))));
+            }
+            _mm512_storeu_si512(dst.as_mut_ptr().add(i) as *mut _, w);
+        }
+    }
+    pair_words_scalar(&lo[full..n], hi.map(|h| &h[full..n]), &mut dst[full..n]);
+}
+
+/// [`Kernel::row_words`] with `vcvtne2ps2bf16`: 32 consecutive values become 32 bf16 in order,
+/// i.e. 16 pair words (low half first).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx2,fma,avx512bf16")]
+#[inline]
+unsafe fn row_words_avx512bf16(src: &[f32], dst: &mut [u32]) {
+    use std::arch::x86_64::*;
+    let n = dst.len().min(src.len() / 2);
+    let full = n / 16 * 16;
+    // SAFETY: reads below 2·full ≤ src.len(), writes below full ≤ dst.len(); __m512bh is 64 bytes.
+    unsafe {
+        for s in (0..full).step_by(16) {
+            let p = src.as_ptr().add(2 * s);
+            let w = _mm512_cvtne2ps_pbh(_mm512_loadu_ps(p.add(16)), _mm512_loadu_ps(p));
+            _mm512_storeu_si512(dst.as_mut_ptr().add(s) as *mut _, std::mem::transmute::<__m512bh, __m512i>(w));
+        }
+    }
+    row_words_scalar(&src[2 * full..], &mut dst[full..]);
 }
 
 impl Kernel for Bf16Emulated {
@@ -405,6 +502,74 @@ mod tests {
         assert_eq!(bits(f32::INFINITY), 0x7F80);
         assert_eq!(bits(f32::MAX), 0x7F80); // rounds up to infinity
         assert!(f32::from_bits(bits(f32::NAN) << 16).is_nan());
+    }
+
+    /// `convert_fp32_to_bfloat16` of the SDM by arithmetic (nearest of the two bf16 neighbours,
+    /// ties to the even one), not by [`to_bf16`]'s bias trick.
+    fn sdm_bf16(x: f32) -> u32 {
+        let b = x.to_bits();
+        if x == 0.0 || x.is_subnormal() {
+            return (b >> 16) & 0x8000;
+        }
+        if x.is_nan() {
+            return (b >> 16) | 0x0040;
+        }
+        if x.is_infinite() {
+            return b >> 16;
+        }
+        // Magnitudes: the bf16 below |x| and the next one up (2^128 past the largest finite).
+        let mag = b & 0x7FFF_FFFF;
+        let (down, up) = (mag & 0xFFFF_0000, (mag & 0xFFFF_0000) + 0x1_0000);
+        let value = |bits: u32| if bits == 0x7F80_0000 { 2f64.powi(128) } else { f32::from_bits(bits) as f64 };
+        let ax = f32::from_bits(mag) as f64;
+        let (dd, du) = (ax - value(down), value(up) - ax);
+        let pick = if dd < du || (dd == du && (down >> 16) & 1 == 0) { down } else { up };
+        ((b >> 16) & 0x8000) | (pick >> 16)
+    }
+
+    /// Values where conversions go wrong: ties both ways, just off ties, subnormals, ±0, ±inf,
+    /// NaNs, the overflow to inf, and mixed ordinary bits.
+    fn awkward(n: usize) -> Vec<f32> {
+        let special = [1.0 + 1.0 / 256.0, 1.0 + 3.0 / 256.0, -(1.0 + 1.0 / 256.0), 1e-40, -1e-40, 0.0, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, f32::MAX, f32::MIN_POSITIVE, -f32::MIN_POSITIVE];
+        (0..n)
+            .map(|i| match i % 3 {
+                0 => special[(i / 3) % special.len()],
+                1 => f32::from_bits((i as u32).wrapping_mul(2_654_435_761) ^ 0x0000_8000),
+                _ => f32::from_bits(0x3F80_8000 + ((i as u32) << 16)), // exact ties at many exponents' mantissas
+            })
+            .collect()
+    }
+
+    /// The pair-word packers of every bf16 kernel this CPU runs — the `vcvtne(2)ps2bf16` ones where
+    /// it has AVX512_BF16, always the portable ones the emulated kernel uses — give the SDM's bits,
+    /// on lengths with and without a vector remainder.
+    #[test]
+    fn pair_word_packers_give_the_conversion_instructions_bits() {
+        let mut packers: Vec<(&str, fn(&[f32], Option<&[f32]>, &mut [u32]), fn(&[f32], &mut [u32]))> =
+            vec![("emulated", <Bf16Emulated as Kernel>::pair_words, <Bf16Emulated as Kernel>::row_words)];
+        if GemmKernel::Bf16Avx512.available() {
+            packers.push(("avx512bf16", <Bf16Avx512 as Kernel>::pair_words, <Bf16Avx512 as Kernel>::row_words));
+        }
+        for (name, pair, row) in packers {
+            for n in [1, 15, 16, 33, 96, 257] {
+                let (lo, hi) = (awkward(n), awkward(n + 7)[7..].to_vec());
+                let mut got = vec![0xDEAD_BEEF; n];
+                pair(&lo, Some(&hi), &mut got);
+                for i in 0..n {
+                    assert_eq!(got[i], sdm_bf16(lo[i]) | (sdm_bf16(hi[i]) << 16), "{name} pair_words n={n} [{i}]: {} {}", lo[i], hi[i]);
+                }
+                pair(&lo, None, &mut got);
+                for i in 0..n {
+                    assert_eq!(got[i], sdm_bf16(lo[i]), "{name} pair_words (no high row) n={n} [{i}]: {}", lo[i]);
+                }
+                let mut words = vec![0xDEAD_BEEF; n.div_ceil(2)];
+                row(&lo, &mut words);
+                for (s, &w) in words.iter().enumerate() {
+                    let high = lo.get(2 * s + 1).map_or(0, |&v| sdm_bf16(v) << 16);
+                    assert_eq!(w, sdm_bf16(lo[2 * s]) | high, "{name} row_words n={n} [{s}]");
+                }
+            }
+        }
     }
 }
 
