@@ -503,6 +503,31 @@ pub fn gemm(cfg: Cfg, m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut 
     });
 }
 
+/// Single-thread GFLOP/s of `kernel` on a linear-shaped product that stays in L2 (48×256×512,
+/// B prepacked), 16 calls timed on the thread's CPU clock (wall time where there is none).
+pub(super) fn calibration_gflops(kernel: GemmKernel) -> f64 {
+    const M: usize = 48;
+    const K: usize = 256;
+    const N: usize = 512;
+    const CALLS: usize = 16;
+    let a: Vec<f32> = (0..M * K).map(|i| ((i * 7919) % 2001) as f32 / 1000.0 - 1.0).collect();
+    let b: Vec<f32> = (0..K * N).map(|i| ((i * 104_729) % 2001) as f32 / 1000.0 - 1.0).collect();
+    let pb = PackedB::new(kernel, K, N, Mat { data: &b, row_stride: N, col_stride: 1 });
+    let mut c = vec![0f32; M * N];
+    let cfg = Cfg { kernel, threads: 1 };
+    let run = |c: &mut [f32]| gemm(cfg, M, K, N, A::Mat(Mat { data: &a, row_stride: K, col_stride: 1 }), B::Packed(&pb), c, N, false, Epilogue::default());
+    run(&mut c); // caches and clocks warm
+    let (t, cpu) = (std::time::Instant::now(), super::isa::thread_cpu_seconds());
+    for _ in 0..CALLS {
+        run(std::hint::black_box(&mut c));
+    }
+    let secs = match (cpu, super::isa::thread_cpu_seconds()) {
+        (Some(a), Some(b)) if b > a => b - a,
+        _ => t.elapsed().as_secs_f64(),
+    };
+    (2 * M * K * N * CALLS) as f64 / secs / 1e9
+}
+
 #[derive(Clone, Copy)]
 pub(super) struct SendPtr(pub *mut f32);
 // SAFETY: used only to hand disjoint ranges of one output to scoped tasks.

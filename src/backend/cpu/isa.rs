@@ -81,15 +81,15 @@ impl Isa {
         self.runs_on(Features::detect())
     }
 
-    /// The path asked for (`None`: `D2VIZ_CPU_KERNELS`, else the best), or the best one with a
-    /// note when this CPU cannot run it.
+    /// The path asked for (`None`: `D2VIZ_CPU_KERNELS`, else the calibrated choice), or the
+    /// best one with a note when this CPU cannot run it.
     pub fn resolve(asked: Option<Isa>, notes: &mut Vec<String>) -> Isa {
         let f = Features::detect();
         let best = Isa::best(f);
         let asked = match asked {
             Some(i) => i,
             None => match std::env::var("D2VIZ_CPU_KERNELS") {
-                Err(_) => return best,
+                Err(_) => return calibration().chosen,
                 Ok(v) => match <Isa as clap::ValueEnum>::from_str(v.trim(), true) {
                     Ok(i) => i,
                     Err(_) => {
@@ -115,6 +115,47 @@ impl Isa {
             Isa::Avx512 => 16,
         }
     }
+}
+
+/// The automatic choice among the packed f32 paths this CPU runs (`auto`): each path's
+/// single-thread GEMM rate, measured once per process (~10 ms: 3 interleaved rounds, best of
+/// each), and the path taken.
+#[derive(Clone, Debug)]
+pub struct Calibration {
+    pub chosen: Isa,
+    /// GFLOP/s per path, widest first.
+    pub rates: Vec<(Isa, f64)>,
+}
+
+/// A narrower path is taken only when it is this much faster: a few ms of timing on a shared
+/// machine scatter by ~10%, and on equal GEMM rates the wider path wins elsewhere (half the
+/// instructions in the elementwise loops and the attention's softmax).
+const NARROWER_MARGIN: f64 = 1.15;
+
+/// The path for measured `rates` (widest first): the widest, unless a narrower one beats it by
+/// [`NARROWER_MARGIN`] (then the fastest).
+pub fn choose(rates: &[(Isa, f64)]) -> Option<Isa> {
+    let &(widest, w) = rates.first()?;
+    let &(fastest, r) = rates.iter().max_by(|a, b| a.1.total_cmp(&b.1))?;
+    Some(if r > NARROWER_MARGIN * w { fastest } else { widest })
+}
+
+/// This CPU's calibration (measured on first use; the portable path is never faster than a
+/// packed one and is not timed).
+pub fn calibration() -> &'static Calibration {
+    static C: OnceLock<Calibration> = OnceLock::new();
+    C.get_or_init(|| {
+        let paths: Vec<Isa> = [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.available()).collect();
+        let kernel = |i: Isa| if i == Isa::Avx512 { super::GemmKernel::F32Avx512 } else { super::GemmKernel::F32Avx2 };
+        let mut rates: Vec<(Isa, f64)> = paths.iter().map(|&i| (i, 0.0)).collect();
+        for _ in 0..3 {
+            for (i, r) in rates.iter_mut() {
+                *r = r.max(super::gemm::calibration_gflops(kernel(*i)));
+            }
+        }
+        let chosen = choose(&rates).unwrap_or(Isa::Portable);
+        Calibration { chosen, rates }
+    })
 }
 
 /// The number format of GEMM operands (weights and activations); accumulation is always f32.
@@ -274,6 +315,25 @@ mod tests {
             assert_eq!(Isa::best(all), Isa::Portable);
         }
         assert_eq!(Isa::best(Features::default()), Isa::Portable);
+    }
+
+    #[test]
+    fn auto_takes_the_widest_path_unless_a_narrower_one_is_clearly_faster() {
+        assert_eq!(choose(&[(Isa::Avx512, 105.0), (Isa::Avx2, 110.0)]), Some(Isa::Avx512));
+        assert_eq!(choose(&[(Isa::Avx512, 100.0), (Isa::Avx2, 80.0)]), Some(Isa::Avx512));
+        // A CPU whose 512-bit FMAs are slow (one FMA unit, lower clocks) runs AVX2.
+        assert_eq!(choose(&[(Isa::Avx512, 60.0), (Isa::Avx2, 100.0)]), Some(Isa::Avx2));
+        assert_eq!(choose(&[(Isa::Avx2, 0.0)]), Some(Isa::Avx2));
+        assert_eq!(choose(&[]), None);
+        // This CPU: the choice is one of the paths it runs, each of them was timed, and the
+        // default options take it.
+        let c = calibration();
+        assert!(c.chosen.available());
+        assert_eq!(c.rates.iter().map(|r| r.0).collect::<Vec<_>>(), [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.available()).collect::<Vec<_>>());
+        assert!(c.rates.iter().all(|r| r.1 > 0.0), "{c:?}");
+        if std::env::var_os("D2VIZ_CPU_KERNELS").is_none() {
+            assert_eq!(Isa::resolve(None, &mut Vec::new()), c.chosen);
+        }
     }
 
     #[test]

@@ -26,7 +26,7 @@ use crate::backend::{Act, Backend, DeviceTensor};
 use crate::error::{Error, Result};
 use crate::tensor::{HostTensor, HostView};
 use gemm::{A, B, Cfg, ConvCols, Epilogue, Mat, PackCache, gemm};
-pub use isa::{Bf16, Features, Isa, Precision, process_cpu_seconds};
+pub use isa::{Bf16, Calibration, Features, Isa, Precision, calibration, process_cpu_seconds};
 pub use kernels::GemmKernel;
 use par::par_chunks_mut;
 use pool::Buf;
@@ -140,6 +140,20 @@ impl CpuBackend {
             (_, None) => self.f32_kernel(),
             (_, Some(Bf16::Hardware)) => GemmKernel::Bf16Avx512,
             (_, Some(Bf16::Emulated)) => GemmKernel::Bf16Emulated,
+        }
+    }
+
+    /// The arithmetic op `op` of the profile runs in here, and for an f32 op of a bf16 run why.
+    pub fn op_precision(&self, op: &str) -> &'static str {
+        if self.bf16.is_none() {
+            return "f32";
+        }
+        match op {
+            "linear" | "conv" | "conv_transpose" => "bf16",
+            "attention" => "bf16 QKᵀ, PV; f32 softmax",
+            "conv3x3 winograd" => "f32: transforms amplify bf16 rounding",
+            "layer_norm" => "f32: statistics, no product",
+            _ => "f32: no product, memory-bound",
         }
     }
 
