@@ -504,7 +504,9 @@ pub fn gemm(cfg: Cfg, m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut 
 }
 
 /// Single-thread GFLOP/s of `kernel` on a linear-shaped product that stays in L2 (48×256×512,
-/// B prepacked), 16 calls timed on the thread's CPU clock (wall time where there is none).
+/// B prepacked, ~0.1 ms): the fastest of 16 calls, each timed alone on the wall clock — on a
+/// shared machine most calls are slowed down or preempted, the fastest is the kernel's rate.
+/// (The thread CPU clock is no help at this scale: Linux updates it at scheduler ticks.)
 pub(super) fn calibration_gflops(kernel: GemmKernel) -> f64 {
     const M: usize = 48;
     const K: usize = 256;
@@ -517,15 +519,14 @@ pub(super) fn calibration_gflops(kernel: GemmKernel) -> f64 {
     let cfg = Cfg { kernel, threads: 1 };
     let run = |c: &mut [f32]| gemm(cfg, M, K, N, A::Mat(Mat { data: &a, row_stride: K, col_stride: 1 }), B::Packed(&pb), c, N, false, Epilogue::default());
     run(&mut c); // caches and clocks warm
-    let (t, cpu) = (std::time::Instant::now(), super::isa::thread_cpu_seconds());
-    for _ in 0..CALLS {
-        run(std::hint::black_box(&mut c));
-    }
-    let secs = match (cpu, super::isa::thread_cpu_seconds()) {
-        (Some(a), Some(b)) if b > a => b - a,
-        _ => t.elapsed().as_secs_f64(),
-    };
-    (2 * M * K * N * CALLS) as f64 / secs / 1e9
+    let fastest = (0..CALLS)
+        .map(|_| {
+            let t = std::time::Instant::now();
+            run(std::hint::black_box(&mut c));
+            t.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min);
+    (2 * M * K * N) as f64 / fastest.max(1e-9) / 1e9
 }
 
 #[derive(Clone, Copy)]

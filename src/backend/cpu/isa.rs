@@ -81,14 +81,16 @@ impl Isa {
         self.runs_on(Features::detect())
     }
 
-    /// The path asked for (`None`: `D2VIZ_CPU_KERNELS`, else the calibrated choice), or the
-    /// best one with a note when this CPU cannot run it.
-    pub fn resolve(asked: Option<Isa>, notes: &mut Vec<String>) -> Isa {
+    /// The path asked for (`None`: `D2VIZ_CPU_KERNELS`, else AVX-512 for bf16 where the CPU
+    /// has AVX512_BF16 — its only bf16 path — else the calibrated choice), or the best one with
+    /// a note when this CPU cannot run it.
+    pub fn resolve(asked: Option<Isa>, precision: Precision, notes: &mut Vec<String>) -> Isa {
         let f = Features::detect();
         let best = Isa::best(f);
         let asked = match asked {
             Some(i) => i,
             None => match std::env::var("D2VIZ_CPU_KERNELS") {
+                Err(_) if precision == Precision::Bf16 && Isa::Avx512.runs_on(f) && f.avx512bf16 => return Isa::Avx512,
                 Err(_) => return calibration().chosen,
                 Ok(v) => match <Isa as clap::ValueEnum>::from_str(v.trim(), true) {
                     Ok(i) => i,
@@ -118,8 +120,8 @@ impl Isa {
 }
 
 /// The automatic choice among the packed f32 paths this CPU runs (`auto`): each path's
-/// single-thread GEMM rate, measured once per process (~10 ms: 3 interleaved rounds, best of
-/// each), and the path taken.
+/// single-thread GEMM rate, measured once per process (~10 ms: 5 interleaved rounds, the best
+/// of each), and the path taken.
 #[derive(Clone, Debug)]
 pub struct Calibration {
     pub chosen: Isa,
@@ -148,7 +150,7 @@ pub fn calibration() -> &'static Calibration {
         let paths: Vec<Isa> = [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.available()).collect();
         let kernel = |i: Isa| if i == Isa::Avx512 { super::GemmKernel::F32Avx512 } else { super::GemmKernel::F32Avx2 };
         let mut rates: Vec<(Isa, f64)> = paths.iter().map(|&i| (i, 0.0)).collect();
-        for _ in 0..3 {
+        for _ in 0..5 {
             for (i, r) in rates.iter_mut() {
                 *r = r.max(super::gemm::calibration_gflops(kernel(*i)));
             }
@@ -332,16 +334,18 @@ mod tests {
         assert_eq!(c.rates.iter().map(|r| r.0).collect::<Vec<_>>(), [Isa::Avx512, Isa::Avx2].into_iter().filter(|i| i.available()).collect::<Vec<_>>());
         assert!(c.rates.iter().all(|r| r.1 > 0.0), "{c:?}");
         if std::env::var_os("D2VIZ_CPU_KERNELS").is_none() {
-            assert_eq!(Isa::resolve(None, &mut Vec::new()), c.chosen);
+            assert_eq!(Isa::resolve(None, Precision::F32, &mut Vec::new()), c.chosen);
+            let bf16 = Features::detect().avx512bf16 && Isa::Avx512.available();
+            assert_eq!(Isa::resolve(None, Precision::Bf16, &mut Vec::new()), if bf16 { Isa::Avx512 } else { c.chosen });
         }
     }
 
     #[test]
     fn a_forced_isa_is_taken_only_where_it_runs() {
         let mut notes = Vec::new();
-        assert_eq!(Isa::resolve(Some(Isa::Portable), &mut notes), Isa::Portable);
+        assert_eq!(Isa::resolve(Some(Isa::Portable), Precision::F32, &mut notes), Isa::Portable);
         let best = Isa::best(Features::detect());
-        assert_eq!(Isa::resolve(Some(Isa::Avx512), &mut notes), if Isa::Avx512.available() { Isa::Avx512 } else { best });
+        assert_eq!(Isa::resolve(Some(Isa::Avx512), Precision::F32, &mut notes), if Isa::Avx512.available() { Isa::Avx512 } else { best });
         assert_eq!(notes.len(), usize::from(!Isa::Avx512.available()));
     }
 }

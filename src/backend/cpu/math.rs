@@ -129,6 +129,26 @@ multiversion! {
 }
 
 multiversion! {
+    /// RoPE2D of one token's row (heads of width `d`): each half of a head is rotated by its
+    /// table row (`y` for the first, `x` for the second; each `[cos… | sin…]`), its first quarter
+    /// `u` and second `v` becoming `(u·cos − v·sin, v·cos + u·sin)`.
+    pub fn rope_row(row: &mut [f32], d: usize, y: &[f32], x: &[f32]) {
+        let nf = d / 4;
+        for head in row.chunks_exact_mut(d) {
+            for (part, table) in head.chunks_exact_mut(2 * nf).zip([y, x]) {
+                let (u, v) = part.split_at_mut(nf);
+                let (cos, sin) = table.split_at(nf);
+                for (((u, v), &c), &s) in u.iter_mut().zip(v.iter_mut()).zip(cos).zip(sin) {
+                    let (a, b) = (*u, *v);
+                    *u = a * c - b * s;
+                    *v = b * c + a * s;
+                }
+            }
+        }
+    }
+}
+
+multiversion! {
     /// LayerNorm of one row into `out` in f32 (two passes, chunked sums as torch's vectorised kernel).
     pub fn layer_norm_row(row: &[f32], out: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
         let n = row.len() as f32;

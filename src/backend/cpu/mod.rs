@@ -93,7 +93,7 @@ impl CpuBackend {
 
     pub fn with_options(opts: &CpuOptions) -> Result<Self> {
         let mut notes = Vec::new();
-        let isa = Isa::resolve(opts.isa, &mut notes);
+        let isa = Isa::resolve(opts.isa, opts.precision, &mut notes);
         let bf16 = match opts.precision {
             Precision::F32 => None,
             Precision::Bf16 => Bf16::resolve(isa, opts.emulate_bf16, &mut notes),
@@ -261,28 +261,16 @@ impl Backend for CpuBackend {
     fn rope2d(&self, x: &CpuTensor, heads: usize, grid_w: usize, table: &CpuTensor) -> Result<CpuTensor> {
         let (_, c, half) = shapes::rope2d(&x.shape, heads, grid_w, &table.shape)?;
         let d = c / heads;
-        let nf = half / 2;
-        let threads = self.threads;
+        let (isa, threads) = (self.isa, self.threads);
         Ok(self.op("rope2d", 0.0, || {
             let mut out = Buf::dirty(x.data.len());
             par_chunks_mut(&mut out, c, threads, |tok0, chunk| {
                 chunk.copy_from_slice(&x.data[tok0 * c..tok0 * c + chunk.len()]);
                 for (t, row) in chunk.chunks_mut(c).enumerate() {
                     let tok = tok0 + t;
-                    let pos = [tok / grid_w, tok % grid_w]; // (y, x): first half of a head rotates with y
-                    for h in 0..heads {
-                        for (s, &ps) in pos.iter().enumerate() {
-                            let trow = &table.data[ps * half..(ps + 1) * half];
-                            let base = h * d + s * half;
-                            for i in 0..nf {
-                                let (cos, sin) = (trow[i], trow[nf + i]);
-                                let u = row[base + i];
-                                let v = row[base + nf + i];
-                                row[base + i] = u * cos - v * sin;
-                                row[base + nf + i] = v * cos + u * sin;
-                            }
-                        }
-                    }
+                    // (y, x): the first half of a head rotates with y.
+                    let (y, xx) = (tok / grid_w, tok % grid_w);
+                    math::rope_row(isa, row, d, &table.data[y * half..(y + 1) * half], &table.data[xx * half..(xx + 1) * half]);
                 }
             });
             CpuTensor::new(x.shape.clone(), out)
