@@ -64,6 +64,17 @@ pub struct Args {
     /// `1536x1024x4096`, the encoder's fc1), with packed weights, GFLOP/s and fraction of peak.
     #[arg(long, value_name = "NxKxM")]
     pub gemm: Option<String>,
+    /// Time a whole sequence instead: `reconstruct`'s path on IMG… (preprocess, each image
+    /// encoded once, the scene graph's pairs, --niter iterations of global alignment; no dynamic
+    /// analysis, nothing written) with --arch and random weights. Prints `total_s=<s>` last.
+    #[arg(long, requires = "images")]
+    pub reconstruct: bool,
+    /// With --reconstruct: pairs, as `reconstruct --scene-graph`.
+    #[arg(long, default_value = "complete", requires = "reconstruct")]
+    pub scene_graph: crate::scene::SceneGraph,
+    /// With --reconstruct: the frames, in order.
+    #[arg(value_name = "IMG", requires = "reconstruct")]
+    pub images: Vec<std::path::PathBuf>,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -79,7 +90,70 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(shape) = &args.gemm {
         return gemm(&args, shape);
     }
+    if args.reconstruct {
+        return sequence(&args);
+    }
     network(&args)
+}
+
+fn cpu_options(args: &Args) -> CpuOptions {
+    CpuOptions { isa: args.cpu_kernels, threads: args.threads, precision: args.precision, emulate_bf16: false }
+}
+
+/// The network of `arch` and its input size `(h, w)`.
+fn arch_config(arch: Arch) -> (ModelConfig, (usize, usize)) {
+    match arch {
+        Arch::Dust3r512Dpt => (ModelConfig::dust3r_512_dpt(), (384, 512)),
+        Arch::Dust3r512Linear => (ModelConfig { head_type: HeadType::Linear, ..ModelConfig::dust3r_512_dpt() }, (384, 512)),
+        Arch::Dust3r224Linear => (ModelConfig { head_type: HeadType::Linear, img_size: (224, 224), ..ModelConfig::dust3r_512_dpt() }, (224, 224)),
+    }
+}
+
+/// A sequence through `scene::pipeline::reconstruct`, timed per stage (progress is reported as
+/// each item ends, so a stage runs from the previous stage's last report to its own) and in
+/// all. Packing the weights on their first use is part of the time, building the random model
+/// is not.
+fn sequence(args: &Args) -> anyhow::Result<()> {
+    use crate::scene::pipeline::{Control, Progress, ReconstructOptions, Stage, planned_pairs, reconstruct};
+    anyhow::ensure!(args.images.len() >= 2, "--reconstruct needs at least 2 images, got {}", args.images.len());
+    anyhow::ensure!(args.niter > 0, "--niter must be at least 1");
+    let (config, _) = arch_config(args.arch);
+    let engine = Engine::random_with(config, args.backend, 0, &cpu_options(args))?;
+    super::report_engine(&engine);
+    let mut opts = ReconstructOptions { graph: args.scene_graph, still: true, ..Default::default() };
+    opts.align.optim.niter = args.niter;
+    let (pairs, _) = planned_pairs(&opts.graph, args.images.len(), true)?;
+    println!(
+        "sequence: {} frames, scene graph {:?}, {} pairs, {} alignment iterations, backend {}, random weights",
+        args.images.len(),
+        opts.graph,
+        pairs.len(),
+        args.niter,
+        engine.description()
+    );
+    let marks: std::sync::Mutex<Vec<(Stage, Instant)>> = Default::default();
+    let progress = |p: &Progress| {
+        let mut m = marks.lock().unwrap_or_else(|e| e.into_inner());
+        match m.last_mut() {
+            Some((s, at)) if *s == p.stage => *at = Instant::now(),
+            _ => m.push((p.stage.clone(), Instant::now())),
+        }
+    };
+    let ctl = Control { progress: &progress, cancel: None, partial: None };
+    let t0 = Instant::now();
+    let rec = reconstruct(&engine, &args.images, &opts, &ctl, |_, _, _| Ok(()))?;
+    let end = Instant::now();
+    let total = (end - t0).as_secs_f64();
+    let marks = marks.into_inner().unwrap_or_else(|e| e.into_inner());
+    let mut prev = t0;
+    for (stage, at) in &marks {
+        println!("{:<10} {:>9.3} s", format!("{stage:?}").to_lowercase(), (*at - prev).as_secs_f64());
+        prev = *at;
+    }
+    println!("{:<10} {:>9.3} s", "finish", (end - prev).as_secs_f64());
+    println!("alignment loss {:.6} → {:.6}", rec.init_loss, rec.final_loss);
+    println!("total_s={total:.3}");
+    Ok(())
 }
 
 /// One linear layer (`x [N, K] · wᵀ [K, M]`, weights packed on the warm-up call), `--pairs` timed calls.
@@ -89,10 +163,11 @@ fn gemm(args: &Args, shape: &str) -> anyhow::Result<()> {
     let dims: Vec<usize> = shape.split(['x', '×']).map(|v| v.trim().parse()).collect::<Result<_, _>>().map_err(|_| anyhow::anyhow!("--gemm: `{shape}` is not N×K×M"))?;
     let [n, k, m] = dims[..] else { anyhow::bail!("--gemm: `{shape}` is not N×K×M") };
     anyhow::ensure!(n * k * m > 0 && args.pairs > 0, "--gemm sizes and --pairs must be positive");
-    let b = CpuBackend::with_options(&CpuOptions { isa: args.cpu_kernels, threads: args.threads, precision: args.precision, emulate_bf16: false })?;
+    let b = CpuBackend::with_options(&cpu_options(args))?;
     for note in b.notes() {
         eprintln!("warning: {note}");
     }
+    print_kernel_choice(args, b.isa());
     let (isa, peak) = b.measured_peak_gflops();
     println!("linear {n}×{k}×{m} on {}; f32 peak {peak:.1} GFLOP/s measured ({} FMA loop, rate while on a core)", b.description(), isa.name());
     let values = |len: usize, seed: usize| -> Vec<f32> { (0..len).map(|i| ((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0 - 1.0).collect() };
@@ -126,15 +201,8 @@ fn gemm(args: &Args, shape: &str) -> anyhow::Result<()> {
 fn network(args: &Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.pairs > 0, "--pairs must be at least 1");
     anyhow::ensure!(args.threads != Some(0), "--threads must be at least 1");
-    let (config, (h, w)) = match args.arch {
-        Arch::Dust3r512Dpt => (ModelConfig::dust3r_512_dpt(), (384, 512)),
-        Arch::Dust3r512Linear => (ModelConfig { head_type: HeadType::Linear, ..ModelConfig::dust3r_512_dpt() }, (384, 512)),
-        Arch::Dust3r224Linear => {
-            (ModelConfig { head_type: HeadType::Linear, img_size: (224, 224), ..ModelConfig::dust3r_512_dpt() }, (224, 224))
-        }
-    };
-    let cpu = CpuOptions { isa: args.cpu_kernels, threads: args.threads, precision: args.precision, emulate_bf16: false };
-    let engine = Engine::random_with(config.clone(), args.backend, 0, &cpu)?;
+    let (config, (h, w)) = arch_config(args.arch);
+    let engine = Engine::random_with(config.clone(), args.backend, 0, &cpu_options(args))?;
     super::report_engine(&engine);
     let grid = (h / config.patch_size, w / config.patch_size);
     println!(
@@ -145,6 +213,9 @@ fn network(args: &Args) -> anyhow::Result<()> {
         engine.description()
     );
     let cpu = engine.cpu_backend();
+    if let Some(b) = cpu {
+        print_kernel_choice(args, b.isa());
+    }
     let peak = cpu.map(|b| {
         let (isa, g) = b.measured_peak_gflops();
         println!("f32 peak: {g:.1} GFLOP/s measured (register-only {} FMA loop on {} threads, rate while on a core)", isa.name(), b.threads());
@@ -208,11 +279,25 @@ fn network(args: &Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// How the CPU kernels (`used`) were chosen, with every packed path's calibration rate.
+fn print_kernel_choice(args: &Args, used: Isa) {
+    let c = crate::backend::cpu::calibration();
+    let rates: Vec<String> = c.rates.iter().map(|(i, r)| format!("{} {r:.1}", i.name())).collect();
+    let how = match (args.cpu_kernels, std::env::var("D2VIZ_CPU_KERNELS")) {
+        (Some(_), _) => format!("{} (--cpu-kernels)", used.name()),
+        (None, Ok(v)) => format!("{} (D2VIZ_CPU_KERNELS=`{v}`)", used.name()),
+        (None, Err(_)) if used != c.chosen => format!("{} (auto: the bf16 path; calibration alone would take {})", used.name(), c.chosen.name()),
+        (None, Err(_)) => format!("{} (auto, by calibration)", used.name()),
+    };
+    println!("cpu kernels: {how}; calibration GFLOP/s per thread (48×256×512 f32 GEMM): {}", rates.join(", "));
+}
+
 /// The last pair's per-op profile per stage: time, share of the stage, GFLOP/s (direct-algorithm
-/// FLOPs, so Winograd shows its effective rate) and threads busy on average.
+/// FLOPs, so Winograd shows its effective rate), threads busy on average, and the precision
+/// each op computes in (with why, for what stays f32 in a bf16 run).
 fn print_profile(b: &CpuBackend, names: &[&str], stages: &[Vec<OpStats>]) {
     println!("profile of the last pair ({} threads; busy = mean threads at work during the op):", b.threads());
-    println!("{:<10} {:<18} {:>6} {:>9} {:>7} {:>9} {:>10}", "stage", "op", "calls", "s", "share", "GFLOP/s", "busy");
+    println!("{:<10} {:<18} {:>6} {:>9} {:>7} {:>9} {:>10}  precision", "stage", "op", "calls", "s", "share", "GFLOP/s", "busy");
     for (i, ops) in stages.iter().enumerate() {
         let name = names.get(i).copied().filter(|_| names.len() == stages.len()).unwrap_or("?");
         let total: f64 = ops.iter().map(|o| o.seconds).sum();
@@ -221,13 +306,14 @@ fn print_profile(b: &CpuBackend, names: &[&str], stages: &[Vec<OpStats>]) {
         for o in &ops {
             let rate = if o.flops > 0.0 { format!("{:.1}", o.flops / o.seconds / 1e9) } else { "-".into() };
             println!(
-                "{name:<10} {:<18} {:>6} {:>9.3} {:>6.1}% {rate:>9} {:>5.2} of {}",
+                "{name:<10} {:<18} {:>6} {:>9.3} {:>6.1}% {rate:>9} {:>5.2} of {}  {}",
                 o.op,
                 o.calls,
                 o.seconds,
                 100.0 * o.seconds / total.max(1e-12),
                 o.busy_seconds / o.seconds.max(1e-12),
-                b.threads()
+                b.threads(),
+                b.op_precision(o.op)
             );
         }
         let busy: f64 = ops.iter().map(|o| o.busy_seconds).sum();
