@@ -138,8 +138,11 @@ pub enum B<'a> {
 pub(super) const MAX_TILE: usize = 12 * 32;
 /// The most rows of any kernel's tile.
 const MAX_MR: usize = 12;
+/// The largest NC of any kernel (an N block's columns).
+const MAX_NC: usize = 1024;
 /// The most steps of any kernel's K block (KC / KP).
 const MAX_STEPS: usize = 256;
+const _: () = assert!(F32Avx2::NC <= MAX_NC && F32Avx512::NC <= MAX_NC && Bf16Avx512::NC <= MAX_NC && Bf16Emulated::NC <= MAX_NC);
 const _: () = assert!(steps::<F32Avx512>(F32Avx512::KC) <= MAX_STEPS && steps::<Bf16Avx512>(Bf16Avx512::KC) <= MAX_STEPS && steps::<F32Avx2>(F32Avx2::KC) <= MAX_STEPS);
 
 /// B packed for a kernel: for each KC block of rows, each NR-wide panel of columns,
@@ -276,27 +279,33 @@ fn pack_b_panel<K: Kernel>(b: &Mat<'_>, pc: usize, kc: usize, j: usize, cols: us
     }
 }
 
-/// Rows `pc..pc+kc` of the implicit im2col operand, output pixels `j..j+cols`, into a panel.
+/// Rows `pc..pc+kc` of the implicit im2col operand, output pixels `jc..jc+nc`, into the block's
+/// `nc.div_ceil(NR)` panels (`len` values each): each operand row (a pair of rows for bf16) is
+/// read once across the block and cut into the panels, so the im2col index arithmetic runs once
+/// per row rather than per panel.
 #[inline(always)]
-fn pack_conv_panel<K: Kernel>(cv: &ConvCols<'_>, pc: usize, kc: usize, j: usize, cols: usize, panel: &mut [f32]) {
+fn pack_conv_block<K: Kernel>(cv: &ConvCols<'_>, pc: usize, kc: usize, jc: usize, nc: usize, len: usize, block: &mut [f32]) {
     let nr = K::NR;
-    if K::KP == 1 {
-        for kk in 0..kc {
-            cv.row_into(pc + kk, j, &mut panel[kk * nr..kk * nr + cols]);
-            panel[kk * nr + cols..(kk + 1) * nr].fill(0.0);
-        }
-        return;
-    }
-    let words = bytemuck::cast_slice_mut::<f32, u32>(panel);
-    let (mut lo, mut hi) = ([0f32; 32], [0f32; 32]);
-    for (s, step) in words.chunks_exact_mut(nr).take(steps::<K>(kc)).enumerate() {
-        cv.row_into(pc + 2 * s, j, &mut lo[..cols]);
-        let odd = 2 * s + 1 < kc;
+    let (mut lo, mut hi) = ([0f32; MAX_NC], [0f32; MAX_NC]);
+    let (lo, hi) = (&mut lo[..nc], &mut hi[..nc]);
+    for s in 0..steps::<K>(kc) {
+        cv.row_into(pc + K::KP * s, jc, lo);
+        let odd = K::KP > 1 && K::KP * s + 1 < kc;
         if odd {
-            cv.row_into(pc + 2 * s + 1, j, &mut hi[..cols]);
+            cv.row_into(pc + K::KP * s + 1, jc, hi);
         }
-        K::pair_words(&lo[..cols], odd.then_some(&hi[..cols]), &mut step[..cols]);
-        step[cols..].fill(0);
+        for (p, panel) in block.chunks_exact_mut(len).enumerate() {
+            let (j, cols) = (p * nr, nr.min(nc - p * nr));
+            let step = &mut panel[s * nr..(s + 1) * nr];
+            if K::KP == 1 {
+                step[..cols].copy_from_slice(&lo[j..j + cols]);
+                step[cols..].fill(0.0);
+            } else {
+                let words = bytemuck::cast_slice_mut::<f32, u32>(step);
+                K::pair_words(&lo[j..j + cols], odd.then_some(&hi[j..j + cols]), &mut words[..cols]);
+                words[cols..].fill(0);
+            }
+        }
     }
 }
 
@@ -638,14 +647,14 @@ unsafe fn serial_for<K: Kernel>(m: usize, k: usize, j0: usize, j1: usize, a: A<'
                 let (first, last) = (pc == 0 && !accumulate, pc + kc == k);
                 let len = steps::<K>(kc) * nr;
                 let bp = bpack.slice(npanels * len);
-                for p in 0..npanels {
-                    let cols = nr.min(nc - p * nr);
-                    let panel = &mut bp[p * len..(p + 1) * len];
-                    match b {
-                        B::Mat(bm) => pack_b_panel::<K>(bm, pc, kc, jc + p * nr, cols, panel),
-                        B::Conv(cv) => pack_conv_panel::<K>(cv, pc, kc, jc + p * nr, cols, panel),
-                        B::Packed(_) => unreachable!("handled above"),
+                match b {
+                    B::Mat(bm) => {
+                        for (p, panel) in bp.chunks_exact_mut(len).enumerate() {
+                            pack_b_panel::<K>(bm, pc, kc, jc + p * nr, nr.min(nc - p * nr), panel);
+                        }
                     }
+                    B::Conv(cv) => pack_conv_block::<K>(cv, pc, kc, jc, nc, len, bp),
+                    B::Packed(_) => unreachable!("handled above"),
                 }
                 let bbase = bp.as_ptr();
                 for ic in (0..m).step_by(K::MC) {

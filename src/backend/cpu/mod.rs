@@ -151,7 +151,6 @@ impl CpuBackend {
         match op {
             "linear" | "conv" | "conv_transpose" => "bf16",
             "attention" => "bf16 QKᵀ, PV; f32 softmax",
-            "conv3x3 winograd" => "f32: transforms amplify bf16 rounding",
             "layer_norm" => "f32: statistics, no product",
             _ => "f32: no product, memory-bound",
         }
@@ -412,11 +411,12 @@ impl Backend for CpuBackend {
             shapes::conv2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), stride, pad, residual.map(|r| &r.shape[..]))?;
         let (cfg, isa) = (self.cfg(), self.isa);
         let flops = 2.0 * (co * ci * kh * kw * ho * wo) as f64;
-        // Winograd always in f32: its transforms amplify operand rounding (with bf16 U and V the
+        // Winograd only in f32: its transforms amplify operand rounding (with bf16 U and V the
         // head-1 confidence of fixture_T_A was 1.66× as far off as upstream's whole autocast run;
-        // with f32 ones 1.29×, within the 1.5× bound).
+        // with f32 ones 1.29×, within the 1.5× bound). With bf16 operands the 3×3 convolutions
+        // are direct GEMMs instead, like autocast's: 2.25× the products at twice the rate.
         let wcfg = Cfg { kernel: self.f32_kernel(), ..cfg };
-        if kh == 3 && kw == 3 && stride == 1 && pad == 1 && let Some(wts) = w.packed.winograd(wcfg.kernel, co, ci, &w.data) {
+        if self.bf16.is_none() && kh == 3 && kw == 3 && stride == 1 && pad == 1 && let Some(wts) = w.packed.winograd(wcfg.kernel, co, ci, &w.data) {
             return Ok(self.op("conv3x3 winograd", flops, || {
                 let mut out = Buf::dirty(co * ho * wo);
                 winograd::conv3x3(wcfg, isa, &x.data, h, wd, wts, relu_input, b.map(|b| &b.data[..]), residual.map(|r| &r.data[..]), &mut out);
