@@ -165,9 +165,9 @@ pub fn calibration() -> &'static Calibration {
 pub enum Precision {
     #[default]
     F32,
-    /// bfloat16 operands of the linears, attention products and direct convolutions, f32
-    /// accumulation (LayerNorm, softmax, exp, GELU and the Winograd 3×3 convolutions stay f32),
-    /// where the CPU has AVX512_BF16; f32 elsewhere.
+    /// bfloat16 operands of the linears, attention products and convolutions (3×3 ones direct,
+    /// not Winograd), f32 accumulation (LayerNorm, softmax, exp and GELU stay f32), where the
+    /// CPU has AVX512_BF16; f32 elsewhere.
     Bf16,
 }
 
