@@ -5,7 +5,9 @@ the d2viz binary; nothing of upstream is copied here.
 
   pair:     one 512x384 pair of DUSt3R_ViTLarge_BaseDecoder_512_dpt with random weights, upstream
             f32 and torch.autocast('cpu', bfloat16) against `d2viz bench --pairs 1` in f32 and
-            `--precision bf16`, --rounds rounds; medians and ratios.
+            `--precision bf16` (--avx2: also f32 on the AVX2 kernels), --rounds rounds; medians
+            and ratios of wall time and of process CPU time (less disturbed by other work on a
+            shared machine).
   sequence: upstream's demo path on IMG... (load_images, make_pairs, inference with batch_size 1,
             PointCloudOptimizer with init 'mst', --niter cosine iterations at lr 0.01) against
             `d2viz bench --reconstruct` in f32 and bf16, --rounds times (--no-upstream: d2viz only).
@@ -43,11 +45,22 @@ def d2viz_seconds(cmd, key):
     return float(re.findall(rf"^{key}=([0-9.]+)$", out, re.M)[-1]), out
 
 
+def d2viz_pair(cmd):
+    """Wall and process CPU seconds of `d2viz bench`'s one timed pair."""
+    wall, out = d2viz_seconds(cmd, "median_s_per_pair")
+    return wall, float(re.search(r"^process CPU time ([0-9.]+) s", out, re.M).group(1))
+
+
 def report(rows, base):
-    for name, times in rows.items():
-        m = statistics.median(times)
-        ratio = f"{m / statistics.median(rows[base]):.3f}" if base in rows and name != base else ""
-        print(f"{name:<28} median {m:8.3f} s  runs {' '.join(f'{t:.3f}' for t in times)}  {ratio and 'x ' + base + ' ' + ratio}")
+    """Medians and ratios; a row holds (wall, cpu) pairs or wall times."""
+    for what, pick in (("wall", lambda r: r[0] if isinstance(r, tuple) else r), ("CPU", lambda r: r[1] if isinstance(r, tuple) else None)):
+        cols = {k: [pick(r) for r in v] for k, v in rows.items()}
+        if any(t is None for v in cols.values() for t in v):
+            continue
+        for name, times in cols.items():
+            m = statistics.median(times)
+            ratio = f"x {base} {m / statistics.median(cols[base]):.3f}" if name != base else ""
+            print(f"{what:<5} {name:<24} median {m:8.3f} s  runs {' '.join(f'{t:.3f}' for t in times)}  {ratio}")
 
 
 def pair(args):
@@ -60,10 +73,10 @@ def pair(args):
                   idx=[i], instance=[str(i)]) for i in range(2)]
 
     def run(bf16):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             model(*views)
-        return time.perf_counter() - t
+        return time.perf_counter() - t, time.process_time() - c
 
     run(False), run(True)  # warm-up
     rows = {k: [] for k in ("upstream f32", "upstream autocast bf16", "d2viz f32", "d2viz bf16")}
@@ -72,12 +85,12 @@ def pair(args):
     base = [args.d2viz, "bench", "--arch", "dust3r-512-dpt", "--backend", "cpu", "--pairs", "1", "--threads", str(args.threads)]
     for r in range(args.rounds):
         rows["upstream f32"].append(run(False))
-        rows["d2viz f32"].append(d2viz_seconds(base, "median_s_per_pair")[0])
+        rows["d2viz f32"].append(d2viz_pair(base))
         rows["upstream autocast bf16"].append(run(True))
-        rows["d2viz bf16"].append(d2viz_seconds(base + ["--precision", "bf16"], "median_s_per_pair")[0])
+        rows["d2viz bf16"].append(d2viz_pair(base + ["--precision", "bf16"]))
         if args.avx2:
-            rows["d2viz f32 avx2"].append(d2viz_seconds(base + ["--cpu-kernels", "avx2"], "median_s_per_pair")[0])
-        print(f"round {r + 1}: " + ", ".join(f"{k} {v[-1]:.3f}" for k, v in rows.items()), flush=True)
+            rows["d2viz f32 avx2"].append(d2viz_pair(base + ["--cpu-kernels", "avx2"]))
+        print(f"round {r + 1} (wall s / CPU s): " + ", ".join(f"{k} {v[-1][0]:.3f} / {v[-1][1]:.2f}" for k, v in rows.items()), flush=True)
     report({k: rows[k] for k in rows if "f32" in k}, "upstream f32")
     report({k: rows[k] for k in ("upstream autocast bf16", "d2viz bf16")}, "upstream autocast bf16")
 
