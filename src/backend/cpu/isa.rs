@@ -120,7 +120,7 @@ impl Isa {
 }
 
 /// The automatic choice among the packed f32 paths this CPU runs (`auto`): each path's
-/// single-thread GEMM rate, measured once per process (~10 ms: 5 interleaved rounds, the best
+/// single-thread GEMM rate, measured once per process (~20 ms: 5 interleaved rounds, the best
 /// of each), and the path taken.
 #[derive(Clone, Debug)]
 pub struct Calibration {
