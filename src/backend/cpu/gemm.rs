@@ -138,6 +138,12 @@ pub enum B<'a> {
 pub(super) const MAX_TILE: usize = 12 * 32;
 /// The most rows of any kernel's tile.
 const MAX_MR: usize = 12;
+/// The largest NC of any kernel (an N block's columns).
+const MAX_NC: usize = 1024;
+/// The most steps of any kernel's K block (KC / KP).
+const MAX_STEPS: usize = 256;
+const _: () = assert!(F32Avx2::NC <= MAX_NC && F32Avx512::NC <= MAX_NC && Bf16Avx512::NC <= MAX_NC && Bf16Emulated::NC <= MAX_NC);
+const _: () = assert!(steps::<F32Avx512>(F32Avx512::KC) <= MAX_STEPS && steps::<Bf16Avx512>(Bf16Avx512::KC) <= MAX_STEPS && steps::<F32Avx2>(F32Avx2::KC) <= MAX_STEPS);
 
 /// B packed for a kernel: for each KC block of rows, each NR-wide panel of columns,
 /// `steps(kc) × NR` values (zero-padded past N and past an odd k for bf16 pairs).
@@ -228,6 +234,30 @@ fn pack_b_panel<K: Kernel>(b: &Mat<'_>, pc: usize, kc: usize, j: usize, cols: us
         }
         return;
     }
+    if K::KP > 1 && b.col_stride == 1 {
+        // Rows pc+2s and pc+2s+1 are the two halves of step s's words.
+        let words = bytemuck::cast_slice_mut::<f32, u32>(panel);
+        for (s, step) in words.chunks_exact_mut(nr).take(steps::<K>(kc)).enumerate() {
+            let row = |kk: usize| &b.data[(pc + kk) * b.row_stride + j..][..cols];
+            K::pair_words(row(2 * s), (2 * s + 1 < kc).then(|| row(2 * s + 1)), &mut step[..cols]);
+            step[cols..].fill(0);
+        }
+        return;
+    }
+    if K::KP > 1 && b.row_stride == 1 {
+        // A transposed source: each column's k values are contiguous, one row of words.
+        let words = bytemuck::cast_slice_mut::<f32, u32>(panel);
+        words.fill(0);
+        let mut col = [0u32; MAX_STEPS];
+        let st = steps::<K>(kc);
+        for c in 0..cols {
+            K::row_words(&b.data[(j + c) * b.col_stride + pc..][..kc], &mut col[..st]);
+            for (s, &w) in col[..st].iter().enumerate() {
+                words[s * nr + c] = w;
+            }
+        }
+        return;
+    }
     if K::KP > 1 || cols < nr {
         panel.fill(0.0);
     }
@@ -249,23 +279,32 @@ fn pack_b_panel<K: Kernel>(b: &Mat<'_>, pc: usize, kc: usize, j: usize, cols: us
     }
 }
 
-/// Rows `pc..pc+kc` of the implicit im2col operand, output pixels `j..j+cols`, into a panel.
+/// Rows `pc..pc+kc` of the implicit im2col operand, output pixels `jc..jc+nc`, into the block's
+/// `nc.div_ceil(NR)` panels (`len` values each): each operand row (a pair of rows for bf16) is
+/// read once across the block and cut into the panels, so the im2col index arithmetic runs once
+/// per row rather than per panel.
 #[inline(always)]
-fn pack_conv_panel<K: Kernel>(cv: &ConvCols<'_>, pc: usize, kc: usize, j: usize, cols: usize, panel: &mut [f32]) {
+fn pack_conv_block<K: Kernel>(cv: &ConvCols<'_>, pc: usize, kc: usize, jc: usize, nc: usize, len: usize, block: &mut [f32]) {
     let nr = K::NR;
-    if K::KP == 1 {
-        for kk in 0..kc {
-            cv.row_into(pc + kk, j, &mut panel[kk * nr..kk * nr + cols]);
-            panel[kk * nr + cols..(kk + 1) * nr].fill(0.0);
+    let (mut lo, mut hi) = ([0f32; MAX_NC], [0f32; MAX_NC]);
+    let (lo, hi) = (&mut lo[..nc], &mut hi[..nc]);
+    for s in 0..steps::<K>(kc) {
+        cv.row_into(pc + K::KP * s, jc, lo);
+        let odd = K::KP > 1 && K::KP * s + 1 < kc;
+        if odd {
+            cv.row_into(pc + K::KP * s + 1, jc, hi);
         }
-        return;
-    }
-    panel.fill(0.0);
-    let mut row = [0f32; 32];
-    for kk in 0..kc {
-        cv.row_into(pc + kk, j, &mut row[..cols]);
-        for (c, &v) in row[..cols].iter().enumerate() {
-            put::<K>(panel, nr, kk, c, v);
+        for (p, panel) in block.chunks_exact_mut(len).enumerate() {
+            let (j, cols) = (p * nr, nr.min(nc - p * nr));
+            let step = &mut panel[s * nr..(s + 1) * nr];
+            if K::KP == 1 {
+                step[..cols].copy_from_slice(&lo[j..j + cols]);
+                step[cols..].fill(0.0);
+            } else {
+                let words = bytemuck::cast_slice_mut::<f32, u32>(step);
+                K::pair_words(&lo[j..j + cols], odd.then_some(&hi[j..j + cols]), &mut words[..cols]);
+                words[cols..].fill(0);
+            }
         }
     }
 }
@@ -283,6 +322,22 @@ fn pack_a_panel<K: Kernel>(a: &Mat<'_>, pc: usize, kc: usize, i: usize, rows: us
         for (kk, step) in panel.chunks_exact_mut(K::MR).take(kc).enumerate() {
             for (d, s) in step.iter_mut().zip(&src[..rows]) {
                 *d = s[kk];
+            }
+        }
+        return;
+    }
+    if K::KP > 1 && a.col_stride == 1 {
+        // Each row's consecutive k values are its words; step s holds word s of every row.
+        let words = bytemuck::cast_slice_mut::<f32, u32>(panel);
+        if rows < K::MR {
+            words.fill(0);
+        }
+        let mut row = [0u32; MAX_STEPS];
+        let st = steps::<K>(kc);
+        for r in 0..rows {
+            K::row_words(&a.data[(i + r) * a.row_stride + pc..][..kc], &mut row[..st]);
+            for (s, &w) in row[..st].iter().enumerate() {
+                words[s * K::MR + r] = w;
             }
         }
         return;
@@ -457,6 +512,32 @@ pub fn gemm(cfg: Cfg, m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut 
     });
 }
 
+/// Single-thread GFLOP/s of `kernel` on a linear-shaped product that stays in L2 (48×256×512,
+/// B prepacked, ~0.1 ms): the fastest of 16 calls, each timed alone on the wall clock — on a
+/// shared machine most calls are slowed down or preempted, the fastest is the kernel's rate.
+/// (The thread CPU clock is no help at this scale: Linux updates it at scheduler ticks.)
+pub(super) fn calibration_gflops(kernel: GemmKernel) -> f64 {
+    const M: usize = 48;
+    const K: usize = 256;
+    const N: usize = 512;
+    const CALLS: usize = 16;
+    let a: Vec<f32> = (0..M * K).map(|i| ((i * 7919) % 2001) as f32 / 1000.0 - 1.0).collect();
+    let b: Vec<f32> = (0..K * N).map(|i| ((i * 104_729) % 2001) as f32 / 1000.0 - 1.0).collect();
+    let pb = PackedB::new(kernel, K, N, Mat { data: &b, row_stride: N, col_stride: 1 });
+    let mut c = vec![0f32; M * N];
+    let cfg = Cfg { kernel, threads: 1 };
+    let run = |c: &mut [f32]| gemm(cfg, M, K, N, A::Mat(Mat { data: &a, row_stride: K, col_stride: 1 }), B::Packed(&pb), c, N, false, Epilogue::default());
+    run(&mut c); // caches and clocks warm
+    let fastest = (0..CALLS)
+        .map(|_| {
+            let t = std::time::Instant::now();
+            run(std::hint::black_box(&mut c));
+            t.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min);
+    (2 * M * K * N) as f64 / fastest.max(1e-9) / 1e9
+}
+
 #[derive(Clone, Copy)]
 pub(super) struct SendPtr(pub *mut f32);
 // SAFETY: used only to hand disjoint ranges of one output to scoped tasks.
@@ -566,14 +647,14 @@ unsafe fn serial_for<K: Kernel>(m: usize, k: usize, j0: usize, j1: usize, a: A<'
                 let (first, last) = (pc == 0 && !accumulate, pc + kc == k);
                 let len = steps::<K>(kc) * nr;
                 let bp = bpack.slice(npanels * len);
-                for p in 0..npanels {
-                    let cols = nr.min(nc - p * nr);
-                    let panel = &mut bp[p * len..(p + 1) * len];
-                    match b {
-                        B::Mat(bm) => pack_b_panel::<K>(bm, pc, kc, jc + p * nr, cols, panel),
-                        B::Conv(cv) => pack_conv_panel::<K>(cv, pc, kc, jc + p * nr, cols, panel),
-                        B::Packed(_) => unreachable!("handled above"),
+                match b {
+                    B::Mat(bm) => {
+                        for (p, panel) in bp.chunks_exact_mut(len).enumerate() {
+                            pack_b_panel::<K>(bm, pc, kc, jc + p * nr, nr.min(nc - p * nr), panel);
+                        }
                     }
+                    B::Conv(cv) => pack_conv_block::<K>(cv, pc, kc, jc, nc, len, bp),
+                    B::Packed(_) => unreachable!("handled above"),
                 }
                 let bbase = bp.as_ptr();
                 for ic in (0..m).step_by(K::MC) {

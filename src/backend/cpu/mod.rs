@@ -26,7 +26,7 @@ use crate::backend::{Act, Backend, DeviceTensor};
 use crate::error::{Error, Result};
 use crate::tensor::{HostTensor, HostView};
 use gemm::{A, B, Cfg, ConvCols, Epilogue, Mat, PackCache, gemm};
-pub use isa::{Bf16, Features, Isa, Precision, process_cpu_seconds};
+pub use isa::{Bf16, Calibration, Features, Isa, Precision, calibration, process_cpu_seconds};
 pub use kernels::GemmKernel;
 use par::par_chunks_mut;
 use pool::Buf;
@@ -93,7 +93,7 @@ impl CpuBackend {
 
     pub fn with_options(opts: &CpuOptions) -> Result<Self> {
         let mut notes = Vec::new();
-        let isa = Isa::resolve(opts.isa, &mut notes);
+        let isa = Isa::resolve(opts.isa, opts.precision, &mut notes);
         let bf16 = match opts.precision {
             Precision::F32 => None,
             Precision::Bf16 => Bf16::resolve(isa, opts.emulate_bf16, &mut notes),
@@ -140,6 +140,19 @@ impl CpuBackend {
             (_, None) => self.f32_kernel(),
             (_, Some(Bf16::Hardware)) => GemmKernel::Bf16Avx512,
             (_, Some(Bf16::Emulated)) => GemmKernel::Bf16Emulated,
+        }
+    }
+
+    /// The arithmetic op `op` of the profile runs in here, and for an f32 op of a bf16 run why.
+    pub fn op_precision(&self, op: &str) -> &'static str {
+        if self.bf16.is_none() {
+            return "f32";
+        }
+        match op {
+            "linear" | "conv" | "conv_transpose" => "bf16",
+            "attention" => "bf16 QKᵀ, PV; f32 softmax",
+            "layer_norm" => "f32: statistics, no product",
+            _ => "f32: no product, memory-bound",
         }
     }
 
@@ -247,28 +260,16 @@ impl Backend for CpuBackend {
     fn rope2d(&self, x: &CpuTensor, heads: usize, grid_w: usize, table: &CpuTensor) -> Result<CpuTensor> {
         let (_, c, half) = shapes::rope2d(&x.shape, heads, grid_w, &table.shape)?;
         let d = c / heads;
-        let nf = half / 2;
-        let threads = self.threads;
+        let (isa, threads) = (self.isa, self.threads);
         Ok(self.op("rope2d", 0.0, || {
             let mut out = Buf::dirty(x.data.len());
             par_chunks_mut(&mut out, c, threads, |tok0, chunk| {
                 chunk.copy_from_slice(&x.data[tok0 * c..tok0 * c + chunk.len()]);
                 for (t, row) in chunk.chunks_mut(c).enumerate() {
                     let tok = tok0 + t;
-                    let pos = [tok / grid_w, tok % grid_w]; // (y, x): first half of a head rotates with y
-                    for h in 0..heads {
-                        for (s, &ps) in pos.iter().enumerate() {
-                            let trow = &table.data[ps * half..(ps + 1) * half];
-                            let base = h * d + s * half;
-                            for i in 0..nf {
-                                let (cos, sin) = (trow[i], trow[nf + i]);
-                                let u = row[base + i];
-                                let v = row[base + nf + i];
-                                row[base + i] = u * cos - v * sin;
-                                row[base + nf + i] = v * cos + u * sin;
-                            }
-                        }
-                    }
+                    // (y, x): the first half of a head rotates with y.
+                    let (y, xx) = (tok / grid_w, tok % grid_w);
+                    math::rope_row(isa, row, d, &table.data[y * half..(y + 1) * half], &table.data[xx * half..(xx + 1) * half]);
                 }
             });
             CpuTensor::new(x.shape.clone(), out)
@@ -410,11 +411,12 @@ impl Backend for CpuBackend {
             shapes::conv2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), stride, pad, residual.map(|r| &r.shape[..]))?;
         let (cfg, isa) = (self.cfg(), self.isa);
         let flops = 2.0 * (co * ci * kh * kw * ho * wo) as f64;
-        // Winograd always in f32: its transforms amplify operand rounding (with bf16 U and V the
+        // Winograd only in f32: its transforms amplify operand rounding (with bf16 U and V the
         // head-1 confidence of fixture_T_A was 1.66× as far off as upstream's whole autocast run;
-        // with f32 ones 1.29×, within the 1.5× bound).
+        // with f32 ones 1.29×, within the 1.5× bound). With bf16 operands the 3×3 convolutions
+        // are direct GEMMs instead, like autocast's: 2.25× the products at twice the rate.
         let wcfg = Cfg { kernel: self.f32_kernel(), ..cfg };
-        if kh == 3 && kw == 3 && stride == 1 && pad == 1 && let Some(wts) = w.packed.winograd(wcfg.kernel, co, ci, &w.data) {
+        if self.bf16.is_none() && kh == 3 && kw == 3 && stride == 1 && pad == 1 && let Some(wts) = w.packed.winograd(wcfg.kernel, co, ci, &w.data) {
             return Ok(self.op("conv3x3 winograd", flops, || {
                 let mut out = Buf::dirty(co * ho * wo);
                 winograd::conv3x3(wcfg, isa, &x.data, h, wd, wts, relu_input, b.map(|b| &b.data[..]), residual.map(|r| &r.data[..]), &mut out);
