@@ -5,7 +5,7 @@
 
 use std::time::Instant;
 
-use crate::backend::cpu::{CpuBackend, OpStats, process_cpu_seconds};
+use crate::backend::cpu::{CpuBackend, Isa, OpStats, process_cpu_seconds};
 use crate::config::{HeadType, ModelConfig};
 use crate::engine::{BackendChoice, Engine};
 use crate::model::{ForwardOptions, flops};
