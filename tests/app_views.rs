@@ -57,6 +57,22 @@ fn view_attention_layer_and_head() {
 }
 
 #[test]
+fn view_received_layer_and_head() {
+    let mut s = state();
+    s.settings.layer = LayerSel::Layer(1);
+    s.settings.head = HeadSel::Head(1);
+    s.attention_maps_blocking(true, false);
+    snap(s, d2viz::app::view_received::VIEW, "view_received");
+}
+
+#[test]
+fn view_attn_flow_layer_mean() {
+    let mut s = state();
+    s.attention_maps_blocking(false, true);
+    snap(s, d2viz::app::view_attn_flow::VIEW, "view_attn_flow");
+}
+
+#[test]
 fn view_maps() {
     snap(state(), d2viz::app::view_maps::VIEW, "view_maps");
 }

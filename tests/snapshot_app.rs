@@ -136,7 +136,7 @@ fn snapshot_view_all_skips_what_it_cannot_show_and_says_why() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     assert_eq!(pngs(&gt), ["3d.png", "correspondences.png", "dynamic.png", "flow.png", "maps.png", "pair.png"], "{err}");
-    for (view, why) in [("attention", "no cross-attention"), ("figure", "no cross-attention"), ("attn-stats", "no cross-attention"), ("compare", "--model-b")] {
+    for (view, why) in [("attention", "no cross-attention"), ("figure", "no cross-attention"), ("attn-stats", "no cross-attention"), ("received", "no cross-attention"), ("attn-flow", "no cross-attention"), ("compare", "--model-b")] {
         assert!(err.lines().any(|l| l.starts_with(&format!("skipped {view}.png: ")) && l.contains(why)), "{view}: {err}");
     }
 
@@ -153,7 +153,7 @@ fn snapshot_view_all_skips_what_it_cannot_show_and_says_why() {
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
-    assert_eq!(pngs(&model), ["3d.png", "attention.png", "correspondences.png", "dynamic.png", "figure.png", "flow.png", "maps.png", "pair.png"], "{err}");
+    assert_eq!(pngs(&model), ["3d.png", "attention.png", "attn-flow.png", "correspondences.png", "dynamic.png", "figure.png", "flow.png", "maps.png", "pair.png", "received.png"], "{err}");
     assert!(err.contains("note: no --query: the query is the centre of image 1 (112, 112)"), "224 crops to 224×224: {err}");
     assert!(err.lines().any(|l| l.starts_with("skipped attn-stats.png: ") && l.contains("ground-truth flow")), "{err}");
     // The figure shows the query's attention maps, not a one-line placeholder: many colours.

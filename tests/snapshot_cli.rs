@@ -112,6 +112,21 @@ fn snapshot_writes_every_view_with_query_and_attention_peak() {
     assert_eq!(load(&again.join("pair.png")), images[1], "snapshot is not deterministic");
 }
 
+/// Issue 18: the received-attention and attention-flow views come out of `snapshot --view` on
+/// the bundled checkpoint, drawn (not a placeholder: the maps and wheels give many colours).
+#[test]
+fn snapshot_writes_the_received_attention_and_attention_flow_views() {
+    let tmp = tempfile::Builder::new().prefix("d2viz-snapshot-attn-maps-").tempdir().unwrap();
+    let out = tmp.path().to_path_buf();
+    snapshot(&out, &["--view", "received,attn-flow", "--layer", "2", "--head", "1"]);
+    for v in ["received", "attn-flow"] {
+        let img = load(&out.join(format!("{v}.png")));
+        assert_eq!(img.dimensions(), (W, H));
+        let distinct: std::collections::HashSet<[u8; 4]> = img.pixels().map(|p| p.0).collect();
+        assert!(distinct.len() > 200, "{v}.png looks blank ({} colours)", distinct.len());
+    }
+}
+
 #[test]
 fn snapshot_rejects_a_query_outside_the_image_and_a_bad_layer() {
     let tmp = tempfile::Builder::new().prefix("d2viz-snapshot-cli-bad-").tempdir().unwrap();

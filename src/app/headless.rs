@@ -59,6 +59,8 @@ pub fn render_views(state: AppState, views: &[ViewKind], size: [u32; 2]) -> Resu
     let mut canvas = Canvas { state, view: views.first().copied().unwrap_or(super::views::ALL[0]) };
     canvas.state.refresh_matches_blocking();
     canvas.state.refresh_compare_blocking(views);
+    let has = |v: ViewKind| views.contains(&v);
+    canvas.state.attention_maps_blocking(has(super::view_received::VIEW), has(super::view_attn_flow::VIEW));
     let mut h = harness_with(canvas, size, false);
     let mut out = Vec::new();
     for &v in views {

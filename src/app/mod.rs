@@ -36,6 +36,8 @@ pub mod tile;
 pub mod state;
 pub mod view_3d;
 pub mod view_attention;
+pub mod view_received;
+pub mod view_attn_flow;
 pub mod view_attn_stats;
 pub mod view_compare;
 pub mod view_correspondences;

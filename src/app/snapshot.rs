@@ -75,7 +75,7 @@ fn skip_reason(state: &AppState, view: ViewKind) -> Option<String> {
     let attention = num_layers(&scene.pred) > 0;
     match view.name() {
         "attention" | "figure" if !attention => Some("this result has no cross-attention".into()),
-        "attn-stats" if !attention => Some("this result has no cross-attention".into()),
+        "attn-stats" | "received" | "attn-flow" if !attention => Some("this result has no cross-attention".into()),
         "attn-stats" if state.compare_gt().is_none() => Some("the attention diagnostics need the pair's ground-truth flow (--gt FILE of a synthetic pair)".into()),
         _ if view.uses_analysis() && view.name() != "3d" && state.doc.dynamic().is_none() => Some("no dynamic analysis (see the warning above)".into()),
         _ => None,

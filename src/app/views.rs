@@ -12,6 +12,8 @@ pub const ALL: &[ViewKind] = &[
     super::view_3d::VIEW,
     super::view_pair::VIEW,
     super::view_attention::VIEW,
+    super::view_received::VIEW,
+    super::view_attn_flow::VIEW,
     super::view_maps::VIEW,
     super::view_correspondences::VIEW,
     super::view_dynamic::VIEW,

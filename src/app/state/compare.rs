@@ -99,6 +99,7 @@ struct Side {
     textures: Textures,
     segments_3d: Option<(Segments3dKey, Arc<Versioned<Vec<GpuSegment>>>)>,
     visible_count: Option<(VisibleKey, usize)>,
+    attn_maps: super::attention::AttnMaps,
 }
 
 impl Default for Side {
@@ -110,6 +111,7 @@ impl Default for Side {
             textures: Textures::default(),
             segments_3d: None,
             visible_count: None,
+            attn_maps: Default::default(),
         }
     }
 }
@@ -157,6 +159,7 @@ fn swap_side(state: &mut AppState) {
     std::mem::swap(&mut state.textures, &mut side.textures);
     std::mem::swap(&mut state.segments_3d, &mut side.segments_3d);
     std::mem::swap(&mut state.visible_count, &mut side.visible_count);
+    std::mem::swap(&mut state.attn_maps, &mut side.attn_maps);
     state.compare.swapped = !state.compare.swapped;
 }
 

@@ -5,6 +5,7 @@
 //! it; nothing here runs the network.
 
 pub mod analysis;
+pub mod attention;
 pub mod compare;
 
 use std::collections::HashMap;
@@ -173,6 +174,8 @@ pub struct AppState {
     pub pair_scenes: Memo<(DocId, usize), PairScene>,
     /// The 4D scene view's trajectory and frusta and what they were built for.
     pub seq_segments: Segments,
+    /// Received attention and attention flow of the pair on show ([`attention`]).
+    pub attn_maps: attention::AttnMaps,
 }
 
 /// A sequence's pair as the pair views take it, or why it could not be built.
@@ -197,6 +200,7 @@ impl Default for AppState {
             compare: Default::default(),
             pair_scenes: Memo::new("pair scene"),
             seq_segments: None,
+            attn_maps: Default::default(),
         }
     }
 }

@@ -1,0 +1,149 @@
+//! What the attention-map views derive from the kept q/k, on the runner: the received
+//! attention of both directions ([`crate::compare::received`], every layer and head at once, so
+//! changing the layer or head only picks another map) and ZeroCo's attention flow of view 1 →
+//! view 2 ([`crate::compare::attn_flow`], every layer and the layer mean) with its scores against
+//! the ground-truth flow. Each is a [`Memo`] keyed by the scene (and the ground truth) it is for:
+//! one pass over the q/k is cheap for the bundled tiny checkpoint but seconds for ViT-L at 512,
+//! too long for the UI thread. Swapped with B's side in compare mode (`state::compare`).
+
+use std::sync::Arc;
+
+use super::AppState;
+use crate::app::runner::Memo;
+use crate::compare::attn_flow::{FlowOptions, FlowScore, Grid, attention_flow, flow_scores};
+use crate::compare::attn_stats::{QuerySample, query_samples};
+use crate::compare::received::received;
+use crate::pair::{DocId, PairModel};
+use crate::prediction::Direction;
+use crate::tensor::HostTensor;
+
+/// A derived result, still computing, or why there is none.
+pub enum Derived<T> {
+    Ready(Arc<T>),
+    Computing,
+    Unavailable(String),
+}
+
+/// `[layers, heads, keys]` received maps: `[0]` over image 2's tokens (queries in image 1,
+/// `dec_blocks`), `[1]` over image 1's (queries in image 2) when the pass kept that branch.
+pub type Received = [Option<HostTensor>; 2];
+
+/// ZeroCo's flow of view 1 → view 2 and, with ground truth, its scores.
+pub struct AttnFlow {
+    /// `[layers + 1, rows, cols, 2]` pixels, the last entry from the layer mean.
+    pub flow: HostTensor,
+    pub options: FlowOptions,
+    /// Without ground truth `None`; else the scores of each entry of `flow` at the query
+    /// tokens of image 1 scored (with their true targets), or why none could be.
+    pub scored: Option<std::result::Result<(Vec<FlowScore>, Vec<QuerySample>), String>>,
+}
+
+/// What the attention flow was computed for: the scene and the analysis its truth came with.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FlowKey {
+    scene: DocId,
+    gt: Option<u64>,
+    queries: usize,
+}
+
+type Value<T> = std::result::Result<Arc<T>, String>;
+
+pub struct AttnMaps {
+    pub(crate) received: Memo<DocId, Value<Received>>,
+    pub(crate) flow: Memo<FlowKey, Value<AttnFlow>>,
+}
+
+impl Default for AttnMaps {
+    fn default() -> Self {
+        Self { received: Memo::new("received attention"), flow: Memo::new("attention flow") }
+    }
+}
+
+/// The token grid of a view.
+fn grid(scene: &PairModel, v: usize) -> Grid {
+    let (rows, cols) = scene.grid(v);
+    Grid { rows, cols, patch: scene.patch }
+}
+
+fn status<K: Clone + PartialEq + Send + 'static, T: Send + Sync + 'static>(memo: &mut Memo<K, Value<T>>, key: &K) -> Derived<T> {
+    memo.poll();
+    match (memo.key() == Some(key), memo.value()) {
+        (true, Some(v)) => match &**v {
+            Ok(r) => Derived::Ready(r.clone()),
+            Err(e) => Derived::Unavailable(e.clone()),
+        },
+        _ => Derived::Computing,
+    }
+}
+
+fn no_attention(scene: &PairModel) -> Option<String> {
+    crate::pair::query::num_layers(&scene.pred).eq(&0).then(|| "this result has no cross-attention (run the network in the app, or `snapshot --model`, to keep it)".to_string())
+}
+
+impl AppState {
+    /// The received attention of the pair on show, asked for when missing.
+    pub fn received_maps(&mut self) -> Derived<Received> {
+        let Some(scene) = self.doc.scene().cloned() else { return Derived::Unavailable("no reconstruction yet".into()) };
+        if let Some(why) = no_attention(&scene) {
+            return Derived::Unavailable(why);
+        }
+        let key = scene.id;
+        self.attn_maps.received.request(&self.runner, key, move |cancel| {
+            let Some(att) = scene.pred.attention.as_ref() else { return Some(Err("no cross-attention".into())) };
+            let flag = cancel.flag();
+            let one = |dir| received(att, dir, Some(&flag));
+            let r = one(Direction::OneToTwo).and_then(|a| {
+                let other = (att.num_queries(Direction::TwoToOne) > 0 && att.num_keys(Direction::TwoToOne) > 0).then(|| one(Direction::TwoToOne)).transpose()?;
+                Ok([Some(a), other])
+            });
+            match r {
+                Err(crate::error::Error::Cancelled) => None,
+                r => Some(r.map(Arc::new).map_err(|e| e.to_string())),
+            }
+        });
+        status(&mut self.attn_maps.received, &key)
+    }
+
+    /// ZeroCo's attention flow of view 1 → view 2 of the pair on show, scored against the
+    /// ground-truth flow when the pair has it; asked for when missing.
+    pub fn attention_flow(&mut self) -> Derived<AttnFlow> {
+        let Some(scene) = self.doc.scene().cloned() else { return Derived::Unavailable("no reconstruction yet".into()) };
+        if let Some(why) = no_attention(&scene) {
+            return Derived::Unavailable(why);
+        }
+        let gt = self.compare_gt().map(|(id, g)| (id, g.flows[0].clone(), g.occlusion[0].clone()));
+        let queries = self.settings.compare.stats_queries;
+        let key = FlowKey { scene: scene.id, gt: gt.as_ref().map(|g| g.0), queries };
+        self.attn_maps.flow.request(&self.runner, key, move |cancel| {
+            let Some(att) = scene.pred.attention.as_ref() else { return Some(Err("no cross-attention".into())) };
+            let flag = cancel.flag();
+            let options = FlowOptions::default();
+            let r = attention_flow(att, Direction::OneToTwo, grid(&scene, 0), grid(&scene, 1), &options, Some(&flag)).map(|flow| {
+                // A truth that scores nothing (no sample inside image 2) still shows the flow.
+                let scored = gt.as_ref().map(|(_, f, occ)| {
+                    let samples = query_samples(scene.sizes[0], scene.sizes[1], scene.patch, f, Some(occ), |_| true, queries).map_err(|e| e.to_string())?;
+                    let truth: Vec<(usize, [f32; 2])> = samples.iter().map(|s| (s.token, [s.target[0] - s.pixel[0] as f32, s.target[1] - s.pixel[1] as f32])).collect();
+                    Ok((flow_scores(&flow, &truth).map_err(|e| e.to_string())?, samples))
+                });
+                AttnFlow { flow, options, scored }
+            });
+            match r {
+                Err(crate::error::Error::Cancelled) => None,
+                r => Some(r.map(Arc::new).map_err(|e| e.to_string())),
+            }
+        });
+        status(&mut self.attn_maps.flow, &key)
+    }
+
+    /// Block until the received maps and/or the attention flow have arrived (snapshots, tests).
+    pub fn attention_maps_blocking(&mut self, received: bool, flow: bool) {
+        if received {
+            self.received_maps();
+            self.attn_maps.received.wait();
+        }
+        if flow {
+            self.attention_flow();
+            self.attn_maps.flow.wait();
+        }
+    }
+}

@@ -1,0 +1,88 @@
+//! Received attention (Easi3R's map, [`crate::compare::received`]): over each image, how much of
+//! the other image's queries attend to each of its tokens — the mean over all query tokens of
+//! their softmax rows — for the attention view's layer and head (or their means). Image 2's map
+//! comes from `dec_blocks` (queries in image 1), image 1's from `dec_blocks2` when the pass kept
+//! it. A map sums to one over its tokens (uniform: 1/N); each has its colour bar, 0 … its maximum.
+//! Computed on the runner from the kept q/k, every layer and head at once
+//! ([`AppState::received_maps`]), so the selectors only pick a map.
+
+use egui::{Color32, Rect, Sense, pos2};
+
+use super::state::AppState;
+use super::state::attention::Derived;
+use super::widgets::{self, View2d};
+use crate::compare::received::mean_map;
+use crate::pair::query::{HeadSel, LayerSel};
+
+/// This view's entry in the table of views ([`super::views`]).
+pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "received", title: "Received attention", uses_analysis: false, sequence: false, show };
+
+const HEADER_H: f32 = 18.0;
+const FULL_UV: Rect = Rect { min: pos2(0.0, 0.0), max: pos2(1.0, 1.0) };
+
+pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+    let Some(scene) = state.doc.scene().cloned() else {
+        widgets::placeholder(ui, "No reconstruction yet.");
+        return;
+    };
+    let maps = match state.received_maps() {
+        Derived::Ready(m) => m,
+        Derived::Computing => {
+            widgets::placeholder(ui, "computing the received attention…");
+            return;
+        }
+        Derived::Unavailable(why) => {
+            widgets::placeholder(ui, &format!("No received attention: {why}."));
+            return;
+        }
+    };
+    let s = state.settings.clone();
+    let layer = match s.layer {
+        LayerSel::Layer(l) => Some(l),
+        LayerSel::Mean => None,
+    };
+    let head = match s.head {
+        HeadSel::Head(h) => Some(h),
+        HeadSel::Mean => None,
+    };
+    let rect = ui.available_rect_before_wrap();
+    ui.allocate_rect(rect, Sense::hover());
+    let text = ui.visuals().text_color();
+    let caption = format!("attention received from all of the other image (mean softmax row) · {}", super::view_attention::layer_head_label(state));
+    ui.painter().text(rect.min, egui::Align2::LEFT_TOP, caption, egui::FontId::proportional(12.0), text);
+    let body = Rect::from_min_max(pos2(rect.min.x, rect.min.y + HEADER_H), rect.max);
+    let (areas, imgs) = widgets::pair_layout(body, scene.sizes, &View2d::default());
+    let ctx = ui.ctx().clone();
+    // `maps[0]` lies over image 2 (its keys), `maps[1]` over image 1.
+    for (v, (area, img)) in areas.into_iter().zip(imgs).enumerate() {
+        let painter = ui.painter_at(area);
+        super::view_pair::draw_image(&ctx, &painter, state, &scene, v, img);
+        let from = 2 - v;
+        let title = format!("image {} · received from image {from}", v + 1);
+        painter.text(area.min, egui::Align2::LEFT_TOP, title, egui::FontId::proportional(11.0), text);
+        let Some(tensor) = &maps[1 - v] else {
+            super::view_dynamic::empty_tile(&painter, img, &format!("this pass kept no attention\nfrom image {from} to image {}", v + 1));
+            continue;
+        };
+        let map = match mean_map(tensor, layer, head) {
+            Ok(m) => m,
+            Err(e) => {
+                super::view_dynamic::empty_tile(&painter, img, &e.to_string());
+                continue;
+            }
+        };
+        let max = map.iter().copied().fold(0f32, f32::max);
+        let key = (scene.id, v, s.layer, s.head, s.colormap, (s.attention_opacity * 255.0) as u8);
+        let tex = state.textures.get(&ctx, &format!("received{v}"), key, || widgets::heatmap_image(&map, scene.grid(v), s.colormap, s.attention_opacity));
+        painter.image(tex, img, FULL_UV, Color32::WHITE);
+        widgets::legend_overlay(&painter, img, s.colormap, (0.0, max), &format!("received (uniform {})", widgets::fmt_value(1.0 / map.len().max(1) as f32)));
+        let resp = ui.interact(img, ui.scope_id().with(("received", v)), Sense::hover());
+        if let Some(pos) = resp.hover_pos()
+            && let Some((x, y)) = widgets::pixel_at(img, scene.sizes[v], pos)
+        {
+            let t = scene.token_of(v, x, y);
+            let value = map.get(t).copied().unwrap_or(0.0);
+            state.hover_text = Some(format!("image {} token {t}: receives {} of image {from}'s attention (uniform {})", v + 1, widgets::fmt_value(value), widgets::fmt_value(1.0 / map.len().max(1) as f32)));
+        }
+    }
+}
