@@ -205,3 +205,66 @@ fn every_view_file_is_one_entry_of_the_table() {
     let renamed: [ViewKind; 1] = serde_json::from_str(r#"["scene3d"]"#).unwrap();
     assert_eq!(renamed[0].name(), "4d", "the 4D view's settings from before its rename");
 }
+
+/// The attention-flow view's scores on the synthetic pair with its ground truth: a
+/// cross-attention whose single head peaks on each image-1 token's true match (from the truth's
+/// flow 1->2) gives an AEPE within a token's reach — the soft-argmax (β = 1e-4: an argmax here)
+/// lands on the centre of the key token holding the true target, at most p/2 per axis from it
+/// (token centres sit half a pixel before the sampled pixel centres), so p/√2 — while the same
+/// attention peaking on the token itself is zero flow, off by exactly each sample's true flow.
+#[test]
+fn attention_flow_is_scored_against_the_true_flow() {
+    use d2viz::app::state::attention::Derived;
+    use d2viz::dynamic::pair_analysis::{DynamicResult, ground_truth_predictions};
+    use d2viz::prediction::{CrossAttention, CrossAttnLayer};
+    use d2viz::tensor::HostTensor;
+    let gt = app_common::synthetic_gt_path();
+    let (fwd, rev, file) = ground_truth_predictions(&gt).unwrap();
+    let p = app_common::PATCH;
+    let (w, h) = (fwd.pts3d1.shape[2], fwd.pts3d1.shape[1]);
+    let (rows, cols) = (h / p, w / p);
+    let truth = &app_common::synthetic().1.gt.as_ref().expect("the synthetic pair has ground truth").flows[0];
+    // q·k = s·(t·p_j − |p_j|²/2) peaks at key cell p_j = t (d = 3, one head).
+    let attention = |follow: bool| {
+        let q: Vec<f32> = (0..rows * cols)
+            .flat_map(|i| {
+                let (r, c) = (i / cols, i % cols);
+                let f = truth.get(c * p + p / 2, r * p + p / 2);
+                let f = if follow && f[0].is_finite() && f[1].is_finite() { *f } else { [0.0, 0.0] };
+                let tc = (((c * p + p / 2) as f32 + f[0]) / p as f32).floor().clamp(0.0, (cols - 1) as f32);
+                let tr = (((r * p + p / 2) as f32 + f[1]) / p as f32).floor().clamp(0.0, (rows - 1) as f32);
+                [8.0 * tc, 8.0 * tr, 8.0]
+            })
+            .collect();
+        let k: Vec<f32> = (0..rows * cols)
+            .flat_map(|j| {
+                let (r, c) = ((j / cols) as f32, (j % cols) as f32);
+                [c, r, -(c * c + r * r) / 2.0]
+            })
+            .collect();
+        let (q, k) = (HostTensor::new(vec![rows * cols, 3], q).unwrap(), HostTensor::new(vec![rows * cols, 3], k).unwrap());
+        CrossAttention { heads: 1, layers: vec![CrossAttnLayer { q1: q.clone(), k2: k.clone(), q2: q, k1: k }] }
+    };
+    let scores = |follow: bool| {
+        let mut pred = fwd.clone();
+        pred.attention = Some(attention(follow));
+        let scene = d2viz::pair::PairModel::new(pred, d2viz::pair::RunInfo { source: "sphere_a".into(), ..Default::default() }, p).unwrap();
+        let result = DynamicResult::compute(&scene, Some(&rev), Some((gt.as_path(), &file)), &d2viz::dynamic::AnalyzeParams::default()).unwrap();
+        let mut s = AppState::default();
+        s.set_scene(std::sync::Arc::new(scene));
+        assert!(s.set_dynamic(std::sync::Arc::new(result)));
+        s.attention_maps_blocking(false, true);
+        let Derived::Ready(f) = s.attention_flow() else { panic!("the attention flow is ready after waiting") };
+        let (scores, samples) = f.scored.clone().expect("scored: the pair has ground truth").unwrap();
+        assert!(samples.len() > 20, "{} samples", samples.len());
+        let mean_flow = samples.iter().map(|s| ((s.target[0] - s.pixel[0] as f32) as f64).hypot((s.target[1] - s.pixel[1] as f32) as f64)).sum::<f64>() / samples.len() as f64;
+        (scores[scores.len() - 1].aepe, mean_flow)
+    };
+    let (matched, mean_flow) = scores(true);
+    let bound = p as f64 / 2f64.sqrt();
+    assert!(matched <= bound, "AEPE {matched:.2} px > {bound:.2}");
+    let (zero, _) = scores(false);
+    // f32 flows summed in f64: agreement to rounding.
+    assert!((zero - mean_flow).abs() <= 1e-4, "zero flow: AEPE {zero:.2} px, mean true flow {mean_flow:.2} px");
+    assert!(mean_flow > bound, "the truth moves more than a token's reach ({mean_flow:.2} px), so the two differ");
+}
