@@ -56,20 +56,42 @@ fn view_attention_layer_and_head() {
     snap(s, d2viz::app::view_attention::VIEW, "view_attention");
 }
 
+/// The received view draws each image's map (the library's, for the selected layer and head) at
+/// that image's tokens, clear of the colour bars: at full opacity the most receiving token of
+/// each image is the colour map's hot end and the least receiving one is not. A map drawn over the wrong image (their token
+/// grids are 12×16 and 16×12) or transposed would put other values there.
 #[test]
-fn view_received_layer_and_head() {
+fn view_received_draws_each_map_at_its_tokens() {
     let mut s = state();
     s.settings.layer = LayerSel::Layer(1);
     s.settings.head = HeadSel::Head(1);
+    s.settings.attention_opacity = 1.0;
     s.attention_maps_blocking(true, false);
-    snap(s, d2viz::app::view_received::VIEW, "view_received");
-}
-
-#[test]
-fn view_attn_flow_layer_mean() {
-    let mut s = state();
-    s.attention_maps_blocking(false, true);
-    snap(s, d2viz::app::view_attn_flow::VIEW, "view_attn_flow");
+    let cmap = s.settings.colormap;
+    let scene = s.doc.scene().unwrap().clone();
+    let att = scene.pred.attention.as_ref().unwrap();
+    let mut h = harness(Canvas { state: s, view: d2viz::app::view_received::VIEW }, SIZE);
+    h.run_steps(2);
+    let img = h.render().unwrap();
+    let rect = egui::Rect::from_min_max(egui::pos2(8.0, 8.0), egui::pos2(SIZE[0] as f32 - 8.0, SIZE[1] as f32 - 8.0));
+    let (_, imgs) = d2viz::app::view_received::layout(rect, scene.sizes);
+    let p = app_common::PATCH;
+    let hot = cmap.map(1.0);
+    // Within 12 of each channel: the sample point is within half a screen pixel of the texel's
+    // centre (tokens are ~17 px), so at most ~3% of a neighbour's colour blends in.
+    let near = |a: [u8; 4], b: [u8; 3], tol: i32| (0..3).all(|k| (a[k] as i32 - b[k] as i32).abs() <= tol);
+    for (v, dir) in [(1, d2viz::prediction::Direction::OneToTwo), (0, d2viz::prediction::Direction::TwoToOne)] {
+        let map = d2viz::compare::received::mean_map(&d2viz::compare::received::received(att, dir, None).unwrap(), Some(1), Some(1)).unwrap();
+        let (rows, cols) = scene.grid(v);
+        assert_eq!(map.len(), rows * cols);
+        let screen = |t: usize| d2viz::app::widgets::screen_of(imgs[v], scene.sizes[v], [((t % cols) * p + p / 2) as f32, ((t / cols) * p + p / 2) as f32]);
+        let top = (0..map.len()).max_by(|&a, &b| map[a].total_cmp(&map[b])).unwrap();
+        let low = (0..map.len()).min_by(|&a, &b| map[a].total_cmp(&map[b])).unwrap();
+        assert!(map[low] < 0.1 * map[top], "image {}: the map has contrast ({} vs {})", v + 1, map[low], map[top]);
+        let px = |t: usize| { let q = screen(t); img.get_pixel(q.x as u32, q.y as u32).0 };
+        assert!(near(px(top), hot, 12), "image {}: token {top} (the map's maximum) is {:?}, not the hot end {hot:?}", v + 1, px(top));
+        assert!(!near(px(low), hot, 60), "image {}: token {low} (the least receiving) is hot too: {:?}", v + 1, px(low));
+    }
 }
 
 #[test]

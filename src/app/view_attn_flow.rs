@@ -1,10 +1,8 @@
-//! Attention flow (ZeroCo, [`crate::compare::attn_flow`]): the dense flow of view 1 → view 2
-//! read off the decoder's cross-attention by a soft-argmax over the head mean of the scores, for
-//! the attention view's layer (or the layer mean), one vector per token, on the Middlebury colour
-//! wheel beside the pointmap flow of view 1 (which needs the reverse run) and the true flow when
-//! the pair has it. All wheels saturate at one magnitude so colours compare. With ground truth,
-//! AEPE and PCK@1/3/5 px of every layer and the mean at the diagnostics' query tokens, beside the
-//! pointmap flow's EPE at the same tokens. Computed on the runner ([`AppState::attention_flow`]).
+//! Attention flow (ZeroCo, [`crate::compare::attn_flow`]) of view 1 → view 2 for the selected
+//! layer (or the mean), on the colour wheel beside the pointmap flow (needs the reverse run) and
+//! the true flow, all at one saturation; with ground truth, AEPE and PCK@1/3/5 of every layer and
+//! the mean, and the pointmap flow's EPE, at the diagnostics' tokens. Computed on the runner
+//! ([`AppState::attention_flow`]).
 
 use egui::{Color32, ColorImage, Rect, Sense, pos2, vec2};
 

@@ -1,10 +1,7 @@
-//! Received attention (Easi3R's map, [`crate::compare::received`]): over each image, how much of
-//! the other image's queries attend to each of its tokens — the mean over all query tokens of
-//! their softmax rows — for the attention view's layer and head (or their means). Image 2's map
-//! comes from `dec_blocks` (queries in image 1), image 1's from `dec_blocks2` when the pass kept
-//! it. A map sums to one over its tokens (uniform: 1/N); each has its colour bar, 0 … its maximum.
-//! Computed on the runner from the kept q/k, every layer and head at once
-//! ([`AppState::received_maps`]), so the selectors only pick a map.
+//! Received attention ([`crate::compare::received`]): over each image, the mean over the other
+//! image's queries of their softmax rows, for the selected layer and head (or their means); image
+//! 2's from `dec_blocks`, image 1's from `dec_blocks2` when kept. Each map sums to one (uniform:
+//! 1/N) and has its colour bar, 0 … max. On the runner ([`AppState::received_maps`]).
 
 use egui::{Color32, Rect, Sense, pos2};
 
@@ -19,6 +16,18 @@ pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "received"
 
 const HEADER_H: f32 = 18.0;
 const FULL_UV: Rect = Rect { min: pos2(0.0, 0.0), max: pos2(1.0, 1.0) };
+
+/// Room under the images for their colour bars, so no bar hides a token.
+const LEGEND_H: f32 = 44.0;
+
+/// The two halves below the caption (each with its colour bar under it) and the images fitted
+/// into them above the bars.
+pub fn layout(rect: Rect, sizes: [(usize, usize); 2]) -> ([Rect; 2], [Rect; 2]) {
+    let body = Rect::from_min_max(pos2(rect.min.x, rect.min.y + HEADER_H), rect.max);
+    let (halves, _) = widgets::pair_layout(body, sizes, &View2d::default());
+    let imgs = std::array::from_fn(|v| widgets::image_rect(Rect::from_min_max(halves[v].min, pos2(halves[v].max.x, halves[v].max.y - LEGEND_H)), sizes[v], &View2d::default()));
+    (halves, imgs)
+}
 
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {
@@ -50,8 +59,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let text = ui.visuals().text_color();
     let caption = format!("attention received from all of the other image (mean softmax row) · {}", super::view_attention::layer_head_label(state));
     ui.painter().text(rect.min, egui::Align2::LEFT_TOP, caption, egui::FontId::proportional(12.0), text);
-    let body = Rect::from_min_max(pos2(rect.min.x, rect.min.y + HEADER_H), rect.max);
-    let (areas, imgs) = widgets::pair_layout(body, scene.sizes, &View2d::default());
+    let (areas, imgs) = layout(rect, scene.sizes);
     let ctx = ui.ctx().clone();
     // `maps[0]` lies over image 2 (its keys), `maps[1]` over image 1.
     for (v, (area, img)) in areas.into_iter().zip(imgs).enumerate() {
@@ -75,7 +83,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         let key = (scene.id, v, s.layer, s.head, s.colormap, (s.attention_opacity * 255.0) as u8);
         let tex = state.textures.get(&ctx, &format!("received{v}"), key, || widgets::heatmap_image(&map, scene.grid(v), s.colormap, s.attention_opacity));
         painter.image(tex, img, FULL_UV, Color32::WHITE);
-        widgets::legend_overlay(&painter, img, s.colormap, (0.0, max), &format!("received (uniform {})", widgets::fmt_value(1.0 / map.len().max(1) as f32)));
+        widgets::legend_overlay(&painter, area, s.colormap, (0.0, max), &format!("received (uniform {})", widgets::fmt_value(1.0 / map.len().max(1) as f32)));
         let resp = ui.interact(img, ui.scope_id().with(("received", v)), Sense::hover());
         if let Some(pos) = resp.hover_pos()
             && let Some((x, y)) = widgets::pixel_at(img, scene.sizes[v], pos)

@@ -1,10 +1,8 @@
-//! What the attention-map views derive from the kept q/k, on the runner: the received
-//! attention of both directions ([`crate::compare::received`], every layer and head at once, so
-//! changing the layer or head only picks another map) and ZeroCo's attention flow of view 1 →
-//! view 2 ([`crate::compare::attn_flow`], every layer and the layer mean) with its scores against
-//! the ground-truth flow. Each is a [`Memo`] keyed by the scene (and the ground truth) it is for:
-//! one pass over the q/k is cheap for the bundled tiny checkpoint but seconds for ViT-L at 512,
-//! too long for the UI thread. Swapped with B's side in compare mode (`state::compare`).
+//! What the attention views derive from the kept q/k, on the runner: the received attention of
+//! both directions (every layer and head, so the selectors only pick a map) and ZeroCo's flow of
+//! view 1 → view 2 (every layer and the mean) scored against the true flow. [`Memo`]s keyed by
+//! the scene (and the truth): cheap for the bundled tiny checkpoint, seconds for ViT-L at 512.
+//! Swapped with B's side in compare mode.
 
 use std::sync::Arc;
 
