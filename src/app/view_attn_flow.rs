@@ -7,7 +7,7 @@
 use egui::{Color32, ColorImage, Rect, Sense, pos2, vec2};
 
 use super::state::AppState;
-use super::state::attention::{AttnFlow, Derived};
+use super::state::attention::AttnFlow;
 use super::widgets::{self, View2d};
 use crate::compare::attn_flow::{FlowScore, PCK_PX};
 use crate::compare::attn_stats::QuerySample;
@@ -51,17 +51,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         widgets::placeholder(ui, "No reconstruction yet.");
         return;
     };
-    let af = match state.attention_flow() {
-        Derived::Ready(f) => f,
-        Derived::Computing => {
-            widgets::placeholder(ui, "computing the attention flow…");
-            return;
-        }
-        Derived::Unavailable(why) => {
-            widgets::placeholder(ui, &format!("No attention flow: {why}."));
-            return;
-        }
-    };
+    let Some(af) = state.attention_flow().ready_or_placeholder(ui, "attention flow") else { return };
     let layers = af.flow.shape[0] - 1;
     let entry = match state.settings.layer {
         LayerSel::Layer(l) if l < layers => l,

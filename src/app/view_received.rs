@@ -6,7 +6,6 @@
 use egui::{Color32, Rect, Sense, pos2};
 
 use super::state::AppState;
-use super::state::attention::Derived;
 use super::widgets::{self, View2d};
 use crate::compare::received::mean_map;
 use crate::pair::query::{HeadSel, LayerSel};
@@ -34,17 +33,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         widgets::placeholder(ui, "No reconstruction yet.");
         return;
     };
-    let maps = match state.received_maps() {
-        Derived::Ready(m) => m,
-        Derived::Computing => {
-            widgets::placeholder(ui, "computing the received attention…");
-            return;
-        }
-        Derived::Unavailable(why) => {
-            widgets::placeholder(ui, &format!("No received attention: {why}."));
-            return;
-        }
-    };
+    let Some(maps) = state.received_maps().ready_or_placeholder(ui, "received attention") else { return };
     let s = state.settings.clone();
     let layer = match s.layer {
         LayerSel::Layer(l) => Some(l),

@@ -22,6 +22,23 @@ pub enum Derived<T> {
     Unavailable(String),
 }
 
+impl<T> Derived<T> {
+    /// The result, or a placeholder in `ui` saying that `what` is being computed or why it is not there.
+    pub fn ready_or_placeholder(self, ui: &mut egui::Ui, what: &str) -> Option<Arc<T>> {
+        match self {
+            Derived::Ready(v) => Some(v),
+            Derived::Computing => {
+                crate::app::widgets::placeholder(ui, &format!("computing the {what}…"));
+                None
+            }
+            Derived::Unavailable(why) => {
+                crate::app::widgets::placeholder(ui, &format!("No {what}: {why}."));
+                None
+            }
+        }
+    }
+}
+
 /// `[layers, heads, keys]` received maps: `[0]` over image 2's tokens (queries in image 1,
 /// `dec_blocks`), `[1]` over image 1's (queries in image 2) when the pass kept that branch.
 pub type Received = [Option<HostTensor>; 2];
