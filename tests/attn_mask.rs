@@ -5,7 +5,9 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
+
+use common::{random, repo};
 use std::process::Command;
 
 use d2viz::backend::Backend;
@@ -17,25 +19,6 @@ use d2viz::prediction::ViewInput;
 use d2viz::tensor::HostTensor;
 
 const U: f64 = 1.0 / (1u64 << 24) as f64;
-
-fn repo(p: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
-}
-
-/// Deterministic values in [lo, hi).
-fn random(shape: &[usize], seed: u64, lo: f32, hi: f32) -> HostTensor {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let n: usize = shape.iter().product();
-    let data = (0..n)
-        .map(|_| {
-            s ^= s >> 12;
-            s ^= s << 25;
-            s ^= s >> 27;
-            lo + (hi - lo) * ((s.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 40) as f32 / (1u64 << 24) as f32)
-        })
-        .collect();
-    HostTensor::new(shape.to_vec(), data).unwrap()
-}
 
 /// The attention of every query over the `kept` keys only, by plain loops in f64.
 fn direct(q: &HostTensor, k: &HostTensor, v: &HostTensor, heads: usize, kept: &[usize]) -> Vec<f64> {

@@ -17,6 +17,9 @@ use d2viz::backend::gpu::{GpuBackend, GpuOptions, KernelStyle};
 use d2viz::backend::{Act, Backend};
 use d2viz::tensor::HostTensor;
 
+mod common;
+use common::random;
+
 const U: f32 = 1.0 / (1 << 24) as f32;
 
 fn gpu(style: KernelStyle) -> &'static GpuBackend {
@@ -33,22 +36,6 @@ fn gpu(style: KernelStyle) -> &'static GpuBackend {
 }
 
 const STYLES: [KernelStyle; 2] = [KernelStyle::Register, KernelStyle::Tiled];
-
-/// Deterministic uniform values in [lo, hi) (xorshift64*).
-fn random(shape: &[usize], seed: u64, lo: f32, hi: f32) -> HostTensor {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let n: usize = shape.iter().product();
-    let data = (0..n)
-        .map(|_| {
-            s ^= s >> 12;
-            s ^= s << 25;
-            s ^= s >> 27;
-            let r = (s.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 40) as f32 / (1u64 << 24) as f32;
-            lo + (hi - lo) * r
-        })
-        .collect();
-    HostTensor { shape: shape.to_vec(), data }
-}
 
 fn abs(t: &HostTensor) -> HostTensor {
     HostTensor { shape: t.shape.clone(), data: t.data.iter().map(|v| v.abs()).collect() }

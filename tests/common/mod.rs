@@ -73,3 +73,19 @@ pub fn assert_close(name: &str, ours: &[f32], reference: &[f32], atol: f32, rtol
         );
     }
 }
+
+/// Deterministic uniform values in [lo, hi) (xorshift64*).
+pub fn random(shape: &[usize], seed: u64, lo: f32, hi: f32) -> d2viz::tensor::HostTensor {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let n: usize = shape.iter().product();
+    let data = (0..n)
+        .map(|_| {
+            s ^= s >> 12;
+            s ^= s << 25;
+            s ^= s >> 27;
+            let r = (s.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 40) as f32 / (1u64 << 24) as f32;
+            lo + (hi - lo) * r
+        })
+        .collect();
+    d2viz::tensor::HostTensor { shape: shape.to_vec(), data }
+}
