@@ -219,7 +219,7 @@ fn wait_for_analysis(h: &mut egui_kittest::Harness<'static, Session>) {
         if h.state().state.doc.dynamic().is_some() && !h.state().session.busy() {
             break;
         }
-        h.state().session.worker.wait_idle();
+        h.state().session.ctl.wait_idle();
         h.state_mut().state.analysis.wait();
         h.step();
     }
@@ -244,9 +244,9 @@ fn moving_the_tau_slider_rethresholds_the_masks_without_new_work() {
         let s = h.state();
         let d = s.state.doc.dynamic().unwrap();
         assert_eq!((d.masks.tau, d.masks.t), (3.0, 1.0));
-        (s.session.worker.jobs(), d.result.clone())
+        (s.session.ctl.jobs(), d.result.clone())
     };
-    let derived = h.state().state.runner.started();
+    let derived = h.state().state.lane.started();
     let before = h.state().state.doc.dynamic().unwrap().masks.dyn2.count();
 
     // Drag along the slider's rail from 0.3 to 0.75 of its width: τ ≈ 28 px on its logarithmic
@@ -285,9 +285,9 @@ fn moving_the_tau_slider_rethresholds_the_masks_without_new_work() {
     // Nothing was re-run: no worker job, the same analysis (geometry) object, no network.
     let s = h.state();
     let d = s.state.doc.dynamic().unwrap();
-    assert_eq!(s.session.worker.jobs(), jobs);
-    assert_eq!(s.session.worker.network_runs(), 0);
-    assert_eq!(s.state.runner.started(), derived, "no analysis or other derived work either");
+    assert_eq!(s.session.ctl.jobs(), jobs);
+    assert_eq!(s.session.ctl.network_runs(), 0);
+    assert_eq!(s.state.lane.started(), derived, "no analysis or other derived work either");
     assert!(std::sync::Arc::ptr_eq(&d.result, &result));
 }
 
@@ -314,7 +314,7 @@ fn a_run_keeps_the_previous_result_then_analyses_both_orders() {
     let s = h.state();
     assert!(std::sync::Arc::ptr_eq(s.state.doc.scene().unwrap(), &first) && s.state.doc.dynamic().is_some(), "the previous result is kept");
 
-    h.state().session.worker.wait_idle();
+    h.state().session.ctl.wait_idle();
     h.step();
     assert!(!std::sync::Arc::ptr_eq(h.state().state.doc.scene().unwrap(), &first), "the new scene: {:?}", h.state().session.messages);
     wait_for_analysis(&mut h);
@@ -324,10 +324,10 @@ fn a_run_keeps_the_previous_result_then_analyses_both_orders() {
     assert_eq!(d.result.scene, s.state.doc.scene().unwrap().id);
     assert!(d.result.both_orders && d.masks.dyn1.is_some() && d.masks.occ2.is_some());
     assert!(d.gt().is_some(), "the ground truth beside image1/image2");
-    assert_eq!(s.session.worker.network_runs(), 2, "forward and reverse");
+    assert_eq!(s.session.ctl.network_runs(), 2, "forward and reverse");
     // The worker: open, run (with its load), reverse run; the runner: one analysis per scene.
-    assert_eq!(s.session.worker.jobs(), 3);
-    assert_eq!(s.state.runner.started(), 2);
+    assert_eq!(s.session.ctl.jobs(), 3);
+    assert_eq!(s.state.lane.started(), 2);
 }
 
 // ---- The session protocol with a scripted network (app_common::fake) ----
@@ -337,7 +337,7 @@ use d2viz::app::dialogs::{DialogFuture, DialogRequest, Dialogs, Purpose};
 use d2viz::app::session::Session as AppSession;
 use d2viz::app::shell::D2vizApp;
 use d2viz::app::side_panel::{checkpoint_label, next_run_label};
-use d2viz::app::worker::Worker;
+use d2viz::app::controller::Controller;
 use d2viz::engine::BackendChoice;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
@@ -374,9 +374,14 @@ impl FakeDialogs {
 }
 
 fn scripted_session(dialogs: Dialogs) -> (AppSession, Script) {
+    scripted_session_on(dialogs, d2viz::app::lane::DerivedLane::default())
+}
+
+/// [`scripted_session`] with its derived work (sorting files, exports) on `lane`.
+fn scripted_session_on(dialogs: Dialogs, lane: d2viz::app::lane::DerivedLane) -> (AppSession, Script) {
     let script = Script::default();
-    let worker = Worker::with_loader(FakeLoader(script.clone()), || {});
-    (AppSession::with_parts(&Default::default(), None, worker, dialogs), script)
+    let ctl = Controller::with_parts(FakeLoader(script.clone()), lane, || {});
+    (AppSession::with_parts(&Default::default(), None, ctl, dialogs), script)
 }
 
 /// The side panel alone, with the state's analysis off (these tests are about the session).
@@ -395,7 +400,7 @@ fn panel_harness(session: AppSession) -> egui_kittest::Harness<'static, Session>
 }
 
 fn settle(h: &mut egui_kittest::Harness<'static, Session>) {
-    h.state().session.worker.wait_idle();
+    h.state().session.ctl.wait_idle();
     h.run_steps(2);
 }
 
@@ -522,10 +527,9 @@ fn a_missing_dialog_service_is_reported() {
 #[test]
 fn shortcuts_open_without_blocking_run_with_the_chosen_backend_and_fit() {
     let fake_dialogs = FakeDialogs::default();
-    let (session, script) = scripted_session(fake_dialogs.dialogs());
-    let mut state = AppState { settings: Settings { dynamic: false, ..Settings::default() }, ..AppState::default() };
     // Sorting the picked files runs at once: the frames below see its result.
-    state.runner = d2viz::app::runner::Runner::inline();
+    let (session, script) = scripted_session_on(fake_dialogs.dialogs(), d2viz::app::lane::DerivedLane::inline(None));
+    let state = AppState { settings: Settings { dynamic: false, ..Settings::default() }, lane: session.ctl.lane().clone(), ..AppState::default() };
     let mut h = egui_kittest::Harness::builder()
         .with_size(egui::vec2(1200.0, 800.0))
         .build_ui_state(|ui, app: &mut D2vizApp| app.frame(ui), D2vizApp::from_parts(state, session));
@@ -544,7 +548,7 @@ fn shortcuts_open_without_blocking_run_with_the_chosen_backend_and_fit() {
     *fake_dialogs.answer.lock().unwrap() = Some(Some(picked));
     h.run_steps(1);
     assert!(!h.state().session.dialogs.is_open());
-    h.state().session.worker.wait_idle();
+    h.state().session.ctl.wait_idle();
     h.run_steps(2);
     let app = h.state();
     assert_eq!(app.session.model.as_deref(), Some("models/good.pth"));
@@ -566,7 +570,7 @@ fn shortcuts_open_without_blocking_run_with_the_chosen_backend_and_fit() {
     h.state_mut().session.backend = BackendChoice::Gpu;
     h.key_press_modifiers(egui::Modifiers::COMMAND, egui::Key::R);
     h.run_steps(1);
-    h.state().session.worker.wait_idle();
+    h.state().session.ctl.wait_idle();
     h.run_steps(1);
     assert_eq!(script.events()[2], Event::Load("models/good.pth".into(), BackendChoice::Gpu));
     assert_eq!(h.state().session.engine.as_ref().unwrap().backend, BackendChoice::Gpu);

@@ -21,7 +21,7 @@ use d2viz::pair::{RunInfo, PairModel};
 use d2viz::app::session::Session;
 use d2viz::app::shell::D2vizApp;
 use d2viz::app::state::{AppState, Settings};
-use d2viz::app::worker::Worker;
+use d2viz::app::controller::Controller;
 use egui::{Pos2, pos2, vec2};
 use egui_kittest::Harness;
 use egui_kittest::kittest::Queryable;
@@ -44,7 +44,7 @@ fn no_dialogs() -> Dialogs {
 fn empty_app() -> D2vizApp {
     let script = Script::default();
     script.set_choice_note(CPU_ONLY_NOTE);
-    let worker = Worker::with_loader(FakeLoader(script), || {});
+    let worker = Controller::with_loader(FakeLoader(script), || {});
     let session = Session::with_parts(&Default::default(), Some(ADAPTER.into()), worker, no_dialogs());
     // The analysis off: these tests are about the window, not the dynamic views.
     let state = AppState { settings: Settings { dynamic: false, ..Settings::default() }, ..AppState::default() };
@@ -59,7 +59,7 @@ fn app(sequence: bool) -> D2vizApp {
     let (state, session) = (&mut app.state, &mut app.session);
     session.set_model(LONG_CHECKPOINT.into());
     session.set_images("pair/land.png".into(), "pair/port.png".into());
-    session.worker.wait_idle();
+    session.ctl.wait_idle();
     session.poll(state);
     assert_eq!(session.engine.as_ref().map(|e| e.choice_note.as_deref()), Some(Some(CPU_ONLY_NOTE)));
     // The scripted network's result stays on show: its flat black pair keeps the goldens small

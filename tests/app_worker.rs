@@ -1,4 +1,4 @@
-//! The network worker's protocol and the background runner, driven step by step: a scripted
+//! The controller's network lane protocol and its derived lane, driven step by step: a scripted
 //! network whose loads and runs the tests hold and release (`app_common::fake`), replies
 //! received in order, no sleeps. Also what a file is, from its header alone.
 
@@ -10,9 +10,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use app_common::fake::{Event, FakeLoader, Script};
-use d2viz::app::runner::{CancelToken, Runner, Slot};
+use d2viz::app::controller::{CancelToken, DerivedLane, Slot};
 use d2viz::sniff::{FileKind, classify, safetensors_names};
-use d2viz::app::worker::{Job, Outcome, Reply, Worker};
+use d2viz::app::controller::{Controller, EventKind, Job, Outcome, Reply};
 use d2viz::pair::ModelKey;
 use d2viz::engine::BackendChoice;
 
@@ -34,13 +34,15 @@ fn run(spec: &str, backend: BackendChoice, pair: &str) -> Job {
     Job::Run { model: key(spec, backend), images: [PathBuf::from(format!("{pair}/a.png")), PathBuf::from(format!("{pair}/b.png"))] }
 }
 
-fn recv(w: &Worker) -> Reply {
+fn recv(w: &Controller) -> Reply {
     w.recv().expect("the worker ended")
 }
 
 fn outcome_name(o: &Outcome) -> String {
     match o {
-        Outcome::Scene(_) => "scene".into(),
+        Outcome::Scene(..) => "scene".into(),
+        Outcome::Sorted(_) => "sorted".into(),
+        Outcome::Exported(_) => "exported".into(),
         Outcome::Sequence(_) => "sequence".into(),
         Outcome::PairScene { .. } => "pair scene".into(),
         Outcome::Reverse { .. } => "reverse".into(),
@@ -50,9 +52,9 @@ fn outcome_name(o: &Outcome) -> String {
     }
 }
 
-fn fake() -> (Worker, Script) {
+fn fake() -> (Controller, Script) {
     let script = Script::default();
-    (Worker::with_loader(FakeLoader(script.clone()), || {}), script)
+    (Controller::with_loader(FakeLoader(script.clone()), || {}), script)
 }
 
 /// Before: after a failed load the queued run used the previous engine while the panel named
@@ -65,7 +67,7 @@ fn a_failed_load_clears_the_engine_and_no_run_uses_the_old_one() {
     assert_eq!((r.job, outcome_name(&r.outcome)), (id, "scene".to_string()));
     let e = w.engine().expect("loaded");
     assert_eq!((e.spec.as_str(), e.backend), ("good.pth", BackendChoice::Cpu));
-    if let Outcome::Scene(s) = &r.outcome {
+    if let Outcome::Scene(s, _) = &r.outcome {
         let inputs = s.info.inputs.as_ref().unwrap();
         assert_eq!(inputs.model, key("good.pth", BackendChoice::Cpu), "the result names the key it was made with");
     }
@@ -105,7 +107,11 @@ fn a_cancel_during_a_load_is_honoured() {
     script.hold_loads(true);
     let id = w.submit(run("good.pth", BackendChoice::Cpu, "p"));
     script.wait_events(1);
-    assert!(w.progress().is_some_and(|p| p.stage.contains("loading good.pth")), "{:?}", w.progress());
+    let progress = match w.next_event().map(|e| e.kind) {
+        Some(EventKind::Progress(p)) => p.stage,
+        _ => "no progress event".into(),
+    };
+    assert!(progress.contains("loading good.pth"), "{progress}");
     w.cancel();
     script.release_load();
     let r = recv(&w);
@@ -140,7 +146,7 @@ fn one_slot_latest_wins_and_the_same_run_coalesces() {
     assert_eq!(w.network_runs(), 2, "a and c, never b");
     let runs: Vec<Event> = script.events().into_iter().filter(|e| matches!(e, Event::Run(_))).collect();
     assert_eq!(runs, [Event::Run([PathBuf::from("a/a.png"), PathBuf::from("a/b.png")]), Event::Run([PathBuf::from("c/a.png"), PathBuf::from("c/b.png")])]);
-    assert!(w.try_recv().is_none(), "one reply per job");
+    assert!(w.try_event().is_none(), "one outcome per job, nothing after it");
 }
 
 /// The reverse run swaps the images and loads the key's engine when another is loaded.
@@ -166,7 +172,7 @@ fn garbage_files_are_errors_and_the_worker_goes_on() {
     std::fs::write(&junk, b"definitely not a safetensors file").unwrap();
     assert!(classify(&junk).is_err());
 
-    let w = Worker::spawn(|| {});
+    let w = Controller::spawn(|| {});
     w.submit(Job::OpenPrediction(junk.clone()));
     let Outcome::Failed { what, error } = recv(&w).outcome else { panic!("expected an error") };
     assert!(what.contains("junk.safetensors") && !error.is_empty(), "{what}: {error}");
@@ -179,7 +185,7 @@ fn garbage_files_are_errors_and_the_worker_goes_on() {
     // Still usable: a real prediction file opens.
     let fixture = fixture_t_a();
     w.submit(Job::OpenPrediction(fixture));
-    let Outcome::Scene(s) = recv(&w).outcome else { panic!("expected a scene") };
+    let Outcome::Scene(s, _) = recv(&w).outcome else { panic!("expected a scene") };
     assert_eq!(s.sizes, [(512, 384), (512, 384)]);
     // The fixture has attention rows for 32 query tokens: the query snaps to one of them.
     let rows = &s.pred.attn_rows[&d2viz::prediction::Direction::OneToTwo];
@@ -264,14 +270,14 @@ fn files_are_told_apart_from_their_header_alone() {
 /// through its token) and the last; the ones between never start. Another slot is untouched.
 #[test]
 fn the_runner_keeps_one_job_per_slot_and_the_latest_wins() {
-    let runner = Runner::default();
+    let lane = DerivedLane::default();
     let (gate_tx, gate_rx) = std::sync::mpsc::channel::<()>();
     let (started_tx, started_rx) = std::sync::mpsc::channel::<&'static str>();
     let (done_tx, done_rx) = std::sync::mpsc::channel::<(&'static str, bool)>();
     let slot = Slot::new("test");
     {
         let (s, d) = (started_tx.clone(), done_tx.clone());
-        runner.submit(slot, CancelToken::new(), move |c| {
+        lane.submit(slot, CancelToken::new(), move |c| {
             s.send("first").unwrap();
             gate_rx.recv().unwrap();
             d.send(("first", c.is_cancelled())).unwrap();
@@ -280,17 +286,17 @@ fn the_runner_keeps_one_job_per_slot_and_the_latest_wins() {
     assert_eq!(started_rx.recv().unwrap(), "first");
     for name in ["second", "third", "last"] {
         let (s, d) = (started_tx.clone(), done_tx.clone());
-        runner.submit(slot, CancelToken::new(), move |c| {
+        lane.submit(slot, CancelToken::new(), move |c| {
             s.send(name).unwrap();
             d.send((name, c.is_cancelled())).unwrap();
         });
     }
     let d = done_tx.clone();
-    runner.submit(Slot::new("other"), CancelToken::new(), move |c| d.send(("other", c.is_cancelled())).unwrap());
+    lane.submit(Slot::new("other"), CancelToken::new(), move |c| d.send(("other", c.is_cancelled())).unwrap());
     gate_tx.send(()).unwrap();
     let done: Vec<_> = (0..3).map(|_| done_rx.recv().unwrap()).collect();
     assert_eq!(done, [("first", true), ("last", false), ("other", false)]);
-    assert_eq!(runner.started(), 3);
+    assert_eq!(lane.started(), 3);
     drop(started_tx);
     assert_eq!(started_rx.try_iter().collect::<Vec<_>>(), ["last"], "second and third never started");
 }
@@ -302,16 +308,47 @@ fn the_runner_keeps_one_job_per_slot_and_the_latest_wins() {
 fn thirty_slider_frames_make_one_correspondence_computation() {
     let mut st = d2viz::app::state::AppState::with_scene(app_common::small_scene(), Default::default());
     st.refresh_matches_blocking();
-    let before = st.runner.started();
-    st.runner.pause();
+    let before = st.lane.started();
+    st.lane.pause();
     for frame in 0..30 {
         st.settings.conf_threshold = 1.5 + frame as f32 * 0.05;
         st.refresh_matches();
     }
-    st.runner.resume();
+    st.lane.resume();
     st.matches.wait();
-    assert_eq!(st.runner.started() - before, 1);
+    assert_eq!(st.lane.started() - before, 1);
     let set = st.matches.value().unwrap();
     assert_eq!(set.key.threshold, 1.5 + 29.0 * 0.05);
     assert_eq!(Some(&set.key), st.matches.key());
+}
+
+/// `--threads N` caps the app's derived work too: every job of the derived lane — a state
+/// memo's (correspondences, analyses, attention maps and statistics all request through
+/// `Memo::request`), the session's (sorting files, exports) — runs
+/// inside the lane's pool of N workers, threaded or inline. The pool is one thread larger than
+/// rayon's global one, so work that ran on the global pool (or outside any pool) would see
+/// another count or no worker index.
+#[test]
+fn the_derived_lane_runs_its_jobs_on_the_pool_of_threads() {
+    let threads = rayon::current_num_threads() + 1;
+    let probe = || (rayon::current_num_threads(), rayon::current_thread_index().is_some());
+    for lane in [DerivedLane::with_threads(Some(threads)), DerivedLane::inline(Some(threads))] {
+        // A state memo's job, on the path the analysis and the attention statistics take.
+        let mut memo = d2viz::app::lane::Memo::new("probe");
+        memo.request(&lane, 0, move |_| Some(probe()));
+        memo.wait();
+        assert_eq!(**memo.value().expect("the probe ran"), (threads, true), "inline: {}", lane.is_inline());
+    }
+    // The session's jobs: the controller made with `--threads` puts its derived lane on them.
+    let cpu = d2viz::backend::cpu::CpuOptions { threads: Some(threads), ..Default::default() };
+    let ctl = Controller::with_cpu(cpu, || {});
+    let seen = Arc::new(std::sync::Mutex::new(None));
+    let s = seen.clone();
+    let job = ctl.derive("probe", move |_| {
+        *s.lock().unwrap() = Some(probe());
+        Outcome::Exported(Ok(String::new()))
+    });
+    let r = recv(&ctl);
+    assert_eq!((r.job, outcome_name(&r.outcome)), (job, "exported".to_string()));
+    assert_eq!(*seen.lock().unwrap(), Some((threads, true)));
 }

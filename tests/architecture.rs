@@ -1,6 +1,7 @@
 //! The rooms of the crate stay apart (issue 17, ARCHITECTURE.md): no module outside `src/app/`
-//! imports the app, and the app's own modules import each other without a cycle (the table of
-//! views imports every view; no view, nor the state they share, imports it back).
+//! imports the app, the app's own modules import each other without a cycle (the table of
+//! views imports every view; no view, nor the state they share, imports it back), and the
+//! library's pair model and comparison import one way (`compare` → `pair`).
 //!
 //! The import graph is read from the sources: every `crate::…`, `super::…`, `self::…` path and
 //! every path through a child module a file declares, `use` groups (`super::{a, b::c}`) expanded,
@@ -307,13 +308,22 @@ fn find_cycle(graph: &BTreeMap<String, BTreeSet<String>>) -> Option<Vec<String>>
 /// The app's import graph between its rooms: `app::state::compare` is the state's; an item of
 /// `app/mod.rs` itself is the node `app`.
 fn app_graph(graph: &BTreeMap<Vec<String>, BTreeSet<Vec<String>>>) -> BTreeMap<String, BTreeSet<String>> {
-    let room = |m: &[String]| -> Option<String> {
-        match m {
-            [a] if a == "app" => Some("app".into()),
-            [a, r, ..] if a == "app" => Some(r.clone()),
-            _ => None,
-        }
-    };
+    rooms_graph(graph, |m| match m {
+        [a] if a == "app" => Some("app".into()),
+        [a, r, ..] if a == "app" => Some(r.clone()),
+        _ => None,
+    })
+}
+
+/// The import graph between the library's top modules named in `rooms` (`pair::query` is
+/// `pair`'s).
+fn library_graph(graph: &BTreeMap<Vec<String>, BTreeSet<Vec<String>>>, rooms: &[&str]) -> BTreeMap<String, BTreeSet<String>> {
+    rooms_graph(graph, |m| m.first().filter(|r| rooms.contains(&r.as_str())).cloned())
+}
+
+/// `graph` between rooms, each module in the room `room` names (or in none); one room importing
+/// another is one arrow.
+fn rooms_graph(graph: &BTreeMap<Vec<String>, BTreeSet<Vec<String>>>, room: impl Fn(&[String]) -> Option<String>) -> BTreeMap<String, BTreeSet<String>> {
     let mut out: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
     for (m, targets) in graph {
         let Some(from) = room(m) else { continue };
@@ -344,6 +354,16 @@ fn the_app_has_no_import_cycle() {
     let app = app_graph(&crate_graph());
     assert!(app.get("views").is_some_and(|v| v.contains("view_3d")), "the table of views imports the views: {:?}", app.get("views"));
     assert_eq!(find_cycle(&app), None, "an import cycle in app/ (break it: move the shared item down a layer)");
+}
+
+/// The displayed pair is below the comparison: `compare` (model B, diffs, attention statistics)
+/// reads `pair::PairModel`, and `pair` never reaches back (B's result travels beside A's scene
+/// in the app's document, not inside the pair model).
+#[test]
+fn the_pair_model_and_the_comparison_import_one_way() {
+    let lib = library_graph(&crate_graph(), &["pair", "compare"]);
+    assert!(lib.get("compare").is_some_and(|t| t.contains("pair")), "compare reads the pair model: {lib:?}");
+    assert_eq!(find_cycle(&lib), None, "an import cycle between pair/ and compare/ (move the shared item into the lower one)");
 }
 
 /// The reader itself, on sources with every form of path it must see and the forms it must not.

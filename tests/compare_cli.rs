@@ -7,7 +7,7 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use d2viz::app::worker::{Job, Outcome, Worker};
+use d2viz::app::controller::{Job, Outcome, Controller};
 use d2viz::pair::ModelKey;
 use d2viz::engine::BackendChoice;
 use egui_kittest::kittest::Queryable;
@@ -198,11 +198,11 @@ fn key(spec: &str, size: Option<usize>) -> ModelKey {
 
 #[test]
 fn the_worker_runs_b_on_a_s_inputs_and_a_failed_b_keeps_a() {
-    let w = Worker::spawn(|| {});
+    let w = Controller::spawn(|| {});
     let images = [repo(IMG1), repo(IMG2)];
     w.submit(Job::Compare { model: key(MODEL_T, Some(224)), model_b: key(MODEL_L, None), images: images.clone(), reverse_b: true });
-    let Outcome::Scene(a) = w.recv().unwrap().outcome else { panic!("expected a scene") };
-    let b = a.model_b.as_ref().expect("B ran").as_ref().expect("B succeeded");
+    let Outcome::Scene(a, a_b) = w.recv().unwrap().outcome else { panic!("expected a scene") };
+    let b = a_b.as_ref().expect("B ran").as_ref().expect("B succeeded");
     assert_eq!(b.scene.sizes, a.sizes, "B saw A's inputs");
     assert_eq!(b.scene.pred.view1.img.data, a.pred.view1.img.data);
     assert!(b.scene.reverse.is_some(), "B's reverse order for its analysis");
@@ -212,8 +212,8 @@ fn the_worker_runs_b_on_a_s_inputs_and_a_failed_b_keeps_a() {
 
     // B that does not load: A's result still comes, with B's error in it.
     w.submit(Job::Compare { model: key(MODEL_T, Some(224)), model_b: key("no/such.pth", None), images: images.clone(), reverse_b: false });
-    let Outcome::Scene(a2) = w.recv().unwrap().outcome else { panic!("expected A's scene") };
-    let err = a2.model_b.as_ref().unwrap().as_ref().err().expect("B failed");
+    let Outcome::Scene(a2, a2_b) = w.recv().unwrap().outcome else { panic!("expected A's scene") };
+    let err = a2_b.as_ref().unwrap().as_ref().err().expect("B failed");
     assert!(err.contains("no/such.pth"), "{err}");
     assert_eq!(a2.pred.pts3d1.data, a.pred.pts3d1.data, "A is unchanged");
     assert!(w.engine_b().is_none());
@@ -221,12 +221,12 @@ fn the_worker_runs_b_on_a_s_inputs_and_a_failed_b_keeps_a() {
     // B = A's checkpoint: A's engine serves (no second load); a plain run has no B.
     let loads = w.loads();
     w.submit(Job::Compare { model: key(MODEL_T, Some(224)), model_b: key(MODEL_T, None), images: images.clone(), reverse_b: false });
-    let Outcome::Scene(a3) = w.recv().unwrap().outcome else { panic!("expected a scene") };
-    assert!(a3.model_b.as_ref().unwrap().is_ok());
+    let Outcome::Scene(_, a3_b) = w.recv().unwrap().outcome else { panic!("expected a scene") };
+    assert!(a3_b.as_ref().unwrap().is_ok());
     assert_eq!(w.loads(), loads, "no load for B = A");
     w.submit(Job::Run { model: key(MODEL_T, Some(224)), images });
-    let Outcome::Scene(a4) = w.recv().unwrap().outcome else { panic!("expected a scene") };
-    assert!(a4.model_b.is_none());
+    let Outcome::Scene(_, a4_b) = w.recv().unwrap().outcome else { panic!("expected a scene") };
+    assert!(a4_b.is_none());
 }
 
 /// The side panel and the compare view of a real session (worker thread and all).
@@ -257,7 +257,7 @@ fn a_session_with_a_model_b_runs_both_analyses_both_and_tables_their_metrics() {
         if done(h.state()) {
             break;
         }
-        h.state().session.worker.wait_idle();
+        h.state().session.ctl.wait_idle();
         let s = &mut h.state_mut().state;
         s.analysis.wait();
         s.compare.analysis.wait();
@@ -270,7 +270,7 @@ fn a_session_with_a_model_b_runs_both_analyses_both_and_tables_their_metrics() {
     let b = a.state.model_b().unwrap();
     assert_eq!(b.scene.sizes, [(224, 224), (224, 224)]);
     assert!(a.state.b_dynamic().unwrap().result.both_orders, "B's reverse run came with it");
-    assert_eq!(a.session.worker.network_runs(), 4, "A, B, B swapped, A swapped");
+    assert_eq!(a.session.ctl.network_runs(), 4, "A, B, B swapped, A swapped");
     h.run_steps(2);
     h.get_by_label("B onto A");
     assert!(h.query_all_by_label_contains("224-linear").count() > 0, "the panel names B's engine");
@@ -278,13 +278,13 @@ fn a_session_with_a_model_b_runs_both_analyses_both_and_tables_their_metrics() {
     // Clearing B runs A alone: B and its engine are gone.
     h.state_mut().session.set_model_b(None);
     for _ in 0..10 {
-        h.state().session.worker.wait_idle();
+        h.state().session.ctl.wait_idle();
         h.step();
-        if h.state().state.model_b().is_none() && !h.state().session.worker.pending() {
+        if h.state().state.model_b().is_none() && !h.state().session.ctl.pending() {
             break;
         }
     }
     let a = h.state();
     assert!(a.state.model_b().is_none() && a.state.doc.scene().is_some());
-    assert!(a.session.worker.engine_b().is_none() && a.session.engine_b.is_none());
+    assert!(a.session.ctl.engine_b().is_none() && a.session.engine_b.is_none());
 }

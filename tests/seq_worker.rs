@@ -15,10 +15,10 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use d2viz::app::dialogs::Dialogs;
-use d2viz::app::runner::CancelToken;
+use d2viz::app::controller::CancelToken;
 use d2viz::app::session::Session;
 use d2viz::app::state::AppState;
-use d2viz::app::worker::{EngineInfo, Loader, Network, Worker};
+use d2viz::app::controller::{EngineInfo, Loader, Network, Controller};
 use d2viz::engine::{BackendChoice, RunOptions};
 use d2viz::error::{Error, Result};
 use d2viz::prediction::Prediction;
@@ -89,7 +89,7 @@ fn session(gate: Option<Receiver<()>>) -> Session {
 
 /// A session whose runs wait after each pair up to `after` for the test's go.
 fn session_gated(gate: Option<Receiver<()>>, after: usize) -> Session {
-    let worker = Worker::with_loader(SeqLoader(gate.map(|g| Arc::new(Mutex::new(g))), after), || {});
+    let worker = Controller::with_loader(SeqLoader(gate.map(|g| Arc::new(Mutex::new(g))), after), || {});
     let dialogs = Dialogs::with_opener(Box::new(|_: &d2viz::app::dialogs::DialogRequest| Err("no dialogs in this test".to_string())), Arc::new(|| {}), false);
     let mut s = Session::with_parts(&Default::default(), None, worker, dialogs);
     s.model = Some("synthetic".into());
@@ -126,7 +126,7 @@ fn dropped_images_run_as_a_sequence_with_progress_and_cancel() {
     assert!(!st.doc.sequence().unwrap().data.aligned());
     s.cancel(&mut st);
     go.send(()).unwrap();
-    poll_until(&mut s, &mut st, "the cancel", |s, _| !s.worker.pending());
+    poll_until(&mut s, &mut st, "the cancel", |s, _| !s.ctl.pending());
     s.poll(&mut st);
     let (planned, _) = planned_pairs(&Default::default(), FRAMES, false).unwrap();
     let note = format!("run cancelled: kept what arrived, {FRAMES} frames and 1 of {} pairs (not aligned; run again to align)", planned.len());
@@ -184,7 +184,7 @@ fn the_views_fill_in_while_the_sequence_runs() {
     poll_until(&mut s, &mut st, "the pairs up to the reverse", |_, st| st.doc.sequence().is_some_and(|q| q.data.pairs.len() == done));
     st.wait_pair();
     assert!(st.doc.scene().is_some_and(|p| p.reverse.is_some()), "built again with its reverse once it arrived");
-    assert!(s.worker.pending(), "the run is still in flight");
+    assert!(s.ctl.pending(), "the run is still in flight");
     let data = st.doc.sequence().unwrap().data.clone();
     let syn = seq_common::synthetic();
     assert_eq!(data.num_frames(), FRAMES);
@@ -362,7 +362,7 @@ impl Loader for AttnLoader {
 
 #[test]
 fn a_pair_without_attention_is_run_again_on_demand() {
-    let worker = Worker::with_loader(AttnLoader, || {});
+    let worker = Controller::with_loader(AttnLoader, || {});
     let dialogs = Dialogs::with_opener(Box::new(|_: &d2viz::app::dialogs::DialogRequest| Err("no dialogs in this test".to_string())), Arc::new(|| {}), false);
     let mut s = Session::with_parts(&Default::default(), None, worker, dialogs);
     let mut st = seq_common::state(0);

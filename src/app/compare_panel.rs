@@ -27,7 +27,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
             value(ui, &text, &text);
             ui.end_row();
         }
-        if let Some(Err(e)) = state.doc.scene().and_then(|s| s.model_b.as_ref()) {
+        if let Some(Err(e)) = state.doc.pair().and_then(|p| p.model_b.as_ref()) {
             ui.label("B failed");
             ui.add(egui::Label::new(egui::RichText::new(e).color(ui.visuals().error_fg_color)).wrap()).on_hover_text(e);
             ui.end_row();

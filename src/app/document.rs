@@ -12,12 +12,15 @@ use std::sync::Arc;
 
 use crate::dynamic::pair_analysis::DynamicState;
 use crate::pair::PairModel;
+use super::controller::ModelBResult;
 use crate::scene::sequence_data::SequenceData;
 use crate::render::camera::OrbitCamera;
 
 /// One pair and what the app derived from it.
 pub struct PairDoc {
     pub scene: Arc<PairModel>,
+    /// Model B's result on the same inputs (compare mode), or why it failed.
+    pub model_b: Option<ModelBResult>,
     /// The dynamic analysis, once it is ready.
     pub dynamic: Option<DynamicState>,
     /// Why there is no analysis to show yet (running, failed, cancelled).
@@ -54,7 +57,7 @@ pub struct SequenceDoc {
     pub(crate) strip_frame: Option<usize>,
     /// The pair picker's choice (an index into `data.pairs`).
     pub selected: Option<usize>,
-    /// The selected pair, once it is built (on the runner).
+    /// The selected pair, once it is built (on the derived lane).
     pub pair: Option<PairDoc>,
     /// Why the selected pair is not there (building, failed).
     pub pair_note: Option<String>,

@@ -1,5 +1,5 @@
 //! The Export menu: asks where with an async dialog ([`super::dialogs`]), then writes with
-//! [`crate::export`] on the background runner (point clouds use the current confidence
+//! [`crate::export`] on the derived lane (point clouds use the current confidence
 //! threshold, as the 3D view shows them).
 
 use std::path::{Path, PathBuf};
@@ -22,8 +22,8 @@ pub fn write_views(state: &AppState, dir: &Path, size: [u32; 2]) -> crate::Resul
 /// What the views show now, in a state of their own (to render off the UI thread).
 pub fn views_copy(state: &AppState) -> AppState {
     let mut copy = AppState::default();
-    if let Some(s) = state.doc.scene() {
-        copy.set_scene(s.clone());
+    if let Some(p) = state.doc.pair() {
+        copy.set_compared(p.scene.clone(), p.model_b.clone());
     }
     copy.settings = state.settings.clone();
     copy.camera = state.camera;
@@ -66,7 +66,7 @@ pub fn dialog(kind: ExportKind, dir: Option<&Path>) -> DialogRequest {
     }
 }
 
-/// An export job for the runner, with what it needs taken from `state` now; it returns what
+/// An export job for the derived lane, with what it needs taken from `state` now; it returns what
 /// was written (for a note) or the error.
 pub type ExportJob = Box<dyn FnOnce() -> Result<String, String> + Send>;
 

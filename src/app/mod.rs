@@ -14,19 +14,22 @@
 //! * the views, one file each (`view_*`), over [`view`] (what a view is);
 //! * [`state`] is what the views share (with [`state::compare`], B's side), over [`document`]
 //!   (what is open), [`widgets`];
-//! * the plumbing: [`worker`] runs the network (one latest-wins slot, a model key per request),
-//!   [`runner`] everything derived off the UI thread, [`dialogs`] and [`messages`] talk with
-//!   the user, [`layout`] holds the window's proportions.
+//! * the plumbing: [`controller`] takes every command off the UI thread and hands back its
+//!   events in order, on two lanes — the network (one latest-wins slot, a model key per
+//!   request) and derived work ([`lane`], one latest-wins slot per requester, on the
+//!   `--threads` pool) —; [`dialogs`] and [`messages`] talk with the user, [`layout`] holds the
+//!   window's proportions.
 
 pub mod compare_mode;
 pub mod compare_panel;
+pub mod controller;
 pub mod dialogs;
 pub mod document;
 pub mod export_menu;
 pub mod headless;
+pub mod lane;
 pub mod layout;
 pub mod messages;
-pub mod runner;
 pub mod session;
 pub mod shell;
 pub mod side_panel;
@@ -54,7 +57,6 @@ pub mod view_masks;
 pub mod view;
 pub mod views;
 pub mod widgets;
-pub mod worker;
 
 use std::path::PathBuf;
 

@@ -1,14 +1,14 @@
-//! The session around the views: it turns what the user does into requests. Files (async
-//! dialogs, drag-and-drop) are sorted by their headers on the runner, network work goes to the
-//! [`Worker`] with its model key, the dynamic analysis of the pair on show is asked for once it
-//! is there (the reverse run on the worker first when "both orders" is on, then the geometry on
-//! the runner), and replies to anything no longer waited for are dropped. [`Persisted`] is what
-//! is kept between runs (eframe's storage).
+//! The session around the views: it turns what the user does into commands for the
+//! [`Controller`] and applies the controller's events to the state. Files (async dialogs,
+//! drag-and-drop) are sorted by their headers on the derived lane, network work goes to the
+//! network lane with its model key, the dynamic analysis of the pair on show is asked for once
+//! it is there (the reverse run on the network lane first when "both orders" is on, then the
+//! geometry on the derived lane), and outcomes of anything no longer waited for are dropped.
+//! [`Session::poll`] is "drain the events, apply each in order". [`Persisted`] is what is kept
+//! between runs (eframe's storage).
 
-use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::mpsc::{self, Receiver};
 
 use serde::{Deserialize, Serialize};
 
@@ -17,11 +17,11 @@ use super::state::analysis::PairAnalysis;
 use crate::dynamic::pair_analysis::AnalysisKey;
 use super::dialogs::ExportKind;
 use super::messages::Messages;
-use super::runner::{CancelToken, Slot};
 use crate::sniff::{FileKind, IMAGE_EXTS, classify};
 use super::state::{AppState, Settings};
 use super::view::ViewKind;
-use super::worker::{EngineInfo, EngineLoader, Job, JobId, Outcome, Worker};
+use super::controller::{Controller, EngineInfo, Event, EventKind, Job, JobId, Outcome, Sorted};
+use crate::scene::sequence_data::SequenceData;
 use crate::pair::{DocId, ModelKey};
 use crate::engine::{BackendChoice, Progress};
 use crate::prediction::Prediction;
@@ -73,15 +73,13 @@ enum Reverse {
     Cancelled,
 }
 
-type Sorted = Vec<(PathBuf, Result<FileKind, String>)>;
-
 /// The session around the views: files, engine requests, progress, messages.
 pub struct Session {
     /// The checkpoint chosen for the next run; what is loaded is [`Session::engine`].
     pub model: Option<String>,
     pub backend: BackendChoice,
     pub size: Option<usize>,
-    /// The engine the worker has loaded now (refreshed each poll).
+    /// The engine the network lane has loaded now (refreshed each poll).
     pub engine: Option<EngineInfo>,
     /// Compare mode: the checkpoint run as model B on A's inputs with every run.
     pub model_b: Option<String>,
@@ -100,27 +98,29 @@ pub struct Session {
     pub model_dir: Option<PathBuf>,
     pub image_dir: Option<PathBuf>,
     pub export_dir: Option<PathBuf>,
-    /// The network thread (public for its counters).
-    pub worker: Worker,
+    /// Where work goes and events come from (public for its counters).
+    pub ctl: Controller,
     pub dialogs: Dialogs,
     /// The run or file opening whose scene the session waits for.
     scene_job: Option<JobId>,
-    /// The generation of the sequence run's partial snapshot last shown.
-    partial_shown: Option<u64>,
+    /// The waited-for sequence run's latest partial snapshot (what a cancel keeps).
+    partial: Option<Arc<SequenceData>>,
+    /// The latest progress of a network job, and whose it is.
+    net_progress: Option<(JobId, Progress)>,
     /// The reverse order of a scene: (the pair, where it is).
     reverse: Option<(DocId, Reverse)>,
     /// An analysis the user cancelled: not asked for again until "Analyse again".
     analysis_cancelled: Option<AnalysisKey>,
-    /// Dropped or picked files waiting to be sorted, then being sorted on the runner (in order).
-    to_sort: Vec<Vec<PathBuf>>,
-    sorting: VecDeque<Receiver<Sorted>>,
-    exports: Vec<Receiver<Result<String, String>>>,
-    /// Whether the runner has the analysis in hand.
+    /// Batches of opened files being sorted on the derived lane (their outcomes come in order).
+    sorting: Vec<JobId>,
+    /// Exports being written on the derived lane.
+    exports: Vec<JobId>,
+    /// Whether the derived lane has the analysis in hand.
     analysing: bool,
 }
 
 impl Session {
-    /// A session with its worker thread and rfd dialogs; `repaint` wakes the UI when one replies.
+    /// A session with its controller and rfd dialogs; `repaint` wakes the UI when an event comes.
     pub fn new(persisted: &Persisted, adapter: Option<String>, repaint: impl Fn() + Send + Sync + 'static) -> Self {
         Self::with_cpu(persisted, adapter, crate::backend::cpu::CpuOptions::default(), repaint)
     }
@@ -129,12 +129,12 @@ impl Session {
     pub fn with_cpu(persisted: &Persisted, adapter: Option<String>, cpu: crate::backend::cpu::CpuOptions, repaint: impl Fn() + Send + Sync + 'static) -> Self {
         let repaint: Arc<dyn Fn() + Send + Sync> = Arc::new(repaint);
         let r = repaint.clone();
-        let worker = Worker::with_loader(EngineLoader { cpu }, move || r());
-        Self::with_parts(persisted, adapter, worker, Dialogs::new(repaint))
+        let ctl = Controller::with_cpu(cpu, move || r());
+        Self::with_parts(persisted, adapter, ctl, Dialogs::new(repaint))
     }
 
-    /// A session on a given worker and dialogs (tests give a controlled loader and dialogs).
-    pub fn with_parts(persisted: &Persisted, adapter: Option<String>, worker: Worker, dialogs: Dialogs) -> Self {
+    /// A session on a given controller and dialogs (tests give a controlled loader and dialogs).
+    pub fn with_parts(persisted: &Persisted, adapter: Option<String>, ctl: Controller, dialogs: Dialogs) -> Self {
         let backend = match persisted.backend.as_str() {
             "cpu" => BackendChoice::Cpu,
             "gpu" => BackendChoice::Gpu,
@@ -157,14 +157,14 @@ impl Session {
             model_dir: persisted.model_dir.clone(),
             image_dir: persisted.image_dir.clone(),
             export_dir: persisted.export_dir.clone(),
-            worker,
+            ctl,
             dialogs,
             scene_job: None,
-            partial_shown: None,
+            partial: None,
+            net_progress: None,
             reverse: None,
             analysis_cancelled: None,
-            to_sort: Vec::new(),
-            sorting: VecDeque::new(),
+            sorting: Vec::new(),
             exports: Vec::new(),
             analysing: false,
         }
@@ -172,7 +172,7 @@ impl Session {
 
     /// Whether anything is on its way: network work, the analysis, files being sorted.
     pub fn busy(&self) -> bool {
-        self.worker.pending() || self.analysing || !self.to_sort.is_empty() || !self.sorting.is_empty()
+        self.ctl.pending() || self.analysing || !self.sorting.is_empty()
     }
 
     pub fn can_run(&self) -> bool {
@@ -231,12 +231,13 @@ impl Session {
         if matches!(self.reverse, Some((_, Reverse::Running(_)))) {
             self.reverse = None;
         }
-        self.scene_job = Some(self.worker.submit(job));
+        self.partial = None;
+        self.scene_job = Some(self.ctl.submit(job));
     }
 
     /// Cancel what is running: the network job and the analysis (a note, not an error).
     pub fn cancel(&mut self, state: &mut AppState) {
-        self.worker.cancel();
+        self.ctl.cancel();
         if let Some(key) = state.analysis.cancel() {
             self.analysis_cancelled = Some(key);
             self.messages.note("dynamic analysis cancelled");
@@ -324,12 +325,19 @@ impl Session {
         self.submit_scene_job(Job::OpenGroundTruth(path));
     }
 
-    /// Dropped or picked files: sorted by extension and header on the runner, then images fill
-    /// the pair, a checkpoint becomes the model, a prediction or ground truth opens as a result.
+    /// Dropped or picked files: sorted by extension and header on the derived lane, then images
+    /// fill the pair, a checkpoint becomes the model, a prediction or ground truth opens as a result.
     pub fn open_files(&mut self, files: Vec<PathBuf>) {
-        if !files.is_empty() {
-            self.to_sort.push(files);
+        if files.is_empty() {
+            return;
         }
+        let job = self.ctl.derive("sorting the opened files", move |_| {
+            Outcome::Sorted(files.into_iter().map(|f| {
+                let kind = classify(&f).map_err(|e| e.to_string());
+                (f, kind)
+            }).collect())
+        });
+        self.sorting.push(job);
     }
 
     fn apply_sorted(&mut self, sorted: Sorted) {
@@ -428,19 +436,16 @@ impl Session {
         self.export_dir = if path.is_dir() { Some(path.clone()) } else { path.parent().map(Path::to_path_buf) };
         match super::export_menu::job(state, kind, path) {
             Ok(job) => {
-                let (tx, rx) = mpsc::channel();
-                let slot = Slot::new("export");
-                state.runner.submit(slot, CancelToken::new(), move |_| {
-                    let _ = tx.send(job());
-                });
-                self.exports.push(rx);
+                let id = self.ctl.derive("export", move |_| Outcome::Exported(job()));
+                self.exports.push(id);
             }
             Err(e) => self.messages.error(e),
         }
     }
 
-    /// Each frame: finished dialogs, sorted files, exports and worker replies; then keep the
-    /// analysis in step with the pair on show and the settings.
+    /// Each frame: finished dialogs, then the controller's events (progress, partial results,
+    /// outcomes: sorted files, exports, network results); then keep the analysis in step with the
+    /// pair on show and the settings.
     pub fn poll(&mut self, state: &mut AppState) {
         while let Some(done) = self.dialogs.poll() {
             match done {
@@ -457,61 +462,20 @@ impl Session {
                 Finished::Unavailable(why) => self.messages.error(why),
             }
         }
-        for files in std::mem::take(&mut self.to_sort) {
-            let (tx, rx) = mpsc::channel();
-            let slot = Slot::new("open");
-            state.runner.submit(slot, CancelToken::new(), move |_| {
-                let _ = tx.send(files.into_iter().map(|f| {
-                    let kind = classify(&f).map_err(|e| e.to_string());
-                    (f, kind)
-                }).collect());
-            });
-            self.sorting.push_back(rx);
+        // In order, whatever lane each comes from: a run's last partial snapshot before its outcome.
+        while let Some(event) = self.ctl.try_event() {
+            self.apply(state, event);
         }
-        // In order: a batch waits for the one before it.
-        while let Some(rx) = self.sorting.front() {
-            match rx.try_recv() {
-                Ok(sorted) => {
-                    self.sorting.pop_front();
-                    self.apply_sorted(sorted);
-                }
-                Err(mpsc::TryRecvError::Empty) => break,
-                Err(mpsc::TryRecvError::Disconnected) => {
-                    self.sorting.pop_front();
-                    self.messages.error("sorting the opened files stopped unexpectedly");
-                }
-            }
-        }
-        let mut exports = std::mem::take(&mut self.exports);
-        exports.retain(|rx| match rx.try_recv() {
-            Ok(Ok(note)) => {
-                self.messages.note(note);
-                false
-            }
-            Ok(Err(e)) => {
-                self.messages.error(e);
-                false
-            }
-            Err(mpsc::TryRecvError::Empty) => true,
-            Err(mpsc::TryRecvError::Disconnected) => false,
-        });
-        self.exports = exports;
-
-        // Before the replies: a stopped run's last snapshot is published before its reply.
-        self.show_partial(state);
-        while let Some(reply) = self.worker.try_recv() {
-            self.handle_reply(state, reply.job, reply.outcome);
-        }
-        self.engine = self.worker.engine();
-        self.engine_b = self.worker.engine_b();
+        self.engine = self.ctl.engine();
+        self.engine_b = self.ctl.engine_b();
         self.reverse_b = state.settings.dynamic && state.settings.both_orders;
         state.poll_compare(&mut self.messages);
 
         state.analysis.take(&mut state.doc, state.settings.tau, state.settings.occlusion_t, &mut self.messages);
         self.request_analysis(state);
         self.analysing = state.analysis.busy();
-        self.progress = if self.worker.pending() {
-            Some(self.worker.progress().unwrap_or(Progress { stage: "waiting".into(), fraction: 0.0 }))
+        self.progress = if self.ctl.pending() {
+            Some(self.net_progress.as_ref().map_or(Progress { stage: "waiting".into(), fraction: 0.0 }, |(_, p)| p.clone()))
         } else if self.analysing {
             Some(Progress { stage: "dynamic analysis: focal, pose (PnP), pointmap flow, masks".into(), fraction: 1.0 })
         } else if state.compare_busy() {
@@ -521,16 +485,32 @@ impl Session {
         };
     }
 
-    /// The sequence run's results so far, when it is the run waited for and they changed.
-    fn show_partial(&mut self, state: &mut AppState) {
-        let Some(job) = self.scene_job else { return };
-        let Some(p) = self.worker.partial().filter(|p| p.job == job && self.partial_shown != Some(p.generation)) else { return };
-        self.partial_shown = Some(p.generation);
-        state.update_sequence(p.data);
-        self.reverse = None;
+    /// One event of the controller, applied to the session and the state.
+    fn apply(&mut self, state: &mut AppState, Event { job, kind }: Event) {
+        match kind {
+            EventKind::Progress(p) => self.net_progress = Some((job, p)),
+            // The sequence run's results so far, when it is the run waited for.
+            EventKind::Partial(data) if self.scene_job == Some(job) => {
+                self.partial = Some(data.clone());
+                state.update_sequence(data);
+                self.reverse = None;
+            }
+            EventKind::Partial(_) => {}
+            EventKind::Done(outcome) => {
+                if self.net_progress.as_ref().is_some_and(|(j, _)| *j == job) {
+                    self.net_progress = None;
+                }
+                self.handle_outcome(state, job, outcome);
+            }
+        }
     }
 
-    fn handle_reply(&mut self, state: &mut AppState, job: JobId, outcome: Outcome) {
+    fn handle_outcome(&mut self, state: &mut AppState, job: JobId, outcome: Outcome) {
+        let derived = [&mut self.sorting, &mut self.exports].into_iter().any(|jobs| {
+            let before = jobs.len();
+            jobs.retain(|j| *j != job);
+            jobs.len() < before
+        });
         let is_scene_job = self.scene_job == Some(job);
         let reverse_of = match &self.reverse {
             Some((g, Reverse::Running(id))) if *id == job => Some(*g),
@@ -540,11 +520,15 @@ impl Session {
             self.scene_job = None;
         }
         match outcome {
-            Outcome::Scene(scene) if is_scene_job => {
-                if let Some(Err(e)) = &scene.model_b {
+            Outcome::Sorted(sorted) if derived => self.apply_sorted(sorted),
+            Outcome::Exported(Ok(note)) if derived => self.messages.note(note),
+            Outcome::Exported(Err(e)) if derived => self.messages.error(e),
+            Outcome::Failed { what, error } if derived => self.messages.error(format!("{what}: {error}")),
+            Outcome::Scene(scene, model_b) if is_scene_job => {
+                if let Some(Err(e)) = &model_b {
                     self.messages.error(format!("model B: {e}"));
                 }
-                state.set_scene(Arc::new(*scene));
+                state.set_compared(Arc::new(*scene), model_b);
                 self.reverse = None;
             }
             Outcome::Sequence(data) if is_scene_job => {
@@ -565,10 +549,9 @@ impl Session {
             Outcome::Failed { what, error } if reverse_of.is_some() => {
                 self.reverse = reverse_of.map(|g| (g, Reverse::Failed(format!("{what}: {error}"))));
             }
-            // The run's last snapshot, marked stopped, is on show (`show_partial`).
-            Outcome::Cancelled if is_scene_job => match self.worker.partial().filter(|p| p.job == job && p.data.pending.as_ref().is_some_and(|p| p.stopped)) {
-                Some(p) => {
-                    let d = &p.data;
+            // The run's last snapshot, marked stopped, is on show (the partial event before this one).
+            Outcome::Cancelled if is_scene_job => match self.partial.take().filter(|d| d.pending.as_ref().is_some_and(|p| p.stopped)) {
+                Some(d) => {
                     let planned = d.pairs.len() + d.pending.as_ref().map_or(0, |p| p.pairs.len());
                     self.messages.note(format!("run cancelled: kept what arrived, {} frames and {} of {planned} pairs (not aligned; run again to align)", d.num_frames(), d.pairs.len()));
                 }
@@ -618,7 +601,7 @@ impl Session {
                     return;
                 }
                 let inputs = scene.info.inputs.clone().expect("wants_reverse");
-                let id = self.worker.submit(Job::Reverse { model: inputs.model, images: inputs.images, scene: pair });
+                let id = self.ctl.submit(Job::Reverse { model: inputs.model, images: inputs.images, scene: pair });
                 self.reverse = Some((pair, Reverse::Running(id)));
                 state.doc.set_dynamic_note(Some("Analysing: the reverse run (images swapped), then pose, flow and masks…".into()));
                 return;
@@ -632,7 +615,7 @@ impl Session {
         if state.doc.dynamic().is_none() {
             state.doc.set_dynamic_note(Some("Analysing: pose, flow and masks…".into()));
         }
-        state.analysis.request(&state.runner.clone(), scene, reverse, notes, params);
+        state.analysis.request(&state.lane.clone(), scene, reverse, notes, params);
     }
 }
 

@@ -5,7 +5,7 @@
 //! window draws headless ([`app_harness`], [`render_app`]): `snapshot --view app` and the tests.
 //!
 //! Sequences: more than two images, a folder of frames (run through [`crate::scene::pipeline`]
-//! on the worker) or a `reconstruct` output folder open as a sequence; the tiles then show the
+//! on the network lane) or a `reconstruct` output folder open as a sequence; the tiles then show the
 //! sequence views, and any tile can show a pair view of the selected pair.
 //!
 //! Shortcuts: Ctrl+O opens files, Ctrl+R runs, F fits the 3D view, Esc clears the query; with a
@@ -85,9 +85,10 @@ impl D2vizApp {
         if cc.wgpu_render_state.is_none() {
             session.messages.error("no wgpu render state: the 3D view cannot draw");
         }
-        let mut state = AppState { settings: persisted.settings.clone(), ..AppState::default() };
+        // One derived lane for the session's jobs and the state's: one pool of `--threads`.
+        let mut state = AppState { settings: persisted.settings.clone(), lane: session.ctl.lane().clone(), ..AppState::default() };
         let ctx = cc.egui_ctx.clone();
-        state.runner.set_notify(move || ctx.request_repaint());
+        state.lane.set_notify(move || ctx.request_repaint());
         state.settings.conf_threshold = state.settings.conf_threshold.max(0.0);
         match model {
             // A file named on the command line may be a prediction or ground truth: sorted by its header.
@@ -289,7 +290,7 @@ impl eframe::App for D2vizApp {
             model_dir: self.session.model_dir.clone(),
             image_dir: self.session.image_dir.clone(),
             export_dir: self.session.export_dir.clone(),
-            backend: super::worker::backend_name(self.session.backend).into(),
+            backend: super::controller::backend_name(self.session.backend).into(),
             size: self.session.size,
             tiles: self.tiles,
             side_panel: self.side_open,
@@ -344,11 +345,11 @@ pub fn settle(h: &mut Harness<'static, D2vizApp>) -> Result<()> {
             continue;
         }
         idle_frames = 0;
-        app.session.worker.wait_idle();
+        app.session.ctl.wait_idle();
         app.state.analysis.wait();
         app.state.wait_pair();
         app.state.matches.wait();
-        // Files being sorted on the runner: nothing to block on, so a short pause.
+        // Files being sorted on the derived lane: nothing to block on, so a short pause.
         std::thread::sleep(std::time::Duration::from_millis(2));
     }
     Err(Error::invalid(format!("the app still had work on its way after {MAX_SETTLE_FRAMES} frames")))
@@ -361,7 +362,7 @@ pub struct AppPicture {
     /// The message bar's errors and notes.
     pub messages: Vec<super::messages::Message>,
     /// The engine loaded (the side panel's model rows).
-    pub engine: Option<super::worker::EngineInfo>,
+    pub engine: Option<super::controller::EngineInfo>,
 }
 
 /// The whole window once the app has settled; `after_open` then changes what the user would

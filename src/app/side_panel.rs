@@ -9,7 +9,7 @@ use crate::pair::query::{HeadSel, LayerSel, num_heads, num_layers};
 use super::session::Session;
 use crate::dynamic::pair_analysis::{DynamicState, MaskKind, rotation_angle_axis};
 use super::widgets::{short, value};
-use super::worker::backend_name;
+use super::controller::backend_name;
 use super::state::{AppState, MatchSource, Overlay};
 use crate::engine::BackendChoice;
 use crate::render::colormap::Colormap;

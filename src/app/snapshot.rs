@@ -122,8 +122,11 @@ pub fn analysis_or_warn(scene: &PairModel, reverse: Option<&Prediction>, gt: Opt
     }
 }
 
+/// Model B's result beside a scene, with B's analysis when it was asked for.
+pub type SideResult = (std::sync::Arc<crate::compare::model_b::ModelB>, Option<DynamicResult>);
+
 /// Render the views of one scene (and its analysis, and model B's) into `out`; returns the files written.
-pub fn snapshot_scene(scene: PairModel, dynamic: Option<DynamicResult>, dynamic_b: Option<DynamicResult>, opts: &SceneOptions, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+pub fn snapshot_scene(scene: PairModel, dynamic: Option<DynamicResult>, b: Option<SideResult>, opts: &SceneOptions, out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let (layers, heads) = (num_layers(&scene.pred), num_heads(&scene.pred));
     let a = &opts.analysis;
     let mut settings = Settings { tau: a.tau, occlusion_t: a.t, conf_threshold: a.conf_threshold, color_mode: opts.color, ..Settings::default() };
@@ -138,7 +141,8 @@ pub fn snapshot_scene(scene: PairModel, dynamic: Option<DynamicResult>, dynamic_
         }
     }
     let bounds = scene.bounds;
-    let mut state = AppState::with_scene(scene, settings);
+    let (model_b, dynamic_b) = b.map_or((None, None), |(b, d)| (Some(Ok(b)), d));
+    let mut state = AppState::with_compared(scene, model_b, settings);
     if let Some(d) = dynamic {
         state.set_dynamic(std::sync::Arc::new(d));
     } else if opts.needs_analysis() {
@@ -218,9 +222,9 @@ impl SideB {
         })
     }
 
-    /// B's result beside `scene` (in `scene.model_b`), and B's analysis with `analysis`'s
-    /// parameters when asked for (both orders with `both`, for a checkpoint).
-    fn attach(&self, scene: &mut PairModel, analysis: Option<&AnalyzeParams>, both: bool, gt: Option<(&Path, &GtFile)>) -> anyhow::Result<Option<DynamicResult>> {
+    /// B's result beside `scene`, and B's analysis with `analysis`'s parameters when asked for
+    /// (both orders with `both`, for a checkpoint).
+    fn attach(&self, scene: &PairModel, analysis: Option<&AnalyzeParams>, both: bool, gt: Option<(&Path, &GtFile)>) -> anyhow::Result<SideResult> {
         let a = &scene.pred;
         let (b, rev) = match self {
             SideB::Model(engine, name) => {
@@ -248,8 +252,7 @@ impl SideB {
         if let Err(e) = &b.fit {
             eprintln!("warning: model B: {e}");
         }
-        scene.model_b = Some(Ok(std::sync::Arc::new(b)));
-        Ok(dynamic)
+        Ok((std::sync::Arc::new(b), dynamic))
     }
 }
 
@@ -359,7 +362,7 @@ fn run_scene(args: &Args, dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `--view app`: open the inputs as `d2viz` would (the checkpoint through the app's worker, on
+/// `--view app`: open the inputs as `d2viz` would (the checkpoint through the app's controller, on
 /// `--backend`), wait until everything has arrived (the run, the analysis, the selected pair),
 /// and write the whole window as `app.png` with its `layout.json` (window, side panel and tiles
 /// in window pixels).
@@ -369,12 +372,12 @@ fn run_app(args: &Args) -> anyhow::Result<()> {
     if args.pairs.is_some() || args.pred_reverse.is_some() || args.pred_b.is_some() || args.frames.is_some() {
         bail!("--view app draws one window: no --pairs, --pred-reverse, --pred-b or --frames with it");
     }
-    let persisted = Persisted { backend: super::worker::backend_name(args.backend).into(), size: args.size, ..Persisted::default() };
+    let persisted = Persisted { backend: super::controller::backend_name(args.backend).into(), size: args.size, ..Persisted::default() };
     let mut session = Session::with_cpu(&persisted, None, args.cpu.options(), || {});
     session.model_b = args.model_b.clone();
     let a = args.analysis.params();
     let settings = Settings { tau: a.tau, occlusion_t: a.t, conf_threshold: a.conf_threshold, color_mode: args.color, both_orders: !args.single_order, ..Settings::default() };
-    let state = AppState { settings, ..AppState::default() };
+    let state = AppState { settings, lane: session.ctl.lane().clone(), ..AppState::default() };
     if args.scene.is_some() && !args.images.is_empty() {
         bail!("--scene gives the frames: no IMG1 IMG2 with it");
     }
@@ -493,14 +496,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             };
             let gt = args.gt.as_deref().map(load_gt).transpose()?;
             let patch = patch_size_of(&fwd);
-            let mut scene = PairModel::new(fwd, RunInfo { source: pred.display().to_string(), ..RunInfo::default() }, patch)?;
+            let scene = PairModel::new(fwd, RunInfo { source: pred.display().to_string(), ..RunInfo::default() }, patch)?;
             let gt = args.gt.as_deref().zip(gt.as_ref());
             let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), gt, &opts.analysis)).flatten();
-            let dynamic_b = match &side_b {
-                Some(b) => b.attach(&mut scene, opts.needs_analysis().then_some(&opts.analysis), both, gt)?,
-                None => None,
-            };
-            snapshot_scene(scene, dynamic, dynamic_b, &opts, &args.out).map(|_| ())
+            let b = side_b.as_ref().map(|b| b.attach(&scene, opts.needs_analysis().then_some(&opts.analysis), both, gt)).transpose()?;
+            snapshot_scene(scene, dynamic, b, &opts, &args.out).map(|_| ())
         }
         (None, None, Some(gt_path)) => {
             if !args.images.is_empty() {
@@ -565,18 +565,15 @@ fn run_model(args: &Args, model: &str, opts: &SceneOptions, both: bool, side_b: 
             images: [a.display().to_string(), b.display().to_string()],
             ..RunInfo::default()
         };
-        let mut scene = PairModel::new(pred, info, engine.config().patch_size)?;
+        let scene = PairModel::new(pred, info, engine.config().patch_size)?;
         let gt = args.gt.as_deref().zip(gt.as_ref());
         let dynamic = opts.needs_analysis().then(|| analysis_or_warn(&scene, rev.as_ref(), gt, &opts.analysis)).flatten();
-        let dynamic_b = match side_b {
-            Some(b) => b.attach(&mut scene, opts.needs_analysis().then_some(&opts.analysis), both, gt)?,
-            None => None,
-        };
+        let side = side_b.map(|b| b.attach(&scene, opts.needs_analysis().then_some(&opts.analysis), both, gt)).transpose()?;
         let out = match line {
             Some(l) => args.out.join(format!("{l}_{}_{}", stem(a), stem(b))),
             None => args.out.clone(),
         };
-        snapshot_scene(scene, dynamic, dynamic_b, opts, &out)?;
+        snapshot_scene(scene, dynamic, side, opts, &out)?;
         if let Some(bar) = &bar {
             bar.inc(1);
         }

@@ -1,7 +1,7 @@
 //! Attention flow (ZeroCo, [`crate::compare::attn_flow`]) of view 1 → view 2 for the selected
 //! layer (or the mean), on the colour wheel beside the pointmap flow (needs the reverse run) and
 //! the true flow, all at one saturation; with ground truth, AEPE and PCK@1/3/5 of every layer and
-//! the mean, and the pointmap flow's EPE, at the diagnostics' tokens. Computed on the runner
+//! the mean, and the pointmap flow's EPE, at the diagnostics' tokens. Computed on the derived lane
 //! ([`AppState::attention_flow`]).
 
 use egui::{Color32, ColorImage, Rect, Sense, pos2, vec2};

@@ -133,8 +133,6 @@ pub struct PairModel {
     pub reverse: Option<Arc<Prediction>>,
     /// The pair's ground truth when it came with the result (a synthetic pair, `snapshot --gt`).
     pub ground_truth: Option<(PathBuf, Arc<GtFile>)>,
-    /// Model B's result on the same inputs (compare mode), or why it failed.
-    pub model_b: Option<std::result::Result<Arc<crate::compare::model_b::ModelB>, String>>,
 }
 
 /// The confidence threshold upstream's pose step uses; the default of the slider.
@@ -194,7 +192,6 @@ impl PairModel {
             extras: Extras::default(),
             reverse: None,
             ground_truth: None,
-            model_b: None,
         })
     }
 

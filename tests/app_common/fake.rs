@@ -7,8 +7,8 @@ use std::sync::atomic::Ordering;
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
-use d2viz::app::runner::CancelToken;
-use d2viz::app::worker::{EngineInfo, Loader, Network};
+use d2viz::app::controller::CancelToken;
+use d2viz::app::controller::{EngineInfo, Loader, Network};
 use d2viz::engine::{BackendChoice, RunOptions};
 use d2viz::error::{Error, Result};
 use d2viz::prediction::{Prediction, ViewInput};

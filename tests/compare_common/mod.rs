@@ -154,9 +154,9 @@ fn perturb(p: &Prediction) -> Prediction {
     b
 }
 
-/// A's scene (with B in it) and both analyses, made once per test binary.
-pub fn results() -> &'static (Arc<PairModel>, Arc<DynamicResult>, Arc<DynamicResult>) {
-    static R: OnceLock<(Arc<PairModel>, Arc<DynamicResult>, Arc<DynamicResult>)> = OnceLock::new();
+/// A's scene, B's result beside it and both analyses, made once per test binary.
+pub fn results() -> &'static (Arc<PairModel>, Arc<ModelB>, Arc<DynamicResult>, Arc<DynamicResult>) {
+    static R: OnceLock<(Arc<PairModel>, Arc<ModelB>, Arc<DynamicResult>, Arc<DynamicResult>)> = OnceLock::new();
     R.get_or_init(|| {
         let gt = gt_path();
         let (file, flows) = truth();
@@ -166,21 +166,20 @@ pub fn results() -> &'static (Arc<PairModel>, Arc<DynamicResult>, Arc<DynamicRes
         fwd_b.attention = Some(attention(&AIMS_B, flows));
         let params = d2viz::dynamic::AnalyzeParams::default();
         let info = |s: &str, f: &str| RunInfo { source: s.into(), family: Some(f.into()), ..RunInfo::default() };
-        let mut a = PairModel::new(fwd, info("truth.pth", "SDAP targets"), PATCH).unwrap();
+        let a = PairModel::new(fwd, info("truth.pth", "SDAP targets"), PATCH).unwrap();
         let b = PairModel::new(fwd_b, info("perturbed.pth", "scaled, rippled"), PATCH).unwrap();
         let ra = DynamicResult::compute(&a, Some(&rev), Some((gt.as_path(), file)), &params).unwrap();
         let rb = DynamicResult::compute(&b, None, Some((gt.as_path(), file)), &params).unwrap();
         let mb = ModelB::new(&a.pred, b).unwrap();
-        a.model_b = Some(Ok(Arc::new(mb)));
-        (Arc::new(a), Arc::new(ra), Arc::new(rb))
+        (Arc::new(a), Arc::new(mb), Arc::new(ra), Arc::new(rb))
     })
 }
 
 /// An app state showing A and B with their analyses, the query pinned at `query` (view, x, y).
 pub fn state(settings: Settings, query: (usize, usize, usize)) -> AppState {
-    let (scene, ra, rb) = results();
+    let (scene, b, ra, rb) = results();
     let mut s = AppState { settings, ..AppState::default() };
-    s.set_scene(scene.clone());
+    s.set_compared(scene.clone(), Some(Ok(b.clone())));
     assert!(s.set_dynamic(ra.clone()));
     assert!(s.set_b_dynamic(rb.clone()));
     s.pin(query.0, query.1, query.2);

@@ -1,5 +1,5 @@
 //! One pair's dynamic analysis in the app, the same state machine for model A and model B: asked
-//! for on the runner once per [`AnalysisKey`] (the pair, both orders or one, the slider's
+//! for on the derived lane once per [`AnalysisKey`] (the pair, both orders or one, the slider's
 //! confidence threshold), then its outcome taken into the pair's document — shown at the
 //! sliders' τ and t, or its error said — with its notes and errors in the messages.
 
@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use crate::app::document::Document;
 use crate::app::messages::Messages;
-use crate::app::runner::{Memo, Runner};
+use crate::app::lane::{DerivedLane, Memo};
 use crate::dynamic::analysis::AnalyzeParams;
 use crate::dynamic::pair_analysis::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, analyse};
 use crate::pair::PairModel;
@@ -20,19 +20,19 @@ pub struct PairAnalysis {
 }
 
 impl PairAnalysis {
-    /// `work` names the runner's slot; `who` goes before every message.
+    /// `work` names the derived lane's slot; `who` goes before every message.
     pub fn new(work: &'static str, who: &'static str) -> Self {
         Self { memo: Memo::new(work), who }
     }
 
     /// Ask for the analysis of `scene` (both orders with `reverse`) unless it is there or on its
     /// way; `notes` go first among the result's notes.
-    pub fn request(&mut self, runner: &Runner, scene: Arc<PairModel>, reverse: Option<Arc<Prediction>>, notes: Vec<String>, params: AnalyzeParams) {
+    pub fn request(&mut self, lane: &DerivedLane, scene: Arc<PairModel>, reverse: Option<Arc<Prediction>>, notes: Vec<String>, params: AnalyzeParams) {
         let key = Self::key(&scene, reverse.is_some(), &params);
         if !self.wants(&key) {
             return;
         }
-        self.memo.request(runner, key, move |cancel| {
+        self.memo.request(lane, key, move |cancel| {
             if cancel.is_cancelled() {
                 return None;
             }

@@ -1,4 +1,4 @@
-//! What the attention views derive from the kept q/k, on the runner: the received attention of
+//! What the attention views derive from the kept q/k, on the derived lane: the received attention of
 //! both directions (every layer and head, so the selectors only pick a map) and ZeroCo's flow of
 //! view 1 → view 2 (every layer and the mean) scored against the true flow. [`Memo`]s keyed by
 //! the scene (and the truth): cheap for the bundled tiny checkpoint, seconds for ViT-L at 512.
@@ -7,7 +7,7 @@
 use std::sync::Arc;
 
 use super::AppState;
-use crate::app::runner::Memo;
+use crate::app::lane::Memo;
 use crate::compare::attn_flow::{FlowOptions, FlowScore, Grid, attention_flow, flow_scores};
 use crate::compare::attn_stats::{QuerySample, query_samples};
 use crate::compare::received::received;
@@ -103,7 +103,7 @@ impl AppState {
             return Derived::Unavailable(why);
         }
         let key = scene.id;
-        self.attn_maps.received.request(&self.runner, key, move |cancel| {
+        self.attn_maps.received.request(&self.lane, key, move |cancel| {
             let Some(att) = scene.pred.attention.as_ref() else { return Some(Err("no cross-attention".into())) };
             let flag = cancel.flag();
             let one = |dir| received(att, dir, Some(&flag));
@@ -129,7 +129,7 @@ impl AppState {
         let gt = self.compare_gt().map(|(id, g)| (id, g.flows[0].clone(), g.occlusion[0].clone()));
         let queries = self.settings.compare.stats_queries;
         let key = FlowKey { scene: scene.id, gt: gt.as_ref().map(|g| g.0), queries };
-        self.attn_maps.flow.request(&self.runner, key, move |cancel| {
+        self.attn_maps.flow.request(&self.lane, key, move |cancel| {
             let Some(att) = scene.pred.attention.as_ref() else { return Some(Err("no cross-attention".into())) };
             let flag = cancel.flag();
             let options = FlowOptions::default();

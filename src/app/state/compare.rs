@@ -1,16 +1,16 @@
 //! Compare mode's part of the state ([`AppState::compare`]): a second checkpoint "B" run on the pair A shows, and what the views
 //! derive from the two results.
 //!
-//! * [`ModelB`] is B's result as it arrives: built off the UI thread (the worker, the snapshot
+//! * [`ModelB`] is B's result as it arrives: built off the UI thread (the network lane, the snapshot
 //!   mode) from B's run on A's preprocessed images (the rule is in [`crate::compare`]), with the
-//!   similarity taking B's points onto A's and B's cloud in A's frame. It travels inside A's
-//!   [`PairModel`] (`PairModel::model_b`), so whatever shows A's result — the app, "export views",
-//!   snapshots — has B with it, and a new result drops the old B.
+//!   similarity taking B's points onto A's and B's cloud in A's frame. It travels beside A's
+//!   scene in A's document ([`crate::app::document::PairDoc::model_b`]), so whatever shows A's
+//!   result — the app, "export views", snapshots — has B with it, and a new result drops the old B.
 //! * [`CompareState`] (in [`AppState::compare`]) is what changes: B's side of the state — its
 //!   document (scene and dynamic analysis), query result, correspondences, textures — swapped
 //!   into the [`AppState`] by [`AppState::with_b`] to draw any view for B with that view's own
 //!   code, while the query, the 3D camera, the 2D zoom and the settings stay shared; B's analysis,
-//!   the metrics table and the attention diagnostics on the background runner; the difference
+//!   the metrics table and the attention diagnostics on the derived lane; the difference
 //!   maps, memoised by what they show.
 
 use std::sync::Arc;
@@ -21,7 +21,7 @@ use crate::app::document::{Document, PairDoc};
 use crate::pair::DocId;
 use super::MatchMemo;
 use crate::app::messages::Messages;
-use crate::app::runner::Memo;
+use crate::app::lane::Memo;
 use crate::app::widgets::{A_COLOR, B_COLOR};
 use super::{AppState, Segments3dKey, Textures, VisibleKey};
 use crate::compare::attn_stats::AttnStats;
@@ -174,7 +174,7 @@ impl AppState {
         if self.compare.swapped {
             return None;
         }
-        self.doc.scene()?.model_b.as_ref()?.as_ref().ok()
+        self.doc.pair()?.model_b.as_ref()?.as_ref().ok()
     }
 
     /// Whether the views show A and B (a model B is there and compare mode is on).
@@ -186,7 +186,7 @@ impl AppState {
     pub fn reset_compare(&mut self) {
         self.compare = CompareState::default();
         if let Some(b) = self.model_b().cloned() {
-            self.compare.side.doc = Document::Pair(Box::new(PairDoc { scene: b.scene.clone(), dynamic: None, dynamic_note: None }));
+            self.compare.side.doc = Document::Pair(Box::new(PairDoc { scene: b.scene.clone(), model_b: None, dynamic: None, dynamic_note: None }));
         }
     }
 
@@ -240,7 +240,7 @@ impl AppState {
         } else {
             let scene = b.scene.clone();
             let reverse = scene.reverse.clone();
-            self.compare.analysis.request(&self.runner, scene, reverse, Vec::new(), self.settings.analyze_params());
+            self.compare.analysis.request(&self.lane, scene, reverse, Vec::new(), self.settings.analyze_params());
         }
         self.refresh_metrics();
     }
@@ -334,7 +334,7 @@ impl AppState {
         a.or_else(|| self.b_dynamic().and_then(|d| d.gt().map(|g| (d.result.id, g))))
     }
 
-    /// Keep the metrics table in step with the analyses and masks (on the runner: it reads the
+    /// Keep the metrics table in step with the analyses and masks (on the derived lane: it reads the
     /// ground truth's depths); only with a model B.
     pub fn refresh_metrics(&mut self) {
         self.compare.metrics.poll();
@@ -350,7 +350,7 @@ impl AppState {
         let source = gt.source.clone();
         let rows: Vec<Option<(Arc<DynamicResult>, Masks)>> = [self.doc.dynamic(), self.b_dynamic()].into_iter().map(|d| d.map(|d| (d.result.clone(), d.masks.clone()))).collect();
         let Some(truth) = rows.iter().flatten().find_map(|(r, _)| r.gt.clone()) else { return };
-        self.compare.metrics.request(&self.runner, key, move |_| Some(metrics_table(&source, &truth, &rows)));
+        self.compare.metrics.request(&self.lane, key, move |_| Some(metrics_table(&source, &truth, &rows)));
     }
 
     /// The metrics table (possibly for older masks while a newer one computes).
@@ -379,7 +379,7 @@ impl AppState {
         let memo = &self.compare.stats[model.min(1)];
         if memo.key() != Some(&key) && memo.pending_key() != Some(&key) {
             let (flow, occ) = (gt.flows[qv].clone(), gt.occlusion[qv].clone());
-            self.compare.stats[model.min(1)].request(&self.runner, key, move |cancel| {
+            self.compare.stats[model.min(1)].request(&self.lane, key, move |cancel| {
                 Some(stats_of(&scene, dir, &flow, &occ, key.queries, radius, Some(&cancel.flag())).map(Arc::new).map_err(|e| e.to_string()))
             });
         }

@@ -1,7 +1,7 @@
 //! What the views share: the document (the pair on show, with its dynamic analysis and its
 //! masks at the current τ and t), the settings (persisted), the query, the cameras, and what is
 //! derived from the selected pair — correspondences and analysis through the background
-//! [`Runner`], textures and 3D segments memoised by what they show. The views read and change
+//! [`crate::app::lane::DerivedLane`], textures and 3D segments memoised by what they show. The views read and change
 //! it; nothing here runs the network.
 
 pub mod analysis;
@@ -20,7 +20,8 @@ use crate::dynamic::analysis::AnalyzeParams;
 use analysis::PairAnalysis;
 use crate::dynamic::pair_analysis::{DynamicResult, MaskKind};
 use crate::pair::matches::{MatchKey, MatchSet};
-use crate::app::runner::{Memo, Runner};
+use crate::app::controller::ModelBResult;
+use crate::app::lane::{DerivedLane, Memo};
 use crate::pair::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
 use crate::pair::{DocId, DEFAULT_CONF_THRESHOLD, Frustum, PairModel};
 use crate::scene::sequence_data::SequenceData;
@@ -156,8 +157,8 @@ pub struct AppState {
     pub query_result: Option<QueryResult>,
     pub camera: OrbitCamera,
     pub view2d: View2d,
-    /// Runs the derived computations below off the UI thread.
-    pub runner: Runner,
+    /// The controller's derived lane: runs the derived computations below off the UI thread.
+    pub lane: DerivedLane,
     pub matches: MatchMemo,
     /// The dynamic analysis's geometry (the session asks for it, with the reverse run when wanted).
     pub analysis: PairAnalysis,
@@ -190,7 +191,7 @@ impl Default for AppState {
             query_result: None,
             camera: OrbitCamera::default(),
             view2d: View2d::default(),
-            runner: Runner::default(),
+            lane: DerivedLane::default(),
             matches: match_memo(),
             analysis: PairAnalysis::new("analysis", ""),
             textures: Textures::default(),
@@ -210,16 +211,26 @@ pub type Segments3dKey = (u64, Option<usize>, MatchSource, bool, usize, u64);
 
 impl AppState {
     pub fn with_scene(scene: PairModel, settings: Settings) -> Self {
+        Self::with_compared(scene, None, settings)
+    }
+
+    /// [`Self::with_scene`] with model B's result beside the scene (compare mode).
+    pub fn with_compared(scene: PairModel, model_b: Option<ModelBResult>, settings: Settings) -> Self {
         let mut s = Self { settings, ..Self::default() };
-        s.set_scene(Arc::new(scene));
+        s.set_compared(Arc::new(scene), model_b);
         s
     }
 
     /// Show a new result: the camera is fitted, the query kept if it still fits the images.
     pub fn set_scene(&mut self, scene: Arc<PairModel>) {
+        self.set_compared(scene, None);
+    }
+
+    /// [`Self::set_scene`] with model B's result beside it (compare mode).
+    pub fn set_compared(&mut self, scene: Arc<PairModel>, model_b: Option<ModelBResult>) {
         self.prepare_pair(&scene);
         self.pair_scenes.clear();
-        self.doc = Document::Pair(Box::new(PairDoc { scene, dynamic: None, dynamic_note: None }));
+        self.doc = Document::Pair(Box::new(PairDoc { scene, model_b, dynamic: None, dynamic_note: None }));
         self.after_pair();
     }
 
@@ -303,7 +314,7 @@ impl AppState {
         }
     }
 
-    /// Select pair `k` of the sequence: built on the runner, shown by the pair views once ready
+    /// Select pair `k` of the sequence: built on the derived lane, shown by the pair views once ready
     /// (the previous pair stays on show meanwhile; the latest choice wins).
     pub fn select_pair(&mut self, k: usize) {
         let Some(seq) = self.doc.sequence_mut() else { return };
@@ -319,7 +330,7 @@ impl AppState {
         seq.pair_note = Some(format!("Preparing pair ({}, {})…", p.i, p.j));
         let data = seq.data.clone();
         let key = (data.id, k);
-        self.pair_scenes.request(&self.runner, key, move |c| {
+        self.pair_scenes.request(&self.lane, key, move |c| {
             if c.is_cancelled() {
                 return None;
             }
@@ -363,7 +374,7 @@ impl AppState {
     fn show_pair(&mut self, scene: Arc<PairModel>) {
         self.prepare_pair(&scene);
         if let Some(seq) = self.doc.sequence_mut() {
-            seq.pair = Some(PairDoc { scene, dynamic: None, dynamic_note: None });
+            seq.pair = Some(PairDoc { scene, model_b: None, dynamic: None, dynamic_note: None });
             seq.pair_note = None;
         }
         self.after_pair();
@@ -528,7 +539,7 @@ impl AppState {
     pub fn refresh_matches(&mut self) {
         self.matches.poll();
         if let (Some(scene), Some(key)) = (self.doc.scene().cloned(), self.match_key()) {
-            self.matches.request(&self.runner, key, move |_| Some(crate::pair::matches::compute(&scene, key)));
+            self.matches.request(&self.lane, key, move |_| Some(crate::pair::matches::compute(&scene, key)));
         }
     }
 
@@ -545,7 +556,7 @@ pub type SegmentsKey = (u64, usize, bool, bool);
 /// The 4D view's memo (the segments of the current frame).
 pub type Segments = Option<(SegmentsKey, Arc<Versioned<Vec<GpuSegment>>>)>;
 
-/// The correspondences shown: the latest set and at most one computation on the runner.
+/// The correspondences shown: the latest set and at most one computation on the derived lane.
 pub type MatchMemo = Memo<MatchKey, MatchSet>;
 
 /// A new, empty [`MatchMemo`].

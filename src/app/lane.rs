@@ -1,15 +1,17 @@
-//! The one background runner for everything the views derive from a result off the UI thread
-//! (correspondences, the dynamic analysis's geometry, file sniffing, exports), and [`Memo`], the
-//! small cache each of those keeps: the latest value and what it was computed for.
+//! The controller's derived lane ([`super::controller`]): everything derived from a result off
+//! the UI thread (correspondences, the dynamic analysis, attention maps and statistics, file
+//! sniffing, exports), and [`Memo`], the small cache each state-side request keeps: the latest
+//! value and what it was computed for.
 //!
 //! How it works: one thread, started on the first job, takes jobs from a queue holding at most
 //! one job per *slot* (`"matches"`, `"analysis"`, …). Submitting to a slot replaces the job
 //! waiting there (latest wins) and cancels the slot's running job through its [`CancelToken`],
 //! so dragging a slider over a hundred frames queues one computation, never a hundred threads.
-//! Jobs check their token before they start (and between stages where they have some); a
-//! replaced or cancelled job's result is dropped with its channel. The inline runner (headless
-//! snapshots, tests) runs each job on the caller's thread at submission, so a snapshot is
-//! complete when its frame is drawn.
+//! Every job runs inside the lane's rayon pool of `--threads` workers (not rayon's global pool),
+//! so the app's derived work is capped like its network. Jobs check their token before they
+//! start (and between stages where they have some); a replaced or cancelled job's result is
+//! dropped. The inline lane (tests) runs each job on the caller's thread at submission (still
+//! inside the pool), so a snapshot is complete when its frame is drawn.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
@@ -74,6 +76,10 @@ struct Queue {
 
 #[derive(Default)]
 struct Inner {
+    /// `--threads` (None: every core): the size of [`Inner::pool`].
+    threads: Option<usize>,
+    /// Where every job runs, made with the first job.
+    pool: std::sync::OnceLock<rayon::ThreadPool>,
     queue: Mutex<Queue>,
     wake: Condvar,
     /// Jobs started (run, not dropped).
@@ -82,18 +88,38 @@ struct Inner {
     notify: Mutex<Option<Arc<dyn Fn() + Send + Sync>>>,
 }
 
-/// A handle to the runner; clones share it. `Default` is the threaded runner (its thread starts
-/// with the first job and ends when the last handle drops).
+/// A handle to the lane; clones share it. `Default` is the threaded lane on every core (its
+/// thread starts with the first job and ends when the last handle drops).
 #[derive(Clone, Default)]
-pub struct Runner {
+pub struct DerivedLane {
     inner: Arc<Inner>,
     inline: bool,
 }
 
-impl Runner {
-    /// A runner that runs each job at once on the submitting thread (snapshots, tests).
-    pub fn inline() -> Self {
-        Self { inner: Arc::default(), inline: true }
+impl Inner {
+    fn run(&self, task: impl FnOnce() + Send) {
+        let pool = self.pool.get_or_init(|| {
+            // 0 threads is rayon's "every core"; `--threads 0` is refused where the engine loads.
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(self.threads.unwrap_or(0))
+                .thread_name(|i| format!("d2viz-derived-{i}"))
+                .build()
+                .expect("building a thread pool only fails when the OS is out of resources")
+        });
+        pool.install(task)
+    }
+}
+
+impl DerivedLane {
+    /// A threaded lane whose jobs run on a pool of `threads` workers (`--threads`; None: every core).
+    pub fn with_threads(threads: Option<usize>) -> Self {
+        Self { inner: Arc::new(Inner { threads, ..Inner::default() }), inline: false }
+    }
+
+    /// A lane that runs each job at once on the submitting thread (tests), inside a pool of
+    /// `threads` workers.
+    pub fn inline(threads: Option<usize>) -> Self {
+        Self { inner: Arc::new(Inner { threads, ..Inner::default() }), inline: true }
     }
 
     pub fn is_inline(&self) -> bool {
@@ -110,7 +136,7 @@ impl Runner {
         if self.inline {
             if !cancel.is_cancelled() {
                 self.inner.started.fetch_add(1, Ordering::SeqCst);
-                task(&cancel);
+                self.inner.run(|| task(&cancel));
             }
             return;
         }
@@ -121,7 +147,7 @@ impl Runner {
             q.thread = true;
             let weak = Arc::downgrade(&self.inner);
             std::thread::Builder::new()
-                .name("d2viz-runner".into())
+                .name("d2viz-derived".into())
                 .spawn(move || run_loop(weak))
                 .expect("spawning a thread only fails when the OS is out of resources");
         }
@@ -134,7 +160,7 @@ impl Runner {
         cancel_slot(&mut lock(&self.inner.queue), slot);
     }
 
-    /// Hold the queue: jobs wait until [`Runner::resume`] (tests submit a burst, then let it run).
+    /// Hold the queue: jobs wait until [`DerivedLane::resume`] (tests submit a burst, then let it run).
     pub fn pause(&self) {
         lock(&self.inner.queue).paused = true;
     }
@@ -202,9 +228,9 @@ fn run_loop(weak: std::sync::Weak<Inner>) {
         }
         lock(&inner.queue).running = Some((slot, cancel.clone()));
         inner.started.fetch_add(1, Ordering::SeqCst);
-        // A panicking job must not take the runner down with it: the memo sees its channel
+        // A panicking job must not take the lane down with it: the memo sees its channel
         // close and reports the computation as lost.
-        let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| task(&cancel)));
+        let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| inner.run(|| task(&cancel))));
         lock(&inner.queue).running = None;
         let notify = lock(&inner.notify).clone();
         drop(inner);
@@ -226,15 +252,15 @@ pub struct Memo<K, V> {
 }
 
 impl<K: Clone + PartialEq + Send + 'static, V: Send + 'static> Memo<K, V> {
-    /// A memo with its own runner slot (`name` and a number unique to this memo).
+    /// A memo with its own lane slot (`name` and a number unique to this memo).
     pub fn new(name: &'static str) -> Self {
         Self { slot: Slot::new(name), current: None, pending: None, fresh: false, lost: None }
     }
 
     /// Make sure the value for `key` is there or on its way: nothing happens when it is current
-    /// or pending; otherwise `compute` goes to the runner, replacing the pending computation.
+    /// or pending; otherwise `compute` goes to the lane, replacing the pending computation.
     /// `compute` returns `None` when it saw its token cancelled.
-    pub fn request(&mut self, runner: &Runner, key: K, compute: impl FnOnce(&CancelToken) -> Option<V> + Send + 'static) {
+    pub fn request(&mut self, lane: &DerivedLane, key: K, compute: impl FnOnce(&CancelToken) -> Option<V> + Send + 'static) {
         if self.current.as_ref().is_some_and(|(k, _)| *k == key) || self.pending.as_ref().is_some_and(|(k, _, _)| *k == key) {
             return;
         }
@@ -244,7 +270,7 @@ impl<K: Clone + PartialEq + Send + 'static, V: Send + 'static> Memo<K, V> {
             c.cancel();
         }
         self.pending = Some((key, cancel.clone(), rx));
-        runner.submit(self.slot, cancel, move |c| {
+        lane.submit(self.slot, cancel, move |c| {
             if let Some(v) = compute(c)
                 && !c.is_cancelled()
             {

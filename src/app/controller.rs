@@ -1,39 +1,40 @@
-//! The network thread: it owns the engine, loads checkpoints, runs the network, opens
-//! prediction and ground-truth files, and builds the [`PairModel`] (point cloud, k-d trees) before
-//! handing a result over, so the UI never waits and keeps showing the previous result until the
-//! new one is ready.
+//! The controller: the one way work leaves the UI thread. Commands go in — a network [`Job`]
+//! (open, run, compare, reverse run, sequence, a pair's attention) through [`Controller::submit`],
+//! derived work (sorting opened files, an export) through [`Controller::derive`], state-side
+//! derived values (correspondences, analyses, attention maps and statistics) through the
+//! [`DerivedLane`] in the state's [`Memo`]s — and [`Event`]s come out, in order, on one channel:
+//! progress, a sequence run's partial results, then exactly one [`Outcome`] per job (done,
+//! failed, cancelled, superseded). The session's `poll` drains the events and applies each to
+//! the state; nothing is read from a side slot, so there is no ordering rule between a run's
+//! last partial snapshot and its outcome (the snapshot is simply the event before it).
 //!
-//! The protocol:
-//! * Each job carries everything it was asked for: a network job its [`ModelKey`] (checkpoint,
-//!   backend, input size) and its images. The worker loads the engine the key names when it is
-//!   not the one loaded — so choosing another backend or checkpoint takes effect on the next run
-//!   — and drops the old engine first: after a failed load no engine is loaded, and
-//!   [`Worker::engine`] (what the panel shows) says so.
-//! * One run slot, latest wins: a submitted job replaces the job waiting (which is answered
+//! How it works — two lanes:
+//! * **The network lane**: one thread owns the engines. Each job carries everything it was
+//!   asked for: a network job its [`ModelKey`] (checkpoint, backend, input size) and its
+//!   images. The lane loads the engine the key names when it is not the one loaded (with the
+//!   command line's cpu options, `--threads` …) and drops the old engine first: after a failed
+//!   load no engine is loaded, and [`Controller::engine`] (what the panel shows) says so. One
+//!   run slot, latest wins: a submitted job replaces the job waiting (answered
 //!   [`Outcome::Superseded`]) and cancels the running one; submitting the job already waiting or
 //!   running coalesces into it. Each job has its own [`CancelToken`]: a cancel pressed while a
-//!   checkpoint loads is honoured as soon as the load returns (the run never starts).
-//! * Every job gets exactly one [`Reply`], tagged with its [`JobId`]; the session ignores
-//!   replies to jobs it no longer waits for.
+//!   checkpoint loads is honoured as soon as the load returns (the run never starts). The
+//!   lane builds the [`PairModel`] (point cloud, k-d trees) before the outcome, so the UI never
+//!   waits and keeps showing the previous result until the new one is ready.
+//!   - Compare mode ([`Job::Compare`]): A runs as in [`Job::Run`], then model B on A's
+//!     preprocessed images (and on them swapped, for B's analysis, when asked), with B's engine
+//!     kept in a second slot (A's serves when B is the same checkpoint and backend); B's result
+//!     comes beside A's scene in [`Outcome::Scene`], a failure of B as its message there, never
+//!     costing A's result. A plain run drops B's engine.
+//!   - Sequences ([`Job::Sequence`]): the frames run through [`crate::scene::pipeline`] with the
+//!     stage, pairs done/total and ETA as progress events and the job's cancel flag checked
+//!     between images, pairs and iterations. What has arrived (the frames, then each pair) is an
+//!     [`EventKind::Partial`] snapshot; a cancelled or failed run sends its last snapshot again,
+//!     marked stopped, before its outcome. [`Job::OpenScene`] reads a `reconstruct` output.
+//! * **The derived lane** ([`super::lane`]): one background thread, one job per slot, latest
+//!   wins, a [`CancelToken`] each, every job inside a rayon pool of `--threads` workers; the
+//!   inline lane (tests) completes each job at submission.
 //!
-//! * Compare mode ([`Job::Compare`]): A runs as in [`Job::Run`], then model B on A's
-//!   preprocessed images (and on them swapped, for B's analysis, when asked), with B's engine
-//!   kept in a second slot (A's serves when B is the same checkpoint and backend); B's result
-//!   comes inside A's scene ([`PairModel::model_b`]), a failure of B as its message there, never
-//!   costing A's result. A plain run drops B's engine.
-//!
-//! * Sequences ([`Job::Sequence`]): the frames run through [`crate::scene::pipeline`] (each
-//!   image encoded once, every pair of the graph, dynamic masks, global alignment) with the
-//!   stage, pairs done/total and ETA as progress and the job's cancel flag checked between
-//!   images, pairs and iterations; the pairs' pointmaps are kept for the pair picker. While it
-//!   runs, what has arrived (the frames, then each pair inferred) is published as a partial
-//!   [`SequenceData`] in one slot ([`Worker::partial`], the latest snapshot only, tagged with its
-//!   job and a generation) that the UI polls like the progress; the job's one reply still
-//!   carries the whole result. A cancelled or failed run leaves its last snapshot there, marked
-//!   stopped, before it replies.
-//!   [`Job::OpenScene`] reads a finished `reconstruct` output instead.
-//!
-//! What the worker runs a job with is a [`Loader`] of [`Network`]s: the real one loads
+//! What the network lane runs a job with is a [`Loader`] of [`Network`]s: the real one loads
 //! [`Engine`]s; tests give one whose loads and runs they hold and release.
 
 use std::path::{Path, PathBuf};
@@ -43,7 +44,9 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::Instant;
 
 use crate::dynamic::pair_analysis::ground_truth_predictions;
-use super::runner::CancelToken;
+pub use super::lane::{CancelToken, DerivedLane, Slot};
+use crate::compare::model_b::ModelB;
+use crate::sniff::FileKind;
 use crate::pair::{DocId, ModelKey, RunInfo, RunInputs, PairModel, patch_size_of};
 use crate::scene::sequence_data::{PairEntry, PairSource, Pending, SequenceData};
 use crate::scene::SceneGraph;
@@ -55,7 +58,7 @@ use crate::prediction::{Prediction, ViewInput};
 
 pub type JobId = u64;
 
-/// The engine the worker has loaded, as the panel shows it.
+/// The engine the network lane has loaded, as the panel shows it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EngineInfo {
     pub spec: String,
@@ -71,9 +74,9 @@ pub struct EngineInfo {
     pub warnings: Vec<String>,
 }
 
-/// A loaded network as the worker uses it.
+/// A loaded network as the network lane uses it.
 pub trait Network: Send {
-    /// Family, description, choice note and warnings (`spec` and `backend` are filled in by the worker).
+    /// Family, description, choice note and warnings (`spec` and `backend` are filled in by the lane).
     fn info(&self) -> EngineInfo;
     fn patch_size(&self) -> usize;
     fn run_pair(&self, img1: &Path, img2: &Path, opts: &RunOptions) -> Result<Prediction>;
@@ -159,8 +162,16 @@ pub enum Job {
     PairAttention { model: ModelKey, seq: crate::scene::sequence_data::SeqRef, pair: usize },
 }
 
+/// Model B's result beside A's scene ([`Job::Compare`]), or why there is none.
+pub type ModelBResult = std::result::Result<Arc<ModelB>, String>;
+
+/// Opened files, each with what its header says it is.
+pub type Sorted = Vec<(PathBuf, std::result::Result<FileKind, String>)>;
+
+/// How a job ended: every job gets exactly one.
 pub enum Outcome {
-    Scene(Box<PairModel>),
+    /// A pair's scene and, in compare mode, model B's result on its inputs.
+    Scene(Box<PairModel>, Option<ModelBResult>),
     Sequence(Box<SequenceData>),
     /// Pair `pair` of the sequence whose cloud generation is `seq`, run again with its attention.
     PairScene { seq: DocId, pair: usize, scene: Box<PairModel> },
@@ -171,23 +182,49 @@ pub enum Outcome {
     Cancelled,
     /// Replaced by a newer job before it started.
     Superseded,
+    /// Opened files sorted by their headers ([`Controller::derive`]).
+    Sorted(Sorted),
+    /// An export: what was written, or why not.
+    Exported(std::result::Result<String, String>),
 }
 
+/// What comes out of the controller, in the order it happened.
+pub struct Event {
+    pub job: JobId,
+    pub kind: EventKind,
+}
+
+pub enum EventKind {
+    /// Where the running job is.
+    Progress(Progress),
+    /// A sequence run's results so far ([`Job::Sequence`]): each replaces the one before.
+    Partial(Arc<SequenceData>),
+    /// The job's one outcome (nothing of it comes after).
+    Done(Outcome),
+}
+
+/// A job's outcome ([`Controller::recv`]).
 pub struct Reply {
     pub job: JobId,
     pub outcome: Outcome,
 }
 
-/// A sequence run's results so far ([`Job::Sequence`]), replaced as more arrive.
+/// The events' way out: the channel and the UI's wake-up.
 #[derive(Clone)]
-pub struct PartialSequence {
-    pub job: JobId,
-    /// New with each snapshot (the UI rebuilds when it changes).
-    pub generation: u64,
-    pub data: Arc<SequenceData>,
+struct Events {
+    tx: Sender<Event>,
+    repaint: Arc<dyn Fn() + Send + Sync>,
 }
 
-/// What the worker has done (the tests check that sliders start no work, runs coalesce…).
+impl Events {
+    fn send(&self, job: JobId, kind: EventKind) {
+        // The receiver is gone only when the controller is: nobody waits then.
+        let _ = self.tx.send(Event { job, kind });
+        (self.repaint)();
+    }
+}
+
+/// What the network lane has done (the tests check that sliders start no work, runs coalesce…).
 #[derive(Debug, Default)]
 pub struct Counters {
     /// Jobs started.
@@ -205,62 +242,87 @@ struct Entry {
 }
 
 #[derive(Default)]
-struct Slot {
+struct RunSlot {
     waiting: Option<Entry>,
     running: Option<(JobId, Job, CancelToken)>,
     closed: bool,
 }
 
 struct Shared {
-    slot: Mutex<Slot>,
+    slot: Mutex<RunSlot>,
     wake: Condvar,
-    progress: Arc<Mutex<Option<Progress>>>,
-    /// The running (or last stopped) sequence run's latest snapshot.
-    partial: Mutex<Option<PartialSequence>>,
+    events: Events,
     engine: Mutex<Option<EngineInfo>>,
     /// Model B's engine, when one is loaded besides A's.
     engine_b: Mutex<Option<EngineInfo>>,
     counters: Counters,
     next_id: AtomicU64,
-    replies: Mutex<Sender<Reply>>,
-    repaint: Arc<dyn Fn() + Send + Sync>,
 }
 
-pub struct Worker {
+/// Commands in, events out (see the module doc).
+pub struct Controller {
     shared: Arc<Shared>,
-    rx: Receiver<Reply>,
+    rx: Receiver<Event>,
+    lane: DerivedLane,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-impl Worker {
-    /// Start the thread with the real engine loader; `repaint` wakes the UI when something arrives.
+impl Controller {
+    /// Start the lanes with the real engine loader; `repaint` wakes the UI when something arrives.
     pub fn spawn(repaint: impl Fn() + Send + Sync + 'static) -> Self {
-        Self::with_loader(EngineLoader::default(), repaint)
+        Self::with_cpu(crate::backend::cpu::CpuOptions::default(), repaint)
     }
 
+    /// [`Self::spawn`] with the engines loaded with `cpu` and the derived lane on `cpu.threads`
+    /// workers, so `--threads N` caps both lanes.
+    pub fn with_cpu(cpu: crate::backend::cpu::CpuOptions, repaint: impl Fn() + Send + Sync + 'static) -> Self {
+        let lane = DerivedLane::with_threads(cpu.threads);
+        Self::with_parts(EngineLoader { cpu }, lane, repaint)
+    }
+
+    /// The lanes with `loader`'s networks and a derived lane on every core (tests).
     pub fn with_loader(loader: impl Loader, repaint: impl Fn() + Send + Sync + 'static) -> Self {
+        Self::with_parts(loader, DerivedLane::default(), repaint)
+    }
+
+    pub fn with_parts(loader: impl Loader, lane: DerivedLane, repaint: impl Fn() + Send + Sync + 'static) -> Self {
         let (tx, rx) = mpsc::channel();
         let shared = Arc::new(Shared {
             slot: Mutex::default(),
             wake: Condvar::new(),
-            progress: Arc::default(),
-            partial: Mutex::default(),
+            events: Events { tx, repaint: Arc::new(repaint) },
             engine: Mutex::default(),
             engine_b: Mutex::default(),
             counters: Counters::default(),
             next_id: AtomicU64::new(1),
-            replies: Mutex::new(tx),
-            repaint: Arc::new(repaint),
         });
         let s = shared.clone();
         std::thread::Builder::new()
-            .name("d2viz-worker".into())
+            .name("d2viz-network".into())
             .spawn(move || thread_main(s, Box::new(loader)))
             .expect("spawning a thread only fails when the OS is out of resources");
-        Self { shared, rx }
+        Self { shared, rx, lane }
+    }
+
+    /// The derived lane (the state's memos submit to it).
+    pub fn lane(&self) -> &DerivedLane {
+        &self.lane
+    }
+
+    /// Run `work` on the derived lane in a slot of its own; its outcome comes as an event (a
+    /// job that panics ends [`Outcome::Failed`]).
+    pub fn derive(&self, what: &'static str, work: impl FnOnce(&CancelToken) -> Outcome + Send + 'static) -> JobId {
+        let id = self.shared.next_id.fetch_add(1, Ordering::SeqCst);
+        let events = self.shared.events.clone();
+        self.lane.submit(Slot::new(what), CancelToken::new(), move |c| {
+            let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(c)))
+                .unwrap_or_else(|_| Outcome::Failed { what: what.into(), error: "stopped unexpectedly (see the terminal)".into() });
+            events.send(id, EventKind::Done(outcome));
+        });
+        id
     }
 
     /// Queue `job` (latest wins); returns its id, or the id of the same job already waiting or running.
@@ -302,8 +364,7 @@ impl Worker {
     }
 
     fn reply(&self, job: JobId, outcome: Outcome) {
-        let _ = lock(&self.shared.replies).send(Reply { job, outcome });
-        (self.shared.repaint)();
+        self.shared.events.send(job, EventKind::Done(outcome));
     }
 
     /// Whether a job waits or runs.
@@ -312,7 +373,7 @@ impl Worker {
         slot.waiting.is_some() || slot.running.is_some()
     }
 
-    /// Block until no job waits or runs (tests, then a poll takes the replies).
+    /// Block until no network job waits or runs (tests, then a poll takes the events).
     pub fn wait_idle(&self) {
         let mut slot = lock(&self.shared.slot);
         while slot.waiting.is_some() || slot.running.is_some() {
@@ -330,22 +391,24 @@ impl Worker {
         lock(&self.shared.engine_b).clone()
     }
 
-    pub fn try_recv(&self) -> Option<Reply> {
+    /// The next event, if one is there.
+    pub fn try_event(&self) -> Option<Event> {
         self.rx.try_recv().ok()
     }
 
-    /// Block for the next reply (tests).
-    pub fn recv(&self) -> Option<Reply> {
+    /// Block for the next event (tests).
+    pub fn next_event(&self) -> Option<Event> {
         self.rx.recv().ok()
     }
 
-    pub fn progress(&self) -> Option<Progress> {
-        lock(&self.shared.progress).clone()
-    }
-
-    /// What a sequence run has made so far (the latest snapshot; check its job).
-    pub fn partial(&self) -> Option<PartialSequence> {
-        lock(&self.shared.partial).clone()
+    /// Block for the next job's outcome, passing over progress and partial results (tests).
+    pub fn recv(&self) -> Option<Reply> {
+        loop {
+            let event = self.next_event()?;
+            if let EventKind::Done(outcome) = event.kind {
+                return Some(Reply { job: event.job, outcome });
+            }
+        }
     }
 
     /// Jobs started so far.
@@ -364,7 +427,7 @@ impl Worker {
     }
 }
 
-impl Drop for Worker {
+impl Drop for Controller {
     fn drop(&mut self) {
         let mut slot = lock(&self.shared.slot);
         slot.closed = true;
@@ -400,15 +463,13 @@ fn thread_main(shared: Arc<Shared>, mut loader: Box<dyn Loader>) {
             Err(e) => Outcome::Failed { what: "run".into(), error: e.to_string() },
             Ok(o) => o,
         };
-        *lock(&shared.progress) = None;
         // Reply under the slot lock: a submit sees the job either running and unanswered, or
         // gone and answered, never answered and still running (it would coalesce into it).
         let mut slot = lock(&shared.slot);
         slot.running = None;
-        let _ = lock(&shared.replies).send(Reply { job: entry.id, outcome });
+        shared.events.send(entry.id, EventKind::Done(outcome));
         drop(slot);
         shared.wake.notify_all();
-        (shared.repaint)();
     }
 }
 
@@ -423,8 +484,7 @@ struct JobCtx<'a> {
 
 impl JobCtx<'_> {
     fn progress(&self, stage: String, fraction: f32) {
-        *lock(&self.shared.progress) = Some(Progress { stage, fraction });
-        (self.shared.repaint)();
+        self.shared.events.send(self.job, EventKind::Progress(Progress { stage, fraction }));
     }
 
     fn check_cancel(&self) -> Result<()> {
@@ -440,7 +500,7 @@ impl JobCtx<'_> {
         // Drop the old engine first: its memory is needed, and it must not serve this request.
         *self.engine = None;
         *lock(&self.shared.engine) = None;
-        self.progress(format!("loading {} ({} backend)", model.spec, super::worker::backend_name(model.backend)), 0.0);
+        self.progress(format!("loading {} ({} backend)", model.spec, backend_name(model.backend)), 0.0);
         self.shared.counters.loads.fetch_add(1, Ordering::SeqCst);
         match self.loader.load(&model.spec, model.backend, self.cancel) {
             Ok(net) => {
@@ -459,10 +519,9 @@ impl JobCtx<'_> {
     /// Run options with this job's cancel flag and progress (stages prefixed by `label`).
     fn run_options(&self, size: Option<usize>, keep_attention: bool, label: &'static str) -> RunOptions {
         // The callback outlives this borrow: it holds its own handles.
-        let (slot, repaint) = (self.shared.progress.clone(), self.shared.repaint.clone());
+        let (events, job) = (self.shared.events.clone(), self.job);
         let progress: crate::engine::ProgressFn = Arc::new(move |p: Progress| {
-            *lock(&slot) = Some(Progress { stage: format!("{label}{}", p.stage), fraction: p.fraction });
-            repaint();
+            events.send(job, EventKind::Progress(Progress { stage: format!("{label}{}", p.stage), fraction: p.fraction }));
         });
         RunOptions { size, keep_attention, progress: Some(progress), cancel: Some(self.cancel.flag()) }
     }
@@ -501,9 +560,9 @@ impl JobCtx<'_> {
             inputs: Some(inputs),
         };
         Ok(match build_scene(pred, info, patch) {
-            Outcome::Scene(mut s) => {
-                s.model_b = b.map(|b| b.and_then(|b| crate::compare::model_b::ModelB::new(&s.pred, b).map(Arc::new).map_err(|e| e.to_string())));
-                Outcome::Scene(s)
+            Outcome::Scene(s, _) => {
+                let b = b.map(|b| b.and_then(|b| ModelB::new(&s.pred, b).map(Arc::new).map_err(|e| e.to_string())));
+                Outcome::Scene(s, b)
             }
             other => other,
         })
@@ -519,7 +578,7 @@ impl JobCtx<'_> {
         if !self.engine_b.as_ref().is_some_and(|(k, _)| k.same_engine(model)) {
             *self.engine_b = None;
             *lock(&self.shared.engine_b) = None;
-            self.progress(format!("model B: loading {} ({} backend)", model.spec, super::worker::backend_name(model.backend)), 0.0);
+            self.progress(format!("model B: loading {} ({} backend)", model.spec, backend_name(model.backend)), 0.0);
             self.shared.counters.loads.fetch_add(1, Ordering::SeqCst);
             match self.loader.load(&model.spec, model.backend, self.cancel) {
                 Ok(net) => {
@@ -590,7 +649,7 @@ impl JobCtx<'_> {
             return Ok(Outcome::Failed { what: "sequence".into(), error: format!("a sequence needs at least 2 images, got {}", images.len()) });
         }
         let opts = ReconstructOptions { graph, size: model.size, ..ReconstructOptions::default() };
-        let (slot, repaint) = (self.shared.progress.clone(), self.shared.repaint.clone());
+        let (events, job) = (self.shared.events.clone(), self.job);
         let report = move |p: &crate::scene::pipeline::Progress| {
             let stage = match p.stage {
                 crate::scene::pipeline::Stage::Load => "loading images",
@@ -601,8 +660,7 @@ impl JobCtx<'_> {
             };
             let eta = p.eta_s.map_or_else(String::new, |s| format!(" · ETA {}", fmt_eta(s)));
             let fraction = if p.total > 0 { p.done as f32 / p.total as f32 } else { 0.0 };
-            *lock(&slot) = Some(Progress { stage: format!("sequence: {stage} {}/{}{eta}", p.done, p.total), fraction });
-            repaint();
+            events.send(job, EventKind::Progress(Progress { stage: format!("sequence: {stage} {}/{}{eta}", p.done, p.total), fraction }));
         };
         let cancel = self.cancel.flag();
         let source = format!("{} · {} frames", model.spec, images.len());
@@ -631,7 +689,6 @@ impl JobCtx<'_> {
         let pairs = partials.pairs_for(&pairs).unwrap_or_else(|| SequenceData::pairs_of(pairs));
         let id = partials.id;
         drop(partials);
-        *lock(&self.shared.partial) = None;
         Ok(match SequenceData::new(rec.scene, pairs, source) {
             Ok(mut d) => {
                 d.id = id;
@@ -716,10 +773,10 @@ impl JobCtx<'_> {
                 self.check_cancel()?;
                 let info = RunInfo { source: path.display().to_string(), family: Some("ground truth (SDAP targets)".into()), ..RunInfo::default() };
                 Ok(match build_scene(fwd, info, crate::preprocess::PATCH) {
-                    Outcome::Scene(mut s) => {
+                    Outcome::Scene(mut s, b) => {
                         s.reverse = Some(Arc::new(rev));
                         s.ground_truth = Some((path, Arc::new(gt)));
-                        Outcome::Scene(s)
+                        Outcome::Scene(s, b)
                     }
                     other => other,
                 })
@@ -728,8 +785,8 @@ impl JobCtx<'_> {
     }
 }
 
-/// A sequence run's partial snapshots, built on the worker thread as its results arrive and
-/// published to [`Shared::partial`] (the frames once, then one snapshot per pair).
+/// A sequence run's partial snapshots, built on the network lane as its results arrive and sent
+/// as [`EventKind::Partial`] events (the frames once, then one snapshot per pair).
 struct PartialBuilder<'a> {
     shared: &'a Shared,
     job: JobId,
@@ -745,8 +802,6 @@ struct PartialBuilder<'a> {
 
 impl<'a> PartialBuilder<'a> {
     fn new(shared: &'a Shared, job: JobId, source: String, paths: Vec<PathBuf>, planned: Vec<(usize, usize)>) -> Self {
-        // A new run: the previous run's snapshot goes (latest wins).
-        *lock(&shared.partial) = None;
         let id = DocId::fresh();
         let cloud = crate::render::scene3d::Versioned::new(Vec::new());
         Self { shared, job, id, source, paths, planned, cloud, got: Mutex::default() }
@@ -772,9 +827,7 @@ impl<'a> PartialBuilder<'a> {
         // A snapshot that does not fit its frames is not shown; the run's reply says what went wrong.
         let Ok(mut data) = SequenceData::partial(self.id, frames.clone(), pairs.clone(), pending, self.source.clone(), self.cloud.clone()) else { return };
         data.paths = Some(self.paths.clone());
-        let generation = crate::render::scene3d::next_generation();
-        *lock(&self.shared.partial) = Some(PartialSequence { job: self.job, generation, data: Arc::new(data) });
-        (self.shared.repaint)();
+        self.shared.events.send(self.job, EventKind::Partial(Arc::new(data)));
     }
 
     /// The snapshots' pairs, when they are the run's `pairs` in the same order.
@@ -799,7 +852,7 @@ fn build_scene(pred: Prediction, mut info: RunInfo, patch: usize) -> Outcome {
             if let Some(last) = s.info.timings.last_mut() {
                 last.1 = t.elapsed().as_secs_f64() * 1e3;
             }
-            Outcome::Scene(Box::new(s))
+            Outcome::Scene(Box::new(s), None)
         }
         Err(e) => Outcome::Failed { what, error: e.to_string() },
     }
