@@ -10,8 +10,8 @@
 //! Every job runs inside the lane's rayon pool of `--threads` workers (not rayon's global pool),
 //! so the app's derived work is capped like its network. Jobs check their token before they
 //! start (and between stages where they have some); a replaced or cancelled job's result is
-//! dropped. The inline lane (tests) runs each job on the caller's thread at submission (still
-//! inside the pool), so a snapshot is complete when its frame is drawn.
+//! dropped. The inline lane (tests) completes each job before its submission returns (the caller
+//! waits while the pool runs it), so a view drawn after the request shows the result.
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
@@ -116,8 +116,8 @@ impl DerivedLane {
         Self { inner: Arc::new(Inner { threads, ..Inner::default() }), inline: false }
     }
 
-    /// A lane that runs each job at once on the submitting thread (tests), inside a pool of
-    /// `threads` workers.
+    /// A lane that completes each job before [`DerivedLane::submit`] returns (tests), inside a
+    /// pool of `threads` workers.
     pub fn inline(threads: Option<usize>) -> Self {
         Self { inner: Arc::new(Inner { threads, ..Inner::default() }), inline: true }
     }

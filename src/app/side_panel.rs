@@ -216,9 +216,9 @@ fn sequence_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Sessi
     });
     if let Some(p) = &mut seq.conf_percentile {
         ui.add(egui::Slider::new(p, 0.0..=99.0).text("percentile"));
-        ui.weak(format!("conf ≥ {:.2}", seq.data.conf_percentile(*p)));
+        ui.weak(format!("conf > {:.2}", seq.data.conf_percentile(*p)));
     } else {
-        ui.weak(format!("conf ≥ {raw:.2} (the 3D slider below)"));
+        ui.weak(format!("conf > {raw:.2} (the 3D slider below)"));
     }
     ui.add(egui::Slider::new(point_size, 0.5..=8.0).text("point size"));
     ui.horizontal(|ui| {
@@ -230,7 +230,7 @@ fn sequence_section(ui: &mut egui::Ui, state: &mut AppState, session: &mut Sessi
 fn view3d_section(ui: &mut egui::Ui, state: &mut AppState) {
     ui.heading("3D");
     let s = &mut state.settings;
-    ui.add(egui::Slider::new(&mut s.conf_threshold, 1.0..=20.0).text("conf ≥ (raw)").logarithmic(true));
+    ui.add(egui::Slider::new(&mut s.conf_threshold, 1.0..=20.0).text("conf > (raw)").logarithmic(true));
     ui.add(egui::Slider::new(&mut s.point_size, 0.5..=8.0).text("point size (px)"));
     egui::ComboBox::from_label("colour by").selected_text(s.color_mode.name()).show_ui(ui, |ui| {
         for m in ColorMode::ALL {

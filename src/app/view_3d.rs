@@ -82,7 +82,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     painter.text(
         rect.right_top() + egui::vec2(-6.0, 6.0),
         egui::Align2::RIGHT_TOP,
-        format!("{} points ≥ conf {:.1}", visible_count(state), style.confidence.min),
+        format!("{} points, conf > {:.1}", visible_count(state), style.confidence.min),
         egui::FontId::proportional(11.0),
         Color32::from_gray(200),
     );

@@ -206,8 +206,8 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         FrameShow::Current => "this frame",
     };
     let threshold = match seq.conf_percentile {
-        Some(p) => format!("conf ≥ {:.2} (p{p:.0})", seq.threshold(0.0)),
-        None => format!("conf ≥ {:.2}", state.settings.conf_threshold),
+        Some(p) => format!("conf > {:.2} (p{p:.0})", seq.threshold(0.0)),
+        None => format!("conf > {:.2}", state.settings.conf_threshold),
     };
     painter.text(rect.right_top() + egui::vec2(-6.0, 6.0), egui::Align2::RIGHT_TOP, format!("frame {}/{} · {shown} · {threshold}", seq.frame, n.saturating_sub(1)), egui::FontId::proportional(11.0), Color32::from_gray(210));
     if style.color_mode.uses_colormap() {

@@ -60,7 +60,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
 /// The line under the correspondence view: what is drawn of how many there are.
 pub fn label(set: &MatchSet, source: MatchSource, updating: bool) -> String {
     format!(
-        "{} of {} reciprocal NN matches (conf ≥ {:.1}){}{}",
+        "{} of {} reciprocal NN matches (conf > {:.1}){}{}",
         set.nn.len(),
         set.nn_total,
         set.key.threshold,

@@ -36,13 +36,15 @@ pub struct MatchSet {
 }
 
 pub fn reciprocal(scene: &PairModel, threshold: f32, count: usize) -> (Vec<Match>, usize) {
+    // The points the 3D view draws at this threshold (`conf > thr`), no others.
+    let keep = crate::confidence::ConfidenceFilter::above(threshold);
     let mut pix = [Vec::new(), Vec::new()];
     let mut pts = [Vec::new(), Vec::new()];
     for (v, (p, q)) in pix.iter_mut().zip(pts.iter_mut()).enumerate() {
         let (w, h) = scene.sizes[v];
         for y in 0..h {
             for x in 0..w {
-                if scene.conf(v, x, y) >= threshold {
+                if keep.keeps(scene.conf(v, x, y)) {
                     p.push([x as f32, y as f32]);
                     q.push(scene.point(v, x, y));
                 }
@@ -65,11 +67,12 @@ pub fn attention_argmax(scene: &PairModel, threshold: f32, count: usize, layer: 
         Some(r) if pred.attention.is_none() => r.query_idx.clone(),
         _ => (0..rows * cols).collect(),
     };
+    let keep = crate::confidence::ConfidenceFilter::above(threshold);
     let confident: Vec<usize> = candidates
         .into_iter()
         .filter(|&t| {
             let c = scene.token_center(0, t);
-            t < rows * cols && scene.conf(0, c[0] as usize, c[1] as usize) >= threshold
+            t < rows * cols && keep.keeps(scene.conf(0, c[0] as usize, c[1] as usize))
         })
         .collect();
     let layers: Vec<usize> = match layer {
