@@ -97,6 +97,9 @@ pub struct SceneOptions {
     pub color: ColorMode,
     /// Size of figure.png when it differs from `render_size`.
     pub figure_size: Option<[u32; 2]>,
+    /// `--threads`: the views' derived work (correspondences, attention maps and statistics)
+    /// runs on a pool of this many (None: every core).
+    pub threads: Option<usize>,
 }
 
 impl SceneOptions {
@@ -143,6 +146,7 @@ pub fn snapshot_scene(scene: PairModel, dynamic: Option<DynamicResult>, b: Optio
     let bounds = scene.bounds;
     let (model_b, dynamic_b) = b.map_or((None, None), |(b, d)| (Some(Ok(b)), d));
     let mut state = AppState::with_compared(scene, model_b, settings);
+    state.lane = super::lane::DerivedLane::with_threads(opts.threads);
     if let Some(d) = dynamic {
         state.set_dynamic(std::sync::Arc::new(d));
     } else if opts.needs_analysis() {
@@ -481,6 +485,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         analysis: args.analysis.params(),
         color: args.color,
         figure_size: args.figure_size.map(|(w, h)| [w, h]),
+        threads: args.cpu.threads.threads,
     };
     let both = opts.needs_analysis() && !args.single_order;
     match (&args.model, &args.pred, &args.gt) {
