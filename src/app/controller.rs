@@ -151,7 +151,7 @@ pub enum Job {
     /// A synthetic pair's `d2viz-gt` file: its SDAP targets as the prediction (both orders).
     OpenGroundTruth(PathBuf),
     /// Run A as [`Job::Run`], then `model_b` on A's preprocessed images (and, with `reverse_b`,
-    /// on them swapped): A's scene with B's result in [`PairModel::model_b`].
+    /// on them swapped): A's scene with B's result beside it ([`Outcome::Scene`]).
     Compare { model: ModelKey, model_b: ModelKey, images: [PathBuf; 2], reverse_b: bool },
     /// Reconstruct a sequence of images (in order) with the scene graph `graph`.
     Sequence { model: ModelKey, images: Vec<PathBuf>, graph: SceneGraph },
