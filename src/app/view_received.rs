@@ -1,7 +1,7 @@
 //! Received attention ([`crate::compare::received`]): over each image, the mean over the other
 //! image's queries of their softmax rows, for the selected layer and head (or their means); image
 //! 2's from `dec_blocks`, image 1's from `dec_blocks2` when kept. Each map sums to one (uniform:
-//! 1/N) and has its colour bar, 0 … max. On the runner ([`AppState::received_maps`]).
+//! 1/N) and has its colour bar, 0 … max. On the derived lane ([`AppState::received_maps`]).
 
 use egui::{Color32, Rect, Sense, pos2};
 

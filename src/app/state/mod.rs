@@ -535,7 +535,7 @@ impl AppState {
     }
 
     /// Keep the correspondences in step with the settings: at most one computation on the
-    /// runner, the latest asked for; the previous set stays on show meanwhile.
+    /// derived lane, the latest asked for; the previous set stays on show meanwhile.
     pub fn refresh_matches(&mut self) {
         self.matches.poll();
         if let (Some(scene), Some(key)) = (self.doc.scene().cloned(), self.match_key()) {
