@@ -324,8 +324,8 @@ fn thirty_slider_frames_make_one_correspondence_computation() {
 
 /// `--threads N` caps the app's derived work too: every job of the derived lane — a state
 /// memo's (correspondences, analyses, attention maps and statistics all request through
-/// `Memo::request`), the session's (sorting files, exports) — runs
-/// inside the lane's pool of N workers, threaded or inline. The pool is one thread larger than
+/// `Memo::request`), the session's (sorting files, exports) — runs inside a pool of N workers,
+/// threaded or inline: the loaded engine's once there is one, else the lane's own. The pool is one thread larger than
 /// rayon's global one, so work that ran on the global pool (or outside any pool) would see
 /// another count or no worker index.
 #[test]
@@ -339,16 +339,26 @@ fn the_derived_lane_runs_its_jobs_on_the_pool_of_threads() {
         memo.wait();
         assert_eq!(**memo.value().expect("the probe ran"), (threads, true), "inline: {}", lane.is_inline());
     }
-    // The session's jobs: the controller made with `--threads` puts its derived lane on them.
+    // The controller made with `--threads`: before an engine is loaded its lane's own pool of
+    // N; once one is, the engine's pool (the same N cores for both lanes, not N more).
     let cpu = d2viz::backend::cpu::CpuOptions { threads: Some(threads), ..Default::default() };
     let ctl = Controller::with_cpu(cpu, || {});
-    let seen = Arc::new(std::sync::Mutex::new(None));
-    let s = seen.clone();
-    let job = ctl.derive("probe", move |_| {
-        *s.lock().unwrap() = Some(probe());
-        Outcome::Exported(Ok(String::new()))
-    });
-    let r = recv(&ctl);
-    assert_eq!((r.job, outcome_name(&r.outcome)), (job, "exported".to_string()));
-    assert_eq!(*seen.lock().unwrap(), Some((threads, true)));
+    let derive_probe = |ctl: &Controller| {
+        let seen = Arc::new(std::sync::Mutex::new(None));
+        let s = seen.clone();
+        let job = ctl.derive("probe", move |_| {
+            let on_lane_pool = std::thread::current().name().is_some_and(|n| n.starts_with("d2viz-derived"));
+            *s.lock().unwrap() = Some((probe(), on_lane_pool));
+            Outcome::Exported(Ok(String::new()))
+        });
+        let r = recv(ctl);
+        assert_eq!((r.job, outcome_name(&r.outcome)), (job, "exported".to_string()));
+        seen.lock().unwrap().take().expect("the probe ran")
+    };
+    assert_eq!(derive_probe(&ctl), ((threads, true), true), "no engine: the lane's own pool");
+    let sphere = repo("assets/synthetic/sphere_a");
+    let model = ModelKey { spec: repo("assets/checkpoints/dust3r-tiny-224linear-RANDOM-WEIGHTS.pth").display().to_string(), backend: BackendChoice::Cpu, size: Some(224) };
+    ctl.submit(Job::Run { model, images: [sphere.join("image1.png"), sphere.join("image2.png")] });
+    assert_eq!(outcome_name(&recv(&ctl).outcome), "scene");
+    assert_eq!(derive_probe(&ctl), ((threads, true), false), "an engine loaded: its pool of --threads");
 }

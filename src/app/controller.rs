@@ -31,8 +31,9 @@
 //!     [`EventKind::Partial`] snapshot; a cancelled or failed run sends its last snapshot again,
 //!     marked stopped, before its outcome. [`Job::OpenScene`] reads a `reconstruct` output.
 //! * **The derived lane** ([`super::lane`]): one background thread, one job per slot, latest
-//!   wins, a [`CancelToken`] each, every job inside a rayon pool of `--threads` workers; the
-//!   inline lane (tests) completes each job at submission.
+//!   wins, a [`CancelToken`] each, every job inside a rayon pool of `--threads` workers — the
+//!   loaded engine's, which the network lane shares with it ([`Network::pool`]), so both lanes
+//!   together keep to N cores; the inline lane (tests) completes each job at submission.
 //!
 //! What the network lane runs a job with is a [`Loader`] of [`Network`]s: the real one loads
 //! [`Engine`]s; tests give one whose loads and runs they hold and release.
@@ -44,7 +45,7 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::Instant;
 
 use crate::dynamic::pair_analysis::ground_truth_predictions;
-pub use super::lane::{CancelToken, DerivedLane, Slot};
+pub use super::lane::{CancelToken, DerivedLane, SharedPool, Slot};
 use crate::compare::model_b::ModelB;
 use crate::sniff::FileKind;
 use crate::pair::{DocId, ModelKey, RunInfo, RunInputs, PairModel, patch_size_of};
@@ -75,10 +76,14 @@ pub struct EngineInfo {
 }
 
 /// A loaded network as the network lane uses it.
-pub trait Network: Send {
+pub trait Network: Send + Sync {
     /// Family, description, choice note and warnings (`spec` and `backend` are filled in by the lane).
     fn info(&self) -> EngineInfo;
     fn patch_size(&self) -> usize;
+    /// The network's thread pool, for the derived lane to share (None: it has none to share).
+    fn pool(self: Arc<Self>) -> Option<SharedPool> {
+        None
+    }
     fn run_pair(&self, img1: &Path, img2: &Path, opts: &RunOptions) -> Result<Prediction>;
     /// Run on already preprocessed views (model B on A's inputs).
     fn run_inputs(&self, view1: ViewInput, view2: ViewInput, opts: &RunOptions) -> Result<Prediction> {
@@ -112,6 +117,10 @@ impl Network for Engine {
 
     fn patch_size(&self) -> usize {
         self.config().patch_size
+    }
+
+    fn pool(self: Arc<Self>) -> Option<SharedPool> {
+        Some(Arc::new(move |f: &mut (dyn FnMut() + Send)| self.on_pool(f)))
     }
 
     fn run_pair(&self, img1: &Path, img2: &Path, opts: &RunOptions) -> Result<Prediction> {
@@ -257,13 +266,14 @@ struct Shared {
     engine_b: Mutex<Option<EngineInfo>>,
     counters: Counters,
     next_id: AtomicU64,
+    /// The derived lane, which runs on the loaded engine's pool.
+    lane: DerivedLane,
 }
 
 /// Commands in, events out (see the module doc).
 pub struct Controller {
     shared: Arc<Shared>,
     rx: Receiver<Event>,
-    lane: DerivedLane,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -298,18 +308,19 @@ impl Controller {
             engine_b: Mutex::default(),
             counters: Counters::default(),
             next_id: AtomicU64::new(1),
+            lane,
         });
         let s = shared.clone();
         std::thread::Builder::new()
             .name("d2viz-network".into())
             .spawn(move || thread_main(s, Box::new(loader)))
             .expect("spawning a thread only fails when the OS is out of resources");
-        Self { shared, rx, lane }
+        Self { shared, rx }
     }
 
     /// The derived lane (the state's memos submit to it).
     pub fn lane(&self) -> &DerivedLane {
-        &self.lane
+        &self.shared.lane
     }
 
     /// Run `work` on the derived lane in a slot of its own; its outcome comes as an event (a
@@ -317,7 +328,7 @@ impl Controller {
     pub fn derive(&self, what: &'static str, work: impl FnOnce(&CancelToken) -> Outcome + Send + 'static) -> JobId {
         let id = self.shared.next_id.fetch_add(1, Ordering::SeqCst);
         let events = self.shared.events.clone();
-        self.lane.submit(Slot::new(what), CancelToken::new(), move |c| {
+        self.shared.lane.submit(Slot::new(what), CancelToken::new(), move |c| {
             let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(c)))
                 .unwrap_or_else(|_| Outcome::Failed { what: what.into(), error: "stopped unexpectedly (see the terminal)".into() });
             events.send(id, EventKind::Done(outcome));
@@ -440,7 +451,7 @@ impl Drop for Controller {
 }
 
 fn thread_main(shared: Arc<Shared>, mut loader: Box<dyn Loader>) {
-    let mut engine: Option<(ModelKey, Box<dyn Network>)> = None;
+    let mut engine: Option<(ModelKey, Arc<dyn Network>)> = None;
     let mut engine_b: Option<(ModelKey, Box<dyn Network>)> = None;
     loop {
         let entry = {
@@ -477,7 +488,7 @@ struct JobCtx<'a> {
     shared: &'a Shared,
     job: JobId,
     loader: &'a mut dyn Loader,
-    engine: &'a mut Option<(ModelKey, Box<dyn Network>)>,
+    engine: &'a mut Option<(ModelKey, Arc<dyn Network>)>,
     engine_b: &'a mut Option<(ModelKey, Box<dyn Network>)>,
     cancel: &'a CancelToken,
 }
@@ -498,6 +509,7 @@ impl JobCtx<'_> {
             return Ok(Ok(()));
         }
         // Drop the old engine first: its memory is needed, and it must not serve this request.
+        self.shared.lane.share_pool(None);
         *self.engine = None;
         *lock(&self.shared.engine) = None;
         self.progress(format!("loading {} ({} backend)", model.spec, backend_name(model.backend)), 0.0);
@@ -506,6 +518,8 @@ impl JobCtx<'_> {
             Ok(net) => {
                 let info = EngineInfo { spec: model.spec.clone(), backend: model.backend, ..net.info() };
                 *lock(&self.shared.engine) = Some(info);
+                let net: Arc<dyn Network> = Arc::from(net);
+                self.shared.lane.share_pool(net.clone().pool());
                 *self.engine = Some((model.clone(), net));
                 // A cancel pressed during the load stops the job here.
                 self.check_cancel()?;

@@ -7,8 +7,9 @@
 //! one job per *slot* (`"matches"`, `"analysis"`, …). Submitting to a slot replaces the job
 //! waiting there (latest wins) and cancels the slot's running job through its [`CancelToken`],
 //! so dragging a slider over a hundred frames queues one computation, never a hundred threads.
-//! Every job runs inside the lane's rayon pool of `--threads` workers (not rayon's global pool),
-//! so the app's derived work is capped like its network. Jobs check their token before they
+//! Every job runs inside a rayon pool of `--threads` workers (not rayon's global pool): the
+//! loaded engine's while the network lane shares it ([`DerivedLane::share_pool`]), so the two
+//! lanes together keep to N busy cores, else the lane's own. Jobs check their token before they
 //! start (and between stages where they have some); a replaced or cancelled job's result is
 //! dropped. The inline lane (tests) completes each job before its submission returns (the caller
 //! waits while the pool runs it), so a view drawn after the request shows the result.
@@ -74,12 +75,17 @@ struct Queue {
     thread: bool,
 }
 
+/// Runs a job on another pool (the loaded engine's, [`DerivedLane::share_pool`]).
+pub type SharedPool = Arc<dyn Fn(&mut (dyn FnMut() + Send)) + Send + Sync>;
+
 #[derive(Default)]
 struct Inner {
     /// `--threads` (None: every core): the size of [`Inner::pool`].
     threads: Option<usize>,
-    /// Where every job runs, made with the first job.
+    /// Where every job runs while no engine's pool is shared, made with the first such job.
     pool: std::sync::OnceLock<rayon::ThreadPool>,
+    /// The loaded engine's pool: jobs run there while it is set.
+    shared: Mutex<Option<SharedPool>>,
     queue: Mutex<Queue>,
     wake: Condvar,
     /// Jobs started (run, not dropped).
@@ -98,6 +104,14 @@ pub struct DerivedLane {
 
 impl Inner {
     fn run(&self, task: impl FnOnce() + Send) {
+        if let Some(shared) = lock(&self.shared).clone() {
+            let mut task = Some(task);
+            return shared(&mut || {
+                if let Some(t) = task.take() {
+                    t()
+                }
+            });
+        }
         let pool = self.pool.get_or_init(|| {
             // 0 threads is rayon's "every core"; `--threads 0` is refused where the engine loads.
             rayon::ThreadPoolBuilder::new()
@@ -124,6 +138,12 @@ impl DerivedLane {
 
     pub fn is_inline(&self) -> bool {
         self.inline
+    }
+
+    /// Run the jobs from now on on `pool` (the network lane shares its engine's, so the two
+    /// lanes together keep to the engine's `--threads`), or on the lane's own with `None`.
+    pub fn share_pool(&self, pool: Option<SharedPool>) {
+        *lock(&self.inner.shared) = pool;
     }
 
     /// Call `f` after each job (the app asks egui for a repaint).
