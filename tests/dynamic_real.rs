@@ -132,7 +132,8 @@ fn sequence_masks_use_every_pair_and_find_each_moving_object() {
     // 8 frames at 128×96 of the three spheres, from the slowest speed each graph finds (nominal
     // `busy` speeds; the movers' image speeds, within 5 % of them, are printed). Slower than
     // this, no pair's displacement clears 3× its flow noise (~0.2 px median after registration):
-    // measured, consecutive pairs at 1 px/frame 0.28–0.80, complete at 0.5 px/frame 0.78–0.97.
+    // measured, complete at 0.5 px/frame 0.78–0.97; consecutive pairs below 2 px/frame in
+    // `chains_of_consecutive_pairs_see_slow_objects`.
     // Consecutive pairs at 10 px/frame reach 0.75 in the first frame, judged by one pair only.
     let swin = |size| SceneGraph::SlidingWindow { size, cyclic: false };
     let mut failed = Vec::new();
@@ -181,4 +182,64 @@ fn a_moving_scene_keeps_its_trajectory_with_the_dynamic_path() {
     // The bounds: mean relative rotation error 0.5°, centres 4 % of the camera spread.
     assert!(dynamic.rotation_mean_deg < 0.5 && dynamic.centre < 0.04, "default: {dynamic}");
     assert!(still.rotation_mean_deg > 2.0 * dynamic.rotation_mean_deg, "default {dynamic} vs --static {still}");
+}
+
+#[test]
+fn chains_of_consecutive_pairs_see_slow_objects() {
+    // With consecutive pairs only, no pair sees half a pixel of motion above its noise; the
+    // chains do (`scene::chains`). Measured per-frame IoU: 0.40–0.62 at 0.5 px/frame (0.01–0.05
+    // without chains), 0.65–0.90 at 1 px/frame (0.28–0.80 without); the bounds are those minus
+    // 0.05. Still: 1.6 % marked, under the 2 %.
+    let graph = SceneGraph::SlidingWindow { size: 1, cyclic: false };
+    for (speed, bound) in [(0.5, 0.35), (1.0, 0.6)] {
+        let scene = generate(&SceneSpec::busy(8, 128, 96, speed));
+        let pairs = scene.predict(&graph.pairs(8).unwrap(), &Imperfections::default());
+        let (masks, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &d2viz::scene::dynamic::sequence_params());
+        let ious: Vec<f64> = masks.iter().zip(&scene.dynamic).map(|(m, t)| m.iou(t).unwrap()).collect();
+        eprintln!("consecutive at {speed} px/frame: {ious:.2?}");
+        assert!(ious.iter().all(|&v| v >= bound), "{speed} px/frame: per-frame IoU {ious:.2?}");
+    }
+    let scene = generate(&SceneSpec::still(8, 128, 96));
+    let pairs = scene.predict(&graph.pairs(8).unwrap(), &Imperfections::default());
+    let (masks, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &d2viz::scene::dynamic::sequence_params());
+    let marked = masks.iter().map(Mask::count).sum::<usize>() as f64 / masks.iter().map(Mask::len).sum::<usize>() as f64;
+    assert!(marked < 0.02, "{:.2} % of a still sequence marked dynamic", 100.0 * marked);
+}
+
+#[test]
+fn a_chain_judges_the_pixels_it_keeps_like_a_pair() {
+    // The chain over all 7 links of a consecutive sequence at 0.5 px/frame (3.5 px end to end):
+    // on the pixels it keeps, it finds the movers and leaves the static scene. Measured: both
+    // verdicts flag 99.7–100 % of the kept moving pixels and 1.9–2.2 % of the kept static ones, and
+    // keep 14–17 % of the movers; bounds 95 %, 3 %, 10 %.
+    use d2viz::scene::chains::{Link, chain_verdicts};
+    let scene = generate(&SceneSpec::busy(8, 128, 96, 0.5));
+    let pairs = scene.predict(&SceneGraph::SlidingWindow { size: 1, cyclic: false }.pairs(8).unwrap(), &Imperfections::default());
+    let params = d2viz::scene::dynamic::sequence_params();
+    let lost = |u: &Mask, o: Option<&Mask>| {
+        let mut m = u.clone();
+        o.inspect(|o| m.data.iter_mut().zip(&o.data).for_each(|(a, &b)| *a |= b));
+        m
+    };
+    let analysed: Vec<_> = (0..7)
+        .map(|a| {
+            let f = &pairs.pairs[pairs.find(a, a + 1).unwrap()].points;
+            let r = &pairs.pairs[pairs.find(a + 1, a).unwrap()].points;
+            let g = Geometry::new(f, Some(r), &params).unwrap();
+            let m = g.masks(params.tau, params.t);
+            (g, m)
+        })
+        .collect();
+    let links: Vec<Link> = analysed.iter().map(|(g, m)| Link { geometry: g, lost1: Some(lost(g.unmatched1.as_ref().unwrap(), m.occ1.as_ref())), lost2: lost(&g.unmatched2, m.occ2.as_ref()) }).collect();
+    let verdicts = chain_verdicts(0, &links.iter().collect::<Vec<_>>(), params.tau, params.t, params.conf_threshold);
+    assert_eq!(verdicts.iter().map(|v| (v.frame, v.gap)).collect::<Vec<_>>(), [(7, 7), (0, 7)]);
+    for v in &verdicts {
+        let truth = &scene.dynamic[v.frame];
+        let kept = |moving: bool| (0..truth.len()).filter(|&k| truth.data[k] == moving && v.ratio.data[k].is_finite()).collect::<Vec<_>>();
+        let flagged = |ks: &[usize]| ks.iter().filter(|&&k| v.ratio.data[k] > 1.0).count() as f64 / ks.len() as f64;
+        let (moving, still) = (kept(true), kept(false));
+        let coverage = moving.len() as f64 / truth.count() as f64;
+        eprintln!("frame {}: movers kept {coverage:.2}, flagged {:.3}; static flagged {:.3}", v.frame, flagged(&moving), flagged(&still));
+        assert!(coverage >= 0.10 && flagged(&moving) >= 0.95 && flagged(&still) <= 0.03, "frame {}", v.frame);
+    }
 }

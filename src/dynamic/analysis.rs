@@ -241,7 +241,7 @@ pub struct NoiseCurve {
 
 impl NoiseCurve {
     /// From the pixels `keep` selects where `error` is finite; `None` without any.
-    fn measure(error: &ScalarMap, conf: &ScalarMap, keep: impl Fn(usize) -> bool) -> Option<Self> {
+    pub(crate) fn measure(error: &ScalarMap, conf: &ScalarMap, keep: impl Fn(usize) -> bool) -> Option<Self> {
         let mut v: Vec<(f32, f32)> = (0..error.data.len())
             .filter(|&i| error.data[i].is_finite() && conf.data[i].is_finite() && keep(i))
             .map(|i| (conf.data[i], error.data[i]))

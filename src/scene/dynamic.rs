@@ -20,14 +20,20 @@
 //!   must both say so unless only one can judge the pixel: one pass's outliers and edge
 //!   mismatches stay out (with "at least half" a still 8-frame sequence had 4.6 % marked at
 //!   τ = 1 px, with "more than half" 1.1 %).
+//! * Frame pairs up to [`super::chains::MAX_CHAIN_GAP`] apart that the graph does not predict but
+//!   that a chain of predicted neighbouring pairs joins vote too, weighted by their gap
+//!   ([`super::chains`]): with consecutive pairs only, they are what sees a slow object.
 //! * Pixels that a dynamic-mask head (when the checkpoint has one) puts above ½ in any pair are
 //!   dynamic too.
 //!
 //! Leaving a few too many pixels out of the alignment costs little; keeping a moving one bends
 //! the trajectory and leaves ghosts in the static cloud.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 
+use rayon::prelude::*;
+
+use super::chains::{Link, MAX_CHAIN_GAP, chain_verdicts};
 use super::pairs::PairSet;
 use crate::dynamic::Mask;
 use crate::dynamic::analysis::{AnalyzeParams, Geometry};
@@ -46,8 +52,9 @@ pub fn dynamic_masks(pairs: &PairSet, params: &AnalyzeParams) -> (Vec<Mask>, Vec
     let mut votes: Vec<Vec<f32>> = sizes.iter().map(|&n| vec![0.0; n]).collect();
     let mut weight: Vec<Vec<f32>> = votes.clone();
     let mut notes = Vec::new();
+    let mut links = BTreeMap::new();
     let unordered: BTreeSet<(usize, usize)> = pairs.pairs.iter().map(|p| (p.i.min(p.j), p.i.max(p.j))).collect();
-    for (a, b) in unordered {
+    for &(a, b) in &unordered {
         let (fwd, rev) = match (pairs.find(a, b), pairs.find(b, a)) {
             (Some(f), r) => ((a, b, f), r),
             (None, Some(r)) => ((b, a, r), None),
@@ -80,6 +87,39 @@ pub fn dynamic_masks(pairs: &PairSet, params: &AnalyzeParams) -> (Vec<Mask>, Vec
         vote(v2, &g.dyn_err2, &m.dyn2, &g.unmatched2, m.occ2.as_ref());
         if let (Some(e1), Some(d1), Some(u1)) = (&g.dyn_err1, &m.dyn1, &g.unmatched1) {
             vote(v1, e1, d1, u1, m.occ1.as_ref());
+        }
+        if v2 == v1 + 1 {
+            links.insert(v1, (g, m));
+        }
+    }
+    // Chains of neighbouring pairs judge the frame pairs the graph has no prediction for.
+    let lost = |unmatched: &Mask, occluded: Option<&Mask>| {
+        let mut m = unmatched.clone();
+        if let Some(o) = occluded {
+            m.data.iter_mut().zip(&o.data).for_each(|(m, &o)| *m |= o);
+        }
+        m
+    };
+    let chain_links: BTreeMap<usize, Link> = links
+        .iter()
+        .map(|(&a, (g, m))| (a, Link { geometry: g, lost1: g.unmatched1.as_ref().map(|u| lost(u, m.occ1.as_ref())), lost2: lost(&g.unmatched2, m.occ2.as_ref()) }))
+        .collect();
+    let frames = pairs.frames.len();
+    let chains: Vec<(usize, Vec<&Link>)> = (0..frames)
+        .flat_map(|i| (2..=MAX_CHAIN_GAP).map(move |gap| (i, i + gap)))
+        .filter(|&(i, j)| j < frames && !unordered.contains(&(i, j)))
+        .filter_map(|(i, j)| Some((i, (i..j).map(|a| chain_links.get(&a)).collect::<Option<Vec<_>>>()?)))
+        .collect();
+    let verdicts: Vec<_> = chains.par_iter().flat_map_iter(|(i, links)| chain_verdicts(*i, links, params.tau, params.t, params.conf_threshold)).collect();
+    for v in verdicts {
+        let gap = v.gap as f32;
+        for (k, &r) in v.ratio.data.iter().enumerate() {
+            if r.is_finite() {
+                weight[v.frame][k] += gap;
+                if r > 1.0 {
+                    votes[v.frame][k] += gap;
+                }
+            }
         }
     }
     let mut masks: Vec<Mask> = pairs

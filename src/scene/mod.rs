@@ -19,6 +19,7 @@
 
 pub mod align;
 pub mod bench;
+pub mod chains;
 pub mod clean;
 pub mod colmap;
 pub mod datasets;
