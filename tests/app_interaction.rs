@@ -602,3 +602,68 @@ fn the_correspondence_label_never_claims_more_matches_than_exist() {
     let text = label(&set, MatchSource::NearestNeighbours, false);
     assert!(text.starts_with(&format!("{0} of {0} reciprocal NN matches", set.nn_total)), "{text}");
 }
+
+#[test]
+fn with_the_box_tool_a_drag_draws_the_intervention_box_instead_of_panning() {
+    use d2viz::app::state::compare::MaskSource;
+    let mut st = AppState::with_scene(app_common::small_scene(), settings());
+    st.compare.box_tool = true;
+    st.settings.compare.mask_source = MaskSource::Box;
+    let mut h = harness(Canvas { state: st, view: d2viz::app::view_pair::VIEW }, SIZE);
+    h.run_steps(1);
+    let (from, to) = (pixel_screen(0, 20, 40), pixel_screen(0, 60, 90));
+    h.hover_at(from);
+    h.drag_at(from);
+    h.run_steps(1);
+    h.hover_at(to);
+    h.run_steps(1);
+    h.drop_at(to);
+    h.run_steps(1);
+    let st = &mut h.state_mut().state;
+    let b = st.compare.mask_box.expect("the drag drew a box");
+    assert_eq!(b.view, 0);
+    // Screen points at pixel centres map back to them (a float's rounding apart).
+    for (got, want) in b.min.iter().chain(&b.max).zip([20.0, 40.0, 60.0, 90.0]) {
+        assert!((got - want).abs() < 1e-3, "box {b:?}");
+    }
+    assert_eq!(st.view2d, View2d::default(), "the drag did not pan");
+    // Pixels 20..=60 × 40..=90 overlap token columns 1..=3 and rows 2..=5 of 16-pixel patches.
+    let (mask, what) = st.intervention_mask().unwrap();
+    let cols = SIZE1.0 / PATCH;
+    let want: Vec<usize> = (2..=5).flat_map(|r| (1..=3).map(move |c| r * cols + c)).collect();
+    assert_eq!(mask.masked, [want, vec![]]);
+    assert_eq!(what, "box, 12 tokens of image 1");
+
+    // Tool off: the same drag pans and leaves the box alone.
+    st.compare.box_tool = false;
+    h.hover_at(to);
+    h.drag_at(to);
+    h.run_steps(1);
+    h.hover_at(from);
+    h.run_steps(1);
+    h.drop_at(from);
+    h.run_steps(1);
+    assert_ne!(h.state().state.view2d, View2d::default(), "without the tool a drag pans");
+    assert_eq!(h.state().state.compare.mask_box, Some(b));
+}
+
+#[test]
+fn the_dynamic_source_masks_the_tokens_of_the_analysis_masks() {
+    use d2viz::app::state::compare::MaskSource;
+    use d2viz::compare::intervention::tokens_of_mask;
+    let mut st = app_common::synthetic_state(settings());
+    st.settings.compare.mask_source = MaskSource::Dynamic;
+    let (mask, what) = st.intervention_mask().unwrap();
+    let d = st.doc.dynamic().unwrap();
+    for v in 0..2 {
+        let want = tokens_of_mask(d.dynamic(v).unwrap(), PATCH).unwrap();
+        assert_eq!(mask.masked[v], want, "view {}", v + 1);
+        // The moving sphere covers some of each image's tokens, never all.
+        assert!(!want.is_empty() && want.len() < (SIZE1.0 / PATCH) * (SIZE1.1 / PATCH), "view {}: {} tokens", v + 1, want.len());
+    }
+    assert!(what.starts_with("dynamic mask, ") && what.contains("of image 2"), "{what}");
+    // Without an analysis the source says what is missing.
+    let mut bare = AppState::with_scene(app_common::small_scene(), settings());
+    bare.settings.compare.mask_source = MaskSource::Dynamic;
+    assert!(bare.intervention_mask().unwrap_err().contains("no dynamic analysis"));
+}

@@ -44,6 +44,7 @@ fn outcome_name(o: &Outcome) -> String {
         Outcome::Sequence(_) => "sequence".into(),
         Outcome::PairScene { .. } => "pair scene".into(),
         Outcome::Reverse { .. } => "reverse".into(),
+        Outcome::Intervention { .. } => "intervention".into(),
         Outcome::Failed { what, error } => format!("failed: {what}: {error}"),
         Outcome::Cancelled => "cancelled".into(),
         Outcome::Superseded => "superseded".into(),

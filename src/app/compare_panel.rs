@@ -1,9 +1,10 @@
 //! The side panel's compare section: model B (chosen, loaded, or why it failed), compare mode
 //! and the 3D layout, how B's points map onto A's, the metrics table against ground truth, the
-//! attention diagnostics' settings and the figure's export size. Like the rest of the panel,
-//! only choosing or clearing B starts network work.
+//! attention diagnostics' settings and the figure's export size; the intervention (B = A's
+//! checkpoint with key tokens masked out of the cross-attention). Like the rest of the panel,
+//! only choosing or clearing B and running the masked B start network work.
 
-use super::state::compare::Layout3d;
+use super::state::compare::{Layout3d, MaskSource};
 use super::widgets::{A_COLOR, B_COLOR};
 use super::session::Session;
 use super::widgets::{short, value};
@@ -70,7 +71,43 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
         ui.label("×");
         ui.add(egui::DragValue::new(&mut s.figure_size[1]).range(120..=8192).suffix(" px"));
     });
+    intervention(ui, state, session);
     metrics_grid(ui, state);
+}
+
+/// B = A's checkpoint, masked: where the key tokens come from, the box tool, the run.
+fn intervention(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) {
+    ui.label(egui::RichText::new("intervention: B = A's checkpoint, key tokens masked").strong())
+        .on_hover_text("Runs A's checkpoint again on A's inputs with the chosen key tokens left out of every decoder cross-attention (Easi3R's second pass): what does the decoder use this region for?");
+    let c = &mut state.settings.compare;
+    ui.horizontal(|ui| {
+        ui.selectable_value(&mut c.mask_source, MaskSource::Dynamic, "dynamic mask").on_hover_text("the tokens at least half dynamic in the dynamic analysis's masks");
+        ui.selectable_value(&mut c.mask_source, MaskSource::Box, "box").on_hover_text("the tokens a box overlaps");
+    });
+    if c.mask_source == MaskSource::Box {
+        ui.horizontal(|ui| {
+            ui.checkbox(&mut state.compare.box_tool, "drag a box on the pair view").on_hover_text("while on, a drag on the pair view draws the box instead of panning");
+            if let Some(b) = state.compare.mask_box {
+                ui.weak(format!("image {}: ({:.0}, {:.0})–({:.0}, {:.0})", b.view + 1, b.min[0], b.min[1], b.max[0], b.max[1]));
+            }
+        });
+    }
+    ui.horizontal(|ui| {
+        let idle = !session.worker.pending();
+        let run = ui.add_enabled(idle && state.doc.scene().is_some(), egui::Button::new("Run masked B"));
+        if run.clicked() {
+            match state.intervention_mask() {
+                Ok((mask, what)) => session.run_intervention(state, mask, what),
+                Err(e) => session.messages.error(format!("masked model B: {e}")),
+            }
+        }
+        if session.intervention_running() {
+            ui.spinner();
+        }
+        if state.intervention().is_some() && ui.button("Drop masked B").clicked() {
+            state.clear_intervention();
+        }
+    });
 }
 
 /// The metrics table, when the pair has ground truth.

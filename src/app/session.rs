@@ -21,7 +21,8 @@ use super::runner::{CancelToken, Slot};
 use crate::sniff::{FileKind, IMAGE_EXTS, classify};
 use super::state::{AppState, Settings};
 use super::view::ViewKind;
-use super::worker::{EngineInfo, EngineLoader, Job, JobId, Outcome, Worker};
+use super::worker::{EngineInfo, EngineLoader, Job, JobId, Outcome, SceneRef, Worker};
+use crate::model::cross_attention::KeyMask;
 use crate::pair::{DocId, ModelKey};
 use crate::engine::{BackendChoice, Progress};
 use crate::prediction::Prediction;
@@ -105,6 +106,8 @@ pub struct Session {
     pub dialogs: Dialogs,
     /// The run or file opening whose scene the session waits for.
     scene_job: Option<JobId>,
+    /// The masked run (model B of an intervention) the session waits for.
+    intervention_job: Option<JobId>,
     /// The generation of the sequence run's partial snapshot last shown.
     partial_shown: Option<u64>,
     /// The reverse order of a scene: (the pair, where it is).
@@ -160,6 +163,7 @@ impl Session {
             worker,
             dialogs,
             scene_job: None,
+            intervention_job: None,
             partial_shown: None,
             reverse: None,
             analysis_cancelled: None,
@@ -223,6 +227,24 @@ impl Session {
             .filter("checkpoints", &["pth", "safetensors"])
             .directory(self.model_dir.as_deref());
         self.open_dialog(req);
+    }
+
+    /// Model B = A's checkpoint on the pair on show with `mask`'s key tokens out of the
+    /// decoder's cross-attention (`what` names them in B's label); both orders when the analysis
+    /// wants them. Only for a pair a network run made (its checkpoint is known).
+    pub fn run_intervention(&mut self, state: &AppState, mask: KeyMask, what: String) {
+        let Some(scene) = state.doc.scene().cloned() else { return };
+        let Some(inputs) = scene.info.inputs.clone() else {
+            self.messages.error("masked model B: the pair on show was not made by a network run here (no checkpoint to run again)");
+            return;
+        };
+        let job = Job::Intervene { model: inputs.model, scene: SceneRef(scene), mask, what, reverse: self.reverse_b };
+        self.intervention_job = Some(self.worker.submit(job));
+    }
+
+    /// Whether a masked run is on its way.
+    pub fn intervention_running(&self) -> bool {
+        self.intervention_job.is_some()
     }
 
     /// A job whose result replaces the scene: it takes the slot from a reverse run in flight,
@@ -539,6 +561,10 @@ impl Session {
         if is_scene_job {
             self.scene_job = None;
         }
+        let is_intervention = self.intervention_job == Some(job);
+        if is_intervention {
+            self.intervention_job = None;
+        }
         match outcome {
             Outcome::Scene(scene) if is_scene_job => {
                 if let Some(Err(e)) = &scene.model_b {
@@ -560,6 +586,15 @@ impl Session {
                     self.messages.note("the pair's attention is ready (select the pair again to see it)");
                 }
             }
+            Outcome::Intervention { scene, mask, b } if is_intervention => match b {
+                Ok(b) => {
+                    if !state.set_intervention(scene, mask, b) {
+                        self.messages.note("the masked run's pair is no longer on show");
+                    }
+                }
+                Err(e) => self.messages.error(format!("model B (masked): {e}")),
+            },
+            Outcome::Failed { what, error } if is_intervention => self.messages.error(format!("model B (masked): {what}: {error}")),
             Outcome::Reverse { scene, pred } if reverse_of == Some(scene) => self.reverse = Some((scene, Reverse::Done(Arc::new(*pred)))),
             Outcome::Failed { what, error } if is_scene_job => self.messages.error(format!("{what}: {error}")),
             Outcome::Failed { what, error } if reverse_of.is_some() => {

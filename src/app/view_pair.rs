@@ -2,7 +2,8 @@
 //! marker there, its correspondence in the other image joined by a line, and the query
 //! token's cross-attention (chosen layer and head) as a heatmap over the other image.
 //! Optional overlays: confidence, depth, a layer of the dynamic analysis (dynamic or occlusion
-//! mask, head σ, ground truth) or an extra mask, with opacity.
+//! mask, head σ, ground truth) or an extra mask, with opacity. With compare mode's box tool on,
+//! a drag draws the intervention's box (the key tokens a masked model B leaves out) instead.
 
 use egui::{Color32, Sense, Stroke};
 
@@ -28,6 +29,10 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         painter.rect_filled(halves[v], 0.0, Color32::from_gray(20));
         draw_image(&ctx, &painter, state, &scene, v, imgs[v]);
         draw_overlay(&ctx, &painter, state, &scene, v, imgs[v]);
+        if let Some(b) = state.compare.mask_box.filter(|b| b.view == v) {
+            let to_screen = |p: [f32; 2]| egui::pos2(imgs[v].min.x + (p[0] + 0.5) / scene.sizes[v].0 as f32 * imgs[v].width(), imgs[v].min.y + (p[1] + 0.5) / scene.sizes[v].1 as f32 * imgs[v].height());
+            painter.rect_stroke(egui::Rect::from_two_pos(to_screen(b.min), to_screen(b.max)), 0.0, Stroke::new(2.0, super::widgets::B_COLOR), egui::StrokeKind::Middle);
+        }
     }
     draw_attention(&ctx, ui, state, &scene, halves, imgs);
     draw_query(ui, state, &scene, halves, imgs);
@@ -40,6 +45,9 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
 /// Hover → query, click → pin, drag/scroll → shared zoom and pan; the value under the cursor
 /// goes to `hover_text`.
 pub fn handle_pointer(ui: &egui::Ui, response: &egui::Response, scene: &PairModel, state: &mut AppState, halves: [egui::Rect; 2], imgs: [egui::Rect; 2]) {
+    if state.compare.box_tool && drag_box(ui, response, scene, state, halves, imgs) {
+        return;
+    }
     let Some(pos) = response.hover_pos() else { return };
     let Some(v) = (0..2).find(|&v| halves[v].contains(pos)) else { return };
     widgets::zoom_pan(ui, response, imgs[v], &mut state.view2d);
@@ -59,6 +67,25 @@ pub fn handle_pointer(ui: &egui::Ui, response: &egui::Response, scene: &PairMode
             p[2]
         ));
     }
+}
+
+/// A drag that started on an image sets the box from where it started to the pointer, in that
+/// image's pixels (centres at integers, clamped to the image); true while it does.
+fn drag_box(ui: &egui::Ui, response: &egui::Response, scene: &PairModel, state: &mut AppState, halves: [egui::Rect; 2], imgs: [egui::Rect; 2]) -> bool {
+    if !response.dragged() {
+        return false;
+    }
+    let (Some(origin), Some(pos)) = (ui.input(|i| i.pointer.press_origin()), response.interact_pointer_pos()) else { return false };
+    let Some(v) = (0..2).find(|&v| halves[v].contains(origin)) else { return false };
+    let (img, (w, h)) = (imgs[v], scene.sizes[v]);
+    let px = |p: egui::Pos2| {
+        let x = (p.x - img.min.x) / img.width().max(1.0) * w as f32 - 0.5;
+        let y = (p.y - img.min.y) / img.height().max(1.0) * h as f32 - 0.5;
+        [x.clamp(-0.5, w as f32 - 0.5), y.clamp(-0.5, h as f32 - 0.5)]
+    };
+    let (a, b) = (px(origin), px(pos));
+    state.compare.mask_box = Some(super::state::compare::MaskBox { view: v, min: [a[0].min(b[0]), a[1].min(b[1])], max: [a[0].max(b[0]), a[1].max(b[1])] });
+    true
 }
 
 pub fn draw_image(ctx: &egui::Context, painter: &egui::Painter, state: &mut AppState, scene: &PairModel, v: usize, img: egui::Rect) {

@@ -21,6 +21,8 @@
 //!   kept in a second slot (A's serves when B is the same checkpoint and backend); B's result
 //!   comes inside A's scene ([`PairModel::model_b`]), a failure of B as its message there, never
 //!   costing A's result. A plain run drops B's engine.
+//! * Intervention ([`Job::Intervene`]): model B is A's own engine run again on A's inputs with
+//!   key tokens masked out of the decoder's cross-attention; it replies [`Outcome::Intervention`].
 //!
 //! * Sequences ([`Job::Sequence`]): the frames run through [`crate::scene::pipeline`] (each
 //!   image encoded once, every pair of the graph, dynamic masks, global alignment) with the
@@ -51,6 +53,7 @@ use crate::scene::pairs::PairPrediction;
 use crate::scene::pipeline::{Control, Partial, ReconstructOptions, Reconstruction};
 use crate::engine::{BackendChoice, Engine, Progress, RunOptions};
 use crate::error::{Error, Result};
+use crate::model::cross_attention::KeyMask;
 use crate::prediction::{Prediction, ViewInput};
 
 pub type JobId = u64;
@@ -81,6 +84,11 @@ pub trait Network: Send {
     fn run_inputs(&self, view1: ViewInput, view2: ViewInput, opts: &RunOptions) -> Result<Prediction> {
         let _ = (view1, view2, opts);
         Err(Error::invalid("this network cannot run on preprocessed inputs"))
+    }
+    /// [`Self::run_inputs`] with `mask`'s key tokens out of the cross-attention (an intervention).
+    fn run_inputs_masked(&self, view1: ViewInput, view2: ViewInput, opts: &RunOptions, mask: &KeyMask) -> Result<Prediction> {
+        let _ = (view1, view2, opts, mask);
+        Err(Error::invalid("this network cannot run with masked key tokens"))
     }
     /// A sequence end to end ([`crate::scene::pipeline`]): the aligned scene with every pair's
     /// pointmaps (the graph's and the consecutive ones the analysis added).
@@ -117,6 +125,10 @@ impl Network for Engine {
 
     fn run_inputs(&self, view1: ViewInput, view2: ViewInput, opts: &RunOptions) -> Result<Prediction> {
         Engine::run_inputs(self, view1, view2, opts)
+    }
+
+    fn run_inputs_masked(&self, view1: ViewInput, view2: ViewInput, opts: &RunOptions, mask: &KeyMask) -> Result<Prediction> {
+        Engine::run_inputs_masked(self, view1, view2, opts, mask)
     }
 
     fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<Reconstruction> {
@@ -157,6 +169,26 @@ pub enum Job {
     /// Run pair `pair` of a sequence again on its frames, keeping the attention (the pair's q/k
     /// were not kept).
     PairAttention { model: ModelKey, seq: crate::scene::sequence_data::SeqRef, pair: usize },
+    /// Model B = `model` (A's) on the inputs of `scene` (A's result) with `mask`'s key tokens
+    /// out of the decoder's cross-attention (`what` says which, for B's label), and on them
+    /// swapped with `reverse`.
+    Intervene { model: ModelKey, scene: SceneRef, mask: KeyMask, what: String, reverse: bool },
+}
+
+/// A pair's result in a job: the same job when it is the same pair.
+#[derive(Clone)]
+pub struct SceneRef(pub Arc<PairModel>);
+
+impl PartialEq for SceneRef {
+    fn eq(&self, other: &Self) -> bool {
+        self.0.id == other.0.id
+    }
+}
+
+impl std::fmt::Debug for SceneRef {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "SceneRef({})", self.0.info.source)
+    }
 }
 
 pub enum Outcome {
@@ -166,6 +198,8 @@ pub enum Outcome {
     PairScene { seq: DocId, pair: usize, scene: Box<PairModel> },
     /// The reverse order of the scene whose `cloud.generation` is `scene`.
     Reverse { scene: DocId, pred: Box<Prediction> },
+    /// [`Job::Intervene`]'s model B for the pair `scene`, or why there is none.
+    Intervention { scene: DocId, mask: KeyMask, b: std::result::Result<Arc<crate::compare::model_b::ModelB>, String> },
     /// `what` names the file or step, `error` the reason.
     Failed { what: String, error: String },
     Cancelled,
@@ -581,6 +615,50 @@ impl JobCtx<'_> {
         }).map_err(|e| e.to_string()))
     }
 
+    /// The loaded engine (A's) on `a`'s inputs with `mask` (and on them swapped, mask swapped,
+    /// with `reverse`): model B, or why there is none.
+    fn run_masked(&self, a: &PairModel, mask: &KeyMask, what: &str, reverse: bool) -> Result<std::result::Result<Arc<crate::compare::model_b::ModelB>, String>> {
+        let opts = self.run_options(None, false, "model B (masked): ");
+        let rev_opts = self.run_options(None, false, "model B (masked), images swapped: ");
+        let (_, net) = self.engine.as_ref().expect("loaded by the caller");
+        let (v1, v2) = (a.pred.view1.clone(), a.pred.view2.clone());
+        let t0 = Instant::now();
+        self.shared.counters.network_runs.fetch_add(1, Ordering::SeqCst);
+        let pred = match net.run_inputs_masked(v1.clone(), v2.clone(), &opts, mask) {
+            Ok(p) => p,
+            Err(Error::Cancelled) => return Err(Error::Cancelled),
+            Err(e) => return Ok(Err(format!("masked run: {e}"))),
+        };
+        let run_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let rev = if reverse {
+            self.shared.counters.network_runs.fetch_add(1, Ordering::SeqCst);
+            match net.run_inputs_masked(v2, v1, &rev_opts, &crate::compare::intervention::swapped(mask)) {
+                Ok(p) => Some(Arc::new(p)),
+                Err(Error::Cancelled) => return Err(Error::Cancelled),
+                Err(e) => return Ok(Err(format!("masked reverse run (images swapped): {e}"))),
+            }
+        } else {
+            None
+        };
+        self.check_cancel()?;
+        let info = net.info();
+        let run = RunInfo {
+            source: format!("{} · masked: {what}", a.info.source),
+            family: Some(info.family),
+            backend: Some(info.description),
+            images: a.info.images.clone(),
+            timings: vec![("network".into(), run_ms)],
+            inputs: None,
+        };
+        Ok(PairModel::new(pred, run, net.patch_size())
+            .and_then(|mut s| {
+                s.reverse = rev;
+                crate::compare::model_b::ModelB::new(&a.pred, s)
+            })
+            .map(Arc::new)
+            .map_err(|e| e.to_string()))
+    }
+
     /// A sequence through the pipeline, its progress as "stage done/total · ETA".
     fn run_sequence(&mut self, model: ModelKey, images: Vec<PathBuf>, graph: SceneGraph) -> Result<Outcome> {
         if let Err(o) = self.ensure_engine(&model)? {
@@ -665,6 +743,13 @@ impl JobCtx<'_> {
                 }
             }
             Job::Sequence { model, images, graph } => self.run_sequence(model, images, graph),
+            Job::Intervene { model, scene, mask, what, reverse } => {
+                if let Err(o) = self.ensure_engine(&model)? {
+                    return Ok(o);
+                }
+                let b = self.run_masked(&scene.0, &mask, &what, reverse)?;
+                Ok(Outcome::Intervention { scene: scene.0.id, mask, b })
+            }
             Job::PairAttention { model, seq, pair } => {
                 if let Err(o) = self.ensure_engine(&model)? {
                     return Ok(o);

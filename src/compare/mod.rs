@@ -14,12 +14,14 @@
 //! * [`attn_stats`]: per layer and head, how often the attention argmax lands on the true
 //!   correspondence, and the attention entropy;
 //! * [`received`]: the attention each key token receives (mean of the softmax rows);
-//! * [`attn_flow`]: ZeroCo's soft-argmax flow from the cross-attention, and its AEPE/PCK.
+//! * [`attn_flow`]: ZeroCo's soft-argmax flow from the cross-attention, and its AEPE/PCK;
+//! * [`intervention`]: which key tokens a mask or a box leaves out of B's cross-attention.
 
 pub mod align;
 pub mod attn_flow;
 pub mod attn_stats;
 pub mod diff;
+pub mod intervention;
 pub mod metrics;
 pub mod model_b;
 pub mod received;

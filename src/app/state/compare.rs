@@ -12,6 +12,9 @@
 //!   code, while the query, the 3D camera, the 2D zoom and the settings stay shared; B's analysis,
 //!   the metrics table and the attention diagnostics on the background runner; the difference
 //!   maps, memoised by what they show.
+//! * An intervention ([`Intervention`]) stands in for the checkpoint's B: A's own checkpoint run
+//!   again with key tokens out of the cross-attention — the dynamic mask's or a box's
+//!   ([`MaskSource`]) — shown by the same views as any model B.
 
 use std::sync::Arc;
 
@@ -29,6 +32,7 @@ use crate::compare::diff;
 use crate::compare::model_b::{DiffMaps, MetricsTable, ModelB, XorMasks, match_distance, metrics_table, model_name, stats_of};
 use crate::dynamic::analysis::Masks;
 use crate::dynamic::map::Mask;
+use crate::model::cross_attention::KeyMask;
 use super::analysis::PairAnalysis;
 use crate::dynamic::pair_analysis::{DynamicResult, DynamicState, GroundTruthView};
 use crate::pair::query::{QueryResult, num_layers};
@@ -46,6 +50,30 @@ pub enum Layout3d {
     Overlay,
 }
 
+/// Where an intervention's masked key tokens come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum MaskSource {
+    /// The tokens of the dynamic analysis's masks (at least half their patch dynamic).
+    Dynamic,
+    /// The tokens a box dragged on the pair view overlaps.
+    Box,
+}
+
+/// A box dragged on one image of the pair view, corners in its pixels.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MaskBox {
+    pub view: usize,
+    pub min: [f32; 2],
+    pub max: [f32; 2],
+}
+
+/// Model B = A's checkpoint with `mask` out of the cross-attention, for the pair `scene`.
+pub struct Intervention {
+    pub scene: DocId,
+    pub mask: KeyMask,
+    pub b: Arc<ModelB>,
+}
+
 /// Compare mode's settings (part of [`super::Settings`], kept between runs).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -59,11 +87,13 @@ pub struct CompareSettings {
     pub stats_queries: usize,
     /// Hit radius of the attention diagnostics, pixels (0 = one patch).
     pub stats_radius: f32,
+    /// The key tokens an intervention masks.
+    pub mask_source: MaskSource,
 }
 
 impl Default for CompareSettings {
     fn default() -> Self {
-        Self { enabled: true, layout_3d: Layout3d::Beside, figure_size: [1600, 560], stats_queries: 0, stats_radius: 0.0 }
+        Self { enabled: true, layout_3d: Layout3d::Beside, figure_size: [1600, 560], stats_queries: 0, stats_radius: 0.0, mask_source: MaskSource::Box }
     }
 }
 
@@ -133,6 +163,12 @@ pub struct CompareState {
     mask_cloud: Option<(u64, Cloud)>,
     /// A and B in one cloud, each in its colour (the 3D overlay).
     overlay: Option<((u64, u64), Cloud)>,
+    /// The masked run shown as model B.
+    intervention: Option<Intervention>,
+    /// The box of [`MaskSource::Box`] (kept across pairs).
+    pub mask_box: Option<MaskBox>,
+    /// Whether a drag on the pair view draws `mask_box` instead of panning (kept across pairs).
+    pub box_tool: bool,
 }
 
 impl Default for CompareState {
@@ -147,6 +183,9 @@ impl Default for CompareState {
             xor: None,
             mask_cloud: None,
             overlay: None,
+            intervention: None,
+            mask_box: None,
+            box_tool: false,
         }
     }
 }
@@ -174,7 +213,60 @@ impl AppState {
         if self.compare.swapped {
             return None;
         }
+        if let Some(i) = self.intervention() {
+            return Some(&i.b);
+        }
         self.doc.scene()?.model_b.as_ref()?.as_ref().ok()
+    }
+
+    /// The intervention shown as model B, when it is for the pair on show.
+    pub fn intervention(&self) -> Option<&Intervention> {
+        let id = self.doc.scene()?.id;
+        self.compare.intervention.as_ref().filter(|i| i.scene == id)
+    }
+
+    /// Show the masked run `b` of the pair `scene` as model B (B's side starts afresh); false
+    /// when that pair is no longer on show.
+    pub fn set_intervention(&mut self, scene: DocId, mask: KeyMask, b: Arc<ModelB>) -> bool {
+        if self.doc.scene().map(|s| s.id) != Some(scene) {
+            return false;
+        }
+        self.reset_compare();
+        self.compare.side.doc = Document::Pair(Box::new(PairDoc { scene: b.scene.clone(), dynamic: None, dynamic_note: None }));
+        self.compare.intervention = Some(Intervention { scene, mask, b });
+        true
+    }
+
+    /// Back to the checkpoint's model B (or none).
+    pub fn clear_intervention(&mut self) {
+        self.reset_compare();
+    }
+
+    /// The key tokens [`CompareSettings::mask_source`] picks on the pair on show, and a label
+    /// naming them; or what is missing.
+    pub fn intervention_mask(&mut self) -> std::result::Result<(KeyMask, String), String> {
+        use crate::compare::intervention::{describe, tokens_in_box, tokens_of_mask};
+        self.sync_dynamic();
+        let scene = self.doc.scene().ok_or("no pair on show")?.clone();
+        let mut mask = KeyMask::default();
+        let what = match self.settings.compare.mask_source {
+            MaskSource::Dynamic => {
+                let d = self.doc.dynamic().ok_or("the pair has no dynamic analysis yet (side panel: dynamic analysis)")?;
+                for (v, m) in mask.masked.iter_mut().enumerate() {
+                    if let Some(dm) = d.dynamic(v) {
+                        *m = tokens_of_mask(dm, scene.patch).map_err(|e| e.to_string())?;
+                    }
+                }
+                format!("dynamic mask, {}", describe(&mask))
+            }
+            MaskSource::Box => {
+                let b = self.compare.mask_box.ok_or("no box yet: turn the box tool on and drag on the pair view")?;
+                let (w, h) = *scene.sizes.get(b.view).ok_or("the box is on no image of the pair")?;
+                mask.masked[b.view] = tokens_in_box(w, h, scene.patch, b.min, b.max);
+                format!("box, {}", describe(&mask))
+            }
+        };
+        Ok((mask, what))
     }
 
     /// Whether the views show A and B (a model B is there and compare mode is on).
@@ -184,7 +276,8 @@ impl AppState {
 
     /// Start B's side afresh for the scene just set (from [`AppState::set_scene`]).
     pub fn reset_compare(&mut self) {
-        self.compare = CompareState::default();
+        let (mask_box, box_tool) = (self.compare.mask_box, self.compare.box_tool);
+        self.compare = CompareState { mask_box, box_tool, ..CompareState::default() };
         if let Some(b) = self.model_b().cloned() {
             self.compare.side.doc = Document::Pair(Box::new(PairDoc { scene: b.scene.clone(), dynamic: None, dynamic_note: None }));
         }
