@@ -624,6 +624,24 @@ fn easi3r_masks_find_the_moving_sphere_of_a_synthetic_sequence() {
 }
 
 #[test]
+fn mask_iou_is_per_frame_and_over_all_pixels_together() {
+    use d2viz::dynamic::map::Mask;
+    use d2viz::scene::easi3r::{agreement, mask_iou};
+    let m = |set: &[usize]| Mask::from_fn(4, 2, |x, y| set.contains(&(y * 4 + x)));
+    // Frame 0: 1 shared of 3; frame 1: 2 of 2; frame 2: both empty.
+    let a = [m(&[0, 1]), m(&[5, 6]), m(&[])];
+    let b = [m(&[1, 2]), m(&[5, 6]), m(&[])];
+    let r = mask_iou(&a, &b).unwrap();
+    assert_eq!(r.frames, [1.0 / 3.0, 1.0, 1.0]);
+    assert_eq!(r.all, 3.0 / 5.0, "3 shared of 5 set anywhere");
+    assert!(mask_iou(&a, &b[..2]).unwrap_err().to_string().contains("3 frames against 2"));
+    let e = mask_iou(&a[..1], &[Mask::filled(3, 2, false)]).unwrap_err().to_string();
+    assert!(e.contains("frame 0") && e.contains("4×2 and 3×2"), "{e}");
+    let g = agreement(&a, Some(&b), None).unwrap();
+    assert_eq!((g.attn_flow, g.attn_truth, g.flow_truth), (Some(r), None, None));
+}
+
+#[test]
 fn upsampling_is_torch_bilinear_without_aligned_corners() {
     // A ramp over the columns comes out as the source coordinate (x + ½)·in/out − ½, clamped
     // to the first and last cell; a constant stays constant.
@@ -681,6 +699,61 @@ fn reconstruct_writes_easi3r_masks_and_scores_when_asked() {
     assert_eq!(got.data, refined.score.concat());
     assert_ne!(got.data, want.score.concat(), "the refinement changed nothing");
     fails_with(&with(&base_k, &["--attn-kmeans"]), "--attn-dynamic");
+
+    // The scene folder opens with them, and with true masks from its `dyn_gt/` (at twice the
+    // frames' size: brought down as `infer` prepares images, nearest, so exactly the left half).
+    let dyn_dir = out.join("dyn_gt");
+    std::fs::create_dir_all(&dyn_dir).unwrap();
+    let left = |w: usize| d2viz::dynamic::map::Mask::from_fn(w, w, |x, _| x < w / 2);
+    for f in 0..3 {
+        d2viz::dynamic::formats::write_mask_png(&dyn_dir.join(format!("{f:04}.png")), &left(448)).unwrap();
+    }
+    let data = d2viz::scene::sequence_data::SequenceData::open_dir(&out).unwrap();
+    let attn = data.attn_dynamic.as_ref().expect("Easi3R's masks read back");
+    assert_eq!((attn.grid, &attn.score, &attn.masks, attn.threshold), ((14, 14), &want.score, &masks, cut));
+    assert_eq!(data.truth_dynamic.as_deref(), Some(&[left(224), left(224), left(224)][..]));
+    let agree = data.mask_agreement.as_ref().unwrap();
+    let flow = data.scene.dynamic.as_ref().expect("the pointmap-flow masks");
+    let iou = |a: &d2viz::dynamic::map::Mask, b: &d2viz::dynamic::map::Mask| {
+        let (i, u) = a.data.iter().zip(&b.data).fold((0, 0), |(i, u), (&x, &y)| (i + (x && y) as usize, u + (x || y) as usize));
+        if u == 0 { 1.0 } else { i as f64 / u as f64 }
+    };
+    for f in 0..3 {
+        assert_eq!(agree.attn_flow.as_ref().unwrap().frames[f], iou(&masks[f], &flow[f]));
+        assert_eq!(agree.attn_truth.as_ref().unwrap().frames[f], iou(&masks[f], &left(224)));
+        assert_eq!(agree.flow_truth.as_ref().unwrap().frames[f], iou(&flow[f], &left(224)));
+    }
+    // `snapshot --scene --view attn-masks` draws them (a frame's two tiles: not one colour).
+    let snap = tmp.path().join("snap");
+    ok(&["snapshot", "--scene", s(&out), "--view", "attn-masks", "--render-size", "480x300", "--out", s(&snap)]);
+    let png = image::open(snap.join("attn-masks.png")).unwrap().to_rgb8();
+    assert_eq!(png.dimensions(), (480, 300));
+    let c = d2viz::app::view_attn_masks::ATTN_COLOR;
+    let attn_drawn = png.pixels().any(|p| (0..3).all(|k| (p.0[k] as i32 - [c.r(), c.g(), c.b()][k] as i32).abs() <= 12));
+    assert!(masks.iter().any(|m| m.count() > 0), "Easi3R found something dynamic");
+    assert!(attn_drawn, "Easi3R's masks are not drawn");
+    std::fs::remove_file(dyn_dir.join("0002.png")).unwrap();
+    let e = d2viz::scene::sequence_data::SequenceData::open_dir(&out).err().unwrap().to_string();
+    assert!(e.contains("2 mask PNGs for 3 frames"), "{e}");
+
+    // The app's sequence run with the option computes the same scores (and none without it).
+    use d2viz::app::worker::{Job, Outcome, Worker};
+    let w = Worker::spawn(|| {});
+    let model = d2viz::pair::ModelKey { spec: t.display().to_string(), backend: BackendChoice::Cpu, size: Some(224) };
+    for on in [true, false] {
+        w.submit(Job::Sequence { model: model.clone(), images: imgs.clone(), graph: d2viz::scene::SceneGraph::Complete, attn_dynamic: on });
+        let Outcome::Sequence(d) = w.recv().unwrap().outcome else { panic!("expected a sequence") };
+        match (on, &d.attn_dynamic) {
+            (true, Some(a)) => assert_eq!((&a.score, a.threshold), (&want.score, cut)),
+            (false, None) => {}
+            (_, a) => panic!("with the option {on}: Easi3R masks {}", a.is_some()),
+        }
+        assert_eq!(d.mask_agreement.is_some(), on);
+    }
+    // Two frames cannot have them: the run says so and goes on.
+    w.submit(Job::Sequence { model, images: imgs[..2].to_vec(), graph: d2viz::scene::SceneGraph::Complete, attn_dynamic: true });
+    let Outcome::Sequence(d) = w.recv().unwrap().outcome else { panic!("expected a sequence") };
+    assert!(d.attn_dynamic.is_none() && d.notes.iter().any(|n| n.starts_with("no Easi3R masks") && n.contains("at least 2")), "{:?}", d.notes);
     // Two frames: each is in one pair per side, refused before the network runs.
     let two = ["reconstruct", "--model", s(&t), s(&imgs[0]), s(&imgs[1]), "--size", "224", "--backend", "cpu", "--attn-dynamic", "--out", s(&out)];
     fails_with(&two, "--attn-dynamic");

@@ -289,3 +289,53 @@ fn clicking_a_point_makes_it_the_query() {
     let radius = (h.state().state.settings.point_size + 4.0).max(6.0);
     assert!((q[0] - s[0]).hypot(q[1] - s[1]) <= radius, "the picked point is under the cursor");
 }
+
+#[test]
+fn easi3r_masks_are_drawn_beside_the_flow_masks_and_a_click_goes_to_the_frame() {
+    use d2viz::app::view_attn_masks::{ATTN_COLOR, VIEW, layout};
+    use d2viz::app::widgets::{DYNAMIC_COLOR, screen_of};
+    use d2viz::dynamic::map::Mask;
+    use d2viz::scene::easi3r::FrameMasks;
+    use d2viz::scene::sequence_data::SequenceData;
+    let (w, h) = (seq_common::W, seq_common::H);
+    let pairs = seq_common::synthetic().predict_pairs(&seq_common::graph_pairs(), &d2viz::scene::synthetic::Imperfections::none());
+    let mut data = SequenceData::new(seq_common::aligned(), SequenceData::pairs_of(pairs), "synthetic".into()).unwrap();
+    // Easi3R's masks: each frame's left half (unlike the sphere the flow masks hold).
+    let left = Mask::from_fn(w, h, |x, _| x < w / 2);
+    let attn = FrameMasks { grid: (3, 4), score: vec![vec![0.0; 12]; FRAMES], masks: vec![left.clone(); FRAMES], threshold: 0.5 };
+    data.set_masks(Some(attn), None).unwrap();
+    let flow = data.scene.dynamic.clone().unwrap();
+    let mut st = AppState::default();
+    st.set_sequence(std::sync::Arc::new(data));
+    let mut hn = harness(Canvas { state: st, view: VIEW }, SIZE);
+    hn.run_steps(2);
+    let img = hn.render().unwrap();
+    let cells = layout(view_rect(), FRAMES, (w, h));
+    let px = |r: Rect, x: usize, y: usize| {
+        let q = screen_of(r, (w, h), [x as f32 + 0.5, y as f32 + 0.5]);
+        img.get_pixel(q.x as u32, q.y as u32).0
+    };
+    let is = |p: [u8; 4], c: egui::Color32| (0..3).all(|k| (p[k] as i32 - [c.r(), c.g(), c.b()][k] as i32).abs() <= 12);
+    // A pixel 3 or more pixels inside a mask's set (or unset) region: the tile's colour there
+    // comes from that region alone.
+    let inside = |m: &Mask, set: bool| (3..h - 3).flat_map(|y| (3..w - 3).map(move |x| (x, y))).find(|&(x, y)| (0..7).all(|k| (0..7).all(|l| *m.get(x + k - 3, y + l - 3) == set)));
+    for f in [0, 2, 4] {
+        let [fl, at] = cells[f].1;
+        assert!(is(px(at, 8, h / 2), ATTN_COLOR), "frame {f}: Easi3R's left half");
+        assert!(!is(px(at, w - 8, h / 2), ATTN_COLOR), "frame {f}: not its right half");
+        let (x, y) = inside(&flow[f], true).expect("the sphere is in the frame");
+        assert!(is(px(fl, x, y), DYNAMIC_COLOR), "frame {f}: the flow mask's sphere at ({x}, {y})");
+        let (x, y) = inside(&flow[f], false).unwrap();
+        assert!(!is(px(fl, x, y), DYNAMIC_COLOR), "frame {f}: background at ({x}, {y})");
+    }
+    click(&mut hn, cells[3].0.center());
+    assert_eq!(frame(&hn), 3);
+
+    // Without them the view offers the option for the next run.
+    let mut h = harness(Canvas { state: seq_common::state(0), view: VIEW }, SIZE);
+    h.run_steps(1);
+    assert!(!h.state().state.settings.easi3r);
+    h.get_by_label("Easi3R masks on the next sequence run").click();
+    h.run_steps(1);
+    assert!(h.state().state.settings.easi3r);
+}

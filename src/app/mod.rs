@@ -51,6 +51,7 @@ pub mod view_4d;
 pub mod view_timeline;
 pub mod view_frame;
 pub mod view_masks;
+pub mod view_attn_masks;
 pub mod view;
 pub mod views;
 pub mod widgets;

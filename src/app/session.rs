@@ -95,6 +95,8 @@ pub struct Session {
     pub frames: Option<Vec<PathBuf>>,
     /// The scene graph a sequence is reconstructed with.
     pub graph: crate::scene::SceneGraph,
+    /// Whether a sequence run also computes Easi3R's masks; follows the settings.
+    attn_dynamic: bool,
     pub adapter: Option<String>,
     pub progress: Option<Progress>,
     pub messages: Messages,
@@ -154,6 +156,7 @@ impl Session {
             images: [None, None],
             frames: None,
             graph: crate::scene::SceneGraph::default(),
+            attn_dynamic: false,
             adapter,
             progress: None,
             messages: Messages::default(),
@@ -198,7 +201,7 @@ impl Session {
     /// model B, B runs on A's inputs after it.
     pub fn run(&mut self) {
         if let (Some(model), Some(images)) = (self.model_key(), self.frames.clone()) {
-            self.submit_scene_job(Job::Sequence { model, images, graph: self.graph });
+            self.submit_scene_job(Job::Sequence { model, images, graph: self.graph, attn_dynamic: self.attn_dynamic });
             return;
         }
         let (Some(model), [Some(a), Some(b)]) = (self.model_key(), self.images.clone()) else { return };
@@ -527,6 +530,7 @@ impl Session {
         self.engine = self.worker.engine();
         self.engine_b = self.worker.engine_b();
         self.reverse_b = state.settings.dynamic && state.settings.both_orders;
+        self.attn_dynamic = state.settings.easi3r;
         state.poll_compare(&mut self.messages);
 
         state.analysis.take(&mut state.doc, state.settings.tau, state.settings.occlusion_t, &mut self.messages);

@@ -305,7 +305,7 @@ fn load_gt(path: &Path) -> anyhow::Result<GtFile> {
 
 /// The sequence views `--view` names with `--scene` (CLI name, view).
 pub fn parse_scene_views(s: &str) -> anyhow::Result<Vec<(&'static str, ViewKind)>> {
-    const NAMES: [(&str, &str); 5] = [("3d", "4d"), ("timeline", "timeline"), ("depth", "frame"), ("dynamic", "masks"), ("pairs", "pairs")];
+    const NAMES: [(&str, &str); 6] = [("3d", "4d"), ("timeline", "timeline"), ("depth", "frame"), ("dynamic", "masks"), ("pairs", "pairs"), ("attn-masks", "attn-masks")];
     let view = |name: &str| super::views::from_name(name).expect("a view of the table");
     if s == "all" {
         return Ok(NAMES[..4].iter().map(|&(c, v)| (c, view(v))).collect());
@@ -313,7 +313,7 @@ pub fn parse_scene_views(s: &str) -> anyhow::Result<Vec<(&'static str, ViewKind)
     s.split(',')
         .map(|v| {
             let v = v.trim();
-            NAMES.iter().find(|(c, _)| *c == v).map(|&(c, name)| (c, view(name))).with_context(|| format!("--view `{v}` with --scene: expected all or some of 3d, timeline, depth, dynamic, pairs"))
+            NAMES.iter().find(|(c, _)| *c == v).map(|&(c, name)| (c, view(name))).with_context(|| format!("--view `{v}` with --scene: expected all or some of 3d, timeline, depth, dynamic, pairs, attn-masks"))
         })
         .collect()
 }

@@ -30,17 +30,8 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     ui.allocate_rect(rect, Sense::hover());
     let (w0, h0) = data.size(0);
     let aspect = w0 as f32 / h0.max(1) as f32;
-    // As many columns as fit the frames in the rectangle with the largest tiles.
     let label_h = 14.0;
-    let (mut cols, mut tile_w) = (1, 0.0f32);
-    for c in 1..=n {
-        let rows = n.div_ceil(c);
-        let w = (rect.width() / c as f32 - 4.0).min((rect.height() / rows as f32 - label_h - 4.0) * aspect);
-        if w > tile_w {
-            (cols, tile_w) = (c, w);
-        }
-    }
-    let tile = vec2(tile_w.max(4.0), tile_w.max(4.0) / aspect);
+    let (cols, tile) = widgets::tile_grid(rect, n, aspect, label_h);
     let ctx = ui.ctx().clone();
     let mut clicked = None;
     for (f, m) in masks.iter().enumerate() {

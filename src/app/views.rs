@@ -25,6 +25,7 @@ pub const ALL: &[ViewKind] = &[
     super::view_timeline::VIEW,
     super::view_frame::VIEW,
     super::view_masks::VIEW,
+    super::view_attn_masks::VIEW,
     super::view_pairs::VIEW,
 ];
 

@@ -122,6 +122,20 @@ pub fn mask_tile_image(values: &[f32], size: (usize, usize), color: Color32) -> 
     ColorImage { size: [size.0, size.1], source_size: Vec2::new(size.0 as f32, size.1 as f32), pixels }
 }
 
+/// As many columns as fit `n` tiles of `aspect` (width / height), each with `label_h` points
+/// below it and 4 points around, into `rect` with the largest tiles: (columns, tile size).
+pub fn tile_grid(rect: Rect, n: usize, aspect: f32, label_h: f32) -> (usize, Vec2) {
+    let (mut cols, mut tile_w) = (1, 0.0f32);
+    for c in 1..=n {
+        let rows = n.div_ceil(c);
+        let w = (rect.width() / c as f32 - 4.0).min((rect.height() / rows as f32 - label_h - 4.0) * aspect);
+        if w > tile_w {
+            (cols, tile_w) = (c, w);
+        }
+    }
+    (cols, Vec2::new(tile_w.max(4.0), tile_w.max(4.0) / aspect))
+}
+
 /// A small filled square of `color` followed by `label`, drawn left to right from `pos`;
 /// returns the x where the next item can start.
 pub fn swatch(painter: &egui::Painter, pos: Pos2, color: Color32, label: &str, text: Color32) -> f32 {

@@ -132,7 +132,7 @@ impl Network for Engine {
     }
 
     fn reconstruct(&self, paths: &[PathBuf], opts: &ReconstructOptions, ctl: &Control<'_>) -> Result<Reconstruction> {
-        crate::scene::pipeline::reconstruct(self, paths, opts, ctl, |_, _, _| Ok(()))
+        crate::scene::easi3r::reconstruct_with_masks(self, paths, opts, ctl)
     }
 }
 
@@ -162,8 +162,9 @@ pub enum Job {
     /// Run A as [`Job::Run`], then `model_b` on A's preprocessed images (and, with `reverse_b`,
     /// on them swapped): A's scene with B's result in [`PairModel::model_b`].
     Compare { model: ModelKey, model_b: ModelKey, images: [PathBuf; 2], reverse_b: bool },
-    /// Reconstruct a sequence of images (in order) with the scene graph `graph`.
-    Sequence { model: ModelKey, images: Vec<PathBuf>, graph: SceneGraph },
+    /// Reconstruct a sequence of images (in order) with the scene graph `graph`; with
+    /// `attn_dynamic`, Easi3R's masks too (every pair keeps its attention until reduced).
+    Sequence { model: ModelKey, images: Vec<PathBuf>, graph: SceneGraph, attn_dynamic: bool },
     /// A `d2viz reconstruct --out` folder (or its `scene.safetensors`), with its kept pairs.
     OpenScene(PathBuf),
     /// Run pair `pair` of a sequence again on its frames, keeping the attention (the pair's q/k
@@ -660,14 +661,14 @@ impl JobCtx<'_> {
     }
 
     /// A sequence through the pipeline, its progress as "stage done/total · ETA".
-    fn run_sequence(&mut self, model: ModelKey, images: Vec<PathBuf>, graph: SceneGraph) -> Result<Outcome> {
+    fn run_sequence(&mut self, model: ModelKey, images: Vec<PathBuf>, graph: SceneGraph, attn_dynamic: bool) -> Result<Outcome> {
         if let Err(o) = self.ensure_engine(&model)? {
             return Ok(o);
         }
         if images.len() < 2 {
             return Ok(Outcome::Failed { what: "sequence".into(), error: format!("a sequence needs at least 2 images, got {}", images.len()) });
         }
-        let opts = ReconstructOptions { graph, size: model.size, ..ReconstructOptions::default() };
+        let opts = ReconstructOptions { graph, size: model.size, keep_attention: attn_dynamic, ..ReconstructOptions::default() };
         let (slot, repaint) = (self.shared.progress.clone(), self.shared.repaint.clone());
         let report = move |p: &crate::scene::pipeline::Progress| {
             let stage = match p.stage {
@@ -715,6 +716,9 @@ impl JobCtx<'_> {
                 d.id = id;
                 d.paths = Some(images);
                 d.notes = rec.notes;
+                if let Err(e) = d.set_masks(rec.attn_dynamic, None) {
+                    d.notes.push(format!("no Easi3R masks: {e}"));
+                }
                 Outcome::Sequence(Box::new(d))
             }
             Err(e) => Outcome::Failed { what: "sequence".into(), error: e.to_string() },
@@ -742,7 +746,7 @@ impl JobCtx<'_> {
                     Err(err) => Ok(Outcome::Failed { what: format!("reverse run {} + {}", img2.display(), img1.display()), error: err.to_string() }),
                 }
             }
-            Job::Sequence { model, images, graph } => self.run_sequence(model, images, graph),
+            Job::Sequence { model, images, graph, attn_dynamic } => self.run_sequence(model, images, graph, attn_dynamic),
             Job::Intervene { model, scene, mask, what, reverse } => {
                 if let Err(o) = self.ensure_engine(&model)? {
                     return Ok(o);

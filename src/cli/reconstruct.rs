@@ -15,7 +15,7 @@ use super::align::{AlignArgs, stage_bar};
 use crate::dynamic::formats::write_mask_png;
 use crate::engine::{BackendChoice, Engine};
 use crate::scene::align::AlignedScene;
-use crate::scene::easi3r::{PairMaps, check_pairs, dynamic_masks, dynamic_scores, refine_kmeans};
+use crate::scene::easi3r::{FrameMasks, MASK_KEY, PairMaps, SCORE_KEY, THRESHOLD_KEY, check_pairs, dynamic_scores, refine_kmeans};
 use crate::tensor::HostTensor;
 use crate::scene::export::{atomic, is_complete, unique_names, write_scene};
 use crate::scene::frames::list_frames;
@@ -197,7 +197,7 @@ fn attn_dynamic(out: &Path, scene: &AlignedScene, maps: &[PairMaps], features: O
     if let Some(f) = features {
         scores = refine_kmeans(&scores, f, KMEANS_CLUSTERS, KMEANS_SEED)?.0;
     }
-    let (masks, cut) = dynamic_masks(&scores, w, h)?;
+    let FrameMasks { masks, threshold: cut, .. } = FrameMasks::new(&scores, w, h)?;
     let dir = out.join("dyn_attn");
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut files = Vec::new();
@@ -208,9 +208,9 @@ fn attn_dynamic(out: &Path, scene: &AlignedScene, maps: &[PairMaps], features: O
     }
     let f32s = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
     let tensors = vec![
-        ("dyn_attn.score".to_string(), Dtype::F32, vec![n, h / patch, w / patch], f32s(&scores.score.concat())),
-        ("dyn_attn".to_string(), Dtype::U8, vec![n, h, w], masks.iter().flat_map(|m| m.data.iter().map(|&b| b as u8)).collect()),
-        ("dyn_attn.threshold".to_string(), Dtype::F32, vec![1], f32s(&[cut])),
+        (SCORE_KEY.to_string(), Dtype::F32, vec![n, h / patch, w / patch], f32s(&scores.score.concat())),
+        (MASK_KEY.to_string(), Dtype::U8, vec![n, h, w], masks.iter().flat_map(|m| m.data.iter().map(|&b| b as u8)).collect()),
+        (THRESHOLD_KEY.to_string(), Dtype::F32, vec![1], f32s(&[cut])),
     ];
     eprintln!("Easi3R: threshold {cut:.3}, {} of {} pixels dynamic", masks.iter().map(|m| m.count()).sum::<usize>(), n * w * h);
     Ok((files, tensors))

@@ -321,6 +321,117 @@ pub fn dynamic_masks(scores: &DynamicScores, width: usize, height: usize) -> Res
     Ok((masks, cut))
 }
 
+/// A sequence's Easi3R result as `reconstruct --attn-dynamic` writes it into scene.safetensors
+/// and the app shows it: the score per frame over the token grid, the masks at the frames'
+/// pixels and the threshold that cut them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameMasks {
+    /// `(rows, cols)` of the token grid.
+    pub grid: (usize, usize),
+    pub score: Vec<Vec<f32>>,
+    pub masks: Vec<Mask>,
+    pub threshold: f32,
+}
+
+/// The tensor names in scene.safetensors.
+pub const SCORE_KEY: &str = "dyn_attn.score";
+pub const MASK_KEY: &str = "dyn_attn";
+pub const THRESHOLD_KEY: &str = "dyn_attn.threshold";
+
+impl FrameMasks {
+    /// The masks of `scores` at `width × height` pixels ([`dynamic_masks`]).
+    pub fn new(scores: &DynamicScores, width: usize, height: usize) -> Result<Self> {
+        let (masks, threshold) = dynamic_masks(scores, width, height)?;
+        Ok(Self { grid: scores.grid, score: scores.score.clone(), masks, threshold })
+    }
+
+    /// Those of a scene.safetensors (`dyn_attn.score` `[frames, rows, cols]`, `dyn_attn`
+    /// `[frames, H, W]` u8, `dyn_attn.threshold`), `None` when it has none.
+    pub fn read(path: &std::path::Path) -> Result<Option<Self>> {
+        let f = crate::prediction::SafetensorsFile::open(path)?;
+        let Some(score) = f.f32_opt(SCORE_KEY)? else { return Ok(None) };
+        let (masks, threshold) = (f.f32(MASK_KEY)?, f.f32(THRESHOLD_KEY)?);
+        let (&[n, rows, cols], &[m, h, w], &[_]) = (&score.shape[..], &masks.shape[..], &threshold.shape[..]) else {
+            return Err(Error::file(path, format!("`{SCORE_KEY}` {:?}, `{MASK_KEY}` {:?}, `{THRESHOLD_KEY}` {:?}: expected [frames, rows, cols], [frames, H, W], [1]", score.shape, masks.shape, threshold.shape)));
+        };
+        if m != n {
+            return Err(Error::file(path, format!("`{SCORE_KEY}` has {n} frames but `{MASK_KEY}` {m}")));
+        }
+        let score = score.data.chunks_exact(rows * cols).map(<[f32]>::to_vec).collect();
+        let masks = masks.data.chunks_exact(h * w).map(|d| Mask::new(w, h, d.iter().map(|&v| v != 0.0).collect())).collect::<Result<_>>()?;
+        Ok(Some(Self { grid: (rows, cols), score, masks, threshold: threshold.data[0] }))
+    }
+}
+
+/// [`crate::scene::pipeline::reconstruct`], with Easi3R's masks when `opts.keep_attention`:
+/// each pair's q/k are reduced to its received maps as the pair comes (then dropped), and the
+/// masks are cut after the alignment. A plan that gives some frame fewer than two pairs per side
+/// runs without them, with a note saying why (so does a score with nothing to cut).
+pub fn reconstruct_with_masks(engine: &crate::engine::Engine, paths: &[std::path::PathBuf], opts: &crate::scene::pipeline::ReconstructOptions, ctl: &crate::scene::pipeline::Control<'_>) -> Result<crate::scene::pipeline::Reconstruction> {
+    use crate::scene::pipeline::{planned_pairs, reconstruct};
+    let (pairs, _) = planned_pairs(&opts.graph, paths.len(), opts.still)?;
+    let usable = if opts.keep_attention { check_pairs(paths.len(), &pairs).err() } else { None };
+    let opts = crate::scene::pipeline::ReconstructOptions { keep_attention: opts.keep_attention && usable.is_none(), ..opts.clone() };
+    let mut maps = Vec::new();
+    let mut rec = reconstruct(engine, paths, &opts, ctl, |i, j, pred| {
+        if let Some(att) = pred.attention.as_ref().filter(|_| opts.keep_attention) {
+            maps.push(PairMaps::from_attention(i, j, att)?);
+        }
+        Ok(())
+    })?;
+    if let Some(e) = usable {
+        rec.notes.push(format!("no Easi3R masks: {e}"));
+    } else if opts.keep_attention {
+        let (w, h) = rec.scene.frames.first().map(|f| (f.width, f.height)).unwrap_or_default();
+        let p = engine.config().patch_size;
+        match dynamic_scores(paths.len(), (h / p, w / p), &maps).and_then(|s| FrameMasks::new(&s, w, h)) {
+            Ok(m) => rec.attn_dynamic = Some(m),
+            Err(e) => rec.notes.push(format!("no Easi3R masks: {e}")),
+        }
+    }
+    Ok(rec)
+}
+
+/// How far two mask sequences agree: IoU per frame and over all frames' pixels together (1 where
+/// both are empty).
+#[derive(Clone, Debug, PartialEq)]
+pub struct MaskIou {
+    pub frames: Vec<f64>,
+    pub all: f64,
+}
+
+/// [`MaskIou`] of `a` against `b`, frame by frame (the same count and sizes, else an error naming
+/// the frame).
+pub fn mask_iou(a: &[Mask], b: &[Mask]) -> Result<MaskIou> {
+    if a.len() != b.len() {
+        return Err(Error::invalid(format!("mask IoU: {} frames against {}", a.len(), b.len())));
+    }
+    let (mut inter, mut union) = (0usize, 0usize);
+    let mut frames = Vec::with_capacity(a.len());
+    for (f, (x, y)) in a.iter().zip(b).enumerate() {
+        x.check_size(y, &format!("mask IoU of frame {f}"))?;
+        let i = x.data.iter().zip(&y.data).filter(|(p, q)| **p && **q).count();
+        let u = x.data.iter().zip(&y.data).filter(|(p, q)| **p || **q).count();
+        frames.push(if u == 0 { 1.0 } else { i as f64 / u as f64 });
+        (inter, union) = (inter + i, union + u);
+    }
+    Ok(MaskIou { frames, all: if union == 0 { 1.0 } else { inter as f64 / union as f64 } })
+}
+
+/// Easi3R's masks against the pointmap-flow masks and the truth, where each is there.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Agreement {
+    pub attn_flow: Option<MaskIou>,
+    pub attn_truth: Option<MaskIou>,
+    pub flow_truth: Option<MaskIou>,
+}
+
+/// [`Agreement`] of Easi3R's masks `attn` with the pointmap-flow masks `flow` and the true `truth`.
+pub fn agreement(attn: &[Mask], flow: Option<&[Mask]>, truth: Option<&[Mask]>) -> Result<Agreement> {
+    let iou = |a: Option<&[Mask]>, b: Option<&[Mask]>| a.zip(b).map(|(a, b)| mask_iou(a, b)).transpose();
+    Ok(Agreement { attn_flow: iou(Some(attn), flow)?, attn_truth: iou(Some(attn), truth)?, flow_truth: iou(flow, truth)? })
+}
+
 /// Easi3R's k-means refinement of `scores` (module doc): `features[f]` holds frame f's encoder
 /// tokens `[tokens, C]`. Returns the refined scores (μ and σ kept) and each token's cluster.
 pub fn refine_kmeans(scores: &DynamicScores, features: &[HostTensor], clusters: usize, seed: u64) -> Result<(DynamicScores, Vec<Vec<usize>>)> {

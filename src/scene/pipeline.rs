@@ -127,6 +127,8 @@ pub struct Reconstruction {
     /// Every pair the network ran, in the plan's order: the graph's `graph_pairs`, then the
     /// `extra_pairs` consecutive ones.
     pub pairs: Vec<PairPrediction>,
+    /// Easi3R's masks, when asked for ([`super::easi3r::reconstruct_with_masks`]).
+    pub attn_dynamic: Option<super::easi3r::FrameMasks>,
 }
 
 struct Clock {
@@ -242,7 +244,7 @@ pub fn align_sequence(all: PairSet, graph_pairs: usize, opts: &ReconstructOption
     let scene = aligner.scene();
     let mut pairs = set.pairs;
     pairs.extend(extra);
-    Ok(Reconstruction { scene, graph_pairs, extra_pairs, init_loss, final_loss, notes, pairs })
+    Ok(Reconstruction { scene, graph_pairs, extra_pairs, init_loss, final_loss, notes, pairs, attn_dynamic: None })
 }
 
 /// Frames → aligned scene, with every pair the network ran. The dynamic analysis and the

@@ -15,6 +15,8 @@ use std::sync::Arc;
 
 use crate::pair::{DocId, RunInfo, PairModel, bounds_of, patch_size_of};
 use crate::dynamic::analysis::PairPoints;
+use crate::dynamic::map::Mask;
+use crate::scene::easi3r::{Agreement, FrameMasks, agreement};
 use crate::error::{Error, Result};
 use crate::prediction::Prediction;
 use crate::render::camera::Bounds;
@@ -106,6 +108,14 @@ pub struct SequenceData {
     pub notes: Vec<String>,
     /// A partial sequence of a run: what is still to come (`None` once aligned).
     pub pending: Option<Pending>,
+    /// Easi3R's attention-derived masks (`reconstruct --attn-dynamic`, or the app's run with
+    /// them), set by [`SequenceData::set_masks`].
+    pub attn_dynamic: Option<FrameMasks>,
+    /// True dynamic masks at the frames' pixels: a scene folder's `dyn_gt/` (one PNG per frame in
+    /// name order, non-zero = dynamic, brought to the frames' size as `infer` prepares images).
+    pub truth_dynamic: Option<Vec<Mask>>,
+    /// Easi3R's masks against the pointmap-flow masks and the truth (with Easi3R's masks).
+    pub mask_agreement: Option<Agreement>,
 }
 
 impl SequenceData {
@@ -156,6 +166,9 @@ impl SequenceData {
             cam_to_world,
             notes: Vec::new(),
             pending: None,
+            attn_dynamic: None,
+            truth_dynamic: None,
+            mask_agreement: None,
         })
     }
 
@@ -186,6 +199,9 @@ impl SequenceData {
             cam_to_world: Vec::new(),
             notes: Vec::new(),
             pending: Some(pending),
+            attn_dynamic: None,
+            truth_dynamic: None,
+            mask_agreement: None,
         })
     }
 
@@ -240,7 +256,29 @@ impl SequenceData {
                 pairs.push(PairEntry { i, j, source: PairSource::File(f) });
             }
         }
-        Self::new(scene, pairs, dir.display().to_string())
+        let mut data = Self::new(scene, pairs, dir.display().to_string())?;
+        let truth = truth_masks(&dir.join("dyn_gt"), &data)?;
+        data.set_masks(FrameMasks::read(&file)?, truth).map_err(|e| Error::file(&file, e.to_string()))?;
+        Ok(data)
+    }
+
+    /// Easi3R's masks and the true masks (each one per frame at its size, else an error naming
+    /// the frame), with their agreement with the pointmap-flow masks.
+    pub fn set_masks(&mut self, attn: Option<FrameMasks>, truth: Option<Vec<Mask>>) -> Result<()> {
+        for (what, masks) in [("Easi3R's masks", attn.as_ref().map(|a| &a.masks)), ("the true masks", truth.as_ref())] {
+            let Some(masks) = masks else { continue };
+            if masks.len() != self.num_frames() {
+                return Err(Error::invalid(format!("{what}: {} masks for {} frames", masks.len(), self.num_frames())));
+            }
+            if let Some((f, m)) = masks.iter().enumerate().find(|(f, m)| (m.width, m.height) != self.size(*f)) {
+                let (w, h) = self.size(f);
+                return Err(Error::invalid(format!("{what}: frame {f}'s mask is {}×{}, the frame {w}×{h}", m.width, m.height)));
+            }
+        }
+        self.mask_agreement = attn.as_ref().map(|a| agreement(&a.masks, self.scene.dynamic.as_deref(), truth.as_deref())).transpose()?;
+        self.attn_dynamic = attn;
+        self.truth_dynamic = truth;
+        Ok(())
     }
 
     pub fn num_frames(&self) -> usize {
@@ -355,4 +393,20 @@ impl SequenceData {
         }
         Ok(scene)
     }
+}
+
+/// A scene folder's true dynamic masks (`dyn_gt/`, see [`SequenceData::truth_dynamic`]), `None`
+/// without that folder.
+fn truth_masks(dir: &Path, data: &SequenceData) -> Result<Option<Vec<Mask>>> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Ok(None) };
+    let mut files: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|e| e.eq_ignore_ascii_case("png"))).collect();
+    files.sort();
+    if files.len() != data.num_frames() {
+        return Err(Error::file(dir, format!("{} mask PNGs for {} frames", files.len(), data.num_frames())));
+    }
+    let masks = files.iter().enumerate().map(|(f, p)| {
+        let m = crate::dynamic::formats::read_mask_png(p)?;
+        crate::dynamic::resample::to_input(&m, data.size(f), &p.display().to_string())
+    });
+    Ok(Some(masks.collect::<Result<_>>()?))
 }

@@ -79,6 +79,8 @@ pub struct Settings {
     /// Opacity of the masks over the images in the dynamic view.
     pub mask_opacity: f32,
     pub compare: compare::CompareSettings,
+    /// A sequence run also computes Easi3R's masks (every pair keeps its attention until reduced).
+    pub easi3r: bool,
 }
 
 impl Settings {
@@ -112,6 +114,7 @@ impl Default for Settings {
             occlusion_t: 1.0,
             mask_opacity: 0.6,
             compare: Default::default(),
+            easi3r: false,
         }
     }
 }
