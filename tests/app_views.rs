@@ -290,3 +290,47 @@ fn attention_flow_is_scored_against_the_true_flow() {
     assert!((zero - mean_flow).abs() <= 1e-4, "zero flow: AEPE {zero:.2} px, mean true flow {mean_flow:.2} px");
     assert!(mean_flow > bound, "the truth moves more than a token's reach ({mean_flow:.2} px), so the two differ");
 }
+
+#[test]
+fn the_attention_flow_follows_beta_reciprocity_and_sink() {
+    use d2viz::app::state::attention::Derived;
+    use d2viz::app::view_attn_flow::{BETA_LABEL, VIEW};
+    use d2viz::compare::attn_flow::{FlowOptions, Grid, attention_flow};
+    use egui_kittest::kittest::Queryable;
+    let mut s = state();
+    s.attention_maps_blocking(false, true);
+    let scene = s.doc.scene().unwrap().clone();
+    let att = scene.pred.attention.clone().unwrap();
+    let grid = |v: usize| Grid { rows: scene.grid(v).0, cols: scene.grid(v).1, patch: scene.patch };
+    let want = |o: FlowOptions| attention_flow(&att, d2viz::prediction::Direction::OneToTwo, grid(0), grid(1), &o, None).unwrap().data;
+    let mut h = harness(Canvas { state: s, view: VIEW }, SIZE);
+    // The flow on show once the runner has it, and the picture then.
+    let settle = |h: &mut egui_kittest::Harness<'_, Canvas>| {
+        h.run_steps(1);
+        h.state_mut().state.attention_maps_blocking(false, true);
+        h.run_steps(2);
+        let Derived::Ready(f) = h.state_mut().state.attention_flow() else { panic!("the flow is ready after waiting") };
+        (f.options, f.flow.data.clone(), h.render().unwrap())
+    };
+    let (o0, f0, img0) = settle(&mut h);
+    assert_eq!(o0, FlowOptions::default());
+    assert_eq!(f0, want(o0));
+
+    h.get_by_role_and_label(egui::accesskit::Role::Slider, BETA_LABEL).set_value_accesskit(0.5);
+    let (o1, f1, img1) = settle(&mut h);
+    assert!((o1.beta - 0.5).abs() < 1e-6 && !o1.reciprocity && !o1.sink, "{o1:?}");
+    assert_eq!(f1, want(o1));
+    // A warm softmax pulls every token's flow towards the key mean: another flow, another picture.
+    assert_ne!(f1, f0);
+    assert_ne!(img1.as_raw(), img0.as_raw(), "the picture did not change with β");
+
+    h.get_by_label("reciprocity").click();
+    let (o2, f2, _) = settle(&mut h);
+    assert!(o2.reciprocity && !o2.sink);
+    assert_eq!(f2, want(o2));
+    assert_ne!(f2, f1);
+    h.get_by_label("sink").click();
+    let (o3, f3, _) = settle(&mut h);
+    assert!(o3.reciprocity && o3.sink);
+    assert_eq!(f3, want(o3));
+}

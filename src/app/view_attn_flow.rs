@@ -1,8 +1,9 @@
 //! Attention flow (ZeroCo, [`crate::compare::attn_flow`]) of view 1 → view 2 for the selected
 //! layer (or the mean), on the colour wheel beside the pointmap flow (needs the reverse run) and
 //! the true flow, all at one saturation; with ground truth, AEPE and PCK@1/3/5 of every layer and
-//! the mean, and the pointmap flow's EPE, at the diagnostics' tokens. Computed on the runner
-//! ([`AppState::attention_flow`]).
+//! the mean, and the pointmap flow's EPE, at the diagnostics' tokens. β, reciprocity (with the
+//! image-2 → image-1 map of the same pass) and sink suppression are set in the view's top row;
+//! each change computes the flow again on the runner ([`AppState::attention_flow`]).
 
 use egui::{Color32, ColorImage, Rect, Sense, pos2, vec2};
 
@@ -46,11 +47,26 @@ fn score_text(name: &str, s: &FlowScore) -> String {
     format!("{name}: AEPE {:.2} px · {pck}", s.aepe)
 }
 
+/// The slider's name for β (tests find it by it).
+pub const BETA_LABEL: &str = "β";
+
+/// β (logarithmic, 10⁻⁵ … 1), reciprocity and sink suppression.
+fn controls(ui: &mut egui::Ui, state: &mut AppState) {
+    let s = &mut state.settings.attn_flow;
+    ui.horizontal(|ui| {
+        ui.add(egui::Slider::new(&mut s.beta, 1e-5..=1.0).logarithmic(true).text(BETA_LABEL).custom_formatter(|v, _| format!("{v:.1e}")))
+            .on_hover_text("soft-argmax temperature: softmax(A/β); small β is close to the argmax");
+        ui.checkbox(&mut s.reciprocity, "reciprocity").on_hover_text("average with the transposed image-2 → image-1 map of the same pass");
+        ui.checkbox(&mut s.sink, "sink").on_hover_text("set each layer map's key-token-0 column to its minimum (the attention sink)");
+    });
+}
+
 pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
         return;
     };
+    controls(ui, state);
     let Some(af) = state.attention_flow().ready_or_placeholder(ui, "attention flow") else { return };
     let layers = af.flow.shape[0] - 1;
     let entry = match state.settings.layer {
@@ -114,7 +130,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             },
             _ => truth.as_ref().expect("the true-flow column is there with ground truth"),
         };
-        let key = (scene.id, c, entry, radius.to_bits(), analysis);
+        let key = (scene.id, c, entry, radius.to_bits(), analysis, o.beta.to_bits(), o.reciprocity, o.sink);
         let tex = state.textures.get(&ctx, &format!("attn_flow{c}"), key, || ColorImage::from_rgb([flow.width, flow.height], &flow_to_rgb(flow, Some(radius))));
         painter.image(tex, img, FULL_UV, Color32::WHITE);
     }

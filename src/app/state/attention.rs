@@ -1,8 +1,9 @@
 //! What the attention views derive from the kept q/k, on the runner: the received attention of
 //! both directions (every layer and head, so the selectors only pick a map) and ZeroCo's flow of
 //! view 1 → view 2 (every layer and the mean) scored against the true flow. [`Memo`]s keyed by
-//! the scene (and the truth): cheap for the bundled tiny checkpoint, seconds for ViT-L at 512.
-//! Swapped with B's side in compare mode.
+//! the scene (and the truth, and the flow's options): cheap for the bundled tiny checkpoint,
+//! seconds for ViT-L at 512. Swapped with B's side in compare mode; the options
+//! ([`FlowSettings`], in [`super::Settings`]) are shared.
 
 use std::sync::Arc;
 
@@ -53,12 +54,36 @@ pub struct AttnFlow {
     pub scored: Option<std::result::Result<(Vec<FlowScore>, Vec<QuerySample>), String>>,
 }
 
-/// What the attention flow was computed for: the scene and the analysis its truth came with.
+/// The attention flow's options as the view sets them (β, reciprocity, sink suppression).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct FlowSettings {
+    pub beta: f32,
+    pub reciprocity: bool,
+    pub sink: bool,
+}
+
+impl Default for FlowSettings {
+    fn default() -> Self {
+        let o = FlowOptions::default();
+        Self { beta: o.beta, reciprocity: o.reciprocity, sink: o.sink }
+    }
+}
+
+impl FlowSettings {
+    pub fn options(&self) -> FlowOptions {
+        FlowOptions { beta: self.beta, reciprocity: self.reciprocity, sink: self.sink }
+    }
+}
+
+/// What the attention flow was computed for: the scene, the analysis its truth came with, the
+/// options.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FlowKey {
     scene: DocId,
     gt: Option<u64>,
     queries: usize,
+    options: FlowOptions,
 }
 
 type Value<T> = std::result::Result<Arc<T>, String>;
@@ -128,11 +153,11 @@ impl AppState {
         }
         let gt = self.compare_gt().map(|(id, g)| (id, g.flows[0].clone(), g.occlusion[0].clone()));
         let queries = self.settings.compare.stats_queries;
-        let key = FlowKey { scene: scene.id, gt: gt.as_ref().map(|g| g.0), queries };
+        let options = self.settings.attn_flow.options();
+        let key = FlowKey { scene: scene.id, gt: gt.as_ref().map(|g| g.0), queries, options };
         self.attn_maps.flow.request(&self.runner, key, move |cancel| {
             let Some(att) = scene.pred.attention.as_ref() else { return Some(Err("no cross-attention".into())) };
             let flag = cancel.flag();
-            let options = FlowOptions::default();
             let r = attention_flow(att, Direction::OneToTwo, grid(&scene, 0), grid(&scene, 1), &options, Some(&flag)).map(|flow| {
                 // A truth that scores nothing (no sample inside image 2) still shows the flow.
                 let scored = gt.as_ref().map(|(_, f, occ)| {

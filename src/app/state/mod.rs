@@ -81,6 +81,8 @@ pub struct Settings {
     pub compare: compare::CompareSettings,
     /// A sequence run also computes Easi3R's masks (every pair keeps its attention until reduced).
     pub easi3r: bool,
+    /// The attention-flow view's β, reciprocity and sink suppression.
+    pub attn_flow: attention::FlowSettings,
 }
 
 impl Settings {
@@ -115,6 +117,7 @@ impl Default for Settings {
             mask_opacity: 0.6,
             compare: Default::default(),
             easi3r: false,
+            attn_flow: Default::default(),
         }
     }
 }
