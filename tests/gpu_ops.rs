@@ -289,3 +289,23 @@ fn bad_shapes_and_oversized_tensors_are_errors() {
     let y = g.download(&g.relu(&x).unwrap()).unwrap();
     assert_eq!(y.shape, vec![4, 6]);
 }
+
+#[test]
+fn gather_rows_is_exact_and_checks_its_rows() {
+    // Rows out of order, repeated, the first and the last; 19 columns (no tile multiple).
+    let x = random(&[53, 19], 7, -1.0, 1.0);
+    let rows = [52, 0, 7, 7, 3, 51];
+    let want = HostTensor { shape: vec![rows.len(), 19], data: rows.iter().flat_map(|&r| x.data[r * 19..(r + 1) * 19].iter().copied()).collect() };
+    for style in STYLES {
+        let (c, g) = both!(style, [&x], |be, t| be.gather_rows(&t[0], &rows));
+        assert_equal(&format!("gather_rows {style:?}"), &want, &c);
+        assert_equal(&format!("gather_rows {style:?}"), &want, &g);
+        let (c, g) = both!(style, [&x], |be, t| be.gather_rows(&t[0], &[]));
+        assert_eq!((c.shape, g.shape), (vec![0, 19], vec![0, 19]));
+        let e = gpu(style).gather_rows(&gpu(style).upload(x.view()).unwrap(), &[3, 53]).err().expect("row 53 is out of range").to_string();
+        assert!(e.contains("row 53 of a 53-row tensor"), "{e}");
+    }
+    let cpu = CpuBackend::new();
+    let e = cpu.gather_rows(&cpu.upload(x.view()).unwrap(), &[53]).err().expect("row 53 is out of range").to_string();
+    assert!(e.contains("row 53 of a 53-row tensor"), "{e}");
+}

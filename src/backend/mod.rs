@@ -124,6 +124,15 @@ pub trait Backend: Send + Sync {
         self.upload(HostView { shape: &shape, data: &data })
     }
 
+    /// The `rows` of `x [n, C]` in their order: `[rows.len(), C]` (the kept keys and values of a
+    /// masked cross-attention). The default, the cpu backend's, copies on the host.
+    fn gather_rows(&self, x: &Self::Tensor, rows: &[usize]) -> Result<Self::Tensor> {
+        let h = self.download(x)?;
+        let c = shapes::gather_rows(&h.shape, rows)?;
+        let data: Vec<f32> = rows.iter().flat_map(|&r| h.data[r * c..(r + 1) * c].iter().copied()).collect();
+        self.upload(HostView { shape: &[rows.len(), c], data: &data })
+    }
+
     /// `[Σ n_i, C]` back into `[n_i, C]` parts. The default goes through the host.
     fn split_rows(&self, x: &Self::Tensor, sizes: &[usize]) -> Result<Vec<Self::Tensor>> {
         let h = self.download(x)?;

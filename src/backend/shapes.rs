@@ -139,3 +139,12 @@ pub fn split_rows(x: &[usize], sizes: &[usize]) -> Result<(usize, usize)> {
     check(sizes.iter().sum::<usize>() == n, || format!("split_rows: {sizes:?} rows of a {n}-row tensor"))?;
     Ok((n, c))
 }
+
+/// `c` of `x [n, c]`, each of `rows` checked below `n`.
+pub fn gather_rows(x: &[usize], rows: &[usize]) -> Result<usize> {
+    let [n, c] = dims(x, "gather_rows input")?;
+    if let Some(&bad) = rows.iter().find(|&&r| r >= n) {
+        return Err(Error::invalid(format!("gather_rows: row {bad} of a {n}-row tensor")));
+    }
+    Ok(c)
+}

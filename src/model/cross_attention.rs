@@ -2,7 +2,7 @@
 //! Queries come from this view (RoPE with its positions), keys and values from the other view's
 //! previous-layer tokens (RoPE with the other view's positions).
 
-use crate::backend::{Act, Backend};
+use crate::backend::{Act, Backend, DeviceTensor};
 use crate::error::{Error, Result};
 use crate::model::linear::Linear;
 use crate::model::weights::Weights;
@@ -84,21 +84,14 @@ impl KeyMask {
 /// `softmax(q·kᵀ · d^-½)·v` over the `kept` keys only, i.e. with every other key's score at −∞
 /// (Easi3R's second pass leaves dynamic tokens out of the cross-attention likewise; it zeroes
 /// their weights for static queries without renormalising, here every query's softmax runs over
-/// the kept keys). Computed by attending over the kept rows of k and v, so both backends use
-/// their own attention; `None` is the plain attention, the very same op.
+/// the kept keys). Computed by attending over the kept rows of k and v, gathered where they are
+/// ([`Backend::gather_rows`]), so both backends use their own attention; `None` is the plain
+/// attention, the very same op.
 pub fn masked_attention<B: Backend>(b: &B, q: &B::Tensor, k: &B::Tensor, v: &B::Tensor, heads: usize, kept: Option<&[usize]>) -> Result<B::Tensor> {
     let Some(kept) = kept else { return b.attention(q, k, v, heads) };
-    let rows = |t: &B::Tensor| -> Result<B::Tensor> {
-        let h = b.download(t)?;
-        let (n, c) = match h.shape[..] {
-            [n, c] => (n, c),
-            _ => return Err(Error::invalid(format!("masked attention: keys of shape {:?}, expected [N, C]", h.shape))),
-        };
-        if let Some(&bad) = kept.iter().find(|&&r| r >= n) {
-            return Err(Error::invalid(format!("masked attention: kept key {bad} is out of range (0..{n})")));
-        }
-        let data = kept.iter().flat_map(|&r| h.data[r * c..(r + 1) * c].iter().copied()).collect();
-        b.upload(crate::tensor::HostTensor::new(vec![kept.len(), c], data)?.view())
-    };
-    b.attention(q, &rows(k)?, &rows(v)?, heads)
+    let n = k.shape().first().copied().unwrap_or(0);
+    if let Some(&bad) = kept.iter().find(|&&r| r >= n) {
+        return Err(Error::invalid(format!("masked attention: kept key {bad} is out of range (0..{n})")));
+    }
+    b.attention(q, &b.gather_rows(k, kept)?, &b.gather_rows(v, kept)?, heads)
 }

@@ -24,6 +24,7 @@ mod context;
 mod conv;
 mod device;
 mod elementwise;
+mod gather;
 mod layout;
 mod matmul;
 mod norm;
@@ -295,6 +296,18 @@ impl Backend for GpuBackend {
             let len = p.shape[0] * c;
             layout::copy_range(&self.ctx, &p.data, 0, &out.data, at, len)?;
             at += len;
+        }
+        Ok(out)
+    }
+
+    fn gather_rows(&self, x: &GpuTensor, rows: &[usize]) -> Result<GpuTensor> {
+        let c = shapes::gather_rows(&x.shape, rows)?;
+        let out = self.alloc("gather_rows output", vec![rows.len(), c])?;
+        if !rows.is_empty() {
+            // The indices travel as u32 bit patterns in an f32 buffer (storage is untyped).
+            let idx = rows.iter().map(|&r| u32_of(r)).collect::<Result<Vec<u32>>>()?;
+            let idx = self.ctx.upload(bytemuck::cast_slice(&idx))?;
+            gather::gather_rows(&self.ctx, &x.data, &idx, rows.len(), &out.data, c)?;
         }
         Ok(out)
     }
