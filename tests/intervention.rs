@@ -125,3 +125,35 @@ fn a_masked_model_b_is_the_masked_run_and_masking_nothing_gives_a_bit_for_bit() 
     assert!(state.model_b().is_none() && !state.compare_active());
     assert_eq!(state.doc.scene().unwrap().id, a.id);
 }
+
+fn d2viz(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_d2viz")).env_remove("DISPLAY").env_remove("WAYLAND_DISPLAY").args(args).output().unwrap()
+}
+
+#[test]
+fn snapshot_mask_box_compares_a_with_its_masked_run() {
+    let tmp = tempfile::Builder::new().prefix("d2viz-mask-box-").tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let (t, a, b) = (common::repo(common::MODEL_T), common::repo(IMG1), common::repo(IMG2));
+    let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let base = ["snapshot".to_string(), "--model".into(), s(&t), s(&a), s(&b), "--size".into(), "224".into(), "--backend".into(), "cpu".into(), "--single-order".into()];
+    let run = |extra: &[&str]| {
+        let mut args = base.to_vec();
+        args.extend(extra.iter().map(|x| x.to_string()));
+        d2viz(&args.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let o = run(&["--mask-box", "2:16,16,47,31", "--view", "compare", "--render-size", "480x300", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("compare.json")).unwrap()).unwrap();
+    assert!(j["b"].as_str().unwrap().contains("masked: box, 2 tokens of image 2"), "{j}");
+    let moved = |k: &str| j[k].as_array().unwrap().iter().any(|d| d["max_abs"].as_f64().unwrap() > 0.0);
+    assert!(moved("depth_diff") && moved("conf_diff"), "{j}");
+    assert!(out.join("compare.png").is_file());
+    for (arg, needle) in [("3:0,0,1,1", "the image is 1 or 2"), ("2:0,0,1", "four corners"), ("2,0,0,1,1", "V:X0,Y0,X1,Y1")] {
+        let o = run(&["--mask-box", arg, "--view", "compare", "--out", out.to_str().unwrap()]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(needle), "--mask-box {arg}: {err}");
+    }
+    let o = d2viz(&["snapshot", "--gt", "assets/synthetic/sphere_a/gt.safetensors", "--mask-box", "2:0,0,1,1", "--out", out.to_str().unwrap()]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--model"), "{}", String::from_utf8_lossy(&o.stderr));
+}

@@ -339,3 +339,32 @@ fn easi3r_masks_are_drawn_beside_the_flow_masks_and_a_click_goes_to_the_frame() 
     h.run_steps(1);
     assert!(h.state().state.settings.easi3r);
 }
+
+#[test]
+fn the_easi3r_source_masks_the_selected_pair_s_tokens_of_both_frames() {
+    use d2viz::app::state::compare::MaskSource;
+    use d2viz::dynamic::map::Mask;
+    use d2viz::scene::easi3r::FrameMasks;
+    use d2viz::scene::sequence_data::SequenceData;
+    let (w, h) = (seq_common::W, seq_common::H);
+    let pairs = seq_common::synthetic().predict_pairs(&seq_common::graph_pairs(), &d2viz::scene::synthetic::Imperfections::none());
+    let mut data = SequenceData::new(seq_common::aligned(), SequenceData::pairs_of(pairs), "synthetic".into()).unwrap();
+    // Frame f's mask: the left f + 1 token columns (16-pixel patches, 4 × 3 tokens).
+    let masks = (0..FRAMES).map(|f| Mask::from_fn(w, h, |x, _| x < 16 * (f + 1))).collect();
+    data.set_masks(Some(FrameMasks { grid: (3, 4), score: vec![vec![0.0; 12]; FRAMES], masks, threshold: 0.5 }), None).unwrap();
+    let mut st = AppState::default();
+    st.settings.compare.mask_source = MaskSource::Easi3r;
+    st.set_sequence(std::sync::Arc::new(data));
+    st.wait_pair();
+    let seq = st.doc.sequence().unwrap();
+    let p = &seq.data.pairs[seq.selected.unwrap()];
+    let (i, j) = (p.i, p.j);
+    let (mask, what) = st.intervention_mask().unwrap();
+    let cols = |f: usize| (0..12).filter(|t| t % 4 <= f).collect::<Vec<usize>>();
+    assert_eq!(mask.masked, [cols(i), cols(j)]);
+    assert!(what.starts_with(&format!("Easi3R masks of frames {i} and {j}")), "{what}");
+    // Without them the source says so.
+    let mut bare = seq_common::state(0);
+    bare.settings.compare.mask_source = MaskSource::Easi3r;
+    assert!(bare.intervention_mask().unwrap_err().contains("no Easi3R masks"));
+}

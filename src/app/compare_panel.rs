@@ -83,6 +83,7 @@ fn intervention(ui: &mut egui::Ui, state: &mut AppState, session: &mut Session) 
     ui.horizontal(|ui| {
         ui.selectable_value(&mut c.mask_source, MaskSource::Dynamic, "dynamic mask").on_hover_text("the tokens at least half dynamic in the dynamic analysis's masks");
         ui.selectable_value(&mut c.mask_source, MaskSource::Box, "box").on_hover_text("the tokens a box overlaps");
+        ui.selectable_value(&mut c.mask_source, MaskSource::Easi3r, "Easi3R").on_hover_text("the tokens at least half dynamic in Easi3R's masks of the selected pair's frames (a sequence with them)");
     });
     if c.mask_source == MaskSource::Box {
         ui.horizontal(|ui| {

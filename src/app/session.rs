@@ -234,14 +234,19 @@ impl Session {
 
     /// Model B = A's checkpoint on the pair on show with `mask`'s key tokens out of the
     /// decoder's cross-attention (`what` names them in B's label); both orders when the analysis
-    /// wants them. Only for a pair a network run made (its checkpoint is known).
+    /// wants them. A's checkpoint is the run's; for a sequence's pair, the checkpoint chosen now.
     pub fn run_intervention(&mut self, state: &AppState, mask: KeyMask, what: String) {
         let Some(scene) = state.doc.scene().cloned() else { return };
-        let Some(inputs) = scene.info.inputs.clone() else {
-            self.messages.error("masked model B: the pair on show was not made by a network run here (no checkpoint to run again)");
+        let model = match (scene.info.inputs.as_ref(), state.doc.sequence()) {
+            (Some(inputs), _) => Some(inputs.model.clone()),
+            (None, Some(_)) => self.model_key(),
+            (None, None) => None,
+        };
+        let Some(model) = model else {
+            self.messages.error("masked model B: no checkpoint to run the pair on show again (choose one, or run the pair here)");
             return;
         };
-        let job = Job::Intervene { model: inputs.model, scene: SceneRef(scene), mask, what, reverse: self.reverse_b };
+        let job = Job::Intervene { model, scene: SceneRef(scene), mask, what, reverse: self.reverse_b };
         self.intervention_job = Some(self.worker.submit(job));
     }
 

@@ -203,10 +203,12 @@ pub fn snapshot_scene(scene: PairModel, dynamic: Option<DynamicResult>, dynamic_
     Ok(written)
 }
 
-/// Model B of compare mode: a checkpoint run on A's inputs, or a saved prediction.
+/// Model B of compare mode: a checkpoint run on A's inputs, a saved prediction, or A's own
+/// checkpoint with a box's key tokens masked (`--mask-box`: the image, the corners).
 enum SideB {
     Model(Box<Engine>, String),
     Pred(PathBuf),
+    Masked(Box<Engine>, String, usize, [f32; 4]),
 }
 
 impl SideB {
@@ -214,7 +216,10 @@ impl SideB {
         Ok(match (&args.model_b, &args.pred_b) {
             (Some(m), _) => Some(SideB::Model(Box::new(crate::cli::load_engine_with(m, args.backend, &args.cpu.options())?), m.clone())),
             (None, Some(p)) => Some(SideB::Pred(p.clone())),
-            (None, None) => None,
+            (None, None) => match (args.mask_box, &args.model) {
+                (Some((view, corners)), Some(m)) => Some(SideB::Masked(Box::new(crate::cli::load_engine_with(m, args.backend, &args.cpu.options())?), m.clone(), view, corners)),
+                _ => None,
+            },
         })
     }
 
@@ -235,6 +240,18 @@ impl SideB {
                     None
                 };
                 let info = RunInfo { source: name.clone(), family: Some(engine.config().family()), backend: Some(engine.description()), images: scene.info.images.clone(), ..RunInfo::default() };
+                (PairModel::new(pred, info, patch)?, rev)
+            }
+            SideB::Masked(engine, name, view, [x0, y0, x1, y1]) => {
+                use crate::compare::intervention::{describe, swapped, tokens_in_box};
+                let patch = engine.config().patch_size;
+                let (w, h) = scene.sizes[*view];
+                let mut mask = crate::model::cross_attention::KeyMask::default();
+                mask.masked[*view] = tokens_in_box(w, h, patch, [*x0, *y0], [*x1, *y1]);
+                let run = RunOptions { size: None, keep_attention: false, progress: None, cancel: None };
+                let pred = engine.run_inputs_masked(a.view1.clone(), a.view2.clone(), &run, &mask).context("running the masked model B on model A's inputs")?;
+                let rev = if both { Some(engine.run_inputs_masked(a.view2.clone(), a.view1.clone(), &run, &swapped(&mask)).context("running the masked model B on model A's inputs swapped")?) } else { None };
+                let info = RunInfo { source: format!("{name} · masked: box, {}", describe(&mask)), family: Some(engine.config().family()), backend: Some(engine.description()), images: scene.info.images.clone(), ..RunInfo::default() };
                 (PairModel::new(pred, info, patch)?, rev)
             }
             SideB::Pred(path) => {

@@ -80,6 +80,11 @@ pub struct Args {
     /// Model B's `infer` output for the same pair at A's input pixels (compare mode).
     #[arg(long, conflicts_with = "pairs")]
     pub pred_b: Option<PathBuf>,
+    /// Model B = A's checkpoint with the key tokens a box overlaps left out of the decoder's
+    /// cross-attention (the app's intervention): `V:X0,Y0,X1,Y1`, on image V (1 or 2), corners in
+    /// its pixels at the network's resolution.
+    #[arg(long, value_parser = parse_mask_box, requires = "model", conflicts_with_all = ["model_b", "pred_b", "pairs"])]
+    pub mask_box: Option<(usize, [f32; 4])>,
     /// A `d2viz reconstruct --out` folder (or its scene.safetensors): render the sequence views
     /// (--view all or some of 3d, timeline, depth, dynamic, pairs).
     #[arg(long, conflicts_with_all = ["pred", "gt", "pairs", "model_b", "pred_b"])]
@@ -110,6 +115,18 @@ fn parse_color(s: &str) -> Result<ColorMode, String> {
         "dynamic" => ColorMode::Mask,
         _ => return Err(format!("`{s}`: expected rgb, view, confidence, depth or dynamic")),
     })
+}
+
+fn parse_mask_box(s: &str) -> Result<(usize, [f32; 4]), String> {
+    let (v, rest) = s.split_once(':').ok_or_else(|| format!("`{s}`: expected V:X0,Y0,X1,Y1"))?;
+    let view = match v.trim() {
+        "1" => 0,
+        "2" => 1,
+        _ => return Err(format!("`{v}`: the image is 1 or 2")),
+    };
+    let c: Vec<f32> = rest.split(',').map(|t| t.trim().parse::<f32>().ok().filter(|x| x.is_finite()).ok_or_else(|| format!("`{t}` is not a finite number"))).collect::<Result<_, _>>()?;
+    let [x0, y0, x1, y1] = c[..] else { return Err(format!("`{rest}`: expected four corners X0,Y0,X1,Y1")) };
+    Ok((view, [x0, y0, x1, y1]))
 }
 
 fn parse_percentile(s: &str) -> Result<f32, String> {

@@ -57,6 +57,8 @@ pub enum MaskSource {
     Dynamic,
     /// The tokens a box dragged on the pair view overlaps.
     Box,
+    /// The tokens of Easi3R's masks of the selected pair's two frames (a sequence that has them).
+    Easi3r,
 }
 
 /// A box dragged on one image of the pair view, corners in its pixels.
@@ -264,6 +266,15 @@ impl AppState {
                 let (w, h) = *scene.sizes.get(b.view).ok_or("the box is on no image of the pair")?;
                 mask.masked[b.view] = tokens_in_box(w, h, scene.patch, b.min, b.max);
                 format!("box, {}", describe(&mask))
+            }
+            MaskSource::Easi3r => {
+                let seq = self.doc.sequence().ok_or("Easi3R's masks are a sequence's: open one and pick a pair")?;
+                let attn = seq.data.attn_dynamic.as_ref().ok_or("this sequence has no Easi3R masks (see the attn-masks view)")?;
+                let p = seq.selected.and_then(|k| seq.data.pairs.get(k)).ok_or("no pair of the sequence is selected")?;
+                for (m, f) in mask.masked.iter_mut().zip([p.i, p.j]) {
+                    *m = tokens_of_mask(&attn.masks[f], scene.patch).map_err(|e| e.to_string())?;
+                }
+                format!("Easi3R masks of frames {} and {}, {}", p.i, p.j, describe(&mask))
             }
         };
         Ok((mask, what))
