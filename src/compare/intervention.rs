@@ -10,7 +10,7 @@ use crate::model::cross_attention::KeyMask;
 /// The tokens of a view whose patch is at least half set in `mask` (a pixel mask at the
 /// network's resolution, sides multiples of `patch`): a patch only grazed by a mask's edge stays.
 pub fn tokens_of_mask(mask: &Mask, patch: usize) -> Result<Vec<usize>> {
-    if patch == 0 || mask.width % patch != 0 || mask.height % patch != 0 {
+    if patch == 0 || !mask.width.is_multiple_of(patch) || !mask.height.is_multiple_of(patch) {
         return Err(Error::invalid(format!("a {}×{} mask is not a whole number of {patch}-pixel patches", mask.width, mask.height)));
     }
     let (rows, cols) = (mask.height / patch, mask.width / patch);
