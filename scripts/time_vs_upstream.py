@@ -10,7 +10,8 @@ the d2viz binary; nothing of upstream is copied here.
             shared machine).
   sequence: upstream's demo path on IMG... (load_images, make_pairs, inference with batch_size 1,
             PointCloudOptimizer with init 'mst', --niter cosine iterations at lr 0.01) against
-            `d2viz bench --reconstruct` in f32 and bf16, --rounds times (--no-upstream: d2viz only).
+            `d2viz bench --reconstruct` in f32 and bf16, --rounds times (--no-upstream: d2viz only);
+            wall and process CPU time, as for pairs.
 
   python3 scripts/time_vs_upstream.py --dust3r ../dust3r --d2viz target/release/d2viz pair
   python3 scripts/time_vs_upstream.py --dust3r ../dust3r --d2viz target/release/d2viz \
@@ -106,14 +107,14 @@ def sequence(args):
         from dust3r.inference import inference
         from dust3r.utils.image import load_images
 
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         imgs = load_images(args.images, size=512, verbose=False)
         pairs = make_pairs(imgs, scene_graph=args.scene_graph, prefilter=None, symmetrize=True)
         with torch.no_grad():
             output = inference(pairs, model, "cpu", batch_size=1, verbose=False)
         scene = global_aligner(output, device="cpu", mode=GlobalAlignerMode.PointCloudOptimizer, verbose=False)
         scene.compute_global_alignment(init="mst", niter=args.niter, schedule="cosine", lr=0.01)
-        return time.perf_counter() - t, len(pairs)
+        return (time.perf_counter() - t, time.process_time() - c), len(pairs)
 
     cmd = [args.d2viz, "bench", "--reconstruct", "--backend", "cpu", "--threads", str(args.threads),
            "--scene-graph", args.scene_graph, "--niter", str(args.niter), *args.images]
@@ -130,9 +131,9 @@ def sequence(args):
         outs = []
         for name, extra in (("d2viz f32", []), ("d2viz bf16", ["--precision", "bf16"])):
             t, out = d2viz_seconds(cmd + extra, "total_s")
-            rows[name].append(t)
+            rows[name].append((t, float(re.search(r"^total_cpu_s=([0-9.]+)$", out, re.M).group(1))))
             outs.append(out)
-        print(f"round {r + 1} ({len(args.images)} frames, {n} pairs): " + ", ".join(f"{k} {v[-1]:.3f}" for k, v in rows.items()), flush=True)
+        print(f"round {r + 1} ({len(args.images)} frames, {n} pairs; wall s / CPU s): " + ", ".join(f"{k} {v[-1][0]:.3f} / {v[-1][1]:.2f}" for k, v in rows.items()), flush=True)
     print("d2viz's last runs:\n" + "\n".join(outs))
     report(rows, "upstream demo path" if not args.no_upstream else "d2viz f32")
 

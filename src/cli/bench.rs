@@ -5,7 +5,8 @@
 
 use std::time::Instant;
 
-use crate::backend::cpu::{CpuBackend, Isa, OpStats, process_cpu_seconds};
+use crate::backend::Backend as _;
+use crate::backend::cpu::{Bf16, CpuBackend, GemmKernel, OpStats, process_cpu_seconds};
 use crate::config::{HeadType, ModelConfig};
 use crate::engine::{BackendChoice, Engine};
 use crate::model::{ForwardOptions, flops};
@@ -108,6 +109,11 @@ fn sequence(args: &Args) -> anyhow::Result<()> {
     let (config, _) = arch_config(args.arch);
     let engine = Engine::random_with(config, args.backend, 0, &args.cpu.options())?;
     super::report_engine(&engine);
+    let cpu = engine.cpu_backend();
+    if let Some(b) = cpu {
+        print_kernel_choice(args, b);
+        b.set_profiling(true);
+    }
     let mut opts = ReconstructOptions { graph: args.scene_graph, still: true, ..Default::default() };
     opts.align.optim.niter = args.niter;
     let (pairs, _) = planned_pairs(&opts.graph, args.images.len(), true)?;
@@ -119,27 +125,42 @@ fn sequence(args: &Args) -> anyhow::Result<()> {
         args.niter,
         engine.description()
     );
-    let marks: std::sync::Mutex<Vec<(Stage, Instant)>> = Default::default();
+    // Each stage's end: wall clock and process CPU time (the cores may be shared).
+    let marks: std::sync::Mutex<Vec<(Stage, Instant, Option<f64>)>> = Default::default();
     let progress = |p: &Progress| {
         let mut m = marks.lock().unwrap_or_else(|e| e.into_inner());
+        let now = (Instant::now(), process_cpu_seconds());
         match m.last_mut() {
-            Some((s, at)) if *s == p.stage => *at = Instant::now(),
-            _ => m.push((p.stage.clone(), Instant::now())),
+            Some((s, at, cpu)) if *s == p.stage => (*at, *cpu) = now,
+            _ => m.push((p.stage.clone(), now.0, now.1)),
+        }
+        // The profile's stages are the network's: its ops up to the last encoded image, then
+        // up to the last pair.
+        if let (Some(b), Stage::Encode | Stage::Pairs, true) = (cpu, &p.stage, p.done == p.total) {
+            b.sync().ok();
         }
     };
     let ctl = Control { progress: &progress, cancel: None, partial: None };
-    let t0 = Instant::now();
+    let (t0, cpu0) = (Instant::now(), process_cpu_seconds());
     let rec = reconstruct(&engine, &args.images, &opts, &ctl, |_, _, _| Ok(()))?;
-    let end = Instant::now();
+    let (end, cpu_end) = (Instant::now(), process_cpu_seconds());
     let total = (end - t0).as_secs_f64();
     let marks = marks.into_inner().unwrap_or_else(|e| e.into_inner());
-    let mut prev = t0;
-    for (stage, at) in &marks {
-        println!("{:<10} {:>9.3} s", format!("{stage:?}").to_lowercase(), (*at - prev).as_secs_f64());
-        prev = *at;
+    let cpu_s = |a: Option<f64>, b: Option<f64>| a.zip(b).map_or(String::new(), |(a, b)| format!("  CPU {:>8.3} s", b - a));
+    let (mut prev, mut prev_cpu) = (t0, cpu0);
+    for (stage, at, cpu) in &marks {
+        println!("{:<10} {:>9.3} s{}", format!("{stage:?}").to_lowercase(), (*at - prev).as_secs_f64(), cpu_s(prev_cpu, *cpu));
+        (prev, prev_cpu) = (*at, *cpu);
     }
-    println!("{:<10} {:>9.3} s", "finish", (end - prev).as_secs_f64());
+    println!("{:<10} {:>9.3} s{}", "finish", (end - prev).as_secs_f64(), cpu_s(prev_cpu, cpu_end));
+    if let Some(b) = cpu {
+        print_profile(b, "the sequence's network", &["encode", "pairs"], &b.take_profile());
+        b.set_profiling(false);
+    }
     println!("alignment loss {:.6} → {:.6}", rec.init_loss, rec.final_loss);
+    if let (Some(c0), Some(c1)) = (cpu0, cpu_end) {
+        println!("total_cpu_s={:.3}", c1 - c0);
+    }
     println!("total_s={total:.3}");
     Ok(())
 }
@@ -155,7 +176,7 @@ fn gemm(args: &Args, shape: &str) -> anyhow::Result<()> {
     for note in b.notes() {
         eprintln!("warning: {note}");
     }
-    print_kernel_choice(args, b.isa());
+    print_kernel_choice(args, &b);
     let (isa, peak) = b.measured_peak_gflops();
     println!("linear {n}×{k}×{m} on {}; f32 peak {peak:.1} GFLOP/s measured ({} FMA loop, rate while on a core)", b.description(), isa.name());
     let values = |len: usize, seed: usize| -> Vec<f32> { (0..len).map(|i| ((i * 7919 + seed * 104_729) % 2001) as f32 / 1000.0 - 1.0).collect() };
@@ -201,7 +222,7 @@ fn network(args: &Args) -> anyhow::Result<()> {
     );
     let cpu = engine.cpu_backend();
     if let Some(b) = cpu {
-        print_kernel_choice(args, b.isa());
+        print_kernel_choice(args, b);
     }
     let peak = cpu.map(|b| {
         let (isa, g) = b.measured_peak_gflops();
@@ -256,7 +277,7 @@ fn network(args: &Args) -> anyhow::Result<()> {
     let g = (enc + dec + heads) / 1e9;
     println!("{:<10} {m:>10.3} {g:>10.1} {:>10.1}{}", "pair", g / m, of_peak(g / m));
     if let (Some(b), Some(last)) = (cpu, profiles.last()) {
-        print_profile(b, &stages.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>(), last);
+        print_profile(b, "the last pair", &stages.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>(), last);
         if let (Some(c0), Some(c1)) = (cpu0, process_cpu_seconds()) {
             let share = (c1 - c0) / (totals.iter().sum::<f64>() * b.threads() as f64);
             println!("process CPU time {:.1} s = {:.0}% of threads × wall{}", c1 - c0, 100.0 * share, if share < 0.9 { " (the cores were shared with other work: times are inflated)" } else { "" });
@@ -266,8 +287,10 @@ fn network(args: &Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// How the CPU kernels (`used`) were chosen, with every packed path's calibration rate.
-fn print_kernel_choice(args: &Args, used: Isa) {
+/// How the CPU kernels of `b` were chosen, with every packed path's calibration rate, and which
+/// micro-kernel its bf16 GEMMs run.
+fn print_kernel_choice(args: &Args, b: &CpuBackend) {
+    let used = b.isa();
     let c = crate::backend::cpu::calibration();
     let rates: Vec<String> = c.rates.iter().map(|(i, r)| format!("{} {r:.1}", i.name())).collect();
     let how = match (args.cpu.cpu_kernels, std::env::var("D2VIZ_CPU_KERNELS")) {
@@ -277,14 +300,23 @@ fn print_kernel_choice(args: &Args, used: Isa) {
         (None, Err(_)) => format!("{} (auto, by calibration)", used.name()),
     };
     println!("cpu kernels: {how}; calibration GFLOP/s per thread (48×256×512 f32 GEMM): {}", rates.join(", "));
+    let bf16 = match b.bf16() {
+        None => return,
+        Some(Bf16::Hardware) => "AVX512_BF16 vdpbf16ps on zmm registers",
+        Some(Bf16::Emulated) => "the portable emulation of vdpbf16ps",
+        Some(Bf16::Amx) => "AMX tiles (tdpbf16ps); attention as two GEMMs",
+        Some(Bf16::AmxEmulated) => "the portable emulation of AMX tiles",
+    };
+    println!("bf16 GEMMs: {bf16} (AMX {})", if GemmKernel::Bf16Amx.available() { "present" } else { "absent on this CPU" });
 }
 
-/// The last pair's per-op profile per stage: time, share of the stage, GFLOP/s (direct-algorithm
-/// FLOPs, so Winograd shows its effective rate), threads busy on average, and the precision
-/// each op computes in (with why, for what stays f32 in a bf16 run).
-fn print_profile(b: &CpuBackend, names: &[&str], stages: &[Vec<OpStats>]) {
-    println!("profile of the last pair ({} threads; busy = mean threads at work during the op):", b.threads());
-    println!("{:<10} {:<18} {:>6} {:>9} {:>7} {:>9} {:>10}  precision", "stage", "op", "calls", "s", "share", "GFLOP/s", "busy");
+/// A per-op profile per stage (`what`: of what): time, share of the stage, GFLOP/s
+/// (direct-algorithm FLOPs, so Winograd shows its effective rate), threads busy on average, the
+/// process's CPU time (what a shared machine does not inflate), and the precision each op
+/// computes in (with why, for what stays f32 in a bf16 run).
+fn print_profile(b: &CpuBackend, what: &str, names: &[&str], stages: &[Vec<OpStats>]) {
+    println!("profile of {what} ({} threads; busy = mean threads at work during the op):", b.threads());
+    println!("{:<10} {:<18} {:>6} {:>9} {:>7} {:>9} {:>10} {:>8}  precision", "stage", "op", "calls", "s", "share", "GFLOP/s", "busy", "CPU s");
     for (i, ops) in stages.iter().enumerate() {
         let name = names.get(i).copied().filter(|_| names.len() == stages.len()).unwrap_or("?");
         let total: f64 = ops.iter().map(|o| o.seconds).sum();
@@ -293,18 +325,20 @@ fn print_profile(b: &CpuBackend, names: &[&str], stages: &[Vec<OpStats>]) {
         for o in &ops {
             let rate = if o.flops > 0.0 { format!("{:.1}", o.flops / o.seconds / 1e9) } else { "-".into() };
             println!(
-                "{name:<10} {:<18} {:>6} {:>9.3} {:>6.1}% {rate:>9} {:>5.2} of {}  {}",
+                "{name:<10} {:<18} {:>6} {:>9.3} {:>6.1}% {rate:>9} {:>5.2} of {} {:>8.3}  {}",
                 o.op,
                 o.calls,
                 o.seconds,
                 100.0 * o.seconds / total.max(1e-12),
                 o.busy_seconds / o.seconds.max(1e-12),
                 b.threads(),
+                o.cpu_seconds,
                 b.op_precision(o.op)
             );
         }
         let busy: f64 = ops.iter().map(|o| o.busy_seconds).sum();
-        println!("{name:<10} {:<18} {:>6} {total:>9.3} {:>7} {:>9} {:>5.2} of {}", "(all ops)", "", "", "", busy / total.max(1e-12), b.threads());
+        let cpu: f64 = ops.iter().map(|o| o.cpu_seconds).sum();
+        println!("{name:<10} {:<18} {:>6} {total:>9.3} {:>7} {:>9} {:>5.2} of {} {cpu:>8.3}", "(all ops)", "", "", "", busy / total.max(1e-12), b.threads());
     }
 }
 

@@ -21,6 +21,9 @@ pub struct OpStats {
     pub seconds: f64,
     /// Thread-seconds of work (Σ over threads).
     pub busy_seconds: f64,
+    /// Seconds the process's threads were on a core during the op (Linux; 0 elsewhere): unlike
+    /// wall time, not inflated by other work sharing the cores.
+    pub cpu_seconds: f64,
     /// Floating-point operations (2 per multiply-add), counted as the direct algorithm would.
     pub flops: f64,
 }
@@ -62,6 +65,7 @@ struct State {
 pub struct OpTimer {
     start: Instant,
     busy0: u64,
+    cpu0: Option<f64>,
 }
 
 impl Profiler {
@@ -79,7 +83,7 @@ impl Profiler {
     /// Starts timing an op (None when profiling is off).
     #[inline]
     pub fn op(&self) -> Option<OpTimer> {
-        ENABLED.load(Ordering::Relaxed).then(|| OpTimer { start: Instant::now(), busy0: BUSY_NS.load(Ordering::Relaxed) })
+        ENABLED.load(Ordering::Relaxed).then(|| OpTimer { start: Instant::now(), busy0: BUSY_NS.load(Ordering::Relaxed), cpu0: super::isa::process_cpu_seconds() })
     }
 
     /// Records an op started with [`Profiler::op`].
@@ -88,6 +92,10 @@ impl Profiler {
         let seconds = t.start.elapsed().as_secs_f64();
         let busy_ns = BUSY_NS.load(Ordering::Relaxed).saturating_sub(t.busy0);
         let busy_seconds = if busy_ns == 0 { seconds } else { busy_ns as f64 * 1e-9 };
+        let cpu_seconds = match (t.cpu0, super::isa::process_cpu_seconds()) {
+            (Some(a), Some(b)) => (b - a).max(0.0),
+            _ => 0.0,
+        };
         let mut s = self.lock();
         let entry = match s.current.iter_mut().position(|e| e.op == op) {
             Some(i) => &mut s.current[i],
@@ -99,6 +107,7 @@ impl Profiler {
         entry.calls += 1;
         entry.seconds += seconds;
         entry.busy_seconds += busy_seconds;
+        entry.cpu_seconds += cpu_seconds;
         entry.flops += flops;
     }
 
