@@ -36,7 +36,7 @@ pub struct CpuArgs {
 
 impl CpuArgs {
     pub fn options(&self) -> CpuOptions {
-        CpuOptions { isa: self.cpu_kernels, threads: self.threads.threads, precision: self.precision, emulate_bf16: false }
+        CpuOptions { isa: self.cpu_kernels, threads: self.threads.threads, precision: self.precision, emulate_bf16: false, emulate_amx: false }
     }
 }
 

@@ -17,10 +17,10 @@ const MAX_QB: usize = 96;
 
 /// One head of `softmax(q·kᵀ·scale)·v`: `q` `[Nq, d]`, `k`/`v` `[Nk, d]` are strided views (row
 /// stride = the full width); `out` rows have stride `ldo`. Returns false (doing nothing) on the
-/// portable path, which has no fused kernel.
+/// portable path and the AMX kernels, which have no fused kernel.
 #[allow(clippy::too_many_arguments)]
 pub fn attention_head(kernel: GemmKernel, nq: usize, nk: usize, d: usize, q: Mat<'_>, k: Mat<'_>, v: Mat<'_>, scale: f32, out: &mut [f32], ldo: usize) -> bool {
-    if kernel == GemmKernel::Portable || nq == 0 || nk == 0 || d == 0 {
+    if matches!(kernel, GemmKernel::Portable | GemmKernel::Bf16Amx | GemmKernel::Bf16AmxEmulated) || nq == 0 || nk == 0 || d == 0 {
         return false;
     }
     assert!(q.fits(nq, d) && k.fits(nk, d) && v.fits(nk, d), "attention operand out of bounds");

@@ -10,7 +10,8 @@
 
 use std::sync::OnceLock;
 
-use super::kernels::{Bf16Avx512, Bf16Emulated, Bf16EmulatedAvx2, F32Avx2, F32Avx512, GemmKernel, Kernel, put, steps};
+use super::amx::{Bf16Amx, Bf16AmxEmulated};
+use super::kernels::{Bf16Avx512, Bf16Emulated, Bf16EmulatedAvx2, F32Avx2, F32Avx512, GemmKernel, Kernel, put, put_a, steps};
 use super::pool::Buf;
 use super::profile::busy;
 
@@ -47,6 +48,14 @@ macro_rules! with_kernel {
             }
             GemmKernel::Bf16Emulated => {
                 type $K = Bf16Emulated;
+                $body
+            }
+            GemmKernel::Bf16Amx => {
+                type $K = Bf16Amx;
+                $body
+            }
+            GemmKernel::Bf16AmxEmulated => {
+                type $K = Bf16AmxEmulated;
                 $body
             }
             GemmKernel::Portable => unreachable!("the portable path packs nothing"),
@@ -135,14 +144,15 @@ pub enum B<'a> {
 }
 
 /// Largest MR × NR of any kernel (edge-tile scratch).
-pub(super) const MAX_TILE: usize = 12 * 32;
+pub(super) const MAX_TILE: usize = 32 * 32;
 /// The most rows of any kernel's tile.
 const MAX_MR: usize = 12;
 /// The largest NC of any kernel (an N block's columns).
 const MAX_NC: usize = 1024;
 /// The most steps of any kernel's K block (KC / KP).
 const MAX_STEPS: usize = 256;
-const _: () = assert!(F32Avx2::NC <= MAX_NC && F32Avx512::NC <= MAX_NC && Bf16Avx512::NC <= MAX_NC && Bf16Emulated::NC <= MAX_NC);
+const _: () = assert!(F32Avx2::NC <= MAX_NC && F32Avx512::NC <= MAX_NC && Bf16Avx512::NC <= MAX_NC && Bf16Emulated::NC <= MAX_NC && Bf16Amx::NC <= MAX_NC);
+const _: () = assert!(Bf16Amx::MR * Bf16Amx::NR <= MAX_TILE && steps::<Bf16Amx>(Bf16Amx::KC) <= MAX_STEPS);
 const _: () = assert!(steps::<F32Avx512>(F32Avx512::KC) <= MAX_STEPS && steps::<Bf16Avx512>(Bf16Avx512::KC) <= MAX_STEPS && steps::<F32Avx2>(F32Avx2::KC) <= MAX_STEPS);
 
 /// B packed for a kernel: for each KC block of rows, each NR-wide panel of columns,
@@ -309,7 +319,8 @@ fn pack_conv_block<K: Kernel>(cv: &ConvCols<'_>, pc: usize, kc: usize, jc: usize
     }
 }
 
-/// Rows `i..i+rows`, columns `pc..pc+kc` of `a` into a zero-padded `steps(kc) × MR` panel.
+/// Rows `i..i+rows`, columns `pc..pc+kc` of `a` into a zero-padded A panel of `steps(kc)` steps
+/// ([`Kernel::a_at`], [`Kernel::a_len`]).
 #[inline(always)]
 fn pack_a_panel<K: Kernel>(a: &Mat<'_>, pc: usize, kc: usize, i: usize, rows: usize, panel: &mut [f32]) {
     if K::KP == 1 && a.col_stride == 1 && rows == K::MR {
@@ -329,15 +340,15 @@ fn pack_a_panel<K: Kernel>(a: &Mat<'_>, pc: usize, kc: usize, i: usize, rows: us
     if K::KP > 1 && a.col_stride == 1 {
         // Each row's consecutive k values are its words; step s holds word s of every row.
         let words = bytemuck::cast_slice_mut::<f32, u32>(panel);
-        if rows < K::MR {
+        let st = steps::<K>(kc);
+        if rows < K::MR || K::a_len(st) > st * K::MR {
             words.fill(0);
         }
         let mut row = [0u32; MAX_STEPS];
-        let st = steps::<K>(kc);
         for r in 0..rows {
             K::row_words(&a.data[(i + r) * a.row_stride + pc..][..kc], &mut row[..st]);
             for (s, &w) in row[..st].iter().enumerate() {
-                words[s * K::MR + r] = w;
+                words[K::a_at(s, r)] = w;
             }
         }
         return;
@@ -348,7 +359,7 @@ fn pack_a_panel<K: Kernel>(a: &Mat<'_>, pc: usize, kc: usize, i: usize, rows: us
     for r in 0..rows {
         let base = (i + r) * a.row_stride + pc * a.col_stride;
         for kk in 0..kc {
-            put::<K>(panel, K::MR, kk, r, a.data[base + kk * a.col_stride]);
+            put_a::<K>(panel, kk, r, a.data[base + kk * a.col_stride]);
         }
     }
 }
@@ -369,6 +380,8 @@ pub struct PackedA {
     mr: usize,
     kc: usize,
     kp: usize,
+    /// The kernel's [`Kernel::a_len`].
+    a_len: fn(usize) -> usize,
     data: Aligned,
 }
 
@@ -380,26 +393,26 @@ impl PackedA {
 
     pub(super) fn new_for<K: Kernel>(m: usize, k: usize, a: Mat<'_>) -> Self {
         let mpanels = m.div_ceil(K::MR);
-        let total: usize = (0..k).step_by(K::KC).map(|pc| steps::<K>(K::KC.min(k - pc)) * mpanels * K::MR).sum();
+        let total: usize = (0..k).step_by(K::KC).map(|pc| K::a_len(steps::<K>(K::KC.min(k - pc))) * mpanels).sum();
         let mut data = Aligned::new(total);
         let buf = data.slice(total);
         let mut off = 0;
         for pc in (0..k).step_by(K::KC) {
             let kc = K::KC.min(k - pc);
-            let len = steps::<K>(kc) * K::MR;
+            let len = K::a_len(steps::<K>(kc));
             for q in 0..mpanels {
                 pack_a_panel::<K>(&a, pc, kc, q * K::MR, K::MR.min(m - q * K::MR), &mut buf[off..off + len]);
                 off += len;
             }
         }
-        Self { kernel: K::KIND, m, k, mr: K::MR, kc: K::KC, kp: K::KP, data }
+        Self { kernel: K::KIND, m, k, mr: K::MR, kc: K::KC, kp: K::KP, a_len: K::a_len, data }
     }
 
     /// Panel `q` (rows `q·MR..`) of the block starting at column `pc` (`kc` columns).
     pub(super) fn panel(&self, pc: usize, kc: usize, q: usize) -> *const f32 {
         let mpanels = self.m.div_ceil(self.mr);
-        let full = self.kc.div_ceil(self.kp) * mpanels * self.mr;
-        let len = kc.div_ceil(self.kp) * self.mr;
+        let full = (self.a_len)(self.kc.div_ceil(self.kp)) * mpanels;
+        let len = (self.a_len)(kc.div_ceil(self.kp));
         let base = (pc / self.kc) * full + q * len;
         self.data.get(base, len).as_ptr()
     }
@@ -488,17 +501,42 @@ pub fn gemm(cfg: Cfg, m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut 
         return;
     }
     assert!(cfg.kernel.available(), "{:?} kernels on a CPU without their instructions", cfg.kernel);
-    // Split the NR panels of the output columns between threads when the work is worth it.
-    let nr = with_kernel!(cfg.kernel, K => K::NR);
+    let (mr, nr) = with_kernel!(cfg.kernel, K => (K::MR, K::NR));
     let panels = n.div_ceil(nr);
-    let parts = if cfg.threads > 1 && (m * n * k) >= (1 << 21) && panels >= 2 { cfg.threads.min(panels) } else { 1 };
+    let split = cfg.threads > 1 && (m * n * k) >= (1 << 21);
+    let cptr = SendPtr(c.as_mut_ptr());
+    // With B prepacked (a linear's weight) the rows are split between threads: a column split
+    // has every thread pack (and for bf16 convert) all of A for its columns, 7–8 % of a bf16
+    // pair's cycles on two threads. Each share is whole MR panels.
+    if let (true, B::Packed(_), A::Mat(am)) = (split, &b, a)
+        && m >= 2 * mr
+    {
+        let parts = cfg.threads.min(m.div_ceil(mr));
+        let per = m.div_ceil(parts).div_ceil(mr) * mr;
+        let b = &b;
+        rayon::scope(|s| {
+            for i0 in (0..m).step_by(per) {
+                let rows = per.min(m - i0);
+                let a = A::Mat(Mat { data: &am.data[i0 * am.row_stride..], ..am });
+                let ep = Epilogue { row_bias: ep.row_bias.map(|r| &r[i0..]), residual: ep.residual.map(|r| &r[i0 * ldc..]), ..ep };
+                s.spawn(move |_| {
+                    let cptr = cptr;
+                    // SAFETY: each task writes disjoint rows of c; bounds checked above (A's and
+                    // the residual's rows start at the share's first row).
+                    busy(|| unsafe { serial(cfg.kernel, rows, k, 0, n, a, b, cptr.0.add(i0 * ldc), ldc, accumulate, ep) });
+                });
+            }
+        });
+        return;
+    }
+    // Otherwise the NR panels of the output columns are split.
+    let parts = if split && panels >= 2 { cfg.threads.min(panels) } else { 1 };
     if parts == 1 {
         // SAFETY: the kernel's features are present (asserted); bounds were checked above.
         busy(|| unsafe { serial(cfg.kernel, m, k, 0, n, a, &b, c.as_mut_ptr(), ldc, accumulate, ep) });
         return;
     }
     let per = panels.div_ceil(parts) * nr;
-    let cptr = SendPtr(c.as_mut_ptr());
     let b = &b;
     rayon::scope(|s| {
         for j0 in (0..n).step_by(per) {
@@ -582,6 +620,11 @@ unsafe fn serial(kernel: GemmKernel, m: usize, k: usize, j0: usize, j1: usize, a
             #[cfg(target_arch = "x86_64")]
             GemmKernel::Bf16Emulated if super::isa::Isa::Avx2.available() => serial_emulated_avx2(m, k, j0, j1, a, b, c, ldc, accumulate, ep),
             GemmKernel::Bf16Emulated => serial_for::<Bf16Emulated>(m, k, j0, j1, a, b, c, ldc, accumulate, ep),
+            #[cfg(target_arch = "x86_64")]
+            GemmKernel::Bf16Amx => serial_bf16_amx(m, k, j0, j1, a, b, c, ldc, accumulate, ep),
+            #[cfg(target_arch = "x86_64")]
+            GemmKernel::Bf16AmxEmulated if super::isa::Isa::Avx2.available() => serial_amx_emulated_avx2(m, k, j0, j1, a, b, c, ldc, accumulate, ep),
+            GemmKernel::Bf16AmxEmulated => serial_for::<Bf16AmxEmulated>(m, k, j0, j1, a, b, c, ldc, accumulate, ep),
             other => unreachable!("{other:?} has no packed driver here"),
         }
     }
@@ -603,6 +646,8 @@ driver!(serial_avx2, F32Avx2, "avx2,fma");
 driver!(serial_avx512, F32Avx512, "avx512f,avx512vl,avx2,fma");
 driver!(serial_bf16_avx512, Bf16Avx512, "avx512f,avx512vl,avx2,fma,avx512bf16");
 driver!(serial_emulated_avx2, Bf16EmulatedAvx2, "avx2,fma");
+driver!(serial_bf16_amx, Bf16Amx, "avx512f,avx512vl,avx2,fma,avx512bf16");
+driver!(serial_amx_emulated_avx2, Bf16AmxEmulated, "avx2,fma");
 
 /// Output columns `j0..j1` with kernel `K`.
 ///
@@ -619,7 +664,7 @@ unsafe fn serial_for<K: Kernel>(m: usize, k: usize, j0: usize, j1: usize, a: A<'
     let nr = K::NR;
     // SAFETY: callers pass in-bounds operands (checked in `gemm`) and a column range of c owned by this call.
     unsafe {
-        let mut apack = Aligned::new(K::MC.div_ceil(K::MR) * K::MR * steps::<K>(K::KC));
+        let mut apack = Aligned::new(K::MC.div_ceil(K::MR) * K::a_len(steps::<K>(K::KC)));
         let mut out = Out { c, ldc, ep, noop: ep.is_noop(), edge: [0f32; MAX_TILE] };
         if let B::Packed(pb) = b {
             for pc in (0..k).step_by(K::KC) {
@@ -680,7 +725,7 @@ fn a_panels<K: Kernel>(a: A<'_>, pc: usize, kc: usize, ic: usize, mc: usize, apa
     match a {
         A::Packed(pa) => (0..mpanels).map(|q| pa.panel(pc, kc, ic / mr + q)).collect(),
         A::Mat(am) => {
-            let len = steps::<K>(kc) * mr;
+            let len = K::a_len(steps::<K>(kc));
             let ap = apack.slice(mpanels * len);
             for (q, panel) in ap.chunks_exact_mut(len).enumerate() {
                 pack_a_panel::<K>(&am, pc, kc, ic + q * mr, mr.min(mc - q * mr), panel);
@@ -780,7 +825,7 @@ fn fallback(m: usize, k: usize, n: usize, a: A<'_>, b: B<'_>, c: &mut [f32], ldc
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::super::kernels::to_bf16;
     use super::super::tests::{all_kernels, packed_kernels};
     use super::*;
@@ -839,7 +884,7 @@ mod tests {
                 let packed = (kernel != GemmKernel::Portable).then(|| (PackedA::new(kernel, m, k, am), PackedB::new(kernel, k, n, bm), PackedB::new(kernel, k, n, btm)));
                 // bf16: the f64 reference gets the operands rounded to bf16 (the rounding is the
                 // format's; this test checks the blocking and packing, the bound the accumulation).
-                let bf16 = matches!(kernel, GemmKernel::Bf16Avx512 | GemmKernel::Bf16Emulated);
+                let bf16 = matches!(kernel, GemmKernel::Bf16Avx512 | GemmKernel::Bf16Emulated | GemmKernel::Bf16Amx | GemmKernel::Bf16AmxEmulated);
                 let round = |v: &[f32]| -> Vec<f32> { if bf16 { v.iter().map(|&x| f32::from_bits(to_bf16(x) << 16)).collect() } else { v.to_vec() } };
                 let (ar, br) = (round(&a), round(&b));
                 // Padded rows and columns of the implicit im2col: a 1×1 "conv" over a 1×n image.

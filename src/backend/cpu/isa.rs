@@ -179,13 +179,22 @@ pub enum Bf16 {
     /// The same arithmetic in portable code (operands rounded to bf16, pairs of exact products
     /// added in f32 in the instruction's order): for tests on any CPU.
     Emulated,
+    /// AMX tiles (`tdpbf16ps`), where the CPU and OS have them; the rest as `Hardware`.
+    Amx,
+    /// The AMX tile arithmetic in portable code: for tests on any CPU.
+    AmxEmulated,
 }
 
 impl Bf16 {
-    /// The bf16 path for `isa`, or None with a note where the CPU has no bf16 instructions
-    /// (`emulate` takes the emulated path instead).
-    pub fn resolve(isa: Isa, emulate: bool, notes: &mut Vec<String>) -> Option<Bf16> {
+    /// The bf16 path for `isa` — AMX tiles where the CPU has them, else `vdpbf16ps` — or None
+    /// with a note where the CPU has no bf16 instructions (`emulate` takes the emulated path
+    /// instead). `amx` asks for the AMX arithmetic: the tiles, else their emulation.
+    pub fn resolve(isa: Isa, emulate: bool, amx: bool, notes: &mut Vec<String>) -> Option<Bf16> {
         let f = Features::detect();
+        let tiles = isa == Isa::Avx512 && super::GemmKernel::Bf16Amx.available();
+        if amx || tiles {
+            return Some(if tiles { Bf16::Amx } else { Bf16::AmxEmulated });
+        }
         if isa == Isa::Avx512 && f.avx512bf16 {
             return Some(Bf16::Hardware);
         }

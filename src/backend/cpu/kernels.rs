@@ -21,6 +21,10 @@ pub enum GemmKernel {
     Bf16Avx512,
     /// The bf16 arithmetic in portable code (compiled for AVX2 where the CPU has it).
     Bf16Emulated,
+    /// AMX tiles (`tdpbf16ps`, `amx.rs`), with the AVX-512 kernels' packers.
+    Bf16Amx,
+    /// The AMX tile arithmetic in portable code (for tests on any CPU).
+    Bf16AmxEmulated,
 }
 
 impl GemmKernel {
@@ -28,10 +32,11 @@ impl GemmKernel {
     pub fn available(self) -> bool {
         use super::isa::{Features, Isa};
         match self {
-            GemmKernel::Portable | GemmKernel::Bf16Emulated => true,
+            GemmKernel::Portable | GemmKernel::Bf16Emulated | GemmKernel::Bf16AmxEmulated => true,
             GemmKernel::F32Avx2 => Isa::Avx2.available(),
             GemmKernel::F32Avx512 => Isa::Avx512.available(),
             GemmKernel::Bf16Avx512 => Isa::Avx512.available() && Features::detect().avx512bf16,
+            GemmKernel::Bf16Amx => GemmKernel::Bf16Avx512.available() && super::amx::available(),
         }
     }
 }
@@ -76,6 +81,20 @@ pub trait Kernel {
     #[inline(always)]
     fn row_words(src: &[f32], dst: &mut [u32]) {
         row_words_scalar(src, dst)
+    }
+
+    /// Where step `s` of row `r` lies in an A panel: by default a step's MR values together,
+    /// which `tile_qb` and the f32 packers assume (kernels with their own layout have no fused
+    /// attention and KP = 2).
+    #[inline(always)]
+    fn a_at(s: usize, r: usize) -> usize {
+        s * Self::MR + r
+    }
+
+    /// 32-bit values of an A panel of `steps` steps (padding included).
+    #[inline(always)]
+    fn a_len(steps: usize) -> usize {
+        steps * Self::MR
     }
 }
 
@@ -141,12 +160,35 @@ pub fn to_bf16(x: f32) -> u32 {
 /// zeroed first (a half is or-ed in).
 #[inline(always)]
 pub fn put<K: Kernel>(panel: &mut [f32], len: usize, kk: usize, idx: usize, v: f32) {
+    put_word::<K>(panel, (kk / K::KP) * len + idx, kk, v)
+}
+
+/// [`put`] into an A panel: value `v` of k index `kk` for row `r`, at [`Kernel::a_at`].
+#[inline(always)]
+pub fn put_a<K: Kernel>(panel: &mut [f32], kk: usize, r: usize, v: f32) {
+    put_word::<K>(panel, K::a_at(kk / K::KP, r), kk, v)
+}
+
+/// Value `v` of k index `kk` into the 32-bit slot `at`.
+#[inline(always)]
+fn put_word<K: Kernel>(panel: &mut [f32], at: usize, kk: usize, v: f32) {
     if K::KP == 1 {
-        panel[kk * len + idx] = v;
+        panel[at] = v;
     } else {
-        let slot = &mut bytemuck::cast_slice_mut::<f32, u32>(panel)[(kk / 2) * len + idx];
-        *slot |= to_bf16(v) << (16 * (kk % 2));
+        bytemuck::cast_slice_mut::<f32, u32>(panel)[at] |= to_bf16(v) << (16 * (kk % 2));
     }
+}
+
+/// The two bf16 values of a pair word as f32: (low half — the even k —, high half).
+#[inline(always)]
+pub fn halves(w: u32) -> (f32, f32) {
+    (f32::from_bits(w << 16), f32::from_bits(w & 0xFFFF_0000))
+}
+
+/// The flush to zero of the bf16 instructions' f32 results (subnormals to signed zero).
+#[inline(always)]
+pub fn ftz(x: f32) -> f32 {
+    if x.abs() < f32::MIN_POSITIVE { 0f32.copysign(x) } else { x }
 }
 
 /// Steps of a block of `kc` values of k.
@@ -315,23 +357,15 @@ unsafe fn tile_bf16_emulated<const AS: usize>(steps: usize, a: *const f32, b: *c
     {
         const MR: usize = Bf16Emulated::MR;
         const NR: usize = Bf16Emulated::NR;
-        /// FTZ of the instruction's FMA output.
-        #[inline(always)]
-        fn ftz(x: f32) -> f32 {
-            if x.abs() < f32::MIN_POSITIVE { 0f32.copysign(x) } else { x }
-        }
-        let hi = |w: u32| f32::from_bits(w & 0xFFFF_0000);
-        let lo = |w: u32| f32::from_bits(w << 16);
         let mut acc = [[0f32; NR]; MR];
         // SAFETY: the caller's contract: in-bounds panels, MR writable rows of NR floats.
         unsafe {
             let (a, b) = (a as *const u32, b as *const u32);
             for s in 0..steps {
                 let bw = &*(b.add(s * NR) as *const [u32; NR]);
-                let (bh, bl) = (bw.map(hi), bw.map(lo));
+                let (bh, bl) = (bw.map(|w| halves(w).1), bw.map(|w| halves(w).0));
                 for (r, acc_r) in acc.iter_mut().enumerate() {
-                    let aw = *a.add(s * AS + r);
-                    let (ah, al) = (hi(aw), lo(aw));
+                    let (al, ah) = halves(*a.add(s * AS + r));
                     for j in 0..NR {
                         let t = ftz(acc_r[j] + ah * bh[j]);
                         acc_r[j] = ftz(t + al * bl[j]);

@@ -7,6 +7,7 @@
 //! Every op runs on the backend's own rayon pool (`threads`), so `--threads` is honoured and other
 //! rayon work in the process does not compete with it.
 
+mod amx;
 mod attention;
 mod gemm;
 mod isa;
@@ -67,6 +68,10 @@ pub struct CpuOptions {
     /// With `precision: Bf16` on a CPU without bf16 instructions, run the emulated bf16
     /// arithmetic (slow; the tests' way to check bf16 accuracy anywhere) instead of f32.
     pub emulate_bf16: bool,
+    /// With `precision: Bf16`: the AMX tile arithmetic, on the tiles where the CPU has AMX, else
+    /// its exact emulation (slow; the tests' way to check AMX accuracy anywhere). Without it AMX
+    /// is taken wherever the CPU has it.
+    pub emulate_amx: bool,
 }
 
 pub struct CpuBackend {
@@ -96,7 +101,7 @@ impl CpuBackend {
         let isa = Isa::resolve(opts.isa, opts.precision, &mut notes);
         let bf16 = match opts.precision {
             Precision::F32 => None,
-            Precision::Bf16 => Bf16::resolve(isa, opts.emulate_bf16, &mut notes),
+            Precision::Bf16 => Bf16::resolve(isa, opts.emulate_bf16, opts.emulate_amx, &mut notes),
         };
         let threads = match opts.threads {
             Some(0) => return Err(Error::invalid("cpu backend: --threads must be at least 1")),
@@ -140,6 +145,8 @@ impl CpuBackend {
             (_, None) => self.f32_kernel(),
             (_, Some(Bf16::Hardware)) => GemmKernel::Bf16Avx512,
             (_, Some(Bf16::Emulated)) => GemmKernel::Bf16Emulated,
+            (_, Some(Bf16::Amx)) => GemmKernel::Bf16Amx,
+            (_, Some(Bf16::AmxEmulated)) => GemmKernel::Bf16AmxEmulated,
         }
     }
 
@@ -150,6 +157,7 @@ impl CpuBackend {
         }
         match op {
             "linear" | "conv" | "conv_transpose" => "bf16",
+            "attention" if matches!(self.bf16, Some(Bf16::Amx | Bf16::AmxEmulated)) => "bf16 QKᵀ, PV (two GEMMs); f32 softmax",
             "attention" => "bf16 QKᵀ, PV; f32 softmax",
             "layer_norm" => "f32: statistics, no product",
             _ => "f32: no product, memory-bound",
@@ -208,6 +216,8 @@ impl Backend for CpuBackend {
             None => "f32",
             Some(Bf16::Hardware) => "bf16",
             Some(Bf16::Emulated) => "bf16 emulated",
+            Some(Bf16::Amx) => "bf16 amx",
+            Some(Bf16::AmxEmulated) => "bf16 amx emulated",
         };
         format!("cpu ({}, {precision}, {} threads)", self.isa.name(), self.threads)
     }
@@ -565,10 +575,8 @@ pub(crate) mod tests {
     pub fn all_kernels() -> Vec<GemmKernel> {
         let mut v = vec![GemmKernel::Portable];
         v.extend(packed_kernels().into_iter().map(|(k, _)| k));
-        v.push(GemmKernel::Bf16Emulated);
-        if GemmKernel::Bf16Avx512.available() {
-            v.push(GemmKernel::Bf16Avx512);
-        }
+        v.extend([GemmKernel::Bf16Emulated, GemmKernel::Bf16AmxEmulated]);
+        v.extend([GemmKernel::Bf16Avx512, GemmKernel::Bf16Amx].into_iter().filter(|k| k.available()));
         v
     }
 }
