@@ -1,9 +1,11 @@
 //! The CPU backend's bf16 arithmetic (`--precision bf16`) on the upstream fixtures, against the
-//! bound users are promised: each output's error against upstream's f32 run stays within 1.5×
-//! the error of upstream's own `torch.autocast('cpu', dtype=torch.bfloat16)` run against that f32
-//! run (`tests/fixtures/bf16/autocast_errors.json`, see its README). Where the CPU lacks
-//! AVX512_BF16 the emulated path runs — the same operand rounding and f32 accumulation order in
-//! portable code — so the bound is checked on every machine.
+//! promise to users: each output's error against upstream's f32 run is at most the error of
+//! upstream's own `torch.autocast('cpu', dtype=torch.bfloat16)` run against that f32 run
+//! (`tests/fixtures/bf16/autocast_errors.json`, see its README) — bf16 in d2viz is never less
+//! accurate than a PyTorch user's. Both bf16 arithmetics run: `vdpbf16ps` and the AMX tiles,
+//! each on the instructions where the CPU has them, else as their exact emulation in portable
+//! code (the same operand rounding and f32 accumulation order), so the bound is checked on
+//! every machine.
 
 mod common;
 
@@ -27,13 +29,15 @@ fn errors(ours: &[f32], reference: &[f32]) -> (f64, f64) {
 }
 
 #[test]
-fn bf16_outputs_stay_within_1_5x_of_upstream_autocast_error() {
+fn bf16_outputs_are_no_further_from_upstream_f32_than_upstream_autocast() {
     let refs: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixture("bf16/autocast_errors.json")).expect("reference")).expect("json");
-    let opts = CpuOptions { precision: Precision::Bf16, emulate_bf16: true, ..Default::default() };
     let mut failures = Vec::new();
-    for (model, name) in [(common::MODEL_T, "fixture_T_A"), (common::MODEL_T, "fixture_T_P"), (common::MODEL_L, "fixture_L_A")] {
+    // Both bf16 arithmetics: vdpbf16ps (hardware or emulated) and the AMX tiles (hardware or emulated).
+    for (model, name, amx) in [(common::MODEL_T, "fixture_T_A", false), (common::MODEL_T, "fixture_T_P", false), (common::MODEL_L, "fixture_L_A", false), (common::MODEL_T, "fixture_T_A", true), (common::MODEL_T, "fixture_T_P", true), (common::MODEL_L, "fixture_L_A", true)] {
+        let opts = CpuOptions { precision: Precision::Bf16, emulate_bf16: true, emulate_amx: amx, ..Default::default() };
         let engine = Engine::load_with(common::repo(model).to_str().expect("path"), BackendChoice::Cpu, &opts).expect("load");
-        assert!(engine.description().contains("bf16"), "{}", engine.description());
+        assert!(engine.description().contains(if amx { "bf16 amx" } else { "bf16" }), "{}", engine.description());
+        let name_amx = format!("{name}{}", if amx { " (AMX)" } else { "" });
         // The packed fixture's values are within 1/32 of the f32 tolerance of upstream's: ~100×
         // below the bf16 errors measured here.
         let f = SafetensorsFile::open(&common::unpacked(&format!("public/{name}"))).expect("fixture");
@@ -53,13 +57,15 @@ fn bf16_outputs_stay_within_1_5x_of_upstream_autocast_error() {
             };
             let (rel, mean) = errors(ours, &f.f32(key).expect("fixture tensor").data);
             let (t_rel, t_mean) = (torch["rel_l2"].as_f64().expect("rel_l2"), torch["mean_abs"].as_f64().expect("mean_abs"));
-            eprintln!("{name} {key}: rel_l2 {rel:.2e} (autocast {t_rel:.2e}, ratio {:.2}), mean_abs {mean:.2e} (autocast {t_mean:.2e}, ratio {:.2})", rel / t_rel, mean / t_mean);
-            if rel > 1.5 * t_rel || mean > 1.5 * t_mean {
-                failures.push(format!("{name} {key}: bf16 error rel_l2 {rel:.3e} / mean_abs {mean:.3e} exceeds 1.5× upstream autocast's {t_rel:.3e} / {t_mean:.3e}"));
+            eprintln!("{name_amx} {key}: rel_l2 {rel:.2e} (autocast {t_rel:.2e}, ratio {:.2}), mean_abs {mean:.2e} (autocast {t_mean:.2e}, ratio {:.2})", rel / t_rel, mean / t_mean);
+            // Measured 0.45–0.88× autocast's error on these outputs and tensors (2026-12-21), with
+            // the heads' output convolutions in f32; in bf16 they had reached 1.29×.
+            if rel > t_rel || mean > t_mean {
+                failures.push(format!("{name_amx} {key}: bf16 error rel_l2 {rel:.3e} / mean_abs {mean:.3e} exceeds upstream autocast's {t_rel:.3e} / {t_mean:.3e}"));
             }
             // bf16 rounding must show: an f32 run has errors ~1e-6 (relative), ~1000× below these.
             if rel < 0.02 * t_rel {
-                failures.push(format!("{name} {key}: error {rel:.3e} is too small for bf16 operands — did the run stay in f32?"));
+                failures.push(format!("{name_amx} {key}: error {rel:.3e} is too small for bf16 operands — did the run stay in f32?"));
             }
         }
     }

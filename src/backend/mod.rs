@@ -92,6 +92,22 @@ pub trait Backend: Send + Sync {
         residual: Option<&Self::Tensor>,
     ) -> Result<Self::Tensor>;
 
+    /// [`Backend::conv2d`] with f32 operands whatever the backend's GEMM precision (for the last
+    /// convolutions before an output, whose rounding no later layer averages out).
+    #[allow(clippy::too_many_arguments)]
+    fn conv2d_f32(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        b: Option<&Self::Tensor>,
+        stride: usize,
+        pad: usize,
+        relu_input: bool,
+        residual: Option<&Self::Tensor>,
+    ) -> Result<Self::Tensor> {
+        self.conv2d(x, w, b, stride, pad, relu_input, residual)
+    }
+
     /// `ConvTranspose2d` with kernel = stride = k and no padding (non-overlapping):
     /// x `[Ci, H, W]`, w `[Ci, Co, k, k]`, b `[Co]` → `[Co, k*H, k*W]`.
     fn conv_transpose2d(&self, x: &Self::Tensor, w: &Self::Tensor, b: Option<&Self::Tensor>, k: usize) -> Result<Self::Tensor>;

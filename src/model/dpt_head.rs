@@ -19,6 +19,8 @@ const DEFAULT_LAST_DIM: usize = 128;
 struct Conv<B: Backend> {
     weight: B::Tensor,
     bias: Option<B::Tensor>,
+    /// Always f32 operands ([`Backend::conv2d_f32`]).
+    f32: bool,
 }
 
 impl<B: Backend> Conv<B> {
@@ -26,11 +28,21 @@ impl<B: Backend> Conv<B> {
         Ok(Self {
             weight: w.get("weight", &[cout, cin, k, k])?,
             bias: if bias { Some(w.get("bias", &[cout])?) } else { None },
+            f32: false,
         })
     }
 
+    /// The same in f32 whatever the backend's precision.
+    fn new_f32(w: &Weights<'_, B>, cout: usize, cin: usize, k: usize, bias: bool) -> Result<Self> {
+        Ok(Self { f32: true, ..Self::new(w, cout, cin, k, bias)? })
+    }
+
     fn forward(&self, b: &B, x: &B::Tensor, stride: usize, pad: usize, relu_input: bool, residual: Option<&B::Tensor>) -> Result<B::Tensor> {
-        b.conv2d(x, &self.weight, self.bias.as_ref(), stride, pad, relu_input, residual)
+        if self.f32 {
+            b.conv2d_f32(x, &self.weight, self.bias.as_ref(), stride, pad, relu_input, residual)
+        } else {
+            b.conv2d(x, &self.weight, self.bias.as_ref(), stride, pad, relu_input, residual)
+        }
     }
 }
 
@@ -167,9 +179,13 @@ impl<B: Backend> DptHead<B> {
             act_postprocess,
             layer_rn,
             refinenet,
-            head0: Conv::new(&head.pp("0"), head_mid, f, 3, true)?,
-            head2: Conv::new(&head.pp("2"), last, head_mid, 3, true)?,
-            head4: Conv::new(&head.pp("4"), out_channels, last, 1, true)?,
+            // The output convolutions in f32: with bf16 operands the confidence of the fixtures'
+            // head 1 was 1.21× as far from upstream's f32 run as upstream's own autocast run.
+            // At full size they are ~45 % of a head's direct-convolution FLOPs, and f32 Winograd
+            // (2.25× fewer products at half the bf16 rate) takes about as long.
+            head0: Conv::new_f32(&head.pp("0"), head_mid, f, 3, true)?,
+            head2: Conv::new_f32(&head.pp("2"), last, head_mid, 3, true)?,
+            head4: Conv::new_f32(&head.pp("4"), out_channels, last, 1, true)?,
             out_channels,
         })
     }

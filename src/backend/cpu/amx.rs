@@ -19,7 +19,9 @@
 //!
 //! Linux hands out the tile state only on request (`arch_prctl(ARCH_REQ_XCOMP_PERM,
 //! XFEATURE_XTILEDATA)`), made once in [`available`]; each thread loads the tile configuration
-//! before its first tile.
+//! before its first tile. Since the tiles were never run here, [`available`] also runs one tile
+//! against the emulation first and leaves AMX unused (with the AVX-512 kernel taking its place)
+//! if they disagree by more than a rounding.
 
 use std::sync::OnceLock;
 
@@ -29,10 +31,36 @@ use super::kernels::{Bf16Avx512, GemmKernel, Kernel, ftz, halves};
 const TK: usize = 16;
 
 /// Whether this CPU and OS run AMX-BF16 tiles (CPUID leaf 7: AMX-BF16 and AMX-TILE; XCR0: the
-/// tile state enabled; Linux: the permission granted to this process). Checked once.
+/// tile state enabled; Linux: the permission granted to this process), with the AVX-512 bf16
+/// packers, and a tile agrees with the emulation. Checked once.
 pub fn available() -> bool {
     static A: OnceLock<bool> = OnceLock::new();
-    *A.get_or_init(detect)
+    *A.get_or_init(|| {
+        let f = super::isa::Features::detect();
+        super::isa::Isa::Avx512.available() && f.avx512bf16 && detect() && tiles_agree_with_emulation()
+    })
+}
+
+/// One 32×32 tile over 40 steps (two chunks and a short one), accumulating, on the tiles and in
+/// the emulation: within the bound of the GEMM tests (a rounding of another order per step
+/// passes; a wrong layout or order of operands is off by ~1).
+fn tiles_agree_with_emulation() -> bool {
+    const STEPS: usize = 40;
+    let word = |i: usize| super::kernels::to_bf16(((i * 7919) % 2001) as f32 / 1000.0 - 1.0) | (super::kernels::to_bf16(((i * 104_729) % 1999) as f32 / 999.0 - 1.0) << 16);
+    let a: Vec<u32> = (0..Bf16Amx::a_len(STEPS)).map(word).collect();
+    let b: Vec<u32> = (0..STEPS * Bf16Amx::NR).map(|i| word(i + 5)).collect();
+    let c0: Vec<f32> = (0..Bf16Amx::MR * Bf16Amx::NR).map(|i| (i % 13) as f32 - 6.0).collect();
+    let (mut hw, mut em) = (c0.clone(), c0);
+    let (ap, bp) = (a.as_ptr() as *const f32, b.as_ptr() as *const f32);
+    // SAFETY: AMX and the AVX-512 bf16 features were detected; the panels hold a_len(STEPS) and
+    // STEPS·NR words, the outputs MR rows of NR floats.
+    unsafe {
+        #[cfg(target_arch = "x86_64")]
+        tile_amx(STEPS, ap, bp, hw.as_mut_ptr(), Bf16Amx::NR, true);
+        tile_emulated(STEPS, ap, bp, em.as_mut_ptr(), Bf16Amx::NR, true);
+    }
+    let bound = (2 * STEPS) as f32 * 256.0 * f32::EPSILON * 2.0;
+    hw.iter().zip(&em).all(|(x, y)| (x - y).abs() <= bound)
 }
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]

@@ -160,6 +160,7 @@ impl CpuBackend {
             "attention" if matches!(self.bf16, Some(Bf16::Amx | Bf16::AmxEmulated)) => "bf16 QKᵀ, PV (two GEMMs); f32 softmax",
             "attention" => "bf16 QKᵀ, PV; f32 softmax",
             "layer_norm" => "f32: statistics, no product",
+            "conv f32" | "conv3x3 winograd" => "f32: the heads' output convs (nothing after them averages their rounding)",
             _ => "f32: no product, memory-bound",
         }
     }
@@ -197,6 +198,55 @@ impl CpuBackend {
     pub fn measured_peak_gflops(&self) -> (Isa, f64) {
         let best = Isa::best(Features::detect());
         (best, isa::measured_peak_gflops(best, self.threads, &self.pool))
+    }
+
+    /// `conv2d` with bf16 operands or f32 ones (`bf16` only where the backend runs bf16).
+    #[allow(clippy::too_many_arguments)]
+    fn conv2d_in(
+        &self,
+        bf16: bool,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: Option<&CpuTensor>,
+        stride: usize,
+        pad: usize,
+        relu_input: bool,
+        residual: Option<&CpuTensor>,
+    ) -> Result<CpuTensor> {
+        let shapes::Conv { ci, h, w: wd, co, kh, kw, ho, wo, .. } =
+            shapes::conv2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), stride, pad, residual.map(|r| &r.shape[..]))?;
+        let isa = self.isa;
+        let cfg = if bf16 { self.cfg() } else { Cfg { kernel: self.f32_kernel(), ..self.cfg() } };
+        let flops = 2.0 * (co * ci * kh * kw * ho * wo) as f64;
+        // Winograd only in f32: its transforms amplify operand rounding (with bf16 U and V the
+        // head-1 confidence of fixture_T_A was 1.66× as far off as upstream's whole autocast run;
+        // with f32 ones 1.29×). With bf16 operands the 3×3 convolutions are direct GEMMs
+        // instead, like autocast's: 2.25× the products at twice the rate.
+        let wcfg = Cfg { kernel: self.f32_kernel(), ..cfg };
+        if !bf16 && kh == 3 && kw == 3 && stride == 1 && pad == 1 && let Some(wts) = w.packed.winograd(wcfg.kernel, co, ci, &w.data) {
+            return Ok(self.op("conv3x3 winograd", flops, || {
+                let mut out = Buf::dirty(co * ho * wo);
+                winograd::conv3x3(wcfg, isa, &x.data, h, wd, wts, relu_input, b.map(|b| &b.data[..]), residual.map(|r| &r.data[..]), &mut out);
+                CpuTensor::new(vec![co, ho, wo], out)
+            }));
+        }
+        Ok(self.op(if bf16 || self.bf16.is_none() { "conv" } else { "conv f32" }, flops, || {
+            let mut out = Buf::dirty(co * ho * wo);
+            let kk = ci * kh * kw;
+            let b_op = if kh == 1 && kw == 1 && stride == 1 && pad == 0 && !relu_input {
+                B::Mat(Mat { data: &x.data, row_stride: h * wd, col_stride: 1 })
+            } else {
+                B::Conv(ConvCols { x: &x.data, h, w: wd, kh, kw, stride, pad, wo, relu: relu_input })
+            };
+            let wm = Mat { data: &w.data, row_stride: kk, col_stride: 1 };
+            let a_op = match w.packed.a(cfg.kernel, co, kk, wm) {
+                Some(p) => A::Packed(p),
+                None => A::Mat(wm),
+            };
+            let ep = Epilogue { row_bias: b.map(|b| &b.data[..]), residual: residual.map(|r| &r.data[..]), ..Default::default() };
+            gemm(cfg, co, kk, ho * wo, a_op, b_op, &mut out, ho * wo, false, ep);
+            CpuTensor::new(vec![co, ho, wo], out)
+        }))
     }
 
     /// Runs op `f` on the pool, timed under `name` with `flops` when profiling.
@@ -417,39 +467,20 @@ impl Backend for CpuBackend {
         relu_input: bool,
         residual: Option<&CpuTensor>,
     ) -> Result<CpuTensor> {
-        let shapes::Conv { ci, h, w: wd, co, kh, kw, ho, wo, .. } =
-            shapes::conv2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), stride, pad, residual.map(|r| &r.shape[..]))?;
-        let (cfg, isa) = (self.cfg(), self.isa);
-        let flops = 2.0 * (co * ci * kh * kw * ho * wo) as f64;
-        // Winograd only in f32: its transforms amplify operand rounding (with bf16 U and V the
-        // head-1 confidence of fixture_T_A was 1.66× as far off as upstream's whole autocast run;
-        // with f32 ones 1.29×, within the 1.5× bound). With bf16 operands the 3×3 convolutions
-        // are direct GEMMs instead, like autocast's: 2.25× the products at twice the rate.
-        let wcfg = Cfg { kernel: self.f32_kernel(), ..cfg };
-        if self.bf16.is_none() && kh == 3 && kw == 3 && stride == 1 && pad == 1 && let Some(wts) = w.packed.winograd(wcfg.kernel, co, ci, &w.data) {
-            return Ok(self.op("conv3x3 winograd", flops, || {
-                let mut out = Buf::dirty(co * ho * wo);
-                winograd::conv3x3(wcfg, isa, &x.data, h, wd, wts, relu_input, b.map(|b| &b.data[..]), residual.map(|r| &r.data[..]), &mut out);
-                CpuTensor::new(vec![co, ho, wo], out)
-            }));
-        }
-        Ok(self.op("conv", flops, || {
-            let mut out = Buf::dirty(co * ho * wo);
-            let kk = ci * kh * kw;
-            let b_op = if kh == 1 && kw == 1 && stride == 1 && pad == 0 && !relu_input {
-                B::Mat(Mat { data: &x.data, row_stride: h * wd, col_stride: 1 })
-            } else {
-                B::Conv(ConvCols { x: &x.data, h, w: wd, kh, kw, stride, pad, wo, relu: relu_input })
-            };
-            let wm = Mat { data: &w.data, row_stride: kk, col_stride: 1 };
-            let a_op = match w.packed.a(cfg.kernel, co, kk, wm) {
-                Some(p) => A::Packed(p),
-                None => A::Mat(wm),
-            };
-            let ep = Epilogue { row_bias: b.map(|b| &b.data[..]), residual: residual.map(|r| &r.data[..]), ..Default::default() };
-            gemm(cfg, co, kk, ho * wo, a_op, b_op, &mut out, ho * wo, false, ep);
-            CpuTensor::new(vec![co, ho, wo], out)
-        }))
+        self.conv2d_in(self.bf16.is_some(), x, w, b, stride, pad, relu_input, residual)
+    }
+
+    fn conv2d_f32(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: Option<&CpuTensor>,
+        stride: usize,
+        pad: usize,
+        relu_input: bool,
+        residual: Option<&CpuTensor>,
+    ) -> Result<CpuTensor> {
+        self.conv2d_in(false, x, w, b, stride, pad, relu_input, residual)
     }
 
     fn conv_transpose2d(&self, x: &CpuTensor, w: &CpuTensor, b: Option<&CpuTensor>, k: usize) -> Result<CpuTensor> {
