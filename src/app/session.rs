@@ -20,7 +20,8 @@ use super::messages::Messages;
 use crate::sniff::{FileKind, IMAGE_EXTS, classify};
 use super::state::{AppState, Settings};
 use super::view::ViewKind;
-use super::controller::{Controller, EngineInfo, Event, EventKind, Job, JobId, Outcome, Sorted};
+use super::controller::{Controller, EngineInfo, Event, EventKind, Job, JobId, Outcome, SceneRef, Sorted};
+use crate::model::cross_attention::KeyMask;
 use crate::scene::sequence_data::SequenceData;
 use crate::pair::{DocId, ModelKey};
 use crate::engine::{BackendChoice, Progress};
@@ -92,6 +93,8 @@ pub struct Session {
     pub frames: Option<Vec<PathBuf>>,
     /// The scene graph a sequence is reconstructed with.
     pub graph: crate::scene::SceneGraph,
+    /// Whether a sequence run also computes Easi3R's masks; follows the settings.
+    attn_dynamic: bool,
     pub adapter: Option<String>,
     pub progress: Option<Progress>,
     pub messages: Messages,
@@ -103,6 +106,8 @@ pub struct Session {
     pub dialogs: Dialogs,
     /// The run or file opening whose scene the session waits for.
     scene_job: Option<JobId>,
+    /// The masked run (model B of an intervention) the session waits for.
+    intervention_job: Option<JobId>,
     /// The waited-for sequence run's latest partial snapshot (what a cancel keeps).
     partial: Option<Arc<SequenceData>>,
     /// The latest progress of a network job, and whose it is.
@@ -151,6 +156,7 @@ impl Session {
             images: [None, None],
             frames: None,
             graph: crate::scene::SceneGraph::default(),
+            attn_dynamic: false,
             adapter,
             progress: None,
             messages: Messages::default(),
@@ -160,6 +166,7 @@ impl Session {
             ctl,
             dialogs,
             scene_job: None,
+            intervention_job: None,
             partial: None,
             net_progress: None,
             reverse: None,
@@ -194,7 +201,7 @@ impl Session {
     /// model B, B runs on A's inputs after it.
     pub fn run(&mut self) {
         if let (Some(model), Some(images)) = (self.model_key(), self.frames.clone()) {
-            self.submit_scene_job(Job::Sequence { model, images, graph: self.graph });
+            self.submit_scene_job(Job::Sequence { model, images, graph: self.graph, attn_dynamic: self.attn_dynamic });
             return;
         }
         let (Some(model), [Some(a), Some(b)]) = (self.model_key(), self.images.clone()) else { return };
@@ -223,6 +230,29 @@ impl Session {
             .filter("checkpoints", &["pth", "safetensors"])
             .directory(self.model_dir.as_deref());
         self.open_dialog(req);
+    }
+
+    /// Model B = A's checkpoint on the pair on show with `mask`'s key tokens out of the
+    /// decoder's cross-attention (`what` names them in B's label); both orders when the analysis
+    /// wants them. A's checkpoint is the run's; for a sequence's pair, the checkpoint chosen now.
+    pub fn run_intervention(&mut self, state: &AppState, mask: KeyMask, what: String) {
+        let Some(scene) = state.doc.scene().cloned() else { return };
+        let model = match (scene.info.inputs.as_ref(), state.doc.sequence()) {
+            (Some(inputs), _) => Some(inputs.model.clone()),
+            (None, Some(_)) => self.model_key(),
+            (None, None) => None,
+        };
+        let Some(model) = model else {
+            self.messages.error("masked model B: no checkpoint to run the pair on show again (choose one, or run the pair here)");
+            return;
+        };
+        let job = Job::Intervene { model, scene: SceneRef(scene), mask, what, reverse: self.reverse_b };
+        self.intervention_job = Some(self.ctl.submit(job));
+    }
+
+    /// Whether a masked run is on its way.
+    pub fn intervention_running(&self) -> bool {
+        self.intervention_job.is_some()
     }
 
     /// A job whose result replaces the scene: it takes the slot from a reverse run in flight,
@@ -469,6 +499,7 @@ impl Session {
         self.engine = self.ctl.engine();
         self.engine_b = self.ctl.engine_b();
         self.reverse_b = state.settings.dynamic && state.settings.both_orders;
+        self.attn_dynamic = state.settings.easi3r;
         state.poll_compare(&mut self.messages);
 
         state.analysis.take(&mut state.doc, state.settings.tau, state.settings.occlusion_t, &mut self.messages);
@@ -519,6 +550,10 @@ impl Session {
         if is_scene_job {
             self.scene_job = None;
         }
+        let is_intervention = self.intervention_job == Some(job);
+        if is_intervention {
+            self.intervention_job = None;
+        }
         match outcome {
             Outcome::Sorted(sorted) if derived => self.apply_sorted(sorted),
             Outcome::Exported(Ok(note)) if derived => self.messages.note(note),
@@ -544,6 +579,15 @@ impl Session {
                     self.messages.note("the pair's attention is ready (select the pair again to see it)");
                 }
             }
+            Outcome::Intervention { scene, mask, b } if is_intervention => match b {
+                Ok(b) => {
+                    if !state.set_intervention(scene, mask, b) {
+                        self.messages.note("the masked run's pair is no longer on show");
+                    }
+                }
+                Err(e) => self.messages.error(format!("model B (masked): {e}")),
+            },
+            Outcome::Failed { what, error } if is_intervention => self.messages.error(format!("model B (masked): {what}: {error}")),
             Outcome::Reverse { scene, pred } if reverse_of == Some(scene) => self.reverse = Some((scene, Reverse::Done(Arc::new(*pred)))),
             Outcome::Failed { what, error } if is_scene_job => self.messages.error(format!("{what}: {error}")),
             Outcome::Failed { what, error } if reverse_of.is_some() => {

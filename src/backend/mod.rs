@@ -92,6 +92,22 @@ pub trait Backend: Send + Sync {
         residual: Option<&Self::Tensor>,
     ) -> Result<Self::Tensor>;
 
+    /// [`Backend::conv2d`] with f32 operands whatever the backend's GEMM precision (for the last
+    /// convolutions before an output, whose rounding no later layer averages out).
+    #[allow(clippy::too_many_arguments)]
+    fn conv2d_f32(
+        &self,
+        x: &Self::Tensor,
+        w: &Self::Tensor,
+        b: Option<&Self::Tensor>,
+        stride: usize,
+        pad: usize,
+        relu_input: bool,
+        residual: Option<&Self::Tensor>,
+    ) -> Result<Self::Tensor> {
+        self.conv2d(x, w, b, stride, pad, relu_input, residual)
+    }
+
     /// `ConvTranspose2d` with kernel = stride = k and no padding (non-overlapping):
     /// x `[Ci, H, W]`, w `[Ci, Co, k, k]`, b `[Co]` → `[Co, k*H, k*W]`.
     fn conv_transpose2d(&self, x: &Self::Tensor, w: &Self::Tensor, b: Option<&Self::Tensor>, k: usize) -> Result<Self::Tensor>;
@@ -122,6 +138,15 @@ pub trait Backend: Send + Sync {
         }
         let shape = [rows, width.unwrap_or(0)];
         self.upload(HostView { shape: &shape, data: &data })
+    }
+
+    /// The `rows` of `x [n, C]` in their order: `[rows.len(), C]` (the kept keys and values of a
+    /// masked cross-attention). The default, the cpu backend's, copies on the host.
+    fn gather_rows(&self, x: &Self::Tensor, rows: &[usize]) -> Result<Self::Tensor> {
+        let h = self.download(x)?;
+        let c = shapes::gather_rows(&h.shape, rows)?;
+        let data: Vec<f32> = rows.iter().flat_map(|&r| h.data[r * c..(r + 1) * c].iter().copied()).collect();
+        self.upload(HostView { shape: &[rows.len(), c], data: &data })
     }
 
     /// `[Σ n_i, C]` back into `[n_i, C]` parts. The default goes through the host.

@@ -7,6 +7,7 @@
 //! Every op runs on the backend's own rayon pool (`threads`), so `--threads` is honoured and other
 //! rayon work in the process does not compete with it.
 
+mod amx;
 mod attention;
 mod gemm;
 mod isa;
@@ -67,6 +68,10 @@ pub struct CpuOptions {
     /// With `precision: Bf16` on a CPU without bf16 instructions, run the emulated bf16
     /// arithmetic (slow; the tests' way to check bf16 accuracy anywhere) instead of f32.
     pub emulate_bf16: bool,
+    /// With `precision: Bf16`: the AMX tile arithmetic, on the tiles where the CPU has AMX, else
+    /// its exact emulation (slow; the tests' way to check AMX accuracy anywhere). Without it AMX
+    /// is taken wherever the CPU has it.
+    pub emulate_amx: bool,
 }
 
 pub struct CpuBackend {
@@ -96,7 +101,7 @@ impl CpuBackend {
         let isa = Isa::resolve(opts.isa, opts.precision, &mut notes);
         let bf16 = match opts.precision {
             Precision::F32 => None,
-            Precision::Bf16 => Bf16::resolve(isa, opts.emulate_bf16, &mut notes),
+            Precision::Bf16 => Bf16::resolve(isa, opts.emulate_bf16, opts.emulate_amx, &mut notes),
         };
         let threads = match opts.threads {
             Some(0) => return Err(Error::invalid("cpu backend: --threads must be at least 1")),
@@ -140,6 +145,8 @@ impl CpuBackend {
             (_, None) => self.f32_kernel(),
             (_, Some(Bf16::Hardware)) => GemmKernel::Bf16Avx512,
             (_, Some(Bf16::Emulated)) => GemmKernel::Bf16Emulated,
+            (_, Some(Bf16::Amx)) => GemmKernel::Bf16Amx,
+            (_, Some(Bf16::AmxEmulated)) => GemmKernel::Bf16AmxEmulated,
         }
     }
 
@@ -150,8 +157,10 @@ impl CpuBackend {
         }
         match op {
             "linear" | "conv" | "conv_transpose" => "bf16",
+            "attention" if matches!(self.bf16, Some(Bf16::Amx | Bf16::AmxEmulated)) => "bf16 QKᵀ, PV (two GEMMs); f32 softmax",
             "attention" => "bf16 QKᵀ, PV; f32 softmax",
             "layer_norm" => "f32: statistics, no product",
+            "conv f32" | "conv3x3 winograd" => "f32: the heads' output convs (nothing after them averages their rounding)",
             _ => "f32: no product, memory-bound",
         }
     }
@@ -191,6 +200,55 @@ impl CpuBackend {
         (best, isa::measured_peak_gflops(best, self.threads, &self.pool))
     }
 
+    /// `conv2d` with bf16 operands or f32 ones (`bf16` only where the backend runs bf16).
+    #[allow(clippy::too_many_arguments)]
+    fn conv2d_in(
+        &self,
+        bf16: bool,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: Option<&CpuTensor>,
+        stride: usize,
+        pad: usize,
+        relu_input: bool,
+        residual: Option<&CpuTensor>,
+    ) -> Result<CpuTensor> {
+        let shapes::Conv { ci, h, w: wd, co, kh, kw, ho, wo, .. } =
+            shapes::conv2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), stride, pad, residual.map(|r| &r.shape[..]))?;
+        let isa = self.isa;
+        let cfg = if bf16 { self.cfg() } else { Cfg { kernel: self.f32_kernel(), ..self.cfg() } };
+        let flops = 2.0 * (co * ci * kh * kw * ho * wo) as f64;
+        // Winograd only in f32: its transforms amplify operand rounding (with bf16 U and V the
+        // head-1 confidence of fixture_T_A was 1.66× as far off as upstream's whole autocast run;
+        // with f32 ones 1.29×). With bf16 operands the 3×3 convolutions are direct GEMMs
+        // instead, like autocast's: 2.25× the products at twice the rate.
+        let wcfg = Cfg { kernel: self.f32_kernel(), ..cfg };
+        if !bf16 && kh == 3 && kw == 3 && stride == 1 && pad == 1 && let Some(wts) = w.packed.winograd(wcfg.kernel, co, ci, &w.data) {
+            return Ok(self.op("conv3x3 winograd", flops, || {
+                let mut out = Buf::dirty(co * ho * wo);
+                winograd::conv3x3(wcfg, isa, &x.data, h, wd, wts, relu_input, b.map(|b| &b.data[..]), residual.map(|r| &r.data[..]), &mut out);
+                CpuTensor::new(vec![co, ho, wo], out)
+            }));
+        }
+        Ok(self.op(if bf16 || self.bf16.is_none() { "conv" } else { "conv f32" }, flops, || {
+            let mut out = Buf::dirty(co * ho * wo);
+            let kk = ci * kh * kw;
+            let b_op = if kh == 1 && kw == 1 && stride == 1 && pad == 0 && !relu_input {
+                B::Mat(Mat { data: &x.data, row_stride: h * wd, col_stride: 1 })
+            } else {
+                B::Conv(ConvCols { x: &x.data, h, w: wd, kh, kw, stride, pad, wo, relu: relu_input })
+            };
+            let wm = Mat { data: &w.data, row_stride: kk, col_stride: 1 };
+            let a_op = match w.packed.a(cfg.kernel, co, kk, wm) {
+                Some(p) => A::Packed(p),
+                None => A::Mat(wm),
+            };
+            let ep = Epilogue { row_bias: b.map(|b| &b.data[..]), residual: residual.map(|r| &r.data[..]), ..Default::default() };
+            gemm(cfg, co, kk, ho * wo, a_op, b_op, &mut out, ho * wo, false, ep);
+            CpuTensor::new(vec![co, ho, wo], out)
+        }))
+    }
+
     /// Runs op `f` on the pool, timed under `name` with `flops` when profiling.
     fn op<R: Send>(&self, name: &'static str, flops: f64, f: impl FnOnce() -> R + Send) -> R {
         let t = self.profiler.op();
@@ -208,6 +266,8 @@ impl Backend for CpuBackend {
             None => "f32",
             Some(Bf16::Hardware) => "bf16",
             Some(Bf16::Emulated) => "bf16 emulated",
+            Some(Bf16::Amx) => "bf16 amx",
+            Some(Bf16::AmxEmulated) => "bf16 amx emulated",
         };
         format!("cpu ({}, {precision}, {} threads)", self.isa.name(), self.threads)
     }
@@ -407,39 +467,20 @@ impl Backend for CpuBackend {
         relu_input: bool,
         residual: Option<&CpuTensor>,
     ) -> Result<CpuTensor> {
-        let shapes::Conv { ci, h, w: wd, co, kh, kw, ho, wo, .. } =
-            shapes::conv2d(&x.shape, &w.shape, b.map(|b| &b.shape[..]), stride, pad, residual.map(|r| &r.shape[..]))?;
-        let (cfg, isa) = (self.cfg(), self.isa);
-        let flops = 2.0 * (co * ci * kh * kw * ho * wo) as f64;
-        // Winograd only in f32: its transforms amplify operand rounding (with bf16 U and V the
-        // head-1 confidence of fixture_T_A was 1.66× as far off as upstream's whole autocast run;
-        // with f32 ones 1.29×, within the 1.5× bound). With bf16 operands the 3×3 convolutions
-        // are direct GEMMs instead, like autocast's: 2.25× the products at twice the rate.
-        let wcfg = Cfg { kernel: self.f32_kernel(), ..cfg };
-        if self.bf16.is_none() && kh == 3 && kw == 3 && stride == 1 && pad == 1 && let Some(wts) = w.packed.winograd(wcfg.kernel, co, ci, &w.data) {
-            return Ok(self.op("conv3x3 winograd", flops, || {
-                let mut out = Buf::dirty(co * ho * wo);
-                winograd::conv3x3(wcfg, isa, &x.data, h, wd, wts, relu_input, b.map(|b| &b.data[..]), residual.map(|r| &r.data[..]), &mut out);
-                CpuTensor::new(vec![co, ho, wo], out)
-            }));
-        }
-        Ok(self.op("conv", flops, || {
-            let mut out = Buf::dirty(co * ho * wo);
-            let kk = ci * kh * kw;
-            let b_op = if kh == 1 && kw == 1 && stride == 1 && pad == 0 && !relu_input {
-                B::Mat(Mat { data: &x.data, row_stride: h * wd, col_stride: 1 })
-            } else {
-                B::Conv(ConvCols { x: &x.data, h, w: wd, kh, kw, stride, pad, wo, relu: relu_input })
-            };
-            let wm = Mat { data: &w.data, row_stride: kk, col_stride: 1 };
-            let a_op = match w.packed.a(cfg.kernel, co, kk, wm) {
-                Some(p) => A::Packed(p),
-                None => A::Mat(wm),
-            };
-            let ep = Epilogue { row_bias: b.map(|b| &b.data[..]), residual: residual.map(|r| &r.data[..]), ..Default::default() };
-            gemm(cfg, co, kk, ho * wo, a_op, b_op, &mut out, ho * wo, false, ep);
-            CpuTensor::new(vec![co, ho, wo], out)
-        }))
+        self.conv2d_in(self.bf16.is_some(), x, w, b, stride, pad, relu_input, residual)
+    }
+
+    fn conv2d_f32(
+        &self,
+        x: &CpuTensor,
+        w: &CpuTensor,
+        b: Option<&CpuTensor>,
+        stride: usize,
+        pad: usize,
+        relu_input: bool,
+        residual: Option<&CpuTensor>,
+    ) -> Result<CpuTensor> {
+        self.conv2d_in(false, x, w, b, stride, pad, relu_input, residual)
     }
 
     fn conv_transpose2d(&self, x: &CpuTensor, w: &CpuTensor, b: Option<&CpuTensor>, k: usize) -> Result<CpuTensor> {
@@ -565,10 +606,8 @@ pub(crate) mod tests {
     pub fn all_kernels() -> Vec<GemmKernel> {
         let mut v = vec![GemmKernel::Portable];
         v.extend(packed_kernels().into_iter().map(|(k, _)| k));
-        v.push(GemmKernel::Bf16Emulated);
-        if GemmKernel::Bf16Avx512.available() {
-            v.push(GemmKernel::Bf16Avx512);
-        }
+        v.extend([GemmKernel::Bf16Emulated, GemmKernel::Bf16AmxEmulated]);
+        v.extend([GemmKernel::Bf16Avx512, GemmKernel::Bf16Amx].into_iter().filter(|k| k.available()));
         v
     }
 }
