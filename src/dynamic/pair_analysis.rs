@@ -2,7 +2,7 @@
 //! made ready for the app's views, the snapshot mode and `attn-stats`.
 //!
 //! Two parts, split by cost:
-//! * [`DynamicResult`] is the expensive part, made once per scene off the UI thread (the worker,
+//! * [`DynamicResult`] is the expensive part, made once per scene off the UI thread (the app's derived lane,
 //!   or the snapshot mode): focal(s), the relative pose by PnP, pointmap and camera-induced
 //!   flows, the per-pixel errors the masks threshold, the camera frusta, and the ground truth at
 //!   the network's input pixels when the pair has it.
@@ -10,7 +10,7 @@
 //!   re-thresholded from the kept errors in milliseconds ([`crate::dynamic::Geometry::masks`]),
 //!   never re-running the network or the geometry.
 //!
-//! Where the second order (images swapped) comes from: a network run repeated by the worker
+//! Where the second order (images swapped) comes from: a network run repeated on the app's network lane
 //! after the forward result is on screen, the reverse file of a snapshot (`--pred-reverse`), or
 //! the SDAP targets of a synthetic pair. Without it, view 1 has no dynamic mask and neither view
 //! an occlusion mask or focal2 (see [`crate::dynamic::analysis`]).

@@ -1,7 +1,7 @@
 //! The pair model: a two-view prediction made ready for display — RGB images, the point cloud on
 //! its way to the GPU, k-d trees of both pointmaps, display ranges and run info — and
 //! [`query`], the linked query over it. Built once per result, off the UI thread (the app's
-//! worker, the snapshot mode, `attn-stats`); every view reads it, nothing re-runs the network.
+//! network lane, the snapshot mode, `attn-stats`); every view reads it, nothing re-runs the network.
 
 use std::path::PathBuf;
 use std::sync::Arc;
