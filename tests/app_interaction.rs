@@ -55,6 +55,16 @@ fn brute_nn(state: &AppState, view: usize, p: [f32; 3]) -> [usize; 2] {
     best.1
 }
 
+/// Press at `from`, move to `to` over a frame, release (the caller lets the app settle).
+fn drag<S>(h: &mut egui_kittest::Harness<'_, S>, from: Pos2, to: Pos2) {
+    h.hover_at(from);
+    h.drag_at(from);
+    h.run_steps(1);
+    h.hover_at(to);
+    h.run_steps(1);
+    h.drop_at(to);
+}
+
 fn rgb_at(img: &image::RgbaImage, p: Pos2) -> [i32; 3] {
     let px = img.get_pixel(p.x as u32, p.y as u32).0;
     [px[0] as i32, px[1] as i32, px[2] as i32]
@@ -254,12 +264,7 @@ fn moving_the_tau_slider_rethresholds_the_masks_without_new_work() {
     let rail = h.get_by_role_and_label(egui::accesskit::Role::Slider, d2viz::app::side_panel::TAU_LABEL).rect();
     let from = egui::pos2(rail.min.x + 0.3 * rail.width(), rail.center().y);
     let to = egui::pos2(rail.min.x + 0.75 * rail.width(), rail.center().y);
-    h.hover_at(from);
-    h.drag_at(from);
-    h.run_steps(1);
-    h.hover_at(to);
-    h.run_steps(1);
-    h.drop_at(to);
+    drag(&mut h, from, to);
     h.run_steps(2);
 
     let tau = h.state().state.settings.tau;
@@ -616,12 +621,7 @@ fn with_the_box_tool_a_drag_draws_the_intervention_box_instead_of_panning() {
     let mut h = harness(Canvas { state: st, view: d2viz::app::view_pair::VIEW }, SIZE);
     h.run_steps(1);
     let (from, to) = (pixel_screen(0, 20, 40), pixel_screen(0, 60, 90));
-    h.hover_at(from);
-    h.drag_at(from);
-    h.run_steps(1);
-    h.hover_at(to);
-    h.run_steps(1);
-    h.drop_at(to);
+    drag(&mut h, from, to);
     h.run_steps(1);
     let st = &mut h.state_mut().state;
     let b = st.compare.mask_box.expect("the drag drew a box");
@@ -640,12 +640,7 @@ fn with_the_box_tool_a_drag_draws_the_intervention_box_instead_of_panning() {
 
     // Tool off: the same drag pans and leaves the box alone.
     st.compare.box_tool = false;
-    h.hover_at(to);
-    h.drag_at(to);
-    h.run_steps(1);
-    h.hover_at(from);
-    h.run_steps(1);
-    h.drop_at(from);
+    drag(&mut h, to, from);
     h.run_steps(1);
     assert_ne!(h.state().state.view2d, View2d::default(), "without the tool a drag pans");
     assert_eq!(h.state().state.compare.mask_box, Some(b));

@@ -216,11 +216,6 @@ fn a_chain_judges_the_pixels_it_keeps_like_a_pair() {
     let scene = generate(&SceneSpec::busy(8, 128, 96, 0.5));
     let pairs = scene.predict(&SceneGraph::SlidingWindow { size: 1, cyclic: false }.pairs(8).unwrap(), &Imperfections::default());
     let params = d2viz::scene::dynamic::sequence_params();
-    let lost = |u: &Mask, o: Option<&Mask>| {
-        let mut m = u.clone();
-        o.inspect(|o| m.data.iter_mut().zip(&o.data).for_each(|(a, &b)| *a |= b));
-        m
-    };
     let analysed: Vec<_> = (0..7)
         .map(|a| {
             let f = &pairs.pairs[pairs.find(a, a + 1).unwrap()].points;
@@ -230,7 +225,7 @@ fn a_chain_judges_the_pixels_it_keeps_like_a_pair() {
             (g, m)
         })
         .collect();
-    let links: Vec<Link> = analysed.iter().map(|(g, m)| Link { geometry: g, lost1: Some(lost(g.unmatched1.as_ref().unwrap(), m.occ1.as_ref())), lost2: lost(&g.unmatched2, m.occ2.as_ref()) }).collect();
+    let links: Vec<Link> = analysed.iter().map(|(g, m)| Link::new(g, m)).collect();
     let verdicts = chain_verdicts(0, &links.iter().collect::<Vec<_>>(), params.tau, params.t, params.conf_threshold);
     assert_eq!(verdicts.iter().map(|v| (v.frame, v.gap)).collect::<Vec<_>>(), [(7, 7), (0, 7)]);
     for v in &verdicts {

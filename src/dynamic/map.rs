@@ -89,15 +89,27 @@ impl Mask {
         self.data.iter().filter(|&&b| b).count()
     }
 
-    /// Intersection over union; 1 when both are empty.
-    pub fn iou(&self, other: &Mask) -> Result<f64> {
+    /// Pixels set in both and in either.
+    pub fn overlap(&self, other: &Mask) -> Result<(usize, usize)> {
         self.check_size(other, "mask IoU")?;
         let (mut inter, mut union) = (0usize, 0usize);
         for (&a, &b) in self.data.iter().zip(&other.data) {
             inter += (a && b) as usize;
             union += (a || b) as usize;
         }
+        Ok((inter, union))
+    }
+
+    /// Intersection over union; 1 when both are empty.
+    pub fn iou(&self, other: &Mask) -> Result<f64> {
+        let (inter, union) = self.overlap(other)?;
         Ok(if union == 0 { 1.0 } else { inter as f64 / union as f64 })
+    }
+
+    /// Set where `self` or `other` is (the same size).
+    pub fn or(mut self, other: &Mask) -> Mask {
+        self.data.iter_mut().zip(&other.data).for_each(|(a, &b)| *a |= b);
+        self
     }
 }
 

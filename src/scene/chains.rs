@@ -35,7 +35,7 @@
 
 use nalgebra::Vector2;
 
-use crate::dynamic::analysis::{Geometry, NOISE_FACTOR, NoiseCurve};
+use crate::dynamic::analysis::{Geometry, Masks, NOISE_FACTOR, NoiseCurve};
 use crate::dynamic::camera::{Intrinsics, PnpParams, pnp_ransac, reprojection_sq, tighten_pose};
 use crate::dynamic::map::{FlowMap, Map, Mask, ScalarMap, inside, is_finite2};
 
@@ -53,6 +53,17 @@ pub struct Link<'a> {
     pub geometry: &'a Geometry,
     pub lost1: Option<Mask>,
     pub lost2: Mask,
+}
+
+impl<'a> Link<'a> {
+    /// The link of a pair's geometry and its masks at the sequence's thresholds.
+    pub fn new(geometry: &'a Geometry, masks: &Masks) -> Self {
+        let lost = |unmatched: &Mask, occluded: Option<&Mask>| match occluded {
+            Some(o) => unmatched.clone().or(o),
+            None => unmatched.clone(),
+        };
+        Self { geometry, lost1: geometry.unmatched1.as_ref().map(|u| lost(u, masks.occ1.as_ref())), lost2: lost(&geometry.unmatched2, masks.occ2.as_ref()) }
+    }
 }
 
 /// One step of a track: the flow of the step's source frame and the pixels it cannot follow.

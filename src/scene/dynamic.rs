@@ -93,17 +93,7 @@ pub fn dynamic_masks(pairs: &PairSet, params: &AnalyzeParams) -> (Vec<Mask>, Vec
         }
     }
     // Chains of neighbouring pairs judge the frame pairs the graph has no prediction for.
-    let lost = |unmatched: &Mask, occluded: Option<&Mask>| {
-        let mut m = unmatched.clone();
-        if let Some(o) = occluded {
-            m.data.iter_mut().zip(&o.data).for_each(|(m, &o)| *m |= o);
-        }
-        m
-    };
-    let chain_links: BTreeMap<usize, Link> = links
-        .iter()
-        .map(|(&a, (g, m))| (a, Link { geometry: g, lost1: g.unmatched1.as_ref().map(|u| lost(u, m.occ1.as_ref())), lost2: lost(&g.unmatched2, m.occ2.as_ref()) }))
-        .collect();
+    let chain_links: BTreeMap<usize, Link> = links.iter().map(|(&a, (g, m))| (a, Link::new(g, m))).collect();
     let frames = pairs.frames.len();
     let chains: Vec<(usize, Vec<&Link>)> = (0..frames)
         .flat_map(|i| (2..=MAX_CHAIN_GAP).map(move |gap| (i, i + gap)))

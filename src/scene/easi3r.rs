@@ -410,8 +410,7 @@ pub fn mask_iou(a: &[Mask], b: &[Mask]) -> Result<MaskIou> {
     let mut frames = Vec::with_capacity(a.len());
     for (f, (x, y)) in a.iter().zip(b).enumerate() {
         x.check_size(y, &format!("mask IoU of frame {f}"))?;
-        let i = x.data.iter().zip(&y.data).filter(|(p, q)| **p && **q).count();
-        let u = x.data.iter().zip(&y.data).filter(|(p, q)| **p || **q).count();
+        let (i, u) = x.overlap(y)?;
         frames.push(if u == 0 { 1.0 } else { i as f64 / u as f64 });
         (inter, union) = (inter + i, union + u);
     }
