@@ -25,7 +25,7 @@
 
 use std::sync::OnceLock;
 
-use super::kernels::{Bf16Avx512, GemmKernel, Kernel, ftz, halves};
+use super::kernels::{Bf16Avx512, GemmKernel, Kernel, ftz, halves, store_tile};
 
 /// Steps per tile row: 16 pair words, 64 bytes.
 const TK: usize = 16;
@@ -198,12 +198,7 @@ unsafe fn tile_emulated(steps: usize, a: *const f32, b: *const f32, c: *mut f32,
                 }
             }
         }
-        for (r, acc_r) in acc.iter().enumerate() {
-            let row = std::slice::from_raw_parts_mut(c.add(r * ldc), NR);
-            for (o, &v) in row.iter_mut().zip(acc_r) {
-                *o = if accumulate { *o + v } else { v };
-            }
-        }
+        store_tile(&acc, c, ldc, accumulate);
     }
 }
 

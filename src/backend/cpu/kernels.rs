@@ -185,6 +185,20 @@ pub fn halves(w: u32) -> (f32, f32) {
     (f32::from_bits(w << 16), f32::from_bits(w & 0xFFFF_0000))
 }
 
+/// An emulated tile's accumulators written to (or, with `accumulate`, added into) C.
+///
+/// # Safety
+/// `c` points at MR writable rows of NR floats, `ldc` floats apart.
+pub unsafe fn store_tile<const MR: usize, const NR: usize>(acc: &[[f32; NR]; MR], c: *mut f32, ldc: usize, accumulate: bool) {
+    for (r, acc_r) in acc.iter().enumerate() {
+        // SAFETY: the caller's contract.
+        let row = unsafe { std::slice::from_raw_parts_mut(c.add(r * ldc), NR) };
+        for (o, &v) in row.iter_mut().zip(acc_r) {
+            *o = if accumulate { *o + v } else { v };
+        }
+    }
+}
+
 /// The flush to zero of the bf16 instructions' f32 results (subnormals to signed zero).
 #[inline(always)]
 pub fn ftz(x: f32) -> f32 {
@@ -372,12 +386,7 @@ unsafe fn tile_bf16_emulated<const AS: usize>(steps: usize, a: *const f32, b: *c
                     }
                 }
             }
-            for (r, acc_r) in acc.iter().enumerate() {
-                let row = std::slice::from_raw_parts_mut(c.add(r * ldc), NR);
-                for (o, &v) in row.iter_mut().zip(acc_r) {
-                    *o = if accumulate { *o + v } else { v };
-                }
-            }
+            store_tile(&acc, c, ldc, accumulate);
         }
     }
 }
