@@ -156,16 +156,24 @@ fn sequence_masks_use_every_pair_and_find_each_moving_object() {
 
 #[test]
 fn a_still_scene_aligns_as_well_with_the_dynamic_path_as_without() {
-    let scene = generate(&SceneSpec::still(5, 128, 96));
-    let pairs = scene.predict(&SceneGraph::Complete.pairs(5).unwrap(), &Imperfections::default());
-    let (masks, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &d2viz::scene::dynamic::sequence_params());
-    let marked = masks.iter().map(Mask::count).sum::<usize>() as f64 / masks.iter().map(Mask::len).sum::<usize>() as f64;
-    let (dynamic, still) = (scene.errors(&align(&pairs, Some(masks))), scene.errors(&align(&pairs, None)));
-    eprintln!("marked {:.2} %\ndefault:  {dynamic}\n--static: {still}", 100.0 * marked);
-    assert!(marked < 0.02, "{:.2} % of a still scene's pixels marked dynamic", 100.0 * marked);
-    // Each error within 1.1× of --static's (plus a hair for errors that are all but zero).
-    for (what, d, s) in [("rotation", dynamic.rotation_deg, still.rotation_deg), ("centre", dynamic.centre, still.centre), ("focal", dynamic.focal, still.focal), ("depth", dynamic.depth_absrel, still.depth_absrel)] {
-        assert!(d <= 1.1 * s + 1e-4, "{what}: default {d} vs --static {s}");
+    // With consecutive pairs a falsely marked pixel has one or two view-1 predictions of its own:
+    // when the marks took a pixel out of the loss on both sides and set its depth from their
+    // median, this 10-frame sequence had 1.64 % marked and a depth AbsRel of 0.72 % against
+    // `--static`'s 0.40 %. Measured now: complete 0.84 % marked, consecutive 0.62 %; every error
+    // within 1.04× of `--static`'s.
+    let consecutive = SceneGraph::SlidingWindow { size: 1, cyclic: false };
+    for (graph, spec) in [(SceneGraph::Complete, SceneSpec::still(5, 128, 96)), (consecutive, SceneSpec::still(10, 160, 120))] {
+        let scene = generate(&spec);
+        let pairs = scene.predict(&graph.pairs(spec.views).unwrap(), &Imperfections::default());
+        let (masks, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &d2viz::scene::dynamic::sequence_params());
+        let marked = masks.iter().map(Mask::count).sum::<usize>() as f64 / masks.iter().map(Mask::len).sum::<usize>() as f64;
+        let (dynamic, still) = (scene.errors(&align(&pairs, Some(masks))), scene.errors(&align(&pairs, None)));
+        eprintln!("{graph}: marked {:.2} %\ndefault:  {dynamic}\n--static: {still}", 100.0 * marked);
+        assert!(marked < 0.02, "{graph}: {:.2} % of a still scene's pixels marked dynamic", 100.0 * marked);
+        // The bound: each error within 1.1× of --static's (plus a hair for errors that are all but zero).
+        for (what, d, s) in [("rotation", dynamic.rotation_deg, still.rotation_deg), ("mean rotation", dynamic.rotation_mean_deg, still.rotation_mean_deg), ("centre", dynamic.centre, still.centre), ("focal", dynamic.focal, still.focal), ("depth", dynamic.depth_absrel, still.depth_absrel)] {
+            assert!(d <= 1.1 * s + 1e-4, "{graph}, {what}: default {d} vs --static {s}");
+        }
     }
 }
 
@@ -187,11 +195,11 @@ fn a_moving_scene_keeps_its_trajectory_with_the_dynamic_path() {
 #[test]
 fn chains_of_consecutive_pairs_see_slow_objects() {
     // With consecutive pairs only, no pair sees half a pixel of motion above its noise; the
-    // chains do (`scene::chains`). Measured per-frame IoU: 0.40–0.62 at 0.5 px/frame (0.01–0.05
-    // without chains), 0.65–0.90 at 1 px/frame (0.28–0.80 without); the bounds are those minus
-    // 0.05. Still: 1.6 % marked, under the 2 %.
+    // chains do (`scene::chains`). Measured per-frame IoU: 0.41–0.63 at 0.5 px/frame (0.01–0.05
+    // without chains), 0.67–0.93 at 1 px/frame (0.28–0.80 without); the bounds are the lowest
+    // minus 0.05. Still: 0.5 % marked, under the 2 %.
     let graph = SceneGraph::SlidingWindow { size: 1, cyclic: false };
-    for (speed, bound) in [(0.5, 0.35), (1.0, 0.6)] {
+    for (speed, bound) in [(0.5, 0.36), (1.0, 0.62)] {
         let scene = generate(&SceneSpec::busy(8, 128, 96, speed));
         let pairs = scene.predict(&graph.pairs(8).unwrap(), &Imperfections::default());
         let (masks, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &d2viz::scene::dynamic::sequence_params());
@@ -237,4 +245,31 @@ fn a_chain_judges_the_pixels_it_keeps_like_a_pair() {
         eprintln!("frame {}: movers kept {coverage:.2}, flagged {:.3}; static flagged {:.3}", v.frame, flagged(&moving), flagged(&still));
         assert!(coverage >= 0.10 && flagged(&moving) >= 0.95 && flagged(&still) <= 0.03, "frame {}", v.frame);
     }
+}
+
+#[test]
+fn a_pixel_only_doubtful_predictions_speak_for_is_not_marked() {
+    // Frame 0 of a consecutive sequence is judged by the pair (0, 1) alone and by the chains that
+    // start with it. Where both of that pair's predictions of a frame-0 pixel are at confidence
+    // 1.1 (a network's outliers), nothing trustworthy calls it dynamic: the movers there must
+    // drop out of frame 0's mask, and stay in frame 1's.
+    let graph = SceneGraph::SlidingWindow { size: 1, cyclic: false };
+    let scene = generate(&SceneSpec::busy(8, 128, 96, 8.0));
+    let mut pairs = scene.predict(&graph.pairs(8).unwrap(), &Imperfections::default());
+    let params = d2viz::scene::dynamic::sequence_params();
+    let (before, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &params);
+    let truth = &scene.dynamic[0];
+    let hits = |m: &Mask| m.overlap(truth).unwrap().0;
+    let (fwd, rev) = (pairs.find(0, 1).unwrap(), pairs.find(1, 0).unwrap());
+    for (k, &moving) in truth.data.iter().enumerate() {
+        if moving {
+            pairs.pairs[fwd].points.conf1.data[k] = 1.1;
+            pairs.pairs[rev].points.conf2.data[k] = 1.1;
+        }
+    }
+    let (after, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &params);
+    eprintln!("frame 0: {} of {} movers' pixels marked, {} with doubtful predictions; frame 1 IoU {:.2} / {:.2}", hits(&before[0]), truth.count(), hits(&after[0]), before[1].iou(&scene.dynamic[1]).unwrap(), after[1].iou(&scene.dynamic[1]).unwrap());
+    assert!(hits(&before[0]) as f64 > 0.8 * truth.count() as f64, "frame 0 finds {} of {} movers' pixels", hits(&before[0]), truth.count());
+    assert_eq!(hits(&after[0]), 0, "frame 0 marks movers' pixels no trusted prediction speaks for");
+    assert!(after[1].iou(&scene.dynamic[1]).unwrap() >= 0.8, "frame 1 loses its movers");
 }

@@ -150,7 +150,8 @@ fn dot_lanes<T: Real>(a: &[T], b: &[T]) -> f64 {
 }
 
 impl<'a> Problem<'a> {
-    /// The problem of a pair set; `exclude` per frame marks pixels left out of the loss (dynamic).
+    /// The problem of a pair set; `exclude` per frame marks pixels left out of the loss where they
+/// are view 2 (dynamic: view 2's points are at view 1's time).
     pub fn new(pairs: &'a PairSet, exclude: Option<&[Mask]>) -> Self {
         let sizes: Vec<(usize, usize)> = pairs.frames.iter().map(|f| (f.width, f.height)).collect();
         let layout = Layout::new(sizes.clone(), pairs.pairs.len());
@@ -160,8 +161,10 @@ impl<'a> Problem<'a> {
         let mut sides = Vec::with_capacity(2 * pairs.pairs.len());
         let mut incident = vec![Vec::new(); sizes.len()];
         for p in &pairs.pairs {
-            for (image, pts, conf, total) in [(p.i, &p.points.pts1, &p.points.conf1, area_i), (p.j, &p.points.pts2, &p.points.conf2, area_j)] {
-                let ex = exclude.map(|m| &m[image].data);
+            // A dynamic pixel's view-1 point is where it is at its own frame's time: only the
+            // view-2 sides, at view 1's time, leave it out.
+            for (view2, image, pts, conf, total) in [(false, p.i, &p.points.pts1, &p.points.conf1, area_i), (true, p.j, &p.points.pts2, &p.points.conf2, area_j)] {
+                let ex = exclude.filter(|_| view2).map(|m| &m[image].data);
                 let weights = conf
                     .data
                     .iter()
