@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use app_common::fake::{Event, FakeLoader, Script};
+use app_common::fake::{Event, FakeLoader, Script, on_pool};
 use d2viz::app::controller::{CancelToken, DerivedLane, Slot};
 use d2viz::sniff::{FileKind, classify, safetensors_names};
 use d2viz::app::controller::{Controller, EventKind, Job, Outcome, Reply};
@@ -362,4 +362,36 @@ fn the_derived_lane_runs_its_jobs_on_the_pool_of_threads() {
     ctl.submit(Job::Run { model, images: [sphere.join("image1.png"), sphere.join("image2.png")] });
     assert_eq!(outcome_name(&recv(&ctl).outcome), "scene");
     assert_eq!(derive_probe(&ctl), ((threads, true), false), "an engine loaded: its pool of --threads");
+}
+
+/// Model B with an engine of its own runs on that engine's `--threads` pool; while it runs the
+/// derived lane runs there too (A's pool is idle then), and on A's again once B is done: the
+/// two lanes never keep two pools busy.
+#[test]
+fn the_derived_lane_runs_on_model_bs_pool_while_b_runs() {
+    let (ctl, script) = fake();
+    let derive_on = |ctl: &Controller| {
+        let seen = Arc::new(std::sync::Mutex::new(None));
+        let s = seen.clone();
+        let job = ctl.derive("probe", move |_| {
+            *s.lock().unwrap() = Some(on_pool());
+            Outcome::Exported(Ok(String::new()))
+        });
+        let r = recv(ctl);
+        assert_eq!((r.job, outcome_name(&r.outcome)), (job, "exported".to_string()));
+        seen.lock().unwrap().take().expect("the probe ran")
+    };
+    script.hold_runs(true);
+    let images = [PathBuf::from("p/a.png"), PathBuf::from("p/b.png")];
+    let id = ctl.submit(Job::Compare { model: key("a.pth", BackendChoice::Cpu), model_b: key("b.pth", BackendChoice::Cpu), images: images.clone(), reverse_b: false });
+    assert_eq!(script.wait_events(2)[1], Event::Run(images.clone()), "A runs first");
+    assert_eq!(derive_on(&ctl).as_deref(), Some("a.pth"), "while A runs: A's pool");
+    script.release_run();
+    let events = script.wait_events(4);
+    assert_eq!(events[2..], [Event::Load("b.pth".into(), BackendChoice::Cpu), Event::Run([PathBuf::from("view1"), PathBuf::from("view2")])], "then B, on A's inputs");
+    assert_eq!(derive_on(&ctl).as_deref(), Some("b.pth"), "while B runs: B's pool");
+    script.release_run();
+    let r = recv(&ctl);
+    assert_eq!((r.job, outcome_name(&r.outcome)), (id, "scene".to_string()));
+    assert_eq!(derive_on(&ctl).as_deref(), Some("a.pth"), "B done: A's pool again");
 }

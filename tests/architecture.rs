@@ -1,7 +1,9 @@
 //! The rooms of the crate stay apart (issue 17, ARCHITECTURE.md): no module outside `src/app/`
 //! imports the app, the app's own modules import each other without a cycle (the table of
-//! views imports every view; no view, nor the state they share, imports it back), and the
-//! library's pair model and comparison import one way (`compare` → `pair`).
+//! views imports every view; no view, nor the state they share, imports it back), the views
+//! read the shared state and return commands (no view takes `&mut AppState`; each is one file
+//! and one line of the table), and the library's pair model and comparison import one way
+//! (`compare` → `pair`).
 //!
 //! The import graph is read from the sources: every `crate::…`, `super::…`, `self::…` path and
 //! every path through a child module a file declares, `use` groups (`super::{a, b::c}`) expanded,
@@ -354,6 +356,42 @@ fn the_app_has_no_import_cycle() {
     let app = app_graph(&crate_graph());
     assert!(app.get("views").is_some_and(|v| v.contains("view_3d")), "the table of views imports the views: {:?}", app.get("views"));
     assert_eq!(find_cycle(&app), None, "an import cycle in app/ (break it: move the shared item down a layer)");
+}
+
+/// Whether `src` takes the app's state mutably: `&mut AppState`, `&'a mut AppState`,
+/// `&mut super::state::AppState`.
+fn mut_app_state(src: &str) -> bool {
+    let toks = tokens(&strip(src));
+    toks.iter().enumerate().any(|(i, t)| {
+        *t == Tok::Ident("mut".into()) && toks[i + 1..].iter().take_while(|t| matches!(t, Tok::Ident(_) | Tok::Colons)).last() == Some(&Tok::Ident("AppState".into()))
+    })
+}
+
+/// Views read `&AppState` and return commands (issue 17, `app::view`): no view file takes or
+/// holds the shared state mutably, and each view is its file and one line of the table.
+#[test]
+fn views_read_the_state_and_return_commands() {
+    let mods = modules(&Path::new(env!("CARGO_MANIFEST_DIR")).join("src"));
+    let views: Vec<(&String, &String)> = mods.iter().filter(|(m, _)| m.len() == 2 && m[0] == "app" && m[1].starts_with("view_")).map(|(m, (_, text))| (&m[1], text)).collect();
+    assert!(views.len() >= 18, "the walk found the views: {}", views.len());
+    let mutating: Vec<&String> = views.iter().filter(|(_, text)| mut_app_state(text)).map(|(name, _)| *name).collect();
+    assert!(mutating.is_empty(), "views that change the shared state (return a `ViewCommand` instead, keep view-only memory in `ViewLocal`): {mutating:?}");
+    let table = strip(&mods[&vec!["app".to_string(), "views".to_string()]].1);
+    for (name, text) in &views {
+        assert!(strip(text).contains("pub const VIEW"), "{name} exports its entry `VIEW`");
+        assert_eq!(table.matches(&format!("super::{name}::VIEW")).count(), 1, "{name} has one line in `views::ALL`");
+    }
+}
+
+/// The reader of [`views_read_the_state_and_return_commands`] on the forms it must see and those it must not.
+#[test]
+fn the_reader_sees_a_mutable_state() {
+    for src in ["fn show(ui: &mut egui::Ui, state: &mut AppState)", "fn f<'a>(s: &'a mut AppState)", "fn f(s: &mut super::state::AppState)"] {
+        assert!(mut_app_state(src), "{src}");
+    }
+    for src in ["fn show(ui: &mut egui::Ui, state: &AppState)", "// &mut AppState in a comment", "let s = \"&mut AppState\";", "fn f(s: &mut AppStateLike)"] {
+        assert!(!mut_app_state(src), "{src}");
+    }
 }
 
 /// The displayed pair is below the comparison: `compare` (model B, diffs, attention statistics)

@@ -3,9 +3,10 @@
 //!
 //! How it works: the 2D views are drawn twice by their own code, A in the top half and B in the
 //! bottom half, B's half inside [`AppState::with_b`] (B's document, query result,
-//! correspondences and textures swapped in; everything the user sets stays shared), each half
-//! in its own id scope. Hovering or clicking either half moves the one query, so both halves
-//! follow it. The 3D view instead shows both clouds in A's frame — B's mapped by the similarity
+//! correspondences and attention maps swapped in; everything the user sets stays shared), each
+//! half in its own id scope and so with its own view memory (textures,
+//! [`super::view::ViewLocal`]); B's half's commands are applied while B is swapped in.
+//! Hovering or clicking either half moves the one query, so both halves follow it. The 3D view instead shows both clouds in A's frame — B's mapped by the similarity
 //! fitted on confident points ([`crate::compare::model_b::ModelB`]) — either beside each other (two
 //! viewports, one camera; the query picks in A's) or overlaid in one viewport, A in
 //! [`A_COLOR`] and B in [`B_COLOR`]. The comparison views (differences, figure, diagnostics)
@@ -44,7 +45,6 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
         show_3d(ui, state);
         return;
     }
-    state.update_queries();
     let rect = ui.available_rect_before_wrap();
     ui.allocate_rect(rect, Sense::hover());
     let half = (rect.height() - 4.0) / 2.0;
@@ -55,11 +55,12 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
         let body = Rect::from_min_max(area.min + vec2(0.0, LABEL_H + 2.0), area.max);
         ui.scope_builder(UiBuilder::new().max_rect(body).id_salt(("compare_half", i)), |ui| {
             if i == 0 {
-                (view.show)(ui, state);
+                view.draw(ui, state);
             } else {
                 state.with_b(|s| {
                     s.refresh_matches();
-                    (view.show)(ui, s)
+                    s.poll_derived();
+                    view.draw(ui, s)
                 });
             }
         });
@@ -69,7 +70,6 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
 }
 
 fn show_3d(ui: &mut egui::Ui, state: &mut AppState) {
-    state.update_queries();
     let rect = ui.available_rect_before_wrap();
     ui.allocate_rect(rect, Sense::hover());
     let labels = labels(state);
@@ -81,7 +81,7 @@ fn show_3d(ui: &mut egui::Ui, state: &mut AppState) {
                 let body = Rect::from_min_max(area.min + vec2(0.0, LABEL_H + 2.0), area.max);
                 ui.scope_builder(UiBuilder::new().max_rect(body).id_salt(("compare_3d", i)), |ui| {
                     if i == 0 {
-                        super::view_3d::show(ui, state);
+                        super::view_3d::VIEW.draw(ui, state);
                     } else {
                         b_viewport(ui, state);
                     }
@@ -116,7 +116,7 @@ fn markers(painter: &egui::Painter, rect: Rect, view_proj: &glam::Mat4, points: 
 fn b_viewport(ui: &mut egui::Ui, state: &mut AppState) {
     let (Some(a), Some(b)) = (state.doc.scene().cloned(), state.model_b().cloned()) else { return };
     let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
-    super::view_3d::camera_input(ui, &response, rect, state, a.bounds);
+    super::view_3d::orbit_input(ui, &response, rect, &mut state.camera, a.bounds);
     let view_proj = state.camera.view_proj(rect.width() / rect.height().max(1.0));
     let mut style = state.point_style();
     if response.dragged() {
@@ -150,14 +150,15 @@ fn overlay_viewport(ui: &mut egui::Ui, state: &mut AppState) {
     let (Some(a), Some(b)) = (state.doc.scene().cloned(), state.model_b().cloned()) else { return };
     let Some(points) = state.overlay_cloud() else { return };
     let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
-    super::view_3d::camera_input(ui, &response, rect, state, a.bounds);
+    super::view_3d::orbit_input(ui, &response, rect, &mut state.camera, a.bounds);
     let view_proj = state.camera.view_proj(rect.width() / rect.height().max(1.0));
     let mut style = state.point_style();
     style.color_mode = ColorMode::Rgb;
     if response.dragged() {
         style.stride = (points.data.len() / super::view_3d::MOVING_POINTS).max(1) as u32;
     }
-    super::view_3d::pick(ui, &response, rect, &a, &view_proj, &style, state);
+    let picked = super::view_3d::pick(ui, &response, rect, &a, &view_proj, &style);
+    super::view::apply(ui.ctx(), state, picked.into_iter().collect());
     super::view_3d::paint(ui, rect, ui.scope_id().with("overlay_viewport").value(), view_proj, points, style, Versioned::new(Vec::new()));
     let painter = ui.painter_at(rect);
     if let Some(r) = &state.query_result {

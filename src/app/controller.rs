@@ -35,8 +35,9 @@
 //!     marked stopped, before its outcome. [`Job::OpenScene`] reads a `reconstruct` output.
 //! * **The derived lane** ([`super::lane`]): one background thread, one job per slot, latest
 //!   wins, a [`CancelToken`] each, every job inside a rayon pool of `--threads` workers — the
-//!   loaded engine's, which the network lane shares with it ([`Network::pool`]), so both lanes
-//!   together keep to N cores; the inline lane (tests) completes each job at submission.
+//!   loaded engine's, which the network lane shares with it ([`Network::pool`]), and model B's
+//!   own engine's while B runs (A's pool is idle then), so both lanes together keep to N cores;
+//!   the inline lane (tests) completes each job at submission.
 //!
 //! What the network lane runs a job with is a [`Loader`] of [`Network`]s: the real one loads
 //! [`Engine`]s; tests give one whose loads and runs they hold and release.
@@ -488,7 +489,7 @@ impl Drop for Controller {
 
 fn thread_main(shared: Arc<Shared>, mut loader: Box<dyn Loader>) {
     let mut engine: Option<(ModelKey, Arc<dyn Network>)> = None;
-    let mut engine_b: Option<(ModelKey, Box<dyn Network>)> = None;
+    let mut engine_b: Option<(ModelKey, Arc<dyn Network>)> = None;
     loop {
         let entry = {
             let mut slot = lock(&shared.slot);
@@ -520,12 +521,31 @@ fn thread_main(shared: Arc<Shared>, mut loader: Box<dyn Loader>) {
     }
 }
 
+/// The derived lane on another engine's pool while this lives, then back on `restore`.
+struct LentPool<'a> {
+    lane: &'a DerivedLane,
+    restore: Option<SharedPool>,
+}
+
+impl<'a> LentPool<'a> {
+    fn lend(lane: &'a DerivedLane, pool: Option<SharedPool>, restore: Option<SharedPool>) -> Self {
+        lane.share_pool(pool);
+        Self { lane, restore }
+    }
+}
+
+impl Drop for LentPool<'_> {
+    fn drop(&mut self) {
+        self.lane.share_pool(self.restore.take());
+    }
+}
+
 struct JobCtx<'a> {
     shared: &'a Shared,
     job: JobId,
     loader: &'a mut dyn Loader,
     engine: &'a mut Option<(ModelKey, Arc<dyn Network>)>,
-    engine_b: &'a mut Option<(ModelKey, Box<dyn Network>)>,
+    engine_b: &'a mut Option<(ModelKey, Arc<dyn Network>)>,
     cancel: &'a CancelToken,
 }
 
@@ -619,11 +639,12 @@ impl JobCtx<'_> {
     }
 
     /// Model B's engine: A's when B is the same checkpoint and backend, else the second slot's,
-    /// loaded when it holds another; `Ok(Err(why))` when the load failed.
-    fn ensure_engine_b(&mut self, model: &ModelKey) -> Result<std::result::Result<&dyn Network, String>> {
+    /// loaded when it holds another (then `true`: an engine of its own); `Ok(Err(why))` when the
+    /// load failed.
+    fn ensure_engine_b(&mut self, model: &ModelKey) -> Result<std::result::Result<(Arc<dyn Network>, bool), String>> {
         self.check_cancel()?;
         if self.engine.as_ref().is_some_and(|(k, _)| k.same_engine(model)) {
-            return Ok(Ok(self.engine.as_ref().expect("checked above").1.as_ref()));
+            return Ok(Ok((self.engine.as_ref().expect("checked above").1.clone(), false)));
         }
         if !self.engine_b.as_ref().is_some_and(|(k, _)| k.same_engine(model)) {
             *self.engine_b = None;
@@ -633,14 +654,14 @@ impl JobCtx<'_> {
             match self.loader.load(&model.spec, model.backend, self.cancel) {
                 Ok(net) => {
                     *lock(&self.shared.engine_b) = Some(EngineInfo { spec: model.spec.clone(), backend: model.backend, ..net.info() });
-                    *self.engine_b = Some((model.clone(), net));
+                    *self.engine_b = Some((model.clone(), Arc::from(net)));
                     self.check_cancel()?;
                 }
                 Err(Error::Cancelled) => return Err(Error::Cancelled),
                 Err(e) => return Ok(Err(format!("checkpoint {}: {e}", model.spec))),
             }
         }
-        Ok(Ok(self.engine_b.as_ref().expect("loaded above").1.as_ref()))
+        Ok(Ok((self.engine_b.as_ref().expect("loaded above").1.clone(), true)))
     }
 
     /// Model B on A's preprocessed views `a` (its reverse order too when asked): B's scene, or
@@ -650,10 +671,13 @@ impl JobCtx<'_> {
         let rev_opts = RunOptions { keep_attention: false, ..self.run_options(None, false, "model B, images swapped: ") };
         let shared = self.shared;
         let counters = &shared.counters;
-        let net = match self.ensure_engine_b(model)? {
+        let (net, own) = match self.ensure_engine_b(model)? {
             Ok(n) => n,
             Err(e) => return Ok(Err(e)),
         };
+        // B's engine of its own has its own `--threads` pool: the derived lane runs on it while
+        // B runs (A's is idle then), so the two lanes still keep to N busy cores.
+        let _lent = own.then(|| LentPool::lend(&shared.lane, net.clone().pool(), self.engine.as_ref().and_then(|(_, a)| a.clone().pool())));
         if let Err(e) = crate::compare::align::check_runs_on(a, net.patch_size()) {
             return Ok(Err(e.to_string()));
         }

@@ -5,8 +5,8 @@
 //! pair the pair picker selected. The pair views (3D, pair, attention, maps, correspondences,
 //! dynamic, flow) read only [`Document::pair`], "the selected pair", so they work unchanged on
 //! either; the sequence views (timeline, 4D scene, frame maps, mask strip, pair picker) read
-//! [`Document::sequence`]. The caches of [`super::state::AppState`] (textures, matches,
-//! segments) are keyed by the scene's generation, so switching the selected pair refreshes them.
+//! [`Document::sequence`]. What is derived from the document (the state's correspondences, the
+//! views' textures and segments) is keyed by the scene, so switching the selected pair refreshes it.
 
 use std::sync::Arc;
 
@@ -53,8 +53,6 @@ pub struct SequenceDoc {
     pub(crate) carry: f32,
     /// The pass the playback and keys were last handled in (once per pass, whatever the tiles).
     pub(crate) last_pass: Option<u64>,
-    /// The frame the timeline's strip last scrolled to (it scrolls when the frame changes only).
-    pub(crate) strip_frame: Option<usize>,
     /// The pair picker's choice (an index into `data.pairs`).
     pub selected: Option<usize>,
     /// The selected pair, once it is built (on the derived lane).
@@ -86,7 +84,6 @@ impl SequenceDoc {
             looping: true,
             carry: 0.0,
             last_pass: None,
-            strip_frame: None,
             selected: None,
             pair: None,
             pair_note: None,

@@ -102,7 +102,7 @@ impl AppState {
         if views.iter().any(|v| v.name == super::view_attn_stats::VIEW.name) {
             let dir = crate::pair::query::direction_of(self.query.map_or(0, |q| q.view));
             for model in 0..2 {
-                self.attention_stats(model, dir);
+                self.request_attention_stats(model, dir);
                 self.compare.stats[model].wait();
             }
         }

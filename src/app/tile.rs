@@ -9,7 +9,7 @@ use super::{compare_mode, widgets};
 /// Draw one view into the whole of `ui` (for A and B in compare mode, see [`compare_mode`]).
 pub fn show_view(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
     state.sync_sequence(ui.ctx());
-    state.sync_dynamic();
+    state.prepare();
     if !view.sequence
         && state.doc.pair().is_none()
         && let Some(seq) = state.doc.sequence()
@@ -25,6 +25,6 @@ pub fn show_view(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
     if compare_mode::wraps(state, view) {
         compare_mode::show(ui, state, view);
     } else {
-        (view.show)(ui, state);
+        view.draw(ui, state);
     }
 }

@@ -11,6 +11,7 @@ use std::sync::Arc;
 use egui::{Color32, Sense};
 
 use super::state::{AppState, MatchSource};
+use super::view::{ViewCommand, ViewLocal};
 use super::widgets::{self, CORR_COLOR, QUERY_COLOR};
 use crate::render::camera::project;
 use crate::render::lines::GpuSegment;
@@ -23,15 +24,20 @@ pub use crate::render::points::MOVING_POINTS;
 /// This view's entry in the table of views ([`super::views`]).
 pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "3d", title: "3D", uses_analysis: true, sequence: false, show };
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet: open two images and a checkpoint (or a prediction file).");
-        return;
+        return out;
     };
     let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
-    camera_input(ui, &response, rect, state, scene.bounds);
+    let mut camera = state.camera;
+    orbit_input(ui, &response, rect, &mut camera, scene.bounds);
+    if camera != state.camera {
+        out.push(ViewCommand::SetCamera(camera));
+    }
 
-    let view_proj = state.camera.view_proj(rect.width() / rect.height().max(1.0));
+    let view_proj = camera.view_proj(rect.width() / rect.height().max(1.0));
     let mut style = state.point_style();
     // While the camera moves, draw at most MOVING_POINTS points so orbiting stays fluid.
     let moving = response.dragged() || ui.input(|i| i.smooth_scroll_delta.y != 0.0 || i.zoom_delta() != 1.0);
@@ -39,10 +45,10 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         style.stride = (scene.cloud.data.len() / MOVING_POINTS).max(1) as u32;
     }
 
-    pick(ui, &response, rect, &scene, &view_proj, &style, state);
+    out.extend(pick(ui, &response, rect, &scene, &view_proj, &style));
 
-    let segments = segments_3d(state);
-    paint(ui, rect, ui.scope_id().value(), view_proj, state.cloud_3d().unwrap_or_else(|| scene.cloud.clone()), style, segments);
+    let segments = segments_3d(state, local);
+    paint(ui, rect, ui.scope_id().value(), view_proj, state.shown_cloud.clone().unwrap_or_else(|| scene.cloud.clone()), style, segments);
 
     let painter = ui.painter_at(rect);
     if let Some(r) = &state.query_result {
@@ -82,19 +88,15 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     painter.text(
         rect.right_top() + egui::vec2(-6.0, 6.0),
         egui::Align2::RIGHT_TOP,
-        format!("{} points, conf > {:.1}", visible_count(state), style.confidence.min),
+        format!("{} points, conf > {:.1}", visible_count(state, local), style.confidence.min),
         egui::FontId::proportional(11.0),
         Color32::from_gray(200),
     );
+    out
 }
 
-/// Orbit, pan and zoom the shared camera with the pointer over a 3D viewport `rect` (a
-/// double-click fits `bounds`).
-pub fn camera_input(ui: &egui::Ui, response: &egui::Response, rect: egui::Rect, state: &mut AppState, bounds: crate::render::camera::Bounds) {
-    orbit_input(ui, response, rect, &mut state.camera, bounds);
-}
-
-/// [`camera_input`] on any camera (the 4D scene view has its own).
+/// Orbit, pan and zoom `camera` with the pointer over a 3D viewport `rect` (a double-click
+/// fits `bounds`): the pair's shared camera, or the 4D scene view's own.
 pub fn orbit_input(ui: &egui::Ui, response: &egui::Response, rect: egui::Rect, camera: &mut crate::render::camera::OrbitCamera, bounds: crate::render::camera::Bounds) {
     if response.double_clicked() {
         camera.fit(bounds);
@@ -118,19 +120,30 @@ pub fn orbit_input(ui: &egui::Ui, response: &egui::Response, rect: egui::Rect, c
 
 /// Points passing the threshold and view toggles; counted again only when those or the cloud
 /// change (a pass over every point is too much for each frame of an orbit).
-fn visible_count(state: &mut AppState) -> usize {
+fn visible_count(state: &AppState, local: &mut ViewLocal) -> usize {
     let Some(scene) = state.doc.scene() else { return 0 };
     let s = &state.settings;
     let key = (scene.cloud.generation, s.conf_threshold.to_bits(), s.show_view);
-    if let Some((k, n)) = state.visible_count
+    let memo = local.memo::<VisibleCount>();
+    if let Some((k, n)) = memo.0
         && k == key
     {
         return n;
     }
     let n = scene.cloud.data.iter().filter(|p| crate::confidence::ConfidenceFilter::above(s.conf_threshold).keeps(p.conf) && s.show_view[p.view() as usize & 1]).count();
-    state.visible_count = Some((key, n));
+    memo.0 = Some((key, n));
     n
 }
+
+/// The count of points shown and what it was counted from: (cloud generation, confidence
+/// threshold bits, views shown).
+#[derive(Default)]
+struct VisibleCount(Option<((u64, u32, [bool; 2]), usize)>);
+
+/// The segments and what they were built from: (scene, match set, source, frusta shown,
+/// frusta count, analysis).
+#[derive(Default)]
+struct Segments(Option<((u64, Option<usize>, MatchSource, bool, usize, u64), Arc<Versioned<Vec<GpuSegment>>>)>);
 
 /// View 1's camera orange, view 2's blue (the "view" colour mode's colours).
 pub fn frustum_color(view: usize) -> Color32 {
@@ -138,7 +151,7 @@ pub fn frustum_color(view: usize) -> Color32 {
 }
 
 /// Correspondence segments and frusta, rebuilt only when what they show changes.
-fn segments_3d(state: &mut AppState) -> Arc<Versioned<Vec<GpuSegment>>> {
+fn segments_3d(state: &AppState, local: &mut ViewLocal) -> Arc<Versioned<Vec<GpuSegment>>> {
     let Some(scene) = state.doc.scene().cloned() else { return Versioned::new(Vec::new()) };
     let s = &state.settings;
     let matches = state.matches.value().cloned().filter(|_| s.matches_in_3d);
@@ -151,7 +164,8 @@ fn segments_3d(state: &mut AppState) -> Arc<Versioned<Vec<GpuSegment>>> {
         frusta.len(),
         state.doc.dynamic().map_or(0, |d| d.result.id),
     );
-    if let Some((k, segs)) = &state.segments_3d
+    let memo = local.memo::<Segments>();
+    if let Some((k, segs)) = &memo.0
         && *k == key
     {
         return segs.clone();
@@ -182,7 +196,7 @@ fn segments_3d(state: &mut AppState) -> Arc<Versioned<Vec<GpuSegment>>> {
         }
     }
     let segs = Versioned::new(out);
-    state.segments_3d = Some((key, segs.clone()));
+    memo.0 = Some((key, segs.clone()));
     segs
 }
 
@@ -204,16 +218,15 @@ pub fn frustum_segments(f: &crate::pair::Frustum, depth: f32, out: &mut Vec<GpuS
 }
 
 /// Hovering a point of `scene` in a 3D viewport makes it the query, a click pins it.
-pub(super) fn pick(ui: &egui::Ui, response: &egui::Response, rect: egui::Rect, scene: &crate::pair::PairModel, view_proj: &glam::Mat4, style: &crate::render::points::PointStyle, state: &mut AppState) {
-    let Some(pos) = response.hover_pos() else { return };
+pub(super) fn pick(ui: &egui::Ui, response: &egui::Response, rect: egui::Rect, scene: &crate::pair::PairModel, view_proj: &glam::Mat4, style: &crate::render::points::PointStyle) -> Option<ViewCommand> {
+    let pos = response.hover_pos()?;
     if response.dragged() || !(response.clicked() || widgets::pointer_moved(ui)) {
-        return;
+        return None;
     }
     let local = [pos.x - rect.min.x, pos.y - rect.min.y];
     let radius = (style.radius_px + 4.0).max(6.0);
-    if let Some((v, x, y)) = crate::pair::query::pick_3d(scene, view_proj, [rect.width(), rect.height()], local, radius, style) {
-        if response.clicked() { state.pin(v, x, y) } else { state.hover(v, x, y) }
-    }
+    let (view, x, y) = crate::pair::query::pick_3d(scene, view_proj, [rect.width(), rect.height()], local, radius, style)?;
+    Some(if response.clicked() { ViewCommand::Pin { view, x, y } } else { ViewCommand::Hover { view, x, y } })
 }
 
 /// Draws `points` and `segments` into `rect` through the 3D renderer (`view_id` keeps each

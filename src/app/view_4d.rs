@@ -11,10 +11,13 @@
 
 
 
+use std::sync::Arc;
+
 use egui::{Color32, Sense};
 
 use super::document::{FrameShow, SequenceDoc};
-use super::state::{AppState, SegmentsKey};
+use super::state::AppState;
+use super::view::{ViewCommand, ViewLocal};
 use super::widgets::{self, CORR_COLOR, QUERY_COLOR};
 use crate::render::camera::project;
 use crate::render::colormap::Colormap;
@@ -125,10 +128,18 @@ pub fn pick_frustum(seq: &SequenceDoc, view_proj: &glam::Mat4, size: [f32; 2], c
 }
 
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+/// The key of the view's segments: (sequence, frame, trajectory, frusta).
+type SegmentsKey = (u64, usize, bool, bool);
+
+/// The view's trajectory and frusta of the current frame, and what they were built for.
+#[derive(Default)]
+struct Segments(Option<(SegmentsKey, Arc<Versioned<Vec<GpuSegment>>>)>);
+
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(seq) = state.doc.sequence() else {
         widgets::placeholder(ui, "No sequence: open several images or a folder of frames with a checkpoint, or a `d2viz reconstruct` output folder.");
-        return;
+        return out;
     };
     let data = seq.data.clone();
     if let Some(pending) = &data.pending {
@@ -141,15 +152,16 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             format!("Not aligned yet: {} of {planned} pairs done, then the global alignment (progress in the side panel). The timeline, the frames and the done pairs can be looked at meanwhile.", data.pairs.len())
         };
         widgets::placeholder(ui, &text);
-        return;
+        return out;
     }
     let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
-    if let Some(seq) = state.doc.sequence_mut() {
-        super::view_3d::orbit_input(ui, &response, rect, &mut seq.camera, data.bounds);
+    let mut camera = seq.camera;
+    super::view_3d::orbit_input(ui, &response, rect, &mut camera, data.bounds);
+    if camera != seq.camera {
+        out.push(ViewCommand::SetSequenceCamera(camera));
     }
-    let Some(seq) = state.doc.sequence() else { return };
     let size = [rect.width(), rect.height()];
-    let view_proj = seq.camera.view_proj(rect.width() / rect.height().max(1.0));
+    let view_proj = camera.view_proj(rect.width() / rect.height().max(1.0));
     let mut style = point_style(state, seq);
     // While the camera moves, a lighter cloud (as the pair's 3D view does).
     let moving = response.dragged() || ui.input(|i| i.smooth_scroll_delta.y != 0.0 || i.zoom_delta() != 1.0);
@@ -158,11 +170,12 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     }
 
     let key: SegmentsKey = (data.cloud.generation, seq.frame, seq.show_trajectory, seq.show_frusta);
-    let segs = match &state.seq_segments {
+    let memo = local.memo::<Segments>();
+    let segs = match &memo.0 {
         Some((k, s)) if *k == key => s.clone(),
         _ => {
             let s = Versioned::new(segments(seq));
-            state.seq_segments = Some((key, s.clone()));
+            memo.0 = Some((key, s.clone()));
             s
         }
     };
@@ -178,7 +191,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         for f in 0..n {
             let (corners, _) = frustum_corners(seq, f, depth);
             let Some(pts) = corners.iter().map(|&c| to_screen(c)).collect::<Option<Vec<_>>>() else { continue };
-            let tex = state.textures.get(&ctx, &format!("seq_frame{f}"), (data.cloud.generation, f), || widgets::rgb_image(&data.scene.frames[f].rgb, data.size(f)));
+            let tex = local.textures.get(&ctx, &format!("seq_frame{f}"), (data.cloud.generation, f), || widgets::rgb_image(&data.scene.frames[f].rgb, data.size(f)));
             let mut mesh = egui::Mesh::with_texture(tex);
             let tint = if f == seq.frame { Color32::from_white_alpha(235) } else { Color32::from_white_alpha(150) };
             for (p, uv) in pts.iter().zip([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]) {
@@ -221,13 +234,11 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         let cursor = [pos.x - rect.min.x, pos.y - rect.min.y];
         let frustum = pick_frustum(seq, &view_proj, size, cursor);
         let point = if frustum.is_none() { data.pick(&view_proj, size, cursor, (style.radius_px + 4.0).max(6.0), &style) } else { None };
-        if let Some(seq) = state.doc.sequence_mut() {
-            if let Some(f) = frustum {
-                seq.set_frame(f);
-                seq.playing = false;
-            } else if point.is_some() {
-                seq.query = point;
-            }
+        if let Some(f) = frustum {
+            out.extend([ViewCommand::SetFrame(f), ViewCommand::SetPlaying(false)]);
+        } else if point.is_some() {
+            out.push(ViewCommand::SetSequenceQuery(point));
         }
     }
+    out
 }

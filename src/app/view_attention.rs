@@ -8,6 +8,7 @@ use egui::{Color32, Rect, Sense, Stroke, Vec2, pos2, vec2};
 
 use crate::pair::query::{LayerSel, num_layers};
 use super::state::AppState;
+use super::view::{ViewCommand, ViewLocal};
 use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 use crate::prediction::Direction;
@@ -17,10 +18,11 @@ const FULL_UV: Rect = Rect { min: pos2(0.0, 0.0), max: pos2(1.0, 1.0) };
 /// This view's entry in the table of views ([`super::views`]).
 pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "attention", title: "Cross-attention", uses_analysis: false, sequence: false, show };
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
-        return;
+        return out;
     };
     if num_layers(&scene.pred) == 0 {
         let why = if state.doc.sequence().is_some() {
@@ -29,7 +31,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             "This result has no cross-attention (run the network in the app to keep it)."
         };
         widgets::placeholder(ui, why);
-        return;
+        return out;
     }
     let rect = ui.available_rect_before_wrap();
     ui.allocate_rect(rect, Sense::hover());
@@ -51,15 +53,15 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     if let Some(pos) = resp.hover_pos()
         && let Some((x, y)) = widgets::pixel_at(qimg, scene.sizes[qv], pos)
     {
-        state.point_at(ui, &resp, qv, x, y);
+        out.extend(ViewCommand::point_at(ui, &resp, qv, x, y));
     }
-    super::view_pair::draw_image(&ctx, &ui.painter_at(left), state, &scene, qv, qimg);
-    super::view_pair::draw_image(&ctx, &ui.painter_at(right), state, &scene, 1 - qv, kimg);
+    super::view_pair::draw_image(&ctx, &ui.painter_at(left), local, &scene, qv, qimg);
+    super::view_pair::draw_image(&ctx, &ui.painter_at(right), local, &scene, 1 - qv, kimg);
 
-    let Some(r) = state.query_result.clone() else { return };
+    let Some(r) = state.query_result.clone() else { return out };
     let q = widgets::screen_of(qimg, scene.sizes[qv], [r.query.x as f32 + 0.5, r.query.y as f32 + 0.5]);
     widgets::marker(ui.painter(), q, QUERY_COLOR);
-    let Some(att) = &r.attention else { return };
+    let Some(att) = &r.attention else { return out };
     let s = state.settings.clone();
     // The query token's cell on the query image.
     let c = scene.token_center(qv, att.token);
@@ -70,12 +72,12 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     );
     ui.painter().rect_stroke(cell, 0.0, Stroke::new(1.5, QUERY_COLOR), egui::StrokeKind::Outside);
 
-    let heat = |state: &mut AppState, name: &str, sel: LayerSel| {
+    let heat = |local: &mut ViewLocal, name: &str, sel: LayerSel| {
         let row = att.selected(sel).to_vec();
         let key = (scene.cloud.generation, att.dir, att.token, sel, s.head, s.colormap, (s.attention_opacity * 255.0) as u8);
-        state.textures.get(&ctx, name, key, || widgets::heatmap_image(&row, att.key_grid, s.colormap, s.attention_opacity))
+        local.textures.get(&ctx, name, key, || widgets::heatmap_image(&row, att.key_grid, s.colormap, s.attention_opacity))
     };
-    let tex = heat(state, "att_main", s.layer);
+    let tex = heat(local, "att_main", s.layer);
     ui.painter_at(right).image(tex, kimg, FULL_UV, Color32::WHITE);
     let resp = ui.interact(right, ui.scope_id().with("att_key"), Sense::hover());
     if let Some(pos) = resp.hover_pos()
@@ -83,7 +85,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     {
         let t = scene.token_of(1 - qv, x, y);
         let v = att.selected(s.layer).get(t).copied().unwrap_or(0.0);
-        state.hover_text = Some(format!("attention of token {} on image {} token {t}: {}", att.token, 2 - qv, widgets::fmt_value(v)));
+        out.push(ViewCommand::Status(format!("attention of token {} on image {} token {t}: {}", att.token, 2 - qv, widgets::fmt_value(v))));
     }
 
     // Strip: every layer, then the mean.
@@ -91,8 +93,8 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     for (i, &(area, img)) in lay.strip.iter().enumerate() {
         let sel = if i + 1 == n { LayerSel::Mean } else { LayerSel::Layer(i) };
         let painter = ui.painter_at(area);
-        super::view_pair::draw_image(&ctx, &painter, state, &scene, 1 - qv, img);
-        let tex = heat(state, &format!("att_strip{i}"), sel);
+        super::view_pair::draw_image(&ctx, &painter, local, &scene, 1 - qv, img);
+        let tex = heat(local, &format!("att_strip{i}"), sel);
         painter.image(tex, img, FULL_UV, Color32::WHITE);
         let label = match sel {
             LayerSel::Layer(l) => format!("L{}", l + 1),
@@ -103,9 +105,10 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             ui.painter().rect_stroke(img, 0.0, Stroke::new(2.0, Color32::from_rgb(255, 230, 60)), egui::StrokeKind::Outside);
         }
         if ui.interact(area, ui.scope_id().with(("strip", i)), Sense::click()).clicked() {
-            state.settings.layer = sel;
+            out.push(ViewCommand::SetLayer(sel));
         }
     }
+    out
 }
 
 /// Where the attention view puts things in `rect`: the query image (left third), the attended

@@ -8,6 +8,8 @@
 use egui::{Color32, ColorImage, Rect, Sense, pos2, vec2};
 
 use super::state::AppState;
+use super::state::attention::Derived;
+use super::view::{Derive, ViewCommand, ViewLocal};
 use super::state::attention::AttnFlow;
 use super::widgets::{self, View2d};
 use crate::compare::attn_flow::{FlowScore, PCK_PX};
@@ -51,23 +53,30 @@ fn score_text(name: &str, s: &FlowScore) -> String {
 pub const BETA_LABEL: &str = "β";
 
 /// β (logarithmic, 10⁻⁵ … 1), reciprocity and sink suppression.
-fn controls(ui: &mut egui::Ui, state: &mut AppState) {
-    let s = &mut state.settings.attn_flow;
+fn controls(ui: &mut egui::Ui, state: &AppState) -> Option<ViewCommand> {
+    let mut flow = state.settings.attn_flow;
+    let s = &mut flow;
     ui.horizontal(|ui| {
         ui.add(egui::Slider::new(&mut s.beta, 1e-5..=1.0).logarithmic(true).text(BETA_LABEL).custom_formatter(|v, _| format!("{v:.1e}")))
             .on_hover_text("soft-argmax temperature: softmax(A/β); small β is close to the argmax");
         ui.checkbox(&mut s.reciprocity, "reciprocity").on_hover_text("average with the transposed image-2 → image-1 map of the same pass");
         ui.checkbox(&mut s.sink, "sink").on_hover_text("set each layer map's key-token-0 column to its minimum (the attention sink)");
     });
+    (flow != state.settings.attn_flow).then_some(ViewCommand::SetFlowSettings(flow))
 }
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
-        return;
+        return out;
     };
-    controls(ui, state);
-    let Some(af) = state.attention_flow().ready_or_placeholder(ui, "attention flow") else { return };
+    out.extend(controls(ui, state));
+    let status = state.attention_flow_status();
+    if matches!(status, Derived::Computing) {
+        out.push(ViewCommand::Derive(Derive::AttentionFlow));
+    }
+    let Some(af) = status.ready_or_placeholder(ui, "attention flow") else { return out };
     let layers = af.flow.shape[0] - 1;
     let entry = match state.settings.layer {
         LayerSel::Layer(l) if l < layers => l,
@@ -116,7 +125,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         painter.text(area.min, egui::Align2::LEFT_TOP, title, egui::FontId::proportional(11.0), text);
         let flow = match c {
             0 => {
-                super::view_pair::draw_image(&ctx, &painter, state, &scene, 0, img);
+                super::view_pair::draw_image(&ctx, &painter, local, &scene, 0, img);
                 continue;
             }
             1 => &attn,
@@ -131,7 +140,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             _ => truth.as_ref().expect("the true-flow column is there with ground truth"),
         };
         let key = (scene.id, c, entry, radius.to_bits(), analysis, o.beta.to_bits(), o.reciprocity, o.sink);
-        let tex = state.textures.get(&ctx, &format!("attn_flow{c}"), key, || ColorImage::from_rgb([flow.width, flow.height], &flow_to_rgb(flow, Some(radius))));
+        let tex = local.textures.get(&ctx, &format!("attn_flow{c}"), key, || ColorImage::from_rgb([flow.width, flow.height], &flow_to_rgb(flow, Some(radius))));
         painter.image(tex, img, FULL_UV, Color32::WHITE);
     }
 
@@ -152,4 +161,5 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             }
         }
     }
+    out
 }

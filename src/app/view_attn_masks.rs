@@ -7,6 +7,7 @@
 use egui::{Color32, Rect, Sense, Stroke, pos2, vec2};
 
 use super::state::AppState;
+use super::view::{ViewCommand, ViewLocal};
 use super::widgets::{self, DYNAMIC_COLOR, OCCLUSION_COLOR};
 use crate::dynamic::map::Mask;
 
@@ -16,10 +17,11 @@ pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "attn-mask
 /// The colour of Easi3R's masks (apart from the flow masks' red).
 pub const ATTN_COLOR: Color32 = OCCLUSION_COLOR;
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(seq) = state.doc.sequence() else {
         widgets::placeholder(ui, "No sequence: this view shows Easi3R's masks beside the pointmap-flow masks.");
-        return;
+        return out;
     };
     let data = seq.data.clone();
     let current = seq.frame;
@@ -27,10 +29,14 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         ui.vertical_centered(|ui| {
             ui.add_space(ui.available_height() / 3.0);
             ui.weak("This sequence has no Easi3R masks: `d2viz reconstruct --attn-dynamic`, or run the frames here with");
-            ui.checkbox(&mut state.settings.easi3r, "Easi3R masks on the next sequence run")
+            let mut easi3r = state.settings.easi3r;
+            ui.checkbox(&mut easi3r, "Easi3R masks on the next sequence run")
                 .on_hover_text("every pair keeps its cross-attention until it is reduced to the received scores (one pair at a time, about 110 MB for ViT-L at 512; the gpu backend reads each layer's q/k back), and each frame needs two pairs per side (complete or a symmetric window graph)");
+            if easi3r != state.settings.easi3r {
+                out.push(ViewCommand::SetEasi3r(easi3r));
+            }
         });
-        return;
+        return out;
     };
     let rect = ui.available_rect_before_wrap();
     ui.allocate_rect(rect, Sense::hover());
@@ -53,7 +59,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
                 painter.text(img.center(), egui::Align2::CENTER_CENTER, "no flow mask", egui::FontId::proportional(10.0), Color32::from_gray(140));
                 continue;
             };
-            let tex = state.textures.get(&ctx, &format!("attn_masks_{key}{f}"), (data.cloud.generation, f), || tile_image(m, color));
+            let tex = local.textures.get(&ctx, &format!("attn_masks_{key}{f}"), (data.cloud.generation, f), || tile_image(m, color));
             painter.image(tex, img, Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)), Color32::WHITE);
         }
         if f == current {
@@ -65,9 +71,8 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             clicked = Some(f);
         }
     }
-    if let (Some(f), Some(seq)) = (clicked, state.doc.sequence_mut()) {
-        seq.set_frame(f);
-    }
+    out.extend(clicked.map(ViewCommand::SetFrame));
+    out
 }
 
 /// Each frame's cell (for clicks) and its two images' rectangles (flow, Easi3R) in the view's

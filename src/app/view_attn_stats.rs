@@ -13,6 +13,7 @@ use super::widgets::{A_COLOR, B_COLOR};
 use crate::compare::model_b::model_name;
 use crate::pair::query::{HeadSel, LayerSel, direction_of};
 use super::state::AppState;
+use super::view::{Derive, ViewCommand, ViewLocal};
 use super::widgets;
 use crate::compare::attn_stats::AttnStats;
 
@@ -50,16 +51,22 @@ pub fn cell_rect(grid: Rect, layers: usize, heads: usize, layer: Option<usize>, 
     Rect::from_min_size(pos2(grid.min.x + c as f32 * w, grid.min.y + l as f32 * h), vec2(w, h))
 }
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, _local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(a) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
-        return;
+        return out;
     };
     let qv = state.query.map_or(0, |q| q.view);
     let dir = direction_of(qv);
     let mut models = vec![(format!("A · {}", model_name(&a)), A_COLOR, state.attention_stats(0, dir))];
     if let Some(b) = state.model_b().cloned() {
         models.push((format!("B · {}", model_name(&b.scene)), B_COLOR, state.attention_stats(1, dir)));
+    }
+    for (model, m) in models.iter().enumerate() {
+        if matches!(m.2, StatsStatus::Computing) {
+            out.push(ViewCommand::Derive(Derive::AttentionStats { model, dir }));
+        }
     }
     let rect = ui.available_rect_before_wrap();
     ui.allocate_rect(rect, Sense::hover());
@@ -90,7 +97,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
                     // This grid's half of the view, below the model's name.
                     let x = |k: usize| rect.min.x + k as f32 * rect.width() / 2.0;
                     let column = Rect::from_min_max(pos2(x(k), grid.min.y - ABOVE + 16.0), pos2(x(k + 1) - 4.0, grid.max.y + 2.0));
-                    HeatGrid { stats: s, grid, column, kind: k, model: m, label }.show(ui, state, cmap);
+                    out.extend(HeatGrid { stats: s, grid, column, kind: k, model: m, label }.show(ui, state, cmap));
                 }
             }
             StatsStatus::Computing => {
@@ -101,6 +108,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             }
         }
     }
+    out
 }
 
 /// One heat map of a model's diagnostics.
@@ -118,7 +126,9 @@ struct HeatGrid<'a> {
 }
 
 impl HeatGrid<'_> {
-    fn show(&self, ui: &mut egui::Ui, state: &mut AppState, cmap: crate::render::colormap::Colormap) {
+    /// Draw it; hovering a cell says its values, a click picks its layer and head.
+    fn show(&self, ui: &mut egui::Ui, state: &AppState, cmap: crate::render::colormap::Colormap) -> Vec<ViewCommand> {
+        let mut out = Vec::new();
         let HeatGrid { stats: s, grid, column, kind, model, label } = *self;
         let painter = ui.painter_at(column);
         let text = ui.visuals().text_color();
@@ -164,7 +174,7 @@ impl HeatGrid<'_> {
                 let resp = ui.interact(r, ui.scope_id().with(("attn_stats", model, kind, l, h)), Sense::click());
                 if resp.hovered() {
                     let i = s.index(lo, ho);
-                    state.hover_text = Some(format!(
+                    out.push(ViewCommand::Status(format!(
                         "{label} · {}, {}: {:.0}% of {} queries within {} px · entropy {:.2} nats · click: show it in the attention views",
                         lo.map_or("layer mean".into(), |l| format!("layer {}", l + 1)),
                         ho.map_or("head mean".into(), |h| format!("head {}", h + 1)),
@@ -172,14 +182,14 @@ impl HeatGrid<'_> {
                         s.queries,
                         px(s.radius_px),
                         s.entropy[i]
-                    ));
+                    )));
                 }
                 if resp.clicked() {
-                    state.settings.layer = lo.map_or(LayerSel::Mean, LayerSel::Layer);
-                    state.settings.head = ho.map_or(HeadSel::Mean, HeadSel::Head);
-                    state.update_queries();
+                    out.push(ViewCommand::SetLayer(lo.map_or(LayerSel::Mean, LayerSel::Layer)));
+                    out.push(ViewCommand::SetHead(ho.map_or(HeadSel::Mean, HeadSel::Head)));
                 }
             }
         }
+        out
     }
 }

@@ -7,12 +7,16 @@
 //! ±the 98th percentile of |Δ|; with A = B every difference tile is uniformly neutral.
 //! Hovering a tile moves the query like hovering the image.
 
+use std::sync::Arc;
+
 use egui::{Color32, ColorImage, Rect, Sense, Stroke, pos2, vec2};
 
 use super::widgets::{A_COLOR, B_COLOR};
-use crate::compare::model_b::{DiffMaps, match_distance, model_name};
+use crate::compare::model_b::{DiffMaps, XorMasks, match_distance, model_name};
+use crate::pair::DocId;
 use crate::pair::PairModel;
 use super::state::AppState;
+use super::view::{Derive, ViewCommand, ViewLocal};
 use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 
@@ -60,23 +64,39 @@ struct Tile<'a> {
     legend: Option<(f32, &'static str)>,
 }
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+/// The difference maps and what they were computed from (A's and B's results).
+#[derive(Default)]
+struct Diffs(Option<((DocId, DocId), Arc<DiffMaps>)>);
+
+/// The masks A xor B and what they were computed from (A's and B's mask generations).
+#[derive(Default)]
+struct Xor(Option<((u64, u64), XorMasks)>);
+
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(a) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
-        return;
+        return out;
     };
     let Some(b) = state.model_b().cloned() else {
         widgets::placeholder(ui, "No model B: choose a second checkpoint in the side panel (or `--model-b`) to compare it with A.");
-        return;
+        return out;
     };
-    state.update_queries();
     let rect = ui.available_rect_before_wrap();
     ui.allocate_rect(rect, Sense::hover());
     let text = ui.visuals().text_color();
     let painter = ui.painter_at(rect);
     widgets::model_label(ui, Rect::from_min_size(rect.min, vec2(rect.width() / 2.0, 16.0)), A_COLOR, &format!("A · {}", model_name(&a)));
     widgets::model_label(ui, Rect::from_min_size(rect.min + vec2(rect.width() / 2.0, 0.0), vec2(rect.width() / 2.0, 16.0)), B_COLOR, &format!("B · {}", model_name(&b.scene)));
-    let Some(d) = state.diff_maps() else { return };
+    let Some(key) = state.diff_key() else { return out };
+    let diffs = local.memo::<Diffs>();
+    let d = match &diffs.0 {
+        Some((k, d)) if *k == key => d.clone(),
+        _ => match state.diff_maps() {
+            Some(d) => diffs.0.insert((key, Arc::new(d))).1.clone(),
+            None => return out,
+        },
+    };
     let fit = match &b.fit {
         Ok(f) => format!(
             "B onto A: scale {:.4}, rotation {:.2}°, |t| {:.3}, fitted on {} {} px, rms {} · depth scale s = {}",
@@ -96,33 +116,40 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let bottom_h = ((rect.max.y - top) * 0.34).max(60.0);
     let grid = Rect::from_min_max(pos2(rect.min.x, top), pos2(rect.max.x, rect.max.y - bottom_h - 4.0));
     let lower = Rect::from_min_max(pos2(rect.min.x, rect.max.y - bottom_h), rect.max);
-    let xor = state.dynamic_xor();
+    let xor = state.xor_key().and_then(|key| {
+        let memo = local.memo::<Xor>();
+        match &memo.0 {
+            Some((k, x)) if *k == key => Some(x.clone()),
+            _ => state.dynamic_xor().map(|x| memo.0.insert((key, x)).1.clone()),
+        }
+    });
     let ctx = ui.ctx().clone();
     let cols = 5;
     let cell = vec2(grid.width() / cols as f32, grid.height() / 2.0);
     for v in 0..2 {
         let size = a.sizes[v];
-        let tiles = view_tiles(state, &ctx, &a, &b.scene, &d, xor.as_ref().and_then(|x| x[v].clone()), v);
+        let tiles = view_tiles(state, local, &ctx, &a, &b.scene, &d, xor.as_ref().and_then(|x| x[v].clone()), v);
         for (c, t) in tiles.into_iter().enumerate() {
             let area = Rect::from_min_size(grid.min + vec2(c as f32 * cell.x, v as f32 * cell.y), cell).shrink(2.0);
-            draw_tile(ui, state, &t, area, size, c);
+            draw_tile(ui, state, &t, area, size, c, &mut out);
         }
     }
-    query_panel(ui, state, &a, &b.scene, lower);
+    query_panel(ui, state, local, &a, &b.scene, lower, &mut out);
+    out
 }
 
-fn view_tiles<'a>(state: &mut AppState, ctx: &egui::Context, a: &'a PairModel, b: &'a PairModel, d: &'a DiffMaps, xor: Option<crate::dynamic::map::Mask>, v: usize) -> Vec<Tile<'a>> {
+fn view_tiles<'a>(state: &AppState, local: &mut ViewLocal, ctx: &egui::Context, a: &'a PairModel, b: &'a PairModel, d: &'a DiffMaps, xor: Option<crate::dynamic::map::Mask>, v: usize) -> Vec<Tile<'a>> {
     let size = a.sizes[v];
     let (gen_a, gen_b) = (a.cloud.generation, b.cloud.generation);
     let cmap = state.settings.colormap;
     let s = d.scale.unwrap_or(1.0) as f32;
-    let depth_a = state.textures.get(ctx, &format!("cmp_depth_a{v}"), (gen_a, cmap), || widgets::map_image(&a.depth_map(v), size, cmap, a.depth_range, 255));
-    let depth_b = state.textures.get(ctx, &format!("cmp_depth_b{v}"), (gen_a, gen_b, cmap), || {
+    let depth_a = local.textures.get(ctx, &format!("cmp_depth_a{v}"), (gen_a, cmap), || widgets::map_image(&a.depth_map(v), size, cmap, a.depth_range, 255));
+    let depth_b = local.textures.get(ctx, &format!("cmp_depth_b{v}"), (gen_a, gen_b, cmap), || {
         let scaled: Vec<f32> = b.depth_map(v).iter().map(|z| z * s).collect();
         widgets::map_image(&scaled, size, cmap, a.depth_range, 255)
     });
-    let dd = state.textures.get(ctx, &format!("cmp_ddepth{v}"), (gen_a, gen_b), || diverging_image(&d.depth[v], size, d.depth_range));
-    let dc = state.textures.get(ctx, &format!("cmp_dconf{v}"), (gen_a, gen_b), || diverging_image(&d.conf[v], size, d.conf_range));
+    let dd = local.textures.get(ctx, &format!("cmp_ddepth{v}"), (gen_a, gen_b), || diverging_image(&d.depth[v], size, d.depth_range));
+    let dc = local.textures.get(ctx, &format!("cmp_dconf{v}"), (gen_a, gen_b), || diverging_image(&d.conf[v], size, d.conf_range));
     let w = size.0;
     let mut tiles = vec![
         Tile { title: format!("depth A · view {}", v + 1), view: v, texture: depth_a, value: Box::new(move |x, y| widgets::fmt_value(a.point(v, x, y)[2])), legend: None },
@@ -131,7 +158,7 @@ fn view_tiles<'a>(state: &mut AppState, ctx: &egui::Context, a: &'a PairModel, b
         Tile { title: "confidence A − B".into(), view: v, texture: dc, value: Box::new(move |x, y| widgets::fmt_value(d.conf[v][y * w + x])), legend: Some((d.conf_range, "")) },
     ];
     let Some(m) = xor else {
-        let tex = state.textures.get(ctx, &format!("cmp_xor{v}"), (gen_a, gen_b, "none"), || widgets::mask_tile_image(&vec![0.0; size.0 * size.1], size, XOR_COLOR));
+        let tex = local.textures.get(ctx, &format!("cmp_xor{v}"), (gen_a, gen_b, "none"), || widgets::mask_tile_image(&vec![0.0; size.0 * size.1], size, XOR_COLOR));
         let why = if state.doc.dynamic().is_none() || state.b_dynamic().is_none() { "analysing" } else { "one order" };
         tiles.push(Tile { title: format!("dynamic A xor B: — ({why})"), view: v, texture: tex, value: Box::new(|_, _| "—".into()), legend: None });
         return tiles;
@@ -139,7 +166,7 @@ fn view_tiles<'a>(state: &mut AppState, ctx: &egui::Context, a: &'a PairModel, b
     let key = (gen_a, gen_b, state.doc.dynamic().map(|d| d.generation), state.b_dynamic().map(|d| d.generation));
     let values: Vec<f32> = m.data.iter().map(|&x| x as u8 as f32).collect();
     let count = m.count();
-    let tex = state.textures.get(ctx, &format!("cmp_xor{v}"), key, || widgets::mask_tile_image(&values, size, XOR_COLOR));
+    let tex = local.textures.get(ctx, &format!("cmp_xor{v}"), key, || widgets::mask_tile_image(&values, size, XOR_COLOR));
     tiles.push(Tile {
         title: format!("dynamic A xor B · {count} px"),
         view: v,
@@ -150,7 +177,7 @@ fn view_tiles<'a>(state: &mut AppState, ctx: &egui::Context, a: &'a PairModel, b
     tiles
 }
 
-fn draw_tile(ui: &mut egui::Ui, state: &mut AppState, t: &Tile<'_>, area: Rect, size: (usize, usize), c: usize) {
+fn draw_tile(ui: &mut egui::Ui, state: &AppState, t: &Tile<'_>, area: Rect, size: (usize, usize), c: usize, out: &mut Vec<ViewCommand>) {
     let painter = ui.painter_at(area);
     painter.text(area.min, egui::Align2::LEFT_TOP, &t.title, egui::FontId::proportional(11.0), ui.visuals().text_color());
     let legend_h = if t.legend.is_some() { 11.0 } else { 0.0 };
@@ -164,8 +191,8 @@ fn draw_tile(ui: &mut egui::Ui, state: &mut AppState, t: &Tile<'_>, area: Rect, 
     if let Some(pos) = resp.hover_pos()
         && let Some((x, y)) = widgets::pixel_at(img, size, pos)
     {
-        state.hover_text = Some(format!("{} at ({x}, {y}) = {}", t.title, (t.value)(x, y)));
-        state.point_at(ui, &resp, t.view, x, y);
+        out.push(ViewCommand::Status(format!("{} at ({x}, {y}) = {}", t.title, (t.value)(x, y))));
+        out.extend(ViewCommand::point_at(ui, &resp, t.view, x, y));
     }
     if let Some(r) = &state.query_result
         && r.query.view == t.view
@@ -175,14 +202,15 @@ fn draw_tile(ui: &mut egui::Ui, state: &mut AppState, t: &Tile<'_>, area: Rect, 
 }
 
 /// The query image, both models' matches in the other image, the attention A − B, the metrics.
-fn query_panel(ui: &mut egui::Ui, state: &mut AppState, a: &PairModel, b: &PairModel, rect: Rect) {
+#[allow(clippy::too_many_arguments)]
+fn query_panel(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal, a: &PairModel, b: &PairModel, rect: Rect, out: &mut Vec<ViewCommand>) {
     let text = ui.visuals().text_color();
     let ctx = ui.ctx().clone();
     let cell = vec2(rect.width() / 4.0, rect.height());
     let area = |i: usize| Rect::from_min_size(rect.min + vec2(i as f32 * cell.x, 0.0), cell).shrink(2.0);
     // Two title lines above each image.
     let body = |r: Rect| Rect::from_min_max(r.min + vec2(0.0, 27.0), r.max);
-    metrics_table(ui, state, area(3));
+    out.extend(metrics_table(ui, state, area(3)));
     let (Some(ra), Some(rb)) = (state.query_result.clone(), state.b_query().cloned()) else {
         ui.painter_at(area(0)).text(area(0).min, egui::Align2::LEFT_TOP, "hover a pixel to compare the models' matches and attention", egui::FontId::proportional(11.0), text);
         return;
@@ -193,13 +221,13 @@ fn query_panel(ui: &mut egui::Ui, state: &mut AppState, a: &PairModel, b: &PairM
     let qimg = widgets::image_rect(body(qa), a.sizes[qv], &View2d::default());
     let p = ui.painter_at(qa);
     p.text(qa.min, egui::Align2::LEFT_TOP, format!("query · image {} ({}, {})", qv + 1, ra.query.x, ra.query.y), egui::FontId::proportional(11.0), text);
-    super::view_pair::draw_image(&ctx, &p, state, a, qv, qimg);
+    super::view_pair::draw_image(&ctx, &p, local, a, qv, qimg);
     widgets::marker(&p, widgets::screen_of(qimg, a.sizes[qv], [ra.query.x as f32 + 0.5, ra.query.y as f32 + 0.5]), QUERY_COLOR);
     // Both matches in the other image.
     let ma = area(1);
     let kimg = widgets::image_rect(body(ma), a.sizes[kv], &View2d::default());
     let p = ui.painter_at(ma);
-    super::view_pair::draw_image(&ctx, &p, state, a, kv, kimg);
+    super::view_pair::draw_image(&ctx, &p, local, a, kv, kimg);
     let title = match match_distance(&ra, &rb) {
         Some((ca, cb, dist)) => {
             let at = |c: [usize; 2]| widgets::screen_of(kimg, a.sizes[kv], [c[0] as f32 + 0.5, c[1] as f32 + 0.5]);
@@ -217,7 +245,7 @@ fn query_panel(ui: &mut egui::Ui, state: &mut AppState, a: &PairModel, b: &PairM
     let layer = state.settings.layer;
     let label = super::view_attention::layer_head_label(state);
     let aimg = widgets::image_rect(body(aa), a.sizes[kv], &View2d::default());
-    super::view_pair::draw_image(&ctx, &p, state, a, kv, aimg);
+    super::view_pair::draw_image(&ctx, &p, local, a, kv, aimg);
     let title = match (&ra.attention, &rb.attention) {
         (Some(x), Some(y)) if x.key_grid == y.key_grid => {
             let diff = crate::compare::diff::difference(x.selected(layer), y.selected(layer)).unwrap_or_default();
@@ -225,7 +253,7 @@ fn query_panel(ui: &mut egui::Ui, state: &mut AppState, a: &PairModel, b: &PairM
             let range = if st.max_abs > 0.0 { st.max_abs as f32 } else { 1.0 };
             let grid = x.key_grid;
             let key = (a.cloud.generation, b.cloud.generation, x.token, layer, state.settings.head, kv);
-            let tex = state.textures.get(&ctx, "cmp_attention", key, || {
+            let tex = local.textures.get(&ctx, "cmp_attention", key, || {
                 let mut img = diverging_image(&diff, (grid.1, grid.0), range);
                 // Equal attention lets the image show through.
                 for (px, &v) in img.pixels.iter_mut().zip(&diff) {
@@ -244,24 +272,24 @@ fn query_panel(ui: &mut egui::Ui, state: &mut AppState, a: &PairModel, b: &PairM
     p.text(aa.min, egui::Align2::LEFT_TOP, title, egui::FontId::proportional(11.0), text);
 }
 
-/// The per-model metrics against the pair's ground truth.
-fn metrics_table(ui: &egui::Ui, state: &mut AppState, area: Rect) {
+/// The per-model metrics against the pair's ground truth (asked for when missing).
+fn metrics_table(ui: &egui::Ui, state: &AppState, area: Rect) -> Option<ViewCommand> {
     let text = ui.visuals().text_color();
     let p = ui.painter_at(area);
     let font = egui::FontId::proportional(11.0);
-    state.refresh_metrics();
+    let ask = state.metrics_wanted().then_some(ViewCommand::Derive(Derive::Metrics));
     let table = match state.metrics_table() {
         None if state.compare_gt().is_none() => {
             p.text(area.min, egui::Align2::LEFT_TOP, "metrics: no ground truth\n(open a synthetic pair, assets/synthetic)", font, text);
-            return;
+            return ask;
         }
         None => {
             p.text(area.min, egui::Align2::LEFT_TOP, "metrics: computing…", font, text);
-            return;
+            return ask;
         }
         Some(Err(e)) => {
             p.text(area.min, egui::Align2::LEFT_TOP, format!("metrics: {e}"), font, text);
-            return;
+            return ask;
         }
         Some(Ok(t)) => t.clone(),
     };
@@ -283,5 +311,6 @@ fn metrics_table(ui: &egui::Ui, state: &mut AppState, area: Rect) {
             p.text(pos2(x(i + 1), y), egui::Align2::LEFT_TOP, c, font.clone(), text);
         }
     }
+    ask
 }
 

@@ -7,30 +7,32 @@ use egui::{Color32, Sense, Stroke};
 
 use crate::pair::matches::{Match, MatchSet};
 use super::state::{AppState, MatchSource};
+use super::view::{ViewCommand, ViewLocal};
 use super::widgets;
 
 /// This view's entry in the table of views ([`super::views`]).
 pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "correspondences", title: "Correspondences", uses_analysis: false, sequence: false, show };
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
-        return;
+        return out;
     };
     let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
     let (halves, imgs) = widgets::pair_layout(rect, scene.sizes, &state.view2d);
-    super::view_pair::handle_pointer(ui, &response, &scene, state, halves, imgs);
-    let (halves, imgs) = widgets::pair_layout(rect, scene.sizes, &state.view2d);
+    let view2d = super::view_pair::handle_pointer(ui, &response, &scene, state, halves, imgs, &mut out);
+    let (halves, imgs) = widgets::pair_layout(rect, scene.sizes, &view2d);
     let ctx = ui.ctx().clone();
     for v in 0..2 {
         let painter = ui.painter_at(halves[v]);
         painter.rect_filled(halves[v], 0.0, Color32::from_gray(20));
-        super::view_pair::draw_image(&ctx, &painter, state, &scene, v, imgs[v]);
+        super::view_pair::draw_image(&ctx, &painter, local, &scene, v, imgs[v]);
     }
     let painter = ui.painter_at(rect);
     let Some(set) = state.matches.value().cloned() else {
         painter.text(rect.center_top() + egui::vec2(0.0, 6.0), egui::Align2::CENTER_TOP, "computing correspondences…", egui::FontId::proportional(13.0), Color32::WHITE);
-        return;
+        return out;
     };
     let draw = |m: &[Match], dashed: bool| {
         for (i, mm) in m.iter().enumerate() {
@@ -55,6 +57,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     }
     let note = label(&set, src, state.matches.busy());
     painter.text(rect.left_bottom() + egui::vec2(6.0, -6.0), egui::Align2::LEFT_BOTTOM, note, egui::FontId::proportional(12.0), Color32::WHITE);
+    out
 }
 
 /// The line under the correspondence view: what is drawn of how many there are.

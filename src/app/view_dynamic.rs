@@ -12,6 +12,7 @@ use crate::dynamic::pair_analysis::{DynamicState, MaskKind};
 use super::widgets::{DYNAMIC_COLOR, OCCLUSION_COLOR, UNMATCHED_COLOR};
 use crate::pair::PairModel;
 use super::state::AppState;
+use super::view::{ViewCommand, ViewLocal};
 use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 
@@ -64,15 +65,16 @@ pub fn layout(rect: Rect, sizes: [(usize, usize); 2], ncols: usize) -> Vec<[Cell
 /// This view's entry in the table of views ([`super::views`]).
 pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "dynamic", title: "Dynamic & occlusion masks", uses_analysis: true, sequence: false, show };
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
-        return;
+        return out;
     };
     let Some(d) = state.doc.dynamic() else {
         let note = state.doc.dynamic_note().map(str::to_string).unwrap_or_else(|| "The dynamic analysis is off (side panel, \"Dynamic scene\").".into());
         widgets::placeholder(ui, &note);
-        return;
+        return out;
     };
     let cols = columns(d);
     let header = format!(
@@ -94,9 +96,10 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let cells = layout(rect, scene.sizes, cols.len());
     for (c, (col, column)) in cols.iter().zip(&cells).enumerate() {
         for (v, cell) in column.iter().enumerate() {
-            tile(ui, state, &scene, *col, v, *cell, c);
+            tile(ui, state, local, &scene, *col, v, *cell, c, &mut out);
         }
     }
+    out
 }
 
 fn title(d: &DynamicState, col: Column, v: usize) -> String {
@@ -121,11 +124,12 @@ fn title(d: &DynamicState, col: Column, v: usize) -> String {
 
 const FULL_UV: Rect = Rect { min: pos2(0.0, 0.0), max: pos2(1.0, 1.0) };
 
-fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, col: Column, v: usize, cell: Cell, c: usize) {
+#[allow(clippy::too_many_arguments)]
+fn tile(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal, scene: &PairModel, col: Column, v: usize, cell: Cell, c: usize, out: &mut Vec<ViewCommand>) {
     let ctx = ui.ctx().clone();
     let painter = ui.painter_at(cell.area);
     if col == Column::Overlay {
-        super::view_pair::draw_image(&ctx, &painter, state, scene, v, cell.img);
+        super::view_pair::draw_image(&ctx, &painter, local, scene, v, cell.img);
     }
     let Some(d) = state.doc.dynamic() else { return };
     let text = ui.visuals().text_color();
@@ -136,7 +140,7 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, col: Column,
         Column::Overlay => {
             for kind in [MaskKind::Unmatched, MaskKind::Dynamic, MaskKind::Occlusion].into_iter().filter(|&k| d.has_view(k, v)) {
                 let key = (d.mask_key(kind), opacity.to_bits());
-                let tex = state.textures.get(&ctx, &format!("dyn_overlay_{v}_{kind:?}"), key, || {
+                let tex = local.textures.get(&ctx, &format!("dyn_overlay_{v}_{kind:?}"), key, || {
                     widgets::mask_overlay_image(&d.mask_values(kind, v).unwrap_or_default(), size, widgets::mask_color(kind), opacity)
                 });
                 painter.image(tex, cell.img, FULL_UV, Color32::WHITE);
@@ -144,7 +148,7 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, col: Column,
         }
         Column::Mask(kind) => {
             if d.has_view(kind, v) {
-                let tex = state.textures.get(&ctx, &format!("dyn_tile_{c}_{v}"), (d.mask_key(kind), kind), || {
+                let tex = local.textures.get(&ctx, &format!("dyn_tile_{c}_{v}"), (d.mask_key(kind), kind), || {
                     widgets::mask_tile_image(&d.mask_values(kind, v).unwrap_or_default(), size, widgets::mask_color(kind))
                 });
                 painter.image(tex, cell.img, FULL_UV, Color32::WHITE);
@@ -157,7 +161,7 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, col: Column,
             }
         },
     }
-    hover(ui, state, scene, v, cell, c);
+    hover(ui, state, scene, v, cell, c, out);
     query_marker(ui, state, cell, size, v);
 }
 
@@ -182,21 +186,21 @@ pub fn query_marker(ui: &egui::Ui, state: &AppState, cell: Cell, size: (usize, u
 
 /// The pixel of view `v` under the pointer on a tile (`id` tells the tiles apart), made the
 /// query as in the other 2D views: hovering moves it, a click pins it.
-pub fn pointed_pixel(ui: &egui::Ui, state: &mut AppState, cell: Cell, size: (usize, usize), v: usize, id: impl std::hash::Hash + std::fmt::Debug) -> Option<(usize, usize)> {
+pub fn pointed_pixel(ui: &egui::Ui, cell: Cell, size: (usize, usize), v: usize, id: impl std::hash::Hash + std::fmt::Debug, out: &mut Vec<ViewCommand>) -> Option<(usize, usize)> {
     let resp = ui.interact(cell.img, ui.scope_id().with(id), Sense::click());
     let (x, y) = widgets::pixel_at(cell.img, size, resp.hover_pos()?)?;
-    state.point_at(ui, &resp, v, x, y);
+    out.extend(ViewCommand::point_at(ui, &resp, v, x, y));
     Some((x, y))
 }
 
 /// The value under the cursor (the errors the thresholds apply to) and the query.
-fn hover(ui: &egui::Ui, state: &mut AppState, scene: &PairModel, v: usize, cell: Cell, c: usize) {
-    let Some((x, y)) = pointed_pixel(ui, state, cell, scene.sizes[v], v, ("dyn_tile", c, v)) else { return };
+fn hover(ui: &egui::Ui, state: &AppState, scene: &PairModel, v: usize, cell: Cell, c: usize, out: &mut Vec<ViewCommand>) {
+    let Some((x, y)) = pointed_pixel(ui, cell, scene.sizes[v], v, ("dyn_tile", c, v), out) else { return };
     if let Some(d) = state.doc.dynamic() {
         let i = y * scene.sizes[v].0 + x;
         let px = |m: Option<&crate::dynamic::map::ScalarMap>| m.and_then(|m| m.data.get(i)).map_or("—".to_string(), |e| format!("{} px", widgets::fmt_value(*e)));
         let set = |m: Option<&crate::dynamic::map::Mask>| m.and_then(|m| m.data.get(i)).map_or("—", |&b| if b { "yes" } else { "no" });
-        state.hover_text = Some(format!(
+        out.push(ViewCommand::Status(format!(
             "image {} ({x}, {y}): |f_cam - f| {} (dynamic: {}) · forward-backward error {} (occluded: {}) · match gap {} spacings (unmatched: {})",
             v + 1,
             px(d.dynamic_error(v)),
@@ -205,6 +209,6 @@ fn hover(ui: &egui::Ui, state: &mut AppState, scene: &PairModel, v: usize, cell:
             set(d.occlusion(v)),
             d.match_gap(v).and_then(|m| m.data.get(i)).map_or("—".to_string(), |g| widgets::fmt_value(*g)),
             set(d.unmatched(v)),
-        ));
+        )));
     }
 }

@@ -12,6 +12,7 @@ use super::widgets::{A_COLOR, B_COLOR};
 use crate::compare::model_b::model_name;
 use crate::pair::query::{HeadSel, LayerSel, QueryResult};
 use super::state::AppState;
+use super::view::{ViewCommand, ViewLocal};
 use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 
@@ -41,15 +42,15 @@ pub fn layout(rect: Rect, rows: usize, cols: usize, key_size: (usize, usize)) ->
         .collect()
 }
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(a) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
-        return;
+        return out;
     };
-    state.update_queries();
     let Some(qa) = state.query_result.clone() else {
         widgets::placeholder(ui, "Hover or click a pixel to make the attention figure of its query.");
-        return;
+        return out;
     };
     let mut rows: Vec<(String, Color32, QueryResult, u64)> = vec![(format!("A · {}", model_name(&a)), A_COLOR, qa.clone(), a.cloud.generation)];
     if let (Some(b), Some(qb)) = (state.model_b().cloned(), state.b_query().cloned()) {
@@ -58,7 +59,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let layers = rows.iter().map(|r| r.2.attention.as_ref().map_or(0, |m| m.layers.len())).max().unwrap_or(0);
     if layers == 0 {
         widgets::placeholder(ui, "This result has no cross-attention (run the network in the app to keep it).");
-        return;
+        return out;
     }
     let rect = ui.available_rect_before_wrap();
     ui.allocate_rect(rect, Sense::hover());
@@ -89,7 +90,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         painter.text(row[0].min - vec2(0.0, 2.0), egui::Align2::LEFT_BOTTOM, label, font.clone(), *color);
         // The query image: the same pixels for both models (the comparison's rule).
         let qimg = widgets::image_rect(row[0], a.sizes[qv], &View2d::default());
-        super::view_pair::draw_image(&ctx, &painter, state, &a, qv, qimg);
+        super::view_pair::draw_image(&ctx, &painter, local, &a, qv, qimg);
         widgets::marker(&painter, widgets::screen_of(qimg, a.sizes[qv], [q.query.x as f32 + 0.5, q.query.y as f32 + 0.5]), QUERY_COLOR);
         let Some(att) = &q.attention else { continue };
         for (c, &cell) in row.iter().enumerate().skip(1) {
@@ -98,18 +99,19 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
                 continue;
             }
             let img = widgets::image_rect(cell, a.sizes[kv], &View2d::default());
-            super::view_pair::draw_image(&ctx, &painter, state, &a, kv, img);
+            super::view_pair::draw_image(&ctx, &painter, local, &a, kv, img);
             let values = att.selected(sel).to_vec();
             let grid = att.key_grid;
             let key = (*generation, att.token, att.dir, sel, s.head, s.colormap, (s.attention_opacity * 255.0) as u8);
-            let tex = state.textures.get(&ctx, &format!("figure{r}_{c}"), key, || widgets::heatmap_image(&values, grid, s.colormap, s.attention_opacity));
+            let tex = local.textures.get(&ctx, &format!("figure{r}_{c}"), key, || widgets::heatmap_image(&values, grid, s.colormap, s.attention_opacity));
             painter.image(tex, img, Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)), Color32::WHITE);
             if sel == s.layer {
                 painter.rect_stroke(img, 0.0, Stroke::new(2.0, Color32::from_rgb(255, 230, 60)), egui::StrokeKind::Outside);
             }
             if ui.interact(img, ui.scope_id().with(("figure", r, c)), Sense::click()).clicked() {
-                state.settings.layer = sel;
+                out.push(ViewCommand::SetLayer(sel));
             }
         }
     }
+    out
 }

@@ -11,6 +11,7 @@ use egui::{Color32, ColorImage, Rect, Sense, Stroke, pos2, vec2};
 use crate::dynamic::pair_analysis::DynamicState;
 use crate::pair::PairModel;
 use super::state::AppState;
+use super::view::{ViewCommand, ViewLocal};
 use super::view_dynamic::{Cell, HEADER_H, NEEDS_REVERSE, empty_tile, pointed_pixel, layout, query_marker};
 use super::widgets;
 use crate::dynamic::flow::flow_to_rgb;
@@ -49,15 +50,16 @@ fn flow_of(d: &DynamicState, col: Column, v: usize) -> Option<&FlowMap> {
 /// This view's entry in the table of views ([`super::views`]).
 pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "flow", title: "Pointmap flow", uses_analysis: true, sequence: false, show };
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
-        return;
+        return out;
     };
     let Some(d) = state.doc.dynamic() else {
         let note = state.doc.dynamic_note().map(str::to_string).unwrap_or_else(|| "The dynamic analysis is off (side panel, \"Dynamic scene\").".into());
         widgets::placeholder(ui, &note);
-        return;
+        return out;
     };
     let cols = columns(d);
     let radius = [d.result.flow_radius(0), d.result.flow_radius(1)];
@@ -66,7 +68,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let painter = ui.painter_at(rect);
     let text = ui.visuals().text_color();
     let ctx = ui.ctx().clone();
-    let wheel = state.textures.get(&ctx, "flow_wheel", 0u8, wheel_image);
+    let wheel = local.textures.get(&ctx, "flow_wheel", 0u8, wheel_image);
     let wheel_rect = Rect::from_min_size(rect.min, vec2(HEADER_H - 2.0, HEADER_H - 2.0));
     painter.image(wheel, wheel_rect, Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)), Color32::WHITE);
     let mut x = wheel_rect.max.x + 6.0;
@@ -78,9 +80,10 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let cells = layout(rect, scene.sizes, cols.len());
     for (col, column) in cols.iter().zip(&cells) {
         for (v, cell) in column.iter().enumerate() {
-            tile(ui, state, &scene, *col, v, *cell, radius[v]);
+            tile(ui, state, local, &scene, *col, v, *cell, radius[v], &mut out);
         }
     }
+    out
 }
 
 /// The colour wheel itself (a disc of flows up to the saturation radius).
@@ -116,11 +119,12 @@ fn title(col: Column, v: usize) -> String {
     }
 }
 
-fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, col: Column, v: usize, cell: Cell, radius: f32) {
+#[allow(clippy::too_many_arguments)]
+fn tile(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal, scene: &PairModel, col: Column, v: usize, cell: Cell, radius: f32, out: &mut Vec<ViewCommand>) {
     let ctx = ui.ctx().clone();
     let painter = ui.painter_at(cell.area);
     if col == Column::Arrows {
-        super::view_pair::draw_image(&ctx, &painter, state, scene, v, cell.img);
+        super::view_pair::draw_image(&ctx, &painter, local, scene, v, cell.img);
     }
     let Some(d) = state.doc.dynamic() else { return };
     painter.text(cell.area.min, egui::Align2::LEFT_TOP, title(col, v), egui::FontId::proportional(11.0), ui.visuals().text_color());
@@ -147,7 +151,7 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, col: Column,
         }
         (_, Some(f)) => {
             let key = (d.result.id, col, v, radius.to_bits());
-            let tex = state.textures.get(&ctx, &format!("flow_{col:?}_{v}"), key, || {
+            let tex = local.textures.get(&ctx, &format!("flow_{col:?}_{v}"), key, || {
                 ColorImage::from_rgb([size.0, size.1], &flow_to_rgb(f, Some(radius)))
             });
             painter.image(tex, cell.img, Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)), Color32::WHITE);
@@ -156,12 +160,12 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, col: Column,
             empty_tile(&painter, cell.img, NEEDS_REVERSE);
         }
     }
-    hover(ui, state, scene, col, v, cell);
+    hover(ui, state, scene, col, v, cell, out);
     query_marker(ui, state, cell, size, v);
 }
 
-fn hover(ui: &egui::Ui, state: &mut AppState, scene: &PairModel, col: Column, v: usize, cell: Cell) {
-    let Some((x, y)) = pointed_pixel(ui, state, cell, scene.sizes[v], v, ("flow_tile", col, v)) else { return };
+fn hover(ui: &egui::Ui, state: &AppState, scene: &PairModel, col: Column, v: usize, cell: Cell, out: &mut Vec<ViewCommand>) {
+    let Some((x, y)) = pointed_pixel(ui, cell, scene.sizes[v], v, ("flow_tile", col, v), out) else { return };
     if let Some(d) = state.doc.dynamic() {
         let i = y * scene.sizes[v].0 + x;
         let fmt = |f: Option<&FlowMap>| {
@@ -172,6 +176,6 @@ fn hover(ui: &egui::Ui, state: &mut AppState, scene: &PairModel, col: Column, v:
         if let Some(g) = d.gt() {
             text += &format!(" · true {}", fmt(Some(&g.flows[v])));
         }
-        state.hover_text = Some(text);
+        out.push(ViewCommand::Status(text));
     }
 }

@@ -7,6 +7,7 @@ use egui::{Color32, Rect, Sense, pos2, vec2};
 
 use crate::app::widgets::DYNAMIC_COLOR;
 use super::state::AppState;
+use super::view::{ViewCommand, ViewLocal};
 use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 
@@ -21,10 +22,11 @@ enum Kind {
     Dynamic,
 }
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(seq) = state.doc.sequence() else {
         widgets::placeholder(ui, "No sequence: this view shows the current frame's maps.");
-        return;
+        return out;
     };
     let data = seq.data.clone();
     let f = seq.frame;
@@ -59,7 +61,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             continue;
         }
         let key = (data.cloud.generation, f, kind, cmap);
-        let tex = state.textures.get(&ctx, &format!("seq_map{i}"), key, || match kind {
+        let tex = local.textures.get(&ctx, &format!("seq_map{i}"), key, || match kind {
             Kind::Image => widgets::rgb_image(&data.scene.frames[f].rgb, size),
             Kind::Depth => widgets::map_image(&data.scene.depth[f].data, size, cmap, data.depth_range, 255),
             Kind::Confidence => widgets::map_image(&data.scene.conf[f].data, size, cmap, data.conf_range, 255),
@@ -88,7 +90,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             };
             let text = format!("frame {f} ({x}, {y}): {title} {value}");
             painter.text(area.right_top(), egui::Align2::RIGHT_TOP, &text, egui::FontId::proportional(12.0), Color32::from_rgb(255, 230, 60));
-            state.hover_text = Some(text);
+            out.push(ViewCommand::Status(text));
             if widgets::pointer_moved(ui) {
                 hovered = Some([f, x, y]);
             }
@@ -99,7 +101,8 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             widgets::marker(&painter, widgets::screen_of(img, size, [qx as f32 + 0.5, qy as f32 + 0.5]), QUERY_COLOR);
         }
     }
-    if let (Some(q), Some(seq)) = (hovered, state.doc.sequence_mut()) {
-        seq.query = Some(q);
+    if let Some(q) = hovered {
+        out.push(ViewCommand::SetSequenceQuery(Some(q)));
     }
+    out
 }

@@ -6,6 +6,7 @@ use egui::{Color32, Rect, Sense, pos2, vec2};
 
 use crate::pair::PairModel;
 use super::state::AppState;
+use super::view::{ViewCommand, ViewLocal};
 use super::widgets::View2d;
 use super::widgets::{self, QUERY_COLOR};
 use crate::render::colormap::quantile_range;
@@ -21,10 +22,11 @@ struct Tile {
 /// This view's entry in the table of views ([`super::views`]).
 pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "maps", title: "Depth & confidence", uses_analysis: false, sequence: false, show };
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
-        return;
+        return out;
     };
     let mut tiles = vec![
         Tile { name: "depth 1".into(), view: 0, range: scene.depth_range, data: None, kind: "depth" },
@@ -43,11 +45,13 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let cell = vec2(rect.width() / cols as f32, rect.height() / rows as f32);
     for (i, t) in tiles.iter().enumerate() {
         let area = Rect::from_min_size(rect.min + vec2((i % cols) as f32 * cell.x, (i / cols) as f32 * cell.y), cell).shrink(3.0);
-        tile(ui, state, &scene, t, i, area);
+        tile(ui, state, local, &scene, t, i, area, &mut out);
     }
+    out
 }
 
-fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, t: &Tile, i: usize, area: Rect) {
+#[allow(clippy::too_many_arguments)]
+fn tile(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal, scene: &PairModel, t: &Tile, i: usize, area: Rect, out: &mut Vec<ViewCommand>) {
     let title_h = 16.0;
     let legend_h = 26.0;
     let img_area = Rect::from_min_max(area.min + vec2(0.0, title_h), pos2(area.max.x, area.max.y - legend_h));
@@ -55,7 +59,7 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, t: &Tile, i:
     let ctx = ui.ctx().clone();
     let cmap = state.settings.colormap;
     let key = (scene.cloud.generation, cmap, i, t.kind);
-    let tex = state.textures.get(&ctx, &format!("map{i}"), key, || {
+    let tex = local.textures.get(&ctx, &format!("map{i}"), key, || {
         let data = t.data.clone().unwrap_or_else(|| if t.kind == "depth" { scene.depth_map(t.view) } else { scene.conf_map(t.view) });
         widgets::map_image(&data, scene.sizes[t.view], cmap, t.range, 255)
     });
@@ -77,8 +81,8 @@ fn tile(ui: &mut egui::Ui, state: &mut AppState, scene: &PairModel, t: &Tile, i:
         };
         let text = format!("{} at ({x}, {y}) = {}", t.name, widgets::fmt_value(value));
         painter.text(area.right_top(), egui::Align2::RIGHT_TOP, &text, egui::FontId::proportional(12.0), Color32::from_rgb(255, 230, 60));
-        state.hover_text = Some(text);
-        state.point_at(ui, &resp, t.view, x, y);
+        out.push(ViewCommand::Status(text));
+        out.extend(ViewCommand::point_at(ui, &resp, t.view, x, y));
     }
     if let Some(r) = &state.query_result
         && r.query.view == t.view

@@ -5,25 +5,27 @@ use egui::{Color32, Rect, Sense, Stroke, pos2, vec2};
 
 use crate::app::widgets::DYNAMIC_COLOR;
 use super::state::AppState;
+use super::view::{ViewCommand, ViewLocal};
 use super::widgets;
 
 /// This view's entry in the table of views ([`super::views`]).
 pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "masks", title: "Dynamic masks (all frames)", uses_analysis: false, sequence: true, show };
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(seq) = state.doc.sequence() else {
         widgets::placeholder(ui, "No sequence: this view shows every frame's dynamic mask.");
-        return;
+        return out;
     };
     let data = seq.data.clone();
     let current = seq.frame;
     if !data.aligned() {
         widgets::placeholder(ui, "Not aligned yet: the dynamic masks come with the global alignment.");
-        return;
+        return out;
     }
     let Some(masks) = data.scene.dynamic.as_ref() else {
         widgets::placeholder(ui, "This sequence has no dynamic masks (reconstructed as a still scene).");
-        return;
+        return out;
     };
     let n = data.num_frames();
     let rect = ui.available_rect_before_wrap();
@@ -37,7 +39,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     for (f, m) in masks.iter().enumerate() {
         let cell = Rect::from_min_size(rect.min + vec2((f % cols) as f32 * (tile.x + 4.0), (f / cols) as f32 * (tile.y + label_h + 4.0)), vec2(tile.x + 4.0, tile.y + label_h + 4.0));
         let img = widgets::image_rect(Rect::from_min_size(cell.min + vec2(2.0, 2.0), tile), (m.width, m.height), &Default::default());
-        let tex = state.textures.get(&ctx, &format!("seq_mask{f}"), (data.cloud.generation, f), || {
+        let tex = local.textures.get(&ctx, &format!("seq_mask{f}"), (data.cloud.generation, f), || {
             widgets::mask_tile_image(&m.data.iter().map(|&b| b as u8 as f32).collect::<Vec<_>>(), (m.width, m.height), DYNAMIC_COLOR)
         });
         let painter = ui.painter_at(cell);
@@ -51,7 +53,6 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             clicked = Some(f);
         }
     }
-    if let (Some(f), Some(seq)) = (clicked, state.doc.sequence_mut()) {
-        seq.set_frame(f);
-    }
+    out.extend(clicked.map(ViewCommand::SetFrame));
+    out
 }

@@ -9,6 +9,7 @@ use egui::{Color32, Rect, Sense, Stroke, vec2};
 
 use crate::scene::sequence_data::{PairSource, PairStatus};
 use super::state::AppState;
+use super::view::{ViewCommand, ViewLocal};
 use super::widgets;
 
 /// This view's entry in the table of views ([`super::views`]).
@@ -45,10 +46,11 @@ fn layout(rect: Rect, n: usize) -> (egui::Pos2, f32) {
     (rect.min + vec2(label, label + top), cell)
 }
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, _local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(seq) = state.doc.sequence() else {
         widgets::placeholder(ui, "No sequence: the pair picker shows a sequence's pairs.");
-        return;
+        return out;
     };
     let data = seq.data.clone();
     let (selected, current) = (seq.selected, seq.frame);
@@ -60,7 +62,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     let pending: &[(usize, usize)] = data.pending.as_ref().map_or(&[], |p| &p.pairs);
     if data.pairs.is_empty() && pending.is_empty() {
         painter.text(rect.center(), egui::Align2::CENTER_CENTER, "No pairs kept: run the sequence in the app, or `reconstruct --keep-pairs`.", egui::FontId::proportional(12.0), Color32::from_gray(150));
-        return;
+        return out;
     }
     let head = match selected.map(|k| &data.pairs[k]) {
         Some(p) => {
@@ -110,13 +112,14 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         let (i, j) = (((pos.y - origin.y) / cell) as usize, ((pos.x - origin.x) / cell) as usize);
         match data.pair_status(i, j) {
             Some(PairStatus::Done(k)) => {
-                state.hover_text = Some(format!("pair ({i}, {j}): {} · {}", data.scene.frames[i].name, data.scene.frames[j].name));
+                out.push(ViewCommand::Status(format!("pair ({i}, {j}): {} · {}", data.scene.frames[i].name, data.scene.frames[j].name)));
                 if resp.clicked() {
-                    state.select_pair(k);
+                    out.push(ViewCommand::SelectPair(k));
                 }
             }
-            Some(s) => state.hover_text = Some(format!("pair ({i}, {j}): {}", pending_text(s))),
+            Some(s) => out.push(ViewCommand::Status(format!("pair ({i}, {j}): {}", pending_text(s)))),
             None => {}
         }
     }
+    out
 }

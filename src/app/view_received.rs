@@ -6,6 +6,8 @@
 use egui::{Color32, Rect, Sense, pos2};
 
 use super::state::AppState;
+use super::state::attention::Derived;
+use super::view::{Derive, ViewCommand, ViewLocal};
 use super::widgets::{self, View2d};
 use crate::compare::received::mean_map;
 use crate::pair::query::{HeadSel, LayerSel};
@@ -28,12 +30,17 @@ pub fn layout(rect: Rect, sizes: [(usize, usize); 2]) -> ([Rect; 2], [Rect; 2]) 
     (halves, imgs)
 }
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
     let Some(scene) = state.doc.scene().cloned() else {
         widgets::placeholder(ui, "No reconstruction yet.");
-        return;
+        return out;
     };
-    let Some(maps) = state.received_maps().ready_or_placeholder(ui, "received attention") else { return };
+    let status = state.received_status();
+    if matches!(status, Derived::Computing) {
+        out.push(ViewCommand::Derive(Derive::Received));
+    }
+    let Some(maps) = status.ready_or_placeholder(ui, "received attention") else { return out };
     let s = state.settings.clone();
     let layer = match s.layer {
         LayerSel::Layer(l) => Some(l),
@@ -53,7 +60,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
     // `maps[0]` lies over image 2 (its keys), `maps[1]` over image 1.
     for (v, (area, img)) in areas.into_iter().zip(imgs).enumerate() {
         let painter = ui.painter_at(area);
-        super::view_pair::draw_image(&ctx, &painter, state, &scene, v, img);
+        super::view_pair::draw_image(&ctx, &painter, local, &scene, v, img);
         let from = 2 - v;
         let title = format!("image {} · received from image {from}", v + 1);
         painter.text(area.min, egui::Align2::LEFT_TOP, title, egui::FontId::proportional(11.0), text);
@@ -70,7 +77,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         };
         let max = map.iter().copied().fold(0f32, f32::max);
         let key = (scene.id, v, s.layer, s.head, s.colormap, (s.attention_opacity * 255.0) as u8);
-        let tex = state.textures.get(&ctx, &format!("received{v}"), key, || widgets::heatmap_image(&map, scene.grid(v), s.colormap, s.attention_opacity));
+        let tex = local.textures.get(&ctx, &format!("received{v}"), key, || widgets::heatmap_image(&map, scene.grid(v), s.colormap, s.attention_opacity));
         painter.image(tex, img, FULL_UV, Color32::WHITE);
         widgets::legend_overlay(&painter, area, s.colormap, (0.0, max), &format!("received (uniform {})", widgets::fmt_value(1.0 / map.len().max(1) as f32)));
         let resp = ui.interact(img, ui.scope_id().with(("received", v)), Sense::hover());
@@ -79,7 +86,8 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
         {
             let t = scene.token_of(v, x, y);
             let value = map.get(t).copied().unwrap_or(0.0);
-            state.hover_text = Some(format!("image {} token {t}: receives {} of image {from}'s attention (uniform {})", v + 1, widgets::fmt_value(value), widgets::fmt_value(1.0 / map.len().max(1) as f32)));
+            out.push(ViewCommand::Status(format!("image {} token {t}: receives {} of image {from}'s attention (uniform {})", v + 1, widgets::fmt_value(value), widgets::fmt_value(1.0 / map.len().max(1) as f32))));
         }
     }
+    out
 }

@@ -7,6 +7,7 @@
 use egui::{Color32, Rect, Sense, Stroke, pos2, vec2};
 
 use super::state::AppState;
+use super::view::{ViewCommand, ViewLocal};
 use super::widgets;
 
 /// This view's entry in the table of views ([`super::views`]).
@@ -15,38 +16,50 @@ pub const VIEW: super::view::ViewKind = super::view::ViewKind { name: "timeline"
 /// The smallest thumbnail width; below it the strip scrolls.
 const MIN_THUMB: f32 = 40.0;
 
-pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
-    let Some(seq) = state.doc.sequence_mut() else {
+/// The frame the strip last scrolled to (it scrolls when the frame changes only).
+#[derive(Default)]
+struct StripFrame(Option<usize>);
+
+pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
+    let Some(seq) = state.doc.sequence() else {
         widgets::placeholder(ui, "No sequence: the timeline shows the frames of a sequence.");
-        return;
+        return out;
     };
     let n = seq.data.num_frames();
     ui.horizontal_wrapped(|ui| {
         ui.spacing_mut().slider_width = 90.0;
         if ui.button(if seq.playing { "Pause" } else { "Play" }).on_hover_text("play or pause (space)").clicked() {
-            seq.playing = !seq.playing;
-            if seq.playing && !seq.looping && seq.frame + 1 == n {
-                seq.frame = 0;
+            out.push(ViewCommand::SetPlaying(!seq.playing));
+            if !seq.playing && !seq.looping && seq.frame + 1 == n {
+                out.push(ViewCommand::SetFrame(0));
             }
         }
         if ui.button("<").on_hover_text("previous frame (left arrow key)").clicked() {
-            seq.step(-1);
+            out.push(ViewCommand::Step(-1));
         }
         if ui.button(">").on_hover_text("next frame (right arrow key)").clicked() {
-            seq.step(1);
+            out.push(ViewCommand::Step(1));
         }
         // Frames count from 0, as `--frame` and the file names do.
         let mut frame = seq.frame;
         if ui.add(egui::Slider::new(&mut frame, 0..=n.saturating_sub(1)).suffix(format!(" / {}", n.saturating_sub(1)))).on_hover_text("frame (from 0)").changed() {
-            seq.set_frame(frame);
+            out.push(ViewCommand::SetFrame(frame));
         }
-        ui.add(egui::Slider::new(&mut seq.fps, 0.5..=30.0).logarithmic(true).max_decimals(1).suffix(" fps")).on_hover_text("playback speed, frames per second");
-        ui.checkbox(&mut seq.looping, "loop");
+        let mut fps = seq.fps;
+        if ui.add(egui::Slider::new(&mut fps, 0.5..=30.0).logarithmic(true).max_decimals(1).suffix(" fps")).on_hover_text("playback speed, frames per second").changed() {
+            out.push(ViewCommand::SetFps(fps));
+        }
+        let mut looping = seq.looping;
+        if ui.checkbox(&mut looping, "loop").changed() {
+            out.push(ViewCommand::SetLooping(looping));
+        }
     });
     let data = seq.data.clone();
     let current = seq.frame;
-    let scroll = seq.strip_frame != Some(current);
-    seq.strip_frame = Some(current);
+    let strip = local.memo::<StripFrame>();
+    let scroll = strip.0 != Some(current);
+    strip.0 = Some(current);
     // The panel's width, not what a wide row of controls may have grown it to.
     let area = Rect::from_min_max(ui.available_rect_before_wrap().min, pos2(ui.max_rect().max.x, ui.available_rect_before_wrap().max.y));
     let label_h = 14.0;
@@ -63,7 +76,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
                 // Each frame fitted into the cell (frames may differ in size).
                 let cell = Rect::from_min_size(rect.min + vec2(2.0, 2.0), thumb);
                 let img = widgets::image_rect(cell, data.size(f), &Default::default());
-                let tex = state.textures.get(&ctx, &format!("seq_frame{f}"), (data.cloud.generation, f), || widgets::rgb_image(&data.scene.frames[f].rgb, data.size(f)));
+                let tex = local.textures.get(&ctx, &format!("seq_frame{f}"), (data.cloud.generation, f), || widgets::rgb_image(&data.scene.frames[f].rgb, data.size(f)));
                 let painter = ui.painter_at(rect);
                 painter.image(tex, img, Rect::from_min_max(pos2(0.0, 0.0), pos2(1.0, 1.0)), Color32::WHITE);
                 let band = Rect::from_min_size(pos2(img.min.x, img.max.y + 1.0), vec2(img.width(), 3.0));
@@ -85,7 +98,6 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState) {
             }
         });
     });
-    if let (Some(f), Some(seq)) = (clicked, state.doc.sequence_mut()) {
-        seq.set_frame(f);
-    }
+    out.extend(clicked.map(ViewCommand::SetFrame));
+    out
 }

@@ -110,13 +110,24 @@ impl Loader for FakeLoader {
         if spec.contains("bad") {
             return Err(Error::file(spec, "not a checkpoint (test)"));
         }
-        Ok(Box::new(FakeNet { script: self.0.clone(), backend }))
+        Ok(Box::new(FakeNet { script: self.0.clone(), spec: spec.to_string(), backend }))
     }
 }
 
 pub struct FakeNet {
     script: Script,
+    spec: String,
     backend: BackendChoice,
+}
+
+std::thread_local! {
+    /// The spec of the fake network whose pool the current thread runs a job for.
+    static ON_POOL: std::cell::RefCell<Option<String>> = const { std::cell::RefCell::new(None) };
+}
+
+/// The spec of the fake network whose pool runs the current job (None: no fake network's).
+pub fn on_pool() -> Option<String> {
+    ON_POOL.with(|p| p.borrow().clone())
 }
 
 impl Network for FakeNet {
@@ -133,6 +144,20 @@ impl Network for FakeNet {
 
     fn patch_size(&self) -> usize {
         16
+    }
+
+    /// A "pool" that runs each job on the caller's thread, marked with the network's spec.
+    fn pool(self: Arc<Self>) -> Option<d2viz::app::controller::SharedPool> {
+        Some(Arc::new(move |f: &mut (dyn FnMut() + Send)| {
+            let before = ON_POOL.with(|p| p.replace(Some(self.spec.clone())));
+            f();
+            ON_POOL.with(|p| *p.borrow_mut() = before);
+        }))
+    }
+
+    /// Model B's run on A's preprocessed views, recorded as a run on `view1`, `view2`.
+    fn run_inputs(&self, _view1: ViewInput, _view2: ViewInput, opts: &RunOptions) -> Result<Prediction> {
+        self.run_pair(Path::new("view1"), Path::new("view2"), opts)
     }
 
     fn run_pair(&self, img1: &Path, img2: &Path, opts: &RunOptions) -> Result<Prediction> {

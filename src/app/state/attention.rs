@@ -105,8 +105,7 @@ fn grid(scene: &PairModel, v: usize) -> Grid {
     Grid { rows, cols, patch: scene.patch }
 }
 
-fn status<K: Clone + PartialEq + Send + 'static, T: Send + Sync + 'static>(memo: &mut Memo<K, Value<T>>, key: &K) -> Derived<T> {
-    memo.poll();
+fn status<K: Clone + PartialEq + Send + 'static, T: Send + Sync + 'static>(memo: &Memo<K, Value<T>>, key: &K) -> Derived<T> {
     match (memo.key() == Some(key), memo.value()) {
         (true, Some(v)) => match &**v {
             Ok(r) => Derived::Ready(r.clone()),
@@ -121,12 +120,29 @@ fn no_attention(scene: &PairModel) -> Option<String> {
 }
 
 impl AppState {
+    /// The pair on show when it has cross-attention, or why the attention views have nothing.
+    fn attention_scene(&self) -> std::result::Result<Arc<PairModel>, String> {
+        let scene = self.doc.scene().cloned().ok_or("no reconstruction yet")?;
+        match no_attention(&scene) {
+            Some(why) => Err(why),
+            None => Ok(scene),
+        }
+    }
+
+    /// The received attention of the pair on show as it is now ([`Self::received_maps`] asks for it).
+    pub fn received_status(&self) -> Derived<Received> {
+        match self.attention_scene() {
+            Ok(scene) => status(&self.attn_maps.received, &scene.id),
+            Err(why) => Derived::Unavailable(why),
+        }
+    }
+
     /// The received attention of the pair on show, asked for when missing.
     pub fn received_maps(&mut self) -> Derived<Received> {
-        let Some(scene) = self.doc.scene().cloned() else { return Derived::Unavailable("no reconstruction yet".into()) };
-        if let Some(why) = no_attention(&scene) {
-            return Derived::Unavailable(why);
-        }
+        let scene = match self.attention_scene() {
+            Ok(scene) => scene,
+            Err(why) => return Derived::Unavailable(why),
+        };
         let key = scene.id;
         self.attn_maps.received.request(&self.lane, key, move |cancel| {
             let Some(att) = scene.pred.attention.as_ref() else { return Some(Err("no cross-attention".into())) };
@@ -141,26 +157,40 @@ impl AppState {
                 r => Some(r.map(Arc::new).map_err(|e| e.to_string())),
             }
         });
-        status(&mut self.attn_maps.received, &key)
+        self.attn_maps.received.poll();
+        self.received_status()
+    }
+
+    /// What the attention flow of the pair on show is computed for now.
+    fn flow_key(&self, scene: &PairModel) -> FlowKey {
+        let gt = self.compare_gt().map(|(id, _)| id);
+        FlowKey { scene: scene.id, gt, queries: self.settings.compare.stats_queries, options: self.settings.attn_flow.options() }
+    }
+
+    /// The attention flow as it is now ([`Self::attention_flow`] asks for it).
+    pub fn attention_flow_status(&self) -> Derived<AttnFlow> {
+        match self.attention_scene() {
+            Ok(scene) => status(&self.attn_maps.flow, &self.flow_key(&scene)),
+            Err(why) => Derived::Unavailable(why),
+        }
     }
 
     /// ZeroCo's attention flow of view 1 → view 2 of the pair on show, scored against the
     /// ground-truth flow when the pair has it; asked for when missing.
     pub fn attention_flow(&mut self) -> Derived<AttnFlow> {
-        let Some(scene) = self.doc.scene().cloned() else { return Derived::Unavailable("no reconstruction yet".into()) };
-        if let Some(why) = no_attention(&scene) {
-            return Derived::Unavailable(why);
-        }
-        let gt = self.compare_gt().map(|(id, g)| (id, g.flows[0].clone(), g.occlusion[0].clone()));
-        let queries = self.settings.compare.stats_queries;
-        let options = self.settings.attn_flow.options();
-        let key = FlowKey { scene: scene.id, gt: gt.as_ref().map(|g| g.0), queries, options };
+        let scene = match self.attention_scene() {
+            Ok(scene) => scene,
+            Err(why) => return Derived::Unavailable(why),
+        };
+        let gt = self.compare_gt().map(|(_, g)| (g.flows[0].clone(), g.occlusion[0].clone()));
+        let key = self.flow_key(&scene);
+        let (queries, options) = (key.queries, key.options);
         self.attn_maps.flow.request(&self.lane, key, move |cancel| {
             let Some(att) = scene.pred.attention.as_ref() else { return Some(Err("no cross-attention".into())) };
             let flag = cancel.flag();
             let r = attention_flow(att, Direction::OneToTwo, grid(&scene, 0), grid(&scene, 1), &options, Some(&flag)).map(|flow| {
                 // A truth that scores nothing (no sample inside image 2) still shows the flow.
-                let scored = gt.as_ref().map(|(_, f, occ)| {
+                let scored = gt.as_ref().map(|(f, occ)| {
                     let samples = query_samples(scene.sizes[0], scene.sizes[1], scene.patch, f, Some(occ), |_| true, queries).map_err(|e| e.to_string())?;
                     let truth: Vec<(usize, [f32; 2])> = samples.iter().map(|s| (s.token, [s.target[0] - s.pixel[0] as f32, s.target[1] - s.pixel[1] as f32])).collect();
                     Ok((flow_scores(&flow, &truth).map_err(|e| e.to_string())?, samples))
@@ -172,7 +202,8 @@ impl AppState {
                 r => Some(r.map(Arc::new).map_err(|e| e.to_string())),
             }
         });
-        status(&mut self.attn_maps.flow, &key)
+        self.attn_maps.flow.poll();
+        self.attention_flow_status()
     }
 
     /// Block until the received maps and/or the attention flow have arrived (snapshots, tests).

@@ -7,11 +7,11 @@
 //!   scene in A's document ([`crate::app::document::PairDoc::model_b`]), so whatever shows A's
 //!   result — the app, "export views", snapshots — has B with it, and a new result drops the old B.
 //! * [`CompareState`] (in [`AppState::compare`]) is what changes: B's side of the state — its
-//!   document (scene and dynamic analysis), query result, correspondences, textures — swapped
+//!   document (scene and dynamic analysis), query result, correspondences, attention maps — swapped
 //!   into the [`AppState`] by [`AppState::with_b`] to draw any view for B with that view's own
 //!   code, while the query, the 3D camera, the 2D zoom and the settings stay shared; B's analysis,
-//!   the metrics table and the attention diagnostics on the derived lane; the difference
-//!   maps, memoised by what they show.
+//!   the metrics table and the attention diagnostics on the derived lane; B's clouds for the
+//!   3D view (its mask colours, the overlay), memoised by what they show.
 //! * An intervention ([`Intervention`]) stands in for the checkpoint's B: A's own checkpoint run
 //!   again with key tokens out of the cross-attention — the dynamic mask's or a box's
 //!   ([`MaskSource`]) — shown by the same views as any model B.
@@ -26,7 +26,7 @@ use super::MatchMemo;
 use crate::app::messages::Messages;
 use crate::app::lane::Memo;
 use crate::app::widgets::{A_COLOR, B_COLOR};
-use super::{AppState, Segments3dKey, Textures, VisibleKey};
+use super::AppState;
 use crate::compare::attn_stats::AttnStats;
 use crate::compare::diff;
 use crate::compare::model_b::{DiffMaps, MetricsTable, ModelB, XorMasks, match_distance, metrics_table, model_name, stats_of};
@@ -37,7 +37,6 @@ use super::analysis::PairAnalysis;
 use crate::dynamic::pair_analysis::{DynamicResult, DynamicState, GroundTruthView};
 use crate::pair::query::{QueryResult, num_layers};
 use crate::prediction::Direction;
-use crate::render::lines::GpuSegment;
 use crate::render::points::GpuPoint;
 use crate::render::scene3d::Versioned;
 
@@ -128,9 +127,6 @@ struct Side {
     doc: Document,
     query_result: Option<QueryResult>,
     matches: MatchMemo,
-    textures: Textures,
-    segments_3d: Option<(Segments3dKey, Arc<Versioned<Vec<GpuSegment>>>)>,
-    visible_count: Option<(VisibleKey, usize)>,
     attn_maps: super::attention::AttnMaps,
 }
 
@@ -140,9 +136,6 @@ impl Default for Side {
             doc: Document::Empty,
             query_result: None,
             matches: super::match_memo(),
-            textures: Textures::default(),
-            segments_3d: None,
-            visible_count: None,
             attn_maps: Default::default(),
         }
     }
@@ -158,9 +151,6 @@ pub struct CompareState {
     pub(crate) metrics: Memo<MetricsKey, std::result::Result<MetricsTable, String>>,
     /// A's and B's attention diagnostics.
     pub(crate) stats: [Memo<StatsKey, std::result::Result<Arc<AttnStats>, String>>; 2],
-    diffs: Option<((DocId, DocId), Arc<DiffMaps>)>,
-    /// Dynamic A xor B per view, for the masks of (A, B) at their generations.
-    xor: Option<((u64, u64), XorMasks)>,
     /// B's aligned cloud with its derived dynamic mask, for the mask colour mode.
     mask_cloud: Option<(u64, Cloud)>,
     /// A and B in one cloud, each in its colour (the 3D overlay).
@@ -181,8 +171,6 @@ impl Default for CompareState {
             analysis: PairAnalysis::new("analysis B", "model B: "),
             metrics: Memo::new("metrics"),
             stats: [Memo::new("attention stats A"), Memo::new("attention stats B")],
-            diffs: None,
-            xor: None,
             mask_cloud: None,
             overlay: None,
             intervention: None,
@@ -197,9 +185,6 @@ fn swap_side(state: &mut AppState) {
     std::mem::swap(&mut state.doc, &mut side.doc);
     std::mem::swap(&mut state.query_result, &mut side.query_result);
     std::mem::swap(&mut state.matches, &mut side.matches);
-    std::mem::swap(&mut state.textures, &mut side.textures);
-    std::mem::swap(&mut state.segments_3d, &mut side.segments_3d);
-    std::mem::swap(&mut state.visible_count, &mut side.visible_count);
     std::mem::swap(&mut state.attn_maps, &mut side.attn_maps);
     state.compare.swapped = !state.compare.swapped;
 }
@@ -295,7 +280,7 @@ impl AppState {
     }
 
     /// Run `f` on the state with B's side swapped in: `doc` is B's (raw, in B's own frame), and so
-    /// are the query result, correspondences and textures; the query, cameras and settings are
+    /// are the query result, correspondences and attention maps; the query, cameras and settings are
     /// the shared ones. `None` without a B. `f` must not reach for `compare`.
     pub fn with_b<R>(&mut self, f: impl FnOnce(&mut AppState) -> R) -> Option<R> {
         self.model_b()?;
@@ -354,42 +339,30 @@ impl AppState {
         self.compare.analysis.busy() || self.compare.metrics.busy() || self.compare.stats.iter().any(Memo::busy)
     }
 
-    /// The difference maps A − B (memoised; a few ms per new pair of results).
-    pub fn diff_maps(&mut self) -> Option<Arc<DiffMaps>> {
-        let b = self.model_b()?.clone();
-        let a = self.doc.scene()?.clone();
-        let key = (a.id, b.scene.id);
-        if let Some((k, d)) = &self.compare.diffs
-            && *k == key
-        {
-            return Some(d.clone());
-        }
-        let d = Arc::new(DiffMaps::new(&a, &b.scene));
-        self.compare.diffs = Some((key, d.clone()));
-        Some(d)
+    /// What the difference maps are computed from: A's and B's results.
+    pub fn diff_key(&self) -> Option<(DocId, DocId)> {
+        Some((self.doc.scene()?.id, self.model_b()?.scene.id))
     }
 
-    /// Dynamic masks A xor B per view (`None` for a view where either model has no mask).
-    pub fn dynamic_xor(&mut self) -> Option<XorMasks> {
-        self.sync_dynamic();
-        let (tau, t) = (self.settings.tau, self.settings.occlusion_t);
-        if let Some(d) = self.compare.side.doc.dynamic_mut() {
-            d.set_thresholds(tau, t);
-        }
+    /// The difference maps A − B (a few ms: the compare view keeps them by [`Self::diff_key`]).
+    pub fn diff_maps(&self) -> Option<DiffMaps> {
+        Some(DiffMaps::new(self.doc.scene()?, &self.model_b()?.scene))
+    }
+
+    /// What the masks A xor B are computed from: the generations of A's and B's masks.
+    pub fn xor_key(&self) -> Option<(u64, u64)> {
+        Some((self.doc.dynamic()?.generation, self.b_dynamic()?.generation))
+    }
+
+    /// Dynamic masks A xor B per view (`None` for a view where either model has no mask), at
+    /// the thresholds [`AppState::prepare`] set.
+    pub fn dynamic_xor(&self) -> Option<XorMasks> {
         let (a, b) = (self.doc.dynamic()?, self.b_dynamic()?);
-        let key = (a.generation, b.generation);
-        if let Some((k, x)) = &self.compare.xor
-            && *k == key
-        {
-            return Some(x.clone());
-        }
         let x: [Option<Mask>; 2] = std::array::from_fn(|v| match (a.dynamic(v), b.dynamic(v)) {
             (Some(ma), Some(mb)) => diff::xor(ma, mb).ok(),
             _ => None,
         });
-        let x = Arc::new(x);
-        self.compare.xor = Some((key, x.clone()));
-        Some(x)
+        Some(Arc::new(x))
     }
 
     /// B's cloud in A's frame as the 3D view draws it: with B's derived dynamic mask in the mask
@@ -442,14 +415,10 @@ impl AppState {
     /// ground truth's depths); only with a model B.
     pub fn refresh_metrics(&mut self) {
         self.compare.metrics.poll();
-        if self.model_b().is_none() {
+        if !self.metrics_wanted() {
             return;
         }
         let key: MetricsKey = [mask_key(self.doc.dynamic()), mask_key(self.b_dynamic())];
-        let m = &self.compare.metrics;
-        if m.key() == Some(&key) || m.pending_key() == Some(&key) {
-            return;
-        }
         let Some((_, gt)) = self.compare_gt() else { return };
         let source = gt.source.clone();
         let rows: Vec<Option<(Arc<DynamicResult>, Masks)>> = [self.doc.dynamic(), self.b_dynamic()].into_iter().map(|d| d.map(|d| (d.result.clone(), d.masks.clone()))).collect();
@@ -457,38 +426,63 @@ impl AppState {
         self.compare.metrics.request(&self.lane, key, move |_| Some(metrics_table(&source, &truth, &rows)));
     }
 
+    /// Whether the metrics table for the masks on show is neither there nor on its way (and
+    /// could be: a model B and a ground truth are there).
+    pub fn metrics_wanted(&self) -> bool {
+        if self.model_b().is_none() || self.compare_gt().is_none() {
+            return false;
+        }
+        let key: MetricsKey = [mask_key(self.doc.dynamic()), mask_key(self.b_dynamic())];
+        let m = &self.compare.metrics;
+        m.key() != Some(&key) && m.pending_key() != Some(&key)
+    }
+
     /// The metrics table (possibly for older masks while a newer one computes).
     pub fn metrics_table(&self) -> Option<&std::result::Result<MetricsTable, String>> {
         self.compare.metrics.value().map(|v| &**v)
     }
 
-    /// Attention diagnostics of A (`model` 0) or B (1) for queries in the view `dir` starts from,
-    /// asked for when missing; the ground-truth flow comes with the pair's analysis.
-    pub fn attention_stats(&mut self, model: usize, dir: Direction) -> StatsStatus {
+    /// What model `model`'s (0: A, 1: B) attention diagnostics for queries in `dir` are computed
+    /// for, with its scene and the ground truth's flow and occlusion of the query view; or why
+    /// there are none.
+    fn stats_job(&self, model: usize, dir: Direction) -> std::result::Result<(StatsKey, Arc<crate::pair::PairModel>, &GroundTruthView), String> {
         let scene = match model {
             0 => self.doc.scene().cloned(),
             _ => self.model_b().map(|b| b.scene.clone()),
         };
-        let Some(scene) = scene else { return StatsStatus::Unavailable("no model B".into()) };
+        let scene = scene.ok_or("no model B")?;
         if num_layers(&scene.pred) == 0 {
-            return StatsStatus::Unavailable("this result has no cross-attention".into());
+            return Err("this result has no cross-attention".into());
         }
-        let Some((gt_id, gt)) = self.compare_gt() else {
-            return StatsStatus::Unavailable("needs the pair's ground-truth flow: a synthetic pair (assets/synthetic), or `d2viz attn-stats --flow21`".into());
-        };
-        let qv = if dir == Direction::OneToTwo { 0 } else { 1 };
+        let (gt_id, gt) = self.compare_gt().ok_or("needs the pair's ground-truth flow: a synthetic pair (assets/synthetic), or `d2viz attn-stats --flow21`")?;
         let c = &self.settings.compare;
         let radius = if c.stats_radius > 0.0 { c.stats_radius } else { scene.patch as f32 };
-        let key = StatsKey { scene: scene.id, dir, queries: c.stats_queries, radius, gt: gt_id };
+        Ok((StatsKey { scene: scene.id, dir, queries: c.stats_queries, radius, gt: gt_id }, scene, gt))
+    }
+
+    /// Ask for the attention diagnostics of A (`model` 0) or B (1) for queries in the view `dir`
+    /// starts from, unless they are there or on their way; the ground-truth flow comes with the
+    /// pair's analysis.
+    pub fn request_attention_stats(&mut self, model: usize, dir: Direction) {
+        let Ok((key, scene, gt)) = self.stats_job(model, dir) else { return };
         let memo = &self.compare.stats[model.min(1)];
-        if memo.key() != Some(&key) && memo.pending_key() != Some(&key) {
-            let (flow, occ) = (gt.flows[qv].clone(), gt.occlusion[qv].clone());
-            self.compare.stats[model.min(1)].request(&self.lane, key, move |cancel| {
-                Some(stats_of(&scene, dir, &flow, &occ, key.queries, radius, Some(&cancel.flag())).map(Arc::new).map_err(|e| e.to_string()))
-            });
+        if memo.key() == Some(&key) || memo.pending_key() == Some(&key) {
+            return;
         }
-        let memo = &mut self.compare.stats[model.min(1)];
-        memo.poll();
+        let qv = if dir == Direction::OneToTwo { 0 } else { 1 };
+        let (flow, occ) = (gt.flows[qv].clone(), gt.occlusion[qv].clone());
+        self.compare.stats[model.min(1)].request(&self.lane, key, move |cancel| {
+            Some(stats_of(&scene, dir, &flow, &occ, key.queries, key.radius, Some(&cancel.flag())).map(Arc::new).map_err(|e| e.to_string()))
+        });
+    }
+
+    /// The attention diagnostics as they are now ([`Self::request_attention_stats`] asks for them).
+    pub fn attention_stats(&self, model: usize, dir: Direction) -> StatsStatus {
+        let key = match self.stats_job(model, dir) {
+            Ok((key, _, _)) => key,
+            Err(why) => return StatsStatus::Unavailable(why),
+        };
+        let memo = &self.compare.stats[model.min(1)];
         match (memo.key() == Some(&key), memo.value()) {
             (true, Some(v)) => match &**v {
                 Ok(s) => StatsStatus::Ready(s.clone()),
@@ -503,7 +497,7 @@ impl AppState {
 pub fn summary_json(state: &mut AppState) -> Option<serde_json::Value> {
     let b = state.model_b()?.clone();
     let a = state.doc.scene()?.clone();
-    state.update_queries();
+    state.prepare();
     let d = state.diff_maps()?;
     let xor = state.dynamic_xor();
     let fit = match &b.fit {

@@ -1,15 +1,15 @@
 //! What the views share: the document (the pair on show, with its dynamic analysis and its
 //! masks at the current τ and t), the settings (persisted), the query, the cameras, and what is
-//! derived from the selected pair — correspondences and analysis through the background
-//! [`crate::app::lane::DerivedLane`], textures and 3D segments memoised by what they show. The views read and change
-//! it; nothing here runs the network.
+//! derived from the selected pair — correspondences, analysis, attention maps and statistics
+//! through the background [`crate::app::lane::DerivedLane`]. The views read it (`&AppState`) and
+//! send commands ([`crate::app::view::ViewCommand`]) that change it; what only one view reads
+//! (its textures, its 3D segments) is that view's own ([`crate::app::view::ViewLocal`]), not
+//! here. Nothing here runs the network.
 
 pub mod analysis;
 pub mod attention;
 pub mod compare;
 
-use std::collections::HashMap;
-use std::hash::{Hash, Hasher};
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
@@ -27,7 +27,6 @@ use crate::pair::{DocId, DEFAULT_CONF_THRESHOLD, Frustum, PairModel};
 use crate::scene::sequence_data::SequenceData;
 use crate::render::camera::OrbitCamera;
 use crate::render::colormap::Colormap;
-use crate::render::lines::GpuSegment;
 use crate::render::points::{ColorMode, GpuPoint, PointStyle};
 use crate::render::scene3d::Versioned;
 
@@ -123,37 +122,6 @@ impl Default for Settings {
     }
 }
 
-/// egui textures made from the scene, remade only when what they show changes.
-#[derive(Default)]
-pub struct Textures {
-    map: HashMap<String, (u64, egui::TextureHandle)>,
-}
-
-impl Textures {
-    /// The texture `name`, remade by `make` when `key` changed.
-    pub fn get(&mut self, ctx: &egui::Context, name: &str, key: impl Hash, make: impl FnOnce() -> egui::ColorImage) -> egui::TextureId {
-        let mut h = std::collections::hash_map::DefaultHasher::new();
-        key.hash(&mut h);
-        let k = h.finish();
-        if let Some((old, tex)) = self.map.get(name)
-            && *old == k
-        {
-            return tex.id();
-        }
-        let tex = ctx.load_texture(name, make(), egui::TextureOptions::NEAREST);
-        let id = tex.id();
-        self.map.insert(name.to_string(), (k, tex));
-        id
-    }
-
-    pub fn clear(&mut self) {
-        self.map.clear();
-    }
-}
-
-/// (cloud generation, confidence threshold bits, views shown).
-pub type VisibleKey = (u64, u32, [bool; 2]);
-
 pub struct AppState {
     /// What is open: the pair the views show.
     pub doc: Document,
@@ -168,19 +136,14 @@ pub struct AppState {
     pub matches: MatchMemo,
     /// The dynamic analysis's geometry (the session asks for it, with the reverse run when wanted).
     pub analysis: PairAnalysis,
-    pub textures: Textures,
     /// Value under the cursor in a 2D view, for the status line.
     pub hover_text: Option<String>,
-    /// The 3D view's segments and what they were built from.
-    pub segments_3d: Option<(Segments3dKey, Arc<Versioned<Vec<GpuSegment>>>)>,
-    /// The 3D view's count of points shown and what it was counted from.
-    pub visible_count: Option<(VisibleKey, usize)>,
+    /// The cloud the 3D view draws now ([`AppState::cloud_3d`]), kept in step by [`AppState::prepare`].
+    pub shown_cloud: Option<Arc<Versioned<Vec<GpuPoint>>>>,
     /// Model B beside the pair's result (compare mode).
     pub compare: compare::CompareState,
     /// A sequence's selected pair made ready for the pair views: ((sequence, pair index), scene or why not).
     pub pair_scenes: Memo<(DocId, usize), PairScene>,
-    /// The 4D scene view's trajectory and frusta and what they were built for.
-    pub seq_segments: Segments,
     /// Received attention and attention flow of the pair on show ([`attention`]).
     pub attn_maps: attention::AttnMaps,
 }
@@ -200,20 +163,14 @@ impl Default for AppState {
             lane: DerivedLane::default(),
             matches: match_memo(),
             analysis: PairAnalysis::new("analysis", ""),
-            textures: Textures::default(),
             hover_text: None,
-            segments_3d: None,
-            visible_count: None,
+            shown_cloud: None,
             compare: Default::default(),
             pair_scenes: Memo::new("pair scene"),
-            seq_segments: None,
             attn_maps: Default::default(),
         }
     }
 }
-
-/// (scene, match set, source, frusta shown, frusta count, analysis).
-pub type Segments3dKey = (u64, Option<usize>, MatchSource, bool, usize, u64);
 
 impl AppState {
     pub fn with_scene(scene: PairModel, settings: Settings) -> Self {
@@ -267,10 +224,9 @@ impl AppState {
     /// What was derived from the previous pair goes.
     fn after_pair(&mut self) {
         self.query_result = None;
-        self.segments_3d = None;
+        self.shown_cloud = None;
         self.matches.clear();
         self.analysis.clear();
-        self.textures.clear();
         self.reset_compare();
         self.update_query();
     }
@@ -453,6 +409,28 @@ impl AppState {
         out
     }
 
+    /// What the views read, brought in step before they draw (once per view, cheap when nothing
+    /// changed): the masks at the sliders' τ and t, both models' query results, the 3D cloud,
+    /// and the derived results that arrived.
+    pub fn prepare(&mut self) {
+        self.sync_dynamic();
+        self.update_queries();
+        self.shown_cloud = self.cloud_3d();
+        self.poll_derived();
+    }
+
+    /// Take the derived results that arrived (the correspondences, the attention maps and
+    /// statistics, the metrics), so that the views read them.
+    pub fn poll_derived(&mut self) {
+        self.matches.poll();
+        self.attn_maps.received.poll();
+        self.attn_maps.flow.poll();
+        self.compare.metrics.poll();
+        for s in &mut self.compare.stats {
+            s.poll();
+        }
+    }
+
     /// The cloud the 3D view draws: in the "dynamic mask" mode without a dynamic-mask head, the
     /// derived mask's (rebuilt when τ moves); otherwise the scene's.
     pub fn cloud_3d(&mut self) -> Option<Arc<Versioned<Vec<GpuPoint>>>> {
@@ -471,16 +449,6 @@ impl AppState {
         }
         self.query = Some(Query { view, x, y, pinned: false });
         self.update_query();
-    }
-
-    /// The 2D views' pointer rule for pixel (x, y) of `view` under `resp`: a click pins the
-    /// query there, a pointer move makes it the (unpinned) query.
-    pub fn point_at(&mut self, ui: &egui::Ui, resp: &egui::Response, view: usize, x: usize, y: usize) {
-        if resp.clicked() {
-            self.pin(view, x, y)
-        } else if crate::app::widgets::pointer_moved(ui) {
-            self.hover(view, x, y)
-        }
     }
 
     pub fn pin(&mut self, view: usize, x: usize, y: usize) {
@@ -555,12 +523,6 @@ impl AppState {
         self.matches.wait();
     }
 }
-
-/// The key of the view's segments: (sequence, frame, trajectory, frusta).
-pub type SegmentsKey = (u64, usize, bool, bool);
-
-/// The 4D view's memo (the segments of the current frame).
-pub type Segments = Option<(SegmentsKey, Arc<Versioned<Vec<GpuSegment>>>)>;
 
 /// The correspondences shown: the latest set and at most one computation on the derived lane.
 pub type MatchMemo = Memo<MatchKey, MatchSet>;
