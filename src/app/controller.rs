@@ -521,6 +521,9 @@ fn thread_main(shared: Arc<Shared>, mut loader: Box<dyn Loader>) {
     }
 }
 
+/// Model B's network and whether it is an engine of its own (not A's).
+type EngineB = (Arc<dyn Network>, bool);
+
 /// The derived lane on another engine's pool while this lives, then back on `restore`.
 struct LentPool<'a> {
     lane: &'a DerivedLane,
@@ -641,7 +644,7 @@ impl JobCtx<'_> {
     /// Model B's engine: A's when B is the same checkpoint and backend, else the second slot's,
     /// loaded when it holds another (then `true`: an engine of its own); `Ok(Err(why))` when the
     /// load failed.
-    fn ensure_engine_b(&mut self, model: &ModelKey) -> Result<std::result::Result<(Arc<dyn Network>, bool), String>> {
+    fn ensure_engine_b(&mut self, model: &ModelKey) -> Result<std::result::Result<EngineB, String>> {
         self.check_cancel()?;
         if self.engine.as_ref().is_some_and(|(k, _)| k.same_engine(model)) {
             return Ok(Ok((self.engine.as_ref().expect("checked above").1.clone(), false)));

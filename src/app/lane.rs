@@ -13,6 +13,10 @@
 //! start (and between stages where they have some); a replaced or cancelled job's result is
 //! dropped. The inline lane (tests) completes each job before its submission returns (the caller
 //! waits while the pool runs it), so a view drawn after the request shows the result.
+//!
+//! A [`Memo`]'s value comes back through its job's own handle, not the controller's event
+//! channel: the headless paths (snapshot, "export views", tests) hold a state and a lane with no
+//! controller and wait on the memo itself ([`Memo::wait`]).
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};

@@ -135,15 +135,21 @@ fn visible_count(state: &AppState, local: &mut ViewLocal) -> usize {
     n
 }
 
-/// The count of points shown and what it was counted from: (cloud generation, confidence
-/// threshold bits, views shown).
-#[derive(Default)]
-struct VisibleCount(Option<((u64, u32, [bool; 2]), usize)>);
+/// What the count of points shown was counted from: (cloud generation, confidence threshold
+/// bits, views shown).
+type VisibleKey = (u64, u32, [bool; 2]);
 
-/// The segments and what they were built from: (scene, match set, source, frusta shown,
-/// frusta count, analysis).
+/// The count of points shown and what it was counted from.
 #[derive(Default)]
-struct Segments(Option<((u64, Option<usize>, MatchSource, bool, usize, u64), Arc<Versioned<Vec<GpuSegment>>>)>);
+struct VisibleCount(Option<(VisibleKey, usize)>);
+
+/// What the segments were built from: (scene, match set, source, frusta shown, frusta count,
+/// analysis).
+type SegmentsKey = (u64, Option<usize>, MatchSource, bool, usize, u64);
+
+/// The segments and what they were built from.
+#[derive(Default)]
+struct Segments(Option<(SegmentsKey, Arc<Versioned<Vec<GpuSegment>>>)>);
 
 /// View 1's camera orange, view 2's blue (the "view" colour mode's colours).
 pub fn frustum_color(view: usize) -> Color32 {

@@ -138,6 +138,7 @@ pub fn show(ui: &mut egui::Ui, state: &AppState, local: &mut ViewLocal) -> Vec<V
     out
 }
 
+#[allow(clippy::too_many_arguments)]
 fn view_tiles<'a>(state: &AppState, local: &mut ViewLocal, ctx: &egui::Context, a: &'a PairModel, b: &'a PairModel, d: &'a DiffMaps, xor: Option<crate::dynamic::map::Mask>, v: usize) -> Vec<Tile<'a>> {
     let size = a.sizes[v];
     let (gen_a, gen_b) = (a.cloud.generation, b.cloud.generation);
