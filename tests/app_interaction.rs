@@ -230,7 +230,7 @@ fn wait_for_analysis(h: &mut egui_kittest::Harness<'static, Session>) {
             break;
         }
         h.state().session.ctl.wait_idle();
-        h.state_mut().state.analysis.wait();
+        h.state_mut().state.settle();
         h.step();
     }
     let s = h.state();

@@ -316,7 +316,7 @@ fn thirty_slider_frames_make_one_correspondence_computation() {
         st.refresh_matches();
     }
     st.lane.resume();
-    st.matches.wait();
+    st.settle();
     assert_eq!(st.lane.started() - before, 1);
     let set = st.matches.value().unwrap();
     assert_eq!(set.key.threshold, 1.5 + 29.0 * 0.05);
@@ -337,7 +337,10 @@ fn the_derived_lane_runs_its_jobs_on_the_pool_of_threads() {
         // A state memo's job, on the path the analysis and the attention statistics take.
         let mut memo = d2viz::app::lane::Memo::new("probe");
         memo.request(&lane, 0, move |_| Some(probe()));
-        memo.wait();
+        lane.wait_idle();
+        for a in lane.arrived() {
+            assert!(memo.offer(a).is_none(), "the probe's arrival is the memo's");
+        }
         assert_eq!(**memo.value().expect("the probe ran"), (threads, true), "inline: {}", lane.is_inline());
     }
     // The controller made with `--threads`: before an engine is loaded its lane's own pool of
@@ -394,4 +397,39 @@ fn the_derived_lane_runs_on_model_bs_pool_while_b_runs() {
     let r = recv(&ctl);
     assert_eq!((r.job, outcome_name(&r.outcome)), (id, "scene".to_string()));
     assert_eq!(derive_on(&ctl).as_deref(), Some("a.pth"), "B done: A's pool again");
+}
+
+/// A state memo's value comes out of the controller as an event on its one channel
+/// (`EventKind::Derived`, job `DERIVED`), not through a handle of its own; a value that arrives
+/// after its memo asked for another key is stale and dropped (the slider moved while it was on
+/// its way), the newer one is taken; another memo's value is handed back untouched.
+#[test]
+fn derived_values_arrive_as_controller_events_and_stale_ones_are_dropped() {
+    use d2viz::app::lane::Memo;
+    let ctl = Controller::with_cpu(Default::default(), || {});
+    let derived = |ctl: &Controller| match ctl.next_event() {
+        Some(d2viz::app::controller::Event { job, kind: EventKind::Derived(a) }) => {
+            assert_eq!(job, d2viz::app::controller::DERIVED);
+            a
+        }
+        _ => panic!("expected a derived value"),
+    };
+    let mut memo = Memo::new("square");
+    memo.request(ctl.lane(), 3, |_: &CancelToken| Some(9));
+    let stale = derived(&ctl);
+    assert!(ctl.lane().arrived().is_empty(), "a lane the controller owns keeps nothing itself");
+    memo.request(ctl.lane(), 4, |_: &CancelToken| Some(16));
+    assert!(memo.offer(stale).is_none(), "its own slot's arrival");
+    assert_eq!(memo.value(), None, "the value for 3 came after 4 was asked for");
+    assert_eq!(memo.pending_key(), Some(&4));
+    assert!(memo.offer(derived(&ctl)).is_none());
+    assert_eq!((memo.key(), memo.value().map(|v| **v)), (Some(&4), Some(16)));
+    assert!(!memo.busy());
+
+    let mut other: Memo<i32, i32> = Memo::new("other");
+    memo.request(ctl.lane(), 5, |_: &CancelToken| Some(25));
+    let handed_back = other.offer(derived(&ctl)).expect("not the other memo's");
+    assert_eq!(other.value(), None);
+    assert!(memo.offer(handed_back).is_none());
+    assert_eq!(memo.value().map(|v| **v), Some(25));
 }

@@ -259,8 +259,7 @@ fn a_session_with_a_model_b_runs_both_analyses_both_and_tables_their_metrics() {
         }
         h.state().session.ctl.wait_idle();
         let s = &mut h.state_mut().state;
-        s.analysis.wait();
-        s.compare.analysis.wait();
+        s.settle();
         s.refresh_compare_blocking(&[]);
         h.step();
     }

@@ -59,7 +59,7 @@ pub fn show(ui: &mut egui::Ui, state: &mut AppState, view: ViewKind) {
             } else {
                 state.with_b(|s| {
                     s.refresh_matches();
-                    s.poll_derived();
+                    s.apply_arrived();
                     view.draw(ui, s)
                 });
             }

@@ -2,11 +2,16 @@
 //! (open, run, compare, reverse run, sequence, a pair's attention) through [`Controller::submit`],
 //! derived work (sorting opened files, an export) through [`Controller::derive`], state-side
 //! derived values (correspondences, analyses, attention maps and statistics) through the
-//! [`DerivedLane`] in the state's [`Memo`]s — and [`Event`]s come out, in order, on one channel:
-//! progress, a sequence run's partial results, then exactly one [`Outcome`] per job (done,
-//! failed, cancelled, superseded). The session's `poll` drains the events and applies each to
-//! the state; nothing is read from a side slot, so there is no ordering rule between a run's
-//! last partial snapshot and its outcome (the snapshot is simply the event before it).
+//! [`DerivedLane`] ([`Controller::lane`]) the state's memos submit to — and [`Event`]s come out,
+//! in order, on one channel: progress, a sequence run's partial results, exactly one
+//! [`Outcome`] per job (done, failed, cancelled, superseded), and each derived value as it
+//! arrives ([`EventKind::Derived`]: the lane is connected to this channel; latest wins per
+//! slot, a stale value is dropped by its memo's key). The session's `poll` drains the events
+//! and applies each to the state; nothing is read from a side slot or a job's own handle, so
+//! there is no ordering rule between a run's last partial snapshot and its outcome (the
+//! snapshot is simply the event before it). The paths with no window and no network
+//! (`snapshot`, the headless renderer, tests) hold a lane no controller owns; it keeps the
+//! arrivals, and `AppState::settle` waits for the lane to be idle and applies them.
 //!
 //! How it works — two lanes:
 //! * **The network lane**: one thread owns the engines. Each job carries everything it was
@@ -49,7 +54,7 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::Instant;
 
 use crate::dynamic::pair_analysis::ground_truth_predictions;
-pub use super::lane::{CancelToken, DerivedLane, SharedPool, Slot};
+pub use super::lane::{Arrival, CancelToken, DerivedLane, SharedPool, Slot};
 use crate::compare::model_b::ModelB;
 use crate::sniff::FileKind;
 use crate::pair::{DocId, ModelKey, RunInfo, RunInputs, PairModel, patch_size_of};
@@ -247,7 +252,14 @@ pub enum EventKind {
     Partial(Arc<SequenceData>),
     /// The job's one outcome (nothing of it comes after).
     Done(Outcome),
+    /// A state-side derived value (correspondences, an analysis, attention maps…) from the
+    /// derived lane, for the memo of its slot (`AppState::apply_derived`); its event's `job` is
+    /// [`DERIVED`]: the slot says whose it is.
+    Derived(Arrival),
 }
+
+/// The job id of every [`EventKind::Derived`] event (no job's: ids start at 1).
+pub const DERIVED: JobId = 0;
 
 /// A job's outcome ([`Controller::recv`]).
 pub struct Reply {
@@ -337,10 +349,13 @@ impl Controller {
 
     pub fn with_parts(loader: impl Loader, lane: DerivedLane, repaint: impl Fn() + Send + Sync + 'static) -> Self {
         let (tx, rx) = mpsc::channel();
+        let events = Events { tx, repaint: Arc::new(repaint) };
+        let derived = events.clone();
+        lane.connect(move |a| derived.send(DERIVED, EventKind::Derived(a)));
         let shared = Arc::new(Shared {
             slot: Mutex::default(),
             wake: Condvar::new(),
-            events: Events { tx, repaint: Arc::new(repaint) },
+            events,
             engine: Mutex::default(),
             engine_b: Mutex::default(),
             counters: Counters::default(),

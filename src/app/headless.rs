@@ -98,13 +98,12 @@ impl AppState {
     pub fn refresh_compare_blocking(&mut self, views: &[ViewKind]) {
         self.with_b(|s| s.refresh_matches_blocking());
         self.refresh_metrics();
-        self.compare.metrics.wait();
         if views.iter().any(|v| v.name == super::view_attn_stats::VIEW.name) {
             let dir = crate::pair::query::direction_of(self.query.map_or(0, |q| q.view));
             for model in 0..2 {
                 self.request_attention_stats(model, dir);
-                self.compare.stats[model].wait();
             }
         }
+        self.settle();
     }
 }

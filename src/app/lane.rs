@@ -1,7 +1,7 @@
 //! The controller's derived lane ([`super::controller`]): everything derived from a result off
 //! the UI thread (correspondences, the dynamic analysis, attention maps and statistics, file
-//! sniffing, exports), and [`Memo`], the small cache each state-side request keeps: the latest
-//! value and what it was computed for.
+//! sniffing, exports), and [`Memo`], what the state keeps of each kind of derived value: the
+//! latest value, what it was computed for, and the request on its way.
 //!
 //! How it works: one thread, started on the first job, takes jobs from a queue holding at most
 //! one job per *slot* (`"matches"`, `"analysis"`, …). Submitting to a slot replaces the job
@@ -14,13 +14,21 @@
 //! dropped. The inline lane (tests) completes each job before its submission returns (the caller
 //! waits while the pool runs it), so a view drawn after the request shows the result.
 //!
-//! A [`Memo`]'s value comes back through its job's own handle, not the controller's event
-//! channel: the headless paths (snapshot, "export views", tests) hold a state and a lane with no
-//! controller and wait on the memo itself ([`Memo::wait`]).
+//! A [`Memo`]'s job ends in an [`Arrival`] (its slot, key and value, or the news that it was
+//! lost), not in a handle of its own: the lane hands it to its sink — the controller's event
+//! channel ([`DerivedLane::connect`], as `EventKind::Derived`), where the session applies it
+//! in order with every other event — or, on a lane no controller owns (`snapshot`, the
+//! headless renderer, tests), keeps it for [`DerivedLane::arrived`]; `AppState::settle` is that
+//! path's driver: it waits until the lane is idle ([`DerivedLane::wait_idle`]) and applies what
+//! arrived. The state offers each arrival to its memos ([`Memo::offer`]): the one whose slot it
+//! is takes it when it is still for the key asked for last, and drops it otherwise (stale).
+//! `Memo` stays because the state needs, per kind of value, the latest value and its key (views
+//! read them), the key on its way (a repeated request starts nothing), and that request's token
+//! (cancelled when the document changes).
 
+use std::any::Any;
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
-use std::sync::mpsc::{self, Receiver, TryRecvError};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
 /// A job's own cancel flag (the network's [`crate::engine::RunOptions::cancel`] takes its flag).
@@ -96,6 +104,38 @@ struct Inner {
     started: AtomicUsize,
     /// Wakes the UI when a job is done.
     notify: Mutex<Option<Arc<dyn Fn() + Send + Sync>>>,
+    /// Where the memos' values go (jobs hold it, not the lane).
+    outbox: Arc<Outbox>,
+}
+
+/// A memo's value that arrived, or the news that its computation was lost (its job panicked or
+/// gave up uncancelled): for the memo of `slot`, computed for `key`.
+pub struct Arrival {
+    pub slot: Slot,
+    key: Box<dyn Any + Send>,
+    value: Option<Box<dyn Any + Send>>,
+}
+
+impl std::fmt::Debug for Arrival {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Arrival({}, {})", self.slot.work, if self.value.is_some() { "value" } else { "lost" })
+    }
+}
+
+/// Where arrivals go: the sink ([`DerivedLane::connect`]) or, without one, the inbox.
+#[derive(Default)]
+struct Outbox {
+    sink: Mutex<Option<Arc<dyn Fn(Arrival) + Send + Sync>>>,
+    inbox: Mutex<Vec<Arrival>>,
+}
+
+impl Outbox {
+    fn deliver(&self, a: Arrival) {
+        match lock(&self.sink).clone() {
+            Some(sink) => sink(a),
+            None => lock(&self.inbox).push(a),
+        }
+    }
 }
 
 /// A handle to the lane; clones share it. `Default` is the threaded lane on every core (its
@@ -148,6 +188,26 @@ impl DerivedLane {
     /// lanes together keep to the engine's `--threads`), or on the lane's own with `None`.
     pub fn share_pool(&self, pool: Option<SharedPool>) {
         *lock(&self.inner.shared) = pool;
+    }
+
+    /// Hand every arrival from now on to `sink` (the controller's event channel) instead of
+    /// keeping it for [`Self::arrived`].
+    pub fn connect(&self, sink: impl Fn(Arrival) + Send + Sync + 'static) {
+        *lock(&self.inner.outbox.sink) = Some(Arc::new(sink));
+    }
+
+    /// The arrivals kept since the last call (a lane with no [`Self::connect`]ed sink).
+    pub fn arrived(&self) -> Vec<Arrival> {
+        std::mem::take(&mut *lock(&self.inner.outbox.inbox))
+    }
+
+    /// Block until no job waits or runs: every arrival of the jobs submitted before is then
+    /// delivered. A paused lane with jobs waiting never gets there ([`Self::resume`] first).
+    pub fn wait_idle(&self) {
+        let mut q = lock(&self.inner.queue);
+        while !q.waiting.is_empty() || q.running.is_some() {
+            q = self.inner.wake.wait(q).unwrap_or_else(|e| e.into_inner());
+        }
     }
 
     /// Call `f` after each job (the app asks egui for a repaint).
@@ -235,6 +295,8 @@ fn run_loop(weak: std::sync::Weak<Inner>) {
                 if !q.paused
                     && let Some(job) = q.waiting.pop_front()
                 {
+                    // Running from the moment it leaves the queue: `wait_idle` never sees a gap.
+                    q.running = Some((job.0, job.1.clone()));
                     break Some(job);
                 }
                 // Wake now and then to notice that every handle is gone.
@@ -246,16 +308,15 @@ fn run_loop(weak: std::sync::Weak<Inner>) {
                 }
             }
         };
-        let Some((slot, cancel, task)) = job else { return };
-        if cancel.is_cancelled() {
-            continue;
+        let Some((_, cancel, task)) = job else { return };
+        if !cancel.is_cancelled() {
+            inner.started.fetch_add(1, Ordering::SeqCst);
+            // A panicking job must not take the lane down with it (a memo's job reports itself
+            // lost; see `Memo::request`).
+            let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| inner.run(|| task(&cancel))));
         }
-        lock(&inner.queue).running = Some((slot, cancel.clone()));
-        inner.started.fetch_add(1, Ordering::SeqCst);
-        // A panicking job must not take the lane down with it: the memo sees its channel
-        // close and reports the computation as lost.
-        let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| inner.run(|| task(&cancel))));
         lock(&inner.queue).running = None;
+        inner.wake.notify_all();
         let notify = lock(&inner.notify).clone();
         drop(inner);
         if let Some(n) = notify {
@@ -264,11 +325,12 @@ fn run_loop(weak: std::sync::Weak<Inner>) {
     }
 }
 
-/// The latest value computed for a key, and at most one computation on its way.
+/// The latest value computed for a key, and at most one computation on its way (its value comes
+/// back as an [`Arrival`], see the module doc).
 pub struct Memo<K, V> {
     slot: Slot,
     current: Option<(K, Arc<V>)>,
-    pending: Option<(K, CancelToken, Receiver<V>)>,
+    pending: Option<(K, CancelToken)>,
     /// A value arrived that [`Memo::take_fresh`] has not handed out yet.
     fresh: bool,
     /// A computation ended without a value (its job panicked): what it was for.
@@ -285,66 +347,43 @@ impl<K: Clone + PartialEq + Send + 'static, V: Send + 'static> Memo<K, V> {
     /// or pending; otherwise `compute` goes to the lane, replacing the pending computation.
     /// `compute` returns `None` when it saw its token cancelled.
     pub fn request(&mut self, lane: &DerivedLane, key: K, compute: impl FnOnce(&CancelToken) -> Option<V> + Send + 'static) {
-        if self.current.as_ref().is_some_and(|(k, _)| *k == key) || self.pending.as_ref().is_some_and(|(k, _, _)| *k == key) {
+        if self.current.as_ref().is_some_and(|(k, _)| *k == key) || self.pending.as_ref().is_some_and(|(k, _)| *k == key) {
             return;
         }
-        let (tx, rx) = mpsc::channel();
+        self.cancel();
         let cancel = CancelToken::new();
-        if let Some((_, c, _)) = self.pending.take() {
-            c.cancel();
-        }
-        self.pending = Some((key, cancel.clone(), rx));
-        lane.submit(self.slot, cancel, move |c| {
-            if let Some(v) = compute(c)
-                && !c.is_cancelled()
-            {
-                // The receiver is gone when a newer request replaced this one: nothing to do then.
-                let _ = tx.send(v);
+        self.pending = Some((key.clone(), cancel.clone()));
+        let (slot, outbox) = (self.slot, lane.inner.outbox.clone());
+        lane.submit(slot, cancel, move |c| {
+            let value = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| compute(c))).ok().flatten();
+            // A replaced or cancelled request's value is nobody's.
+            if !c.is_cancelled() {
+                outbox.deliver(Arrival { slot, key: Box::new(key), value: value.map(|v| Box::new(v) as Box<dyn Any + Send>) });
             }
         });
-        self.poll();
     }
 
-    /// Take a finished value; true when one arrived.
-    pub fn poll(&mut self) -> bool {
-        let Some((_, _, rx)) = &self.pending else { return false };
-        match rx.try_recv() {
-            Ok(v) => {
-                let (k, _, _) = self.pending.take().expect("pending");
-                self.current = Some((k, Arc::new(v)));
-                self.fresh = true;
-                true
-            }
-            Err(TryRecvError::Empty) => false,
-            Err(TryRecvError::Disconnected) => {
-                let (k, c, _) = self.pending.take().expect("pending");
-                if !c.is_cancelled() {
-                    self.lost = Some(k);
+    /// Take `a` when it is this memo's: its value becomes current when it is for the key asked
+    /// for last (a stale one is dropped). Returns `a` when it belongs to another memo.
+    pub fn offer(&mut self, a: Arrival) -> Option<Arrival> {
+        if a.slot != self.slot {
+            return Some(a);
+        }
+        let for_pending = a.key.downcast_ref::<K>().is_some_and(|k| self.pending.as_ref().is_some_and(|(p, _)| p == k));
+        if for_pending {
+            let (k, _) = self.pending.take().expect("checked above");
+            match a.value.and_then(|v| v.downcast::<V>().ok()) {
+                Some(v) => {
+                    self.current = Some((k, Arc::from(v)));
+                    self.fresh = true;
                 }
-                false
+                None => self.lost = Some(k),
             }
         }
+        None
     }
 
-    /// Block until the pending computation is done (snapshots, tests); true when a value arrived.
-    pub fn wait(&mut self) -> bool {
-        let Some((k, c, rx)) = self.pending.take() else { return false };
-        match rx.recv() {
-            Ok(v) => {
-                self.current = Some((k, Arc::new(v)));
-                self.fresh = true;
-                true
-            }
-            Err(_) => {
-                if !c.is_cancelled() {
-                    self.lost = Some(k);
-                }
-                false
-            }
-        }
-    }
-
-    /// The value that arrived since the last call, once (however it arrived: poll or wait).
+    /// The value that arrived since the last call, once.
     pub fn take_fresh(&mut self) -> Option<(K, Arc<V>)> {
         if !std::mem::take(&mut self.fresh) {
             return None;
@@ -364,7 +403,7 @@ impl<K: Clone + PartialEq + Send + 'static, V: Send + 'static> Memo<K, V> {
 
     /// The key being computed, if any.
     pub fn pending_key(&self) -> Option<&K> {
-        self.pending.as_ref().map(|(k, _, _)| k)
+        self.pending.as_ref().map(|(k, _)| k)
     }
 
     pub fn busy(&self) -> bool {
@@ -381,9 +420,8 @@ impl<K: Clone + PartialEq + Send + 'static, V: Send + 'static> Memo<K, V> {
 
     /// Cancel the pending computation, keeping the value.
     pub fn cancel(&mut self) {
-        if let Some((_, c, _)) = self.pending.take() {
+        if let Some((_, c)) = self.pending.take() {
             c.cancel();
         }
     }
 }
-

@@ -500,6 +500,8 @@ impl Session {
         self.engine_b = self.ctl.engine_b();
         self.reverse_b = state.settings.dynamic && state.settings.both_orders;
         self.attn_dynamic = state.settings.easi3r;
+        // A lane no controller owns (tests) kept its values: the same, applied here.
+        state.apply_arrived();
         state.poll_compare(&mut self.messages);
 
         state.analysis.take(&mut state.doc, state.settings.tau, state.settings.occlusion_t, &mut self.messages);
@@ -527,6 +529,7 @@ impl Session {
                 self.reverse = None;
             }
             EventKind::Partial(_) => {}
+            EventKind::Derived(a) => state.apply_derived(a),
             EventKind::Done(outcome) => {
                 if self.net_progress.as_ref().is_some_and(|(j, _)| *j == job) {
                     self.net_progress = None;

@@ -345,12 +345,9 @@ pub fn settle(h: &mut Harness<'static, D2vizApp>) -> Result<()> {
             continue;
         }
         idle_frames = 0;
+        // The values both lanes computed come as the controller's events: the next frame applies them.
         app.session.ctl.wait_idle();
-        app.state.analysis.wait();
-        app.state.wait_pair();
-        app.state.matches.wait();
-        // Files being sorted on the derived lane: nothing to block on, so a short pause.
-        std::thread::sleep(std::time::Duration::from_millis(2));
+        app.state.lane.wait_idle();
     }
     Err(Error::invalid(format!("the app still had work on its way after {MAX_SETTLE_FRAMES} frames")))
 }

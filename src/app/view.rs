@@ -180,9 +180,15 @@ impl ViewCommand {
                     Derive::AttentionStats { model, dir } => state.request_attention_stats(model, dir),
                     Derive::Metrics => state.refresh_metrics(),
                 }
-                // On the inline lane (tests) a job that ran is done now; on the threaded one
-                // it wakes the UI when it is.
-                state.lane.is_inline() && state.lane.started() != started
+                // On the inline lane (tests) a job that ran is done now: its value is applied
+                // here on a lane no controller owns, or waits in the controller's events, which
+                // the pass egui redraws takes first; on the threaded lane it wakes the UI when
+                // it is done.
+                let ran = state.lane.is_inline() && state.lane.started() != started;
+                if ran {
+                    state.apply_arrived();
+                }
+                ran
             }
         }
     }

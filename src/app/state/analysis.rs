@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use crate::app::document::Document;
 use crate::app::messages::Messages;
-use crate::app::lane::{DerivedLane, Memo};
+use crate::app::lane::{Arrival, DerivedLane, Memo};
 use crate::dynamic::analysis::AnalyzeParams;
 use crate::dynamic::pair_analysis::{AnalysisKey, AnalysisOutcome, DynamicResult, DynamicState, analyse};
 use crate::pair::PairModel;
@@ -53,7 +53,6 @@ impl PairAnalysis {
     /// Take a finished analysis into `doc` at τ and t: shown when it is still `doc`'s pair's, or
     /// its error as the document's note. True when the document changed.
     pub fn take(&mut self, doc: &mut Document, tau: f32, t: f32, messages: &mut Messages) -> bool {
-        self.memo.poll();
         let mut changed = false;
         if let Some((_, outcome)) = self.memo.take_fresh() {
             match &*outcome {
@@ -80,9 +79,9 @@ impl PairAnalysis {
         self.memo.busy()
     }
 
-    /// Block until the analysis asked for is there (headless rendering, tests).
-    pub fn wait(&mut self) -> bool {
-        self.memo.wait()
+    /// Take `a` when it is this analysis's ([`Memo::offer`]).
+    pub fn offer(&mut self, a: Arrival) -> Option<Arrival> {
+        self.memo.offer(a)
     }
 
     /// Forget the analysis and drop any on its way.

@@ -93,6 +93,14 @@ pub struct AttnMaps {
     pub(crate) flow: Memo<FlowKey, Value<AttnFlow>>,
 }
 
+impl AttnMaps {
+    /// Take `a` when it is one of these maps' ([`Memo::offer`]).
+    pub(crate) fn offer(&mut self, a: crate::app::lane::Arrival) -> Option<crate::app::lane::Arrival> {
+        let a = self.received.offer(a)?;
+        self.flow.offer(a)
+    }
+}
+
 impl Default for AttnMaps {
     fn default() -> Self {
         Self { received: Memo::new("received attention"), flow: Memo::new("attention flow") }
@@ -157,7 +165,6 @@ impl AppState {
                 r => Some(r.map(Arc::new).map_err(|e| e.to_string())),
             }
         });
-        self.attn_maps.received.poll();
         self.received_status()
     }
 
@@ -202,7 +209,6 @@ impl AppState {
                 r => Some(r.map(Arc::new).map_err(|e| e.to_string())),
             }
         });
-        self.attn_maps.flow.poll();
         self.attention_flow_status()
     }
 
@@ -210,11 +216,10 @@ impl AppState {
     pub fn attention_maps_blocking(&mut self, received: bool, flow: bool) {
         if received {
             self.received_maps();
-            self.attn_maps.received.wait();
         }
         if flow {
             self.attention_flow();
-            self.attn_maps.flow.wait();
         }
+        self.settle();
     }
 }

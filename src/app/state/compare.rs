@@ -163,6 +163,18 @@ pub struct CompareState {
     pub box_tool: bool,
 }
 
+impl CompareState {
+    /// Take `a` when it is one of B's side's memos' ([`Memo::offer`]).
+    pub(crate) fn offer(&mut self, a: crate::app::lane::Arrival) -> Option<crate::app::lane::Arrival> {
+        let a = self.side.matches.offer(a)?;
+        let a = self.side.attn_maps.offer(a)?;
+        let a = self.analysis.offer(a)?;
+        let a = self.metrics.offer(a)?;
+        let [s0, s1] = &mut self.stats;
+        s0.offer(s1.offer(a)?)
+    }
+}
+
 impl Default for CompareState {
     fn default() -> Self {
         Self {
@@ -414,7 +426,6 @@ impl AppState {
     /// Keep the metrics table in step with the analyses and masks (on the derived lane: it reads the
     /// ground truth's depths); only with a model B.
     pub fn refresh_metrics(&mut self) {
-        self.compare.metrics.poll();
         if !self.metrics_wanted() {
             return;
         }

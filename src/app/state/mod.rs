@@ -1,7 +1,9 @@
 //! What the views share: the document (the pair on show, with its dynamic analysis and its
 //! masks at the current τ and t), the settings (persisted), the query, the cameras, and what is
 //! derived from the selected pair — correspondences, analysis, attention maps and statistics
-//! through the background [`crate::app::lane::DerivedLane`]. The views read it (`&AppState`) and
+//! through the background [`crate::app::lane::DerivedLane`], each value taken by its memo when
+//! it arrives ([`AppState::apply_derived`]: the controller's event, or [`AppState::settle`]
+//! where no controller owns the lane). The views read it (`&AppState`) and
 //! send commands ([`crate::app::view::ViewCommand`]) that change it; what only one view reads
 //! (its textures, its 3D segments) is that view's own ([`crate::app::view::ViewLocal`]), not
 //! here. Nothing here runs the network.
@@ -21,7 +23,7 @@ use analysis::PairAnalysis;
 use crate::dynamic::pair_analysis::{DynamicResult, MaskKind};
 use crate::pair::matches::{MatchKey, MatchSet};
 use crate::app::controller::ModelBResult;
-use crate::app::lane::{DerivedLane, Memo};
+use crate::app::lane::{Arrival, DerivedLane, Memo};
 use crate::pair::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
 use crate::pair::{DocId, DEFAULT_CONF_THRESHOLD, Frustum, PairModel};
 use crate::scene::sequence_data::SequenceData;
@@ -309,13 +311,12 @@ impl AppState {
 
     /// Wait for the selected pair being built, and show it.
     pub fn wait_pair(&mut self) {
-        self.pair_scenes.wait();
+        self.settle();
         self.install_pair();
     }
 
     /// Put the selected pair in place once it is built (a pair built for an older choice is dropped).
     fn install_pair(&mut self) {
-        self.pair_scenes.poll();
         let Some((key, built)) = self.pair_scenes.take_fresh() else { return };
         let Some(seq) = self.doc.sequence() else { return };
         if seq.selected.map(|k| (seq.data.id, k)) != Some(key) {
@@ -416,19 +417,36 @@ impl AppState {
         self.sync_dynamic();
         self.update_queries();
         self.shown_cloud = self.cloud_3d();
-        self.poll_derived();
+        self.apply_arrived();
     }
 
-    /// Take the derived results that arrived (the correspondences, the attention maps and
-    /// statistics, the metrics), so that the views read them.
-    pub fn poll_derived(&mut self) {
-        self.matches.poll();
-        self.attn_maps.received.poll();
-        self.attn_maps.flow.poll();
-        self.compare.metrics.poll();
-        for s in &mut self.compare.stats {
-            s.poll();
+    /// A derived value that arrived (the session applies the controller's `EventKind::Derived`
+    /// here): the memo whose slot it is takes it, or drops it when it is stale.
+    pub fn apply_derived(&mut self, a: Arrival) {
+        let _unclaimed = self.offer(a);
+    }
+
+    /// Offered to every memo, B's side's too (wherever [`Self::with_b`] has it now).
+    fn offer(&mut self, a: Arrival) -> Option<Arrival> {
+        let a = self.matches.offer(a)?;
+        let a = self.analysis.offer(a)?;
+        let a = self.pair_scenes.offer(a)?;
+        let a = self.attn_maps.offer(a)?;
+        self.compare.offer(a)
+    }
+
+    /// Apply what arrived on a lane no controller owns (snapshot, headless rendering, tests;
+    /// on the app's lane the values come as the controller's events instead).
+    pub fn apply_arrived(&mut self) {
+        for a in self.lane.arrived() {
+            self.apply_derived(a);
         }
+    }
+
+    /// The headless driver: wait until the derived lane is idle, then apply what arrived.
+    pub fn settle(&mut self) {
+        self.lane.wait_idle();
+        self.apply_arrived();
     }
 
     /// The cloud the 3D view draws: in the "dynamic mask" mode without a dynamic-mask head, the
@@ -511,7 +529,6 @@ impl AppState {
     /// Keep the correspondences in step with the settings: at most one computation on the
     /// derived lane, the latest asked for; the previous set stays on show meanwhile.
     pub fn refresh_matches(&mut self) {
-        self.matches.poll();
         if let (Some(scene), Some(key)) = (self.doc.scene().cloned(), self.match_key()) {
             self.matches.request(&self.lane, key, move |_| Some(crate::pair::matches::compute(&scene, key)));
         }
@@ -520,7 +537,7 @@ impl AppState {
     /// Like [`Self::refresh_matches`] but waits for the result (snapshots, tests).
     pub fn refresh_matches_blocking(&mut self) {
         self.refresh_matches();
-        self.matches.wait();
+        self.settle();
     }
 }
 
