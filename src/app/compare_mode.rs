@@ -9,8 +9,11 @@
 //! Hovering or clicking either half moves the one query, so both halves follow it. The 3D view instead shows both clouds in A's frame — B's mapped by the similarity
 //! fitted on confident points ([`crate::compare::model_b::ModelB`]) — either beside each other (two
 //! viewports, one camera; the query picks in A's) or overlaid in one viewport, A in
-//! [`A_COLOR`] and B in [`B_COLOR`]. The comparison views (differences, figure, diagnostics)
-//! draw both models themselves and are not wrapped.
+//! [`A_COLOR`] and B in [`B_COLOR`]. B's viewport and the overlay are drawn like views: from
+//! `&AppState` and the cloud this layer brought in step for them (B's mask at τ and t, the
+//! overlay's two colours), returning what the user did — the camera moved, the query picked —
+//! as [`ViewCommand`]s that this layer applies right after. The comparison views (differences,
+//! figure, diagnostics) draw both models themselves and are not wrapped.
 
 use egui::{Color32, Rect, Sense, UiBuilder, pos2, vec2};
 
@@ -18,11 +21,13 @@ use super::state::compare::Layout3d;
 use super::widgets::{A_COLOR, B_COLOR};
 use crate::compare::model_b::model_name;
 use super::state::AppState;
-use super::view::ViewKind;
+use super::view::{ViewCommand, ViewKind};
 use super::widgets::{self, CORR_COLOR, QUERY_COLOR};
 use crate::render::camera::project;
 use crate::render::points::ColorMode;
 use crate::render::scene3d::Versioned;
+
+type Cloud = std::sync::Arc<Versioned<Vec<crate::render::points::GpuPoint>>>;
 
 /// Height of the label above each model's half.
 const LABEL_H: f32 = 16.0;
@@ -83,7 +88,9 @@ fn show_3d(ui: &mut egui::Ui, state: &mut AppState) {
                     if i == 0 {
                         super::view_3d::VIEW.draw(ui, state);
                     } else {
-                        b_viewport(ui, state);
+                        let points = state.b_cloud_3d();
+                        let commands = b_viewport(ui, state, points);
+                        super::view::apply(ui.ctx(), state, commands);
                     }
                 });
                 widgets::model_label(ui, area, color, &labels[i]);
@@ -91,7 +98,11 @@ fn show_3d(ui: &mut egui::Ui, state: &mut AppState) {
         }
         Layout3d::Overlay => {
             let body = Rect::from_min_max(rect.min + vec2(0.0, LABEL_H + 2.0), rect.max);
-            ui.scope_builder(UiBuilder::new().max_rect(body).id_salt("compare_3d_overlay"), |ui| overlay_viewport(ui, state));
+            ui.scope_builder(UiBuilder::new().max_rect(body).id_salt("compare_3d_overlay"), |ui| {
+                let points = state.overlay_cloud();
+                let commands = overlay_viewport(ui, state, points);
+                super::view::apply(ui.ctx(), state, commands);
+            });
             let x = rect.min.x + rect.width() / 2.0;
             widgets::model_label(ui, Rect::from_min_max(rect.min, pos2(x, rect.min.y + LABEL_H)), A_COLOR, &labels[0]);
             widgets::model_label(ui, Rect::from_min_max(pos2(x, rect.min.y), pos2(rect.max.x, rect.min.y + LABEL_H)), B_COLOR, &labels[1]);
@@ -112,12 +123,24 @@ fn markers(painter: &egui::Painter, rect: Rect, view_proj: &glam::Mat4, points: 
     }
 }
 
-/// B's cloud in A's frame, seen by the shared camera, with B's cameras and query markers.
-fn b_viewport(ui: &mut egui::Ui, state: &mut AppState) {
-    let (Some(a), Some(b)) = (state.doc.scene().cloned(), state.model_b().cloned()) else { return };
+/// The shared camera as `response` moved it, and the command that says so when it moved.
+fn orbit(ui: &egui::Ui, response: &egui::Response, rect: Rect, state: &AppState, bounds: crate::render::camera::Bounds, out: &mut Vec<ViewCommand>) -> crate::render::camera::OrbitCamera {
+    let mut camera = state.camera;
+    super::view_3d::orbit_input(ui, response, rect, &mut camera, bounds);
+    if camera != state.camera {
+        out.push(ViewCommand::SetCamera(camera));
+    }
+    camera
+}
+
+/// B's cloud in A's frame (`points`: B's [`AppState::b_cloud_3d`]), seen by the shared camera,
+/// with B's cameras and query markers.
+fn b_viewport(ui: &mut egui::Ui, state: &AppState, points: Option<Cloud>) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
+    let (Some(a), Some(b)) = (state.doc.scene().cloned(), state.model_b().cloned()) else { return out };
     let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
-    super::view_3d::orbit_input(ui, &response, rect, &mut state.camera, a.bounds);
-    let view_proj = state.camera.view_proj(rect.width() / rect.height().max(1.0));
+    let camera = orbit(ui, &response, rect, state, a.bounds, &mut out);
+    let view_proj = camera.view_proj(rect.width() / rect.height().max(1.0));
     let mut style = state.point_style();
     if response.dragged() {
         style.stride = (b.aligned.data.len() / super::view_3d::MOVING_POINTS).max(1) as u32;
@@ -132,7 +155,7 @@ fn b_viewport(ui: &mut egui::Ui, state: &mut AppState) {
             super::view_3d::frustum_segments(&f, a.bounds.radius * 0.25 / fit.sim.scale as f32, &mut segments);
         }
     }
-    let points = state.b_cloud_3d().unwrap_or_else(|| b.aligned.clone());
+    let points = points.unwrap_or_else(|| b.aligned.clone());
     // The segments are rebuilt each frame: a handful of lines.
     super::view_3d::paint(ui, rect, ui.scope_id().with("b_viewport").value(), view_proj, points, style, Versioned::new(segments));
     if let Some(r) = state.b_query() {
@@ -143,22 +166,24 @@ fn b_viewport(ui: &mut egui::Ui, state: &mut AppState) {
     if let Err(e) = &b.fit {
         ui.painter_at(rect).text(rect.left_bottom() + vec2(8.0, -8.0), egui::Align2::LEFT_BOTTOM, format!("not aligned to A: {e}"), egui::FontId::proportional(11.0), Color32::from_gray(220));
     }
+    out
 }
 
-/// Both clouds in one viewport, each in its model's colour; hovering picks A's points.
-fn overlay_viewport(ui: &mut egui::Ui, state: &mut AppState) {
-    let (Some(a), Some(b)) = (state.doc.scene().cloned(), state.model_b().cloned()) else { return };
-    let Some(points) = state.overlay_cloud() else { return };
+/// Both clouds in one viewport (`points`: [`AppState::overlay_cloud`]), each in its model's
+/// colour; hovering picks A's points (the query's markers follow in the pass egui redraws).
+fn overlay_viewport(ui: &mut egui::Ui, state: &AppState, points: Option<Cloud>) -> Vec<ViewCommand> {
+    let mut out = Vec::new();
+    let (Some(a), Some(b)) = (state.doc.scene().cloned(), state.model_b().cloned()) else { return out };
+    let Some(points) = points else { return out };
     let (rect, response) = ui.allocate_exact_size(ui.available_size(), Sense::click_and_drag());
-    super::view_3d::orbit_input(ui, &response, rect, &mut state.camera, a.bounds);
-    let view_proj = state.camera.view_proj(rect.width() / rect.height().max(1.0));
+    let camera = orbit(ui, &response, rect, state, a.bounds, &mut out);
+    let view_proj = camera.view_proj(rect.width() / rect.height().max(1.0));
     let mut style = state.point_style();
     style.color_mode = ColorMode::Rgb;
     if response.dragged() {
         style.stride = (points.data.len() / super::view_3d::MOVING_POINTS).max(1) as u32;
     }
-    let picked = super::view_3d::pick(ui, &response, rect, &a, &view_proj, &style);
-    super::view::apply(ui.ctx(), state, picked.into_iter().collect());
+    out.extend(super::view_3d::pick(ui, &response, rect, &a, &view_proj, &style));
     super::view_3d::paint(ui, rect, ui.scope_id().with("overlay_viewport").value(), view_proj, points, style, Versioned::new(Vec::new()));
     let painter = ui.painter_at(rect);
     if let Some(r) = &state.query_result {
@@ -170,4 +195,5 @@ fn overlay_viewport(ui: &mut egui::Ui, state: &mut AppState) {
         let corr = r.corr.map(|[x, y]| b.aligned_point(other, x, y));
         markers(&painter, rect, &view_proj, [Some(b.aligned_point(q.view, q.x, q.y)), corr], [B_COLOR, B_COLOR]);
     }
+    out
 }

@@ -131,7 +131,9 @@ struct Outbox {
 
 impl Outbox {
     fn deliver(&self, a: Arrival) {
-        match lock(&self.sink).clone() {
+        // Not under the sink's lock: the sink sends an event and wakes the UI.
+        let sink = lock(&self.sink).clone();
+        match sink {
             Some(sink) => sink(a),
             None => lock(&self.inbox).push(a),
         }
