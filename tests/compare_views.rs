@@ -181,3 +181,28 @@ fn hovering_b_half_moves_the_query_of_both_models() {
     assert_eq!((rb.query.view, rb.query.x, rb.query.y), (1, x, y));
     assert_eq!(rb.attention.as_ref().unwrap().dir, Direction::TwoToOne, "B's attention follows the query's image");
 }
+
+/// B's viewport beside A's and the overlay are drawn from the state and return what the user
+/// does as commands, which compare mode applies: a drag in B's viewport (right of A's) or on
+/// the overlay orbits the one camera both models are seen with.
+#[test]
+fn dragging_b_s_viewport_or_the_overlay_orbits_the_one_camera() {
+    for layout in [Layout3d::Beside, Layout3d::Overlay] {
+        let mut s = settings();
+        s.compare.layout_3d = layout;
+        let st = compare_common::state(s, (0, 120, 100));
+        let before = st.camera;
+        let mut h = harness(Canvas { state: st, view: d2viz::app::view_3d::VIEW }, [480, 300]);
+        h.run_steps(2);
+        // Right of the middle: B's viewport beside A's, the overlay's one viewport.
+        let (from, to) = (pos2(380.0, 160.0), pos2(430.0, 170.0));
+        h.hover_at(from);
+        h.drag_at(from);
+        h.run_steps(1);
+        h.hover_at(to);
+        h.run_steps(1);
+        h.drop_at(to);
+        h.run_steps(1);
+        assert_ne!(h.state().state.camera, before, "{layout:?}: the drag moved the shared camera");
+    }
+}
