@@ -122,10 +122,13 @@ impl std::fmt::Debug for Arrival {
     }
 }
 
+/// What takes each arrival on a connected lane (the controller's event channel).
+type Sink = Arc<dyn Fn(Arrival) + Send + Sync>;
+
 /// Where arrivals go: the sink ([`DerivedLane::connect`]) or, without one, the inbox.
 #[derive(Default)]
 struct Outbox {
-    sink: Mutex<Option<Arc<dyn Fn(Arrival) + Send + Sync>>>,
+    sink: Mutex<Option<Sink>>,
     inbox: Mutex<Vec<Arrival>>,
 }
 
