@@ -1,15 +1,17 @@
 //! What the views share: the document (the pair on show, with its dynamic analysis and its
 //! masks at the current τ and t), the settings (persisted), the query, the cameras, and what is
-//! derived from the selected pair — correspondences and analysis through the background
-//! [`crate::app::lane::DerivedLane`], textures and 3D segments memoised by what they show. The views read and change
-//! it; nothing here runs the network.
+//! derived from the selected pair — correspondences, analysis, attention maps and statistics
+//! through the background [`crate::app::lane::DerivedLane`], each value taken by its memo when
+//! it arrives ([`AppState::apply_derived`]: the controller's event, or [`AppState::settle`]
+//! where no controller owns the lane). The views read it (`&AppState`) and
+//! send commands ([`crate::app::view::ViewCommand`]) that change it; what only one view reads
+//! (its textures, its 3D segments) is that view's own ([`crate::app::view::ViewLocal`]), not
+//! here. Nothing here runs the network.
 
 pub mod analysis;
 pub mod attention;
 pub mod compare;
 
-use std::collections::HashMap;
-use std::hash::{Hash, Hasher};
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
@@ -21,13 +23,12 @@ use analysis::PairAnalysis;
 use crate::dynamic::pair_analysis::{DynamicResult, MaskKind};
 use crate::pair::matches::{MatchKey, MatchSet};
 use crate::app::controller::ModelBResult;
-use crate::app::lane::{DerivedLane, Memo};
+use crate::app::lane::{Arrival, DerivedLane, Memo};
 use crate::pair::query::{HeadSel, LayerSel, Query, QueryResult, resolve};
 use crate::pair::{DocId, DEFAULT_CONF_THRESHOLD, Frustum, PairModel};
 use crate::scene::sequence_data::SequenceData;
 use crate::render::camera::OrbitCamera;
 use crate::render::colormap::Colormap;
-use crate::render::lines::GpuSegment;
 use crate::render::points::{ColorMode, GpuPoint, PointStyle};
 use crate::render::scene3d::Versioned;
 
@@ -123,37 +124,6 @@ impl Default for Settings {
     }
 }
 
-/// egui textures made from the scene, remade only when what they show changes.
-#[derive(Default)]
-pub struct Textures {
-    map: HashMap<String, (u64, egui::TextureHandle)>,
-}
-
-impl Textures {
-    /// The texture `name`, remade by `make` when `key` changed.
-    pub fn get(&mut self, ctx: &egui::Context, name: &str, key: impl Hash, make: impl FnOnce() -> egui::ColorImage) -> egui::TextureId {
-        let mut h = std::collections::hash_map::DefaultHasher::new();
-        key.hash(&mut h);
-        let k = h.finish();
-        if let Some((old, tex)) = self.map.get(name)
-            && *old == k
-        {
-            return tex.id();
-        }
-        let tex = ctx.load_texture(name, make(), egui::TextureOptions::NEAREST);
-        let id = tex.id();
-        self.map.insert(name.to_string(), (k, tex));
-        id
-    }
-
-    pub fn clear(&mut self) {
-        self.map.clear();
-    }
-}
-
-/// (cloud generation, confidence threshold bits, views shown).
-pub type VisibleKey = (u64, u32, [bool; 2]);
-
 pub struct AppState {
     /// What is open: the pair the views show.
     pub doc: Document,
@@ -168,19 +138,14 @@ pub struct AppState {
     pub matches: MatchMemo,
     /// The dynamic analysis's geometry (the session asks for it, with the reverse run when wanted).
     pub analysis: PairAnalysis,
-    pub textures: Textures,
     /// Value under the cursor in a 2D view, for the status line.
     pub hover_text: Option<String>,
-    /// The 3D view's segments and what they were built from.
-    pub segments_3d: Option<(Segments3dKey, Arc<Versioned<Vec<GpuSegment>>>)>,
-    /// The 3D view's count of points shown and what it was counted from.
-    pub visible_count: Option<(VisibleKey, usize)>,
+    /// The cloud the 3D view draws now ([`AppState::cloud_3d`]), kept in step by [`AppState::prepare`].
+    pub shown_cloud: Option<Arc<Versioned<Vec<GpuPoint>>>>,
     /// Model B beside the pair's result (compare mode).
     pub compare: compare::CompareState,
     /// A sequence's selected pair made ready for the pair views: ((sequence, pair index), scene or why not).
     pub pair_scenes: Memo<(DocId, usize), PairScene>,
-    /// The 4D scene view's trajectory and frusta and what they were built for.
-    pub seq_segments: Segments,
     /// Received attention and attention flow of the pair on show ([`attention`]).
     pub attn_maps: attention::AttnMaps,
 }
@@ -200,20 +165,14 @@ impl Default for AppState {
             lane: DerivedLane::default(),
             matches: match_memo(),
             analysis: PairAnalysis::new("analysis", ""),
-            textures: Textures::default(),
             hover_text: None,
-            segments_3d: None,
-            visible_count: None,
+            shown_cloud: None,
             compare: Default::default(),
             pair_scenes: Memo::new("pair scene"),
-            seq_segments: None,
             attn_maps: Default::default(),
         }
     }
 }
-
-/// (scene, match set, source, frusta shown, frusta count, analysis).
-pub type Segments3dKey = (u64, Option<usize>, MatchSource, bool, usize, u64);
 
 impl AppState {
     pub fn with_scene(scene: PairModel, settings: Settings) -> Self {
@@ -267,10 +226,9 @@ impl AppState {
     /// What was derived from the previous pair goes.
     fn after_pair(&mut self) {
         self.query_result = None;
-        self.segments_3d = None;
+        self.shown_cloud = None;
         self.matches.clear();
         self.analysis.clear();
-        self.textures.clear();
         self.reset_compare();
         self.update_query();
     }
@@ -353,13 +311,12 @@ impl AppState {
 
     /// Wait for the selected pair being built, and show it.
     pub fn wait_pair(&mut self) {
-        self.pair_scenes.wait();
+        self.settle();
         self.install_pair();
     }
 
     /// Put the selected pair in place once it is built (a pair built for an older choice is dropped).
     fn install_pair(&mut self) {
-        self.pair_scenes.poll();
         let Some((key, built)) = self.pair_scenes.take_fresh() else { return };
         let Some(seq) = self.doc.sequence() else { return };
         if seq.selected.map(|k| (seq.data.id, k)) != Some(key) {
@@ -453,6 +410,45 @@ impl AppState {
         out
     }
 
+    /// What the views read, brought in step before they draw (once per view, cheap when nothing
+    /// changed): the masks at the sliders' τ and t, both models' query results, the 3D cloud,
+    /// and the derived results that arrived.
+    pub fn prepare(&mut self) {
+        self.sync_dynamic();
+        self.update_queries();
+        self.shown_cloud = self.cloud_3d();
+        self.apply_arrived();
+    }
+
+    /// A derived value that arrived (the session applies the controller's `EventKind::Derived`
+    /// here): the memo whose slot it is takes it, or drops it when it is stale.
+    pub fn apply_derived(&mut self, a: Arrival) {
+        let _unclaimed = self.offer(a);
+    }
+
+    /// Offered to every memo, B's side's too (wherever [`Self::with_b`] has it now).
+    fn offer(&mut self, a: Arrival) -> Option<Arrival> {
+        let a = self.matches.offer(a)?;
+        let a = self.analysis.offer(a)?;
+        let a = self.pair_scenes.offer(a)?;
+        let a = self.attn_maps.offer(a)?;
+        self.compare.offer(a)
+    }
+
+    /// Apply what arrived on a lane no controller owns (snapshot, headless rendering, tests;
+    /// on the app's lane the values come as the controller's events instead).
+    pub fn apply_arrived(&mut self) {
+        for a in self.lane.arrived() {
+            self.apply_derived(a);
+        }
+    }
+
+    /// The headless driver: wait until the derived lane is idle, then apply what arrived.
+    pub fn settle(&mut self) {
+        self.lane.wait_idle();
+        self.apply_arrived();
+    }
+
     /// The cloud the 3D view draws: in the "dynamic mask" mode without a dynamic-mask head, the
     /// derived mask's (rebuilt when τ moves); otherwise the scene's.
     pub fn cloud_3d(&mut self) -> Option<Arc<Versioned<Vec<GpuPoint>>>> {
@@ -471,16 +467,6 @@ impl AppState {
         }
         self.query = Some(Query { view, x, y, pinned: false });
         self.update_query();
-    }
-
-    /// The 2D views' pointer rule for pixel (x, y) of `view` under `resp`: a click pins the
-    /// query there, a pointer move makes it the (unpinned) query.
-    pub fn point_at(&mut self, ui: &egui::Ui, resp: &egui::Response, view: usize, x: usize, y: usize) {
-        if resp.clicked() {
-            self.pin(view, x, y)
-        } else if crate::app::widgets::pointer_moved(ui) {
-            self.hover(view, x, y)
-        }
     }
 
     pub fn pin(&mut self, view: usize, x: usize, y: usize) {
@@ -543,7 +529,6 @@ impl AppState {
     /// Keep the correspondences in step with the settings: at most one computation on the
     /// derived lane, the latest asked for; the previous set stays on show meanwhile.
     pub fn refresh_matches(&mut self) {
-        self.matches.poll();
         if let (Some(scene), Some(key)) = (self.doc.scene().cloned(), self.match_key()) {
             self.matches.request(&self.lane, key, move |_| Some(crate::pair::matches::compute(&scene, key)));
         }
@@ -552,15 +537,9 @@ impl AppState {
     /// Like [`Self::refresh_matches`] but waits for the result (snapshots, tests).
     pub fn refresh_matches_blocking(&mut self) {
         self.refresh_matches();
-        self.matches.wait();
+        self.settle();
     }
 }
-
-/// The key of the view's segments: (sequence, frame, trajectory, frusta).
-pub type SegmentsKey = (u64, usize, bool, bool);
-
-/// The 4D view's memo (the segments of the current frame).
-pub type Segments = Option<(SegmentsKey, Arc<Versioned<Vec<GpuSegment>>>)>;
 
 /// The correspondences shown: the latest set and at most one computation on the derived lane.
 pub type MatchMemo = Memo<MatchKey, MatchSet>;
