@@ -129,15 +129,16 @@ fn align(pairs: &PairSet, masks: Option<Vec<Mask>>) -> d2viz::scene::align::Alig
 
 #[test]
 fn sequence_masks_use_every_pair_and_find_each_moving_object() {
-    // 8 frames at 128×96 of the three spheres, from the slowest speed each graph finds (nominal
-    // `busy` speeds; the movers' image speeds, within 5 % of them, are printed). Slower than
-    // this, no pair's displacement clears 3× its flow noise (~0.2 px median after registration):
-    // measured, complete at 0.5 px/frame 0.78–0.97; consecutive pairs below 2 px/frame in
-    // `chains_of_consecutive_pairs_see_slow_objects`.
-    // Consecutive pairs at 10 px/frame reach 0.75 in the first frame, judged by one pair only.
+    // 8 frames at 128×96 of the three spheres, at the slowest and fastest speeds and
+    // between (nominal `busy` speeds; the movers' image speeds, within 5 % of them, are
+    // printed); consecutive pairs below 2 px/frame in `chains_of_consecutive_pairs_see_slow_objects`.
+    // The bound, 0.8. Measured minimum per-frame IoU (support and hysteresis,
+    // `scene::dynamic`): consecutive 0.93 at 2 px/frame, 0.90 at 4, 0.86 at 10 (frame 0, which one
+    // pair and the chains from it judge; 0.74 before); swin-3 0.87 / 0.91 / 0.92 and complete
+    // 0.84 / 0.95 / 0.94 at 0.5 / 1 / 10 px/frame.
     let swin = |size| SceneGraph::SlidingWindow { size, cyclic: false };
     let mut failed = Vec::new();
-    for (graph, speeds) in [(swin(1), &[2.0, 4.0][..]), (swin(3), &[1.0, 10.0][..]), (SceneGraph::Complete, &[1.0, 10.0][..])] {
+    for (graph, speeds) in [(swin(1), &[2.0, 4.0, 10.0][..]), (swin(3), &[0.5, 1.0, 10.0][..]), (SceneGraph::Complete, &[0.5, 1.0, 10.0][..])] {
         for &speed in speeds {
             let scene = generate(&SceneSpec::busy(8, 128, 96, speed));
             eprintln!("movers at {:.2?} px/frame in the images", scene.mover_speeds_px());
@@ -187,17 +188,19 @@ fn a_moving_scene_keeps_its_trajectory_with_the_dynamic_path() {
 #[test]
 fn chains_of_consecutive_pairs_see_slow_objects() {
     // With consecutive pairs only, no pair sees half a pixel of motion above its noise; the
-    // chains do (`scene::chains`). Measured per-frame IoU: 0.40–0.62 at 0.5 px/frame (0.01–0.05
-    // without chains), 0.65–0.90 at 1 px/frame (0.28–0.80 without); the bounds are those minus
-    // 0.05. Still: 1.6 % marked, under the 2 %.
+    // chains do (`scene::chains`), on the part of the movers they keep, and seed the growth over
+    // the rest (`scene::dynamic`). Measured per-frame IoU: 0.92–0.97 at 0.5 px/frame (0.40–0.62
+    // from the vote alone, 0.01–0.05 without chains), 0.93–0.98 at 1 px/frame (0.65–0.90,
+    // 0.28–0.80); the bound is the 0.8. Still: 0.17 % marked (1.6 % from the vote
+    // alone), under the 2 %.
     let graph = SceneGraph::SlidingWindow { size: 1, cyclic: false };
-    for (speed, bound) in [(0.5, 0.35), (1.0, 0.6)] {
+    for speed in [0.5, 1.0] {
         let scene = generate(&SceneSpec::busy(8, 128, 96, speed));
         let pairs = scene.predict(&graph.pairs(8).unwrap(), &Imperfections::default());
         let (masks, _) = d2viz::scene::dynamic::dynamic_masks(&pairs, &d2viz::scene::dynamic::sequence_params());
         let ious: Vec<f64> = masks.iter().zip(&scene.dynamic).map(|(m, t)| m.iou(t).unwrap()).collect();
         eprintln!("consecutive at {speed} px/frame: {ious:.2?}");
-        assert!(ious.iter().all(|&v| v >= bound), "{speed} px/frame: per-frame IoU {ious:.2?}");
+        assert!(ious.iter().all(|&v| v >= 0.8), "{speed} px/frame: per-frame IoU {ious:.2?}");
     }
     let scene = generate(&SceneSpec::still(8, 128, 96));
     let pairs = scene.predict(&graph.pairs(8).unwrap(), &Imperfections::default());

@@ -271,6 +271,11 @@ impl NoiseCurve {
     pub fn at(&self, conf: f32) -> f32 {
         self.median[self.upper.partition_point(|&u| u < conf)]
     }
+
+    /// The threshold a pixel of confidence `conf` meets: `value` raised to [`NOISE_FACTOR`] × its noise.
+    pub fn threshold(&self, value: f32, conf: f32) -> f32 {
+        value.max(NOISE_FACTOR * self.at(conf))
+    }
 }
 
 /// `error > max(value, NOISE_FACTOR · noise(conf))` per pixel (NaN is never above).
@@ -279,9 +284,19 @@ fn threshold_with_noise(error: &ScalarMap, value: f32, noise: Option<&NoiseCurve
         Some(n) => Map {
             width: error.width,
             height: error.height,
-            data: error.data.iter().zip(&conf.data).map(|(&e, &c)| e > value.max(NOISE_FACTOR * n.at(c))).collect(),
+            data: error.data.iter().zip(&conf.data).map(|(&e, &c)| e > n.threshold(value, c)).collect(),
         },
         None => threshold(error, value),
+    }
+}
+
+/// `error / max(value, NOISE_FACTOR · noise(conf))` per pixel: above 1 where
+/// [`threshold_with_noise`] marks it, NaN where the error is unknown.
+fn ratio_to_threshold(error: &ScalarMap, value: f32, noise: Option<&NoiseCurve>, conf: &ScalarMap) -> ScalarMap {
+    Map {
+        width: error.width,
+        height: error.height,
+        data: error.data.iter().zip(&conf.data).map(|(&e, &c)| e / noise.map_or(value, |n| n.threshold(value, c))).collect(),
     }
 }
 
@@ -535,6 +550,17 @@ impl Geometry {
     /// View-1 camera → view-2 camera.
     pub fn t_12(&self) -> Isometry3<f64> {
         self.t_21.inverse()
+    }
+
+    /// Each view's dynamic error over the threshold [`Geometry::masks`] applies to it at τ = `tau`
+    /// (view 1's with the reverse run only; NaN where the error is unknown): how far a pixel is
+    /// from being dynamic, for evidence weaker than the masks' (`scene::dynamic`).
+    pub fn dynamic_ratios(&self, tau: f32) -> (Option<ScalarMap>, ScalarMap) {
+        let n = &self.noise;
+        (
+            self.dyn_err1.as_ref().map(|e| ratio_to_threshold(e, tau, n.dyn1.as_ref(), &self.conf_view1)),
+            ratio_to_threshold(&self.dyn_err2, tau, n.dyn2.as_ref(), &self.conf_view2),
+        )
     }
 
     /// Masks at dynamic threshold `tau` and occlusion threshold `t` (pixels; both raised to the

@@ -28,10 +28,12 @@
 //! ([`super::dynamic`]), and chains span at most [`MAX_CHAIN_GAP`] frames.
 //!
 //! Measured (`tests/dynamic_real.rs`, 8 frames of three spheres at 128×96, consecutive pairs):
-//! per-frame IoU 0.40–0.62 at 0.5 px/frame (0.01–0.05 without chains), 0.65–0.90 at 1 px/frame
-//! (0.28–0.80); a still sequence has 1.6 % marked (1.1 %). What keeps it below 0.8: a track is
+//! with the vote alone, per-frame IoU 0.40–0.62 at 0.5 px/frame (0.01–0.05 without chains),
+//! 0.65–0.90 at 1 px/frame (0.28–0.80); a still sequence has 1.6 % marked (1.1 %). A track is
 //! kept only away from edges and occlusions, which on objects 20 pixels wide leaves a third to
-//! two thirds of their pixels to the consecutive pairs alone.
+//! two thirds of their pixels to the consecutive pairs alone; so the chains' verdicts are also
+//! the seeds that [`super::dynamic`] grows over the object's weaker evidence: 0.92–0.97 at
+//! 0.5 px/frame, 0.93–0.98 at 1 px/frame, 0.17 % of a still sequence marked.
 
 use nalgebra::Vector2;
 
@@ -191,7 +193,7 @@ fn chain_mask(start: &FlowMap, depth: &ScalarMap, k_start: &Intrinsics, k_end: &
     let ratio = Map {
         width: error.width,
         height: error.height,
-        data: error.data.iter().zip(&conf.data).map(|(&e, &c)| e / tau.max(NOISE_FACTOR * noise.at(c))).collect(),
+        data: error.data.iter().zip(&conf.data).map(|(&e, &c)| e / noise.threshold(tau, c)).collect(),
     };
     Some(ratio)
 }
