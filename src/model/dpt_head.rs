@@ -181,8 +181,8 @@ impl<B: Backend> DptHead<B> {
             refinenet,
             // The output convolutions in f32: with bf16 operands the confidence of the fixtures'
             // head 1 was 1.21× as far from upstream's f32 run as upstream's own autocast run.
-            // At full size they are ~45 % of a head's direct-convolution FLOPs, and f32 Winograd
-            // (2.25× fewer products at half the bf16 rate) takes about as long.
+            // At full size they are ~45 % of a head's direct-convolution FLOPs; f32 Winograd
+            // F(4×4, 3×3) takes 2.25 products per output against direct bf16's 9 at twice the rate.
             head0: Conv::new_f32(&head.pp("0"), head_mid, f, 3, true)?,
             head2: Conv::new_f32(&head.pp("2"), last, head_mid, 3, true)?,
             head4: Conv::new_f32(&head.pp("4"), out_channels, last, 1, true)?,

@@ -219,9 +219,11 @@ impl CpuBackend {
         let cfg = if bf16 { self.cfg() } else { Cfg { kernel: self.f32_kernel(), ..self.cfg() } };
         let flops = 2.0 * (co * ci * kh * kw * ho * wo) as f64;
         // Winograd only in f32: its transforms amplify operand rounding (with bf16 U and V the
-        // head-1 confidence of fixture_T_A was 1.66× as far off as upstream's whole autocast run;
-        // with f32 ones 1.29×). With bf16 operands the 3×3 convolutions are direct GEMMs
-        // instead, like autocast's: 2.25× the products at twice the rate.
+        // head-1 confidence of fixture_T_A was 1.66× as far off as upstream's whole autocast run).
+        // With bf16 operands the 3×3 convolutions are direct GEMMs instead, like autocast's: f32
+        // F(4×4, 3×3) would take 2.25 products per output against their 9 at twice the rate, but in
+        // the residual units and `layerK_rn` it put fixture_T_A's confidence at up to 1.10×
+        // autocast's error.
         let wcfg = Cfg { kernel: self.f32_kernel(), ..cfg };
         if !bf16 && kh == 3 && kw == 3 && stride == 1 && pad == 1 && let Some(wts) = w.packed.winograd(wcfg.kernel, co, ci, &w.data) {
             return Ok(self.op("conv3x3 winograd", flops, || {

@@ -1,10 +1,14 @@
-//! Winograd F(2×2, 3×3) for 3×3, stride-1, pad-1 convolutions — the DPT head's residual units and
-//! output convs, ~90% of its FLOPs — with 2.25× fewer multiplications than direct convolution.
+//! Winograd F(4×4, 3×3) for 3×3, stride-1, pad-1 convolutions — the DPT heads' residual units,
+//! `layerK_rn` and output convs, ~90% of a head's FLOPs — with 4× fewer multiplications than
+//! direct convolution (F(2×2, 3×3) had 2.25×).
 //!
-//! Per 2×2 output tile the 4×4 input patch `d` becomes `V = Bᵀ d B`, each filter `U = G g Gᵀ`
-//! (once per weight), and the 16 positions of the 4×4 transform domain are 16 independent GEMMs
-//! `M = U · V` over the input channels; `Y = Aᵀ M A` gives the 2×2 outputs. Tiles are processed
-//! in chunks (one per task) so the transformed operands stay in cache.
+//! Per 4×4 output tile the 6×6 input patch `d` becomes `V = Bᵀ d B`, each filter `U = G g Gᵀ`
+//! (once per weight), and the 36 positions of the 6×6 transform domain are 36 independent GEMMs
+//! `M = U · V` over the input channels; `Y = Aᵀ M A` gives the 4×4 outputs (interpolation points
+//! 0, ±1, ±2, ∞, Lavin & Gray 2016). Tiles are processed in chunks (one per task) so the
+//! transformed operands stay in cache. Both transforms run along whole tile rows: the input rows
+//! are stored split into their four column phases (`x mod 4`), so tile `tx`'s six columns are
+//! element `tx` and `tx + 1` of contiguous phase rows and every pass vectorises.
 
 use super::Isa;
 use super::gemm::{A, B, Cfg, Epilogue, Mat, PackedA, SendPtr, gemm};
@@ -12,10 +16,26 @@ use super::kernels::GemmKernel;
 use super::pool::Buf;
 use super::profile::busy;
 
-/// Tiles per chunk: the GEMMs are `[Co × Ci] · [Ci × TILES]`.
-const TILES: usize = 256;
+/// Output tile side.
+const M: usize = 4;
+/// Transform side, `M + 2`.
+const T: usize = 6;
+/// Transform positions, one GEMM each.
+const P: usize = T * T;
+/// Most tiles per chunk: the GEMMs are `[Co × Ci] · [Ci × TILES]`.
+const TILES: usize = 128;
 
-/// The 16 transformed filter matrices `U_ξν` `[Co, Ci]`, packed as GEMM A operands.
+/// `G` (6×3), the filter transform.
+const G: [[f64; 3]; T] = [
+    [0.25, 0.0, 0.0],
+    [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+    [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+    [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+    [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+    [0.0, 0.0, 1.0],
+];
+
+/// The 36 transformed filter matrices `U_ξν` `[Co, Ci]`, packed as GEMM A operands.
 pub struct WinogradWeights {
     co: usize,
     ci: usize,
@@ -25,28 +45,25 @@ pub struct WinogradWeights {
 impl WinogradWeights {
     /// `w` is a `[Co, Ci, 3, 3]` conv weight; `U` is packed for `kernel`.
     pub fn new(kernel: GemmKernel, w: &[f32], co: usize, ci: usize) -> Self {
-        let mut u = vec![0f32; 16 * co * ci];
+        let mut u = vec![0f32; P * co * ci];
         for o in 0..co {
             for i in 0..ci {
                 let g = &w[(o * ci + i) * 9..(o * ci + i) * 9 + 9];
-                // G g (4×3), then (G g) Gᵀ (4×4); G = [[1,0,0],[½,½,½],[½,-½,½],[0,0,1]].
-                let mut gg = [[0f32; 3]; 4];
-                for c in 0..3 {
-                    let (g0, g1, g2) = (g[c], g[3 + c], g[6 + c]);
-                    gg[0][c] = g0;
-                    gg[1][c] = 0.5 * (g0 + g1 + g2);
-                    gg[2][c] = 0.5 * (g0 - g1 + g2);
-                    gg[3][c] = g2;
-                }
-                for (r, row) in gg.iter().enumerate() {
-                    let t = [row[0], 0.5 * (row[0] + row[1] + row[2]), 0.5 * (row[0] - row[1] + row[2]), row[2]];
-                    for (c, &v) in t.iter().enumerate() {
-                        u[((r * 4 + c) * co + o) * ci + i] = v;
+                // U = G g Gᵀ, summed in f64 so U carries one rounding.
+                for (r, gr) in G.iter().enumerate() {
+                    for (c, gc) in G.iter().enumerate() {
+                        let mut s = 0f64;
+                        for a in 0..3 {
+                            for b in 0..3 {
+                                s += gr[a] * g[a * 3 + b] as f64 * gc[b];
+                            }
+                        }
+                        u[((r * T + c) * co + o) * ci + i] = s as f32;
                     }
                 }
             }
         }
-        let u = (0..16).map(|p| PackedA::new(kernel, co, ci, Mat { data: &u[p * co * ci..(p + 1) * co * ci], row_stride: ci, col_stride: 1 })).collect();
+        let u = (0..P).map(|p| PackedA::new(kernel, co, ci, Mat { data: &u[p * co * ci..(p + 1) * co * ci], row_stride: ci, col_stride: 1 })).collect();
         Self { co, ci, u }
     }
 }
@@ -58,60 +75,60 @@ pub fn conv3x3(cfg: Cfg, isa: Isa, x: &[f32], h: usize, w: usize, wts: &Winograd
     let (co, ci) = (wts.co, wts.ci);
     assert!(x.len() == ci * h * w && out.len() == co * h * w && residual.is_none_or(|r| r.len() == out.len()));
     assert!(bias.is_none_or(|b| b.len() == co));
-    let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
+    let (th, tw) = (h.div_ceil(M), w.div_ceil(M));
     let tiles = th * tw;
+    // Smaller chunks on small maps, so every thread has one.
+    let chunk = TILES.min(tiles.div_ceil(rayon::current_num_threads())).max(1);
+    // A padded row (`M·tw + 2` columns) as four phases of `pl`: phase `ph` element `i` is
+    // padded column `M·i + ph`.
+    let pl = tw + 1;
     let optr = SendPtr(out.as_mut_ptr());
-    let chunks: Vec<usize> = (0..tiles).step_by(TILES).collect();
+    let chunks: Vec<usize> = (0..tiles).step_by(chunk).collect();
     use rayon::prelude::*;
     // SAFETY (of the writes below): chunks write disjoint output tiles.
     chunks.par_iter().for_each(|&t0| busy(|| {
         let optr = optr;
-        let tc = TILES.min(tiles - t0);
-        let mut v = Buf::dirty(16 * ci * tc);
-        let mut m = Buf::dirty(16 * co * tc);
-        // Input transform: V_ξν[ci][t] = (Bᵀ d B)_ξν, one tile row at a time from four
-        // zero-padded (and ReLU'd) input rows, so the inner loop has no bounds checks.
+        let tc = chunk.min(tiles - t0);
+        let mut v = Buf::dirty(P * ci * tc);
+        let mut m = Buf::dirty(P * co * tc);
         let (ty0, ty1) = (t0 / tw, (t0 + tc - 1) / tw);
-        let pw = 2 * tw + 2;
-        let mut rows = vec![0f32; 4 * pw];
+        let span = |ty: usize| (if ty == ty0 { t0 % tw } else { 0 }, if ty == ty1 { (t0 + tc - 1) % tw + 1 } else { tw });
+        // Input transform: V_ξν[ci][t] = (Bᵀ d B)_ξν, one tile row at a time from six
+        // zero-padded (and ReLU'd) input rows split into phases.
+        let mut rows = vec![0f32; T * M * pl];
+        let mut cols = vec![0f32; T * M * pl];
         for c in 0..ci {
             let plane = &x[c * h * w..(c + 1) * h * w];
             for ty in ty0..=ty1 {
-                for (r, row) in rows.chunks_mut(pw).enumerate() {
-                    let y = 2 * ty as isize - 1 + r as isize;
-                    row.fill(0.0);
-                    if y >= 0 && (y as usize) < h {
-                        let src = &plane[y as usize * w..(y as usize + 1) * w];
-                        for (d, &v) in row[1..1 + w].iter_mut().zip(src) {
-                            *d = if relu_input { v.max(0.0) } else { v };
-                        }
-                    }
+                for (k, row) in rows.chunks_exact_mut(M * pl).enumerate() {
+                    let y = (M * ty + k) as isize - 1;
+                    let src = (y >= 0 && (y as usize) < h).then(|| &plane[y as usize * w..(y as usize + 1) * w]);
+                    split_phases(row, pl, src, relu_input);
                 }
-                let tx0 = if ty == ty0 { t0 % tw } else { 0 };
-                let tx1 = if ty == ty1 { (t0 + tc - 1) % tw + 1 } else { tw };
-                input_tile_row(isa, &rows, pw, tx0, tx1, &mut v, c * tc + (ty * tw + tx0 - t0), ci * tc);
+                let (tx0, tx1) = span(ty);
+                input_tile_row(isa, &rows, &mut cols, pl, tx0, tx1, &mut v, c * tc + (ty * tw + tx0 - t0), ci * tc);
             }
         }
-        for p in 0..16 {
+        for p in 0..P {
             let vp = Mat { data: &v[p * ci * tc..(p + 1) * ci * tc], row_stride: tc, col_stride: 1 };
             gemm(cfg.serial(), co, ci, tc, A::Packed(&wts.u[p]), B::Mat(vp), &mut m[p * co * tc..(p + 1) * co * tc], tc, false, Epilogue::default());
         }
-        // Output transform, one tile row at a time into two full-width rows, then copied out.
-        let mut outrows = vec![0f32; 2 * 2 * tw];
+        // Output transform, one tile row at a time into M full-width rows, then copied out.
+        let mut sums = vec![0f32; M * T * tw];
+        let mut outrows = vec![0f32; M * M * tw];
         for o in 0..co {
             let bo = bias.map_or(0.0, |b| b[o]);
             for ty in ty0..=ty1 {
-                let tx0 = if ty == ty0 { t0 % tw } else { 0 };
-                let tx1 = if ty == ty1 { (t0 + tc - 1) % tw + 1 } else { tw };
-                output_tile_row(isa, &m, o * tc + (ty * tw + tx0 - t0), co * tc, tx0, tx1, &mut outrows);
-                for r in 0..2 {
-                    let y = 2 * ty + r;
+                let (tx0, tx1) = span(ty);
+                output_tile_row(isa, &m, o * tc + (ty * tw + tx0 - t0), co * tc, tx0, tx1, &mut sums, &mut outrows);
+                for r in 0..M {
+                    let y = M * ty + r;
                     if y >= h {
-                        continue;
+                        break;
                     }
-                    let (x0, x1) = (2 * tx0, (2 * tx1).min(w));
+                    let (x0, x1) = (M * tx0, (M * tx1).min(w));
                     let idx = (o * h + y) * w;
-                    let src = &outrows[r * 2 * tw + x0..r * 2 * tw + x1];
+                    let src = &outrows[r * M * tw + x0..r * M * tw + x1];
                     for (i, &val) in src.iter().enumerate() {
                         let res = residual.map_or(0.0, |rr| rr[idx + x0 + i]);
                         // SAFETY: inside row y of channel o (asserted sizes); chunks write disjoint tiles.
@@ -123,41 +140,78 @@ pub fn conv3x3(cfg: Cfg, isa: Isa, x: &[f32], h: usize, w: usize, wts: &Winograd
     }));
 }
 
+/// One input row (`None`: padding) into `row`'s four phases of `pl` (see [`conv3x3`]), ReLU'd
+/// if asked: input column `x` is padded column `x + 1`.
+fn split_phases(row: &mut [f32], pl: usize, src: Option<&[f32]>, relu: bool) {
+    row.fill(0.0);
+    let Some(src) = src else { return };
+    let f = |v: f32| if relu { v.max(0.0) } else { v };
+    for (x, &val) in src.iter().enumerate() {
+        let col = x + 1;
+        row[(col % M) * pl + col / M] = f(val);
+    }
+}
+
+/// `Bᵀ e` of six values (also `e B` of a row). Bᵀ = [[4,0,-5,0,1,0], [0,-4,-4,1,1,0],
+/// [0,4,-4,-1,1,0], [0,-2,-1,2,1,0], [0,2,-1,-2,1,0], [0,4,0,-5,0,1]].
+#[inline(always)]
+fn bt(e: [f32; T]) -> [f32; T] {
+    let [e0, e1, e2, e3, e4, e5] = e;
+    [
+        4.0 * e0 - 5.0 * e2 + e4,
+        e3 + e4 - 4.0 * (e1 + e2),
+        e4 - e3 + 4.0 * (e1 - e2),
+        e4 - e2 + 2.0 * (e3 - e1),
+        e4 - e2 + 2.0 * (e1 - e3),
+        4.0 * e1 - 5.0 * e3 + e5,
+    ]
+}
+
+/// `Aᵀ e` of six values (also `e A` of a row). Aᵀ = [[1,1,1,1,1,0], [0,1,-1,2,-2,0],
+/// [0,1,1,4,4,0], [0,1,-1,8,-8,1]].
+#[inline(always)]
+fn at(e: [f32; T]) -> [f32; M] {
+    let [e0, e1, e2, e3, e4, e5] = e;
+    let (s12, d12, s34, d34) = (e1 + e2, e1 - e2, e3 + e4, e3 - e4);
+    [e0 + s12 + s34, d12 + 2.0 * d34, s12 + 4.0 * s34, d12 + 8.0 * d34 + e5]
+}
+
 super::math::multiversion! {
-    /// `Bᵀ d B` of the tiles `tx0..tx1` of one tile row, from four padded input rows (`rows`,
-    /// `pw` floats each), into `v[p·pstride + base + (tx - tx0)]` for the 16 positions `p`. Written as
-    /// whole-row passes over slices so LLVM vectorises them.
-    pub fn input_tile_row(rows: &[f32], pw: usize, tx0: usize, tx1: usize, v: &mut [f32], base: usize, pstride: usize) {
-        let (d0, rest) = rows.split_at(pw);
-        let (d1, rest) = rest.split_at(pw);
-        let (d2, d3) = rest.split_at(pw);
-        // Bᵀ d on columns: (d0 - d2, d1 + d2, d2 - d1, d1 - d3), whole rows at once.
-        let cols: [Vec<f32>; 4] = [
-            d0.iter().zip(d2).map(|(a, b)| a - b).collect(),
-            d1.iter().zip(d2).map(|(a, b)| a + b).collect(),
-            d2.iter().zip(d1).map(|(a, b)| a - b).collect(),
-            d1.iter().zip(d3).map(|(a, b)| a - b).collect(),
-        ];
+    /// `Bᵀ d B` of the tiles `tx0..tx1` of one tile row, from six padded input rows split into
+    /// phases (`rows`, `M·pl` floats each; `cols` the same size, scratch), into
+    /// `v[p·pstride + base + (tx - tx0)]` for the 36 positions `p`.
+    pub fn input_tile_row(rows: &[f32], cols: &mut [f32], pl: usize, tx0: usize, tx1: usize, v: &mut [f32], base: usize, pstride: usize) {
+        let rl = M * pl;
+        // Bᵀ d on columns, pointwise along the (phase-split) rows.
+        let d: [&[f32]; T] = std::array::from_fn(|k| &rows[k * rl..(k + 1) * rl]);
+        {
+            let mut it = cols.chunks_exact_mut(rl);
+            let mut c: [&mut [f32]; T] = std::array::from_fn(|_| it.next().expect("T rows"));
+            for j in 0..rl {
+                let o = bt(std::array::from_fn(|k| d[k][j]));
+                for (cr, ov) in c.iter_mut().zip(o) {
+                    cr[j] = ov;
+                }
+            }
+        }
+        // (·) B on rows: tile tx reads phases 0-3 at tx and phases 0-1 at tx + 1.
         let n = tx1 - tx0;
-        for (r, tr) in cols.iter().enumerate() {
-            // (·) B on rows: tile tx reads tr[2tx..2tx+4] = (e0, e1, e2, e3).
-            let lo = &tr[2 * tx0..2 * tx1];
-            let hi = &tr[2 * tx0 + 2..2 * tx1 + 2];
-            let at = |q: usize| (r * 4 + q) * pstride + base;
-            let (o0, o1, o2, o3) = {
-                let (a, rest) = v.split_at_mut(at(1));
-                let (b, rest) = rest.split_at_mut(at(2) - at(1));
-                let (c, d) = rest.split_at_mut(at(3) - at(2));
-                (&mut a[at(0)..at(0) + n], &mut b[..n], &mut c[..n], &mut d[..n])
+        for r in 0..T {
+            let cr = &cols[r * rl..(r + 1) * rl];
+            let ph: [&[f32]; M] = std::array::from_fn(|q| &cr[q * pl + tx0..q * pl + tx1 + 1]);
+            let mut outs: [&mut [f32]; T] = {
+                let mut rest = &mut v[(r * T) * pstride + base..];
+                std::array::from_fn(|q| {
+                    let (head, tail) = std::mem::take(&mut rest).split_at_mut(if q + 1 < T { pstride } else { n });
+                    rest = tail;
+                    &mut head[..n]
+                })
             };
-            for ((((e01, e23), o0), o1), (o2, o3)) in
-                lo.chunks_exact(2).zip(hi.chunks_exact(2)).zip(o0.iter_mut()).zip(o1.iter_mut()).zip(o2.iter_mut().zip(o3.iter_mut()))
-            {
-                let (e0, e1, e2, e3) = (e01[0], e01[1], e23[0], e23[1]);
-                *o0 = e0 - e2;
-                *o1 = e1 + e2;
-                *o2 = e2 - e1;
-                *o3 = e1 - e3;
+            for i in 0..n {
+                let o = bt([ph[0][i], ph[1][i], ph[2][i], ph[3][i], ph[0][i + 1], ph[1][i + 1]]);
+                for (dst, ov) in outs.iter_mut().zip(o) {
+                    dst[i] = ov;
+                }
             }
         }
     }
@@ -165,26 +219,27 @@ super::math::multiversion! {
 
 super::math::multiversion! {
     /// `Aᵀ M A` of the tiles `tx0..tx1` of one tile row, reading `m[p·pstride + base + (tx - tx0)]`,
-    /// into two output rows of `2·tw` floats (`out`).
-    pub fn output_tile_row(m: &[f32], base: usize, pstride: usize, tx0: usize, tx1: usize, out: &mut [f32]) {
+    /// into `M` output rows of `M·tw` floats (`out`); `sums` is scratch of `M·T·tw` floats.
+    pub fn output_tile_row(m: &[f32], base: usize, pstride: usize, tx0: usize, tx1: usize, sums: &mut [f32], out: &mut [f32]) {
         let n = tx1 - tx0;
-        let mp = |p: usize| &m[p * pstride + base..p * pstride + base + n];
-        let half = out.len() / 2;
-        let (out0, out1) = out.split_at_mut(half);
-        for (r, orow) in [out0, out1].into_iter().enumerate() {
-            // Aᵀ M on the transform rows: s0 = m0 + m1 + m2, s1 = m1 - m2 - m3 (per column cc).
-            let s: [Vec<f32>; 4] = std::array::from_fn(|cc| {
-                let (a, b, c, d) = (mp(cc), mp(4 + cc), mp(8 + cc), mp(12 + cc));
-                if r == 0 {
-                    a.iter().zip(b).zip(c).map(|((a, b), c)| a + b + c).collect()
-                } else {
-                    b.iter().zip(c).zip(d).map(|((b, c), d)| b - c - d).collect()
+        let tw = sums.len() / (M * T);
+        let mp: [&[f32]; P] = std::array::from_fn(|p| &m[p * pstride + base..p * pstride + base + n]);
+        // Aᵀ M on columns: sums[y][cc][i] for output row y and transform column cc.
+        for cc in 0..T {
+            let mut it = sums.chunks_exact_mut(tw).skip(cc).step_by(T);
+            let mut s: [&mut [f32]; M] = std::array::from_fn(|_| &mut it.next().expect("M rows")[..n]);
+            for i in 0..n {
+                let y = at(std::array::from_fn(|r| mp[r * T + cc][i]));
+                for (sy, yv) in s.iter_mut().zip(y) {
+                    sy[i] = yv;
                 }
-            });
-            let dst = &mut orow[2 * tx0..2 * tx1];
-            for (i, pair) in dst.chunks_exact_mut(2).enumerate() {
-                pair[0] = s[0][i] + s[1][i] + s[2][i];
-                pair[1] = s[1][i] - s[2][i] - s[3][i];
+            }
+        }
+        // (·) A on rows, interleaving each tile's M columns into the output row.
+        for (y, orow) in out.chunks_exact_mut(M * tw).enumerate() {
+            let s: [&[f32]; T] = std::array::from_fn(|cc| &sums[(y * T + cc) * tw..(y * T + cc) * tw + n]);
+            for (i, dst) in orow[M * tx0..M * tx1].chunks_exact_mut(M).enumerate() {
+                dst.copy_from_slice(&at(std::array::from_fn(|cc| s[cc][i])));
             }
         }
     }
@@ -223,25 +278,28 @@ mod tests {
 
     #[test]
     fn matches_direct_convolution_on_odd_sizes_and_chunk_edges() {
-        // 37×29: odd both ways (partial tiles); 19×15 tiles = 285 > one 256-tile chunk, and the
-        // second chunk starts mid tile-row.
-        let (ci, co, h, w) = (5, 7, 37, 29);
+        // 69×71: partial tiles both ways; 18×18 tiles = 324 on 2 threads: chunks of TILES = 128,
+        // the second starting mid tile-row (128 = 7·18 + 2), the last a short one.
+        let (ci, co, h, w) = (5, 7, 69, 71);
         let x: Vec<f32> = (0..ci * h * w).map(|i| ((i * 37 % 101) as f32 - 50.0) / 25.0).collect();
         let wt: Vec<f32> = (0..co * ci * 9).map(|i| ((i * 13 % 29) as f32 - 14.0) / 14.0).collect();
         let bias: Vec<f32> = (0..co).map(|o| o as f32 * 0.1).collect();
         let residual: Vec<f32> = (0..co * h * w).map(|i| (i % 7) as f32).collect();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().expect("pool");
         for (kernel, isa) in super::super::tests::packed_kernels() {
-        let wts = WinogradWeights::new(kernel, &wt, co, ci);
-        for relu in [false, true] {
-            let mut out = vec![f32::NAN; co * h * w];
-            conv3x3(Cfg { kernel, threads: 2 }, isa, &x, h, w, &wts, relu, Some(&bias), Some(&residual), &mut out);
-            let want = reference(&x, ci, h, w, &wt, co, relu);
-            for (i, (a, b)) in out.iter().zip(&want).enumerate() {
-                let b = b + bias[i / (h * w)] + residual[i];
-                // F(2,3) rounding over 45 products of magnitude ≤ 2: a few f32 ulps of the sums.
-                assert!((a - b).abs() <= 2e-5 * b.abs().max(1.0), "{kernel:?} relu={relu} [{i}]: {a} vs {b}");
+            let wts = WinogradWeights::new(kernel, &wt, co, ci);
+            for relu in [false, true] {
+                let mut out = vec![f32::NAN; co * h * w];
+                pool.install(|| conv3x3(Cfg { kernel, threads: 2 }, isa, &x, h, w, &wts, relu, Some(&bias), Some(&residual), &mut out));
+                let want = reference(&x, ci, h, w, &wt, co, relu);
+                for (i, (a, b)) in out.iter().zip(&want).enumerate() {
+                    let b = b + bias[i / (h * w)] + residual[i];
+                    // F(4,3) rounding: the transforms' coefficients (up to 5 in Bᵀ, 8 in Aᵀ) take
+                    // intermediates to ~100× the inputs, whose f32 ulps land ~1e-5 on the outputs
+                    // (measured ≤ 2.1e-5 here and on a 37×29 map; F(2,3) kept under 2e-5).
+                    assert!((a - b).abs() <= 5e-5 * b.abs().max(1.0), "{kernel:?} relu={relu} [{i}]: {a} vs {b}");
+                }
             }
-        }
         }
     }
 }
