@@ -4,7 +4,7 @@
 mod app_common;
 
 use app_common::{PATCH, SIZE1, SIZE2, target_cell};
-use d2viz::app::headless::{Canvas, harness};
+use d2viz::app::headless::{Canvas, drag, harness};
 use d2viz::pair::query::{HeadSel, LayerSel};
 use d2viz::app::state::{AppState, Settings};
 use d2viz::app::widgets::View2d;
@@ -53,16 +53,6 @@ fn brute_nn(state: &AppState, view: usize, p: [f32; 3]) -> [usize; 2] {
         }
     }
     best.1
-}
-
-/// Press at `from`, move to `to` over a frame, release (the caller lets the app settle).
-fn drag<S>(h: &mut egui_kittest::Harness<'_, S>, from: Pos2, to: Pos2) {
-    h.hover_at(from);
-    h.drag_at(from);
-    h.run_steps(1);
-    h.hover_at(to);
-    h.run_steps(1);
-    h.drop_at(to);
 }
 
 fn rgb_at(img: &image::RgbaImage, p: Pos2) -> [i32; 3] {

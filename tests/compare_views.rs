@@ -8,7 +8,7 @@ mod compare_common;
 
 use compare_common::{AIMS_A, AIMS_B, Aim, B_SCALE, GRID, PATCH, SIZE, aim_cell, truth};
 use d2viz::app::state::compare::{Layout3d, StatsStatus};
-use d2viz::app::headless::{Canvas, harness};
+use d2viz::app::headless::{Canvas, drag, harness};
 use d2viz::pair::query::{HeadSel, LayerSel};
 use d2viz::app::state::{AppState, Settings};
 use d2viz::app::widgets::View2d;
@@ -196,12 +196,7 @@ fn dragging_b_s_viewport_or_the_overlay_orbits_the_one_camera() {
         h.run_steps(2);
         // Right of the middle: B's viewport beside A's, the overlay's one viewport.
         let (from, to) = (pos2(380.0, 160.0), pos2(430.0, 170.0));
-        h.hover_at(from);
-        h.drag_at(from);
-        h.run_steps(1);
-        h.hover_at(to);
-        h.run_steps(1);
-        h.drop_at(to);
+        drag(&mut h, from, to);
         h.run_steps(1);
         assert_ne!(h.state().state.camera, before, "{layout:?}: the drag moved the shared camera");
     }

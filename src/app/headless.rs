@@ -31,6 +31,17 @@ pub fn harness(canvas: Canvas, size: [u32; 2]) -> Harness<'static, Canvas> {
     harness_with(canvas, size, true)
 }
 
+/// Press at `from`, move to `to` over a frame, release (the caller lets the app settle): a
+/// mouse drag as the interaction tests play it.
+pub fn drag<S>(h: &mut Harness<'_, S>, from: egui::Pos2, to: egui::Pos2) {
+    h.hover_at(from);
+    h.drag_at(from);
+    h.run_steps(1);
+    h.hover_at(to);
+    h.run_steps(1);
+    h.drop_at(to);
+}
+
 /// A harness builder at `size` window pixels, one pixel per point, rendering through `rs`.
 pub(crate) fn builder<S>(size: [u32; 2], strict_glyphs: bool, rs: egui_wgpu::RenderState) -> egui_kittest::HarnessBuilder<S> {
     let mut builder = Harness::builder();
