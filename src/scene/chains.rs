@@ -60,11 +60,15 @@ pub struct Link<'a> {
 impl<'a> Link<'a> {
     /// The link of a pair's geometry and its masks at the sequence's thresholds.
     pub fn new(geometry: &'a Geometry, masks: &Masks) -> Self {
-        let lost = |unmatched: &Mask, occluded: Option<&Mask>| match occluded {
-            Some(o) => unmatched.clone().or(o),
-            None => unmatched.clone(),
-        };
-        Self { geometry, lost1: geometry.unmatched1.as_ref().map(|u| lost(u, masks.occ1.as_ref())), lost2: lost(&geometry.unmatched2, masks.occ2.as_ref()) }
+        Self { geometry, lost1: geometry.unmatched1.as_ref().map(|u| unfollowable(u, masks.occ1.as_ref())), lost2: unfollowable(&geometry.unmatched2, masks.occ2.as_ref()) }
+    }
+}
+
+/// The pixels of a view that a pair cannot follow (nor judge): unmatched or occluded.
+pub fn unfollowable(unmatched: &Mask, occluded: Option<&Mask>) -> Mask {
+    match occluded {
+        Some(o) => unmatched.clone().or(o),
+        None => unmatched.clone(),
     }
 }
 

@@ -76,7 +76,7 @@ use std::collections::{BTreeMap, BTreeSet};
 
 use rayon::prelude::*;
 
-use super::chains::{Link, MAX_CHAIN_GAP, chain_verdicts};
+use super::chains::{Link, MAX_CHAIN_GAP, chain_verdicts, unfollowable};
 use super::pairs::PairSet;
 use crate::confidence::ConfidenceFilter;
 use crate::dynamic::analysis::{AnalyzeParams, Geometry};
@@ -116,6 +116,11 @@ pub fn sequence_params() -> AnalyzeParams {
 fn doubtful(conf: &ScalarMap, reverse: Option<&ScalarMap>, min_conf: f32) -> Mask {
     let keep = ConfidenceFilter::above(min_conf);
     Mask { width: conf.width, height: conf.height, data: conf.data.iter().enumerate().map(|(k, &c)| !keep.keeps(reverse.map_or(c, |r| c.min(r.data[k])))).collect() }
+}
+
+/// A judge's ratios with NaN (no verdict) at the pixels `out`.
+fn judged<'a>(ratio: &'a ScalarMap, out: &'a Mask) -> impl Iterator<Item = f32> + 'a {
+    ratio.data.iter().zip(&out.data).map(|(&r, &o)| if o { f32::NAN } else { r })
 }
 
 /// The evidence about one frame's pixels: the summed weights of the judges (pairs and chains
@@ -212,12 +217,9 @@ pub fn dynamic_masks(pairs: &PairSet, params: &AnalyzeParams) -> (Vec<Mask>, Vec
         let doubtful1 = doubtful(&fwd_pts.conf1, rev_pts.map(|r| &r.conf2), params.conf_threshold);
         let doubtful2 = doubtful(&fwd_pts.conf2, rev_pts.map(|r| &r.conf1), params.conf_threshold);
         // A pixel counts only where the pair can judge it: matched, not occluded, not in doubt.
-        let judged = |ratio: &ScalarMap, unmatched: &Mask, occluded: Option<&Mask>, doubtful: &Mask| {
-            (0..ratio.data.len()).map(|k| if unmatched.data[k] || occluded.is_some_and(|o| o.data[k]) || doubtful.data[k] { f32::NAN } else { ratio.data[k] }).collect::<Vec<f32>>()
-        };
-        evidence[v2].add(judged(&ratio2, &g.unmatched2, m.occ2.as_ref(), &doubtful2).into_iter(), gap, false);
+        evidence[v2].add(judged(&ratio2, &unfollowable(&g.unmatched2, m.occ2.as_ref()).or(&doubtful2)), gap, false);
         if let (Some(r1), Some(u1)) = (&ratio1, &g.unmatched1) {
-            evidence[v1].add(judged(r1, u1, m.occ1.as_ref(), &doubtful1).into_iter(), gap, false);
+            evidence[v1].add(judged(r1, &unfollowable(u1, m.occ1.as_ref()).or(&doubtful1)), gap, false);
         }
         depth[v1].get_or_insert_with(|| g.depth1.clone());
         depth[v2].get_or_insert_with(|| g.depth2.clone());
@@ -237,7 +239,7 @@ pub fn dynamic_masks(pairs: &PairSet, params: &AnalyzeParams) -> (Vec<Mask>, Vec
     for (i, v) in verdicts {
         // The judged frame's own pixel in the chain's first or last link.
         let doubtful = if v.frame == i { &links[&i].2 } else { &links[&(v.frame - 1)].3 };
-        evidence[v.frame].add(v.ratio.data.iter().zip(&doubtful.data).map(|(&r, &d)| if d { f32::NAN } else { r }), v.gap as f32, true);
+        evidence[v.frame].add(judged(&v.ratio, doubtful), v.gap as f32, true);
     }
     let mut masks: Vec<Mask> = pairs.frames.iter().zip(&evidence).zip(&depth).map(|((f, e), d)| e.mask(f.width, f.height, d.as_ref())).collect();
     for p in &pairs.pairs {
